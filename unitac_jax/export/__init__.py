@@ -1,0 +1,15 @@
+"""Checkpoint -> runtime artefact: `jax.export`-serialised chunk and controller functions + params + manifest.
+
+`export_policy(policy_fns, out_dir)` works on any `PolicyFunctions`; `export_from_checkpoint(dir, out)` (and
+`python -m unitac_jax.export --checkpoint DIR --out ARTIFACT_DIR`) builds them through the model side's
+`unitac_jax.models.inference.make_policy_functions`. Layout and checks: docs/RUNTIME.md.
+"""
+
+from unitac_jax._xla import configure_cpu_flags
+
+configure_cpu_flags()  # before jax is first imported, so `python -m unitac_jax.export` gets it
+
+from unitac_jax.export.exporter import ExportError, export_from_checkpoint, export_policy  # noqa: E402
+from unitac_jax.export.policy_fns import PolicyFunctions  # noqa: E402
+
+__all__ = ["ExportError", "PolicyFunctions", "export_from_checkpoint", "export_policy"]

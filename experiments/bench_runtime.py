@@ -1,0 +1,197 @@
+"""Runtime benchmark: p50/p99 latency of the chunk function and the controller step at batch 1, the policy
+server's round trip, and the jitter of the 30 Hz loop.
+
+    python experiments/bench_runtime.py --artifact DIR            # an exported artefact
+    python experiments/bench_runtime.py --selftest                # build the export self-test artefact first
+    python experiments/bench_runtime.py --checkpoint DIR          # export a training checkpoint first (real model)
+    [--iters 300] [--loop-seconds 10] [--robot static|sim:TASK] [--out experiments/results/bench_runtime_cpu.json]
+
+Latencies are end to end as the loop sees them (numpy in, numpy out, inputs checked against the schema).
+The loop's default robot is `StaticObservationRobot` (below): it returns one fixed, schema-valid observation
+and discards the targets, so the loop numbers are the runtime's alone; ``--robot sim:insert_usb`` drives
+the MJX scene instead (its step cost then shows in robot_send_ms). The JSON names the device (CPU model
+or GPU kind), the jax version, what model was timed and the machine's load average (timings on a shared
+machine are noisy: say so next to any number you quote).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from unitac_jax._xla import configure_cpu_flags  # noqa: E402
+
+configure_cpu_flags()
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from unitac_jax.runtime import LoopConfig, load_artifact, run_control_loop  # noqa: E402
+
+
+class StaticObservationRobot:
+    """Benchmark robot, not a simulator: one fixed schema-valid observation, targets discarded."""
+
+    def __init__(self, policy):
+        ex = policy.example_inputs(1, seed=0)
+        self.obs_spec = policy.obs_spec
+        self._obs = {k: v[0] for k, v in ex["obs"].items()}
+        self._ticks = 0
+
+    def read_observation(self):
+        return self._obs
+
+    def send_joint_targets(self, action):
+        self._ticks += 1
+
+    def clock_ns(self):
+        return self._ticks * 33_333_333
+
+
+def _percentiles(times_s):
+    a = np.asarray(times_s) * 1e3
+    return {"n": int(a.size), "p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
+            "mean_ms": float(a.mean()), "max_ms": float(a.max())}
+
+
+def _time(fn, iters, warmup=5):
+    for _ in range(warmup):
+        fn()
+    out = []
+    for _ in range(iters):
+        t = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t)
+    return out
+
+
+def device_name() -> str:
+    d = jax.devices()[0]
+    if d.platform == "cpu":
+        try:
+            with open("/proc/cpuinfo") as f:
+                model = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+        except (OSError, StopIteration):
+            model = platform.processor() or "unknown CPU"
+        return f"{model} ({os.cpu_count()} cores visible)"
+    return f"{d.device_kind} ({d.platform})"
+
+
+def build_artifact(args, out_dir: str) -> str:
+    if args.selftest:
+        from unitac_jax.export import export_policy
+        from unitac_jax.export.selftest_policy import make_selftest_policy_functions
+
+        export_policy(make_selftest_policy_functions(), out_dir, platforms=("cpu", "cuda"))
+    else:  # the real model, through the same path as `python -m unitac_jax.export`
+        from unitac_jax.export import export_from_checkpoint
+
+        export_from_checkpoint(args.checkpoint, out_dir, platforms=("cpu", "cuda"))
+    return out_dir
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    src = ap.add_mutually_exclusive_group(required=True)
+    src.add_argument("--artifact")
+    src.add_argument("--selftest", action="store_true")
+    src.add_argument("--checkpoint", help="a training checkpoint: exported first (needs the model-side factory)")
+    ap.add_argument("--iters", type=int, default=300)
+    ap.add_argument("--loop-seconds", type=float, default=10.0)
+    ap.add_argument("--robot", default="static", help="static | sim:TASK")
+    ap.add_argument("--server", action="store_true", help="also time the policy server's round trip (tcp, websocket)")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+
+    t0 = time.time()
+    tmp = None
+    artifact = args.artifact
+    if artifact is None:
+        tmp = tempfile.mkdtemp(prefix="bench_runtime_")
+        artifact = build_artifact(args, os.path.join(tmp, "artifact"))
+    build_s = time.time() - t0
+    policy = load_artifact(artifact)
+    t = time.time()
+    policy.warmup()
+    warmup_s = time.time() - t
+
+    try:  # loose bounds: a GPU (TF32 matmuls) re-running a CPU-made reference differs by more than fp32 rounding
+        reference = {"max_abs_diff": policy.check_reference(atol=1e-2, rtol=1e-2)}
+    except Exception as e:  # noqa: BLE001 — reported, not fatal: the timings are still meaningful
+        reference = {"error": str(e)}
+
+    ex = policy.example_inputs(1, seed=1)
+    chunk = policy.chunk(ex["obs"], ex["instruction_ids"], ex["rng"])
+    step = np.zeros((1,), np.int32)
+    chunk_times = _time(lambda: policy.chunk(ex["obs"], ex["instruction_ids"], ex["rng"]), max(20, args.iters // 5))
+    control_times = _time(lambda: policy.control(chunk["actions"], chunk["future_latents"], ex["obs"]["tactile"], step),
+                          args.iters)
+
+    server = {}
+    if args.server:
+        from unitac_jax.runtime.client import PolicyClient
+        from unitac_jax.runtime.server import PolicyServer, websockets_available
+
+        for transport in ["tcp"] + (["websocket"] if websockets_available() else []):
+            with PolicyServer(policy, transport=transport) as srv, PolicyClient(srv.url) as c:
+                rtt = _time(lambda: c.control(chunk["actions"], chunk["future_latents"], ex["obs"]["tactile"], step),
+                            args.iters)
+                server[transport] = {"control_round_trip": _percentiles(rtt)}
+
+    if args.robot == "static":
+        robot, realtime = StaticObservationRobot(policy), True
+    elif args.robot.startswith("sim:"):
+        from unitac_jax.runtime.sim_robot import SimRobot
+
+        robot, realtime = SimRobot(args.robot[4:]), True
+    else:
+        raise SystemExit(f"--robot must be 'static' or 'sim:TASK', got {args.robot!r}")
+    ids = np.arange(1, policy.instruction_len + 1, dtype=np.int32)
+    report = run_control_loop(policy, robot, ids, LoopConfig(duration_s=args.loop_seconds, realtime=realtime))
+
+    try:
+        load = os.getloadavg()
+    except OSError:
+        load = None
+    result = {
+        "device": device_name(),
+        "platform": jax.devices()[0].platform,
+        "jax": jax.__version__,
+        "python": sys.version.split()[0],
+        "load_average_1_5_15": load,
+        "model_name": policy.model_name,
+        "artifact": os.path.abspath(artifact) if args.artifact else "built for this run",
+        "obs_spec": {"image_hw": list(policy.obs_spec.image_hw), "tactile_hw": list(policy.obs_spec.tactile_hw)},
+        "action_horizon": policy.action_horizon,
+        "params": {n: f["n_params"] for n, f in policy.manifest["functions"].items()},
+        "build_s": build_s,
+        "warmup_compile_s": warmup_s,
+        "reference_check": reference,
+        "artifact_warnings": policy.warnings,
+        "batch": 1,
+        "chunk_fn": _percentiles(chunk_times),
+        "controller_step": _percentiles(control_times),
+        "server": server,
+        "loop": {"robot": args.robot, **report.to_dict()},
+        "goals_h100": {"controller_step_p99_ms": 1.0, "chunk_p99_ms_pi05": 20.0, "chunk_period_ms": 500.0},
+    }
+    out = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
+                                   f"bench_runtime_{result['platform']}.json")
+    os.makedirs(os.path.dirname(out), exist_ok=True)
+    with open(out, "w") as f:
+        json.dump(result, f, indent=1)
+    print(json.dumps({k: result[k] for k in ("device", "model_name", "chunk_fn", "controller_step")}, indent=1))
+    print(f"loop: {report.ticks} ticks, overruns {report.overruns}, missed {report.missed_ticks}, start jitter "
+          f"p50 {report.start_jitter_ms['p50']:.3f} ms p99 {report.start_jitter_ms['p99']:.3f} ms; wrote {out}")
+    return result
+
+
+if __name__ == "__main__":
+    main()

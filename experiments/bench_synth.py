@@ -1,0 +1,149 @@
+"""Benchmark of the whole synthesis program (reset → expert rollout → perturbation → labels, sensors on)
+and of MCAP writing: episodes/s, control steps/s and hours of 30 Hz demonstration per minute.
+
+    python experiments/bench_synth.py --task insert_usb --batch 64 --steps 150 --out experiments/results/bench_synth_cpu.json
+
+Figures: `synthesis` times the compiled program only (device arrays ready, the first call — compile —
+excluded and reported separately); `to_host` the device → numpy copy; `mcap` writing the episodes of one
+batch with `mcap_io.write_episodes` (T-CoT rendering included); `combined` the sequential pipeline
+synthesis + to_host + MCAP per batch, what `python -m unitac_jax.synth` does. The goal on one H100/H200:
+100 hours of one task in < 10 minutes with MCAP (= 10 h/min combined).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from unitac_jax._xla import configure_cpu_flags  # noqa: E402
+
+configure_cpu_flags()
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from unitac_jax.data import mcap_io  # noqa: E402
+from unitac_jax.data import synth as synth_lib  # noqa: E402
+from unitac_jax.data.episode import EpisodeMeta  # noqa: E402
+from unitac_jax.data.experts import make_expert  # noqa: E402
+from unitac_jax.schema import CONTROL_HZ  # noqa: E402
+from unitac_jax.sim import make_env  # noqa: E402
+
+
+def _device() -> dict:
+    d = jax.devices()[0]
+    return {"platform": d.platform, "device_kind": getattr(d, "device_kind", str(d)), "count": jax.device_count(),
+            "host": platform.node(), "cpu_count": os.cpu_count(), "jax": jax.__version__}
+
+
+def _hours_per_minute(steps_per_s: float) -> float:
+    return steps_per_s * 60.0 / CONTROL_HZ / 3600.0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", default="insert_usb")
+    p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--steps", type=int, default=150)
+    p.add_argument("--reps", type=int, default=2, help="timed calls after the compile")
+    p.add_argument("--profile", default="default")
+    p.add_argument("--mcap-episodes", type=int, default=None, help="episodes of one batch to write (default: all)")
+    p.add_argument("--no-sensors", action="store_true", help="cameras and tactile off (physics + expert + labels)")
+    p.add_argument("--env", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--out", default=None, help="write the figures as JSON here")
+    args = p.parse_args(argv)
+
+    overrides = dict(kv.split("=", 1) for kv in args.env)
+    if args.no_sensors:
+        overrides.update(tactile="false", cameras="false")
+    env = make_env(args.task, episode_steps=args.steps, **overrides)
+    expert = make_expert(args.task, env)
+    program = synth_lib.make_program(env, expert, args.batch, args.steps, args.profile)
+    dev = _device()
+    print(f"device: {dev['device_kind']} ({dev['platform']} x{dev['count']}), jax {dev['jax']}")
+    print(f"task {args.task}: batch {args.batch} x {args.steps} steps, profile {args.profile}, "
+          f"sensors {'off' if args.no_sensors else 'on'} (images {env.obs_spec.image_hw}, tactile {env.obs_spec.tactile_hw})")
+
+    key = jax.random.PRNGKey(0)
+    t0 = time.perf_counter()
+    out = program(key, 0)
+    jax.block_until_ready(out)
+    compile_s = time.perf_counter() - t0
+    print(f"first call (compile + run): {compile_s:.1f} s")
+
+    sim_s, host_s = [], []
+    host = None
+    for r in range(args.reps):
+        t0 = time.perf_counter()
+        out = program(key, (r + 1) * args.batch)
+        jax.block_until_ready(out)
+        t1 = time.perf_counter()
+        host = synth_lib.to_host(out)
+        t2 = time.perf_counter()
+        sim_s.append(t1 - t0)
+        host_s.append(t2 - t1)
+    sim = float(np.median(sim_s))
+    to_host = float(np.median(host_s))
+    steps = args.batch * args.steps
+
+    n_write = args.batch if args.mcap_episodes is None else min(args.mcap_episodes, args.batch)
+    metas = [EpisodeMeta(task=args.task, instruction=env.task.instruction, seed=i, success=bool(host.success[i]),
+                         expert_success=bool(host.success[i]), perturbation_profile=args.profile,
+                         obs_spec=env.obs_spec) for i in range(n_write)]
+    sub = jax.tree.map(lambda a: a[:n_write], host.batch)
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        paths = mcap_io.write_episodes(tmp, sub, metas)
+        write_s = time.perf_counter() - t0
+        mcap_bytes = sum(os.path.getsize(p) for p in paths)
+    write_per_ep = write_s / n_write
+    combined_per_batch = sim + to_host + write_per_ep * args.batch
+
+    res = {
+        "device": dev,
+        "task": args.task,
+        "batch": args.batch,
+        "steps_per_episode": args.steps,
+        "profile": args.profile,
+        "sensors": not args.no_sensors,
+        "image_hw": list(env.obs_spec.image_hw),
+        "tactile_hw": list(env.obs_spec.tactile_hw),
+        "physics_substeps": env.cfg.physics.substeps,
+        "compile_plus_first_run_s": round(compile_s, 2),
+        "synthesis": {"seconds_per_batch": round(sim, 4), "episodes_per_s": args.batch / sim,
+                      "control_steps_per_s": steps / sim, "hours_per_minute": _hours_per_minute(steps / sim)},
+        "to_host_seconds_per_batch": round(to_host, 4),
+        "mcap": {"episodes_written": n_write, "seconds": round(write_s, 3), "episodes_per_s": n_write / write_s,
+                 "control_steps_per_s": n_write * args.steps / write_s,
+                 "hours_per_minute": _hours_per_minute(n_write * args.steps / write_s),
+                 "bytes_per_episode": mcap_bytes / n_write},
+        "combined": {"seconds_per_batch": round(combined_per_batch, 4),
+                     "episodes_per_s": args.batch / combined_per_batch,
+                     "control_steps_per_s": steps / combined_per_batch,
+                     "hours_per_minute": _hours_per_minute(steps / combined_per_batch)},
+        "expert_success_in_timed_batches": float(np.mean(host.success)),
+    }
+    res["minutes_for_100_hours_combined"] = 100.0 / res["combined"]["hours_per_minute"]
+    for name in ("synthesis", "mcap", "combined"):
+        r = res[name]
+        print(f"{name:10s} {r['episodes_per_s']:9.2f} episodes/s {r['control_steps_per_s']:11.1f} steps/s "
+              f"{r['hours_per_minute']:8.4f} h of 30 Hz demo per minute")
+    print(f"100 hours would take {res['minutes_for_100_hours_combined']:.1f} min (combined) on this device")
+    if args.out:
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out, "w") as f:
+            json.dump(res, f, indent=1)
+        print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

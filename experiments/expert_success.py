@@ -1,0 +1,93 @@
+"""Measure each scripted expert's success over many seeds, clean and under a perturbation profile.
+
+    python experiments/expert_success.py --task insert_usb --seeds 256 --batch 64 --steps 180 \
+        --out experiments/results/expert_success_cpu.json
+
+The same seeds (episode indices) run under both conditions, so clean and perturbed differ only in the
+pushes. Sensors are off (cameras and tactile do not change the physics or the expert); domain
+randomisation is on. Results for several tasks accumulate in one JSON file (one entry per task).
+Success is the task predicate after the last step; `ever` also counts episodes that succeeded at some
+step and were knocked out again; `nan` counts episodes whose physics went non-finite.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from unitac_jax._xla import configure_cpu_flags  # noqa: E402
+
+configure_cpu_flags()
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from unitac_jax.data import synth as synth_lib  # noqa: E402
+from unitac_jax.data.experts import make_expert  # noqa: E402
+from unitac_jax.evaluation.stats import wilson_interval  # noqa: E402
+from unitac_jax.sim import make_env  # noqa: E402
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", required=True)
+    p.add_argument("--seeds", type=int, default=256)
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--steps", type=int, default=180)
+    p.add_argument("--profile", default="default")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None)
+    args = p.parse_args(argv)
+    env = make_env(args.task, episode_steps=args.steps, tactile=False, cameras=False)
+    expert = make_expert(args.task, env)
+    prog = synth_lib.make_program(env, expert, args.batch, args.steps, ("clean", args.profile), record=False)
+    key = jax.random.PRNGKey(args.seed)
+    res = {c: {"success": 0, "ever": 0, "nan": 0, "episodes": 0, "recovery_steps": 0, "perturbed_steps": 0}
+           for c in ("clean", args.profile)}
+    t0 = time.perf_counter()
+    first_call = None
+    for start in range(0, args.seeds, args.batch):
+        for k, cond in enumerate(("clean", args.profile)):
+            out = jax.tree.map(np.asarray, prog(key, start, np.full(args.batch, k, np.int32)))
+            if first_call is None:
+                first_call = time.perf_counter() - t0
+            n = min(args.batch, args.seeds - start)
+            eps = out.batch.episodes
+            r = res[cond]
+            r["success"] += int(out.success[:n].sum())
+            r["ever"] += int(out.ever_success[:n].sum())
+            r["nan"] += int((~np.isfinite(eps.proprio[:n]).all(axis=(1, 2))).sum())
+            r["episodes"] += n
+            r["recovery_steps"] += int(eps.recovery[:n].sum())
+            r["perturbed_steps"] += int(eps.perturbed[:n].sum())
+        print(f"{args.task}: {start + n}/{args.seeds} seeds, " + ", ".join(
+            f"{c} {v['success']}/{v['episodes']}" for c, v in res.items()), flush=True)
+    total = time.perf_counter() - t0
+    for c, v in res.items():
+        lo, hi = wilson_interval(v["success"], v["episodes"])
+        v["rate"] = v["success"] / v["episodes"]
+        v["wilson95"] = [lo, hi]
+    entry = {"task": args.task, "seeds": args.seeds, "steps": args.steps, "profile": args.profile,
+             "sensors": False, "domain_randomized": True, "device": jax.devices()[0].device_kind,
+             "seconds_total": round(total, 1), "seconds_first_call_incl_compile": round(first_call, 1),
+             "conditions": res}
+    print(json.dumps(entry, indent=1))
+    if args.out:
+        data = {}
+        if os.path.exists(args.out):
+            with open(args.out) as f:
+                data = json.load(f)
+        data[args.task] = entry
+        with open(args.out, "w") as f:
+            json.dump(data, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,313 @@
+"""MCAP episode files: exact round trip, topic/time selection, readable by a standard reader, damage rejected."""
+
+import base64
+import json
+import re
+
+import jax
+import numpy as np
+import pytest
+from mcap.reader import NonSeekingReader, make_reader
+from mcap.writer import Writer
+
+from unitac_jax.data import episode as ep_lib
+from unitac_jax.data import mcap_io
+from unitac_jax.data import tcot
+from unitac_jax.data.mcap_io import DatasetError
+from unitac_jax.schema import ObsSpec
+
+STEPS = 40
+SPEC = ObsSpec(image_hw=(12, 16), tactile_hw=(6, 8))
+
+
+def make_meta(seed=3, spec=SPEC, **kw):
+    return ep_lib.EpisodeMeta(
+        task="insert_usb",
+        instruction="insert the USB stick into the port",
+        seed=seed,
+        success=True,
+        expert_success=False,
+        perturbation_profile="push_default",
+        obs_spec=spec,
+        scene_mjcf="<mujoco model='scene'><worldbody/></mujoco>",
+        extra={"source": "sim"},
+        **kw,
+    )
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory):
+    rng = np.random.default_rng(0)
+    episode = ep_lib.random_episode(rng, STEPS, SPEC, start_ns=1_000_000_007)
+    path = tmp_path_factory.mktemp("mcap") / "episode.mcap"
+    mcap_io.write_episode(path, episode, make_meta())
+    return path, episode
+
+
+def assert_same(a, b):
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    assert len(la) == len(lb)
+    for x, y in zip(la, lb):
+        assert x.dtype == y.dtype and x.shape == y.shape
+        assert x.tobytes() == y.tobytes()
+
+
+def test_round_trip_is_bit_exact(written):
+    path, episode = written
+    back, meta = mcap_io.read_episode(path)
+    assert_same(back, episode)
+    assert meta == make_meta()
+    assert meta.scene_mjcf.startswith("<mujoco")
+    times, texts = mcap_io.read_tcot(path)
+    np.testing.assert_array_equal(times, episode.time_ns)
+    parsed = [tcot.parse_tcot(t) for t in texts]
+    assert [p["stage"] for p in parsed] == episode.labels.stage.tolist()
+    assert [p["slip_risk"] for p in parsed] == episode.labels.slip_risk.tolist()
+
+
+def test_special_float_values_round_trip(tmp_path):
+    episode = ep_lib.random_episode(np.random.default_rng(5), 3, SPEC)
+    tiny = np.array([-0.0, 1e-45, -3.4028235e38], np.float32)
+    episode = ep_lib.Episode(**{**episode.__dict__, "action": np.tile(np.concatenate([tiny, tiny, tiny[:2]]), (3, 1))})
+    mcap_io.write_episode(tmp_path / "e.mcap", episode, make_meta())
+    back, _ = mcap_io.read_episode(tmp_path / "e.mcap")
+    assert back.action.tobytes() == episode.action.tobytes()
+
+
+def test_topic_subset_and_time_window(written):
+    path, episode = written
+    part, _ = mcap_io.read_episode(path, topics=["/joint_states", "/labels", "/tactile/left", "/tactile/right"])
+    assert part.images is None and part.action is None and part.perturbation is None
+    assert part.proprio.tobytes() == episode.proprio.tobytes()
+    assert part.tactile.tobytes() == episode.tactile.tobytes()
+    assert_same(part.labels, episode.labels)
+
+    t = episode.time_ns
+    window, _ = mcap_io.read_episode(path, start_ns=int(t[5]), end_ns=int(t[17]))
+    assert_same(window, ep_lib.take_steps(episode, slice(5, 17)))
+    # a window between step times selects the steps inside it
+    window, _ = mcap_io.read_episode(path, topics=["/action"], start_ns=int(t[30]) + 1, end_ns=int(t[-1]) + 1)
+    np.testing.assert_array_equal(window.time_ns, t[31:])
+    assert window.action.tobytes() == episode.action[31:].tobytes()
+    with pytest.raises(DatasetError, match="no messages in the time window"):
+        mcap_io.read_episode(path, start_ns=0, end_ns=int(t[0]))
+
+
+def test_standard_reader_decodes_every_message(written):
+    path, episode = written
+    counts = {}
+    with open(path, "rb") as f:
+        for schema, channel, message in NonSeekingReader(f, validate_crcs=True).iter_messages():
+            assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
+            json.loads(schema.data)
+            body = json.loads(message.data)
+            assert body["timestamp"]["sec"] * 10**9 + body["timestamp"]["nsec"] == message.log_time == message.publish_time
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            if channel.topic == "/camera/first_person/image":
+                assert schema.name == "foxglove.RawImage" and body["encoding"] == "rgb8"
+                img = np.frombuffer(base64.b64decode(body["data"]), np.uint8).reshape(body["height"], body["width"], 3)
+                np.testing.assert_array_equal(img, episode.images[message.sequence, 1])
+    assert counts == {t: STEPS for t in mcap_io.TOPICS}
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        assert [a.name for a in reader.iter_attachments()] == ["scene.xml"]
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        assert meta["unitac.episode"]["num_steps"] == str(STEPS)
+
+
+def test_truncated_file_rejected(written, tmp_path):
+    path, _ = written
+    data = path.read_bytes()
+    for cut in (len(data) // 2, len(data) - 3, 200):
+        bad = tmp_path / f"cut{cut}.mcap"
+        bad.write_bytes(data[:cut])
+        with pytest.raises(DatasetError, match="truncated") as err:
+            mcap_io.read_episode(bad)
+        assert str(bad) in str(err.value) and "topic '/" in str(err.value)
+
+
+def test_every_corrupted_byte_is_detected(written, tmp_path):
+    path, episode = written
+    data = path.read_bytes()
+    rng = np.random.default_rng(1)
+    offsets = sorted(set(rng.integers(0, len(data), 40).tolist()) | {len(data) // 2, len(data) - 20, len(data) - 1, 9})
+    for off in offsets:
+        bad = tmp_path / "flip.mcap"
+        damaged = bytearray(data)
+        damaged[off] ^= 0x5A
+        bad.write_bytes(bytes(damaged))
+        with pytest.raises(DatasetError) as err:
+            mcap_io.read_episode(bad)
+        assert str(bad) in str(err.value), off
+
+
+def test_corrupted_chunk_names_its_topics(written, tmp_path):
+    path, _ = written
+    data = bytearray(path.read_bytes())
+    with open(path, "rb") as f:
+        chunk = make_reader(f).get_summary().chunk_indexes[0]
+    data[chunk.chunk_start_offset + chunk.chunk_length // 2] ^= 0xFF
+    bad = tmp_path / "chunk.mcap"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(DatasetError, match="corrupt") as err:
+        mcap_io.read_episode(bad, topics=["/camera/wrist/image"])
+    assert str(bad) in str(err.value) and "/camera/wrist/image" in str(err.value)
+
+
+def rewrite(src, dst, drop_topic=None, metadata_update=None, tweak=None):
+    """Copy an MCAP file message by message, optionally dropping a topic or changing metadata/messages."""
+    with open(src, "rb") as f:
+        reader = make_reader(f)
+        metas = list(reader.iter_metadata())
+        messages = list(reader.iter_messages())
+    with open(dst, "wb") as out:
+        w = Writer(out)
+        w.start()
+        for m in metas:
+            w.add_metadata(m.name, {**m.metadata, **(metadata_update or {})})
+        ids = {}
+        for schema, channel, message in messages:
+            if channel.topic == drop_topic:
+                continue
+            if channel.topic not in ids:
+                sid = w.register_schema(schema.name, schema.encoding, schema.data)
+                ids[channel.topic] = w.register_channel(channel.topic, channel.message_encoding, sid, channel.metadata)
+            data = tweak(channel.topic, message.data) if tweak else message.data
+            w.add_message(ids[channel.topic], message.log_time, data, message.publish_time, message.sequence)
+        w.finish()
+
+
+def test_missing_topic_rejected(written, tmp_path):
+    path, _ = written
+    bad = tmp_path / "missing.mcap"
+    rewrite(path, bad, drop_topic="/pad_wrench")
+    with pytest.raises(DatasetError, match="topic missing") as err:
+        mcap_io.read_episode(bad)
+    assert str(bad) in str(err.value) and "'/pad_wrench'" in str(err.value)
+    ep, _ = mcap_io.read_episode(bad, topics=["/action"])  # what is there stays readable
+    assert ep.action.shape == (STEPS, 8)
+
+
+def test_shape_mismatch_rejected(written, tmp_path):
+    path, _ = written
+    with pytest.raises(DatasetError, match="expected ObsSpec") as err:
+        mcap_io.read_episode(path, spec=ObsSpec(image_hw=(32, 32), tactile_hw=(6, 8)))
+    assert str(path) in str(err.value)
+
+    bad = tmp_path / "shape.mcap"
+    claims = json.dumps({"image_hw": [12, 16], "tactile_hw": [8, 8]})
+    rewrite(path, bad, metadata_update={"obs_spec": claims})
+    with pytest.raises(DatasetError, match=r"field is 6x8 .* expected 8x8") as err:
+        mcap_io.read_episode(bad)
+    assert str(bad) in str(err.value) and "topic '/tactile/left'" in str(err.value)
+
+    def short_joints(topic, data):
+        if topic != "/joint_states":
+            return data
+        body = json.loads(data)
+        body["position"] = body["position"][:7]
+        return json.dumps(body).encode()
+
+    rewrite(path, bad, tweak=short_joints)
+    with pytest.raises(DatasetError, match="list of 8 numbers") as err:
+        mcap_io.read_episode(bad)
+    assert "topic '/joint_states'" in str(err.value)
+
+
+def test_misaligned_topic_rejected(written, tmp_path):
+    path, _ = written
+    bad = tmp_path / "drop.mcap"
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        metas, messages = list(reader.iter_metadata()), list(reader.iter_messages())
+    with open(bad, "wb") as out:
+        w = Writer(out)
+        w.start()
+        for m in metas:
+            w.add_metadata(m.name, m.metadata)
+        ids = {}
+        for schema, channel, message in messages:
+            if channel.topic not in ids:
+                ids[channel.topic] = w.register_channel(channel.topic, "json", w.register_schema(schema.name, "jsonschema", schema.data))
+            if channel.topic == "/action" and message.sequence == 7:
+                continue
+            w.add_message(ids[channel.topic], message.log_time, message.data, message.publish_time, message.sequence)
+        w.finish()
+    with pytest.raises(DatasetError, match="39 messages, expected 40") as err:
+        mcap_io.read_episode(bad)
+    assert "topic '/action'" in str(err.value)
+
+
+def test_invalid_episode_refused_before_writing(tmp_path):
+    episode = ep_lib.random_episode(np.random.default_rng(2), 4, SPEC)
+    bad = ep_lib.Episode(**{**episode.__dict__, "proprio": episode.proprio.astype(np.float64)})
+    with pytest.raises(ep_lib.EpisodeError, match="'proprio' has dtype float64, expected float32"):
+        mcap_io.write_episode(tmp_path / "x.mcap", bad, make_meta())
+    labels = ep_lib.Labels(**{**episode.labels.__dict__, "stage": np.full(4, 3, np.int8)})
+    with pytest.raises(ep_lib.EpisodeError, match="labels.stage.*value 3"):
+        mcap_io.write_episode(tmp_path / "x.mcap", ep_lib.Episode(**{**episode.__dict__, "labels": labels}), make_meta())
+    with pytest.raises(ep_lib.EpisodeError, match="shape"):
+        mcap_io.write_episode(tmp_path / "x.mcap", episode, make_meta(spec=ObsSpec()))
+    assert not list(tmp_path.iterdir())
+
+
+def test_dataset_directory_round_trip(tmp_path):
+    rng = np.random.default_rng(4)
+    episodes = [ep_lib.random_episode(rng, n, SPEC) for n in (9, 14, 5)]
+    batch = ep_lib.stack_episodes(episodes)
+    assert batch.episodes.images.shape[:2] == (3, 14)
+    ep_lib.validate_batch(batch, SPEC)
+    import concurrent.futures
+
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:  # the executor path (writer_pool gives processes)
+        paths = mcap_io.write_episodes(tmp_path, batch, [make_meta(seed=i) for i in range(3)], executor=pool)
+    assert [p.name for p in paths] == ["episode_000000.mcap", "episode_000001.mcap", "episode_000002.mcap"]
+    more = mcap_io.write_episodes(tmp_path, [episodes[0]], [make_meta(seed=9)])
+    assert more[0].name == "episode_000003.mcap"
+
+    ds = mcap_io.Dataset(tmp_path)
+    assert len(ds) == 4 and ds.total_steps == 9 + 14 + 5 + 9
+    assert [e.seed for e in ds.entries] == [0, 1, 2, 9]
+    for i, original in enumerate(episodes + [episodes[0]]):
+        back, meta = ds[i]
+        assert_same(back, original)
+        assert meta.seed == ds.entries[i].seed
+    (tmp_path / mcap_io.INDEX_FILE).unlink()
+    assert [e.file for e in mcap_io.Dataset(tmp_path).entries] == [p.name for p in paths + more]
+    (tmp_path / "episode_000001.mcap").unlink()
+    mcap_io.Dataset.reindex(tmp_path)
+    assert len(mcap_io.Dataset(tmp_path)) == 3
+
+
+def test_inspect_cli_summary_and_png(written, tmp_path, capsys):
+    from unitac_jax.data import inspect as inspect_cli
+
+    path, episode = written
+    png = tmp_path / "episode.png"
+    assert inspect_cli.main([str(path), "--png", str(png)]) == 0
+    out = capsys.readouterr().out
+    assert f"episodes: 1   steps: {STEPS}" in out
+    assert re.search(rf"/tactile/left\s+unitac.TactileField\s+{STEPS} messages", out)
+    n_contact = int((episode.labels.stage == 2).sum())
+    assert f"contact {n_contact} " in out and "tasks: {'insert_usb': 1}" in out
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+
+    bad = tmp_path / "cut.mcap"
+    bad.write_bytes(path.read_bytes()[:1000])
+    assert inspect_cli.main([str(bad)]) == 1
+    assert "truncated" in capsys.readouterr().err
+
+
+def test_damaged_message_index_names_its_topic(written, tmp_path):
+    path, _ = written
+    data = bytearray(path.read_bytes())
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    chunk = summary.chunk_indexes[3]
+    (cid, offset), = chunk.message_index_offsets.items()
+    data[offset + 1 + 8 + 2 + 4 + 8 + 3] ^= 0x01  # a low byte of the first entry's offset: still plausible
+    bad = tmp_path / "index.mcap"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(DatasetError, match="message-index record") as err:
+        mcap_io.read_episode(bad)
+    assert f"topic '{summary.channels[cid].topic}'" in str(err.value)

@@ -1,0 +1,90 @@
+"""The compiled synthesis program: output validates against episode.py, is deterministic for a seed, is
+one jitted function, and the CLI writes a readable MCAP dataset with norm stats and a summary."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from tests.data import synth_fixtures as fx
+from unitac_jax.data import episode as ep_lib
+from unitac_jax.data import mcap_io, synth
+
+
+def test_output_validates_against_episode_layout():
+    out = fx.insert_run()
+    env = fx.insert_env()
+    n, t = ep_lib.validate_batch(out.batch, env.obs_spec)
+    assert (n, t) == (len(fx.INSERT_INDEX), fx.INSERT_STEPS)
+    eps = out.batch.episodes
+    assert eps.images.dtype == np.uint8 and eps.images.max() > 0, "cameras rendered"
+    assert np.abs(eps.tactile[..., 0]).max() > 0.05, "gel fields carry the grasp"
+    np.testing.assert_array_equal(eps.time_ns[0], ep_lib.control_times_ns(t))
+
+
+def test_deterministic_for_a_seed_and_batch_independent():
+    prog = fx.insert_program()
+    a = fx.insert_run(0)
+    b = synth.to_host(prog(jax.random.PRNGKey(0), 0, fx.INSERT_INDEX))
+    for (path, x), (_, y) in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree_util.tree_leaves_with_path(b)):
+        np.testing.assert_array_equal(x, y, err_msg=str(path))
+    # Episode i depends on (key, index) only: shifting first_index by 1 shifts the episodes by one.
+    c = synth.to_host(prog(jax.random.PRNGKey(0), 1, np.roll(fx.INSERT_INDEX, -1)))
+    np.testing.assert_array_equal(c.batch.episodes.proprio[:-1], a.batch.episodes.proprio[1:])
+
+
+def test_program_is_one_jitted_call():
+    prog = fx.insert_program()
+    lowered = prog.lower(jax.random.PRNGKey(0))
+    text = lowered.as_text()
+    assert "while" in text  # the time scan is inside the program, not a host loop
+
+
+def test_profile_assignment_exact_share():
+    which = synth.profile_assignment(np.arange(100), 2, 0.2)
+    assert which.sum() == 20 and which[:10].sum() == 2
+    assert synth.profile_assignment(np.arange(5), 1, None).sum() == 0
+    with pytest.raises(ValueError, match="profile_index"):
+        fx.insert_program()(jax.random.PRNGKey(0), 0, np.array([0, 5, 0, 0, 0, 0]))
+
+
+def test_mcap_round_trip_of_synthesised_episode(tmp_path):
+    out = fx.insert_run()
+    env = fx.insert_env()
+    ep = ep_lib.unstack_one(out.batch, 3)
+    meta = ep_lib.EpisodeMeta(task="insert_usb", instruction=env.task.instruction, seed=3,
+                              success=bool(out.success[3]), expert_success=bool(out.success[3]),
+                              perturbation_profile="default", obs_spec=env.obs_spec)
+    path = mcap_io.write_episode(tmp_path / "ep.mcap", ep, meta)
+    back, meta_back = mcap_io.read_episode(path)
+    for name, value in ep_lib.iter_fields(ep):
+        np.testing.assert_array_equal(ep_lib.get_field(back, name), value, err_msg=name)
+    assert meta_back.perturbation_profile == "default"
+
+
+def test_cli_writes_dataset(tmp_path, capsys):
+    from unitac_jax import synth as cli
+
+    # The fixture's compiled program stands in for build_program (same task, 6 episodes a batch, a
+    # clean/default mix), so the CLI's writing path runs without another MJX compile.
+    args = cli.parse_args(["--task", "insert_usb", "--episodes", "8", "--batch", "6", "--out", str(tmp_path),
+                           "--profile", "default", "--perturbed-fraction", "0.5"])
+    summary = cli.write_dataset(args, fx.insert_program())
+    ds = mcap_io.Dataset(tmp_path)
+    assert len(ds) == 8 and ds.total_steps == 8 * fx.INSERT_STEPS
+    profiles = sorted(e.perturbation_profile for e in ds.entries)
+    assert profiles == ["clean"] * 4 + ["default"] * 4
+    on_disk = json.loads((tmp_path / "synth_summary.json").read_text())
+    assert on_disk["episodes"] == 8 and on_disk["steps"] == 8 * fx.INSERT_STEPS
+    assert sum(on_disk["labels"]["stage"].values()) == on_disk["steps"]
+    assert summary["expert_success"]["clean (clean)"]["episodes"] == 4
+    stats = json.loads((tmp_path / "norm_stats.json").read_text())
+    assert stats["num_episodes"] == 8
+    episode, meta = ds[0]
+    assert meta.task == "insert_usb" and meta.scene_mjcf and "usb_plug" in meta.scene_mjcf
+    printed = capsys.readouterr().out
+    assert "expert success clean" in printed and "stage" in printed
+    with pytest.raises(SystemExit, match="--task"):
+        cli.write_dataset(cli.parse_args(["--task", "wipe_board", "--episodes", "1", "--out", str(tmp_path)]),
+                          fx.insert_program())

@@ -1,0 +1,168 @@
+"""Export -> artefact -> load: manifest contents, fresh-process equality, and refusal of bad artefacts."""
+
+import json
+import os
+import shutil
+
+import jax
+import numpy as np
+import pytest
+
+from unitac_jax.export import ExportError, export_from_checkpoint, export_policy
+from unitac_jax.runtime import ArtifactError, load_artifact
+from unitac_jax.runtime.artifact import _sha256
+from unitac_jax.schema import ObsSpec, SchemaError
+
+
+def _in_process(pf, inputs, b):
+    p = f"b{b}."
+    obs = {k: inputs[p + k] for k in ("images", "tactile", "proprio")}
+    chunk = jax.jit(pf.chunk_fn)(pf.chunk_params, obs, inputs[p + "instruction_ids"], inputs[p + "rng"])
+    act = jax.jit(pf.controller_fn)(pf.controller_params, inputs[p + "base_chunk"], inputs[p + "future_latents"],
+                                    inputs[p + "tactile"], inputs[p + "step_idx"])
+    return {p + "actions": chunk["actions"], p + "future_latents": chunk["future_latents"], p + "action": act}
+
+
+def test_manifest_describes_every_file_platform_and_rate(artifact_dir):
+    with open(os.path.join(artifact_dir, "manifest.json")) as f:
+        m = json.load(f)
+    assert m["jax_export"]["platforms"] == ["cpu", "cuda"]
+    assert m["exported_by"]["jax"] == jax.__version__
+    assert m["rates"] == {"chunk_hz": 2, "control_hz": 30, "steps_per_chunk": 15}
+    on_disk = sorted(f for f in os.listdir(artifact_dir) if f != "manifest.json")
+    assert sorted(m["files"]) == on_disk
+    for name, info in m["files"].items():
+        assert info["sha256"] == _sha256(os.path.join(artifact_dir, name))
+    chunk = m["functions"]["chunk"]["variants"]
+    assert chunk["batch1"]["outputs"][0] == {"name": "actions", "shape": [1, 15, 8], "dtype": "float32"}
+    # The symbolic batch lowers for these functions; the manifest says so with a symbolic shape.
+    assert chunk["batchN"]["outputs"][0]["shape"] == ["b", 15, 8]
+    assert m["functions"]["controller"]["variants"]["batchN"]["inputs"][0]["shape"][0] == "b"
+    # Params are arguments, not constants: the serialised function is much smaller than its weights would be
+    # if they were baked in, and every weight is in the params file.
+    n = m["functions"]["chunk"]["n_params"]
+    assert n > 1000 and m["files"]["chunk_params.bin"]["bytes"] >= 4 * n
+
+
+def test_fresh_process_gives_in_process_actions(selftest_pf, fresh_process_run):
+    inputs, outputs, report = fresh_process_run
+    assert report["reference_diff"] <= 1e-5
+    for b in (1, 3):
+        expected = _in_process(selftest_pf, inputs, b)
+        for k, v in expected.items():
+            np.testing.assert_allclose(outputs[k], np.asarray(v), rtol=1e-5, atol=1e-6, err_msg=k)
+    np.testing.assert_allclose(outputs["remote.b1.actions"], outputs["b1.actions"], rtol=0, atol=0)
+    # The rng reaches the flow head: another key gives another chunk.
+    other = _in_process(selftest_pf, dict(inputs, **{"b1.rng": inputs["b1.rng"] + 1}), 1)
+    assert np.abs(np.asarray(other["b1.actions"]) - outputs["b1.actions"]).max() > 1e-3
+
+
+@pytest.fixture
+def copy_of(artifact_dir, tmp_path):
+    def make():
+        dst = tmp_path / "copy"
+        shutil.copytree(artifact_dir, dst)
+        return str(dst)
+    return make
+
+
+def _rewrite_manifest(d, edit):
+    path = os.path.join(d, "manifest.json")
+    with open(path) as f:
+        m = json.load(f)
+    edit(m)
+    with open(path, "w") as f:
+        json.dump(m, f)
+
+
+@pytest.mark.parametrize("victim", ["chunk_params.bin", "controller_batch1.jaxexport", "schema.json"])
+def test_flipped_byte_is_refused_naming_the_file(copy_of, victim):
+    d = copy_of()
+    path = os.path.join(d, victim)
+    data = bytearray(open(path, "rb").read())
+    data[len(data) // 2] ^= 0x01
+    open(path, "wb").write(bytes(data))
+    with pytest.raises(ArtifactError, match=rf"check 'sha256' failed: {victim} has sha256") as e:
+        load_artifact(d)
+    assert e.value.check == "sha256"
+
+
+def test_missing_file_is_refused_naming_the_file(copy_of):
+    d = copy_of()
+    os.remove(os.path.join(d, "controller_params.json"))
+    with pytest.raises(ArtifactError, match=r"check 'files' failed: missing file\(s\) \['controller_params.json'\]"):
+        load_artifact(d)
+    os.remove(os.path.join(d, "manifest.json"))
+    with pytest.raises(ArtifactError, match=r"check 'manifest' failed: manifest.json is missing"):
+        load_artifact(d)
+
+
+def test_wrong_observation_shape_is_refused(policy):
+    ex = policy.example_inputs(1)
+    obs = dict(ex["obs"], tactile=ex["obs"]["tactile"][:, :, :4])
+    with pytest.raises(SchemaError, match=r"field 'tactile' has shape \(1, 2, 4, 8, 3\), expected"):
+        policy.chunk(obs, ex["instruction_ids"], ex["rng"])
+    with pytest.raises(SchemaError, match=r"missing field\(s\) \['proprio'\]"):
+        policy.chunk({k: v for k, v in ex["obs"].items() if k != "proprio"}, ex["instruction_ids"], ex["rng"])
+    with pytest.raises(SchemaError, match=r"instruction_ids has shape \(1, 3\)"):
+        policy.chunk(ex["obs"], ex["instruction_ids"][:, :3], ex["rng"])
+    with pytest.raises(SchemaError, match=r"control: field 'step_idx' has shape \(2,\)"):
+        policy.control(np.zeros((1, 15, 8)), np.zeros((1, 12, 32)), ex["obs"]["tactile"], np.zeros(2))
+
+
+def test_robot_schema_mismatch_is_refused_at_load(artifact_dir):
+    with pytest.raises(ArtifactError, match=r"check 'schema' failed: the artefact's observation schema"):
+        load_artifact(artifact_dir, expected_obs_spec=ObsSpec(image_hw=(32, 32), tactile_hw=(8, 8)))
+
+
+@pytest.mark.parametrize("edit, check, message", [
+    (lambda m: m["exported_by"].update(jax="0.9.1"), "jax version", r"exporting jax 0.9.1 is outside"),
+    (lambda m: m["jax_export"].update(calling_convention_version=99), "jax version", r"calling convention version 99"),
+    (lambda m: m["jax_export"].update(platforms=["tpu"]), "platform", r"lowered for \['tpu'\]"),
+    (lambda m: m.update(format_version=7), "manifest", r"format_version 7"),
+    (lambda m: m["files"].pop("norm_stats.json"), "files", r"no hash for \['norm_stats.json'\]"),
+])
+def test_incompatible_manifest_is_refused(copy_of, edit, check, message):
+    d = copy_of()
+    _rewrite_manifest(d, edit)
+    with pytest.raises(ArtifactError, match=message) as e:
+        load_artifact(d)
+    assert e.value.check == check
+
+
+def test_params_that_do_not_fit_the_function_are_refused(copy_of):
+    d = copy_of()
+    idx_path = os.path.join(d, "controller_params.json")
+    with open(idx_path) as f:
+        index = json.load(f)
+    leaf = next(x for x in index["leaves"] if len(x["shape"]) == 2)
+    leaf["shape"] = leaf["shape"][::-1]  # same bytes, transposed shape: only the signature check can see it
+    with open(idx_path, "w") as f:
+        json.dump(index, f)
+    _rewrite_manifest(d, lambda m: m["files"]["controller_params.json"].update(sha256=_sha256(idx_path)))
+    if leaf["shape"][0] == leaf["shape"][1]:
+        pytest.skip("square leaf: transposition is invisible")
+    with pytest.raises(ArtifactError, match=rf"check 'params' failed: controller parameter '{leaf['path']}'"):
+        load_artifact(d)
+
+
+def test_export_refuses_to_overwrite_silently(selftest_pf, artifact_dir):
+    with pytest.raises(ExportError, match="exists and is not empty"):
+        export_policy(selftest_pf, artifact_dir)
+
+
+def test_export_from_checkpoint_names_the_missing_model_factory(tmp_path):
+    try:
+        from unitac_jax.models import inference
+        ready = hasattr(inference, "make_policy_functions")
+    except ImportError:
+        ready = False
+    if ready:
+        pytest.skip("the model factory exists: covered by the end-to-end checkpoint export test")
+    with pytest.raises(NotImplementedError, match="make_policy_functions"):
+        export_from_checkpoint(str(tmp_path), str(tmp_path / "out"))
+    from unitac_jax.export.__main__ import main  # the CLI takes the same path
+
+    with pytest.raises(NotImplementedError, match="make_policy_functions"):
+        main(["--checkpoint", str(tmp_path), "--out", str(tmp_path / "out")])
+    assert not (tmp_path / "out").exists()  # nothing half-written

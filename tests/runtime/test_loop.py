@@ -1,0 +1,235 @@
+"""The 30 Hz loop: timing report, chunk scheduling (2 Hz, overlapped, origin-aligned), overruns, starvation."""
+
+import os
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from unitac_jax.runtime import LoopConfig, run_control_loop
+from unitac_jax.runtime.client import RemotePolicy
+from unitac_jax.runtime.server import PolicyServer
+from unitac_jax.schema import SchemaError
+
+
+class LaggedJointTestRobot:
+    """TEST DOUBLE, not a simulator: joints follow the targets with a first-order lag; the images and tactile
+    fields are synthetic patterns of the joint state. Its read counter travels in proprio[15] (a slot a real
+    arm fills with the gripper velocity) so the tests can tell which tick an observation came from."""
+
+    def __init__(self, obs_spec, slow_send_at=None, slow_send_s=0.0):
+        self.obs_spec = obs_spec
+        self.q = np.zeros(8, np.float32)
+        self.reads = 0
+        self.sent = []
+        self.slow_send_at = slow_send_at
+        self.slow_send_s = slow_send_s
+        self._rs = np.random.default_rng(0)
+
+    def read_observation(self):
+        shapes = self.obs_spec.shapes()
+        proprio = np.concatenate([self.q, np.zeros(8, np.float32)])
+        proprio[15] = self.reads
+        self.reads += 1
+        level = np.uint8(int(abs(self.q[0]) * 100) % 256)
+        return {"images": np.full(shapes["images"][0], level, np.uint8),
+                "tactile": np.full(shapes["tactile"][0], float(self.q[7]), np.float32),
+                "proprio": proprio.astype(np.float32)}
+
+    def send_joint_targets(self, action):
+        assert action.shape == (8,) and np.isfinite(action).all()
+        if self.slow_send_at is not None and len(self.sent) == self.slow_send_at:
+            time.sleep(self.slow_send_s)
+        self.sent.append(np.array(action))
+        self.q = self.q + 0.3 * (action - self.q)
+
+    def clock_ns(self):
+        return len(self.sent) * 33_333_333
+
+
+class RecordingPolicy:
+    """Wraps a runtime.Policy; records each chunk's origin tick and each controller call's step index."""
+
+    def __init__(self, policy, chunk_delay_s=0.0):
+        self.policy = policy
+        self.obs_spec = policy.obs_spec
+        self.chunk_delay_s = chunk_delay_s
+        self.chunks = []  # (origin tick, actions array)
+        self.calls = []  # (origin tick of the chunk used, step_idx)
+        self._lock = threading.Lock()
+
+    def chunk(self, obs, ids, rng):
+        read = int(obs["proprio"][0, 15])
+        if self.chunks and self.chunk_delay_s:
+            time.sleep(self.chunk_delay_s)
+        out = self.policy.chunk(obs, ids, rng)
+        with self._lock:
+            self.chunks.append((max(read - 1, 0), out["actions"]))  # read 0 is before tick 0; read k+1 is tick k
+        return out
+
+    def control(self, base_chunk, latents, tactile, step_idx):
+        with self._lock:
+            origin = next(o for o, a in self.chunks if a is base_chunk)
+        self.calls.append((origin, int(step_idx[0])))
+        return self.policy.control(base_chunk, latents, tactile, step_idx)
+
+
+IDS = np.arange(1, 9, dtype=np.int32)
+
+
+def test_loop_runs_n_seconds_with_overlapped_2hz_chunks(policy):
+    robot = LaggedJointTestRobot(policy.obs_spec)
+    rec = RecordingPolicy(policy)
+    report = run_control_loop(rec, robot, IDS, LoopConfig(duration_s=2.0))
+    assert report.ticks + report.missed_ticks == 60
+    assert len(robot.sent) == report.ticks
+    assert 1.9 <= report.wall_s <= 4.0
+    assert report.controller_ms["n"] == report.ticks and report.controller_ms["p50"] > 0
+    assert report.start_jitter_ms["p50"] < 15
+    # Chunks were requested every 15 ticks, from the observation of that tick.
+    origins = [o for o, _ in rec.chunks]
+    assert origins[:4] == [0, 15, 30, 45]
+    assert report.chunks == len(rec.chunks) and report.chunk_latency_ms["n"] >= 3
+    # Every controller call indexed its chunk by ticks since that chunk's observation.
+    loop_calls = rec.calls[1:]  # the first call is the warm-up before tick 0
+    for tick, (origin, step_idx) in enumerate(loop_calls):
+        assert step_idx == min(tick - origin, 14), (tick, origin, step_idx)
+    # A fresh chunk replaced the old one as soon as it arrived (within a few ticks of its request). With
+    # H = 15 = one 2 Hz cycle, the old chunk runs out the tick its successor is requested, so the loop holds
+    # its last action until the swap: those ticks, and only those, are reported as starved.
+    assert report.chunk_age_at_swap_ticks["max"] <= 5
+    held = sum(tick - origin > 14 for tick, (origin, _) in enumerate(loop_calls))
+    assert report.starved_ticks == held
+    assert held <= 3 * report.chunk_age_at_swap_ticks["max"] + 3
+    assert {o for o, _ in loop_calls} >= {0, 15, 30}
+
+
+def test_deadline_monitor_counts_overruns_and_drops_missed_ticks(policy):
+    robot = LaggedJointTestRobot(policy.obs_spec, slow_send_at=10, slow_send_s=0.2)  # 6 periods stalled
+    report = run_control_loop(policy, robot, IDS, LoopConfig(duration_s=1.5))
+    assert report.overruns >= 1 and report.worst_lateness_ms >= 150
+    assert report.missed_ticks >= 4
+    assert report.ticks + report.missed_ticks == 45
+    # No burst of catch-up commands after the stall: the next tick starts less than two periods late.
+    assert report.start_jitter_ms["max"] < 2 * 1000 / 30
+
+
+def test_slow_chunk_inference_starves_holds_last_action_and_is_reported(policy):
+    robot = LaggedJointTestRobot(policy.obs_spec)
+    rec = RecordingPolicy(policy, chunk_delay_s=0.7)  # > 500 ms: slower than the 2 Hz cycle
+    report = run_control_loop(rec, robot, IDS, LoopConfig(duration_s=2.0))
+    assert report.chunk_overruns >= 1 and report.starved_ticks > 0
+    assert max(s for _, s in rec.calls) == 14  # held at the chunk's last action, never past it
+    assert report.chunk_age_at_swap_ticks["max"] >= 20
+
+
+def test_loop_drives_the_robot_through_the_policy_server(policy):
+    with PolicyServer(policy, transport="tcp") as srv:
+        remote = RemotePolicy(srv.url)
+        try:
+            robot = LaggedJointTestRobot(remote.obs_spec)
+            report = run_control_loop(remote, robot, IDS, LoopConfig(duration_s=1.0))
+        finally:
+            remote.close()
+    assert report.ticks + report.missed_ticks == 30 and report.chunks >= 2
+    assert np.isfinite(np.stack(robot.sent)).all()
+
+
+def test_non_finite_actions_are_never_sent(policy):
+    class NaNEveryFifthTick(RecordingPolicy):
+        def control(self, *args):
+            out = super().control(*args)
+            return out * np.nan if len(self.calls) % 5 == 0 else out
+
+    robot = LaggedJointTestRobot(policy.obs_spec)
+    report = run_control_loop(NaNEveryFifthTick(policy), robot, IDS, LoopConfig(duration_s=0.5))
+    assert np.isfinite(np.stack(robot.sent)).all()
+    assert report.held_nonfinite_actions == sum(1 for i in range(2, report.ticks + 2) if i % 5 == 0)
+    assert any("non-finite" in n for n in report.notes)
+
+
+def test_bad_robot_observation_stops_the_loop_with_a_schema_error(policy):
+    class WrongCamera(LaggedJointTestRobot):
+        def read_observation(self):
+            obs = super().read_observation()
+            if self.reads > 3:
+                obs["images"] = obs["images"][:1]
+            return obs
+
+    with pytest.raises(SchemaError, match="robot observation: field 'images' has shape"):
+        run_control_loop(policy, WrongCamera(policy.obs_spec), IDS, LoopConfig(duration_s=1.0))
+
+
+class LabelledTestRobot(LaggedJointTestRobot):
+    """TEST DOUBLE with step_extras(): synthetic but schema-valid contact labels / wrenches, as a sim provides."""
+
+    def step_extras(self):
+        from unitac_jax.data.episode import Labels
+
+        k = self.reads
+        return {
+            "labels": Labels(stage=np.int8(k % 3), intensity=np.float32(0.1), intensity_level=np.int8(1),
+                             slip_risk=np.int8(0), slip_score=np.float32(0.0), visible=np.array([True, False]),
+                             dominant=np.int8(2)),
+            "pad_wrench": np.full((2, 3), 0.5, np.float32), "perturbation": np.zeros((2, 6), np.float32),
+            "perturbed": np.bool_(False), "recovery": np.bool_(False),
+        }
+
+
+def test_session_mcap_reads_back_through_the_dataset_reader(policy, tmp_path):
+    from unitac_jax.data import mcap_io
+    from unitac_jax.runtime.mcap_log import SessionLogger
+
+    robot = LabelledTestRobot(policy.obs_spec)
+    logger = SessionLogger(str(tmp_path), policy.obs_spec, task="insert_usb", instruction="insert the usb",
+                           segment_steps=20, robot=robot, extra_meta={"model_name": policy.model_name})
+    report = run_control_loop(policy, robot, IDS, LoopConfig(duration_s=1.0), logger=logger)
+    logger.close()
+    assert [os.path.basename(p) for p in logger.paths] == ["episode_000000.mcap", "episode_000001.mcap"]
+    episodes = [mcap_io.read_episode(p) for p in logger.paths]
+    actions = np.concatenate([ep.action for ep, _ in episodes])
+    times = np.concatenate([ep.time_ns for ep, _ in episodes])
+    assert actions.shape == (report.ticks, 8)
+    np.testing.assert_array_equal(actions, np.stack(robot.sent))  # bit-exact: what was sent is what was logged
+    assert (np.diff(times) > 0).all()
+    ep0, meta0 = episodes[0]
+    assert meta0.task == "insert_usb" and meta0.extra["source"] == "runtime" and meta0.extra["segment"] == "0"
+    assert ep0.images.shape == (20, 2, *policy.obs_spec.image_hw, 3)
+    # Observation i of the log is the one read at tick i (the read counter rides in proprio[15]).
+    np.testing.assert_array_equal(ep0.proprio[:, 15], np.arange(1, 21))
+    chunks = np.load(tmp_path / "chunks_000000.npz")
+    assert chunks["actions"].shape[1:] == (15, 8) and chunks["time_ns"][0] <= times[0]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(os.environ.get("UNITAC_RUN_SIM_TESTS") != "1",
+                    reason="compiling the MJX scene costs ~40 s of CPU (~2 min on a busy 2-core machine): opt in with "
+                           "UNITAC_RUN_SIM_TESTS=1")
+def test_sim_robot_session_logs_a_complete_episode(tmp_path):
+    from unitac_jax.data import mcap_io
+    from unitac_jax.export import export_policy
+    from unitac_jax.export.selftest_policy import make_selftest_policy_functions
+    from unitac_jax.runtime import load_artifact
+    from unitac_jax.runtime.mcap_log import SessionLogger
+    from unitac_jax.runtime.sim_robot import SimRobot
+
+    robot = SimRobot("insert_usb", seed=1)
+    # Untrained weights around the home pose, as a trained policy would command (random joint targets far
+    # from home drive the scene into states a policy would never reach).
+    pf = make_selftest_policy_functions(obs_spec=robot.obs_spec, instruction_len=8, width=8,
+                                        action_mean=robot.env.home_ctrl, action_std=[0.02] * 7 + [0.002])
+    export_policy(pf, str(tmp_path / "art"))
+    policy = load_artifact(str(tmp_path / "art"), expected_obs_spec=robot.obs_spec)
+    policy.warmup()
+    logger = SessionLogger(str(tmp_path / "log"), robot.obs_spec, task="insert_usb", instruction="insert the usb",
+                           robot=robot, extra_meta={"source_robot": "sim"})
+    report = run_control_loop(policy, robot, IDS, LoopConfig(duration_s=1.0, realtime=False), logger=logger)
+    logger.close()
+    assert report.ticks == 30 and robot.steps == 30
+    ep, meta = mcap_io.read_episode(logger.paths[0])
+    assert ep.action.shape == (30, 8) and ep.labels is not None and ep.pad_wrench.shape == (30, 2, 3)
+    from unitac_jax.data.episode import control_times_ns
+
+    np.testing.assert_array_equal(ep.time_ns, control_times_ns(30))  # stamped with sim time of each observation
+    assert meta.task == "insert_usb"

@@ -1,0 +1,133 @@
+"""Wiping experts (wipe_board, wipe_vase): press the grasped sponge on the surface with a force inside
+the task's band and sweep it along the path until every waypoint is covered.
+
+Phases
+  0 APPROACH  carry the sponge to `hover` above the first waypoint along its surface normal, the hand
+              tilted so the sponge face is parallel to the surface there (board: flat; vase: radial normal).
+  1 DESCEND   move along the normal into the surface until the contact force reaches the band.
+  2 WIPE      sweep along the path (a continuous parameter s over the waypoints, surface-projected) at
+              `wipe_speed`; the sweep only advances while the force is in band and the sponge is on the
+              path, so every waypoint it passes is covered. The press depth is a force integrator:
+              press += gain · (f_goal − f) each step. At the end of the path the sweep reverses if any
+              waypoint is still uncovered.
+  3 DONE      every waypoint covered: lift the sponge off and hold.
+
+Closed loop: the sponge's offset in the hand is measured every step (it creeps in the grasp under load
+and a push can shift it), the tool target is re-projected on the surface from the fixture's current
+pose, and a push that breaks contact during WIPE makes the force integrator press back in place; the
+sweep waits until the force is back in band.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from unitac_jax.data.experts import common
+
+PHASES = ("approach", "descend", "wipe", "done")
+
+
+@dataclasses.dataclass(frozen=True)
+class WipeParams:
+    hover: float = 0.015  # m above the first waypoint along its normal
+    approach_speed: float = 0.006  # m per control step
+    descend_speed: float = 0.001
+    wipe_speed: float = 0.003  # m per control step along the path (9 cm/s)
+    force_goal: float = 5.0  # N, inside the task's band (2–10 N)
+    force_gain: float = 0.00008  # m of press per N of force error per step
+    press_max: float = 0.008  # m
+    track_tol: float = 0.006  # m: the sponge must be this close to the path target for the sweep to advance
+    lift: float = 0.03  # m lift-off after DONE
+    grip_squeeze: float = 0.010  # m below the sponge width (≈ 20 N grip)
+
+
+def _surface(task, priv, s):
+    """Surface point and outward normal at path parameter s (float waypoint index)."""
+    wp = priv["waypoints"]
+    n = wp.shape[0]
+    i0 = jnp.clip(jnp.floor(s), 0, n - 2).astype(jnp.int32)
+    frac = jnp.clip(s - i0, 0.0, 1.0)
+    p = wp[i0] * (1 - frac) + wp[i0 + 1] * frac
+    if task.name == "wipe_vase":
+        centre = priv["target_pos"]
+        radial = p - centre
+        normal = radial / jnp.maximum(jnp.linalg.norm(radial), 1e-9)
+        p = centre + normal * task.radius
+    else:
+        normal = jnp.array([0.0, 0.0, 1.0])  # the board fixture stays level (mocap, translated only)
+    return p, normal
+
+
+def _tilt(normal):
+    """Tilt (rad, about world y) that points the hand's z along -normal for a path in the x–z plane."""
+    return jnp.arctan2(normal[0], normal[2])
+
+
+def _plan(task, params: WipeParams, env, es, state, priv, m):
+    mem = es.memory
+    s, press, direction = mem["s"], mem["press"], mem["direction"]
+    n_wp = priv["waypoints"].shape[0]
+    tcp, r_tcp = priv["tcp_pos"], priv["tcp_mat"].reshape(3, 3)
+    r_obj = common.quat_to_mat(priv["object_quat"])
+    tool = priv["object_pos"] - r_obj[:, 2] * task.sponge_half[2]  # sponge face centre
+    tool_in_tcp = r_tcp.T @ (tool - tcp)
+    force = priv["contact_force"]
+    lo, hi = task.force_lo, task.force_hi
+    in_band = (force >= lo) & (force <= hi)
+    covered = priv["covered"]
+    all_covered = jnp.all(covered)
+
+    point, normal = _surface(task, priv, s)
+    yaw0 = jnp.float32(task.home_yaw)
+    r_goal = common.rot_y(_tilt(normal)) @ common.hand_down(yaw0)
+    height = jnp.dot(tool - point, normal)  # sponge face above the surface along the normal
+    off_path = jnp.linalg.norm((tool - point) - normal * height)
+    phase = es.phase
+    phase = common.set_phase(
+        phase,
+        ((phase == 0) & (off_path < 0.003) & (jnp.abs(height - params.hover) < 0.004), 1),
+        ((phase == 1) & (force >= lo + 0.5), 2),
+        ((phase == 2) & all_covered, 3),
+    )
+
+    # Sweep: advance s only while pressing in band and on the path; bounce at the ends.
+    spacing = jnp.linalg.norm(priv["waypoints"][1] - priv["waypoints"][0])
+    advance = (phase == 2) & in_band & (off_path < params.track_tol)
+    s_new = s + jnp.where(advance, direction * params.wipe_speed / spacing, 0.0)
+    at_end = (s_new >= n_wp - 1) | (s_new <= 0)
+    direction = jnp.where(at_end & (phase == 2), -direction, direction)
+    s_new = jnp.clip(s_new, 0.0, n_wp - 1.0)
+
+    # Press depth: a force integrator while touching (DESCEND/WIPE), reset elsewhere.
+    touching = phase >= 1
+    press_new = jnp.where(touching, press + params.force_gain * (params.force_goal - force), 0.0)
+    press_new = jnp.where(phase == 1, jnp.maximum(press_new, press + params.descend_speed * (force < lo)), press_new)
+    press_new = jnp.clip(press_new, -0.004, params.press_max)
+
+    point, normal = _surface(task, priv, s_new)
+    r_goal = common.rot_y(_tilt(normal)) @ common.hand_down(yaw0)
+    standoff = jnp.where(phase == 0, params.hover, jnp.where(phase == 3, params.lift, -press_new))
+    tool_goal = point + normal * standoff
+    tcp_goal = tool_goal - r_goal @ tool_in_tcp
+    speed = jnp.where(phase == 0, params.approach_speed, jnp.where(phase == 3, 0.003, 0.004))
+    tcp_target = common.step_toward(tcp, tcp_goal, speed)
+    opening = task.grasp_width - params.grip_squeeze
+    on_track = (phase >= es.max_phase) & jnp.where(phase == 2, in_band & (off_path < params.track_tol), True)
+    memory = {**mem, "s": s_new, "press": press_new, "direction": direction}
+    return phase, memory, tcp_target, r_goal, opening, on_track
+
+
+def make_wipe_expert(env, params: WipeParams = WipeParams()) -> common.Expert:
+    task = env.task
+
+    def init_memory(env, priv):
+        return {"s": jnp.zeros(()), "press": jnp.zeros(()), "direction": jnp.ones(())}
+
+    def policy(env, es, state, priv, m):
+        return _plan(task, params, env, es, state, priv, m)
+
+    return common.Expert(name=task.name, env=env, phases=PHASES, init_memory=init_memory, policy=policy)

@@ -1,0 +1,196 @@
+"""The one compiled synthesis program: reset → expert rollout → perturbation → labels, for a batch.
+
+`make_program(env, expert, num_episodes, steps, profile)` builds a `SynthProgram`; calling it with a key
+runs ONE jitted function (vmap over episodes, `lax.scan` over control steps, no host round trip per
+step) and returns device arrays: an `EpisodeBatch` whose `time_ns` still holds int32 step indices
+(int64 does not live on device in JAX's default 32-bit mode) plus per-episode outcomes. `to_host` moves
+a result to numpy and fills `time_ns` with `episode.control_times_ns`. `synthesize(...)` does both.
+
+Row t of an episode describes the state after t control steps and what the expert did from it:
+obs (images, tactile, proprio), labels and pad wrenches of that state; `perturbation[t]` the external
+wrench that acted during the control interval that ended in it and `perturbed[t]` whether one did;
+`recovery[t]` the expert's recovery flag at that state (see `experts.common.track_recovery`);
+`action[t]` the expert's joint targets from it. Success is the task predicate after the last action.
+
+Episode i of a call with key k uses `jax.random.fold_in(k, first_index + i)`: an episode depends only on
+the key and its index, not on the batch size, so a dataset written in batches is reproducible episode by
+episode. With `randomize=True` each episode also gets its own domain-randomised model (pair friction,
+object mass: `env.randomized_models`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from unitac_jax.data import episode as episode_lib
+from unitac_jax.data.labels import LabelConfig, make_labeler
+from unitac_jax.sim import perturb as perturb_lib
+
+
+@dataclasses.dataclass(frozen=True)
+class SynthOutput:
+    batch: episode_lib.EpisodeBatch
+    success: Any  # [N] bool: task predicate after the last step
+    ever_success: Any  # [N] bool: the predicate held at some step
+    episode_index: Any  # [N] int32: index folded into the key
+    # Per-step diagnostics outside the episode layout: "phase" [N, T] (the expert's phase index) and
+    # "task_force" [N, T] (the task's own privileged contact force, N: plug tip / sponge on the world).
+    trace: Any = None
+
+
+jax.tree_util.register_dataclass(SynthOutput, data_fields=["batch", "success", "ever_success", "episode_index", "trace"],
+                                 meta_fields=[])
+
+
+def _episode_key(key, index):
+    return jax.random.fold_in(key, index)
+
+
+def _reset(env, profiles, key, model, profile_index):
+    """env.reset, with the push schedule drawn from `profiles[profile_index]` from the sub-key the env
+    itself would use (so the same seed gives the same scene under every profile)."""
+    state = env.reset(key, model)
+    if profiles:
+        _, k_perturb, _ = jax.random.split(key, 3)
+        options = [perturb_lib.sample(p, k_perturb) for p in profiles]
+        chosen = jax.tree.map(lambda *xs: jnp.stack(xs)[profile_index], *options)
+        state = state.replace(perturb=chosen)
+    return state
+
+
+def profile_assignment(episode_index, num_profiles: int, perturbed_fraction: float | None) -> np.ndarray:
+    """Profile index per episode: 0 for all with one profile; with two (clean, perturbed) episode i gets 1
+    when floor((i+1)·f) > floor(i·f), so any prefix of a dataset holds the perturbed share f exactly."""
+    i = np.asarray(episode_index, np.int64)
+    if num_profiles == 1 or perturbed_fraction is None:
+        return np.zeros(i.shape, np.int32)
+    if num_profiles != 2:
+        raise ValueError(f"perturbed_fraction mixes two profiles (clean, perturbed), got {num_profiles}")
+    f = float(perturbed_fraction)
+    return (np.floor((i + 1) * f) > np.floor(i * f)).astype(np.int32)
+
+
+def rollout(env, expert, labeler, profiles, steps: int, key, model=None, record: bool = True, profile_index=0):
+    """One episode (pure; vmap it). Returns (Episode rows with int32 time, trace dict, final env state)."""
+    state = _reset(env, profiles, key, model, profile_index)
+    es = expert.init(state)
+    lcarry = labeler.init(state)
+
+    def body(carry, _):
+        state, es, lcarry = carry
+        lcarry, labels = labeler(lcarry, state, model)
+        task_force = env.privileged(state, model).get("contact_force", jnp.zeros(()))
+        es, action = expert.act(es, state, model)
+        row = episode_lib.Episode(
+            images=state.obs["images"] if record else None,
+            tactile=state.obs["tactile"] if record else None,
+            proprio=state.obs["proprio"],
+            action=action,
+            labels=labels,
+            pad_wrench=state.info["pad_wrench"].astype(jnp.float32),
+            perturbation=state.perturb.wrench.astype(jnp.float32),
+            perturbed=jnp.any(state.perturb.active),
+            recovery=es.recovering,
+            time_ns=state.step,
+        )
+        state = env.step(state, action, model)
+        return (state, es, lcarry), (row, {"phase": es.phase, "task_force": task_force.astype(jnp.float32)})
+
+    (state, es, _), (rows, trace) = jax.lax.scan(body, (state, es, lcarry), None, length=steps)
+    return rows, trace, state
+
+
+@dataclasses.dataclass(frozen=True)
+class SynthProgram:
+    """A compiled batch synthesiser; `program(key, first_index=0) -> SynthOutput` (device arrays)."""
+
+    env: Any
+    expert: Any
+    num_episodes: int
+    steps: int
+    profiles: tuple[str, ...]
+    randomize: bool
+    record: bool
+    _fn: Any
+
+    def __call__(self, key: jax.Array, first_index: int = 0, profile_index=None) -> SynthOutput:
+        """`profile_index` [N] picks each episode's profile from `profiles` (default: the first)."""
+        if profile_index is None:
+            profile_index = np.zeros((self.num_episodes,), np.int32)
+        profile_index = np.asarray(profile_index, np.int32)
+        if profile_index.shape != (self.num_episodes,) or not ((0 <= profile_index) & (profile_index < len(self.profiles))).all():
+            raise ValueError(f"profile_index must be [{self.num_episodes}] ints in 0..{len(self.profiles) - 1} "
+                             f"(profiles {self.profiles}), got {profile_index!r}")
+        return self._fn(key, jnp.int32(first_index), jnp.asarray(profile_index))
+
+    def lower(self, key: jax.Array):
+        return self._fn.lower(key, jnp.int32(0), jnp.zeros((self.num_episodes,), jnp.int32))
+
+
+def make_program(env, expert, num_episodes: int, steps: int | None = None,
+                 profile: str | tuple[str, ...] | None = None, *, randomize: bool = True, record: bool = True,
+                 label_config: LabelConfig = LabelConfig()) -> SynthProgram:
+    """Build the jitted synthesis program for `num_episodes` episodes of `steps` control steps.
+
+    `profile` names a perturbation profile (`unitac_jax.sim.perturb.PROFILES`), or a tuple of them that
+    the call's `profile_index` chooses from per episode (one compiled program for a clean/perturbed
+    mix); None uses the env's. `record=False` leaves images and tactile out (success measurements).
+    """
+    if num_episodes < 1:
+        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
+    steps = env.cfg.episode_steps if steps is None else int(steps)
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    if expert.env is not env:
+        raise ValueError(f"expert {expert.name!r} was made for another env; build it with make_expert(task, env)")
+    names = (env.cfg.perturbation,) if profile is None else ((profile,) if isinstance(profile, str) else tuple(profile))
+    if not names:
+        raise ValueError("profile: give a profile name or a non-empty tuple of names")
+    profs = tuple(perturb_lib.get_profile(p) for p in names)
+    labeler = make_labeler(env, label_config)
+
+    def run(key, first_index, profile_index):
+        index = first_index + jnp.arange(num_episodes, dtype=jnp.int32)
+        keys = jax.vmap(_episode_key, in_axes=(None, 0))(key, index)
+        if randomize:
+            k_models = jax.vmap(lambda k: jax.random.fold_in(k, 0x5EED))(keys)
+            fields = jax.vmap(lambda k: env.task.randomize(env.ids, env.mjx_model, k))(k_models)
+            models = env.mjx_model.tree_replace(fields)
+            in_axes = jax.tree_util.tree_map(lambda _: None, env.mjx_model).tree_replace({k: 0 for k in fields})
+            rows, trace, final = jax.vmap(lambda k, m, p: rollout(env, expert, labeler, profs, steps, k, m, record, p),
+                                   in_axes=(0, in_axes, 0))(keys, models, profile_index)
+        else:
+            rows, trace, final = jax.vmap(lambda k, p: rollout(env, expert, labeler, profs, steps, k, None, record, p))(
+                keys, profile_index)
+        batch = episode_lib.EpisodeBatch(episodes=rows, length=jnp.full((num_episodes,), steps, jnp.int32))
+        return SynthOutput(batch=batch, success=final.success, ever_success=final.ever_success, episode_index=index,
+                           trace=trace)
+
+    return SynthProgram(env=env, expert=expert, num_episodes=num_episodes, steps=steps,
+                        profiles=names, randomize=randomize, record=record,
+                        _fn=jax.jit(run))
+
+
+def to_host(out: SynthOutput) -> SynthOutput:
+    """Numpy copy of a program output with `time_ns` filled (int64 sim time of each control step)."""
+    host = episode_lib.to_numpy(out)
+    eps = host.batch.episodes
+    n, t = np.shape(eps.proprio)[:2]
+    times = np.broadcast_to(episode_lib.control_times_ns(t), (n, t)).copy()
+    eps = dataclasses.replace(eps, time_ns=times)
+    return dataclasses.replace(host, batch=dataclasses.replace(host.batch, episodes=eps))
+
+
+def synthesize(env, expert, key: jax.Array, num_episodes: int, steps: int | None = None,
+               profile: str | None = None, *, randomize: bool = True) -> episode_lib.EpisodeBatch:
+    """Run the synthesis program once and return the EpisodeBatch as device arrays (time_ns = step index).
+
+    For a host copy with real int64 times (what `episode.validate_batch` and the MCAP writer want) use
+    `to_host(make_program(...)(key)).batch`.
+    """
+    return make_program(env, expert, num_episodes, steps, profile, randomize=randomize)(key).batch

@@ -1,0 +1,167 @@
+"""Closed-loop evaluation: a trained policy drives the MJX scene, batched over episodes.
+
+Chunks come at 2 Hz (every `schema.STEPS_PER_CHUNK` = 15 control steps the backbone plans an action chunk
+and, where the variant has them, predicts future tactile latents); the controller corrects every 30 Hz
+step with the real-time tactile field.  One jitted program per (task, condition): reset → lax.scan over
+chunks → lax.scan over control steps, vmapped env, batch-first model calls.  Success is the task's
+predicate at the end of the episode (`ever` is also reported: the predicate held at some step).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from unitac_jax import schema
+from unitac_jax.data.normstats import NormStats
+from unitac_jax.evaluation.stats import markdown_table, wilson_interval
+from unitac_jax.models import inference
+from unitac_jax.models.unitac import UniTacVLAConfig
+from unitac_jax.training.batches import NORM_MODE, contact_from_tactile
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyBundle:
+    """What a closed-loop rollout needs besides the env: the model, its params and its normalisation."""
+
+    cfg: UniTacVLAConfig
+    params: Any
+    norm: NormStats
+    num_flow_steps: int = 10
+
+
+def _normalize_obs(obs, norm: NormStats):
+    return dict(obs, proprio=norm.normalize("proprio", obs["proprio"], NORM_MODE))
+
+
+def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: np.ndarray, num_episodes: int):
+    """A jitted function key -> per-episode results of `num_episodes` closed-loop episodes of `env`."""
+    cfg = policy.cfg
+    norm = policy.norm
+    steps_per_chunk = schema.STEPS_PER_CHUNK
+    if cfg.backbone.action_horizon < steps_per_chunk:
+        raise ValueError(
+            f"action_horizon {cfg.backbone.action_horizon} < {steps_per_chunk} control steps per 2 Hz chunk: the "
+            "chunk would run out before the next plan"
+        )
+    n_chunks = math.ceil(env.cfg.episode_steps / steps_per_chunk)
+    hist_len = cfg.history_len if cfg.tactile_history == "ssm" else 0
+    ids = jnp.broadcast_to(jnp.asarray(instr_ids, jnp.int32), (num_episodes,) + np.shape(instr_ids))
+    mask = jnp.broadcast_to(jnp.asarray(instr_mask, bool), (num_episodes,) + np.shape(instr_mask))
+    instruction = {"ids": ids, "mask": mask}
+    step_env = jax.vmap(env.step)
+
+    def extras_of(obs, history):
+        out = {"contact": contact_from_tactile(obs["tactile"])}
+        if hist_len:
+            out["tactile_history"] = history
+        return out
+
+    def rollout(params, key):
+        k_reset, k_plan = jax.random.split(key)
+        states = jax.vmap(env.reset)(jax.random.split(k_reset, num_episodes))
+        history = (jnp.repeat(states.obs["tactile"][:, None], hist_len, axis=1) if hist_len else jnp.zeros((num_episodes, 0)))
+
+        def control_step(carry, i):
+            states, history, chunk = carry
+            obs = _normalize_obs(states.obs, norm)
+            if cfg.use_controller:
+                a = inference.controller_step(params, cfg, chunk["actions"], chunk["future_latents"], obs["tactile"], i)
+            else:
+                a = jnp.take(chunk["actions"], jnp.minimum(i, chunk["actions"].shape[1] - 1), axis=1)
+            action = norm.unnormalize("action", a, NORM_MODE)
+            states = step_env(states, action.astype(jnp.float32))
+            if hist_len:
+                history = jnp.concatenate([history[:, 1:], states.obs["tactile"][:, None]], axis=1)
+            metrics = {
+                "residual": jnp.mean(jnp.abs(a - jnp.take(chunk["actions"], i, axis=1))),
+                "perturbed": states.perturb.active if hasattr(states.perturb, "active") else jnp.zeros(num_episodes, bool),
+            }
+            return (states, history, chunk), metrics
+
+        def plan_chunk(carry, k):
+            states, history = carry
+            obs = _normalize_obs(states.obs, norm)
+            chunk = inference.infer_chunk(params, cfg, obs, instruction, k, num_steps=policy.num_flow_steps,
+                                          extras=extras_of(obs, history))
+            chunk = {"actions": chunk["actions"], "future_latents": chunk["future_latents"]}
+            if cfg.bridge is not None:  # VLA-Touch refines the whole chunk once, from the tactile force estimate
+                chunk["actions"] = inference.refine_chunk(params, cfg, chunk["actions"], obs["tactile"])
+            (states, history, _), metrics = jax.lax.scan(
+                control_step, (states, history, chunk), jnp.arange(steps_per_chunk)
+            )
+            return (states, history), metrics
+
+        (states, _), metrics = jax.lax.scan(plan_chunk, (states, history), jax.random.split(k_plan, n_chunks))
+        perturbed = metrics["perturbed"]  # [chunks, steps, E]
+        return {
+            "success": states.success,
+            "ever_success": states.ever_success,
+            "bad_actions": states.n_bad_actions,
+            "perturbed_steps": jnp.sum(perturbed.reshape(-1, num_episodes), axis=0),
+            "mean_residual": jnp.mean(metrics["residual"]),
+        }
+
+    return jax.jit(rollout)
+
+
+def evaluate(
+    make_env_fn,
+    tasks: Sequence[str],
+    conditions: Sequence[str],
+    policy: PolicyBundle,
+    instructions: dict[str, tuple[np.ndarray, np.ndarray]],
+    episodes_per_task: int,
+    seed: int,
+    label: str = "",
+) -> list[dict]:
+    """Success per (task, condition) with 95% Wilson intervals. Same seeds for every condition of a task."""
+    rows = []
+    for ti, task in enumerate(tasks):
+        for condition in conditions:
+            env = make_env_fn(task, perturbation=condition)
+            ids, mask = instructions[task]
+            fn = make_rollout(env, policy, ids, mask, episodes_per_task)
+            t0 = time.perf_counter()
+            out = jax.device_get(fn(policy.params, jax.random.PRNGKey(seed + ti)))
+            wall = time.perf_counter() - t0
+            succ = int(np.sum(out["success"]))
+            lo, hi = wilson_interval(succ, episodes_per_task)
+            rows.append({
+                "policy": label, "task": task, "condition": condition, "episodes": episodes_per_task,
+                "successes": succ, "success_rate": succ / episodes_per_task, "ci95_low": lo, "ci95_high": hi,
+                "ever_success_rate": float(np.mean(out["ever_success"])),
+                "mean_perturbed_steps": float(np.mean(out["perturbed_steps"])),
+                "mean_residual": float(out["mean_residual"]), "wall_s": wall,
+            })
+            print(f"[eval] {label} {task} {condition}: {succ}/{episodes_per_task} "
+                  f"({100 * succ / episodes_per_task:.0f}%, 95% CI {100 * lo:.0f}-{100 * hi:.0f}%)  {wall:.1f}s")
+    return rows
+
+
+def success_table(rows: list[dict]) -> str:
+    shown = [
+        dict(r, success=f"{100 * r['success_rate']:.0f}% ({r['successes']}/{r['episodes']})",
+             ci95=f"{100 * r['ci95_low']:.0f}–{100 * r['ci95_high']:.0f}%")
+        for r in rows
+    ]
+    return markdown_table(shown, ["policy", "task", "condition", "success", "ci95"])
+
+
+def write_results(rows: list[dict], out_dir: str, name: str = "eval") -> tuple[str, str]:
+    os.makedirs(out_dir, exist_ok=True)
+    jpath = os.path.join(out_dir, f"{name}.json")
+    mpath = os.path.join(out_dir, f"{name}.md")
+    with open(jpath, "w") as f:
+        json.dump(rows, f, indent=2)
+    with open(mpath, "w") as f:
+        f.write(success_table(rows) + "\n")
+    return jpath, mpath

@@ -1,0 +1,46 @@
+"""python -m unitac_jax.export --checkpoint DIR --out ARTIFACT_DIR [--step N] [--platforms cpu,cuda] [--overwrite]
+
+Also: --selftest builds the artefact from the export self-test network (no checkpoint), to check a machine's
+export -> runtime path end to end.
+"""
+
+from unitac_jax._xla import configure_cpu_flags
+
+configure_cpu_flags()
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m unitac_jax.export", description=__doc__.splitlines()[0])
+    src = ap.add_mutually_exclusive_group(required=True)
+    src.add_argument("--checkpoint", help="training checkpoint directory (Orbax, unitac_jax.training layout)")
+    src.add_argument("--selftest", action="store_true", help="export the self-test network instead of a checkpoint")
+    ap.add_argument("--out", required=True, help="artefact directory to create")
+    ap.add_argument("--step", type=int, default=None, help="checkpoint step (default: latest)")
+    ap.add_argument("--platforms", default="cpu,cuda", help="comma-separated jax platforms to lower for")
+    ap.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
+    args = ap.parse_args(argv)
+    platforms = tuple(p.strip() for p in args.platforms.split(",") if p.strip())
+
+    from unitac_jax.export import export_from_checkpoint, export_policy
+
+    if args.selftest:
+        from unitac_jax.export.selftest_policy import make_selftest_policy_functions
+
+        manifest = export_policy(make_selftest_policy_functions(), args.out, platforms=platforms,
+                                 overwrite=args.overwrite)
+    else:
+        manifest = export_from_checkpoint(args.checkpoint, args.out, step=args.step, platforms=platforms,
+                                          overwrite=args.overwrite)
+    summary = {name: {v: info.get("batch", info.get("error")) for v, info in fn["variants"].items()}
+               for name, fn in manifest["functions"].items()}
+    print(json.dumps({"out": args.out, "model_name": manifest["model_name"],
+                      "platforms": manifest["jax_export"]["platforms"], "variants": summary}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,345 @@
+"""Serialise PolicyFunctions into a runtime artefact with `jax.export` (layout: docs/RUNTIME.md).
+
+Each function is exported once per batch variant — batch 1 and, where shape polymorphism lowers, a symbolic
+batch ``b`` — and for all requested platforms in one serialisation (multi-platform lowering). Parameters are
+arguments of the exported functions, never constants: the exporter wraps each function so it takes a flat
+``{path: array}`` dict, and writes those arrays to a raw ``.bin`` file with a JSON index (dtype, shape,
+offset). The runtime therefore needs no pytree registry, no pickle and no Flax to feed them back.
+"""
+
+from __future__ import annotations
+
+import datetime
+import hashlib
+import json
+import os
+import platform as _platform
+import shutil
+import sys
+from typing import Any, Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import export as jax_export
+
+import unitac_jax
+from unitac_jax import schema
+from unitac_jax.export.policy_fns import PolicyFunctions, check_policy_outputs
+
+FORMAT = "unitac_jax.runtime-artifact"
+FORMAT_VERSION = 1
+DEFAULT_PLATFORMS = ("cpu", "cuda")
+PARAM_ALIGN = 64  # bytes; lets np.frombuffer views be aligned for any dtype
+
+
+class ExportError(RuntimeError):
+    """Export failed; the message names the function, the variant and what to change."""
+
+
+def _keystr(path) -> str:
+    return jax.tree_util.keystr(path, simple=True, separator="/")
+
+
+def flatten_params(params: Any) -> tuple[dict[str, np.ndarray], Callable[[dict], Any]]:
+    """Flat {path: array} view of a params pytree, and the inverse used inside the traced wrapper."""
+    leaves_with_path, treedef = jax.tree_util.tree_flatten_with_path(params)
+    paths = [_keystr(p) for p, _ in leaves_with_path]
+    if len(set(paths)) != len(paths):
+        raise ExportError("params pytree has two leaves with the same key path; give every leaf a unique name")
+    flat = {p: np.asarray(v) for p, (_, v) in zip(paths, leaves_with_path)}
+
+    def unflatten(flat_in: dict) -> Any:
+        return jax.tree_util.tree_unflatten(treedef, [flat_in[p] for p in paths])
+
+    return flat, unflatten
+
+
+def write_params(flat: dict[str, np.ndarray], bin_path: str, index_path: str) -> None:
+    entries, offset = [], 0
+    with open(bin_path, "wb") as f:
+        for path in sorted(flat):
+            arr = np.ascontiguousarray(flat[path])
+            pad = (-offset) % PARAM_ALIGN
+            f.write(b"\0" * pad)
+            offset += pad
+            data = arr.tobytes()
+            f.write(data)
+            entries.append({"path": path, "dtype": jnp.dtype(arr.dtype).name, "shape": list(arr.shape),
+                            "offset": offset, "nbytes": len(data)})
+            offset += len(data)
+    with open(index_path, "w") as f:
+        json.dump({"total_bytes": offset, "leaves": entries}, f, indent=1)
+
+
+def _sds(shape, dtype) -> jax.ShapeDtypeStruct:
+    return jax.ShapeDtypeStruct(tuple(shape), jnp.dtype(dtype))
+
+
+def _input_specs(pf: PolicyFunctions, batch: Any) -> dict[str, dict[str, jax.ShapeDtypeStruct]]:
+    shapes = pf.obs_spec.shapes()
+    obs = {k: _sds((batch, *s), d) for k, (s, d) in shapes.items()}
+    tactile_shape, _ = shapes["tactile"]
+    return {
+        "chunk": {
+            "obs": obs,
+            "instruction_ids": _sds((batch, pf.instruction_len), np.int32),
+            "rng": _sds((2,), np.uint32),
+        },
+        "controller": {
+            "base_chunk": _sds((batch, pf.action_horizon, schema.ACTION_DIM), np.float32),
+            "future_latents": _sds((batch, pf.tactile_horizon, pf.latent_dim), np.float32),
+            "tactile": _sds((batch, *tactile_shape), np.float32),
+            "step_idx": _sds((batch,), np.int32),
+        },
+    }
+
+
+def _describe(tree: Any) -> list[dict]:
+    out = []
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        out.append({"name": _keystr(path), "shape": [d if isinstance(d, int) else str(d) for d in leaf.shape],
+                    "dtype": jnp.dtype(leaf.dtype).name})
+    return out
+
+
+def _flat_wrappers(pf: PolicyFunctions):
+    chunk_flat, chunk_unflatten = flatten_params(pf.chunk_params)
+    ctrl_flat, ctrl_unflatten = flatten_params(pf.controller_params)
+
+    def chunk(params, obs, instruction_ids, rng):
+        return pf.chunk_fn(chunk_unflatten(params), obs, instruction_ids, rng)
+
+    def controller(params, base_chunk, future_latents, tactile, step_idx):
+        return pf.controller_fn(ctrl_unflatten(params), base_chunk, future_latents, tactile, step_idx)
+
+    return {"chunk": (chunk, chunk_flat), "controller": (controller, ctrl_flat)}
+
+
+def sha256_file(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _serialization_version() -> int | None:
+    try:  # private constant; recorded for diagnosis only, never relied upon
+        from jax._src.export import serialization
+
+        return int(serialization._SERIALIZATION_VERSION)
+    except Exception:
+        return None
+
+
+def export_policy(pf: PolicyFunctions, out_dir: str, platforms: Sequence[str] = DEFAULT_PLATFORMS,
+                  symbolic_batch: bool = True, overwrite: bool = False, check_atol: float = 1e-5,
+                  check_rtol: float = 1e-5) -> dict:
+    """Write the artefact for ``pf`` to ``out_dir`` and return its manifest.
+
+    After writing, every exported variant is deserialised and run on example inputs (on this host's platform)
+    and compared with the in-process functions; a mismatch above ``check_atol + check_rtol * max|output|`` fails
+    the export.
+    Those inputs and the in-process outputs are stored as ``reference_io.npz`` so a deployment can re-check.
+    """
+    platforms = tuple(platforms)
+    if not platforms:
+        raise ExportError("platforms is empty; pass e.g. ('cpu', 'cuda')")
+    if os.path.exists(out_dir) and os.listdir(out_dir):
+        if not overwrite:
+            raise ExportError(f"{out_dir} exists and is not empty; pass overwrite=True (--overwrite) or another --out")
+        shutil.rmtree(out_dir)
+    os.makedirs(out_dir, exist_ok=True)
+
+    wrappers = _flat_wrappers(pf)
+    files: list[str] = []
+    functions: dict[str, Any] = {}
+    calling_conventions = set()
+    ex = pf.example_inputs(batch=1, seed=1)
+    ex_args = {
+        "chunk": (ex["obs"], ex["instruction_ids"], ex["rng"]),
+        "controller": (ex["base_chunk"], ex["future_latents"], ex["tactile"], ex["step_idx"]),
+    }
+    reference: dict[str, np.ndarray] = {}
+    sym_batch = jax_export.symbolic_shape("b")[0] if symbolic_batch else None
+
+    for name, (fn, flat) in wrappers.items():
+        param_file = f"{name}_params"
+        write_params(flat, os.path.join(out_dir, param_file + ".bin"), os.path.join(out_dir, param_file + ".json"))
+        files += [param_file + ".bin", param_file + ".json"]
+        param_specs = {p: _sds(v.shape, v.dtype) for p, v in flat.items()}
+        jitted = jax.jit(fn)
+        expected = jitted(flat, *ex_args[name])
+        if name == "chunk":
+            check_policy_outputs(expected, 1, pf.action_horizon, pf.tactile_horizon, pf.latent_dim, "chunk_fn")
+        else:
+            schema.check_action(expected, batch_dims=1, where="controller_fn output")
+        variants = {}
+        for variant, batch in (("batch1", 1), ("batchN", sym_batch)):
+            if batch is None:
+                continue
+            in_specs = _input_specs(pf, batch)[name]
+            try:
+                exp = jax_export.export(jitted, platforms=platforms)(param_specs, *in_specs.values())
+            except Exception as e:  # noqa: BLE001 — symbolic batch may legitimately fail to lower
+                if variant == "batchN":
+                    variants[variant] = {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"}
+                    continue
+                raise ExportError(f"exporting {name} ({variant}) for platforms {platforms} failed: {e}. If a "
+                                  f"platform cannot be lowered here, export with fewer --platforms.") from e
+            fname = f"{name}_{variant}.jaxexport"
+            with open(os.path.join(out_dir, fname), "wb") as f:
+                f.write(exp.serialize())
+            files.append(fname)
+            calling_conventions.add(exp.calling_convention_version)
+            # Round trip: the bytes on disk, not the in-memory object, must reproduce the in-process output.
+            with open(os.path.join(out_dir, fname), "rb") as f:
+                back = jax_export.deserialize(bytearray(f.read()))
+            got = back.call(flat, *ex_args[name])
+            pairs = list(zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(expected)))
+            diff = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) for a, b in pairs)
+            scale = max(float(np.max(np.abs(np.asarray(b)))) for _, b in pairs)
+            if not diff <= check_atol + check_rtol * scale:
+                raise ExportError(f"{name} ({variant}): deserialised function differs from the in-process one by "
+                                  f"{diff:g} (> {check_atol:g} + {check_rtol:g} x {scale:g})")
+            variants[variant] = {
+                "file": fname,
+                "batch": batch if isinstance(batch, int) else str(batch),
+                "inputs": _describe(in_specs),
+                "outputs": _describe(jax.tree_util.tree_unflatten(exp.out_tree, exp.out_avals)) if name == "chunk"
+                else [{"name": "action", "shape": [str(d) for d in exp.out_avals[0].shape],
+                       "dtype": jnp.dtype(exp.out_avals[0].dtype).name}],
+                "export_check_max_abs_diff": diff,
+            }
+        functions[name] = {"params": param_file, "n_params": int(sum(v.size for v in flat.values())),
+                           "variants": variants}
+        reference.update(_reference_entries(name, ex_args[name], expected))
+
+    np.savez(os.path.join(out_dir, "reference_io.npz"), **reference)
+    files.append("reference_io.npz")
+    with open(os.path.join(out_dir, "norm_stats.json"), "w") as f:
+        json.dump(pf.norm_stats, f, indent=1, sort_keys=True)
+    files.append("norm_stats.json")
+    with open(os.path.join(out_dir, "schema.json"), "w") as f:
+        json.dump(schema_dict(pf), f, indent=1, sort_keys=True)
+    files.append("schema.json")
+
+    manifest = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "model_name": pf.model_name,
+        "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "exported_by": {
+            "unitac_jax": unitac_jax.__version__,
+            "jax": jax.__version__,
+            "jaxlib": getattr(__import__("jaxlib"), "__version__", None),
+            "python": sys.version.split()[0],
+            "host": _platform.platform(),
+        },
+        "jax_export": {
+            "platforms": list(platforms),
+            "calling_convention_version": max(calling_conventions),
+            "serialization_version": _serialization_version(),
+        },
+        "rates": {"chunk_hz": schema.CHUNK_HZ, "control_hz": schema.CONTROL_HZ,
+                  "steps_per_chunk": schema.STEPS_PER_CHUNK},
+        "functions": functions,
+        "files": {fn: {"sha256": sha256_file(os.path.join(out_dir, fn)),
+                       "bytes": os.path.getsize(os.path.join(out_dir, fn))} for fn in sorted(files)},
+    }
+    with open(os.path.join(out_dir, "manifest.json"), "w") as f:
+        json.dump(manifest, f, indent=1)
+    return manifest
+
+
+_ARG_NAMES = {"chunk": ("obs", "instruction_ids", "rng"),
+              "controller": ("base_chunk", "future_latents", "tactile", "step_idx")}
+
+
+def _reference_entries(name: str, args: tuple, out: Any) -> dict[str, np.ndarray]:
+    """Flat, self-describing keys: 'chunk.in.obs.images', 'chunk.out.actions', 'controller.out.action'."""
+    entries = {}
+    for arg_name, arg in zip(_ARG_NAMES[name], args):
+        if isinstance(arg, dict):
+            entries.update({f"{name}.in.{arg_name}.{k}": np.asarray(v) for k, v in arg.items()})
+        else:
+            entries[f"{name}.in.{arg_name}"] = np.asarray(arg)
+    if isinstance(out, dict):
+        entries.update({f"{name}.out.{k}": np.asarray(v) for k, v in out.items()})
+    else:
+        entries[f"{name}.out.action"] = np.asarray(out)
+    return entries
+
+
+def schema_dict(pf: PolicyFunctions) -> dict:
+    return {
+        "obs": {k: {"shape": list(s), "dtype": np.dtype(d).name} for k, (s, d) in pf.obs_spec.shapes().items()},
+        "image_hw": list(pf.obs_spec.image_hw),
+        "tactile_hw": list(pf.obs_spec.tactile_hw),
+        "cameras": list(schema.CAMERAS),
+        "pads": list(schema.PADS),
+        "tactile_channels": list(schema.TACTILE_CHANNELS),
+        "action_dim": schema.ACTION_DIM,
+        "proprio_dim": schema.PROPRIO_DIM,
+        "action_horizon": pf.action_horizon,
+        "tactile_horizon": pf.tactile_horizon,
+        "latent_dim": pf.latent_dim,
+        "instruction_len": pf.instruction_len,
+        "units": {"action": "joint-position targets: 7 arm joints (rad) + gripper opening (m), raw (unnormalised)",
+                  "images": "uint8 RGB", "tactile": "raw gel fields (normal, shear_x, shear_y)",
+                  "proprio": "[q_arm(7), q_gripper(1), qd_arm(7), qd_gripper(1)], raw"},
+    }
+
+
+def export_from_checkpoint(checkpoint_dir: str, out_dir: str, step: int | None = None,
+                           platforms: Sequence[str] = DEFAULT_PLATFORMS, overwrite: bool = False) -> dict:
+    """Checkpoint (unitac_jax.training's Orbax layout) -> artefact, through the model side's factory.
+
+    Contract with the model side: ``unitac_jax.models.inference.make_policy_functions(config, params,
+    norm_stats) -> PolicyFunctions``, where ``config`` is the checkpoint's ``config`` asset (the JSON dict
+    training saved), ``params`` its ``params`` item restored as saved (nested dicts of arrays), and
+    ``norm_stats`` its ``norm_stats`` asset. The returned functions take and return raw units
+    (see policy_fns.py: normalisation inside, statistics as arrays in the params).
+    """
+    try:
+        from unitac_jax.models import inference
+    except ImportError as e:
+        inference, reason = None, f"unitac_jax.models.inference cannot be imported ({e})"
+    else:
+        reason = "unitac_jax.models.inference has no make_policy_functions"
+    if inference is None or not hasattr(inference, "make_policy_functions"):
+        raise NotImplementedError(
+            "export from a checkpoint needs the model-side factory unitac_jax.models.inference."
+            "make_policy_functions(config, params, norm_stats) -> unitac_jax.export.PolicyFunctions, which the "
+            f"models part has not provided yet: {reason}. export_policy(policy_fns, out_dir) works for any "
+            "PolicyFunctions already."
+        )
+    config, params, norm_stats = restore_for_export(checkpoint_dir, step)
+    pf = inference.make_policy_functions(config, params, norm_stats)
+    if not isinstance(pf, PolicyFunctions):
+        raise TypeError(f"make_policy_functions returned {type(pf).__name__}, expected PolicyFunctions")
+    return export_policy(pf, out_dir, platforms=platforms, overwrite=overwrite)
+
+
+def restore_for_export(checkpoint_dir: str, step: int | None = None) -> tuple[dict, Any, dict]:
+    """(config, params, norm_stats) of a training checkpoint; params restored as saved, without a target."""
+    import orbax.checkpoint as ocp
+
+    if not os.path.isdir(checkpoint_dir):
+        raise FileNotFoundError(f"checkpoint directory {checkpoint_dir!r} does not exist")
+    mngr = ocp.CheckpointManager(
+        os.path.abspath(checkpoint_dir),
+        item_handlers={"params": ocp.StandardCheckpointHandler(), "norm_stats": ocp.JsonCheckpointHandler(),
+                       "config": ocp.JsonCheckpointHandler()},
+    )
+    try:
+        step = mngr.latest_step() if step is None else step
+        if step is None or step not in mngr.all_steps():
+            raise FileNotFoundError(f"no checkpoint step {step} in {checkpoint_dir}; available: {list(mngr.all_steps())}")
+        out = mngr.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore(),
+                                                         norm_stats=ocp.args.JsonRestore(),
+                                                         config=ocp.args.JsonRestore()))
+    finally:
+        mngr.close()
+    return out["config"], out["params"], out["norm_stats"]

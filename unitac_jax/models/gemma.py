@@ -1,0 +1,272 @@
+"""A multi-expert Gemma-style transformer: several weight sets ("experts") that share attention per layer.
+
+This is the π0 / π0.5 pattern (openpi's gemma.py, learned from, not copied): the token sequence is split into
+contiguous groups, each group is processed by its own expert (own norms, projections and MLP, own width), but
+every layer runs a single attention over the concatenated keys/values of all groups, so the groups read each
+other exactly as far as the attention mask allows. All experts must therefore share depth, head count,
+kv-head count and head_dim; widths and MLP sizes may differ.
+
+An expert may run with adaptive RMSNorm (π0.5's time conditioning): its norms take a conditioning vector and
+produce scale/shift/gate from it (zero-initialised, so the expert's blocks start as the identity).
+
+Precision: parameters are fp32; matmuls run in `dtype` (bf16 on the GPU); norms, RoPE and the softmax run in
+fp32 and are cast back.
+
+Einsum axis letters: B batch, T query length, S key length, N query heads, K kv heads, G query heads per kv
+head, H head_dim, D width, F MLP hidden.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+# The softmax mask value Gemma uses: far below any logit but finite, so fully masked rows stay NaN-free.
+_MASK_VALUE = -2.3819763e38
+
+
+@dataclasses.dataclass(frozen=True)
+class GemmaConfig:
+    width: int
+    depth: int
+    mlp_dim: int
+    num_heads: int
+    num_kv_heads: int
+    head_dim: int
+
+    def __post_init__(self):
+        if self.num_heads % self.num_kv_heads:
+            raise ValueError(
+                f"GemmaConfig: num_heads ({self.num_heads}) must be a multiple of num_kv_heads ({self.num_kv_heads})"
+            )
+
+
+GEMMA_PRESETS: dict[str, GemmaConfig] = {
+    # Test-sized: tiny widths, 2 layers, 2 heads sharing 1 kv head (exercises grouped-query attention).
+    "tiny": GemmaConfig(width=32, depth=2, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=16),
+    "tiny_action": GemmaConfig(width=24, depth=2, mlp_dim=48, num_heads=2, num_kv_heads=1, head_dim=16),
+    # Sim default: trains on one GPU in hours, on CPU in a smoke run.
+    "small": GemmaConfig(width=256, depth=6, mlp_dim=1024, num_heads=4, num_kv_heads=1, head_dim=64),
+    "small_action": GemmaConfig(width=128, depth=6, mlp_dim=512, num_heads=4, num_kv_heads=1, head_dim=64),
+    # openpi's gemma_2b (PaliGemma's LM) and gemma_300m (π0's action expert).
+    "gemma_2b": GemmaConfig(width=2048, depth=18, mlp_dim=16_384, num_heads=8, num_kv_heads=1, head_dim=256),
+    "gemma_300m": GemmaConfig(width=1024, depth=18, mlp_dim=4096, num_heads=8, num_kv_heads=1, head_dim=256),
+}
+
+
+def check_compatible(configs: Sequence[GemmaConfig]) -> None:
+    """Experts share attention, so everything that shapes attention must agree."""
+    first = configs[0]
+    for i, c in enumerate(configs[1:], start=1):
+        for name in ("depth", "num_heads", "num_kv_heads", "head_dim"):
+            if getattr(c, name) != getattr(first, name):
+                raise ValueError(
+                    f"expert {i} has {name}={getattr(c, name)} but expert 0 has {getattr(first, name)}: experts share "
+                    f"attention per layer, so depth/num_heads/num_kv_heads/head_dim must be equal (width and mlp_dim "
+                    f"may differ)"
+                )
+
+
+def _weight(module: nn.Module, name: str, shape: tuple[int, ...], in_axis, out_axis, batch_axis=()) -> jax.Array:
+    init = nn.initializers.lecun_normal(in_axis=in_axis, out_axis=out_axis, batch_axis=batch_axis)
+    return module.param(name, init, shape, jnp.float32)
+
+
+class RMSNorm(nn.Module):
+    """RMSNorm in fp32; with `adaptive`, the conditioning vector sets scale, shift and a residual gate."""
+
+    adaptive: bool = False
+
+    @nn.compact
+    def __call__(self, x: jax.Array, cond: jax.Array | None = None) -> tuple[jax.Array, jax.Array | None]:
+        dtype = x.dtype
+        xf = x.astype(jnp.float32)
+        normed = xf * jax.lax.rsqrt(jnp.mean(jnp.square(xf), axis=-1, keepdims=True) + 1e-6)
+        width = x.shape[-1]
+        if not self.adaptive:
+            scale = self.param("scale", nn.initializers.zeros_init(), (width,), jnp.float32)
+            return (normed * (1.0 + scale)).astype(dtype), None
+        if cond is None:
+            raise ValueError("adaptive RMSNorm needs a conditioning vector (adarms_cond) for this expert; got None")
+        # Zero init: scale = shift = gate = 0, so a gated block adds nothing at init (adaLN-Zero behaviour).
+        mod = nn.Dense(3 * width, kernel_init=nn.initializers.zeros_init(), name="modulation", dtype=jnp.float32)(
+            cond.astype(jnp.float32)
+        )
+        scale, shift, gate = jnp.split(mod[:, None, :], 3, axis=-1)
+        return (normed * (1.0 + scale) + shift).astype(dtype), gate.astype(dtype)
+
+
+def apply_rope(x: jax.Array, positions: jax.Array, max_wavelength: float = 10_000.0) -> jax.Array:
+    """Rotary embedding of x [B, T, heads, H] at integer positions [B, T] (computed in fp32)."""
+    half = x.shape[-1] // 2
+    inv_freq = max_wavelength ** (-jnp.arange(half, dtype=jnp.float32) * 2.0 / x.shape[-1])
+    angles = positions.astype(jnp.float32)[..., None, None] * inv_freq  # [B, T, 1, half]
+    sin, cos = jnp.sin(angles), jnp.cos(angles)
+    x1, x2 = jnp.split(x.astype(jnp.float32), 2, axis=-1)
+    return jnp.concatenate([x1 * cos - x2 * sin, x2 * cos + x1 * sin], axis=-1).astype(x.dtype)
+
+
+class Attention(nn.Module):
+    """One attention over the concatenation of all present experts' tokens; per-expert projections."""
+
+    configs: Sequence[GemmaConfig]
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, xs, positions, attn_mask, kv_cache):
+        c0 = self.configs[0]
+        qs, ks, vs = [], [], []
+        for i, (x, cfg) in enumerate(zip(xs, self.configs)):
+            if x is None:
+                continue
+            wq = _weight(self, _name("q_einsum", i), (cfg.num_heads, cfg.width, cfg.head_dim), -2, -1, (0,))
+            wkv = _weight(self, _name("kv_einsum", i), (2, cfg.num_kv_heads, cfg.width, cfg.head_dim), -2, -1, (0, 1))
+            qs.append(jnp.einsum("BTD,NDH->BTNH", x, wq.astype(self.dtype)))
+            k, v = jnp.einsum("BSD,CKDH->CBSKH", x, wkv.astype(self.dtype))
+            ks.append(k)
+            vs.append(v)
+        q, k, v = (jnp.concatenate(parts, axis=1) for parts in (qs, ks, vs))
+        q = apply_rope(q, positions) * jnp.asarray(c0.head_dim**-0.5, self.dtype)
+        k = apply_rope(k, positions)
+        if kv_cache is not None:
+            cache_k, cache_v = kv_cache
+            k = jnp.concatenate([cache_k.astype(k.dtype), k], axis=1)
+            v = jnp.concatenate([cache_v.astype(v.dtype), v], axis=1)
+        b, t = q.shape[:2]
+        if attn_mask.shape != (b, 1, t, k.shape[1]):
+            raise ValueError(
+                f"attention mask has shape {attn_mask.shape}, expected {(b, 1, t, k.shape[1])} for {t} queries over "
+                f"{k.shape[1]} keys (cached + new)"
+            )
+        q = q.reshape(b, t, c0.num_kv_heads, c0.num_heads // c0.num_kv_heads, c0.head_dim)
+        logits = jnp.einsum("BTKGH,BSKH->BKGTS", q, k, preferred_element_type=jnp.float32)
+        logits = jnp.where(attn_mask[:, :, None, :, :], logits, _MASK_VALUE)
+        probs = jax.nn.softmax(logits, axis=-1).astype(self.dtype)
+        encoded = jnp.einsum("BKGTS,BSKH->BTKGH", probs, v).reshape(b, t, c0.num_heads, c0.head_dim)
+
+        outs, start = [], 0
+        for i, (x, cfg) in enumerate(zip(xs, self.configs)):
+            if x is None:
+                outs.append(None)
+                continue
+            end = start + x.shape[1]
+            wo = _weight(self, _name("attn_vec_einsum", i), (cfg.num_heads, cfg.head_dim, cfg.width), (-3, -2), -1)
+            outs.append(jnp.einsum("BTNH,NHD->BTD", encoded[:, start:end], wo.astype(self.dtype)))
+            start = end
+        return outs, (k, v)
+
+
+class FeedForward(nn.Module):
+    """Gemma's GeGLU MLP."""
+
+    hidden_dim: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        width = x.shape[-1]
+        w_in = _weight(self, "gating_einsum", (2, width, self.hidden_dim), -2, -1, (0,)).astype(self.dtype)
+        w_out = _weight(self, "linear", (self.hidden_dim, width), -2, -1).astype(self.dtype)
+        hidden = nn.gelu(x @ w_in[0]) * (x @ w_in[1])
+        return hidden @ w_out
+
+
+def _gated_residual(x, y, gate):
+    return x + y if gate is None else x + y * gate
+
+
+class Block(nn.Module):
+    configs: Sequence[GemmaConfig]
+    adaptive: Sequence[bool]
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, xs, kv_cache, positions, attn_mask, adarms_cond):
+        normed, gates = [], []
+        for i, x in enumerate(xs):
+            if x is None:
+                normed.append(None)
+                gates.append(None)
+                continue
+            n, g = RMSNorm(self.adaptive[i], name=_name("pre_attention_norm", i))(x, adarms_cond[i])
+            normed.append(n)
+            gates.append(g)
+        attn_out, kv_cache = Attention(self.configs, self.dtype, name="attn")(normed, positions, attn_mask, kv_cache)
+        xs = [None if x is None else _gated_residual(x, y, g) for x, y, g in zip(xs, attn_out, gates)]
+
+        out = []
+        for i, (x, cfg) in enumerate(zip(xs, self.configs)):
+            if x is None:
+                out.append(None)
+                continue
+            n, g = RMSNorm(self.adaptive[i], name=_name("pre_ffw_norm", i))(x, adarms_cond[i])
+            y = FeedForward(cfg.mlp_dim, self.dtype, name=_name("mlp", i))(n)
+            out.append(_gated_residual(x, y, g))
+        return out, kv_cache
+
+
+class MultiExpertTransformer(nn.Module):
+    """`depth` shared-attention blocks over a list of per-expert token groups, scanned over layers.
+
+    Call with `xs`: one [B, T_i, width_i] array per expert, or None to skip that expert (e.g. the action
+    expert while filling the prefix cache, or the VLM expert while denoising from the cache). Tokens are
+    ordered expert 0's group first. Returns (per-expert final-normed outputs, kv_cache) where kv_cache =
+    (k, v), each [depth, B, S, num_kv_heads, head_dim], covering the cached plus new keys.
+    """
+
+    configs: Sequence[GemmaConfig]
+    adaptive: Sequence[bool]  # per expert: use adaptive RMSNorm conditioned on adarms_cond
+    dtype: Any = jnp.float32
+    remat: bool = False  # rematerialise each block in the backward pass (saves activation memory at pi05 size)
+
+    @nn.compact
+    def __call__(self, xs, positions, attn_mask, adarms_cond=None, kv_cache=None):
+        check_compatible(self.configs)
+        if len(xs) != len(self.configs):
+            raise ValueError(f"got {len(xs)} token groups for {len(self.configs)} experts; pass None for absent ones")
+        adarms_cond = list(adarms_cond) if adarms_cond is not None else [None] * len(self.configs)
+        xs = [None if x is None else x.astype(self.dtype) for x in xs]
+        if attn_mask.ndim == 3:
+            attn_mask = attn_mask[:, None]
+        block = Block
+        if self.remat:
+            block = nn.remat(Block, prevent_cse=False, policy=jax.checkpoint_policies.nothing_saveable)
+        layers = nn.scan(
+            block,
+            variable_axes={"params": 0},
+            split_rngs={"params": True},
+            in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast),
+            length=self.configs[0].depth,
+        )(self.configs, tuple(self.adaptive), self.dtype, name="layers")
+        xs, kv_cache = layers(xs, kv_cache, positions, attn_mask, adarms_cond)
+        outs = []
+        for i, x in enumerate(xs):
+            if x is None:
+                outs.append(None)
+                continue
+            n, _ = RMSNorm(self.adaptive[i], name=_name("final_norm", i))(x, adarms_cond[i])
+            outs.append(n)
+        return outs, kv_cache
+
+
+class Embedder(nn.Module):
+    """Token-id embedding scaled by sqrt(width), as Gemma does."""
+
+    vocab_size: int
+    width: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, ids: jax.Array) -> jax.Array:
+        table = self.param("input_embedding", nn.initializers.normal(), (self.vocab_size, self.width), jnp.float32)
+        return (jnp.take(table, ids, axis=0) * jnp.sqrt(float(self.width))).astype(self.dtype)
+
+
+def _name(name: str, i: int) -> str:
+    # Expert 0 keeps the plain names (so a PaliGemma checkpoint's layout maps onto it); others get a suffix.
+    return name if i == 0 else f"{name}_{i}"
+

@@ -1,0 +1,194 @@
+"""Shared Flax (linen) building blocks: norms, MLP, attention, transformer blocks, patch embedding, time embedding.
+
+Every module computes in `dtype` (bf16 on GPU if asked) while parameters stay fp32 and the numerically
+touchy parts (normalisation statistics, softmax) run in fp32.  Parameter shapes are plain and documented so
+the hand-derived parameter counts in tests/models/test_param_counts_a.py stay easy to check:
+
+- `Dense(d_in -> d_out)`: d_in*d_out + d_out
+- `LayerNorm(d)`: 2*d (scale + bias); `RMSNorm(d)`: d
+- `Attention(d)`: q, k, v, out projections, each d*d + d  -> 4*(d*d + d)
+- `MLP(d, hidden h)`: d*h + h + h*d + d
+- `TransformerBlock(d, mlp_ratio r)`: 2 LayerNorms + Attention + MLP(d, r*d)
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+Dtype = Any
+
+_NEG_INF = -1e30  # large but finite, so a fully-masked row gives a uniform softmax instead of NaN
+
+
+def resolve_dtype(name: str) -> Dtype:
+    """Map a config string ('float32' | 'bfloat16' | 'float16') to a jnp dtype, with a clear error."""
+    table = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
+    if name not in table:
+        raise ValueError(f"unknown compute dtype {name!r}; use one of {sorted(table)}")
+    return table[name]
+
+
+class RMSNorm(nn.Module):
+    """Root-mean-square norm with a learned scale (initialised to 1); statistics in fp32."""
+
+    eps: float = 1e-6
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        scale = self.param("scale", nn.initializers.ones, (x.shape[-1],), jnp.float32)
+        x32 = x.astype(jnp.float32)
+        var = jnp.mean(jnp.square(x32), axis=-1, keepdims=True)
+        return (x32 * jax.lax.rsqrt(var + self.eps) * scale).astype(self.dtype)
+
+
+class LayerNorm(nn.Module):
+    """LayerNorm whose statistics run in fp32 whatever the compute dtype."""
+
+    use_scale: bool = True
+    use_bias: bool = True
+    eps: float = 1e-6
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        y = nn.LayerNorm(
+            epsilon=self.eps, use_scale=self.use_scale, use_bias=self.use_bias, dtype=jnp.float32, name="ln"
+        )(x.astype(jnp.float32))
+        return y.astype(self.dtype)
+
+
+class MLP(nn.Module):
+    """Two-layer perceptron d -> hidden -> out (out defaults to d)."""
+
+    hidden: int
+    out: int | None = None
+    activation: Callable[[jax.Array], jax.Array] = nn.gelu
+    zero_init_out: bool = False
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        out = self.out if self.out is not None else x.shape[-1]
+        h = nn.Dense(self.hidden, dtype=self.dtype, name="fc1")(x)
+        h = self.activation(h)
+        kernel_init = nn.initializers.zeros if self.zero_init_out else nn.initializers.lecun_normal()
+        return nn.Dense(out, dtype=self.dtype, kernel_init=kernel_init, name="fc2")(h)
+
+
+def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None) -> jax.Array:
+    """q [B,Tq,H,d], k/v [B,Tk,H,d], mask broadcastable to [B,H,Tq,Tk] (True = may attend); softmax in fp32."""
+    scale = 1.0 / math.sqrt(q.shape[-1])
+    logits = jnp.einsum("bqhd,bkhd->bhqk", q, k).astype(jnp.float32) * scale
+    if mask is not None:
+        logits = jnp.where(mask, logits, _NEG_INF)
+    weights = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
+    return jnp.einsum("bhqk,bkhd->bqhd", weights, v)
+
+
+class Attention(nn.Module):
+    """Multi-head attention; self-attention when `kv` is None, cross-attention to `kv` otherwise.
+
+    `kv` may have a different width than `x`; keys/values are projected to x's width.
+    """
+
+    num_heads: int
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, kv: jax.Array | None = None, mask: jax.Array | None = None) -> jax.Array:
+        d = x.shape[-1]
+        if d % self.num_heads:
+            raise ValueError(f"attention width {d} is not divisible by num_heads={self.num_heads}")
+        head_dim = d // self.num_heads
+        src = x if kv is None else kv
+        dense = lambda name: nn.DenseGeneral((self.num_heads, head_dim), dtype=self.dtype, name=name)  # noqa: E731
+        q = dense("query")(x)
+        k = dense("key")(src)
+        v = dense("value")(src)
+        o = dot_product_attention(q, k, v, mask)
+        return nn.DenseGeneral(d, axis=(-2, -1), dtype=self.dtype, name="out")(o)
+
+
+class TransformerBlock(nn.Module):
+    """Pre-norm transformer block: x + Attn(LN(x)); x + MLP(LN(x))."""
+
+    num_heads: int
+    mlp_ratio: float = 4.0
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+        d = x.shape[-1]
+        h = LayerNorm(dtype=self.dtype, name="norm1")(x)
+        x = x + Attention(self.num_heads, dtype=self.dtype, name="attn")(h, mask=mask)
+        h = LayerNorm(dtype=self.dtype, name="norm2")(x)
+        return x + MLP(int(d * self.mlp_ratio), dtype=self.dtype, name="mlp")(h)
+
+
+class PatchEmbed(nn.Module):
+    """Non-overlapping p×p patches of an image [B,H,W,C] -> tokens [B, (H/p)(W/p), width], row-major."""
+
+    patch_size: int
+    width: int
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, images: jax.Array) -> jax.Array:
+        return nn.Dense(self.width, dtype=self.dtype, name="proj")(patchify(images, self.patch_size))
+
+
+def patchify(images: jax.Array, p: int) -> jax.Array:
+    """[..., H, W, C] -> [..., (H/p)(W/p), p*p*C] (row-major patches, channels last within a patch)."""
+    *lead, h, w, c = images.shape
+    if h % p or w % p:
+        raise ValueError(f"image {h}x{w} is not divisible by patch size {p}; pick a patch size dividing both")
+    x = images.reshape(*lead, h // p, p, w // p, p, c)
+    x = jnp.moveaxis(x, -4, -3)  # [..., H/p, W/p, p, p, C]
+    return x.reshape(*lead, (h // p) * (w // p), p * p * c)
+
+
+def unpatchify(patches: jax.Array, p: int, hw: tuple[int, int], channels: int) -> jax.Array:
+    """Inverse of `patchify`: [..., P, p*p*C] -> [..., H, W, C]."""
+    h, w = hw
+    *lead, n, _ = patches.shape
+    x = patches.reshape(*lead, h // p, w // p, p, p, channels)
+    x = jnp.moveaxis(x, -3, -4)
+    return x.reshape(*lead, h, w, channels)
+
+
+def sinusoidal_embedding(t: jax.Array, dim: int, min_period: float = 4e-3, max_period: float = 4.0) -> jax.Array:
+    """Sine-cosine embedding of a scalar in [0, 1] per batch element: t [...] -> [..., dim] (fp32).
+
+    Periods span [min_period, max_period] geometrically (openpi's flow-time convention), so time in
+    [0, 1] is resolved at both coarse and fine scales.
+    """
+    if dim % 2:
+        raise ValueError(f"sinusoidal embedding dim must be even, got {dim}")
+    fraction = jnp.linspace(0.0, 1.0, dim // 2, dtype=jnp.float32)
+    period = min_period * (max_period / min_period) ** fraction
+    angle = jnp.asarray(t, jnp.float32)[..., None] * (2.0 * jnp.pi / period)
+    return jnp.concatenate([jnp.sin(angle), jnp.cos(angle)], axis=-1)
+
+
+class TimeEmbedding(nn.Module):
+    """Flow time t [B] -> conditioning vector [B, width]: sinusoid -> Dense -> SiLU -> Dense."""
+
+    width: int
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, t: jax.Array) -> jax.Array:
+        e = sinusoidal_embedding(t, self.width).astype(self.dtype)
+        e = nn.Dense(self.width, dtype=self.dtype, name="fc1")(e)
+        return nn.Dense(self.width, dtype=self.dtype, name="fc2")(nn.silu(e))
+
+
+def count_params(params: Any) -> int:
+    """Number of scalar parameters in a pytree (works on `jax.eval_shape` output too)."""
+    return int(sum(math.prod(x.shape) for x in jax.tree_util.tree_leaves(params)))

@@ -1,0 +1,378 @@
+"""Load and check a runtime artefact; run its exported chunk and controller functions.
+
+Imports jax, numpy, the stdlib and ``unitac_jax.schema`` only (no Flax/Optax/Orbax/MuJoCo/MCAP): this is what
+runs on the robot computer. The loader refuses an artefact unless every check passes, in this order, and the
+`ArtifactError` it raises names the failed check (``err.check``):
+
+  manifest     manifest.json exists, parses, is this format and a known format_version
+  files        every file the manifest lists, and every file the functions need, is present
+  sha256       every file's hash matches the manifest (a flipped byte anywhere is caught here)
+  jax version  this jax lies in the supported window and can run the artefact's calling convention
+  platform     this host's backend is one the artefact was lowered for
+  schema       schema.json agrees with the exported signatures and, if given, with the expected ObsSpec
+  params       the parameter files hold exactly the arrays (shapes, dtypes) the functions take
+  deserialize  jax.export can read each function
+
+Calls check their inputs against the schema and raise `unitac_jax.schema.SchemaError` naming the field.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from typing import Any, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import export as jax_export
+
+from unitac_jax import schema
+from unitac_jax.schema import ObsSpec, SchemaError
+
+FORMAT = "unitac_jax.runtime-artifact"
+SUPPORTED_FORMAT_VERSIONS = (1,)
+# jax versions that may export and run artefacts: the project's pinned range (pyproject: jax>=0.10,<0.12).
+# jax.export itself promises ~6 months of backward and ~1 month of forward compatibility (StableHLO's
+# guarantee); the calling-convention check below is jax's own hard limit. Loading an artefact exported by a
+# *newer* jax than this one relies on forward compatibility and is reported in Policy.warnings
+# (refused with strict=True).
+JAX_WINDOW = ((0, 10), (0, 12))  # [min, max)
+REQUIRED_FUNCTIONS = ("chunk", "controller")
+
+
+class ArtifactError(RuntimeError):
+    """An artefact failed a load check; ``check`` names which one (see module docstring)."""
+
+    def __init__(self, check: str, message: str):
+        self.check = check
+        super().__init__(f"artefact check '{check}' failed: {message}")
+
+
+def _version_tuple(v: str) -> tuple[int, ...]:
+    parts = []
+    for p in v.split("."):
+        digits = "".join(ch for ch in p if ch.isdigit())
+        if not digits:
+            break
+        parts.append(int(digits))
+    return tuple(parts)
+
+
+def _sha256(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _read_json(path: str, check: str) -> Any:
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except FileNotFoundError:
+        raise ArtifactError(check, f"{os.path.basename(path)} is missing from {os.path.dirname(path)}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ArtifactError(check, f"{os.path.basename(path)} is not valid JSON ({e})") from None
+
+
+def load_params(directory: str, stem: str) -> dict[str, np.ndarray]:
+    """Read ``stem.bin`` with its JSON index into a flat {path: array} dict (zero-copy views of one buffer)."""
+    index = _read_json(os.path.join(directory, stem + ".json"), "params")
+    with open(os.path.join(directory, stem + ".bin"), "rb") as f:
+        buf = f.read()
+    if len(buf) != index.get("total_bytes", -1):
+        raise ArtifactError("params", f"{stem}.bin has {len(buf)} bytes, its index says {index.get('total_bytes')}")
+    flat = {}
+    for leaf in index["leaves"]:
+        dtype = jnp.dtype(leaf["dtype"])  # jnp.dtype knows bfloat16 and friends (ml_dtypes)
+        count = int(np.prod(leaf["shape"], dtype=np.int64))
+        if count * dtype.itemsize != leaf["nbytes"] or leaf["offset"] + leaf["nbytes"] > len(buf):
+            raise ArtifactError("params", f"{stem}: leaf {leaf['path']!r} has an inconsistent size/offset")
+        flat[leaf["path"]] = np.frombuffer(buf, dtype=dtype, count=count, offset=leaf["offset"]).reshape(leaf["shape"])
+    return flat
+
+
+def _jax_platform(platform: str | None) -> str:
+    p = platform or jax.default_backend()
+    return {"gpu": "cuda"}.get(p, p)
+
+
+class ExportedFunction:
+    """One deserialised function with its parameters resident on the device, jitted once per input shape."""
+
+    def __init__(self, exported: jax_export.Exported, params: dict[str, Any], device: Any):
+        self.exported = exported
+        self.params = jax.device_put(params, device)  # resident once: the 30 Hz path moves only its inputs
+        self._call = jax.jit(exported.call)
+
+    def __call__(self, *args):
+        return self._call(self.params, *args)
+
+
+class Policy:
+    """A loaded artefact. `chunk` runs at 2 Hz, `control` at 30 Hz; both take and return numpy arrays.
+
+    Inputs carry a leading batch dimension. Batch 1 uses the batch-1 export; other batch sizes need the
+    symbolic-batch export (``has_symbolic_batch``). Calls from several threads are safe (jax dispatch is).
+    """
+
+    def __init__(self, directory: str, manifest: dict, schema_info: dict, norm_stats: dict,
+                 functions: dict[str, dict[str, ExportedFunction]], warnings: list[str]):
+        self.directory = directory
+        self.manifest = manifest
+        self.schema = schema_info
+        self.norm_stats = norm_stats
+        self.warnings = warnings
+        self._functions = functions
+        self.obs_spec = ObsSpec(image_hw=tuple(schema_info["image_hw"]), tactile_hw=tuple(schema_info["tactile_hw"]))
+        self.action_horizon = int(schema_info["action_horizon"])
+        self.tactile_horizon = int(schema_info["tactile_horizon"])
+        self.latent_dim = int(schema_info["latent_dim"])
+        self.instruction_len = int(schema_info["instruction_len"])
+        self.chunk_hz = manifest["rates"]["chunk_hz"]
+        self.control_hz = manifest["rates"]["control_hz"]
+        self.model_name = manifest.get("model_name", "unknown")
+
+    @property
+    def has_symbolic_batch(self) -> bool:
+        return all("batchN" in v for v in self._functions.values())
+
+    def _variant(self, name: str, batch: int) -> ExportedFunction:
+        variants = self._functions[name]
+        if batch == 1 and "batch1" in variants:
+            return variants["batch1"]
+        if "batchN" in variants:
+            return variants["batchN"]
+        reason = self.manifest["functions"][name]["variants"].get("batchN", {}).get("error", "not exported")
+        raise SchemaError(f"{name}: batch {batch} needs the symbolic-batch export, which this artefact lacks "
+                          f"({reason}); call with batch 1")
+
+    def _batch(self, arr: Any, field: str, where: str) -> int:
+        shape = np.shape(arr)
+        if len(shape) == 0:
+            raise SchemaError(f"{where}: field {field!r} has no batch dimension; add a leading axis of size 1")
+        return shape[0]
+
+    def chunk(self, obs: Mapping[str, Any], instruction_ids: Any, rng: Any) -> dict[str, np.ndarray]:
+        """obs (batched, raw units), instruction_ids i32[B,L], rng u32[2] -> {"actions", "future_latents"}."""
+        schema.check_obs(obs, self.obs_spec, batch_dims=1, where="chunk observation")
+        b = self._batch(obs["proprio"], "proprio", "chunk observation")
+        ids = np.asarray(instruction_ids)
+        if ids.shape != (b, self.instruction_len) or not np.issubdtype(ids.dtype, np.integer):
+            raise SchemaError(f"chunk: instruction_ids has shape {ids.shape} dtype {ids.dtype}, expected "
+                              f"({b}, {self.instruction_len}) int32 (pad or truncate to instruction_len)")
+        rng = np.asarray(rng)
+        if rng.shape != (2,) or rng.dtype != np.uint32:
+            raise SchemaError(f"chunk: rng has shape {rng.shape} dtype {rng.dtype}, expected (2,) uint32 key data")
+        for k in obs:
+            if np.shape(obs[k])[0] != b:
+                raise SchemaError(f"chunk observation: field {k!r} has batch {np.shape(obs[k])[0]}, proprio has {b}")
+        fn = self._variant("chunk", b)
+        args = ({k: np.asarray(obs[k], dtype) for k, (_, dtype) in self.obs_spec.shapes().items()},
+                ids.astype(np.int32), rng)
+        out = fn(*args)
+        return {k: np.asarray(v) for k, v in out.items()}
+
+    def control(self, base_chunk: Any, future_latents: Any, tactile: Any, step_idx: Any) -> np.ndarray:
+        """base_chunk f32[B,H,8], future_latents f32[B,K,D], tactile f32[B,2,Ht,Wt,3], step_idx i32[B] -> f32[B,8]."""
+        base_chunk = np.asarray(base_chunk, np.float32)
+        b = self._batch(base_chunk, "base_chunk", "control")
+        expected = {
+            "base_chunk": (b, self.action_horizon, schema.ACTION_DIM),
+            "future_latents": (b, self.tactile_horizon, self.latent_dim),
+            "tactile": (b, *self.obs_spec.shapes()["tactile"][0]),
+            "step_idx": (b,),
+        }
+        given = {"base_chunk": base_chunk, "future_latents": np.asarray(future_latents, np.float32),
+                 "tactile": np.asarray(tactile, np.float32), "step_idx": np.asarray(step_idx, np.int32)}
+        for k, shape in expected.items():
+            if given[k].shape != shape:
+                raise SchemaError(f"control: field {k!r} has shape {given[k].shape}, expected {shape}")
+        fn = self._variant("controller", b)
+        return np.asarray(fn(*given.values()))
+
+    def warmup(self, batch: int = 1) -> None:
+        """Compile both functions for ``batch`` so the first real call meets its deadline."""
+        ex = self.example_inputs(batch)
+        out = self.chunk(ex["obs"], ex["instruction_ids"], ex["rng"])
+        self.control(out["actions"], out["future_latents"], ex["obs"]["tactile"], np.zeros((batch,), np.int32))
+
+    def example_inputs(self, batch: int = 1, seed: int = 0) -> dict[str, Any]:
+        rs = np.random.default_rng(seed)
+        shapes = self.obs_spec.shapes()
+        return {
+            "obs": {
+                "images": rs.integers(0, 256, (batch, *shapes["images"][0]), dtype=np.uint8),
+                "tactile": rs.normal(0, 0.5, (batch, *shapes["tactile"][0])).astype(np.float32),
+                "proprio": rs.normal(0, 0.5, (batch, *shapes["proprio"][0])).astype(np.float32),
+            },
+            "instruction_ids": rs.integers(1, 100, (batch, self.instruction_len), dtype=np.int32),
+            "rng": rs.integers(0, 2**32, (2,), dtype=np.uint32),
+        }
+
+    def check_reference(self, atol: float = 1e-5, rtol: float = 1e-4) -> float:
+        """Re-run the exporter's reference inputs; return the largest |difference|, raise ArtifactError when it
+        exceeds atol + rtol * max|reference| for any output. The defaults suit the exporter's platform; on
+        another one (e.g. a GPU using TF32 matmuls for a CPU-made reference) pass looser tolerances."""
+        with np.load(os.path.join(self.directory, "reference_io.npz"), allow_pickle=False) as ref:
+            r = {k: ref[k] for k in ref.files}
+        out = self.chunk({k: r[f"chunk.in.obs.{k}"] for k in ("images", "tactile", "proprio")},
+                         r["chunk.in.instruction_ids"], r["chunk.in.rng"])
+        act = self.control(r["controller.in.base_chunk"], r["controller.in.future_latents"],
+                           r["controller.in.tactile"], r["controller.in.step_idx"])
+        worst = 0.0
+        for name, got, want in (("chunk actions", out["actions"], r["chunk.out.actions"]),
+                                ("chunk future_latents", out["future_latents"], r["chunk.out.future_latents"]),
+                                ("controller action", act, r["controller.out.action"])):
+            diff = float(np.max(np.abs(got - want)))
+            worst = max(worst, diff)
+            if not diff <= atol + rtol * float(np.max(np.abs(want))):
+                raise ArtifactError("reference", f"{name} differ from the exporter's reference outputs by {diff:g}")
+        return worst
+
+
+def _check_schema(schema_info: dict, manifest: dict, expected_obs_spec: ObsSpec | None) -> None:
+    try:
+        spec = ObsSpec(image_hw=tuple(schema_info["image_hw"]), tactile_hw=tuple(schema_info["tactile_hw"]))
+        for k in ("action_dim", "proprio_dim", "action_horizon", "tactile_horizon", "latent_dim", "instruction_len"):
+            int(schema_info[k])
+    except (KeyError, TypeError, ValueError) as e:
+        raise ArtifactError("schema", f"schema.json is incomplete or malformed ({e!r})") from None
+    if schema_info["action_dim"] != schema.ACTION_DIM or schema_info["proprio_dim"] != schema.PROPRIO_DIM:
+        raise ArtifactError("schema", f"artefact action/proprio dims {schema_info['action_dim']}/"
+                            f"{schema_info['proprio_dim']} differ from this runtime's "
+                            f"{schema.ACTION_DIM}/{schema.PROPRIO_DIM}")
+    for k, (shape, dtype) in spec.shapes().items():
+        declared = schema_info["obs"].get(k, {})
+        if tuple(declared.get("shape", ())) != shape or declared.get("dtype") != np.dtype(dtype).name:
+            raise ArtifactError("schema", f"schema.json field {k!r} is {declared}, but image_hw/tactile_hw imply "
+                                f"shape {shape} {np.dtype(dtype).name}")
+    # The exported signatures must be the ones the schema describes.
+    for variant in manifest["functions"]["chunk"]["variants"].values():
+        if "inputs" not in variant:
+            continue
+        for inp in variant["inputs"]:
+            if inp["name"].startswith("obs/"):
+                field = inp["name"][4:]
+                if tuple(inp["shape"][1:]) != spec.shapes()[field][0]:
+                    raise ArtifactError("schema", f"exported chunk input {inp['name']} has shape {inp['shape']}, "
+                                        f"schema.json says {spec.shapes()[field][0]} per item")
+    if expected_obs_spec is not None and expected_obs_spec != spec:
+        raise ArtifactError("schema", f"the artefact's observation schema is {spec}, the robot provides "
+                            f"{expected_obs_spec}; export from a checkpoint trained at the robot's resolution "
+                            f"or configure the robot to match")
+
+
+def load_artifact(directory: str, expected_obs_spec: ObsSpec | None = None, platform: str | None = None,
+                  strict: bool = False, device: Any = None) -> Policy:
+    """Check and load an artefact (see module docstring for the checks). Raises ArtifactError naming the check."""
+    directory = os.path.abspath(directory)
+    if not os.path.isdir(directory):
+        raise ArtifactError("manifest", f"{directory} is not a directory")
+    manifest = _read_json(os.path.join(directory, "manifest.json"), "manifest")
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise ArtifactError("manifest", f"manifest.json is not a {FORMAT} manifest (format={manifest.get('format') if isinstance(manifest, dict) else None!r})")
+    if manifest.get("format_version") not in SUPPORTED_FORMAT_VERSIONS:
+        raise ArtifactError("manifest", f"format_version {manifest.get('format_version')!r} is not one this runtime "
+                            f"reads ({SUPPORTED_FORMAT_VERSIONS}); update unitac_jax or re-export")
+    for key in ("files", "functions", "jax_export", "exported_by", "rates"):
+        if key not in manifest:
+            raise ArtifactError("manifest", f"manifest.json lacks the {key!r} section")
+    missing_fns = [f for f in REQUIRED_FUNCTIONS if f not in manifest["functions"]]
+    if missing_fns:
+        raise ArtifactError("manifest", f"manifest.json describes no {missing_fns} function(s)")
+
+    odd = sorted(f for f in manifest["files"] if os.path.basename(f) != f or f.startswith("."))
+    if odd:
+        raise ArtifactError("manifest", f"manifest lists file names that are not plain names in the artefact: {odd}")
+    # files: what the manifest lists and what the functions need must all be present.
+    needed = {"schema.json", "norm_stats.json"}
+    for name in REQUIRED_FUNCTIONS:
+        fn = manifest["functions"][name]
+        needed |= {fn["params"] + ".bin", fn["params"] + ".json"}
+        needed |= {v["file"] for v in fn["variants"].values() if "file" in v}
+        if "batch1" not in fn["variants"] or "file" not in fn["variants"]["batch1"]:
+            raise ArtifactError("manifest", f"{name} has no batch-1 export")
+    unlisted = sorted(needed - set(manifest["files"]))
+    if unlisted:
+        raise ArtifactError("files", f"manifest lists no hash for {unlisted}; the artefact is incomplete, re-export it")
+    absent = sorted(f for f in manifest["files"] if not os.path.isfile(os.path.join(directory, f)))
+    if absent:
+        raise ArtifactError("files", f"missing file(s) {absent} in {directory}; the artefact is incomplete, copy it "
+                            f"again or re-export")
+
+    for fname, info in sorted(manifest["files"].items()):
+        path = os.path.join(directory, fname)
+        got = _sha256(path)
+        if got != info.get("sha256"):
+            raise ArtifactError("sha256", f"{fname} has sha256 {got[:16]}…, the manifest says "
+                                f"{str(info.get('sha256'))[:16]}… ({os.path.getsize(path)} bytes, manifest "
+                                f"{info.get('bytes')}); the file is corrupt or was modified")
+
+    warnings: list[str] = []
+    here, exported_by = _version_tuple(jax.__version__), _version_tuple(str(manifest["exported_by"].get("jax", "")))
+    lo, hi = JAX_WINDOW
+    for who, v in (("this runtime's", here), ("the exporting", exported_by)):
+        if not (lo <= v[:2] < hi):
+            raise ArtifactError("jax version", f"{who} jax {'.'.join(map(str, v)) or '?'} is outside the supported "
+                                f"window [{'.'.join(map(str, lo))}, {'.'.join(map(str, hi))})")
+    cc = manifest["jax_export"].get("calling_convention_version")
+    cc_lo, cc_hi = (jax_export.minimum_supported_calling_convention_version,
+                    jax_export.maximum_supported_calling_convention_version)
+    if not isinstance(cc, int) or not cc_lo <= cc <= cc_hi:
+        raise ArtifactError("jax version", f"calling convention version {cc!r} is outside [{cc_lo}, {cc_hi}] that "
+                            f"jax {jax.__version__} can run; re-export with a jax in the window")
+    if exported_by > here:
+        msg = (f"exported by jax {manifest['exported_by']['jax']}, newer than this jax {jax.__version__}: relies on "
+               f"jax.export's ~1-month forward compatibility")
+        if strict:
+            raise ArtifactError("jax version", msg)
+        warnings.append(msg)
+
+    plat = _jax_platform(platform)
+    if plat not in manifest["jax_export"].get("platforms", []):
+        raise ArtifactError("platform", f"this host runs on {plat!r}; the artefact was lowered for "
+                            f"{manifest['jax_export'].get('platforms')}; re-export with --platforms including {plat}")
+
+    schema_info = _read_json(os.path.join(directory, "schema.json"), "schema")
+    _check_schema(schema_info, manifest, expected_obs_spec)
+    norm_stats = _read_json(os.path.join(directory, "norm_stats.json"), "manifest")
+
+    if device is None:
+        device = jax.devices(plat)[0] if platform else jax.devices()[0]
+    functions: dict[str, dict[str, ExportedFunction]] = {}
+    for name in REQUIRED_FUNCTIONS:
+        fn_info = manifest["functions"][name]
+        params = load_params(directory, fn_info["params"])
+        functions[name] = {}
+        for variant, vinfo in fn_info["variants"].items():
+            if "file" not in vinfo:
+                continue
+            with open(os.path.join(directory, vinfo["file"]), "rb") as f:
+                blob = bytearray(f.read())
+            try:
+                exported = jax_export.deserialize(blob)
+            except Exception as e:  # noqa: BLE001 — any failure here means "cannot read this function"
+                raise ArtifactError("deserialize", f"{vinfo['file']} cannot be deserialised by jax "
+                                    f"{jax.__version__}: {type(e).__name__}: {e}") from None
+            _check_params_match(exported, params, name, vinfo["file"])
+            functions[name][variant] = ExportedFunction(exported, params, device)
+    return Policy(directory, manifest, schema_info, norm_stats, functions, warnings)
+
+
+def _check_params_match(exported: jax_export.Exported, params: dict[str, np.ndarray], name: str, fname: str) -> None:
+    in_args = jax.tree_util.tree_unflatten(exported.in_tree, exported.in_avals)
+    param_avals = in_args[0][0]  # in_tree is ((params, *args), kwargs)
+    if not isinstance(param_avals, dict) or set(param_avals) != set(params):
+        extra = sorted(set(params) - set(param_avals or {}))[:3]
+        lacking = sorted(set(param_avals or {}) - set(params))[:3]
+        raise ArtifactError("params", f"{fname} takes other parameters than the file holds "
+                            f"(missing {lacking}, unexpected {extra})")
+    for path, aval in param_avals.items():
+        arr = params[path]
+        if tuple(aval.shape) != arr.shape or jnp.dtype(aval.dtype) != arr.dtype:
+            raise ArtifactError("params", f"{name} parameter {path!r} is {arr.shape} {arr.dtype} in the file but "
+                                f"{tuple(aval.shape)} {aval.dtype} in {fname}")

@@ -1,0 +1,282 @@
+"""The pure, vmappable environment: `make_env(task, **overrides)` → `Env` with `reset` / `step`.
+
+Conventions
+- Actions: float32 [8] joint-position targets, 7 arm joints (rad) + gripper opening (m, distance between
+  the two gel surfaces), held for one 30 Hz control step = `physics.substeps` MJX steps of 1/(30·n) s.
+  Targets are clipped to the joint limits / [0, max_opening].
+- A NaN/inf anywhere in an action: the whole action is ignored, the previous targets are held, and
+  `State.bad_action` is True for that step (the counter `State.n_bad_actions` keeps the total). The
+  physics state is never fed a non-finite number.
+- A wrong action shape is a `ValueError` at trace time.
+- Observations follow `unitac_jax.schema.ObsSpec` (`env.obs_spec`): images uint8 [2, Hi, Wi, 3] (wrist,
+  first_person), tactile f32 [2, Ht, Wt, 3] (left, right pads: normal, shear x, shear y), proprio f32
+  [16] = [q_arm(7), opening(1), qd_arm(7), d opening/dt(1)]. With `tactile=False` / `cameras=False`
+  (benchmarks) those fields are zeros of the same shape.
+- Reset: arm at the task's home pose (IK solved once at build time), the object placed from the episode
+  key (grasped for adjust/insert/wipe), fixtures moved via mocap, a push schedule drawn from the
+  perturbation profile; then `settle_steps` control steps let the grasp form before step 0.
+- Domain randomisation of model parameters: `models, in_axes = env.randomized_models(key, n)` gives a
+  batched `mjx.Model`; run
+      jax.vmap(env.reset, in_axes=(0, in_axes))(keys, models)
+      jax.vmap(env.step, in_axes=(0, 0, in_axes))(states, actions, models)
+  (mujoco_playground style). Without `model`, the env's nominal model is closed over.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from unitac_jax import schema
+from unitac_jax.config import ConfigError, apply_overrides
+from unitac_jax.sim import camera as camera_lib
+from unitac_jax.sim import perturb as perturb_lib
+from unitac_jax.sim import robot as robot_lib
+from unitac_jax.sim import scene as scene_lib
+from unitac_jax.sim import tactile as tactile_lib
+from unitac_jax.sim.ik import solve_ik_c
+from unitac_jax.sim.tasks import REGISTRY, base
+
+# Hand pointing down, fingers opening along world ±y (a pitch of π about y from the zero pose).
+_DOWN = np.diag([-1.0, 1.0, -1.0])
+_IK_SEED = (0.0, 0.6, 0.0, 1.2, 0.0, 1.0, 0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    physics: scene_lib.PhysicsConfig = scene_lib.PhysicsConfig()
+    robot: robot_lib.RobotConfig = robot_lib.RobotConfig()
+    camera: camera_lib.CameraConfig = camera_lib.CameraConfig()
+    gel: tactile_lib.GelConfig = tactile_lib.GEL_PRESETS["small"]
+    episode_steps: int = 300  # 10 s at 30 Hz
+    settle_steps: int = 0  # control steps run inside reset (each costs an extra compiled mjx.step loop)
+    perturbation: str = "clean"  # a name in unitac_jax.sim.perturb.PROFILES
+    tactile: bool = True  # compute the gel fields (off: zeros, for benchmarking the physics)
+    cameras: bool = True  # ray-cast the two cameras (off: zeros)
+    # Capacities for MJX's Warp implementation (the JAX one sizes contacts/constraints from the pairs).
+    naconmax: int = 64
+    njmax: int = 256
+
+
+@struct.dataclass
+class State:
+    data: mjx.Data
+    obs: dict
+    step: jax.Array  # int32 control steps since reset
+    key: jax.Array  # PRNG key for sensor noise; advanced every step
+    target: jax.Array  # [8] targets in force (after clipping / NaN hold)
+    success: jax.Array  # bool: the task predicate now
+    ever_success: jax.Array  # bool: the predicate held at some step of this episode
+    done: jax.Array  # bool: step >= episode_steps
+    bad_action: jax.Array  # bool: this step's action was non-finite and was ignored
+    n_bad_actions: jax.Array  # int32
+    info: dict  # task info (e.g. wiping coverage) + "pad_wrench" [2, 3] (fx, fy, fn per pad)
+    perturb: perturb_lib.PerturbState
+
+
+class Env:
+    """One task scene; methods are pure functions of their arguments (jit / vmap them freely)."""
+
+    def __init__(self, task: base.Task, cfg: EnvConfig):
+        self.task = task
+        self.cfg = cfg
+        perturb_lib.get_profile(cfg.perturbation)  # fail early on a bad name
+        self.profile = perturb_lib.get_profile(cfg.perturbation)
+        if cfg.episode_steps < 1:
+            raise ConfigError(f"episode_steps must be >= 1, got {cfg.episode_steps}")
+        spec = scene_lib.new_spec(cfg.physics, task.name)
+        scene_lib.add_environment(spec)
+        robot_lib.add_robot(spec, cfg.robot)
+        task.build(spec)
+        spec.nconmax = cfg.naconmax
+        spec.njmax = cfg.njmax
+        self.spec = spec
+        self.mj_model: mujoco.MjModel = spec.compile()
+        m = self.mj_model
+        self.ids = task.resolve(m)
+        self.arm_qadr = np.array([m.jnt_qposadr[m.joint(j).id] for j in robot_lib.ARM_JOINTS])
+        self.arm_dadr = np.array([m.jnt_dofadr[m.joint(j).id] for j in robot_lib.ARM_JOINTS])
+        self.finger_qadr = np.array([m.jnt_qposadr[m.joint(j).id] for j in robot_lib.FINGER_JOINTS])
+        self.finger_dadr = np.array([m.jnt_dofadr[m.joint(j).id] for j in robot_lib.FINGER_JOINTS])
+        self.pad_geom_ids = tuple(int(m.geom(g).id) for g in robot_lib.PAD_GEOMS)
+        self.cam_ids = tuple(int(m.camera(c).id) for c in schema.CAMERAS)
+        self.tcp_site = int(m.site(robot_lib.TCP_SITE).id)
+        self.hand_body = int(m.body(robot_lib.HAND_BODY).id)
+        self.perturb_bodies = np.array([task.held_body(self.ids), self.hand_body], np.int32)
+        self.ctrl_lo = np.asarray(m.actuator_ctrlrange[:, 0], np.float32)
+        self.ctrl_hi = np.asarray(m.actuator_ctrlrange[:, 1], np.float32)
+        self.obs_spec = schema.ObsSpec(image_hw=(cfg.camera.height, cfg.camera.width),
+                                       tactile_hw=(cfg.gel.height, cfg.gel.width))
+        self.ctx, self.home_ctrl = self._home(m)
+        self.mjx_model = mjx.put_model(m)
+        self._data0 = mjx.make_data(self.mjx_model)
+        self.contact_capacity = int(self._data0._impl.contact.dist.shape[0])  # pylint: disable=protected-access
+
+    # ------------------------------------------------------------------ build-time helpers
+    def _home(self, m: mujoco.MjModel):
+        task = self.task
+        yaw = task.home_yaw
+        rz = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+        q_arm = solve_ik_c(m, task.home_tcp_pos, rz @ _DOWN, _IK_SEED)
+        d = mujoco.MjData(m)
+        d.qpos[self.arm_qadr] = q_arm
+        width = task.grasp_width if task.grasp_width is not None else self.cfg.robot.max_opening
+        d.qpos[self.finger_qadr] = width / 2
+        mujoco.mj_kinematics(m, d)
+        ctx = base.ResetContext(qpos0=d.qpos.copy(), mocap_pos0=d.mocap_pos.copy(), mocap_quat0=d.mocap_quat.copy(),
+                                tcp_pos=d.site_xpos[self.tcp_site].copy(),
+                                tcp_mat=d.site_xmat[self.tcp_site].reshape(3, 3).copy())
+        opening = width - task.grasp_squeeze if task.grasp_width is not None else width
+        home_ctrl = np.concatenate([q_arm, [opening]]).astype(np.float32)
+        return ctx, home_ctrl
+
+    # ------------------------------------------------------------------ API
+    @property
+    def action_dim(self) -> int:
+        return schema.ACTION_DIM
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / schema.CONTROL_HZ
+
+    def reset(self, key: jax.Array, model: mjx.Model | None = None) -> State:
+        m = self.mjx_model if model is None else model
+        k_task, k_perturb, k_noise = jax.random.split(key, 3)
+        qpos, mocap_pos, mocap_quat, info = self.task.reset(self.ids, self.ctx, k_task)
+        ctrl = jnp.asarray(self.home_ctrl)
+        d = self._data0.replace(qpos=qpos, qvel=jnp.zeros_like(self._data0.qvel), ctrl=ctrl,
+                                mocap_pos=mocap_pos, mocap_quat=mocap_quat)
+        d = mjx.forward(m, d)
+        p = perturb_lib.sample(self.profile, k_perturb)
+        info = dict(info)
+        info["pad_wrench"] = jnp.zeros((2, 3))
+        state = State(data=d, obs={}, step=jnp.zeros((), jnp.int32), key=k_noise, target=ctrl,
+                      success=jnp.zeros((), bool), ever_success=jnp.zeros((), bool), done=jnp.zeros((), bool),
+                      bad_action=jnp.zeros((), bool), n_bad_actions=jnp.zeros((), jnp.int32), info=info, perturb=p)
+        if self.cfg.settle_steps > 0:
+            d = jax.lax.fori_loop(0, self.cfg.settle_steps * self.cfg.physics.substeps,
+                                  lambda _, dd: mjx.step(m, dd), d)
+            state = state.replace(data=d)
+        key, sub = jax.random.split(state.key)
+        return state.replace(obs=self._observe(m, d, sub), key=key,
+                             info=self._sense_info(m, d, state.info))
+
+    def step(self, state: State, action: jax.Array, model: mjx.Model | None = None) -> State:
+        m = self.mjx_model if model is None else model
+        action = jnp.asarray(action)
+        if action.shape != (schema.ACTION_DIM,):
+            raise ValueError(
+                f"env.step: action has shape {action.shape}, expected ({schema.ACTION_DIM},) = 7 arm joint targets "
+                "(rad) + gripper opening (m); for a batch, jax.vmap(env.step)"
+            )
+        action = action.astype(jnp.float32)
+        finite = jnp.all(jnp.isfinite(action))
+        clipped = jnp.clip(jnp.where(finite, action, 0.0), self.ctrl_lo, self.ctrl_hi)
+        target = jnp.where(finite, clipped, state.target)
+
+        time = state.step.astype(jnp.float32) * self.dt
+        p = perturb_lib.at_time(state.perturb, time)
+        xfrc = perturb_lib.apply(jnp.zeros_like(state.data.xfrc_applied), self.perturb_bodies, p)
+        d = state.data.replace(ctrl=target, xfrc_applied=xfrc)
+        d = jax.lax.fori_loop(0, self.cfg.physics.substeps, lambda _, dd: mjx.step(m, dd), d)
+
+        info = self.task.update(self.ids, m, d, state.info)
+        info = self._sense_info(m, d, info)
+        success = self.task.success(self.ids, m, d, info)
+        key, sub = jax.random.split(state.key)
+        step = state.step + 1
+        return state.replace(
+            data=d, obs=self._observe(m, d, sub), step=step, key=key, target=target, success=success,
+            ever_success=state.ever_success | success, done=step >= self.cfg.episode_steps,
+            bad_action=~finite, n_bad_actions=state.n_bad_actions + (~finite).astype(jnp.int32), info=info,
+            perturb=p,
+        )
+
+    def privileged(self, state: State, model: mjx.Model | None = None) -> dict[str, jax.Array]:
+        """Ground truth for scripted experts and labels: the task's accessors + TCP pose + pad wrenches."""
+        m = self.mjx_model if model is None else model
+        d = state.data
+        out = dict(self.task.privileged(self.ids, m, d, state.info))
+        out["tcp_pos"] = d.site_xpos[self.tcp_site]
+        out["tcp_mat"] = d.site_xmat[self.tcp_site]
+        out["pad_wrench"] = state.info["pad_wrench"]
+        out["perturb_wrench"] = state.perturb.wrench
+        out["perturb_active"] = state.perturb.active
+        return out
+
+    def randomized_models(self, key: jax.Array, n: int) -> tuple[mjx.Model, Any]:
+        """A batch of `n` models with the task's parameter randomisation, and the matching vmap in_axes."""
+        keys = jax.random.split(key, n)
+        fields = jax.vmap(lambda k: self.task.randomize(self.ids, self.mjx_model, k))(keys)
+        models = self.mjx_model.tree_replace(fields)
+        in_axes = jax.tree_util.tree_map(lambda _: None, self.mjx_model)
+        in_axes = in_axes.tree_replace({k: 0 for k in fields})
+        return models, in_axes
+
+    def active_contacts(self, d: mjx.Data) -> jax.Array:
+        """Number of contact slots currently touching (distance ≤ 0)."""
+        return jnp.sum(d._impl.contact.dist <= 0)  # pylint: disable=protected-access
+
+    # ------------------------------------------------------------------ internals
+    def _proprio(self, d: mjx.Data) -> jax.Array:
+        q = d.qpos[self.arm_qadr]
+        qd = d.qvel[self.arm_dadr]
+        opening = jnp.sum(d.qpos[self.finger_qadr])
+        d_opening = jnp.sum(d.qvel[self.finger_dadr])
+        return jnp.concatenate([q, opening[None], qd, d_opening[None]]).astype(jnp.float32)
+
+    def _observe(self, m: mjx.Model, d: mjx.Data, key: jax.Array) -> dict:
+        shapes = self.obs_spec.shapes()
+        if self.cfg.tactile:
+            tactile = tactile_lib.tactile_fields(self.cfg.gel, m, d, self.pad_geom_ids, key).astype(jnp.float32)
+        else:
+            tactile = jnp.zeros(shapes["tactile"][0], jnp.float32)
+        if self.cfg.cameras:
+            images = camera_lib.render_cameras(self.cfg.camera, m, d, self.cam_ids)
+        else:
+            images = jnp.zeros(shapes["images"][0], jnp.uint8)
+        return {"images": images, "tactile": tactile, "proprio": self._proprio(d)}
+
+    def _sense_info(self, m, d, info):
+        info = dict(info)
+        info["pad_wrench"] = tactile_lib.pad_wrenches(m, d, self.pad_geom_ids).astype(jnp.float32)
+        return info
+
+
+def make_env(task: str, **overrides: Any) -> Env:
+    """Build the env for `task` (a name in `unitac_jax.sim.TASKS`).
+
+    Overrides are EnvConfig fields, nested with double underscores or dots in a string form, e.g.
+    `make_env("insert_usb", tactile=False, episode_steps=90, perturbation="default")` or
+    `make_env("insert_usb", **{"physics.substeps": 8, "camera.height": 64})`. Unknown keys are refused with
+    a close-match suggestion.
+    """
+    if task not in REGISTRY:
+        if task in schema.TASKS:
+            raise NotImplementedError(f"task {task!r} is in the schema but its scene is not implemented yet")
+        close = difflib.get_close_matches(task, list(REGISTRY), n=3, cutoff=0.4)
+        hint = f" Did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
+        raise ConfigError(f"unknown task {task!r}; known: {sorted(REGISTRY)}.{hint}")
+    cfg = EnvConfig()
+    names = {f.name for f in dataclasses.fields(EnvConfig)}
+    for k, v in overrides.items():
+        key = k.replace("__", ".")
+        if dataclasses.is_dataclass(v):  # a whole sub-config, e.g. camera=CameraConfig(height=64, width=64)
+            if key not in names:
+                close = difflib.get_close_matches(key, sorted(names), n=3, cutoff=0.5)
+                hint = f" Did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
+                raise ConfigError(f"unknown env override {key!r} for EnvConfig.{hint}")
+            cfg = dataclasses.replace(cfg, **{key: v})
+        else:
+            text = ",".join(str(x) for x in v) if isinstance(v, (tuple, list)) else str(v)
+            cfg = apply_overrides(cfg, [f"--{key}={text}"])
+    return Env(REGISTRY[task], cfg)
+

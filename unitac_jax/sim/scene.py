@@ -1,0 +1,105 @@
+"""Scene assembly: table, lights, materials, first-person camera, physics options, robot + task.
+
+World frame: z up, the table top is the z = 0 plane, the robot base stands on it at the origin and the
+workspace is in front of it (+x). The first-person camera (L515-like) sits above and behind the base.
+
+Collision policy (MJX cost is per candidate pair, SPEC §7): every geom has contype = conaffinity = 0 and
+the task lists the explicit contact pairs that can matter (pads ↔ held object, object ↔ fixture, object
+↔ table). Nothing else collides, so the contact count is fixed by the task, never overflows silently,
+and `contact_capacity(mj_model)` is exact.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import mujoco
+import numpy as np
+
+from unitac_jax.schema import CONTROL_HZ
+from unitac_jax.sim import robot as robot_lib
+
+FIRST_PERSON_CAMERA = "first_person"
+TABLE_GEOM = "table"
+TABLE_HALF = (0.45, 0.5, 0.02)
+TABLE_CENTER = (0.3, 0.0, -0.02)
+
+
+@dataclasses.dataclass(frozen=True)
+class PhysicsConfig:
+    substeps: int = 10  # physics steps per 30 Hz control step: timestep = 1 / (30 · substeps)
+    solver_iterations: int = 4
+    ls_iterations: int = 6
+    integrator: str = "implicitfast"
+
+    @property
+    def timestep(self) -> float:
+        return 1.0 / (CONTROL_HZ * self.substeps)
+
+
+_INTEGRATORS = {"euler": mujoco.mjtIntegrator.mjINT_EULER, "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST}
+
+
+def new_spec(physics: PhysicsConfig, name: str) -> mujoco.MjSpec:
+    if physics.substeps < 1:
+        raise ValueError(f"substeps must be a positive integer, got {physics.substeps}")
+    if physics.integrator not in _INTEGRATORS:
+        raise ValueError(f"integrator {physics.integrator!r} unknown; use one of {sorted(_INTEGRATORS)}")
+    spec = mujoco.MjSpec()
+    spec.modelname = name
+    spec.option.timestep = physics.timestep
+    spec.option.iterations = physics.solver_iterations
+    spec.option.ls_iterations = physics.ls_iterations
+    spec.option.integrator = _INTEGRATORS[physics.integrator]
+    spec.option.cone = mujoco.mjtCone.mjCONE_PYRAMIDAL
+    spec.option.solver = mujoco.mjtSolver.mjSOL_NEWTON
+    # Euler damping is implicit in implicitfast already; eulerdamp would add a solve MJX does not need.
+    spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_EULERDAMP
+    spec.compiler.autolimits = True
+    spec.compiler.degree = False  # joint ranges in radians, as in the RM75 table
+    spec.visual.global_.offwidth = 640
+    spec.visual.global_.offheight = 480
+    return spec
+
+
+def add_environment(spec: mujoco.MjSpec) -> None:
+    """Table, light, first-person camera, and the shared materials."""
+    spec.add_material(name="table_mat", rgba=[0.55, 0.42, 0.3, 1.0])
+    spec.worldbody.add_light(name="key_light", pos=[0.2, -0.3, 1.5], dir=[0.1, 0.2, -1.0], diffuse=[0.8, 0.8, 0.8])
+    spec.worldbody.add_geom(name=TABLE_GEOM, type=mujoco.mjtGeom.mjGEOM_BOX, size=list(TABLE_HALF),
+                            pos=list(TABLE_CENTER), material="table_mat", contype=0, conaffinity=0,
+                            friction=[0.6, 0.005, 0.0001])
+    cam_pos = np.array([-0.3, 0.0, 0.8])
+    target = np.array([0.35, 0.0, 0.05])
+    spec.worldbody.add_camera(name=FIRST_PERSON_CAMERA, pos=list(cam_pos),
+                              quat=list(robot_lib.lookat_quat(cam_pos, target)), fovy=55.0)
+
+
+# Contact softness: MuJoCo's default time constant (20 ms) lets the light task objects (10–50 g) sink
+# ~2 mm into the pads under a 4 N grip; 7 ms (≥ 2 physics steps, MuJoCo's stability rule) keeps the
+# solver's penetration at ~0.2 mm, below the clearances that matter.
+PAIR_SOLREF = (0.007, 1.0)
+PAIR_SOLIMP = (0.95, 0.99, 0.001, 0.5, 2.0)
+
+
+def add_pair(spec: mujoco.MjSpec, geom1: str, geom2: str, friction=None, condim: int = 3) -> None:
+    pair = spec.add_pair(geomname1=geom1, geomname2=geom2, condim=condim)
+    pair.solref = list(PAIR_SOLREF)
+    pair.solimp = list(PAIR_SOLIMP)
+    if friction is not None:
+        # Pair friction has five entries (two tangential, torsional, two rolling).
+        mu = float(friction)
+        pair.friction = [mu, mu, 0.005, 0.0001, 0.0001]
+
+
+def contact_capacity(m: mujoco.MjModel) -> int:
+    """Contact slots MJX allocates for this model: sum over explicit pairs of the pair collider's ncon."""
+    from mujoco.mjx._src import collision_driver
+
+    total = 0
+    for i in range(m.npair):
+        g1, g2 = m.pair_geom1[i], m.pair_geom2[i]
+        t1, t2 = sorted((int(m.geom_type[g1]), int(m.geom_type[g2])))
+        fn = collision_driver._COLLISION_FUNC[(mujoco.mjtGeom(t1), mujoco.mjtGeom(t2))]
+        total += fn.ncon
+    return total

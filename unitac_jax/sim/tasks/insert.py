@@ -1,0 +1,173 @@
+"""Insertion tasks: a grasped plug into a socket with sub-millimetre clearance.
+
+The object starts grasped between the pads, above the socket; the socket (a mocap fixture: a floor and,
+per pin, four walls forming a box frame) is shifted and turned per episode. With 0.3 mm clearance per
+side a misalignment of more than that jams the pin on a wall top: vision sees the approach, the pads'
+shear sees the jam.
+
+- insert_usb: a USB-A-like plug (housing 16 × 9 × 20 mm, metal tip 12 × 4.5 × 14 mm) goes down into a
+  12 mm deep socket on the table.
+- insert_plug: a two-blade power plug (housing 24 × 18 × 24 mm, blades 6.5 × 1.5 × 16 mm, 12.7 mm
+  apart) goes down into a two-slot outlet 12 mm deep.
+Success (both): every pin's end is ≥ 10 mm below the socket mouth and within 1 mm of its slot axis.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+
+from unitac_jax.sim import scene as scene_lib
+from unitac_jax.sim.tasks import base
+
+CLEARANCE = 0.0003  # m per side (0.6 mm total < 1 mm)
+WALL_HALF_T = 0.00075
+
+
+def _slot_walls(body, prefix: str, hole_half_xy, center_xy, depth: float, floor_z: float, material: str):
+    """Four walls around a rectangular hole; returns their geom names."""
+    hx, hy = hole_half_xy
+    cx, cy = center_xy
+    t = WALL_HALF_T
+    zc = floor_z + depth / 2
+    walls = {
+        f"{prefix}_xp": ((t, hy + 2 * t, depth / 2), (cx + hx + t, cy, zc)),
+        f"{prefix}_xn": ((t, hy + 2 * t, depth / 2), (cx - hx - t, cy, zc)),
+        f"{prefix}_yp": ((hx, t, depth / 2), (cx, cy + hy + t, zc)),
+        f"{prefix}_yn": ((hx, t, depth / 2), (cx, cy - hy - t, zc)),
+    }
+    for name, (half, pos) in walls.items():
+        base.box(body, name, half, pos, material=material)
+    return list(walls)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Insert(base.Task):
+    category: str = "insert"
+    prefix: str = ""
+    housing_half: tuple[float, float, float] = (0.008, 0.0045, 0.010)  # y = across the pads
+    pin_half: tuple[float, float, float] = (0.006, 0.00225, 0.007)
+    pin_x: tuple[float, ...] = (0.0,)  # pin centres along the plug's x
+    socket_depth: float = 0.012
+    floor_top: float = 0.002
+    success_depth: float = 0.010
+    success_lateral: float = 0.001
+    socket_xy_range: tuple[float, float] = (0.012, 0.012)
+    socket_yaw_range: float = 0.15
+    grasp_z_range: float = 0.003
+    grasp_x_range: float = 0.002
+    housing_mass: float = 0.012
+    pin_mass: float = 0.004
+    pin_rgba_material: str = "pin_mat"
+
+    def _n(self, s: str) -> str:
+        return f"{self.prefix}_{s}"
+
+    def build(self, spec: mujoco.MjSpec) -> None:
+        spec.add_material(name="pin_mat", rgba=[0.75, 0.75, 0.8, 1.0], specular=0.6)
+        spec.add_material(name="housing_mat", rgba=[0.1, 0.2, 0.7, 1.0])
+        spec.add_material(name="socket_mat", rgba=[0.2, 0.2, 0.2, 1.0])
+        plug = base.add_free_body(spec, self._n("plug"), pos=(0.35, 0, 0.05))
+        base.box(plug, self._n("housing"), self.housing_half, material="housing_mat", mass=self.housing_mass)
+        pin_z = -self.housing_half[2] - self.pin_half[2]
+        sock = base.add_mocap_body(spec, self._n("socket"), pos=(self.home_tcp_pos[0], self.home_tcp_pos[1], 0.0))
+        span = max(abs(x) for x in self.pin_x) + self.pin_half[0] + 0.006
+        floor = self._n("socket_floor")
+        base.box(sock, floor, (span, self.pin_half[1] + 0.006, self.floor_top / 2), (0, 0, self.floor_top / 2),
+                 material="socket_mat")
+        sock.add_site(name=self._n("mouth"), pos=[0, 0, self.floor_top + self.socket_depth], size=[0.001, 0, 0])
+        for pad in base.PADS:
+            scene_lib.add_pair(spec, pad, self._n("housing"), friction=1.2)
+        hole = (self.pin_half[0] + CLEARANCE, self.pin_half[1] + CLEARANCE)
+        for i, x in enumerate(self.pin_x):
+            pin = self._n(f"pin{i}")
+            base.box(plug, pin, self.pin_half, (x, 0, pin_z), material="pin_mat", mass=self.pin_mass)
+            plug.add_site(name=pin + "_end", pos=[x, 0, pin_z - self.pin_half[2]], size=[0.001, 0, 0])
+            sock.add_site(name=self._n(f"slot{i}"), pos=[x, 0, self.floor_top + self.socket_depth], size=[0.001, 0, 0])
+            walls = _slot_walls(sock, self._n(f"slot{i}_wall"), hole, (x, 0), self.socket_depth, self.floor_top,
+                                "socket_mat")
+            for w in walls + [floor]:
+                scene_lib.add_pair(spec, pin, w, friction=0.3)
+            scene_lib.add_pair(spec, pin, scene_lib.TABLE_GEOM, friction=0.5)
+
+    def resolve(self, m):
+        n = len(self.pin_x)
+        return base.TaskIds(
+            object_body=int(m.body(self._n("plug")).id),
+            object_qadr=base.free_joint_qpos_adr(m, self._n("plug")),
+            socket_mocap=base.mocap_id(m, self._n("socket")),
+            socket_body=int(m.body(self._n("socket")).id),
+            pin_end_sites=tuple(int(m.site(self._n(f"pin{i}_end")).id) for i in range(n)),
+            slot_sites=tuple(int(m.site(self._n(f"slot{i}")).id) for i in range(n)),
+            mouth_site=int(m.site(self._n("mouth")).id),
+            pin_geoms=tuple(base.geom_id(m, self._n(f"pin{i}")) for i in range(n)),
+        )
+
+    def reset(self, ids, ctx, key):
+        k_xy, k_yaw, k_gz, k_gx = jax.random.split(key, 4)
+        qpos = jnp.asarray(ctx.qpos0, jnp.float32)
+        # Plug frame relative to the TCP: the hand points down, so the plug's up (+z) is TCP -z.
+        offset = jnp.array([base.uniform(k_gx, self.grasp_x_range), 0.0, base.uniform(k_gz, self.grasp_z_range)])
+        pos, quat = base.place_in_grasp(ctx, offset, jnp.array([0.0, 1.0, 0.0, 0.0]))
+        a = ids["object_qadr"]
+        qpos = qpos.at[a:a + 3].set(pos).at[a + 3:a + 7].set(quat)
+        mid = ids["socket_mocap"]
+        mocap_pos = jnp.asarray(ctx.mocap_pos0, jnp.float32).at[mid, :2].add(base.uniform(k_xy, self.socket_xy_range))
+        mocap_quat = jnp.asarray(ctx.mocap_quat0, jnp.float32).at[mid].set(
+            base.yaw_quat(base.uniform(k_yaw, self.socket_yaw_range)))
+        return qpos, mocap_pos, mocap_quat, {}
+
+    def pins_in_slots(self, ids, d) -> jax.Array:
+        """[n_pins, 3] each pin end relative to its slot mouth, in the socket frame (z up)."""
+        r = d.xmat[ids["socket_body"]]
+        ends = d.site_xpos[jnp.array(ids["pin_end_sites"])]
+        slots = d.site_xpos[jnp.array(ids["slot_sites"])]
+        return (ends - slots) @ r
+
+    def success(self, ids, m, d, info):
+        p = self.pins_in_slots(ids, d)
+        deep = -p[:, 2] >= self.success_depth
+        centred = jnp.linalg.norm(p[:, :2], axis=-1) <= self.success_lateral
+        return jnp.all(deep & centred)
+
+    def privileged(self, ids, m, d, info):
+        b = ids["object_body"]
+        ends = d.site_xpos[jnp.array(ids["pin_end_sites"])]
+        c = d._impl.contact  # pylint: disable=protected-access
+        pins = jnp.asarray(ids["pin_geoms"])
+        involved = jnp.any((c.geom[:, :1] == pins[None]) | (c.geom[:, 1:] == pins[None]), axis=1)
+        return {
+            "object_pos": d.xpos[b],
+            "object_quat": d.xquat[b],
+            "tip_pos": jnp.mean(ends, axis=0),  # mean pin end
+            "target_pos": d.site_xpos[ids["mouth_site"]],  # socket mouth centre (mean of the slots)
+            "target_quat": d.xquat[ids["socket_body"]],
+            "pins_in_slots": self.pins_in_slots(ids, d),
+            "contact_force": jnp.sum(base.contact_normal_forces(m, d) * involved),  # N, pins vs socket / table
+        }
+
+
+@dataclasses.dataclass(frozen=True)
+class InsertUSB(_Insert):
+    name: str = "insert_usb"
+    instruction: str = "insert the usb plug into the socket"
+    prefix: str = "usb"
+    home_tcp_pos: tuple[float, float, float] = (0.35, 0.0, 0.075)
+    grasp_width: float | None = 0.009
+
+
+@dataclasses.dataclass(frozen=True)
+class InsertPlug(_Insert):
+    name: str = "insert_plug"
+    instruction: str = "plug the power plug into the outlet"
+    prefix: str = "power"
+    home_tcp_pos: tuple[float, float, float] = (0.35, 0.0, 0.085)
+    housing_half: tuple[float, float, float] = (0.012, 0.009, 0.012)
+    pin_half: tuple[float, float, float] = (0.00325, 0.00075, 0.008)
+    pin_x: tuple[float, ...] = (-0.00635, 0.00635)
+    grasp_width: float | None = 0.018
+    housing_mass: float = 0.04
+    pin_mass: float = 0.003

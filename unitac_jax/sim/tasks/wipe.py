@@ -1,0 +1,149 @@
+"""Wiping tasks: a grasped sponge must press on a surface with force inside a band along a path.
+
+The sponge starts grasped above the surface (a mocap fixture moved per episode). A path of N waypoints
+lies on the surface; each control step, the waypoint nearest the sponge–surface contact (within
+`cover_radius`) is marked covered when the normal force is inside `[force_lo, force_hi]` N. Success:
+covered fraction ≥ `success_fraction`. Too light a touch covers nothing and too hard a press does not
+count either, so the task needs the force signal (tactile shear/normal), not just the visual path.
+
+- wipe_board: a flat board (box) on the table; a straight 14 cm path along x.
+- wipe_vase: a curved vase (a sphere, r = 7 cm); the path is a 100° arc over its top in the x–z plane,
+  so the wrist must follow the surface normal to keep the force in band.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from unitac_jax.sim import scene as scene_lib
+from unitac_jax.sim.tasks import base
+
+
+@dataclasses.dataclass(frozen=True)
+class _Wipe(base.Task):
+    category: str = "wipe"
+    sponge_half: tuple[float, float, float] = (0.015, 0.010, 0.025)  # y = across the pads
+    sponge_offset_z: float = 0.012  # sponge centre below the TCP (its tip sticks out past the fingers)
+    grasp_width: float | None = 0.020
+    n_waypoints: int = 12
+    cover_radius: float = 0.012
+    force_lo: float = 2.0
+    force_hi: float = 10.0
+    success_fraction: float = 0.8
+    fixture_xy_range: tuple[float, float] = (0.015, 0.015)
+    surface_friction: float = 0.3
+
+    def _build_sponge(self, spec):
+        spec.add_material(name="sponge_mat", rgba=[0.95, 0.85, 0.2, 1.0])
+        sponge = base.add_free_body(spec, "sponge", pos=(0.35, 0, 0.2))
+        base.box(sponge, "sponge_geom", self.sponge_half, material="sponge_mat", mass=0.02)
+        for pad in base.PADS:
+            scene_lib.add_pair(spec, pad, "sponge_geom", friction=1.2)
+        scene_lib.add_pair(spec, "sponge_geom", scene_lib.TABLE_GEOM, friction=0.5)
+
+    def _waypoints_local(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def resolve(self, m):
+        return base.TaskIds(
+            object_body=int(m.body("sponge").id),
+            object_qadr=base.free_joint_qpos_adr(m, "sponge"),
+            fixture_mocap=base.mocap_id(m, "wipe_surface"),
+            fixture_body=int(m.body("wipe_surface").id),
+            sponge_geom=base.geom_id(m, "sponge_geom"),
+            surface_geom=base.geom_id(m, "wipe_surface_geom"),
+        )
+
+    def reset(self, ids, ctx, key):
+        k_xy, k_g = jax.random.split(key)
+        qpos = jnp.asarray(ctx.qpos0, jnp.float32)
+        offset = jnp.array([base.uniform(k_g, 0.003), 0.0, self.sponge_offset_z])
+        pos, quat = base.place_in_grasp(ctx, offset, jnp.array([0.0, 1.0, 0.0, 0.0]))
+        a = ids["object_qadr"]
+        qpos = qpos.at[a:a + 3].set(pos).at[a + 3:a + 7].set(quat)
+        mocap_pos = jnp.asarray(ctx.mocap_pos0, jnp.float32)
+        mocap_quat = jnp.asarray(ctx.mocap_quat0, jnp.float32)
+        mocap_pos = mocap_pos.at[ids["fixture_mocap"], :2].add(base.uniform(k_xy, self.fixture_xy_range))
+        info = {"covered": jnp.zeros((self.n_waypoints,), bool), "surface_force": jnp.zeros(())}
+        return qpos, mocap_pos, mocap_quat, info
+
+    def waypoints(self, ids, d) -> jax.Array:
+        """World positions of the path waypoints (n, 3)."""
+        b = ids["fixture_body"]
+        local = jnp.asarray(self._waypoints_local(), jnp.float32)
+        return d.xpos[b] + local @ d.xmat[b].T
+
+    def update(self, ids, m, d, info):
+        force, where = base.force_between(m, d, ids["sponge_geom"], (ids["surface_geom"],))
+        wp = self.waypoints(ids, d)
+        dist = jnp.linalg.norm(wp - where[None], axis=-1)
+        nearest = jnp.argmin(dist)
+        in_band = (force >= self.force_lo) & (force <= self.force_hi)
+        hit = in_band & (dist[nearest] <= self.cover_radius)
+        covered = info["covered"].at[nearest].set(info["covered"][nearest] | hit)
+        return {"covered": covered, "surface_force": force}
+
+    def success(self, ids, m, d, info):
+        return jnp.mean(info["covered"].astype(jnp.float32)) >= self.success_fraction
+
+    def privileged(self, ids, m, d, info):
+        b = ids["object_body"]
+        force, where = base.force_between(m, d, ids["sponge_geom"], (ids["surface_geom"],))
+        return {
+            "object_pos": d.xpos[b],
+            "object_quat": d.xquat[b],
+            "target_pos": d.xpos[ids["fixture_body"]],
+            "waypoints": self.waypoints(ids, d),
+            "covered": info["covered"],
+            "contact_force": force,
+            "contact_pos": where,
+            "force_band": jnp.array([self.force_lo, self.force_hi]),
+        }
+
+
+@dataclasses.dataclass(frozen=True)
+class WipeBoard(_Wipe):
+    name: str = "wipe_board"
+    instruction: str = "wipe the board with the sponge"
+    home_tcp_pos: tuple[float, float, float] = (0.28, 0.0, 0.11)
+    board_half: tuple[float, float, float] = (0.10, 0.07, 0.006)
+    board_center: tuple[float, float, float] = (0.35, 0.0, 0.006)
+
+    def build(self, spec):
+        self._build_sponge(spec)
+        spec.add_material(name="board_mat", rgba=[0.95, 0.95, 0.95, 1.0])
+        board = base.add_mocap_body(spec, "wipe_surface", pos=self.board_center)
+        base.box(board, "wipe_surface_geom", self.board_half, material="board_mat")
+        scene_lib.add_pair(spec, "sponge_geom", "wipe_surface_geom", friction=self.surface_friction)
+
+    def _waypoints_local(self):
+        x = np.linspace(-0.07, 0.07, self.n_waypoints)
+        return np.stack([x, np.zeros_like(x), np.full_like(x, self.board_half[2])], axis=1)
+
+
+@dataclasses.dataclass(frozen=True)
+class WipeVase(_Wipe):
+    name: str = "wipe_vase"
+    instruction: str = "wipe the curved vase with the sponge"
+    home_tcp_pos: tuple[float, float, float] = (0.35, 0.0, 0.2)
+    radius: float = 0.07
+    center: tuple[float, float, float] = (0.35, 0.0, 0.06)  # partly sunk in the table: a squat vase
+    arc_half_angle: float = 0.87  # rad, ≈ 50° each side of the top
+
+    def build(self, spec):
+        self._build_sponge(spec)
+        spec.add_material(name="vase_mat", rgba=[0.3, 0.55, 0.8, 1.0], specular=0.5)
+        vase = base.add_mocap_body(spec, "wipe_surface", pos=self.center)
+        vase.add_geom(name="wipe_surface_geom", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[self.radius, 0, 0],
+                      contype=0, conaffinity=0, material="vase_mat")
+        scene_lib.add_pair(spec, "sponge_geom", "wipe_surface_geom", friction=self.surface_friction)
+
+    def _waypoints_local(self):
+        phi = np.linspace(-self.arc_half_angle, self.arc_half_angle, self.n_waypoints)
+        r = self.radius
+        return np.stack([r * np.sin(phi), np.zeros_like(phi), r * np.cos(phi)], axis=1)

@@ -1,0 +1,209 @@
+"""`python -m unitac_jax.synth --task insert_usb --episodes 256 --out DIR [--profile default] [--batch 64]`
+
+Runs the compiled synthesis program (`unitac_jax.data.synth`) batch by batch, writes one MCAP file per
+episode (`unitac_jax.data.mcap_io.write_episodes`, with index.json), the dataset's normalisation
+statistics (norm_stats.json) and a summary (synth_summary.json), and prints the summary: episodes,
+steps, expert success per condition (clean / perturbed), label histogram, perturbed / recovery steps.
+
+`--perturbed-fraction F` makes a mixed dataset from one compiled program: episode i runs under
+`--profile` when floor((i+1)·F) > floor(i·F) (so every prefix of the dataset holds the share F exactly)
+and clean otherwise; each file's metadata names its profile. Without it every episode uses `--profile`.
+"""
+
+from __future__ import annotations
+
+from unitac_jax._xla import configure_cpu_flags
+
+configure_cpu_flags()
+
+import argparse  # noqa: E402
+import dataclasses  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+
+def parse_args(argv):
+    p = argparse.ArgumentParser(prog="python -m unitac_jax.synth", description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", required=True, help="task name (unitac_jax.schema.TASKS)")
+    p.add_argument("--episodes", type=int, required=True, help="number of episodes to write")
+    p.add_argument("--out", required=True, help="dataset directory (created; numbering continues if it exists)")
+    p.add_argument("--profile", default="clean", help="perturbation profile (unitac_jax.sim.perturb.PROFILES)")
+    p.add_argument("--perturbed-fraction", type=float, default=None,
+                   help="share of episodes run under --profile, the rest clean (e.g. 0.2 for stage 2's mix)")
+    p.add_argument("--batch", type=int, default=32, help="episodes per compiled batch")
+    p.add_argument("--steps", type=int, default=None, help="control steps per episode (default: env's episode_steps)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-randomize", action="store_true", help="no domain randomisation of friction/mass")
+    p.add_argument("--no-mcap", action="store_true", help="run and summarise only (benchmarks, success figures)")
+    p.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
+                   help="env override, e.g. --env camera.height=64 --env tactile=false (repeatable)")
+    return p.parse_args(argv)
+
+
+def _env_overrides(items):
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise SystemExit(f"--env {item!r}: expected KEY=VALUE, e.g. --env camera.height=64")
+        k, v = item.split("=", 1)
+        out[k.strip()] = v.strip()
+    return out
+
+
+def label_histogram(batch, host_eps=None) -> dict:
+    """Counts of every categorical label value, visibility per camera and perturbed/recovery steps."""
+    import numpy as np
+
+    from unitac_jax.data.episode import CATEGORICAL_LABELS
+    from unitac_jax.schema import CAMERAS
+
+    eps = batch.episodes if host_eps is None else host_eps
+    lengths = np.asarray(batch.length)
+    valid = np.arange(np.shape(eps.proprio)[1])[None, :] < lengths[:, None]
+    out = {}
+    for name, vocab in CATEGORICAL_LABELS.items():
+        values = np.asarray(getattr(eps.labels, name))[valid]
+        out[name] = {v: int((values == i).sum()) for i, v in enumerate(vocab)}
+    vis = np.asarray(eps.labels.visible)[valid]
+    out["visible"] = {c: int(vis[:, k].sum()) for k, c in enumerate(CAMERAS)}
+    out["perturbed"] = int(np.asarray(eps.perturbed)[valid].sum())
+    out["recovery"] = int(np.asarray(eps.recovery)[valid].sum())
+    out["steps"] = int(valid.sum())
+    return out
+
+
+def merge_histograms(a: dict, b: dict) -> dict:
+    if not a:
+        return b
+    out = {}
+    for k, v in a.items():
+        out[k] = {kk: vv + b[k][kk] for kk, vv in v.items()} if isinstance(v, dict) else v + b[k]
+    return out
+
+
+def build_program(args):
+    """The env, expert and compiled program the arguments ask for."""
+    from unitac_jax.data import synth as synth_lib
+    from unitac_jax.data.experts import make_expert
+    from unitac_jax.sim import make_env
+
+    if args.episodes < 1 or args.batch < 1:
+        raise SystemExit("--episodes and --batch must be >= 1")
+    if args.perturbed_fraction is not None and not 0.0 <= args.perturbed_fraction <= 1.0:
+        raise SystemExit(f"--perturbed-fraction must be in [0, 1], got {args.perturbed_fraction}")
+    overrides = _env_overrides(args.env)
+    if args.steps is not None:
+        overrides["episode_steps"] = args.steps
+    env = make_env(args.task, **overrides)
+    expert = make_expert(args.task, env)
+    profiles = (args.profile,) if args.perturbed_fraction is None else ("clean", args.profile)
+    return synth_lib.make_program(env, expert, min(args.batch, args.episodes), None, profiles,
+                                  randomize=not args.no_randomize)
+
+
+def write_dataset(args, program) -> dict:
+    """Run `program` batch by batch for `args.episodes` episodes; write MCAP, norm stats and the summary."""
+    import jax
+    import numpy as np
+    from tqdm import tqdm
+
+    from unitac_jax.data import mcap_io, normstats
+    from unitac_jax.data import synth as synth_lib
+    from unitac_jax.data.episode import EpisodeMeta
+
+    env, expert, batch, profiles = program.env, program.expert, program.num_episodes, program.profiles
+    if args.task != env.task.name:
+        raise SystemExit(f"--task {args.task!r} but the program was built for {env.task.name!r}")
+    if (args.perturbed_fraction is not None) != (len(profiles) == 2):
+        raise SystemExit(f"program profiles {profiles} do not match --perturbed-fraction {args.perturbed_fraction}")
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    scene_xml = env.spec.to_xml()
+    key = jax.random.PRNGKey(args.seed)
+    acc = normstats.NormStatsAccumulator()
+    hist: dict = {}
+    outcome = {p: [0, 0] for p in profiles}  # successes, episodes
+    t_sim = t_write = 0.0
+    done = 0
+    bar = tqdm(total=args.episodes, unit="ep", desc=f"synth {args.task}")
+    while done < args.episodes:
+        n = min(batch, args.episodes - done)
+        which_all = synth_lib.profile_assignment(done + np.arange(batch), len(profiles), args.perturbed_fraction)
+        t0 = time.perf_counter()
+        out = synth_lib.to_host(program(key, done, which_all))
+        t1 = time.perf_counter()
+        t_sim += t1 - t0
+        host = jax.tree.map(lambda a: a[:n], out)
+        which = which_all[:n]
+        success = np.asarray(host.success)
+        for k, p in enumerate(profiles):
+            outcome[p][0] += int(success[which == k].sum())
+            outcome[p][1] += int((which == k).sum())
+        hist = merge_histograms(hist, label_histogram(host.batch))
+        acc.add_batch(host.batch)
+        if not args.no_mcap:
+            metas = [
+                EpisodeMeta(task=args.task, instruction=env.task.instruction, seed=int(host.episode_index[i]),
+                            success=bool(success[i]), expert_success=bool(success[i]),
+                            perturbation_profile=profiles[int(which[i])], obs_spec=env.obs_spec,
+                            scene_mjcf=scene_xml,
+                            extra={"source": "sim", "key_seed": str(args.seed), "expert": expert.name,
+                                   "ever_success": str(bool(host.ever_success[i])).lower(),
+                                   "domain_randomized": str(program.randomize).lower()})
+                for i in range(n)
+            ]
+            mcap_io.write_episodes(out_dir, host.batch, metas)
+        t_write += time.perf_counter() - t1
+        done += n
+        bar.update(n)
+    bar.close()
+    acc.finalize().save(out_dir / "norm_stats.json")
+    steps = hist["steps"]
+    summary = {
+        "task": args.task,
+        "episodes": done,
+        "steps": steps,
+        "hours_of_demonstration": steps / env_hz() / 3600.0,
+        "expert_success": {("clean" if p == "clean" else "perturbed") + f" ({p})": {
+            "success": s, "episodes": e, "rate": (s / e if e else None)} for p, (s, e) in outcome.items()},
+        "labels": hist,
+        "seconds": {"synthesis incl. first compile and host copy": round(t_sim, 2), "labels, stats, mcap": round(t_write, 2)},
+        "out": str(out_dir),
+        "env": list(args.env),
+    }
+    (out_dir / "synth_summary.json").write_text(json.dumps(summary, indent=1))
+    _print_summary(summary)
+    return summary
+
+
+def main(argv=None) -> int:
+    args = parse_args(sys.argv[1:] if argv is None else argv)
+    write_dataset(args, build_program(args))
+    return 0
+
+
+def env_hz() -> int:
+    from unitac_jax.schema import CONTROL_HZ
+
+    return CONTROL_HZ
+
+
+def _print_summary(s: dict) -> None:
+    print(f"task {s['task']}: {s['episodes']} episodes, {s['steps']} steps "
+          f"({s['hours_of_demonstration']:.3f} h at 30 Hz) -> {s['out']}")
+    for cond, r in s["expert_success"].items():
+        rate = "n/a" if r["rate"] is None else f"{100 * r['rate']:.1f}%"
+        print(f"  expert success {cond}: {r['success']}/{r['episodes']} = {rate}")
+    lab = s["labels"]
+    total = max(lab["steps"], 1)
+    for name in ("stage", "intensity_level", "slip_risk", "dominant", "visible"):
+        parts = ", ".join(f"{k} {100 * v / total:.1f}%" for k, v in lab[name].items())
+        print(f"  {name:16s} {parts}")
+    print(f"  perturbed steps {100 * lab['perturbed'] / total:.1f}%, recovery steps {100 * lab['recovery'] / total:.1f}%")
+    print(f"  time: {s['seconds']}")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,54 @@
+"""python -m unitac_jax.train --config NAME [--field=value ...] [--resume]
+
+Runs the UniTacVLA pipeline (synthesis or MCAP loading → VMAE pretraining → stage 1 → stage 2 →
+closed-loop evaluation → export) with a named preset (`quickstart`, `sim-small`, `paper`); any config
+field can be overridden with --dotted.key=value (unknown keys are refused with a suggestion).
+Examples:
+    python -m unitac_jax.train --config quickstart
+    python -m unitac_jax.train --config sim-small --model.variant=vision_only --run_dir=runs/vision_only
+    python -m unitac_jax.train --config sim-small --resume            # continue a killed run
+    python -m unitac_jax.train --config quickstart --stages=eval --resume
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from unitac_jax._xla import configure_cpu_flags
+
+
+def main(argv: list[str] | None = None) -> int:
+    configure_cpu_flags()
+    parser = argparse.ArgumentParser(prog="python -m unitac_jax.train", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", default="quickstart", help="preset: quickstart | sim-small | paper")
+    parser.add_argument("--resume", action="store_true", help="continue the run in --run_dir (skips finished stages)")
+    parser.add_argument("--allow_config_change", action="store_true", help="resume even if the config differs")
+    parser.add_argument("--print_config", action="store_true", help="print the resolved config and exit")
+    args, overrides = parser.parse_known_args(argv)
+
+    from unitac_jax import config as config_lib
+    from unitac_jax.training.config import get_preset
+
+    try:
+        cfg = get_preset(args.config)
+        cfg = config_lib.apply_overrides(cfg, overrides)
+    except config_lib.ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if args.print_config:
+        print(config_lib.to_json(cfg))
+        return 0
+    from unitac_jax.training.pipeline import PipelineError, run_pipeline
+
+    try:
+        run_pipeline(cfg, resume=args.resume, allow_config_change=args.allow_config_change)
+    except (PipelineError, config_lib.ConfigError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

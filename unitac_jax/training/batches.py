@@ -1,0 +1,207 @@
+"""Training batches drawn on device from episode arrays, with no host round trip per step.
+
+`build_device_dataset` turns an `EpisodeBatch` (synthesised on device or read from MCAP) into a
+`DeviceDataset`: normalised proprio/actions, a per-step label code and a small table of tokenised T-CoT
+texts (every label combination × a few wording variants, rendered once on the host), the tokenised
+instruction of each task.  `sample_batch` then draws (episode, step) pairs with a key and gathers the
+model batch of `docs/MODELS.md` (observation at t, action chunk t..t+H-1, future tactile t+1..t+K, the
+T-CoT ids of step t, the contact mask and force estimate) — a pure, jittable function of (dataset, key).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from unitac_jax.data import tcot as tcot_lib
+from unitac_jax.data.episode import EpisodeBatch
+from unitac_jax.data.normstats import NormStats
+from unitac_jax.models.tokenizer import SimTokenizer
+from unitac_jax.schema import CAMERAS, DOMINANT_MODALITIES, INTENSITIES, SLIP_RISKS, STAGES
+
+NORM_MODE = "quantile"  # actions and proprio to ≈[-1, 1] (openpi's quantile normalisation)
+# A pad is "in contact" (TacVLA's binary mask) when its gel is indented this much somewhere: well above the
+# noise floor (0.01 mm std; the max over a 24x32 field of noise alone stays < 0.05 mm), about 1 N of load.
+CONTACT_INDENT_MM = 0.1
+
+
+def contact_from_tactile(tactile):
+    """bool [..., 2]: per-pad contact mask from the observed fields [..., 2, Ht, Wt, 3] (no privileged state,
+    so training and the real robot compute it the same way)."""
+    return tactile[..., 0].max(axis=(-2, -1)) > CONTACT_INDENT_MM
+
+_RADICES = (len(STAGES), len(INTENSITIES), len(SLIP_RISKS), len(DOMINANT_MODALITIES), 2, 2)
+NUM_LABEL_CODES = int(np.prod(_RADICES))
+
+
+def label_code(stage, level, slip, dominant, vis_wrist, vis_fp):
+    """Mixed-radix code of one step's categorical labels (works on numpy and jax arrays)."""
+    code = stage
+    for value, radix in zip((level, slip, dominant, vis_wrist, vis_fp), _RADICES[1:]):
+        code = code * radix + value
+    return code
+
+
+def decode_label_code(code: int) -> dict[str, Any]:
+    digits = []
+    for radix in reversed(_RADICES):
+        digits.append(code % radix)
+        code //= radix
+    stage, level, slip, dom, vw, vf = reversed(digits)
+    return {"stage": stage, "intensity_level": level, "slip_risk": slip, "dominant": dom,
+            "visible": np.array([bool(vw), bool(vf)])}
+
+
+def build_tokenizer(instructions: Sequence[str]) -> SimTokenizer:
+    """The sim tokenizer: every word T-CoT can produce plus the task instructions."""
+    texts = [" ".join(tcot_lib.tcot_vocabulary()), *instructions]
+    return SimTokenizer.from_texts(texts)
+
+
+def tcot_table(tokenizer: SimTokenizer, num_variants: int, max_len: int, seed: int = 0):
+    """Token ids [NUM_LABEL_CODES * num_variants, max_len] and mask for every (label code, variant)."""
+    rng = np.random.default_rng(seed)
+    variant_ids = rng.choice(tcot_lib.NUM_VARIANTS, size=num_variants, replace=False)
+    texts = [tcot_lib.render_tcot(decode_label_code(c), int(v)) for c in range(NUM_LABEL_CODES) for v in variant_ids]
+    ids, mask = _encode(tokenizer, texts, max_len, what="T-CoT text")
+    return ids, mask
+
+
+def _encode(tokenizer: SimTokenizer, texts: Sequence[str], max_len: int, what: str):
+    rows = [tokenizer.encode(t, add_bos=True, add_eos=True) for t in texts]
+    longest = max(len(r) for r in rows)
+    if longest > max_len:
+        raise ValueError(f"{what} needs {longest} tokens but the model's length is {max_len}: raise it (e.g. --model tcot_len)")
+    ids = np.full((len(rows), max_len), tokenizer.pad_id if hasattr(tokenizer, "pad_id") else 0, np.int32)
+    mask = np.zeros((len(rows), max_len), bool)
+    for i, r in enumerate(rows):
+        ids[i, : len(r)] = r
+        mask[i, : len(r)] = True
+    return ids, mask
+
+
+@struct.dataclass
+class DeviceDataset:
+    images: jax.Array  # uint8 [N, T, 2, Hi, Wi, 3]
+    tactile: jax.Array  # f32 [N, T, 2, Ht, Wt, 3]
+    proprio: jax.Array  # f32 [N, T, 16], normalised
+    action: jax.Array  # f32 [N, T, 8], normalised
+    label_code: jax.Array  # i32 [N, T]
+    pad_force: jax.Array  # f32 [N, T, 2, 3] (fx, fy, fn) per pad
+    recovery: jax.Array  # bool [N, T]: perturbed or recovering
+    length: jax.Array  # i32 [N]
+    task: jax.Array  # i32 [N]
+    clean: jax.Array  # bool [N]: a clean demonstration (no perturbation profile)
+    instr_ids: jax.Array  # i32 [n_tasks, L]
+    instr_mask: jax.Array
+    tcot_ids: jax.Array  # i32 [codes * variants, Lt]
+    tcot_mask: jax.Array
+    num_variants: int = struct.field(pytree_node=False, default=1)
+
+
+def build_device_dataset(
+    episodes: EpisodeBatch,
+    task_index: np.ndarray,
+    clean: np.ndarray,
+    instructions: Sequence[str],
+    norm: NormStats,
+    tokenizer: SimTokenizer,
+    instruction_len: int,
+    tcot_len: int,
+    tcot_variants: int = 8,
+    seed: int = 0,
+) -> DeviceDataset:
+    ep = episodes.episodes
+    lab = ep.labels
+    code = label_code(
+        jnp.asarray(lab.stage, jnp.int32), jnp.asarray(lab.intensity_level, jnp.int32),
+        jnp.asarray(lab.slip_risk, jnp.int32), jnp.asarray(lab.dominant, jnp.int32),
+        jnp.asarray(lab.visible[..., 0], jnp.int32), jnp.asarray(lab.visible[..., 1], jnp.int32),
+    )
+    instr_ids, instr_mask = _encode(tokenizer, list(instructions), instruction_len, what="instruction")
+    t_ids, t_mask = tcot_table(tokenizer, tcot_variants, tcot_len, seed)
+    return DeviceDataset(
+        images=jnp.asarray(ep.images),
+        tactile=jnp.asarray(ep.tactile, jnp.float32),
+        proprio=jnp.asarray(norm.normalize("proprio", jnp.asarray(ep.proprio, jnp.float32), NORM_MODE)),
+        action=jnp.asarray(norm.normalize("action", jnp.asarray(ep.action, jnp.float32), NORM_MODE)),
+        label_code=code.astype(jnp.int32),
+        pad_force=jnp.asarray(ep.pad_wrench, jnp.float32),
+        recovery=jnp.asarray(ep.perturbed) | jnp.asarray(ep.recovery),
+        length=jnp.asarray(episodes.length, jnp.int32),
+        task=jnp.asarray(task_index, jnp.int32),
+        clean=jnp.asarray(clean, bool),
+        instr_ids=jnp.asarray(instr_ids),
+        instr_mask=jnp.asarray(instr_mask),
+        tcot_ids=jnp.asarray(t_ids),
+        tcot_mask=jnp.asarray(t_mask),
+        num_variants=tcot_variants,
+    )
+
+
+def _draw_steps(ds: DeviceDataset, key, batch_size: int, clean_fraction: float | None):
+    """(episode, step) pairs: uniform over valid steps, or the stage-2 clean/recovery mix."""
+    k_ep, k_t, k_mix, k_rec_ep, k_rec_t = jax.random.split(key, 5)
+    n = ds.length.shape[0]
+    weights = ds.length.astype(jnp.float32)  # uniform over steps, not over episodes
+    if clean_fraction is None:
+        ep = jax.random.categorical(k_ep, jnp.log(weights + 1e-9), shape=(batch_size,))
+        t = jnp.floor(jax.random.uniform(k_t, (batch_size,)) * ds.length[ep]).astype(jnp.int32)
+        return ep, t
+    # Stage 2: clean_fraction of the batch from clean demonstrations, the rest from perturbed/recovery steps.
+    clean_w = jnp.where(ds.clean, weights, 0.0)
+    ep_c = jax.random.categorical(k_ep, jnp.log(clean_w + 1e-9), shape=(batch_size,))
+    t_c = jnp.floor(jax.random.uniform(k_t, (batch_size,)) * ds.length[ep_c]).astype(jnp.int32)
+    steps = jnp.arange(ds.recovery.shape[1])
+    rec_mask = ds.recovery & (steps[None] < ds.length[:, None])
+    rec_w = rec_mask.sum(axis=1).astype(jnp.float32)
+    ep_r = jax.random.categorical(k_rec_ep, jnp.log(rec_w + 1e-9), shape=(batch_size,))
+    t_r = jax.random.categorical(k_rec_t, jnp.where(rec_mask[ep_r], 0.0, -1e9), axis=-1).astype(jnp.int32)
+    has_rec = rec_w.sum() > 0
+    use_clean = (jax.random.uniform(k_mix, (batch_size,)) < clean_fraction) | ~has_rec
+    return jnp.where(use_clean, ep_c, ep_r), jnp.where(use_clean, t_c, t_r)
+
+
+def sample_batch(
+    ds: DeviceDataset,
+    key: jax.Array,
+    batch_size: int,
+    action_horizon: int,
+    tactile_horizon: int,
+    clean_fraction: float | None = None,
+    history_len: int = 0,
+) -> dict[str, Any]:
+    """One model batch (docs/MODELS.md layout) drawn on device."""
+    k_steps, k_var = jax.random.split(key)
+    ep, t = _draw_steps(ds, k_steps, batch_size, clean_fraction)
+    last = ds.length[ep] - 1
+    chunk_t = jnp.minimum(t[:, None] + jnp.arange(action_horizon)[None], last[:, None])  # hold the last action
+    fut_raw = t[:, None] + 1 + jnp.arange(tactile_horizon)[None]
+    future_mask = fut_raw <= last[:, None]
+    fut_t = jnp.minimum(fut_raw, last[:, None])
+    variant = jax.random.randint(k_var, (batch_size,), 0, ds.num_variants)
+    row = ds.label_code[ep, t] * ds.num_variants + variant
+    task = ds.task[ep]
+    actions = ds.action[ep[:, None], chunk_t]
+    tactile = ds.tactile[ep, t]
+    batch = {
+        "obs": {"images": ds.images[ep, t], "tactile": tactile, "proprio": ds.proprio[ep, t]},
+        "instruction": {"ids": ds.instr_ids[task], "mask": ds.instr_mask[task]},
+        "actions": actions,
+        "future_tactile": ds.tactile[ep[:, None], fut_t],
+        "future_mask": future_mask,
+        "tcot": {"ids": ds.tcot_ids[row], "mask": ds.tcot_mask[row]},
+        "contact": contact_from_tactile(tactile),
+        "expert_actions": actions,
+        # No "force": VLA-Touch's estimate is computed from the observed fields, as at inference.
+    }
+    if history_len:
+        # TacMamba's tactile history: the last `history_len` frames up to t (clamped at the episode start).
+        hist_t = jnp.maximum(t[:, None] - jnp.arange(history_len)[::-1][None], 0)
+        batch["tactile_history"] = ds.tactile[ep[:, None], hist_t]
+    return batch

@@ -1,0 +1,132 @@
+"""Training-run configuration: one frozen dataclass tree, named presets, every field overridable.
+
+    python -m unitac_jax.train --config quickstart --stage1.steps=50 --model.variant=vision_only
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from unitac_jax.config import select_preset
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    source: str = "synth"  # "synth": run the jitted expert program; "mcap": read --data.mcap_dir
+    mcap_dir: str = ""  # dataset directory (ours or recorded on a real rig in the same layout)
+    tasks: tuple[str, ...] = ("insert_usb",)
+    episodes_per_task: int = 16  # clean demonstrations per task
+    recovery_episodes_per_task: int = 8  # expert under perturbation (disturbance-recovery trajectories)
+    perturb_profile: str = "default"
+    episode_steps: int = 0  # 0: the task's default episode length
+    write_mcap: bool = True  # also write the synthesised episodes to <run>/data as MCAP
+    image_hw: tuple[int, int] = (32, 32)
+    tactile_hw: tuple[int, int] = (24, 32)
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimConfig:
+    lr: float = 2.5e-5  # paper
+    weight_decay: float = 0.01  # paper
+    warmup_steps: int = 100
+    schedule: str = "cosine"  # paper: cosine decay
+    grad_clip: float = 1.0
+    b1: float = 0.9
+    b2: float = 0.95
+    ema_decay: float = 0.0  # 0 disables EMA; else the inference params are the EMA
+
+
+@dataclasses.dataclass(frozen=True)
+class StageConfig:
+    steps: int = 100
+    batch_size: int = 32
+    optim: OptimConfig = OptimConfig()
+    log_every: int = 10
+    checkpoint_every: int = 100
+
+
+@dataclasses.dataclass(frozen=True)
+class LossWeights:
+    sem: float = 0.1  # paper λ_sem
+    coarse: float = 0.1  # paper λ_coarse
+    fine: float = 0.1  # paper λ_fine
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelSelect:
+    variant: str = "unitac"  # see unitac_jax.models.variants (vision_only, tacvla, vla_touch, tacmamba, ...)
+    size: str = "tiny"  # tiny | small | pi05 | paper
+    dtype: str = "float32"  # compute dtype: float32 | bfloat16 (params and norms stay fp32)
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    episodes_per_task: int = 16
+    conditions: tuple[str, ...] = ("clean", "default")  # perturbation profiles
+    seed: int = 1000  # evaluation seeds are disjoint from training seeds
+    num_flow_steps: int = 10
+
+
+@dataclasses.dataclass(frozen=True)
+class MeshConfig:
+    fsdp: int = 1  # >1 shards large parameters over that many devices
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    name: str = "quickstart"
+    run_dir: str = "runs/quickstart"
+    seed: int = 0
+    stages: tuple[str, ...] = ("synth", "vmae", "stage1", "stage2", "eval", "export")
+    data: DataConfig = DataConfig()
+    model: ModelSelect = ModelSelect()
+    vmae: StageConfig = StageConfig(steps=100, batch_size=64, optim=OptimConfig(lr=3e-4, warmup_steps=10))
+    stage1: StageConfig = StageConfig(steps=200, batch_size=32, optim=OptimConfig(lr=3e-4, warmup_steps=20))
+    stage2: StageConfig = StageConfig(steps=100, batch_size=32, optim=OptimConfig(lr=3e-4, warmup_steps=10))
+    loss: LossWeights = LossWeights()
+    clean_fraction: float = 0.8  # stage 2 mix: 80% clean / 20% disturbance-recovery (paper)
+    eval: EvalConfig = EvalConfig()
+    mesh: MeshConfig = MeshConfig()
+    progress: bool = True
+
+
+QUICKSTART = TrainConfig()
+
+SIM_SMALL = dataclasses.replace(
+    QUICKSTART,
+    name="sim-small",
+    run_dir="runs/sim-small",
+    data=DataConfig(
+        tasks=("insert_usb", "insert_plug", "wipe_board"),
+        episodes_per_task=512,
+        recovery_episodes_per_task=128,
+    ),
+    model=ModelSelect(variant="unitac", size="small"),
+    vmae=StageConfig(steps=2000, batch_size=256, optim=OptimConfig(lr=3e-4, warmup_steps=100)),
+    stage1=StageConfig(steps=5000, batch_size=128, optim=OptimConfig(lr=1e-4, warmup_steps=200), checkpoint_every=1000),
+    stage2=StageConfig(steps=2000, batch_size=128, optim=OptimConfig(lr=1e-4, warmup_steps=100), checkpoint_every=1000),
+    eval=EvalConfig(episodes_per_task=64),
+)
+
+PAPER = dataclasses.replace(
+    SIM_SMALL,
+    name="paper",
+    run_dir="runs/paper",
+    data=dataclasses.replace(SIM_SMALL.data, tasks=(
+        "adjust_pencil", "adjust_tube", "wipe_board", "wipe_vase",
+        "insert_usb", "insert_plug", "assemble_gear_large", "assemble_gear_small",
+    ), image_hw=(224, 224), tactile_hw=(240, 320)),
+    model=ModelSelect(variant="unitac", size="paper", dtype="bfloat16"),
+    vmae=StageConfig(steps=10000, batch_size=256, optim=OptimConfig(lr=1.5e-4, warmup_steps=500)),
+    # Paper: AdamW 2.5e-5, wd 0.01, cosine decay, 5k-10k steps (4 x A100).
+    stage1=StageConfig(steps=10000, batch_size=32, optim=OptimConfig(), checkpoint_every=1000),
+    stage2=StageConfig(steps=5000, batch_size=32, optim=OptimConfig(), checkpoint_every=1000),
+    eval=EvalConfig(episodes_per_task=50),
+    mesh=MeshConfig(fsdp=1),
+)
+
+TRAIN_PRESETS = {"quickstart": QUICKSTART, "sim-small": SIM_SMALL, "paper": PAPER}
+
+
+def get_preset(name: str) -> TrainConfig:
+    return select_preset(TRAIN_PRESETS, name, "training config")

@@ -1,0 +1,112 @@
+"""The two-stage UniTacVLA pipeline: data → VMAE pretraining → stage 1 → stage 2 → closed-loop eval → export.
+
+Every stage is selectable (`--stages`) and resumable: a finished stage leaves `stages/<name>.json` with its
+summary and is skipped on `--resume`; an interrupted training stage continues from its newest checkpoint.
+The resolved config is written to `<run_dir>/config.json`; resuming with a different config is refused
+(naming the differing keys) unless `--allow_config_change=true`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from unitac_jax import config as config_lib
+from unitac_jax.data.normstats import NormStats
+from unitac_jax.training.config import TrainConfig
+
+STAGE_ORDER = ("synth", "vmae", "stage1", "stage2", "eval", "export")
+
+
+class PipelineError(RuntimeError):
+    pass
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, prefix + k + "."))
+        else:
+            out[prefix + k] = v
+    return out
+
+
+def _write_json(path: str, obj: Any) -> None:
+    tmp = path + ".partial"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=2, default=str)
+    os.replace(tmp, path)
+
+
+class Run:
+    """Paths, the resolved config and the stage markers of one run directory."""
+
+    def __init__(self, cfg: TrainConfig, resume: bool, allow_config_change: bool = False):
+        self.cfg = cfg
+        self.dir = os.path.abspath(cfg.run_dir)
+        os.makedirs(os.path.join(self.dir, "stages"), exist_ok=True)
+        cfg_path = os.path.join(self.dir, "config.json")
+        new = config_lib.to_dict(cfg)
+        if os.path.exists(cfg_path) and resume:
+            with open(cfg_path) as f:
+                old = json.load(f)
+            fo, fn = _flat(old), _flat(json.loads(json.dumps(new, default=str)))
+            diff = sorted(k for k in set(fo) | set(fn) if fo.get(k) != fn.get(k) and k not in ("stages", "progress"))
+            if diff and not allow_config_change:
+                raise PipelineError(
+                    f"{cfg_path}: resuming with a different config ({', '.join(diff[:6])}); rerun with the same "
+                    "overrides, a new --run_dir, or --allow_config_change=true"
+                )
+        elif os.path.exists(os.path.join(self.dir, "stages")) and not resume and os.listdir(os.path.join(self.dir, "stages")):
+            raise PipelineError(
+                f"{self.dir} already holds a run; pass --resume to continue it or choose another --run_dir"
+            )
+        _write_json(cfg_path, new)
+
+    def path(self, *parts: str) -> str:
+        return os.path.join(self.dir, *parts)
+
+    def done(self, stage: str) -> dict | None:
+        p = self.path("stages", f"{stage}.json")
+        if os.path.exists(p):
+            with open(p) as f:
+                return json.load(f)
+        return None
+
+    def mark_done(self, stage: str, summary: dict) -> None:
+        _write_json(self.path("stages", f"{stage}.json"), dict(summary, finished=time.time()))
+
+
+def run_pipeline(cfg: TrainConfig, resume: bool = False, allow_config_change: bool = False) -> dict:
+    from unitac_jax.training import stages
+
+    unknown = [s for s in cfg.stages if s not in STAGE_ORDER]
+    if unknown:
+        raise config_lib.ConfigError(f"unknown stage(s) {unknown}; stages are {list(STAGE_ORDER)}")
+    run = Run(cfg, resume, allow_config_change)
+    print(f"[unitac] run {cfg.name} in {run.dir} on {jax.devices()[0].platform} x{jax.device_count()}; "
+          f"stages {', '.join(cfg.stages)}")
+    ctx = stages.StageContext(run=run, cfg=cfg, resume=resume)
+    results = {}
+    for stage in STAGE_ORDER:
+        if stage not in cfg.stages:
+            continue
+        prev = run.done(stage)
+        if prev is not None and resume:
+            print(f"[unitac] {stage}: done earlier, skipped ({run.path('stages', stage + '.json')})")
+            results[stage] = prev
+            continue
+        t0 = time.perf_counter()
+        summary = getattr(stages, f"run_{stage}")(ctx)
+        summary["wall_s"] = time.perf_counter() - t0
+        run.mark_done(stage, summary)
+        results[stage] = summary
+    return results

@@ -1,0 +1,346 @@
+"""The pipeline's stages. Each `run_<stage>(ctx)` returns a JSON-able summary; outputs go to the run dir,
+and a later stage that finds its input missing in memory (a resumed run) loads it from there."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from unitac_jax import config as config_lib
+from unitac_jax import schema
+from unitac_jax.data import episode as episode_lib
+from unitac_jax.data.normstats import NormStats, compute_norm_stats
+from unitac_jax.training import batches as batches_lib
+from unitac_jax.training import steps as steps_lib
+from unitac_jax.training.config import TrainConfig
+from unitac_jax.training.loop import LoopConfig, run_stage
+
+CLEAN = "clean"
+
+
+@dataclasses.dataclass
+class StageContext:
+    run: Any
+    cfg: TrainConfig
+    resume: bool
+    data: Any = None  # (EpisodeBatch host, task index [N], clean [N], metas)
+    norm: NormStats | None = None
+    tokenizer: Any = None
+    device_data: Any = None
+    params: dict = dataclasses.field(default_factory=dict)  # "vmae", "stage1", "stage2"
+    _model_cfg: Any = None
+
+    # ---- data ------------------------------------------------------------------------------------------
+    @property
+    def tasks(self) -> tuple[str, ...]:
+        return self.cfg.data.tasks
+
+    def instructions(self) -> list[str]:
+        from unitac_jax.sim.tasks import REGISTRY
+
+        return [REGISTRY[t].instruction for t in self.tasks]
+
+    def load_data(self):
+        if self.data is not None:
+            return self.data
+        from unitac_jax.data.mcap_io import Dataset
+
+        d = self.cfg.data
+        directory = d.mcap_dir if d.source == "mcap" else self.run.path("data")
+        if not os.path.isdir(directory):
+            raise FileNotFoundError(
+                f"no dataset at {directory}: run the 'synth' stage first, or pass --data.source=mcap "
+                "--data.mcap_dir=DIR with a dataset written by python -m unitac_jax.synth"
+            )
+        ds = Dataset(directory)
+        episodes, metas = [], []
+        for ep, meta in ds.iter_episodes():
+            if meta.task not in self.tasks:
+                continue
+            episodes.append(ep)
+            metas.append(meta)
+        if not episodes:
+            raise ValueError(f"{directory}: no episodes of tasks {self.tasks} (tasks there: "
+                             f"{sorted({m.task for m in ds.iter_metas()}) if hasattr(ds, 'iter_metas') else '?'})")
+        batch = episode_lib.stack_episodes(episodes)
+        task_index = np.array([self.tasks.index(m.task) for m in metas], np.int32)
+        clean = np.array([m.perturbation_profile == CLEAN for m in metas], bool)
+        self.data = (batch, task_index, clean, metas)
+        return self.data
+
+    def load_norm(self) -> NormStats:
+        if self.norm is None:
+            path = self.run.path("norm_stats.json")
+            if os.path.exists(path):
+                self.norm = NormStats.load(path)
+            else:
+                batch = self.load_data()[0]
+                self.norm = compute_norm_stats([batch])
+                self.norm.save(path)
+        return self.norm
+
+    def load_tokenizer(self):
+        if self.tokenizer is None:
+            from unitac_jax.models.tokenizer import SimTokenizer
+
+            path = self.run.path("tokenizer.json")
+            if os.path.exists(path):
+                self.tokenizer = SimTokenizer.load(path)
+            else:
+                self.tokenizer = batches_lib.build_tokenizer(self.instructions())
+                self.tokenizer.save(path)
+        return self.tokenizer
+
+    # ---- model -----------------------------------------------------------------------------------------
+    def model_config(self):
+        if self._model_cfg is None:
+            from unitac_jax.training.model_setup import model_config_for
+
+            self._model_cfg = model_config_for(self.cfg, self.load_tokenizer(), self.instructions())
+        return self._model_cfg
+
+    def dataset_on_device(self):
+        if self.device_data is None:
+            batch, task_index, clean, _ = self.load_data()
+            mcfg = self.model_config()
+            self.device_data = batches_lib.build_device_dataset(
+                batch, task_index, clean, self.instructions(), self.load_norm(), self.load_tokenizer(),
+                instruction_len=mcfg.instruction_len, tcot_len=mcfg.tcot_len, seed=self.cfg.seed,
+            )
+        return self.device_data
+
+    def stage_params(self, stage: str, target: Any) -> Any:
+        """Final inference params of an earlier stage (memory, else its newest checkpoint)."""
+        if stage in self.params:
+            return self.params[stage]
+        from unitac_jax.training.checkpoint import Checkpointer
+
+        directory = self.run.path("checkpoints", stage)
+        if not os.path.isdir(directory):
+            raise FileNotFoundError(f"stage {stage!r} has no checkpoints in {directory}: run it first (--stages)")
+        self.params[stage] = Checkpointer(directory).restore_params(target)
+        return self.params[stage]
+
+    def loop_config(self, sc) -> LoopConfig:
+        return LoopConfig(steps=sc.steps, log_every=sc.log_every, checkpoint_every=sc.checkpoint_every,
+                          progress=self.cfg.progress)
+
+    def assets(self) -> tuple[dict, dict]:
+        return self.load_norm().to_dict(), config_lib.to_dict(self.cfg)
+
+
+# ---- synthesis ---------------------------------------------------------------------------------------------
+def _env_overrides(cfg: TrainConfig) -> dict:
+    d = cfg.data
+    out = {"camera.height": d.image_hw[0], "camera.width": d.image_hw[1], "gel.height": d.tactile_hw[0],
+           "gel.width": d.tactile_hw[1]}
+    if d.episode_steps:
+        out["episode_steps"] = d.episode_steps
+    return out
+
+
+def run_synth(ctx: StageContext) -> dict:
+    cfg = ctx.cfg
+    d = cfg.data
+    if d.source == "mcap":
+        batch, task_index, clean, _ = ctx.load_data()
+        ctx.load_norm()
+        return {"source": d.mcap_dir, "episodes": int(len(task_index)), "steps": int(np.sum(batch.length))}
+    from unitac_jax.data.experts import make_expert
+    from unitac_jax.data.mcap_io import write_episodes
+    from unitac_jax.data.synth import make_program, to_host
+    from unitac_jax.sim import make_env
+
+    out_dir = ctx.run.path("data")
+    if os.path.isdir(out_dir) and os.listdir(out_dir):
+        raise RuntimeError(f"{out_dir} holds a partial dataset from an interrupted synth stage: delete it and rerun")
+    all_batches, all_task, all_clean, all_metas = [], [], [], []
+    summary = {"tasks": {}}
+    for ti, task in enumerate(ctx.tasks):
+        env = make_env(task, **_env_overrides(cfg))
+        expert = make_expert(task, env)
+        n_clean, n_rec = d.episodes_per_task, d.recovery_episodes_per_task
+        profiles = (CLEAN, d.perturb_profile) if n_rec else (CLEAN,)
+        program = make_program(env, expert, n_clean + n_rec, profile=profiles)
+        profile_index = np.array([0] * n_clean + [1] * n_rec, np.int32)
+        t0 = time.perf_counter()
+        out = to_host(program(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), ti), 0, profile_index))
+        wall = time.perf_counter() - t0
+        success = np.asarray(out.success)
+        metas = [
+            episode_lib.EpisodeMeta(
+                task=task, instruction=env.task.instruction, seed=int(out.episode_index[i]),
+                success=bool(success[i]), expert_success=bool(success[i]),
+                perturbation_profile=profiles[profile_index[i]], obs_spec=env.obs_spec,
+            )
+            for i in range(n_clean + n_rec)
+        ]
+        # Failed expert episodes are not demonstrations: keep only the successful ones.
+        keep = np.nonzero(success)[0]
+        if len(keep) == 0:
+            raise RuntimeError(f"{task}: the scripted expert failed every episode; no demonstrations to train on")
+        kept = episode_lib.EpisodeBatch(
+            episodes=jax.tree.map(lambda a: a[keep], out.batch.episodes), length=out.batch.length[keep]
+        )
+        if d.write_mcap:
+            write_episodes(out_dir, kept, [metas[i] for i in keep])
+        all_batches.append(kept)
+        all_task.append(np.full(len(keep), ti, np.int32))
+        all_clean.append(profile_index[keep] == 0)
+        all_metas.extend(metas[i] for i in keep)
+        summary["tasks"][task] = {
+            "episodes": int(n_clean + n_rec), "kept": int(len(keep)), "wall_s": wall,
+            "expert_success_clean": float(success[:n_clean].mean()) if n_clean else None,
+            "expert_success_perturbed": float(success[n_clean:].mean()) if n_rec else None,
+        }
+        print(f"[synth] {task}: {n_clean + n_rec} episodes x {program.steps} steps in {wall:.1f}s; expert success "
+              f"clean {summary['tasks'][task]['expert_success_clean']}, perturbed {summary['tasks'][task]['expert_success_perturbed']}")
+    eps = [e for b in all_batches for e in episode_lib.unstack_episodes(b)]
+    batch = episode_lib.stack_episodes(eps)
+    ctx.data = (batch, np.concatenate(all_task), np.concatenate(all_clean), all_metas)
+    ctx.norm = compute_norm_stats([batch])
+    ctx.norm.save(ctx.run.path("norm_stats.json"))
+    summary["episodes"] = int(len(eps))
+    summary["steps"] = int(np.sum(batch.length))
+    summary["hours"] = summary["steps"] / schema.CONTROL_HZ / 3600
+    return summary
+
+
+# ---- VMAE pretraining --------------------------------------------------------------------------------------
+def run_vmae(ctx: StageContext) -> dict:
+    from unitac_jax.models.vmae import TactileVMAE
+
+    mcfg = ctx.model_config()
+    if not mcfg.uses_tactile:
+        return {"skipped": f"variant {ctx.cfg.model.variant!r} reads no tactile input"}
+    sc = ctx.cfg.vmae
+    vcfg = mcfg.vmae
+    ds = ctx.dataset_on_device()
+    tx = steps_lib.make_optimizer(sc.optim, sc.steps)
+    model = TactileVMAE(vcfg)
+
+    def init():
+        fields = ds.tactile[:1, 0]
+        params = jax.jit(model.init)(jax.random.PRNGKey(ctx.cfg.seed), fields, jax.random.PRNGKey(1))
+        return steps_lib.init_state(params, tx, ctx.cfg.seed + 1, ema=sc.optim.ema_decay > 0)
+
+    step_fn = steps_lib.make_vmae_step(vcfg, tx, sc.batch_size, sc.optim.ema_decay)
+    norm, cfgd = ctx.assets()
+    state, step = run_stage("vmae", ctx.run.dir, ctx.loop_config(sc), init, step_fn, ds,
+                            _inference_params, norm, cfgd, resume=ctx.resume)
+    ctx.params["vmae"] = _inference_params(state)
+    return {"steps": int(step)}
+
+
+def _inference_params(state: steps_lib.TrainState):
+    return state.ema_params if state.ema_params is not None else state.params
+
+
+# ---- stage 1 -----------------------------------------------------------------------------------------------
+def _init_model_params(ctx: StageContext, mcfg, seed: int):
+    from unitac_jax.models.unitac import init_params, load_pretrained_vmae
+    from unitac_jax.models.vmae import TactileVMAE
+
+    params = init_params(mcfg, jax.random.PRNGKey(seed))
+    if mcfg.uses_tactile and "vmae" in ctx.cfg.stages or os.path.isdir(ctx.run.path("checkpoints", "vmae")):
+        if mcfg.uses_tactile:
+            target = jax.eval_shape(
+                lambda: TactileVMAE(mcfg.vmae).init(jax.random.PRNGKey(0), jnp.zeros((1, 2, *mcfg.vmae.image_hw, 3)),
+                                                    jax.random.PRNGKey(1))
+            )
+            vmae = ctx.stage_params("vmae", jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), target))
+            params = load_pretrained_vmae(params, vmae)
+    return params
+
+
+def run_stage1(ctx: StageContext) -> dict:
+    mcfg = ctx.model_config()
+    sc = ctx.cfg.stage1
+    ds = ctx.dataset_on_device()
+    tx = steps_lib.make_optimizer(sc.optim, sc.steps)
+
+    def init():
+        params = _init_model_params(ctx, mcfg, ctx.cfg.seed + 2)
+        return steps_lib.init_state(params, tx, ctx.cfg.seed + 3, ema=sc.optim.ema_decay > 0)
+
+    step_fn = steps_lib.make_stage1_step(mcfg, tx, sc.batch_size, sc.optim.ema_decay)
+    norm, cfgd = ctx.assets()
+    state, step = run_stage("stage1", ctx.run.dir, ctx.loop_config(sc), init, step_fn, ds,
+                            _inference_params, norm, cfgd, resume=ctx.resume)
+    ctx.params["stage1"] = _inference_params(state)
+    return {"steps": int(step)}
+
+
+# ---- stage 2 -----------------------------------------------------------------------------------------------
+def _model_param_target(mcfg):
+    from unitac_jax.models.unitac import abstract_params
+
+    return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), abstract_params(mcfg))
+
+
+def run_stage2(ctx: StageContext) -> dict:
+    mcfg = ctx.model_config()
+    if not mcfg.has_stage2:
+        return {"skipped": f"variant {ctx.cfg.model.variant!r} has no stage-2 refiner"}
+    sc = ctx.cfg.stage2
+    ds = ctx.dataset_on_device()
+    if not bool(jnp.any(~ds.clean)):
+        print("[stage2] warning: no disturbance-recovery episodes in the dataset; training on clean data only")
+
+    def init():
+        params = ctx.stage_params("stage1", _model_param_target(mcfg))
+        mask = steps_lib.stage2_trainable_mask(params)
+        tx = steps_lib.make_optimizer(sc.optim, sc.steps, trainable_mask=mask)
+        return steps_lib.init_state(params, tx, ctx.cfg.seed + 4, ema=sc.optim.ema_decay > 0)
+
+    params0 = ctx.stage_params("stage1", _model_param_target(mcfg))
+    tx = steps_lib.make_optimizer(sc.optim, sc.steps, trainable_mask=steps_lib.stage2_trainable_mask(params0))
+    step_fn = steps_lib.make_stage2_step(mcfg, tx, sc.batch_size, ctx.cfg.clean_fraction, sc.optim.ema_decay)
+    norm, cfgd = ctx.assets()
+    state, step = run_stage("stage2", ctx.run.dir, ctx.loop_config(sc), init, step_fn, ds,
+                            _inference_params, norm, cfgd, resume=ctx.resume)
+    ctx.params["stage2"] = _inference_params(state)
+    return {"steps": int(step)}
+
+
+# ---- evaluation --------------------------------------------------------------------------------------------
+def final_params(ctx: StageContext, mcfg):
+    stage = "stage2" if mcfg.has_stage2 and (
+        "stage2" in ctx.params or os.path.isdir(ctx.run.path("checkpoints", "stage2"))) else "stage1"
+    return stage, ctx.stage_params(stage, _model_param_target(mcfg))
+
+
+def run_eval(ctx: StageContext) -> dict:
+    from unitac_jax.evaluation.closed_loop import PolicyBundle, evaluate, success_table, write_results
+    from unitac_jax.sim import make_env
+
+    mcfg = ctx.model_config()
+    stage, params = final_params(ctx, mcfg)
+    tok = ctx.load_tokenizer()
+    ids, mask = batches_lib._encode(tok, ctx.instructions(), mcfg.instruction_len, "instruction")
+    instructions = {t: (ids[i], mask[i]) for i, t in enumerate(ctx.tasks)}
+    policy = PolicyBundle(mcfg, params, ctx.load_norm(), ctx.cfg.eval.num_flow_steps)
+    overrides = _env_overrides(ctx.cfg)
+    rows = evaluate(lambda task, **kw: make_env(task, **overrides, **kw), ctx.tasks, ctx.cfg.eval.conditions, policy,
+                    instructions, ctx.cfg.eval.episodes_per_task, ctx.cfg.eval.seed,
+                    label=f"{ctx.cfg.model.variant}/{stage}")
+    jpath, mpath = write_results(rows, ctx.run.path("eval"))
+    print("\n" + success_table(rows) + "\n")
+    return {"results": jpath, "table": mpath, "rows": rows}
+
+
+# ---- export ------------------------------------------------------------------------------------------------
+def run_export(ctx: StageContext) -> dict:
+    try:
+        from unitac_jax.export.exporter import export_from_run
+    except ImportError as e:  # the exporter is part of the export issue
+        raise NotImplementedError(f"export stage: unitac_jax.export.exporter.export_from_run is missing ({e})") from None
+    out = export_from_run(ctx)
+    return {"artifact": str(out)}
