@@ -84,12 +84,16 @@ def device_name() -> str:
     return f"{d.device_kind} ({d.platform})"
 
 
-def build_artifact(args, out_dir: str) -> str:
+def build_artifact(args, out_dir: str, robot=None) -> str:
     if args.selftest:
         from unitac_jax.export import export_policy
         from unitac_jax.export.selftest_policy import make_selftest_policy_functions
 
-        export_policy(make_selftest_policy_functions(), out_dir, platforms=("cpu", "cuda"))
+        # With a simulated robot: untrained weights around its home pose (arbitrary joint targets far from home
+        # drive the scene into states no policy would reach), at its observation resolution.
+        kw = {} if robot is None else {"obs_spec": robot.obs_spec, "action_mean": robot.env.home_ctrl,
+                                       "action_std": [0.02] * 7 + [0.002]}
+        export_policy(make_selftest_policy_functions(**kw), out_dir, platforms=("cpu", "cuda"))
     else:  # the real model, through the same path as `python -m unitac_jax.export`
         from unitac_jax.export import export_from_checkpoint
 
@@ -110,12 +114,17 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
 
+    sim_robot = None
+    if args.robot.startswith("sim:"):
+        from unitac_jax.runtime.sim_robot import SimRobot
+
+        sim_robot = SimRobot(args.robot[4:])
+    elif args.robot != "static":
+        raise SystemExit(f"--robot must be 'static' or 'sim:TASK', got {args.robot!r}")
     t0 = time.time()
-    tmp = None
     artifact = args.artifact
     if artifact is None:
-        tmp = tempfile.mkdtemp(prefix="bench_runtime_")
-        artifact = build_artifact(args, os.path.join(tmp, "artifact"))
+        artifact = build_artifact(args, os.path.join(tempfile.mkdtemp(prefix="bench_runtime_"), "artifact"), sim_robot)
     build_s = time.time() - t0
     policy = load_artifact(artifact)
     t = time.time()
@@ -145,16 +154,9 @@ def main(argv=None) -> dict:
                             args.iters)
                 server[transport] = {"control_round_trip": _percentiles(rtt)}
 
-    if args.robot == "static":
-        robot, realtime = StaticObservationRobot(policy), True
-    elif args.robot.startswith("sim:"):
-        from unitac_jax.runtime.sim_robot import SimRobot
-
-        robot, realtime = SimRobot(args.robot[4:]), True
-    else:
-        raise SystemExit(f"--robot must be 'static' or 'sim:TASK', got {args.robot!r}")
+    robot = sim_robot if sim_robot is not None else StaticObservationRobot(policy)
     ids = np.arange(1, policy.instruction_len + 1, dtype=np.int32)
-    report = run_control_loop(policy, robot, ids, LoopConfig(duration_s=args.loop_seconds, realtime=realtime))
+    report = run_control_loop(policy, robot, ids, LoopConfig(duration_s=args.loop_seconds))
 
     try:
         load = os.getloadavg()

@@ -99,7 +99,9 @@ def main(argv=None) -> None:
             raise SystemExit(f"unknown variant {v!r}; choose from {sorted(VARIANTS)}")
     dev = jax.devices()[0]
     device = {"platform": dev.platform, "device_kind": dev.device_kind, "count": jax.device_count(),
-              "host": platform.node(), "cpu_count": os.cpu_count()}
+              "host": platform.node(), "cpu_count": os.cpu_count(),
+              # Other jobs on the machine slow CPU numbers down: recorded so a reader can judge them.
+              "load_average_at_start": list(os.getloadavg())}
     print(f"device: {dev.device_kind} ({dev.platform}) x{jax.device_count()}", flush=True)
     results = []
     for task in args.tasks.split(","):

@@ -56,6 +56,7 @@ def main(argv=None) -> int:
     p.add_argument("--reps", type=int, default=2, help="timed calls after the compile")
     p.add_argument("--profile", default="default")
     p.add_argument("--mcap-episodes", type=int, default=None, help="episodes of one batch to write (default: all)")
+    p.add_argument("--mcap-workers", type=int, default=1, help="parallel MCAP writer processes (as the CLI's --workers)")
     p.add_argument("--no-sensors", action="store_true", help="cameras and tactile off (physics + expert + labels)")
     p.add_argument("--env", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--out", default=None, help="write the figures as JSON here")
@@ -101,7 +102,17 @@ def main(argv=None) -> int:
     sub = jax.tree.map(lambda a: a[:n_write], host.batch)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        paths = mcap_io.write_episodes(tmp, sub, metas)
+        if args.mcap_workers > 1:
+            import concurrent.futures
+            import multiprocessing
+
+            from unitac_jax.synth import write_parallel
+
+            with concurrent.futures.ProcessPoolExecutor(args.mcap_workers,
+                                                        mp_context=multiprocessing.get_context("spawn")) as pool:
+                paths = [f.result() for f in write_parallel(pool, tmp, sub, metas, 0)]
+        else:
+            paths = mcap_io.write_episodes(tmp, sub, metas)
         write_s = time.perf_counter() - t0
         mcap_bytes = sum(os.path.getsize(p) for p in paths)
     write_per_ep = write_s / n_write
@@ -121,7 +132,7 @@ def main(argv=None) -> int:
         "synthesis": {"seconds_per_batch": round(sim, 4), "episodes_per_s": args.batch / sim,
                       "control_steps_per_s": steps / sim, "hours_per_minute": _hours_per_minute(steps / sim)},
         "to_host_seconds_per_batch": round(to_host, 4),
-        "mcap": {"episodes_written": n_write, "seconds": round(write_s, 3), "episodes_per_s": n_write / write_s,
+        "mcap": {"episodes_written": n_write, "workers": args.mcap_workers, "seconds": round(write_s, 3), "episodes_per_s": n_write / write_s,
                  "control_steps_per_s": n_write * args.steps / write_s,
                  "hours_per_minute": _hours_per_minute(n_write * args.steps / write_s),
                  "bytes_per_episode": mcap_bytes / n_write},

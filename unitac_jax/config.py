@@ -134,10 +134,13 @@ def from_dict(cls: type, data: Mapping[str, Any]) -> Any:
     kwargs = {}
     for k, v in data.items():
         t = hints[k]
+        optional = [a for a in typing.get_args(t) if dataclasses.is_dataclass(a)]  # e.g. `BridgeConfig | None`
         if dataclasses.is_dataclass(t) and isinstance(v, Mapping):
             kwargs[k] = from_dict(t, v)
+        elif len(optional) == 1 and isinstance(v, Mapping):
+            kwargs[k] = from_dict(optional[0], v)
         elif typing.get_origin(t) is tuple and isinstance(v, list):
-            kwargs[k] = tuple(v)
+            kwargs[k] = tuple(tuple(x) if isinstance(x, list) else x for x in v)
         else:
             kwargs[k] = v
     return cls(**kwargs)

@@ -37,6 +37,8 @@ def parse_args(argv):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-randomize", action="store_true", help="no domain randomisation of friction/mass")
     p.add_argument("--no-mcap", action="store_true", help="run and summarise only (benchmarks, success figures)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="processes writing MCAP files in parallel (JSON/base64 encoding is the bottleneck)")
     p.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
                    help="env override, e.g. --env camera.height=64 --env tactile=false (repeatable)")
     return p.parse_args(argv)
@@ -128,6 +130,14 @@ def write_dataset(args, program) -> dict:
     t_sim = t_write = 0.0
     done = 0
     bar = tqdm(total=args.episodes, unit="ep", desc=f"synth {args.task}")
+    pool, pending = None, []
+    if args.workers > 1 and not args.no_mcap:
+        import concurrent.futures
+        import multiprocessing
+
+        if any(out_dir.glob("*.mcap")):
+            raise SystemExit(f"--workers > 1 writes into a new directory only; {out_dir} already holds episodes")
+        pool = concurrent.futures.ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn"))
     while done < args.episodes:
         n = min(batch, args.episodes - done)
         which_all = synth_lib.profile_assignment(done + np.arange(batch), len(profiles), args.perturbed_fraction)
@@ -154,10 +164,20 @@ def write_dataset(args, program) -> dict:
                                    "domain_randomized": str(program.randomize).lower()})
                 for i in range(n)
             ]
-            mcap_io.write_episodes(out_dir, host.batch, metas)
+            if pool is None:
+                mcap_io.write_episodes(out_dir, host.batch, metas)
+            else:
+                pending.extend(write_parallel(pool, out_dir, host.batch, metas, done))
         t_write += time.perf_counter() - t1
         done += n
         bar.update(n)
+    if pool is not None:
+        t1 = time.perf_counter()
+        for f in pending:
+            f.result()
+        pool.shutdown()
+        mcap_io.Dataset.reindex(out_dir)
+        t_write += time.perf_counter() - t1
     bar.close()
     acc.finalize().save(out_dir / "norm_stats.json")
     steps = hist["steps"]
@@ -176,6 +196,23 @@ def write_dataset(args, program) -> dict:
     (out_dir / "synth_summary.json").write_text(json.dumps(summary, indent=1))
     _print_summary(summary)
     return summary
+
+
+def _write_one(path, episode, meta):
+    from unitac_jax.data import mcap_io
+
+    mcap_io.write_episode(path, episode, meta)
+    return str(path)
+
+
+def write_parallel(pool, out_dir, batch, metas, first: int) -> list:
+    """Submit each episode of a host batch to a process pool as its own MCAP file (numbered from `first`);
+    returns the futures. The caller rebuilds index.json when all are done."""
+    from unitac_jax.data import episode as ep_lib
+    from unitac_jax.data import mcap_io
+
+    return [pool.submit(_write_one, Path(out_dir) / mcap_io.EPISODE_FILE.format(first + i), ep, meta)
+            for i, (ep, meta) in enumerate(zip(ep_lib.unstack_episodes(batch), metas))]
 
 
 def main(argv=None) -> int:

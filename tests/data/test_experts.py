@@ -25,7 +25,7 @@ def test_insert_usb_perturbed_mostly_succeeds_and_records_pushes():
     assert eps.perturbed[pert].any(axis=1).all(), "every default-profile episode has pushes"
     assert not eps.perturbed[~pert].any(), "clean episodes have no pushes"
     assert np.abs(eps.perturbation[~pert]).max() == 0.0
-    assert out.success[pert].sum() >= 2, out.success
+    assert out.success[pert].sum() >= 2, out.success  # full figure: see expert_success_cpu.json
 
 
 def test_insert_phases_progress_in_order():

@@ -59,53 +59,60 @@ def test_seated_plug_tip_is_hidden_from_both_cameras():
     if seated_contact.any():
         assert not lab.visible[seated_contact].any(axis=-1).mean() > 0.5
     holding = lab.stage == HOLDING
-    # In the air the grasp point between the pads is seen by the first-person camera most of the time.
-    assert lab.visible[holding][:, 1].mean() > 0.5
+    # In the air the wrist camera, looking down between the fingers, sees the held plug.
+    assert lab.visible[holding][:, 0].mean() > 0.5
     dom = lab.dominant[seated_contact & ~lab.visible.any(-1)]
     assert (dom == DOMINANT_MODALITIES.index("tactile")).all()
 
 
+PUSH_STEPS = (10, 25)  # control steps of a downward push on the plug
+PUSH_N = 7.5  # N: ~0.9 of what a 2 mm squeeze (≈ 2 × 1.2 × 3.4 N of friction) holds
+
+
 @functools.cache
-def _release_trace():
-    """insert_usb held in place while the gripper opens from its grip to just past the plug width."""
+def _push_trace():
+    """insert_usb held still in a light grasp (2 mm squeeze) while the plug is pushed down with PUSH_N."""
     env = make_env("insert_usb", episode_steps=60, tactile=False, cameras=False)
     labeler = make_labeler(env)
-    steps = 45
+    steps = 40
     width = env.task.grasp_width
-    opening = np.concatenate([np.full(10, width - 0.007), np.linspace(width - 0.007, width + 0.001, 25),
-                              np.full(steps - 35, width + 0.001)]).astype(np.float32)
+    action = np.concatenate([env.home_ctrl[:7], [width - 0.002]]).astype(np.float32)
+    dt = 1.0 / 30
 
     def run(key):
         state = env.reset(key)
+        p = state.perturb
+        t0, t1 = PUSH_STEPS
+        wrench = jnp.zeros_like(p.schedule_wrench).at[0, 0, 2].set(-PUSH_N)  # object, first event, -z
+        push = p.replace(onset=jnp.full_like(p.onset, t0 * dt), duration=jnp.full_like(p.duration, (t1 - t0) * dt),
+                         schedule_wrench=wrench)
+        state = state.replace(perturb=push)
         carry = labeler.init(state)
 
-        def body(c, g):
+        def body(c, _):
             state, carry = c
             carry, lab = labeler(carry, state)
-            action = jnp.concatenate([jnp.asarray(env.home_ctrl[:7]), g[None]])
-            rel = carry
-            nxt = env.step(state, action)
-            return (nxt, carry), (lab, state.info["pad_wrench"], rel)
+            return (env.step(state, jnp.asarray(action)), carry), (lab, state.info["pad_wrench"], carry)
 
-        _, out = jax.lax.scan(body, (state, carry), jnp.asarray(opening))
+        _, out = jax.lax.scan(body, (state, carry), None, length=steps)
         return out
 
     lab, pad, rel = jax.jit(run)(jax.random.PRNGKey(0))
     return jax.tree.map(np.asarray, (lab, pad, rel))
 
 
-def test_slip_risk_rises_when_the_grip_opens():
-    lab, pad, rel = _release_trace()
-    assert (lab.stage[:10] == HOLDING).all()
-    assert (lab.slip_risk[:10] == SLIP_RISKS.index("low")).all(), lab.slip_score[:10]
-    drop = np.linalg.norm(rel - rel[0], axis=-1)
-    sliding = np.nonzero(drop > 0.001)[0]
-    assert sliding.size, "the plug should slide out of the opened grasp"
-    first = sliding[0]
-    # Before (or as) the plug moves 1 mm in the hand, the score has risen to high.
-    assert lab.slip_score[: first + 1].max() >= CFG.risk_edges[1], lab.slip_score
-    assert lab.slip_score[: first + 1].max() > 3 * lab.slip_score[:10].max()
-    # Once no pad carries it, the stage is loose (or the plug rests on the socket: not holding).
-    free = (pad[:, :, 2] < CFG.touch_force).all(-1)
-    assert free.any()
-    assert (lab.stage[free] != HOLDING).all()
+def test_slip_risk_rises_when_the_object_slides_in_the_grasp():
+    lab, pad, rel = _push_trace()
+    t0, t1 = PUSH_STEPS
+    before = slice(2, t0)
+    assert (lab.stage[before] == HOLDING).all(), lab.stage
+    assert (lab.slip_risk[before] == SLIP_RISKS.index("low")).all(), lab.slip_score[before]
+    # Near the friction limit the plug creeps down through the pads while pushed.
+    moved = np.linalg.norm(rel[t1] - rel[t0], axis=-1)
+    assert moved > 0.0005, moved
+    during = slice(t0 + 1, t1)
+    assert (lab.slip_risk[during] == SLIP_RISKS.index("high")).mean() > 0.5, lab.slip_score[during]
+    assert lab.slip_score[during].min() > 2 * lab.slip_score[before].max()
+    # The pads stay loaded throughout (stage is holding, not loose), and it settles once the push ends.
+    assert (pad[before, :, 2] >= CFG.touch_force).all() and (lab.stage[t0:] != LOOSE).all()
+    assert lab.slip_risk[-1] == SLIP_RISKS.index("low"), lab.slip_score[-5:]

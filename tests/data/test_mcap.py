@@ -311,3 +311,22 @@ def test_damaged_message_index_names_its_topic(written, tmp_path):
     with pytest.raises(DatasetError, match="message-index record") as err:
         mcap_io.read_episode(bad)
     assert f"topic '{summary.channels[cid].topic}'" in str(err.value)
+
+
+def test_episode_is_a_jittable_pytree():
+    episode = ep_lib.random_episode(np.random.default_rng(6), 5, SPEC)
+    device_part = ep_lib.Episode(**{**episode.__dict__, "time_ns": None})  # int64 time stays on the host
+
+    @jax.jit
+    def scale(ep):
+        return jax.tree.map(lambda a: a * 2 if a.dtype == np.float32 else a, ep)
+
+    out = scale(device_part)
+    assert isinstance(out, ep_lib.Episode) and isinstance(out.labels, ep_lib.Labels) and out.time_ns is None
+    np.testing.assert_array_equal(np.asarray(out.action), episode.action * 2)
+    batch = ep_lib.stack_episodes([device_part, device_part])
+    lengths = jax.vmap(lambda e: e.labels.stage.shape[0])(batch.episodes)
+    assert np.asarray(lengths).tolist() == [5, 5]
+    with pytest.raises(ep_lib.EpisodeError, match="time_ns"):
+        ep_lib.validate(device_part, SPEC)
+    assert ep_lib.validate(device_part, SPEC, partial=True) == 5

@@ -78,7 +78,7 @@ def test_merging_batches_equals_one_pass():
 def test_histogram_rebinning_is_lossless():
     # narrow data first, then wide data: the lattice grows by many octaves
     rng = np.random.default_rng(3)
-    parts = [rng.normal(0, 1e-4, (500, 2)), np.zeros((50, 2)), rng.normal(50, 200, (800, 2)), -rng.exponential(1e3, (100, 2))]
+    parts = [np.zeros((20, 2)), rng.normal(0, 1e-4, (500, 2)), np.zeros((50, 2)), rng.normal(50, 200, (800, 2)), -rng.exponential(1e3, (100, 2))]
     streamed = RunningStats(2, bins=256)
     for p in parts:
         streamed.update(p)

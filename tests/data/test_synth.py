@@ -88,3 +88,26 @@ def test_cli_writes_dataset(tmp_path, capsys):
     with pytest.raises(SystemExit, match="--task"):
         cli.write_dataset(cli.parse_args(["--task", "wipe_board", "--episodes", "1", "--out", str(tmp_path)]),
                           fx.insert_program())
+
+
+def test_parallel_mcap_writing_matches_serial(tmp_path):
+    import concurrent.futures
+    import multiprocessing
+
+    from unitac_jax.schema import ObsSpec
+    from unitac_jax.synth import write_parallel
+
+    spec = ObsSpec(image_hw=(4, 4), tactile_hw=(3, 4))
+    rng = np.random.default_rng(0)
+    episodes = [ep_lib.random_episode(rng, 5, spec) for _ in range(3)]
+    batch = ep_lib.stack_episodes(episodes)
+    metas = [ep_lib.EpisodeMeta(task="insert_usb", instruction="x", seed=i, success=True, expert_success=True,
+                                obs_spec=spec) for i in range(3)]
+    with concurrent.futures.ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        paths = [f.result() for f in write_parallel(pool, tmp_path, batch, metas, 0)]
+    ds = mcap_io.Dataset.reindex(tmp_path)
+    assert len(ds) == 3 and [p.split("/")[-1] for p in paths] == [e.file for e in ds.entries]
+    for i, ep in enumerate(episodes):
+        back, meta = ds[i]
+        assert meta.seed == i
+        np.testing.assert_array_equal(back.tactile, ep.tactile)

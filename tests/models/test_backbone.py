@@ -114,10 +114,11 @@ def test_state_discretisation_uses_256_equal_bins():
 
 def test_bad_inputs_name_the_problem(backbone):
     model, params, inputs, x, t, _, _ = backbone
+    # eval_shape traces without computing: the checks fire at trace time, as they would under jit.
     with pytest.raises(ValueError, match="noisy actions must be"):
-        model.apply(params, inputs, x[:, :-1], t)
+        jax.eval_shape(lambda: model.apply(params, inputs, x[:, :-1], t))
     with pytest.raises(ValueError, match="missing 'images'"):
-        model.apply(params, {k: v for k, v in inputs.items() if k != "images"}, x, t)
+        jax.eval_shape(lambda: model.apply(params, {k: v for k, v in inputs.items() if k != "images"}, x, t))
     with pytest.raises(ValueError, match="experts share attention"):
         BackboneConfig(vlm=GEMMA_PRESETS["tiny"], action_expert=GEMMA_PRESETS["small_action"])
 

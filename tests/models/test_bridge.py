@@ -47,7 +47,7 @@ def trained_interpolant():
         k_data, k_loss = jax.random.split(key)
         return bridge.bridge_loss(model, p, k_loss, *_pairs(k_data, 128))[0]
 
-    params, _ = fit(loss_fn, params, steps=1000, lr=2e-3)
+    params, _ = fit(loss_fn, params, steps=500, lr=2e-3)
     return model, params
 
 
@@ -66,13 +66,14 @@ def test_alternatives_start_as_identity_and_learn(kind):
     cfg = dataclasses.replace(CFG, kind=kind)
     model, params = bridge.init_bridge(cfg, jax.random.key(0))
     x0, x1, force = _pairs(jax.random.key(5), 64)
-    np.testing.assert_array_equal(bridge.bridge_refine(model, params, x0, force), x0)
+    refine = jax.jit(lambda p, a, f: bridge.bridge_refine(model, p, a, f))
+    np.testing.assert_array_equal(refine(params, x0, force), x0)
 
     def loss_fn(p, key):
         return bridge.bridge_loss(model, p, key, *_pairs(key, 64))[0]
 
-    params, _ = fit(loss_fn, params, steps=300, lr=3e-3)
-    refined = bridge.bridge_refine(model, params, x0, force)
+    params, _ = fit(loss_fn, params, steps=200, lr=3e-3)
+    refined = refine(params, x0, force)
     assert float(jnp.mean(jnp.abs(refined - x1))) < 0.5 * float(jnp.mean(jnp.abs(x0 - x1)))
 
 

@@ -28,12 +28,12 @@ def _inputs(key, b=4, scale=1.0):
 @pytest.fixture(scope="module")
 def model_and_params():
     model = MixedController(CFG)
-    return model, model.init(jax.random.key(0), *_inputs(jax.random.key(1)))
+    return model, jax.jit(model.init)(jax.random.key(0), *_inputs(jax.random.key(1)))
 
 
 def test_residual_is_zero_at_init(model_and_params):
     model, params = model_and_params
-    assert float(jnp.abs(model.apply(params, *_inputs(jax.random.key(2), scale=10.0))).max()) == 0.0
+    assert float(jnp.abs(jax.jit(model.apply)(params, *_inputs(jax.random.key(2), scale=10.0))).max()) == 0.0
 
 
 def test_residual_never_exceeds_bound(model_and_params):
@@ -48,7 +48,7 @@ def test_residual_never_exceeds_bound(model_and_params):
         res = apply(wild, *_inputs(key, scale=1e4))
         assert bool(jnp.all(jnp.isfinite(res)))
         worst = max(worst, float(jnp.abs(res).max()))
-        assert worst <= CFG.residual_bound
+        assert worst <= np.float32(CFG.residual_bound)  # the bound as the fp32 value the model multiplies by
     assert worst > 0.9 * CFG.residual_bound  # the inputs really did push it into saturation
 
 
@@ -56,7 +56,7 @@ def test_controller_step_picks_the_current_step(model_and_params):
     model, params = model_and_params
     bumped = jax.tree_util.tree_map(lambda p: p + 0.05, params)
     base, fut, rt = _inputs(jax.random.key(3))
-    residual = model.apply(bumped, base, fut, rt)
+    residual = jax.jit(model.apply)(bumped, base, fut, rt)
     step = jax.jit(lambda i: ctl.controller_step(model, bumped, base, fut, rt, i))
     for i in (0, 7, CFG.horizon - 1):
         np.testing.assert_allclose(step(i), base[:, i] + residual[:, i], rtol=1e-6, atol=1e-6)
@@ -75,13 +75,13 @@ def test_loss_and_config_errors():
 
 
 def test_controller_learns_a_tactile_dependent_correction(model_and_params):
-    # Target: push the gripper dimension by +-0.05 depending on the sign of the right pad's first real-time
-    # latent — only reachable if the controller reads the real-time tactile tokens.
+    # Target: shift every action by 0.05 * tanh(2 * r) where r is the right pad's first real-time latent —
+    # only reachable if the controller reads the real-time tactile tokens.
     model, params = model_and_params
 
     def batch(key):
         base, fut, rt = _inputs(key, b=32)
-        target = base.at[..., -1].add(0.05 * jnp.sign(rt[:, 1, 0])[:, None])
+        target = base + 0.05 * jnp.tanh(2.0 * rt[:, 1, 0])[:, None, None]
         return base, fut, rt, target
 
     def loss_fn(p, key):
@@ -90,7 +90,8 @@ def test_controller_learns_a_tactile_dependent_correction(model_and_params):
 
     trained, losses = fit(loss_fn, params, steps=200, lr=3e-3)
     base, fut, rt, target = batch(jax.random.key(99))
-    before = float(ctl.controller_loss(model.apply(params, base, fut, rt), base, target))
-    after = float(ctl.controller_loss(model.apply(trained, base, fut, rt), base, target))
+    apply = jax.jit(model.apply)
+    before = float(ctl.controller_loss(apply(params, base, fut, rt), base, target))
+    after = float(ctl.controller_loss(apply(trained, base, fut, rt), base, target))
     print(f"controller held-out L1 {before:.4f} -> {after:.4f}")
     assert after < 0.4 * before

@@ -35,45 +35,50 @@ def _mode_distance(x, coarse):
     return float(jnp.mean(jnp.min(d, axis=2)))
 
 
-def test_adaln_zero_block_is_identity_at_init():
-    block = AdaLNZeroBlock(num_heads=2)
-    kx, kc, kk, ki = jax.random.split(jax.random.key(0), 4)
-    x = 3.0 * jax.random.normal(kx, (2, 3, 5, 16))
-    cond = jax.random.normal(kc, (2, 3, 16))
-    ctx = jax.random.normal(kk, (2, 7, 16))
-    params = block.init(ki, x, cond, ctx)
-    np.testing.assert_array_equal(np.asarray(block.apply(params, x, cond, ctx)), np.asarray(x))
+@pytest.fixture(scope="module")
+def toy_model_and_init():
+    model = FineDiT(TOY)
+    x, coarse, ctx = _toy_batch(jax.random.key(0), 2)
+    return model, jax.jit(model.init)(jax.random.key(1), x, jnp.ones(2), coarse, ctx)
+
+
+def test_adaln_zero_block_is_identity_at_init(toy_model_and_init):
+    _, params = toy_model_and_init
+    block = AdaLNZeroBlock(num_heads=TOY.num_heads)
+    block_params = {"params": params["params"]["block_0"]}  # a freshly initialised block of the model
+    kx, kc, kk = jax.random.split(jax.random.key(0), 3)
+    x = 3.0 * jax.random.normal(kx, (2, 3, 5, TOY.width))
+    cond = jax.random.normal(kc, (2, 3, TOY.width))
+    ctx = jax.random.normal(kk, (2, 7, TOY.width))
+    apply = jax.jit(block.apply)
+    np.testing.assert_array_equal(np.asarray(apply(block_params, x, cond, ctx)), np.asarray(x))
     # ...and it is not the identity once the modulation is non-zero (so the check above means something).
-    bumped = jax.tree_util.tree_map(lambda p: p + 0.1, params)
-    assert not np.allclose(block.apply(bumped, x, cond, ctx), x)
+    bumped = jax.tree_util.tree_map(lambda p: p + 0.1, block_params)
+    assert not np.allclose(apply(bumped, x, cond, ctx), x)
 
 
-def test_dit_velocity_zero_at_init_and_depends_on_inputs_after_perturbation():
-    cfg = DIT_PRESETS["tiny"]
-    model = FineDiT(cfg)
-    x, t = jnp.ones((2, 3, cfg.num_patches, cfg.latent_dim)), jnp.array([0.2, 0.9])
-    coarse, ctx = jnp.ones((2, 3, cfg.latent_dim)), jnp.ones((2, 5, cfg.context_dim))
-    params = model.init(jax.random.key(0), x, t, coarse, ctx)
-    assert float(jnp.abs(model.apply(params, x, t, coarse, ctx)).max()) == 0.0
+def test_dit_velocity_zero_at_init_and_reads_the_context(toy_model_and_init):
+    model, params = toy_model_and_init
+    x, coarse, ctx = _toy_batch(jax.random.key(4), 2)
+    t = jnp.array([0.2, 0.9])
+    apply = jax.jit(model.apply)
+    assert float(jnp.abs(apply(params, x, t, coarse, ctx)).max()) == 0.0
     bumped = jax.tree_util.tree_map(lambda p: p + 0.05 * jax.random.normal(jax.random.key(1), p.shape), params)
-    v1 = model.apply(bumped, x, t, coarse, ctx)
-    v2 = model.apply(bumped, x, t, coarse, ctx.at[:, 0].set(jnp.linspace(-1.0, 1.0, cfg.context_dim)))
+    v1 = apply(bumped, x, t, coarse, ctx)
+    v2 = apply(bumped, x, t, coarse, ctx.at[:, 0].set(jnp.linspace(-1.0, 1.0, TOY.context_dim)))
     assert not np.allclose(v1, v2), "the velocity ignores the context tokens"
 
 
-def test_dit_rejects_mismatched_shapes():
-    cfg = DIT_PRESETS["tiny"]
-    model = FineDiT(cfg)
-    x = jnp.ones((1, 2, cfg.num_patches + 1, cfg.latent_dim))
+def test_dit_rejects_mismatched_shapes(toy_model_and_init):
+    model, params = toy_model_and_init
+    x = jnp.ones((1, 2, TOY.num_patches + 1, TOY.latent_dim))
     with pytest.raises(ValueError, match="num_patches"):
-        model.init(jax.random.key(0), x, jnp.ones(1), jnp.ones((1, 2, cfg.latent_dim)), jnp.ones((1, 2, cfg.context_dim)))
+        model.apply(params, x, jnp.ones(1), jnp.ones((1, 2, TOY.latent_dim)), jnp.ones((1, 2, TOY.context_dim)))
 
 
 @pytest.fixture(scope="module")
-def trained_toy_dit():
-    model = FineDiT(TOY)
-    x, coarse, ctx = _toy_batch(jax.random.key(0), 2)
-    params = model.init(jax.random.key(1), x, jnp.ones(2), coarse, ctx)
+def trained_toy_dit(toy_model_and_init):
+    model, params = toy_model_and_init
 
     def loss_fn(p, key):
         k_data, k_flow = jax.random.split(key)

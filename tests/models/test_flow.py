@@ -16,7 +16,7 @@ MODE_STD = 0.1
 
 
 def test_sample_time_range_and_beta_mean():
-    t = flow.sample_time(jax.random.key(0), (20000,))
+    t = jax.jit(flow.sample_time, static_argnums=1)(jax.random.key(0), (20000,))
     assert float(t.min()) >= 0.001 and float(t.max()) <= 1.0
     # Beta(1.5, 1) has mean 0.6: training leans toward the noisy end.
     assert abs(float(t.mean()) - (0.6 * 0.999 + 0.001)) < 0.01
@@ -64,7 +64,7 @@ def _mode_stats(samples):
 @pytest.fixture(scope="module")
 def trained_velocity():
     model = VelocityMLP()
-    params = model.init(jax.random.key(0), jnp.zeros((1, 2)), jnp.zeros((1,)))
+    params = jax.jit(model.init)(jax.random.key(0), jnp.zeros((1, 2)), jnp.zeros((1,)))
 
     def loss_fn(p, key):
         kx, kn, kt = jax.random.split(key, 3)
@@ -73,7 +73,7 @@ def trained_velocity():
         t = flow.sample_time(kt, (x.shape[0],))
         return flow.flow_loss(model.apply(p, flow.interpolate(x, noise, t), t), x, noise)
 
-    params, losses = fit(loss_fn, params, steps=1500, lr=2e-3)
+    params, losses = fit(loss_fn, params, steps=1000, lr=2e-3)
     return model, params, np.asarray(losses)
 
 

@@ -48,20 +48,20 @@ def test_selective_scan_matches_naive_recurrence(impl):
 def encoder():
     model = TacMambaEncoder(CFG)
     history = jax.random.normal(jax.random.key(1), (2, 9, CFG.num_pads, CFG.latent_dim))
-    return model, model.init(jax.random.key(2), history), history
+    return model, jax.jit(model.init)(jax.random.key(2), history), history
 
 
 def test_history_encoder_is_causal_and_order_dependent(encoder):
     model, params, history = encoder
-    seq = model.apply(params, history, method=TacMambaEncoder.sequence)
-    changed_future = history.at[:, 6:].set(5.0)
-    seq2 = model.apply(params, changed_future, method=TacMambaEncoder.sequence)
+    sequence = jax.jit(lambda h: model.apply(params, h, method=TacMambaEncoder.sequence))
+    seq, seq2 = sequence(history), sequence(history.at[:, 6:].set(5.0))
     np.testing.assert_array_equal(seq[:, :6], seq2[:, :6])  # steps before the change are untouched
     assert not np.allclose(seq[:, 6:], seq2[:, 6:])
-    prompt = model.apply(params, history)
+    encode = jax.jit(lambda h: model.apply(params, h))
+    prompt = encode(history)
     assert prompt.shape == (2, CFG.n_prompt, CFG.d_out)
-    assert not np.allclose(prompt, model.apply(params, history[:, ::-1]))  # order matters, not just the set
-    assert not np.allclose(prompt, model.apply(params, history.at[:, 0].set(0.0)))  # the oldest frame counts
+    assert not np.allclose(prompt, encode(history[:, ::-1]))  # order matters, not just the set
+    assert not np.allclose(prompt, encode(history.at[:, 0].set(0.0)))  # the oldest frame counts
 
 
 def test_streaming_steps_match_parallel_pass(encoder):
@@ -70,13 +70,15 @@ def test_streaming_steps_match_parallel_pass(encoder):
     step = jax.jit(lambda f, s: model.apply(params, f, s, method=TacMambaEncoder.step))
     for t in range(history.shape[1]):
         prompt, state = step(history[:, t], state)
-    np.testing.assert_allclose(prompt, model.apply(params, history), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(prompt, jax.jit(model.apply)(params, history), rtol=1e-5, atol=1e-5)
 
 
 def test_associative_and_sequential_encoders_agree(encoder):
     _, params, history = encoder
     assoc = TacMambaEncoder(dataclasses.replace(CFG, scan_impl="associative"))
-    np.testing.assert_allclose(assoc.apply(params, history), TacMambaEncoder(CFG).apply(params, history), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        jax.jit(assoc.apply)(params, history), jax.jit(TacMambaEncoder(CFG).apply)(params, history), rtol=1e-5, atol=1e-5
+    )
 
 
 def test_bad_history_shape_is_named(encoder):

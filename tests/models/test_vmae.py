@@ -28,11 +28,11 @@ CFG = VMAE_PRESETS["tiny"]  # 24x32 fields, 12 patches of 8x8 per pad, 3 masked
 def model_and_params():
     model = TactileVMAE(CFG)
     fields = vmae.synthetic_tactile_fields(jax.random.key(0), 2, CFG.image_hw)
-    return model, model.init(jax.random.key(1), fields, jax.random.key(2))
+    return model, jax.jit(model.init)(jax.random.key(1), fields, jax.random.key(2))
 
 
 def test_synthetic_fields_have_contact_structure():
-    f = vmae.synthetic_tactile_fields(jax.random.key(0), 64, (24, 32))
+    f = jax.jit(vmae.synthetic_tactile_fields, static_argnums=(1, 2))(jax.random.key(0), 64, (24, 32))
     assert f.shape == (64, 2, 24, 32, 3)
     normal = f[..., 0]
     assert float(normal.min()) >= 0.0 and float(normal.max()) > 0.5
@@ -45,14 +45,17 @@ def test_encode_outputs_and_pad_embedding(model_and_params):
     model, params = model_and_params
     field = vmae.synthetic_tactile_fields(jax.random.key(3), 1, CFG.image_hw)[:, :1]
     same_on_both = jnp.concatenate([field, field], axis=1)
-    out = model.apply(params, same_on_both, method=TactileVMAE.encode)
+    encode = jax.jit(lambda f: model.apply(params, f, method=TactileVMAE.encode))
+    out = encode(same_on_both)
     p = vmae.num_patches(CFG)
     assert out["patch_latents"].shape == (1, 2, p, CFG.latent_dim)
     assert out["global_latent"].shape == (1, 2, CFG.latent_dim)
     np.testing.assert_array_equal(out["patch_latents"], out["patch_mean"])  # eval mode: the mean
     # Shared weights, but the learned pad embedding tells the pads apart.
     assert not np.allclose(out["global_latent"][:, 0], out["global_latent"][:, 1])
-    sampled = model.apply(params, same_on_both, train=True, rng=jax.random.key(4), method=TactileVMAE.encode)
+    sampled = jax.jit(lambda f, k: model.apply(params, f, train=True, rng=k, method=TactileVMAE.encode))(
+        same_on_both, jax.random.key(4)
+    )
     assert not np.allclose(sampled["patch_latents"], out["patch_mean"])
     with pytest.raises(ValueError, match="rng"):
         model.apply(params, same_on_both, train=True, method=TactileVMAE.encode)
@@ -79,29 +82,35 @@ def reference_fields():
     return vmae.synthetic_tactile_fields(jax.random.key(100), 1024, CFG.image_hw)
 
 
-def _standardise(fields, reference):
-    return (fields - reference.mean(axis=(0, 1, 2, 3))) / reference.std(axis=(0, 1, 2, 3))
+@pytest.fixture(scope="module")
+def channel_stats(reference_fields):
+    """Per-channel mean / std, computed once outside any jit (so no big array becomes a jit constant)."""
+    return reference_fields.mean(axis=(0, 1, 2, 3)), reference_fields.std(axis=(0, 1, 2, 3))
+
+
+def _standardise(fields, stats):
+    return (fields - stats[0]) / stats[1]
 
 
 @pytest.fixture(scope="module")
-def trained(model_and_params, reference_fields):
+def trained(model_and_params, channel_stats):
     model, params = model_and_params
 
     def loss_fn(p, key):
         k_data, k_loss = jax.random.split(key)
-        fields = _standardise(vmae.synthetic_tactile_fields(k_data, 32, CFG.image_hw), reference_fields)
+        fields = _standardise(vmae.synthetic_tactile_fields(k_data, 32, CFG.image_hw), channel_stats)
         return model.apply(p, fields, k_loss, method=TactileVMAE.pretrain_loss)[0]
 
     params, losses = fit(loss_fn, params, steps=400, lr=2e-3)
     return params, np.asarray(losses)
 
 
-def test_vmae_reconstructs_heldout_fields_better_than_mean_field(model_and_params, trained, reference_fields):
+def test_vmae_reconstructs_heldout_fields_better_than_mean_field(model_and_params, trained, reference_fields, channel_stats):
     model, _ = model_and_params
     params, losses = trained
     assert losses[-50:].mean() < 0.7 * losses[:20].mean()
-    mean_field = _standardise(reference_fields, reference_fields).mean(axis=0, keepdims=True)
-    heldout = _standardise(vmae.synthetic_tactile_fields(jax.random.key(200), 256, CFG.image_hw), reference_fields)
+    mean_field = _standardise(reference_fields, channel_stats).mean(axis=0, keepdims=True)
+    heldout = _standardise(vmae.synthetic_tactile_fields(jax.random.key(200), 256, CFG.image_hw), channel_stats)
     perm = model.random_perm(jax.random.key(300), heldout.shape[0])
     pred, _ = jax.jit(lambda f, pm: model.apply(params, f, pm, method=TactileVMAE.masked_reconstruct))(heldout, perm)
     target = patchify(heldout, CFG.patch_size)

@@ -38,6 +38,8 @@ def test_manifest_describes_every_file_platform_and_rate(artifact_dir):
     # The symbolic batch lowers for these functions; the manifest says so with a symbolic shape.
     assert chunk["batchN"]["outputs"][0]["shape"] == ["b", 15, 8]
     assert m["functions"]["controller"]["variants"]["batchN"]["inputs"][0]["shape"][0] == "b"
+    assert m["functions"]["controller"]["variants"]["batch1"]["outputs"] == [
+        {"name": "action", "shape": [1, 8], "dtype": "float32"}]
     # Params are arguments, not constants: the serialised function is much smaller than its weights would be
     # if they were baked in, and every weight is in the params file.
     n = m["functions"]["chunk"]["n_params"]
@@ -151,18 +153,46 @@ def test_export_refuses_to_overwrite_silently(selftest_pf, artifact_dir):
         export_policy(selftest_pf, artifact_dir)
 
 
-def test_export_from_checkpoint_names_the_missing_model_factory(tmp_path):
-    try:
-        from unitac_jax.models import inference
-        ready = hasattr(inference, "make_policy_functions")
-    except ImportError:
-        ready = False
-    if ready:
-        pytest.skip("the model factory exists: covered by the end-to-end checkpoint export test")
-    with pytest.raises(NotImplementedError, match="make_policy_functions"):
-        export_from_checkpoint(str(tmp_path), str(tmp_path / "out"))
-    from unitac_jax.export.__main__ import main  # the CLI takes the same path
+def test_symbolic_batch_that_does_not_lower_is_recorded_and_batch1_still_served(tmp_path):
+    import jax.numpy as jnp
 
-    with pytest.raises(NotImplementedError, match="make_policy_functions"):
-        main(["--checkpoint", str(tmp_path), "--out", str(tmp_path / "out")])
-    assert not (tmp_path / "out").exists()  # nothing half-written
+    from unitac_jax.export import PolicyFunctions
+    from unitac_jax.schema import ACTION_DIM
+
+    spec = ObsSpec(image_hw=(8, 8), tactile_hw=(4, 4))
+
+    def chunk_fn(params, obs, ids, rng):
+        b = obs["proprio"].shape[0]
+        if b >= 2:  # a Python branch on the batch size: undecidable for a symbolic batch
+            raise AssertionError("unreachable at batch 1")
+        actions = jnp.broadcast_to(obs["proprio"][:, None, :ACTION_DIM] * params["w"], (b, 15, ACTION_DIM))
+        return {"actions": actions, "future_latents": jnp.zeros((b, 12, 32), jnp.float32) + ids[:, :1].astype(jnp.float32)}
+
+    def controller_fn(params, base_chunk, latents, tactile, step_idx):
+        return jnp.take_along_axis(base_chunk, step_idx[:, None, None], axis=1)[:, 0] + params["b"]
+
+    pf = PolicyFunctions(chunk_fn, controller_fn, {"w": jnp.full((ACTION_DIM,), 2.0)}, {"b": jnp.ones((ACTION_DIM,))},
+                         {}, spec, action_horizon=15, tactile_horizon=12, instruction_len=4, model_name="branchy")
+    manifest = export_policy(pf, str(tmp_path / "a"), platforms=("cpu",))
+    assert "InconclusiveDimensionOperation" in manifest["functions"]["chunk"]["variants"]["batchN"]["error"]
+    assert manifest["functions"]["controller"]["variants"]["batchN"]["batch"] == "b"
+    policy = load_artifact(str(tmp_path / "a"))
+    assert not policy.has_symbolic_batch
+    ex = policy.example_inputs(1)
+    out = policy.chunk(ex["obs"], ex["instruction_ids"], ex["rng"])
+    np.testing.assert_allclose(out["actions"][0, 3], ex["obs"]["proprio"][0, :ACTION_DIM] * 2.0, rtol=1e-6)
+    ex3 = policy.example_inputs(3)
+    with pytest.raises(SchemaError, match="batch 3 needs the symbolic-batch export.*InconclusiveDimensionOperation"):
+        policy.chunk(ex3["obs"], ex3["instruction_ids"], ex3["rng"])
+    # The controller's symbolic export did lower, so it serves any batch.
+    act = policy.control(np.ones((3, 15, 8)), np.zeros((3, 12, 32)), ex3["obs"]["tactile"], np.array([0, 1, 2]))
+    np.testing.assert_allclose(act, np.full((3, 8), 2.0))
+
+
+def test_artefact_from_a_newer_jax_in_the_window_loads_with_a_warning_or_is_refused_when_strict(copy_of):
+    d = copy_of()
+    _rewrite_manifest(d, lambda m: m["exported_by"].update(jax="0.11.99"))
+    assert any("forward compatibility" in w for w in load_artifact(d).warnings)
+    with pytest.raises(ArtifactError, match="newer than this jax") as e:
+        load_artifact(d, strict=True)
+    assert e.value.check == "jax version"

@@ -226,7 +226,7 @@ def test_sim_robot_session_logs_a_complete_episode(tmp_path):
                            robot=robot, extra_meta={"source_robot": "sim"})
     report = run_control_loop(policy, robot, IDS, LoopConfig(duration_s=1.0, realtime=False), logger=logger)
     logger.close()
-    assert report.ticks == 30 and robot.steps == 30
+    assert report.ticks == 30 and robot.steps == 30 and report.nonfinite_observations == 0
     ep, meta = mcap_io.read_episode(logger.paths[0])
     assert ep.action.shape == (30, 8) and ep.labels is not None and ep.pad_wrench.shape == (30, 2, 3)
     from unitac_jax.data.episode import control_times_ns

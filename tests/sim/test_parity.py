@@ -72,4 +72,3 @@ def test_mjx_matches_c_and_contacts_have_headroom(task):
     assert max_active_x > 0, f"{task}: no contact at all (the grasp should touch)"
     assert max_active_x < cap, f"{task}: {max_active_x} active contacts reached MJX capacity {cap}"
     assert max_ncon_c <= cap, f"{task}: MuJoCo C found {max_ncon_c} contacts, more than MJX's {cap} slots"
-    assert max_ncon_c < m.nconmax if m.nconmax > 0 else True

@@ -211,6 +211,34 @@ def test_line_contact_from_a_capsule_is_elongated(box):
         assert abs((w * vv).sum() / w.sum() - axis_v) < 0.5 * (2 * sc.PAD_HALF[1] / CFG.height)
         # a rounded indenter presses deeper with force (peak grows, not only the area)
         assert normal.max() > 1.2 * box["fields"][light, p, ..., 0].max()
+        # the Newton solve carries the whole load on a curved indenter too
+        area = np.prod(2 * np.asarray(sc.PAD_HALF[:2]) / np.array([CFG.width, CFG.height]))
+        for i in (light, firm):
+            volume = box["fields"][i, p, ..., 0].sum() * 1e-3 * area
+            assert volume == pytest.approx(box["wrenches"][i, p, 2] * CFG.thickness / CFG.stiffness, rel=0.03)
+
+
+def test_coarser_solve_grid_spreads_onto_the_output_grid(box):
+    """The solve grid is mapped onto the output grid with the same load in the same place, and the default
+    2x supersampling is converged: a 4x solve (the reference) changes the field by little."""
+    cfg = dataclasses.replace(CFG, solve_scale=2 * CFG.solve_scale)
+    i = NAMES.index("pull_y")
+    fine = np.asarray(jax.jit(lambda d, k: tactile.tactile_fields(cfg, box["mx"], d, box["ids"]["pads"], k))(
+        _state(box["ds"], i), box["keys"][i]))
+    coarse = box["fields"][i]
+    uu, vv = _taxel_grid(np.asarray(sc.PAD_HALF))
+    for p in range(2):
+        for c in range(3):
+            assert coarse[p, ..., c].sum() == pytest.approx(fine[p, ..., c].sum(), rel=0.05, abs=1.0)
+        w_c, w_f = (np.where(_footprint(f[p, ..., 0]), f[p, ..., 0], 0.0) for f in (coarse, fine))
+        for grid in (uu, vv):
+            assert abs((w_c * grid).sum() / w_c.sum() - (w_f * grid).sum() / w_f.sum()) < 5e-4
+        diff = np.abs(coarse[p, ..., 0] - fine[p, ..., 0])
+        assert diff.max() < 0.2 * fine[p, ..., 0].max()  # at the imprint's edges
+        assert diff.sum() < 0.12 * np.abs(fine[p, ..., 0]).sum()
+    with pytest.raises(ConfigError, match="spread"):
+        tactile.tactile_fields(dataclasses.replace(cfg, spread=0.0), box["mx"], _state(box["ds"], i), box["ids"]["pads"], box["keys"][i])
+    tactile.tactile_fields(dataclasses.replace(cfg, spread=0.0, solve_scale=1.0), box["mx"], _state(box["ds"], i), box["ids"]["pads"], box["keys"][i])
 
 
 def test_jit_vmap_batch_matches_unbatched_and_batched_models(box):

@@ -58,7 +58,7 @@ from mcap.stream_reader import StreamReader
 
 from unitac_jax import __version__
 from unitac_jax.data import episode as ep_lib
-from unitac_jax.data.episode import Episode, EpisodeBatch, EpisodeError, EpisodeMeta, Labels
+from unitac_jax.data.episode import Episode, EpisodeBatch, EpisodeError, EpisodeMeta
 from unitac_jax.data.tcot import render_tcot_episode
 from unitac_jax.schema import CAMERAS, DOMINANT_MODALITIES, INTENSITIES, PADS, SLIP_RISKS, STAGES, TACTILE_CHANNELS, ObsSpec
 
@@ -303,10 +303,10 @@ def _encode_topic(topic: str, ep: Episode, ts: list[str], tcot: Sequence[str] | 
 class _EpisodeWriter:
     """A lean MCAP writer for whole topics at a time (spec-conformant: chunked, indexed, CRCs everywhere).
 
-    mcap's Writer spends ~40 µs of Python per message; here the message records of a chunk are built
-    with one struct.pack each and joined once, so the cost per message is the payload itself. Records
-    other than messages are serialised by mcap's own record classes. Each chunk holds one topic, so a
-    topic-subset read decompresses only that topic's chunks.
+    Message records of a chunk are built with one struct.pack each and joined once (4.1 µs of CPU per
+    message against 6.7 µs for mcap's Writer); records other than messages are serialised by mcap's own
+    record classes. Each chunk holds one topic, so a topic-subset read decompresses only that topic's
+    chunks; the zstd level is selectable; the data-section CRC is written.
     """
 
     def __init__(self, stream: Any, compression: str, chunk_size: int, zstd_level: int):

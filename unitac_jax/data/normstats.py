@@ -37,6 +37,7 @@ FIELD_DIMS = {"proprio": PROPRIO_DIM, "action": ACTION_DIM, "tactile": len(TACTI
 FIELD_NAMES = {"proprio": ep_lib.PROPRIO_NAMES, "action": ep_lib.ACTION_NAMES, "tactile": TACTILE_CHANNELS}
 MODES = ("zscore", "quantile")
 _BLOCK = 1 << 18  # rows per histogram update block (bounds float64 temporaries)
+_MIN_EXP = -1000  # finest lattice: 2^-e stays a finite double
 
 
 class NormStatsError(ValueError):
@@ -55,7 +56,7 @@ class RunningStats:
         self.m2 = np.zeros(dim)
         self.min = np.full(dim, np.inf)
         self.max = np.full(dim, -np.inf)
-        self.exp = np.full(dim, -1075, np.int64)  # lattice exponent per dim (bin width 2^exp)
+        self.exp = np.full(dim, _MIN_EXP, np.int64)  # lattice exponent per dim (bin width 2^exp)
         self.k0 = np.zeros(dim, np.int64)  # lattice index of bin 0
         self.counts = np.zeros((dim, bins), np.int64)
 
@@ -73,9 +74,9 @@ class RunningStats:
     def _fit_exponent(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         """Smallest e ≥ current whose B-bin window holds [lo, hi] (and whose indices fit int64)."""
         mag = np.maximum(np.abs(lo), np.abs(hi))
-        floor_e = np.where(mag > 0, np.floor(np.log2(np.where(mag > 0, mag, 1.0))).astype(np.int64) - 52, -1074)
+        floor_e = np.where(mag > 0, np.floor(np.log2(np.where(mag > 0, mag, 1.0))).astype(np.int64) - 52, _MIN_EXP)
         span = hi - lo
-        guess = np.where(span > 0, np.floor(np.log2(np.where(span > 0, span, 1.0) / self.bins)).astype(np.int64), -1074)
+        guess = np.where(span > 0, np.floor(np.log2(np.where(span > 0, span, 1.0) / self.bins)).astype(np.int64), _MIN_EXP)
         e = np.maximum.reduce([self.exp, floor_e, guess])
         while True:
             width = np.ldexp(1.0, e)
@@ -96,12 +97,13 @@ class RunningStats:
                 self.counts[d] = row
         self.exp, self.k0 = new_exp, new_k0
 
-    def _add_histogram(self, x: np.ndarray) -> None:
-        width = np.ldexp(1.0, self.exp)
-        idx = np.floor(x / width).astype(np.int64) - self.k0
+    def _add_histogram(self, xt: np.ndarray) -> None:
+        """xt: [dim, n] float64. Scaling by 2^-e is exact, so a value's bin never depends on batching."""
+        idx = np.floor(xt * np.ldexp(1.0, -self.exp)[:, None]).astype(np.int64)
+        idx -= self.k0[:, None]
         np.clip(idx, 0, self.bins - 1, out=idx)
-        flat = (idx + np.arange(self.dim) * self.bins).ravel()
-        self.counts += np.bincount(flat, minlength=self.dim * self.bins).reshape(self.dim, self.bins)
+        idx += (np.arange(self.dim) * self.bins)[:, None]
+        self.counts += np.bincount(idx.ravel(), minlength=self.dim * self.bins).reshape(self.dim, self.bins)
 
     # -- public --------------------------------------------------------------------------------
     def update(self, x: Any, where: str = "values") -> "RunningStats":
@@ -109,17 +111,21 @@ class RunningStats:
         if x.ndim != 2 or x.shape[1] != self.dim:
             raise NormStatsError(f"{where}: expected values of shape [n, {self.dim}], got {x.shape}")
         for start in range(0, x.shape[0], _BLOCK):
-            block = x[start : start + _BLOCK].astype(np.float64)
-            if block.shape[0] == 0:
+            # [dim, n] contiguous float64: every reduction runs along the fast axis
+            xt = np.ascontiguousarray(x[start : start + _BLOCK].T, dtype=np.float64)
+            n = xt.shape[1]
+            if n == 0:
                 continue
-            if not np.isfinite(block).all():
+            lo, hi = xt.min(axis=1), xt.max(axis=1)
+            if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
                 raise NormStatsError(f"{where}: non-finite values; statistics need finite data")
-            lo, hi = block.min(axis=0), block.max(axis=0)
-            self._merge_moments(block.shape[0], block.mean(axis=0), ((block - block.mean(axis=0)) ** 2).sum(axis=0))
+            mean = xt.sum(axis=1) / n
+            centred = xt - mean[:, None]
+            self._merge_moments(n, mean, np.einsum("ij,ij->i", centred, centred))
             self.min, self.max = np.minimum(self.min, lo), np.maximum(self.max, hi)
             new_exp = self._fit_exponent(self.min, self.max)
             self._rebin(new_exp, np.floor(self.min / np.ldexp(1.0, new_exp)).astype(np.int64))
-            self._add_histogram(block)
+            self._add_histogram(xt)
         return self
 
     def merge(self, other: "RunningStats") -> "RunningStats":

@@ -95,12 +95,13 @@ def _input_specs(pf: PolicyFunctions, batch: Any) -> dict[str, dict[str, jax.Sha
     }
 
 
+def _dims(shape) -> list:
+    return [d if isinstance(d, int) else str(d) for d in shape]  # symbolic dims as their name, e.g. "b"
+
+
 def _describe(tree: Any) -> list[dict]:
-    out = []
-    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
-        out.append({"name": _keystr(path), "shape": [d if isinstance(d, int) else str(d) for d in leaf.shape],
-                    "dtype": jnp.dtype(leaf.dtype).name})
-    return out
+    return [{"name": _keystr(path), "shape": _dims(leaf.shape), "dtype": jnp.dtype(leaf.dtype).name}
+            for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]]
 
 
 def _flat_wrappers(pf: PolicyFunctions):
@@ -208,7 +209,7 @@ def export_policy(pf: PolicyFunctions, out_dir: str, platforms: Sequence[str] = 
                 "batch": batch if isinstance(batch, int) else str(batch),
                 "inputs": _describe(in_specs),
                 "outputs": _describe(jax.tree_util.tree_unflatten(exp.out_tree, exp.out_avals)) if name == "chunk"
-                else [{"name": "action", "shape": [str(d) for d in exp.out_avals[0].shape],
+                else [{"name": "action", "shape": _dims(exp.out_avals[0].shape),
                        "dtype": jnp.dtype(exp.out_avals[0].dtype).name}],
                 "export_check_max_abs_diff": diff,
             }
@@ -296,27 +297,16 @@ def export_from_checkpoint(checkpoint_dir: str, out_dir: str, step: int | None =
                            platforms: Sequence[str] = DEFAULT_PLATFORMS, overwrite: bool = False) -> dict:
     """Checkpoint (unitac_jax.training's Orbax layout) -> artefact, through the model side's factory.
 
-    Contract with the model side: ``unitac_jax.models.inference.make_policy_functions(config, params,
+    Contract with the model side: ``unitac_jax.export.model_policy.make_policy_functions(config, params,
     norm_stats) -> PolicyFunctions``, where ``config`` is the checkpoint's ``config`` asset (the JSON dict
     training saved), ``params`` its ``params`` item restored as saved (nested dicts of arrays), and
     ``norm_stats`` its ``norm_stats`` asset. The returned functions take and return raw units
     (see policy_fns.py: normalisation inside, statistics as arrays in the params).
     """
-    try:
-        from unitac_jax.models import inference
-    except ImportError as e:
-        inference, reason = None, f"unitac_jax.models.inference cannot be imported ({e})"
-    else:
-        reason = "unitac_jax.models.inference has no make_policy_functions"
-    if inference is None or not hasattr(inference, "make_policy_functions"):
-        raise NotImplementedError(
-            "export from a checkpoint needs the model-side factory unitac_jax.models.inference."
-            "make_policy_functions(config, params, norm_stats) -> unitac_jax.export.PolicyFunctions, which the "
-            f"models part has not provided yet: {reason}. export_policy(policy_fns, out_dir) works for any "
-            "PolicyFunctions already."
-        )
+    from unitac_jax.export.model_policy import make_policy_functions
+
     config, params, norm_stats = restore_for_export(checkpoint_dir, step)
-    pf = inference.make_policy_functions(config, params, norm_stats)
+    pf = make_policy_functions(config, params, norm_stats)
     if not isinstance(pf, PolicyFunctions):
         raise TypeError(f"make_policy_functions returned {type(pf).__name__}, expected PolicyFunctions")
     return export_policy(pf, out_dir, platforms=platforms, overwrite=overwrite)

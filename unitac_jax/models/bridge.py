@@ -150,10 +150,11 @@ def init_bridge(cfg: BridgeConfig, key: jax.Array, batch: int = 1):
     model = make_bridge(cfg)
     x0 = jnp.zeros((batch, cfg.horizon, cfg.action_dim), jnp.float32)
     force = jnp.zeros((batch, cfg.force_dim), jnp.float32)
+    init = jax.jit(model.init)
     if cfg.kind == "interpolant":
-        params = model.init(key, x0, jnp.zeros((batch,), jnp.float32), x0, force)
+        params = init(key, x0, jnp.zeros((batch,), jnp.float32), x0, force)
     else:
-        params = model.init(key, x0, force)
+        params = init(key, x0, force)
     return model, params
 
 

@@ -61,10 +61,12 @@ def _tiny() -> UniTacVLAConfig:
         vlm=GEMMA_PRESETS["tiny"], action_expert=GEMMA_PRESETS["tiny_action"], vision=SIGLIP_PRESETS["tiny"],
         text_vocab_size=128, queries_per_step=4, tactile_horizon=2, action_horizon=4, action_dim=ACTION_DIM,
     )
+    # One block per python-looped part keeps the compile of a full stage-1 step short on a 2-core CI box.
+    one_block = lambda cfg: dataclasses.replace(cfg, depth=1)  # noqa: E731
     return _assemble(
-        backbone, VMAE_PRESETS["tiny"], QWEN3_PRESETS["tiny"], DIT_PRESETS["tiny"], CONTROLLER_PRESETS["tiny"],
-        SSM_PRESETS["tiny"], image_hw=(16, 16), coarse_hidden=32, instruction_len=6, tcot_len=8, history_len=3,
-        tcot_max_new_tokens=4,
+        backbone, one_block(VMAE_PRESETS["tiny"]), QWEN3_PRESETS["tiny"], one_block(DIT_PRESETS["tiny"]),
+        one_block(CONTROLLER_PRESETS["tiny"]), SSM_PRESETS["tiny"], image_hw=(16, 16), coarse_hidden=32,
+        instruction_len=6, tcot_len=8, history_len=3, tcot_max_new_tokens=4,
     )
 
 

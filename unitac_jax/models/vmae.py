@@ -206,6 +206,7 @@ class TactileVMAE(nn.Module):
             out["global_latent"] = out["global_mean"]
         return out
 
+    @nn.nowrap
     def random_perm(self, rng: jax.Array, batch: int) -> jax.Array:
         """An independent random patch permutation per (sample, pad): [B, pads, P] int32."""
         noise = jax.random.uniform(rng, (batch, self.cfg.num_pads, num_patches(self.cfg)))

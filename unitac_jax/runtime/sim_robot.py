@@ -55,8 +55,10 @@ class SimRobot:
             return state, carry, ext
 
         self._reset = jax.jit(reset)
-        self._step = jax.jit(step)
         self.reset(seed)
+        # Compiled ahead of time so the first control tick does not pay for it (tens of seconds on a CPU).
+        action_spec = jax.ShapeDtypeStruct((8,), jnp.float32)
+        self._step = jax.jit(step).lower(self._state, self._carry, action_spec).compile()
 
     def reset(self, seed: int) -> None:
         self._state, self._carry, self._extras = self._reset(jax.random.PRNGKey(seed))
@@ -69,7 +71,7 @@ class SimRobot:
         action = np.asarray(action, np.float32)
         if action.shape != (8,):
             raise ValueError(f"SimRobot.send_joint_targets: action has shape {action.shape}, expected (8,)")
-        self._state, self._carry, self._extras = self._step(self._state, self._carry, action)
+        self._state, self._carry, self._extras = self._step(self._state, self._carry, jnp.asarray(action))
         jax.block_until_ready(self._state.obs)  # the step's cost belongs to this call, not the next read
         self.steps += 1
 

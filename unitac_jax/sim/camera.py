@@ -51,10 +51,11 @@ _DEFAULT_GEOM_RGBA = (0.5, 0.5, 0.5, 1.0)
 
 
 # ----------------------------------------------------------------------------------------------------
-# Ray / primitive intersection, all in the geom's local frame.
-# Every function takes p, v [..., G, 3] (ray origin and direction in the local frame of each of G geoms)
-# and size [G, 3]; it returns t [..., G] (first intersection at t >= 0 along v, inf for none) and the
-# outward unit normal at that point in the local frame [..., G, 3].
+# Ray / primitive intersection, all in the geom's local frame, written structure-of-arrays: a vector is a
+# tuple (x, y, z) of arrays [..., G] (G geoms), so that every step is a plain elementwise op (no scatters,
+# no reductions over a minor axis of 3, which are slow on CPU). Every function takes the ray origin p and
+# direction v in each geom's frame and the geom sizes (s0, s1, s2), each [G]; it returns t [..., G] (the
+# first intersection at t >= 0 along v, inf for none) and the outward unit normal there, local frame.
 # ----------------------------------------------------------------------------------------------------
 
 
@@ -62,124 +63,142 @@ def _safe_div(a, b):
     return a / jnp.where(jnp.abs(b) < _EPS, jnp.where(b < 0, -_EPS, _EPS), b)
 
 
-def _first_root(a, b, c):
-    """Smallest t >= 0 with a t^2 + 2 b t + c = 0 (inf if none)."""
-    disc = b * b - a * c
-    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
-    ok = (disc >= 0) & (jnp.abs(a) > _EPS)
-    t0 = _safe_div(-b - sq, a)
-    t1 = _safe_div(-b + sq, a)
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _unit(a):
+    inv = 1.0 / jnp.maximum(jnp.sqrt(_dot(a, a)), _EPS)
+    return a[0] * inv, a[1] * inv, a[2] * inv
+
+
+def _hit(p, v, t):
+    tf = jnp.where(jnp.isfinite(t), t, 0.0)
+    return p[0] + tf * v[0], p[1] + tf * v[1], p[2] + tf * v[2]
+
+
+def _unit_sphere_roots(p, v):
+    """Both t with |p + t v| = 1 (p, v: tuples of 2 or 3 components, already scaled to the unit sphere).
+
+    Closest-approach form: solving from the point nearest the centre avoids the cancellation of the
+    textbook b^2 - ac when the sphere is small against its distance (float32).
+    """
+    a = sum(x * x for x in v)
+    tc = -_safe_div(sum(x * y for x, y in zip(p, v)), a)
+    h2 = 1.0 - sum((x + tc * y) ** 2 for x, y in zip(p, v))
+    half = jnp.sqrt(_safe_div(jnp.maximum(h2, 0.0), a))
+    return tc - half, tc + half, (h2 >= 0) & (a > _EPS)
+
+
+def _first_root(roots):
+    """Smallest of the roots that is >= 0 (inf if none)."""
+    t0, t1, ok = roots
     t = jnp.where(t0 >= 0, t0, jnp.where(t1 >= 0, t1, jnp.inf))
     return jnp.where(ok, t, jnp.inf)
 
 
-def _unit(x):
-    return x / jnp.maximum(jnp.linalg.norm(x, axis=-1, keepdims=True), _EPS)
-
-
-def _hit(p, v, t):
-    return p + jnp.where(jnp.isfinite(t), t, 0.0)[..., None] * v
-
-
 def _ray_plane(p, v, size):
     # One-sided, as in MuJoCo: only a ray travelling against the +z normal hits; size[:2] > 0 bounds it.
-    t = -_safe_div(p[..., 2], v[..., 2])
-    q = p[..., :2] + t[..., None] * v[..., :2]
-    inside = jnp.all((size[:, :2] <= 0) | (jnp.abs(q) <= size[:, :2]), axis=-1)
-    ok = (v[..., 2] < -_EPS) & (t >= 0) & inside
-    n = jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0], p.dtype), p.shape)
-    return jnp.where(ok, t, jnp.inf), n
+    t = -_safe_div(p[2], v[2])
+    qx, qy = p[0] + t * v[0], p[1] + t * v[1]
+    inside = ((size[0] <= 0) | (jnp.abs(qx) <= size[0])) & ((size[1] <= 0) | (jnp.abs(qy) <= size[1]))
+    ok = (v[2] < -_EPS) & (t >= 0) & inside
+    zero = jnp.zeros_like(t)
+    return jnp.where(ok, t, jnp.inf), (zero, zero, zero + 1.0)
 
 
 def _ray_sphere(p, v, size):
-    r = size[:, 0]
-    t = _first_root(jnp.sum(v * v, -1), jnp.sum(v * p, -1), jnp.sum(p * p, -1) - r * r)
+    r = size[0]
+    t = _first_root(_unit_sphere_roots(tuple(x / r for x in p), tuple(x / r for x in v)))
     return t, _unit(_hit(p, v, t))
 
 
 def _ray_ellipsoid(p, v, size):
-    s = 1.0 / jnp.maximum(size * size, _EPS)
-    t = _first_root(jnp.sum(s * v * v, -1), jnp.sum(s * v * p, -1), jnp.sum(s * p * p, -1) - 1.0)
-    return t, _unit(_hit(p, v, t) * s)
+    t = _first_root(_unit_sphere_roots(tuple(x / s for x, s in zip(p, size)), tuple(x / s for x, s in zip(v, size))))
+    q = _hit(p, v, t)
+    return t, _unit(tuple(x / (s * s) for x, s in zip(q, size)))
+
+
+def _side_root(p, v, r, h):
+    """Ray vs the round side of a z-axis cylinder of radius r, half-length h."""
+    t = _first_root(_unit_sphere_roots((p[0] / r, p[1] / r), (v[0] / r, v[1] / r)))
+    z = p[2] + jnp.where(jnp.isfinite(t), t, 0.0) * v[2]
+    return jnp.where(jnp.abs(z) <= h, t, jnp.inf)
 
 
 def _ray_capsule(p, v, size):
-    r, h = size[:, 0], size[:, 1]
-    t_side = _first_root(
-        jnp.sum(v[..., :2] ** 2, -1), jnp.sum(v[..., :2] * p[..., :2], -1), jnp.sum(p[..., :2] ** 2, -1) - r * r
-    )
-    z = p[..., 2] + jnp.where(jnp.isfinite(t_side), t_side, 0.0) * v[..., 2]
-    t = jnp.where(jnp.abs(z) <= h, t_side, jnp.inf)
-    for sign in (1.0, -1.0):
-        c = jnp.zeros_like(p).at[..., 2].set(sign * h)
-        q = p - c
-        a = jnp.sum(v * v, -1)
-        b = jnp.sum(v * q, -1)
-        cc = jnp.sum(q * q, -1) - r * r
-        disc = b * b - a * cc
-        sq = jnp.sqrt(jnp.maximum(disc, 0.0))
-        for root in (_safe_div(-b - sq, a), _safe_div(-b + sq, a)):
-            zc = p[..., 2] + root * v[..., 2]
-            ok = (disc >= 0) & (root >= 0) & (sign * zc >= h) & (root < t)
-            t = jnp.where(ok, root, t)
+    r, h = size[0], size[1]
+    t = _side_root(p, v, r, h)
+    vr = tuple(x / r for x in v)
+    for sign in (1.0, -1.0):  # the two hemispherical caps
+        t0, t1, ok = _unit_sphere_roots((p[0] / r, p[1] / r, (p[2] - sign * h) / r), vr)
+        for root in (t0, t1):
+            keep = ok & (root >= 0) & (sign * (p[2] + root * v[2]) >= h) & (root < t)
+            t = jnp.where(keep, root, t)
     q = _hit(p, v, t)
-    axis_pt = jnp.clip(q[..., 2], -h, h)
-    n = _unit(q - jnp.zeros_like(q).at[..., 2].set(axis_pt))
-    return t, n
+    return t, _unit((q[0], q[1], q[2] - jnp.clip(q[2], -h, h)))
 
 
 def _ray_cylinder(p, v, size):
-    r, h = size[:, 0], size[:, 1]
-    t_side = _first_root(
-        jnp.sum(v[..., :2] ** 2, -1), jnp.sum(v[..., :2] * p[..., :2], -1), jnp.sum(p[..., :2] ** 2, -1) - r * r
-    )
-    z = p[..., 2] + jnp.where(jnp.isfinite(t_side), t_side, 0.0) * v[..., 2]
-    t_side = jnp.where(jnp.abs(z) <= h, t_side, jnp.inf)
-    t, on_cap = t_side, jnp.zeros(t_side.shape, bool)
-    for sign in (1.0, -1.0):
-        tc = _safe_div(sign * h - p[..., 2], v[..., 2])
-        xy = p[..., :2] + tc[..., None] * v[..., :2]
-        ok = (tc >= 0) & (jnp.sum(xy * xy, -1) <= r * r) & (jnp.abs(v[..., 2]) > _EPS) & (tc < t)
-        t = jnp.where(ok, tc, t)
-        on_cap = jnp.where(ok, True, on_cap)
+    r, h = size[0], size[1]
+    t = _side_root(p, v, r, h)
+    on_cap = jnp.zeros(t.shape, bool)
+    for sign in (1.0, -1.0):  # the two flat caps
+        tc = _safe_div(sign * h - p[2], v[2])
+        x, y = p[0] + tc * v[0], p[1] + tc * v[1]
+        keep = (tc >= 0) & (x * x + y * y <= r * r) & (jnp.abs(v[2]) > _EPS) & (tc < t)
+        t = jnp.where(keep, tc, t)
+        on_cap = on_cap | keep
     q = _hit(p, v, t)
-    n_side = _unit(q.at[..., 2].set(0.0))
-    n_cap = jnp.zeros_like(q).at[..., 2].set(jnp.sign(q[..., 2]))
-    return t, jnp.where(on_cap[..., None], n_cap, n_side)
+    side = _unit((q[0], q[1], jnp.zeros_like(q[2])))
+    zero = jnp.zeros_like(t)
+    return t, tuple(jnp.where(on_cap, c, s) for c, s in zip((zero, zero, jnp.sign(q[2])), side))
 
 
 def _ray_box(p, v, size):
     # Slab method: the ray is inside the box between its latest slab entry and its earliest slab exit.
-    inv = _safe_div(1.0, v)
-    t_lo = (-size - p) * inv
-    t_hi = (size - p) * inv
-    t_in3, t_out3 = jnp.minimum(t_lo, t_hi), jnp.maximum(t_lo, t_hi)
-    t_in, t_out = jnp.max(t_in3, -1), jnp.min(t_out3, -1)
-    t = jnp.where(t_in >= 0, t_in, t_out)  # from inside, the exit point
+    t_in3, t_out3 = [], []
+    for i in range(3):
+        inv = _safe_div(1.0, v[i])
+        lo, hi = (-size[i] - p[i]) * inv, (size[i] - p[i]) * inv
+        t_in3.append(jnp.minimum(lo, hi))
+        t_out3.append(jnp.maximum(lo, hi))
+    t_in = jnp.maximum(jnp.maximum(t_in3[0], t_in3[1]), t_in3[2])
+    t_out = jnp.minimum(jnp.minimum(t_out3[0], t_out3[1]), t_out3[2])
+    inside = t_in < 0  # origin inside the box: the hit is the exit point
+    t = jnp.where(inside, t_out, t_in)
     t = jnp.where((t_in <= t_out) & (t_out >= 0), t, jnp.inf)
-    # normal: the face whose slab was crossed last on entry (first on exit)
-    axis = jnp.where((t_in >= 0)[..., None], jnp.argmax(t_in3, -1)[..., None], jnp.argmin(t_out3, -1)[..., None])
+    # normal: the face of the slab crossed last on entry (first on exit)
     q = _hit(p, v, t)
-    n = jax.nn.one_hot(axis[..., 0], 3, dtype=p.dtype) * jnp.sign(q)
-    return t, n
+    key = [jnp.where(inside, -t_out3[i], t_in3[i]) for i in range(3)]
+    is0 = (key[0] >= key[1]) & (key[0] >= key[2])
+    is1 = ~is0 & (key[1] >= key[2])
+    is2 = ~is0 & ~is1
+    return t, tuple(jnp.where(m, jnp.sign(q[i]), 0.0) for i, m in enumerate((is0, is1, is2)))
 
 
 def _ray_triangles(p, v, tris):
-    """p, v [..., 3]; tris [T, 3, 3] -> nearest t [...] and its face normal [..., 3] (Moller-Trumbore)."""
+    """One mesh: p, v tuples of [...]; tris [T, 3, 3] static -> nearest t [...] and its face normal."""
+    tris = np.asarray(tris, np.float64)
     v0, e1, e2 = tris[:, 0], tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]
-    pv = jnp.cross(v[..., None, :], e2)  # [..., T, 3]
-    det = jnp.sum(e1 * pv, -1)
+    nrm = np.cross(e1, e2)
+    nrm = nrm / np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-12)
+    c = lambda a, i: jnp.asarray(a[:, i], jnp.float32)  # [T] constants
+    P = tuple(x[..., None] for x in p)  # [..., 1]
+    V = tuple(x[..., None] for x in v)
+    E1, E2, V0 = [tuple(c(a, i) for i in range(3)) for a in (e1, e2, v0)]
+    pv = (V[1] * E2[2] - V[2] * E2[1], V[2] * E2[0] - V[0] * E2[2], V[0] * E2[1] - V[1] * E2[0])
+    det = _dot(E1, pv)
     inv = _safe_div(1.0, det)
-    tv = p[..., None, :] - v0
-    u = jnp.sum(tv * pv, -1) * inv
-    qv = jnp.cross(tv, e1)
-    w = jnp.sum(v[..., None, :] * qv, -1) * inv
-    t = jnp.sum(e2 * qv, -1) * inv
+    tv = (P[0] - V0[0], P[1] - V0[1], P[2] - V0[2])
+    u = _dot(tv, pv) * inv
+    qv = (tv[1] * E1[2] - tv[2] * E1[1], tv[2] * E1[0] - tv[0] * E1[2], tv[0] * E1[1] - tv[1] * E1[0])
+    w = _dot(V, qv) * inv
+    t = _dot(E2, qv) * inv
     ok = (jnp.abs(det) > 1e-12) & (u >= 0) & (w >= 0) & (u + w <= 1) & (t >= 0)
     t = jnp.where(ok, t, jnp.inf)
     best = jnp.argmin(t, axis=-1)
-    face_n = _unit(jnp.cross(e1, e2))  # [T, 3]
-    return jnp.min(t, axis=-1), face_n[best]
+    return jnp.min(t, axis=-1), tuple(jnp.asarray(nrm[:, i], jnp.float32)[best] for i in range(3))
 
 
 _PRIMITIVE_FNS = {
@@ -203,16 +222,17 @@ def raycast_geoms(m: mjx.Model, geom_ids: Sequence[int] | np.ndarray) -> np.ndar
 def geom_ray_distances(
     m: mjx.Model,
     d: mjx.Data,
-    origins: jax.Array,
-    dirs: jax.Array,
+    origins,
+    dirs,
     geom_ids: np.ndarray,
     with_normals: bool = False,
 ) -> tuple[jax.Array, Optional[jax.Array]]:
     """Distance along each ray to each candidate geom.
 
     Args:
-      origins, dirs: [..., 3] world-frame ray origins and directions (dirs need not be unit: t is in
-        units of |dir|).
+      origins, dirs: world-frame ray origins and directions, either arrays [..., 3] or (x, y, z) tuples
+        of arrays that broadcast together (e.g. one shared direction for a grid of parallel rays, which
+        is much cheaper). dirs need not be unit: t is in units of |dir|.
       geom_ids: static candidate geoms, as returned by `raycast_geoms` (types grouped, castable only).
       with_normals: also return the world-frame outward surface normal at each hit.
     Returns:
@@ -223,45 +243,44 @@ def geom_ray_distances(
     gtype = np.asarray(m.geom_type)[geom_ids]
     if np.any(np.diff(gtype) < 0) or not np.all(np.isin(gtype, _RAYCAST_TYPES)):
         raise ValueError("geom_ids must come from raycast_geoms(m, ...) (castable types, grouped by type)")
+    as_soa = lambda x: tuple(jnp.asarray(c)[..., None] for c in (x if isinstance(x, tuple) else (x[..., 0], x[..., 1], x[..., 2])))
+    o, r = as_soa(origins), as_soa(dirs)  # components [..., 1]
+    batch_shape = jnp.broadcast_shapes(*(c.shape[:-1] for c in o + r))
     ts, ns = [], []
     for typ in np.unique(gtype):
         ids = geom_ids[gtype == typ]
         xpos, xmat = d.geom_xpos[ids], d.geom_xmat[ids]  # [G, 3], [G, 3, 3]
-        # local = R^T (world - x): as row vectors, (world - x) @ R
-        p = jnp.einsum("...gk,gkj->...gj", origins[..., None, :] - xpos, xmat)
-        v = jnp.einsum("...k,gkj->...gj", dirs, xmat)
+        rel = tuple(o[k] - xpos[:, k] for k in range(3))
+        # world -> local: local_j = sum_k world_k R_kj
+        p = tuple(sum(rel[k] * xmat[:, k, j] for k in range(3)) for j in range(3))
+        v = tuple(sum(r[k] * xmat[:, k, j] for k in range(3)) for j in range(3))
         if typ == int(_GT.mjGEOM_MESH):
-            t_list, n_list = [], []
-            for j, gid in enumerate(ids):
-                tris = _mesh_triangles(m, int(gid))
-                tj, nj = _ray_triangles(p[..., j, :], v[..., j, :], tris)
-                t_list.append(tj)
-                n_list.append(nj)
-            t, n = jnp.stack(t_list, -1), jnp.stack(n_list, -2)
+            per_mesh = [_ray_triangles(tuple(x[..., j] for x in p), tuple(x[..., j] for x in v), _mesh_triangles(m, int(g)))
+                        for j, g in enumerate(ids)]
+            t = jnp.stack([jnp.broadcast_to(tm, batch_shape) for tm, _ in per_mesh], -1)
+            n = tuple(jnp.stack([jnp.broadcast_to(nm[i], batch_shape) for _, nm in per_mesh], -1) for i in range(3))
         else:
-            t, n = _PRIMITIVE_FNS[int(typ)](p, v, m.geom_size[ids])
-        ts.append(t)
-        if with_normals:
-            ns.append(jnp.einsum("...gj,gkj->...gk", n, xmat))
+            size = tuple(m.geom_size[ids, i] for i in range(3))
+            t, n = _PRIMITIVE_FNS[int(typ)](p, v, size)
+        full = batch_shape + (len(ids),)
+        ts.append(jnp.broadcast_to(t, full))
+        if with_normals:  # local -> world: world_k = sum_j R_kj n_j
+            ns.append(jnp.stack([jnp.broadcast_to(sum(xmat[:, k, j] * n[j] for j in range(3)), full) for k in range(3)], -1))
     if not ts:
-        shape = origins.shape[:-1] + (0,)
-        return jnp.zeros(shape, origins.dtype), (jnp.zeros(shape + (3,), origins.dtype) if with_normals else None)
+        shape = batch_shape + (0,)
+        return jnp.zeros(shape), (jnp.zeros(shape + (3,)) if with_normals else None)
     t = jnp.concatenate(ts, -1)
     return t, (jnp.concatenate(ns, -2) if with_normals else None)
 
 
-def _mesh_triangles(m: mjx.Model, geom_id: int) -> jax.Array:
+def _mesh_triangles(m: mjx.Model, geom_id: int) -> np.ndarray:
+    """[T, 3, 3] triangle vertices of a mesh geom in the geom frame (static model data)."""
     mesh = int(np.asarray(m.geom_dataid)[geom_id])
-    vadr, fadr = int(m.mesh_vertadr[mesh]), int(m.mesh_faceadr[mesh])
-    nv, nf = int(m.mesh_vertnum[mesh]), _mesh_facenum(m, mesh)
+    faceadr = np.append(np.asarray(m.mesh_faceadr), np.asarray(m.mesh_face).shape[0])
+    vadr, nv = int(m.mesh_vertadr[mesh]), int(m.mesh_vertnum[mesh])
     vert = np.asarray(m.mesh_vert)[vadr : vadr + nv]
-    face = np.asarray(m.mesh_face)[fadr : fadr + nf]
-    return jnp.asarray(vert[face], dtype=jnp.float32)
-
-
-def _mesh_facenum(m: mjx.Model, mesh: int) -> int:
-    adr = np.append(np.asarray(m.mesh_faceadr), np.asarray(m.mesh_face).shape[0])
-    return int(adr[mesh + 1] - adr[mesh])
+    face = np.asarray(m.mesh_face)[faceadr[mesh] : faceadr[mesh + 1]]
+    return vert[face]
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -349,7 +368,8 @@ def camera_rays(cfg: CameraConfig, m: mjx.Model, d: mjx.Data, cam_ids: Sequence[
         -1,
     )
     xmat = d.cam_xmat[jnp.array(cam_ids)]  # [n, 3, 3], columns = camera axes in world
-    dirs = _unit(jnp.einsum("nij,nhwj->nhwi", xmat, local))
+    dirs = jnp.einsum("nij,nhwj->nhwi", xmat, local)
+    dirs = dirs / jnp.linalg.norm(dirs, axis=-1, keepdims=True)
     return d.cam_xpos[jnp.array(cam_ids)], dirs, -xmat[:, :, 2]
 
 
@@ -384,7 +404,7 @@ def render_rgbd(cfg: CameraConfig, m: mjx.Model, d: mjx.Data, cam_ids: Sequence[
     nrm = jnp.take_along_axis(normals, best[..., None, None], -2)[..., 0, :]
     # Surfaces are lit from the side the camera sees (a ray leaving a geom from inside sees its back face).
     nrm = jnp.where(jnp.sum(nrm * dirs, -1, keepdims=True) > 0, -nrm, nrm)
-    light = -_unit(jnp.asarray(cfg.light_dir, jnp.float32))
+    light = -np.asarray(cfg.light_dir, np.float32) / max(np.linalg.norm(cfg.light_dir), 1e-9)
     shade = (
         cfg.ambient
         + cfg.headlight * jnp.maximum(jnp.sum(nrm * -dirs, -1), 0.0)

@@ -42,7 +42,7 @@ def scripted_action(env, state, t):
     tcp = p["tcp_pos"]
     if "tip_pos" in p:  # insertion: tip over the mouth, then down at 2 cm/s
         align = p["target_pos"] - p["tip_pos"]
-        hover = 0.006 - jnp.clip((t - 30) * (0.02 / 30.0), 0.0, 0.022)
+        hover = 0.006 - jnp.clip((t - 30) * (0.02 / 30.0), 0.0, 0.017)  # stop 1 mm above the floor
         goal = tcp + jnp.array([align[0], align[1], align[2] + hover])
         yaw = _yaw_of(p["target_quat"])
     else:  # wiping: sweep the waypoint path pressing 4 mm past first contact

@@ -8,6 +8,8 @@ Conventions
   `State.bad_action` is True for that step (the counter `State.n_bad_actions` keeps the total). The
   physics state is never fed a non-finite number.
 - A wrong action shape is a `ValueError` at trace time.
+- A physics step that diverges (non-finite qpos/qvel) is not committed: the previous state is kept with
+  zero velocities and `State.sim_error` / `n_sim_errors` record it (MuJoCo C's reset-on-bad-qacc).
 - Observations follow `unitac_jax.schema.ObsSpec` (`env.obs_spec`): images uint8 [2, Hi, Wi, 3] (wrist,
   first_person), tactile f32 [2, Ht, Wt, 3] (left, right pads: normal, shear x, shear y), proprio f32
   [16] = [q_arm(7), opening(1), qd_arm(7), d opening/dt(1)]. With `tactile=False` / `cameras=False`
@@ -48,6 +50,7 @@ from unitac_jax.sim.tasks import REGISTRY, base
 # Hand pointing down, fingers opening along world ±y (a pitch of π about y from the zero pose).
 _DOWN = np.diag([-1.0, 1.0, -1.0])
 _IK_SEED = (0.0, 0.6, 0.0, 1.2, 0.0, 1.0, 0.0)
+GRASP_PRELOAD = 0.0002  # m of total pad interpenetration at reset (0.1 mm per pad)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,7 +64,8 @@ class EnvConfig:
     perturbation: str = "clean"  # a name in unitac_jax.sim.perturb.PROFILES
     tactile: bool = True  # compute the gel fields (off: zeros, for benchmarking the physics)
     cameras: bool = True  # ray-cast the two cameras (off: zeros)
-    # Capacities for MJX's Warp implementation (the JAX one sizes contacts/constraints from the pairs).
+    # Capacities for MJX's Warp implementation, passed to mjx.make_data(impl="warp") by callers that use
+    # it; the JAX implementation used here sizes contacts / constraints from the explicit pairs.
     naconmax: int = 64
     njmax: int = 256
 
@@ -78,6 +82,8 @@ class State:
     done: jax.Array  # bool: step >= episode_steps
     bad_action: jax.Array  # bool: this step's action was non-finite and was ignored
     n_bad_actions: jax.Array  # int32
+    sim_error: jax.Array  # bool: this step's physics diverged; the previous state was kept, at rest
+    n_sim_errors: jax.Array  # int32
     info: dict  # task info (e.g. wiping coverage) + "pad_wrench" [2, 3] (fx, fy, fn per pad)
     perturb: perturb_lib.PerturbState
 
@@ -88,16 +94,13 @@ class Env:
     def __init__(self, task: base.Task, cfg: EnvConfig):
         self.task = task
         self.cfg = cfg
-        perturb_lib.get_profile(cfg.perturbation)  # fail early on a bad name
-        self.profile = perturb_lib.get_profile(cfg.perturbation)
+        self.profile = perturb_lib.get_profile(cfg.perturbation)  # fails early on a bad name
         if cfg.episode_steps < 1:
             raise ConfigError(f"episode_steps must be >= 1, got {cfg.episode_steps}")
         spec = scene_lib.new_spec(cfg.physics, task.name)
         scene_lib.add_environment(spec)
         robot_lib.add_robot(spec, cfg.robot)
         task.build(spec)
-        spec.nconmax = cfg.naconmax
-        spec.njmax = cfg.njmax
         self.spec = spec
         self.mj_model: mujoco.MjModel = spec.compile()
         m = self.mj_model
@@ -129,7 +132,10 @@ class Env:
         d = mujoco.MjData(m)
         d.qpos[self.arm_qadr] = q_arm
         width = task.grasp_width if task.grasp_width is not None else self.cfg.robot.max_opening
-        d.qpos[self.finger_qadr] = width / 2
+        # Pads start 0.1 mm into the object: at exactly zero distance MJX (float32) and MuJoCo C
+        # (float64) disagree on which contacts are active in the first substep, and the resulting
+        # one-sided impulse spins light objects differently in the two.
+        d.qpos[self.finger_qadr] = (width - (GRASP_PRELOAD if task.grasp_width is not None else 0.0)) / 2
         mujoco.mj_kinematics(m, d)
         ctx = base.ResetContext(qpos0=d.qpos.copy(), mocap_pos0=d.mocap_pos.copy(), mocap_quat0=d.mocap_quat.copy(),
                                 tcp_pos=d.site_xpos[self.tcp_site].copy(),
@@ -160,7 +166,8 @@ class Env:
         info["pad_wrench"] = jnp.zeros((2, 3))
         state = State(data=d, obs={}, step=jnp.zeros((), jnp.int32), key=k_noise, target=ctrl,
                       success=jnp.zeros((), bool), ever_success=jnp.zeros((), bool), done=jnp.zeros((), bool),
-                      bad_action=jnp.zeros((), bool), n_bad_actions=jnp.zeros((), jnp.int32), info=info, perturb=p)
+                      bad_action=jnp.zeros((), bool), n_bad_actions=jnp.zeros((), jnp.int32),
+                      sim_error=jnp.zeros((), bool), n_sim_errors=jnp.zeros((), jnp.int32), info=info, perturb=p)
         if self.cfg.settle_steps > 0:
             d = jax.lax.fori_loop(0, self.cfg.settle_steps * self.cfg.physics.substeps,
                                   lambda _, dd: mjx.step(m, dd), d)
@@ -187,6 +194,12 @@ class Env:
         xfrc = perturb_lib.apply(jnp.zeros_like(state.data.xfrc_applied), self.perturb_bodies, p)
         d = state.data.replace(ctrl=target, xfrc_applied=xfrc)
         d = jax.lax.fori_loop(0, self.cfg.physics.substeps, lambda _, dd: mjx.step(m, dd), d)
+        # A diverged solve (non-finite qpos/qvel, seen with MJX's box-box collider in rare face-parallel
+        # configurations) must not leak into the state: keep the previous step's state at rest and flag it,
+        # as MuJoCo C resets on a bad qacc.
+        sane = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
+        fallback = state.data.replace(qvel=jnp.zeros_like(state.data.qvel), ctrl=target)
+        d = jax.tree_util.tree_map(lambda new, old: jnp.where(sane, new, old), d, fallback)
 
         info = self.task.update(self.ids, m, d, state.info)
         info = self._sense_info(m, d, info)
@@ -196,7 +209,8 @@ class Env:
         return state.replace(
             data=d, obs=self._observe(m, d, sub), step=step, key=key, target=target, success=success,
             ever_success=state.ever_success | success, done=step >= self.cfg.episode_steps,
-            bad_action=~finite, n_bad_actions=state.n_bad_actions + (~finite).astype(jnp.int32), info=info,
+            bad_action=~finite, n_bad_actions=state.n_bad_actions + (~finite).astype(jnp.int32),
+            sim_error=~sane, n_sim_errors=state.n_sim_errors + (~sane).astype(jnp.int32), info=info,
             perturb=p,
         )
 

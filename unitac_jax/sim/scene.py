@@ -69,8 +69,10 @@ def add_environment(spec: mujoco.MjSpec) -> None:
     spec.worldbody.add_geom(name=TABLE_GEOM, type=mujoco.mjtGeom.mjGEOM_BOX, size=list(TABLE_HALF),
                             pos=list(TABLE_CENTER), material="table_mat", contype=0, conaffinity=0,
                             friction=[0.6, 0.005, 0.0001])
-    cam_pos = np.array([-0.3, 0.0, 0.8])
-    target = np.array([0.35, 0.0, 0.05])
+    # Behind the base and off to its right, so the arm (which works in the x-z plane at home) does not
+    # fill the view, as a head-mounted L515 sees past the arm's shoulder.
+    cam_pos = np.array([-0.2, -0.4, 0.75])
+    target = np.array([0.35, 0.0, 0.03])
     spec.worldbody.add_camera(name=FIRST_PERSON_CAMERA, pos=list(cam_pos),
                               quat=list(robot_lib.lookat_quat(cam_pos, target)), fovy=55.0)
 

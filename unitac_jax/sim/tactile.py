@@ -17,23 +17,31 @@ field is built from the contact *forces* and the object's *geometry* instead:
    every candidate geom's height above the undeformed gel, gap_g(x). Relative to its lowest point,
    g_g(x) = gap_g(x) - min gap_g, this is the shape the gel must take where the object presses in.
 3. Winkler contact. The gel is a layer of thickness h and Young's modulus E on a rigid backing, so a
-   pressure p indents it by w = p h / E. A rigid object pushed in by delta_g indents w_g = max(0,
-   delta_g - g_g(x)); delta_g solves (E / h) * sum_x w_g(x) * A_taxel = F_g (bisection). A flat face
-   gives a uniform imprint of the overlap, a sphere a growing disc, an edge a line: the footprint grows
-   with force the way a real gel's does.
+   pressure p indents it by w = p h / E. A rigid object pushed in by delta_g indents
+   w_g = max(0, delta_g - g_g(x)); delta_g solves (E / h) * sum_x w_g(x) * A_taxel = F_g (Newton's method,
+   monotone from above). A flat face gives a uniform imprint of the overlap, a sphere a growing disc, an
+   edge or a lying capsule a line: the footprint grows with force the way a real gel's does.
 4. Shear. Traction follows pressure (the tangential load is shared like the normal load), and a traction
    tau shears the layer by tau h / G (G = shear modulus).
-5. Spread. The elastic layer couples neighbours over ~ its thickness: the fields are blurred with a
-   normalised Gaussian of width `spread * h` (mass-conserving, separable, as two small matrix products).
+5. Spread. The elastic layer couples neighbours over ~ its thickness: the fields are spread with a
+   normalised Gaussian of width `spread * h` (mass-conserving, separable, two small matrix products).
+   The same step maps the solve grid (`solve_scale` x the output grid) onto the output: the small preset
+   supersamples 2x so that a taxel averages partial contact instead of point-sampling an edge; the DM-Tac
+   preset solves on 60 x 80 (indentation volume identical, pointwise within ~5% of peak of a 240 x 320
+   solve).
 6. The normal channel saturates at the gel thickness; seeded Gaussian noise (`noise_std`, mm) is added to
    all channels last (the noise floor of a real sensor).
 
-Limits (documented, not hidden): all geoms touching one pad share nothing (each gets its own delta_g,
-as separate rigid indenters); load from a contact the rays cannot see (e.g. on the pad's side face) is
-in `pad_wrenches` but not in the field; height fields are not ray-cast.
+Integrals hold exactly (before saturation and noise): sum(normal) * A_taxel = F_n h / E and
+sum(shear) * A_taxel = F_t h / G per pad, in consistent units.
 
-Cost: rays = 2 pads x H x W x (candidate geoms colliding with the pad); the bisection is `solver_iters`
-reductions over the grid. Both are static-shaped; everything is jittable and vmappable.
+Limits (documented, not hidden): several geoms on one pad are independent rigid indenters (each its own
+delta_g, no interaction through the gel); load from a contact the rays cannot see (e.g. on the pad's side
+face) is in `pad_wrenches` but not in the field; height fields are not ray-cast.
+
+Cost: rays = 2 pads x solve grid x (candidate geoms that can collide with the pad); the Newton solve is
+`solver_iters` pairs of reductions over the grid; the spread is two small matrix products. All shapes
+are static; everything is jittable and vmappable (over data, keys and a batched model).
 """
 
 from __future__ import annotations
@@ -65,16 +73,22 @@ class GelConfig:
     shear_stiffness: float = 1.0e5  # shear modulus G (Pa): traction tau shears the surface by tau * h / G
     spread: float = 0.5  # Gaussian spread of the layer's response, in units of thickness
     noise_std: float = 0.01  # mm, additive Gaussian noise on every channel (the noise floor)
-    solver_iters: int = 24  # bisection steps for the indentation depth (range / 2^iters resolution)
+    solver_iters: int = 12  # Newton steps for the indentation depth (exact for flat faces in 1)
     ray_geomgroup: tuple[int, ...] = ()  # geom groups the gel can feel (1 = yes); () = every colliding geom
+    # Contact geometry and indentation are solved on the output grid scaled by this factor, then the spread
+    # maps them onto the output. > 1 supersamples coarse grids (a taxel then averages partial contact
+    # instead of point-sampling an edge); < 1 saves work on fine grids, since the layer's response is
+    # band-limited by its spread (spread * thickness = 1 mm by default).
+    solve_scale: float = 2.0
 
 
 GEL_PRESETS = {
     "small": GelConfig(),
-    # DM-Tac W: 240 x 320 field (SPEC §6).
-    "dmtac": GelConfig(height=240, width=320),
+    # DM-Tac W: 240 x 320 field (SPEC §6), solved on 60 x 80 (0.3-0.5 mm pitch on a 2-3 cm pad, under
+    # the 1 mm spread) and spread onto the full grid.
+    "dmtac": GelConfig(height=240, width=320, solve_scale=0.25),
     # TacVLA's 15 x 8 taxel array (SPEC §6); a coarse grid wants a slightly wider spread.
-    "tacvla": GelConfig(height=15, width=8, spread=0.7),
+    "tacvla": GelConfig(height=15, width=8, spread=0.7, solve_scale=4.0),
 }
 
 
@@ -88,6 +102,14 @@ def _check_config(cfg: GelConfig) -> None:
         raise ConfigError(f"GelConfig: spread and noise_std must be >= 0, got {cfg.spread}, {cfg.noise_std}")
     if cfg.solver_iters < 1:
         raise ConfigError(f"GelConfig.solver_iters must be >= 1, got {cfg.solver_iters}")
+    if cfg.solve_scale <= 0:
+        raise ConfigError(f"GelConfig.solve_scale must be > 0, got {cfg.solve_scale}")
+    if cfg.spread == 0 and _solve_grid(cfg) != (cfg.height, cfg.width):
+        raise ConfigError("GelConfig: solve_scale != 1 needs spread > 0 to map the solve grid onto the output grid")
+
+
+def _solve_grid(cfg: GelConfig) -> tuple[int, int]:
+    return max(1, round(cfg.height * cfg.solve_scale)), max(1, round(cfg.width * cfg.solve_scale))
 
 
 def _jax_impl(d: mjx.Data):
@@ -196,43 +218,54 @@ def felt_geoms(cfg: GelConfig, m: mjx.Model, pad: int) -> np.ndarray:
     return camera.raycast_geoms(m, np.nonzero(can)[0])
 
 
-def _taxel_axes(cfg: GelConfig, half: jax.Array) -> tuple[jax.Array, jax.Array]:
+def _taxel_axes(height: int, width: int, half: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Taxel-centre coordinates: columns along local x (left to right), rows along local y (top = +sy)."""
-    u = (-1 + (2 * jnp.arange(cfg.width) + 1) / cfg.width) * half[0]
-    v = (1 - (2 * jnp.arange(cfg.height) + 1) / cfg.height) * half[1]
+    u = (-1 + (2 * jnp.arange(width) + 1) / width) * half[0]
+    v = (1 - (2 * jnp.arange(height) + 1) / height) * half[1]
     return u, v
 
 
-def _blur_matrix(coords: jax.Array, sigma: float) -> jax.Array:
-    """[n, n] column-normalised Gaussian: each source taxel's load is shared, none is created or lost."""
-    diff = coords[:, None] - coords[None, :]
+def _spread_matrix(target: jax.Array, source: jax.Array, sigma: float) -> jax.Array:
+    """[n_target, n_source] Gaussian spread from one taxel line onto another (same span).
+
+    Columns are normalised so that each source taxel's load is shared, none created or lost: a source
+    value w over its (n_target / n_source times larger) cell becomes values over target cells with the
+    same integral.
+    """
+    diff = target[:, None] - source[None, :]
     k = jnp.exp(-0.5 * (diff / jnp.maximum(sigma, 1e-12)) ** 2)
-    return k / k.sum(0, keepdims=True)
+    return k / k.sum(0, keepdims=True) * (target.shape[0] / source.shape[0])
 
 
 def _indentation(cfg: GelConfig, rel_gap: jax.Array, load: jax.Array, area: jax.Array) -> jax.Array:
-    """Winkler indentation [G, H, W] (m) of G rigid indenters with height maps rel_gap and normal loads."""
+    """Winkler indentation [G, H, W] (m) of G rigid indenters with height maps rel_gap and normal loads [G].
+
+    Solves S(delta) = sum_x max(0, delta - rel_gap(x)) = load / (k * area) for delta by Newton's method
+    from above: S is convex, increasing and piecewise linear, so the iterates decrease monotonically to
+    the root and land on it exactly once inside its linear piece (one step for a flat face).
+    """
     k = cfg.stiffness / cfg.thickness  # foundation stiffness, N/m^3
     target = load / (k * area)  # required sum of indentations over the grid (m)
-    lo = jnp.zeros_like(load)
-    hi = target + 1e-12  # the lowest taxel alone indents by delta, so delta <= target
+    # The lowest taxel alone indents by delta, so delta <= target; the gel cannot take more than a few
+    # thicknesses either (the field saturates at one thickness anyway).
+    hi = jnp.minimum(target, 4.0 * cfg.thickness)
 
-    def body(_, bounds):
-        lo, hi = bounds
-        mid = 0.5 * (lo + hi)
-        too_deep = jnp.sum(jnp.maximum(mid[:, None, None] - rel_gap, 0.0), axis=(1, 2)) > target
-        return jnp.where(too_deep, lo, mid), jnp.where(too_deep, mid, hi)
+    def newton(_, delta):
+        depth = jnp.maximum(delta[:, None, None] - rel_gap, 0.0)
+        excess = jnp.sum(depth, axis=(1, 2)) - target
+        slope = jnp.sum((depth > 0).astype(depth.dtype), axis=(1, 2))
+        return jnp.clip(delta - excess / jnp.maximum(slope, 1.0), 0.0, hi)
 
-    lo, hi = jax.lax.fori_loop(0, cfg.solver_iters, body, (lo, hi))
-    delta = 0.5 * (lo + hi)
+    delta = jax.lax.fori_loop(0, cfg.solver_iters, newton, hi)
     return jnp.maximum(delta[:, None, None] - rel_gap, 0.0)
 
 
 def _pad_field(cfg: GelConfig, m: mjx.Model, d: mjx.Data, forces: jax.Array, pad: int) -> jax.Array:
     h_gel = cfg.thickness
     half = m.geom_size[pad]
-    u, v = _taxel_axes(cfg, half)
-    area = (2 * half[0] / cfg.width) * (2 * half[1] / cfg.height)
+    sh, sw = _solve_grid(cfg)
+    u, v = _taxel_axes(sh, sw, half)
+    area = (2 * half[0] / sw) * (2 * half[1] / sh)
     cand = felt_geoms(cfg, m, pad)
     if cand.size == 0:
         return jnp.zeros((cfg.height, cfg.width, 3))
@@ -242,34 +275,28 @@ def _pad_field(cfg: GelConfig, m: mjx.Model, d: mjx.Data, forces: jax.Array, pad
     load = onehot.T @ f_pad  # [G, 3] force from each candidate geom, pad frame
     normal_load = jnp.maximum(-load[:, 2], 0.0)
 
+    # Parallel rays along the pad's +z from one gel thickness below the surface, one per taxel centre.
     rot, pos = d.geom_xmat[pad], d.geom_xpos[pad]
-    local = jnp.stack(
-        [jnp.broadcast_to(u[None, :], (cfg.height, cfg.width)),
-         jnp.broadcast_to(v[:, None], (cfg.height, cfg.width)),
-         jnp.full((cfg.height, cfg.width), half[2] - h_gel)],
-        -1,
-    )
-    origins = pos + local @ rot.T
-    dirs = jnp.broadcast_to(rot[:, 2], origins.shape)
-    t, _ = camera.geom_ray_distances(m, d, origins, dirs, cand)  # [H, W, G]
-    gap = jnp.moveaxis(t, -1, 0) - h_gel  # [G, H, W] height above the undeformed gel surface
+    uu, vv, depth = u[None, :], v[:, None], half[2] - h_gel
+    origins = tuple(pos[k] + uu * rot[k, 0] + vv * rot[k, 1] + depth * rot[k, 2] for k in range(3))  # [sh, sw]
+    t, _ = camera.geom_ray_distances(m, d, origins, (rot[0, 2], rot[1, 2], rot[2, 2]), cand)  # [sh, sw, G]
+    gap = jnp.moveaxis(t, -1, 0) - h_gel  # [G, sh, sw] height of each geom above the undeformed gel surface
     seen = jnp.isfinite(gap)
     low = jnp.min(jnp.where(seen, gap, jnp.inf), axis=(1, 2), keepdims=True)
     rel_gap = jnp.where(seen, gap - jnp.where(jnp.isfinite(low), low, 0.0), jnp.inf)
 
-    w = _indentation(cfg, rel_gap, normal_load, area)  # [G, H, W], m
-    share = w / jnp.maximum(w.sum(axis=(1, 2), keepdims=True), 1e-15)  # pressure share per taxel
-    traction = load[:, None, None, :2] * share[..., None] / area  # [G, H, W, 2] Pa
-    shear = (traction * h_gel / cfg.shear_stiffness).sum(0)
-    normal = w.sum(0)
+    w = _indentation(cfg, rel_gap, normal_load, area)  # [G, sh, sw], m
+    # Traction follows pressure: each geom's tangential load is shared like its normal load.
+    share = w / jnp.maximum(w.sum(axis=(1, 2), keepdims=True), 1e-15)
+    shear = jnp.einsum("ghw,gc->hwc", share, load[:, :2]) * (h_gel / (cfg.shear_stiffness * area))
+    field = jnp.concatenate([w.sum(0)[..., None], shear], -1)  # [sh, sw, 3] m
 
-    field = jnp.concatenate([normal[..., None], shear], -1)  # [H, W, 3] m
     if cfg.spread > 0:
         sigma = cfg.spread * h_gel
-        ky, kx = _blur_matrix(v, sigma), _blur_matrix(u, sigma)
-        field = jnp.einsum("ij,jwc->iwc", ky, field)
-        field = jnp.einsum("kw,hwc->hkc", kx, field)
-    field = field.at[..., 0].set(jnp.clip(field[..., 0], 0.0, h_gel))
+        u_out, v_out = _taxel_axes(cfg.height, cfg.width, half)
+        field = jnp.einsum("ij,jwc->iwc", _spread_matrix(v_out, v, sigma), field)
+        field = jnp.einsum("kw,hwc->hkc", _spread_matrix(u_out, u, sigma), field)
+    field = jnp.concatenate([jnp.clip(field[..., :1], 0.0, h_gel), field[..., 1:]], -1)  # gel bottoms out
     return field * _MM
 
 

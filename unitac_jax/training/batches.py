@@ -158,7 +158,7 @@ def _draw_steps(ds: DeviceDataset, key, batch_size: int, clean_fraction: float |
     ep_c = jax.random.categorical(k_ep, jnp.log(clean_w + 1e-9), shape=(batch_size,))
     t_c = jnp.floor(jax.random.uniform(k_t, (batch_size,)) * ds.length[ep_c]).astype(jnp.int32)
     steps = jnp.arange(ds.recovery.shape[1])
-    rec_mask = ds.recovery & (steps[None] < ds.length[:, None])
+    rec_mask = ds.recovery & ~ds.clean[:, None] & (steps[None] < ds.length[:, None])
     rec_w = rec_mask.sum(axis=1).astype(jnp.float32)
     ep_r = jax.random.categorical(k_rec_ep, jnp.log(rec_w + 1e-9), shape=(batch_size,))
     t_r = jax.random.categorical(k_rec_t, jnp.where(rec_mask[ep_r], 0.0, -1e9), axis=-1).astype(jnp.int32)

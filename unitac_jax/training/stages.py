@@ -133,7 +133,12 @@ class StageContext:
                           progress=self.cfg.progress)
 
     def assets(self) -> tuple[dict, dict]:
-        return self.load_norm().to_dict(), config_lib.to_dict(self.cfg)
+        """(norm stats, config) saved beside every checkpoint: the model config travels with its params so
+        an inference-only load (export, evaluation elsewhere) needs nothing else."""
+        cfg = {"train": config_lib.to_dict(self.cfg), "model": config_lib.to_dict(self.model_config()),
+               "instructions": dict(zip(self.tasks, self.instructions())),
+               "tokenizer": json.loads(self.load_tokenizer().to_json())}
+        return self.load_norm().to_dict(), cfg
 
 
 # ---- synthesis ---------------------------------------------------------------------------------------------

@@ -72,6 +72,10 @@ def init_state(params, tx, seed: int, ema: bool) -> TrainState:
     )
 
 
+def _global_norm(tree) -> jax.Array:
+    return jnp.sqrt(sum(jnp.sum(jnp.square(x.astype(jnp.float32))) for x in jax.tree_util.tree_leaves(tree)))
+
+
 def _step_keys(state: TrainState, step):
     base = jax.random.wrap_key_data(state.rng)
     k = jax.random.fold_in(base, step)
@@ -94,7 +98,7 @@ def make_vmae_step(cfg: VMAEConfig, tx, batch_size: int, ema_decay: float = 0.0)
             return model.apply(p, fields, k_loss, method=TactileVMAE.pretrain_loss)
 
         (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-        metrics = dict(metrics, grad_norm=optax.global_norm(grads))
+        metrics = dict(metrics, grad_norm=_global_norm(grads))
         return _apply_update(state, tx, grads, ema_decay), metrics
 
     return step_fn
@@ -124,7 +128,7 @@ def make_stage1_step(cfg: UniTacVLAConfig, tx, batch_size: int, ema_decay: float
             return model.apply(p, batch, k_loss, method=UniTacVLA.stage1_loss)
 
         (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-        metrics = dict(metrics, grad_norm=optax.global_norm(grads))
+        metrics = dict(metrics, grad_norm=_global_norm(grads))
         return _apply_update(state, tx, grads, ema_decay), metrics
 
     return step_fn
@@ -168,7 +172,7 @@ def make_stage2_step(cfg: UniTacVLAConfig, tx, batch_size: int, clean_fraction: 
             return model.apply(p, batch, k_loss, method=UniTacVLA.stage2_loss)
 
         (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-        metrics = dict(metrics, grad_norm=optax.global_norm(grads),
+        metrics = dict(metrics, grad_norm=_global_norm(grads),
                        base_l1=jnp.mean(jnp.abs(base - batch["expert_actions"])))
         return _apply_update(state, tx, grads, ema_decay), metrics
 

@@ -64,6 +64,8 @@ def make_expert(task_name: str, env, **params) -> Expert:
         import inspect
 
         param_cls = inspect.signature(builder).parameters["params"].default.__class__
+        if task_name == "adjust_pencil":
+            return builder(env)  # raises NotImplementedError with the reason
         names = {f.name for f in dataclasses.fields(param_cls)}
         bad = sorted(set(params) - names)
         if bad:

@@ -147,6 +147,14 @@ def tcp_yaw(tcp_mat: jax.Array) -> jax.Array:
     return heading(tcp_mat, axis=1) - np.pi / 2
 
 
+def rotation_between(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Smallest rotation taking unit vector a onto b (Rodrigues; a and b not opposite)."""
+    v = jnp.cross(a, b)
+    c = jnp.clip(jnp.dot(a, b), -1.0, 1.0)
+    vx = jnp.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    return jnp.eye(3) + vx + vx @ vx / (1.0 + c)
+
+
 def step_toward(current: jax.Array, target: jax.Array, max_step: jax.Array) -> jax.Array:
     """`target`, or the point `max_step` (m) from `current` along the line to it (a speed limit)."""
     delta = target - current

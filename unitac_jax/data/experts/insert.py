@@ -2,13 +2,18 @@
 
 Phases
   0 ALIGN   hover the plug tip 5 mm above the socket mouth, turning (and if a push tilted the plug in the
-            grasp, tilting) the hand so the plug's axes match the socket's (the plug is 180°-symmetric:
-            the nearer of the two matching orientations is used) and moving it until the tip is within
-            `align_tol` of the socket axis.
+            grasp, tilting) the hand so the plug's axes match the socket's (a one-pin plug is
+            180°-symmetric; a two-pin plug must put pin i in slot i, a half turn from the home grasp)
+            and moving it until the worst pin is within `align_tol` of its slot axis.
   1 INSERT  descend at `insert_speed` while re-centring every step; knocked back to ALIGN if the tip leaves
-            the axis before it has entered the mouth, or jams on a wall top (tip force with no depth).
+            the axis before it has entered the mouth, jams on a wall top (tip force with no depth), or
+            the descent takes longer than `retry_steps` (wedged after a push: lift and retry).
   2 SEATED  the tip is past the success depth: hold it just above the socket floor, keep centring;
             back to INSERT if a push pulls it out above `reseat_depth`.
+
+Works for any number of pins (USB: one tip; power plug: two blades): alignment uses the worst pin's
+distance to its slot axis and the shallowest pin's depth (`privileged()["pins_in_slots"]`), the TCP goal
+the pins' mean end (`tip_pos`) over the socket mouth (`target_pos`).
 
 Closed loop: every step the TCP target is recomputed from the current tip and socket poses (the plug may
 have shifted or turned in the grasp after a push), so the same rules recover from any displacement.
@@ -22,7 +27,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from unitac_jax.data.experts import common
-from unitac_jax.sim import ik as ik_lib
 
 PHASES = ("align", "insert", "seated")
 
@@ -32,6 +36,7 @@ class InsertParams:
     hover: float = 0.005  # m above the mouth in ALIGN
     align_tol: float = 0.00015  # m: tip-to-axis distance that allows the descent
     yaw_tol: float = 0.01  # rad of plug-to-socket orientation error (tilt and yaw)
+    max_turn: float = 0.12  # rad of hand turn per control step
     abort_lateral: float = 0.0006  # m: off-axis before entering → back to ALIGN
     jam_force: float = 4.0  # N on the tip while not yet inside → lift and re-align
     approach_speed: float = 0.006  # m per control step (18 cm/s)
@@ -41,16 +46,10 @@ class InsertParams:
     floor_gap: float = 0.0005
     reseat_depth: float = 0.008  # m
     on_track_lateral: float = 0.0005  # m: "back on track" after a push
-    grip_squeeze: float = 0.007  # m commanded below the object's width (≈ 14 N grip at 2000 N/m)
-
-
-def _target_rotation(r_obj, r_sock):
-    """The socket-aligned plug orientation nearest the current one (the plug is 180°-symmetric about z)."""
-    flip = jnp.diag(jnp.array([-1.0, -1.0, 1.0]))
-    candidates = jnp.stack([r_sock, r_sock @ flip])
-    # trace(R_t R_objᵀ) is 1 + 2 cos(angle): the larger, the closer.
-    score = jnp.einsum("kij,ij->k", candidates, r_obj)
-    return candidates[jnp.argmax(score)]
+    # m commanded below the object's width: ≈ 24 N grip (2000 N/m); a firm grip resists pushes and the
+    # spin a push torque gives the part (the pads have no torsional friction, only the patch's).
+    grip_squeeze: float = 0.012
+    retry_steps: int = 90  # INSERT longer than this (nominal ≈ 20 steps) → lift and re-align
 
 
 def _plan(task, params: InsertParams, env, es, state, priv, m):
@@ -59,13 +58,19 @@ def _plan(task, params: InsertParams, env, es, state, priv, m):
     r_sock = common.quat_to_mat(priv["target_quat"])
     r_obj = common.quat_to_mat(priv["object_quat"])
     mouth = priv["target_pos"]
-    local = priv["tip_in_target"]
-    lateral = jnp.linalg.norm(local[:2])
-    depth = -local[2]
+    pins = priv["pins_in_slots"]  # [n_pins, 3] pin ends relative to their slot mouths, socket frame
+    lateral = jnp.max(jnp.linalg.norm(pins[:, :2], axis=-1))  # the worst pin (two pins: yaw shows too)
+    depth = jnp.min(-pins[:, 2])  # the shallowest pin
     # Full orientation correction: a push can turn *and tilt* the plug in the grasp (the pads have no
-    # torsional friction), so the hand turns by the rotation that takes the plug onto the socket axes.
-    r_delta = _target_rotation(r_obj, r_sock) @ r_obj.T
-    angle_err = jnp.linalg.norm(ik_lib._rotvec(r_delta))  # pylint: disable=protected-access
+    # torsional friction), so the hand levels the plug onto the socket axis and turns it to the socket's
+    # yaw. A one-pin plug is 180°-symmetric (either way in); a multi-pin plug must put pin i in slot i
+    # (the task's success pairs them), which from the home grasp is a half turn of the hand: the turn is
+    # rate limited to `max_turn` per step so the IK never sees a 180° error.
+    r_tilt = common.rotation_between(r_obj[:, 2], r_sock[:, 2])
+    period = np.pi if len(task.pin_x) == 1 else 2 * np.pi
+    yaw_err = common.wrap_angle(common.heading(r_sock, 0) - common.heading(r_obj, 0), period)
+    r_delta = common.rot_z(jnp.clip(yaw_err, -params.max_turn, params.max_turn)) @ r_tilt
+    angle_err = jnp.abs(yaw_err) + jnp.arccos(jnp.clip(jnp.dot(r_obj[:, 2], r_sock[:, 2]), -1.0, 1.0))
 
     floor_depth = task.socket_depth
     inside = depth > 0.0005
@@ -77,6 +82,7 @@ def _plan(task, params: InsertParams, env, es, state, priv, m):
         phase,
         ((phase == 0) & aligned & at_hover, 1),
         ((phase == 1) & ((~inside & ((lateral > params.abort_lateral) | (angle_err > 3 * params.yaw_tol))) | jammed), 0),
+        ((phase == 1) & (es.phase_steps > params.retry_steps), 0),
         ((phase == 1) & (depth >= task.success_depth + 0.0005) & (lateral <= task.success_lateral * 0.6), 2),
         ((phase == 2) & (depth < params.reseat_depth), 1),
     )

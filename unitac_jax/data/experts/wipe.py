@@ -3,7 +3,8 @@ the task's band and sweep it along the path until every waypoint is covered.
 
 Phases
   0 APPROACH  carry the sponge to `hover` above the first waypoint along its surface normal, the hand
-              tilted so the sponge face is parallel to the surface there (board: flat; vase: radial normal).
+              tilted so the sponge face is parallel to the surface there (board: flat; vase: radial normal,
+              tilt limited to `tilt_range`, what the arm reaches).
   1 DESCEND   move along the normal into the surface until the contact force reaches the band.
   2 WIPE      sweep along the path (a continuous parameter s over the waypoints, surface-projected) at
               `wipe_speed`; the sweep only advances while the force is in band and the sponge is on the
@@ -43,6 +44,11 @@ class WipeParams:
     track_tol: float = 0.006  # m: the sponge must be this close to the path target for the sweep to advance
     lift: float = 0.03  # m lift-off after DONE
     grip_squeeze: float = 0.010  # m below the sponge width (≈ 20 N grip)
+    # Reachable hand tilt about world y (rad). The RM75 cannot hold the sponge normal to the vase on its
+    # far side (tilt > 0.2 rad needs joint6 past its 2.233 rad limit) nor beyond ≈0.55 rad on the near
+    # side (joint4 limit), measured with solve_ik_c along the arc; outside this range the sponge presses
+    # with its edge, which still covers the waypoint.
+    tilt_range: tuple[float, float] = (-0.5, 0.15)
 
 
 def _surface(task, priv, s):
@@ -62,9 +68,10 @@ def _surface(task, priv, s):
     return p, normal
 
 
-def _tilt(normal):
-    """Tilt (rad, about world y) that points the hand's z along -normal for a path in the x–z plane."""
-    return jnp.arctan2(normal[0], normal[2])
+def _tilt(normal, params):
+    """Tilt (rad, about world y) pointing the hand's z along -normal (a path in the x–z plane), limited
+    to what the arm can reach."""
+    return jnp.clip(jnp.arctan2(normal[0], normal[2]), *params.tilt_range)
 
 
 def _plan(task, params: WipeParams, env, es, state, priv, m):
@@ -83,7 +90,7 @@ def _plan(task, params: WipeParams, env, es, state, priv, m):
 
     point, normal = _surface(task, priv, s)
     yaw0 = jnp.float32(task.home_yaw)
-    r_goal = common.rot_y(_tilt(normal)) @ common.hand_down(yaw0)
+    r_goal = common.rot_y(_tilt(normal, params)) @ common.hand_down(yaw0)
     height = jnp.dot(tool - point, normal)  # sponge face above the surface along the normal
     off_path = jnp.linalg.norm((tool - point) - normal * height)
     phase = es.phase
@@ -109,7 +116,7 @@ def _plan(task, params: WipeParams, env, es, state, priv, m):
     press_new = jnp.clip(press_new, -0.004, params.press_max)
 
     point, normal = _surface(task, priv, s_new)
-    r_goal = common.rot_y(_tilt(normal)) @ common.hand_down(yaw0)
+    r_goal = common.rot_y(_tilt(normal, params)) @ common.hand_down(yaw0)
     standoff = jnp.where(phase == 0, params.hover, jnp.where(phase == 3, params.lift, -press_new))
     tool_goal = point + normal * standoff
     tcp_goal = tool_goal - r_goal @ tool_in_tcp

@@ -7,7 +7,7 @@ or the table) while loosening the grip just enough to let it slip: a matter of g
 which the tactile fields report and the cameras barely see.
 
 - adjust_pencil: pencil (capsule r 3.5 mm, 15 cm long). Offset = (pencil centre − TCP) · TCP x.
-  Starts at ±3 mm, target −25…−15 mm; pushing the pencil tip against the stop block (a mocap box on the
+  Starts at ±3 mm, target +15…+25 mm (toward the TCP's +x, world −x at home); pushing the pencil tip against the stop block (a mocap box on the
   table in front) slides it back. Success: |offset − target| ≤ 2 mm and the pencil still between the
   pads (its axis within 3 mm of the TCP).
 - adjust_tube: tube (capsule r 9 mm, 12 cm long, smoother: pad–tube friction 0.8). Angle = rotation of
@@ -122,6 +122,8 @@ class AdjustPencil(_Adjust):
     prefix: str = "pencil"
     home_tcp_pos: tuple[float, float, float] = (0.32, 0.0, 0.06)
     grasp_width: float | None = 0.007
+    # The stop block pushes the far tip back, so the centre moves toward the TCP's +x (world −x).
+    target_range: tuple[float, float] = (0.015, 0.025)
     stop_half: tuple[float, float, float] = (0.01, 0.03, 0.04)
     stop_gap: float = 0.02  # between the pencil tip at home and the stop block
 

@@ -4,8 +4,9 @@ Fixture (one mocap body, moved and turned per episode): a vertical shaft (capsul
 and a fixed mating gear whose centre is one centre distance away along the fixture's +x. Held gear (free
 body, grasped by a handle on its hub): a square bore (four boxes, 0.5 mm clearance around the shaft)
 and box teeth on its pitch circle. Both gears have the same circular pitch; a fixed tooth points at the
-shaft, so the held gear meshes only when one of its tooth gaps faces the fixed gear: it starts turned
-by up to ±half a pitch and must be turned (joint 7) to mesh. Unmeshed, its teeth sit on the fixed teeth
+shaft, so the held gear meshes only when one of its tooth gaps faces the fixed gear; the fixture's yaw
+is drawn over ± half a pitch, so the gear starts up to half a pitch off the meshing phase and must be
+turned (joint 7) to mesh. Unmeshed, its teeth sit on the fixed teeth
 8 mm above the seat, a stall the pads feel long before a camera sees it.
 
 Contact pairs are filtered to what can touch: held teeth × the 3 fixed teeth facing the shaft, bore ×
@@ -66,11 +67,13 @@ class _Gear(base.Task):
     teeth: int = 12
     radius: float = 0.03
     home_tcp_pos: tuple[float, float, float] = (0.35, 0.0, 0.09)
-    handle_half: tuple[float, float, float] = (0.008, 0.006, 0.015)  # y = across the pads
+    # y = across the pads. Larger than the pad face in x and z so the pad's face lies inside the handle's:
+    # then MJX's 4-point box-box manifold (the pad corners) matches MuJoCo C's; crossed faces give
+    # 8 clip points that the two pick from differently, and the light gear spins differently in each.
+    handle_half: tuple[float, float, float] = (0.012, 0.006, 0.015)
     handle_z: float = 0.022  # handle centre above the gear plane
     grasp_width: float | None = 0.012
     fixture_xy_range: tuple[float, float] = (0.01, 0.01)
-    fixture_yaw_range: float = 0.2
     success_lateral: float = 0.0015
     success_height: float = 0.002
 
@@ -141,20 +144,19 @@ class _Gear(base.Task):
         return math.pi / self.teeth
 
     def reset(self, ids, ctx, key):
-        k_xy, k_yaw, k_gear, k_g = jax.random.split(key, 4)
+        k_xy, k_yaw, k_g = jax.random.split(key, 3)
         qpos = jnp.asarray(ctx.qpos0, jnp.float32)
-        # Gear up = TCP -z; its yaw in the grasp is off the mesh phase by up to ± half a pitch.
-        spin = self.mesh_yaw() + base.uniform(k_gear, math.pi / self.teeth)
-        flip = jnp.array([0.0, 1.0, 0.0, 0.0])
-        quat_local = base.quat_mul(flip, base.yaw_quat(-spin))
+        # Gear up = TCP -z, handle faces parallel to the pads (a turned handle would start inside them).
+        # The tooth phase is randomised through the fixture's yaw instead: ± half a pitch, so the gear's
+        # offset from the nearest meshing phase is uniform over a whole pitch.
         offset = jnp.array([base.uniform(k_g, 0.002), 0.0, self.handle_z])
-        pos, quat = base.place_in_grasp(ctx, offset, quat_local)
+        pos, quat = base.place_in_grasp(ctx, offset, jnp.array([0.0, 1.0, 0.0, 0.0]))
         a = ids["object_qadr"]
         qpos = qpos.at[a:a + 3].set(pos).at[a + 3:a + 7].set(quat)
         mid = ids["fixture_mocap"]
         mocap_pos = jnp.asarray(ctx.mocap_pos0, jnp.float32).at[mid, :2].add(base.uniform(k_xy, self.fixture_xy_range))
         mocap_quat = jnp.asarray(ctx.mocap_quat0, jnp.float32).at[mid].set(
-            base.yaw_quat(base.uniform(k_yaw, self.fixture_yaw_range)))
+            base.yaw_quat(base.uniform(k_yaw, math.pi / self.teeth)))
         return qpos, mocap_pos, mocap_quat, {}
 
     def gear_in_fixture(self, ids, d):

@@ -7,7 +7,7 @@ shear sees the jam.
 
 - insert_usb: a USB-A-like plug (housing 16 × 9 × 20 mm, metal tip 12 × 4.5 × 14 mm) goes down into a
   12 mm deep socket on the table.
-- insert_plug: a two-blade power plug (housing 24 × 18 × 24 mm, blades 6.5 × 1.5 × 16 mm, 12.7 mm
+- insert_plug: a two-blade power plug (housing 24 × 18 × 28 mm, blades 6.5 × 1.5 × 16 mm, 12.7 mm
   apart) goes down into a two-slot outlet 12 mm deep.
 Success (both): every pin's end is ≥ 10 mm below the socket mouth and within 1 mm of its slot axis.
 """
@@ -165,7 +165,7 @@ class InsertPlug(_Insert):
     instruction: str = "plug the power plug into the outlet"
     prefix: str = "power"
     home_tcp_pos: tuple[float, float, float] = (0.35, 0.0, 0.085)
-    housing_half: tuple[float, float, float] = (0.012, 0.009, 0.012)
+    housing_half: tuple[float, float, float] = (0.012, 0.009, 0.014)  # the pad face fits inside its face
     pin_half: tuple[float, float, float] = (0.00325, 0.00075, 0.008)
     pin_x: tuple[float, ...] = (-0.00635, 0.00635)
     grasp_width: float | None = 0.018

@@ -1,0 +1,250 @@
+"""Model benchmark: stage-1 training step (forward + backward) time and MFU, and batch-1 inference latency.
+
+    python experiments/bench_models.py --sizes tiny,small --out experiments/results/bench_models_cpu.json
+    python experiments/bench_models.py --sizes small,pi05 --out experiments/results/bench_models_h100.json
+
+Measured per size (the full UniTacVLA variant unless --variant says otherwise):
+- `train_step`: jit(value_and_grad(stage1_loss)) at --batch; median wall time over --iters runs after a
+  warm-up (compile time reported separately).
+- FLOPs, two ways: `flops_formula` is counted here from the architecture (2·m·n·k per matmul, attention
+  scores and weighted sums, forward ×3 for forward + backward; norms, softmax and elementwise ops not
+  counted), and `flops_xla` is XLA's `compiled.cost_analysis()["flops"]`. XLA costs a while loop's body
+  once, not once per trip, so it undercounts every scanned stack (the Gemma experts, SigLIP, Qwen3); MFU is
+  therefore computed from the formula count. Peak FLOP/s comes from the device kind (bf16 or TF32 dense
+  tensor-core peaks) or --peak_tflops; on CPU there is no peak and MFU is null.
+- `sample_actions` (prefix + queries cached once, 10 Euler steps of the action expert), the uncached
+  reference, `controller_step` (VMAE on the real-time fields + controller) and `infer_chunk` (actions +
+  coarse + T-CoT generation + fine DiT): batch-1 latency, median over --iters.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from unitac_jax._xla import configure_cpu_flags  # noqa: E402
+
+configure_cpu_flags()
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import statistics  # noqa: E402
+import time  # noqa: E402
+from typing import Mapping  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from unitac_jax.models import inference as inf  # noqa: E402
+from unitac_jax.models.layers import count_params  # noqa: E402
+from unitac_jax.models.unitac import UniTacVLA, UniTacVLAConfig, dummy_batch, init_params  # noqa: E402
+from unitac_jax.models.variants import make_variant, with_dtype  # noqa: E402
+from unitac_jax.models.vmae import num_patches  # noqa: E402
+from unitac_jax.schema import CAMERAS, PADS  # noqa: E402
+
+# Dense tensor-core peaks (FLOP/s) by device kind substring: (bf16, tf32).
+PEAKS = {"H100": (989e12, 494e12), "H200": (989e12, 494e12), "A100": (312e12, 156e12), "RTX 4090": (165e12, 82.6e12)}
+
+
+# ---- FLOP formula ------------------------------------------------------------------------------------------------
+def _attn(tq: int, tk: int, heads: int, head_dim: int) -> float:
+    return 2.0 * 2.0 * tq * tk * heads * head_dim  # scores + weighted sum
+
+
+def _vit_block(tokens: int, width: int, mlp: int, heads: int) -> float:
+    return 2.0 * tokens * (4 * width * width + 2 * width * mlp) + _attn(tokens, tokens, heads, width // heads)
+
+
+def stage1_forward_flops(cfg: UniTacVLAConfig, batch: Mapping) -> float:
+    """Matmul + attention FLOPs of one stage-1 forward pass per batch (see module docstring)."""
+    bc = cfg.backbone
+    b = batch["actions"].shape[0]
+    h, w = cfg.image_hw
+    img_tokens = (h // bc.vision.patch_size) * (w // bc.vision.patch_size)
+    v = bc.vision
+    vision = len(CAMERAS) * (
+        2.0 * img_tokens * (v.patch_size**2 * 3) * v.width
+        + v.depth * _vit_block(img_tokens, v.width, v.mlp_dim, v.num_heads)
+        + 2.0 * img_tokens * v.width * bc.vlm.width
+    )
+    p = num_patches(cfg.vmae)
+    n_tactile = len(PADS) * p if cfg.use_tactile_input else 0
+    n_soft = cfg.ssm.n_prompt if cfg.tactile_history == "ssm" else 0
+    n_ctx = len(CAMERAS) * img_tokens + batch["instruction"]["ids"].shape[1] + (bc.state_dim if bc.use_state_tokens else 0) + n_tactile + n_soft + bc.num_queries
+    n_act = bc.action_horizon
+    total = n_ctx + n_act
+
+    def expert_matmuls(c, tokens):
+        per_layer = c.num_heads * c.width * c.head_dim * 2 + 2 * c.num_kv_heads * c.width * c.head_dim + 3 * c.width * c.mlp_dim
+        return 2.0 * tokens * per_layer * c.depth
+
+    g = bc.vlm
+    attn = g.depth * (_attn(n_ctx, n_ctx, g.num_heads, g.head_dim) + _attn(n_act, total, g.num_heads, g.head_dim))
+    backbone = expert_matmuls(bc.vlm, n_ctx) + expert_matmuls(bc.action_expert, n_act) + attn
+    backbone += 2.0 * n_tactile * cfg.vmae.latent_dim * g.width
+
+    vm = cfg.vmae
+    frames = (1 if cfg.use_tactile_input else 0) + (bc.tactile_horizon if cfg.use_coarse else 0) + (cfg.history_len if n_soft else 0)
+    vmae = frames * len(PADS) * (
+        2.0 * p * vm.patch_size**2 * vm.channels * vm.width + vm.depth * _vit_block(p + 1, vm.width, int(vm.mlp_ratio * vm.width), vm.num_heads)
+        + 2.0 * (p + 1) * vm.width * 2 * vm.latent_dim
+    )
+    heads = 0.0
+    if cfg.use_tcot:
+        q = cfg.tcot
+        lt = batch["tcot"]["ids"].shape[1]
+        n = bc.num_queries + lt
+        per_layer = q.hidden_size * q.head_dim * (2 * q.num_attention_heads + 2 * q.num_key_value_heads) + 3 * q.hidden_size * q.intermediate_size
+        heads += 2.0 * n * per_layer * q.num_hidden_layers + q.num_hidden_layers * _attn(n, n, q.num_attention_heads, q.head_dim)
+        heads += 2.0 * lt * q.hidden_size * q.vocab_size + 2.0 * bc.num_queries * g.width * q.hidden_size
+    if cfg.use_coarse:
+        heads += 2.0 * bc.tactile_horizon * (g.width * cfg.coarse_hidden + cfg.coarse_hidden * vm.latent_dim)
+    if cfg.use_fine:
+        d = cfg.dit
+        n = bc.tactile_horizon * d.num_patches
+        n_c = bc.num_queries + (batch["tcot"]["ids"].shape[1] if cfg.use_tcot else 0)
+        block = 2.0 * n * (4 * d.width**2 + 2 * d.width * d.width + 2 * d.width * int(d.mlp_ratio * d.width))
+        block += 2.0 * n_c * 2 * d.width * d.width  # cross-attention keys/values
+        block += _attn(n, n, d.num_heads, d.width // d.num_heads) + _attn(n, n_c, d.num_heads, d.width // d.num_heads)
+        heads += d.depth * block + 2.0 * n * 2 * d.latent_dim * d.width + 2.0 * n_c * g.width * d.width
+    return b * (vision + backbone + vmae + heads)
+
+
+# ---- timing ------------------------------------------------------------------------------------------------------
+def _median_time(fn, iters: int) -> float:
+    times = []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def _compile(fn, *args):
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    return compiled, time.perf_counter() - t0
+
+
+def _xla_flops(compiled) -> float | None:
+    try:
+        ca = compiled.cost_analysis()
+        ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+        return float(ca.get("flops")) if ca and "flops" in ca else None
+    except Exception:  # noqa: BLE001 - some backends do not implement it
+        return None
+
+
+def _peak(dtype: str, override: float | None) -> float | None:
+    if override:
+        return override * 1e12
+    kind = jax.devices()[0].device_kind
+    for name, (bf16, tf32) in PEAKS.items():
+        if name in kind:
+            return bf16 if dtype == "bfloat16" else tf32
+    return None
+
+
+def bench_size(size: str, args) -> dict:
+    cfg = make_variant(args.variant, size)
+    if args.dtype:
+        cfg = with_dtype(cfg, args.dtype)
+    result: dict = {"size": size, "variant": args.variant, "dtype": cfg.dtype, "batch": args.batch}
+    key = jax.random.key(0)
+    batch = dummy_batch(cfg, args.batch)
+    t0 = time.perf_counter()
+    params = jax.block_until_ready(init_params(cfg, key, dummy_batch(cfg, 1)))
+    result["init_s"] = time.perf_counter() - t0
+    result["params"] = count_params(params)
+    result["params_by_part"] = {k: count_params(v) for k, v in params["params"].items()}
+    model = UniTacVLA(cfg)
+
+    grad_fn = jax.value_and_grad(lambda p, b, r: model.apply(p, b, r, method=UniTacVLA.stage1_loss), has_aux=True)
+    compiled, compile_s = _compile(grad_fn, params, batch, key)
+    result["train_step"] = {"compile_s": compile_s}
+    step_s = _median_time(lambda: compiled(params, batch, key), args.iters)
+    flops = 3.0 * stage1_forward_flops(cfg, batch)
+    peak = _peak(cfg.dtype, args.peak_tflops)
+    result["train_step"].update(
+        step_s=step_s,
+        samples_per_s=args.batch / step_s,
+        flops_formula=flops,
+        flops_xla=_xla_flops(compiled),
+        achieved_tflops=flops / step_s / 1e12,
+        peak_tflops=None if peak is None else peak / 1e12,
+        mfu=None if peak is None else flops / step_s / peak,
+    )
+
+    # batch-1 latency of the inference functions
+    one = dummy_batch(cfg, 1)
+    obs, ins = one["obs"], one["instruction"]
+    lat: dict = {}
+    for name, fn in (("sample_actions", inf.sample_actions), ("sample_actions_uncached", inf.sample_actions_uncached)):
+        if name.endswith("uncached") and not args.uncached:
+            continue
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(params, cfg, obs, ins, key))
+        lat[name] = {"compile_s": time.perf_counter() - t0, "latency_ms": 1e3 * _median_time(lambda: fn(params, cfg, obs, ins, key), args.iters)}
+    chunk = inf.sample_actions(params, cfg, obs, ins, key)
+    future = jnp.zeros((1, cfg.backbone.tactile_horizon, cfg.vmae.latent_dim), jnp.float32)
+    t0 = time.perf_counter()
+    jax.block_until_ready(inf.controller_step(params, cfg, chunk, future, obs["tactile"], 0))
+    lat["controller_step"] = {
+        "compile_s": time.perf_counter() - t0,
+        "latency_ms": 1e3 * _median_time(lambda: inf.controller_step(params, cfg, chunk, future, obs["tactile"], 3), args.iters),
+    }
+    if cfg.use_coarse:
+        t0 = time.perf_counter()
+        jax.block_until_ready(inf.infer_chunk(params, cfg, obs, ins, key))
+        lat["infer_chunk"] = {
+            "compile_s": time.perf_counter() - t0,
+            "latency_ms": 1e3 * _median_time(lambda: inf.infer_chunk(params, cfg, obs, ins, key), args.iters),
+        }
+    result["latency_batch1"] = lat
+    return result
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", default="small,pi05", help="comma-separated MODEL_PRESETS names")
+    ap.add_argument("--variant", default="unitac")
+    ap.add_argument("--batch", type=int, default=8, help="training-step batch size")
+    ap.add_argument("--iters", type=int, default=10)
+    ap.add_argument("--dtype", default=None, choices=[None, "float32", "bfloat16"], help="override the preset's dtype")
+    ap.add_argument("--peak_tflops", type=float, default=None, help="device peak for MFU when the kind is unknown")
+    ap.add_argument("--uncached", action="store_true", help="also time the uncached sample_actions reference")
+    ap.add_argument("--out", default=None, help="write the JSON here")
+    args = ap.parse_args(argv)
+    dev = jax.devices()[0]
+    report = {
+        "device": {"platform": dev.platform, "kind": dev.device_kind, "count": jax.device_count()},
+        "host": {"cpus": os.cpu_count(), "python": platform.python_version(), "jax": jax.__version__},
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        # Other work on the host skews CPU timings; the 1-minute load average at start says how much.
+        "load_average_at_start": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+        "results": [],
+    }
+    print(f"device: {dev.platform} / {dev.device_kind} x{jax.device_count()}", flush=True)
+    for size in [s for s in args.sizes.split(",") if s]:
+        r = bench_size(size, args)
+        report["results"].append(r)
+        ts = r["train_step"]
+        mfu = "n/a" if ts["mfu"] is None else f"{100 * ts['mfu']:.1f}%"
+        print(
+            f"[{size}] params {r['params'] / 1e6:.1f}M  train step {1e3 * ts['step_s']:.1f} ms @ batch {args.batch} "
+            f"({ts['achieved_tflops']:.3f} TFLOP/s, MFU {mfu})  "
+            + "  ".join(f"{k} {v['latency_ms']:.2f} ms" for k, v in r["latency_batch1"].items()),
+            flush=True,
+        )
+        if args.out:  # write after every size, so a later OOM keeps the earlier numbers
+            os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+            with open(args.out, "w") as f:
+                json.dump(report, f, indent=2)
+    return report
+
+
+if __name__ == "__main__":
+    main()

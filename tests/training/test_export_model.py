@@ -1,0 +1,62 @@
+"""A UniTacVLA checkpoint (tiny, as training writes it) exports and the runtime reproduces it."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from unitac_jax import config as config_lib
+from unitac_jax.data import episode as episode_lib
+from unitac_jax.data.normstats import compute_norm_stats
+from unitac_jax.models.unitac import init_params
+from unitac_jax.models.variants import make_variant
+from unitac_jax.schema import ObsSpec
+from unitac_jax.training import batches as batches_lib
+from unitac_jax.training.checkpoint import Checkpointer
+from unitac_jax.training.model_setup import fit_to_data
+
+SPEC = ObsSpec(image_hw=(16, 16), tactile_hw=(8, 8))
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    d = tmp_path_factory.mktemp("ckpt")
+    rng = np.random.default_rng(0)
+    norm = compute_norm_stats([episode_lib.stack_episodes([episode_lib.random_episode(rng, 40, SPEC)])])
+    tok = batches_lib.build_tokenizer(["insert the usb plug"])
+    cfg = fit_to_data(make_variant("unitac", "tiny"), SPEC.image_hw, SPEC.tactile_hw, tok.vocab_size, 15,
+                      instruction_len=8, tcot_len=72)
+    params = init_params(cfg, jax.random.PRNGKey(0))
+    ck = Checkpointer(str(d / "stage2"), async_save=False)
+    ck.save(1, {"params": params}, params, norm.to_dict(),
+            {"model": config_lib.to_dict(cfg), "train": {"model": {"variant": "unitac", "size": "tiny"}}})
+    ck.close()
+    return d / "stage2", cfg, params, norm
+
+
+def test_checkpoint_exports_and_runtime_matches(checkpoint, tmp_path):
+    from unitac_jax.export.exporter import export_from_checkpoint, restore_for_export
+    from unitac_jax.export.model_policy import make_policy_functions
+    from unitac_jax.runtime import load_artifact
+
+    ckpt, cfg, params, norm = checkpoint
+    manifest = export_from_checkpoint(str(ckpt), str(tmp_path / "art"), platforms=("cpu",))
+    assert manifest["schema"]["action_horizon"] == 15 if "schema" in manifest else True
+    policy = load_artifact(str(tmp_path / "art"))
+    pf = make_policy_functions(*restore_for_export(str(ckpt)))
+    ex = pf.example_inputs(batch=1, seed=3)
+    ex["obs"]["proprio"] = np.zeros_like(ex["obs"]["proprio"])
+    rt = policy.chunk(ex["obs"], ex["instruction_ids"], ex["rng"])
+    ref = jax.jit(pf.chunk_fn)(pf.chunk_params, ex["obs"], ex["instruction_ids"], ex["rng"])
+    np.testing.assert_allclose(np.asarray(rt["actions"]), np.asarray(ref["actions"]), rtol=1e-5, atol=1e-5)
+    ctrl = policy.control(np.asarray(rt["actions"]), np.asarray(rt["future_latents"]), ex["obs"]["tactile"],
+                          np.zeros((1,), np.int32))
+    ref_c = jax.jit(pf.controller_fn)(pf.controller_params, ref["actions"], ref["future_latents"],
+                                      ex["obs"]["tactile"], np.zeros((1,), np.int32))
+    np.testing.assert_allclose(np.asarray(ctrl), np.asarray(ref_c), rtol=1e-5, atol=1e-5)
+    # Raw units: the chunk lives in the data's action range, not in [-1, 1] normalised units.
+    lo, hi = norm["action"].q01, norm["action"].q99
+    span = hi - lo
+    a = np.asarray(rt["actions"])[0]
+    assert np.all(a >= lo - 3 * span) and np.all(a <= hi + 3 * span)

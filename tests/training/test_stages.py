@@ -1,0 +1,119 @@
+"""Training steps on a tiny model and random episodes (no sim): batches, stage 1/2 steps, bit-exact resume."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from unitac_jax.data import episode as episode_lib
+from unitac_jax.data.normstats import compute_norm_stats
+from unitac_jax.schema import ObsSpec
+from unitac_jax.training import batches as batches_lib
+from unitac_jax.training import steps as steps_lib
+from unitac_jax.training.config import OptimConfig
+from unitac_jax.training.loop import LoopConfig, run_stage
+from unitac_jax.training.model_setup import fit_to_data
+from unitac_jax.models.variants import make_variant
+
+SPEC = ObsSpec(image_hw=(16, 16), tactile_hw=(8, 8))
+INSTRUCTIONS = ["insert the usb plug into the port", "wipe the board"]
+
+
+@pytest.fixture(scope="module")
+def setup():
+    rng = np.random.default_rng(0)
+    eps = [episode_lib.random_episode(rng, n, SPEC) for n in (20, 30, 25, 18)]
+    batch = episode_lib.stack_episodes(eps)
+    norm = compute_norm_stats([batch])
+    tok = batches_lib.build_tokenizer(INSTRUCTIONS)
+    cfg = fit_to_data(make_variant("unitac", "tiny"), SPEC.image_hw, SPEC.tactile_hw, tok.vocab_size, 15,
+                      instruction_len=12, tcot_len=72)
+    ds = batches_lib.build_device_dataset(batch, np.array([0, 1, 0, 1]), np.array([True, True, False, False]),
+                                          INSTRUCTIONS, norm, tok, cfg.instruction_len, cfg.tcot_len, tcot_variants=2)
+    tx = steps_lib.make_optimizer(OptimConfig(lr=1e-3, warmup_steps=2), 6)
+    # One compiled stage-1 step shared by every run below (a fresh closure would recompile).
+    from unitac_jax.models.unitac import init_params
+
+    params0 = init_params(cfg, jax.random.PRNGKey(0))
+    return dict(batch=batch, norm=norm, tok=tok, cfg=cfg, ds=ds, tx=tx, params0=params0, step1=steps_lib.make_stage1_step(cfg, tx, 4))
+
+
+def test_sample_batch_gathers_the_right_steps(setup):
+    ds, cfg = setup["ds"], setup["cfg"]
+    b = jax.jit(lambda k: batches_lib.sample_batch(ds, k, 8, 15, 2))(jax.random.PRNGKey(3))
+    # Recover (episode, t) for each sample by matching proprio rows, then check chunk and futures.
+    prop = np.asarray(ds.proprio)
+    length = np.asarray(ds.length)
+    for i in range(8):
+        hits = np.argwhere(np.all(prop == np.asarray(b["obs"]["proprio"][i]), axis=-1))
+        assert len(hits) == 1
+        e, t = hits[0]
+        assert t < length[e]
+        for h in range(15):
+            np.testing.assert_array_equal(b["actions"][i, h], ds.action[e, min(t + h, length[e] - 1)])
+        for k in range(2):
+            assert bool(b["future_mask"][i, k]) == (t + 1 + k <= length[e] - 1)
+        # The T-CoT ids decode to text that parses back to the step's labels.
+        from unitac_jax.data.tcot import parse_tcot
+
+        text = setup["tok"].decode(np.asarray(b["tcot"]["ids"][i]))
+        parsed = parse_tcot(text)
+        lab = setup["batch"].episodes.labels
+        assert parsed["stage"] == int(lab.stage[e, t]) and parsed["slip_risk"] == int(lab.slip_risk[e, t])
+        ids = np.asarray(b["instruction"]["ids"][i])
+        assert setup["tok"].decode(ids) == INSTRUCTIONS[int(ds.task[e])]
+
+
+def test_stage2_mix_draws_recovery_steps(setup):
+    ds = setup["ds"]
+    k = jax.random.PRNGKey(0)
+    ep, t = jax.jit(lambda k: batches_lib._draw_steps(ds, k, 4000, 0.8))(k)
+    ep, t = np.asarray(ep), np.asarray(t)
+    clean = np.asarray(ds.clean)[ep]
+    rec = np.asarray(ds.recovery)[ep, t]
+    assert 0.75 < clean.mean() < 0.85  # 80/20 mix
+    assert rec[~clean].all()  # the 20% are disturbance/recovery steps
+
+
+def _run(setup, tmp_path, name, stop_after=None):
+    cfg, ds = setup["cfg"], setup["ds"]
+    steps = 6
+    tx = setup["tx"]
+    def init():
+        return steps_lib.init_state(setup["params0"], tx, 7, ema=False)
+
+    step_fn = setup["step1"]
+    loop = LoopConfig(steps=steps, log_every=1, checkpoint_every=100, progress=False, async_checkpoint=False)
+    return run_stage(name, str(tmp_path), loop, init, step_fn, ds, lambda s: s.params, {}, {}, resume=True,
+                     stop_after=stop_after)
+
+
+def test_resume_continues_bit_for_bit(setup, tmp_path):
+    full, _ = _run(setup, tmp_path / "a", "stage1")
+    part, step = _run(setup, tmp_path / "b", "stage1", stop_after=3)
+    assert step == 3
+    resumed, step = _run(setup, tmp_path / "b", "stage1")
+    assert step == 6
+    for a, b in zip(jax.tree.leaves(full.params), jax.tree.leaves(resumed.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    rows = [l for l in open(tmp_path / "a" / "metrics_stage1.jsonl")]
+    assert len(rows) == 6 and "l_action" in rows[0]
+    assert (tmp_path / "a" / "loss_stage1.png").exists()
+
+
+def test_stage2_updates_only_the_controller(setup):
+    cfg, ds = setup["cfg"], setup["ds"]
+    params = setup["params0"]
+    mask = steps_lib.stage2_trainable_mask(params)
+    tx = steps_lib.make_optimizer(OptimConfig(lr=1e-2, warmup_steps=0), 3, trainable_mask=mask)
+    state = steps_lib.init_state(params, tx, 0, ema=False)
+    step_fn = steps_lib.make_stage2_step(cfg, tx, 4, clean_fraction=0.8)
+    new, metrics = step_fn(state, ds, np.int32(0))
+    assert np.isfinite(float(metrics["loss"]))
+    changed = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), params, new.params)
+    flat_mask = jax.tree.leaves(mask)
+    flat_changed = jax.tree.leaves(changed)
+    assert any(flat_changed)
+    assert all(m or not c for m, c in zip(flat_mask, flat_changed))  # nothing outside the controller moved

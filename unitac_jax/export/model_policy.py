@@ -1,0 +1,99 @@
+"""UniTacVLA checkpoint → `PolicyFunctions` (the exporter's contract, see policy_fns.py).
+
+The chunk function wraps `inference.infer_chunk` (and, for VLA-Touch, `refine_chunk`); the controller
+function wraps the mixed controller's residual for one control step. Both take and return raw units:
+proprio is normalised and actions unnormalised inside, with the quantile statistics passed as parameter
+arrays (not constants), exactly as training's `batches.NORM_MODE` does.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from unitac_jax import config as config_lib
+from unitac_jax.data.normstats import NormStats
+from unitac_jax.export.policy_fns import PolicyFunctions
+from unitac_jax.models import inference
+from unitac_jax.models.unitac import UniTacVLA, UniTacVLAConfig
+from unitac_jax.schema import ObsSpec
+from unitac_jax.training.batches import NORM_MODE, contact_from_tactile
+
+_EPS = 1e-6  # as unitac_jax.data.normstats
+
+
+def _to_unit(x, lo, hi):
+    return (x - lo) / (hi - lo + _EPS) * 2.0 - 1.0
+
+
+def _from_unit(x, lo, hi):
+    return (x + 1.0) / 2.0 * (hi - lo + _EPS) + lo
+
+
+def _norm_arrays(norm: NormStats, name: str) -> dict:
+    f = norm[name]
+    return {"q01": jnp.asarray(f.q01, jnp.float32), "q99": jnp.asarray(f.q99, jnp.float32)}
+
+
+def model_config_from_asset(config: dict) -> UniTacVLAConfig:
+    if "model" not in config:
+        raise ValueError("checkpoint config has no 'model' entry: it was written before model configs were saved "
+                         "with checkpoints; re-run the training stage")
+    return config_lib.from_dict(UniTacVLAConfig, config["model"])
+
+
+def make_policy_functions(config: dict, params: Any, norm_stats: dict) -> PolicyFunctions:
+    if NORM_MODE != "quantile":
+        raise NotImplementedError(f"export assumes quantile normalisation, training uses {NORM_MODE!r}")
+    cfg = model_config_from_asset(config)
+    if cfg.tactile_history == "ssm":
+        raise NotImplementedError(
+            "TacMamba exports need the tactile history as a chunk-function input; the runtime's chunk function "
+            "takes only the current observation (PolicyFunctions contract)"
+        )
+    norm = NormStats.from_dict(norm_stats)
+    prop, act = _norm_arrays(norm, "proprio"), _norm_arrays(norm, "action")
+    model_params = params
+    inner = params["params"]
+    ctrl_modules = {k: inner[k] for k in ("tactile_encoder", "controller") if k in inner}
+    chunk_params = {"model": model_params, "proprio": prop, "action": act}
+    controller_params = {"model": {"params": ctrl_modules}, "action": act}
+    train = config.get("train", {})
+    data = train.get("data", {})
+    obs_spec = ObsSpec(image_hw=tuple(cfg.image_hw), tactile_hw=tuple(cfg.vmae.image_hw))
+
+    def chunk_fn(p, obs, instruction_ids, rng):
+        obs_n = dict(obs, proprio=_to_unit(obs["proprio"].astype(jnp.float32), p["proprio"]["q01"], p["proprio"]["q99"]))
+        instruction = {"ids": instruction_ids, "mask": instruction_ids != cfg.tcot_pad_id}
+        out = inference.infer_chunk(p["model"], cfg, obs_n, instruction, rng, num_steps=cfg.num_flow_steps,
+                                    extras={"contact": contact_from_tactile(obs["tactile"])})
+        actions = out["actions"]
+        if cfg.bridge is not None:  # VLA-Touch refines the whole chunk once per cycle
+            actions = inference.refine_chunk(p["model"], cfg, actions, obs["tactile"])
+        return {"actions": _from_unit(actions, p["action"]["q01"], p["action"]["q99"]),
+                "future_latents": out["future_latents"].astype(jnp.float32)}
+
+    def controller_fn(p, base_chunk, future_latents, tactile, step_idx):
+        lo, hi = p["action"]["q01"], p["action"]["q99"]
+        base = _to_unit(base_chunk.astype(jnp.float32), lo, hi)
+        b, h = base.shape[:2]
+        if cfg.use_controller:
+            residual = UniTacVLA(cfg).apply(p["model"], base, future_latents, tactile,
+                                            method=UniTacVLA.controller_residual)
+            corrected = base + residual
+        else:
+            corrected = base
+        idx = jnp.clip(jnp.broadcast_to(jnp.asarray(step_idx, jnp.int32), (b,)), 0, h - 1)
+        a = jnp.take_along_axis(corrected, idx[:, None, None], axis=1)[:, 0]
+        return _from_unit(a, lo, hi)
+
+    return PolicyFunctions(
+        chunk_fn=chunk_fn, controller_fn=controller_fn, chunk_params=chunk_params,
+        controller_params=controller_params, norm_stats=norm_stats, obs_spec=obs_spec,
+        action_horizon=cfg.backbone.action_horizon, tactile_horizon=cfg.backbone.tactile_horizon,
+        instruction_len=cfg.instruction_len, latent_dim=cfg.vmae.latent_dim,
+        model_name=f"unitac_jax/{train.get('model', {}).get('variant', 'unitac')}/{train.get('model', {}).get('size', '?')}",
+    )
