@@ -1,7 +1,7 @@
 import os
 
 # Must precede any jax import (SPEC §7): vmapped MJX on CPU is ~100x slower with fusion emitters on.
-_flag = "--xla_cpu_use_fusion_emitters=false"
-if _flag not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _flag).strip()
+from unitac_jax._xla import configure_cpu_flags
+
+configure_cpu_flags()
 os.environ.setdefault("MPLBACKEND", "Agg")

@@ -26,6 +26,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--resume", action="store_true", help="continue the run in --run_dir (skips finished stages)")
     parser.add_argument("--allow_config_change", action="store_true", help="resume even if the config differs")
     parser.add_argument("--print_config", action="store_true", help="print the resolved config and exit")
+    from unitac_jax.training import distributed
+
+    distributed.add_cli_flags(parser)
     args, overrides = parser.parse_known_args(argv)
 
     from unitac_jax import config as config_lib
@@ -40,6 +43,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.print_config:
         print(config_lib.to_json(cfg))
         return 0
+    try:  # before anything touches a device: one process per host joins the multi-host runtime
+        distributed.from_cli_args(args)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     from unitac_jax.training.pipeline import PipelineError, run_pipeline
 
     try:

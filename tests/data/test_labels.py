@@ -65,8 +65,8 @@ def test_seated_plug_tip_is_hidden_from_both_cameras():
     assert (dom == DOMINANT_MODALITIES.index("tactile")).all()
 
 
-PUSH_STEPS = (10, 25)  # control steps of a downward push on the plug
-PUSH_N = 7.5  # N: ~0.9 of what a 2 mm squeeze (≈ 2 × 1.2 × 3.4 N of friction) holds
+PUSH_STEPS = (10, 18)  # control steps of a downward push on the plug
+PUSH_N = 7.5  # N: more than a 2 mm squeeze holds (measured: the plug slides at ≈ 5 cm/s)
 
 
 @functools.cache
@@ -106,13 +106,17 @@ def test_slip_risk_rises_when_the_object_slides_in_the_grasp():
     t0, t1 = PUSH_STEPS
     before = slice(2, t0)
     assert (lab.stage[before] == HOLDING).all(), lab.stage
+    assert (pad[before, :, 2] >= CFG.touch_force).all()
     assert (lab.slip_risk[before] == SLIP_RISKS.index("low")).all(), lab.slip_score[before]
-    # Near the friction limit the plug creeps down through the pads while pushed.
-    moved = np.linalg.norm(rel[t1] - rel[t0], axis=-1)
-    assert moved > 0.0005, moved
-    during = slice(t0 + 1, t1)
+    # While pushed (and still between the pads) the plug slides down through the light grasp ...
+    loaded = (pad[:, :, 2] >= CFG.touch_force).all(-1)
+    during = np.zeros(len(loaded), bool)
+    during[t0 + 1:t1] = True
+    during &= loaded
+    assert during.sum() >= 3, loaded
+    last = np.nonzero(during)[0][-1]
+    assert np.linalg.norm(rel[last] - rel[t0]) > 0.0005
+    # ... and the label says so: high risk, far above the steady grasp's score.
     assert (lab.slip_risk[during] == SLIP_RISKS.index("high")).mean() > 0.5, lab.slip_score[during]
     assert lab.slip_score[during].min() > 2 * lab.slip_score[before].max()
-    # The pads stay loaded throughout (stage is holding, not loose), and it settles once the push ends.
-    assert (pad[before, :, 2] >= CFG.touch_force).all() and (lab.stage[t0:] != LOOSE).all()
     assert lab.slip_risk[-1] == SLIP_RISKS.index("low"), lab.slip_score[-5:]

@@ -1,7 +1,7 @@
-"""Session-scoped compiled envs shared by the scene / env / perturbation / parity tests.
+"""Compiled envs shared by the scene / env / perturbation / parity tests (fixtures: conftest.py).
 
-MJX compiles are the cost on CI (tens of seconds each on 2 cores), so every test module imports these
-fixtures and reuses one compiled batched reset/step per configuration.
+MJX compiles are the cost on CI (tens of seconds each on 2 cores), so one compiled batched reset/step
+per configuration is shared (`usb_sensing` in conftest.py) and physics-only envs are cached per task.
 """
 
 from __future__ import annotations
@@ -10,7 +10,6 @@ import functools
 
 import jax
 import numpy as np
-import pytest
 
 from unitac_jax.sim import make_env
 
@@ -18,7 +17,7 @@ BATCH = 2
 
 
 class Compiled:
-    """An env plus jitted, vmapped reset / step over a batch (and an unbatched rollout for parity)."""
+    """An env plus jitted, vmapped reset / step over a batch."""
 
     def __init__(self, env):
         self.env = env
@@ -31,12 +30,6 @@ class Compiled:
     def hold(self, states):
         """Actions holding each env's current targets (a batch [n, 8])."""
         return np.asarray(states.target)
-
-
-@pytest.fixture(scope="session")
-def usb_sensing():
-    """insert_usb with tactile and cameras on (the default config)."""
-    return Compiled(make_env("insert_usb"))
 
 
 @functools.lru_cache(maxsize=None)

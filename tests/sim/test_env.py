@@ -9,7 +9,6 @@ from unitac_jax import schema
 from unitac_jax.config import ConfigError
 from unitac_jax.sim import TASKS, make_env
 from unitac_jax.sim.env import EnvConfig
-from tests.sim.env_fixtures import usb_sensing  # noqa: F401  (session fixture)
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,6 @@ import pytest
 
 from unitac_jax.config import ConfigError
 from unitac_jax.sim import perturb
-from tests.sim.env_fixtures import usb_sensing  # noqa: F401  (session fixture)
 
 PUSH = perturb.PerturbProfile(targets=("object",), force_range=(6.0, 6.0), torque_range=(0.0, 0.0),
                               onset_range=(0.0, 0.0), duration_range=(1.0, 1.0))
@@ -42,12 +41,18 @@ def _run(c, states, n):
 
 def test_same_seed_same_perturbed_trajectory_and_push_moves_the_object(usb_sensing):
     c, env = usb_sensing, usb_sensing.env
-    s0 = c.reset(c.keys(11))
-    # Same episode seed in both rows; row 1 gets a 6 N push on the plug from t = 0.
-    s0 = jax.tree_util.tree_map(lambda x: jnp.stack([x[0], x[0]]), s0)
+    # Same episode seed in both rows; row 1 gets a 6 N push on the plug from t = 0. Built inside a jit
+    # so the batch has exactly the layout the compiled step saw before (no recompile).
     pushed = perturb.sample(PUSH, jax.random.PRNGKey(0))
-    sched = jax.tree_util.tree_map(lambda a, b: jnp.stack([a[0], b]), s0.perturb, pushed)
-    s0 = s0.replace(perturb=sched)
+
+    key = jax.random.PRNGKey(11)
+    s0 = c.reset(jnp.stack([key, key]))
+
+    @jax.jit
+    def push_row_1(s, push):
+        return s.replace(perturb=jax.tree_util.tree_map(lambda a, b: a.at[1].set(b), s.perturb, push))
+
+    s0 = push_row_1(s0, pushed)
     s_a, traj_a = _run(c, s0, 6)
     s_b, traj_b = _run(c, s0, 6)
     np.testing.assert_array_equal(traj_a, traj_b)  # deterministic given the seed

@@ -25,7 +25,7 @@ from unitac_jax.data.normstats import NormStats
 from unitac_jax.evaluation.stats import markdown_table, wilson_interval
 from unitac_jax.models import inference
 from unitac_jax.models.unitac import UniTacVLAConfig
-from unitac_jax.training.batches import NORM_MODE, contact_from_tactile
+from unitac_jax.training.batches import NORM_MODE, contact_from_tactile, tactile_scale
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,7 +39,9 @@ class PolicyBundle:
 
 
 def _normalize_obs(obs, norm: NormStats):
-    return dict(obs, proprio=norm.normalize("proprio", obs["proprio"], NORM_MODE))
+    """What the model was trained on: quantile-normalised proprio, gel fields over the dataset's scale."""
+    return dict(obs, proprio=norm.normalize("proprio", obs["proprio"], NORM_MODE),
+                tactile=obs["tactile"] / jnp.asarray(tactile_scale(norm)))
 
 
 def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: np.ndarray, num_episodes: int):
@@ -59,8 +61,10 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
     instruction = {"ids": ids, "mask": mask}
     step_env = jax.vmap(env.step)
 
-    def extras_of(obs, history):
-        out = {"contact": contact_from_tactile(obs["tactile"])}
+    scale = jnp.asarray(tactile_scale(norm))
+
+    def extras_of(obs, history, raw_tactile):
+        out = {"contact": contact_from_tactile(raw_tactile)}
         if hist_len:
             out["tactile_history"] = history
         return out
@@ -68,7 +72,8 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
     def rollout(params, key):
         k_reset, k_plan = jax.random.split(key)
         states = jax.vmap(env.reset)(jax.random.split(k_reset, num_episodes))
-        history = (jnp.repeat(states.obs["tactile"][:, None], hist_len, axis=1) if hist_len else jnp.zeros((num_episodes, 0)))
+        history = (jnp.repeat(states.obs["tactile"][:, None] / scale, hist_len, axis=1) if hist_len
+                   else jnp.zeros((num_episodes, 0)))
 
         def control_step(carry, i):
             states, history, chunk = carry
@@ -80,7 +85,7 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
             action = norm.unnormalize("action", a, NORM_MODE)
             states = step_env(states, action.astype(jnp.float32))
             if hist_len:
-                history = jnp.concatenate([history[:, 1:], states.obs["tactile"][:, None]], axis=1)
+                history = jnp.concatenate([history[:, 1:], states.obs["tactile"][:, None] / scale], axis=1)
             metrics = {
                 "residual": jnp.mean(jnp.abs(a - jnp.take(chunk["actions"], i, axis=1))),
                 "perturbed": states.perturb.active if hasattr(states.perturb, "active") else jnp.zeros(num_episodes, bool),
@@ -91,7 +96,7 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
             states, history = carry
             obs = _normalize_obs(states.obs, norm)
             chunk = inference.infer_chunk(params, cfg, obs, instruction, k, num_steps=policy.num_flow_steps,
-                                          extras=extras_of(obs, history))
+                                          extras=extras_of(obs, history, states.obs["tactile"]))
             chunk = {"actions": chunk["actions"], "future_latents": chunk["future_latents"]}
             if cfg.bridge is not None:  # VLA-Touch refines the whole chunk once, from the tactile force estimate
                 chunk["actions"] = inference.refine_chunk(params, cfg, chunk["actions"], obs["tactile"])

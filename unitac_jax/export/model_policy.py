@@ -20,7 +20,7 @@ from unitac_jax.export.policy_fns import PolicyFunctions
 from unitac_jax.models import inference
 from unitac_jax.models.unitac import UniTacVLA, UniTacVLAConfig
 from unitac_jax.schema import ObsSpec
-from unitac_jax.training.batches import NORM_MODE, contact_from_tactile
+from unitac_jax.training.batches import NORM_MODE, contact_from_tactile, tactile_scale
 
 _EPS = 1e-6  # as unitac_jax.data.normstats
 
@@ -59,20 +59,22 @@ def make_policy_functions(config: dict, params: Any, norm_stats: dict) -> Policy
     model_params = params
     inner = params["params"]
     ctrl_modules = {k: inner[k] for k in ("tactile_encoder", "controller") if k in inner}
-    chunk_params = {"model": model_params, "proprio": prop, "action": act}
-    controller_params = {"model": {"params": ctrl_modules}, "action": act}
+    scale = jnp.asarray(tactile_scale(norm))
+    chunk_params = {"model": model_params, "proprio": prop, "action": act, "tactile_scale": scale}
+    controller_params = {"model": {"params": ctrl_modules}, "action": act, "tactile_scale": scale}
     train = config.get("train", {})
     data = train.get("data", {})
     obs_spec = ObsSpec(image_hw=tuple(cfg.image_hw), tactile_hw=tuple(cfg.vmae.image_hw))
 
     def chunk_fn(p, obs, instruction_ids, rng):
-        obs_n = dict(obs, proprio=_to_unit(obs["proprio"].astype(jnp.float32), p["proprio"]["q01"], p["proprio"]["q99"]))
+        obs_n = dict(obs, proprio=_to_unit(obs["proprio"].astype(jnp.float32), p["proprio"]["q01"], p["proprio"]["q99"]),
+                     tactile=obs["tactile"] / p["tactile_scale"])
         instruction = {"ids": instruction_ids, "mask": instruction_ids != cfg.tcot_pad_id}
         out = inference.infer_chunk(p["model"], cfg, obs_n, instruction, rng, num_steps=cfg.num_flow_steps,
                                     extras={"contact": contact_from_tactile(obs["tactile"])})
         actions = out["actions"]
         if cfg.bridge is not None:  # VLA-Touch refines the whole chunk once per cycle
-            actions = inference.refine_chunk(p["model"], cfg, actions, obs["tactile"])
+            actions = inference.refine_chunk(p["model"], cfg, actions, obs_n["tactile"])
         return {"actions": _from_unit(actions, p["action"]["q01"], p["action"]["q99"]),
                 "future_latents": out["future_latents"].astype(jnp.float32)}
 
@@ -81,7 +83,7 @@ def make_policy_functions(config: dict, params: Any, norm_stats: dict) -> Policy
         base = _to_unit(base_chunk.astype(jnp.float32), lo, hi)
         b, h = base.shape[:2]
         if cfg.use_controller:
-            residual = UniTacVLA(cfg).apply(p["model"], base, future_latents, tactile,
+            residual = UniTacVLA(cfg).apply(p["model"], base, future_latents, tactile / p["tactile_scale"],
                                             method=UniTacVLA.controller_residual)
             corrected = base + residual
         else:

@@ -30,6 +30,15 @@ NORM_MODE = "quantile"  # actions and proprio to ≈[-1, 1] (openpi's quantile n
 CONTACT_INDENT_MM = 0.1
 
 
+TACTILE_SCALE_FLOOR_MM = 1e-2  # keeps a dataset with almost no contact from blowing the noise up
+
+
+def tactile_scale(norm: NormStats) -> np.ndarray:
+    """Per-channel divisor of the gel fields [3]: the dataset's std (mm). The models see fields / scale; a
+    pure scale (no mean shift) keeps "no contact" at zero. The VMAE's KL/reconstruction balance needs it."""
+    return np.maximum(np.asarray(norm["tactile"].std, np.float32), TACTILE_SCALE_FLOOR_MM)
+
+
 def contact_from_tactile(tactile):
     """bool [..., 2]: per-pad contact mask from the observed fields [..., 2, Ht, Wt, 3] (no privileged state,
     so training and the real robot compute it the same way)."""
@@ -101,6 +110,7 @@ class DeviceDataset:
     instr_mask: jax.Array
     tcot_ids: jax.Array  # i32 [codes * variants, Lt]
     tcot_mask: jax.Array
+    tactile_scale: jax.Array  # f32 [3]: fields are stored raw (mm) and divided by this when batched
     num_variants: int = struct.field(pytree_node=False, default=1)
 
 
@@ -140,6 +150,7 @@ def build_device_dataset(
         instr_mask=jnp.asarray(instr_mask),
         tcot_ids=jnp.asarray(t_ids),
         tcot_mask=jnp.asarray(t_mask),
+        tactile_scale=jnp.asarray(tactile_scale(norm)),
         num_variants=tcot_variants,
     )
 
@@ -188,20 +199,21 @@ def sample_batch(
     row = ds.label_code[ep, t] * ds.num_variants + variant
     task = ds.task[ep]
     actions = ds.action[ep[:, None], chunk_t]
-    tactile = ds.tactile[ep, t]
+    raw_tactile = ds.tactile[ep, t]
+    scale = ds.tactile_scale
     batch = {
-        "obs": {"images": ds.images[ep, t], "tactile": tactile, "proprio": ds.proprio[ep, t]},
+        "obs": {"images": ds.images[ep, t], "tactile": raw_tactile / scale, "proprio": ds.proprio[ep, t]},
         "instruction": {"ids": ds.instr_ids[task], "mask": ds.instr_mask[task]},
         "actions": actions,
-        "future_tactile": ds.tactile[ep[:, None], fut_t],
+        "future_tactile": ds.tactile[ep[:, None], fut_t] / scale,
         "future_mask": future_mask,
         "tcot": {"ids": ds.tcot_ids[row], "mask": ds.tcot_mask[row]},
-        "contact": contact_from_tactile(tactile),
+        "contact": contact_from_tactile(raw_tactile),
         "expert_actions": actions,
         # No "force": VLA-Touch's estimate is computed from the observed fields, as at inference.
     }
     if history_len:
         # TacMamba's tactile history: the last `history_len` frames up to t (clamped at the episode start).
         hist_t = jnp.maximum(t[:, None] - jnp.arange(history_len)[::-1][None], 0)
-        batch["tactile_history"] = ds.tactile[ep[:, None], hist_t]
+        batch["tactile_history"] = ds.tactile[ep[:, None], hist_t] / scale
     return batch

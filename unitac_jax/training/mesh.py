@@ -61,3 +61,13 @@ def shard_batch(batch: Any, mesh: Mesh) -> Any:
         return jax.device_put(x, sharding)
 
     return jax.tree_util.tree_map(put, batch)
+
+
+def place_train_state(state: Any, mesh: Mesh, min_size: int = 2**20) -> Any:
+    """Params / optimiser state / EMA sharded by `param_shardings` (replicated at fsdp=1); scalars replicated."""
+    shardings = param_shardings(state, mesh, min_size)
+    return jax.device_put(state, shardings)
+
+
+def replicate(tree: Any, mesh: Mesh) -> Any:
+    return jax.device_put(tree, replicated(mesh))

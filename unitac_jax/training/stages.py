@@ -110,11 +110,19 @@ class StageContext:
         if self.device_data is None:
             batch, task_index, clean, _ = self.load_data()
             mcfg = self.model_config()
-            self.device_data = batches_lib.build_device_dataset(
+            self.device_data = self._replicated(batches_lib.build_device_dataset(
                 batch, task_index, clean, self.instructions(), self.load_norm(), self.load_tokenizer(),
                 instruction_len=mcfg.instruction_len, tcot_len=mcfg.tcot_len, seed=self.cfg.seed,
-            )
+            ))
         return self.device_data
+
+    def _replicated(self, ds):
+        mesh = self.mesh()
+        if mesh is None:
+            return ds
+        from unitac_jax.training.mesh import replicate
+
+        return replicate(ds, mesh)
 
     def stage_params(self, stage: str, target: Any) -> Any:
         """Final inference params of an earlier stage (memory, else its newest checkpoint)."""
@@ -127,6 +135,22 @@ class StageContext:
             raise FileNotFoundError(f"stage {stage!r} has no checkpoints in {directory}: run it first (--stages)")
         self.params[stage] = Checkpointer(directory).restore_params(target)
         return self.params[stage]
+
+    def mesh(self):
+        """A (data, fsdp) mesh when several devices are present; None on one device (no sharding overhead)."""
+        if jax.device_count() == 1:
+            return None
+        from unitac_jax.training.mesh import make_mesh
+
+        return make_mesh(self.cfg.mesh.fsdp)
+
+    def place(self, state):
+        mesh = self.mesh()
+        if mesh is None:
+            return state
+        from unitac_jax.training.mesh import place_train_state
+
+        return place_train_state(state, mesh)
 
     def loop_config(self, sc) -> LoopConfig:
         return LoopConfig(steps=sc.steps, log_every=sc.log_every, checkpoint_every=sc.checkpoint_every,
@@ -151,6 +175,22 @@ def _env_overrides(cfg: TrainConfig) -> dict:
     return out
 
 
+def _synth_program(env, expert, num_episodes: int, profiles):
+    """The synthesis program, its episodes sharded over every device when there are several (same
+    episodes as the one-device program: each is seeded by its index)."""
+    from unitac_jax.data.synth import make_program
+
+    n_dev = jax.device_count()
+    if n_dev > 1:
+        if num_episodes % n_dev == 0:
+            from unitac_jax.data.sharded_synth import make_sharded_program
+
+            return make_sharded_program(env, expert, num_episodes, profile=profiles)
+        print(f"[synth] {num_episodes} episodes do not split over {n_dev} devices: synthesising on one device "
+              f"(use a multiple of {n_dev} episodes per task to shard)")
+    return make_program(env, expert, num_episodes, profile=profiles)
+
+
 def run_synth(ctx: StageContext) -> dict:
     cfg = ctx.cfg
     d = cfg.data
@@ -160,7 +200,7 @@ def run_synth(ctx: StageContext) -> dict:
         return {"source": d.mcap_dir, "episodes": int(len(task_index)), "steps": int(np.sum(batch.length))}
     from unitac_jax.data.experts import make_expert
     from unitac_jax.data.mcap_io import write_episodes
-    from unitac_jax.data.synth import make_program, to_host
+    from unitac_jax.data.synth import to_host
     from unitac_jax.sim import make_env
 
     out_dir = ctx.run.path("data")
@@ -173,10 +213,15 @@ def run_synth(ctx: StageContext) -> dict:
         expert = make_expert(task, env)
         n_clean, n_rec = d.episodes_per_task, d.recovery_episodes_per_task
         profiles = (CLEAN, d.perturb_profile) if n_rec else (CLEAN,)
-        program = make_program(env, expert, n_clean + n_rec, profile=profiles)
+        program = _synth_program(env, expert, n_clean + n_rec, profiles)
         profile_index = np.array([0] * n_clean + [1] * n_rec, np.int32)
         t0 = time.perf_counter()
-        out = to_host(program(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), ti), 0, profile_index))
+        out = program(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), ti), 0, profile_index)
+        if jax.process_count() > 1:  # every host keeps the whole (small) demonstration set
+            from jax.experimental import multihost_utils
+
+            out = multihost_utils.process_allgather(out, tiled=True)
+        out = to_host(out)
         wall = time.perf_counter() - t0
         success = np.asarray(out.success)
         metas = [
@@ -234,9 +279,9 @@ def run_vmae(ctx: StageContext) -> dict:
     def init():
         fields = ds.tactile[:1, 0]
         params = jax.jit(model.init)(jax.random.PRNGKey(ctx.cfg.seed), fields, jax.random.PRNGKey(1))
-        return steps_lib.init_state(params, tx, ctx.cfg.seed + 1, ema=sc.optim.ema_decay > 0)
+        return ctx.place(steps_lib.init_state(params, tx, ctx.cfg.seed + 1, ema=sc.optim.ema_decay > 0))
 
-    step_fn = steps_lib.make_vmae_step(vcfg, tx, sc.batch_size, sc.optim.ema_decay)
+    step_fn = steps_lib.make_vmae_step(vcfg, tx, sc.batch_size, sc.optim.ema_decay, mesh=ctx.mesh())
     norm, cfgd = ctx.assets()
     state, step = run_stage("vmae", ctx.run.dir, ctx.loop_config(sc), init, step_fn, ds,
                             _inference_params, norm, cfgd, resume=ctx.resume)
@@ -273,9 +318,9 @@ def run_stage1(ctx: StageContext) -> dict:
 
     def init():
         params = _init_model_params(ctx, mcfg, ctx.cfg.seed + 2)
-        return steps_lib.init_state(params, tx, ctx.cfg.seed + 3, ema=sc.optim.ema_decay > 0)
+        return ctx.place(steps_lib.init_state(params, tx, ctx.cfg.seed + 3, ema=sc.optim.ema_decay > 0))
 
-    step_fn = steps_lib.make_stage1_step(mcfg, tx, sc.batch_size, sc.optim.ema_decay)
+    step_fn = steps_lib.make_stage1_step(mcfg, tx, sc.batch_size, sc.optim.ema_decay, mesh=ctx.mesh())
     norm, cfgd = ctx.assets()
     state, step = run_stage("stage1", ctx.run.dir, ctx.loop_config(sc), init, step_fn, ds,
                             _inference_params, norm, cfgd, resume=ctx.resume)
@@ -303,11 +348,12 @@ def run_stage2(ctx: StageContext) -> dict:
         params = ctx.stage_params("stage1", _model_param_target(mcfg))
         mask = steps_lib.stage2_trainable_mask(params)
         tx = steps_lib.make_optimizer(sc.optim, sc.steps, trainable_mask=mask)
-        return steps_lib.init_state(params, tx, ctx.cfg.seed + 4, ema=sc.optim.ema_decay > 0)
+        return ctx.place(steps_lib.init_state(params, tx, ctx.cfg.seed + 4, ema=sc.optim.ema_decay > 0))
 
     params0 = ctx.stage_params("stage1", _model_param_target(mcfg))
     tx = steps_lib.make_optimizer(sc.optim, sc.steps, trainable_mask=steps_lib.stage2_trainable_mask(params0))
-    step_fn = steps_lib.make_stage2_step(mcfg, tx, sc.batch_size, ctx.cfg.clean_fraction, sc.optim.ema_decay)
+    step_fn = steps_lib.make_stage2_step(mcfg, tx, sc.batch_size, ctx.cfg.clean_fraction, sc.optim.ema_decay,
+                                         mesh=ctx.mesh())
     norm, cfgd = ctx.assets()
     state, step = run_stage("stage2", ctx.run.dir, ctx.loop_config(sc), init, step_fn, ds,
                             _inference_params, norm, cfgd, resume=ctx.resume)

@@ -83,7 +83,7 @@ def _step_keys(state: TrainState, step):
 
 
 # ---- VMAE pretraining ------------------------------------------------------------------------------------------
-def make_vmae_step(cfg: VMAEConfig, tx, batch_size: int, ema_decay: float = 0.0):
+def make_vmae_step(cfg: VMAEConfig, tx, batch_size: int, ema_decay: float = 0.0, mesh=None):
     model = TactileVMAE(cfg)
 
     @jax.jit
@@ -92,7 +92,7 @@ def make_vmae_step(cfg: VMAEConfig, tx, batch_size: int, ema_decay: float = 0.0)
         k_ep, k_t = jax.random.split(k_batch)
         ep = jax.random.categorical(k_ep, jnp.log(ds.length.astype(jnp.float32)), shape=(batch_size,))
         t = jnp.floor(jax.random.uniform(k_t, (batch_size,)) * ds.length[ep]).astype(jnp.int32)
-        fields = ds.tactile[ep, t]
+        fields = _constrain(ds.tactile[ep, t] / ds.tactile_scale, mesh)
 
         def loss_fn(p):
             return model.apply(p, fields, k_loss, method=TactileVMAE.pretrain_loss)
@@ -102,6 +102,15 @@ def make_vmae_step(cfg: VMAEConfig, tx, batch_size: int, ema_decay: float = 0.0)
         return _apply_update(state, tx, grads, ema_decay), metrics
 
     return step_fn
+
+
+def _constrain(batch, mesh):
+    """Data parallelism: the batch drawn on device is split over the mesh; XLA partitions the step."""
+    if mesh is None:
+        return batch
+    from unitac_jax.training.mesh import batch_sharding
+
+    return jax.lax.with_sharding_constraint(batch, batch_sharding(mesh))
 
 
 def history_len(cfg: UniTacVLAConfig) -> int:
@@ -114,15 +123,15 @@ def inference_extras(batch) -> dict:
 
 
 # ---- stage 1 ---------------------------------------------------------------------------------------------------
-def make_stage1_step(cfg: UniTacVLAConfig, tx, batch_size: int, ema_decay: float = 0.0):
+def make_stage1_step(cfg: UniTacVLAConfig, tx, batch_size: int, ema_decay: float = 0.0, mesh=None):
     model = UniTacVLA(cfg)
     bc = cfg.backbone
 
     @jax.jit
     def step_fn(state: TrainState, ds: DeviceDataset, step):
         k_batch, k_loss = _step_keys(state, step)
-        batch = sample_batch(ds, k_batch, batch_size, bc.action_horizon, bc.tactile_horizon,
-                             history_len=history_len(cfg))
+        batch = _constrain(sample_batch(ds, k_batch, batch_size, bc.action_horizon, bc.tactile_horizon,
+                                        history_len=history_len(cfg)), mesh)
 
         def loss_fn(p):
             return model.apply(p, batch, k_loss, method=UniTacVLA.stage1_loss)
@@ -151,7 +160,7 @@ def stage2_trainable_mask(params) -> Any:
     return mask
 
 
-def make_stage2_step(cfg: UniTacVLAConfig, tx, batch_size: int, clean_fraction: float, ema_decay: float = 0.0):
+def make_stage2_step(cfg: UniTacVLAConfig, tx, batch_size: int, clean_fraction: float, ema_decay: float = 0.0, mesh=None):
     model = UniTacVLA(cfg)
     bc = cfg.backbone
 
@@ -159,8 +168,8 @@ def make_stage2_step(cfg: UniTacVLAConfig, tx, batch_size: int, clean_fraction: 
     def step_fn(state: TrainState, ds: DeviceDataset, step):
         k_batch, k_loss = _step_keys(state, step)
         k_base, k_loss = jax.random.split(k_loss)
-        batch = sample_batch(ds, k_batch, batch_size, bc.action_horizon, bc.tactile_horizon, clean_fraction,
-                             history_len=history_len(cfg))
+        batch = _constrain(sample_batch(ds, k_batch, batch_size, bc.action_horizon, bc.tactile_horizon,
+                                        clean_fraction, history_len=history_len(cfg)), mesh)
         # The chunk the frozen backbone would have produced: what the controller corrects at inference.
         base = inference.sample_actions(
             jax.lax.stop_gradient(state.params), cfg, batch["obs"], batch["instruction"], k_base,

@@ -7,7 +7,7 @@ adjust_tube — pivot the grasped tube in the grasp by pressing one end on the t
   1 PRESS   loosen the grip to `press_squeeze` and lower the hand at `press_speed`: the end rests on the
             table and the tube pivots in the grasp toward level; stop as soon as the in-hand angle
             (privileged `measure`) reaches the target.
-  2 HOLD    re-tighten the grip and lift off; drop back to PRESS if the angle fell short by more than the
+  2 HOLD    re-tighten the grip in place for `regrip_steps`, then lift off; drop back to PRESS if the angle fell short by more than the
             tolerance (e.g. a push turned it back).
   The in-hand angle never exceeds the hand tilt beta, and the arm reaches beta ≤ ≈0.55 rad here (joint4
   limit, as for wipe_vase's near side): targets above that (the top ≈15% of 0.26–0.61 rad) cannot be
@@ -37,7 +37,8 @@ class TubeParams:
     grip_squeeze: float = 0.007  # m (full grip)
     press_squeeze: float = 0.002  # m (loose enough to pivot)
     lift: float = 0.03
-    stop_early: float = 0.01  # rad: stop pressing this far before the target (the tube settles on)
+    stop_early: float = 0.02  # rad: stop pressing this far before the target (the tube settles on)
+    regrip_steps: int = 6
 
 
 def _tube_plan(task, params: TubeParams, env, es, state, priv, m):
@@ -66,7 +67,9 @@ def _tube_plan(task, params: TubeParams, env, es, state, priv, m):
                      jnp.where(phase == 1, tcp - down * params.press_speed, tcp + down * params.lift))
     # HOLD lifts once (to `lift` above where it stopped pressing): latch the height.
     hold_z = jnp.where((phase == 2) & (es.phase != 2), tcp[2] + params.lift, es.memory["hold_z"])
-    goal = jnp.where(phase == 2, goal.at[2].set(hold_z), goal)
+    # Re-grip in place for `regrip_steps` before lifting: lifting a loosely held tube lets it swing.
+    lifting = es.phase_steps >= params.regrip_steps
+    goal = jnp.where(phase == 2, jnp.where(lifting, goal.at[2].set(hold_z), tcp), goal)
     speed = jnp.where(phase == 1, params.press_speed, params.approach_speed)
     tcp_target = common.step_toward(tcp, goal, speed)
     squeeze = jnp.where(phase == 1, params.press_squeeze, params.grip_squeeze)

@@ -40,7 +40,7 @@ class AssembleParams:
     hold_above_seat: float = 0.001
     seat_tol: float = 0.0015
     on_track_lateral: float = 0.001
-    grip_squeeze: float = 0.010  # ≈ 20 N grip: pushes must not pull the gear out of the hand
+    grip_squeeze: float = 0.020  # the gripper's 40 N limit: pushes must not lever the gear out of the hand
     retry_steps: int = 90  # LOWER longer than this (nominal ≈ 35 steps) → lift and re-phase
 
 

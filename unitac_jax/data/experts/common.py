@@ -69,6 +69,8 @@ class Expert:
         priv = env.privileged(state, model)
         phase, memory, tcp_pos, tcp_mat, opening, on_track = self.policy(env, es, state, priv, m)
         q_arm = ik_lib.ik_step(m, state.data, env.tcp_site, tcp_pos, tcp_mat, rot_weight=0.3, max_step=0.15)
+        # The env clips the opening to [0, max_opening] anyway; clip here so datasets hold what was applied.
+        opening = jnp.clip(opening, 0.0, env.cfg.robot.max_opening)
         action = jnp.concatenate([q_arm, jnp.reshape(opening, (1,))]).astype(jnp.float32)
         es = track_recovery(es, state, phase, memory, on_track)
         return es, action

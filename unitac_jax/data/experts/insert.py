@@ -46,9 +46,11 @@ class InsertParams:
     floor_gap: float = 0.0005
     reseat_depth: float = 0.008  # m
     on_track_lateral: float = 0.0005  # m: "back on track" after a push
-    # m commanded below the object's width: ≈ 24 N grip (2000 N/m); a firm grip resists pushes and the
-    # spin a push torque gives the part (the pads have no torsional friction, only the patch's).
-    grip_squeeze: float = 0.012
+    # m commanded below the object's width. The opening is clipped at 0, so the firmest grip this gripper
+    # gives is kp × width (USB: 2000 N/m × 9 mm = 18 N, plug: 36 N), below its 40 N force limit. A seated
+    # pin is pinned by the socket, so a hand push levers the plug about it; only the pads' patch friction
+    # (no torsional friction) holds it, and most pushed USB episodes drop the plug (docs/EXPERTS.md).
+    grip_squeeze: float = 0.020
     retry_steps: int = 90  # INSERT longer than this (nominal ≈ 20 steps) → lift and re-align
 
 
