@@ -31,7 +31,8 @@ def _early_flags(argv):
     for i, a in enumerate(argv):
         if a.startswith("--fake-cpu-devices"):
             n = a.split("=", 1)[1] if "=" in a else argv[i + 1]
-            os.environ["XLA_FLAGS"] += f" --xla_force_host_platform_device_count={int(n)}"
+            flags = os.environ.get("XLA_FLAGS", "")
+            os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={int(n)}".strip()
             os.environ["JAX_PLATFORMS"] = "cpu"
 
 

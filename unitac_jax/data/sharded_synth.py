@@ -65,6 +65,9 @@ class ShardedSynthProgram:
         if profile_index.shape != (self.num_episodes,) or not ((0 <= profile_index) & (profile_index < n_prof)).all():
             raise ValueError(f"profile_index must be [{self.num_episodes}] ints in 0..{n_prof - 1} "
                              f"(profiles {self.profiles}), got {profile_index!r}")
+        if jax.dtypes.issubdtype(getattr(key, "dtype", np.uint32), jax.dtypes.prng_key):
+            raise TypeError("pass a raw uint32 key (jax.random.PRNGKey(seed)), not a typed jax.random.key: "
+                            "the key is placed on every device as plain data")
         rep = NamedSharding(self.mesh, P())
         return (self._global(jax.device_get(key), rep), self._global(np.int32(first_index), rep),
                 self._global(profile_index, self.sharding))
