@@ -88,7 +88,7 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
                 history = jnp.concatenate([history[:, 1:], states.obs["tactile"][:, None] / scale], axis=1)
             metrics = {
                 "residual": jnp.mean(jnp.abs(a - jnp.take(chunk["actions"], i, axis=1))),
-                "perturbed": states.perturb.active if hasattr(states.perturb, "active") else jnp.zeros(num_episodes, bool),
+                "perturbed": jnp.any(states.perturb.active, axis=-1),  # [E]: a push on object or hand
             }
             return (states, history, chunk), metrics
 

@@ -63,7 +63,6 @@ def make_policy_functions(config: dict, params: Any, norm_stats: dict) -> Policy
     chunk_params = {"model": model_params, "proprio": prop, "action": act, "tactile_scale": scale}
     controller_params = {"model": {"params": ctrl_modules}, "action": act, "tactile_scale": scale}
     train = config.get("train", {})
-    data = train.get("data", {})
     obs_spec = ObsSpec(image_hw=tuple(cfg.image_hw), tactile_hw=tuple(cfg.vmae.image_hw))
 
     def chunk_fn(p, obs, instruction_ids, rng):

@@ -77,16 +77,15 @@ def tcot_table(tokenizer: SimTokenizer, num_variants: int, max_len: int, seed: i
     rng = np.random.default_rng(seed)
     variant_ids = rng.choice(tcot_lib.NUM_VARIANTS, size=num_variants, replace=False)
     texts = [tcot_lib.render_tcot(decode_label_code(c), int(v)) for c in range(NUM_LABEL_CODES) for v in variant_ids]
-    ids, mask = _encode(tokenizer, texts, max_len, what="T-CoT text")
-    return ids, mask
+    return encode_texts(tokenizer, texts, max_len, what="T-CoT text")
 
 
-def _encode(tokenizer: SimTokenizer, texts: Sequence[str], max_len: int, what: str):
+def encode_texts(tokenizer: SimTokenizer, texts: Sequence[str], max_len: int, what: str):
     rows = [tokenizer.encode(t, add_bos=True, add_eos=True) for t in texts]
     longest = max(len(r) for r in rows)
     if longest > max_len:
         raise ValueError(f"{what} needs {longest} tokens but the model's length is {max_len}: raise it (e.g. --model tcot_len)")
-    ids = np.full((len(rows), max_len), tokenizer.pad_id if hasattr(tokenizer, "pad_id") else 0, np.int32)
+    ids = np.full((len(rows), max_len), tokenizer.pad_id, np.int32)
     mask = np.zeros((len(rows), max_len), bool)
     for i, r in enumerate(rows):
         ids[i, : len(r)] = r
@@ -133,7 +132,7 @@ def build_device_dataset(
         jnp.asarray(lab.slip_risk, jnp.int32), jnp.asarray(lab.dominant, jnp.int32),
         jnp.asarray(lab.visible[..., 0], jnp.int32), jnp.asarray(lab.visible[..., 1], jnp.int32),
     )
-    instr_ids, instr_mask = _encode(tokenizer, list(instructions), instruction_len, what="instruction")
+    instr_ids, instr_mask = encode_texts(tokenizer, list(instructions), instruction_len, what="instruction")
     t_ids, t_mask = tcot_table(tokenizer, tcot_variants, tcot_len, seed)
     return DeviceDataset(
         images=jnp.asarray(ep.images),

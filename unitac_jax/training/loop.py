@@ -68,7 +68,7 @@ def run_stage(
     resume: bool = True,
     stop_after: int | None = None,
 ) -> Any:
-    """Train ``cfg.steps`` steps of one stage; return the final train state.
+    """Train ``cfg.steps`` steps of one stage; return (final train state, last step reached).
 
     ``stop_after`` ends the loop early after that global step (used by the resume test to simulate a kill).
     """
@@ -82,7 +82,7 @@ def run_stage(
     logger = MetricsLogger(run_dir, name)
     bar = Progress(cfg.steps, desc=name, initial=start, disable=not cfg.progress)
     t_last, n_last = time.perf_counter(), start
-    step = start
+    step = shown = start
     with _StopRequested() as stop:
         while step < cfg.steps:
             state, metrics = step_fn(state, data, np.int32(step))
@@ -93,7 +93,8 @@ def run_stage(
                 metrics = dict(metrics, steps_per_s=(step - n_last) / max(now - t_last, 1e-9))
                 t_last, n_last = now, step
                 logger.log(step, metrics)
-                bar.update(step - bar._bar.n, {k: v for k, v in metrics.items() if "loss" in k})
+                bar.update(step - shown, {k: v for k, v in metrics.items() if "loss" in k})
+                shown = step
             last = step == cfg.steps or stop.requested or (stop_after is not None and step >= stop_after)
             if step % cfg.checkpoint_every == 0 or last:
                 ckpt.save(step, state, inference_params(state), norm_stats, config_dict, force=True)

@@ -67,8 +67,8 @@ class StageContext:
             episodes.append(ep)
             metas.append(meta)
         if not episodes:
-            raise ValueError(f"{directory}: no episodes of tasks {self.tasks} (tasks there: "
-                             f"{sorted({m.task for m in ds.iter_metas()}) if hasattr(ds, 'iter_metas') else '?'})")
+            raise ValueError(f"{directory}: no episodes of tasks {self.tasks}; choose --data.tasks from the "
+                             f"tasks recorded there (python -m unitac_jax.data.inspect {directory})")
         batch = episode_lib.stack_episodes(episodes)
         task_index = np.array([self.tasks.index(m.task) for m in metas], np.int32)
         clean = np.array([m.perturbation_profile == CLEAN for m in metas], bool)
@@ -299,14 +299,14 @@ def _init_model_params(ctx: StageContext, mcfg, seed: int):
     from unitac_jax.models.vmae import TactileVMAE
 
     params = init_params(mcfg, jax.random.PRNGKey(seed))
-    if mcfg.uses_tactile and "vmae" in ctx.cfg.stages or os.path.isdir(ctx.run.path("checkpoints", "vmae")):
-        if mcfg.uses_tactile:
-            target = jax.eval_shape(
-                lambda: TactileVMAE(mcfg.vmae).init(jax.random.PRNGKey(0), jnp.zeros((1, 2, *mcfg.vmae.image_hw, 3)),
-                                                    jax.random.PRNGKey(1))
-            )
-            vmae = ctx.stage_params("vmae", jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), target))
-            params = load_pretrained_vmae(params, vmae)
+    pretrained = "vmae" in ctx.params or os.path.isdir(ctx.run.path("checkpoints", "vmae"))
+    if mcfg.uses_tactile and pretrained:
+        target = jax.eval_shape(
+            lambda: TactileVMAE(mcfg.vmae).init(jax.random.PRNGKey(0), jnp.zeros((1, 2, *mcfg.vmae.image_hw, 3)),
+                                                jax.random.PRNGKey(1))
+        )
+        vmae = ctx.stage_params("vmae", jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), target))
+        params = load_pretrained_vmae(params, vmae)
     return params
 
 
@@ -344,14 +344,11 @@ def run_stage2(ctx: StageContext) -> dict:
     if not bool(jnp.any(~ds.clean)):
         print("[stage2] warning: no disturbance-recovery episodes in the dataset; training on clean data only")
 
-    def init():
-        params = ctx.stage_params("stage1", _model_param_target(mcfg))
-        mask = steps_lib.stage2_trainable_mask(params)
-        tx = steps_lib.make_optimizer(sc.optim, sc.steps, trainable_mask=mask)
-        return ctx.place(steps_lib.init_state(params, tx, ctx.cfg.seed + 4, ema=sc.optim.ema_decay > 0))
-
     params0 = ctx.stage_params("stage1", _model_param_target(mcfg))
     tx = steps_lib.make_optimizer(sc.optim, sc.steps, trainable_mask=steps_lib.stage2_trainable_mask(params0))
+
+    def init():
+        return ctx.place(steps_lib.init_state(params0, tx, ctx.cfg.seed + 4, ema=sc.optim.ema_decay > 0))
     step_fn = steps_lib.make_stage2_step(mcfg, tx, sc.batch_size, ctx.cfg.clean_fraction, sc.optim.ema_decay,
                                          mesh=ctx.mesh())
     norm, cfgd = ctx.assets()
@@ -375,7 +372,7 @@ def run_eval(ctx: StageContext) -> dict:
     mcfg = ctx.model_config()
     stage, params = final_params(ctx, mcfg)
     tok = ctx.load_tokenizer()
-    ids, mask = batches_lib._encode(tok, ctx.instructions(), mcfg.instruction_len, "instruction")
+    ids, mask = batches_lib.encode_texts(tok, ctx.instructions(), mcfg.instruction_len, "instruction")
     instructions = {t: (ids[i], mask[i]) for i, t in enumerate(ctx.tasks)}
     policy = PolicyBundle(mcfg, params, ctx.load_norm(), ctx.cfg.eval.num_flow_steps)
     overrides = _env_overrides(ctx.cfg)
