@@ -104,6 +104,14 @@ def main(argv=None) -> None:
               "load_average_at_start": list(os.getloadavg())}
     print(f"device: {dev.device_kind} ({dev.platform}) x{jax.device_count()}", flush=True)
     results = []
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+
+    def write():
+        # Rewritten after every configuration so a run cut off by a time limit keeps what it measured.
+        with open(args.out, "w") as f:
+            json.dump({"device": device, "jax": jax.__version__, "argv": sys.argv[1:], "results": results}, f,
+                      indent=2)
+
     for task in args.tasks.split(","):
         for v in variants:
             for b in (int(x) for x in args.batch_sizes.split(",")):
@@ -112,10 +120,8 @@ def main(argv=None) -> None:
                 print(f"{task:12s} {v:8s} batch {b:6d}: {r['control_steps_per_s']:10.1f} control steps/s, "
                       f"{r['physics_steps_per_s']:11.1f} physics steps/s (compile {r['compile_seconds']:.1f} s)",
                       flush=True)
-    out = {"device": device, "jax": jax.__version__, "argv": sys.argv[1:], "results": results}
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(out, f, indent=2)
+                write()
+    write()
     print(f"wrote {args.out}")
 
 

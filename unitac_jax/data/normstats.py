@@ -1,7 +1,10 @@
 """Normalisation statistics per dataset: mean/std and q01/q99 per dimension, streaming and mergeable.
 
 Fields: `proprio` [16], `action` [8] per dimension, `tactile` per channel (normal, shear_x, shear_y) over
-both pads and every taxel. Images need none (uint8 → [-1, 1] is fixed).
+both pads and every taxel. Images need none (uint8 → [-1, 1] is fixed). With `action_horizon=H`, also
+`action_delta` [8]: the chunk targets a[t+i] − q[t] (i < H, the 7 arm joints relative to the joint state at
+the chunk's start, the gripper absolute; `delta_chunks`), what a delta-action policy predicts (openpi's
+DeltaActions).
 
 - Mean / std: exact, streaming over episodes with Chan et al.'s pairwise merge of (count, mean, M2) in
   float64, so merging per-batch accumulators equals one pass up to rounding.
@@ -224,6 +227,7 @@ class NormStats:
     fields: Mapping[str, FieldStats]
     num_episodes: int = 0
     num_steps: int = 0
+    action_horizon: int = 0  # chunk length of the `action_delta` field (0: no such field)
 
     def __getitem__(self, name: str) -> FieldStats:
         if name not in self.fields:
@@ -235,6 +239,7 @@ class NormStats:
             "format": FORMAT,
             "num_episodes": self.num_episodes,
             "num_steps": self.num_steps,
+            "action_horizon": self.action_horizon,
             "quantiles": "lattice histogram, |error vs np.quantile| < quantile_bin_width",
             "fields": {k: v.to_dict() for k, v in self.fields.items()},
         }
@@ -244,7 +249,8 @@ class NormStats:
         if data.get("format") != FORMAT:
             raise NormStatsError(f"{where}: format {data.get('format')!r}, expected {FORMAT!r}")
         fields = {k: FieldStats.from_dict(v, f"{where}: field {k!r}") for k, v in data["fields"].items()}
-        return NormStats(fields=fields, num_episodes=int(data.get("num_episodes", 0)), num_steps=int(data.get("num_steps", 0)))
+        return NormStats(fields=fields, num_episodes=int(data.get("num_episodes", 0)), num_steps=int(data.get("num_steps", 0)),
+                         action_horizon=int(data.get("action_horizon", 0)))
 
     def save(self, path: str | os.PathLike) -> Path:
         path = Path(path)
@@ -269,12 +275,32 @@ class NormStats:
         return unnormalize(x, self[name], mode)
 
 
+ARM_DIMS = 7  # action dims that are joint positions (the delta representation offsets these); the 8th is the gripper
+
+
+def delta_chunks(proprio: Any, action: Any, horizon: int) -> np.ndarray:
+    """[T·H, 8] delta chunk targets of one episode: for every start t and offset i < H, a[min(t+i, T−1)] −
+    q[t] on the arm dims (q = proprio[:, :7]), the gripper absolute. The last action is held past the end,
+    as training's `sample_batch` does."""
+    proprio, action = np.asarray(proprio, np.float64), np.asarray(action, np.float64)
+    t_len = action.shape[0]
+    idx = np.minimum(np.arange(t_len)[:, None] + np.arange(horizon)[None], t_len - 1)  # [T, H]
+    chunk = action[idx].copy()  # [T, H, 8]
+    chunk[..., :ARM_DIMS] -= proprio[:, None, :ARM_DIMS]
+    return chunk.reshape(-1, action.shape[-1])
+
+
 class NormStatsAccumulator:
     """Streams episodes (or padded batches) into per-field RunningStats; merge accumulators freely."""
 
-    def __init__(self, bins: int = 2048):
+    def __init__(self, bins: int = 2048, action_horizon: int | None = None):
+        if action_horizon is not None and action_horizon < 1:
+            raise NormStatsError(f"action_horizon must be a positive integer, got {action_horizon}")
         self.bins = bins
+        self.action_horizon = action_horizon
         self.stats = {k: RunningStats(d, bins) for k, d in FIELD_DIMS.items()}
+        if action_horizon is not None:
+            self.stats["action_delta"] = RunningStats(ACTION_DIM, bins)
         self.num_episodes = 0
         self.num_steps = 0
 
@@ -285,6 +311,9 @@ class NormStatsAccumulator:
             if value is None:
                 raise NormStatsError(f"episode has no {name!r}; read it with every topic (or at least its topic)")
             self.stats[name].update(np.asarray(value).reshape(-1, FIELD_DIMS[name]), where=name)
+        if self.action_horizon is not None:
+            self.stats["action_delta"].update(delta_chunks(ep.proprio, ep.action, self.action_horizon),
+                                              where="action_delta")
         self.num_episodes += 1
         self.num_steps += ep_lib.num_steps(ep)
         return self
@@ -295,28 +324,33 @@ class NormStatsAccumulator:
         return self
 
     def merge(self, other: "NormStatsAccumulator") -> "NormStatsAccumulator":
-        out = NormStatsAccumulator(self.bins)
-        out.stats = {k: self.stats[k].merge(other.stats[k]) for k in FIELD_DIMS}
+        if other.action_horizon != self.action_horizon:
+            raise NormStatsError(f"cannot merge accumulators of action_horizon {other.action_horizon} and "
+                                 f"{self.action_horizon}")
+        out = NormStatsAccumulator(self.bins, self.action_horizon)
+        out.stats = {k: self.stats[k].merge(other.stats[k]) for k in self.stats}
         out.num_episodes = self.num_episodes + other.num_episodes
         out.num_steps = self.num_steps + other.num_steps
         return out
 
     def finalize(self) -> NormStats:
         return NormStats(
-            fields={k: s.finalize(FIELD_NAMES[k]) for k, s in self.stats.items()},
+            fields={k: s.finalize(FIELD_NAMES.get(k, ep_lib.ACTION_NAMES)) for k, s in self.stats.items()},
             num_episodes=self.num_episodes,
             num_steps=self.num_steps,
+            action_horizon=self.action_horizon or 0,
         )
 
 
-def compute_norm_stats(episodes: Iterable[Any], bins: int = 2048) -> NormStats:
+def compute_norm_stats(episodes: Iterable[Any], bins: int = 2048, action_horizon: int | None = None) -> NormStats:
     """Stats over episodes: an iterable of Episode, (Episode, meta) pairs or EpisodeBatch, or a Dataset.
 
-    For a Dataset only the topics the statistics need are read.
+    `action_horizon` H adds the `action_delta` field (chunks of H targets relative to the chunk-start joint
+    state). For a Dataset only the topics the statistics need are read.
     """
     from unitac_jax.data.mcap_io import Dataset, TACTILE_TOPICS
 
-    acc = NormStatsAccumulator(bins)
+    acc = NormStatsAccumulator(bins, action_horizon)
     if isinstance(episodes, Dataset):
         episodes = episodes.iter_episodes(topics=["/joint_states", "/action", *TACTILE_TOPICS])
     for item in episodes:

@@ -28,6 +28,7 @@ from unitac_jax.data.normstats import NormStats
 from unitac_jax.evaluation.stats import markdown_table, wilson_interval
 from unitac_jax.models import inference
 from unitac_jax.models.unitac import UniTacVLAConfig
+from unitac_jax.training import batches as batches_lib
 from unitac_jax.training.batches import NORM_MODE, contact_from_tactile, tactile_scale
 
 
@@ -76,6 +77,10 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
     step_env = jax.vmap(env.step)
 
     scale = jnp.asarray(tactile_scale(norm))
+    if cfg.action_space == "delta":
+        batches_lib.check_action_space("delta", norm, cfg.backbone.action_horizon)
+        delta_stats = batches_lib.quantile_arrays(norm, "action_delta")
+        action_stats = batches_lib.quantile_arrays(norm, "action")
 
     def extras_of(obs, history, raw_tactile):
         out = {"contact": contact_from_tactile(raw_tactile)}
@@ -118,6 +123,9 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
             chunk = inference.infer_chunk(params, cfg, obs, instruction, k, num_steps=policy.num_flow_steps,
                                           extras=extras_of(obs, history, states.obs["tactile"]))
             chunk = {"actions": chunk["actions"], "future_latents": chunk["future_latents"]}
+            if cfg.action_space == "delta":  # relative to the joint state now → absolute-normalised targets
+                chunk["actions"] = batches_lib.delta_to_absolute_unit(
+                    chunk["actions"], states.obs["proprio"], delta_stats, action_stats)
             if cfg.bridge is not None:  # VLA-Touch refines the whole chunk once, from the tactile force estimate
                 chunk["actions"] = inference.refine_chunk(params, cfg, chunk["actions"], obs["tactile"])
             (states, history, _), metrics = jax.lax.scan(

@@ -20,6 +20,7 @@ from unitac_jax.export.policy_fns import PolicyFunctions
 from unitac_jax.models import inference
 from unitac_jax.models.unitac import UniTacVLA, UniTacVLAConfig
 from unitac_jax.schema import ObsSpec
+from unitac_jax.training import batches as batches_lib
 from unitac_jax.training.batches import NORM_MODE, contact_from_tactile, tactile_scale
 
 _EPS = 1e-6  # as unitac_jax.data.normstats
@@ -42,7 +43,10 @@ def model_config_from_asset(config: dict) -> UniTacVLAConfig:
     if "model" not in config:
         raise ValueError("checkpoint config has no 'model' entry: it was written before model configs were saved "
                          "with checkpoints; re-run the training stage")
-    return config_lib.from_dict(UniTacVLAConfig, config["model"])
+    model = dict(config["model"])
+    # Checkpoints written before delta actions existed predicted absolute targets.
+    model.setdefault("action_space", "absolute")
+    return config_lib.from_dict(UniTacVLAConfig, model)
 
 
 def make_policy_functions(config: dict, params: Any, norm_stats: dict) -> PolicyFunctions:
@@ -63,6 +67,9 @@ def make_policy_functions(config: dict, params: Any, norm_stats: dict) -> Policy
     ctrl_modules = {k: inner[k] for k in ("tactile_encoder", "controller") if k in inner}
     scale = jnp.asarray(tactile_scale(norm))
     chunk_params = {"model": model_params, "proprio": prop, "action": act, "tactile_scale": scale}
+    if cfg.action_space == "delta":
+        batches_lib.check_action_space("delta", norm, cfg.backbone.action_horizon)
+        chunk_params["action_delta"] = _norm_arrays(norm, "action_delta")
     controller_params = {"model": {"params": ctrl_modules}, "action": act, "tactile_scale": scale}
     train = config.get("train", {})
     obs_spec = ObsSpec(image_hw=tuple(cfg.image_hw), tactile_hw=tuple(cfg.vmae.image_hw))
@@ -74,6 +81,9 @@ def make_policy_functions(config: dict, params: Any, norm_stats: dict) -> Policy
         out = inference.infer_chunk(p["model"], cfg, obs_n, instruction, rng, num_steps=cfg.num_flow_steps,
                                     extras={"contact": contact_from_tactile(obs["tactile"])})
         actions = out["actions"]
+        if cfg.action_space == "delta":  # motion from the joint state now → absolute-normalised targets
+            actions = batches_lib.delta_to_absolute_unit(actions, obs["proprio"].astype(jnp.float32),
+                                                         p["action_delta"], p["action"])
         if cfg.bridge is not None:  # VLA-Touch refines the whole chunk once per cycle
             actions = inference.refine_chunk(p["model"], cfg, actions, obs_n["tactile"])
         return {"actions": _from_unit(actions, p["action"]["q01"], p["action"]["q99"]),

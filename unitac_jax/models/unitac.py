@@ -70,6 +70,11 @@ class UniTacVLAConfig:
     tactile_gate: Literal["none", "contact_mask"] = "none"  # TacVLA: hide a pad's tokens when it is not in contact
     drop_tactile_at_inference: bool = False  # UniTacVLA†: tactile input removed at inference
     tactile_history: Literal["none", "ssm"] = "none"  # TacMamba: SSM over the tactile history -> soft prompt
+    # What the backbone's action chunk means (training.batches): "delta" = arm targets relative to the joint
+    # state at the chunk's start (openpi's DeltaActions), "absolute" = the targets themselves. The
+    # controller / bridge always see absolute-normalised chunks. The training CLI defaults to "delta"
+    # (training.config.ModelSelect); "absolute" here keeps older checkpoints' configs meaning what they did.
+    action_space: Literal["absolute", "delta"] = "absolute"
     # losses
     lambda_sem: float = 0.1
     lambda_coarse: float = 0.1
@@ -100,6 +105,8 @@ class UniTacVLAConfig:
             raise ConfigError(f"tactile_gate must be 'none' or 'contact_mask', got {self.tactile_gate!r}")
         if self.tactile_gate == "contact_mask" and not self.use_tactile_input:
             raise ConfigError("tactile_gate='contact_mask' gates the tactile tokens: it needs use_tactile_input=true")
+        if self.action_space not in ("absolute", "delta"):
+            raise ConfigError(f"action_space must be 'absolute' or 'delta', got {self.action_space!r}")
         if self.tactile_history not in ("none", "ssm"):
             raise ConfigError(f"tactile_history must be 'none' or 'ssm', got {self.tactile_history!r}")
         if self.use_controller and self.bridge is not None:

@@ -6,6 +6,13 @@ texts (every label combination × a few wording variants, rendered once on the h
 instruction of each task.  `sample_batch` then draws (episode, step) pairs with a key and gathers the
 model batch of `docs/MODELS.md` (observation at t, action chunk t..t+H-1, future tactile t+1..t+K, the
 T-CoT ids of step t, the contact mask and force estimate) — a pure, jittable function of (dataset, key).
+
+Action representation (`UniTacVLAConfig.action_space`): "absolute" chunks are the joint targets normalised
+with the `action` statistics; "delta" chunks (the default, openpi's DeltaActions) are the arm targets minus
+the joint state at the chunk's start, normalised with the `action_delta` statistics, so the backbone
+predicts the motion from where the arm is, not where it is in the workspace. The mixed controller and the
+VLA-Touch bridge always work on absolute-normalised chunks (`delta_to_absolute_unit` converts the
+backbone's output), so the 30 Hz runtime step needs no joint state and its contract does not change.
 """
 
 from __future__ import annotations
@@ -66,6 +73,50 @@ def decode_label_code(code: int) -> dict[str, Any]:
             "visible": np.array([bool(vw), bool(vf)])}
 
 
+ACTION_SPACES = ("absolute", "delta")
+ARM_DIMS = 7  # the joint-position action dims; the 8th (gripper opening) is always absolute
+
+
+def to_unit(x, lo, hi, eps: float = 1e-6):
+    """Quantile normalisation to ≈[-1, 1] (as NormStats.normalize(..., "quantile")), on stats arrays."""
+    return (x - lo) / (hi - lo + eps) * 2.0 - 1.0
+
+
+def from_unit(x, lo, hi, eps: float = 1e-6):
+    return (x + 1.0) / 2.0 * (hi - lo + eps) + lo
+
+
+def action_anchor(joint_pos):
+    """[..., 8] offset that turns delta targets into absolute ones: the arm joint state, 0 for the gripper."""
+    joint_pos = jnp.asarray(joint_pos, jnp.float32)[..., :ARM_DIMS]
+    return jnp.concatenate([joint_pos, jnp.zeros(joint_pos.shape[:-1] + (1,), joint_pos.dtype)], axis=-1)
+
+
+def delta_to_absolute_unit(delta_unit, joint_pos, delta_stats, action_stats):
+    """A delta chunk [B, H, 8] in delta-normalised units → the same targets in absolute-normalised units.
+    `joint_pos` [B, ≥7] raw joint state at the chunk's start; stats are {"q01", "q99"} arrays."""
+    absolute = from_unit(delta_unit, delta_stats["q01"], delta_stats["q99"]) + action_anchor(joint_pos)[:, None]
+    return to_unit(absolute, action_stats["q01"], action_stats["q99"])
+
+
+def quantile_arrays(norm: NormStats, name: str) -> dict:
+    f = norm[name]
+    return {"q01": jnp.asarray(f.q01, jnp.float32), "q99": jnp.asarray(f.q99, jnp.float32)}
+
+
+def check_action_space(action_space: str, norm: NormStats, action_horizon: int) -> None:
+    if action_space not in ACTION_SPACES:
+        raise ValueError(f"action_space must be one of {ACTION_SPACES}, got {action_space!r}")
+    if action_space == "delta":
+        if "action_delta" not in norm.fields:
+            raise ValueError("delta actions need the 'action_delta' norm statistics, which this norm_stats.json "
+                             "lacks (written before delta actions existed): delete the run's norm_stats.json to "
+                             "recompute it, or train with --model.action_space=absolute")
+        if norm.action_horizon != action_horizon:
+            raise ValueError(f"norm stats' action_delta covers chunks of {norm.action_horizon} steps, the model's "
+                             f"action_horizon is {action_horizon}: delete norm_stats.json to recompute it")
+
+
 def build_tokenizer(instructions: Sequence[str]) -> SimTokenizer:
     """The sim tokenizer: every word T-CoT can produce plus the task instructions."""
     texts = [" ".join(tcot_lib.tcot_vocabulary()), *instructions]
@@ -110,7 +161,12 @@ class DeviceDataset:
     tcot_ids: jax.Array  # i32 [codes * variants, Lt]
     tcot_mask: jax.Array
     tactile_scale: jax.Array  # f32 [3]: fields are stored raw (mm) and divided by this when batched
+    joint_pos: jax.Array  # f32 [N, T, 7] raw arm joint state (the delta chunks' anchor)
+    action_raw: jax.Array  # f32 [N, T, 8] raw targets
+    action_stats: dict  # {"q01", "q99"} f32 [8]: absolute quantiles
+    delta_stats: dict  # the same for action_delta (equal to action_stats for absolute datasets)
     num_variants: int = struct.field(pytree_node=False, default=1)
+    action_space: str = struct.field(pytree_node=False, default="absolute")
 
 
 def build_device_dataset(
@@ -124,7 +180,14 @@ def build_device_dataset(
     tcot_len: int,
     tcot_variants: int = 8,
     seed: int = 0,
+    action_space: str = "absolute",
+    action_horizon: int | None = None,
 ) -> DeviceDataset:
+    """`action_space="delta"` needs norm stats computed with `action_horizon` = the model's chunk length."""
+    if action_space == "delta":
+        check_action_space(action_space, norm, action_horizon if action_horizon is not None else norm.action_horizon)
+    elif action_space not in ACTION_SPACES:
+        raise ValueError(f"action_space must be one of {ACTION_SPACES}, got {action_space!r}")
     ep = episodes.episodes
     lab = ep.labels
     code = label_code(
@@ -150,7 +213,12 @@ def build_device_dataset(
         tcot_ids=jnp.asarray(t_ids),
         tcot_mask=jnp.asarray(t_mask),
         tactile_scale=jnp.asarray(tactile_scale(norm)),
+        joint_pos=jnp.asarray(ep.proprio, jnp.float32)[..., :ARM_DIMS],
+        action_raw=jnp.asarray(ep.action, jnp.float32),
+        action_stats=quantile_arrays(norm, "action"),
+        delta_stats=quantile_arrays(norm, "action_delta" if action_space == "delta" else "action"),
         num_variants=tcot_variants,
+        action_space=action_space,
     )
 
 
@@ -197,13 +265,20 @@ def sample_batch(
     variant = jax.random.randint(k_var, (batch_size,), 0, ds.num_variants)
     row = ds.label_code[ep, t] * ds.num_variants + variant
     task = ds.task[ep]
-    actions = ds.action[ep[:, None], chunk_t]
+    actions = ds.action[ep[:, None], chunk_t]  # absolute-normalised: the stage-2 refiners' target
+    anchor = ds.joint_pos[ep, t]
+    if ds.action_space == "delta":
+        targets = ds.action_raw[ep[:, None], chunk_t] - action_anchor(anchor)[:, None]
+        backbone_actions = to_unit(targets, ds.delta_stats["q01"], ds.delta_stats["q99"])
+    else:
+        backbone_actions = actions
     raw_tactile = ds.tactile[ep, t]
     scale = ds.tactile_scale
     batch = {
         "obs": {"images": ds.images[ep, t], "tactile": raw_tactile / scale, "proprio": ds.proprio[ep, t]},
         "instruction": {"ids": ds.instr_ids[task], "mask": ds.instr_mask[task]},
-        "actions": actions,
+        "actions": backbone_actions,
+        "joint_pos": anchor,  # raw [B, 7] joint state at t: turns delta chunks back into targets
         "future_tactile": ds.tactile[ep[:, None], fut_t] / scale,
         "future_mask": future_mask,
         "tcot": {"ids": ds.tcot_ids[row], "mask": ds.tcot_mask[row]},

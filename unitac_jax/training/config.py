@@ -60,6 +60,9 @@ class ModelSelect:
     variant: str = "unitac"  # see unitac_jax.models.variants (vision_only, tacvla, vla_touch, tacmamba, ...)
     size: str = "tiny"  # tiny | small | pi05 | paper
     dtype: str = "float32"  # compute dtype: float32 | bfloat16 (params and norms stay fp32)
+    # delta: the backbone predicts arm targets relative to the chunk-start joint state (openpi DeltaActions);
+    # absolute: the targets themselves (what runs before 2026-12-14 trained). See training/batches.py.
+    action_space: str = "delta"
 
 
 @dataclasses.dataclass(frozen=True)

@@ -43,6 +43,7 @@ def model_config_for(train_cfg, tokenizer, instructions) -> UniTacVLAConfig:
     m = train_cfg.model
     cfg = variants.make_variant(m.variant, m.size)
     cfg = variants.with_dtype(cfg, m.dtype)
+    cfg = dataclasses.replace(cfg, action_space=m.action_space)  # validated by UniTacVLAConfig
     n_instr = max(len(tokenizer.encode(t, add_bos=True, add_eos=True)) for t in instructions)
     # The longest T-CoT rendering bounds the text length (paraphrase 0..2 of every clause, longest join).
     n_tcot = 0

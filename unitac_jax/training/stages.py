@@ -90,7 +90,7 @@ class StageContext:
                 self.norm = NormStats.load(path)
             else:
                 batch = self.load_data()[0]
-                self.norm = compute_norm_stats([batch])
+                self.norm = compute_norm_stats([batch], action_horizon=self.model_config().backbone.action_horizon)
                 if is_main_process():
                     self.norm.save(path)
         return self.norm
@@ -123,6 +123,7 @@ class StageContext:
             self.device_data = self._replicated(batches_lib.build_device_dataset(
                 batch, task_index, clean, self.instructions(), self.load_norm(), self.load_tokenizer(),
                 instruction_len=mcfg.instruction_len, tcot_len=mcfg.tcot_len, seed=self.cfg.seed,
+                action_space=mcfg.action_space, action_horizon=mcfg.backbone.action_horizon,
             ))
         return self.device_data
 
@@ -267,7 +268,7 @@ def run_synth(ctx: StageContext) -> dict:
     eps = [e for b in all_batches for e in episode_lib.unstack_episodes(b)]
     batch = episode_lib.stack_episodes(eps)
     ctx.data = (batch, np.concatenate(all_task), np.concatenate(all_clean), all_metas)
-    ctx.norm = compute_norm_stats([batch])
+    ctx.norm = compute_norm_stats([batch], action_horizon=ctx.model_config().backbone.action_horizon)
     if is_main_process():
         ctx.norm.save(ctx.run.path("norm_stats.json"))
     summary["episodes"] = int(len(eps))

@@ -20,6 +20,7 @@ from flax import struct
 from unitac_jax.models import inference
 from unitac_jax.models.unitac import UniTacVLA, UniTacVLAConfig
 from unitac_jax.models.vmae import TactileVMAE, VMAEConfig
+from unitac_jax.training import batches as batches_lib
 from unitac_jax.training.batches import DeviceDataset, sample_batch
 from unitac_jax.training.config import OptimConfig
 
@@ -129,6 +130,7 @@ def make_stage1_step(cfg: UniTacVLAConfig, tx, batch_size: int, ema_decay: float
 
     @jax.jit
     def step_fn(state: TrainState, ds: DeviceDataset, step):
+        check_dataset_actions(cfg, ds)
         k_batch, k_loss = _step_keys(state, step)
         batch = _constrain(sample_batch(ds, k_batch, batch_size, bc.action_horizon, bc.tactile_horizon,
                                         history_len=history_len(cfg)), mesh)
@@ -160,12 +162,21 @@ def stage2_trainable_mask(params) -> Any:
     return mask
 
 
+def check_dataset_actions(cfg: UniTacVLAConfig, ds: DeviceDataset) -> None:
+    """Trace-time: the dataset's chunks are in the representation the model predicts."""
+    if ds.action_space != cfg.action_space:
+        raise ValueError(f"the dataset holds {ds.action_space!r} action chunks, the model predicts "
+                         f"{cfg.action_space!r} ones: build it with build_device_dataset(..., "
+                         f"action_space={cfg.action_space!r})")
+
+
 def make_stage2_step(cfg: UniTacVLAConfig, tx, batch_size: int, clean_fraction: float, ema_decay: float = 0.0, mesh=None):
     model = UniTacVLA(cfg)
     bc = cfg.backbone
 
     @jax.jit
     def step_fn(state: TrainState, ds: DeviceDataset, step):
+        check_dataset_actions(cfg, ds)
         k_batch, k_loss = _step_keys(state, step)
         k_base, k_loss = jax.random.split(k_loss)
         batch = _constrain(sample_batch(ds, k_batch, batch_size, bc.action_horizon, bc.tactile_horizon,
@@ -175,6 +186,8 @@ def make_stage2_step(cfg: UniTacVLAConfig, tx, batch_size: int, clean_fraction: 
             jax.lax.stop_gradient(state.params), cfg, batch["obs"], batch["instruction"], k_base,
             num_steps=cfg.num_flow_steps, extras=inference_extras(batch),
         )
+        if cfg.action_space == "delta":  # the refiners correct absolute-normalised chunks
+            base = batches_lib.delta_to_absolute_unit(base, batch["joint_pos"], ds.delta_stats, ds.action_stats)
         batch = dict(batch, base_actions=jax.lax.stop_gradient(base))
 
         def loss_fn(p):
