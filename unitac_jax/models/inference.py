@@ -246,6 +246,11 @@ def _only_cast(jaxpr, var, dtype) -> bool:
                 if inner is None or pos >= len(inner.invars) or not _only_cast(inner, inner.invars[pos], dtype):
                     return False
             elif name == "scan":
+                if "num_consts" not in eqn.params or "num_carry" not in eqn.params:
+                    # jax 0.11.2's scan equation has no num_consts (found on the H100 image): without
+                    # knowing which operands are carried, keep this weight in float32 (correct, just not
+                    # halved at rest).
+                    return False
                 body = eqn.params["jaxpr"].jaxpr
                 n_consts, n_carry = eqn.params["num_consts"], eqn.params["num_carry"]
                 if n_consts <= pos < n_consts + n_carry or not _only_cast(body, body.invars[pos], dtype):
