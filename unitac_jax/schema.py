@@ -20,7 +20,11 @@ PROPRIO_DIM = 2 * ACTION_DIM  # [q_arm(7), q_gripper(1), qd_arm(7), qd_gripper(1
 CONTROL_HZ = 30  # actions, sensors and controller corrections (paper)
 CHUNK_HZ = 2  # action chunks from the VLA backbone (paper)
 STEPS_PER_CHUNK = CONTROL_HZ // CHUNK_HZ  # 15 control steps executed per chunk
-ACTION_HORIZON = 15  # default action-chunk length (exactly one 2 Hz cycle at 30 Hz)
+# Default action-chunk length: one 2 Hz cycle (15 steps) + 2 steps of slack, so the 30 Hz loop still has an
+# action for the ticks while the next chunk is being inferred (with exactly 15 the exported runtime held the
+# last action on 9 of 150 ticks on an H100: experiments/results/gpu_h100_2026-12-14.md).
+CHUNK_SLACK_STEPS = 2
+ACTION_HORIZON = STEPS_PER_CHUNK + CHUNK_SLACK_STEPS
 TACTILE_HORIZON = 12  # K future tactile steps (paper: K = 12)
 
 CAMERAS = ("wrist", "first_person")  # D405-like wrist camera, L515-like first-person camera

@@ -53,4 +53,4 @@ def model_config_for(train_cfg, tokenizer, instructions) -> UniTacVLAConfig:
             n_tcot = max(n_tcot, len(tokenizer.encode(tcot_lib.render_tcot(labels, v), add_bos=True, add_eos=True)))
     n_tcot += 8  # margin for renderings not sampled above; batches.tcot_table checks the real ones
     return fit_to_data(cfg, train_cfg.data.image_hw, train_cfg.data.tactile_hw, tokenizer.vocab_size,
-                       schema.STEPS_PER_CHUNK, instruction_len=n_instr, tcot_len=n_tcot)
+                       schema.ACTION_HORIZON, instruction_len=n_instr, tcot_len=n_tcot)
