@@ -28,9 +28,9 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from unitac_jax.data.experts import make_expert  # noqa: E402
+from unitac_jax.evaluation.closed_loop import LAUNCH_JUMP_M as LAUNCH_M  # noqa: E402
 from unitac_jax.sim import make_env  # noqa: E402
 
-LAUNCH_M = 0.05
 SPIN_RAD_S = 50.0
 
 

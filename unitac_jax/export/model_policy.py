@@ -23,21 +23,6 @@ from unitac_jax.schema import ObsSpec
 from unitac_jax.training import batches as batches_lib
 from unitac_jax.training.batches import NORM_MODE, contact_from_tactile, tactile_scale
 
-_EPS = 1e-6  # as unitac_jax.data.normstats
-
-
-def _to_unit(x, lo, hi):
-    return (x - lo) / (hi - lo + _EPS) * 2.0 - 1.0
-
-
-def _from_unit(x, lo, hi):
-    return (x + 1.0) / 2.0 * (hi - lo + _EPS) + lo
-
-
-def _norm_arrays(norm: NormStats, name: str) -> dict:
-    f = norm[name]
-    return {"q01": jnp.asarray(f.q01, jnp.float32), "q99": jnp.asarray(f.q99, jnp.float32)}
-
 
 def model_config_from_asset(config: dict) -> UniTacVLAConfig:
     if "model" not in config:
@@ -59,7 +44,7 @@ def make_policy_functions(config: dict, params: Any, norm_stats: dict) -> Policy
             "takes only the current observation (PolicyFunctions contract)"
         )
     norm = NormStats.from_dict(norm_stats)
-    prop, act = _norm_arrays(norm, "proprio"), _norm_arrays(norm, "action")
+    prop, act = batches_lib.quantile_arrays(norm, "proprio"), batches_lib.quantile_arrays(norm, "action")
     # bf16 presets: weights stored in the compute dtype where every use casts them (bit-identical outputs,
     # half the bytes in the artefact and per call, no cast kernels; see inference.inference_params).
     model_params = inference.inference_params(params, cfg)
@@ -69,13 +54,13 @@ def make_policy_functions(config: dict, params: Any, norm_stats: dict) -> Policy
     chunk_params = {"model": model_params, "proprio": prop, "action": act, "tactile_scale": scale}
     if cfg.action_space == "delta":
         batches_lib.check_action_space("delta", norm, cfg.backbone.action_horizon)
-        chunk_params["action_delta"] = _norm_arrays(norm, "action_delta")
+        chunk_params["action_delta"] = batches_lib.quantile_arrays(norm, "action_delta")
     controller_params = {"model": {"params": ctrl_modules}, "action": act, "tactile_scale": scale}
     train = config.get("train", {})
     obs_spec = ObsSpec(image_hw=tuple(cfg.image_hw), tactile_hw=tuple(cfg.vmae.image_hw))
 
     def chunk_fn(p, obs, instruction_ids, rng):
-        obs_n = dict(obs, proprio=_to_unit(obs["proprio"].astype(jnp.float32), p["proprio"]["q01"], p["proprio"]["q99"]),
+        obs_n = dict(obs, proprio=batches_lib.to_unit(obs["proprio"].astype(jnp.float32), p["proprio"]["q01"], p["proprio"]["q99"]),
                      tactile=obs["tactile"] / p["tactile_scale"])
         instruction = {"ids": instruction_ids, "mask": instruction_ids != cfg.tcot_pad_id}
         out = inference.infer_chunk(p["model"], cfg, obs_n, instruction, rng, num_steps=cfg.num_flow_steps,
@@ -86,12 +71,12 @@ def make_policy_functions(config: dict, params: Any, norm_stats: dict) -> Policy
                                                          p["action_delta"], p["action"])
         if cfg.bridge is not None:  # VLA-Touch refines the whole chunk once per cycle
             actions = inference.refine_chunk(p["model"], cfg, actions, obs_n["tactile"])
-        return {"actions": _from_unit(actions, p["action"]["q01"], p["action"]["q99"]),
+        return {"actions": batches_lib.from_unit(actions, p["action"]["q01"], p["action"]["q99"]),
                 "future_latents": out["future_latents"].astype(jnp.float32)}
 
     def controller_fn(p, base_chunk, future_latents, tactile, step_idx):
         lo, hi = p["action"]["q01"], p["action"]["q99"]
-        base = _to_unit(base_chunk.astype(jnp.float32), lo, hi)
+        base = batches_lib.to_unit(base_chunk.astype(jnp.float32), lo, hi)
         b, h = base.shape[:2]
         idx = jnp.clip(jnp.broadcast_to(jnp.asarray(step_idx, jnp.int32), (b,)), 0, h - 1)
         a = jnp.take_along_axis(base, idx[:, None, None], axis=1)[:, 0]
@@ -99,7 +84,7 @@ def make_policy_functions(config: dict, params: Any, norm_stats: dict) -> Policy
             # only the current step's residual (the controller's and the VMAE's last blocks compute one row)
             a = a + UniTacVLA(cfg).apply(p["model"], base, future_latents, tactile / p["tactile_scale"], idx[:, None],
                                          method=UniTacVLA.controller_residual)[:, 0]
-        return _from_unit(a, lo, hi)
+        return batches_lib.from_unit(a, lo, hi)
 
     return PolicyFunctions(
         chunk_fn=chunk_fn, controller_fn=controller_fn, chunk_params=chunk_params,

@@ -27,7 +27,7 @@ from flax import struct
 
 from unitac_jax.data import tcot as tcot_lib
 from unitac_jax.data.episode import EpisodeBatch
-from unitac_jax.data.normstats import NormStats
+from unitac_jax.data.normstats import ARM_DIMS, NormStats
 from unitac_jax.models.tokenizer import SimTokenizer
 from unitac_jax.schema import CAMERAS, DOMINANT_MODALITIES, INTENSITIES, SLIP_RISKS, STAGES
 
@@ -74,7 +74,6 @@ def decode_label_code(code: int) -> dict[str, Any]:
 
 
 ACTION_SPACES = ("absolute", "delta")
-ARM_DIMS = 7  # the joint-position action dims; the 8th (gripper opening) is always absolute
 
 
 def to_unit(x, lo, hi, eps: float = 1e-6):
@@ -184,10 +183,7 @@ def build_device_dataset(
     action_horizon: int | None = None,
 ) -> DeviceDataset:
     """`action_space="delta"` needs norm stats computed with `action_horizon` = the model's chunk length."""
-    if action_space == "delta":
-        check_action_space(action_space, norm, action_horizon if action_horizon is not None else norm.action_horizon)
-    elif action_space not in ACTION_SPACES:
-        raise ValueError(f"action_space must be one of {ACTION_SPACES}, got {action_space!r}")
+    check_action_space(action_space, norm, action_horizon if action_horizon is not None else norm.action_horizon)
     ep = episodes.episodes
     lab = ep.labels
     code = label_code(
