@@ -37,6 +37,7 @@ from unitac_jax._xla import configure_cpu_flags  # noqa: E402
 configure_cpu_flags()
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
 import re  # noqa: E402
@@ -178,6 +179,29 @@ def bench_latency(size: str, args) -> dict:
         "sample_actions_fp32_params": (lambda: inf.sample_actions(params, cfg, obs, ins, key), itc),
         "sample_actions": (lambda: inf.sample_actions(fast, cfg, obs, ins, key), itc),
     }
+    # Where the chunk's time goes: the prefix pass (both cameras, text, state, tactile, queries through the VLM
+    # expert, keys/values cached) vs the Euler steps of the action expert against that cache, as a while loop
+    # and unrolled.
+    model = UniTacVLA(cfg)
+    encode = jax.jit(lambda p, o, i: model.apply(p, {"obs": o, "instruction": i}, True,
+                                                 method=UniTacVLA.encode_context))
+    ctx = jax.block_until_ready(encode(fast, obs, ins))
+    noise = jax.device_put(jax.random.normal(ks[2], (1, b.action_horizon, b.action_dim)))
+    denoise = jax.jit(inf._sample_from_context, static_argnames=("cfg", "num_steps", "unroll"))
+    fns.update({
+        "encode_context": (lambda: encode(fast, obs, ins), itc),
+        "denoise_10_steps": (lambda: denoise(fast, cfg, ctx, noise, 10), itc),
+        "denoise_10_steps_unrolled": (lambda: denoise(fast, cfg, ctx, noise, 10, True), itc),
+        "denoise_1_step": (lambda: denoise(fast, cfg, ctx, noise, 1), itc),
+        "sample_actions_unrolled": (lambda: inf.sample_actions(fast, cfg, obs, ins, key, unroll=True), itc),
+    })
+    # The same with the scan over transformer layers unrolled (same parameters, straight-line layers).
+    cfg_lu = dataclasses.replace(cfg, backbone=dataclasses.replace(b, layer_unroll=b.vlm.depth))
+    fns.update({
+        "denoise_10_steps_layers_unrolled": (lambda: denoise(fast, cfg_lu, ctx, noise, 10), itc),
+        "sample_actions_layers_unrolled": (lambda: inf.sample_actions(fast, cfg_lu, obs, ins, key), itc),
+        "sample_actions_all_unrolled": (lambda: inf.sample_actions(fast, cfg_lu, obs, ins, key, unroll=True), itc),
+    })
     if cfg.use_coarse:
         fns["infer_chunk_fp32_params"] = (lambda: inf.infer_chunk(params, cfg, obs, ins, key), itc)
         fns["infer_chunk"] = (lambda: inf.infer_chunk(fast, cfg, obs, ins, key), itc)
@@ -206,6 +230,14 @@ def bench_latency(size: str, args) -> dict:
             hlo[name] = {k: ops.count(k) for k in ("fusion", "custom-call", "dot", "convert", "while", "call")}
             hlo[name]["command_buffer_computations"] = txt.count("command_buffer")
             print(f"[{size}/{cfg.dtype}] {name} compiled: {hlo[name]}", flush=True)
+        for name, steps, unroll in (("denoise_10_steps", 10, 1), ("denoise_10_steps_unrolled", 10, True)):
+            txt = denoise.lower(fast, cfg, ctx, noise, steps, unroll).compile().as_text()
+            ops = re.findall(r"= \S+ ([a-z][\w-]*)\(", txt)
+            hlo[name] = {k: ops.count(k) for k in ("fusion", "custom-call", "dot", "convert", "while", "call")}
+            hlo[name]["command_buffer_computations"] = txt.count("command_buffer")
+            print(f"[{size}/{cfg.dtype}] {name} compiled: {hlo[name]}", flush=True)
+    if args.only:
+        fns = {k: v for k, v in fns.items() if re.search(args.only, k)}
     lat = {}
     for name, (fn, n) in fns.items():
         lat[name] = _latency(fn, n)
@@ -330,6 +362,7 @@ def main(argv=None):
     ap.add_argument("--init", default=None, choices=["random", "model"],
                     help="parameters for --latency-only: random leaves (default, no init compile) or the model's init")
     ap.add_argument("--hlo-counts", action="store_true", help="--latency-only: count the compiled controller step's ops")
+    ap.add_argument("--only", default=None, help="--latency-only: time only the functions whose name matches this regex")
     ap.add_argument("--chunk-iters-div", type=int, default=1,
                     help="--latency-only: chunk functions run iters / this many times (at least 20)")
     args = ap.parse_args(argv)

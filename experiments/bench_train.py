@@ -32,7 +32,7 @@ from unitac_jax.data import episode as episode_lib  # noqa: E402
 from unitac_jax.data.normstats import compute_norm_stats  # noqa: E402
 from unitac_jax.models.unitac import dummy_batch, init_params  # noqa: E402
 from unitac_jax.models.variants import make_variant  # noqa: E402
-from unitac_jax.schema import ObsSpec  # noqa: E402
+from unitac_jax.schema import ACTION_HORIZON, ObsSpec  # noqa: E402
 from unitac_jax.training import batches as batches_lib  # noqa: E402
 from unitac_jax.training import steps as steps_lib  # noqa: E402
 from unitac_jax.training.config import OptimConfig  # noqa: E402
@@ -62,7 +62,8 @@ def bench(size: str, batch: int, iters: int, episodes: int, steps: int) -> dict:
     data = episode_lib.stack_episodes(eps)
     norm = compute_norm_stats([data])
     tok = batches_lib.build_tokenizer(["insert the usb plug into the port"])
-    cfg = fit_to_data(base, spec.image_hw, spec.tactile_hw, tok.vocab_size, 15, instruction_len=16, tcot_len=72)
+    cfg = fit_to_data(base, spec.image_hw, spec.tactile_hw, tok.vocab_size, ACTION_HORIZON, instruction_len=16,
+                      tcot_len=72)
     ds = batches_lib.build_device_dataset(data, np.zeros(episodes, np.int32), np.arange(episodes) % 5 != 0,
                                           ["insert the usb plug into the port"], norm, tok, cfg.instruction_len,
                                           cfg.tcot_len)
@@ -108,10 +109,10 @@ def main():
         except Exception as e:  # record the failure (e.g. out of memory) and go on with the next size
             res["results"].append({"size": size, "error": f"{type(e).__name__}: {str(e)[:500]}"})
             print(res["results"][-1], flush=True)
-    if args.out:
-        os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-        with open(args.out, "w") as f:
-            json.dump(res, f, indent=2)
+        if args.out:  # after every size: a run stopped by a time limit keeps what it measured
+            os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+            with open(args.out, "w") as f:
+                json.dump(res, f, indent=2)
 
 
 if __name__ == "__main__":

@@ -1119,6 +1119,28 @@ def write_episodes(
     return paths
 
 
+def prune_to_tasks(directory: str | os.PathLike, tasks: set[str] | frozenset[str]) -> int:
+    """Keep only the indexed episode files of `tasks` in a dataset directory: delete every other `*.mcap`
+    (those of other tasks, and files an interrupted `write_episodes` left unindexed) and rewrite the index.
+    Returns the number of files removed."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        return 0
+    index = directory / INDEX_FILE
+    keep = [e for e in (_load_index(directory) if index.exists() else []) if e.task in tasks]
+    listed = {e.file for e in keep}
+    removed = 0
+    for path in directory.glob("*.mcap"):
+        if str(path.relative_to(directory)) not in listed:
+            path.unlink()
+            removed += 1
+    if keep:
+        _write_index(directory, keep)
+    elif index.exists():
+        index.unlink()
+    return removed
+
+
 class Dataset:
     """A directory of episode files; lists them from index.json (or by scanning, if there is none)."""
 

@@ -57,10 +57,13 @@ class BackboneConfig:
     action_dim: int = ACTION_DIM
     dtype: Literal["float32", "bfloat16"] = "float32"  # compute dtype; params stay fp32
     remat: bool = False  # rematerialise transformer blocks in the backward pass
+    # Unroll of the scan over transformer layers (1: a loop; depth: straight-line code). The parameter tree
+    # is the same either way; at batch-1 inference a loop's per-layer overhead can dominate (bench_models).
+    layer_unroll: int = 1
 
     def __post_init__(self):
         check_compatible([self.vlm, self.action_expert])
-        for name in ("state_bins", "queries_per_step", "tactile_horizon", "action_horizon", "action_dim"):
+        for name in ("state_bins", "queries_per_step", "tactile_horizon", "action_horizon", "action_dim", "layer_unroll"):
             if getattr(self, name) < 1:
                 raise ValueError(f"BackboneConfig.{name} must be >= 1, got {getattr(self, name)}")
 
@@ -98,7 +101,7 @@ class Backbone(nn.Module):
                 "tactile_queries", nn.initializers.normal(0.02), (c.num_queries, c.vlm.width), jnp.float32
             )
         self.transformer = MultiExpertTransformer(
-            (c.vlm, c.action_expert), adaptive=(False, True), dtype=dtype, remat=c.remat
+            (c.vlm, c.action_expert), adaptive=(False, True), dtype=dtype, remat=c.remat, unroll=c.layer_unroll
         )
         self.action_in_proj = nn.Dense(c.action_expert.width, dtype=dtype)
         self.time_mlp_in = nn.Dense(c.action_expert.width, dtype=jnp.float32)

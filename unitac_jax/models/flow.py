@@ -55,13 +55,16 @@ def flow_loss(v_pred: jax.Array, x: jax.Array, noise: jax.Array, mask: jax.Array
 
 
 def euler_sample(
-    velocity_fn: Callable[[jax.Array, jax.Array], jax.Array], noise: jax.Array, num_steps: int = 10
+    velocity_fn: Callable[[jax.Array, jax.Array], jax.Array], noise: jax.Array, num_steps: int = 10,
+    unroll: bool | int = 1,
 ) -> jax.Array:
     """Integrate dx/dt = velocity_fn(x, t) from t = 1 (noise) to t = 0 with `num_steps` Euler steps.
 
     `velocity_fn(x [B,...], t [B]) -> [B,...]`; the loop is a `lax.fori_loop`, so the velocity function is
     traced once whatever `num_steps` is.  The state is carried in fp32 so low-precision networks do not
-    accumulate rounding across steps.
+    accumulate rounding across steps. `unroll` (True: all steps) lets the compiler see several steps at
+    once: at batch 1 the loop body is many small kernels, and a while loop's per-iteration launch overhead
+    is what an unrolled body avoids (experiments/bench_models.py times both).
     """
     if num_steps < 1:
         raise ValueError(f"euler_sample: num_steps must be >= 1, got {num_steps}")
@@ -73,4 +76,4 @@ def euler_sample(
         v = velocity_fn(x.astype(noise.dtype), t)
         return x + dt * v.astype(jnp.float32)
 
-    return jax.lax.fori_loop(0, num_steps, step, noise.astype(jnp.float32)).astype(noise.dtype)
+    return jax.lax.fori_loop(0, num_steps, step, noise.astype(jnp.float32), unroll=unroll).astype(noise.dtype)

@@ -222,6 +222,7 @@ class MultiExpertTransformer(nn.Module):
     adaptive: Sequence[bool]  # per expert: use adaptive RMSNorm conditioned on adarms_cond
     dtype: Any = jnp.float32
     remat: bool = False  # rematerialise each block in the backward pass (saves activation memory at pi05 size)
+    unroll: int = 1  # scan unroll over layers (same parameters; see BackboneConfig.layer_unroll)
 
     @nn.compact
     def __call__(self, xs, positions, attn_mask, adarms_cond=None, kv_cache=None):
@@ -241,6 +242,7 @@ class MultiExpertTransformer(nn.Module):
             split_rngs={"params": True},
             in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast),
             length=self.configs[0].depth,
+            unroll=min(self.unroll, self.configs[0].depth),
         )(self.configs, tuple(self.adaptive), self.dtype, name="layers")
         xs, kv_cache = layers(xs, kv_cache, positions, attn_mask, adarms_cond)
         outs = []

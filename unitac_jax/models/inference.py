@@ -36,24 +36,27 @@ def _action_noise(cfg: UniTacVLAConfig, rng: jax.Array, batch_size: int) -> jax.
     return jax.random.normal(rng, (batch_size, cfg.backbone.action_horizon, cfg.backbone.action_dim), jnp.float32)
 
 
-def _sample_from_context(params, cfg: UniTacVLAConfig, ctx, noise: jax.Array, num_steps: int) -> jax.Array:
+def _sample_from_context(params, cfg: UniTacVLAConfig, ctx, noise: jax.Array, num_steps: int,
+                         unroll: bool | int = 1) -> jax.Array:
     model = UniTacVLA(cfg)
     kv_cache, context_mask = ctx["kv_cache"], ctx["context_mask"]
 
     def velocity(x, t):
         return model.apply(params, kv_cache, context_mask, x, t, method=UniTacVLA.action_velocity)
 
-    return flow.euler_sample(velocity, noise, num_steps)
+    return flow.euler_sample(velocity, noise, num_steps, unroll=unroll)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "num_steps"))
-def sample_actions(params, cfg: UniTacVLAConfig, obs, instruction, rng, num_steps: int = 10, extras=None, noise=None):
-    """Action chunk [B, H, A] (fp32, normalised units). `noise` [B, H, A] overrides the draw from `rng`."""
+@functools.partial(jax.jit, static_argnames=("cfg", "num_steps", "unroll"))
+def sample_actions(params, cfg: UniTacVLAConfig, obs, instruction, rng, num_steps: int = 10, extras=None, noise=None,
+                   unroll: bool | int = 1):
+    """Action chunk [B, H, A] (fp32, normalised units). `noise` [B, H, A] overrides the draw from `rng`;
+    `unroll` unrolls the Euler loop (see flow.euler_sample)."""
     model = UniTacVLA(cfg)
     batch = _batch(obs, instruction, extras)
     ctx = model.apply(params, batch, True, method=UniTacVLA.encode_context)
     noise = _action_noise(cfg, rng, obs["proprio"].shape[0]) if noise is None else noise
-    return _sample_from_context(params, cfg, ctx, noise, num_steps)
+    return _sample_from_context(params, cfg, ctx, noise, num_steps, unroll)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "num_steps"))
@@ -246,14 +249,18 @@ def _only_cast(jaxpr, var, dtype) -> bool:
                 if inner is None or pos >= len(inner.invars) or not _only_cast(inner, inner.invars[pos], dtype):
                     return False
             elif name == "scan":
-                if "num_consts" not in eqn.params or "num_carry" not in eqn.params:
-                    # jax 0.11.2's scan equation has no num_consts (found on the H100 image): without
-                    # knowing which operands are carried, keep this weight in float32 (correct, just not
-                    # halved at rest).
-                    return False
                 body = eqn.params["jaxpr"].jaxpr
-                n_consts, n_carry = eqn.params["num_consts"], eqn.params["num_carry"]
-                if n_consts <= pos < n_consts + n_carry or not _only_cast(body, body.invars[pos], dtype):
+                if len(body.invars) != len(eqn.invars):
+                    return False
+                if "num_consts" in eqn.params and "num_carry" in eqn.params:
+                    n_consts, n_carry = eqn.params["num_consts"], eqn.params["num_carry"]
+                    if n_consts <= pos < n_consts + n_carry:
+                        return False
+                # jax 0.11's scan equation has no num_consts/num_carry (params ft_in, ft_out, jaxpr, length,
+                # reverse, unroll). Its body still takes the operands in order, so a weight's use can be
+                # followed all the same; a carried operand could not pass (the body returns a new value for
+                # it, or re-typing it would break the carry's type, which fails at trace time, not silently).
+                if not _only_cast(body, body.invars[pos], dtype):
                     return False
             elif name == "while":
                 cn, bn = eqn.params["cond_nconsts"], eqn.params["body_nconsts"]

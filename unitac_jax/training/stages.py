@@ -54,6 +54,8 @@ class StageContext:
         from unitac_jax.data.mcap_io import Dataset
 
         d = self.cfg.data
+        if d.source == "synth" and all(os.path.exists(_task_record_path(self, t)) for t in self.tasks):
+            return self._load_synth_records()
         directory = d.mcap_dir if d.source == "mcap" else self.run.path("data")
         if not os.path.isdir(directory):
             raise FileNotFoundError(
@@ -81,6 +83,23 @@ class StageContext:
         task_index = np.array([self.tasks.index(m.task) for m in metas], np.int32)
         clean = np.array([m.perturbation_profile == CLEAN for m in metas], bool)
         self.data = (batch, task_index, clean, metas)
+        return self.data
+
+    def _load_synth_records(self):
+        t0 = time.perf_counter()
+        batches, task_index, metas = [], [], []
+        for ti, task in enumerate(self.tasks):
+            with open(_task_record_path(self, task)) as f:
+                record = json.load(f)
+            batch, task_metas = _load_recorded_task(self, task, record)
+            batches.append(batch)
+            task_index.append(np.full(len(task_metas), ti, np.int32))
+            metas.extend(task_metas)
+        batch = episode_lib.stack_episodes([e for b in batches for e in episode_lib.unstack_episodes(b)])
+        print(f"[data] read {len(metas)} synthesised episodes ({int(np.sum(batch.length))} steps) of "
+              f"{len(self.tasks)} task(s) in {time.perf_counter() - t0:.1f}s")
+        clean = np.array([m.perturbation_profile == CLEAN for m in metas], bool)
+        self.data = (batch, np.concatenate(task_index), clean, metas)
         return self.data
 
     def load_norm(self) -> NormStats:
@@ -202,6 +221,52 @@ def _synth_program(env, expert, num_episodes: int, profiles):
     return make_program(env, expert, num_episodes, profile=profiles)
 
 
+# A task's synthesised episodes are durable once its record `synth/<task>.json` exists: in the MCAP dataset
+# (data/, listed in its index.json) when --data.write_mcap, else in `synth/<task>.npz`. An interrupted synth
+# stage resumes at the first task without a record; files a killed MCAP write left behind are removed.
+def _task_record_path(ctx: StageContext, task: str) -> str:
+    return ctx.run.path("synth", f"{task}.json")
+
+
+def _atomic_write(path: str, write) -> None:
+    tmp = path + ".tmp"
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def _save_task_npz(path: str, batch: episode_lib.EpisodeBatch) -> None:
+    flat = episode_lib.to_flat(batch.episodes)
+    with open(path + ".tmp", "wb") as f:
+        np.savez(f, __length__=np.asarray(batch.length), **{f"f:{k}": np.asarray(v) for k, v in flat.items()})
+    os.replace(path + ".tmp", path)
+
+
+def _load_task_npz(path: str) -> episode_lib.EpisodeBatch:
+    try:
+        with np.load(path) as z:
+            fields = {k[2:]: z[k] for k in z.files if k.startswith("f:")}
+            length = z["__length__"]
+    except (OSError, ValueError, KeyError) as e:
+        raise RuntimeError(f"{path}: cannot read the synthesised episodes ({e}); delete it and its .json record "
+                           "beside it, then rerun with --resume to synthesise that task again") from None
+    return episode_lib.EpisodeBatch(episodes=episode_lib.from_flat(fields), length=length)
+
+
+def _load_recorded_task(ctx: StageContext, task: str, record: dict):
+    """(EpisodeBatch, metas) of a task synthesised by an earlier, interrupted run of the stage."""
+    metas = [episode_lib.EpisodeMeta.from_strings(m, where=f"{_task_record_path(ctx, task)}") for m in record["metas"]]
+    if record["store"] == "npz":
+        return _load_task_npz(ctx.run.path("synth", f"{task}.npz")), metas
+    from unitac_jax.data.mcap_io import Dataset
+
+    eps = [ep for ep, meta in Dataset(ctx.run.path("data")).iter_episodes() if meta.task == task]
+    if len(eps) != len(metas):
+        raise RuntimeError(f"{ctx.run.path('data')}: {len(eps)} episodes of {task} in the dataset, its record "
+                           f"{_task_record_path(ctx, task)} says {len(metas)}; delete the record to synthesise "
+                           "the task again")
+    return episode_lib.stack_episodes(eps), metas
+
+
 def run_synth(ctx: StageContext) -> dict:
     cfg = ctx.cfg
     d = cfg.data
@@ -215,56 +280,43 @@ def run_synth(ctx: StageContext) -> dict:
     from unitac_jax.sim import make_env
 
     out_dir = ctx.run.path("data")
-    if os.path.isdir(out_dir) and os.listdir(out_dir):
-        raise RuntimeError(f"{out_dir} holds a partial dataset from an interrupted synth stage: delete it and rerun")
+    os.makedirs(ctx.run.path("synth"), exist_ok=True)
+    records = {}
+    for task in ctx.tasks:
+        path = _task_record_path(ctx, task)
+        if os.path.exists(path) and ctx.resume:
+            with open(path) as f:
+                records[task] = json.load(f)
+        elif os.path.exists(path) and is_main_process():  # a fresh run does not inherit another's episodes
+            os.remove(path)
+    if d.write_mcap and is_main_process():
+        from unitac_jax.data.mcap_io import prune_to_tasks
+
+        removed = prune_to_tasks(out_dir, {t for t, r in records.items() if r["store"] == "mcap"})
+        if removed:
+            print(f"[synth] removed {removed} episode file(s) of an interrupted write from {out_dir}")
     all_batches, all_task, all_clean, all_metas = [], [], [], []
     summary = {"tasks": {}}
     for ti, task in enumerate(ctx.tasks):
-        env = make_env(task, **_env_overrides(cfg))
-        expert = make_expert(task, env)
-        n_clean, n_rec = d.episodes_per_task, d.recovery_episodes_per_task
-        profiles = (CLEAN, d.perturb_profile) if n_rec else (CLEAN,)
-        program = _synth_program(env, expert, n_clean + n_rec, profiles)
-        profile_index = np.array([0] * n_clean + [1] * n_rec, np.int32)
-        t0 = time.perf_counter()
-        out = program(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), ti), 0, profile_index)
-        if jax.process_count() > 1:  # every host keeps the whole (small) demonstration set
-            from jax.experimental import multihost_utils
-
-            out = multihost_utils.process_allgather(out, tiled=True)
-        out = to_host(out)
-        wall = time.perf_counter() - t0
-        success = np.asarray(out.success)
-        metas = [
-            episode_lib.EpisodeMeta(
-                task=task, instruction=env.task.instruction, seed=int(out.episode_index[i]),
-                success=bool(success[i]), expert_success=bool(success[i]),
-                perturbation_profile=profiles[profile_index[i]], obs_spec=env.obs_spec,
-            )
-            for i in range(n_clean + n_rec)
-        ]
-        # Failed expert episodes are not demonstrations: keep only the successful ones.
-        keep = np.arange(len(success)) if d.keep_failed_episodes else np.nonzero(success)[0]
-        if len(keep) == 0:
-            raise RuntimeError(f"{task}: the scripted expert failed every episode of {program.steps} steps; no "
-                               "demonstrations to train on (a longer --data.episode_steps, or "
-                               "--data.keep_failed_episodes=true for a smoke test)")
-        kept = episode_lib.EpisodeBatch(
-            episodes=jax.tree.map(lambda a: a[keep], out.batch.episodes), length=out.batch.length[keep]
-        )
-        if d.write_mcap and is_main_process():
-            write_episodes(out_dir, kept, [metas[i] for i in keep])
+        if task in records:
+            kept, kept_metas = _load_recorded_task(ctx, task, records[task])
+            summary["tasks"][task] = dict(records[task]["summary"], resumed=True)
+            print(f"[synth] {task}: {len(kept_metas)} episodes from the interrupted run ({records[task]['store']})")
+        else:
+            kept, kept_metas, summary["tasks"][task] = _synthesise_task(ctx, ti, task, make_env, make_expert, to_host)
+            store = "mcap" if d.write_mcap else "npz"
+            if is_main_process():
+                if d.write_mcap:
+                    write_episodes(out_dir, kept, kept_metas)
+                else:
+                    _save_task_npz(ctx.run.path("synth", f"{task}.npz"), kept)
+                record = {"store": store, "summary": summary["tasks"][task],
+                          "metas": [m.to_strings(int(n)) for m, n in zip(kept_metas, np.asarray(kept.length))]}
+                _atomic_write(_task_record_path(ctx, task), lambda p, r=record: _write_json(p, r))
         all_batches.append(kept)
-        all_task.append(np.full(len(keep), ti, np.int32))
-        all_clean.append(profile_index[keep] == 0)
-        all_metas.extend(metas[i] for i in keep)
-        summary["tasks"][task] = {
-            "episodes": int(n_clean + n_rec), "kept": int(len(keep)), "wall_s": wall,
-            "expert_success_clean": float(success[:n_clean].mean()) if n_clean else None,
-            "expert_success_perturbed": float(success[n_clean:].mean()) if n_rec else None,
-        }
-        print(f"[synth] {task}: {n_clean + n_rec} episodes x {program.steps} steps in {wall:.1f}s; expert success "
-              f"clean {summary['tasks'][task]['expert_success_clean']}, perturbed {summary['tasks'][task]['expert_success_perturbed']}")
+        all_task.append(np.full(len(kept_metas), ti, np.int32))
+        all_clean.append(np.array([m.perturbation_profile == CLEAN for m in kept_metas], bool))
+        all_metas.extend(kept_metas)
     eps = [e for b in all_batches for e in episode_lib.unstack_episodes(b)]
     batch = episode_lib.stack_episodes(eps)
     ctx.data = (batch, np.concatenate(all_task), np.concatenate(all_clean), all_metas)
@@ -275,6 +327,57 @@ def run_synth(ctx: StageContext) -> dict:
     summary["steps"] = int(np.sum(batch.length))
     summary["hours"] = summary["steps"] / schema.CONTROL_HZ / 3600
     return summary
+
+
+def _write_json(path: str, obj) -> None:
+    with open(path, "w") as f:
+        json.dump(obj, f)
+
+
+def _synthesise_task(ctx: StageContext, ti: int, task: str, make_env, make_expert, to_host):
+    """Run the expert program for one task: (kept EpisodeBatch, their metas, the task's summary)."""
+    cfg = ctx.cfg
+    d = cfg.data
+    env = make_env(task, **_env_overrides(cfg))
+    expert = make_expert(task, env)
+    n_clean, n_rec = d.episodes_per_task, d.recovery_episodes_per_task
+    profiles = (CLEAN, d.perturb_profile) if n_rec else (CLEAN,)
+    program = _synth_program(env, expert, n_clean + n_rec, profiles)
+    profile_index = np.array([0] * n_clean + [1] * n_rec, np.int32)
+    t0 = time.perf_counter()
+    out = program(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), ti), 0, profile_index)
+    if jax.process_count() > 1:  # every host keeps the whole (small) demonstration set
+        from jax.experimental import multihost_utils
+
+        out = multihost_utils.process_allgather(out, tiled=True)
+    out = to_host(out)
+    wall = time.perf_counter() - t0
+    success = np.asarray(out.success)
+    metas = [
+        episode_lib.EpisodeMeta(
+            task=task, instruction=env.task.instruction, seed=int(out.episode_index[i]),
+            success=bool(success[i]), expert_success=bool(success[i]),
+            perturbation_profile=profiles[profile_index[i]], obs_spec=env.obs_spec,
+        )
+        for i in range(n_clean + n_rec)
+    ]
+    # Failed expert episodes are not demonstrations: keep only the successful ones.
+    keep = np.arange(len(success)) if d.keep_failed_episodes else np.nonzero(success)[0]
+    if len(keep) == 0:
+        raise RuntimeError(f"{task}: the scripted expert failed every episode of {program.steps} steps; no "
+                           "demonstrations to train on (a longer --data.episode_steps, or "
+                           "--data.keep_failed_episodes=true for a smoke test)")
+    kept = episode_lib.EpisodeBatch(
+        episodes=jax.tree.map(lambda a: a[keep], out.batch.episodes), length=out.batch.length[keep]
+    )
+    task_summary = {
+        "episodes": int(n_clean + n_rec), "kept": int(len(keep)), "wall_s": wall,
+        "expert_success_clean": float(success[:n_clean].mean()) if n_clean else None,
+        "expert_success_perturbed": float(success[n_clean:].mean()) if n_rec else None,
+    }
+    print(f"[synth] {task}: {n_clean + n_rec} episodes x {program.steps} steps in {wall:.1f}s; expert success "
+          f"clean {task_summary['expert_success_clean']}, perturbed {task_summary['expert_success_perturbed']}")
+    return kept, [metas[i] for i in keep], task_summary
 
 
 # ---- VMAE pretraining --------------------------------------------------------------------------------------
