@@ -134,7 +134,9 @@ def fake_device_runs():
     results = {}
     try:
         for name, p in procs.items():
-            out, err = p.communicate(timeout=600)
+            # A guard against a hang, not a speed bound: alone each script takes ~7 min on the 2-core dev VM
+            # (2026-12-16), and with the other xdist worker busy 600 s was not always enough.
+            out, err = p.communicate(timeout=1500)
             results[name] = (p.returncode, out, err)
     finally:
         for p in procs.values():
