@@ -209,8 +209,6 @@ def bench_latency(size: str, args) -> dict:
         from unitac_jax.models.layers import resolve_dtype
         from unitac_jax.models.qwen3 import Qwen3, generate
 
-        model = UniTacVLA(cfg)
-        ctx = jax.jit(lambda p, o, i: model.apply(p, {"obs": o, "instruction": i}, True, method=UniTacVLA.encode_context))(fast, obs, ins)
         prefix = jax.jit(lambda p, q: model.apply(p, q, method=UniTacVLA.tcot_prefix))(fast, ctx["queries"])
         qwen = Qwen3(cfg.tcot, dtype=resolve_dtype(cfg.dtype))
         bos = jnp.full((1, 1), cfg.tcot_bos_id, jnp.int32)
@@ -222,17 +220,17 @@ def bench_latency(size: str, args) -> dict:
     if args.uncached:
         fns["sample_actions_uncached"] = (lambda: inf.sample_actions_uncached(fast, cfg, obs, ins, key), itc)
     hlo = {}
-    if args.hlo_counts:  # what the compiler made of the 30 Hz step (kernels, cuBLAS calls, CUDA-graph regions)
-        for name, f, p in (("controller_step_reference", inf.controller_step_reference, params),
-                           ("controller_step", inf.controller_step, fast)):
-            txt = f.lower(p, cfg, chunk, future, obs["tactile"], step).compile().as_text()
-            ops = re.findall(r"= \S+ ([a-z][\w-]*)\(", txt)
-            hlo[name] = {k: ops.count(k) for k in ("fusion", "custom-call", "dot", "convert", "while", "call")}
-            hlo[name]["command_buffer_computations"] = txt.count("command_buffer")
-            print(f"[{size}/{cfg.dtype}] {name} compiled: {hlo[name]}", flush=True)
-        for name, steps, unroll in (("denoise_10_steps", 10, 1), ("denoise_10_steps_unrolled", 10, True)):
-            txt = denoise.lower(fast, cfg, ctx, noise, steps, unroll).compile().as_text()
-            ops = re.findall(r"= \S+ ([a-z][\w-]*)\(", txt)
+    if args.hlo_counts:  # what the compiler made of the 30 Hz step and the denoise loop (kernels, CUDA graphs)
+        lowered = {
+            "controller_step_reference": lambda: inf.controller_step_reference.lower(params, cfg, chunk, future, obs["tactile"], step),
+            "controller_step": lambda: inf.controller_step.lower(fast, cfg, chunk, future, obs["tactile"], step),
+            "denoise_10_steps": lambda: denoise.lower(fast, cfg, ctx, noise, 10, 1),
+            "denoise_10_steps_unrolled": lambda: denoise.lower(fast, cfg, ctx, noise, 10, True),
+        }
+        for name, lower in lowered.items():
+            txt = lower().compile().as_text()
+            # `= TYPE op(`: TYPE may be a tuple with spaces (while loops, cuBLAS custom-calls), so match lazily.
+            ops = re.findall(r"= .*? ([a-z][\w-]*)\(", txt)
             hlo[name] = {k: ops.count(k) for k in ("fusion", "custom-call", "dot", "convert", "while", "call")}
             hlo[name]["command_buffer_computations"] = txt.count("command_buffer")
             print(f"[{size}/{cfg.dtype}] {name} compiled: {hlo[name]}", flush=True)

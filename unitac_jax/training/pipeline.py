@@ -40,7 +40,8 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return out
 
 
-def _write_json(path: str, obj: Any) -> None:
+def write_json(path: str, obj: Any) -> None:
+    """Atomic JSON write (temp file + rename), on the main process only."""
     if not is_main_process():
         return
     tmp = path + ".partial"
@@ -72,7 +73,7 @@ class Run:
             raise PipelineError(
                 f"{self.dir} already holds a run; pass --resume to continue it or choose another --run_dir"
             )
-        _write_json(cfg_path, new)
+        write_json(cfg_path, new)
 
     def path(self, *parts: str) -> str:
         return os.path.join(self.dir, *parts)
@@ -85,7 +86,7 @@ class Run:
         return None
 
     def mark_done(self, stage: str, summary: dict) -> None:
-        _write_json(self.path("stages", f"{stage}.json"), dict(summary, finished=time.time()))
+        write_json(self.path("stages", f"{stage}.json"), dict(summary, finished=time.time()))
 
 
 def run_pipeline(cfg: TrainConfig, resume: bool = False, allow_config_change: bool = False) -> dict:

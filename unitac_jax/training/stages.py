@@ -22,6 +22,7 @@ from unitac_jax.training import steps as steps_lib
 from unitac_jax.training.config import TrainConfig
 from unitac_jax.training.distributed import is_main_process
 from unitac_jax.training.loop import LoopConfig, run_stage
+from unitac_jax.training.pipeline import write_json
 
 CLEAN = "clean"
 
@@ -95,11 +96,9 @@ class StageContext:
             batches.append(batch)
             task_index.append(np.full(len(task_metas), ti, np.int32))
             metas.extend(task_metas)
-        batch = episode_lib.stack_episodes([e for b in batches for e in episode_lib.unstack_episodes(b)])
-        print(f"[data] read {len(metas)} synthesised episodes ({int(np.sum(batch.length))} steps) of "
+        self.data = _assemble(batches, task_index, metas)
+        print(f"[data] read {len(metas)} synthesised episodes ({int(np.sum(self.data[0].length))} steps) of "
               f"{len(self.tasks)} task(s) in {time.perf_counter() - t0:.1f}s")
-        clean = np.array([m.perturbation_profile == CLEAN for m in metas], bool)
-        self.data = (batch, np.concatenate(task_index), clean, metas)
         return self.data
 
     def load_norm(self) -> NormStats:
@@ -228,12 +227,6 @@ def _task_record_path(ctx: StageContext, task: str) -> str:
     return ctx.run.path("synth", f"{task}.json")
 
 
-def _atomic_write(path: str, write) -> None:
-    tmp = path + ".tmp"
-    write(tmp)
-    os.replace(tmp, path)
-
-
 def _save_task_npz(path: str, batch: episode_lib.EpisodeBatch) -> None:
     flat = episode_lib.to_flat(batch.episodes)
     with open(path + ".tmp", "wb") as f:
@@ -252,6 +245,13 @@ def _load_task_npz(path: str) -> episode_lib.EpisodeBatch:
     return episode_lib.EpisodeBatch(episodes=episode_lib.from_flat(fields), length=length)
 
 
+def _assemble(batches, task_index, metas):
+    """ctx.data from per-task (EpisodeBatch, task index [n], metas): one padded batch of every episode."""
+    batch = episode_lib.stack_episodes([e for b in batches for e in episode_lib.unstack_episodes(b)])
+    clean = np.array([m.perturbation_profile == CLEAN for m in metas], bool)
+    return batch, np.concatenate(task_index), clean, metas
+
+
 def _load_recorded_task(ctx: StageContext, task: str, record: dict):
     """(EpisodeBatch, metas) of a task synthesised by an earlier, interrupted run of the stage."""
     metas = [episode_lib.EpisodeMeta.from_strings(m, where=f"{_task_record_path(ctx, task)}") for m in record["metas"]]
@@ -259,7 +259,8 @@ def _load_recorded_task(ctx: StageContext, task: str, record: dict):
         return _load_task_npz(ctx.run.path("synth", f"{task}.npz")), metas
     from unitac_jax.data.mcap_io import Dataset
 
-    eps = [ep for ep, meta in Dataset(ctx.run.path("data")).iter_episodes() if meta.task == task]
+    ds = Dataset(ctx.run.path("data"))
+    eps = [ds.read(i)[0] for i in ds.select(lambda e: e.task == task)]
     if len(eps) != len(metas):
         raise RuntimeError(f"{ctx.run.path('data')}: {len(eps)} episodes of {task} in the dataset, its record "
                            f"{_task_record_path(ctx, task)} says {len(metas)}; delete the record to synthesise "
@@ -295,7 +296,7 @@ def run_synth(ctx: StageContext) -> dict:
         removed = prune_to_tasks(out_dir, {t for t, r in records.items() if r["store"] == "mcap"})
         if removed:
             print(f"[synth] removed {removed} episode file(s) of an interrupted write from {out_dir}")
-    all_batches, all_task, all_clean, all_metas = [], [], [], []
+    all_batches, all_task, all_metas = [], [], []
     summary = {"tasks": {}}
     for ti, task in enumerate(ctx.tasks):
         if task in records:
@@ -312,26 +313,19 @@ def run_synth(ctx: StageContext) -> dict:
                     _save_task_npz(ctx.run.path("synth", f"{task}.npz"), kept)
                 record = {"store": store, "summary": summary["tasks"][task],
                           "metas": [m.to_strings(int(n)) for m, n in zip(kept_metas, np.asarray(kept.length))]}
-                _atomic_write(_task_record_path(ctx, task), lambda p, r=record: _write_json(p, r))
+                write_json(_task_record_path(ctx, task), record)
         all_batches.append(kept)
         all_task.append(np.full(len(kept_metas), ti, np.int32))
-        all_clean.append(np.array([m.perturbation_profile == CLEAN for m in kept_metas], bool))
         all_metas.extend(kept_metas)
-    eps = [e for b in all_batches for e in episode_lib.unstack_episodes(b)]
-    batch = episode_lib.stack_episodes(eps)
-    ctx.data = (batch, np.concatenate(all_task), np.concatenate(all_clean), all_metas)
+    ctx.data = _assemble(all_batches, all_task, all_metas)
+    batch = ctx.data[0]
     ctx.norm = compute_norm_stats([batch], action_horizon=ctx.model_config().backbone.action_horizon)
     if is_main_process():
         ctx.norm.save(ctx.run.path("norm_stats.json"))
-    summary["episodes"] = int(len(eps))
+    summary["episodes"] = int(len(all_metas))
     summary["steps"] = int(np.sum(batch.length))
     summary["hours"] = summary["steps"] / schema.CONTROL_HZ / 3600
     return summary
-
-
-def _write_json(path: str, obj) -> None:
-    with open(path, "w") as f:
-        json.dump(obj, f)
 
 
 def _synthesise_task(ctx: StageContext, ti: int, task: str, make_env, make_expert, to_host):
