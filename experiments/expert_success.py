@@ -7,7 +7,10 @@ The same seeds (episode indices) run under both conditions, so clean and perturb
 pushes. Sensors are off (cameras and tactile do not change the physics or the expert); domain
 randomisation is on. Results for several tasks accumulate in one JSON file (one entry per task).
 Success is the task predicate after the last step; `ever` also counts episodes that succeeded at some
-step and were knocked out again; `nan` counts episodes whose physics went non-finite.
+step and were knocked out again; `nan` counts episodes whose physics went non-finite; `sim_error_episodes`
+counts episodes in which the env rejected at least one diverged physics step (MJX's box–box collider can
+fling a part at > 1000 m/s without a NaN; the env keeps the previous state then, see sim/env.py), and
+`sim_error_steps` the rejected steps.
 """
 
 from __future__ import annotations
@@ -51,7 +54,7 @@ def main(argv=None) -> int:
     expert = make_expert(args.task, env)
     prog = synth_lib.make_program(env, expert, args.batch, args.steps, ("clean", args.profile), record=False)
     key = jax.random.PRNGKey(args.seed)
-    res = {c: {"success": 0, "ever": 0, "nan": 0, "episodes": 0, "recovery_steps": 0, "perturbed_steps": 0}
+    res = {c: {"success": 0, "ever": 0, "nan": 0, "sim_error_episodes": 0, "sim_error_steps": 0, "episodes": 0, "recovery_steps": 0, "perturbed_steps": 0}
            for c in ("clean", args.profile)}
     t0 = time.perf_counter()
     first_call = None
@@ -66,6 +69,8 @@ def main(argv=None) -> int:
             r["success"] += int(out.success[:n].sum())
             r["ever"] += int(out.ever_success[:n].sum())
             r["nan"] += int((~np.isfinite(eps.proprio[:n]).all(axis=(1, 2))).sum())
+            r["sim_error_episodes"] += int(out.trace["sim_error"][:n].any(axis=1).sum())
+            r["sim_error_steps"] += int(out.trace["sim_error"][:n].sum())
             r["episodes"] += n
             r["recovery_steps"] += int(eps.recovery[:n].sum())
             r["perturbed_steps"] += int(eps.perturbed[:n].sum())

@@ -39,7 +39,8 @@ class SynthOutput:
     ever_success: Any  # [N] bool: the predicate held at some step
     episode_index: Any  # [N] int32: index folded into the key
     # Per-step diagnostics outside the episode layout: "phase" [N, T] (the expert's phase index) and
-    # "task_force" [N, T] (the task's own privileged contact force, N: plug tip / sponge on the world).
+    # "task_force" [N, T] (the task's own privileged contact force, N: plug tip / sponge on the world) and
+    # "sim_error" [N, T] (the env rejected that step's physics as diverged and kept the previous state).
     trace: Any = None
 
 
@@ -99,7 +100,8 @@ def rollout(env, expert, labeler, profiles, steps: int, key, model=None, record:
             time_ns=state.step,
         )
         state = env.step(state, action, model)
-        return (state, es, lcarry), (row, {"phase": es.phase, "task_force": task_force.astype(jnp.float32)})
+        return (state, es, lcarry), (row, {"phase": es.phase, "task_force": task_force.astype(jnp.float32),
+                                           "sim_error": state.sim_error})
 
     (state, es, _), (rows, trace) = jax.lax.scan(body, (state, es, lcarry), None, length=steps)
     return rows, trace, state

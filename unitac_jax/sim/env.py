@@ -27,6 +27,7 @@ Conventions
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import difflib
 from typing import Any
@@ -275,8 +276,9 @@ def make_env(task: str, **overrides: Any) -> Env:
 
     Overrides are EnvConfig fields, nested with double underscores or dots in a string form, e.g.
     `make_env("insert_usb", tactile=False, episode_steps=90, perturbation="default")` or
-    `make_env("insert_usb", **{"physics.substeps": 8, "camera.height": 64})`. Unknown keys are refused with
-    a close-match suggestion.
+    `make_env("insert_usb", **{"physics.substeps": 8, "camera.height": 64})`. Keys `task.FIELD` override the
+    task's own dataclass fields (e.g. `**{"task.socket_depth": 0.015}`).
+    Unknown keys are refused with a close-match suggestion.
     """
     if task not in REGISTRY:
         if task in schema.TASKS:
@@ -286,8 +288,12 @@ def make_env(task: str, **overrides: Any) -> Env:
         raise ConfigError(f"unknown task {task!r}; known: {sorted(REGISTRY)}.{hint}")
     cfg = EnvConfig()
     names = {f.name for f in dataclasses.fields(EnvConfig)}
+    task_obj = REGISTRY[task]
     for k, v in overrides.items():
         key = k.replace("__", ".")
+        if key.startswith("task."):
+            task_obj = _override_task(task_obj, key[5:], v)
+            continue
         if dataclasses.is_dataclass(v):  # a whole sub-config, e.g. camera=CameraConfig(height=64, width=64)
             if key not in names:
                 close = difflib.get_close_matches(key, sorted(names), n=3, cutoff=0.5)
@@ -297,5 +303,28 @@ def make_env(task: str, **overrides: Any) -> Env:
         else:
             text = ",".join(str(x) for x in v) if isinstance(v, (tuple, list)) else str(v)
             cfg = apply_overrides(cfg, [f"--{key}={text}"])
-    return Env(REGISTRY[task], cfg)
+    return Env(task_obj, cfg)
+
+
+def _override_task(task_obj: base.Task, field: str, value: Any) -> base.Task:
+    fields = {f.name: f for f in dataclasses.fields(task_obj)}
+    if field not in fields or field in ("name", "category"):
+        close = difflib.get_close_matches(field, sorted(fields), n=3, cutoff=0.5)
+        hint = f" Did you mean {' or '.join(repr('task.' + c) for c in close)}?" if close else ""
+        raise ConfigError(f"task {task_obj.name!r} has no field {field!r}.{hint}")
+    current = getattr(task_obj, field)
+    try:
+        if isinstance(value, str) and not isinstance(current, str):
+            value = ast.literal_eval(value)
+        if isinstance(current, bool):
+            value = bool(value)
+        elif isinstance(current, float):
+            value = float(value)
+        elif isinstance(current, int):
+            value = int(value)
+        elif isinstance(current, tuple):
+            value = tuple(value)
+    except (ValueError, SyntaxError, TypeError) as e:
+        raise ConfigError(f"task.{field}: cannot read {value!r} as {type(current).__name__} ({e})") from None
+    return dataclasses.replace(task_obj, **{field: value})
 
