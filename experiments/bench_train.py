@@ -36,6 +36,7 @@ from unitac_jax.schema import ACTION_HORIZON, ObsSpec  # noqa: E402
 from unitac_jax.training import batches as batches_lib  # noqa: E402
 from unitac_jax.training import steps as steps_lib  # noqa: E402
 from unitac_jax.training.config import OptimConfig  # noqa: E402
+from unitac_jax.training.loop import commit_to_device  # noqa: E402
 from unitac_jax.training.model_setup import fit_to_data  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -43,6 +44,7 @@ from bench_models import _peak, stage1_forward_flops  # noqa: E402
 
 
 def _time(fn, state, ds, iters):
+    state, ds = commit_to_device((state, ds))  # else the second call compiles again (see training/loop.py)
     state, m = fn(state, ds, np.int32(0))  # compile
     jax.block_until_ready(m)
     times = []

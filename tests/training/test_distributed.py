@@ -32,6 +32,7 @@ TRAIN_SCRIPT = PRELUDE + textwrap.dedent(
     from unitac_jax.training.config import OptimConfig
     from unitac_jax.training.model_setup import fit_to_data
     from unitac_jax.training.mesh import make_mesh, place_train_state, replicate, FSDP_AXIS
+    from unitac_jax.training.loop import commit_to_device
     from unitac_jax.models.variants import make_variant
     from unitac_jax.models.unitac import init_params
 
@@ -51,7 +52,9 @@ TRAIN_SCRIPT = PRELUDE + textwrap.dedent(
     def run(mesh):
         state = steps_lib.init_state(params, tx, 7, ema=True)
         data = ds
-        if mesh is not None:
+        if mesh is None:  # committed, as run_stage does: else the second step compiles the step again
+            state, data = commit_to_device((state, data))
+        else:
             state = place_train_state(state, mesh, min_size=256)  # small threshold: FSDP really shards
             data = replicate(ds, mesh)
         step = steps_lib.make_stage1_step(cfg, tx, B, ema_decay=0.9, mesh=mesh)

@@ -92,6 +92,10 @@ def _run(setup, tmp_path, name, stop_after=None):
 
 def test_resume_continues_bit_for_bit(setup, tmp_path):
     full, _ = _run(setup, tmp_path / "a", "stage1")
+    # run_stage commits a fresh init to the device: the step's outputs are committed, so an uncommitted
+    # first state used to make the second step compile the whole train step again.
+    if hasattr(setup["step1"], "_cache_size"):
+        assert setup["step1"]._cache_size() == 1
     part, step = _run(setup, tmp_path / "b", "stage1", stop_after=3)
     assert step == 3
     resumed, step = _run(setup, tmp_path / "b", "stage1")

@@ -55,6 +55,24 @@ class _StopRequested:
             signal.signal(sig, h)
 
 
+def commit_to_device(tree: Any) -> Any:
+    """Uncommitted leaves (a fresh init's arrays, numpy) committed to the default device; committed ones
+    (restored checkpoints, mesh-placed state) are left as they are.
+
+    jit keys its cache on whether an argument is committed: a fresh init's arrays are not, the step's
+    outputs are, so without this the first two steps compile the whole train step twice (measured: 2 × 55 s
+    for the quickstart stage 1 on the 2-core CPU).
+    """
+    device = jax.devices()[0]
+
+    def commit(x):
+        if getattr(x, "committed", False):
+            return x
+        return jax.device_put(x, device)
+
+    return jax.tree.map(commit, tree)
+
+
 def run_stage(
     name: str,
     run_dir: str,
@@ -79,6 +97,7 @@ def run_stage(
     if resume and ckpt.latest_step() is not None:
         start, state = ckpt.restore_train_state(state)
         print(f"[{name}] resumed from step {start} ({ckpt_dir})")
+    state, data = commit_to_device((state, data))
     logger = MetricsLogger(run_dir, name)
     bar = Progress(cfg.steps, desc=name, initial=start, disable=not cfg.progress)
     t_last, n_last = time.perf_counter(), start

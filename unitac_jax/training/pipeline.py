@@ -3,7 +3,7 @@
 Every stage is selectable (`--stages`) and resumable: a finished stage leaves `stages/<name>.json` with its
 summary and is skipped on `--resume`; an interrupted training stage continues from its newest checkpoint.
 The resolved config is written to `<run_dir>/config.json`; resuming with a different config is refused
-(naming the differing keys) unless `--allow_config_change=true`.
+(naming the differing keys) unless `--allow_config_change`.
 """
 
 from __future__ import annotations
@@ -67,7 +67,7 @@ class Run:
             if diff and not allow_config_change:
                 raise PipelineError(
                     f"{cfg_path}: resuming with a different config ({', '.join(diff[:6])}); rerun with the same "
-                    "overrides, a new --run_dir, or --allow_config_change=true"
+                    "overrides, a new --run_dir, or --allow_config_change"
                 )
         elif os.path.exists(os.path.join(self.dir, "stages")) and not resume and os.listdir(os.path.join(self.dir, "stages")):
             raise PipelineError(
