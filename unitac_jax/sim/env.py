@@ -27,7 +27,6 @@ Conventions
 
 from __future__ import annotations
 
-import ast
 import dataclasses
 import difflib
 from typing import Any
@@ -40,7 +39,7 @@ from flax import struct
 from mujoco import mjx
 
 from unitac_jax import schema
-from unitac_jax.config import ConfigError, apply_overrides
+from unitac_jax.config import ConfigError, apply_overrides, replace_path
 from unitac_jax.sim import camera as camera_lib
 from unitac_jax.sim import perturb as perturb_lib
 from unitac_jax.sim import robot as robot_lib
@@ -301,30 +300,23 @@ def make_env(task: str, **overrides: Any) -> Env:
                 raise ConfigError(f"unknown env override {key!r} for EnvConfig.{hint}")
             cfg = dataclasses.replace(cfg, **{key: v})
         else:
-            text = ",".join(str(x) for x in v) if isinstance(v, (tuple, list)) else str(v)
-            cfg = apply_overrides(cfg, [f"--{key}={text}"])
+            cfg = apply_overrides(cfg, [f"--{key}={_as_text(v)}"])
     return Env(task_obj, cfg)
 
 
 def _override_task(task_obj: base.Task, field: str, value: Any) -> base.Task:
-    fields = {f.name: f for f in dataclasses.fields(task_obj)}
+    """`task_obj` with one of its own dataclass fields set, parsed as the config CLI parses a value."""
+    fields = {f.name for f in dataclasses.fields(task_obj)}
     if field not in fields or field in ("name", "category"):
         close = difflib.get_close_matches(field, sorted(fields), n=3, cutoff=0.5)
         hint = f" Did you mean {' or '.join(repr('task.' + c) for c in close)}?" if close else ""
         raise ConfigError(f"task {task_obj.name!r} has no field {field!r}.{hint}")
-    current = getattr(task_obj, field)
     try:
-        if isinstance(value, str) and not isinstance(current, str):
-            value = ast.literal_eval(value)
-        if isinstance(current, bool):
-            value = bool(value)
-        elif isinstance(current, float):
-            value = float(value)
-        elif isinstance(current, int):
-            value = int(value)
-        elif isinstance(current, tuple):
-            value = tuple(value)
-    except (ValueError, SyntaxError, TypeError) as e:
-        raise ConfigError(f"task.{field}: cannot read {value!r} as {type(current).__name__} ({e})") from None
-    return dataclasses.replace(task_obj, **{field: value})
+        return replace_path(task_obj, field, _as_text(value), _prefix="task.")
+    except ConfigError as e:
+        raise ConfigError(f"task.{field}: cannot read {value!r} ({e})") from None
 
+
+def _as_text(value: Any) -> str:
+    """An override value in the command-line form the config parser reads."""
+    return ",".join(str(x) for x in value) if isinstance(value, (tuple, list)) else str(value)
