@@ -1,7 +1,54 @@
 import os
+import shutil
+import tempfile
+
+import pytest
 
 # Must precede any jax import (SPEC §7): vmapped MJX on CPU is ~100x slower with fusion emitters on.
 from unitac_jax._xla import configure_cpu_flags
 
 configure_cpu_flags()
 os.environ.setdefault("MPLBACKEND", "Agg")
+
+# One XLA compilation cache for the whole run, shared by the xdist workers and the subprocesses tests
+# start (the CLI runs, the fake-device checks): MJX programs cost tens of seconds to a few minutes each
+# to compile on CI's 2 cores, and the same program (the same scene and batch) is built by several test
+# files that loadfile places on different workers. The cache is keyed on the program's HLO, compile
+# options and jax version, so a hit is the executable a fresh compile would have produced. It lives in
+# a fresh directory per run (timings stay honest: nothing is carried from an earlier run) unless
+# UNITAC_JAX_TEST_CACHE names one (a developer's warm cache). Only programs that took >= 1 s are kept.
+_CACHE_ENV = "UNITAC_JAX_TEST_CACHE"
+_OWNED_CACHE = None
+
+
+def _use_cache(path: str) -> None:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = path
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                      float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
+
+
+def pytest_configure(config):
+    global _OWNED_CACHE
+    workerinput = getattr(config, "workerinput", None)
+    if workerinput is not None:  # an xdist worker: the controller chose the directory
+        path = workerinput["unitac_jax_cache"]
+    elif os.environ.get(_CACHE_ENV):
+        path = os.environ[_CACHE_ENV]
+    else:
+        path = _OWNED_CACHE = tempfile.mkdtemp(prefix="unitac_jax_xla_cache_")
+    config.unitac_jax_cache = path
+    _use_cache(path)
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_configure_node(node):  # xdist controller: hand every worker the same directory
+    node.workerinput["unitac_jax_cache"] = node.config.unitac_jax_cache
+
+
+def pytest_unconfigure(config):
+    if _OWNED_CACHE is not None and getattr(config, "workerinput", None) is None:
+        shutil.rmtree(_OWNED_CACHE, ignore_errors=True)
