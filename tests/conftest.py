@@ -10,6 +10,15 @@ from unitac_jax._xla import configure_cpu_flags
 configure_cpu_flags()
 os.environ.setdefault("MPLBACKEND", "Agg")
 
+# The suite is compile-bound: most tests run a program for a few steps after compiling it for tens of
+# seconds. LLVM at -O0 compiles the MJX step ~3x faster on the 2-core CI machine (insert_usb, sensors on,
+# batch 2: 95 s -> 32 s) for ~1.6x slower execution (70 -> 113 ms per step), a large net win here and
+# nowhere else, so it is set for the tests only (env var UNITAC_JAX_TEST_OPT=1 turns it off). It sets the
+# optimisation level of the CPU backend's LLVM code generation; the HLO the tests check is the same.
+_TEST_FAST_COMPILE = "--xla_backend_optimization_level=0"
+if os.environ.get("UNITAC_JAX_TEST_OPT") != "1" and _TEST_FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _TEST_FAST_COMPILE).strip()
+
 # One XLA compilation cache for the whole run, shared by the xdist workers and the subprocesses tests
 # start (the CLI runs, the fake-device checks): MJX programs cost tens of seconds to a few minutes each
 # to compile on CI's 2 cores, and the same program (the same scene and batch) is built by several test

@@ -28,11 +28,12 @@ CLEARANCE = 0.0003  # m per side (0.6 mm total < 1 mm)
 WALL_HALF_T = 0.00075
 
 
-def _slot_walls(body, prefix: str, hole_half_xy, center_xy, depth: float, floor_z: float, material: str):
+def _slot_walls(body, prefix: str, hole_half_xy, center_xy, depth: float, floor_z: float, material: str,
+                wall_half_t: float = WALL_HALF_T):
     """Four walls around a rectangular hole; returns their geom names."""
     hx, hy = hole_half_xy
     cx, cy = center_xy
-    t = WALL_HALF_T
+    t = wall_half_t
     zc = floor_z + depth / 2
     walls = {
         f"{prefix}_xp": ((t, hy + 2 * t, depth / 2), (cx + hx + t, cy, zc)),
@@ -63,6 +64,7 @@ class _Insert(base.Task):
     housing_mass: float = 0.012
     pin_mass: float = 0.004
     pin_rgba_material: str = "pin_mat"
+    wall_half_thickness: float = WALL_HALF_T
 
     def _n(self, s: str) -> str:
         return f"{self.prefix}_{s}"
@@ -89,7 +91,7 @@ class _Insert(base.Task):
             plug.add_site(name=pin + "_end", pos=[x, 0, pin_z - self.pin_half[2]], size=[0.001, 0, 0])
             sock.add_site(name=self._n(f"slot{i}"), pos=[x, 0, self.floor_top + self.socket_depth], size=[0.001, 0, 0])
             walls = _slot_walls(sock, self._n(f"slot{i}_wall"), hole, (x, 0), self.socket_depth, self.floor_top,
-                                "socket_mat")
+                                "socket_mat", self.wall_half_thickness)
             for w in walls + [floor]:
                 scene_lib.add_pair(spec, pin, w, friction=0.3)
             scene_lib.add_pair(spec, pin, scene_lib.TABLE_GEOM, friction=0.5)
