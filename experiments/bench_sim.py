@@ -39,8 +39,8 @@ VARIANTS = {
 }
 
 
-def bench_one(task: str, variant: str, batch: int, steps: int, repeats: int) -> dict:
-    env = make_env(task, **VARIANTS[variant])
+def bench_one(task: str, variant: str, batch: int, steps: int, repeats: int, overrides=None) -> dict:
+    env = make_env(task, **VARIANTS[variant], **(overrides or {}))
     home = jnp.asarray(env.home_ctrl)
 
     @jax.jit
@@ -81,6 +81,7 @@ def bench_one(task: str, variant: str, batch: int, steps: int, repeats: int) -> 
         "control_steps_per_s": ctrl, "physics_steps_per_s": ctrl * env.cfg.physics.substeps,
         "substeps": env.cfg.physics.substeps, "contact_slots": env.contact_capacity,
         "image_hw": list(env.obs_spec.image_hw), "tactile_hw": list(env.obs_spec.tactile_hw),
+        "solver_iterations": env.cfg.physics.solver_iterations, "env_overrides": dict(overrides or {}),
     }
 
 
@@ -92,7 +93,10 @@ def main(argv=None) -> None:
     p.add_argument("--steps", type=int, default=30, help="control steps per timed run (30 = 1 s of sim)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--out", default="experiments/results/bench_sim.json")
+    p.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
+                   help="make_env override, repeatable (e.g. --env physics.solver_iterations=12)")
     args = p.parse_args(argv)
+    overrides = dict(kv.split("=", 1) for kv in args.env)
     variants = args.variants.split(",")
     for v in variants:
         if v not in VARIANTS:
@@ -115,7 +119,7 @@ def main(argv=None) -> None:
     for task in args.tasks.split(","):
         for v in variants:
             for b in (int(x) for x in args.batch_sizes.split(",")):
-                r = bench_one(task, v, b, args.steps, args.repeats)
+                r = bench_one(task, v, b, args.steps, args.repeats, overrides)
                 results.append(r)
                 print(f"{task:12s} {v:8s} batch {b:6d}: {r['control_steps_per_s']:10.1f} control steps/s, "
                       f"{r['physics_steps_per_s']:11.1f} physics steps/s (compile {r['compile_seconds']:.1f} s)",

@@ -128,6 +128,11 @@ def main(argv=None) -> int:
         "image_hw": list(env.obs_spec.image_hw),
         "tactile_hw": list(env.obs_spec.tactile_hw),
         "physics_substeps": env.cfg.physics.substeps,
+        "solver_iterations": env.cfg.physics.solver_iterations,
+        "env_overrides": overrides,
+        # what the timed batch did: a solver setting that runs faster by diverging is no faster
+        "expert_success_rate": float(np.mean(host.success)),
+        "sim_error_episodes": int(np.asarray(host.trace["sim_error"]).any(axis=1).sum()),
         "compile_plus_first_run_s": round(compile_s, 2),
         "synthesis": {"seconds_per_batch": round(sim, 4), "episodes_per_s": args.batch / sim,
                       "control_steps_per_s": steps / sim, "hours_per_minute": _hours_per_minute(steps / sim)},

@@ -32,9 +32,9 @@ def test_insert_usb_perturbed_episodes_record_pushes():
     assert np.abs(eps.perturbation[pert]).max() > 0.5
 
 
-@pytest.mark.xfail(reason="insert_usb under the default pushes succeeds in ~16% of 32 seeds "
-                          "(experiments/results/expert_success_cpu.json): below the 80% bar, MJX's box-box collider "
-                          "ejects a jammed pin (docs/EXPERTS.md, open problem 1)", strict=False)
+@pytest.mark.xfail(reason="insert_usb under the default pushes succeeds in 18/32 seeds at 12 solver iterations "
+                          "(experiments/results/expert_solver_iterations_cpu.json): below the 80% bar, the hand push "
+                          "levers a seated plug out of a socket without retention (docs/EXPERTS.md)", strict=False)
 def test_insert_usb_perturbed_mostly_succeeds():
     out = fx.insert_run()
     assert out.success[fx.INSERT_INDEX == 1].sum() >= 2, out.success

@@ -28,7 +28,12 @@ TABLE_CENTER = (0.3, 0.0, -0.02)
 @dataclasses.dataclass(frozen=True)
 class PhysicsConfig:
     substeps: int = 10  # physics steps per 30 Hz control step: timestep = 1 / (30 · substeps)
-    solver_iterations: int = 4
+    # Newton iterations per physics step (MJX stops earlier once converged). 4 was not enough: a push on a
+    # small, stiffly held part jammed in a fixture (a plug in its socket, a gear on its shaft) left the
+    # solve unconverged and the step diverged (27 of 32 pushed insert_usb episodes had rejected steps);
+    # 12 removed nearly all of them (4 of 32) and lifted the pushed success of insert_usb 6 -> 18/32 and of
+    # assemble_gear_large 21 -> 27/32 (docs/EXPERTS.md, experiments/results/expert_solver_iterations_cpu.json).
+    solver_iterations: int = 12
     ls_iterations: int = 6
     integrator: str = "implicitfast"
     # Frictional-to-normal impedance ratio (MJX uses it for pyramidal cones too): > 1 makes friction
