@@ -1,6 +1,7 @@
 """The π0.5-style backbone: cached decoding, tactile-token masking, state tokens, flow matching, bf16."""
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -13,6 +14,8 @@ from unitac_jax.models.backbone import Backbone, BackboneConfig, discretize_stat
 from unitac_jax.models.gemma import GEMMA_PRESETS
 from unitac_jax.models.siglip import SIGLIP_PRESETS
 from unitac_jax.models.variants import MODEL_PRESETS
+
+from . import TRAINING_COMPILE
 
 CFG = MODEL_PRESETS["tiny"].backbone
 B, L_TEXT, N_TACTILE, F_TACTILE = 2, 5, 6, 32
@@ -154,7 +157,7 @@ def test_action_flow_matching_learns_a_2d_mixture_and_10_euler_steps_land_on_it(
         t = flow.sample_time(k4, (n,))
         return flow.flow_loss(model.apply(p, obs, flow.interpolate(x, noise, t), t)["velocity"], x, noise)
 
-    @jax.jit
+    @functools.partial(jax.jit, compiler_options=TRAINING_COMPILE)
     def fit(params, key):
         def step(carry, k):
             p, s = carry
