@@ -1,13 +1,12 @@
 """Tests of unitac_jax.models.  `fit` is the shared short-training helper of the behaviour tests."""
 
-import functools
-
 import jax
 import optax
 
-# tests/conftest.py compiles at LLVM -O0 (the suite is compile-bound). A training loop runs hundreds of
-# steps after its compile, so these get XLA's default backend optimisation back: the backbone's 400-step
-# flow fit took 106 s at -O0 and 63 s at the default on the 2-core VM.
+# tests/conftest.py compiles at LLVM -O0 (the suite is compile-bound). A long training loop runs hundreds
+# of steps after its compile, so it may ask for XLA's default backend optimisation back: the backbone's
+# 400-step flow fit took 106 s at -O0 and 41-63 s at the default on the 2-core VM. `fit` below stays at
+# -O0: its fits are short, and at level 3 the controller test missed its 0.4 loss-ratio bound by 0.03%.
 TRAINING_COMPILE = {"xla_backend_optimization_level": 3}
 
 
@@ -18,7 +17,7 @@ def fit(loss_fn, params, steps: int, lr: float = 1e-3, seed: int = 0):
     """
     opt = optax.adam(lr)
 
-    @functools.partial(jax.jit, compiler_options=TRAINING_COMPILE)
+    @jax.jit
     def run(params, key):
         def step(carry, key):
             params, state = carry
