@@ -31,13 +31,13 @@ _OWNED_CACHE = None
 
 
 def _use_cache(path: str) -> None:
+    # The environment carries the settings to the subprocesses; this process reads them from jax.config.
     os.environ["JAX_COMPILATION_CACHE_DIR"] = path
-    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+    min_s = os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
     import jax
 
     jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs",
-                      float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_s))
 
 
 def pytest_configure(config):

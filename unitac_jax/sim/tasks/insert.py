@@ -29,7 +29,7 @@ WALL_HALF_T = 0.00075
 
 
 def _slot_walls(body, prefix: str, hole_half_xy, center_xy, depth: float, floor_z: float, material: str,
-                wall_half_t: float = WALL_HALF_T):
+                wall_half_t: float):
     """Four walls around a rectangular hole; returns their geom names."""
     hx, hy = hole_half_xy
     cx, cy = center_xy
