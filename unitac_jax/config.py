@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import json
+import types
 import typing
 from typing import Any, Iterable, Mapping
 
@@ -32,7 +33,7 @@ def _field_paths(cfg: Any, prefix: str = "") -> list[str]:
 def _parse_value(text: str, typ: Any, key: str) -> Any:
     origin = typing.get_origin(typ)
     args = typing.get_args(typ)
-    if origin is typing.Union or (origin is not None and str(origin) == "types.UnionType"):
+    if origin is typing.Union or origin is types.UnionType:
         non_none = [a for a in args if a is not type(None)]
         if text.lower() in ("none", "null") and len(non_none) < len(args):
             return None

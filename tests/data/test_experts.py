@@ -32,10 +32,8 @@ def test_insert_usb_perturbed_episodes_record_pushes():
     assert np.abs(eps.perturbation[pert]).max() > 0.5
 
 
-@pytest.mark.xfail(reason="insert_usb under the default pushes succeeds in 18/32 seeds at 12 solver iterations "
-                          "(experiments/results/expert_solver_iterations_cpu.json): below the 80% bar, the hand push "
-                          "levers a seated plug out of a socket without retention (docs/EXPERTS.md)", strict=False)
 def test_insert_usb_perturbed_mostly_succeeds():
+    # Full figure with the socket latch: 216/256 = 84% under the default pushes (docs/EXPERTS.md).
     out = fx.insert_run()
     assert out.success[fx.INSERT_INDEX == 1].sum() >= 2, out.success
 

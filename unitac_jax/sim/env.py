@@ -206,6 +206,7 @@ class Env:
         fallback = state.data.replace(qvel=jnp.zeros_like(state.data.qvel), ctrl=target)
         d = jax.tree_util.tree_map(lambda new, old: jnp.where(sane, new, old), d, fallback)
 
+        d = self.task.constrain(self.ids, m, d)
         info = self.task.update(self.ids, m, d, state.info)
         info = self._sense_info(m, d, info)
         success = self.task.success(self.ids, m, d, info)

@@ -149,6 +149,10 @@ class Task:
     def update(self, ids: TaskIds, m: mjx.Model, d: mjx.Data, info: Info) -> Info:
         return info
 
+    def constrain(self, ids: TaskIds, m: mjx.Model, d: mjx.Data) -> mjx.Data:
+        """After each control step's physics: switch task constraints (e.g. a socket latch) on or off."""
+        return d
+
     def success(self, ids: TaskIds, m: mjx.Model, d: mjx.Data, info: Info) -> jax.Array:
         raise NotImplementedError
 

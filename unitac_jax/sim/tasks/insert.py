@@ -65,6 +65,12 @@ class _Insert(base.Task):
     pin_mass: float = 0.004
     pin_rgba_material: str = "pin_mat"
     wall_half_thickness: float = WALL_HALF_T
+    # Socket retention: soft site-to-site `connect` equalities (one per pin) that switch on once every
+    # pin is `latch_depth` deep and centred, then pull each pin end to `latch_seat` above the socket floor
+    # and hold it there (a detent). None: no latch.
+    latch_depth: float | None = 0.009
+    latch_seat: float = 0.0005  # where the insertion expert holds the pin ends (its floor_gap)
+    latch_solref: tuple[float, float] = (0.01, 1.0)
 
     def _n(self, s: str) -> str:
         return f"{self.prefix}_{s}"
@@ -96,6 +102,33 @@ class _Insert(base.Task):
                 scene_lib.add_pair(spec, pin, w, friction=0.3)
             scene_lib.add_pair(spec, pin, scene_lib.TABLE_GEOM, friction=0.5)
 
+        if self.latch_depth is not None:
+            self._add_latch(spec, plug, sock, pin_z)
+
+    def _add_latch(self, spec, plug, sock, pin_z: float) -> None:
+        """One site-to-site `connect` per pin and per pin→slot assignment (a plug goes in either way
+        round), all off; `constrain` switches on the set of the assignment the plug is seated in. With a
+        connect per pin a seated two-blade plug cannot pivot about one latch point."""
+        n = len(self.pin_x)
+        for i, x in enumerate(self.pin_x):
+            plug.add_site(name=self._n(f"pin{i}_latch"), pos=[x, 0, pin_z - self.pin_half[2]], size=[0.001, 0, 0])
+            sock.add_site(name=self._n(f"slot{i}_seat"), pos=[x, 0, self.floor_top + self.latch_seat],
+                          size=[0.001, 0, 0])
+        for a, slots in enumerate(self._assignments()):
+            for i in range(n):
+                eq = spec.add_equality(name=self._n(f"latch{a}_pin{i}"))
+                eq.type = mujoco.mjtEq.mjEQ_CONNECT
+                eq.objtype = mujoco.mjtObj.mjOBJ_SITE
+                eq.name1, eq.name2 = self._n(f"pin{i}_latch"), self._n(f"slot{slots[i]}_seat")
+                eq.active = False
+                eq.solref = list(self.latch_solref)
+
+    def _assignments(self) -> tuple[tuple[int, ...], ...]:
+        """Pin→slot maps `pins_in_slots` chooses between: direct, and (several pins) reversed."""
+        n = len(self.pin_x)
+        direct = tuple(range(n))
+        return (direct,) if n == 1 else (direct, direct[::-1])
+
     def resolve(self, m):
         n = len(self.pin_x)
         return base.TaskIds(
@@ -107,7 +140,30 @@ class _Insert(base.Task):
             slot_sites=tuple(int(m.site(self._n(f"slot{i}")).id) for i in range(n)),
             mouth_site=int(m.site(self._n("mouth")).id),
             pin_geoms=tuple(base.geom_id(m, self._n(f"pin{i}")) for i in range(n)),
+            # [assignment][pin] equality ids (empty without a latch)
+            latch_eqs=tuple(tuple(int(m.equality(self._n(f"latch{a}_pin{i}")).id) for i in range(n))
+                            for a in range(len(self._assignments()))) if self.latch_depth is not None else (),
         )
+
+    def constrain(self, ids, m, d):
+        if self.latch_depth is None:
+            return d
+        eqs = jnp.asarray(ids["latch_eqs"])  # [assignments, pins]
+        already = jnp.any(d.eq_active[eqs])
+        r = d.xmat[ids["socket_body"]]
+        ends = d.site_xpos[jnp.array(ids["pin_end_sites"])]
+        slots = d.site_xpos[jnp.array(ids["slot_sites"])]
+        seated = []
+        for slot_of_pin in self._assignments():
+            p = (ends - slots[jnp.array(slot_of_pin)]) @ r
+            seated.append(jnp.all((-p[:, 2] >= self.latch_depth)
+                                  & (jnp.linalg.norm(p[:, :2], axis=-1) <= self.success_lateral)))
+        seated = jnp.stack(seated)
+        # Latch the first seated assignment, once; a latched plug stays latched until the next reset.
+        first = seated & (jnp.cumsum(seated) == 1)
+        engage = (~already) & first
+        active = d.eq_active.at[eqs].set(d.eq_active[eqs] | engage[:, None])
+        return d.replace(eq_active=active)
 
     def reset(self, ids, ctx, key):
         k_xy, k_yaw, k_gz, k_gx = jax.random.split(key, 4)
