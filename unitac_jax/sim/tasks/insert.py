@@ -103,15 +103,14 @@ class _Insert(base.Task):
             scene_lib.add_pair(spec, pin, scene_lib.TABLE_GEOM, friction=0.5)
 
         if self.latch_depth is not None:
-            self._add_latch(spec, plug, sock, pin_z)
+            self._add_latch(spec, sock)
 
-    def _add_latch(self, spec, plug, sock, pin_z: float) -> None:
+    def _add_latch(self, spec, sock) -> None:
         """One site-to-site `connect` per pin and per pin→slot assignment (a plug goes in either way
         round), all off; `constrain` switches on the set of the assignment the plug is seated in. With a
         connect per pin a seated two-blade plug cannot pivot about one latch point."""
         n = len(self.pin_x)
         for i, x in enumerate(self.pin_x):
-            plug.add_site(name=self._n(f"pin{i}_latch"), pos=[x, 0, pin_z - self.pin_half[2]], size=[0.001, 0, 0])
             sock.add_site(name=self._n(f"slot{i}_seat"), pos=[x, 0, self.floor_top + self.latch_seat],
                           size=[0.001, 0, 0])
         for a, slots in enumerate(self._assignments()):
@@ -119,7 +118,7 @@ class _Insert(base.Task):
                 eq = spec.add_equality(name=self._n(f"latch{a}_pin{i}"))
                 eq.type = mujoco.mjtEq.mjEQ_CONNECT
                 eq.objtype = mujoco.mjtObj.mjOBJ_SITE
-                eq.name1, eq.name2 = self._n(f"pin{i}_latch"), self._n(f"slot{slots[i]}_seat")
+                eq.name1, eq.name2 = self._n(f"pin{i}_end"), self._n(f"slot{slots[i]}_seat")
                 eq.active = False
                 eq.solref = list(self.latch_solref)
 
@@ -150,15 +149,9 @@ class _Insert(base.Task):
             return d
         eqs = jnp.asarray(ids["latch_eqs"])  # [assignments, pins]
         already = jnp.any(d.eq_active[eqs])
-        r = d.xmat[ids["socket_body"]]
-        ends = d.site_xpos[jnp.array(ids["pin_end_sites"])]
-        slots = d.site_xpos[jnp.array(ids["slot_sites"])]
-        seated = []
-        for slot_of_pin in self._assignments():
-            p = (ends - slots[jnp.array(slot_of_pin)]) @ r
-            seated.append(jnp.all((-p[:, 2] >= self.latch_depth)
-                                  & (jnp.linalg.norm(p[:, :2], axis=-1) <= self.success_lateral)))
-        seated = jnp.stack(seated)
+        seated = jnp.stack([jnp.all((-p[:, 2] >= self.latch_depth)
+                                    & (jnp.linalg.norm(p[:, :2], axis=-1) <= self.success_lateral))
+                            for p in self._assignment_offsets(ids, d)])
         # Latch the first seated assignment, once; a latched plug stays latched until the next reset.
         first = seated & (jnp.cumsum(seated) == 1)
         engage = (~already) & first
@@ -179,6 +172,14 @@ class _Insert(base.Task):
             base.yaw_quat(base.uniform(k_yaw, self.socket_yaw_range)))
         return qpos, mocap_pos, mocap_quat, {}
 
+    def _assignment_offsets(self, ids, d) -> list[jax.Array]:
+        """Per pin→slot assignment of `_assignments()`: [n_pins, 3] pin ends relative to their slot
+        mouths in the socket frame (rows in slot order)."""
+        r = d.xmat[ids["socket_body"]]
+        ends = d.site_xpos[jnp.array(ids["pin_end_sites"])]
+        slots = d.site_xpos[jnp.array(ids["slot_sites"])]
+        return [(ends[jnp.array(pins)] - slots) @ r for pins in self._assignments()]
+
     def pins_in_slots(self, ids, d) -> jax.Array:
         """[n_pins, 3] each pin end relative to its slot mouth, in the socket frame (z up).
 
@@ -186,13 +187,10 @@ class _Insert(base.Task):
         round: for several pins the pin→slot assignment is the one with the smaller total lateral error
         (pin i in slot i, or in slot n−1−i), and success / the experts use that assignment.
         """
-        r = d.xmat[ids["socket_body"]]
-        ends = d.site_xpos[jnp.array(ids["pin_end_sites"])]
-        slots = d.site_xpos[jnp.array(ids["slot_sites"])]
-        direct = (ends - slots) @ r
-        if len(self.pin_x) == 1:
-            return direct
-        swapped = (ends[::-1] - slots) @ r
+        offsets = self._assignment_offsets(ids, d)
+        if len(offsets) == 1:
+            return offsets[0]
+        direct, swapped = offsets
         err = lambda p: jnp.sum(jnp.sum(p[:, :2] ** 2, axis=-1))  # noqa: E731
         return jnp.where(err(swapped) < err(direct), swapped, direct)
 
