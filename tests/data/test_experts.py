@@ -80,14 +80,18 @@ def test_act_is_pure_and_vmappable():
     assert out.batch.episodes.action.shape[-1] == 8
     assert np.isfinite(out.batch.episodes.action).all()
     # The recorded gripper command is the expert's squeeze below the plug width (below 0 = squeeze
-    # harder: 40 N once seated, 18 N while aligning / inserting), clipped to the ctrlrange as the env does.
+    # harder): 18 N while aligning / inserting and once the socket has latched the plug, 40 N while
+    # seated but not latched; clipped to the ctrlrange as the env does.
     grip = out.batch.episodes.action[..., 7]
     params = insert_expert.InsertParams()
     seated = out.trace["phase"] == insert_expert.PHASES.index("seated")
-    squeeze = np.where(seated, params.grip_squeeze, params.insert_squeeze)
-    want = np.clip(env.task.grasp_width - squeeze, env.ctrl_lo[7], env.ctrl_hi[7])
-    assert want[seated].max(initial=-1.0) < 0.0
-    np.testing.assert_allclose(grip, want, atol=1e-6)
+    gentle, firm = (np.clip(env.task.grasp_width - sq, env.ctrl_lo[7], env.ctrl_hi[7])
+                    for sq in (params.insert_squeeze, params.grip_squeeze))
+    assert firm < 0.0
+    np.testing.assert_allclose(grip[~seated], gentle, atol=1e-6)
+    either = np.isclose(grip[seated], gentle, atol=1e-6) | np.isclose(grip[seated], firm, atol=1e-6)
+    assert either.all()
+    assert np.isclose(grip[seated], gentle, atol=1e-6).any(), "latched plugs are held gently"
 
 
 def test_rotation_between_is_finite_for_opposite_vectors():

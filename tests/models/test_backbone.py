@@ -165,7 +165,7 @@ def test_action_flow_matching_learns_a_2d_mixture_and_10_euler_steps_land_on_it(
             u, s = opt.update(g, s, p)
             return (optax.apply_updates(p, u), s), loss
 
-        (params, _), losses = jax.lax.scan(step, (params, opt.init(params)), jax.random.split(key, 400))
+        (params, _), losses = jax.lax.scan(step, (params, opt.init(params)), jax.random.split(key, 800))
         return params, losses
 
     params, losses = fit(params, jax.random.fold_in(key, 1))

@@ -9,7 +9,9 @@ Phases
             the axis before it has entered the mouth, jams on a wall top (tip force with no depth), or
             the descent takes longer than `retry_steps` (wedged after a push: lift and retry).
   2 SEATED  the tip is past the success depth: hold it just above the socket floor, keep centring;
-            back to INSERT if a push pulls it out above `reseat_depth`.
+            back to INSERT if a push pulls it out above `reseat_depth`. Once the socket's latch holds the
+            plug (privileged `latched`), hold the hand still with the gentle grip: steering a latched
+            plug levered its pin onto the wall top until the grasp slipped.
 
 Works for any number of pins (USB: one tip; power plug: two blades): alignment uses the worst pin's
 distance to its slot axis and the shallowest pin's depth (`privileged()["pins_in_slots"]`), the TCP goal
@@ -108,9 +110,13 @@ def _plan(task, params: InsertParams, env, es, state, priv, m):
     speed = jnp.where(phase == 0, params.approach_speed, 3 * params.insert_speed)
     tcp_target = common.step_toward(tcp, tcp_goal, speed)
     lost = tilt > params.give_up_tilt
-    tcp_target = jnp.where(lost, tcp, tcp_target)
-    r_delta = jnp.where(lost, jnp.eye(3), r_delta)
-    opening = task.grasp_width - jnp.where(phase == 2, params.grip_squeeze, params.insert_squeeze)
+    # A latched plug (the socket's retention holds it) is not steered any more: turning or centring the
+    # hand against the latch levered the pin onto the wall top (up to 58 N) until the grasp slipped.
+    latched = (phase == 2) & priv["latched"]
+    still = lost | latched
+    tcp_target = jnp.where(still, tcp, tcp_target)
+    r_delta = jnp.where(still, jnp.eye(3), r_delta)
+    opening = task.grasp_width - jnp.where((phase == 2) & ~latched, params.grip_squeeze, params.insert_squeeze)
     on_track = (phase >= es.max_phase) & (lateral < params.on_track_lateral) & (angle_err < 3 * params.yaw_tol)
     return phase, es.memory, tcp_target, r_delta @ r_tcp, opening, on_track
 

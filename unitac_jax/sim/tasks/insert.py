@@ -214,6 +214,8 @@ class _Insert(base.Task):
             "target_quat": d.xquat[ids["socket_body"]],
             "pins_in_slots": self.pins_in_slots(ids, d),
             "contact_force": jnp.sum(base.contact_normal_forces(m, d) * involved),  # N, pins vs socket / table
+            "latched": (jnp.any(d.eq_active[jnp.asarray(ids["latch_eqs"])]) if self.latch_depth is not None
+                        else jnp.zeros((), bool)),
         }
 
 
