@@ -168,6 +168,8 @@ def test_action_flow_matching_learns_a_2d_mixture_and_10_euler_steps_land_on_it(
         (params, _), losses = jax.lax.scan(step, (params, opt.init(params)), jax.random.split(key, 800))
         return params, losses
 
+    # 800 steps: after 400 the samples' near-mode share was 0.836 on an AMD EPYC VM (2026-12-17; it had
+    # passed 0.85 elsewhere), after 800 it is 0.95 there.
     params, losses = fit(params, jax.random.fold_in(key, 1))
     assert float(losses[-50:].mean()) < float(losses[:50].mean())
 
