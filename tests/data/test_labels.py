@@ -6,12 +6,12 @@ import functools
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 import pytest
 from mujoco import mjx
 
 from tests.data import synth_fixtures as fx
+from tests.sim.plug_pose import plug_at_depth
 from unitac_jax.data.labels import LabelConfig, make_labeler
 from unitac_jax.schema import DOMINANT_MODALITIES, SLIP_RISKS, STAGES
 from unitac_jax.sim import make_env
@@ -55,22 +55,6 @@ def test_wipe_stage_matches_sim_and_has_contact():
                                rtol=0.05, atol=0.01)
 
 
-def _seated_on_the_floor(env):
-    """MJX data of the plug upright in the socket, its tip pressed 0.05 mm into the socket floor (MuJoCo C
-    forward, so the contacts and their forces are solved, then put on the device)."""
-    m = env.mj_model
-    d = mujoco.MjData(m)
-    d.qpos[:] = np.asarray(env.ctx.qpos0)
-    a = env.ids["object_qadr"]
-    d.qpos[a + 3:a + 7] = [1.0, 0.0, 0.0, 0.0]
-    mujoco.mj_forward(m, d)
-    end = d.site_xpos[env.ids["pin_end_sites"][0]]
-    slot = d.site_xpos[env.ids["slot_sites"][0]]
-    d.qpos[a:a + 3] += slot - end + np.array([0.0, 0.0, -(env.task.socket_depth + 0.00005)])
-    mujoco.mj_forward(m, d)
-    return mjx.put_data(m, d)
-
-
 @pytest.mark.xfail(reason="open (2026-12-17): a tip pressed on the socket floor is labelled visible from the "
                           "first-person camera in this ray test. Before the socket latch this test was statistical "
                           "(seated-contact steps mostly hidden); with the latch, pushed seated pins touch the wall "
@@ -81,7 +65,8 @@ def test_seated_plug_tip_is_hidden_from_both_cameras():
     # hidden: box-box contacts lie on the wall's top edge at the mouth too, which both cameras can see.)
     env = fx.insert_env()
     labeler = make_labeler(env, CFG)
-    d = _seated_on_the_floor(env)
+    # The tip 0.05 mm into the socket floor (MuJoCo C forward, so its contact force is solved).
+    d = mjx.put_data(env.mj_model, plug_at_depth(env, env.task.socket_depth + 0.00005))
     _, fn = labeler._contacts(env.mjx_model, d)
     assert float(jnp.max(fn)) > 0.0, "the tip presses on the floor"
     assert not np.asarray(jax.jit(labeler._contact_visible)(env.mjx_model, d)).any()

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
+from tests.sim.plug_pose import plug_at_depth
 from unitac_jax.sim import make_env
 
 
@@ -21,30 +22,13 @@ def power():
     return make_env("insert_plug", tactile=False, cameras=False)
 
 
-def _plug_at_depth(env, depth, lateral=0.0, turned=False):
-    """MuJoCo C data at the home pose with the plug upright (`turned`: a half turn about the vertical),
-    its pin ends `depth` below the slot mouths."""
-    m = env.mj_model
-    d = mujoco.MjData(m)
-    d.qpos[:] = np.asarray(env.ctx.qpos0)
-    d.ctrl[:] = np.asarray(env.home_ctrl)
-    a = env.ids["object_qadr"]
-    d.qpos[a + 3:a + 7] = [0.0, 0.0, 0.0, 1.0] if turned else [1.0, 0.0, 0.0, 0.0]
-    mujoco.mj_forward(m, d)
-    end = d.site_xpos[list(env.ids["pin_end_sites"])].mean(axis=0)
-    slot = d.site_xpos[list(env.ids["slot_sites"])].mean(axis=0)
-    d.qpos[a:a + 3] += slot - end + np.array([lateral, 0.0, -depth])
-    mujoco.mj_forward(m, d)
-    return d
-
-
-def _constrain(env, d):
-    return jax.jit(lambda dd: env.task.constrain(env.ids, env.mjx_model, dd))(mjx.put_data(env.mj_model, d))
+def _constrain(env, md):
+    return jax.jit(lambda dd: env.task.constrain(env.ids, env.mjx_model, dd))(md)
 
 
 @pytest.mark.parametrize("turned", [False, True])
 def test_two_blade_plug_latches_the_assignment_it_sits_in(power, turned):
-    out = _constrain(power, _plug_at_depth(power, 0.0095, turned=turned))
+    out = _constrain(power, mjx.put_data(power.mj_model, plug_at_depth(power, 0.0095, turned=turned)))
     direct, swapped = (np.asarray(out.eq_active)[list(e)] for e in power.ids["latch_eqs"])
     # One connect per blade, so a seated plug cannot pivot about a single latch point.
     assert (swapped if turned else direct).all() and not (direct if turned else swapped).any()
@@ -56,22 +40,21 @@ def _depth(env, d):
 
 @pytest.mark.parametrize("depth,lateral,engages", [(0.0095, 0.0, True), (0.005, 0.0, False), (0.0095, 0.0015, False)])
 def test_latch_engages_only_on_a_seated_centred_plug(usb, depth, lateral, engages):
-    d = _plug_at_depth(usb, depth, lateral)
+    d = plug_at_depth(usb, depth, lateral)
     e = usb.ids["latch_eqs"][0][0]
     assert not d.eq_active[e], "the latch starts off"
     md = mjx.put_data(usb.mj_model, d)
-    out = jax.jit(lambda dd: usb.task.constrain(usb.ids, usb.mjx_model, dd))(md)
+    out = _constrain(usb, md)
     assert bool(out.eq_active[e]) == engages
     # Once on it stays on, wherever the plug goes.
-    again = jax.jit(lambda dd: usb.task.constrain(usb.ids, usb.mjx_model, dd))(
-        out.replace(qpos=md.qpos.at[usb.ids["object_qadr"] + 2].add(0.05)))
+    again = _constrain(usb, out.replace(qpos=md.qpos.at[usb.ids["object_qadr"] + 2].add(0.05)))
     assert bool(again.eq_active[e]) == engages
 
 
 @pytest.mark.parametrize("latched", [False, True])
 def test_latch_holds_a_seated_plug_against_a_pull(usb, latched):
     m = usb.mj_model
-    d = _plug_at_depth(usb, 0.0095)
+    d = plug_at_depth(usb, 0.0095)
     d.eq_active[usb.ids["latch_eqs"][0][0]] = latched
     # 1.5 N up on the 16 g plug (about 10x its weight; the default profile's object pushes are 1-3 N).
     d.xfrc_applied[usb.ids["object_body"], 2] = 1.5

@@ -144,11 +144,17 @@ class _Insert(base.Task):
                             for a in range(len(self._assignments()))) if self.latch_depth is not None else (),
         )
 
+    def latched(self, ids, d) -> jax.Array:
+        """bool: the socket's latch holds the plug (False without a latch)."""
+        if self.latch_depth is None:
+            return jnp.zeros((), bool)
+        return jnp.any(d.eq_active[jnp.asarray(ids["latch_eqs"])])
+
     def constrain(self, ids, m, d):
         if self.latch_depth is None:
             return d
         eqs = jnp.asarray(ids["latch_eqs"])  # [assignments, pins]
-        already = jnp.any(d.eq_active[eqs])
+        already = self.latched(ids, d)
         seated = jnp.stack([jnp.all((-p[:, 2] >= self.latch_depth)
                                     & (jnp.linalg.norm(p[:, :2], axis=-1) <= self.success_lateral))
                             for p in self._assignment_offsets(ids, d)])
@@ -214,8 +220,7 @@ class _Insert(base.Task):
             "target_quat": d.xquat[ids["socket_body"]],
             "pins_in_slots": self.pins_in_slots(ids, d),
             "contact_force": jnp.sum(base.contact_normal_forces(m, d) * involved),  # N, pins vs socket / table
-            "latched": (jnp.any(d.eq_active[jnp.asarray(ids["latch_eqs"])]) if self.latch_depth is not None
-                        else jnp.zeros((), bool)),
+            "latched": self.latched(ids, d),
         }
 
 
