@@ -55,14 +55,11 @@ def test_wipe_stage_matches_sim_and_has_contact():
                                rtol=0.05, atol=0.01)
 
 
-@pytest.mark.xfail(reason="open (2026-12-17): a tip pressed on the socket floor is labelled visible from the "
-                          "first-person camera in this ray test. Before the socket latch this test was statistical "
-                          "(seated-contact steps mostly hidden); with the latch, pushed seated pins touch the wall "
-                          "tops at the mouth, which the cameras do see (52% of those steps), so it was replaced by "
-                          "this direct check, which shows the occlusion rule itself needs a look", strict=False)
 def test_seated_plug_tip_is_hidden_from_both_cameras():
     # A tip on the socket floor is behind the walls for both cameras. (A pin pressed on a wall is not
     # hidden: box-box contacts lie on the wall's top edge at the mouth too, which both cameras can see.)
+    # The first-person camera's ray meets a wall 3.3 mm before the tip's corner contacts: the rule once let
+    # any geom within 4 mm count as the point itself.
     env = fx.insert_env()
     labeler = make_labeler(env, CFG)
     # The tip 0.05 mm into the socket floor (MuJoCo C forward, so its contact force is solved).

@@ -24,12 +24,14 @@ slip_score, slip_risk
   `risk_edges[0]`, medium, high at or above `risk_edges[1]`.
 visible [wrist, first_person]
   In `contact`: a camera sees the contact when at least one active object–world contact point is inside
-  its field of view and `mujoco.mjx.ray` from the camera toward it hits nothing more than `occlusion_tol`
-  before it (so a plug tip inside its socket is hidden by the walls, the middle of a sponge's face by the
-  sponge, but its edge pressing the board is seen; a hand in front of a camera hides the contact as it
-  would for a real camera). In `holding` / `loose` (where the pad–object interface itself is always
-  behind a finger): the camera sees the region when the ray toward the object's centre first hits the
-  object. mjx.ray casts no cylinders (an MJX limit), so cylinder geoms never occlude.
+  its field of view and `mujoco.mjx.ray` from the camera toward it hits nothing in front of it: no geom
+  of the contact itself (the object, or the world geom it touches) more than `occlusion_tol` before it,
+  and no other geom more than `occluder_tol` before it (so a plug tip on its socket floor is hidden by the
+  walls beside it, the middle of a sponge's face by the sponge, but its edge pressing the board is seen;
+  a hand in front of a camera hides the contact as it would for a real camera). In `holding` / `loose`
+  (where the pad–object interface itself is always behind a finger): the camera sees the region when the
+  ray toward the object's centre first hits the object. mjx.ray casts no cylinders (an MJX limit), so
+  cylinder geoms never occlude.
 dominant
     loose:   vision if any camera sees the region, else balanced;
     holding: vision / balanced / tactile for slip risk low / medium / high;
@@ -68,7 +70,8 @@ class LabelConfig:
     level_edges: tuple[float, float, float] = (0.025, 0.25, 0.6)  # none | light | moderate | strong
     slip_speed_scale: float = 0.01  # m/s of object-in-hand motion that counts as slip score 1
     risk_edges: tuple[float, float] = (0.5, 0.85)  # low | medium | high
-    occlusion_tol: float = 0.004  # m: a hit closer than this before the point still counts as the point
+    occlusion_tol: float = 0.004  # m: a hit on the contact's own geoms this close before the point is the point
+    occluder_tol: float = 0.0005  # m: a hit on any other geom this close before the point does not hide it
 
 
 @dataclasses.dataclass(frozen=True)
@@ -184,14 +187,20 @@ class Labeler:
         for cam in self.cams:
             origin = d.cam_xpos[cam]
 
-            def seen(point):
+            def seen(point, pair):
                 vec = point - origin
                 dist = jnp.linalg.norm(vec)
-                frac, _ = mjx.ray(m, d, origin, vec)  # distance in units of |vec|: 1 is the point itself
-                clear = (frac < 0) | (frac * dist >= dist - self.cfg.occlusion_tol)
+                frac, geom = mjx.ray(m, d, origin, vec)  # distance in units of |vec|: 1 is the point itself
+                before = dist - frac * dist
+                # The ray may meet the contact's own surfaces (the object, or the world geom it touches) a
+                # little before the point; anything else that close in front (a socket wall beside a
+                # seated pin's tip) hides it.
+                own = (body[geom] == self.object_body) | (geom == pair[0]) | (geom == pair[1])
+                tol = jnp.where(own, self.cfg.occlusion_tol, self.cfg.occluder_tol)
+                clear = (frac < 0) | (before <= tol)
                 return self._in_view(d, cam, vec) & clear
 
-            out.append(jnp.any(jax.vmap(seen)(con.pos) & live))
+            out.append(jnp.any(jax.vmap(seen)(con.pos, con.geom) & live))
         return jnp.stack(out)
 
     def _object_visible(self, m, d) -> jax.Array:
