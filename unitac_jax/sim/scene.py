@@ -105,15 +105,16 @@ PAD_TORSIONAL = 0.004
 PAD_ROLLING = 0.0005
 
 
-def add_pair(spec: mujoco.MjSpec, geom1: str, geom2: str, friction=None, condim: int | None = None) -> None:
-    """An explicit contact pair with the scene's solref / solimp. `condim` None: 6 for a pair with a gel
-    pad (torsional + rolling friction, see PAD_CONDIM), 3 otherwise."""
+def add_pair(spec: mujoco.MjSpec, geom1: str, geom2: str, friction=None, condim: int | None = None,
+             solimp=None) -> None:
+    """An explicit contact pair with the scene's solref / solimp (`solimp` None: PAIR_SOLIMP). `condim`
+    None: 6 for a pair with a gel pad (torsional + rolling friction, see PAD_CONDIM), 3 otherwise."""
     pad_pair = geom1 in robot_lib.PAD_GEOMS or geom2 in robot_lib.PAD_GEOMS
     if condim is None:
         condim = PAD_CONDIM if pad_pair else 3
     pair = spec.add_pair(geomname1=geom1, geomname2=geom2, condim=condim)
     pair.solref = list(PAIR_SOLREF)
-    pair.solimp = list(PAIR_SOLIMP)
+    pair.solimp = list(PAIR_SOLIMP if solimp is None else solimp)
     if friction is not None:
         # Pair friction has five entries (two tangential, torsional, two rolling).
         mu = float(friction)

@@ -9,7 +9,9 @@ adjust_tube — pivot the grasped tube in the grasp by pressing one end on the t
             (privileged `measure`) reaches the target.
   2 HOLD    re-tighten the grip and stay in place (`lift` 0: the end keeps resting on the table, which
             stops the soft-friction creep back toward level); back to PRESS if the angle falls short by
-            more than half the tolerance (a push or creep turned it back).
+            more than half the tolerance (a push or creep turned it back); raise the hand slowly while
+            the angle is more than half the tolerance past the target (creep down the fingers with the
+            end on the table pivots it on).
   The in-hand angle never exceeds the hand tilt beta, and the arm reaches beta ≤ ≈0.55 rad here (joint4
   limit, as for wipe_vase's near side): the task's targets stop at 0.50 rad for that reason (they
   were 0.26–0.61 rad, whose top ≈15% could not be reached).
@@ -48,9 +50,13 @@ class PencilParams:
     push_speed: float = 0.0015  # m per control step while sliding
     fine_speed: float = 0.0003  # m per control step over the last `fine_zone`
     fine_zone: float = 0.003
-    stop_early: float = 0.0004  # m short of the target: the pencil settles on a little while re-gripping
+    # m short of the target: the pencil settles on a little while re-gripping, and pushes after the slide
+    # creep it on further (an overshoot cannot be undone); 1.3 mm keeps most of the 2 mm tolerance for that.
+    stop_early: float = 0.0013
     grip_squeeze: float = 0.012  # m (firm: 24 N per pad)
-    push_squeeze: float = 0.001  # m (≈ 1.7 N per pad: slides against the block, stays on the axis)
+    # m of squeeze while sliding: still slides against the block, and holds a 1–3 N object push (at the
+    # earlier 1 mm, ≈ 1.7 N per pad, such a push flung the pencil out: 6 of 64 pushed episodes diverged).
+    push_squeeze: float = 0.003
     squeeze_rate: float = 0.0008  # m per step of loosening: a sudden release drops the pencil
     tighten_rate: float = 0.004  # m per step of tightening
     regrip_steps: int = 4
@@ -119,6 +125,11 @@ class TubeParams:
     lift: float = 0.0
     stop_early: float = 0.02  # rad: stop pressing this far before the target (the tube settles on)
     repress: float = 0.5  # × tolerance: HOLD goes back to PRESS when the angle falls this far short
+    # While the end rests on the table in HOLD, the tube creeps down the fingers and that pivots it on past
+    # the target (clean 300-step episodes ended 4-6° over); HOLD raises the hand `relieve_speed` per step
+    # while the angle is more than `relieve` × tolerance past the target, which takes the load off the end.
+    relieve: float = 0.5
+    relieve_speed: float = 0.0003  # m per step
     regrip_steps: int = 6
 
 
@@ -146,8 +157,11 @@ def _tube_plan(task, params: TubeParams, env, es, state, priv, m):
     down = jnp.array([0.0, 0.0, 1.0])
     goal = jnp.where(phase == 0, tcp + down * (params.hover - end_height),
                      jnp.where(phase == 1, tcp - down * params.press_speed, tcp + down * params.lift))
-    # HOLD lifts once (to `lift` above where it stopped pressing): latch the height.
-    hold_z = jnp.where((phase == 2) & (es.phase != 2), tcp[2] + params.lift, es.memory["hold_z"])
+    # HOLD lifts once (to `lift` above where it stopped pressing): latch the height; then raise it while the
+    # angle is past the target (the relief).
+    over = (phase == 2) & (angle > target + params.relieve * task.tolerance)
+    hold_z = jnp.where((phase == 2) & (es.phase != 2), tcp[2] + params.lift,
+                       es.memory["hold_z"] + jnp.where(over, params.relieve_speed, 0.0))
     # Re-grip in place for `regrip_steps` before lifting: lifting a loosely held tube lets it swing.
     lifting = es.phase_steps >= params.regrip_steps
     goal = jnp.where(phase == 2, jnp.where(lifting, goal.at[2].set(hold_z), tcp), goal)

@@ -7,13 +7,19 @@ or the table) while loosening the grip just enough to let it slip: a matter of g
 which the tactile fields report and the cameras barely see.
 
 - adjust_pencil: pencil (capsule r 3.5 mm, 15 cm long). Offset = (pencil centre − TCP) · TCP x.
-  Starts at ±3 mm, target +15…+25 mm (toward the TCP's +x, world −x at home); pushing the pencil tip against the stop block (a mocap box on the
-  table in front) slides it back. Success: |offset − target| ≤ 2 mm and the pencil still between the
-  pads (its axis within 3 mm of the TCP).
+  Starts 15–25 mm off-centre toward the stop block (a mocap box on the table in front of its far tip),
+  target −5…+5 mm; pushing the far tip on the block slides the pencil toward TCP +x (world −x at home).
+  Success: |offset − target| ≤ 2 mm and the pencil still held (`held`).
 - adjust_tube: tube (capsule r 9 mm, 12 cm long, smoother: pad–tube friction 0.8). Angle = rotation of
   the tube axis about the pad normal (TCP y) from TCP x. Starts at 0, target 15…29°; pressing one end on
-  the table pivots it in the grasp. Success: |angle − target| ≤ 4° and still held (centre within 5 mm).
+  the table pivots it in the grasp. Success: |angle − target| ≤ 4° and still held (`held`).
   Targets stop at 29°: the arm cannot tilt the hand much past 0.55 rad here (see `target_range`).
+
+"Held" means both pads press on the part (≥ 0.5 N each) and its axis crosses the pad faces. Until
+2026-12-17 it meant the part's centre within 3 mm (pencil, across its axis) or 5 mm (tube) of the TCP,
+which counted a pencil that had crept 4 mm down a 25 mm pad, still gripped at 22 N, as dropped: MuJoCo's
+soft friction lets a held part creep a few hundredths of a mm per step, and that test failed every clean
+pencil episode (docs/EXPERTS.md). `held_test="radius"` keeps the old test for comparison.
 """
 
 from __future__ import annotations
@@ -47,7 +53,13 @@ class _Adjust(base.Task):
     target_range: tuple[float, float] = (-0.025, -0.015)
     start_range: float = 0.003
     tolerance: float = 0.002
+    # "Still held" (see `held`): "grasp" (both pads press on the object, its axis crossing the pad faces)
+    # or "radius" (the object's centre within `held_radius` of the TCP: the test used until 2026-12-17).
+    held_test: str = "grasp"
+    held_min_force: float = 0.5  # N per pad: an object the pads only graze is not held
     held_radius: float = 0.003
+    # None: the scene's PAIR_SOLIMP for the pad–object pairs.
+    pad_solimp: tuple[float, float, float, float, float] | None = None
 
     def _add_object(self, spec, material):
         body = base.add_free_body(spec, self.prefix, pos=(0.35, 0, 0.1))
@@ -55,7 +67,7 @@ class _Adjust(base.Task):
                           size=[self.radius, self.half_length, 0], contype=0, conaffinity=0, material=material)
         g.mass = self.mass
         for pad in base.PADS:
-            scene_lib.add_pair(spec, pad, self.prefix + "_geom", friction=self.pad_friction)
+            scene_lib.add_pair(spec, pad, self.prefix + "_geom", friction=self.pad_friction, solimp=self.pad_solimp)
         scene_lib.add_pair(spec, self.prefix + "_geom", scene_lib.TABLE_GEOM, friction=0.8)
 
     def resolve(self, m):
@@ -95,6 +107,31 @@ class _Adjust(base.Task):
         axis = r.T @ d.xmat[b][:, 2]
         axis = axis * jnp.where(axis[0] < 0, -1.0, 1.0)  # a capsule has no head/tail: take the +x-ward end
         return centre, axis
+
+    def held(self, ids, m, d) -> jax.Array:
+        """Is the object still in the grasp? `held_test` "grasp": each pad presses on it with at least
+        `held_min_force`, and its axis passes through the pad faces (the axis point nearest the TCP lies
+        within the face's half-extents along TCP x and z). "radius": its centre within `held_radius` of
+        the TCP (the y/z offset for the pencil, whose x offset is the task's measure; all of it for the tube).
+
+        Why "grasp" replaced "radius": the radius read a part that had crept a few mm along a 25 mm pad,
+        still pressed at 22 N by both pads, as dropped (docs/EXPERTS.md, open problems 3 and 4)."""
+        centre, axis = self.in_hand(ids, d)
+        if self.held_test == "radius":
+            return jnp.linalg.norm(self._off_axis(centre)) <= self.held_radius
+        if self.held_test != "grasp":
+            raise ValueError(f"{self.name}: held_test must be 'grasp' or 'radius', got {self.held_test!r}")
+        pads = ids["pad_geoms"]
+        forces = jnp.stack([base.force_between(m, d, ids["object_geom"], [p])[0] for p in pads])
+        nearest = centre - jnp.dot(centre, axis) * axis
+        # Pad box local (x, y) span the gel face; local y runs along the finger (TCP z), see robot.py.
+        half = m.geom_size[pads[0]]
+        on_face = (jnp.abs(nearest[0]) <= half[0]) & (jnp.abs(nearest[2]) <= half[1])
+        return jnp.all(forces >= self.held_min_force) & on_face
+
+    def _off_axis(self, centre):
+        """The part of the in-hand centre offset the radius test counts."""
+        return centre
 
     def privileged(self, ids, m, d, info):
         centre, axis = self.in_hand(ids, d)
@@ -164,10 +201,12 @@ class AdjustPencil(_Adjust):
     def measure(self, ids, d):
         return self.in_hand(ids, d)[0][0]  # slide offset along TCP x (m)
 
+    def _off_axis(self, centre):
+        return centre[1:]  # the slide along TCP x is the task's measure, not a loss of grasp
+
     def success(self, ids, m, d, info):
         centre, _ = self.in_hand(ids, d)
-        held = jnp.linalg.norm(centre[1:]) <= self.held_radius
-        return held & (jnp.abs(centre[0] - info["target"]) <= self.tolerance)
+        return self.held(ids, m, d) & (jnp.abs(centre[0] - info["target"]) <= self.tolerance)
 
     def privileged(self, ids, m, d, info):
         out = super().privileged(ids, m, d, info)
@@ -203,9 +242,7 @@ class AdjustTube(_Adjust):
         return jnp.arctan2(-axis[2], axis[0])  # rotation about TCP y, positive tilting the +x end up
 
     def success(self, ids, m, d, info):
-        centre, _ = self.in_hand(ids, d)
-        held = jnp.linalg.norm(centre) <= self.held_radius
-        return held & (jnp.abs(self.measure(ids, d) - info["target"]) <= self.tolerance)
+        return self.held(ids, m, d) & (jnp.abs(self.measure(ids, d) - info["target"]) <= self.tolerance)
 
     def privileged(self, ids, m, d, info):
         out = super().privileged(ids, m, d, info)
