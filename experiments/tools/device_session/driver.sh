@@ -1,16 +1,23 @@
 #!/usr/bin/env bash
 # Runs on the device in its own session: the jobs in priority order; results in /tmp/gpu/results.
-# Order: the short benchmarks first (bench_train, bench_sim at 12 iterations, exported pi05 runtime), then the
-# sim-small touch study (issue 5 acceptance), stopped after STUDY_TIMEOUT s; run again and it resumes.
+# JOBS (comma-separated, in order) picks the jobs; default order: the sim-small touch study first (issue 5 acceptance, stopped after STUDY_TIMEOUT s; run again on
+# the same warm machine and it resumes), then bench_train small, bench_synth, bench_train paper, bench_sim at 12 iterations, pi05 runtime.
 set -u
 cd /tmp/gpu/repo
 export PYTHONPATH=/tmp/site:/tmp/gpu/repo PYTHONUNBUFFERED=1
 R=/tmp/gpu/results
 CARD=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | grep -o "H[0-9]00" | tr A-Z a-z); CARD=${CARD:-gpu}
 step() { echo "[$(date +%T)] START $1"; shift; "$@"; echo "[$(date +%T)] END rc=$?"; }
-step bench_train python3 experiments/bench_train.py --sizes small,paper --batch 32 --iters 10 --out $R/bench_train_$CARD.json
-step bench_sim12 python3 experiments/bench_sim.py --tasks insert_usb,wipe_vase --variants all --batch-sizes 4096 --steps 30 --repeats 2 --out $R/bench_sim_${CARD}_iters12.json
-#step bench_sim4 python3 experiments/bench_sim.py --tasks insert_usb --variants all --batch-sizes 4096 --steps 30 --repeats 2 --env physics.solver_iterations=4 --out $R/bench_sim_${CARD}_iters4.json
-step bench_runtime_pi05 python3 experiments/bench_runtime.py --model pi05 --iters 200 --chunk-iters 30 --loop-seconds 5 --out $R/bench_runtime_pi05_$CARD.json
-step study python3 experiments/study_touch.py --config sim-small --runs /tmp/gpu/runs --out $R/study_touch_sim_small_$CARD --timeout ${STUDY_TIMEOUT:-800}
+job() {
+  case $1 in
+    study) step study python3 experiments/study_touch.py --config sim-small --runs /tmp/gpu/runs --out $R/study_touch_sim_small_$CARD --timeout ${STUDY_TIMEOUT:-800} ;;
+    train_small) step bench_train_small python3 experiments/bench_train.py --sizes small --batch 32 --iters 10 --out $R/bench_train_small_$CARD.json ;;
+    synth) step bench_synth python3 experiments/bench_synth.py --task insert_usb --batch 2048 --steps 180 --reps 2 --mcap-episodes 256 --mcap-workers 12 --out $R/bench_synth_$CARD.json ;;
+    train_paper) step bench_train_paper python3 experiments/bench_train.py --sizes paper --batch 32 --iters 10 --out $R/bench_train_paper_$CARD.json ;;
+    sim12) step bench_sim12 python3 experiments/bench_sim.py --tasks insert_usb,wipe_vase --variants all --batch-sizes 4096 --steps 30 --repeats 2 --out $R/bench_sim_${CARD}_iters12.json ;;
+    pi05) step bench_runtime_pi05 python3 experiments/bench_runtime.py --model pi05 --iters 200 --chunk-iters 30 --loop-seconds 5 --out $R/bench_runtime_pi05_$CARD.json ;;
+    *) echo "unknown job $1" ;;
+  esac
+}
+for j in $(echo "${JOBS:-study,train_small,synth,train_paper,sim12,pi05}" | tr , ' '); do job "$j"; done
 touch /tmp/gpu/DONE
