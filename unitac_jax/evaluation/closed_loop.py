@@ -160,11 +160,14 @@ def _object_pos(env, states) -> jax.Array:
 def _progress(env, states) -> dict[str, jax.Array]:
     """How close each episode came, for policies that fail the binary predicate: the distance (mm) from the
     manipulated part's working point (the insertion tip, else the object) to the task's target at the end,
-    and for wiping tasks the fraction of waypoints covered."""
+    and for wiping tasks the fraction of waypoints covered; for the in-hand adjustment tasks, whose target
+    is a pose in the hand, |measure − target| in the task's own unit (pencil mm of slide, tube degrees)."""
     priv = jax.vmap(env.privileged)(states)
     out = {}
     point = priv.get("tip_pos", priv.get("object_pos"))
-    if point is not None and "target_pos" in priv and "covered" not in priv:
+    if env.task.category == "adjust":
+        out["final_measure_error"] = env.task.measure_scale * jnp.abs(priv["measure"] - priv["target"])
+    elif point is not None and "target_pos" in priv and "covered" not in priv:
         out["final_target_distance_mm"] = 1e3 * jnp.linalg.norm(point - priv["target_pos"], axis=-1)
     if "covered" in priv:
         out["covered_fraction"] = jnp.mean(priv["covered"].astype(jnp.float32), axis=-1)
@@ -212,9 +215,11 @@ def evaluate(
                       f"step in {int(launched.sum())}/{e} episodes (first at control steps "
                       f"{sorted(set(int(x) for x in out['first_jump_step'][launched]))[:5]}): a physics launch, not a policy "
                       "outcome; their distances are not meaningful")
-            for key in ("final_target_distance_mm", "covered_fraction"):
+            for key in ("final_target_distance_mm", "covered_fraction", "final_measure_error"):
                 if key in out:
                     rows[-1][f"median_{key}"] = float(np.median(out[key]))
+            if "final_measure_error" in out:
+                rows[-1]["measure_unit"] = env.task.measure_unit
             print(f"[eval] {label} {task} {condition}: {succ}/{episodes_per_task} "
                   f"({100 * succ / episodes_per_task:.0f}%, 95% CI {100 * lo:.0f}-{100 * hi:.0f}%)  {wall:.1f}s")
     return rows
@@ -225,6 +230,8 @@ def _progress_cell(r: dict) -> str:
         return f"{r['median_final_target_distance_mm']:.1f} mm to target"
     if "median_covered_fraction" in r:
         return f"{100 * r['median_covered_fraction']:.0f}% covered"
+    if "median_final_measure_error" in r:
+        return f"{r['median_final_measure_error']:.1f} {r['measure_unit']} from target"
     return ""
 
 

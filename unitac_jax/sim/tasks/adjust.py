@@ -58,6 +58,9 @@ class _Adjust(base.Task):
     held_test: str = "grasp"
     held_min_force: float = 0.5  # N per pad: an object the pads only graze is not held
     held_radius: float = 0.003
+    # How evaluation reports |measure − target| (closed_loop._progress): scale from the measure's SI unit.
+    measure_unit: str = "mm"
+    measure_scale: float = 1e3
     # None: the scene's PAIR_SOLIMP for the pad–object pairs.
     pad_solimp: tuple[float, float, float, float, float] | None = None
 
@@ -232,6 +235,8 @@ class AdjustTube(_Adjust):
     target_range: tuple[float, float] = (0.26, 0.50)
     tolerance: float = 0.07  # rad (4°)
     held_radius: float = 0.005
+    measure_unit: str = "deg"
+    measure_scale: float = float(180.0 / np.pi)
 
     def build(self, spec):
         spec.add_material(name="tube_mat", rgba=[0.2, 0.75, 0.35, 1.0])
