@@ -125,7 +125,8 @@ class _Adjust(base.Task):
         if self.held_test != "grasp":
             raise ValueError(f"{self.name}: held_test must be 'grasp' or 'radius', got {self.held_test!r}")
         pads = ids["pad_geoms"]
-        forces = jnp.stack([base.force_between(m, d, ids["object_geom"], [p])[0] for p in pads])
+        fn = base.contact_normal_forces(m, d)  # once for both pads
+        forces = jnp.stack([jnp.sum(fn * base.pair_mask(d, ids["object_geom"], [p])) for p in pads])
         nearest = centre - jnp.dot(centre, axis) * axis
         # Pad box local (x, y) span the gel face; local y runs along the finger (TCP z), see robot.py.
         half = m.geom_size[pads[0]]
@@ -135,6 +136,10 @@ class _Adjust(base.Task):
     def _off_axis(self, centre):
         """The part of the in-hand centre offset the radius test counts."""
         return centre
+
+    def success(self, ids, m, d, info):
+        """Still held, and the in-hand `measure` (pencil slide, tube angle) within `tolerance` of the target."""
+        return self.held(ids, m, d) & (jnp.abs(self.measure(ids, d) - info["target"]) <= self.tolerance)
 
     def privileged(self, ids, m, d, info):
         centre, axis = self.in_hand(ids, d)
@@ -207,10 +212,6 @@ class AdjustPencil(_Adjust):
     def _off_axis(self, centre):
         return centre[1:]  # the slide along TCP x is the task's measure, not a loss of grasp
 
-    def success(self, ids, m, d, info):
-        centre, _ = self.in_hand(ids, d)
-        return self.held(ids, m, d) & (jnp.abs(centre[0] - info["target"]) <= self.tolerance)
-
     def privileged(self, ids, m, d, info):
         out = super().privileged(ids, m, d, info)
         out["target_pos"] = d.xpos[ids["stop_body"]]
@@ -245,9 +246,6 @@ class AdjustTube(_Adjust):
     def measure(self, ids, d):
         _, axis = self.in_hand(ids, d)
         return jnp.arctan2(-axis[2], axis[0])  # rotation about TCP y, positive tilting the +x end up
-
-    def success(self, ids, m, d, info):
-        return self.held(ids, m, d) & (jnp.abs(self.measure(ids, d) - info["target"]) <= self.tolerance)
 
     def privileged(self, ids, m, d, info):
         out = super().privileged(ids, m, d, info)
