@@ -82,6 +82,34 @@ def test_inference_params_are_bit_identical_in_bf16_and_keep_fp32_reads(tiny_par
                                   np.asarray(inf.controller_step(tiny_params, cfg, chunk, future, obs["tactile"], idx)))
 
 
+def _bf16_leaves(cfg):
+    params = jax.eval_shape(lambda: init_params(cfg, jax.random.key(0)))
+    fast = jax.eval_shape(lambda p: inf.inference_params(p, cfg), params)
+    return {jax.tree_util.keystr(p) for p, x in jax.tree_util.tree_flatten_with_path(fast)[0] if x.dtype == jnp.bfloat16}
+
+
+def test_rematerialised_layers_are_stored_in_bf16_too():
+    # Every GPU preset trains with remat on, so the layer scan's body wraps each layer in jax.checkpoint
+    # (primitive `remat2`). Until 2026-12-17 the cast analysis stopped there, and the pi05 preset kept 2.3 B of
+    # its 3.4 B weights in fp32 at inference, re-cast on every call. remat must not change what is castable.
+    base = with_dtype(CFG, "bfloat16")
+    remat = dataclasses.replace(base, backbone=dataclasses.replace(base.backbone, remat=True))
+    plain, rematted = _bf16_leaves(base), _bf16_leaves(remat)
+    assert any("['layers']['mlp']['gating_einsum']" in k for k in plain)
+    assert rematted == plain
+
+
+def test_scan_operand_split_is_read_on_this_jax():
+    # jax <= 0.10 gives num_consts/num_carry, jax 0.11 a flat tree ft_in; the cast analysis needs the split to
+    # tell a carried operand (rewritten each step: not castable) from a constant or a scanned-over weight.
+    def f(c, k, xs):
+        return jax.lax.scan(lambda carry, x: (carry * c + x, carry), k, xs)
+
+    jaxpr = jax.make_jaxpr(f)(jnp.ones(3), jnp.ones(3), jnp.ones((4, 3))).jaxpr
+    (eqn,) = [e for e in jaxpr.eqns if e.primitive.name == "scan"]
+    assert inf._scan_consts_carry(eqn.params) == (1, 1)
+
+
 @pytest.mark.parametrize("variant", ["unitac", "unitac_dagger"])
 def test_one_row_controller_step_equals_the_full_reference(tiny_params, variant):
     cfg = dataclasses.replace(CFG, drop_tactile_at_inference=variant == "unitac_dagger")

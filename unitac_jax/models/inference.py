@@ -224,6 +224,21 @@ _LAYOUT_PRIMS = {"slice", "dynamic_slice", "reshape", "squeeze", "expand_dims", 
                  "copy", "copy_p"}
 
 
+def _scan_consts_carry(params) -> tuple[int, int] | None:
+    """(number of constant operands, number of carried operands) of a scan equation, or None if unknown.
+    jax <= 0.10 names them num_consts/num_carry; jax 0.11 has a flat tree `ft_in` = (consts, carry, xs)."""
+    if "num_consts" in params and "num_carry" in params:
+        return params["num_consts"], params["num_carry"]
+    ft_in = params.get("ft_in")
+    if ft_in is not None and hasattr(ft_in, "unpack"):
+        try:
+            consts, carry, _ = ft_in.unpack()
+            return len(consts), len(carry)
+        except (TypeError, ValueError):
+            return None
+    return None
+
+
 def _only_cast(jaxpr, var, dtype) -> bool:
     """True when every use of `var` in `jaxpr` (through layout-only ops and nested jaxprs) is a cast to `dtype`."""
     from jax.extend import core as jcore
@@ -242,7 +257,7 @@ def _only_cast(jaxpr, var, dtype) -> bool:
             elif name in _LAYOUT_PRIMS and pos == 0:
                 if not all(_only_cast(jaxpr, o, dtype) for o in eqn.outvars):
                     return False
-            elif name in ("pjit", "jit", "closed_call", "core_call", "remat", "checkpoint", "custom_jvp_call",
+            elif name in ("pjit", "jit", "closed_call", "core_call", "remat", "remat2", "checkpoint", "custom_jvp_call",
                           "custom_vjp_call", "custom_vjp_call_jaxpr"):
                 inner = eqn.params.get("jaxpr", eqn.params.get("call_jaxpr", eqn.params.get("fun_jaxpr")))
                 inner = getattr(inner, "jaxpr", inner)
@@ -252,14 +267,9 @@ def _only_cast(jaxpr, var, dtype) -> bool:
                 body = eqn.params["jaxpr"].jaxpr
                 if len(body.invars) != len(eqn.invars):
                     return False
-                if "num_consts" in eqn.params and "num_carry" in eqn.params:
-                    n_consts, n_carry = eqn.params["num_consts"], eqn.params["num_carry"]
-                    if n_consts <= pos < n_consts + n_carry:
-                        return False
-                # jax 0.11's scan equation has no num_consts/num_carry (params ft_in, ft_out, jaxpr, length,
-                # reverse, unroll). Its body still takes the operands in order, so a weight's use can be
-                # followed all the same; a carried operand could not pass (the body returns a new value for
-                # it, or re-typing it would break the carry's type, which fails at trace time, not silently).
+                split = _scan_consts_carry(eqn.params)
+                if split is None or split[0] <= pos < split[0] + split[1]:  # a carried operand is rewritten
+                    return False
                 if not _only_cast(body, body.invars[pos], dtype):
                     return False
             elif name == "while":
