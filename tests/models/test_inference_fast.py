@@ -110,6 +110,30 @@ def test_scan_operand_split_is_read_on_this_jax():
     assert inf._scan_consts_carry(eqn.params) == (1, 1)
 
 
+def test_precomputed_norm_modulations_equal_the_per_step_computation(tiny_params):
+    # The sampler computes the action expert's adaptive-norm modulations of all 10 Euler steps up front
+    # (they depend on t alone); the reference recomputes them from t inside every step.
+    from unitac_jax.models import flow
+    from unitac_jax.models.unitac import UniTacVLA
+
+    model = UniTacVLA(CFG)
+    obs, ins, _, _ = _inputs(CFG, jax.random.key(6))
+    ctx = jax.jit(lambda p: model.apply(p, {"obs": obs, "instruction": ins}, True,
+                                        method=UniTacVLA.encode_context))(tiny_params)
+    noise = jax.random.normal(jax.random.key(7), (B, CFG.backbone.action_horizon, CFG.backbone.action_dim))
+
+    def per_step(p):
+        def velocity(x, t):
+            return model.apply(p, ctx["kv_cache"], ctx["context_mask"], x, t, method=UniTacVLA.action_velocity)
+        return flow.euler_sample(velocity, noise, 10)
+
+    ref = jax.jit(per_step)(tiny_params)
+    out = jax.jit(lambda p: inf._sample_from_context(p, CFG, ctx, noise, 10))(tiny_params)
+    mod = tiny_params["params"]["backbone"]["transformer"]["layers"]["pre_ffw_norm_1"]["modulation"]
+    assert float(jnp.max(jnp.abs(mod["kernel"]))) > 0.01  # random, not the zero init: the norms are modulated
+    np.testing.assert_allclose(np.asarray(out), np.asarray(ref), rtol=1e-5, atol=1e-5)
+
+
 @pytest.mark.parametrize("variant", ["unitac", "unitac_dagger"])
 def test_one_row_controller_step_equals_the_full_reference(tiny_params, variant):
     cfg = dataclasses.replace(CFG, drop_tactile_at_inference=variant == "unitac_dagger")

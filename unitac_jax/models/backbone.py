@@ -171,10 +171,13 @@ class Backbone(nn.Module):
                 f"{noisy_actions.shape}"
             )
         tokens = self.action_in_proj(noisy_actions.astype(resolve_dtype(c.dtype)))
-        t = jnp.broadcast_to(jnp.asarray(t, jnp.float32), noisy_actions.shape[:1])
-        cond = sinusoidal_embedding(t, c.action_expert.width, min_period=4e-3, max_period=4.0)
-        cond = nn.swish(self.time_mlp_out(nn.swish(self.time_mlp_in(cond))))
-        return tokens, cond
+        return tokens, self.time_condition(jnp.broadcast_to(jnp.asarray(t, jnp.float32), noisy_actions.shape[:1]))
+
+    def time_condition(self, t: jax.Array) -> jax.Array:
+        """The adaptive-RMSNorm condition [..., Da] (fp32) of flow times t [...]."""
+        cond = sinusoidal_embedding(jnp.asarray(t, jnp.float32), self.cfg.action_expert.width, min_period=4e-3,
+                                    max_period=4.0)
+        return nn.swish(self.time_mlp_out(nn.swish(self.time_mlp_in(cond))))
 
     # ---- forward passes --------------------------------------------------------------------------------------
     def __call__(self, inputs: BackboneInputs, noisy_actions: jax.Array, t: jax.Array):
@@ -209,14 +212,16 @@ class Backbone(nn.Module):
         (ctx_out, _), kv_cache = self.transformer([ctx, None], masks.positions_from_mask(ctx_mask), attn)
         return dict(kv_cache=kv_cache, context_mask=ctx_mask, queries=self._queries_out(ctx_out), context=ctx_out)
 
-    def velocity_from_cache(self, kv_cache, context_mask: jax.Array, noisy_actions: jax.Array, t: jax.Array):
-        """One action-expert pass against the cached context: velocity [B, H, A] (fp32)."""
+    def velocity_from_cache(self, kv_cache, context_mask: jax.Array, noisy_actions: jax.Array, t: jax.Array,
+                            adarms_mod=None):
+        """One action-expert pass against the cached context: velocity [B, H, A] (fp32). `adarms_mod`: the
+        action expert's norm modulations at t, precomputed (gemma.adarms_modulations); else computed from t."""
         act, cond = self.embed_suffix(noisy_actions, t)
         act_mask = jnp.ones(act.shape[:2], bool)
         attn = masks.suffix_attn_mask(context_mask, act_mask, masks.block_ar(act.shape[1], True))
         positions = masks.positions_from_mask(act_mask, offset=jnp.sum(context_mask.astype(jnp.int32), axis=1))
         (_, act_out), _ = self.transformer(
-            [None, act], positions, attn, adarms_cond=[None, cond], kv_cache=kv_cache
+            [None, act], positions, attn, adarms_cond=[None, cond], kv_cache=kv_cache, adarms_mod=[None, adarms_mod]
         )
         return self.action_out_proj(act_out).astype(jnp.float32)
 

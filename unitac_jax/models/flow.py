@@ -54,9 +54,14 @@ def flow_loss(v_pred: jax.Array, x: jax.Array, noise: jax.Array, mask: jax.Array
     return jnp.sum(err * m) / jnp.maximum(jnp.sum(m), 1.0)
 
 
+def euler_times(num_steps: int) -> jax.Array:
+    """The flow times [num_steps] (fp32) at which `euler_sample` evaluates the velocity, in step order."""
+    return 1.0 + jnp.arange(num_steps, dtype=jnp.int32) * (-1.0 / num_steps)
+
+
 def euler_sample(
-    velocity_fn: Callable[[jax.Array, jax.Array], jax.Array], noise: jax.Array, num_steps: int = 10,
-    unroll: bool | int = 1,
+    velocity_fn: Callable[..., jax.Array], noise: jax.Array, num_steps: int = 10,
+    unroll: bool | int = 1, pass_step: bool = False,
 ) -> jax.Array:
     """Integrate dx/dt = velocity_fn(x, t) from t = 1 (noise) to t = 0 with `num_steps` Euler steps.
 
@@ -64,7 +69,8 @@ def euler_sample(
     traced once whatever `num_steps` is.  The state is carried in fp32 so low-precision networks do not
     accumulate rounding across steps. `unroll` (True: all steps) lets the compiler see several steps at
     once: at batch 1 the loop body is many small kernels, and a while loop's per-iteration launch overhead
-    is what an unrolled body avoids (experiments/bench_models.py times both).
+    is what an unrolled body avoids (experiments/bench_models.py times both). `pass_step`: call
+    `velocity_fn(x, t, i)` with the step index i as well (to read per-step precomputed values).
     """
     if num_steps < 1:
         raise ValueError(f"euler_sample: num_steps must be >= 1, got {num_steps}")
@@ -73,7 +79,7 @@ def euler_sample(
 
     def step(i, x):
         t = jnp.full((batch,), 1.0 + i * dt, jnp.float32)
-        v = velocity_fn(x.astype(noise.dtype), t)
+        v = velocity_fn(x.astype(noise.dtype), t, i) if pass_step else velocity_fn(x.astype(noise.dtype), t)
         return x + dt * v.astype(jnp.float32)
 
     return jax.lax.fori_loop(0, num_steps, step, noise.astype(jnp.float32), unroll=unroll).astype(noise.dtype)

@@ -82,7 +82,10 @@ class RMSNorm(nn.Module):
     adaptive: bool = False
 
     @nn.compact
-    def __call__(self, x: jax.Array, cond: jax.Array | None = None) -> tuple[jax.Array, jax.Array | None]:
+    def __call__(self, x: jax.Array, cond: jax.Array | None = None,
+                 mod: jax.Array | None = None) -> tuple[jax.Array, jax.Array | None]:
+        """`mod` [B, 3 * width] (fp32): the modulation Dense's output, precomputed (`adarms_modulations`);
+        when given, `cond` is not used and the Dense's weights are not read."""
         dtype = x.dtype
         xf = x.astype(jnp.float32)
         normed = xf * jax.lax.rsqrt(jnp.mean(jnp.square(xf), axis=-1, keepdims=True) + 1e-6)
@@ -90,13 +93,14 @@ class RMSNorm(nn.Module):
         if not self.adaptive:
             scale = self.param("scale", nn.initializers.zeros_init(), (width,), jnp.float32)
             return (normed * (1.0 + scale)).astype(dtype), None
-        if cond is None:
-            raise ValueError("adaptive RMSNorm needs a conditioning vector (adarms_cond) for this expert; got None")
-        # Zero init: scale = shift = gate = 0, so a gated block adds nothing at init (adaLN-Zero behaviour).
-        mod = nn.Dense(3 * width, kernel_init=nn.initializers.zeros_init(), name="modulation", dtype=jnp.float32)(
-            cond.astype(jnp.float32)
-        )
-        scale, shift, gate = jnp.split(mod[:, None, :], 3, axis=-1)
+        if mod is None:
+            if cond is None:
+                raise ValueError("adaptive RMSNorm needs a conditioning vector (adarms_cond) for this expert; got None")
+            # Zero init: scale = shift = gate = 0, so a gated block adds nothing at init (adaLN-Zero behaviour).
+            mod = nn.Dense(3 * width, kernel_init=nn.initializers.zeros_init(), name="modulation", dtype=jnp.float32)(
+                cond.astype(jnp.float32)
+            )
+        scale, shift, gate = jnp.split(mod.astype(jnp.float32)[:, None, :], 3, axis=-1)
         return (normed * (1.0 + scale) + shift).astype(dtype), gate.astype(dtype)
 
 
@@ -185,14 +189,15 @@ class Block(nn.Module):
     dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, xs, kv_cache, positions, attn_mask, adarms_cond):
+    def __call__(self, xs, kv_cache, positions, attn_mask, adarms_cond, adarms_mod):
         normed, gates = [], []
+        mods = [m if m is not None else {"attn": None, "ffw": None} for m in adarms_mod]
         for i, x in enumerate(xs):
             if x is None:
                 normed.append(None)
                 gates.append(None)
                 continue
-            n, g = RMSNorm(self.adaptive[i], name=_name("pre_attention_norm", i))(x, adarms_cond[i])
+            n, g = RMSNorm(self.adaptive[i], name=_name("pre_attention_norm", i))(x, adarms_cond[i], mods[i]["attn"])
             normed.append(n)
             gates.append(g)
         attn_out, kv_cache = Attention(self.configs, self.dtype, name="attn")(normed, positions, attn_mask, kv_cache)
@@ -203,7 +208,7 @@ class Block(nn.Module):
             if x is None:
                 out.append(None)
                 continue
-            n, g = RMSNorm(self.adaptive[i], name=_name("pre_ffw_norm", i))(x, adarms_cond[i])
+            n, g = RMSNorm(self.adaptive[i], name=_name("pre_ffw_norm", i))(x, adarms_cond[i], mods[i]["ffw"])
             y = FeedForward(cfg.mlp_dim, self.dtype, name=_name("mlp", i))(n)
             out.append(_gated_residual(x, y, g))
         return out, kv_cache
@@ -225,11 +230,15 @@ class MultiExpertTransformer(nn.Module):
     unroll: int = 1  # scan unroll over layers (same parameters; see BackboneConfig.layer_unroll)
 
     @nn.compact
-    def __call__(self, xs, positions, attn_mask, adarms_cond=None, kv_cache=None):
+    def __call__(self, xs, positions, attn_mask, adarms_cond=None, kv_cache=None, adarms_mod=None):
+        """`adarms_mod`: per expert None or `adarms_modulations(...)`'s dict for this call (one condition),
+        used instead of computing the adaptive norms' modulations from `adarms_cond`."""
         check_compatible(self.configs)
         if len(xs) != len(self.configs):
             raise ValueError(f"got {len(xs)} token groups for {len(self.configs)} experts; pass None for absent ones")
         adarms_cond = list(adarms_cond) if adarms_cond is not None else [None] * len(self.configs)
+        adarms_mod = list(adarms_mod) if adarms_mod is not None else [None] * len(self.configs)
+        layer_mod = [None if m is None else {"attn": m["attn"], "ffw": m["ffw"]} for m in adarms_mod]
         xs = [None if x is None else x.astype(self.dtype) for x in xs]
         if attn_mask.ndim == 3:
             attn_mask = attn_mask[:, None]
@@ -240,19 +249,42 @@ class MultiExpertTransformer(nn.Module):
             block,
             variable_axes={"params": 0},
             split_rngs={"params": True},
-            in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast),
+            in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast, 0),
             length=self.configs[0].depth,
             unroll=min(self.unroll, self.configs[0].depth),
         )(self.configs, tuple(self.adaptive), self.dtype, name="layers")
-        xs, kv_cache = layers(xs, kv_cache, positions, attn_mask, adarms_cond)
+        xs, kv_cache = layers(xs, kv_cache, positions, attn_mask, adarms_cond, layer_mod)
         outs = []
         for i, x in enumerate(xs):
             if x is None:
                 outs.append(None)
                 continue
-            n, _ = RMSNorm(self.adaptive[i], name=_name("final_norm", i))(x, adarms_cond[i])
+            n, _ = RMSNorm(self.adaptive[i], name=_name("final_norm", i))(
+                x, adarms_cond[i], None if adarms_mod[i] is None else adarms_mod[i]["final"])
             outs.append(n)
         return outs, kv_cache
+
+
+def adarms_modulations(transformer_params, cond: jax.Array, expert: int) -> dict:
+    """The modulations that expert `expert`'s adaptive RMSNorms compute from `cond` [..., width], for every
+    layer at once, read from the MultiExpertTransformer's params: {"attn": [depth, ..., 3 * width],
+    "ffw": [depth, ..., 3 * width], "final": [..., 3 * width]} (fp32).
+
+    They depend on the flow time alone, so the sampler computes those of all its Euler steps in one matmul
+    per norm (`cond` [steps, B, width]) and passes each step's slice as `adarms_mod`, instead of reading the
+    modulation weights (at pi05 0.11 B fp32 values) again in every step."""
+    c = jnp.asarray(cond, jnp.float32)
+    lead = (1,) * (c.ndim - 1)
+    layers = transformer_params["layers"]
+
+    def per_layer(name):
+        p = layers[_name(name, expert)]["modulation"]
+        k, b = p["kernel"], p["bias"]  # [depth, width, 3 * width], [depth, 3 * width]
+        return jnp.einsum("...w,lwo->l...o", c, k) + b.reshape(b.shape[:1] + lead + b.shape[1:])
+
+    final = transformer_params[_name("final_norm", expert)]["modulation"]
+    return {"attn": per_layer("pre_attention_norm"), "ffw": per_layer("pre_ffw_norm"),
+            "final": c @ final["kernel"] + final["bias"]}
 
 
 class Embedder(nn.Module):

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 
 from unitac_jax.models import flow
 from unitac_jax.models.bridge import tactile_force_estimate
+from unitac_jax.models.gemma import adarms_modulations
 from unitac_jax.models.layers import resolve_dtype
 from unitac_jax.models.qwen3 import Qwen3, generate
 from unitac_jax.models.unitac import UniTacVLA, UniTacVLAConfig
@@ -40,11 +41,17 @@ def _sample_from_context(params, cfg: UniTacVLAConfig, ctx, noise: jax.Array, nu
                          unroll: bool | int = 1) -> jax.Array:
     model = UniTacVLA(cfg)
     kv_cache, context_mask = ctx["kv_cache"], ctx["context_mask"]
+    # The action expert's adaptive-norm modulations depend on the flow time alone: those of all the Euler steps
+    # come from one matmul per norm here, not from re-reading the modulation weights in every step.
+    times = jnp.broadcast_to(flow.euler_times(num_steps)[:, None], (num_steps, noise.shape[0]))
+    cond = model.apply(params, times, method=UniTacVLA.action_time_condition)  # [steps, B, Da]
+    table = adarms_modulations(params["params"]["backbone"]["transformer"], cond, expert=1)
 
-    def velocity(x, t):
-        return model.apply(params, kv_cache, context_mask, x, t, method=UniTacVLA.action_velocity)
+    def velocity(x, t, i):
+        mod = {"attn": table["attn"][:, i], "ffw": table["ffw"][:, i], "final": table["final"][i]}
+        return model.apply(params, kv_cache, context_mask, x, t, mod, method=UniTacVLA.action_velocity)
 
-    return flow.euler_sample(velocity, noise, num_steps, unroll=unroll)
+    return flow.euler_sample(velocity, noise, num_steps, unroll=unroll, pass_step=True)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "num_steps", "unroll"))

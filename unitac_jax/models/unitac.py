@@ -396,8 +396,12 @@ class UniTacVLA(nn.Module):
         """Prefix + queries through the VLM expert once: kv_cache, context_mask, queries, context."""
         return self.backbone.encode_context(self.backbone_inputs(batch, inference=inference))
 
-    def action_velocity(self, kv_cache, context_mask, x_t, t):
-        return self.backbone.velocity_from_cache(kv_cache, context_mask, x_t, t)
+    def action_velocity(self, kv_cache, context_mask, x_t, t, adarms_mod=None):
+        return self.backbone.velocity_from_cache(kv_cache, context_mask, x_t, t, adarms_mod)
+
+    def action_time_condition(self, t):
+        """The action expert's adaptive-norm condition [..., Da] of flow times t [...]."""
+        return self.backbone.time_condition(t)
 
     def full_velocity(self, batch: Batch, x_t, t):
         """Velocity from one pass over the whole sequence (no cache): the reference for the cached path."""

@@ -253,6 +253,14 @@ def sample_batch(
     """One model batch (docs/MODELS.md layout) drawn on device."""
     k_steps, k_var = jax.random.split(key)
     ep, t = _draw_steps(ds, k_steps, batch_size, clean_fraction)
+    return batch_at(ds, ep, t, k_var, action_horizon, tactile_horizon, history_len)
+
+
+def batch_at(ds: DeviceDataset, ep: jax.Array, t: jax.Array, key: jax.Array, action_horizon: int,
+             tactile_horizon: int, history_len: int = 0) -> dict[str, Any]:
+    """The model batch of the given (episode [B], step [B]) pairs; `key` draws the T-CoT wording variant."""
+    batch_size = ep.shape[0]
+    k_var = key
     last = ds.length[ep] - 1
     chunk_t = jnp.minimum(t[:, None] + jnp.arange(action_horizon)[None], last[:, None])  # hold the last action
     fut_raw = t[:, None] + 1 + jnp.arange(tactile_horizon)[None]

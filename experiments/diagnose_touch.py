@@ -1,0 +1,226 @@
+"""Open-loop diagnosis for the touch study: does the tactile input make the policy's actions closer to the
+expert's where touch should matter (pushed and recovering steps, contact, vision occluded, slip)?
+
+    python experiments/diagnose_touch.py --runs runs/study_touch/unitac,runs/study_touch/vision_only \
+        --heldout runs/heldout --out experiments/results/diagnose_touch_cpu
+
+Closed-loop success (study_touch.py) says whether a policy works, not why touch does or does not help. This
+takes trained run dirs and held-out demonstrations (the `synth` stage of another run dir with the same data
+config and another --seed), and scores, on the same (episode, step) pairs and the same flow noise for every
+run, what the closed loop would execute there:
+- `chunk_l1`: the 2 Hz chunk (backbone; VLA-Touch's bridge applied) against the expert's next H actions,
+  mean |error| over steps and dimensions, in absolute-normalised action units (≈[-1, 1] per dimension);
+- `first_l1`: the action executed now: the chunk's first step after the 30 Hz controller (when the run has
+  one) on the current gel fields, against the expert's action now; `first_grip_l1`: its gripper dimension.
+Each is reported per group of steps (by the sim's labels at that step) with the mean and its standard error,
+and for every run after the first the paired difference (this run − the first) with a 95% interval. Each run
+is scored with its own norm stats and tokenizer; the held-out episodes are the same for all.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, REPO)
+
+from unitac_jax._xla import configure_cpu_flags  # noqa: E402
+
+configure_cpu_flags()  # before jax is imported (SPEC §7)
+
+import dataclasses  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from unitac_jax import config as config_lib  # noqa: E402
+from unitac_jax.schema import SLIP_RISKS, STAGES  # noqa: E402
+from unitac_jax.training import batches as batches_lib  # noqa: E402
+from unitac_jax.training import stages as stages_lib  # noqa: E402
+from unitac_jax.training.config import TrainConfig  # noqa: E402
+
+
+class _ReadOnlyRun:
+    """The paths of an existing run dir (pipeline.Run would rewrite its config.json)."""
+
+    def __init__(self, directory: str):
+        self.dir = os.path.abspath(directory)
+
+    def path(self, *parts: str) -> str:
+        return os.path.join(self.dir, *parts)
+
+
+def open_run(run_dir: str) -> stages_lib.StageContext:
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{run_dir}: no config.json; pass a run dir made by python -m unitac_jax.train")
+    with open(path) as f:
+        cfg = config_lib.from_dict(TrainConfig, json.load(f))
+    cfg = dataclasses.replace(cfg, run_dir=os.path.abspath(run_dir))
+    return stages_lib.StageContext(run=_ReadOnlyRun(run_dir), cfg=cfg, resume=True)
+
+
+def step_groups(episodes, ep: np.ndarray, t: np.ndarray, clean_episode: np.ndarray) -> dict[str, np.ndarray]:
+    """Boolean masks over the scored (episode, step) pairs, from the sim's labels at each step."""
+    e = episodes.episodes
+    lab = e.labels
+    stage = np.asarray(lab.stage)[ep, t]
+    visible = np.asarray(lab.visible)[ep, t]  # [n, cameras]
+    slip = np.asarray(lab.slip_risk)[ep, t]
+    pushed = np.asarray(e.perturbed)[ep, t]
+    recovering = np.asarray(e.recovery)[ep, t]
+    groups = {
+        "all": np.ones(len(ep), bool),
+        "clean episodes": clean_episode[ep],
+        "pushed steps": pushed,
+        "recovery steps": recovering,
+        "perturbed-episode steps, neither": ~clean_episode[ep] & ~pushed & ~recovering,
+    }
+    for i, name in enumerate(STAGES):
+        groups[f"stage {name}"] = stage == i
+    groups["contact, seen by both cameras"] = (stage == STAGES.index("contact")) & visible.all(axis=1)
+    groups["contact, occluded in a camera"] = (stage == STAGES.index("contact")) & ~visible.all(axis=1)
+    groups["slip risk medium/high"] = slip >= SLIP_RISKS.index("medium")
+    return groups
+
+
+def make_scorer(ctx: stages_lib.StageContext, num_flow_steps: int):
+    """A jitted (params, ds, ep [B], t [B], key) -> per-pair errors, the closed loop's computation per pair."""
+    from unitac_jax.models import inference
+
+    mcfg = ctx.model_config()
+    norm = ctx.load_norm()
+    bb = mcfg.backbone
+    hist = mcfg.history_len if mcfg.tactile_history == "ssm" else 0
+    delta = mcfg.action_space == "delta"
+    if delta:
+        delta_stats = batches_lib.quantile_arrays(norm, "action_delta")
+        action_stats = batches_lib.quantile_arrays(norm, "action")
+
+    @jax.jit
+    def score(params, ds, ep, t, key):
+        batch = batches_lib.batch_at(ds, ep, t, jax.random.key(0), bb.action_horizon, bb.tactile_horizon, hist)
+        extras = {k: batch[k] for k in ("contact", "tactile_history") if k in batch}
+        chunk = inference.infer_chunk(params, mcfg, batch["obs"], batch["instruction"], key, num_steps=num_flow_steps,
+                                      extras=extras)
+        actions = chunk["actions"]
+        if delta:
+            actions = batches_lib.delta_to_absolute_unit(actions, batch["joint_pos"], delta_stats, action_stats)
+        if mcfg.bridge is not None:
+            actions = inference.refine_chunk(params, mcfg, actions, batch["obs"]["tactile"])
+        first = inference.controller_step(params, mcfg, actions, chunk["future_latents"], batch["obs"]["tactile"], 0)
+        target = batch["expert_actions"]
+        return {
+            "chunk_l1": jnp.mean(jnp.abs(actions - target), axis=(1, 2)),
+            "first_l1": jnp.mean(jnp.abs(first - target[:, 0]), axis=-1),
+            "first_grip_l1": jnp.abs(first[:, -1] - target[:, 0, -1]),
+        }
+
+    return score
+
+
+def mean_sem(x: np.ndarray) -> tuple[float, float]:
+    if len(x) == 0:
+        return float("nan"), float("nan")
+    return float(np.mean(x)), float(np.std(x, ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", required=True, help="comma-separated run dirs; the first is the reference")
+    ap.add_argument("--heldout", required=True, help="run dir whose synth stage holds the held-out episodes")
+    ap.add_argument("--out", required=True, help="report path stem (.json, .md)")
+    ap.add_argument("--stride", type=int, default=5, help="score every stride-th step of each episode")
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--flow-steps", type=int, default=10)
+    ap.add_argument("--seed", type=int, default=0, help="flow noise (the same for every run)")
+    args = ap.parse_args(argv)
+
+    runs = [r.strip() for r in args.runs.split(",") if r.strip()]
+    held = open_run(args.heldout)
+    episodes, task_index, clean, metas = held.load_data()
+    length = np.asarray(episodes.length)
+    pairs = [(e, s) for e in range(len(length)) for s in range(0, int(length[e]), args.stride)]
+    ep = np.array([p[0] for p in pairs], np.int32)
+    t = np.array([p[1] for p in pairs], np.int32)
+    n = len(ep)
+    pad = (-n) % args.batch
+    ep_p, t_p = np.concatenate([ep, ep[:pad]]), np.concatenate([t, t[:pad]])
+    groups = step_groups(episodes, ep, t, np.asarray(clean, bool))
+    print(f"[diagnose] {len(length)} held-out episodes of {held.tasks}, {n} (episode, step) pairs", flush=True)
+
+    results = {}
+    for run_dir in runs:
+        ctx = open_run(run_dir)
+        if tuple(ctx.tasks) != tuple(held.tasks):
+            raise ValueError(f"{run_dir} trained on tasks {ctx.tasks}, the held-out run has {held.tasks}: the "
+                             "task index of each episode would mean another task")
+        ctx.data = (episodes, task_index, clean, metas)  # held-out episodes, this run's norm stats and tokenizer
+        mcfg = ctx.model_config()
+        stage, params = stages_lib.final_params(ctx, mcfg)
+        ds = ctx.dataset_on_device()
+        score = make_scorer(ctx, args.flow_steps)
+        t0 = time.perf_counter()
+        parts = []
+        for i in range(0, len(ep_p), args.batch):
+            key = jax.random.fold_in(jax.random.key(args.seed), i)  # same noise per pair for every run
+            out = score(params, ds, jnp.asarray(ep_p[i:i + args.batch]), jnp.asarray(t_p[i:i + args.batch]), key)
+            parts.append(jax.device_get(out))
+            if i == 0:
+                print(f"[diagnose] {run_dir}: first batch (compile) {time.perf_counter() - t0:.1f} s", flush=True)
+        per_pair = {k: np.concatenate([p[k] for p in parts])[:n] for k in parts[0]}
+        label = f"{ctx.cfg.model.variant}/{stage}"
+        results[label] = {"run_dir": run_dir, "per_pair": per_pair, "wall_s": time.perf_counter() - t0}
+        print(f"[diagnose] {label}: {n} pairs in {results[label]['wall_s']:.1f} s; all-step first_l1 "
+              f"{per_pair['first_l1'].mean():.4f}, chunk_l1 {per_pair['chunk_l1'].mean():.4f}", flush=True)
+
+    labels = list(results)
+    ref = labels[0]
+    report = {"runs": {k: v["run_dir"] for k, v in results.items()}, "heldout": args.heldout, "pairs": n,
+              "stride": args.stride, "flow_steps": args.flow_steps, "device": jax.devices()[0].platform,
+              "groups": {}}
+    metrics = ("first_l1", "first_grip_l1", "chunk_l1")
+    for g, mask in groups.items():
+        row = {"n": int(mask.sum())}
+        for lab in labels:
+            row[lab] = {m: dict(zip(("mean", "sem"), mean_sem(results[lab]["per_pair"][m][mask]))) for m in metrics}
+        for lab in labels[1:]:
+            row[f"{lab} - {ref}"] = {}
+            for m in metrics:
+                d = results[lab]["per_pair"][m][mask] - results[ref]["per_pair"][m][mask]
+                mu, se = mean_sem(d)
+                row[f"{lab} - {ref}"][m] = {"mean": mu, "ci95": [mu - 1.96 * se, mu + 1.96 * se]}
+        report["groups"][g] = row
+
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out + ".json", "w") as f:
+        json.dump(report, f, indent=2)
+    lines = [f"# Open-loop touch diagnosis ({report['device']})", "",
+             f"Runs: {', '.join(f'{k} ({v})' for k, v in report['runs'].items())}; held-out episodes from "
+             f"{args.heldout}; {n} (episode, step) pairs (every {args.stride}th step); {args.flow_steps} flow steps, "
+             "the same noise for every run. Errors are mean |policy − expert| in absolute-normalised action units.",
+             ""]
+    for m in metrics:
+        head = ["group", "n"] + [f"{lab}" for lab in labels] + [f"{lab} − {ref} (95% CI)" for lab in labels[1:]]
+        lines += [f"## {m}", "", "| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+        for g, row in report["groups"].items():
+            cells = [g, str(row["n"])]
+            cells += [f"{row[lab][m]['mean']:.4f} ± {row[lab][m]['sem']:.4f}" for lab in labels]
+            for lab in labels[1:]:
+                d = row[f"{lab} - {ref}"][m]
+                cells.append(f"{d['mean']:+.4f} ({d['ci95'][0]:+.4f} … {d['ci95'][1]:+.4f})")
+            lines.append("| " + " | ".join(cells) + " |")
+        lines.append("")
+    with open(args.out + ".md", "w") as f:
+        f.write("\n".join(lines))
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
