@@ -100,10 +100,10 @@ def make_scorer(ctx: stages_lib.StageContext, num_flow_steps: int):
     norm = ctx.load_norm()
     bb = mcfg.backbone
     hist = mcfg.history_len if mcfg.tactile_history == "ssm" else 0
-    delta = mcfg.action_space == "delta"
+    delta = mcfg.action_space in batches_lib.DELTA_SPACES
     action_stats = batches_lib.quantile_arrays(norm, "action")
     if delta:
-        delta_stats = batches_lib.quantile_arrays(norm, "action_delta")
+        delta_stats = batches_lib.delta_stats_arrays(norm, mcfg.action_space, bb.action_horizon)
     arm = slice(0, ARM_DIMS)
 
     def raw(x):  # absolute-normalised -> joint targets (rad) and gripper command
@@ -195,7 +195,7 @@ def main(argv=None) -> int:
             if i == 0:
                 print(f"[diagnose] {run_dir}: first batch (compile) {time.perf_counter() - t0:.1f} s", flush=True)
         per_pair = {k: np.concatenate([p[k] for p in parts])[:n] for k in parts[0]}
-        label = f"{ctx.cfg.model.variant}/{stage}"
+        label = f"{os.path.basename(os.path.normpath(run_dir))}/{stage}"  # the run dir names the variant
         if label in results:
             raise ValueError(f"{label} is given twice in --runs")
         results[label] = {"run_dir": run_dir, "per_pair": per_pair, "wall_s": time.perf_counter() - t0}

@@ -66,7 +66,29 @@ def test_norm_stats_carry_the_delta_field_and_survive_a_round_trip(tmp_path):
         batches_lib.check_action_space("delta", stats, 16)
 
 
-def test_delta_batches_convert_back_to_the_absolute_chunk():
+def test_per_position_delta_stats_are_each_positions_own_quantiles():
+    eps = _episodes()
+    stats = compute_norm_stats(eps, action_horizon=H)
+    step = stats["action_delta_step"]
+    ref = np.concatenate([delta_chunks(e.proprio, e.action, H) for e in eps]).reshape(-1, H, 8)
+    np.testing.assert_allclose(step.mean.reshape(H, 8), ref.mean(axis=0), rtol=1e-9, atol=1e-12)
+    q = batches_lib.delta_stats_arrays(stats, "delta_step", H)
+    assert q["q01"].shape == (H, 8)
+    # lattice-histogram quantiles: within a bin of np.quantile, position by position
+    width = (ref.max(axis=0) - ref.min(axis=0)) / 2048 + 1e-9
+    assert np.all(np.abs(np.asarray(q["q99"]) - np.quantile(ref, 0.99, axis=0)) <= 2 * width + 1e-6)
+    # the first position moves far less than the last: its own range is a fraction of the pooled one
+    span = np.asarray(q["q99"] - q["q01"])[:, :7]
+    pooled = (stats["action_delta"].q99 - stats["action_delta"].q01)[:7]
+    assert np.all(span[0] < 0.3 * pooled) and np.all(span[-1] > 0.7 * pooled)
+    with pytest.raises(ValueError, match="action_delta_step"):
+        old = NormStats(fields={k: v for k, v in stats.fields.items() if k != "action_delta_step"},
+                        action_horizon=H)
+        batches_lib.check_action_space("delta_step", old, H)
+
+
+@pytest.mark.parametrize("space", ["delta", "delta_step"])
+def test_delta_batches_convert_back_to_the_absolute_chunk(space):
     eps = _episodes()
     batch = episode_lib.stack_episodes(eps)
     norm = compute_norm_stats([batch], action_horizon=H)
@@ -74,7 +96,7 @@ def test_delta_batches_convert_back_to_the_absolute_chunk():
     cfg = fit_to_data(make_variant("unitac", "tiny"), SPEC.image_hw, SPEC.tactile_hw, tok.vocab_size, H,
                       instruction_len=12, tcot_len=72)
     ds = batches_lib.build_device_dataset(batch, np.array([0, 0]), np.array([True, False]), INSTRUCTIONS, norm, tok,
-                                          cfg.instruction_len, cfg.tcot_len, tcot_variants=2, action_space="delta",
+                                          cfg.instruction_len, cfg.tcot_len, tcot_variants=2, action_space=space,
                                           action_horizon=H)
     b = jax.jit(lambda k: batches_lib.sample_batch(ds, k, 16, H, 2))(jax.random.PRNGKey(0))
     back = batches_lib.delta_to_absolute_unit(b["actions"], b["joint_pos"], ds.delta_stats, ds.action_stats)
@@ -84,9 +106,12 @@ def test_delta_batches_convert_back_to_the_absolute_chunk():
     # a model that predicts absolute chunks refuses a delta dataset (and the other way round)
     from unitac_jax.training import steps as steps_lib
 
-    with pytest.raises(ValueError, match="'delta' action chunks, the model predicts 'absolute'"):
+    with pytest.raises(ValueError, match=f"'{space}' action chunks, the model predicts 'absolute'"):
         steps_lib.check_dataset_actions(cfg, ds)
-    steps_lib.check_dataset_actions(dataclasses.replace(cfg, action_space="delta"), ds)
+    steps_lib.check_dataset_actions(dataclasses.replace(cfg, action_space=space), ds)
+    if space == "delta_step":  # every chunk position spans ≈[-1, 1] of its own range, the first one too
+        per_pos = np.asarray(jnp.max(jnp.abs(b["actions"][..., :7]), axis=(0, 2)))
+        assert per_pos[0] > 0.3, per_pos
 
 
 def test_exported_delta_policy_returns_absolute_targets_that_follow_the_arm():

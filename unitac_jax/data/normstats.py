@@ -290,6 +290,11 @@ def delta_chunks(proprio: Any, action: Any, horizon: int) -> np.ndarray:
     return chunk.reshape(-1, action.shape[-1])
 
 
+def delta_step_names(horizon: int) -> list[str]:
+    """Dimension names of `action_delta_step`: each action name at each chunk position, position-major."""
+    return [f"{name}[+{i}]" for i in range(horizon) for name in ep_lib.ACTION_NAMES]
+
+
 class NormStatsAccumulator:
     """Streams episodes (or padded batches) into per-field RunningStats; merge accumulators freely."""
 
@@ -301,6 +306,8 @@ class NormStatsAccumulator:
         self.stats = {k: RunningStats(d, bins) for k, d in FIELD_DIMS.items()}
         if action_horizon is not None:
             self.stats["action_delta"] = RunningStats(ACTION_DIM, bins)
+            # the same chunks with one statistic per chunk position (action space "delta_step")
+            self.stats["action_delta_step"] = RunningStats(ACTION_DIM * action_horizon, bins)
         self.num_episodes = 0
         self.num_steps = 0
 
@@ -312,8 +319,10 @@ class NormStatsAccumulator:
                 raise NormStatsError(f"episode has no {name!r}; read it with every topic (or at least its topic)")
             self.stats[name].update(np.asarray(value).reshape(-1, FIELD_DIMS[name]), where=name)
         if self.action_horizon is not None:
-            self.stats["action_delta"].update(delta_chunks(ep.proprio, ep.action, self.action_horizon),
-                                              where="action_delta")
+            chunks = delta_chunks(ep.proprio, ep.action, self.action_horizon)
+            self.stats["action_delta"].update(chunks, where="action_delta")
+            self.stats["action_delta_step"].update(chunks.reshape(-1, ACTION_DIM * self.action_horizon),
+                                                   where="action_delta_step")
         self.num_episodes += 1
         self.num_steps += ep_lib.num_steps(ep)
         return self
@@ -335,7 +344,9 @@ class NormStatsAccumulator:
 
     def finalize(self) -> NormStats:
         return NormStats(
-            fields={k: s.finalize(FIELD_NAMES.get(k, ep_lib.ACTION_NAMES)) for k, s in self.stats.items()},
+            fields={k: s.finalize(FIELD_NAMES.get(k, delta_step_names(self.action_horizon or 0)
+                                                  if k == "action_delta_step" else ep_lib.ACTION_NAMES))
+                    for k, s in self.stats.items()},
             num_episodes=self.num_episodes,
             num_steps=self.num_steps,
             action_horizon=self.action_horizon or 0,

@@ -77,9 +77,8 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
     step_env = jax.vmap(env.step)
 
     scale = jnp.asarray(tactile_scale(norm))
-    if cfg.action_space == "delta":
-        batches_lib.check_action_space("delta", norm, cfg.backbone.action_horizon)
-        delta_stats = batches_lib.quantile_arrays(norm, "action_delta")
+    if cfg.action_space in batches_lib.DELTA_SPACES:
+        delta_stats = batches_lib.delta_stats_arrays(norm, cfg.action_space, cfg.backbone.action_horizon)
         action_stats = batches_lib.quantile_arrays(norm, "action")
 
     def extras_of(obs, history, raw_tactile):
@@ -123,7 +122,7 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
             chunk = inference.infer_chunk(params, cfg, obs, instruction, k, num_steps=policy.num_flow_steps,
                                           extras=extras_of(obs, history, states.obs["tactile"]))
             chunk = {"actions": chunk["actions"], "future_latents": chunk["future_latents"]}
-            if cfg.action_space == "delta":  # relative to the joint state now → absolute-normalised targets
+            if cfg.action_space in batches_lib.DELTA_SPACES:  # relative to the joint state now → absolute-normalised targets
                 chunk["actions"] = batches_lib.delta_to_absolute_unit(
                     chunk["actions"], states.obs["proprio"], delta_stats, action_stats)
             if cfg.bridge is not None:  # VLA-Touch refines the whole chunk once, from the tactile force estimate

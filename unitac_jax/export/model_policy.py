@@ -52,9 +52,8 @@ def make_policy_functions(config: dict, params: Any, norm_stats: dict) -> Policy
     ctrl_modules = {k: inner[k] for k in ("tactile_encoder", "controller") if k in inner}
     scale = jnp.asarray(tactile_scale(norm))
     chunk_params = {"model": model_params, "proprio": prop, "action": act, "tactile_scale": scale}
-    if cfg.action_space == "delta":
-        batches_lib.check_action_space("delta", norm, cfg.backbone.action_horizon)
-        chunk_params["action_delta"] = batches_lib.quantile_arrays(norm, "action_delta")
+    if cfg.action_space in batches_lib.DELTA_SPACES:
+        chunk_params["action_delta"] = batches_lib.delta_stats_arrays(norm, cfg.action_space, cfg.backbone.action_horizon)
     controller_params = {"model": {"params": ctrl_modules}, "action": act, "tactile_scale": scale}
     train = config.get("train", {})
     obs_spec = ObsSpec(image_hw=tuple(cfg.image_hw), tactile_hw=tuple(cfg.vmae.image_hw))
@@ -66,7 +65,7 @@ def make_policy_functions(config: dict, params: Any, norm_stats: dict) -> Policy
         out = inference.infer_chunk(p["model"], cfg, obs_n, instruction, rng, num_steps=cfg.num_flow_steps,
                                     extras={"contact": contact_from_tactile(obs["tactile"])})
         actions = out["actions"]
-        if cfg.action_space == "delta":  # motion from the joint state now → absolute-normalised targets
+        if cfg.action_space in batches_lib.DELTA_SPACES:  # motion from the joint state now → absolute-normalised targets
             actions = batches_lib.delta_to_absolute_unit(actions, obs["proprio"].astype(jnp.float32),
                                                          p["action_delta"], p["action"])
         if cfg.bridge is not None:  # VLA-Touch refines the whole chunk once per cycle

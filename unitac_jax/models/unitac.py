@@ -74,7 +74,7 @@ class UniTacVLAConfig:
     # state at the chunk's start (openpi's DeltaActions), "absolute" = the targets themselves. The
     # controller / bridge always see absolute-normalised chunks. The training CLI defaults to "delta"
     # (training.config.ModelSelect); "absolute" here keeps older checkpoints' configs meaning what they did.
-    action_space: Literal["absolute", "delta"] = "absolute"
+    action_space: Literal["absolute", "delta", "delta_step"] = "absolute"  # delta_step: normalised per chunk position
     # losses
     lambda_sem: float = 0.1
     lambda_coarse: float = 0.1
@@ -105,8 +105,8 @@ class UniTacVLAConfig:
             raise ConfigError(f"tactile_gate must be 'none' or 'contact_mask', got {self.tactile_gate!r}")
         if self.tactile_gate == "contact_mask" and not self.use_tactile_input:
             raise ConfigError("tactile_gate='contact_mask' gates the tactile tokens: it needs use_tactile_input=true")
-        if self.action_space not in ("absolute", "delta"):
-            raise ConfigError(f"action_space must be 'absolute' or 'delta', got {self.action_space!r}")
+        if self.action_space not in ("absolute", "delta", "delta_step"):
+            raise ConfigError(f"action_space must be 'absolute', 'delta' or 'delta_step', got {self.action_space!r}")
         if self.tactile_history not in ("none", "ssm"):
             raise ConfigError(f"tactile_history must be 'none' or 'ssm', got {self.tactile_history!r}")
         if self.use_controller and self.bridge is not None:

@@ -10,7 +10,10 @@ T-CoT ids of step t, the contact mask and force estimate) — a pure, jittable f
 Action representation (`UniTacVLAConfig.action_space`): "absolute" chunks are the joint targets normalised
 with the `action` statistics; "delta" chunks (the default, openpi's DeltaActions) are the arm targets minus
 the joint state at the chunk's start, normalised with the `action_delta` statistics, so the backbone
-predicts the motion from where the arm is, not where it is in the workspace. The mixed controller and the
+predicts the motion from where the arm is, not where it is in the workspace. "delta_step" chunks are the same
+targets normalised per chunk position (`action_delta_step`, [H, 8]): the first steps move far less than the
+last, so pooled statistics give them a fraction of the range (at quickstart the first step's deltas span
+about a tenth of the pooled q01..q99 range; experiments/results/diagnose_touch_cpu_*). The mixed controller and the
 VLA-Touch bridge always work on absolute-normalised chunks (`delta_to_absolute_unit` converts the
 backbone's output), so the 30 Hz runtime step needs no joint state and its contract does not change.
 """
@@ -73,7 +76,8 @@ def decode_label_code(code: int) -> dict[str, Any]:
             "visible": np.array([bool(vw), bool(vf)])}
 
 
-ACTION_SPACES = ("absolute", "delta")
+ACTION_SPACES = ("absolute", "delta", "delta_step")
+DELTA_SPACES = ("delta", "delta_step")  # chunks relative to the chunk-start joint state
 
 
 def to_unit(x, lo, hi, eps: float = 1e-6):
@@ -103,10 +107,26 @@ def quantile_arrays(norm: NormStats, name: str) -> dict:
     return {"q01": jnp.asarray(f.q01, jnp.float32), "q99": jnp.asarray(f.q99, jnp.float32)}
 
 
+def delta_stats_arrays(norm: NormStats, action_space: str, action_horizon: int) -> dict:
+    """The quantiles that normalise a delta chunk: {"q01", "q99"} [8] pooled over the chunk ("delta") or
+    [H, 8], one pair per chunk position ("delta_step"); they broadcast against chunks [B, H, 8]."""
+    check_action_space(action_space, norm, action_horizon)
+    if action_space == "delta_step":
+        q = quantile_arrays(norm, "action_delta_step")
+        return {k: v.reshape(action_horizon, -1) for k, v in q.items()}
+    if action_space == "delta":
+        return quantile_arrays(norm, "action_delta")
+    raise ValueError(f"{action_space!r} chunks are not deltas; use quantile_arrays(norm, 'action')")
+
+
 def check_action_space(action_space: str, norm: NormStats, action_horizon: int) -> None:
     if action_space not in ACTION_SPACES:
         raise ValueError(f"action_space must be one of {ACTION_SPACES}, got {action_space!r}")
-    if action_space == "delta":
+    if action_space == "delta_step" and "action_delta_step" not in norm.fields:
+        raise ValueError("delta_step actions need the 'action_delta_step' norm statistics, which this "
+                         "norm_stats.json lacks (written before 2026-12-17): delete the run's norm_stats.json to "
+                         "recompute it, or train with --model.action_space=delta")
+    if action_space in DELTA_SPACES:
         if "action_delta" not in norm.fields:
             raise ValueError("delta actions need the 'action_delta' norm statistics, which this norm_stats.json "
                              "lacks (written before delta actions existed): delete the run's norm_stats.json to "
@@ -163,7 +183,7 @@ class DeviceDataset:
     joint_pos: jax.Array  # f32 [N, T, 7] raw arm joint state (the delta chunks' anchor)
     action_raw: jax.Array  # f32 [N, T, 8] raw targets
     action_stats: dict  # {"q01", "q99"} f32 [8]: absolute quantiles
-    delta_stats: dict  # the same for action_delta (equal to action_stats for absolute datasets)
+    delta_stats: dict  # action_delta's ([8]) or action_delta_step's ([H, 8]); = action_stats for absolute datasets
     num_variants: int = struct.field(pytree_node=False, default=1)
     action_space: str = struct.field(pytree_node=False, default="absolute")
 
@@ -212,7 +232,9 @@ def build_device_dataset(
         joint_pos=jnp.asarray(ep.proprio, jnp.float32)[..., :ARM_DIMS],
         action_raw=jnp.asarray(ep.action, jnp.float32),
         action_stats=quantile_arrays(norm, "action"),
-        delta_stats=quantile_arrays(norm, "action_delta" if action_space == "delta" else "action"),
+        delta_stats=(delta_stats_arrays(norm, action_space, action_horizon if action_horizon is not None
+                                        else norm.action_horizon)
+                     if action_space in DELTA_SPACES else quantile_arrays(norm, "action")),
         num_variants=tcot_variants,
         action_space=action_space,
     )
@@ -271,7 +293,7 @@ def batch_at(ds: DeviceDataset, ep: jax.Array, t: jax.Array, key: jax.Array, act
     task = ds.task[ep]
     actions = ds.action[ep[:, None], chunk_t]  # absolute-normalised: the stage-2 refiners' target
     anchor = ds.joint_pos[ep, t]
-    if ds.action_space == "delta":
+    if ds.action_space in DELTA_SPACES:
         targets = ds.action_raw[ep[:, None], chunk_t] - action_anchor(anchor)[:, None]
         backbone_actions = to_unit(targets, ds.delta_stats["q01"], ds.delta_stats["q99"])
     else:

@@ -62,7 +62,7 @@ class ModelSelect:
     dtype: str = "float32"  # compute dtype: float32 | bfloat16 (params and norms stay fp32)
     # delta: the backbone predicts arm targets relative to the chunk-start joint state (openpi DeltaActions);
     # absolute: the targets themselves (what runs before 2026-12-14 trained). See training/batches.py.
-    action_space: str = "delta"
+    action_space: str = "delta"  # delta | delta_step (per-position normalisation) | absolute
 
 
 @dataclasses.dataclass(frozen=True)

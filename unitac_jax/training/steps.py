@@ -186,7 +186,7 @@ def make_stage2_step(cfg: UniTacVLAConfig, tx, batch_size: int, clean_fraction: 
             jax.lax.stop_gradient(state.params), cfg, batch["obs"], batch["instruction"], k_base,
             num_steps=cfg.num_flow_steps, extras=inference_extras(batch),
         )
-        if cfg.action_space == "delta":  # the refiners correct absolute-normalised chunks
+        if cfg.action_space in batches_lib.DELTA_SPACES:  # the refiners correct absolute-normalised chunks
             base = batches_lib.delta_to_absolute_unit(base, batch["joint_pos"], ds.delta_stats, ds.action_stats)
         batch = dict(batch, base_actions=jax.lax.stop_gradient(base))
 
