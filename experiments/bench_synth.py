@@ -103,13 +103,9 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         if args.mcap_workers > 1:
-            import concurrent.futures
-            import multiprocessing
-
             from unitac_jax.synth import write_parallel
 
-            with concurrent.futures.ProcessPoolExecutor(args.mcap_workers,
-                                                        mp_context=multiprocessing.get_context("spawn")) as pool:
+            with mcap_io.writer_pool(args.mcap_workers) as pool:  # CPU-only workers (see writer_pool)
                 paths = [f.result() for f in write_parallel(pool, tmp, sub, metas, 0)]
         else:
             paths = mcap_io.write_episodes(tmp, sub, metas)

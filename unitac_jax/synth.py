@@ -132,12 +132,11 @@ def write_dataset(args, program) -> dict:
     bar = tqdm(total=args.episodes, unit="ep", desc=f"synth {args.task}")
     pool, pending = None, []
     if args.workers > 1 and not args.no_mcap:
-        import concurrent.futures
-        import multiprocessing
+        from unitac_jax.data.mcap_io import writer_pool
 
         if any(out_dir.glob("*.mcap")):
             raise SystemExit(f"--workers > 1 writes into a new directory only; {out_dir} already holds episodes")
-        pool = concurrent.futures.ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn"))
+        pool = writer_pool(args.workers)
     while done < args.episodes:
         n = min(batch, args.episodes - done)
         which_all = synth_lib.profile_assignment(done + np.arange(batch), len(profiles), args.perturbed_fraction)

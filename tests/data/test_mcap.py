@@ -330,3 +330,20 @@ def test_episode_is_a_jittable_pytree():
     with pytest.raises(ep_lib.EpisodeError, match="time_ns"):
         ep_lib.validate(device_part, SPEC)
     assert ep_lib.validate(device_part, SPEC, partial=True) == 5
+
+
+def test_writer_pool_processes_write_with_cpu_only_jax(tmp_path, monkeypatch):
+    # The writers only encode numpy; spawned with JAX_PLATFORMS=cpu they cannot take GPU memory (12 writers
+    # beside the synthesis program ran one H200 out of memory). The parent's environment is left as it was.
+    monkeypatch.delenv("JAX_PLATFORMS", raising=False)
+    rng = np.random.default_rng(5)
+    episode = ep_lib.random_episode(rng, 6, SPEC)
+    import os
+
+    with mcap_io.writer_pool(1) as pool:
+        assert pool.submit(os.getenv, "JAX_PLATFORMS").result() == "cpu"
+        paths = mcap_io.write_episodes(tmp_path, [episode], [make_meta(seed=3)], executor=pool)
+    assert "JAX_PLATFORMS" not in os.environ
+    back, meta = mcap_io.Dataset(tmp_path)[0]
+    assert_same(back, episode)
+    assert meta.seed == 3 and paths[0].name == "episode_000000.mcap"

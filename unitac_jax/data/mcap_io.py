@@ -1068,12 +1068,33 @@ def _load_index(directory: Path) -> list[DatasetEntry]:
         raise DatasetError(path, None, f"unreadable dataset index ({e}); rebuild it with Dataset.reindex(directory)") from None
 
 
+_WRITER_ENV = {"JAX_PLATFORMS": "cpu", "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
+
+
 def writer_pool(workers: int) -> Any:
-    """A process pool for `write_episodes(executor=...)`; spawned, not forked (the parent may hold JAX's threads)."""
+    """A process pool for `write_episodes(executor=...)`; spawned, not forked (the parent may hold JAX's threads).
+
+    Its processes are started with JAX_PLATFORMS=cpu: they only encode numpy arrays, but their imports pull in
+    jax, and a JAX process on a GPU host preallocates 75% of the GPU's memory at its first array. Twelve
+    writers beside the synthesis program on one H200 ran out of memory (2026-12-17). The parent's own JAX is
+    already initialised and keeps its device."""
     import concurrent.futures
     import multiprocessing
 
-    return concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+    class CpuOnlyWriterPool(concurrent.futures.ProcessPoolExecutor):
+        def submit(self, *args, **kwargs):  # workers are spawned inside submit: give them the CPU-only env
+            saved = {k: os.environ.get(k) for k in _WRITER_ENV}
+            os.environ.update(_WRITER_ENV)
+            try:
+                return super().submit(*args, **kwargs)
+            finally:
+                for k, v in saved.items():
+                    if v is None:
+                        os.environ.pop(k, None)
+                    else:
+                        os.environ[k] = v
+
+    return CpuOnlyWriterPool(workers, mp_context=multiprocessing.get_context("spawn"))
 
 
 def _write_one(job: tuple) -> str:
