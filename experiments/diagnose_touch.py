@@ -92,18 +92,14 @@ def step_groups(episodes, ep: np.ndarray, t: np.ndarray, clean_episode: np.ndarr
     return groups
 
 
-def make_scorer(ctx: stages_lib.StageContext, num_flow_steps: int):
+def make_scorer(mcfg, norm, num_flow_steps: int):
     """A jitted (params, ds, ep [B], t [B], key) -> per-pair errors, the closed loop's computation per pair."""
+    from unitac_jax.evaluation.closed_loop import plan_absolute_chunk
     from unitac_jax.models import inference
 
-    mcfg = ctx.model_config()
-    norm = ctx.load_norm()
     bb = mcfg.backbone
     hist = mcfg.history_len if mcfg.tactile_history == "ssm" else 0
-    delta = mcfg.action_space in batches_lib.DELTA_SPACES
     action_stats = batches_lib.quantile_arrays(norm, "action")
-    if delta:
-        delta_stats = batches_lib.delta_stats_arrays(norm, mcfg.action_space, bb.action_horizon)
     arm = slice(0, ARM_DIMS)
 
     def raw(x):  # absolute-normalised -> joint targets (rad) and gripper command
@@ -113,13 +109,9 @@ def make_scorer(ctx: stages_lib.StageContext, num_flow_steps: int):
     def score(params, ds, ep, t, key):
         batch = batches_lib.batch_at(ds, ep, t, jax.random.key(0), bb.action_horizon, bb.tactile_horizon, hist)
         extras = {k: batch[k] for k in ("contact", "tactile_history") if k in batch}
-        chunk = inference.infer_chunk(params, mcfg, batch["obs"], batch["instruction"], key, num_steps=num_flow_steps,
-                                      extras=extras)
+        chunk = plan_absolute_chunk(params, mcfg, norm, batch["obs"], batch["instruction"], key, batch["joint_pos"],
+                                    num_flow_steps, extras)
         actions = chunk["actions"]
-        if delta:
-            actions = batches_lib.delta_to_absolute_unit(actions, batch["joint_pos"], delta_stats, action_stats)
-        if mcfg.bridge is not None:
-            actions = inference.refine_chunk(params, mcfg, actions, batch["obs"]["tactile"])
         first = inference.controller_step(params, mcfg, actions, chunk["future_latents"], batch["obs"]["tactile"], 0)
         target = batch["expert_actions"]
         return {
@@ -183,9 +175,8 @@ def main(argv=None) -> int:
             stage, params = stages_lib.final_params(ctx, mcfg)
         if stage == "stage1" and mcfg.use_controller:  # the backbone alone: the controller is untrained here
             mcfg = dataclasses.replace(mcfg, use_controller=False)
-            ctx._model_cfg = mcfg
         ds = ctx.dataset_on_device()
-        score = make_scorer(ctx, args.flow_steps)
+        score = make_scorer(mcfg, ctx.load_norm(), args.flow_steps)
         t0 = time.perf_counter()
         parts = []
         for i in range(0, len(ep_p), args.batch):

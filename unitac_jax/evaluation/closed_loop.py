@@ -48,6 +48,22 @@ def _normalize_obs(obs, norm: NormStats):
                 tactile=obs["tactile"] / jnp.asarray(tactile_scale(norm)))
 
 
+def plan_absolute_chunk(params, cfg: UniTacVLAConfig, norm: NormStats, obs, instruction, key, joint_state,
+                        num_flow_steps: int, extras) -> dict[str, jax.Array]:
+    """The 2 Hz plan as the closed loop executes it: `infer_chunk` on the normalised observation; a delta
+    chunk turned into absolute-normalised targets from the raw joint state [B, >=7] at the chunk's start;
+    VLA-Touch's bridge refinement of the whole chunk. -> {"actions" [B, H, 8], "future_latents"}."""
+    chunk = inference.infer_chunk(params, cfg, obs, instruction, key, num_steps=num_flow_steps, extras=extras)
+    actions = chunk["actions"]
+    if cfg.action_space in batches_lib.DELTA_SPACES:
+        actions = batches_lib.delta_to_absolute_unit(
+            actions, joint_state, batches_lib.delta_stats_arrays(norm, cfg.action_space, cfg.backbone.action_horizon),
+            batches_lib.quantile_arrays(norm, "action"))
+    if cfg.bridge is not None:  # VLA-Touch refines the whole chunk once, from the tactile force estimate
+        actions = inference.refine_chunk(params, cfg, actions, obs["tactile"])
+    return {"actions": actions, "future_latents": chunk["future_latents"]}
+
+
 def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: np.ndarray, num_episodes: int,
                  conditions: Sequence[str] = ("clean",)):
     """A jitted function (params, key) -> per-episode results [C * E] of `num_episodes` closed-loop episodes
@@ -77,9 +93,7 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
     step_env = jax.vmap(env.step)
 
     scale = jnp.asarray(tactile_scale(norm))
-    if cfg.action_space in batches_lib.DELTA_SPACES:
-        delta_stats = batches_lib.delta_stats_arrays(norm, cfg.action_space, cfg.backbone.action_horizon)
-        action_stats = batches_lib.quantile_arrays(norm, "action")
+    batches_lib.check_action_space(cfg.action_space, norm, cfg.backbone.action_horizon)  # before any compile
 
     def extras_of(obs, history, raw_tactile):
         out = {"contact": contact_from_tactile(raw_tactile)}
@@ -119,14 +133,8 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
         def plan_chunk(carry, k):
             states, history = carry
             obs = _normalize_obs(states.obs, norm)
-            chunk = inference.infer_chunk(params, cfg, obs, instruction, k, num_steps=policy.num_flow_steps,
-                                          extras=extras_of(obs, history, states.obs["tactile"]))
-            chunk = {"actions": chunk["actions"], "future_latents": chunk["future_latents"]}
-            if cfg.action_space in batches_lib.DELTA_SPACES:  # relative to the joint state now → absolute-normalised targets
-                chunk["actions"] = batches_lib.delta_to_absolute_unit(
-                    chunk["actions"], states.obs["proprio"], delta_stats, action_stats)
-            if cfg.bridge is not None:  # VLA-Touch refines the whole chunk once, from the tactile force estimate
-                chunk["actions"] = inference.refine_chunk(params, cfg, chunk["actions"], obs["tactile"])
+            chunk = plan_absolute_chunk(params, cfg, norm, obs, instruction, k, states.obs["proprio"],
+                                        policy.num_flow_steps, extras_of(obs, history, states.obs["tactile"]))
             (states, history, _), metrics = jax.lax.scan(
                 control_step, (states, history, chunk), jnp.arange(steps_per_chunk)
             )

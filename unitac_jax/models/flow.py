@@ -76,9 +76,10 @@ def euler_sample(
         raise ValueError(f"euler_sample: num_steps must be >= 1, got {num_steps}")
     dt = -1.0 / num_steps
     batch = noise.shape[0]
+    times = euler_times(num_steps)
 
     def step(i, x):
-        t = jnp.full((batch,), 1.0 + i * dt, jnp.float32)
+        t = jnp.full((batch,), times[i], jnp.float32)
         v = velocity_fn(x.astype(noise.dtype), t, i) if pass_step else velocity_fn(x.astype(noise.dtype), t)
         return x + dt * v.astype(jnp.float32)
 

@@ -203,7 +203,8 @@ def build_device_dataset(
     action_horizon: int | None = None,
 ) -> DeviceDataset:
     """`action_space="delta"` needs norm stats computed with `action_horizon` = the model's chunk length."""
-    check_action_space(action_space, norm, action_horizon if action_horizon is not None else norm.action_horizon)
+    horizon = action_horizon if action_horizon is not None else norm.action_horizon
+    check_action_space(action_space, norm, horizon)
     ep = episodes.episodes
     lab = ep.labels
     code = label_code(
@@ -232,9 +233,8 @@ def build_device_dataset(
         joint_pos=jnp.asarray(ep.proprio, jnp.float32)[..., :ARM_DIMS],
         action_raw=jnp.asarray(ep.action, jnp.float32),
         action_stats=quantile_arrays(norm, "action"),
-        delta_stats=(delta_stats_arrays(norm, action_space, action_horizon if action_horizon is not None
-                                        else norm.action_horizon)
-                     if action_space in DELTA_SPACES else quantile_arrays(norm, "action")),
+        delta_stats=(delta_stats_arrays(norm, action_space, horizon) if action_space in DELTA_SPACES
+                     else quantile_arrays(norm, "action")),
         num_variants=tcot_variants,
         action_space=action_space,
     )
