@@ -21,6 +21,7 @@ object mass: `env.randomized_models`).
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -76,35 +77,51 @@ def profile_assignment(episode_index, num_profiles: int, perturbed_fraction: flo
     return (np.floor((i + 1) * f) > np.floor(i * f)).astype(np.int32)
 
 
-def rollout(env, expert, labeler, profiles, steps: int, key, model=None, record: bool = True, profile_index=0):
-    """One episode (pure; vmap it). Returns (Episode rows with int32 time, trace dict, final env state)."""
-    state = _reset(env, profiles, key, model, profile_index)
-    es = expert.init(state)
-    lcarry = labeler.init(state)
+def _episode_step(env, expert, labeler, record: bool, carry, model):
+    """One control step of one episode: labels, the expert's action, the env step; its row and trace."""
+    state, es, lcarry = carry
+    lcarry, labels = labeler(lcarry, state, model)
+    task_force = env.privileged(state, model).get("contact_force", jnp.zeros(()))
+    es, action = expert.act(es, state, model)
+    row = episode_lib.Episode(
+        images=state.obs["images"] if record else None,
+        tactile=state.obs["tactile"] if record else None,
+        proprio=state.obs["proprio"],
+        action=action,
+        labels=labels,
+        pad_wrench=state.info["pad_wrench"].astype(jnp.float32),
+        perturbation=state.perturb.wrench.astype(jnp.float32),
+        perturbed=jnp.any(state.perturb.active),
+        recovery=es.recovering,
+        time_ns=state.step,
+    )
+    state = env.step(state, action, model)
+    return (state, es, lcarry), (row, {"phase": es.phase, "task_force": task_force.astype(jnp.float32),
+                                       "sim_error": state.sim_error})
+
+
+def rollout(env, expert, labeler, profiles, steps: int, keys, models=None, model_axes=None, record: bool = True,
+            profile_index=None):
+    """A batch of episodes (pure): `keys` [N], `models` batched along `model_axes` (None: the env's model).
+
+    Returns (Episode rows [N, T] with int32 time, trace dict [N, T], final env states [N]).
+    lax.scan over time of a vmapped step rather than vmap of a per-episode scan: the same program, but the
+    step is traced once, where vmap of a scan traces it unbatched and then batches its jaxpr again (about
+    a third of the trace time of the synthesis program on CPU).
+    """
+    n = keys.shape[0]
+    profile_index = jnp.zeros((n,), jnp.int32) if profile_index is None else profile_index
+    state = jax.vmap(lambda k, m, p: _reset(env, profiles, k, m, p), in_axes=(0, model_axes, 0))(keys, models, profile_index)
+    es = jax.vmap(expert.init)(state)
+    lcarry = jax.vmap(labeler.init)(state)
+    step = jax.vmap(functools.partial(_episode_step, env, expert, labeler, record), in_axes=(0, model_axes))
 
     def body(carry, _):
-        state, es, lcarry = carry
-        lcarry, labels = labeler(lcarry, state, model)
-        task_force = env.privileged(state, model).get("contact_force", jnp.zeros(()))
-        es, action = expert.act(es, state, model)
-        row = episode_lib.Episode(
-            images=state.obs["images"] if record else None,
-            tactile=state.obs["tactile"] if record else None,
-            proprio=state.obs["proprio"],
-            action=action,
-            labels=labels,
-            pad_wrench=state.info["pad_wrench"].astype(jnp.float32),
-            perturbation=state.perturb.wrench.astype(jnp.float32),
-            perturbed=jnp.any(state.perturb.active),
-            recovery=es.recovering,
-            time_ns=state.step,
-        )
-        state = env.step(state, action, model)
-        return (state, es, lcarry), (row, {"phase": es.phase, "task_force": task_force.astype(jnp.float32),
-                                           "sim_error": state.sim_error})
+        return step(carry, models)
 
-    (state, es, _), (rows, trace) = jax.lax.scan(body, (state, es, lcarry), None, length=steps)
-    return rows, trace, state
+    (state, _, _), (rows, trace) = jax.lax.scan(body, (state, es, lcarry), None, length=steps)
+    time_major_to_batch = lambda x: jnp.swapaxes(x, 0, 1)
+    return jax.tree.map(time_major_to_batch, rows), jax.tree.map(time_major_to_batch, trace), state
 
 
 @dataclasses.dataclass(frozen=True)
@@ -164,11 +181,9 @@ def make_program(env, expert, num_episodes: int, steps: int | None = None,
             fields = jax.vmap(lambda k: env.task.randomize(env.ids, env.mjx_model, k))(k_models)
             models = env.mjx_model.tree_replace(fields)
             in_axes = jax.tree_util.tree_map(lambda _: None, env.mjx_model).tree_replace({k: 0 for k in fields})
-            rows, trace, final = jax.vmap(lambda k, m, p: rollout(env, expert, labeler, profs, steps, k, m, record, p),
-                                   in_axes=(0, in_axes, 0))(keys, models, profile_index)
+            rows, trace, final = rollout(env, expert, labeler, profs, steps, keys, models, in_axes, record, profile_index)
         else:
-            rows, trace, final = jax.vmap(lambda k, p: rollout(env, expert, labeler, profs, steps, k, None, record, p))(
-                keys, profile_index)
+            rows, trace, final = rollout(env, expert, labeler, profs, steps, keys, None, None, record, profile_index)
         batch = episode_lib.EpisodeBatch(episodes=rows, length=jnp.full((num_episodes,), steps, jnp.int32))
         return SynthOutput(batch=batch, success=final.success, ever_success=final.ever_success, episode_index=index,
                            trace=trace)

@@ -11,7 +11,7 @@ CARD=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | grep -o "H[
 step() { echo "[$(date +%T)] START $1"; shift; "$@"; echo "[$(date +%T)] END rc=$?"; }
 job() {
   case $1 in
-    study) step study python3 experiments/study_touch.py --config sim-small --runs /tmp/gpu/runs --out $R/study_touch_sim_small_$CARD --timeout ${STUDY_TIMEOUT:-800} ;;
+    study) step study python3 experiments/study_touch.py --config sim-small --runs /tmp/gpu/runs --out $R/study_touch_sim_small_$CARD --timeout ${STUDY_TIMEOUT:-800} ${STUDY_ARGS:-} ;;
     train_small) step bench_train_small python3 experiments/bench_train.py --sizes small --batch 32 --iters 10 --out $R/bench_train_small_$CARD.json ;;
     synth) step bench_synth python3 experiments/bench_synth.py --task insert_usb --batch 2048 --steps 180 --reps 2 --mcap-episodes 256 --mcap-workers 12 --out $R/bench_synth_$CARD.json ;;
     train_paper) step bench_train_paper python3 experiments/bench_train.py --sizes paper --batch 32 --iters 10 --out $R/bench_train_paper_$CARD.json ;;
