@@ -22,7 +22,7 @@ if os.environ.get("UNITAC_JAX_TEST_OPT") != "1" and _TEST_FAST_COMPILE not in os
 # One XLA compilation cache for the whole run, shared by the xdist workers and the subprocesses tests
 # start (the CLI runs, the fake-device checks): MJX programs cost tens of seconds to a few minutes each
 # to compile on CI's 2 cores, and the same program (the same scene and batch) is built by several test
-# files that loadfile places on different workers. The cache is keyed on the program's HLO, compile
+# files that land on different workers. The cache is keyed on the program's HLO, compile
 # options and jax version, so a hit is the executable a fresh compile would have produced. It lives in
 # a fresh directory per run (timings stay honest: nothing is carried from an earlier run) unless
 # UNITAC_JAX_TEST_CACHE names one (a developer's warm cache). Only programs that took >= 1 s are kept.
@@ -61,3 +61,50 @@ def pytest_configure_node(node):  # xdist controller: hand every worker the same
 def pytest_unconfigure(config):
     if _OWNED_CACHE is not None and getattr(config, "workerinput", None) is None:
         shutil.rmtree(_OWNED_CACHE, ignore_errors=True)
+
+
+# ---- Scheduling on CI's two xdist workers (`--dist loadgroup --no-loadscope-reorder`, .ci/run) ----------------
+# The suite is two long single-threaded compile streams, so the wall time is the busier worker's. Test
+# files run heaviest first (longest-processing-time order: the long poles start at once, on different
+# workers, and the small files even out the end) from these per-file seconds of a clean-clone
+# `--durations` run on the 2-core VM (2026-12-17). They only order the files: a wrong figure costs
+# balance, never a test. Files not listed keep their collection order, after these.
+_FILE_SECONDS = {
+    "tests/training/test_pipeline_e2e.py": 330, "tests/data/test_experts.py": 280,
+    "tests/training/test_distributed.py": 240, "tests/sim/test_parity.py": 210,
+    "tests/data/test_adjust_experts.py": 165, "tests/data/test_synth.py": 155, "tests/models/test_unitac.py": 135,
+    "tests/sim/test_env.py": 120, "tests/data/test_labels.py": 105, "tests/models/test_inference_fast.py": 70,
+    "tests/training/test_stages.py": 65, "tests/models/test_vmae.py": 55, "tests/sim/test_camera.py": 50,
+    "tests/models/test_backbone.py": 50, "tests/sim/test_tactile.py": 35, "tests/models/test_dit.py": 35,
+    "tests/training/test_export_model.py": 35, "tests/training/test_eval_progress.py": 30,
+    "tests/training/test_delta_actions.py": 25, "tests/sim/test_scene.py": 15, "tests/models/test_masks.py": 12,
+    "tests/models/test_controller.py": 11, "tests/models/test_flow.py": 10,
+}
+# Files that build the same compiled program through a per-process cache share one xdist group, so one
+# worker traces and compiles it once (on two workers each paid ~70 s for it): synth_fixtures.insert_program
+# serves these three, and the sim conftest's session env `usb_sensing` test_env and test_perturb.
+_SHARED_GROUPS = {
+    "tests/data/test_experts.py": "insert_program", "tests/data/test_labels.py": "insert_program",
+    "tests/data/test_synth.py": "insert_program",
+    "tests/sim/test_env.py": "usb_sensing", "tests/sim/test_perturb.py": "usb_sensing",
+}
+
+
+def _test_file(item) -> str:
+    return item.nodeid.split("::", 1)[0]
+
+
+def pytest_collection_modifyitems(config, items):
+    group = {f: _SHARED_GROUPS.get(f, f) for f in {_test_file(it) for it in items}}
+    seconds: dict[str, float] = {}
+    for f, g in group.items():
+        seconds[g] = seconds.get(g, 0.0) + _FILE_SECONDS.get(f, 0.0)
+    first = {}
+    for i, it in enumerate(items):
+        first.setdefault(group[_test_file(it)], i)
+    position = {id(it): i for i, it in enumerate(items)}
+    # Stable within a group (module fixtures see their usual order); groups heaviest first.
+    items.sort(key=lambda it: (-seconds[group[_test_file(it)]], first[group[_test_file(it)]], position[id(it)]))
+    if config.pluginmanager.hasplugin("xdist"):
+        for it in items:  # every file is a group of its own unless it shares one: loadgroup then schedules whole files
+            it.add_marker(pytest.mark.xdist_group(group[_test_file(it)]))
