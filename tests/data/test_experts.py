@@ -107,29 +107,28 @@ def test_rotation_between_is_finite_for_opposite_vectors():
 
 @pytest.fixture(scope="module")
 def usb_act():
-    """insert_usb (sensors off), a jitted reset and a jitted expert step: no rollout."""
+    """insert_usb (sensors off): a plug dropped upside down out of the grasp, and a jitted expert step."""
     env = make_env("insert_usb", tactile=False, cameras=False)
     expert = make_expert("insert_usb", env)
-    reset = jax.jit(env.reset)
 
     @jax.jit
     def act(state):
         return expert.act(expert.init(state), state)[1]
 
     @jax.jit
-    def with_plug_quat(state, quat):
+    def reset_with_plug_quat(key, quat):  # one program for reset + pose change (each MJX forward is a compile)
+        state = env.reset(key)
         a = env.ids["object_qadr"]
         d = state.data.replace(qpos=state.data.qpos.at[a + 3:a + 7].set(quat))
         return state.replace(data=mjx.forward(env.mjx_model, d))
 
-    return env, reset(jax.random.PRNGKey(5)), act, with_plug_quat
+    return env, reset_with_plug_quat(jax.random.PRNGKey(5), jnp.array([0.0, 1.0, 0.0, 0.0])), act
 
 
 def test_expert_action_is_finite_for_a_dropped_upside_down_plug(usb_act):
     # A plug dropped out of the grasp lying upside down: its up axis is exactly opposite the socket's,
     # the case where the textbook Rodrigues form divided 0 by 0 (the GPU's NaN action, insert_usb).
-    env, state, act, with_plug_quat = usb_act
-    flipped = with_plug_quat(state, jnp.array([0.0, 1.0, 0.0, 0.0]))
+    env, flipped, act = usb_act
     r_obj = common.quat_to_mat(env.privileged(flipped)["object_quat"])
     assert float(r_obj[2, 2]) < -0.9999
     action = np.asarray(act(flipped))
@@ -138,7 +137,7 @@ def test_expert_action_is_finite_for_a_dropped_upside_down_plug(usb_act):
 
 def test_expert_never_emits_a_non_finite_action(usb_act):
     # Whatever the cause (here the state itself carries a NaN), the expert holds the env's targets.
-    env, state, act, _ = usb_act
+    env, state, act = usb_act
     bad = state.replace(data=state.data.replace(qpos=state.data.qpos.at[0].set(jnp.nan)))
     action = np.asarray(act(bad))
     np.testing.assert_array_equal(action, np.asarray(state.target))
