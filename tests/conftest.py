@@ -102,9 +102,8 @@ def pytest_collection_modifyitems(config, items):
     first = {}
     for i, it in enumerate(items):
         first.setdefault(group[_test_file(it)], i)
-    position = {id(it): i for i, it in enumerate(items)}
-    # Stable within a group (module fixtures see their usual order); groups heaviest first.
-    items.sort(key=lambda it: (-seconds[group[_test_file(it)]], first[group[_test_file(it)]], position[id(it)]))
+    # Groups heaviest first; list.sort is stable, so a group's tests keep their order (module fixtures too).
+    items.sort(key=lambda it: (-seconds[group[_test_file(it)]], first[group[_test_file(it)]]))
     if config.pluginmanager.hasplugin("xdist"):
         for it in items:  # every file is a group of its own unless it shares one: loadgroup then schedules whole files
             it.add_marker(pytest.mark.xdist_group(group[_test_file(it)]))

@@ -181,9 +181,9 @@ def make_program(env, expert, num_episodes: int, steps: int | None = None,
             fields = jax.vmap(lambda k: env.task.randomize(env.ids, env.mjx_model, k))(k_models)
             models = env.mjx_model.tree_replace(fields)
             in_axes = jax.tree_util.tree_map(lambda _: None, env.mjx_model).tree_replace({k: 0 for k in fields})
-            rows, trace, final = rollout(env, expert, labeler, profs, steps, keys, models, in_axes, record, profile_index)
         else:
-            rows, trace, final = rollout(env, expert, labeler, profs, steps, keys, None, None, record, profile_index)
+            models, in_axes = None, None
+        rows, trace, final = rollout(env, expert, labeler, profs, steps, keys, models, in_axes, record, profile_index)
         batch = episode_lib.EpisodeBatch(episodes=rows, length=jnp.full((num_episodes,), steps, jnp.int32))
         return SynthOutput(batch=batch, success=final.success, ever_success=final.ever_success, episode_index=index,
                            trace=trace)
