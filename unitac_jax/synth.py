@@ -39,6 +39,9 @@ def parse_args(argv):
     p.add_argument("--no-mcap", action="store_true", help="run and summarise only (benchmarks, success figures)")
     p.add_argument("--workers", type=int, default=1,
                    help="processes writing MCAP files in parallel (JSON/base64 encoding is the bottleneck)")
+    p.add_argument("--tactile-encoding", default="float32le", choices=("float32le", "float16le"),
+                   help="element type of the /tactile/* messages: float32le is bit-exact; float16le halves the files "
+                        "and the encoding work (rounding far below the gel's noise floor; docs/DATASET.md)")
     p.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
                    help="env override, e.g. --env camera.height=64 --env tactile=false (repeatable)")
     return p.parse_args(argv)
@@ -105,8 +108,11 @@ def build_program(args):
                                   randomize=not args.no_randomize)
 
 
-def write_dataset(args, program) -> dict:
-    """Run `program` batch by batch for `args.episodes` episodes; write MCAP, norm stats and the summary."""
+def write_dataset(args, program, pool=None) -> dict:
+    """Run `program` batch by batch for `args.episodes` episodes; write MCAP, norm stats and the summary.
+
+    `pool`: an already started `mcap_io.writer_pool` to write with (left open; benchmarks pass a warm one);
+    otherwise one of `args.workers` processes is started when `args.workers > 1` and shut down at the end."""
     import jax
     import numpy as np
     from tqdm import tqdm
@@ -128,22 +134,38 @@ def write_dataset(args, program) -> dict:
     hist: dict = {}
     outcome = {p: [0, 0] for p in profiles}  # successes, episodes
     t_sim = t_write = 0.0
+    t_start = time.perf_counter()
     done = 0
     bar = tqdm(total=args.episodes, unit="ep", desc=f"synth {args.task}")
-    pool, pending = None, []
-    if args.workers > 1 and not args.no_mcap:
-        from unitac_jax.data.mcap_io import writer_pool
+    own_pool = pool is None and args.workers > 1 and not args.no_mcap
+    if (own_pool or pool is not None) and any(out_dir.glob("*.mcap")):
+        raise SystemExit(f"--workers > 1 writes into a new directory only; {out_dir} already holds episodes")
+    if own_pool:
+        pool = mcap_io.writer_pool(args.workers)
 
-        if any(out_dir.glob("*.mcap")):
-            raise SystemExit(f"--workers > 1 writes into a new directory only; {out_dir} already holds episodes")
-        pool = writer_pool(args.workers)
-    while done < args.episodes:
-        n = min(batch, args.episodes - done)
-        which_all = synth_lib.profile_assignment(done + np.arange(batch), len(profiles), args.perturbed_fraction)
+    def launch(first: int):
+        """Dispatch the batch of episodes first.. (JAX runs it asynchronously; the first call compiles)."""
+        nonlocal t_sim
         t0 = time.perf_counter()
-        out = synth_lib.to_host(program(key, done, which_all))
+        which_all = synth_lib.profile_assignment(first + np.arange(batch), len(profiles), args.perturbed_fraction)
+        device_out = program(key, first, which_all)
+        t_sim += time.perf_counter() - t0
+        return first, which_all, device_out
+
+    # Double-buffered: batch i+1 is dispatched before batch i is copied to the host, so the device computes
+    # it while the host copies, summarises and hands batch i to the writers; at most two batches wait in
+    # the writer pool (each holds its host copy until written).
+    in_flight = launch(0)
+    written: list[list] = []
+    while in_flight is not None:
+        first, which_all, device_out = in_flight
+        n = min(batch, args.episodes - first)
+        in_flight = launch(first + n) if first + n < args.episodes else None  # queued behind this batch
+        t0 = time.perf_counter()
+        out = synth_lib.to_host(device_out)  # the copy overlaps the next batch's compute
+        t_sim += time.perf_counter() - t0
+        del device_out
         t1 = time.perf_counter()
-        t_sim += t1 - t0
         host = jax.tree.map(lambda a: a[:n], out)
         which = which_all[:n]
         success = np.asarray(host.success)
@@ -164,17 +186,22 @@ def write_dataset(args, program) -> dict:
                 for i in range(n)
             ]
             if pool is None:
-                mcap_io.write_episodes(out_dir, host.batch, metas)
+                mcap_io.write_episodes(out_dir, host.batch, metas, tactile_encoding=args.tactile_encoding)
             else:
-                pending.extend(write_parallel(pool, out_dir, host.batch, metas, done))
+                while len(written) >= 2:  # back-pressure: host memory holds at most two batches in the pool
+                    for f in written.pop(0):
+                        f.result()
+                written.append(write_parallel(pool, out_dir, host.batch, metas, first, args.tactile_encoding))
         t_write += time.perf_counter() - t1
         done += n
         bar.update(n)
     if pool is not None:
         t1 = time.perf_counter()
-        for f in pending:
-            f.result()
-        pool.shutdown()
+        for futures in written:
+            for f in futures:
+                f.result()
+        if own_pool:
+            pool.shutdown()
         mcap_io.Dataset.reindex(out_dir)
         t_write += time.perf_counter() - t1
     bar.close()
@@ -188,7 +215,11 @@ def write_dataset(args, program) -> dict:
         "expert_success": {("clean" if p == "clean" else "perturbed") + f" ({p})": {
             "success": s, "episodes": e, "rate": (s / e if e else None)} for p, (s, e) in outcome.items()},
         "labels": hist,
-        "seconds": {"synthesis incl. first compile and host copy": round(t_sim, 2), "labels, stats, mcap": round(t_write, 2)},
+        # the device keeps synthesising while the host works, so the parts overlap and need not add up to wall
+        "seconds": {"wall": round(time.perf_counter() - t_start, 2),
+                    "dispatch + waiting for synthesis (incl. first compile, host copy)": round(t_sim, 2),
+                    "labels, stats, mcap (incl. waiting for writers)": round(t_write, 2)},
+        "tactile_encoding": None if args.no_mcap else args.tactile_encoding,
         "out": str(out_dir),
         "env": list(args.env),
     }
@@ -197,20 +228,20 @@ def write_dataset(args, program) -> dict:
     return summary
 
 
-def _write_one(path, episode, meta):
+def _write_one(path, episode, meta, tactile_encoding="float32le"):
     from unitac_jax.data import mcap_io
 
-    mcap_io.write_episode(path, episode, meta)
+    mcap_io.write_episode(path, episode, meta, tactile_encoding=tactile_encoding)
     return str(path)
 
 
-def write_parallel(pool, out_dir, batch, metas, first: int) -> list:
+def write_parallel(pool, out_dir, batch, metas, first: int, tactile_encoding: str = "float32le") -> list:
     """Submit each episode of a host batch to a process pool as its own MCAP file (numbered from `first`);
     returns the futures. The caller rebuilds index.json when all are done."""
     from unitac_jax.data import episode as ep_lib
     from unitac_jax.data import mcap_io
 
-    return [pool.submit(_write_one, Path(out_dir) / mcap_io.EPISODE_FILE.format(first + i), ep, meta)
+    return [pool.submit(_write_one, Path(out_dir) / mcap_io.EPISODE_FILE.format(first + i), ep, meta, tactile_encoding)
             for i, (ep, meta) in enumerate(zip(ep_lib.unstack_episodes(batch), metas))]
 
 

@@ -74,6 +74,33 @@ def test_special_float_values_round_trip(tmp_path):
     assert back.action.tobytes() == episode.action.tobytes()
 
 
+def test_float16_tactile_halves_the_file_and_reads_back_as_its_rounding(written, tmp_path):
+    path, episode = written
+    half = mcap_io.write_episode(tmp_path / "half.mcap", episode, make_meta(), tactile_encoding="float16le")
+    back, _ = mcap_io.read_episode(half)
+    assert back.tactile.dtype == np.float32
+    assert back.tactile.tobytes() == episode.tactile.astype(np.float16).astype(np.float32).tobytes()
+    assert_same(ep_lib.Episode(**{**back.__dict__, "tactile": episode.tactile}), episode)  # every other field exact
+    with open(half, "rb") as f:  # a standard reader sees the element type in each message
+        encodings = {json.loads(m.data)["encoding"] for _, c, m in NonSeekingReader(f).iter_messages() if c.topic.startswith("/tactile/")}
+    assert encodings == {"float16le"}
+    data_chars = lambda p: sum(  # noqa: E731
+        len(json.loads(m.data)["data"]) for _, c, m in make_reader(open(p, "rb")).iter_messages(topics=list(mcap_io.TACTILE_TOPICS)))
+    assert data_chars(half) * 2 == data_chars(path)
+
+
+def test_float16_overflow_and_unknown_encoding_refused(tmp_path):
+    episode = ep_lib.random_episode(np.random.default_rng(6), 4, SPEC)
+    big = episode.tactile.copy()
+    big[2, 1, 0, 0, 0] = 1e5
+    episode = ep_lib.Episode(**{**episode.__dict__, "tactile": big})
+    with pytest.raises(ep_lib.EpisodeError, match=r"/tactile/right: step 2 .*float16.*tactile_encoding='float32le'"):
+        mcap_io.write_episode(tmp_path / "e.mcap", episode, make_meta(), tactile_encoding="float16le")
+    assert not list(tmp_path.iterdir())  # nothing half-written
+    with pytest.raises(ValueError, match="tactile_encoding 'uint8' unknown"):
+        mcap_io.write_episode(tmp_path / "e.mcap", episode, make_meta(), tactile_encoding="uint8")
+
+
 def test_topic_subset_and_time_window(written):
     path, episode = written
     part, _ = mcap_io.read_episode(path, topics=["/joint_states", "/labels", "/tactile/left", "/tactile/right"])
@@ -212,6 +239,18 @@ def test_shape_mismatch_rejected(written, tmp_path):
     with pytest.raises(DatasetError, match="list of 8 numbers") as err:
         mcap_io.read_episode(bad)
     assert "topic '/joint_states'" in str(err.value)
+
+    def relabel_tactile(encoding):
+        def tweak(topic, data):
+            return data.replace(b'"float32le"', f'"{encoding}"'.encode()) if topic.startswith("/tactile/") else data
+        return tweak
+
+    rewrite(path, bad, tweak=relabel_tactile("float16le"))  # float32 bytes under a float16 label
+    with pytest.raises(DatasetError, match=r"576 data bytes, expected 6\*8\*3\*2 = 288 for float16le"):
+        mcap_io.read_episode(bad)
+    rewrite(path, bad, tweak=relabel_tactile("float64le"))
+    with pytest.raises(DatasetError, match="float64le HWC, expected 6x8 .* float32le or float16le HWC"):
+        mcap_io.read_episode(bad)
 
 
 def test_misaligned_topic_rejected(written, tmp_path):

@@ -89,6 +89,22 @@ def test_cli_writes_dataset(tmp_path, capsys):
         cli.write_dataset(cli.parse_args(["--task", "wipe_board", "--episodes", "1", "--out", str(tmp_path)]),
                           fx.insert_program())
 
+    # The writer-pool path (back-pressure over the double-buffered batches) with float16 gel fields writes
+    # the same episodes; only the tactile fields are rounded, to float16.
+    pooled = tmp_path / "pooled"
+    args = cli.parse_args(["--task", "insert_usb", "--episodes", "8", "--batch", "6", "--out", str(pooled),
+                           "--profile", "default", "--perturbed-fraction", "0.5", "--workers", "2",
+                           "--tactile-encoding", "float16le"])
+    assert cli.write_dataset(args, fx.insert_program())["labels"] == summary["labels"]
+    ds16 = mcap_io.Dataset(pooled)
+    assert [e.file for e in ds16.entries] == [e.file for e in ds.entries]
+    for i in (0, 7):
+        (a, meta_a), (b, meta_b) = ds[i], ds16[i]
+        assert meta_a == meta_b
+        for name, value in ep_lib.iter_fields(a):
+            want = value.astype(np.float16).astype(np.float32) if name == "tactile" else value
+            np.testing.assert_array_equal(ep_lib.get_field(b, name), want, err_msg=name)
+
 
 def test_parallel_mcap_writing_matches_serial(tmp_path):
     import concurrent.futures

@@ -10,7 +10,8 @@ section and summary CRCs are written too, so any damaged byte is detected on a f
 
 Topics:
   /camera/wrist/image, /camera/first_person/image   foxglove.RawImage (rgb8, base64 data)
-  /tactile/left, /tactile/right                     unitac.TactileField (base64 little-endian float32 HWC)
+  /tactile/left, /tactile/right                     unitac.TactileField (base64 little-endian float32 HWC, or float16
+                                                    where written with tactile_encoding="float16le")
   /joint_states                                     unitac.JointState (position 8, velocity 8)
   /action                                           unitac.JointCommand (joint-position targets 8)
   /labels                                           unitac.ContactLabels
@@ -71,6 +72,10 @@ EPISODE_FILE = "episode_{:06d}.mcap"
 _FOOTER_SIZE = 1 + 8 + 8 + 8 + 4
 _DATA_END_SIZE = 1 + 8 + 4
 _DATA_END_OPCODE = 0x0F
+# Element types a /tactile/* message may carry. float16 halves a file (the gel fields are most of its bytes) and
+# the encoding work; its rounding (relative 2^-11, under 0.001 mm at the default 2 mm saturation) sits far below the
+# gel model's 0.01 mm noise floor, but it is not bit-exact, so float32 stays the default.
+TACTILE_ENCODINGS = {"float32le": "<f4", "float16le": "<f2"}
 
 
 class DatasetError(ValueError):
@@ -121,16 +126,16 @@ SCHEMAS: dict[str, dict] = {
     ),
     "unitac.TactileField": _object(
         "unitac.TactileField",
-        "Gel-pad deformation field: height x width taxels x channels, row-major HWC, little-endian float32",
+        "Gel-pad deformation field: height x width taxels x channels, row-major HWC, little-endian float32 or float16",
         {
             "timestamp": _TS,
             "frame_id": {"type": "string", "description": "Pad frame (left_pad / right_pad)"},
             "height": {"type": "integer", "minimum": 1},
             "width": {"type": "integer", "minimum": 1},
             "channels": {"type": "array", "items": {"type": "string"}, "description": "Channel names, e.g. normal, shear_x, shear_y"},
-            "encoding": {"type": "string", "const": "float32le", "description": "Element type of data"},
+            "encoding": {"type": "string", "enum": list(TACTILE_ENCODINGS), "description": "Element type of data"},
             "layout": {"type": "string", "const": "HWC"},
-            "data": {"type": "string", "contentEncoding": "base64", "description": "height*width*len(channels) float32, little endian"},
+            "data": {"type": "string", "contentEncoding": "base64", "description": "height*width*len(channels) elements of `encoding`"},
         },
     ),
     "unitac.JointState": _object(
@@ -237,7 +242,7 @@ def _dumps(value: Any) -> str:
     return json.dumps(value, separators=(",", ":"), allow_nan=False)
 
 
-def _encode_topic(topic: str, ep: Episode, ts: list[str], tcot: Sequence[str] | None) -> Iterator[bytes]:
+def _encode_topic(topic: str, ep: Episode, ts: list[str], tcot: Sequence[str] | None, tactile_encoding: str = "float32le") -> Iterator[bytes]:
     """Yield one JSON payload per step. Big arrays go through tobytes + base64 once per message.
 
     Small float lists are written with repr: for finite floats (validate() refuses NaN/inf) Python's
@@ -253,11 +258,16 @@ def _encode_topic(topic: str, ep: Episode, ts: list[str], tcot: Sequence[str] | 
             yield b'{"timestamp":' + ts[t].encode() + head.encode() + base64.b64encode(imgs[t].tobytes()) + b'"}'
     elif topic in TACTILE_TOPICS:
         slot = TACTILE_TOPICS.index(topic)
-        fields = np.ascontiguousarray(ep.tactile[:, slot], dtype="<f4")
+        with np.errstate(over="ignore"):
+            fields = np.ascontiguousarray(ep.tactile[:, slot], dtype=TACTILE_ENCODINGS[tactile_encoding])
+        if not np.isfinite(fields).all():  # validate() saw finite float32: only a float16 overflow gets here
+            t_bad = int(np.argwhere(~np.isfinite(fields))[0, 0])
+            raise EpisodeError(f"{topic}: step {t_bad} holds a value beyond float16's range (|x| > 65504); "
+                               "write this episode with tactile_encoding='float32le'")
         h, w, c = fields.shape[1:]
         head = (
             f',"frame_id":"{PADS[slot]}_pad","height":{h},"width":{w},"channels":{_dumps(list(TACTILE_CHANNELS))},'
-            f'"encoding":"float32le","layout":"HWC","data":"'
+            f'"encoding":"{tactile_encoding}","layout":"HWC","data":"'
         ).encode()
         for t in range(t_steps):
             yield b'{"timestamp":' + ts[t].encode() + head + base64.b64encode(fields[t].tobytes()) + b'"}'
@@ -474,13 +484,17 @@ def write_episode(
     compression: str = "zstd",
     zstd_level: int = 3,
     chunk_size: int = 1 << 20,
+    tactile_encoding: str = "float32le",
 ) -> Path:
     """Write one episode (validated against `meta.obs_spec`) to an MCAP file; return its path.
 
     `tcot`: one text per step; if None it is rendered from the labels with variants drawn from
-    `meta.seed`. The file appears atomically (written as *.partial, then renamed).
+    `meta.seed`. `tactile_encoding`: "float32le" (bit-exact) or "float16le" (half the bytes; reads back
+    as the float16 rounding). The file appears atomically (written as *.partial, then renamed).
     """
     path = Path(path)
+    if tactile_encoding not in TACTILE_ENCODINGS:
+        raise ValueError(f"tactile_encoding {tactile_encoding!r} unknown; use one of {sorted(TACTILE_ENCODINGS)}")
     ep = ep_lib.to_numpy(episode)
     steps = ep_lib.validate(ep, meta.obs_spec, where=f"write_episode({path})")
     if tcot is None:
@@ -501,7 +515,7 @@ def write_episode(
             for name, topic in TOPICS.items():
                 if topic.schema not in schema_ids:
                     schema_ids[topic.schema] = writer.schema(topic.schema, _dumps(SCHEMAS[topic.schema]).encode())
-                writer.topic(name, schema_ids[topic.schema], topic.metadata, _encode_topic(name, ep, ts, tcot), times)
+                writer.topic(name, schema_ids[topic.schema], topic.metadata, _encode_topic(name, ep, ts, tcot, tactile_encoding), times)
             writer.finish()
         os.replace(tmp, path)
     finally:
@@ -806,15 +820,17 @@ def _decode_topic(path: Path, topic: str, msgs: list[dict], spec: ObsSpec) -> di
         out = np.empty((n, h, w, c), np.float32)
         for i in range(n):
             got = (need(i, "height"), need(i, "width"), tuple(need(i, "channels")), need(i, "encoding"), msgs[i].get("layout", "HWC"))
-            if got != (h, w, TACTILE_CHANNELS, "float32le", "HWC"):
+            if got[:3] != (h, w, TACTILE_CHANNELS) or got[3] not in TACTILE_ENCODINGS or got[4] != "HWC":
                 raise DatasetError(
                     path, topic, f"message {i}: field is {got[0]}x{got[1]} channels {list(got[2])} {got[3]} {got[4]}, "
-                    f"expected {h}x{w} channels {list(TACTILE_CHANNELS)} float32le HWC (obs_spec {spec})"
+                    f"expected {h}x{w} channels {list(TACTILE_CHANNELS)} {' or '.join(TACTILE_ENCODINGS)} HWC (obs_spec {spec})"
                 )
+            dtype = np.dtype(TACTILE_ENCODINGS[got[3]])
             raw = base64.b64decode(need(i, "data"))
-            if len(raw) != h * w * c * 4:
-                raise DatasetError(path, topic, f"message {i}: {len(raw)} data bytes, expected {h}*{w}*{c}*4 = {h * w * c * 4}")
-            out[i] = np.frombuffer(raw, "<f4").reshape(h, w, c)
+            if len(raw) != h * w * c * dtype.itemsize:
+                raise DatasetError(path, topic, f"message {i}: {len(raw)} data bytes, expected {h}*{w}*{c}*{dtype.itemsize} = "
+                                   f"{h * w * c * dtype.itemsize} for {got[3]}")
+            out[i] = np.frombuffer(raw, dtype).reshape(h, w, c)
         return {"field": out}
 
     def floats(key: str, width: int) -> np.ndarray:
@@ -1098,8 +1114,8 @@ def writer_pool(workers: int) -> Any:
 
 
 def _write_one(job: tuple) -> str:
-    path, episode, meta, tcot, compression = job
-    return str(write_episode(path, episode, meta, tcot=tcot, compression=compression))
+    path, episode, meta, tcot, compression, tactile_encoding = job
+    return str(write_episode(path, episode, meta, tcot=tcot, compression=compression, tactile_encoding=tactile_encoding))
 
 
 def write_episodes(
@@ -1110,6 +1126,7 @@ def write_episodes(
     tcot: Sequence[Sequence[str]] | None = None,
     compression: str = "zstd",
     executor: Any = None,
+    tactile_encoding: str = "float32le",
 ) -> list[Path]:
     """Write each episode of a (padded) batch to its own file `episode_NNNNNN.mcap` and update index.json.
 
@@ -1128,7 +1145,7 @@ def write_episodes(
     numbers = [int(Path(e.file).stem.split("_")[-1]) for e in entries if Path(e.file).stem.split("_")[-1].isdigit()]
     start = 1 + max(numbers, default=-1)
     jobs = [
-        (directory / EPISODE_FILE.format(start + i), episode, meta, None if tcot is None else tcot[i], compression)
+        (directory / EPISODE_FILE.format(start + i), episode, meta, None if tcot is None else tcot[i], compression, tactile_encoding)
         for i, (episode, meta) in enumerate(zip(episodes, metas))
     ]
     if executor is not None:
