@@ -2,7 +2,8 @@
 # Runs on the device in its own session: the jobs in priority order; results in /tmp/gpu/results.
 # JOBS (comma-separated, in order) picks the jobs; default order: the sim-small touch study first (issue 5 acceptance, stopped after STUDY_TIMEOUT s; run again on
 # the same warm machine and it resumes), then bench_train small, bench_synth, bench_train paper (batch 8: the paper's per-GPU batch; 32 needs ~337 GiB), bench_sim at 12 iterations, pi05 runtime;
-# models_pi05 (bench_models pi05 latency) and graphs (small latency, default vs all-op CUDA graphs) run only when named.
+# models_pi05 (bench_models pi05 latency) and graphs (latency at GRAPHS_SIZE, default small, with XLA's default command
+# buffers vs CUDA graphs for every op kind incl. while loops) run only when named.
 set -u
 cd /tmp/gpu/repo
 export PYTHONPATH=/tmp/site:/tmp/gpu/repo PYTHONUNBUFFERED=1
@@ -19,7 +20,7 @@ job() {
     models_pi05) step bench_models_pi05 python3 experiments/bench_models.py --latency-only --init random --sizes pi05 --iters 100 --chunk-iters-div 2 --only "^(sample_actions|sample_actions_fp32_params|infer_chunk|controller_step|encode_context|denoise_10_steps|denoise_10_steps_unrolled|denoise_1_step)$" --out $R/bench_models_latency_pi05_$CARD.json ;;
     graphs) for g in 0 1; do  # the small model's batch-1 latency with XLA's default command buffers vs CUDA graphs for every op kind
         f=""; [ $g = 1 ] && f="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1"
-        XLA_FLAGS="$f" step bench_models_small_graphs$g python3 experiments/bench_models.py --latency-only --init random --sizes small --iters 300 --only "^(controller_step|sample_actions|infer_chunk|denoise_10_steps)$" --out $R/bench_models_latency_small_graphs${g}_$CARD.json; done ;;
+        XLA_FLAGS="$f" step bench_models_${GRAPHS_SIZE:-small}_graphs$g python3 experiments/bench_models.py --latency-only --init random --sizes ${GRAPHS_SIZE:-small} --iters ${GRAPHS_ITERS:-300} --chunk-iters-div 2 --only "^(controller_step|sample_actions|infer_chunk|denoise_10_steps)$" --out $R/bench_models_latency_${GRAPHS_SIZE:-small}_graphs${g}_$CARD.json; done ;;
     pi05) step bench_runtime_pi05 python3 experiments/bench_runtime.py --model pi05 --iters 200 --chunk-iters 30 --loop-seconds 5 --out $R/bench_runtime_pi05_$CARD.json ;;
     *) echo "unknown job $1" ;;
   esac
