@@ -15,8 +15,10 @@ Measured per size (the full UniTacVLA variant unless --variant says otherwise):
   therefore computed from the formula count. Peak FLOP/s comes from the device kind (bf16 or TF32 dense
   tensor-core peaks) or --peak_tflops; on CPU there is no peak and MFU is null.
 - `sample_actions` (prefix + queries cached once, 10 Euler steps of the action expert), the uncached
-  reference, `controller_step` (VMAE on the real-time fields + controller) and `infer_chunk` (actions +
-  coarse + T-CoT generation + fine DiT): batch-1 latency, median over --iters.
+  reference, `controller_step` (VMAE on the real-time fields + controller), `infer_chunk` (actions +
+  coarse + T-CoT generation + fine DiT) and `infer_chunk_control` (the actions and the coarse future
+  latents only: what the runtime's exported chunk function computes, since XLA drops the text decode and
+  the DiT sampling that nothing downstream reads): batch-1 latency, median over --iters.
 - `--latency-only`: just the batch-1 inference latencies, p50 / p99 over --iters (default 200) blocking calls
   with parameters and inputs already on the device, one line per function: the optimised paths
   (`inference_params` weights, the one-row controller step, also called with only the controller's sub-tree as
@@ -205,6 +207,10 @@ def bench_latency(size: str, args) -> dict:
     if cfg.use_coarse:
         fns["infer_chunk_fp32_params"] = (lambda: inf.infer_chunk(params, cfg, obs, ins, key), itc)
         fns["infer_chunk"] = (lambda: inf.infer_chunk(fast, cfg, obs, ins, key), itc)
+        # What the runtime's exported chunk function computes: the actions and the controller's future latents.
+        # XLA drops the T-CoT decode and the fine DiT's sampling, whose outputs nothing reads (inspection only).
+        control = jax.jit(lambda p, o, i, k: {n: inf.infer_chunk(p, cfg, o, i, k)[n] for n in ("actions", "future_latents")})
+        fns["infer_chunk_control"] = (lambda: control(fast, obs, ins, key), itc)
     if cfg.use_tcot:  # the greedy T-CoT decode alone: fixed-length scan vs the while_loop that stops at <eos>
         from unitac_jax.models.layers import resolve_dtype
         from unitac_jax.models.qwen3 import Qwen3, generate
