@@ -1,6 +1,7 @@
 """MCAP episode files: exact round trip, topic/time selection, readable by a standard reader, damage rejected."""
 
 import base64
+import dataclasses
 import json
 import re
 
@@ -66,12 +67,34 @@ def test_round_trip_is_bit_exact(written):
 
 
 def test_special_float_values_round_trip(tmp_path):
+    # every JSON float field: negative zero (which "%.9g" writes as "-0", an integer to JSON readers), the
+    # smallest subnormal, the largest float32, and digits that need all 9 significant places
     episode = ep_lib.random_episode(np.random.default_rng(5), 3, SPEC)
-    tiny = np.array([-0.0, 1e-45, -3.4028235e38], np.float32)
-    episode = ep_lib.Episode(**{**episode.__dict__, "action": np.tile(np.concatenate([tiny, tiny, tiny[:2]]), (3, 1))})
+    special = np.array([-0.0, 1e-45, -3.4028235e38, 0.1, -1.0000001, 16777217.0, 3.4028235e38, -1e-45], np.float32)
+
+    unit = np.array([-0.0, 1e-45, 0.1, 0.99999994], np.float32)  # labels' scores live in [0, 1]
+
+    def fill(shape, values=special):
+        return np.resize(values, int(np.prod(shape))).reshape(shape).astype(np.float32)
+
+    labels = dataclasses.replace(episode.labels, intensity=fill(episode.labels.intensity.shape, unit),
+                                 slip_score=fill(episode.labels.slip_score.shape, unit[::-1]))
+    fields = {k: fill(getattr(episode, k).shape) for k in ("action", "proprio", "pad_wrench", "perturbation")}
+    episode = ep_lib.Episode(**{**episode.__dict__, **fields, "labels": labels})
     mcap_io.write_episode(tmp_path / "e.mcap", episode, make_meta())
     back, _ = mcap_io.read_episode(tmp_path / "e.mcap")
-    assert back.action.tobytes() == episode.action.tobytes()
+    for name in ("action", "proprio", "pad_wrench", "perturbation", "labels.intensity", "labels.slip_score"):
+        assert ep_lib.get_field(back, name).tobytes() == ep_lib.get_field(episode, name).tobytes(), name
+
+
+def test_message_index_records_match_the_mcap_library():
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import MessageIndex
+
+    times, offsets = [0, 33_333_333, 2**40 + 5], [0, 812, 2**33]
+    builder = RecordBuilder()
+    MessageIndex(channel_id=7, records=list(zip(times, offsets))).write(builder)
+    assert mcap_io._message_index(7, times, offsets) == builder.end()
 
 
 def test_float16_tactile_halves_the_file_and_reads_back_as_its_rounding(written, tmp_path):

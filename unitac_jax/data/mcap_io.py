@@ -242,28 +242,52 @@ def _dumps(value: Any) -> str:
     return json.dumps(value, separators=(",", ":"), allow_nan=False)
 
 
-def _encode_topic(topic: str, ep: Episode, ts: list[str], tcot: Sequence[str] | None, tactile_encoding: str = "float32le") -> Iterator[bytes]:
-    """Yield one JSON payload per step. Big arrays go through tobytes + base64 once per message.
+def _floats(n: int) -> str:
+    """A %-format for n floats as a JSON array. 9 significant digits identify every float32 exactly (the
+    reader parses float64 and rounds to float32: bit-exact, subnormals included); they are fewer digits
+    than repr of the float64 the value widens to (up to 17) and three times cheaper to format. Pass the
+    result through `_signed_zeros`."""
+    return "[" + ",".join(["%.9g"] * n) + "]"
 
-    Small float lists are written with repr: for finite floats (validate() refuses NaN/inf) Python's
-    repr of a list is valid JSON with the shortest round-trip digits, and cheaper than json.dumps.
-    """
+
+def _signed_zeros(text: str) -> bytes:
+    """'%.9g' writes -0.0 as "-0", which JSON readers (Python's included) parse as the integer 0: write
+    "-0.0". A float here is always followed by "," or "]", and "-0" then occurs only as negative zero
+    (exponents have two digits, "1e-05")."""
+    return text.replace("-0,", "-0.0,").replace("-0]", "-0.0]").encode()
+
+
+_JOINT_STATE = '{"timestamp":%s,"position":' + _floats(8) + ',"velocity":' + _floats(8) + "}"
+_JOINT_COMMAND = '{"timestamp":%s,"position":' + _floats(8) + "}"
+_PAD_WRENCH = '{"timestamp":%s,"left":' + _floats(3) + ',"right":' + _floats(3) + "}"
+_PERTURBATION = ('{"timestamp":%s,"object_force":' + _floats(3) + ',"object_torque":' + _floats(3) + ',"hand_force":'
+                 + _floats(3) + ',"hand_torque":' + _floats(3) + ',"perturbed":%s,"recovery":%s}')
+_LABELS = ('{"timestamp":%s,"stage":%d,"stage_name":"%s","intensity":%.9g,"intensity_level":%d,"intensity_level_name":"%s",'
+           '"slip_risk":%d,"slip_risk_name":"%s","slip_score":%.9g,"visible":%s,"dominant":%d,"dominant_name":"%s"}')
+_JSON_BOOL = {True: "true", False: "false"}
+
+
+def _encode_topic(topic: str, ep: Episode, ts: list[str], tcot: Sequence[str] | None, tactile_encoding: str = "float32le") -> Iterator[bytes]:
+    """Yield one JSON payload per step. Big arrays go through tobytes + base64 once per message; small
+    ones through one %-format per message (`_floats`; validate() has refused NaN and inf, not valid JSON)."""
     t_steps = len(ts)
     if topic in CAMERA_TOPICS:
         slot = CAMERA_TOPICS.index(topic)
         imgs = np.ascontiguousarray(ep.images[:, slot])
         h, w = imgs.shape[1:3]
-        head = f',"frame_id":"{CAMERAS[slot]}_camera","width":{w},"height":{h},"encoding":"rgb8","step":{w * 3},"data":"'
+        head = f',"frame_id":"{CAMERAS[slot]}_camera","width":{w},"height":{h},"encoding":"rgb8","step":{w * 3},"data":"'.encode()
         for t in range(t_steps):
-            yield b'{"timestamp":' + ts[t].encode() + head.encode() + base64.b64encode(imgs[t].tobytes()) + b'"}'
+            yield b'{"timestamp":' + ts[t].encode() + head + base64.b64encode(imgs[t].tobytes()) + b'"}'
     elif topic in TACTILE_TOPICS:
         slot = TACTILE_TOPICS.index(topic)
-        with np.errstate(over="ignore"):
-            fields = np.ascontiguousarray(ep.tactile[:, slot], dtype=TACTILE_ENCODINGS[tactile_encoding])
-        if not np.isfinite(fields).all():  # validate() saw finite float32: only a float16 overflow gets here
-            t_bad = int(np.argwhere(~np.isfinite(fields))[0, 0])
-            raise EpisodeError(f"{topic}: step {t_bad} holds a value beyond float16's range (|x| > 65504); "
-                               "write this episode with tactile_encoding='float32le'")
+        source = ep.tactile[:, slot]
+        if tactile_encoding == "float16le":  # validate() saw finite float32: only a float16 overflow can fail here
+            too_big = np.abs(source) >= 65520.0  # rounds to float16 infinity
+            if too_big.any():
+                t_bad = int(np.argwhere(too_big)[0, 0])
+                raise EpisodeError(f"{topic}: step {t_bad} holds a value beyond float16's range (|x| > 65504); "
+                                   "write this episode with tactile_encoding='float32le'")
+        fields = np.ascontiguousarray(source, dtype=TACTILE_ENCODINGS[tactile_encoding])
         h, w, c = fields.shape[1:]
         head = (
             f',"frame_id":"{PADS[slot]}_pad","height":{h},"width":{w},"channels":{_dumps(list(TACTILE_CHANNELS))},'
@@ -272,37 +296,25 @@ def _encode_topic(topic: str, ep: Episode, ts: list[str], tcot: Sequence[str] | 
         for t in range(t_steps):
             yield b'{"timestamp":' + ts[t].encode() + head + base64.b64encode(fields[t].tobytes()) + b'"}'
     elif topic == "/joint_states":
-        pos, vel = ep.proprio[:, :8].tolist(), ep.proprio[:, 8:].tolist()
-        for t in range(t_steps):
-            yield f'{{"timestamp":{ts[t]},"position":{pos[t]!r},"velocity":{vel[t]!r}}}'.encode()
+        for t, row in enumerate(ep.proprio.tolist()):
+            yield _signed_zeros(_JOINT_STATE % (ts[t], *row))
     elif topic == "/action":
-        act = ep.action.tolist()
-        for t in range(t_steps):
-            yield f'{{"timestamp":{ts[t]},"position":{act[t]!r}}}'.encode()
+        for t, row in enumerate(ep.action.tolist()):
+            yield _signed_zeros(_JOINT_COMMAND % (ts[t], *row))
     elif topic == "/labels":
         lab = ep.labels
         stage, level, slip, dom = (np.asarray(a).tolist() for a in (lab.stage, lab.intensity_level, lab.slip_risk, lab.dominant))
         inten, score, vis = lab.intensity.tolist(), lab.slip_score.tolist(), lab.visible.tolist()
         for t in range(t_steps):
-            yield (
-                f'{{"timestamp":{ts[t]},"stage":{stage[t]},"stage_name":"{STAGES[stage[t]]}","intensity":{inten[t]!r},'
-                f'"intensity_level":{level[t]},"intensity_level_name":"{INTENSITIES[level[t]]}","slip_risk":{slip[t]},'
-                f'"slip_risk_name":"{SLIP_RISKS[slip[t]]}","slip_score":{score[t]!r},"visible":{_dumps(vis[t])},'
-                f'"dominant":{dom[t]},"dominant_name":"{DOMINANT_MODALITIES[dom[t]]}"}}'
-            ).encode()
+            yield _signed_zeros(_LABELS % (ts[t], stage[t], STAGES[stage[t]], inten[t], level[t], INTENSITIES[level[t]], slip[t],
+                                           SLIP_RISKS[slip[t]], score[t], _dumps(vis[t]), dom[t], DOMINANT_MODALITIES[dom[t]]))
     elif topic == "/pad_wrench":
-        pw = ep.pad_wrench.tolist()
-        for t in range(t_steps):
-            yield f'{{"timestamp":{ts[t]},"left":{pw[t][0]!r},"right":{pw[t][1]!r}}}'.encode()
+        for t, row in enumerate(ep.pad_wrench.reshape(t_steps, 6).tolist()):
+            yield _signed_zeros(_PAD_WRENCH % (ts[t], *row))
     elif topic == "/perturbation":
-        wr, pert, rec = ep.perturbation.tolist(), ep.perturbed.tolist(), ep.recovery.tolist()
-        for t in range(t_steps):
-            o, h_ = wr[t]
-            yield (
-                f'{{"timestamp":{ts[t]},"object_force":{o[:3]!r},"object_torque":{o[3:]!r},'
-                f'"hand_force":{h_[:3]!r},"hand_torque":{h_[3:]!r},'
-                f'"perturbed":{_dumps(pert[t])},"recovery":{_dumps(rec[t])}}}'
-            ).encode()
+        pert, rec = ep.perturbed.tolist(), ep.recovery.tolist()
+        for t, row in enumerate(ep.perturbation.reshape(t_steps, 12).tolist()):
+            yield _signed_zeros(_PERTURBATION % (ts[t], *row, _JSON_BOOL[bool(pert[t])], _JSON_BOOL[bool(rec[t])]))
     elif topic == TCOT_TOPIC:
         for t in range(t_steps):
             yield f'{{"timestamp":{ts[t]},"level":2,"message":{_dumps(tcot[t])},"name":"tcot","file":"","line":0}}'.encode()
@@ -413,7 +425,10 @@ class _EpisodeWriter:
             uncompressed_size=len(content),
         )
         chunk_offset, chunk_length = self._record(chunk)
-        index_offset, index_length = self._record(MessageIndex(channel_id=channel_id, records=[(times[s], o) for s, o in zip(seqs, offsets)]))
+        index_offset, index_length = self.pos, 0
+        index = _message_index(channel_id, [times[s] for s in seqs], offsets)
+        self._emit(index)
+        index_length = len(index)
         self.chunk_indexes.append(
             ChunkIndex(
                 message_start_time=start_t,
@@ -475,6 +490,14 @@ class _EpisodeWriter:
 _MESSAGE_HEADER = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
 
 
+def _message_index(channel_id: int, times: Sequence[int], offsets: Sequence[int]) -> bytes:
+    """A MessageIndex record (opcode 0x07) in one struct.pack: the same bytes as mcap's MessageIndex.write
+    (tested), without its per-entry Python calls."""
+    n = len(times)
+    entries = [v for pair in zip(times, offsets) for v in pair]
+    return struct.pack(f"<BQHI{2 * n}Q", 0x07, 2 + 4 + 16 * n, channel_id, 16 * n, *entries)
+
+
 def write_episode(
     path: str | os.PathLike,
     episode: Episode,
@@ -482,7 +505,7 @@ def write_episode(
     *,
     tcot: Sequence[str] | None = None,
     compression: str = "zstd",
-    zstd_level: int = 3,
+    zstd_level: int = 1,  # level 3 saved 0.4-0.8% of a file's bytes for 1.5x the compression time (2026-12-17)
     chunk_size: int = 1 << 20,
     tactile_encoding: str = "float32le",
 ) -> Path:
