@@ -269,6 +269,11 @@ def _print_summary(s: dict) -> None:
         parts = ", ".join(f"{k} {100 * v / total:.1f}%" for k, v in lab[name].items())
         print(f"  {name:16s} {parts}")
     print(f"  perturbed steps {100 * lab['perturbed'] / total:.1f}%, recovery steps {100 * lab['recovery'] / total:.1f}%")
+    wall = s["seconds"]["wall"]
+    if wall > 0:
+        rate = s["steps"] / wall
+        print(f"  {rate:.0f} control steps/s = {rate * 60 / env_hz() / 3600:.3f} h of {env_hz()} Hz demonstration "
+              f"per minute (wall, first compile included)")
     print(f"  time: {s['seconds']}")
 
 

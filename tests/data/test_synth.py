@@ -84,7 +84,7 @@ def test_cli_writes_dataset(tmp_path, capsys):
     episode, meta = ds[0]
     assert meta.task == "insert_usb" and meta.scene_mjcf and "usb_plug" in meta.scene_mjcf
     printed = capsys.readouterr().out
-    assert "expert success clean" in printed and "stage" in printed
+    assert "expert success clean" in printed and "stage" in printed and "h of 30 Hz demonstration per minute" in printed
     with pytest.raises(SystemExit, match="--task"):
         cli.write_dataset(cli.parse_args(["--task", "wipe_board", "--episodes", "1", "--out", str(tmp_path)]),
                           fx.insert_program())
