@@ -103,7 +103,7 @@ def main(argv=None) -> int:
     p.add_argument("--pipeline-batches", type=int, default=0,
                    help="also run the synth CLI's own loop (`write_dataset`: double-buffered synthesis, writer pool, "
                         "index, norm stats) for this many batches and time it end to end")
-    p.add_argument("--tactile-encoding", default="float16le", choices=("float32le", "float16le"),
+    p.add_argument("--tactile-encoding", default="float16le", choices=tuple(mcap_io.TACTILE_ENCODINGS),
                    help="tactile encoding of the pipeline run and of the sequential figure")
     p.add_argument("--no-sensors", action="store_true", help="cameras and tactile off (physics + expert + labels)")
     p.add_argument("--env", action="append", default=[], metavar="KEY=VALUE")
@@ -149,7 +149,7 @@ def main(argv=None) -> int:
                          obs_spec=env.obs_spec) for i in range(n_write)]
     sub = jax.tree.map(lambda a: a[:n_write], host.batch)
     mcap = {}
-    for encoding in ("float32le", "float16le"):  # one process: the per-core cost of each tactile encoding
+    for encoding in mcap_io.TACTILE_ENCODINGS:  # one process: the per-core cost of each tactile encoding
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
             paths = mcap_io.write_episodes(tmp, sub, metas, tactile_encoding=encoding)

@@ -40,8 +40,8 @@ def parse_args(argv):
     p.add_argument("--workers", type=int, default=1,
                    help="processes writing MCAP files in parallel (JSON/base64 encoding is the bottleneck)")
     p.add_argument("--tactile-encoding", default="float32le", choices=("float32le", "float16le"),
-                   help="element type of the /tactile/* messages: float32le is bit-exact; float16le halves the files "
-                        "and the encoding work (rounding far below the gel's noise floor; docs/DATASET.md)")
+                   help="element type of the /tactile/* messages: float32le is bit-exact; float16le halves the gel fields' bytes "
+                        "and their compression time (rounding far below the gel's noise floor; docs/DATASET.md)")
     p.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
                    help="env override, e.g. --env camera.height=64 --env tactile=false (repeatable)")
     return p.parse_args(argv)
@@ -228,20 +228,14 @@ def write_dataset(args, program, pool=None) -> dict:
     return summary
 
 
-def _write_one(path, episode, meta, tactile_encoding="float32le"):
-    from unitac_jax.data import mcap_io
-
-    mcap_io.write_episode(path, episode, meta, tactile_encoding=tactile_encoding)
-    return str(path)
-
-
 def write_parallel(pool, out_dir, batch, metas, first: int, tactile_encoding: str = "float32le") -> list:
     """Submit each episode of a host batch to a process pool as its own MCAP file (numbered from `first`);
     returns the futures. The caller rebuilds index.json when all are done."""
     from unitac_jax.data import episode as ep_lib
     from unitac_jax.data import mcap_io
 
-    return [pool.submit(_write_one, Path(out_dir) / mcap_io.EPISODE_FILE.format(first + i), ep, meta, tactile_encoding)
+    return [pool.submit(mcap_io._write_one, (Path(out_dir) / mcap_io.EPISODE_FILE.format(first + i), ep, meta, None, "zstd",
+                                             tactile_encoding))
             for i, (ep, meta) in enumerate(zip(ep_lib.unstack_episodes(batch), metas))]
 
 

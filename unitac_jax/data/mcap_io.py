@@ -73,7 +73,7 @@ _FOOTER_SIZE = 1 + 8 + 8 + 8 + 4
 _DATA_END_SIZE = 1 + 8 + 4
 _DATA_END_OPCODE = 0x0F
 # Element types a /tactile/* message may carry. float16 halves a file (the gel fields are most of its bytes) and
-# the encoding work; its rounding (relative 2^-11, under 0.001 mm at the default 2 mm saturation) sits far below the
+# their compression time (the float32 -> float16 conversion costs a little more than it saves in base64); its rounding (relative 2^-11, under 0.001 mm at the default 2 mm saturation) sits far below the
 # gel model's 0.01 mm noise floor, but it is not bit-exact, so float32 stays the default.
 TACTILE_ENCODINGS = {"float32le": "<f4", "float16le": "<f2"}
 
@@ -425,10 +425,9 @@ class _EpisodeWriter:
             uncompressed_size=len(content),
         )
         chunk_offset, chunk_length = self._record(chunk)
-        index_offset, index_length = self.pos, 0
         index = _message_index(channel_id, [times[s] for s in seqs], offsets)
+        index_offset, index_length = self.pos, len(index)
         self._emit(index)
-        index_length = len(index)
         self.chunk_indexes.append(
             ChunkIndex(
                 message_start_time=start_t,
@@ -505,7 +504,7 @@ def write_episode(
     *,
     tcot: Sequence[str] | None = None,
     compression: str = "zstd",
-    zstd_level: int = 1,  # level 3 saved 0.4-0.8% of a file's bytes for 1.5x the compression time (2026-12-17)
+    zstd_level: int = 1,  # level 3 saved 0.3-0.8% of a file's bytes for 1.5x the compression time (2026-12-17)
     chunk_size: int = 1 << 20,
     tactile_encoding: str = "float32le",
 ) -> Path:
