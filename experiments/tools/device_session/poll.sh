@@ -4,6 +4,8 @@ LIMIT=${1:-560}; t0=$(date +%s)
 while [ ! -e /tmp/gpu/DONE ] && [ $(( $(date +%s) - t0 )) -lt "$LIMIT" ]; do
   sleep 30
   echo "--- $(( $(date +%s) - t0 )) s: $(tail -1 /tmp/gpu/driver.log)"
+  # results so far, so that a call cut off by the device budget still brings back the finished jobs
+  mkdir -p "$OUT/results" && cp -r /tmp/gpu/results/. "$OUT/results/" 2>/dev/null
 done
 echo "=== driver.log"; tail -40 /tmp/gpu/driver.log
 for f in /tmp/gpu/runs/*.log; do [ -e "$f" ] && { echo "=== $f"; grep -v "^\s*$" "$f" | tail -6; }; done
