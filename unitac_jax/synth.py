@@ -22,6 +22,7 @@ import json  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
 
 
 def parse_args(argv):
@@ -117,7 +118,7 @@ def write_dataset(args, program, pool=None) -> dict:
     import numpy as np
     from tqdm import tqdm
 
-    from unitac_jax.data import mcap_io, normstats
+    from unitac_jax.data import mcap_io, normstats, shared_batch
     from unitac_jax.data import synth as synth_lib
     from unitac_jax.data.episode import EpisodeMeta
 
@@ -154,56 +155,75 @@ def write_dataset(args, program, pool=None) -> dict:
 
     # Double-buffered: batch i+1 is dispatched before batch i is copied to the host, so the device computes
     # it while the host copies, summarises and hands batch i to the writers; at most two batches wait in
-    # the writer pool (each holds its host copy until written).
+    # the writer pool (each in a shared-memory file of `arena`, or as pickled copies, until written).
     in_flight = launch(0)
-    written: list[list] = []
-    while in_flight is not None:
-        first, which_all, device_out = in_flight
-        n = min(batch, args.episodes - first)
-        in_flight = launch(first + n) if first + n < args.episodes else None  # queued behind this batch
-        t0 = time.perf_counter()
-        out = synth_lib.to_host(device_out)  # the copy overlaps the next batch's compute
-        t_sim += time.perf_counter() - t0
-        del device_out
-        t1 = time.perf_counter()
-        host = jax.tree.map(lambda a: a[:n], out)
-        which = which_all[:n]
-        success = np.asarray(host.success)
-        for k, p in enumerate(profiles):
-            outcome[p][0] += int(success[which == k].sum())
-            outcome[p][1] += int((which == k).sum())
-        hist = merge_histograms(hist, label_histogram(host.batch))
-        acc.add_batch(host.batch)
-        if not args.no_mcap:
-            metas = [
-                EpisodeMeta(task=args.task, instruction=env.task.instruction, seed=int(host.episode_index[i]),
-                            success=bool(success[i]), expert_success=bool(success[i]),
-                            perturbation_profile=profiles[int(which[i])], obs_spec=env.obs_spec,
-                            scene_mjcf=scene_xml,
-                            extra={"source": "sim", "key_seed": str(args.seed), "expert": expert.name,
-                                   "ever_success": str(bool(host.ever_success[i])).lower(),
-                                   "domain_randomized": str(program.randomize).lower()})
-                for i in range(n)
-            ]
-            if pool is None:
-                mcap_io.write_episodes(out_dir, host.batch, metas, tactile_encoding=args.tactile_encoding)
-            else:
-                while len(written) >= 2:  # back-pressure: host memory holds at most two batches in the pool
-                    for f in written.pop(0):
-                        f.result()
-                written.append(write_parallel(pool, out_dir, host.batch, metas, first, args.tactile_encoding))
-        t_write += time.perf_counter() - t1
-        done += n
-        bar.update(n)
-    if pool is not None:
-        t1 = time.perf_counter()
-        for futures in written:
+    written: list[tuple] = []  # (futures, SharedBatch or None) of each batch the pool is writing
+    arena = shared_batch.SharedArena() if pool is not None else None  # reused /dev/shm files for the hand-over
+    handover = {"shared memory": 0, "pickled": 0}  # how batches reached the writer processes
+
+    def finish(entry) -> None:
+        futures, shared = entry
+        try:
             for f in futures:
                 f.result()
+        finally:
+            if shared is not None:
+                shared.close()
+
+    try:
+        while in_flight is not None:
+            first, which_all, device_out = in_flight
+            n = min(batch, args.episodes - first)
+            in_flight = launch(first + n) if first + n < args.episodes else None  # queued behind this batch
+            t0 = time.perf_counter()
+            out = synth_lib.to_host(device_out)  # the copy overlaps the next batch's compute
+            t_sim += time.perf_counter() - t0
+            del device_out
+            t1 = time.perf_counter()
+            host = jax.tree.map(lambda a: a[:n], out)
+            which = which_all[:n]
+            success = np.asarray(host.success)
+            for k, p in enumerate(profiles):
+                outcome[p][0] += int(success[which == k].sum())
+                outcome[p][1] += int((which == k).sum())
+            hist = merge_histograms(hist, label_histogram(host.batch))
+            acc.add_batch(host.batch)
+            if not args.no_mcap:
+                metas = [
+                    EpisodeMeta(task=args.task, instruction=env.task.instruction, seed=int(host.episode_index[i]),
+                                success=bool(success[i]), expert_success=bool(success[i]),
+                                perturbation_profile=profiles[int(which[i])], obs_spec=env.obs_spec,
+                                scene_mjcf=scene_xml,
+                                extra={"source": "sim", "key_seed": str(args.seed), "expert": expert.name,
+                                       "ever_success": str(bool(host.ever_success[i])).lower(),
+                                       "domain_randomized": str(program.randomize).lower()})
+                    for i in range(n)
+                ]
+                if pool is None:
+                    mcap_io.write_episodes(out_dir, host.batch, metas, tactile_encoding=args.tactile_encoding)
+                else:
+                    while len(written) >= 2:  # back-pressure: host memory holds at most two batches in the pool
+                        finish(written.pop(0))
+                    entry = write_parallel(pool, out_dir, host.batch, metas, first, args.tactile_encoding, arena)
+                    handover["shared memory" if entry[1] is not None else "pickled"] += 1
+                    written.append(entry)
+            t_write += time.perf_counter() - t1
+            done += n
+            bar.update(n)
+        if pool is not None:
+            t1 = time.perf_counter()
+            while written:
+                finish(written.pop(0))
+            mcap_io.Dataset.reindex(out_dir)
+            t_write += time.perf_counter() - t1
+    finally:
+        for _, shared in written:  # interrupted or failed: nothing stays behind in /dev/shm
+            if shared is not None:
+                shared.close()
         if own_pool:
-            pool.shutdown()
-        mcap_io.Dataset.reindex(out_dir)
-        t_write += time.perf_counter() - t1
+            pool.shutdown(cancel_futures=bool(written))
+        if arena is not None:
+            arena.close()
     bar.close()
     acc.finalize().save(out_dir / "norm_stats.json")
     steps = hist["steps"]
@@ -220,6 +240,8 @@ def write_dataset(args, program, pool=None) -> dict:
                     "dispatch + waiting for synthesis (incl. first compile, host copy)": round(t_sim, 2),
                     "labels, stats, mcap (incl. waiting for writers)": round(t_write, 2)},
         "tactile_encoding": None if args.no_mcap else args.tactile_encoding,
+        # batches handed to the writer processes through /dev/shm or pickled through the pool's pipe
+        "writer_handover": handover if pool is not None else None,
         "out": str(out_dir),
         "env": list(args.env),
     }
@@ -228,15 +250,39 @@ def write_dataset(args, program, pool=None) -> dict:
     return summary
 
 
-def write_parallel(pool, out_dir, batch, metas, first: int, tactile_encoding: str = "float32le") -> list:
-    """Submit each episode of a host batch to a process pool as its own MCAP file (numbered from `first`);
-    returns the futures. The caller rebuilds index.json when all are done."""
+def write_parallel(pool, out_dir, batch, metas, first: int, tactile_encoding: str = "float32le",
+                   arena: Any = None) -> tuple[list, Any]:
+    """Submit each episode of a host batch to a process pool as its own MCAP file (numbered from `first`).
+
+    Returns (futures, shared). With a `shared_batch.SharedArena` whose file system has room for the batch plus
+    a margin, the batch is copied once into one of its shared files and the jobs carry only references
+    (`shared` is that `SharedBatch`: close it once the futures are done, which gives the file back for the next
+    batch). Otherwise `shared` is None and each episode is pickled through the pool's pipe. The caller
+    rebuilds index.json when all are done."""
     from unitac_jax.data import episode as ep_lib
     from unitac_jax.data import mcap_io
+    from unitac_jax.data import shared_batch
 
-    return [pool.submit(mcap_io._write_one, (Path(out_dir) / mcap_io.EPISODE_FILE.format(first + i), ep, meta, None, "zstd",
-                                             tactile_encoding))
-            for i, (ep, meta) in enumerate(zip(ep_lib.unstack_episodes(batch), metas))]
+    shared = None
+    if arena is not None and (shared_batch.shm_free_bytes(arena.directory)
+                              >= arena.free_bytes_needed(shared_batch.nbytes(batch)) + SHM_MARGIN_BYTES):
+        shared = shared_batch.SharedBatch(batch, arena=arena)
+        episodes = shared.episodes()
+    else:
+        episodes = ep_lib.unstack_episodes(batch)
+    try:
+        futures = [pool.submit(mcap_io._write_one, (Path(out_dir) / mcap_io.EPISODE_FILE.format(first + i), ep, meta,
+                                                    None, "zstd", tactile_encoding))
+                   for i, (ep, meta) in enumerate(zip(episodes, metas))]
+    except BaseException:
+        if shared is not None:
+            shared.close()
+        raise
+    return futures, shared
+
+
+# Left free in /dev/shm beside a shared batch: tmpfs answers a write past its size with SIGBUS, not an error.
+SHM_MARGIN_BYTES = 1 << 30
 
 
 def main(argv=None) -> int:

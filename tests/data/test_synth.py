@@ -63,8 +63,9 @@ def test_mcap_round_trip_of_synthesised_episode(tmp_path):
     assert meta_back.perturbation_profile == "default"
 
 
-def test_cli_writes_dataset(tmp_path, capsys):
+def test_cli_writes_dataset(tmp_path, capsys, monkeypatch):
     from unitac_jax import synth as cli
+    from unitac_jax.data import shared_batch
 
     # The fixture's compiled program stands in for build_program (same task, 6 episodes a batch, a
     # clean/default mix), so the CLI's writing path runs without another MJX compile.
@@ -91,11 +92,19 @@ def test_cli_writes_dataset(tmp_path, capsys):
 
     # The writer-pool path (back-pressure over the double-buffered batches) with float16 gel fields writes
     # the same episodes; only the tactile fields are rounded, to float16.
-    pooled = tmp_path / "pooled"
+    # The batches reach the writers through a shared file (here in a tmp dir, whatever /dev/shm's size on
+    # the test machine), which is gone afterwards.
+    pooled, shm = tmp_path / "pooled", tmp_path / "shm"
+    shm.mkdir()
+    monkeypatch.setattr(shared_batch, "SHM_DIR", shm)
+    monkeypatch.setattr(cli, "SHM_MARGIN_BYTES", 0)
     args = cli.parse_args(["--task", "insert_usb", "--episodes", "8", "--batch", "6", "--out", str(pooled),
                            "--profile", "default", "--perturbed-fraction", "0.5", "--workers", "2",
                            "--tactile-encoding", "float16le"])
-    assert cli.write_dataset(args, fx.insert_program())["labels"] == summary["labels"]
+    pooled_summary = cli.write_dataset(args, fx.insert_program())
+    assert pooled_summary["labels"] == summary["labels"]
+    assert pooled_summary["writer_handover"] == {"shared memory": 2, "pickled": 0}
+    assert list(shm.iterdir()) == []
     ds16 = mcap_io.Dataset(pooled)
     assert [e.file for e in ds16.entries] == [e.file for e in ds.entries]
     for i in (0, 7):
@@ -106,24 +115,79 @@ def test_cli_writes_dataset(tmp_path, capsys):
             np.testing.assert_array_equal(ep_lib.get_field(b, name), want, err_msg=name)
 
 
-def test_parallel_mcap_writing_matches_serial(tmp_path):
+@pytest.mark.parametrize("handover", ["shared memory", "pickled"])
+def test_parallel_mcap_writing_matches_serial(tmp_path, monkeypatch, handover):
     import concurrent.futures
     import multiprocessing
 
+    from unitac_jax import synth as cli
+    from unitac_jax.data import shared_batch
     from unitac_jax.schema import ObsSpec
-    from unitac_jax.synth import write_parallel
 
     spec = ObsSpec(image_hw=(4, 4), tactile_hw=(3, 4))
     rng = np.random.default_rng(0)
-    episodes = [ep_lib.random_episode(rng, 5, spec) for _ in range(3)]
+    episodes = [ep_lib.random_episode(rng, t, spec) for t in (5, 3, 4)]  # padded to 5 in the batch
     batch = ep_lib.stack_episodes(episodes)
     metas = [ep_lib.EpisodeMeta(task="insert_usb", instruction="x", seed=i, success=True, expert_success=True,
                                 obs_spec=spec) for i in range(3)]
-    with concurrent.futures.ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
-        paths = [f.result() for f in write_parallel(pool, tmp_path, batch, metas, 0)]
-    ds = mcap_io.Dataset.reindex(tmp_path)
+    shm = tmp_path / "shm"
+    shm.mkdir()
+    # "pickled": the shared-memory file system has too little room for the batch plus the margin
+    monkeypatch.setattr(cli, "SHM_MARGIN_BYTES", 0 if handover == "shared memory" else 1 << 62)
+    out = tmp_path / "out"
+    with concurrent.futures.ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool, \
+            shared_batch.SharedArena(shm) as arena:
+        futures, shared = cli.write_parallel(pool, out, batch, metas, 0, arena=arena)
+        assert (shared is not None) == (handover == "shared memory")
+        paths = [f.result() for f in futures]
+        if shared is not None:
+            shared.close()
+    assert list(shm.iterdir()) == []
+    ds = mcap_io.Dataset.reindex(out)
     assert len(ds) == 3 and [p.split("/")[-1] for p in paths] == [e.file for e in ds.entries]
     for i, ep in enumerate(episodes):
         back, meta = ds[i]
         assert meta.seed == i
-        np.testing.assert_array_equal(back.tactile, ep.tactile)
+        for name, value in ep_lib.iter_fields(ep):
+            np.testing.assert_array_equal(ep_lib.get_field(back, name), value, err_msg=name)
+
+
+def test_shared_batch_gives_each_episode_cut_to_its_length_and_says_when_it_is_gone(tmp_path):
+    import pickle
+
+    from unitac_jax.data import shared_batch
+    from unitac_jax.schema import ObsSpec
+
+    spec = ObsSpec(image_hw=(4, 4), tactile_hw=(3, 4))
+    rng = np.random.default_rng(1)
+    batch = ep_lib.stack_episodes([ep_lib.random_episode(rng, t, spec) for t in (2, 6)])
+    with shared_batch.SharedBatch(batch, tmp_path) as shared:
+        refs = pickle.loads(pickle.dumps(shared.episodes()))  # what a worker receives
+        assert len(pickle.dumps(refs[1])) < 4096  # a reference, not the arrays
+        for i, ref in enumerate(refs):
+            want = ep_lib.unstack_one(batch, i)
+            got = ref.load()
+            for (path, a), (_, b) in zip(jax.tree_util.tree_leaves_with_path(want), jax.tree_util.tree_leaves_with_path(got)):
+                assert a.dtype == b.dtype, path
+                np.testing.assert_array_equal(b, a, err_msg=str(path))
+        assert shared_batch.nbytes(batch) >= sum(np.asarray(a).nbytes for a in jax.tree.leaves(batch.episodes))
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(FileNotFoundError, match="removed before episode 1 was read"):
+        refs[1].load()
+
+    # An arena hands the file of a written batch to the next one (its pages are already allocated), grows it
+    # for a bigger batch, and removes its files when closed.
+    bigger = ep_lib.stack_episodes([ep_lib.random_episode(rng, t, spec) for t in (7, 3, 5)])
+    with shared_batch.SharedArena(tmp_path) as arena:
+        first = shared_batch.SharedBatch(batch, arena=arena)
+        path = first.path
+        first.close()
+        assert [p.name for p in tmp_path.iterdir()] == [path.split("/")[-1]]  # given back, not removed
+        second = shared_batch.SharedBatch(bigger, arena=arena)
+        assert second.path == path and second.size >= shared_batch.nbytes(bigger)
+        for i, ref in enumerate(second.episodes()):
+            np.testing.assert_array_equal(ref.load().tactile, ep_lib.unstack_one(bigger, i).tactile)
+        assert arena.free_bytes_needed(1) > 0  # the one file is in use
+        second.close()
+        assert arena.free_bytes_needed(second.size) == 0
+    assert list(tmp_path.iterdir()) == []

@@ -1136,7 +1136,12 @@ def writer_pool(workers: int) -> Any:
 
 
 def _write_one(job: tuple) -> str:
+    """A pool job: the episode comes as arrays or as a `shared_batch.SharedEpisode` to read in place."""
+    from unitac_jax.data.shared_batch import SharedEpisode
+
     path, episode, meta, tcot, compression, tactile_encoding = job
+    if isinstance(episode, SharedEpisode):
+        episode = episode.load()
     return str(write_episode(path, episode, meta, tcot=tcot, compression=compression, tactile_encoding=tactile_encoding))
 
 
