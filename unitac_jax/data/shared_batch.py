@@ -7,7 +7,7 @@ synthesis CLI below the 18.5 k control steps/s that 100 h of demonstrations in 1
 copies the batch once into a file in /dev/shm (tmpfs: memory, not disk) and each job carries only a small
 `SharedEpisode` reference; the worker maps the file read-only and writes views of its episode. Files are
 reused batch after batch (`SharedArena`) because a fresh tmpfs page costs a fault and zeroing on first
-touch: 1.9-3.2 ms per episode warm against 9-12 ms for the first batch, on the same VM.
+touch: 2.4-3.2 ms per episode warm against 10-12 ms for the first batch, on the same VM.
 
 A batch's file goes back to its arena when the batch is written (`SharedBatch.close`), and `SharedArena.close`
 removes the files. A process killed hard leaves them behind; their names start with `unitac-synth-`.
