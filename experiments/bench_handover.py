@@ -3,8 +3,8 @@ against copied once into a reused shared-memory file (`unitac_jax.data.shared_ba
 
     python experiments/bench_handover.py --workers 2 --episodes 128 --steps 180 --reps 3 --out FILE.json
 
-A batch of random episodes of the default `ObsSpec` (what the synthesis CLI writes) is handed to a warm `mcap_io.writer_pool`; each worker reads every byte of its
-episode (a sum) and writes nothing, so only the hand-over is timed. Rep 0 of the shared path includes the
+A batch of random episodes of the default `ObsSpec` (what the synthesis CLI writes) is handed to a warm
+`mcap_io.writer_pool`; each worker reads every byte of its episode (a sum) and writes nothing, so only the hand-over is timed. Rep 0 of the shared path includes the
 first-touch cost of the arena's fresh tmpfs pages; later reps reuse them, as the CLI does from its second
 batch on.
 """
@@ -55,7 +55,7 @@ def main(argv=None) -> int:
         for rep in range(args.reps):
             for mode in ("pickled", "shared memory"):
                 t0 = time.perf_counter()
-                shared = shared_batch.SharedBatch(batch, arena=arena) if mode == "shared memory" else None
+                shared = shared_batch.SharedBatch(batch, arena) if mode == "shared memory" else None
                 episodes = shared.episodes() if shared is not None else ep_lib.unstack_episodes(batch)
                 t_prepare = time.perf_counter() - t0
                 sums = [f.result() for f in [pool.submit(read_all, (i, e)) for i, e in enumerate(episodes)]]

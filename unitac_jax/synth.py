@@ -217,12 +217,9 @@ def write_dataset(args, program, pool=None) -> dict:
             mcap_io.Dataset.reindex(out_dir)
             t_write += time.perf_counter() - t1
     finally:
-        for _, shared in written:  # interrupted or failed: nothing stays behind in /dev/shm
-            if shared is not None:
-                shared.close()
         if own_pool:
             pool.shutdown(cancel_futures=bool(written))
-        if arena is not None:
+        if arena is not None:  # also when interrupted or failed: nothing stays behind in /dev/shm
             arena.close()
     bar.close()
     acc.finalize().save(out_dir / "norm_stats.json")
@@ -266,7 +263,7 @@ def write_parallel(pool, out_dir, batch, metas, first: int, tactile_encoding: st
     shared = None
     if arena is not None and (shared_batch.shm_free_bytes(arena.directory)
                               >= arena.free_bytes_needed(shared_batch.nbytes(batch)) + SHM_MARGIN_BYTES):
-        shared = shared_batch.SharedBatch(batch, arena=arena)
+        shared = shared_batch.SharedBatch(batch, arena)
         episodes = shared.episodes()
     else:
         episodes = ep_lib.unstack_episodes(batch)

@@ -161,7 +161,7 @@ def test_shared_batch_gives_each_episode_cut_to_its_length_and_says_when_it_is_g
     spec = ObsSpec(image_hw=(4, 4), tactile_hw=(3, 4))
     rng = np.random.default_rng(1)
     batch = ep_lib.stack_episodes([ep_lib.random_episode(rng, t, spec) for t in (2, 6)])
-    with shared_batch.SharedBatch(batch, tmp_path) as shared:
+    with shared_batch.SharedArena(tmp_path) as arena, shared_batch.SharedBatch(batch, arena) as shared:
         refs = pickle.loads(pickle.dumps(shared.episodes()))  # what a worker receives
         assert len(pickle.dumps(refs[1])) < 4096  # a reference, not the arrays
         for i, ref in enumerate(refs):
@@ -179,11 +179,11 @@ def test_shared_batch_gives_each_episode_cut_to_its_length_and_says_when_it_is_g
     # for a bigger batch, and removes its files when closed.
     bigger = ep_lib.stack_episodes([ep_lib.random_episode(rng, t, spec) for t in (7, 3, 5)])
     with shared_batch.SharedArena(tmp_path) as arena:
-        first = shared_batch.SharedBatch(batch, arena=arena)
+        first = shared_batch.SharedBatch(batch, arena)
         path = first.path
         first.close()
         assert [p.name for p in tmp_path.iterdir()] == [path.split("/")[-1]]  # given back, not removed
-        second = shared_batch.SharedBatch(bigger, arena=arena)
+        second = shared_batch.SharedBatch(bigger, arena)
         assert second.path == path and second.size >= shared_batch.nbytes(bigger)
         for i, ref in enumerate(second.episodes()):
             np.testing.assert_array_equal(ref.load().tactile, ep_lib.unstack_one(bigger, i).tactile)

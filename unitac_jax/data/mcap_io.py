@@ -60,6 +60,7 @@ from mcap.stream_reader import StreamReader
 from unitac_jax import __version__
 from unitac_jax.data import episode as ep_lib
 from unitac_jax.data.episode import Episode, EpisodeBatch, EpisodeError, EpisodeMeta
+from unitac_jax.data.shared_batch import SharedEpisode
 from unitac_jax.data.tcot import render_tcot_episode
 from unitac_jax.schema import CAMERAS, DOMINANT_MODALITIES, INTENSITIES, PADS, SLIP_RISKS, STAGES, TACTILE_CHANNELS, ObsSpec
 
@@ -1137,8 +1138,6 @@ def writer_pool(workers: int) -> Any:
 
 def _write_one(job: tuple) -> str:
     """A pool job: the episode comes as arrays or as a `shared_batch.SharedEpisode` to read in place."""
-    from unitac_jax.data.shared_batch import SharedEpisode
-
     path, episode, meta, tcot, compression, tactile_encoding = job
     if isinstance(episode, SharedEpisode):
         episode = episode.load()

@@ -10,7 +10,7 @@ reused batch after batch (`SharedArena`) because a fresh tmpfs page costs a faul
 touch: 2.4-3.2 ms per episode warm against 10-12 ms for the first batch, on the same VM.
 
 A batch's file goes back to its arena when the batch is written (`SharedBatch.close`), and `SharedArena.close`
-removes the files. A process killed hard leaves them behind; their names start with `unitac-synth-`.
+removes the arena's files. A process killed hard leaves them behind; their names start with `unitac-synth-`.
 """
 from __future__ import annotations
 
@@ -85,9 +85,13 @@ class SharedEpisode:
         return self.ref.episode(self.index)
 
 
+def _aligned(n: int) -> int:
+    return -(-n // _ALIGN) * _ALIGN
+
+
 def nbytes(batch: EpisodeBatch) -> int:
     """Bytes a shared copy of `batch` takes (its arrays, aligned)."""
-    return sum(-(-np.asarray(a).nbytes // _ALIGN) * _ALIGN for a in jax.tree.leaves(batch.episodes))
+    return sum(_aligned(np.asarray(a).nbytes) for a in jax.tree.leaves(batch.episodes))
 
 
 def shm_free_bytes(directory: Path = SHM_DIR) -> int:
@@ -123,9 +127,10 @@ class SharedArena:
             s, p = fits[0]
             self._free.remove((p, s))
             return p, s
-        if self._free:
-            p, _ = max(self._free, key=lambda e: e[1])
-            self._free.remove((p, _))
+        if self._free:  # grow the largest free file rather than add one
+            largest = max(self._free, key=lambda e: e[1])
+            self._free.remove(largest)
+            p = largest[0]
         else:
             fd, p = tempfile.mkstemp(prefix=FILE_PREFIX, suffix=".bin", dir=self.directory)
             os.close(fd)
@@ -162,52 +167,36 @@ class SharedArena:
 
 
 class SharedBatch:
-    """One host batch in a shared file; `ref` (or `episodes()`) goes to the workers. `close()` removes the file,
-    or gives it back to its `arena` for the next batch; call it only once every worker has read its episode."""
+    """One host batch in a file of `arena`; `ref` (or `episodes()`) goes to the workers. `close()` gives the file
+    back to the arena for the next batch: call it only once every worker has read its episode."""
 
-    def __init__(self, batch: EpisodeBatch, directory: Path | None = None, arena: SharedArena | None = None):
+    def __init__(self, batch: EpisodeBatch, arena: SharedArena):
         leaves, treedef = jax.tree.flatten(batch.episodes)
         leaves = [np.asarray(a) for a in leaves]
         layout, offset = [], 0
         for a in leaves:
             layout.append((offset, tuple(a.shape), a.dtype.str))
-            offset += -(-a.nbytes // _ALIGN) * _ALIGN
-        size = max(offset, 1)
+            offset += _aligned(a.nbytes)
         self.arena = arena
-        if arena is not None:
-            path, self.size = arena.take(size)
-        else:
-            fd, path = tempfile.mkstemp(prefix=FILE_PREFIX, suffix=".bin", dir=SHM_DIR if directory is None else directory)
-            os.close(fd)
-            os.truncate(path, size)
-            self.size = size
-        self.path = path
+        self.path, self.size = arena.take(max(offset, 1))
         try:
-            buf = arena.buffer(path, self.size) if arena is not None else np.memmap(path, mode="r+", dtype=np.uint8, shape=(size,))
+            buf = arena.buffer(self.path, self.size)
             for (off, shape, dtype), a in zip(layout, leaves):
                 if a.size:
                     np.ndarray(shape, np.dtype(dtype), buffer=buf, offset=off)[...] = a
-            del buf
         except BaseException:
             self.close()
             raise
-        self.ref = SharedBatchRef(path=path, treedef=treedef, layout=tuple(layout),
+        self.ref = SharedBatchRef(path=self.path, treedef=treedef, layout=tuple(layout),
                                   lengths=tuple(int(n) for n in np.asarray(batch.length)))
 
     def episodes(self) -> list[SharedEpisode]:
         return [SharedEpisode(self.ref, i) for i in range(len(self.ref.lengths))]
 
     def close(self) -> None:
-        if self.path is None:
-            return
-        if self.arena is not None:
+        if self.path is not None:
             self.arena.give_back(self.path, self.size)
-        else:
-            try:
-                os.remove(self.path)
-            except FileNotFoundError:
-                pass
-        self.path = None
+            self.path = None
 
     def __enter__(self):
         return self
