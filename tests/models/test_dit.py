@@ -76,6 +76,23 @@ def test_dit_rejects_mismatched_shapes(toy_model_and_init):
         model.apply(params, x, jnp.ones(1), jnp.ones((1, 2, TOY.latent_dim)), jnp.ones((1, 2, TOY.context_dim)))
 
 
+def test_dit_remat_and_attention_blocks_change_memory_not_results(toy_model_and_init, monkeypatch):
+    """The paper preset recomputes blocks and blocks its joint attention: same params, same loss and grads."""
+    model, params = toy_model_and_init
+    params = jax.tree_util.tree_map(lambda p: p + 0.05 * jax.random.normal(jax.random.key(2), p.shape), params)
+    x, coarse, ctx = _toy_batch(jax.random.key(5), 2)
+
+    def loss_and_grads(m):
+        return jax.value_and_grad(lambda p: dit.fine_loss(m, p, jax.random.key(3), x, coarse, ctx))(params)
+
+    ref_loss, ref_grads = loss_and_grads(model)
+    monkeypatch.setattr("unitac_jax.models.layers.ATTENTION_BLOCK_SCORES", 16)  # 8 tokens: blocks of 2 rows
+    loss, grads = loss_and_grads(FineDiT(dataclasses.replace(TOY, remat=True)))
+    np.testing.assert_allclose(loss, ref_loss, rtol=1e-6)
+    for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(ref_grads)):
+        np.testing.assert_allclose(a, b, atol=1e-6)
+
+
 @pytest.fixture(scope="module")
 def trained_toy_dit(toy_model_and_init):
     model, params = toy_model_and_init

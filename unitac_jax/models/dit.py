@@ -36,6 +36,9 @@ class DiTConfig:
     horizon: int = 12  # K: the most future steps the positional table covers
     context_dim: int = 256  # width of the context tokens (the backbone's width)
     compute_dtype: str = "float32"
+    # Recompute each block in the backward pass.  At paper size a block's activations over K*P = 7200 tokens are
+    # hundreds of MB per sample, and the 8 blocks' residuals set the stage-1 step's memory.
+    remat: bool = False
 
     def __post_init__(self):
         if self.width % self.num_heads:
@@ -46,7 +49,7 @@ DIT_PRESETS: dict[str, DiTConfig] = {
     "tiny": DiTConfig(depth=2, width=32, num_heads=2, num_patches=24, horizon=4, context_dim=32),
     "small": DiTConfig(depth=4, width=128, num_heads=4, num_patches=96, horizon=12, context_dim=256),
     # paper: 8 blocks; DiT-S width; 2 pads x 300 patches of the paper VMAE; context at pi0.5 width
-    "paper": DiTConfig(depth=8, width=384, num_heads=6, num_patches=600, horizon=12, context_dim=2048),
+    "paper": DiTConfig(depth=8, width=384, num_heads=6, num_patches=600, horizon=12, context_dim=2048, remat=True),
 }
 
 
@@ -113,8 +116,9 @@ class FineDiT(nn.Module):
         cond = cond + MLP(d, out=d, activation=nn.silu, dtype=dtype, name="coarse_embed")(coarse.astype(dtype))
         ctx = LayerNorm(dtype=dtype, name="context_norm")(context.astype(dtype))
         ctx = nn.Dense(d, dtype=dtype, name="context_proj")(ctx)
+        block = nn.remat(AdaLNZeroBlock) if cfg.remat else AdaLNZeroBlock
         for i in range(cfg.depth):
-            x = AdaLNZeroBlock(cfg.num_heads, cfg.mlp_ratio, dtype=dtype, name=f"block_{i}")(x, cond, ctx, context_mask)
+            x = block(cfg.num_heads, cfg.mlp_ratio, dtype=dtype, name=f"block_{i}")(x, cond, ctx, context_mask)
         shift, scale = jnp.split(
             nn.Dense(2 * d, dtype=dtype, kernel_init=nn.initializers.zeros, name="final_adaLN")(nn.silu(cond)), 2, -1
         )

@@ -81,14 +81,56 @@ class MLP(nn.Module):
         return nn.Dense(out, dtype=self.dtype, kernel_init=kernel_init, name="fc2")(h)
 
 
-def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None) -> jax.Array:
-    """q [B,Tq,H,d], k/v [B,Tk,H,d], mask broadcastable to [B,H,Tq,Tk] (True = may attend); softmax in fp32."""
+# Above this many query x key scores per (batch, head), attention runs over blocks of queries, each block
+# rematerialised in the backward pass: the paper DiT's joint attention over K*P = 12 * 600 tokens would otherwise
+# keep 7200^2 fp32 scores per head and block for the backward pass (about 32 GiB per sample over 8 blocks; see
+# experiments/results/probe_memory_paper_cpu_2026-12-17.md).  Every query row still sees all keys, so the
+# result is the same softmax, only computed a block of rows at a time.
+ATTENTION_BLOCK_SCORES = 1 << 21
+
+
+def _attend(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None) -> jax.Array:
     scale = 1.0 / math.sqrt(q.shape[-1])
     logits = jnp.einsum("bqhd,bkhd->bhqk", q, k).astype(jnp.float32) * scale
     if mask is not None:
         logits = jnp.where(mask, logits, _NEG_INF)
     weights = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
     return jnp.einsum("bhqk,bkhd->bqhd", weights, v)
+
+
+def query_block_size(tq: int, tk: int, max_scores: int | None = None) -> int:
+    """Rows per query block so that one block holds at most `max_scores` (default ATTENTION_BLOCK_SCORES)
+    scores per head; tq if all fit."""
+    max_scores = ATTENTION_BLOCK_SCORES if max_scores is None else max_scores
+    if tq * tk <= max_scores:
+        return tq
+    return max(1, min(tq, max_scores // tk))
+
+
+def dot_product_attention(
+    q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None, q_block: int | None = None
+) -> jax.Array:
+    """q [B,Tq,H,d], k/v [B,Tk,H,d], mask broadcastable to [B,H,Tq,Tk] (True = may attend); softmax in fp32.
+
+    Long attention runs `q_block` query rows at a time (default: `query_block_size`), each block recomputed
+    in the backward pass, so memory grows with q_block * Tk instead of Tq * Tk."""
+    b, tq, h, d = q.shape
+    q_block = query_block_size(tq, k.shape[1]) if q_block is None else min(q_block, tq)
+    if q_block >= tq:
+        return _attend(q, k, v, mask)
+    pad = -tq % q_block
+    n = (tq + pad) // q_block
+    blocks = jnp.pad(q, ((0, 0), (0, pad), (0, 0), (0, 0))).reshape(b, n, q_block, h, d).swapaxes(0, 1)
+    per_row_mask = mask is not None and mask.ndim == 4 and mask.shape[-2] > 1
+    if per_row_mask:
+        m = jnp.pad(mask, ((0, 0), (0, 0), (0, pad), (0, 0)), constant_values=True)
+        m = m.reshape(m.shape[0], m.shape[1], n, q_block, m.shape[-1]).transpose(2, 0, 1, 3, 4)
+        attend = jax.checkpoint(lambda xs: _attend(xs[0], k, v, xs[1]), prevent_cse=False)
+        out = jax.lax.map(attend, (blocks, m))
+    else:
+        attend = jax.checkpoint(lambda qb: _attend(qb, k, v, mask), prevent_cse=False)
+        out = jax.lax.map(attend, blocks)
+    return out.swapaxes(0, 1).reshape(b, n * q_block, h, d)[:, :tq]
 
 
 class Attention(nn.Module):

@@ -1,0 +1,93 @@
+"""Where a stage-1 training step's memory goes: compile (never run) jit(value_and_grad(stage1_loss)) with
+abstract parameters and batch, and read XLA's `memory_analysis()` of the compiled program.
+
+    python experiments/probe_memory.py --size paper --batch 2 --variants vision_only,abl_tcot,abl_coarse,unitac \
+        --out experiments/results/probe_memory_paper_cpu.json
+
+Nothing is allocated beyond what the compiler itself needs, so paper size can be probed on a laptop.  The
+ablation ladder switches one component on at a time (vision-only backbone → + tactile tokens and T-CoT head →
++ coarse predictor and the VMAE over the future fields → + fine DiT = the full model), so the differences
+between rows attribute the step's temporary memory to the components.  `--mode forward` compiles the loss
+alone (no backward).  The figures are the compiling backend's: XLA:CPU and XLA:GPU fuse, schedule and
+rematerialise differently, so compare rows of one backend only, and treat CPU rows as an attribution, not as a
+GPU memory prediction.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from unitac_jax._xla import configure_cpu_flags  # noqa: E402
+
+configure_cpu_flags()
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from unitac_jax.models.unitac import UniTacVLA, abstract_params, dummy_batch  # noqa: E402
+from unitac_jax.models.variants import make_variant  # noqa: E402
+
+GIB = 1024**3
+
+
+def _bytes(tree) -> int:
+    return int(sum(np.prod(x.shape) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(tree)))
+
+
+def probe(variant: str, size: str, batch: int, mode: str) -> dict:
+    cfg = make_variant(variant, size)
+    model = UniTacVLA(cfg)
+    params = abstract_params(cfg)
+    abstract_batch = jax.eval_shape(lambda: dummy_batch(cfg, batch))
+    key = jax.ShapeDtypeStruct((2,), np.uint32)
+
+    def loss(p, b, k):
+        return model.apply(p, b, k, method=UniTacVLA.stage1_loss)
+
+    fn = jax.value_and_grad(loss, has_aux=True) if mode == "grad" else loss
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(params, abstract_batch, key).compile()
+    compile_s = time.perf_counter() - t0
+    mem = compiled.memory_analysis()
+    row = {"variant": variant, "size": size, "batch": batch, "mode": mode, "backend": jax.default_backend(),
+           "device_kind": jax.devices()[0].device_kind, "compile_s": round(compile_s, 1),
+           "param_bytes": _bytes(params), "batch_bytes": _bytes(abstract_batch)}
+    for name in ("temp_size_in_bytes", "argument_size_in_bytes", "output_size_in_bytes", "alias_size_in_bytes",
+                 "generated_code_size_in_bytes"):
+        row[name] = int(getattr(mem, name, -1)) if mem is not None else None
+    if mem is not None:
+        row["temp_gib"] = round(row["temp_size_in_bytes"] / GIB, 3)
+        row["total_gib"] = round((row["temp_size_in_bytes"] + row["argument_size_in_bytes"]
+                                  + row["output_size_in_bytes"] - row["alias_size_in_bytes"]) / GIB, 3)
+    return row
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--size", default="paper")
+    ap.add_argument("--batch", type=int, default=2)
+    ap.add_argument("--variants", default="vision_only,abl_tcot,abl_coarse,unitac")
+    ap.add_argument("--mode", choices=("grad", "forward"), default="grad")
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args(argv)
+    rows = []
+    for v in a.variants.split(","):
+        row = probe(v, a.size, a.batch, a.mode)
+        rows.append(row)
+        print(json.dumps({k: row[k] for k in ("variant", "batch", "mode", "compile_s", "temp_gib", "total_gib")
+                          if k in row}), flush=True)
+        if a.out:  # after every row, so an interrupted probe keeps what it compiled
+            os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+            with open(a.out, "w") as f:
+                json.dump({"command": " ".join(sys.argv), "jax": jax.__version__, "rows": rows}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,58 @@
+"""Query-blocked attention (layers.dot_product_attention): the same values and gradients as one-shot
+attention, with every mask shape the models pass, and a backward pass whose memory no longer holds Tq x Tk
+scores (which is why the paper DiT, 7200 tokens of joint attention, needs it)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from unitac_jax.models import layers
+
+
+def _qkv(tq=37, tk=29, b=2, h=3, d=8):
+    k = jax.random.split(jax.random.key(0), 4)
+    q = jax.random.normal(k[0], (b, tq, h, d))
+    kk = jax.random.normal(k[1], (b, tk, h, d))
+    v = jax.random.normal(k[2], (b, tk, h, d))
+    mask = jax.random.bernoulli(k[3], 0.7, (b, 1, tq, tk)).at[..., 0].set(True)
+    return q, kk, v, mask
+
+
+@pytest.mark.parametrize("mask_kind", ["none", "per_row", "per_key"])
+def test_blocked_attention_matches_one_shot_values_and_gradients(mask_kind):
+    q, k, v, mask = _qkv()
+    mask = {"none": None, "per_row": mask, "per_key": mask[:, :, :1]}[mask_kind]
+
+    def loss(q, k, v, q_block):
+        return jnp.sum(jnp.sin(layers.dot_product_attention(q, k, v, mask, q_block)))
+
+    full = layers.dot_product_attention(q, k, v, mask, q_block=q.shape[1])
+    blocked = layers.dot_product_attention(q, k, v, mask, q_block=8)  # 37 rows: 4 full blocks + a padded one
+    np.testing.assert_allclose(blocked, full, atol=1e-6)
+    g_full = jax.grad(loss, (0, 1, 2))(q, k, v, q.shape[1])
+    g_blocked = jax.grad(loss, (0, 1, 2))(q, k, v, 8)
+    for a, b in zip(g_blocked, g_full):
+        np.testing.assert_allclose(a, b, atol=1e-5)
+
+
+def test_query_block_size_keeps_scores_under_the_cap():
+    assert layers.query_block_size(300, 300) == 300  # the paper VMAE (301 tokens) stays one shot
+    bq = layers.query_block_size(7200, 7200)  # the paper DiT
+    assert bq * 7200 <= layers.ATTENTION_BLOCK_SCORES < (bq + 1) * 7200
+
+
+def test_blocked_attention_backward_memory_does_not_hold_all_scores():
+    tq = tk = 2048
+    b, h, d = 1, 4, 16
+    shapes = [jax.ShapeDtypeStruct((b, t, h, d), jnp.float32) for t in (tq, tk, tk)]
+    scores_bytes = b * h * tq * tk * 4  # one fp32 score tensor: 64 MiB
+
+    def temp_bytes(q_block):
+        fn = jax.grad(lambda q, k, v: jnp.sum(layers.dot_product_attention(q, k, v, None, q_block) ** 2), (0, 1, 2))
+        return jax.jit(fn).lower(*shapes).compile().memory_analysis().temp_size_in_bytes
+
+    one_shot, blocked = temp_bytes(tq), temp_bytes(256)
+    assert one_shot >= scores_bytes  # the one-shot backward keeps at least one full score tensor
+    # blocked: a few 256-row blocks of scores in flight (8 MiB each), never the whole tensor
+    assert blocked < scores_bytes and 4 * blocked < one_shot, (blocked, one_shot)
