@@ -161,11 +161,18 @@ def write_dataset(args, program, pool=None) -> dict:
     arena = shared_batch.SharedArena() if pool is not None else None  # reused /dev/shm files for the hand-over
     handover = {"shared memory": 0, "pickled": 0}  # how batches reached the writer processes
 
+    # The writers compute the tactile statistics of the episodes they write (every gel pixel: most of the
+    # parent's per-episode work otherwise); the parent merges them in episode order, so the result does not
+    # depend on which worker wrote what.
+    worker_stats = ("tactile",) if pool is not None and not args.no_mcap else ()
+
     def finish(entry) -> None:
         futures, shared = entry
         try:
             for f in futures:
-                f.result()
+                _, stats = f.result()
+                for name, field_stats in stats.items():
+                    acc.add_field_stats(name, field_stats)
         finally:
             if shared is not None:
                 shared.close()
@@ -187,7 +194,7 @@ def write_dataset(args, program, pool=None) -> dict:
                 outcome[p][0] += int(success[which == k].sum())
                 outcome[p][1] += int((which == k).sum())
             hist = merge_histograms(hist, label_histogram(host.batch))
-            acc.add_batch(host.batch)
+            acc.add_batch(host.batch, skip=worker_stats)
             if not args.no_mcap:
                 metas = [
                     EpisodeMeta(task=args.task, instruction=env.task.instruction, seed=int(host.episode_index[i]),
@@ -204,7 +211,8 @@ def write_dataset(args, program, pool=None) -> dict:
                 else:
                     while len(written) >= 2:  # back-pressure: host memory holds at most two batches in the pool
                         finish(written.pop(0))
-                    entry = write_parallel(pool, out_dir, host.batch, metas, first, args.tactile_encoding, arena)
+                    entry = write_parallel(pool, out_dir, host.batch, metas, first, args.tactile_encoding, arena,
+                                           stats_fields=worker_stats)
                     handover["shared memory" if entry[1] is not None else "pickled"] += 1
                     written.append(entry)
             t_write += time.perf_counter() - t1
@@ -248,8 +256,9 @@ def write_dataset(args, program, pool=None) -> dict:
 
 
 def write_parallel(pool, out_dir, batch, metas, first: int, tactile_encoding: str = "float32le",
-                   arena: Any = None) -> tuple[list, Any]:
+                   arena: Any = None, stats_fields: tuple[str, ...] = ()) -> tuple[list, Any]:
     """Submit each episode of a host batch to a process pool as its own MCAP file (numbered from `first`).
+    Each future gives (path, {field: normstats.RunningStats}) for the fields in `stats_fields`.
 
     Returns (futures, shared). With a `shared_batch.SharedArena` whose file system has room for the batch plus
     a margin, the batch is copied once into one of its shared files and the jobs carry only references
@@ -268,8 +277,9 @@ def write_parallel(pool, out_dir, batch, metas, first: int, tactile_encoding: st
     else:
         episodes = ep_lib.unstack_episodes(batch)
     try:
-        futures = [pool.submit(mcap_io._write_one, (Path(out_dir) / mcap_io.EPISODE_FILE.format(first + i), ep, meta,
-                                                    None, "zstd", tactile_encoding))
+        futures = [pool.submit(mcap_io._write_one_with_stats, (Path(out_dir) / mcap_io.EPISODE_FILE.format(first + i),
+                                                               ep, meta, None, "zstd", tactile_encoding,
+                                                               tuple(stats_fields)))
                    for i, (ep, meta) in enumerate(zip(episodes, metas))]
     except BaseException:
         if shared is not None:

@@ -105,6 +105,16 @@ def test_cli_writes_dataset(tmp_path, capsys, monkeypatch):
     assert pooled_summary["labels"] == summary["labels"]
     assert pooled_summary["writer_handover"] == {"shared memory": 2, "pickled": 0}
     assert list(shm.iterdir()) == []
+    # The writers computed the tactile statistics (from the float32 fields, before float16 encoding): the same
+    # histogram quantiles, and moments to float64 rounding, as the parent's own pass.
+    pooled_stats = json.loads((pooled / "norm_stats.json").read_text())
+    assert pooled_stats["num_episodes"] == stats["num_episodes"] and pooled_stats["num_steps"] == stats["num_steps"]
+    for field in ("tactile", "proprio", "action"):
+        for key in ("q01", "q99", "min", "max", "quantile_bin_width"):
+            assert pooled_stats["fields"][field][key] == stats["fields"][field][key], (field, key)
+        for key in ("mean", "std"):
+            np.testing.assert_allclose(pooled_stats["fields"][field][key], stats["fields"][field][key], rtol=1e-12,
+                                       atol=1e-15, err_msg=f"{field} {key}")
     ds16 = mcap_io.Dataset(pooled)
     assert [e.file for e in ds16.entries] == [e.file for e in ds.entries]
     for i in (0, 7):
@@ -137,15 +147,20 @@ def test_parallel_mcap_writing_matches_serial(tmp_path, monkeypatch, handover):
     out = tmp_path / "out"
     with concurrent.futures.ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool, \
             shared_batch.SharedArena(shm) as arena:
-        futures, shared = cli.write_parallel(pool, out, batch, metas, 0, arena=arena)
+        futures, shared = cli.write_parallel(pool, out, batch, metas, 0, arena=arena, stats_fields=("tactile",))
         assert (shared is not None) == (handover == "shared memory")
-        paths = [f.result() for f in futures]
+        paths, stats = zip(*[f.result() for f in futures])
         if shared is not None:
             shared.close()
     assert list(shm.iterdir()) == []
     ds = mcap_io.Dataset.reindex(out)
     assert len(ds) == 3 and [p.split("/")[-1] for p in paths] == [e.file for e in ds.entries]
+    from unitac_jax.data import normstats
+
     for i, ep in enumerate(episodes):
+        own = normstats.field_running_stats(ep, "tactile")  # each worker's stats cover its episode's valid steps
+        np.testing.assert_array_equal(stats[i]["tactile"].counts, own.counts)
+        np.testing.assert_array_equal(stats[i]["tactile"].mean, own.mean)
         back, meta = ds[i]
         assert meta.seed == i
         for name, value in ep_lib.iter_fields(ep):

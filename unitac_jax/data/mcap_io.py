@@ -1144,6 +1144,20 @@ def _write_one(job: tuple) -> str:
     return str(write_episode(path, episode, meta, tcot=tcot, compression=compression, tactile_encoding=tactile_encoding))
 
 
+def _write_one_with_stats(job: tuple) -> tuple[str, dict]:
+    """A pool job that writes the episode and returns (path, {field: RunningStats}) of the fields `job[6]`
+    names, computed from the arrays in hand: the tactile statistics cover every gel pixel (about 14 ms per
+    180-step episode on one core), too much for the parent to do for every episode at synthesis rates."""
+    from unitac_jax.data.normstats import field_running_stats
+
+    path, episode, meta, tcot, compression, tactile_encoding, stats_fields = job
+    if isinstance(episode, SharedEpisode):
+        episode = episode.load()
+    stats = {name: field_running_stats(episode, name) for name in stats_fields}
+    return str(write_episode(path, episode, meta, tcot=tcot, compression=compression,
+                             tactile_encoding=tactile_encoding)), stats
+
+
 def write_episodes(
     directory: str | os.PathLike,
     batch: EpisodeBatch | Sequence[Episode],

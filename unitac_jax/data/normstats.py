@@ -311,9 +311,13 @@ class NormStatsAccumulator:
         self.num_episodes = 0
         self.num_steps = 0
 
-    def add_episode(self, episode: Episode) -> "NormStatsAccumulator":
+    def add_episode(self, episode: Episode, skip: Iterable[str] = ()) -> "NormStatsAccumulator":
+        """Add one episode's valid steps. Fields in `skip` are left for `add_field_stats` (their statistics
+        computed elsewhere, e.g. the tactile ones by the MCAP writer processes); the episode still counts."""
         ep = ep_lib.to_numpy(episode)
         for name in FIELD_DIMS:
+            if name in skip:
+                continue
             value = getattr(ep, name)
             if value is None:
                 raise NormStatsError(f"episode has no {name!r}; read it with every topic (or at least its topic)")
@@ -327,9 +331,20 @@ class NormStatsAccumulator:
         self.num_steps += ep_lib.num_steps(ep)
         return self
 
-    def add_batch(self, batch: EpisodeBatch) -> "NormStatsAccumulator":
+    def add_batch(self, batch: EpisodeBatch, skip: Iterable[str] = ()) -> "NormStatsAccumulator":
         for episode in ep_lib.unstack_episodes(batch):  # only valid steps count
-            self.add_episode(episode)
+            self.add_episode(episode, skip)
+        return self
+
+    def add_field_stats(self, name: str, stats: "RunningStats") -> "NormStatsAccumulator":
+        """Merge statistics of one field computed elsewhere (see `field_running_stats`); exact for the
+        histogram, to float64 rounding for the moments."""
+        if name not in self.stats:
+            raise NormStatsError(f"no field {name!r}; fields are {sorted(self.stats)}")
+        if stats.dim != self.stats[name].dim or stats.bins != self.bins:
+            raise NormStatsError(f"{name}: statistics of dim {stats.dim} with {stats.bins} bins, expected dim "
+                                 f"{self.stats[name].dim} with {self.bins}")
+        self.stats[name] = self.stats[name].merge(stats)
         return self
 
     def merge(self, other: "NormStatsAccumulator") -> "NormStatsAccumulator":
@@ -351,6 +366,15 @@ class NormStatsAccumulator:
             num_steps=self.num_steps,
             action_horizon=self.action_horizon or 0,
         )
+
+
+def field_running_stats(episode: Episode, name: str, bins: int = 2048) -> RunningStats:
+    """One field's RunningStats over an episode's steps, as `NormStatsAccumulator.add_episode` computes it:
+    for work done in other processes and merged with `add_field_stats`."""
+    value = getattr(ep_lib.to_numpy(episode), name)
+    if value is None:
+        raise NormStatsError(f"episode has no {name!r}")
+    return RunningStats(FIELD_DIMS[name], bins).update(np.asarray(value).reshape(-1, FIELD_DIMS[name]), where=name)
 
 
 def compute_norm_stats(episodes: Iterable[Any], bins: int = 2048, action_horizon: int | None = None) -> NormStats:
