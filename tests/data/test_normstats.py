@@ -55,6 +55,29 @@ def test_stats_match_numpy_on_the_concatenated_dataset():
         assert (s.quantile_bin_width <= 4 * (s.max - s.min) / 2048).all()
 
 
+def test_field_stats_computed_elsewhere_merge_like_one_pass():
+    """The synthesis CLI's writers return each episode's tactile RunningStats; the parent adds the rest."""
+    from unitac_jax.data.normstats import NormStatsError, RunningStats, field_running_stats
+
+    episodes = scaled_episodes()
+    one = NormStatsAccumulator()
+    split = NormStatsAccumulator()
+    for e in episodes:
+        one.add_episode(e)
+        split.add_episode(e, skip=("tactile",))
+    assert split.stats["tactile"].count == 0 and split.num_steps == one.num_steps
+    for e in episodes:
+        split.add_field_stats("tactile", field_running_stats(e, "tactile"))
+    f1, f2 = one.finalize(), split.finalize()
+    for key in ("q01", "q99", "min", "max", "quantile_bin_width"):
+        np.testing.assert_array_equal(getattr(f1["tactile"], key), getattr(f2["tactile"], key))
+    np.testing.assert_allclose(f1["tactile"].std, f2["tactile"].std, rtol=1e-12)
+    with pytest.raises(NormStatsError, match="dim 8 with 2048 bins, expected dim 3"):
+        split.add_field_stats("tactile", RunningStats(8))
+    with pytest.raises(NormStatsError, match="no field 'images'"):
+        split.add_field_stats("images", RunningStats(3))
+
+
 def test_merging_batches_equals_one_pass():
     episodes = scaled_episodes()
     one = NormStatsAccumulator()
