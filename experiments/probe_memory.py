@@ -57,7 +57,7 @@ def _bytes(tree) -> int:
     return int(sum(np.prod(x.shape) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(tree)))
 
 
-def probe(variant: str, size: str, batch: int, mode: str, fsdp: int = 1) -> dict:
+def probe(variant: str, size: str, batch: int, mode: str, fsdp: int = 1, donate: bool = True) -> dict:
     """mode: "forward" (the loss), "grad" (loss and gradients) or "train" (a whole AdamW step, parameters
     and moments donated, as the trainer runs it). fsdp > 1 shards parameters (and moments) over that many
     devices (`training.mesh.param_shardings`) and the batch over all; the figures are then per device."""
@@ -80,7 +80,7 @@ def probe(variant: str, size: str, batch: int, mode: str, fsdp: int = 1) -> dict
 
     args = (params, abstract_batch, key) if mode != "train" else (params, opt_state, abstract_batch, key)
     fn = {"forward": loss, "grad": jax.value_and_grad(loss, has_aux=True), "train": train}[mode]
-    jit_kw = {"donate_argnums": (0, 1)} if mode == "train" else {}
+    jit_kw = {"donate_argnums": (0, 1)} if mode == "train" and donate else {}
     if fsdp > 1:
         mesh = mesh_lib.make_mesh(fsdp, jax.devices()[:fsdp])
         p_sh = mesh_lib.param_shardings(params, mesh)
@@ -98,7 +98,8 @@ def probe(variant: str, size: str, batch: int, mode: str, fsdp: int = 1) -> dict
     row = {"variant": variant, "size": size, "batch": batch, "mode": mode, "fsdp": fsdp,
            "backend": jax.default_backend(), "device_kind": jax.devices()[0].device_kind,
            "compile_s": round(compile_s, 1), "param_bytes": _bytes(params), "batch_bytes": _bytes(abstract_batch),
-           "optimizer_state_bytes": _bytes(opt_state) if mode == "train" else 0}
+           "optimizer_state_bytes": _bytes(opt_state) if mode == "train" else 0,
+           "donated": mode == "train" and donate}
     for name in ("temp_size_in_bytes", "argument_size_in_bytes", "output_size_in_bytes", "alias_size_in_bytes",
                  "generated_code_size_in_bytes"):
         row[name] = int(getattr(mem, name, -1)) if mem is not None else None
@@ -117,11 +118,13 @@ def main(argv=None) -> None:
     ap.add_argument("--mode", choices=("grad", "forward", "train"), default="grad")
     ap.add_argument("--fsdp", type=int, default=1, help="shard parameters over this many devices (fake CPU "
                     "devices when run on CPU); memory figures are per device")
+    ap.add_argument("--no-donate", action="store_true", help="--mode train without donating parameters and "
+                    "moments: old and new train state are both alive, as in a step jitted without donate_argnums")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     rows = []
     for v in a.variants.split(","):
-        row = probe(v, a.size, a.batch, a.mode, a.fsdp)
+        row = probe(v, a.size, a.batch, a.mode, a.fsdp, donate=not a.no_donate)
         rows.append(row)
         print(json.dumps({k: row[k] for k in ("variant", "batch", "mode", "fsdp", "compile_s", "temp_gib", "total_gib")
                           if k in row}), flush=True)

@@ -121,3 +121,18 @@ def test_stage2_updates_only_the_controller(setup):
     flat_changed = jax.tree.leaves(changed)
     assert any(flat_changed)
     assert all(m or not c for m, c in zip(flat_mask, flat_changed))  # nothing outside the controller moved
+
+
+def test_donating_stage1_step_frees_the_old_state_and_computes_the_same(setup):
+    """The trainer's stage-1 step donates its state (old and new state are not alive together): same result
+    as the plain step, and the state passed in is gone afterwards."""
+    cfg, tx, ds = setup["cfg"], setup["tx"], setup["ds"]
+    donating = steps_lib.make_stage1_step(cfg, tx, 4, donate=True)
+    fresh = lambda: steps_lib.init_state(jax.tree.map(jnp.copy, setup["params0"]), tx, 0, ema=False)  # noqa: E731
+    want, m_want = setup["step1"](fresh(), ds, np.int32(0))
+    given = fresh()
+    got, m_got = donating(given, ds, np.int32(0))
+    assert float(m_got["loss"]) == float(m_want["loss"])
+    for a, b in zip(jax.tree.leaves(got.params), jax.tree.leaves(want.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert all(x.is_deleted() for x in jax.tree.leaves(given.params))

@@ -428,10 +428,12 @@ def run_stage1(ctx: StageContext) -> dict:
     tx = steps_lib.make_optimizer(sc.optim, sc.steps)
 
     def init():
-        params = _init_model_params(ctx, mcfg, ctx.cfg.seed + 2)
+        # The state owns its buffers (the pretrained VMAE's leaves are shared with ctx.params otherwise),
+        # because the step donates it.
+        params = jax.tree.map(jnp.copy, _init_model_params(ctx, mcfg, ctx.cfg.seed + 2))
         return ctx.place(steps_lib.init_state(params, tx, ctx.cfg.seed + 3, ema=sc.optim.ema_decay > 0))
 
-    step_fn = steps_lib.make_stage1_step(mcfg, tx, sc.batch_size, sc.optim.ema_decay, mesh=ctx.mesh())
+    step_fn = steps_lib.make_stage1_step(mcfg, tx, sc.batch_size, sc.optim.ema_decay, mesh=ctx.mesh(), donate=True)
     norm, cfgd = ctx.assets()
     state, step = run_stage("stage1", ctx.run.dir, ctx.loop_config(sc), init, step_fn, ds,
                             _inference_params, norm, cfgd, resume=ctx.resume)

@@ -10,6 +10,7 @@ Each step draws its batch on device from the `DeviceDataset` with a key folded f
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -124,11 +125,15 @@ def inference_extras(batch) -> dict:
 
 
 # ---- stage 1 ---------------------------------------------------------------------------------------------------
-def make_stage1_step(cfg: UniTacVLAConfig, tx, batch_size: int, ema_decay: float = 0.0, mesh=None):
+def make_stage1_step(cfg: UniTacVLAConfig, tx, batch_size: int, ema_decay: float = 0.0, mesh=None,
+                     donate: bool = False):
+    """The jitted stage-1 step. `donate=True` gives the input train state's buffers to the output, so old and
+    new state are not alive together (at paper size that is 60 GiB of parameters, gradients' worth of
+    moments and EMA): the caller must not read the state it passed in, nor any array that shares its buffers."""
     model = UniTacVLA(cfg)
     bc = cfg.backbone
 
-    @jax.jit
+    @functools.partial(jax.jit, donate_argnums=(0,) if donate else ())
     def step_fn(state: TrainState, ds: DeviceDataset, step):
         check_dataset_actions(cfg, ds)
         k_batch, k_loss = _step_keys(state, step)
