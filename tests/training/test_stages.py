@@ -77,15 +77,16 @@ def test_stage2_mix_draws_recovery_steps(setup):
     assert rec[~clean].all()  # the 20% are disturbance/recovery steps
 
 
-def _run(setup, tmp_path, name, stop_after=None):
+def _run(setup, tmp_path, name, stop_after=None, step_fn=None, checkpoint_every=100, async_checkpoint=False):
     cfg, ds = setup["cfg"], setup["ds"]
     steps = 6
     tx = setup["tx"]
-    def init():
-        return steps_lib.init_state(setup["params0"], tx, 7, ema=False)
+    def init():  # a copy: a donating step frees the state it is given
+        return steps_lib.init_state(jax.tree.map(jnp.copy, setup["params0"]), tx, 7, ema=False)
 
-    step_fn = setup["step1"]
-    loop = LoopConfig(steps=steps, log_every=1, checkpoint_every=100, progress=False, async_checkpoint=False)
+    step_fn = setup["step1"] if step_fn is None else step_fn
+    loop = LoopConfig(steps=steps, log_every=1, checkpoint_every=checkpoint_every, progress=False,
+                      async_checkpoint=async_checkpoint)
     return run_stage(name, str(tmp_path), loop, init, step_fn, ds, lambda s: s.params, {}, {}, resume=True,
                      stop_after=stop_after)
 
@@ -123,11 +124,19 @@ def test_stage2_updates_only_the_controller(setup):
     assert all(m or not c for m, c in zip(flat_mask, flat_changed))  # nothing outside the controller moved
 
 
-def test_donating_stage1_step_frees_the_old_state_and_computes_the_same(setup):
+def test_donating_stage1_step_frees_the_old_state_and_computes_the_same(setup, tmp_path):
     """The trainer's stage-1 step donates its state (old and new state are not alive together): same result
-    as the plain step, and the state passed in is gone afterwards."""
+    as the plain step, the state passed in is gone afterwards, and asynchronous checkpoints written while
+    the next donated step runs hold the right values (a killed run resumes to the plain run's result)."""
     cfg, tx, ds = setup["cfg"], setup["tx"], setup["ds"]
     donating = steps_lib.make_stage1_step(cfg, tx, 4, donate=True)
+    full, _ = _run(setup, tmp_path / "plain", "stage1")
+    kw = dict(step_fn=donating, checkpoint_every=1, async_checkpoint=True)
+    _, step = _run(setup, tmp_path / "donated", "stage1", stop_after=3, **kw)
+    resumed, step = _run(setup, tmp_path / "donated", "stage1", **kw)
+    assert step == 6
+    for a, b in zip(jax.tree.leaves(full.params), jax.tree.leaves(resumed.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     fresh = lambda: steps_lib.init_state(jax.tree.map(jnp.copy, setup["params0"]), tx, 0, ema=False)  # noqa: E731
     want, m_want = setup["step1"](fresh(), ds, np.int32(0))
     given = fresh()
