@@ -5,7 +5,8 @@ only merged by the parent (now).
     python experiments/bench_parent_stats.py --episodes 128 --steps 180 --reps 3 --out FILE.json
 
 The batch is random episodes of the default `ObsSpec` (what the synthesis CLI writes). Everything the parent
-does per batch besides the device copy and the hand-over (timed by bench_handover.py) is in these rows; the
+does per batch besides the device copy, the hand-over (timed by bench_handover.py) and building each episode's
+metadata is in these rows; the
 implied cap is the control-step rate above which the parent alone cannot keep up, whatever the number of
 writers. `worker_tactile_stats` is the per-episode cost that moved to the writers (one core each).
 """

@@ -30,7 +30,7 @@ def _fake_devices_for_fsdp(argv) -> None:
     """--fsdp N on CPU needs N host devices, which XLA reads from its flags before jax starts."""
     for i, a in enumerate(argv):
         n = a.split("=", 1)[1] if a.startswith("--fsdp=") else (argv[i + 1] if a == "--fsdp" and i + 1 < len(argv) else None)
-        if n is not None and int(n) > 1 and "cuda" not in os.environ.get("JAX_PLATFORMS", ""):
+        if n is not None and int(n) > 1:  # only the CPU platform reads it, so it is harmless on a GPU
             os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={int(n)}").strip()
 
 

@@ -121,15 +121,12 @@ def dot_product_attention(
     pad = -tq % q_block
     n = (tq + pad) // q_block
     blocks = jnp.pad(q, ((0, 0), (0, pad), (0, 0), (0, 0))).reshape(b, n, q_block, h, d).swapaxes(0, 1)
-    per_row_mask = mask is not None and mask.ndim == 4 and mask.shape[-2] > 1
-    if per_row_mask:
+    row_masks = None  # a mask with a query axis is cut into the same blocks; one without applies to every block
+    if mask is not None and mask.ndim == 4 and mask.shape[-2] > 1:
         m = jnp.pad(mask, ((0, 0), (0, 0), (0, pad), (0, 0)), constant_values=True)
-        m = m.reshape(m.shape[0], m.shape[1], n, q_block, m.shape[-1]).transpose(2, 0, 1, 3, 4)
-        attend = jax.checkpoint(lambda xs: _attend(xs[0], k, v, xs[1]), prevent_cse=False)
-        out = jax.lax.map(attend, (blocks, m))
-    else:
-        attend = jax.checkpoint(lambda qb: _attend(qb, k, v, mask), prevent_cse=False)
-        out = jax.lax.map(attend, blocks)
+        row_masks = m.reshape(m.shape[0], m.shape[1], n, q_block, m.shape[-1]).transpose(2, 0, 1, 3, 4)
+    attend = jax.checkpoint(lambda xs: _attend(xs[0], k, v, mask if xs[1] is None else xs[1]), prevent_cse=False)
+    out = jax.lax.map(attend, (blocks, row_masks))
     return out.swapaxes(0, 1).reshape(b, n * q_block, h, d)[:, :tq]
 
 

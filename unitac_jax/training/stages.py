@@ -417,7 +417,8 @@ def _init_model_params(ctx: StageContext, mcfg, seed: int):
                                                 jax.random.PRNGKey(1))
         )
         vmae = ctx.stage_params("vmae", jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), target))
-        params = load_pretrained_vmae(params, vmae)
+        # copied: stage 1's step donates its state, which must not free the arrays ctx.params keeps
+        params = load_pretrained_vmae(params, jax.tree.map(jnp.copy, vmae))
     return params
 
 
@@ -428,9 +429,7 @@ def run_stage1(ctx: StageContext) -> dict:
     tx = steps_lib.make_optimizer(sc.optim, sc.steps)
 
     def init():
-        # The state owns its buffers (the pretrained VMAE's leaves are shared with ctx.params otherwise),
-        # because the step donates it.
-        params = jax.tree.map(jnp.copy, _init_model_params(ctx, mcfg, ctx.cfg.seed + 2))
+        params = _init_model_params(ctx, mcfg, ctx.cfg.seed + 2)
         return ctx.place(steps_lib.init_state(params, tx, ctx.cfg.seed + 3, ema=sc.optim.ema_decay > 0))
 
     step_fn = steps_lib.make_stage1_step(mcfg, tx, sc.batch_size, sc.optim.ema_decay, mesh=ctx.mesh(), donate=True)
