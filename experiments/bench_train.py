@@ -56,6 +56,13 @@ def _time(fn, state, ds, iters):
     return statistics.median(times), state, {k: float(v) for k, v in jax.device_get(m).items()}
 
 
+def _peak_bytes() -> int | None:
+    """The device allocator's high-water mark so far (None where the backend keeps none, e.g. CPU): what the
+    compile-time figures of probe_memory.py are checked against."""
+    stats = jax.devices()[0].memory_stats() or {}
+    return stats.get("peak_bytes_in_use")
+
+
 def bench(size: str, batch: int, iters: int, episodes: int, steps: int) -> dict:
     base = make_variant("unitac", size)
     spec = ObsSpec(image_hw=tuple(base.image_hw), tactile_hw=tuple(base.vmae.image_hw))
@@ -76,19 +83,20 @@ def bench(size: str, batch: int, iters: int, episodes: int, steps: int) -> dict:
     tx1 = steps_lib.make_optimizer(OptimConfig(), 1000)
     state = steps_lib.init_state(params, tx1, 0, ema=False)
     t0 = time.perf_counter()
-    s1, state, m1 = _time(steps_lib.make_stage1_step(cfg, tx1, batch), state, ds, iters)
+    # Donated as in the trainer (training/stages.py): old and new state are never alive together.
+    s1, state, m1 = _time(steps_lib.make_stage1_step(cfg, tx1, batch, donate=True), state, ds, iters)
     flops = 3.0 * stage1_forward_flops(cfg, dummy_batch(cfg, batch))
     peak = _peak(cfg.dtype, None)
     out["stage1"] = {"step_s": s1, "samples_per_s": batch / s1, "flops_per_step": flops,
                      "mfu": None if peak is None else flops / s1 / peak, "loss": m1.get("loss"),
-                     "wall_incl_compile_s": time.perf_counter() - t0}
+                     "wall_incl_compile_s": time.perf_counter() - t0, "peak_bytes_in_use": _peak_bytes()}
     mask = steps_lib.stage2_trainable_mask(state.params)
     tx2 = steps_lib.make_optimizer(OptimConfig(), 1000, trainable_mask=mask)
     state2 = steps_lib.init_state(state.params, tx2, 0, ema=False)
     t0 = time.perf_counter()
     s2, _, m2 = _time(steps_lib.make_stage2_step(cfg, tx2, batch, 0.8), state2, ds, iters)
     out["stage2"] = {"step_s": s2, "samples_per_s": batch / s2, "loss": m2.get("loss"),
-                     "wall_incl_compile_s": time.perf_counter() - t0}
+                     "wall_incl_compile_s": time.perf_counter() - t0, "peak_bytes_in_use": _peak_bytes()}
     print(json.dumps(out), flush=True)
     return out
 
