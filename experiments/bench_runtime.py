@@ -150,6 +150,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--loop-seconds", type=float, default=10.0)
     ap.add_argument("--robot", default="static", help="static | sim:TASK")
     ap.add_argument("--server", action="store_true", help="also time the policy server's round trip (tcp, websocket)")
+    ap.add_argument("--controller-platform", default=None,
+                    help="run the controller on this backend (e.g. cpu) while the chunk runs on the default one")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
 
@@ -166,7 +168,7 @@ def main(argv=None) -> dict:
         dest = args.keep_artifact or os.path.join(tempfile.mkdtemp(prefix="bench_runtime_"), "artifact")
         artifact = build_artifact(args, dest, sim_robot)
     build_s = time.time() - t0
-    policy = load_artifact(artifact)
+    policy = load_artifact(artifact, controller_platform=args.controller_platform)
     t = time.time()
     policy.warmup()
     warmup_s = time.time() - t
@@ -209,6 +211,7 @@ def main(argv=None) -> dict:
         "python": sys.version.split()[0],
         "load_average_1_5_15": load,
         "model_name": policy.model_name,
+        "function_devices": policy.devices,
         "artifact": os.path.abspath(artifact) if args.artifact else "built for this run",
         "obs_spec": {"image_hw": list(policy.obs_spec.image_hw), "tactile_hw": list(policy.obs_spec.tactile_hw)},
         "action_horizon": policy.action_horizon,
@@ -235,8 +238,10 @@ def main(argv=None) -> dict:
           f"(n={c['n']}); controller p50 {k['p50_ms']:.3f} ms p99 {k['p99_ms']:.3f} ms (n={k['n']})")
     print(f"loop: {report.ticks} ticks, overruns {report.overruns}, missed {report.missed_ticks}, start jitter "
           f"p50 {report.start_jitter_ms['p50']:.3f} ms p99 {report.start_jitter_ms['p99']:.3f} ms, controller in loop "
-          f"p99 {report.controller_ms['p99']:.3f} ms, chunk in loop p99 {report.chunk_latency_ms['p99']:.2f} ms; "
-          f"wrote {out}")
+          f"p99 {report.controller_ms['p99']:.3f} ms (while a chunk computes: "
+          f"{report.controller_ms_chunk_in_flight['p99']:.3f} ms, n={report.controller_ms_chunk_in_flight['n']}; "
+          f"otherwise {report.controller_ms_chunk_idle['p99']:.3f} ms), chunk in loop p99 "
+          f"{report.chunk_latency_ms['p99']:.2f} ms; functions on {policy.devices}; wrote {out}")
     return result
 
 

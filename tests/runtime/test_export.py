@@ -196,3 +196,19 @@ def test_artefact_from_a_newer_jax_in_the_window_loads_with_a_warning_or_is_refu
     with pytest.raises(ArtifactError, match="newer than this jax") as e:
         load_artifact(d, strict=True)
     assert e.value.check == "jax version"
+
+
+def test_controller_platform_places_the_controller_and_refuses_a_backend_this_process_lacks(artifact_dir, policy):
+    split = load_artifact(artifact_dir, controller_platform="cpu")
+    assert split.devices == {"chunk": "cpu:0", "controller": "cpu:0"}
+    ex = split.example_inputs(1, seed=4)
+    chunk = split.chunk(ex["obs"], ex["instruction_ids"], ex["rng"])
+    args = (chunk["actions"], chunk["future_latents"], ex["obs"]["tactile"], np.array([3], np.int32))
+    np.testing.assert_array_equal(split.control(*args), policy.control(*args))
+    if "cuda" not in {d.platform for d in jax.devices()} and jax.default_backend() == "cpu":
+        with pytest.raises(ArtifactError, match="no 'cuda' backend") as e:  # lowered for cuda, but no GPU here
+            load_artifact(artifact_dir, controller_platform="gpu")
+        assert e.value.check == "platform"
+    with pytest.raises(ArtifactError, match="controller is to run on 'tpu'") as e:  # not lowered for it
+        load_artifact(artifact_dir, controller_platform="tpu")
+    assert e.value.check == "platform"

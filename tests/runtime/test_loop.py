@@ -124,6 +124,47 @@ def test_slow_chunk_inference_starves_holds_last_action_and_is_reported(policy):
     assert report.chunk_age_at_swap_ticks["max"] >= 20
 
 
+class SharedDevicePolicy(RecordingPolicy):
+    """TEST DOUBLE of one GPU's single compute stream: a controller step issued while a chunk computes waits
+    `queue_s` (as it would behind the chunk's kernels); both functions report the same device."""
+
+    devices = {"chunk": "cuda:0", "controller": "cuda:0"}
+
+    def __init__(self, policy, chunk_s=0.2, queue_s=0.008):
+        super().__init__(policy)
+        self.chunk_s, self.queue_s = chunk_s, queue_s
+        self.computing = threading.Event()
+
+    def chunk(self, obs, ids, rng):
+        self.computing.set()
+        try:
+            time.sleep(self.chunk_s)
+            return super().chunk(obs, ids, rng)
+        finally:
+            self.computing.clear()
+
+    def control(self, base_chunk, latents, tactile, step_idx):
+        if self.computing.is_set():
+            time.sleep(self.queue_s)
+        return super().control(base_chunk, latents, tactile, step_idx)
+
+
+def test_controller_time_is_split_by_chunk_in_flight_and_queueing_is_reported(policy):
+    robot = LaggedJointTestRobot(policy.obs_spec)
+    rec = SharedDevicePolicy(policy)
+    report = run_control_loop(rec, robot, IDS, LoopConfig(duration_s=2.0))
+    busy, idle = report.controller_ms_chunk_in_flight, report.controller_ms_chunk_idle
+    assert busy["n"] + idle["n"] == report.controller_ms["n"] == report.ticks
+    assert busy["n"] >= 6 and idle["n"] >= 6  # a 200 ms chunk every 500 ms covers ~6 of every 15 ticks
+    assert busy["p50"] >= 8.0 > idle["p50"]
+    note = next(n for n in report.notes if "while a chunk was computing" in n)
+    assert "cuda:0" in note and "controller_platform='cpu'" in note
+    # Without the queueing there is nothing to report.
+    calm = run_control_loop(SharedDevicePolicy(policy, queue_s=0.0), LaggedJointTestRobot(policy.obs_spec), IDS,
+                            LoopConfig(duration_s=1.0))
+    assert not any("while a chunk was computing" in n for n in calm.notes)
+
+
 def test_loop_drives_the_robot_through_the_policy_server(policy):
     with PolicyServer(policy, transport="tcp") as srv:
         remote = RemotePolicy(srv.url)

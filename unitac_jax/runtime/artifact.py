@@ -105,7 +105,10 @@ class ExportedFunction:
 
     def __init__(self, exported: jax_export.Exported, params: dict[str, Any], device: Any):
         self.exported = exported
-        self.params = jax.device_put(params, device)  # resident once: the 30 Hz path moves only its inputs
+        self.device = device
+        # Resident once: the 30 Hz path moves only its inputs. The committed parameters also pin where jit
+        # runs the call: its numpy inputs follow them to this device.
+        self.params = jax.device_put(params, device)
         self._call = jax.jit(exported.call)
 
     def __call__(self, *args):
@@ -135,6 +138,11 @@ class Policy:
         self.chunk_hz = manifest["rates"]["chunk_hz"]
         self.control_hz = manifest["rates"]["control_hz"]
         self.model_name = manifest.get("model_name", "unknown")
+
+    @property
+    def devices(self) -> dict[str, str]:
+        """Where each function runs, e.g. {"chunk": "cuda:0", "controller": "cpu:0"}."""
+        return {name: f"{fn['batch1'].device.platform}:{fn['batch1'].device.id}" for name, fn in self._functions.items()}
 
     @property
     def has_symbolic_batch(self) -> bool:
@@ -267,8 +275,13 @@ def _check_schema(schema_info: dict, manifest: dict, expected_obs_spec: ObsSpec 
 
 
 def load_artifact(directory: str, expected_obs_spec: ObsSpec | None = None, platform: str | None = None,
-                  strict: bool = False, device: Any = None) -> Policy:
-    """Check and load an artefact (see module docstring for the checks). Raises ArtifactError naming the check."""
+                  strict: bool = False, device: Any = None, controller_platform: str | None = None) -> Policy:
+    """Check and load an artefact (see module docstring for the checks). Raises ArtifactError naming the check.
+
+    `controller_platform` runs the 30 Hz controller on another backend than the chunk function (default: the
+    same). On one GPU both share its compute stream, so a controller step issued while a 2 Hz chunk is in
+    flight waits for the chunk's kernels; ``controller_platform="cpu"`` keeps it off the GPU (see
+    docs/RUNTIME.md, "Controller on the CPU")."""
     directory = os.path.abspath(directory)
     if not os.path.isdir(directory):
         raise ArtifactError("manifest", f"{directory} is not a directory")
@@ -333,9 +346,11 @@ def load_artifact(directory: str, expected_obs_spec: ObsSpec | None = None, plat
         warnings.append(msg)
 
     plat = _jax_platform(platform)
-    if plat not in manifest["jax_export"].get("platforms", []):
-        raise ArtifactError("platform", f"this host runs on {plat!r}; the artefact was lowered for "
-                            f"{manifest['jax_export'].get('platforms')}; re-export with --platforms including {plat}")
+    ctrl_plat = plat if controller_platform is None else _jax_platform(controller_platform)
+    for p, who in ((plat, "this host runs"), (ctrl_plat, "the controller is to run")):
+        if p not in manifest["jax_export"].get("platforms", []):
+            raise ArtifactError("platform", f"{who} on {p!r}; the artefact was lowered for "
+                                f"{manifest['jax_export'].get('platforms')}; re-export with --platforms including {p}")
 
     schema_info = _read_json(os.path.join(directory, "schema.json"), "schema")
     _check_schema(schema_info, manifest, expected_obs_spec)
@@ -343,6 +358,14 @@ def load_artifact(directory: str, expected_obs_spec: ObsSpec | None = None, plat
 
     if device is None:
         device = jax.devices(plat)[0] if platform else jax.devices()[0]
+    devices = {"chunk": device, "controller": device}
+    if controller_platform is not None:
+        try:
+            devices["controller"] = jax.devices(ctrl_plat)[0]
+        except RuntimeError as e:
+            raise ArtifactError("platform", f"controller_platform={controller_platform!r}: this process has no "
+                                f"{ctrl_plat!r} backend ({e}); available: {sorted({d.platform for d in jax.devices()})} "
+                                f"and cpu") from None
     functions: dict[str, dict[str, ExportedFunction]] = {}
     for name in REQUIRED_FUNCTIONS:
         fn_info = manifest["functions"][name]
@@ -359,7 +382,7 @@ def load_artifact(directory: str, expected_obs_spec: ObsSpec | None = None, plat
                 raise ArtifactError("deserialize", f"{vinfo['file']} cannot be deserialised by jax "
                                     f"{jax.__version__}: {type(e).__name__}: {e}") from None
             _check_params_match(exported, params, name, vinfo["file"])
-            functions[name][variant] = ExportedFunction(exported, params, device)
+            functions[name][variant] = ExportedFunction(exported, params, devices[name])
     return Policy(directory, manifest, schema_info, norm_stats, functions, warnings)
 
 

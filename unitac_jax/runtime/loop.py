@@ -97,6 +97,8 @@ class DeadlineMonitor:
         self.start_jitter: list[float] = []
         self.work: list[float] = []
         self.control: list[float] = []
+        self.control_chunk_in_flight: list[float] = []  # the same, split by whether a chunk was computing
+        self.control_chunk_idle: list[float] = []
         self.robot_read: list[float] = []
         self.robot_send: list[float] = []
         self.logging: list[float] = []
@@ -105,10 +107,11 @@ class DeadlineMonitor:
         self.worst_lateness_s = 0.0
 
     def record(self, scheduled: float, start: float, end: float, control_s: float, read_s: float, send_s: float,
-               log_s: float) -> None:
+               log_s: float, chunk_in_flight: bool = False) -> None:
         self.start_jitter.append(start - scheduled)
         self.work.append(end - start)
         self.control.append(control_s)
+        (self.control_chunk_in_flight if chunk_in_flight else self.control_chunk_idle).append(control_s)
         self.robot_read.append(read_s)
         self.robot_send.append(send_s)
         self.logging.append(log_s)
@@ -139,6 +142,10 @@ class LoopReport:
     start_jitter_ms: dict
     tick_work_ms: dict
     controller_ms: dict
+    # controller_ms split by whether a chunk inference was still running when the step was issued: on one GPU
+    # the two share a compute stream, so a step behind a chunk waits for its kernels (docs/RUNTIME.md)
+    controller_ms_chunk_in_flight: dict
+    controller_ms_chunk_idle: dict
     robot_read_ms: dict
     robot_send_ms: dict
     logging_ms: dict
@@ -249,6 +256,7 @@ def run_control_loop(policy: Any, robot: Robot, instruction_ids: np.ndarray, con
                 step_idx = horizon - 1
             if not all(np.isfinite(obs[field]).all() for field in ("tactile", "proprio")):
                 nonfinite_obs += 1
+            chunk_in_flight = pending is not None and not pending[0].done()
             t_ctrl = clock()
             action = policy.control(active_actions, active_latents, obs_b["tactile"], np.array([step_idx], np.int32))[0]
             t_ctrl_end = clock()
@@ -266,7 +274,8 @@ def run_control_loop(policy: Any, robot: Robot, instruction_ids: np.ndarray, con
             if logger is not None:
                 logger.log_step(obs_time_ns, obs, action, extras)
             end = clock()
-            monitor.record(scheduled, start, end, t_ctrl_end - t_ctrl, t_read - start, t_sent - t_ctrl_end, end - t_sent)
+            monitor.record(scheduled, start, end, t_ctrl_end - t_ctrl, t_read - start, t_sent - t_ctrl_end, end - t_sent,
+                           chunk_in_flight)
             ticks += 1
             scheduled = monitor.next_schedule(scheduled, end) if config.realtime else end
     finally:
@@ -282,12 +291,22 @@ def run_control_loop(policy: Any, robot: Robot, instruction_ids: np.ndarray, con
         notes.append(f"{starved} tick(s) held the last action of a chunk: action_horizon {horizon} < "
                      f"{config.steps_per_chunk} ticks per chunk + inference latency; export with a longer horizon "
                      f"(>= {config.steps_per_chunk + 1 + int(np.ceil(max(chunk_latencies or [0]) / period))})")
+    busy, idle = _stats_ms(monitor.control_chunk_in_flight), _stats_ms(monitor.control_chunk_idle)
+    devices = getattr(policy, "devices", None) or {}
+    if busy["n"] and idle["n"] and busy["p99"] > max(2 * idle["p99"], idle["p99"] + 1.0):
+        shared = devices.get("chunk") == devices.get("controller") and devices.get("chunk") is not None
+        notes.append(f"controller steps issued while a chunk was computing took p99 {busy['p99']:.2f} ms, against "
+                     f"{idle['p99']:.2f} ms otherwise" + (
+                         f": both run on {devices['chunk']}, so the step queues behind the chunk's kernels; load the "
+                         f"artefact with controller_platform='cpu' to keep the 30 Hz step off that device"
+                         if shared else ""))
     return LoopReport(
         ticks=ticks, wall_s=wall, control_hz=config.control_hz, chunk_hz=config.chunk_hz,
         overruns=monitor.overruns, missed_ticks=monitor.missed_ticks,
         worst_lateness_ms=monitor.worst_lateness_s * 1e3,
         start_jitter_ms=_stats_ms(monitor.start_jitter), tick_work_ms=_stats_ms(monitor.work),
-        controller_ms=_stats_ms(monitor.control), robot_read_ms=_stats_ms(monitor.robot_read),
+        controller_ms=_stats_ms(monitor.control),
+        controller_ms_chunk_in_flight=busy, controller_ms_chunk_idle=idle, robot_read_ms=_stats_ms(monitor.robot_read),
         robot_send_ms=_stats_ms(monitor.robot_send), logging_ms=_stats_ms(monitor.logging),
         chunks=1 + len(chunk_latencies), chunk_latency_ms=_stats_ms(chunk_latencies),
         chunk_overruns=sum(lat > chunk_period for lat in chunk_latencies), starved_ticks=starved,

@@ -233,11 +233,15 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--host", default="127.0.0.1")
     ap.add_argument("--port", type=int, default=8765)
     ap.add_argument("--transport", default="auto", choices=("auto", "websocket", "tcp"))
+    ap.add_argument("--platform", default=None, help="backend of the chunk function (default: jax's default backend)")
+    ap.add_argument("--controller-platform", default=None,
+                    help="backend of the 30 Hz controller, e.g. cpu to keep it from queueing behind chunks on one GPU")
     args = ap.parse_args(argv)
-    policy = load_artifact(args.artifact)
+    policy = load_artifact(args.artifact, platform=args.platform, controller_platform=args.controller_platform)
     policy.warmup()
     server = PolicyServer(policy, args.host, args.port, args.transport)
-    print(f"serving {policy.model_name} from {args.artifact} on {args.transport} {args.host}:{args.port}", flush=True)
+    print(f"serving {policy.model_name} from {args.artifact} on {args.transport} {args.host}:{args.port} "
+          f"({', '.join(f'{k} on {v}' for k, v in policy.devices.items())})", flush=True)
     server.serve_forever()
 
 

@@ -23,7 +23,9 @@ job() {
     graphs) for g in ${GRAPHS_MODES:-0 1}; do  # the small model's batch-1 latency with XLA's default command buffers vs CUDA graphs for every op kind
         f=""; [ $g = 1 ] && f="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1"
         XLA_FLAGS="$f" step bench_models_${GRAPHS_SIZE:-small}_graphs$g python3 experiments/bench_models.py --latency-only --init random --sizes ${GRAPHS_SIZE:-small} --iters ${GRAPHS_ITERS:-300} --chunk-iters-div 2 --only "^(controller_step|controller_step_subtree|sample_actions|infer_chunk_control|encode_context|denoise_10_steps)$" --out $R/bench_models_latency_${GRAPHS_SIZE:-small}_graphs${g}_$CARD.json; done ;;
-    pi05) step bench_runtime_pi05 python3 experiments/bench_runtime.py --model pi05 --iters 200 --chunk-iters 30 --loop-seconds 5 --out $R/bench_runtime_pi05_$CARD.json ;;
+    pi05) step bench_runtime_pi05 python3 experiments/bench_runtime.py --model pi05 --iters 200 --chunk-iters 30 --loop-seconds 5 --keep-artifact /tmp/gpu/art_pi05 --out $R/bench_runtime_pi05_$CARD.json
+      # the same artefact with the 30 Hz controller on the host CPU, off the GPU stream the chunk occupies
+      step bench_runtime_pi05_ctrl_cpu python3 experiments/bench_runtime.py --artifact /tmp/gpu/art_pi05 --controller-platform cpu --iters 200 --chunk-iters 30 --loop-seconds 5 --out $R/bench_runtime_pi05_ctrl_cpu_$CARD.json ;;
     *) echo "unknown job $1" ;;
   esac
 }
