@@ -185,6 +185,19 @@ def main(argv=None) -> dict:
     control_times = _time(lambda: policy.control(chunk["actions"], chunk["future_latents"], ex["obs"]["tactile"], step),
                           args.iters)
 
+    # Where the controller's time goes: the exported call alone with its inputs already on the device, the
+    # same call with numpy inputs (host-to-device copies, no read-back), and the whole Policy.control above
+    # (schema checks, copies both ways, the wait for the result).
+    ctrl = policy._variant("controller", 1)
+    host_args = (np.asarray(chunk["actions"], np.float32), np.asarray(chunk["future_latents"], np.float32),
+                 np.asarray(ex["obs"]["tactile"], np.float32), step)
+    dev_args = jax.device_put(host_args, ctrl.device)
+    breakdown = {
+        "exported_call_device_inputs": _percentiles(_time(lambda: jax.block_until_ready(ctrl(*dev_args)), args.iters)),
+        "exported_call_numpy_inputs": _percentiles(_time(lambda: jax.block_until_ready(ctrl(*host_args)), args.iters)),
+        "policy_control": _percentiles(control_times),
+    }
+
     server = {}
     if args.server:
         from unitac_jax.runtime.client import PolicyClient
@@ -223,6 +236,7 @@ def main(argv=None) -> dict:
         "batch": 1,
         "chunk_fn": _percentiles(chunk_times),
         "controller_step": _percentiles(control_times),
+        "controller_breakdown": breakdown,
         "server": server,
         "loop": {"robot": args.robot, **report.to_dict()},
         "goals_h100": {"controller_step_p99_ms": 1.0, "chunk_p99_ms_pi05": 20.0, "chunk_period_ms": 500.0},
