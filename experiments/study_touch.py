@@ -59,7 +59,7 @@ def main(argv=None) -> int:
     ap.add_argument("--config", default="sim-small")
     ap.add_argument("--variants", default="unitac,vision_only")
     ap.add_argument("--runs", default="runs/study_touch", help="parent of the per-variant run dirs")
-    ap.add_argument("--out", default="experiments/results/study_touch", help="report path stem (.json, .md)")
+    ap.add_argument("--out", default="experiments/results/study_touch", help="report path stem (.json, .md, .png)")
     ap.add_argument("--stages", default="synth,vmae,stage1,stage2,eval")
     ap.add_argument("--timeout", type=float, default=None, help="seconds before the runs are stopped (SIGTERM: "
                     "they checkpoint and can be resumed with --resume)")
@@ -102,6 +102,10 @@ def main(argv=None) -> int:
     from unitac_jax.evaluation.closed_loop import success_table
 
     rows = [r for v in report["variants"].values() for r in v.get("eval", [])]
+    if rows:
+        from unitac_jax.evaluation.plots import plot_success
+
+        plot_success(rows, args.out + ".png", title=f"touch study: {args.config} on {dev.device_kind}")
     lines = [f"# Touch study: {args.config} on {dev.device_kind}", "",
              f"Variants {', '.join(variants)}; overrides {' '.join(extra) or '(none)'}; total wall {report['wall_s']:.0f} s.",
              "", success_table(rows) if rows else "(no evaluation finished)", ""]

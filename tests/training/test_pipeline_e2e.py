@@ -74,6 +74,8 @@ def test_closed_loop_eval_reports_both_conditions_on_the_same_seeds(finished_run
     with open(os.path.join(run_dir, "eval", "eval.md")) as f:
         table = f.read()
     assert "| insert_usb | clean |" in table and "| insert_usb | default |" in table
+    with open(os.path.join(run_dir, "eval", "eval.png"), "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"
 
 
 def test_resume_of_a_finished_run_skips_every_stage(finished_run, capsys):

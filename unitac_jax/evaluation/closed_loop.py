@@ -252,6 +252,9 @@ def success_table(rows: list[dict]) -> str:
 
 
 def write_results(rows: list[dict], out_dir: str, name: str = "eval") -> tuple[str, str]:
+    """`name`.json (the rows), `name`.md (the success table) and `name`.png (success bars with 95% CIs)."""
+    from unitac_jax.evaluation.plots import plot_success
+
     os.makedirs(out_dir, exist_ok=True)
     jpath = os.path.join(out_dir, f"{name}.json")
     mpath = os.path.join(out_dir, f"{name}.md")
@@ -259,4 +262,6 @@ def write_results(rows: list[dict], out_dir: str, name: str = "eval") -> tuple[s
         json.dump(rows, f, indent=2)
     with open(mpath, "w") as f:
         f.write(success_table(rows) + "\n")
+    if rows:
+        plot_success(rows, os.path.join(out_dir, f"{name}.png"))
     return jpath, mpath

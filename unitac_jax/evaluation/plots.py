@@ -1,0 +1,80 @@
+"""Success-rate plots of closed-loop evaluation rows (`closed_loop.evaluate`'s output).
+
+One panel per task, one group of bars per condition (clean, perturbed, ...), one bar per policy, with the
+95% Wilson interval as the error bar and "successes/episodes" above each bar: comparing the full model with a
+baseline at a glance is the point, and the interval says whether a difference is worth reading.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from typing import Sequence
+
+
+def _ordered(values: Sequence[str]) -> list[str]:
+    return list(dict.fromkeys(values))
+
+
+def success_figure(rows: Sequence[dict], title: str | None = None):
+    """The matplotlib Figure (Agg backend). Rows need policy, task, condition, successes, episodes,
+    success_rate, ci95_low, ci95_high."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not rows:
+        raise ValueError("success_figure: no evaluation rows to plot")
+    missing = {"policy", "task", "condition", "successes", "episodes", "success_rate", "ci95_low", "ci95_high"} - set(rows[0])
+    if missing:
+        raise ValueError(f"success_figure: evaluation rows lack {sorted(missing)} (pass closed_loop.evaluate's rows)")
+    tasks = _ordered(r["task"] for r in rows)
+    conditions = _ordered(r["condition"] for r in rows)
+    policies = _ordered(r["policy"] for r in rows)
+    by_key = {(r["task"], r["condition"], r["policy"]): r for r in rows}
+    cols = min(4, len(tasks))
+    nrows = math.ceil(len(tasks) / cols)
+    width = 0.8 / len(policies)
+    fig, axes = plt.subplots(nrows, cols, figsize=(1.2 + 1.1 * len(conditions) * max(2, len(policies)) * cols / 2,
+                                                    3.2 * nrows), squeeze=False, sharey=True)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for ax, task in zip(axes.flat, tasks):
+        for pi, policy in enumerate(policies):
+            xs, heights, err_lo, err_hi, labels = [], [], [], [], []
+            for ci, condition in enumerate(conditions):
+                r = by_key.get((task, condition, policy))
+                if r is None:
+                    continue
+                xs.append(ci + (pi - (len(policies) - 1) / 2) * width)
+                heights.append(100 * r["success_rate"])
+                err_lo.append(100 * (r["success_rate"] - r["ci95_low"]))
+                err_hi.append(100 * (r["ci95_high"] - r["success_rate"]))
+                labels.append(f"{r['successes']}/{r['episodes']}")
+            bars = ax.bar(xs, heights, width * 0.92, yerr=[err_lo, err_hi], capsize=3, label=policy,
+                          color=colours[pi % len(colours)], error_kw={"lw": 1})
+            for bar, lab, hi in zip(bars, labels, err_hi):
+                ax.text(bar.get_x() + bar.get_width() / 2, bar.get_height() + hi + 1.5, lab, ha="center",
+                        va="bottom", fontsize=7)
+        ax.set_xticks(range(len(conditions)), conditions)
+        ax.set_ylim(0, 112)
+        ax.set_title(task)
+        ax.grid(axis="y", alpha=0.3)
+    for ax in axes[:, 0]:
+        ax.set_ylabel("success % (95% CI)")
+    for ax in list(axes.flat)[len(tasks):]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=7, loc="upper left")
+    fig.suptitle(title or "closed-loop success")
+    fig.tight_layout()
+    return fig
+
+
+def plot_success(rows: Sequence[dict], png_path: str, title: str | None = None) -> str:
+    import matplotlib.pyplot as plt
+
+    fig = success_figure(rows, title)
+    os.makedirs(os.path.dirname(os.path.abspath(png_path)), exist_ok=True)
+    fig.savefig(png_path, dpi=110)
+    plt.close(fig)
+    return png_path
