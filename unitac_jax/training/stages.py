@@ -494,8 +494,9 @@ def run_eval(ctx: StageContext) -> dict:
     jpath, mpath = ctx.run.path("eval", "eval.json"), ctx.run.path("eval", "eval.md")
     if is_main_process():
         write_results(rows, ctx.run.path("eval"))
-    print("\n" + success_table(rows) + "\n")
-    return {"results": jpath, "table": mpath, "rows": rows}
+    plot = ctx.run.path("eval", "eval.png")
+    print("\n" + success_table(rows) + "\n" + (f"\n[eval] plot: {plot}\n" if rows else ""))
+    return {"results": jpath, "table": mpath, "plot": plot if rows else None, "rows": rows}
 
 
 # ---- export ------------------------------------------------------------------------------------------------
