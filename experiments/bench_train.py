@@ -90,9 +90,11 @@ def bench(size: str, batch: int, iters: int, episodes: int, steps: int) -> dict:
     out["stage1"] = {"step_s": s1, "samples_per_s": batch / s1, "flops_per_step": flops,
                      "mfu": None if peak is None else flops / s1 / peak, "loss": m1.get("loss"),
                      "wall_incl_compile_s": time.perf_counter() - t0, "peak_bytes_in_use": _peak_bytes()}
-    mask = steps_lib.stage2_trainable_mask(state.params)
+    params1 = state.params
+    del state  # stage 1's optimiser moments (2x the parameters) need not stay alive through stage 2
+    mask = steps_lib.stage2_trainable_mask(params1)
     tx2 = steps_lib.make_optimizer(OptimConfig(), 1000, trainable_mask=mask)
-    state2 = steps_lib.init_state(state.params, tx2, 0, ema=False)
+    state2 = steps_lib.init_state(params1, tx2, 0, ema=False)
     t0 = time.perf_counter()
     s2, _, m2 = _time(steps_lib.make_stage2_step(cfg, tx2, batch, 0.8), state2, ds, iters)
     out["stage2"] = {"step_s": s2, "samples_per_s": batch / s2, "loss": m2.get("loss"),

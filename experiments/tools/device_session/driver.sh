@@ -15,8 +15,9 @@ job() {
     study) step study python3 experiments/study_touch.py --config sim-small --runs /tmp/gpu/runs --out $R/study_touch_sim_small_$CARD --timeout ${STUDY_TIMEOUT:-800} ${STUDY_ARGS:-} ;;
     train_small) step bench_train_small python3 experiments/bench_train.py --sizes small --batch 32 --iters 10 --out $R/bench_train_small_$CARD.json ;;
     synth) step bench_synth python3 experiments/bench_synth.py --task insert_usb --batch 2048 --steps 180 --reps 2 --mcap-episodes 128 --pipeline-batches 3 --mcap-workers 15 --tactile-encoding float16le --out $R/bench_synth_pipeline_$CARD.json ;;
-    train_paper) PB=${PAPER_BATCH:-$([ "$CARD" = h100 ] && echo 4 || echo 8)}  # b8 needs ~114 GiB by XLA:CPU's count: an H200, not an H100
-      step bench_train_paper python3 experiments/bench_train.py --sizes paper --batch $PB --iters 10 --out $R/bench_train_paper_b${PB}_$CARD.json ;;
+    train_paper) PB=${PAPER_BATCH:-$([ "$CARD" = h100 ] && echo 2 || echo 8)}  # by XLA:CPU's count b8 needs ~114 GiB (an H200), b2 ~65 GiB
+      # jax's default pool is 75% of the card (104 GiB of an H200, 58 of an H100): too little for either
+      XLA_PYTHON_CLIENT_MEM_FRACTION=0.95 step bench_train_paper python3 experiments/bench_train.py --sizes paper --batch $PB --iters 10 --out $R/bench_train_paper_b${PB}_$CARD.json ;;
     probe) step probe_memory python3 experiments/probe_memory.py --size paper --batch ${PROBE_BATCH:-8} --variants ${PROBE_VARIANTS:-abl_coarse,unitac} --out $R/probe_memory_paper_b${PROBE_BATCH:-8}_$CARD.json ;;
     sim12) step bench_sim12 python3 experiments/bench_sim.py --tasks insert_usb,wipe_vase --variants all --batch-sizes 4096 --steps 30 --repeats 2 --out $R/bench_sim_${CARD}_iters12.json ;;
     models_pi05) step bench_models_pi05 python3 experiments/bench_models.py --latency-only --init random --sizes pi05 --iters 100 --chunk-iters-div 2 --only "^(sample_actions|sample_actions_fp32_params|infer_chunk|infer_chunk_control|controller_step|controller_step_subtree|encode_context|denoise_10_steps|denoise_10_steps_unrolled|denoise_1_step)$" --out $R/bench_models_latency_pi05_$CARD.json ;;
