@@ -230,6 +230,7 @@ def bench_latency(size: str, args) -> dict:
         lowered = {
             "controller_step_reference": lambda: inf.controller_step_reference.lower(params, cfg, chunk, future, obs["tactile"], step),
             "controller_step": lambda: inf.controller_step.lower(fast, cfg, chunk, future, obs["tactile"], step),
+            "denoise_1_step": lambda: denoise.lower(fast, cfg, ctx, noise, 1, 1),
             "denoise_10_steps": lambda: denoise.lower(fast, cfg, ctx, noise, 10, 1),
             "denoise_10_steps_unrolled": lambda: denoise.lower(fast, cfg, ctx, noise, 10, True),
         }
