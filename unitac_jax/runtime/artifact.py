@@ -8,7 +8,7 @@ runs on the robot computer. The loader refuses an artefact unless every check pa
   files        every file the manifest lists, and every file the functions need, is present
   sha256       every file's hash matches the manifest (a flipped byte anywhere is caught here)
   jax version  this jax lies in the supported window and can run the artefact's calling convention
-  platform     this host's backend is one the artefact was lowered for
+  platform     this host's backend (and `controller_platform`'s) is one the artefact was lowered for and present
   schema       schema.json agrees with the exported signatures and, if given, with the expected ObsSpec
   params       the parameter files hold exactly the arrays (shapes, dtypes) the functions take
   deserialize  jax.export can read each function
