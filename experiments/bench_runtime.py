@@ -185,9 +185,9 @@ def main(argv=None) -> dict:
     control_times = _time(lambda: policy.control(chunk["actions"], chunk["future_latents"], ex["obs"]["tactile"], step),
                           args.iters)
 
-    # Where the controller's time goes: the exported call alone with its inputs already on the device, the
-    # same call with numpy inputs (host-to-device copies, no read-back), and the whole Policy.control above
-    # (schema checks, copies both ways, the wait for the result).
+    # Where the controller's time goes, against controller_step (the whole Policy.control: schema checks, copies
+    # both ways, the wait for the result): the exported call alone with its inputs already on the device, and
+    # the same call with numpy inputs (host-to-device copies, no read-back).
     ctrl = policy._variant("controller", 1)
     host_args = (np.asarray(chunk["actions"], np.float32), np.asarray(chunk["future_latents"], np.float32),
                  np.asarray(ex["obs"]["tactile"], np.float32), step)
@@ -195,7 +195,6 @@ def main(argv=None) -> dict:
     breakdown = {
         "exported_call_device_inputs": _percentiles(_time(lambda: jax.block_until_ready(ctrl(*dev_args)), args.iters)),
         "exported_call_numpy_inputs": _percentiles(_time(lambda: jax.block_until_ready(ctrl(*host_args)), args.iters)),
-        "policy_control": _percentiles(control_times),
     }
 
     server = {}

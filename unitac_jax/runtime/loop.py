@@ -96,8 +96,8 @@ class DeadlineMonitor:
         self.period_s = period_s
         self.start_jitter: list[float] = []
         self.work: list[float] = []
-        self.control: list[float] = []
-        self.control_chunk_in_flight: list[float] = []  # the same, split by whether a chunk was computing
+        # controller step times, split by whether a chunk was computing when the step was issued
+        self.control_chunk_in_flight: list[float] = []
         self.control_chunk_idle: list[float] = []
         self.robot_read: list[float] = []
         self.robot_send: list[float] = []
@@ -110,7 +110,6 @@ class DeadlineMonitor:
                log_s: float, chunk_in_flight: bool = False) -> None:
         self.start_jitter.append(start - scheduled)
         self.work.append(end - start)
-        self.control.append(control_s)
         (self.control_chunk_in_flight if chunk_in_flight else self.control_chunk_idle).append(control_s)
         self.robot_read.append(read_s)
         self.robot_send.append(send_s)
@@ -305,7 +304,7 @@ def run_control_loop(policy: Any, robot: Robot, instruction_ids: np.ndarray, con
         overruns=monitor.overruns, missed_ticks=monitor.missed_ticks,
         worst_lateness_ms=monitor.worst_lateness_s * 1e3,
         start_jitter_ms=_stats_ms(monitor.start_jitter), tick_work_ms=_stats_ms(monitor.work),
-        controller_ms=_stats_ms(monitor.control),
+        controller_ms=_stats_ms(monitor.control_chunk_in_flight + monitor.control_chunk_idle),
         controller_ms_chunk_in_flight=busy, controller_ms_chunk_idle=idle, robot_read_ms=_stats_ms(monitor.robot_read),
         robot_send_ms=_stats_ms(monitor.robot_send), logging_ms=_stats_ms(monitor.logging),
         chunks=1 + len(chunk_latencies), chunk_latency_ms=_stats_ms(chunk_latencies),
