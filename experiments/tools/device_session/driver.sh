@@ -3,7 +3,7 @@
 # JOBS (comma-separated, in order) picks the jobs; default order: the sim-small touch study first (issue 5 acceptance, stopped after STUDY_TIMEOUT s; run again on
 # the same warm machine and it resumes), then bench_train small, bench_synth, bench_train paper (batch 8: the paper's per-GPU batch; 32 needs ~337 GiB), bench_sim at 12 iterations, pi05 runtime;
 # scaling1 (issue 7's bench_scaling.py on the one GPU, mesh of size one), probe (compile-only memory of the paper stage-1 step, abl_coarse vs full, at PROBE_BATCH, default 8), models_pi05 (bench_models pi05 latency) and graphs (latency at GRAPHS_SIZE, default small, with XLA's default command
-# buffers vs CUDA graphs for every op kind incl. while loops) run only when named.
+# buffers vs CUDA graphs for every op kind incl. while loops, and with the layer scan unrolled) run only when named.
 set -u
 cd /tmp/gpu/repo
 export PYTHONPATH=/tmp/site:/tmp/gpu/repo PYTHONUNBUFFERED=1
@@ -23,7 +23,7 @@ job() {
     models_pi05) step bench_models_pi05 python3 experiments/bench_models.py --latency-only --init random --sizes pi05 --iters 100 --chunk-iters-div 2 --only "^(sample_actions|sample_actions_fp32_params|infer_chunk|infer_chunk_control|controller_step|controller_step_subtree|encode_context|denoise_10_steps|denoise_10_steps_unrolled|denoise_1_step)$" --out $R/bench_models_latency_pi05_$CARD.json ;;
     graphs) for g in ${GRAPHS_MODES:-0 1}; do  # the small model's batch-1 latency with XLA's default command buffers vs CUDA graphs for every op kind
         f=""; [ $g = 1 ] && f="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1"
-        XLA_FLAGS="$f" step bench_models_${GRAPHS_SIZE:-small}_graphs$g python3 experiments/bench_models.py --latency-only --init random --sizes ${GRAPHS_SIZE:-small} --iters ${GRAPHS_ITERS:-300} --chunk-iters-div 2 --hlo-counts --only "^(controller_step|controller_step_subtree|sample_actions|infer_chunk_control|encode_context|denoise_10_steps)$" --out $R/bench_models_latency_${GRAPHS_SIZE:-small}_graphs${g}_$CARD.json; done ;;
+        XLA_FLAGS="$f" step bench_models_${GRAPHS_SIZE:-small}_graphs$g python3 experiments/bench_models.py --latency-only --init random --sizes ${GRAPHS_SIZE:-small} --iters ${GRAPHS_ITERS:-300} --chunk-iters-div 2 --hlo-counts --only "^(controller_step|controller_step_subtree|sample_actions|sample_actions_layers_unrolled|infer_chunk_control|encode_context|denoise_10_steps|denoise_10_steps_layers_unrolled)$" --out $R/bench_models_latency_${GRAPHS_SIZE:-small}_graphs${g}_$CARD.json; done ;;
     scaling1) step bench_scaling_1gpu python3 experiments/bench_scaling.py --devices 1 --size small --batch 64 --synth-episodes 1024 --synth-steps 60 --synth-sensors --out $R/bench_scaling_1${CARD}.json ;;  # issue 7's script, mesh of one
     pi05) step bench_runtime_pi05 python3 experiments/bench_runtime.py --model pi05 --iters 200 --chunk-iters 30 --loop-seconds 5 --keep-artifact /tmp/gpu/art_pi05 --out $R/bench_runtime_pi05_$CARD.json
       # the same artefact with the 30 Hz controller on the host CPU, off the GPU stream the chunk occupies
