@@ -121,6 +121,7 @@ class Env:
         self.obs_spec = schema.ObsSpec(image_hw=(cfg.camera.height, cfg.camera.width),
                                        tactile_hw=(cfg.gel.height, cfg.gel.width))
         self.ctx, self.home_ctrl = self._home(m)
+        _require_mjx_for_mujoco()
         self.mjx_model = mjx.put_model(m)
         self._data0 = mjx.make_data(self.mjx_model)
         self.contact_capacity = int(self._data0._impl.contact.dist.shape[0])  # pylint: disable=protected-access
@@ -269,6 +270,28 @@ class Env:
         info = dict(info)
         info["pad_wrench"] = tactile_lib.pad_wrenches(m, d, self.pad_geom_ids).astype(jnp.float32)
         return info
+
+
+def _require_mjx_for_mujoco() -> None:
+    """mujoco-mjx reads MjModel fields by name, so an mjx older than mujoco's minor release can break in
+    `put_model` with a bare AttributeError (mjx 3.17 reads geom_solmix, which mujoco 4.1 dropped). Say which
+    pair is installed and how to fix it instead."""
+    from importlib import metadata
+
+    def minor(dist: str) -> tuple[int, int] | None:
+        try:
+            major, minor_, *_ = metadata.version(dist).split(".")
+            return int(major), int(minor_)
+        except (metadata.PackageNotFoundError, ValueError):
+            return None  # a source build without metadata: nothing to compare
+
+    mujoco_v, mjx_v = minor("mujoco"), minor("mujoco-mjx")
+    if mujoco_v and mjx_v and mujoco_v >= (4, 1) and mjx_v < (4, 1):
+        raise ImportError(
+            f"mujoco {metadata.version('mujoco')} with mujoco-mjx {metadata.version('mujoco-mjx')}: this mjx "
+            f"predates the mujoco release and cannot convert its models. Install the pair released together, "
+            f"e.g. pip install 'mujoco-mjx=={metadata.version('mujoco')}' (or pip install 'mujoco<4.1' for mjx "
+            f"{metadata.version('mujoco-mjx')}).")
 
 
 def make_env(task: str, **overrides: Any) -> Env:
