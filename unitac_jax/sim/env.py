@@ -278,20 +278,16 @@ def _require_mjx_for_mujoco() -> None:
     pair is installed and how to fix it instead."""
     from importlib import metadata
 
-    def minor(dist: str) -> tuple[int, int] | None:
-        try:
-            major, minor_, *_ = metadata.version(dist).split(".")
-            return int(major), int(minor_)
-        except (metadata.PackageNotFoundError, ValueError):
-            return None  # a source build without metadata: nothing to compare
-
-    mujoco_v, mjx_v = minor("mujoco"), minor("mujoco-mjx")
-    if mujoco_v and mjx_v and mujoco_v >= (4, 1) and mjx_v < (4, 1):
+    try:
+        mujoco_ver, mjx_ver = metadata.version("mujoco"), metadata.version("mujoco-mjx")
+        mujoco_minor, mjx_minor = (tuple(int(p) for p in v.split(".")[:2]) for v in (mujoco_ver, mjx_ver))
+    except (metadata.PackageNotFoundError, ValueError):
+        return  # a source build without metadata: nothing to compare
+    if mujoco_minor >= (4, 1) and mjx_minor < (4, 1):
         raise ImportError(
-            f"mujoco {metadata.version('mujoco')} with mujoco-mjx {metadata.version('mujoco-mjx')}: this mjx "
-            f"predates the mujoco release and cannot convert its models. Install the pair released together, "
-            f"e.g. pip install 'mujoco-mjx=={metadata.version('mujoco')}' (or pip install 'mujoco<4.1' for mjx "
-            f"{metadata.version('mujoco-mjx')}).")
+            f"mujoco {mujoco_ver} with mujoco-mjx {mjx_ver}: this mjx predates the mujoco release and cannot "
+            f"convert its models. Install the pair released together, e.g. pip install "
+            f"'mujoco-mjx=={mujoco_ver}' (or pip install 'mujoco<4.1' for mjx {mjx_ver}).")
 
 
 def make_env(task: str, **overrides: Any) -> Env:
