@@ -68,6 +68,9 @@ def test_closed_loop_eval_reports_both_conditions_on_the_same_seeds(finished_run
         # physics-sanity counts travel with every row (see evaluation/closed_loop.py: launches are flagged)
         assert 0 <= r["episodes_with_sim_errors"] <= 2 and 0 <= r["episodes_object_launched"] <= 2
         assert np.isfinite(r["median_max_object_jump_mm"]) and r["median_max_object_jump_mm"] >= 0.0
+        # where the plug ended and how close it came: the closest approach is never farther than the end
+        assert 0.0 <= r["median_min_target_distance_mm"] <= r["median_final_target_distance_mm"]
+        assert 0.0 <= r["median_final_lateral_mm"] <= r["median_final_target_distance_mm"]
     clean, perturbed = rows
     assert clean["mean_perturbed_steps"] == 0.0  # the clean condition is never pushed ...
     assert perturbed["mean_perturbed_steps"] > 0.0  # ... the default profile's pushes start within 4 s of 5

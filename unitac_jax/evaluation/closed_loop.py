@@ -128,6 +128,9 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
                 # moves millimetres; tens of centimetres means the solver launched it).
                 "object_jump": jnp.linalg.norm(_object_pos(env, states) - before, axis=-1),
             }
+            offset = _target_offset(env, states)
+            if offset is not None:  # closest approach: a policy that got there and lost it is not one that never came
+                metrics["target_distance"] = jnp.linalg.norm(offset, axis=-1)
             return (states, history, chunk), metrics
 
         def plan_chunk(carry, k):
@@ -152,6 +155,8 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
             "max_object_jump_mm": 1e3 * jnp.max(metrics["object_jump"].reshape(-1, num_episodes), axis=0),
             "first_jump_step": jnp.argmax(metrics["object_jump"].reshape(-1, num_episodes) > LAUNCH_JUMP_M, axis=0),
             "mean_residual": jnp.mean(metrics["residual"].reshape(-1, num_episodes), axis=0),
+            **({"min_target_distance_mm": 1e3 * jnp.min(metrics["target_distance"].reshape(-1, num_episodes), axis=0)}
+               if "target_distance" in metrics else {}),
         }
 
     return jax.jit(rollout)
@@ -164,18 +169,34 @@ def _object_pos(env, states) -> jax.Array:
     return jax.vmap(lambda d: d.xpos[env.task.held_body(env.ids)])(states.data)
 
 
+def _target_offset(env, states) -> jax.Array | None:
+    """[E, 3] metres from the task's target to the manipulated part's working point (the insertion tip,
+    else the object), for the tasks whose goal is a point in space (insertion, assembly); None for the
+    wiping tasks (a path of waypoints) and the in-hand adjustment tasks (a pose in the hand)."""
+    if env.task.category == "adjust":
+        return None
+    priv = jax.vmap(env.privileged)(states)
+    point = priv.get("tip_pos", priv.get("object_pos"))
+    if point is None or "target_pos" not in priv or "covered" in priv:
+        return None
+    return point - priv["target_pos"]
+
+
 def _progress(env, states) -> dict[str, jax.Array]:
-    """How close each episode came, for policies that fail the binary predicate: the distance (mm) from the
-    manipulated part's working point (the insertion tip, else the object) to the task's target at the end,
-    and for wiping tasks the fraction of waypoints covered; for the in-hand adjustment tasks, whose target
-    is a pose in the hand, |measure − target| in the task's own unit (pencil mm of slide, tube degrees)."""
+    """How close each episode came, for policies that fail the binary predicate: for point-target tasks the
+    distance (mm) from the working point to the target at the end, split into its horizontal part and its
+    height above the target (negative: below it, i.e. inserted); for wiping tasks the fraction of waypoints
+    covered; for the in-hand adjustment tasks, whose target is a pose in the hand, |measure − target| in the
+    task's own unit (pencil mm of slide, tube degrees)."""
     priv = jax.vmap(env.privileged)(states)
     out = {}
-    point = priv.get("tip_pos", priv.get("object_pos"))
     if env.task.category == "adjust":
         out["final_measure_error"] = env.task.measure_scale * jnp.abs(priv["measure"] - priv["target"])
-    elif point is not None and "target_pos" in priv and "covered" not in priv:
-        out["final_target_distance_mm"] = 1e3 * jnp.linalg.norm(point - priv["target_pos"], axis=-1)
+    offset = _target_offset(env, states)
+    if offset is not None:
+        out["final_target_distance_mm"] = 1e3 * jnp.linalg.norm(offset, axis=-1)
+        out["final_lateral_mm"] = 1e3 * jnp.linalg.norm(offset[:, :2], axis=-1)
+        out["final_height_mm"] = 1e3 * offset[:, 2]
     if "covered" in priv:
         out["covered_fraction"] = jnp.mean(priv["covered"].astype(jnp.float32), axis=-1)
     return out
@@ -222,7 +243,8 @@ def evaluate(
                       f"step in {int(launched.sum())}/{e} episodes (first at control steps "
                       f"{sorted(set(int(x) for x in out['first_jump_step'][launched]))[:5]}): a physics launch, not a policy "
                       "outcome; their distances are not meaningful")
-            for key in ("final_target_distance_mm", "covered_fraction", "final_measure_error"):
+            for key in ("final_target_distance_mm", "final_lateral_mm", "final_height_mm", "min_target_distance_mm",
+                        "covered_fraction", "final_measure_error"):
                 if key in out:
                     rows[-1][f"median_{key}"] = float(np.median(out[key]))
             if "final_measure_error" in out:
@@ -234,7 +256,10 @@ def evaluate(
 
 def _progress_cell(r: dict) -> str:
     if "median_final_target_distance_mm" in r:
-        return f"{r['median_final_target_distance_mm']:.1f} mm to target"
+        cell = f"{r['median_final_target_distance_mm']:.1f} mm to target"
+        if "median_min_target_distance_mm" in r:
+            cell += f" (closest {r['median_min_target_distance_mm']:.1f})"
+        return cell
     if "median_covered_fraction" in r:
         return f"{100 * r['median_covered_fraction']:.0f}% covered"
     if "median_final_measure_error" in r:
