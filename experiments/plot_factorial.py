@@ -54,7 +54,8 @@ def main(argv=None) -> int:
     conditions = sorted({c for _, counts in cells for _, c in counts}, key=lambda c: (c != "clean", c))
     if not policies:
         raise SystemExit(f"no rows for task {args.task!r} in the given files")
-    fig, axes = plt.subplots(1, len(conditions), figsize=(4.5 * len(conditions), 3.8), sharey=True, squeeze=False)
+    fig, axes = plt.subplots(1, len(conditions), figsize=(max(4.5, 1.1 * len(cells) + 1) * len(conditions), 4.0),
+                             sharey=True, squeeze=False)
     width = 0.8 / len(policies)
     for ax, cond in zip(axes[0], conditions):
         for j, policy in enumerate(policies):
@@ -70,7 +71,7 @@ def main(argv=None) -> int:
                             capsize=3, lw=1)
                 ax.scatter([x] * len(runs), [100 * a / b for a, b in runs], color="k", s=8, zorder=3)
                 ax.text(x, 100 * hi + 2, f"{s}/{n}", ha="center", fontsize=7)
-        ax.set_xticks(range(len(cells)), [label for label, _ in cells], fontsize=8)
+        ax.set_xticks(range(len(cells)), [label.replace(", ", "\n") for label, _ in cells], fontsize=8)
         ax.set_title(f"{args.task}, {cond}")
         ax.set_ylim(0, 100)
         ax.grid(axis="y", alpha=0.3)

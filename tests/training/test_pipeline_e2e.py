@@ -79,6 +79,20 @@ def test_closed_loop_eval_reports_both_conditions_on_the_same_seeds(finished_run
     assert "| insert_usb | clean |" in table and "| insert_usb | default |" in table
     with open(os.path.join(run_dir, "eval", "eval.png"), "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+    # step-by-step traces of the first episodes (here both) of each condition, consistent with the rows
+    trace = np.load(os.path.join(run_dir, "eval", "trace_insert_usb.npz"))
+    assert list(trace["conditions"]) == ["clean", "default"]
+    steps = cfg.data.episode_steps
+    assert trace["target_distance_mm"].shape == trace["lateral_mm"].shape == trace["perturbed"].shape == (2, 2, steps)
+    for ci, r in enumerate(rows):
+        np.testing.assert_allclose(np.median(trace["target_distance_mm"][ci, :, -1]), r["median_final_target_distance_mm"],
+                                   rtol=1e-5)
+        np.testing.assert_allclose(np.median(trace["target_distance_mm"][ci].min(-1)), r["median_min_target_distance_mm"],
+                                   rtol=1e-5)
+        assert trace["success"][ci].sum() == r["successes"]
+    assert not trace["perturbed"][0].any() and trace["perturbed"][1].any()
+    with open(os.path.join(run_dir, "eval", "trace_insert_usb.png"), "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"
 
 
 def test_resume_of_a_finished_run_skips_every_stage(finished_run, capsys):

@@ -65,9 +65,12 @@ def plan_absolute_chunk(params, cfg: UniTacVLAConfig, norm: NormStats, obs, inst
 
 
 def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: np.ndarray, num_episodes: int,
-                 conditions: Sequence[str] = ("clean",)):
+                 conditions: Sequence[str] = ("clean",), trace: bool = False):
     """A jitted function (params, key) -> per-episode results [C * E] of `num_episodes` closed-loop episodes
-    of `env` under each of `conditions` (perturbation profile names), condition-major, same seeds per condition."""
+    of `env` under each of `conditions` (perturbation profile names), condition-major, same seeds per condition.
+
+    With `trace`, the results also hold "trace/<name>" [C * E, steps]: every control step's progress measures
+    (`_progress`: distance, lateral, height for point targets, coverage, in-hand error) and "trace/perturbed"."""
     from unitac_jax.data.synth import _reset
     from unitac_jax.sim import perturb as perturb_lib
 
@@ -131,6 +134,8 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
             offset = _target_offset(env, states)
             if offset is not None:  # closest approach: a policy that got there and lost it is not one that never came
                 metrics["target_distance"] = jnp.linalg.norm(offset, axis=-1)
+            if trace:
+                metrics.update({f"trace/{k}": v for k, v in _progress(env, states).items()})
             return (states, history, chunk), metrics
 
         def plan_chunk(carry, k):
@@ -157,6 +162,8 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
             "mean_residual": jnp.mean(metrics["residual"].reshape(-1, num_episodes), axis=0),
             **({"min_target_distance_mm": 1e3 * jnp.min(metrics["target_distance"].reshape(-1, num_episodes), axis=0)}
                if "target_distance" in metrics else {}),
+            **({k: v.reshape(-1, num_episodes).T for k, v in metrics.items() if k.startswith("trace/")}),
+            **({"trace/perturbed": perturbed.reshape(-1, num_episodes).T} if trace else {}),
         }
 
     return jax.jit(rollout)
@@ -211,18 +218,28 @@ def evaluate(
     episodes_per_task: int,
     seed: int,
     label: str = "",
+    trace_episodes: int = 0,
+    trace_dir: str | None = None,
 ) -> list[dict]:
-    """Success per (task, condition) with 95% Wilson intervals. Same seeds for every condition of a task."""
+    """Success per (task, condition) with 95% Wilson intervals. Same seeds for every condition of a task.
+
+    With `trace_episodes` > 0 and a `trace_dir`, the first that many episodes of every condition are traced
+    step by step: `trace_<task>.npz` (arrays [conditions, episodes, steps], plus success [conditions,
+    episodes]) and `trace_<task>.png`, the progress measures over time."""
     rows = []
     conditions = tuple(conditions)
     e = episodes_per_task
+    n_trace = min(trace_episodes, e) if trace_dir else 0
     for ti, task in enumerate(tasks):
         env = make_env_fn(task)
         ids, mask = instructions[task]
-        fn = make_rollout(env, policy, ids, mask, e, conditions)
+        fn = make_rollout(env, policy, ids, mask, e, conditions, trace=n_trace > 0)
         t0 = time.perf_counter()
         out_all = jax.device_get(fn(policy.params, jax.random.PRNGKey(seed + ti)))
         wall = time.perf_counter() - t0
+        traces = {k: out_all.pop(k) for k in [k for k in out_all if k.startswith("trace/")]}
+        if n_trace:
+            _write_trace(trace_dir, task, conditions, label, traces, out_all["success"], e, n_trace)
         for ci, condition in enumerate(conditions):
             out = {k: v[ci * e:(ci + 1) * e] for k, v in out_all.items()}
             succ = int(np.sum(out["success"]))
@@ -252,6 +269,22 @@ def evaluate(
             print(f"[eval] {label} {task} {condition}: {succ}/{episodes_per_task} "
                   f"({100 * succ / episodes_per_task:.0f}%, 95% CI {100 * lo:.0f}-{100 * hi:.0f}%)  {wall:.1f}s")
     return rows
+
+
+def _write_trace(out_dir: str, task: str, conditions: Sequence[str], label: str, traces: dict, success,
+                 per_condition: int, n: int) -> None:
+    from unitac_jax.evaluation.plots import plot_traces
+
+    def first_n(x):  # [C * E, ...] condition-major -> [C, n, ...]
+        x = np.asarray(x)
+        return x.reshape((len(conditions), per_condition) + x.shape[1:])[:, :n]
+
+    arrays = {k.split("/", 1)[1].removeprefix("final_"): first_n(v) for k, v in traces.items()}
+    arrays["success"] = first_n(success)
+    os.makedirs(out_dir, exist_ok=True)
+    np.savez_compressed(os.path.join(out_dir, f"trace_{task}.npz"), conditions=np.array(conditions), **arrays)
+    plot_traces(arrays, conditions, os.path.join(out_dir, f"trace_{task}.png"),
+                title=f"{label} {task}: first {n} episodes per condition", dt=1.0 / schema.CONTROL_HZ)
 
 
 def _progress_cell(r: dict) -> str:

@@ -78,3 +78,52 @@ def plot_success(rows: Sequence[dict], png_path: str, title: str | None = None) 
     fig.savefig(png_path, dpi=110)
     plt.close(fig)
     return png_path
+
+
+_TRACE_LABELS = {
+    "target_distance_mm": "distance to target (mm)", "lateral_mm": "lateral offset (mm)",
+    "height_mm": "height above target (mm)", "covered_fraction": "waypoints covered", "measure_error": "in-hand error",
+}
+
+
+def plot_traces(arrays: dict, conditions: Sequence[str], png_path: str, title: str = "", dt: float = 1.0) -> str:
+    """Closed-loop traces (`closed_loop.evaluate(trace_episodes=...)`): one panel per progress measure, one
+    line per episode over time, coloured by condition, solid where the episode succeeded, dashed where it
+    failed, with dots on the steps where that episode was being pushed.
+
+    `arrays` maps measure names to [conditions, episodes, steps] and holds "success" [conditions, episodes]
+    and, optionally, "perturbed" [conditions, episodes, steps]."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    measures = [k for k in arrays if k not in ("success", "perturbed")]
+    if not measures:
+        raise ValueError("plot_traces: no progress measure to plot (arrays hold only "
+                         f"{sorted(arrays)}); the task defines none")
+    success = np.asarray(arrays["success"], bool)
+    fig, axes = plt.subplots(1, len(measures), figsize=(4.2 * len(measures), 3.2), squeeze=False)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for ax, name in zip(axes.flat, measures):
+        values = np.asarray(arrays[name], float)
+        t = dt * (1 + np.arange(values.shape[-1]))
+        pushed = np.asarray(arrays.get("perturbed", np.zeros(values.shape, bool)), bool)
+        for ci, condition in enumerate(conditions):
+            colour = colours[ci % len(colours)]
+            for ei in range(values.shape[1]):
+                ax.plot(t, values[ci, ei], color=colour, lw=1, alpha=0.8,
+                        ls="-" if success[ci, ei] else "--", label=condition if ei == 0 else None)
+                on = pushed[ci, ei]
+                ax.plot(t[on], values[ci, ei][on], ".", color=colour, ms=3)
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel(_TRACE_LABELS.get(name, name))
+        ax.grid(alpha=0.3)
+    axes.flat[0].legend(fontsize=7)
+    fig.suptitle(title + "  (solid: succeeded, dashed: failed)", fontsize=9)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(png_path)), exist_ok=True)
+    fig.savefig(png_path, dpi=100)
+    plt.close(fig)
+    return png_path

@@ -71,6 +71,7 @@ class EvalConfig:
     conditions: tuple[str, ...] = ("clean", "default")  # perturbation profiles
     seed: int = 1000  # evaluation seeds are disjoint from training seeds
     num_flow_steps: int = 10
+    trace_episodes: int = 4  # per condition: step-by-step progress traces (eval/trace_<task>.{npz,png}); 0 = off
 
 
 @dataclasses.dataclass(frozen=True)

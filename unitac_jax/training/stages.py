@@ -490,7 +490,8 @@ def run_eval(ctx: StageContext) -> dict:
     overrides = _env_overrides(ctx.cfg)
     rows = evaluate(lambda task, **kw: make_env(task, **overrides, **kw), ctx.tasks, ctx.cfg.eval.conditions, policy,
                     instructions, ctx.cfg.eval.episodes_per_task, ctx.cfg.eval.seed,
-                    label=f"{ctx.cfg.model.variant}/{stage}")
+                    label=f"{ctx.cfg.model.variant}/{stage}", trace_episodes=ctx.cfg.eval.trace_episodes,
+                    trace_dir=ctx.run.path("eval") if is_main_process() else None)
     jpath, mpath = ctx.run.path("eval", "eval.json"), ctx.run.path("eval", "eval.md")
     if is_main_process():
         write_results(rows, ctx.run.path("eval"))
