@@ -23,7 +23,7 @@ import numpy as np  # noqa: E402
 from unitac_jax import schema  # noqa: E402
 from unitac_jax.data.experts import make_expert  # noqa: E402
 from unitac_jax.data.synth import _reset  # noqa: E402
-from unitac_jax.evaluation.closed_loop import _progress  # noqa: E402
+from unitac_jax.evaluation.closed_loop import _progress, _target_offset  # noqa: E402
 from unitac_jax.evaluation.plots import plot_traces  # noqa: E402
 from unitac_jax.sim import make_env  # noqa: E402
 from unitac_jax.sim import perturb as perturb_lib  # noqa: E402
@@ -51,13 +51,16 @@ def expert_traces(task: str, episodes: int, conditions: tuple[str, ...], seed: i
             states = jax.vmap(env.step)(states, action)
             out = {k.removeprefix("final_"): v for k, v in _progress(env, states).items()}
             out["perturbed"] = jnp.any(states.perturb.active, axis=-1)
+            offset = _target_offset(env, states)
+            if offset is not None:
+                out["offset_mm"] = 1e3 * offset
             return (states, es), out
 
         (states, _), trace = jax.lax.scan(body, (states, es), None, length=steps)
         return {k: jnp.swapaxes(v, 0, 1) for k, v in trace.items()}, states.success
 
     trace, success = jax.device_get(run(keys, profile_index))
-    arrays = {k: np.asarray(v).reshape(len(conditions), episodes, -1) for k, v in trace.items()}
+    arrays = {k: np.asarray(v).reshape((len(conditions), episodes) + np.shape(v)[1:]) for k, v in trace.items()}
     arrays["success"] = np.asarray(success).reshape(len(conditions), episodes)
     assert n == arrays["success"].size
     return arrays

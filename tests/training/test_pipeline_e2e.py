@@ -91,6 +91,9 @@ def test_closed_loop_eval_reports_both_conditions_on_the_same_seeds(finished_run
                                    rtol=1e-5)
         assert trace["success"][ci].sum() == r["successes"]
     assert not trace["perturbed"][0].any() and trace["perturbed"][1].any()
+    assert trace["offset_mm"].shape == (2, 2, steps, 3)  # the vector, for which way the policy moved
+    np.testing.assert_allclose(np.linalg.norm(trace["offset_mm"][..., :2], axis=-1), trace["lateral_mm"], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(trace["offset_mm"][..., 2], trace["height_mm"], rtol=1e-5)
     with open(os.path.join(run_dir, "eval", "trace_insert_usb.png"), "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"
 

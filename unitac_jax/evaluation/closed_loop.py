@@ -70,7 +70,8 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
     of `env` under each of `conditions` (perturbation profile names), condition-major, same seeds per condition.
 
     With `trace`, the results also hold "trace/<name>" [C * E, steps]: every control step's progress measures
-    (`_progress`: distance, lateral, height for point targets, coverage, in-hand error) and "trace/perturbed"."""
+    (`_progress`: distance, lateral, height for point targets, coverage, in-hand error), "trace/perturbed",
+    and for point targets "trace/offset_mm" [C * E, steps, 3], the target-to-working-point vector."""
     from unitac_jax.data.synth import _reset
     from unitac_jax.sim import perturb as perturb_lib
 
@@ -136,6 +137,8 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
                 metrics["target_distance"] = jnp.linalg.norm(offset, axis=-1)
             if trace:
                 metrics.update({f"trace/{k}": v for k, v in _progress(env, states).items()})
+                if offset is not None:  # the vector too: which way the policy moves, not only how far off it is
+                    metrics["trace/offset_mm"] = 1e3 * offset
             return (states, history, chunk), metrics
 
         def plan_chunk(carry, k):
@@ -162,7 +165,8 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
             "mean_residual": jnp.mean(metrics["residual"].reshape(-1, num_episodes), axis=0),
             **({"min_target_distance_mm": 1e3 * jnp.min(metrics["target_distance"].reshape(-1, num_episodes), axis=0)}
                if "target_distance" in metrics else {}),
-            **({k: v.reshape(-1, num_episodes).T for k, v in metrics.items() if k.startswith("trace/")}),
+            **({k: jnp.swapaxes(v.reshape((-1, num_episodes) + v.shape[3:]), 0, 1)
+                for k, v in metrics.items() if k.startswith("trace/")}),
             **({"trace/perturbed": perturbed.reshape(-1, num_episodes).T} if trace else {}),
         }
 

@@ -92,14 +92,15 @@ def plot_traces(arrays: dict, conditions: Sequence[str], png_path: str, title: s
     failed, with dots on the steps where that episode was being pushed.
 
     `arrays` maps measure names to [conditions, episodes, steps] and holds "success" [conditions, episodes]
-    and, optionally, "perturbed" [conditions, episodes, steps]."""
+    and, optionally, "perturbed" [conditions, episodes, steps]; vector traces such as "offset_mm"
+    [conditions, episodes, steps, 3] are left out of the plot."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
 
-    measures = [k for k in arrays if k not in ("success", "perturbed")]
+    measures = [k for k in arrays if k not in ("success", "perturbed") and np.ndim(arrays[k]) == 3]
     if not measures:
         raise ValueError("plot_traces: no progress measure to plot (arrays hold only "
                          f"{sorted(arrays)}); the task defines none")

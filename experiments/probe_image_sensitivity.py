@@ -1,0 +1,124 @@
+"""Does a trained policy's first action chunk depend on the images? A counterfactual at reset.
+
+For `--episodes` evaluation scenes of a task, at reset, this plans the first 2 Hz chunk as the closed loop
+does (`closed_loop.plan_absolute_chunk`), then plans it again with one thing changed:
+- the flow noise (another key): how far two samples of the same policy on the same input lie apart;
+- the wrist image, the first-person image or both, taken from another scene (the batch rolled by one);
+- the tactile fields, taken from another scene.
+The script reports the mean |change| of the 7 arm joint targets over the chunk's first `--steps` steps, in
+mrad. It also gives what the scripted expert's own motion over those steps differs by between the same
+pairs of scenes: what an input that matters should move. If an image swap moves the chunk no more than the
+noise does, the policy does not read that image.
+
+    python experiments/probe_image_sensitivity.py --run runs/study_touch/vision_only --task insert_usb
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, REPO)
+sys.path.insert(0, os.path.join(REPO, "experiments"))
+
+from unitac_jax._xla import configure_cpu_flags  # noqa: E402
+
+configure_cpu_flags()  # before jax is imported (SPEC §7)
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from diagnose_touch import open_run  # noqa: E402
+from unitac_jax.data.experts import make_expert  # noqa: E402
+from unitac_jax.evaluation.closed_loop import _normalize_obs, plan_absolute_chunk  # noqa: E402
+from unitac_jax.sim import make_env  # noqa: E402
+from unitac_jax.training import batches as batches_lib  # noqa: E402
+from unitac_jax.training import stages as stages_lib  # noqa: E402
+from unitac_jax.training.batches import NORM_MODE, contact_from_tactile, tactile_scale  # noqa: E402
+
+ARM = slice(0, 7)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--run", required=True, help="a run dir made by python -m unitac_jax.train")
+    p.add_argument("--task", default="insert_usb")
+    p.add_argument("--episodes", type=int, default=64)
+    p.add_argument("--steps", type=int, default=12, help="chunk steps compared (default 12: the expert's alignment)")
+    p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--out", default="")
+    args = p.parse_args(argv)
+
+    ctx = open_run(args.run)
+    mcfg = ctx.model_config()
+    stage, params = stages_lib.final_params(ctx, mcfg)
+    norm = ctx.load_norm()
+    if args.task not in ctx.tasks:
+        raise SystemExit(f"{args.run} was trained on {list(ctx.tasks)}, not {args.task!r}")
+    tok = ctx.load_tokenizer()
+    ids, mask = batches_lib.encode_texts(tok, ctx.instructions(), mcfg.instruction_len, "instruction")
+    ti = list(ctx.tasks).index(args.task)
+    n = args.episodes
+    instruction = {"ids": jnp.broadcast_to(jnp.asarray(ids[ti]), (n,) + ids[ti].shape),
+                   "mask": jnp.broadcast_to(jnp.asarray(mask[ti]), (n,) + mask[ti].shape)}
+    env = make_env(args.task, **stages_lib._env_overrides(ctx.cfg))
+    expert = make_expert(args.task, env)
+    scale = jnp.asarray(tactile_scale(norm))
+    hist_len = mcfg.history_len if mcfg.tactile_history == "ssm" else 0
+
+    def plan(obs_raw, key):
+        obs = _normalize_obs(obs_raw, norm)
+        extras = {"contact": contact_from_tactile(obs_raw["tactile"])}
+        if hist_len:
+            extras["tactile_history"] = jnp.repeat(obs_raw["tactile"][:, None] / scale, hist_len, axis=1)
+        chunk = plan_absolute_chunk(params, mcfg, norm, obs, instruction, key, obs_raw["proprio"],
+                                    ctx.cfg.eval.num_flow_steps, extras)
+        return norm.unnormalize("action", chunk["actions"][:, :args.steps], NORM_MODE)[..., ARM]  # rad
+
+    @jax.jit
+    def run(key):
+        k_reset, k1, k2 = jax.random.split(key, 3)
+        states = jax.vmap(env.reset)(jax.random.split(k_reset, n))
+        obs = states.obs
+        rolled = jax.tree.map(lambda x: jnp.roll(x, 1, axis=0), obs)
+        base = plan(obs, k1)
+        variants = {
+            "flow noise": plan(obs, k2),
+            "wrist image": plan(dict(obs, images=obs["images"].at[:, 0].set(rolled["images"][:, 0])), k1),
+            "first-person image": plan(dict(obs, images=obs["images"].at[:, 1].set(rolled["images"][:, 1])), k1),
+            "both images": plan(dict(obs, images=rolled["images"]), k1),
+            "tactile": plan(dict(obs, tactile=rolled["tactile"]), k1),
+        }
+        # the expert's motion over the same steps, and how much it differs between the same pairs of scenes
+        def expert_steps(carry, _):
+            s, es = carry
+            es, a = jax.vmap(expert.act)(es, s)
+            s = jax.vmap(env.step)(s, a)
+            return (s, es), a[:, ARM]
+        _, expert_actions = jax.lax.scan(expert_steps, (states, jax.vmap(expert.init)(states)), None, length=args.steps)
+        expert_actions = jnp.swapaxes(expert_actions, 0, 1)  # [n, steps, 7]
+        q0 = obs["proprio"][:, None, ARM]
+        expert_motion = expert_actions - q0
+        return base, variants, expert_motion, q0
+
+    base, variants, expert_motion, q0 = jax.device_get(run(jax.random.PRNGKey(args.seed)))
+    mrad = lambda a, b: float(1e3 * np.mean(np.abs(a - b)))  # noqa: E731
+    rows = {name: mrad(v, base) for name, v in variants.items()}
+    rows["expert motion, scene vs another scene"] = mrad(expert_motion, np.roll(expert_motion, 1, axis=0))
+    rows["policy motion, scene vs another scene"] = mrad(base - q0, np.roll(base - q0, 1, axis=0))
+    result = {"run": os.path.abspath(args.run), "stage": stage, "task": args.task, "episodes": n, "steps": args.steps,
+              "mean_abs_change_mrad": rows, "device": str(jax.devices()[0])}
+    for name, v in rows.items():
+        print(f"{name:40s} {v:7.3f} mrad")
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(result, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
