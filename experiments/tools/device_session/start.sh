@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Device call 1: install wheels, copy the repo to /tmp/gpu/repo, start the driver in its own session, poll.
 # Usage (device tool): run ../shared/tools/device_wheels.sh flatbuffers websockets matplotlib contourpy cycler
-# fonttools kiwisolver pillow pyparsing python-dateutil six  (once, here), then
+# fonttools kiwisolver pillow pyparsing python-dateutil six  (once, here); the working tree plus .whl must stay
+# under the device tool's 64 MiB, so move .whl/pyopengl-*.whl out (about 3 MiB; nothing here imports OpenGL); then
 #   run(command="POLL_S=540 bash experiments/tools/device_session/start.sh", carry=[".whl"])
 # and, while the machine is warm (30 s), run(command="bash experiments/tools/device_session/poll.sh 560")
 # again until the output says DRIVER_DONE. Results, logs and the run dirs' small files come back under $OUT.
