@@ -21,7 +21,7 @@ import sys
 
 import numpy as np
 
-CONTROL_HZ = 30  # unitac_jax.schema.CONTROL_HZ; not imported so that the script reads traces without jax
+from unitac_jax.schema import CONTROL_HZ  # numpy only: the script reads traces without importing jax
 
 
 def alignment_gain(offset_mm: np.ndarray, at_step: int) -> dict:

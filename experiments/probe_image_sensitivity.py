@@ -34,11 +34,12 @@ import numpy as np  # noqa: E402
 
 from diagnose_touch import open_run  # noqa: E402
 from unitac_jax.data.experts import make_expert  # noqa: E402
-from unitac_jax.evaluation.closed_loop import _normalize_obs, plan_absolute_chunk  # noqa: E402
+from unitac_jax.evaluation.closed_loop import (  # noqa: E402
+    _normalize_obs, chunk_extras, initial_tactile_history, plan_absolute_chunk)
 from unitac_jax.sim import make_env  # noqa: E402
 from unitac_jax.training import batches as batches_lib  # noqa: E402
 from unitac_jax.training import stages as stages_lib  # noqa: E402
-from unitac_jax.training.batches import NORM_MODE, contact_from_tactile, tactile_scale  # noqa: E402
+from unitac_jax.training.batches import NORM_MODE, tactile_scale  # noqa: E402
 
 ARM = slice(0, 7)
 
@@ -72,9 +73,8 @@ def main(argv=None) -> int:
 
     def plan(obs_raw, key):
         obs = _normalize_obs(obs_raw, norm)
-        extras = {"contact": contact_from_tactile(obs_raw["tactile"])}
-        if hist_len:
-            extras["tactile_history"] = jnp.repeat(obs_raw["tactile"][:, None] / scale, hist_len, axis=1)
+        history = initial_tactile_history(obs_raw["tactile"], scale, hist_len) if hist_len else None
+        extras = chunk_extras(obs_raw["tactile"], history)  # at reset, as the closed loop's first plan
         chunk = plan_absolute_chunk(params, mcfg, norm, obs, instruction, key, obs_raw["proprio"],
                                     ctx.cfg.eval.num_flow_steps, extras)
         return norm.unnormalize("action", chunk["actions"][:, :args.steps], NORM_MODE)[..., ARM]  # rad

@@ -23,7 +23,7 @@ import numpy as np  # noqa: E402
 from unitac_jax import schema  # noqa: E402
 from unitac_jax.data.experts import make_expert  # noqa: E402
 from unitac_jax.data.synth import _reset  # noqa: E402
-from unitac_jax.evaluation.closed_loop import _progress, _target_offset  # noqa: E402
+from unitac_jax.evaluation.closed_loop import _progress, _target_offset, eval_reset_keys  # noqa: E402
 from unitac_jax.evaluation.plots import plot_traces  # noqa: E402
 from unitac_jax.sim import make_env  # noqa: E402
 from unitac_jax.sim import perturb as perturb_lib  # noqa: E402
@@ -35,10 +35,7 @@ def expert_traces(task: str, episodes: int, conditions: tuple[str, ...], seed: i
     profiles = tuple(perturb_lib.get_profile(c) for c in conditions)
     steps = steps or env.cfg.episode_steps
     n = len(conditions) * episodes
-    # as closed_loop.make_rollout: the reset keys are split from the first half of the eval key
-    k_reset, _ = jax.random.split(jax.random.PRNGKey(seed))
-    keys = jnp.tile(jax.random.split(k_reset, episodes), (len(conditions), 1))
-    profile_index = jnp.repeat(jnp.arange(len(conditions), dtype=jnp.int32), episodes)
+    keys, profile_index, _ = eval_reset_keys(jax.random.PRNGKey(seed), episodes, len(conditions))  # eval's scenes
 
     @jax.jit
     def run(keys, profile_index):
@@ -49,9 +46,10 @@ def expert_traces(task: str, episodes: int, conditions: tuple[str, ...], seed: i
             states, es = carry
             es, action = jax.vmap(expert.act)(es, states)
             states = jax.vmap(env.step)(states, action)
-            out = {k.removeprefix("final_"): v for k, v in _progress(env, states).items()}
+            priv = jax.vmap(env.privileged)(states)
+            out = {k.removeprefix("final_"): v for k, v in _progress(env, states, priv).items()}
             out["perturbed"] = jnp.any(states.perturb.active, axis=-1)
-            offset = _target_offset(env, states)
+            offset = _target_offset(env, priv)
             if offset is not None:
                 out["offset_mm"] = 1e3 * offset
             return (states, es), out

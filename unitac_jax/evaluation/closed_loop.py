@@ -64,6 +64,31 @@ def plan_absolute_chunk(params, cfg: UniTacVLAConfig, norm: NormStats, obs, inst
     return {"actions": actions, "future_latents": chunk["future_latents"]}
 
 
+def chunk_extras(raw_tactile, history=None) -> dict:
+    """The extra model inputs a 2 Hz plan takes besides the observation: the contact flag from the raw gel
+    fields and, for the SSM tactile-history variants, the history of normalised fields [E, L, ...]."""
+    out = {"contact": contact_from_tactile(raw_tactile)}
+    if history is not None:
+        out["tactile_history"] = history
+    return out
+
+
+def initial_tactile_history(raw_tactile, scale, hist_len: int):
+    """The history at reset: the first normalised field repeated `hist_len` times ([E, 0] when none)."""
+    if not hist_len:
+        return jnp.zeros((raw_tactile.shape[0], 0))
+    return jnp.repeat(raw_tactile[:, None] / scale, hist_len, axis=1)
+
+
+def eval_reset_keys(key, per_condition: int, n_cond: int):
+    """(reset keys [C * E], profile index [C * E], planning key) of an evaluation key: condition-major, and
+    episode i of every condition reset from the same key (same scene, different pushes)."""
+    k_reset, k_plan = jax.random.split(key)
+    keys = jnp.tile(jax.random.split(k_reset, per_condition), (n_cond, 1))
+    profile_index = jnp.repeat(jnp.arange(n_cond, dtype=jnp.int32), per_condition)
+    return keys, profile_index, k_plan
+
+
 def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: np.ndarray, num_episodes: int,
                  conditions: Sequence[str] = ("clean",), trace: bool = False):
     """A jitted function (params, key) -> per-episode results [C * E] of `num_episodes` closed-loop episodes
@@ -99,19 +124,10 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
     scale = jnp.asarray(tactile_scale(norm))
     batches_lib.check_action_space(cfg.action_space, norm, cfg.backbone.action_horizon)  # before any compile
 
-    def extras_of(obs, history, raw_tactile):
-        out = {"contact": contact_from_tactile(raw_tactile)}
-        if hist_len:
-            out["tactile_history"] = history
-        return out
-
     def rollout(params, key):
-        k_reset, k_plan = jax.random.split(key)
-        keys = jnp.tile(jax.random.split(k_reset, per_condition), (n_cond, 1))
-        profile_index = jnp.repeat(jnp.arange(n_cond, dtype=jnp.int32), per_condition)
+        keys, profile_index, k_plan = eval_reset_keys(key, per_condition, n_cond)
         states = jax.vmap(lambda k, p: _reset(env, profiles, k, None, p))(keys, profile_index)
-        history = (jnp.repeat(states.obs["tactile"][:, None] / scale, hist_len, axis=1) if hist_len
-                   else jnp.zeros((num_episodes, 0)))
+        history = initial_tactile_history(states.obs["tactile"], scale, hist_len)
 
         def control_step(carry, i):
             states, history, chunk = carry
@@ -132,11 +148,12 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
                 # moves millimetres; tens of centimetres means the solver launched it).
                 "object_jump": jnp.linalg.norm(_object_pos(env, states) - before, axis=-1),
             }
-            offset = _target_offset(env, states)
+            priv = jax.vmap(env.privileged)(states)
+            offset = _target_offset(env, priv)
             if offset is not None:  # closest approach: a policy that got there and lost it is not one that never came
                 metrics["target_distance"] = jnp.linalg.norm(offset, axis=-1)
             if trace:
-                metrics.update({f"trace/{k}": v for k, v in _progress(env, states).items()})
+                metrics.update({f"trace/{k}": v for k, v in _progress(env, states, priv).items()})
                 if offset is not None:  # the vector too: which way the policy moves, not only how far off it is
                     metrics["trace/offset_mm"] = 1e3 * offset
             return (states, history, chunk), metrics
@@ -145,7 +162,8 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
             states, history = carry
             obs = _normalize_obs(states.obs, norm)
             chunk = plan_absolute_chunk(params, cfg, norm, obs, instruction, k, states.obs["proprio"],
-                                        policy.num_flow_steps, extras_of(obs, history, states.obs["tactile"]))
+                                        policy.num_flow_steps,
+                                        chunk_extras(states.obs["tactile"], history if hist_len else None))
             (states, history, _), metrics = jax.lax.scan(
                 control_step, (states, history, chunk), jnp.arange(steps_per_chunk)
             )
@@ -180,30 +198,31 @@ def _object_pos(env, states) -> jax.Array:
     return jax.vmap(lambda d: d.xpos[env.task.held_body(env.ids)])(states.data)
 
 
-def _target_offset(env, states) -> jax.Array | None:
+def _target_offset(env, priv) -> jax.Array | None:
     """[E, 3] metres from the task's target to the manipulated part's working point (the insertion tip,
-    else the object), for the tasks whose goal is a point in space (insertion, assembly); None for the
-    wiping tasks (a path of waypoints) and the in-hand adjustment tasks (a pose in the hand)."""
+    else the object), from the batched privileged state `priv`, for the tasks whose goal is a point in space
+    (insertion, assembly); None for the wiping tasks (a path of waypoints) and the in-hand adjustment tasks
+    (a pose in the hand)."""
     if env.task.category == "adjust":
         return None
-    priv = jax.vmap(env.privileged)(states)
     point = priv.get("tip_pos", priv.get("object_pos"))
     if point is None or "target_pos" not in priv or "covered" in priv:
         return None
     return point - priv["target_pos"]
 
 
-def _progress(env, states) -> dict[str, jax.Array]:
+def _progress(env, states, priv=None) -> dict[str, jax.Array]:
     """How close each episode came, for policies that fail the binary predicate: for point-target tasks the
     distance (mm) from the working point to the target at the end, split into its horizontal part and its
     height above the target (negative: below it, i.e. inserted); for wiping tasks the fraction of waypoints
     covered; for the in-hand adjustment tasks, whose target is a pose in the hand, |measure − target| in the
-    task's own unit (pencil mm of slide, tube degrees)."""
-    priv = jax.vmap(env.privileged)(states)
+    task's own unit (pencil mm of slide, tube degrees). `priv`: the states' batched privileged state, when the
+    caller has it already."""
+    priv = jax.vmap(env.privileged)(states) if priv is None else priv
     out = {}
     if env.task.category == "adjust":
         out["final_measure_error"] = env.task.measure_scale * jnp.abs(priv["measure"] - priv["target"])
-    offset = _target_offset(env, states)
+    offset = _target_offset(env, priv)
     if offset is not None:
         out["final_target_distance_mm"] = 1e3 * jnp.linalg.norm(offset, axis=-1)
         out["final_lateral_mm"] = 1e3 * jnp.linalg.norm(offset[:, :2], axis=-1)
