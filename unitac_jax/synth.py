@@ -43,6 +43,13 @@ def parse_args(argv):
     p.add_argument("--tactile-encoding", default="float32le", choices=("float32le", "float16le"),
                    help="element type of the /tactile/* messages: float32le is bit-exact; float16le halves the gel fields' bytes "
                         "and their compression time (rounding far below the gel's noise floor; docs/DATASET.md)")
+    p.add_argument("--exploration-std", type=float, default=0.0, metavar="RAD",
+                   help="DART noise on the executed arm targets: stationary std per joint (0: off; the episodes "
+                        "keep the expert's clean actions; unitac_jax.data.exploration)")
+    p.add_argument("--exploration-tau", type=float, default=10.0, metavar="STEPS",
+                   help="correlation time of the exploration noise, control steps")
+    p.add_argument("--exploration-steps", type=int, default=0, metavar="N",
+                   help="exploration noise only in the first N control steps (0: the whole episode)")
     p.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
                    help="env override, e.g. --env camera.height=64 --env tactile=false (repeatable)")
     return p.parse_args(argv)
@@ -93,6 +100,7 @@ def build_program(args):
     """The env, expert and compiled program the arguments ask for."""
     from unitac_jax.data import synth as synth_lib
     from unitac_jax.data.experts import make_expert
+    from unitac_jax.data.exploration import ExplorationNoise
     from unitac_jax.sim import make_env
 
     if args.episodes < 1 or args.batch < 1:
@@ -105,8 +113,12 @@ def build_program(args):
     env = make_env(args.task, **overrides)
     expert = make_expert(args.task, env)
     profiles = (args.profile,) if args.perturbed_fraction is None else ("clean", args.profile)
+    try:
+        exploration = ExplorationNoise(args.exploration_std, args.exploration_tau, args.exploration_steps)
+    except ValueError as e:
+        raise SystemExit(f"--exploration-*: {e}") from None
     return synth_lib.make_program(env, expert, min(args.batch, args.episodes), None, profiles,
-                                  randomize=not args.no_randomize)
+                                  randomize=not args.no_randomize, exploration=exploration)
 
 
 def write_dataset(args, program, pool=None) -> dict:
@@ -203,7 +215,8 @@ def write_dataset(args, program, pool=None) -> dict:
                                 scene_mjcf=scene_xml,
                                 extra={"source": "sim", "key_seed": str(args.seed), "expert": expert.name,
                                        "ever_success": str(bool(host.ever_success[i])).lower(),
-                                       "domain_randomized": str(program.randomize).lower()})
+                                       "domain_randomized": str(program.randomize).lower(),
+                                       "exploration": program.exploration.describe()})
                     for i in range(n)
                 ]
                 if pool is None:

@@ -9,7 +9,10 @@ import pytest
 
 from tests.data import synth_fixtures as fx
 from unitac_jax.data import episode as ep_lib
-from unitac_jax.data import mcap_io, synth
+from unitac_jax.data import exploration, mcap_io, synth
+from unitac_jax.data.experts import make_expert
+from unitac_jax.data.exploration import ExplorationNoise
+from unitac_jax.sim import make_env
 
 
 def test_output_validates_against_episode_layout():
@@ -206,3 +209,42 @@ def test_shared_batch_gives_each_episode_cut_to_its_length_and_says_when_it_is_g
         second.close()
         assert arena.free_bytes_needed(second.size) == 0
     assert list(tmp_path.iterdir()) == []
+
+
+def test_exploration_noise_is_an_ou_process_in_its_window_and_leaves_the_gripper_alone():
+    noise = ExplorationNoise(std_rad=0.004, tau_steps=8.0, steps=50)
+    state = jax.vmap(lambda k: exploration.init(noise, k))(jax.random.split(jax.random.PRNGKey(3), 2000))
+    step = jax.jit(jax.vmap(lambda s, t: exploration.advance(noise, s, t), in_axes=(0, None)))
+    offsets = []
+    for t in range(60):
+        state, off = step(state, t)
+        offsets.append(np.asarray(off))
+    offsets = np.stack(offsets, 1)  # [episodes, T, 8]
+    arm = offsets[:, :50, :7]
+    assert np.all(offsets[..., 7] == 0), "the gripper command is never perturbed"
+    assert np.all(offsets[:, 50:] == 0), "no noise after the window"
+    np.testing.assert_allclose(arm.std(), 0.004, rtol=0.05)  # stationary from the first step
+    lag1 = np.mean(arm[:, 1:] * arm[:, :-1]) / np.mean(arm**2)
+    np.testing.assert_allclose(lag1, np.exp(-1 / 8.0), atol=0.02)
+    with pytest.raises(ValueError, match="tau_steps"):
+        ExplorationNoise(std_rad=0.01, tau_steps=0.0)
+    with pytest.raises(ValueError, match="std_rad"):
+        ExplorationNoise(std_rad=-1.0)
+
+
+def test_exploration_noise_moves_the_arm_but_not_the_scene_and_the_labels_stay_the_experts():
+    clean = fx.wipe_run()  # episodes 0..3 of PRNGKey(0), no noise
+    env = make_env("wipe_board", episode_steps=fx.WIPE_STEPS, tactile=False, cameras=False)
+    steps, window = 12, 8
+    noise = ExplorationNoise(std_rad=0.02, tau_steps=4.0, steps=window)
+    prog = synth.make_program(env, make_expert("wipe_board", env), 2, steps, "clean", record=False, exploration=noise)
+    noisy = synth.to_host(prog(jax.random.PRNGKey(0)))
+    ex = np.asarray(noisy.trace["exploration"])  # [2, T, 7]: executed minus recorded
+    assert np.all(np.abs(ex[:, :window]).max(axis=(1, 2)) > 0.01) and np.all(ex[:, window:] == 0)
+    a, b = clean.batch.episodes, noisy.batch.episodes
+    # Same scene and the same first label: the noise has its own key and acts only after the first action.
+    np.testing.assert_array_equal(b.proprio[:, 0], a.proprio[:2, 0])
+    np.testing.assert_allclose(b.action[:, 0], a.action[:2, 0], atol=1e-6)
+    # The executed noise moved the arm, and the expert's recorded actions respond to where it went.
+    assert np.abs(b.proprio[:, 3, :7] - a.proprio[:2, 3, :7]).max() > 1e-3
+    assert np.abs(b.action[:, 3, :7] - a.action[:2, 3, :7]).max() > 1e-3

@@ -12,7 +12,7 @@ from unitac_jax.data.normstats import compute_norm_stats
 from unitac_jax.schema import ObsSpec
 from unitac_jax.training import batches as batches_lib
 from unitac_jax.training import steps as steps_lib
-from unitac_jax.training.config import OptimConfig
+from unitac_jax.training.config import OptimConfig, StageConfig
 from unitac_jax.training.loop import LoopConfig, run_stage
 from unitac_jax.training.model_setup import fit_to_data
 from unitac_jax.models.variants import make_variant
@@ -75,6 +75,33 @@ def test_stage2_mix_draws_recovery_steps(setup):
     rec = np.asarray(ds.recovery)[ep, t]
     assert 0.75 < clean.mean() < 0.85  # 80/20 mix
     assert rec[~clean].all()  # the 20% are disturbance/recovery steps
+
+
+def test_early_step_weighting_draws_the_first_steps_that_many_times_as_often(setup):
+    ds = setup["ds"]  # episodes of 20, 30, 25 and 18 steps
+    length = np.asarray(ds.length)
+    n = 200_000
+    ep, t = jax.jit(lambda k: batches_lib._draw_steps(ds, k, n, None, (5, 4.0)))(jax.random.PRNGKey(1))
+    ep, t = np.asarray(ep), np.asarray(t)
+    assert np.all(t < length[ep])
+    # Per-step weight 4 on t < 5, 1 elsewhere: every (episode, step) pair's frequency is proportional to it.
+    step_w = np.where(np.arange(length.max())[None] < 5, 4.0, 1.0) * (np.arange(length.max())[None] < length[:, None])
+    counts = np.zeros_like(step_w)
+    np.add.at(counts, (ep, t), 1)
+    p = step_w / step_w.sum()
+    assert np.all(np.abs(counts / n - p) <= 5 * np.sqrt(p / n)), "frequencies within 5 sigma of the weights"
+    early_share = counts[:, :5].sum() / n
+    assert abs(early_share - p[:, :5].sum()) < 0.01 and early_share > 0.5  # 80 of 153 weight units
+    # Uniform draws are unchanged by the option's existence (a resumed run of an old config draws the same).
+    key = jax.random.PRNGKey(2)
+    k_ep, k_t = jax.random.split(key, 5)[:2]
+    ep0, t0 = batches_lib._draw_steps(ds, key, 64, None)
+    ref_ep = jax.random.categorical(k_ep, jnp.log(ds.length.astype(jnp.float32) + 1e-9), shape=(64,))
+    np.testing.assert_array_equal(ep0, ref_ep)
+    np.testing.assert_array_equal(t0, jnp.floor(jax.random.uniform(k_t, (64,)) * ds.length[ref_ep]).astype(jnp.int32))
+    assert steps_lib.early_draws(0, 20.0) is None and steps_lib.early_draws(15, 1.0) is None
+    with pytest.raises(ValueError, match="early_weight"):
+        StageConfig(early_steps=5, early_weight=-1.0)
 
 
 def _run(setup, tmp_path, name, stop_after=None, step_fn=None, checkpoint_every=100, async_checkpoint=False):
@@ -145,3 +172,15 @@ def test_donating_stage1_step_frees_the_old_state_and_computes_the_same(setup, t
     for a, b in zip(jax.tree.leaves(got.params), jax.tree.leaves(want.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert all(x.is_deleted() for x in jax.tree.leaves(given.params))
+
+
+def test_expert_params_overrides_parse_and_name_what_is_wrong():
+    from unitac_jax.training.stages import expert_overrides
+
+    got = expert_overrides(("insert_usb.max_turn=0.03", "insert_usb.retry_steps=90"), ("insert_usb", "wipe_board"))
+    assert got == {"insert_usb": {"max_turn": 0.03, "retry_steps": 90}}
+    assert isinstance(got["insert_usb"]["retry_steps"], int)
+    for bad, match in (("max_turn=0.1", "task.field=value"), ("adjust_tube.x=1", "not in --data.tasks"),
+                       ("insert_usb.max_turn=fast", "must be a number")):
+        with pytest.raises(ValueError, match=match):
+            expert_overrides((bad,), ("insert_usb",))

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
+from unitac_jax.data.exploration import ExplorationNoise
 from unitac_jax.data import synth as synth_lib
 from unitac_jax.data.labels import LabelConfig
 
@@ -47,6 +48,10 @@ class ShardedSynthProgram:
     @property
     def profiles(self) -> tuple[str, ...]:
         return self.local.profiles
+
+    @property
+    def exploration(self) -> ExplorationNoise:
+        return self.local.exploration
 
     @property
     def sharding(self) -> NamedSharding:
@@ -82,7 +87,8 @@ class ShardedSynthProgram:
 def make_sharded_program(env, expert, num_episodes: int, steps: int | None = None,
                          profile: str | tuple[str, ...] | None = None, *, mesh: Mesh | None = None,
                          randomize: bool = True, record: bool = True,
-                         label_config: LabelConfig = LabelConfig()) -> ShardedSynthProgram:
+                         label_config: LabelConfig = LabelConfig(),
+                         exploration: ExplorationNoise = ExplorationNoise()) -> ShardedSynthProgram:
     """`synth.make_program` with the `num_episodes` batch split evenly over the devices of `mesh`
     (default `episode_mesh()`: all devices). A multi-axis mesh is flattened to one episode axis."""
     if mesh is None:
@@ -96,7 +102,7 @@ def make_sharded_program(env, expert, num_episodes: int, steps: int | None = Non
                          f"{max(n_dev, -(-num_episodes // n_dev) * n_dev)}")
     n_local = num_episodes // n_dev
     local = synth_lib.make_program(env, expert, n_local, steps, profile, randomize=randomize, record=record,
-                                   label_config=label_config)
+                                   label_config=label_config, exploration=exploration)
 
     def per_device(key, first_index, profile_index):
         offset = jax.lax.axis_index(EPISODE_AXIS).astype(jnp.int32) * n_local

@@ -29,6 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from unitac_jax.data import episode as episode_lib
+from unitac_jax.data import exploration as exploration_lib
+from unitac_jax.data.exploration import ExplorationNoise
 from unitac_jax.data.labels import LabelConfig, make_labeler
 from unitac_jax.sim import perturb as perturb_lib
 
@@ -47,6 +49,9 @@ class SynthOutput:
 
 jax.tree_util.register_dataclass(SynthOutput, data_fields=["batch", "success", "ever_success", "episode_index", "trace"],
                                  meta_fields=[])
+
+
+NOISE_KEY = 0xDA27  # folded into an episode's key for its exploration noise
 
 
 def _episode_key(key, index):
@@ -77,12 +82,17 @@ def profile_assignment(episode_index, num_profiles: int, perturbed_fraction: flo
     return (np.floor((i + 1) * f) > np.floor(i * f)).astype(np.int32)
 
 
-def _episode_step(env, expert, labeler, record: bool, carry, model):
-    """One control step of one episode: labels, the expert's action, the env step; its row and trace."""
-    state, es, lcarry = carry
+def _episode_step(env, expert, labeler, record: bool, exploration: ExplorationNoise, carry, model):
+    """One control step of one episode: labels, the expert's action, the env step; its row and trace.
+    With exploration noise the env executes the perturbed action and the row keeps the expert's."""
+    state, es, lcarry, noise_state = carry
     lcarry, labels = labeler(lcarry, state, model)
     task_force = env.privileged(state, model).get("contact_force", jnp.zeros(()))
     es, action = expert.act(es, state, model)
+    executed = action
+    if exploration.enabled:
+        noise_state, offset = exploration_lib.advance(exploration, noise_state, state.step)
+        executed = action + offset
     row = episode_lib.Episode(
         images=state.obs["images"] if record else None,
         tactile=state.obs["tactile"] if record else None,
@@ -95,14 +105,18 @@ def _episode_step(env, expert, labeler, record: bool, carry, model):
         recovery=es.recovering,
         time_ns=state.step,
     )
-    state = env.step(state, action, model)
-    return (state, es, lcarry), (row, {"phase": es.phase, "task_force": task_force.astype(jnp.float32),
-                                       "sim_error": state.sim_error})
+    state = env.step(state, executed, model)
+    trace = {"phase": es.phase, "task_force": task_force.astype(jnp.float32), "sim_error": state.sim_error}
+    if exploration.enabled:
+        trace["exploration"] = (executed - action)[:exploration_lib.NUM_ARM_JOINTS]
+    return (state, es, lcarry, noise_state), (row, trace)
 
 
 def rollout(env, expert, labeler, profiles, steps: int, keys, models=None, model_axes=None, record: bool = True,
-            profile_index=None):
+            profile_index=None, exploration: ExplorationNoise = ExplorationNoise()):
     """A batch of episodes (pure): `keys` [N], `models` batched along `model_axes` (None: the env's model).
+    The exploration noise of episode i is seeded by `fold_in(keys[i], NOISE_KEY)`, so the scene and the
+    push schedule do not depend on whether there is noise.
 
     Returns (Episode rows [N, T] with int32 time, trace dict [N, T], final env states [N]).
     lax.scan over time of a vmapped step rather than vmap of a per-episode scan: the same program, but the
@@ -114,12 +128,14 @@ def rollout(env, expert, labeler, profiles, steps: int, keys, models=None, model
     state = jax.vmap(lambda k, m, p: _reset(env, profiles, k, m, p), in_axes=(0, model_axes, 0))(keys, models, profile_index)
     es = jax.vmap(expert.init)(state)
     lcarry = jax.vmap(labeler.init)(state)
-    step = jax.vmap(functools.partial(_episode_step, env, expert, labeler, record), in_axes=(0, model_axes))
+    noise_state = jax.vmap(lambda k: exploration_lib.init(exploration, jax.random.fold_in(k, NOISE_KEY)))(keys)
+    step = jax.vmap(functools.partial(_episode_step, env, expert, labeler, record, exploration),
+                    in_axes=(0, model_axes))
 
     def body(carry, _):
         return step(carry, models)
 
-    (state, _, _), (rows, trace) = jax.lax.scan(body, (state, es, lcarry), None, length=steps)
+    (state, _, _, _), (rows, trace) = jax.lax.scan(body, (state, es, lcarry, noise_state), None, length=steps)
     time_major_to_batch = lambda x: jnp.swapaxes(x, 0, 1)
     return jax.tree.map(time_major_to_batch, rows), jax.tree.map(time_major_to_batch, trace), state
 
@@ -136,6 +152,7 @@ class SynthProgram:
     randomize: bool
     record: bool
     _fn: Any
+    exploration: ExplorationNoise = ExplorationNoise()
 
     def __call__(self, key: jax.Array, first_index: int = 0, profile_index=None) -> SynthOutput:
         """`profile_index` [N] picks each episode's profile from `profiles` (default: the first)."""
@@ -153,12 +170,15 @@ class SynthProgram:
 
 def make_program(env, expert, num_episodes: int, steps: int | None = None,
                  profile: str | tuple[str, ...] | None = None, *, randomize: bool = True, record: bool = True,
-                 label_config: LabelConfig = LabelConfig()) -> SynthProgram:
+                 label_config: LabelConfig = LabelConfig(),
+                 exploration: ExplorationNoise = ExplorationNoise()) -> SynthProgram:
     """Build the jitted synthesis program for `num_episodes` episodes of `steps` control steps.
 
     `profile` names a perturbation profile (`unitac_jax.sim.perturb.PROFILES`), or a tuple of them that
     the call's `profile_index` chooses from per episode (one compiled program for a clean/perturbed
     mix); None uses the env's. `record=False` leaves images and tactile out (success measurements).
+    `exploration`: DART-style noise on the executed arm targets (`unitac_jax.data.exploration`); the
+    episodes record the expert's clean actions, and `trace["exploration"]` [N, T, 7] the offsets.
     """
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
@@ -183,14 +203,15 @@ def make_program(env, expert, num_episodes: int, steps: int | None = None,
             in_axes = jax.tree_util.tree_map(lambda _: None, env.mjx_model).tree_replace({k: 0 for k in fields})
         else:
             models, in_axes = None, None
-        rows, trace, final = rollout(env, expert, labeler, profs, steps, keys, models, in_axes, record, profile_index)
+        rows, trace, final = rollout(env, expert, labeler, profs, steps, keys, models, in_axes, record, profile_index,
+                                     exploration)
         batch = episode_lib.EpisodeBatch(episodes=rows, length=jnp.full((num_episodes,), steps, jnp.int32))
         return SynthOutput(batch=batch, success=final.success, ever_success=final.ever_success, episode_index=index,
                            trace=trace)
 
     return SynthProgram(env=env, expert=expert, num_episodes=num_episodes, steps=steps,
                         profiles=names, randomize=randomize, record=record,
-                        _fn=jax.jit(run))
+                        _fn=jax.jit(run), exploration=exploration)
 
 
 def to_host(out: SynthOutput) -> SynthOutput:

@@ -240,19 +240,42 @@ def build_device_dataset(
     )
 
 
-def _draw_steps(ds: DeviceDataset, key, batch_size: int, clean_fraction: float | None):
-    """(episode, step) pairs: uniform over valid steps, or the stage-2 clean/recovery mix."""
+def _episode_weights(length: jax.Array, early: tuple[int, float] | None) -> jax.Array:
+    """Each episode's total step weight: its length, plus (w - 1) per step of its first `early_steps`."""
+    weights = length.astype(jnp.float32)  # uniform over steps, not over episodes
+    if early is None:
+        return weights
+    steps, weight = early
+    return weights + (weight - 1.0) * jnp.minimum(length, steps).astype(jnp.float32)
+
+
+def _draw_t(key, length: jax.Array, early: tuple[int, float] | None) -> jax.Array:
+    """A step of each episode of `length` [B]: uniform, or the first `early_steps` with weight w each."""
+    if early is None:
+        return jnp.floor(jax.random.uniform(key, length.shape) * length).astype(jnp.int32)
+    steps, weight = early
+    k_seg, k_t = jax.random.split(key)
+    n_early = jnp.minimum(length, steps).astype(jnp.float32)
+    n_late = length.astype(jnp.float32) - n_early
+    in_early = jax.random.uniform(k_seg, length.shape) * (n_late + weight * n_early) < weight * n_early
+    u = jax.random.uniform(k_t, length.shape)
+    t = jnp.where(in_early, jnp.floor(u * n_early), n_early + jnp.floor(u * n_late)).astype(jnp.int32)
+    return jnp.clip(t, 0, length - 1)
+
+
+def _draw_steps(ds: DeviceDataset, key, batch_size: int, clean_fraction: float | None,
+                early: tuple[int, float] | None = None):
+    """(episode, step) pairs: uniform over valid steps, or the stage-2 clean/recovery mix. `early`:
+    (early_steps, early_weight), the first steps of each episode drawn that many times as often."""
     k_ep, k_t, k_mix, k_rec_ep, k_rec_t = jax.random.split(key, 5)
-    n = ds.length.shape[0]
-    weights = ds.length.astype(jnp.float32)  # uniform over steps, not over episodes
+    weights = _episode_weights(ds.length, early)
     if clean_fraction is None:
         ep = jax.random.categorical(k_ep, jnp.log(weights + 1e-9), shape=(batch_size,))
-        t = jnp.floor(jax.random.uniform(k_t, (batch_size,)) * ds.length[ep]).astype(jnp.int32)
-        return ep, t
+        return ep, _draw_t(k_t, ds.length[ep], early)
     # Stage 2: clean_fraction of the batch from clean demonstrations, the rest from perturbed/recovery steps.
     clean_w = jnp.where(ds.clean, weights, 0.0)
     ep_c = jax.random.categorical(k_ep, jnp.log(clean_w + 1e-9), shape=(batch_size,))
-    t_c = jnp.floor(jax.random.uniform(k_t, (batch_size,)) * ds.length[ep_c]).astype(jnp.int32)
+    t_c = _draw_t(k_t, ds.length[ep_c], early)
     steps = jnp.arange(ds.recovery.shape[1])
     rec_mask = ds.recovery & ~ds.clean[:, None] & (steps[None] < ds.length[:, None])
     rec_w = rec_mask.sum(axis=1).astype(jnp.float32)
@@ -271,10 +294,13 @@ def sample_batch(
     tactile_horizon: int,
     clean_fraction: float | None = None,
     history_len: int = 0,
+    early: tuple[int, float] | None = None,
 ) -> dict[str, Any]:
-    """One model batch (docs/MODELS.md layout) drawn on device."""
+    """One model batch (docs/MODELS.md layout) drawn on device. `early` = (early_steps, early_weight):
+    the first early_steps control steps of every episode are drawn early_weight times as often (None:
+    uniform over steps)."""
     k_steps, k_var = jax.random.split(key)
-    ep, t = _draw_steps(ds, k_steps, batch_size, clean_fraction)
+    ep, t = _draw_steps(ds, k_steps, batch_size, clean_fraction, early)
     return batch_at(ds, ep, t, k_var, action_horizon, tactile_horizon, history_len)
 
 

@@ -25,6 +25,14 @@ class DataConfig:
     keep_failed_episodes: bool = False
     image_hw: tuple[int, int] = (32, 32)
     tactile_hw: tuple[int, int] = (24, 32)
+    # DART exploration noise on the expert's executed arm targets (unitac_jax.data.exploration); the
+    # episodes keep the expert's clean actions as labels. 0 = off (the paper's demonstrations).
+    exploration_std_rad: float = 0.0
+    exploration_tau_steps: float = 10.0
+    exploration_steps: int = 0  # noise only in the first N control steps (0: the whole episode)
+    # Scripted-expert parameter overrides, "task.field=value" (e.g. insert_usb.max_turn=0.03); the fields
+    # are those of the task's expert parameter dataclass (unitac_jax/data/experts/, docs/EXPERTS.md).
+    expert_params: tuple[str, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,6 +54,19 @@ class StageConfig:
     optim: OptimConfig = OptimConfig()
     log_every: int = 10
     checkpoint_every: int = 100
+    # Stage 1 and 2 draw the first `early_steps` control steps of every episode `early_weight` times as
+    # often as the rest (of the clean draws, in stage 2). The approach, where what only the cameras show
+    # decides the action (where the socket is), is a few % of an episode's steps; see
+    # training/batches.py. 0 = uniform over steps (the paper).
+    early_steps: int = 0
+    early_weight: float = 1.0
+
+    def __post_init__(self):
+        if self.early_steps < 0:
+            raise ValueError(f"early_steps must be >= 0 (0: uniform over steps), got {self.early_steps}")
+        if not self.early_weight >= 0:
+            raise ValueError(f"early_weight must be >= 0 (how many times as often the first early_steps steps "
+                             f"are drawn), got {self.early_weight}")
 
 
 @dataclasses.dataclass(frozen=True)

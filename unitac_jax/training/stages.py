@@ -204,7 +204,18 @@ def _env_overrides(cfg: TrainConfig) -> dict:
     return out
 
 
-def _synth_program(env, expert, num_episodes: int, profiles):
+def _exploration(cfg: TrainConfig):
+    from unitac_jax.data.exploration import ExplorationNoise
+
+    d = cfg.data
+    try:
+        return ExplorationNoise(std_rad=d.exploration_std_rad, tau_steps=d.exploration_tau_steps,
+                                steps=d.exploration_steps)
+    except ValueError as e:
+        raise ValueError(f"--data.exploration_*: {e}") from None
+
+
+def _synth_program(env, expert, num_episodes: int, profiles, exploration):
     """The synthesis program, its episodes sharded over every device when there are several (same
     episodes as the one-device program: each is seeded by its index)."""
     from unitac_jax.data.synth import make_program
@@ -214,10 +225,10 @@ def _synth_program(env, expert, num_episodes: int, profiles):
         if num_episodes % n_dev == 0:
             from unitac_jax.data.sharded_synth import make_sharded_program
 
-            return make_sharded_program(env, expert, num_episodes, profile=profiles)
+            return make_sharded_program(env, expert, num_episodes, profile=profiles, exploration=exploration)
         print(f"[synth] {num_episodes} episodes do not split over {n_dev} devices: synthesising on one device "
               f"(use a multiple of {n_dev} episodes per task to shard)")
-    return make_program(env, expert, num_episodes, profile=profiles)
+    return make_program(env, expert, num_episodes, profile=profiles, exploration=exploration)
 
 
 # A task's synthesised episodes are durable once its record `synth/<task>.json` exists: in the MCAP dataset
@@ -328,15 +339,40 @@ def run_synth(ctx: StageContext) -> dict:
     return summary
 
 
+def expert_overrides(entries, tasks) -> dict[str, dict[str, float]]:
+    """`--data.expert_params` entries "task.field=value" → {task: {field: value}} (numbers only)."""
+    out: dict[str, dict[str, float]] = {}
+    for entry in entries:
+        head, sep, value = entry.partition("=")
+        task, dot, field = head.partition(".")
+        if not sep or not dot or not field:
+            raise ValueError(f"--data.expert_params: {entry!r} is not task.field=value "
+                             "(e.g. insert_usb.max_turn=0.03)")
+        if task not in tasks:
+            raise ValueError(f"--data.expert_params: {entry!r} names task {task!r}, which is not in --data.tasks "
+                             f"{list(tasks)}")
+        try:
+            number = float(value)
+        except ValueError:
+            raise ValueError(f"--data.expert_params: {entry!r}: the value must be a number") from None
+        out.setdefault(task, {})[field] = int(number) if number.is_integer() and "." not in value else number
+    return out
+
+
 def _synthesise_task(ctx: StageContext, ti: int, task: str, make_env, make_expert, to_host):
     """Run the expert program for one task: (kept EpisodeBatch, their metas, the task's summary)."""
     cfg = ctx.cfg
     d = cfg.data
     env = make_env(task, **_env_overrides(cfg))
-    expert = make_expert(task, env)
+    params = expert_overrides(d.expert_params, ctx.tasks).get(task, {})
+    try:
+        expert = make_expert(task, env, **params)
+    except ValueError as e:  # an unknown field of the task's parameter dataclass (the message lists them)
+        raise ValueError(f"--data.expert_params for {task}: {e}") from None
     n_clean, n_rec = d.episodes_per_task, d.recovery_episodes_per_task
     profiles = (CLEAN, d.perturb_profile) if n_rec else (CLEAN,)
-    program = _synth_program(env, expert, n_clean + n_rec, profiles)
+    exploration = _exploration(cfg)
+    program = _synth_program(env, expert, n_clean + n_rec, profiles, exploration)
     profile_index = np.array([0] * n_clean + [1] * n_rec, np.int32)
     t0 = time.perf_counter()
     out = program(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), ti), 0, profile_index)
@@ -352,6 +388,7 @@ def _synthesise_task(ctx: StageContext, ti: int, task: str, make_env, make_exper
             task=task, instruction=env.task.instruction, seed=int(out.episode_index[i]),
             success=bool(success[i]), expert_success=bool(success[i]),
             perturbation_profile=profiles[profile_index[i]], obs_spec=env.obs_spec,
+            extra={"exploration": exploration.describe()} if exploration.enabled else {},
         )
         for i in range(n_clean + n_rec)
     ]
@@ -368,9 +405,12 @@ def _synthesise_task(ctx: StageContext, ti: int, task: str, make_env, make_exper
         "episodes": int(n_clean + n_rec), "kept": int(len(keep)), "wall_s": wall,
         "expert_success_clean": float(success[:n_clean].mean()) if n_clean else None,
         "expert_success_perturbed": float(success[n_clean:].mean()) if n_rec else None,
+        "exploration": exploration.describe(),
+        "expert_params": params,
     }
     print(f"[synth] {task}: {n_clean + n_rec} episodes x {program.steps} steps in {wall:.1f}s; expert success "
-          f"clean {task_summary['expert_success_clean']}, perturbed {task_summary['expert_success_perturbed']}")
+          f"clean {task_summary['expert_success_clean']}, perturbed {task_summary['expert_success_perturbed']}"
+          + (f"; exploration noise {exploration.describe()}" if exploration.enabled else ""))
     return kept, [metas[i] for i in keep], task_summary
 
 
@@ -382,6 +422,9 @@ def run_vmae(ctx: StageContext) -> dict:
     if not mcfg.uses_tactile:
         return {"skipped": f"variant {ctx.cfg.model.variant!r} reads no tactile input"}
     sc = ctx.cfg.vmae
+    if steps_lib.early_draws(sc.early_steps, sc.early_weight):
+        raise ValueError("--vmae.early_steps / --vmae.early_weight: the VMAE stage draws tactile frames uniformly; "
+                         "early-step weighting is a stage1 / stage2 setting (--stage1.early_steps=...)")
     vcfg = mcfg.vmae
     ds = ctx.dataset_on_device()
     tx = steps_lib.make_optimizer(sc.optim, sc.steps)
@@ -432,7 +475,8 @@ def run_stage1(ctx: StageContext) -> dict:
         params = _init_model_params(ctx, mcfg, ctx.cfg.seed + 2)
         return ctx.place(steps_lib.init_state(params, tx, ctx.cfg.seed + 3, ema=sc.optim.ema_decay > 0))
 
-    step_fn = steps_lib.make_stage1_step(mcfg, tx, sc.batch_size, sc.optim.ema_decay, mesh=ctx.mesh(), donate=True)
+    step_fn = steps_lib.make_stage1_step(mcfg, tx, sc.batch_size, sc.optim.ema_decay, mesh=ctx.mesh(), donate=True,
+                                         early=steps_lib.early_draws(sc.early_steps, sc.early_weight))
     norm, cfgd = ctx.assets()
     state, step = run_stage("stage1", ctx.run.dir, ctx.loop_config(sc), init, step_fn, ds,
                             _inference_params, norm, cfgd, resume=ctx.resume)
@@ -462,7 +506,7 @@ def run_stage2(ctx: StageContext) -> dict:
     def init():
         return ctx.place(steps_lib.init_state(params0, tx, ctx.cfg.seed + 4, ema=sc.optim.ema_decay > 0))
     step_fn = steps_lib.make_stage2_step(mcfg, tx, sc.batch_size, ctx.cfg.clean_fraction, sc.optim.ema_decay,
-                                         mesh=ctx.mesh())
+                                         mesh=ctx.mesh(), early=steps_lib.early_draws(sc.early_steps, sc.early_weight))
     norm, cfgd = ctx.assets()
     state, step = run_stage("stage2", ctx.run.dir, ctx.loop_config(sc), init, step_fn, ds,
                             _inference_params, norm, cfgd, resume=ctx.resume)

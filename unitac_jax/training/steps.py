@@ -125,8 +125,13 @@ def inference_extras(batch) -> dict:
 
 
 # ---- stage 1 ---------------------------------------------------------------------------------------------------
+def early_draws(early_steps: int, early_weight: float) -> tuple[int, float] | None:
+    """sample_batch's `early` argument from a StageConfig's fields (None: uniform over steps)."""
+    return (int(early_steps), float(early_weight)) if early_steps and early_weight != 1.0 else None
+
+
 def make_stage1_step(cfg: UniTacVLAConfig, tx, batch_size: int, ema_decay: float = 0.0, mesh=None,
-                     donate: bool = False):
+                     donate: bool = False, early: tuple[int, float] | None = None):
     """The jitted stage-1 step. `donate=True` gives the input train state's buffers to the output, so old and
     new state are not alive together (at paper size that is 60 GiB of parameters, gradients' worth of
     moments and EMA): the caller must not read the state it passed in, nor any array that shares its buffers."""
@@ -138,7 +143,7 @@ def make_stage1_step(cfg: UniTacVLAConfig, tx, batch_size: int, ema_decay: float
         check_dataset_actions(cfg, ds)
         k_batch, k_loss = _step_keys(state, step)
         batch = _constrain(sample_batch(ds, k_batch, batch_size, bc.action_horizon, bc.tactile_horizon,
-                                        history_len=history_len(cfg)), mesh)
+                                        history_len=history_len(cfg), early=early), mesh)
 
         def loss_fn(p):
             return model.apply(p, batch, k_loss, method=UniTacVLA.stage1_loss)
@@ -175,7 +180,8 @@ def check_dataset_actions(cfg: UniTacVLAConfig, ds: DeviceDataset) -> None:
                          f"action_space={cfg.action_space!r})")
 
 
-def make_stage2_step(cfg: UniTacVLAConfig, tx, batch_size: int, clean_fraction: float, ema_decay: float = 0.0, mesh=None):
+def make_stage2_step(cfg: UniTacVLAConfig, tx, batch_size: int, clean_fraction: float, ema_decay: float = 0.0, mesh=None,
+                     early: tuple[int, float] | None = None):
     model = UniTacVLA(cfg)
     bc = cfg.backbone
 
@@ -185,7 +191,7 @@ def make_stage2_step(cfg: UniTacVLAConfig, tx, batch_size: int, clean_fraction: 
         k_batch, k_loss = _step_keys(state, step)
         k_base, k_loss = jax.random.split(k_loss)
         batch = _constrain(sample_batch(ds, k_batch, batch_size, bc.action_horizon, bc.tactile_horizon,
-                                        clean_fraction, history_len=history_len(cfg)), mesh)
+                                        clean_fraction, history_len=history_len(cfg), early=early), mesh)
         # The chunk the frozen backbone would have produced: what the controller corrects at inference.
         base = inference.sample_actions(
             jax.lax.stop_gradient(state.params), cfg, batch["obs"], batch["instruction"], k_base,

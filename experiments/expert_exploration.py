@@ -1,0 +1,77 @@
+"""How much DART exploration noise can the scripted expert take? Success and phase shares per noise setting.
+
+Exploration noise (unitac_jax.data.exploration) perturbs the executed arm targets while the dataset keeps the
+expert's labels. Too much, or at the wrong time, and the expert stops succeeding (an insertion that needs
+0.15 mm alignment never descends under noise), and failed episodes are dropped from training. This runs the
+expert (sensors off) for `--episodes` clean episodes per setting and reports its success, the share of steps
+in each phase and the median first step of the second phase.
+
+    python experiments/expert_exploration.py --task insert_usb --episodes 32 \\
+        --settings 0:0,0.003:0,0.003:60,0.006:60,0.01:60 --out experiments/results/expert_exploration_cpu.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from unitac_jax.data import synth as synth_lib  # noqa: E402
+from unitac_jax.data.experts import make_expert  # noqa: E402
+from unitac_jax.data.exploration import ExplorationNoise  # noqa: E402
+from unitac_jax.sim import make_env  # noqa: E402
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", default="insert_usb")
+    p.add_argument("--episodes", type=int, default=32)
+    p.add_argument("--steps", type=int, default=None, help="control steps per episode (default: the task's)")
+    p.add_argument("--settings", default="0:0,0.003:0,0.003:60,0.006:60,0.01:60",
+                   help="comma-separated STD_RAD:STEPS pairs (STEPS 0 = noise over the whole episode)")
+    p.add_argument("--tau", type=float, default=10.0, help="correlation time, control steps")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="")
+    args = p.parse_args(argv)
+    try:
+        settings = [ExplorationNoise(float(s.split(":")[0]), args.tau, int(s.split(":")[1]))
+                    for s in args.settings.split(",")]
+    except (ValueError, IndexError) as e:
+        p.error(f"--settings: STD_RAD:STEPS pairs, e.g. 0.006:60 ({e})")
+    env = make_env(args.task, tactile=False, cameras=False)
+    expert = make_expert(args.task, env)
+    rows = []
+    for noise in settings:
+        prog = synth_lib.make_program(env, expert, args.episodes, args.steps, "clean", record=False, exploration=noise)
+        t0 = time.perf_counter()
+        out = jax.device_get(prog(jax.random.PRNGKey(args.seed)))
+        phase = np.asarray(out.trace["phase"])
+        second = phase >= 1
+        row = {"noise": noise.describe(), "std_rad": noise.std_rad, "noise_steps": noise.steps,
+               "success": int(np.sum(out.success)), "episodes": args.episodes,
+               "phase_share": {name: float(np.mean(phase == i)) for i, name in enumerate(expert.phases)},
+               "median_first_step_of_phase_1": (float(np.median(np.argmax(second, axis=1)[second.any(1)]))
+                                                if second.any() else None),
+               "wall_s": round(time.perf_counter() - t0, 1)}
+        if noise.enabled:
+            row["executed_noise_rms_rad"] = float(np.sqrt(np.mean(np.asarray(out.trace["exploration"]) ** 2)))
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump({"task": args.task, "tau_steps": args.tau, "seed": args.seed, "host": platform.node(),
+                       "device": str(jax.devices()[0]), "jax": jax.__version__,
+                       "command": " ".join([os.path.basename(sys.executable)] + sys.argv), "rows": rows}, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
