@@ -4,11 +4,18 @@ For `--episodes` evaluation scenes of a task, at reset, this plans the first 2 H
 does (`closed_loop.plan_absolute_chunk`), then plans it again with one thing changed:
 - the flow noise (another key): how far two samples of the same policy on the same input lie apart;
 - the wrist image, the first-person image or both, taken from another scene (the batch rolled by one);
-- the tactile fields, taken from another scene.
+- the tactile fields, or the proprio (joint state), taken from another scene.
 The script reports the mean |change| of the 7 arm joint targets over the chunk's first `--steps` steps, in
 mrad. It also gives what the scripted expert's own motion over those steps differs by between the same
 pairs of scenes: what an input that matters should move. If an image swap moves the chunk no more than the
 noise does, the policy does not read that image.
+
+It also compares the planned motion with the expert's from the same state ("policy vs expert"), next to the
+error of a scene-blind plan, the expert's mean motion over the scenes ("scene-blind vs expert").
+`--scenes train` replays the reset scenes of the run's own demonstrations (the synth stage's episode keys)
+instead of fresh evaluation scenes: a policy that plans well there but not on new scenes, and follows a
+proprio swap, has memorised its demonstrations by their joint states (each scene's grasp gives it a
+unique one) instead of reading the scene from the images.
 
     python experiments/probe_image_sensitivity.py --run runs/study_touch/vision_only --task insert_usb
 """
@@ -50,7 +57,9 @@ def main(argv=None) -> int:
     p.add_argument("--task", default="insert_usb")
     p.add_argument("--episodes", type=int, default=64)
     p.add_argument("--steps", type=int, default=12, help="chunk steps compared (default 12: the expert's alignment)")
-    p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=1000, help="evaluation scenes' key (--scenes eval)")
+    p.add_argument("--scenes", default="eval", choices=("eval", "train"),
+                   help="fresh scenes, or the reset scenes of the run's first demonstrations of the task")
     p.add_argument("--out", default="")
     args = p.parse_args(argv)
 
@@ -79,10 +88,16 @@ def main(argv=None) -> int:
                                     ctx.cfg.eval.num_flow_steps, extras)
         return norm.unnormalize("action", chunk["actions"][:, :args.steps], NORM_MODE)[..., ARM]  # rad
 
+    if args.scenes == "train":  # the synth stage's keys: episode i of task ti is fold_in(fold_in(seed, ti), i)
+        task_key = jax.random.fold_in(jax.random.PRNGKey(ctx.cfg.seed), ti)
+        reset_keys = jax.vmap(lambda i: jax.random.fold_in(task_key, i))(jnp.arange(n))
+    else:
+        reset_keys = jax.random.split(jax.random.split(jax.random.PRNGKey(args.seed), 3)[0], n)
+
     @jax.jit
-    def run(key):
-        k_reset, k1, k2 = jax.random.split(key, 3)
-        states = jax.vmap(env.reset)(jax.random.split(k_reset, n))
+    def run(key, reset_keys):
+        _, k1, k2 = jax.random.split(key, 3)
+        states = jax.vmap(env.reset)(reset_keys)
         obs = states.obs
         rolled = jax.tree.map(lambda x: jnp.roll(x, 1, axis=0), obs)
         base = plan(obs, k1)
@@ -92,6 +107,7 @@ def main(argv=None) -> int:
             "first-person image": plan(dict(obs, images=obs["images"].at[:, 1].set(rolled["images"][:, 1])), k1),
             "both images": plan(dict(obs, images=rolled["images"]), k1),
             "tactile": plan(dict(obs, tactile=rolled["tactile"]), k1),
+            "proprio": plan(dict(obs, proprio=rolled["proprio"]), k1),
         }
         # the expert's motion over the same steps, and how much it differs between the same pairs of scenes
         def expert_steps(carry, _):
@@ -105,12 +121,15 @@ def main(argv=None) -> int:
         expert_motion = expert_actions - q0
         return base, variants, expert_motion, q0
 
-    base, variants, expert_motion, q0 = jax.device_get(run(jax.random.PRNGKey(args.seed)))
+    base, variants, expert_motion, q0 = jax.device_get(run(jax.random.PRNGKey(args.seed), reset_keys))
     mrad = lambda a, b: float(1e3 * np.mean(np.abs(a - b)))  # noqa: E731
     rows = {name: mrad(v, base) for name, v in variants.items()}
     rows["expert motion, scene vs another scene"] = mrad(expert_motion, np.roll(expert_motion, 1, axis=0))
     rows["policy motion, scene vs another scene"] = mrad(base - q0, np.roll(base - q0, 1, axis=0))
-    result = {"run": os.path.abspath(args.run), "stage": stage, "task": args.task, "episodes": n, "steps": args.steps,
+    rows["policy vs expert"] = mrad(base - q0, expert_motion)
+    rows["scene-blind vs expert"] = mrad(np.broadcast_to(expert_motion.mean(0), expert_motion.shape), expert_motion)
+    result = {"run": os.path.abspath(args.run), "stage": stage, "task": args.task, "scenes": args.scenes,
+              "episodes": n, "steps": args.steps,
               "mean_abs_change_mrad": rows, "device": str(jax.devices()[0])}
     for name, v in rows.items():
         print(f"{name:40s} {v:7.3f} mrad")

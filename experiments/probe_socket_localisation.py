@@ -28,7 +28,10 @@ import time
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
 
 import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+
+from unitac_jax.data.experts import common  # noqa: E402
 
 from unitac_jax.sim import make_env  # noqa: E402
 from unitac_jax.sim.camera import CameraConfig  # noqa: E402
@@ -36,8 +39,18 @@ from unitac_jax.sim.camera import CameraConfig  # noqa: E402
 CAMERAS = ("wrist", "first_person")  # the order of obs["images"] (schema: wrist first)
 
 
-def render_resets(task: str, hw: int, episodes: int, seed: int, chunk: int) -> tuple[np.ndarray, np.ndarray]:
-    """Images [N, 2, hw, hw, 3] uint8 and the tip-to-mouth horizontal offset [N, 2] in mm, at reset."""
+def relative_yaw(priv) -> jax.Array:
+    """The turn (rad) that brings the plug's heading onto the socket's, modulo π (the plugs are
+    180°-symmetric): what the insertion expert's ALIGN phase removes with the wrist joint."""
+    r_sock = jax.vmap(common.quat_to_mat)(priv["target_quat"])
+    r_obj = jax.vmap(common.quat_to_mat)(priv["object_quat"])
+    return common.wrap_angle(jax.vmap(common.heading)(r_sock) - jax.vmap(common.heading)(r_obj), np.pi)
+
+
+def render_resets(task: str, hw: int, episodes: int, seed: int, chunk: int,
+                  with_yaw: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Images [N, 2, hw, hw, 3] uint8 and the tip-to-mouth horizontal offset [N, 2] in mm, at reset;
+    `with_yaw`: [N, 3], the third column the plug-to-socket yaw in mrad (`relative_yaw`)."""
     env = make_env(task, tactile=False, camera=CameraConfig(height=hw, width=hw))
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
 
@@ -45,7 +58,10 @@ def render_resets(task: str, hw: int, episodes: int, seed: int, chunk: int) -> t
     def one_chunk(k):
         states = jax.vmap(env.reset)(k)
         priv = jax.vmap(env.privileged)(states)
-        return states.obs["images"], 1e3 * (priv["target_pos"] - priv["tip_pos"])[:, :2]
+        target = 1e3 * (priv["target_pos"] - priv["tip_pos"])[:, :2]
+        if with_yaw:
+            target = jnp.concatenate([target, 1e3 * relative_yaw(priv)[:, None]], axis=-1)
+        return states.obs["images"], target
 
     images, offsets = [], []
     for i in range(0, episodes, chunk):
@@ -93,13 +109,19 @@ def main(argv=None) -> int:
     rows = []
     for hw in [int(r) for r in args.resolutions.split(",")]:
         t0 = time.perf_counter()
-        images, offsets = render_resets(args.task, hw, args.episodes, args.seed, args.chunk)
+        images, targets = render_resets(args.task, hw, args.episodes, args.seed, args.chunk, with_yaw=True)
+        offsets, yaw = targets[:, :2], targets[:, 2:]
         spread = float(np.sqrt(np.mean((offsets[n_train:] - offsets[:n_train].mean(0)) ** 2)))
         row = {"resolution": hw, "episodes": args.episodes, "test_episodes": args.episodes - n_train,
-               "offset_rmse_of_mean_guess_mm": spread, "render_s": round(time.perf_counter() - t0, 1)}
+               "offset_rmse_of_mean_guess_mm": spread, "render_s": round(time.perf_counter() - t0, 1),
+               "yaw_rmse_of_mean_guess_mrad": float(np.sqrt(np.mean((yaw[n_train:] - yaw[:n_train].mean(0)) ** 2)))}
         for ci, cam in enumerate(CAMERAS):
             row[cam] = ridge_rmse(images[:, ci], offsets, n_train)
         row["both"] = ridge_rmse(images, offsets, n_train)
+        # The same ridge probe for the socket's yaw relative to the plug (mrad; the key names keep "mm"
+        # for the offset rows above): the expert removes it in its first two steps with the wrist joint.
+        row["yaw_mrad"] = {cam: ridge_rmse(images[:, ci], yaw, n_train)["rmse_mm"] for ci, cam in enumerate(CAMERAS)}
+        row["yaw_mrad"]["both"] = ridge_rmse(images, yaw, n_train)["rmse_mm"]
         rows.append(row)
         print(json.dumps(row), flush=True)
     result = {"task": args.task, "host": platform.node(), "device": str(jax.devices()[0]), "jax": jax.__version__,
