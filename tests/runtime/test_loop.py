@@ -130,7 +130,9 @@ class SharedDevicePolicy(RecordingPolicy):
 
     devices = {"chunk": "cuda:0", "controller": "cuda:0"}
 
-    def __init__(self, policy, chunk_s=0.2, queue_s=0.008):
+    # 20 ms of queueing: the note needs busy p99 > 2 x idle p99, and on a loaded 2-core CI box (another
+    # xdist worker compiling) the idle p99 reached 4+ ms, which an 8 ms queue did not clear.
+    def __init__(self, policy, chunk_s=0.2, queue_s=0.020):
         super().__init__(policy)
         self.chunk_s, self.queue_s = chunk_s, queue_s
         self.computing = threading.Event()
@@ -156,7 +158,7 @@ def test_controller_time_is_split_by_chunk_in_flight_and_queueing_is_reported(po
     busy, idle = report.controller_ms_chunk_in_flight, report.controller_ms_chunk_idle
     assert busy["n"] + idle["n"] == report.controller_ms["n"] == report.ticks
     assert busy["n"] >= 6 and idle["n"] >= 6  # a 200 ms chunk every 500 ms covers ~6 of every 15 ticks
-    assert busy["p50"] >= 8.0 > idle["p50"]
+    assert busy["p50"] >= 20.0 > idle["p50"]
     note = next(n for n in report.notes if "while a chunk was computing" in n)
     assert "cuda:0" in note and "controller_platform='cpu'" in note
     # Without the queueing there is nothing to report.
