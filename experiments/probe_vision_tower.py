@@ -64,15 +64,15 @@ def train_probe(images, offsets, n_train, args, seed) -> dict:
     opt_state = opt.init(params)
 
     @jax.jit
-    def step(params, opt_state, key):
+    def step(params, opt_state, key, images, y):  # data as arguments, not constants baked into the program
         idx = jax.random.randint(key, (args.batch,), 0, n_train)
-        im = jnp.asarray(images)[idx]
+        im = images[idx]
         if args.shift:  # random translation of both cameras' frames, the augmentation the diagnosis suggests
             sx, sy = jax.random.randint(jax.random.fold_in(key, 1), (2,), -args.shift, args.shift + 1)
             im = jnp.roll(im, (sy, sx), axis=(2, 3))
 
         def loss_fn(p):
-            return jnp.mean((model.apply(p, im) - jnp.asarray(y)[idx]) ** 2)
+            return jnp.mean((model.apply(p, im) - y[idx]) ** 2)
 
         loss, grads = jax.value_and_grad(loss_fn)(params)
         updates, opt_state = opt.update(grads, opt_state, params)
@@ -85,10 +85,11 @@ def train_probe(images, offsets, n_train, args, seed) -> dict:
         return float(np.sqrt(np.mean((pred * y_sd + y_mu - offsets[lo:hi]) ** 2)))
 
     key = jax.random.PRNGKey(seed + 1)
+    images_dev, y_dev = jnp.asarray(images), jnp.asarray(y)
     curve, t0 = [], time.perf_counter()
     for i in range(1, args.steps + 1):
         key, sub = jax.random.split(key)
-        params, opt_state, loss = step(params, opt_state, sub)
+        params, opt_state, loss = step(params, opt_state, sub, images_dev, y_dev)
         if i % args.log_every == 0 or i == args.steps:
             point = {"step": i, "train_loss": float(loss), "train_rmse_mm": rmse_mm(0, n_train),
                      "test_rmse_mm": rmse_mm(len(images) - args.test_scenes, len(images))}
