@@ -184,3 +184,28 @@ def test_expert_params_overrides_parse_and_name_what_is_wrong():
                        ("insert_usb.max_turn=fast", "must be a number")):
         with pytest.raises(ValueError, match=match):
             expert_overrides((bad,), ("insert_usb",))
+
+
+def test_task_params_reach_the_scene_and_name_what_is_wrong():
+    from unitac_jax.config import ConfigError
+    from unitac_jax.training import stages
+    from unitac_jax.training.config import DataConfig, TrainConfig
+
+    cfg = TrainConfig(data=DataConfig(tasks=("insert_usb",), task_params=("insert_usb.socket_yaw_range=0",
+                                                                          "insert_usb.socket_xy_range=x:0.004")))
+    with pytest.raises(ValueError, match="must be a number, or numbers joined by ':'"):
+        stages._env_overrides(cfg, "insert_usb")
+    cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, task_params=(
+        "insert_usb.socket_yaw_range=0", "insert_usb.socket_xy_range=0.004:0.002")))
+    got = stages._env_overrides(cfg, "insert_usb")
+    assert got["task.socket_yaw_range"] == 0 and got["task.socket_xy_range"] == (0.004, 0.002)
+    assert not any(k.startswith("task.") for k in stages._env_overrides(cfg, "wipe_board"))
+    assert not any(k.startswith("task.") for k in stages._env_overrides(cfg))
+
+    from unitac_jax.sim import make_env
+
+    env = stages._task_env(make_env, cfg, "insert_usb", cameras=False, tactile=False)
+    assert env.task.socket_yaw_range == 0.0 and env.task.socket_xy_range == (0.004, 0.002)
+    bad = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, task_params=("insert_usb.socket_yaw=0",)))
+    with pytest.raises(ConfigError, match=r"--data.task_params: .*no field 'socket_yaw'.*socket_yaw_range"):
+        stages._task_env(make_env, bad, "insert_usb", cameras=False, tactile=False)

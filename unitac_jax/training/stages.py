@@ -195,13 +195,32 @@ class StageContext:
 
 
 # ---- synthesis ---------------------------------------------------------------------------------------------
-def _env_overrides(cfg: TrainConfig) -> dict:
+def _env_overrides(cfg: TrainConfig, task: str | None = None) -> dict:
+    """make_env overrides from the data config; with `task`, also that task's `--data.task_params`."""
     d = cfg.data
     out = {"camera.height": d.image_hw[0], "camera.width": d.image_hw[1], "gel.height": d.tactile_hw[0],
            "gel.width": d.tactile_hw[1]}
     if d.episode_steps:
         out["episode_steps"] = d.episode_steps
+    if task is not None:
+        tasks = tuple(d.tasks) if task in d.tasks else tuple(d.tasks) + (task,)
+        for field, value in task_field_overrides(d.task_params, tasks, "--data.task_params").get(task, {}).items():
+            out[f"task.{field}"] = value
     return out
+
+
+def _task_env(make_env, cfg: TrainConfig, task: str, **kw):
+    """The env of `task` as this run's synthesis and evaluation build it; a bad `--data.task_params` field
+    is named with the option it came from."""
+    from unitac_jax.config import ConfigError
+
+    try:
+        return make_env(task, **_env_overrides(cfg, task), **kw)
+    except ConfigError as e:
+        if cfg.data.task_params and "has no field" in str(e):
+            raise ConfigError(f"--data.task_params: {e} (the fields are those of the task's dataclass in "
+                              "unitac_jax/sim/tasks/)") from None
+        raise
 
 
 def _exploration(cfg: TrainConfig):
@@ -339,31 +358,42 @@ def run_synth(ctx: StageContext) -> dict:
     return summary
 
 
-def expert_overrides(entries, tasks) -> dict[str, dict[str, float]]:
-    """`--data.expert_params` entries "task.field=value" → {task: {field: value}} (numbers only)."""
+def task_field_overrides(entries, tasks, option: str = "--data.expert_params",
+                         example: str = "insert_usb.max_turn=0.03") -> dict[str, dict[str, float]]:
+    """`option`'s entries "task.field=value" → {task: {field: value}} (numbers only)."""
     out: dict[str, dict[str, float]] = {}
     for entry in entries:
         head, sep, value = entry.partition("=")
         task, dot, field = head.partition(".")
         if not sep or not dot or not field:
-            raise ValueError(f"--data.expert_params: {entry!r} is not task.field=value "
-                             "(e.g. insert_usb.max_turn=0.03)")
+            raise ValueError(f"{option}: {entry!r} is not task.field=value (e.g. {example})")
         if task not in tasks:
-            raise ValueError(f"--data.expert_params: {entry!r} names task {task!r}, which is not in --data.tasks "
-                             f"{list(tasks)}")
+            raise ValueError(f"{option}: {entry!r} names task {task!r}, which is not in --data.tasks {list(tasks)}")
         try:
-            number = float(value)
+            # A tuple field takes its numbers joined by ":" (the CLI splits the option itself on ",").
+            numbers = tuple(_number(v) for v in value.split(":"))
         except ValueError:
-            raise ValueError(f"--data.expert_params: {entry!r}: the value must be a number") from None
-        out.setdefault(task, {})[field] = int(number) if number.is_integer() and "." not in value else number
+            raise ValueError(f"{option}: {entry!r}: the value must be a number, or numbers joined by ':' for "
+                             "a tuple field (e.g. insert_usb.socket_xy_range=0.004:0.004)") from None
+        out.setdefault(task, {})[field] = numbers[0] if len(numbers) == 1 else numbers
     return out
+
+
+def _number(text: str) -> float | int:
+    number = float(text)
+    return int(number) if number.is_integer() and "." not in text and "e" not in text.lower() else number
+
+
+def expert_overrides(entries, tasks) -> dict[str, dict[str, float]]:
+    """`--data.expert_params` entries "task.field=value" → {task: {field: value}} (numbers only)."""
+    return task_field_overrides(entries, tasks, "--data.expert_params")
 
 
 def _synthesise_task(ctx: StageContext, ti: int, task: str, make_env, make_expert, to_host):
     """Run the expert program for one task: (kept EpisodeBatch, their metas, the task's summary)."""
     cfg = ctx.cfg
     d = cfg.data
-    env = make_env(task, **_env_overrides(cfg))
+    env = _task_env(make_env, cfg, task)
     params = expert_overrides(d.expert_params, ctx.tasks).get(task, {})
     try:
         expert = make_expert(task, env, **params)
@@ -407,6 +437,7 @@ def _synthesise_task(ctx: StageContext, ti: int, task: str, make_env, make_exper
         "expert_success_perturbed": float(success[n_clean:].mean()) if n_rec else None,
         "exploration": exploration.describe(),
         "expert_params": params,
+        "task_params": {k[5:]: v for k, v in _env_overrides(cfg, task).items() if k.startswith("task.")},
     }
     print(f"[synth] {task}: {n_clean + n_rec} episodes x {program.steps} steps in {wall:.1f}s; expert success "
           f"clean {task_summary['expert_success_clean']}, perturbed {task_summary['expert_success_perturbed']}"
@@ -531,8 +562,7 @@ def run_eval(ctx: StageContext) -> dict:
     ids, mask = batches_lib.encode_texts(tok, ctx.instructions(), mcfg.instruction_len, "instruction")
     instructions = {t: (ids[i], mask[i]) for i, t in enumerate(ctx.tasks)}
     policy = PolicyBundle(mcfg, params, ctx.load_norm(), ctx.cfg.eval.num_flow_steps)
-    overrides = _env_overrides(ctx.cfg)
-    rows = evaluate(lambda task, **kw: make_env(task, **overrides, **kw), ctx.tasks, ctx.cfg.eval.conditions, policy,
+    rows = evaluate(lambda task, **kw: _task_env(make_env, ctx.cfg, task, **kw), ctx.tasks, ctx.cfg.eval.conditions, policy,
                     instructions, ctx.cfg.eval.episodes_per_task, ctx.cfg.eval.seed,
                     label=f"{ctx.cfg.model.variant}/{stage}", trace_episodes=ctx.cfg.eval.trace_episodes,
                     trace_dir=ctx.run.path("eval") if is_main_process() else None)
