@@ -54,6 +54,11 @@ def _collect(run_dir: str) -> dict:
     return out
 
 
+def _tail(path: str, n: int = 6) -> list[str]:
+    with open(path, errors="replace") as f:
+        return [ln.rstrip("\n") for ln in f.readlines()[-n:]]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default="sim-small")
@@ -94,7 +99,10 @@ def main(argv=None) -> int:
     report = {
         "config": args.config, "extra_overrides": extra, "device": {"platform": dev.platform, "kind": dev.device_kind},
         "wall_s": time.time() - t0, "return_codes": rc,
-        "variants": {v: _collect(run_dir) for v, (_, _, run_dir) in procs.items()},
+        # A run that failed may leave an eval/ from an earlier run in the same dir: only a run that finished
+        # (rc 0: it ran, or resumed under the same config, to the end) has results of this study.
+        "variants": {v: _collect(run_dir) if rc[v] == 0 else {"stages": {}, "losses": {}, "failed": _tail(log.name)}
+                     for v, (_, log, run_dir) in procs.items()},
     }
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out + ".json", "w") as f:
@@ -110,6 +118,10 @@ def main(argv=None) -> int:
              f"Variants {', '.join(variants)}; overrides {' '.join(extra) or '(none)'}; total wall {report['wall_s']:.0f} s.",
              "", success_table(rows) if rows else "(no evaluation finished)", ""]
     for v, r in report["variants"].items():
+        if "failed" in r:
+            lines.append(f"- **{v}** (rc {rc[v]}): failed, no results; the end of its log:\n\n"
+                         + "\n".join("      " + ln for ln in r["failed"]) + "\n")
+            continue
         walls = ", ".join(f"{k} {s['wall_s']:.0f} s" for k, s in r["stages"].items() if s.get("wall_s") is not None)
         lines.append(f"- **{v}** (rc {rc[v]}): {walls}; last losses: "
                      + "; ".join(f"{k}: " + ", ".join(f"{n}={x:.4g}" for n, x in m.items() if n not in ("step",))
