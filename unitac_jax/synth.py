@@ -17,7 +17,6 @@ from unitac_jax._xla import configure_cpu_flags
 configure_cpu_flags()
 
 import argparse  # noqa: E402
-import dataclasses  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402

@@ -7,7 +7,6 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 from mujoco import mjx
 
 from tests.data import synth_fixtures as fx

@@ -8,7 +8,7 @@ import jax
 import numpy as np
 import pytest
 
-from unitac_jax.export import ExportError, export_from_checkpoint, export_policy
+from unitac_jax.export import ExportError, export_policy
 from unitac_jax.runtime import ArtifactError, load_artifact
 from unitac_jax.runtime.artifact import _sha256
 from unitac_jax.schema import ObsSpec, SchemaError

@@ -1,6 +1,5 @@
 """A UniTacVLA checkpoint (tiny, as training writes it) exports and the runtime reproduces it."""
 
-import json
 
 import jax
 import numpy as np

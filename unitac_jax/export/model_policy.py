@@ -10,9 +10,7 @@ from __future__ import annotations
 
 from typing import Any
 
-import jax
 import jax.numpy as jnp
-import numpy as np
 
 from unitac_jax import config as config_lib
 from unitac_jax.data.normstats import NormStats

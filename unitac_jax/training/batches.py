@@ -20,7 +20,6 @@ backbone's output), so the 30 Hz runtime step needs no joint state and its contr
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any, Sequence
 
 import jax
@@ -32,7 +31,7 @@ from unitac_jax.data import tcot as tcot_lib
 from unitac_jax.data.episode import EpisodeBatch
 from unitac_jax.data.normstats import ARM_DIMS, NormStats
 from unitac_jax.models.tokenizer import SimTokenizer
-from unitac_jax.schema import CAMERAS, DOMINANT_MODALITIES, INTENSITIES, SLIP_RISKS, STAGES
+from unitac_jax.schema import DOMINANT_MODALITIES, INTENSITIES, SLIP_RISKS, STAGES
 
 NORM_MODE = "quantile"  # actions and proprio to ≈[-1, 1] (openpi's quantile normalisation)
 # A pad is "in contact" (TacVLA's binary mask) when its gel is indented this much somewhere: well above the

@@ -8,18 +8,14 @@ The resolved config is written to `<run_dir>/config.json`; resuming with a diffe
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import time
 from typing import Any
 
 import jax
-import jax.numpy as jnp
-import numpy as np
 
 from unitac_jax import config as config_lib
-from unitac_jax.data.normstats import NormStats
 from unitac_jax.training.config import TrainConfig
 from unitac_jax.training.distributed import is_main_process
 

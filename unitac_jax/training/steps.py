@@ -9,7 +9,6 @@ Each step draws its batch on device from the `DeviceDataset` with a key folded f
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from typing import Any
 

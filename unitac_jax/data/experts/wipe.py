@@ -23,9 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 
-import jax
 import jax.numpy as jnp
-import numpy as np
 
 from unitac_jax.data.experts import common
 
