@@ -127,6 +127,7 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
     def rollout(params, key):
         keys, profile_index, k_plan = eval_reset_keys(key, per_condition, n_cond)
         states = jax.vmap(lambda k, p: _reset(env, profiles, k, None, p))(keys, profile_index)
+        grasp0 = in_hand_offset(jax.vmap(env.privileged)(states))
         history = initial_tactile_history(states.obs["tactile"], scale, hist_len)
 
         def control_step(carry, i):
@@ -171,8 +172,13 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
 
         (states, _), metrics = jax.lax.scan(plan_chunk, (states, history), jax.random.split(k_plan, n_chunks))
         perturbed = metrics["perturbed"]  # [chunks, steps, E]
+        shift = {}
+        if env.task.category != "adjust":  # adjusting slides the object in the hand on purpose
+            end = in_hand_offset(jax.vmap(env.privileged)(states))
+            shift["in_hand_shift_mm"] = 1e3 * jnp.linalg.norm(end - grasp0, axis=-1)
         return {
             **_progress(env, states),
+            **shift,
             "success": states.success,
             "ever_success": states.ever_success,
             "bad_actions": states.n_bad_actions,
@@ -192,6 +198,17 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
 
 
 LAUNCH_JUMP_M = 0.05  # an object that moves more than 5 cm in one control step (1.5 m/s) was launched
+# A held part whose place in the hand moved this far between reset and the episode's end slipped in the
+# grasp (pressed onto a socket top or floor, MuJoCo's soft friction lets a plug creep up through the pads)
+# or out of it; the plugs are 34 mm long, the pads 25 mm wide.
+SLIP_SHIFT_M = 0.01
+
+
+def in_hand_offset(priv) -> jax.Array:
+    """[E, 3] the held object's position in the TCP frame, from batched privileged state: constant while the
+    grasp holds, whatever the arm does."""
+    r = priv["tcp_mat"].reshape(priv["object_pos"].shape[:-1] + (3, 3))
+    return jnp.einsum("eji,ej->ei", r, priv["object_pos"] - priv["tcp_pos"])
 
 
 def _object_pos(env, states) -> jax.Array:
@@ -278,6 +295,9 @@ def evaluate(
                 "episodes_object_launched": int(np.sum(launched)),
                 "median_max_object_jump_mm": float(np.median(out["max_object_jump_mm"])),
             })
+            if "in_hand_shift_mm" in out:
+                rows[-1]["episodes_grasp_slipped"] = int(np.sum(out["in_hand_shift_mm"] > 1e3 * SLIP_SHIFT_M))
+                rows[-1]["median_in_hand_shift_mm"] = float(np.median(out["in_hand_shift_mm"]))
             if launched.any():
                 print(f"[eval] warning: {task} {condition}: the object moved > {100 * LAUNCH_JUMP_M:.0f} cm in one control "
                       f"step in {int(launched.sum())}/{e} episodes (first at control steps "
@@ -315,6 +335,8 @@ def _progress_cell(r: dict) -> str:
         cell = f"{r['median_final_target_distance_mm']:.1f} mm to target"
         if "median_min_target_distance_mm" in r:
             cell += f" (closest {r['median_min_target_distance_mm']:.1f})"
+        if r.get("episodes_grasp_slipped"):
+            cell += f"; {r['episodes_grasp_slipped']} slipped ≥ 1 cm in the hand"
         return cell
     if "median_covered_fraction" in r:
         return f"{100 * r['median_covered_fraction']:.0f}% covered"
