@@ -203,10 +203,14 @@ def _env_overrides(cfg: TrainConfig, task: str | None = None) -> dict:
     if d.episode_steps:
         out["episode_steps"] = d.episode_steps
     if task is not None:
-        tasks = tuple(d.tasks) if task in d.tasks else tuple(d.tasks) + (task,)
-        for field, value in task_field_overrides(d.task_params, tasks, "--data.task_params").get(task, {}).items():
-            out[f"task.{field}"] = value
+        out.update({f"task.{field}": value for field, value in _task_params(cfg, task).items()})
     return out
+
+
+def _task_params(cfg: TrainConfig, task: str) -> dict:
+    """`task`'s `--data.task_params` as {field: value}."""
+    return task_field_overrides(cfg.data.task_params, cfg.data.tasks, "--data.task_params",
+                                example="insert_usb.socket_yaw_range=0").get(task, {})
 
 
 def _task_env(make_env, cfg: TrainConfig, task: str, **kw):
@@ -437,7 +441,7 @@ def _synthesise_task(ctx: StageContext, ti: int, task: str, make_env, make_exper
         "expert_success_perturbed": float(success[n_clean:].mean()) if n_rec else None,
         "exploration": exploration.describe(),
         "expert_params": params,
-        "task_params": {k[5:]: v for k, v in _env_overrides(cfg, task).items() if k.startswith("task.")},
+        "task_params": _task_params(cfg, task),
     }
     print(f"[synth] {task}: {n_clean + n_rec} episodes x {program.steps} steps in {wall:.1f}s; expert success "
           f"clean {task_summary['expert_success_clean']}, perturbed {task_summary['expert_success_perturbed']}"
