@@ -94,6 +94,13 @@ def test_closed_loop_eval_reports_both_conditions_on_the_same_seeds(finished_run
     assert trace["offset_mm"].shape == (2, 2, steps, 3)  # the vector, for which way the policy moved
     np.testing.assert_allclose(np.linalg.norm(trace["offset_mm"][..., :2], axis=-1), trace["lateral_mm"], rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(trace["offset_mm"][..., 2], trace["height_mm"], rtol=1e-5)
+    # the grasp over time: its last step is the row's in-hand shift; the commanded opening and pad force are
+    # physical (a 0-100 mm gripper, forces that do not pull)
+    for ci, r in enumerate(rows):
+        np.testing.assert_allclose(np.median(trace["in_hand_shift_mm"][ci, :, -1]), r["median_in_hand_shift_mm"],
+                                   rtol=1e-4, atol=1e-4)
+    assert trace["grip_command_mm"].shape == trace["grip_force_n"].shape == (2, 2, steps)
+    assert np.all(np.abs(trace["grip_command_mm"]) < 200.0) and np.all(trace["grip_force_n"] >= 0.0)
     with open(os.path.join(run_dir, "eval", "trace_insert_usb.png"), "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"
 

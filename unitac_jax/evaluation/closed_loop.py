@@ -95,8 +95,10 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
     of `env` under each of `conditions` (perturbation profile names), condition-major, same seeds per condition.
 
     With `trace`, the results also hold "trace/<name>" [C * E, steps]: every control step's progress measures
-    (`_progress`: distance, lateral, height for point targets, coverage, in-hand error), "trace/perturbed",
-    and for point targets "trace/offset_mm" [C * E, steps, 3], the target-to-working-point vector."""
+    (`_progress`: distance, lateral, height for point targets, coverage, in-hand error), the grasp (the
+    commanded gripper opening, the weaker pad's normal force and, outside the adjust tasks, how far the held
+    object has moved in the hand since reset), "trace/perturbed", and for point targets "trace/offset_mm"
+    [C * E, steps, 3], the target-to-working-point vector."""
     from unitac_jax.data.synth import _reset
     from unitac_jax.sim import perturb as perturb_lib
 
@@ -155,6 +157,11 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
                 metrics["target_distance"] = jnp.linalg.norm(offset, axis=-1)
             if trace:
                 metrics.update({f"trace/{k}": v for k, v in _progress(env, states, priv).items()})
+                # The grasp, to tell where a held part slips: while carried, or when pressed on the target.
+                metrics["trace/grip_command_mm"] = 1e3 * action[:, -1]
+                metrics["trace/grip_force_n"] = jnp.min(priv["pad_wrench"][:, :, 2], axis=-1)
+                if env.task.category != "adjust":
+                    metrics["trace/in_hand_shift_mm"] = 1e3 * jnp.linalg.norm(in_hand_offset(priv) - grasp0, axis=-1)
                 if offset is not None:  # the vector too: which way the policy moves, not only how far off it is
                     metrics["trace/offset_mm"] = 1e3 * offset
             return (states, history, chunk), metrics

@@ -83,6 +83,8 @@ def plot_success(rows: Sequence[dict], png_path: str, title: str | None = None) 
 _TRACE_LABELS = {
     "target_distance_mm": "distance to target (mm)", "lateral_mm": "lateral offset (mm)",
     "height_mm": "height above target (mm)", "covered_fraction": "waypoints covered", "measure_error": "in-hand error",
+    "grip_command_mm": "commanded gripper opening (mm)", "grip_force_n": "weaker pad's normal force (N)",
+    "in_hand_shift_mm": "object moved in the hand (mm)",
 }
 
 
