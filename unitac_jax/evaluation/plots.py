@@ -107,7 +107,11 @@ def plot_traces(arrays: dict, conditions: Sequence[str], png_path: str, title: s
         raise ValueError("plot_traces: no progress measure to plot (arrays hold only "
                          f"{sorted(arrays)}); the task defines none")
     success = np.asarray(arrays["success"], bool)
-    fig, axes = plt.subplots(1, len(measures), figsize=(4.2 * len(measures), 3.2), squeeze=False)
+    n_cols = min(len(measures), 3)  # progress and grasp measures: up to two rows of three
+    n_rows = -(-len(measures) // n_cols)
+    fig, axes = plt.subplots(n_rows, n_cols, figsize=(4.2 * n_cols, 3.2 * n_rows), squeeze=False)
+    for ax in axes.flat[len(measures):]:
+        ax.set_visible(False)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for ax, name in zip(axes.flat, measures):
         values = np.asarray(arrays[name], float)
