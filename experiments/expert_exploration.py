@@ -8,6 +8,11 @@ in each phase and the median first step of the second phase.
 
     python experiments/expert_exploration.py --task insert_usb --episodes 32 \\
         --settings 0:0,0.003:0,0.003:60,0.006:60,0.01:60 --out experiments/results/expert_exploration_cpu.json
+
+`--task-params field=value,…` changes the scene's randomisation as `--data.task_params` does for training
+(e.g. `socket_xy_range=0:0,socket_yaw_range=0`, the fixed socket). Per setting it also reports the median
+first step of every later phase and how often a phase went back to the first (for insertion: descents
+aborted back to ALIGN, the expert's retry).
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from unitac_jax.data import synth as synth_lib  # noqa: E402
 from unitac_jax.data.experts import make_expert  # noqa: E402
 from unitac_jax.data.exploration import ExplorationNoise  # noqa: E402
 from unitac_jax.sim import make_env  # noqa: E402
+from unitac_jax.training.stages import task_field_overrides  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -39,6 +45,7 @@ def main(argv=None) -> int:
                    help="comma-separated STD_RAD:STEPS pairs (STEPS 0 = noise over the whole episode)")
     p.add_argument("--tau", type=float, default=10.0, help="correlation time, control steps")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--task-params", default="", help="field=value,… as --data.task_params without the task")
     p.add_argument("--out", default="")
     args = p.parse_args(argv)
     try:
@@ -46,7 +53,9 @@ def main(argv=None) -> int:
                     for s in args.settings.split(",")]
     except (ValueError, IndexError) as e:
         p.error(f"--settings: STD_RAD:STEPS pairs, e.g. 0.006:60 ({e})")
-    env = make_env(args.task, tactile=False, cameras=False)
+    entries = [f"{args.task}.{e}" for e in args.task_params.split(",") if e]
+    task_params = task_field_overrides(entries, (args.task,), "--task-params", "socket_yaw_range=0").get(args.task, {})
+    env = make_env(args.task, tactile=False, cameras=False, **{f"task.{k}": v for k, v in task_params.items()})
     expert = make_expert(args.task, env)
     rows = []
     for noise in settings:
@@ -61,13 +70,18 @@ def main(argv=None) -> int:
                "median_first_step_of_phase_1": (float(np.median(np.argmax(second, axis=1)[second.any(1)]))
                                                 if second.any() else None),
                "wall_s": round(time.perf_counter() - t0, 1)}
+        for i, name in enumerate(expert.phases[2:], start=2):
+            reached = phase >= i
+            row[f"median_first_step_of_phase_{i}"] = (float(np.median(np.argmax(reached, axis=1)[reached.any(1)]))
+                                                     if reached.any() else None)
+        row["back_to_phase_0_per_episode"] = [int(n) for n in np.sum((phase[:, :-1] > 0) & (phase[:, 1:] == 0), axis=1)]
         if noise.enabled:
             row["executed_noise_rms_rad"] = float(np.sqrt(np.mean(np.asarray(out.trace["exploration"]) ** 2)))
         rows.append(row)
         print(json.dumps(row), flush=True)
     if args.out:
         with open(args.out, "w") as f:
-            json.dump({"task": args.task, "tau_steps": args.tau, "seed": args.seed, "host": platform.node(),
+            json.dump({"task": args.task, "task_params": task_params, "phases": list(expert.phases), "tau_steps": args.tau, "seed": args.seed, "host": platform.node(),
                        "device": str(jax.devices()[0]), "jax": jax.__version__,
                        "command": " ".join([os.path.basename(sys.executable)] + sys.argv), "rows": rows}, f, indent=1)
     return 0
