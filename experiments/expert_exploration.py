@@ -33,7 +33,7 @@ from unitac_jax.data import synth as synth_lib  # noqa: E402
 from unitac_jax.data.experts import make_expert  # noqa: E402
 from unitac_jax.data.exploration import ExplorationNoise  # noqa: E402
 from unitac_jax.sim import make_env  # noqa: E402
-from unitac_jax.training.stages import task_field_overrides  # noqa: E402
+from unitac_jax.training.stages import single_task_fields  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -53,8 +53,7 @@ def main(argv=None) -> int:
                     for s in args.settings.split(",")]
     except (ValueError, IndexError) as e:
         p.error(f"--settings: STD_RAD:STEPS pairs, e.g. 0.006:60 ({e})")
-    entries = [f"{args.task}.{e}" for e in args.task_params.split(",") if e]
-    task_params = task_field_overrides(entries, (args.task,), "--task-params", "socket_yaw_range=0").get(args.task, {})
+    task_params = single_task_fields(args.task, args.task_params)
     env = make_env(args.task, tactile=False, cameras=False, **{f"task.{k}": v for k, v in task_params.items()})
     expert = make_expert(args.task, env)
     rows = []
@@ -63,14 +62,11 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         out = jax.device_get(prog(jax.random.PRNGKey(args.seed)))
         phase = np.asarray(out.trace["phase"])
-        second = phase >= 1
         row = {"noise": noise.describe(), "std_rad": noise.std_rad, "noise_steps": noise.steps,
                "success": int(np.sum(out.success)), "episodes": args.episodes,
                "phase_share": {name: float(np.mean(phase == i)) for i, name in enumerate(expert.phases)},
-               "median_first_step_of_phase_1": (float(np.median(np.argmax(second, axis=1)[second.any(1)]))
-                                                if second.any() else None),
                "wall_s": round(time.perf_counter() - t0, 1)}
-        for i, name in enumerate(expert.phases[2:], start=2):
+        for i in range(1, len(expert.phases)):
             reached = phase >= i
             row[f"median_first_step_of_phase_{i}"] = (float(np.median(np.argmax(reached, axis=1)[reached.any(1)]))
                                                      if reached.any() else None)
@@ -81,7 +77,8 @@ def main(argv=None) -> int:
         print(json.dumps(row), flush=True)
     if args.out:
         with open(args.out, "w") as f:
-            json.dump({"task": args.task, "task_params": task_params, "phases": list(expert.phases), "tau_steps": args.tau, "seed": args.seed, "host": platform.node(),
+            json.dump({"task": args.task, "task_params": task_params, "phases": list(expert.phases),
+                       "tau_steps": args.tau, "seed": args.seed, "host": platform.node(),
                        "device": str(jax.devices()[0]), "jax": jax.__version__,
                        "command": " ".join([os.path.basename(sys.executable)] + sys.argv), "rows": rows}, f, indent=1)
     return 0

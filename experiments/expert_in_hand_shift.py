@@ -24,7 +24,7 @@ from unitac_jax.data.synth import _reset  # noqa: E402
 from unitac_jax.evaluation.closed_loop import eval_reset_keys, in_hand_offset  # noqa: E402
 from unitac_jax.sim import make_env  # noqa: E402
 from unitac_jax.sim import perturb as perturb_lib  # noqa: E402
-from unitac_jax.training.stages import task_field_overrides  # noqa: E402
+from unitac_jax.training.stages import single_task_fields  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -36,8 +36,7 @@ def main(argv=None) -> int:
     ap.add_argument("--task-params", default="", help="field=value,… as --data.task_params without the task")
     ap.add_argument("--out", default="")
     args = ap.parse_args(argv)
-    entries = [f"{args.task}.{e}" for e in args.task_params.split(",") if e]
-    params = task_field_overrides(entries, (args.task,), "--task-params", "socket_yaw_range=0").get(args.task, {})
+    params = single_task_fields(args.task, args.task_params)
     env = make_env(args.task, tactile=False, cameras=False, **{f"task.{k}": v for k, v in params.items()})
     expert = make_expert(args.task, env)
     conditions = tuple(args.conditions.split(","))

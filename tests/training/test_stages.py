@@ -209,3 +209,9 @@ def test_task_params_reach_the_scene_and_name_what_is_wrong():
     bad = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, task_params=("insert_usb.socket_yaw=0",)))
     with pytest.raises(ConfigError, match=r"--data.task_params: .*no field 'socket_yaw'.*socket_yaw_range"):
         stages._task_env(make_env, bad, "insert_usb", cameras=False, tactile=False)
+    # the experiment scripts' one-task form: the same values, an error that names the script's option
+    assert stages.single_task_fields("insert_usb", "socket_yaw_range=0,socket_xy_range=0.004:0.002") == {
+        "socket_yaw_range": 0, "socket_xy_range": (0.004, 0.002)}
+    assert stages.single_task_fields("insert_usb", "") == {}
+    with pytest.raises(ValueError, match="--task-params: .*must be a number"):
+        stages.single_task_fields("insert_usb", "socket_yaw_range=zero")

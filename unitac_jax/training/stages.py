@@ -383,6 +383,14 @@ def task_field_overrides(entries, tasks, option: str = "--data.expert_params",
     return out
 
 
+def single_task_fields(task: str, spec: str, option: str = "--task-params") -> dict[str, float]:
+    """A script option's "field=value,…" for the one `task` it runs (`--data.task_params` without the task
+    prefix) → {field: value}, checked as `task_field_overrides` checks them; `make_env(task,
+    **{f"task.{field}": value})` takes them."""
+    entries = [f"{task}.{e}" for e in spec.split(",") if e]
+    return task_field_overrides(entries, (task,), option, example="socket_yaw_range=0").get(task, {})
+
+
 def _number(text: str) -> float | int:
     number = float(text)
     return int(number) if number.is_integer() and "." not in text and "e" not in text.lower() else number
