@@ -248,3 +248,45 @@ def test_exploration_noise_moves_the_arm_but_not_the_scene_and_the_labels_stay_t
     # The executed noise moved the arm, and the expert's recorded actions respond to where it went.
     assert np.abs(b.proprio[:, 3, :7] - a.proprio[:2, 3, :7]).max() > 1e-3
     assert np.abs(b.action[:, 3, :7] - a.action[:2, 3, :7]).max() > 1e-3
+
+
+def test_draw_miss_has_the_offset_the_share_and_every_direction():
+    from unitac_jax.data.experts.insert import InsertParams, draw_miss
+
+    misses = np.asarray(jax.vmap(lambda k: draw_miss(InsertParams(miss_offset=0.003, miss_fraction=0.25), k))(
+        jax.random.split(jax.random.PRNGKey(1), 4000)))
+    radius = np.linalg.norm(misses, axis=1)
+    on = radius > 0
+    np.testing.assert_allclose(radius[on], 0.003, rtol=1e-5)
+    assert abs(on.mean() - 0.25) < 0.03
+    angles = np.arctan2(misses[on, 1], misses[on, 0])
+    assert np.histogram(angles, bins=8, range=(-np.pi, np.pi))[0].min() > 0.6 * on.sum() / 8
+    assert not np.any(np.asarray(draw_miss(InsertParams(), jax.random.PRNGKey(0))))
+    with pytest.raises(ValueError, match="miss_fraction"):
+        InsertParams(miss_fraction=1.5)
+
+
+def test_a_missing_executor_lands_beside_the_mouth_and_retries_while_the_labels_stay_the_experts():
+    env = make_env("insert_usb", tactile=False, cameras=False,
+                   **{"task.socket_xy_range": (0.0, 0.0), "task.socket_yaw_range": 0.0})
+    expert = make_expert("insert_usb", env)
+    executor = make_expert("insert_usb", env, miss_offset=0.0035, miss_fraction=0.5)
+    prog = synth.make_program(env, expert, 4, 80, "clean", record=False, executor=executor)
+    out = synth.to_host(prog(jax.random.PRNGKey(0)))
+    executed, labelled = np.asarray(out.trace["executor_phase"]), np.asarray(out.trace["phase"])
+    force = np.asarray(out.trace["task_force"])
+    missed = np.any(executed != labelled, axis=1)
+    assert missed.any() and not missed.all(), "a miss_fraction of 0.5 over 4 episodes: some miss, some do not"
+    for i in np.nonzero(missed)[0]:
+        first = np.argmax(executed[i] == 1)
+        back = first + np.argmax(executed[i, first:] == 0)
+        assert executed[i, first] == 1 and back > first, "its missed descent ends back in ALIGN (the retry)"
+        # It stood the plug on the socket's face: tip force with no insertion.
+        assert np.max(force[i, first:back]) > 1.0
+        # The labelling expert, seeing the tip ~3.5 mm off the axis, never descends there: it is in ALIGN.
+        assert np.all(labelled[i, first:back] == 0)
+    for i in np.nonzero(~missed)[0]:  # no miss drawn: the executor is the expert, and it seats the plug
+        assert np.any(executed[i] == 2)
+    with pytest.raises(ValueError, match="executor 'insert_usb' was made for another env"):
+        synth.make_program(env, expert, 2, 80, "clean", record=False,
+                           executor=make_expert("insert_usb", make_env("insert_usb", tactile=False, cameras=False)))

@@ -215,3 +215,25 @@ def test_task_params_reach_the_scene_and_name_what_is_wrong():
     assert stages.single_task_fields("insert_usb", "") == {}
     with pytest.raises(ValueError, match="--task-params: .*must be a number"):
         stages.single_task_fields("insert_usb", "socket_yaw_range=zero")
+
+
+def test_executor_params_build_a_changed_executing_expert_and_name_what_is_wrong():
+    from unitac_jax.sim import make_env
+    from unitac_jax.data.experts import make_expert
+    from unitac_jax.training import stages
+    from unitac_jax.training.config import DataConfig, TrainConfig
+
+    env = make_env("insert_usb", cameras=False, tactile=False)
+    cfg = TrainConfig(data=DataConfig(tasks=("insert_usb",), expert_params=("insert_usb.max_turn=0.05",),
+                                      executor_params=("insert_usb.miss_offset=0.0035",)))
+    expert, params, executor, executor_params = stages.task_experts(cfg, ("insert_usb",), "insert_usb", env, make_expert)
+    assert params == {"max_turn": 0.05} and executor_params == {"miss_offset": 0.0035}
+    assert executor is not None and executor.env is env and expert.env is env
+    plain = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, executor_params=()))
+    assert stages.task_experts(plain, ("insert_usb",), "insert_usb", env, make_expert)[2] is None
+    for bad, match in (("insert_usb.miss=0.003", r"--data.executor_params for insert_usb: .*no field.*miss_offset"),
+                       ("insert_usb.miss_offset=-0.001", r"--data.executor_params for insert_usb: .*miss_offset"),
+                       ("miss_offset=0.003", r"--data.executor_params: .*task.field=value")):
+        wrong = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, executor_params=(bad,)))
+        with pytest.raises(ValueError, match=match):
+            stages.task_experts(wrong, ("insert_usb",), "insert_usb", env, make_expert)

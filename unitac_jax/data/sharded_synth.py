@@ -88,7 +88,7 @@ def make_sharded_program(env, expert, num_episodes: int, steps: int | None = Non
                          profile: str | tuple[str, ...] | None = None, *, mesh: Mesh | None = None,
                          randomize: bool = True, record: bool = True,
                          label_config: LabelConfig = LabelConfig(),
-                         exploration: ExplorationNoise = ExplorationNoise()) -> ShardedSynthProgram:
+                         exploration: ExplorationNoise = ExplorationNoise(), executor=None) -> ShardedSynthProgram:
     """`synth.make_program` with the `num_episodes` batch split evenly over the devices of `mesh`
     (default `episode_mesh()`: all devices). A multi-axis mesh is flattened to one episode axis."""
     if mesh is None:
@@ -102,7 +102,7 @@ def make_sharded_program(env, expert, num_episodes: int, steps: int | None = Non
                          f"{max(n_dev, -(-num_episodes // n_dev) * n_dev)}")
     n_local = num_episodes // n_dev
     local = synth_lib.make_program(env, expert, n_local, steps, profile, randomize=randomize, record=record,
-                                   label_config=label_config, exploration=exploration)
+                                   label_config=label_config, exploration=exploration, executor=executor)
 
     def per_device(key, first_index, profile_index):
         offset = jax.lax.axis_index(EPISODE_AXIS).astype(jnp.int32) * n_local

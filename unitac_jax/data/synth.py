@@ -82,17 +82,20 @@ def profile_assignment(episode_index, num_profiles: int, perturbed_fraction: flo
     return (np.floor((i + 1) * f) > np.floor(i * f)).astype(np.int32)
 
 
-def _episode_step(env, expert, labeler, record: bool, exploration: ExplorationNoise, carry, model):
+def _episode_step(env, expert, labeler, record: bool, exploration: ExplorationNoise, executor, carry, model):
     """One control step of one episode: labels, the expert's action, the env step; its row and trace.
-    With exploration noise the env executes the perturbed action and the row keeps the expert's."""
-    state, es, lcarry, noise_state = carry
+    With an executor the env executes the executor's action, with exploration noise that (or the
+    expert's) action perturbed; the row always keeps the expert's."""
+    state, es, lcarry, noise_state, xs = carry
     lcarry, labels = labeler(lcarry, state, model)
     task_force = env.privileged(state, model).get("contact_force", jnp.zeros(()))
     es, action = expert.act(es, state, model)
     executed = action
+    if executor is not None:
+        xs, executed = executor.act(xs, state, model)
     if exploration.enabled:
         noise_state, offset = exploration_lib.advance(exploration, noise_state, state.step)
-        executed = action + offset
+        executed = executed + offset
     row = episode_lib.Episode(
         images=state.obs["images"] if record else None,
         tactile=state.obs["tactile"] if record else None,
@@ -109,14 +112,17 @@ def _episode_step(env, expert, labeler, record: bool, exploration: ExplorationNo
     trace = {"phase": es.phase, "task_force": task_force.astype(jnp.float32), "sim_error": state.sim_error}
     if exploration.enabled:
         trace["exploration"] = (executed - action)[:exploration_lib.NUM_ARM_JOINTS]
-    return (state, es, lcarry, noise_state), (row, trace)
+    if executor is not None:
+        trace["executor_phase"] = xs.phase
+    return (state, es, lcarry, noise_state, xs), (row, trace)
 
 
 def rollout(env, expert, labeler, profiles, steps: int, keys, models=None, model_axes=None, record: bool = True,
-            profile_index=None, exploration: ExplorationNoise = ExplorationNoise()):
+            profile_index=None, exploration: ExplorationNoise = ExplorationNoise(), executor=None):
     """A batch of episodes (pure): `keys` [N], `models` batched along `model_axes` (None: the env's model).
     The exploration noise of episode i is seeded by `fold_in(keys[i], NOISE_KEY)`, so the scene and the
-    push schedule do not depend on whether there is noise.
+    push schedule do not depend on whether there is noise. `executor`: an expert whose actions are
+    executed while `expert`'s are recorded (see `make_program`).
 
     Returns (Episode rows [N, T] with int32 time, trace dict [N, T], final env states [N]).
     lax.scan over time of a vmapped step rather than vmap of a per-episode scan: the same program, but the
@@ -129,13 +135,14 @@ def rollout(env, expert, labeler, profiles, steps: int, keys, models=None, model
     es = jax.vmap(expert.init)(state)
     lcarry = jax.vmap(labeler.init)(state)
     noise_state = jax.vmap(lambda k: exploration_lib.init(exploration, jax.random.fold_in(k, NOISE_KEY)))(keys)
-    step = jax.vmap(functools.partial(_episode_step, env, expert, labeler, record, exploration),
+    xs = None if executor is None else jax.vmap(executor.init)(state)
+    step = jax.vmap(functools.partial(_episode_step, env, expert, labeler, record, exploration, executor),
                     in_axes=(0, model_axes))
 
     def body(carry, _):
         return step(carry, models)
 
-    (state, _, _, _), (rows, trace) = jax.lax.scan(body, (state, es, lcarry, noise_state), None, length=steps)
+    (state, *_), (rows, trace) = jax.lax.scan(body, (state, es, lcarry, noise_state, xs), None, length=steps)
     time_major_to_batch = lambda x: jnp.swapaxes(x, 0, 1)
     return jax.tree.map(time_major_to_batch, rows), jax.tree.map(time_major_to_batch, trace), state
 
@@ -153,6 +160,7 @@ class SynthProgram:
     record: bool
     _fn: Any
     exploration: ExplorationNoise = ExplorationNoise()
+    executor: Any = None
 
     def __call__(self, key: jax.Array, first_index: int = 0, profile_index=None) -> SynthOutput:
         """`profile_index` [N] picks each episode's profile from `profiles` (default: the first)."""
@@ -171,7 +179,7 @@ class SynthProgram:
 def make_program(env, expert, num_episodes: int, steps: int | None = None,
                  profile: str | tuple[str, ...] | None = None, *, randomize: bool = True, record: bool = True,
                  label_config: LabelConfig = LabelConfig(),
-                 exploration: ExplorationNoise = ExplorationNoise()) -> SynthProgram:
+                 exploration: ExplorationNoise = ExplorationNoise(), executor=None) -> SynthProgram:
     """Build the jitted synthesis program for `num_episodes` episodes of `steps` control steps.
 
     `profile` names a perturbation profile (`unitac_jax.sim.perturb.PROFILES`), or a tuple of them that
@@ -179,6 +187,10 @@ def make_program(env, expert, num_episodes: int, steps: int | None = None,
     mix); None uses the env's. `record=False` leaves images and tactile out (success measurements).
     `exploration`: DART-style noise on the executed arm targets (`unitac_jax.data.exploration`); the
     episodes record the expert's clean actions, and `trace["exploration"]` [N, T, 7] the offsets.
+    `executor`: a second expert for the same env (e.g. `make_expert(task, env, miss_offset=0.003)`) whose
+    actions are the ones executed, while the episodes record `expert`'s action from every state it led
+    to: structured exploration, where DART's noise is random (`trace["executor_phase"]` [N, T]). Success
+    is the executed episode's.
     """
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
@@ -187,6 +199,8 @@ def make_program(env, expert, num_episodes: int, steps: int | None = None,
         raise ValueError(f"steps must be >= 1, got {steps}")
     if expert.env is not env:
         raise ValueError(f"expert {expert.name!r} was made for another env; build it with make_expert(task, env)")
+    if executor is not None and executor.env is not env:
+        raise ValueError(f"executor {executor.name!r} was made for another env; build it with make_expert(task, env)")
     names = (env.cfg.perturbation,) if profile is None else ((profile,) if isinstance(profile, str) else tuple(profile))
     if not names:
         raise ValueError("profile: give a profile name or a non-empty tuple of names")
@@ -204,14 +218,14 @@ def make_program(env, expert, num_episodes: int, steps: int | None = None,
         else:
             models, in_axes = None, None
         rows, trace, final = rollout(env, expert, labeler, profs, steps, keys, models, in_axes, record, profile_index,
-                                     exploration)
+                                     exploration, executor)
         batch = episode_lib.EpisodeBatch(episodes=rows, length=jnp.full((num_episodes,), steps, jnp.int32))
         return SynthOutput(batch=batch, success=final.success, ever_success=final.ever_success, episode_index=index,
                            trace=trace)
 
     return SynthProgram(env=env, expert=expert, num_episodes=num_episodes, steps=steps,
                         profiles=names, randomize=randomize, record=record,
-                        _fn=jax.jit(run), exploration=exploration)
+                        _fn=jax.jit(run), exploration=exploration, executor=executor)
 
 
 def to_host(out: SynthOutput) -> SynthOutput:

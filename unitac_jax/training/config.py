@@ -33,6 +33,10 @@ class DataConfig:
     # Scripted-expert parameter overrides, "task.field=value" (e.g. insert_usb.max_turn=0.03); the fields
     # are those of the task's expert parameter dataclass (unitac_jax/data/experts/, docs/EXPERTS.md).
     expert_params: tuple[str, ...] = ()
+    # Structured exploration: an *executing* expert with these parameter changes on top of expert_params
+    # ("task.field=value", e.g. insert_usb.miss_offset=0.0035); the episodes keep the unchanged expert's
+    # actions from every state the executed one led to as labels (synth.make_program(executor=...)).
+    executor_params: tuple[str, ...] = ()
     # Task (scene) parameter overrides, "task.field=value" (e.g. insert_usb.socket_yaw_range=0): fields of
     # the task's dataclass in unitac_jax/sim/tasks/. They apply to synthesis and to the closed-loop
     # evaluation alike, so a policy is evaluated on the scene distribution it was trained on.

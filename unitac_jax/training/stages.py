@@ -238,7 +238,7 @@ def _exploration(cfg: TrainConfig):
         raise ValueError(f"--data.exploration_*: {e}") from None
 
 
-def _synth_program(env, expert, num_episodes: int, profiles, exploration):
+def _synth_program(env, expert, num_episodes: int, profiles, exploration, executor=None):
     """The synthesis program, its episodes sharded over every device when there are several (same
     episodes as the one-device program: each is seeded by its index)."""
     from unitac_jax.data.synth import make_program
@@ -248,10 +248,11 @@ def _synth_program(env, expert, num_episodes: int, profiles, exploration):
         if num_episodes % n_dev == 0:
             from unitac_jax.data.sharded_synth import make_sharded_program
 
-            return make_sharded_program(env, expert, num_episodes, profile=profiles, exploration=exploration)
+            return make_sharded_program(env, expert, num_episodes, profile=profiles, exploration=exploration,
+                                        executor=executor)
         print(f"[synth] {num_episodes} episodes do not split over {n_dev} devices: synthesising on one device "
               f"(use a multiple of {n_dev} episodes per task to shard)")
-    return make_program(env, expert, num_episodes, profile=profiles, exploration=exploration)
+    return make_program(env, expert, num_episodes, profile=profiles, exploration=exploration, executor=executor)
 
 
 # A task's synthesised episodes are durable once its record `synth/<task>.json` exists: in the MCAP dataset
@@ -401,20 +402,36 @@ def expert_overrides(entries, tasks) -> dict[str, dict[str, float]]:
     return task_field_overrides(entries, tasks, "--data.expert_params")
 
 
+def task_experts(cfg: TrainConfig, tasks, task: str, env, make_expert):
+    """(labelling expert, its --data.expert_params, executing expert or None, its --data.executor_params)
+    for one task's synthesis; a bad field is named with the option it came from."""
+    d = cfg.data
+    params = expert_overrides(d.expert_params, tasks).get(task, {})
+    try:
+        expert = make_expert(task, env, **params)
+    except ValueError as e:  # an unknown field of the task's parameter dataclass (the message lists them)
+        raise ValueError(f"--data.expert_params for {task}: {e}") from None
+    executor_params = task_field_overrides(d.executor_params, tasks, "--data.executor_params",
+                                           example="insert_usb.miss_offset=0.0035").get(task, {})
+    executor = None
+    if executor_params:
+        try:
+            executor = make_expert(task, env, **{**params, **executor_params})
+        except ValueError as e:
+            raise ValueError(f"--data.executor_params for {task}: {e}") from None
+    return expert, params, executor, executor_params
+
+
 def _synthesise_task(ctx: StageContext, ti: int, task: str, make_env, make_expert, to_host):
     """Run the expert program for one task: (kept EpisodeBatch, their metas, the task's summary)."""
     cfg = ctx.cfg
     d = cfg.data
     env = _task_env(make_env, cfg, task)
-    params = expert_overrides(d.expert_params, ctx.tasks).get(task, {})
-    try:
-        expert = make_expert(task, env, **params)
-    except ValueError as e:  # an unknown field of the task's parameter dataclass (the message lists them)
-        raise ValueError(f"--data.expert_params for {task}: {e}") from None
+    expert, params, executor, executor_params = task_experts(cfg, ctx.tasks, task, env, make_expert)
     n_clean, n_rec = d.episodes_per_task, d.recovery_episodes_per_task
     profiles = (CLEAN, d.perturb_profile) if n_rec else (CLEAN,)
     exploration = _exploration(cfg)
-    program = _synth_program(env, expert, n_clean + n_rec, profiles, exploration)
+    program = _synth_program(env, expert, n_clean + n_rec, profiles, exploration, executor)
     profile_index = np.array([0] * n_clean + [1] * n_rec, np.int32)
     t0 = time.perf_counter()
     out = program(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), ti), 0, profile_index)
@@ -430,7 +447,9 @@ def _synthesise_task(ctx: StageContext, ti: int, task: str, make_env, make_exper
             task=task, instruction=env.task.instruction, seed=int(out.episode_index[i]),
             success=bool(success[i]), expert_success=bool(success[i]),
             perturbation_profile=profiles[profile_index[i]], obs_spec=env.obs_spec,
-            extra={"exploration": exploration.describe()} if exploration.enabled else {},
+            extra={**({"exploration": exploration.describe()} if exploration.enabled else {}),
+                   **({"executor_params": ",".join(f"{k}={v}" for k, v in executor_params.items())}
+                      if executor_params else {})},
         )
         for i in range(n_clean + n_rec)
     ]
@@ -449,11 +468,13 @@ def _synthesise_task(ctx: StageContext, ti: int, task: str, make_env, make_exper
         "expert_success_perturbed": float(success[n_clean:].mean()) if n_rec else None,
         "exploration": exploration.describe(),
         "expert_params": params,
+        "executor_params": executor_params,
         "task_params": _task_params(cfg, task),
     }
     print(f"[synth] {task}: {n_clean + n_rec} episodes x {program.steps} steps in {wall:.1f}s; expert success "
           f"clean {task_summary['expert_success_clean']}, perturbed {task_summary['expert_success_perturbed']}"
-          + (f"; exploration noise {exploration.describe()}" if exploration.enabled else ""))
+          + (f"; exploration noise {exploration.describe()}" if exploration.enabled else "")
+          + (f"; executing expert {executor_params} (labels: the unchanged expert's)" if executor_params else ""))
     return kept, [metas[i] for i in keep], task_summary
 
 

@@ -182,7 +182,7 @@ def make_adjust_expert(env, params=None) -> common.Expert:
             return _pencil_plan(task, pp, env, es, state, priv, m)
 
         return common.Expert(name=task.name, env=env, phases=PENCIL_PHASES,
-                             init_memory=lambda env, priv: {"hold_along": jnp.zeros((), jnp.float32),
+                             init_memory=lambda env, priv, key: {"hold_along": jnp.zeros((), jnp.float32),
                                                              "squeeze": jnp.float32(pp.grip_squeeze)},
                              policy=pencil_policy)
     tp = params if params is not None else TubeParams()
@@ -191,4 +191,4 @@ def make_adjust_expert(env, params=None) -> common.Expert:
         return _tube_plan(task, tp, env, es, state, priv, m)
 
     return common.Expert(name=task.name, env=env, phases=PHASES,
-                         init_memory=lambda env, priv: {"hold_z": priv["tcp_pos"][2]}, policy=policy)
+                         init_memory=lambda env, priv, key: {"hold_z": priv["tcp_pos"][2]}, policy=policy)

@@ -94,4 +94,4 @@ def make_assemble_expert(env, params: AssembleParams = AssembleParams()) -> comm
     def policy(env, es, state, priv, m):
         return _plan(task, params, env, es, state, priv, m)
 
-    return common.Expert(name=task.name, env=env, phases=PHASES, init_memory=lambda env, priv: {}, policy=policy)
+    return common.Expert(name=task.name, env=env, phases=PHASES, init_memory=lambda env, priv, key: {}, policy=policy)

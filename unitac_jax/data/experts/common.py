@@ -49,7 +49,7 @@ class Expert:
     name: str
     env: Any
     phases: tuple[str, ...]
-    init_memory: Callable[[Any, dict], dict]  # (env, privileged) -> memory
+    init_memory: Callable[[Any, dict, jax.Array], dict]  # (env, privileged, key) -> memory
     policy: Callable[..., tuple]  # (env, es, state, priv, model) -> (phase, memory, tcp_pos, tcp_mat, opening, on_track)
 
     def init(self, state) -> ExpertState:
@@ -57,7 +57,7 @@ class Expert:
         return ExpertState(
             phase=jnp.zeros((), jnp.int32),
             phase_steps=jnp.zeros((), jnp.int32),
-            memory=with_push_memory(self.init_memory(self.env, priv)),
+            memory=with_push_memory(self.init_memory(self.env, priv, memory_key(state))),
             on_track=jnp.ones((), bool),
             recovering=jnp.zeros((), bool),
             max_phase=jnp.zeros((), jnp.int32),
@@ -76,6 +76,16 @@ class Expert:
         action = sanitize_action(action, state.target)
         es = track_recovery(es, state, phase, memory, on_track)
         return es, action
+
+
+EXPERT_KEY = 0xE4E7  # folded into the env state's key for an expert's own per-episode draws
+
+
+def memory_key(state) -> jax.Array:
+    """The key an expert draws its per-episode choices from (e.g. the insertion expert's deliberate miss):
+    folded out of the env state's key at reset, so it is fixed by the episode's seed and leaves the
+    env's own (sensor-noise) stream untouched."""
+    return jax.random.fold_in(state.key, EXPERT_KEY)
 
 
 def sanitize_action(action: jax.Array, held: jax.Array) -> jax.Array:

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -60,6 +61,21 @@ class InsertParams:
     # the grasp, and the jam drove MJX's box–box collider to fling the plug (tests: 2 of 4 probes).
     insert_squeeze: float = 0.009
     retry_steps: int = 90  # INSERT longer than this (nominal ≈ 20 steps) → lift and re-align
+    # A deliberate miss, off by default: in `miss_fraction` of the episodes the first approach aims
+    # `miss_offset` m beside the mouth (direction drawn per episode), descends onto the socket's face and,
+    # once the descent ends there (the tip force of a jam, or any other knock-back to ALIGN), aims at the
+    # true mouth from then on: lift, re-align, insert. Used as the *executing* expert of a synthesis
+    # program whose labels come from the unbiased expert (`synth.make_program(executor=...)`), it puts the
+    # policies' own failure state, a plug standing on the face beside the mouth, into the demonstrations
+    # with the correction from there.
+    miss_offset: float = 0.0
+    miss_fraction: float = 1.0
+
+    def __post_init__(self):
+        if not (np.isfinite(self.miss_offset) and self.miss_offset >= 0):
+            raise ValueError(f"InsertParams.miss_offset must be a distance >= 0 (m), got {self.miss_offset}")
+        if not 0.0 <= self.miss_fraction <= 1.0:
+            raise ValueError(f"InsertParams.miss_fraction must be in [0, 1], got {self.miss_fraction}")
 
 
 def _plan(task, params: InsertParams, env, es, state, priv, m):
@@ -69,7 +85,9 @@ def _plan(task, params: InsertParams, env, es, state, priv, m):
     r_obj = common.quat_to_mat(priv["object_quat"])
     mouth = priv["target_pos"]
     pins = priv["pins_in_slots"]  # [n_pins, 3] pin ends relative to their slot mouths, socket frame
-    lateral = jnp.max(jnp.linalg.norm(pins[:, :2], axis=-1))  # the worst pin (two pins: yaw shows too)
+    miss = es.memory["miss"]  # [2] socket-frame xy of the point aimed at, relative to the mouth (0: none)
+    lateral_true = jnp.max(jnp.linalg.norm(pins[:, :2], axis=-1))  # the worst pin (two pins: yaw shows too)
+    lateral = jnp.max(jnp.linalg.norm(pins[:, :2] - miss, axis=-1))  # ... from the aimed axis
     depth = jnp.min(-pins[:, 2])  # the shallowest pin
     # Full orientation correction: a push can turn *and tilt* the plug in the grasp, so the hand levels
     # the plug onto the socket axis and turns it to the socket's yaw. Both plugs are 180°-symmetric and
@@ -97,13 +115,17 @@ def _plan(task, params: InsertParams, env, es, state, priv, m):
         ((phase == 2) & (depth < params.reseat_depth), 1),
     )
 
+    # A missed descent has ended (knocked back to ALIGN): aim at the true mouth from now on.
+    miss = jnp.where((es.phase == 1) & (phase == 0), jnp.zeros_like(miss), miss)
+    aim = mouth + r_sock[:, :2] @ miss
+
     # Tip target in the socket frame → world; the descent is rate limited, the approach less so.
-    hover_tip = mouth + r_sock[:, 2] * params.hover
-    deep_tip = mouth - r_sock[:, 2] * (floor_depth - params.floor_gap)
+    hover_tip = aim + r_sock[:, 2] * params.hover
+    deep_tip = aim - r_sock[:, 2] * (floor_depth - params.floor_gap)
     insert_tip = common.step_toward(tip, deep_tip, params.insert_speed)
     tip_goal = jnp.where(phase == 0, hover_tip, jnp.where(phase == 1, insert_tip, deep_tip))
-    # Centre at every phase: the goal is projected onto the socket axis (its off-axis part is zero).
-    tip_goal = mouth + r_sock[:, 2] * jnp.dot(tip_goal - mouth, r_sock[:, 2])
+    # Centre at every phase: the goal is projected onto the (aimed) socket axis, its off-axis part zero.
+    tip_goal = aim + r_sock[:, 2] * jnp.dot(tip_goal - aim, r_sock[:, 2])
 
     # Turn the hand by r_delta about the TCP; the tip swings with it.
     tcp_goal = tip_goal - r_delta @ (tip - tcp)
@@ -117,8 +139,17 @@ def _plan(task, params: InsertParams, env, es, state, priv, m):
     tcp_target = jnp.where(still, tcp, tcp_target)
     r_delta = jnp.where(still, jnp.eye(3), r_delta)
     opening = task.grasp_width - jnp.where((phase == 2) & ~latched, params.grip_squeeze, params.insert_squeeze)
-    on_track = (phase >= es.max_phase) & (lateral < params.on_track_lateral) & (angle_err < 3 * params.yaw_tol)
-    return phase, es.memory, tcp_target, r_delta @ r_tcp, opening, on_track
+    on_track = (phase >= es.max_phase) & (lateral_true < params.on_track_lateral) & (angle_err < 3 * params.yaw_tol)
+    return phase, {**es.memory, "miss": miss}, tcp_target, r_delta @ r_tcp, opening, on_track
+
+
+def draw_miss(params: InsertParams, key) -> jax.Array:
+    """The episode's deliberate miss [2] (socket-frame xy offset of the first aimed point, m): a direction
+    uniform on the circle at `miss_offset`, in a `miss_fraction` share of episodes; zeros otherwise."""
+    k_dir, k_on = jax.random.split(key)
+    angle = jax.random.uniform(k_dir, (), jnp.float32, 0.0, 2 * np.pi)
+    on = jax.random.uniform(k_on, ()) < params.miss_fraction
+    return jnp.where(on, params.miss_offset, 0.0) * jnp.stack([jnp.cos(angle), jnp.sin(angle)])
 
 
 def make_insert_expert(env, params: InsertParams = InsertParams()) -> common.Expert:
@@ -127,4 +158,5 @@ def make_insert_expert(env, params: InsertParams = InsertParams()) -> common.Exp
     def policy(env, es, state, priv, m):
         return _plan(task, params, env, es, state, priv, m)
 
-    return common.Expert(name=task.name, env=env, phases=PHASES, init_memory=lambda env, priv: {}, policy=policy)
+    return common.Expert(name=task.name, env=env, phases=PHASES,
+                         init_memory=lambda env, priv, key: {"miss": draw_miss(params, key)}, policy=policy)

@@ -129,7 +129,7 @@ def _plan(task, params: WipeParams, env, es, state, priv, m):
 def make_wipe_expert(env, params: WipeParams = WipeParams()) -> common.Expert:
     task = env.task
 
-    def init_memory(env, priv):
+    def init_memory(env, priv, key):
         return {"s": jnp.zeros(()), "press": jnp.zeros(()), "direction": jnp.ones(())}
 
     def policy(env, es, state, priv, m):
