@@ -287,6 +287,21 @@ def test_a_missing_executor_lands_beside_the_mouth_and_retries_while_the_labels_
         assert np.all(labelled[i, first:back] == 0)
     for i in np.nonzero(~missed)[0]:  # no miss drawn: the executor is the expert, and it seats the plug
         assert np.any(executed[i] == 2)
+    # The demonstrated part: from the first row after the last deviation, which comes after the retry.
+    differs = np.asarray(out.trace["executed_differs"])
+    assert np.array_equal(differs.any(axis=1), missed)
+    cut, start = synth.demonstrated_suffix(out)
+    for i in range(4):
+        s = start[i]
+        assert (s > np.argmax(executed[i] == 1)) if missed[i] else s == 0
+        assert not differs[i, s:].any() and (s == 0 or differs[i, s - 1])
+        assert cut.batch.length[i] == 80 - s
+        np.testing.assert_array_equal(cut.batch.episodes.proprio[i, :80 - s], out.batch.episodes.proprio[i, s:])
+        np.testing.assert_array_equal(cut.batch.episodes.action[i, :80 - s], out.batch.episodes.action[i, s:])
+        np.testing.assert_array_equal(cut.trace["phase"][i, :80 - s], labelled[i, s:])
+    assert np.array_equal(cut.batch.episodes.time_ns[0], ep_lib.control_times_ns(80))
+    with pytest.raises(ValueError, match="executed_differs"):
+        synth.demonstrated_suffix(fx.wipe_run())
     with pytest.raises(ValueError, match="executor 'insert_usb' was made for another env"):
         synth.make_program(env, expert, 2, 80, "clean", record=False,
                            executor=make_expert("insert_usb", make_env("insert_usb", tactile=False, cameras=False)))

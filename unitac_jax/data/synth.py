@@ -114,6 +114,7 @@ def _episode_step(env, expert, labeler, record: bool, exploration: ExplorationNo
         trace["exploration"] = (executed - action)[:exploration_lib.NUM_ARM_JOINTS]
     if executor is not None:
         trace["executor_phase"] = xs.phase
+        trace["executed_differs"] = jnp.any(executed != action)
     return (state, es, lcarry, noise_state, xs), (row, trace)
 
 
@@ -190,7 +191,8 @@ def make_program(env, expert, num_episodes: int, steps: int | None = None,
     `executor`: a second expert for the same env (e.g. `make_expert(task, env, miss_offset=0.003)`) whose
     actions are the ones executed, while the episodes record `expert`'s action from every state it led
     to: structured exploration, where DART's noise is random (`trace["executor_phase"]` [N, T]). Success
-    is the executed episode's.
+    is the executed episode's. `trace["executed_differs"]` [N, T] marks the rows whose executed action was
+    not the recorded one; `demonstrated_suffix` cuts an episode to the rows after the last of them.
     """
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
@@ -226,6 +228,37 @@ def make_program(env, expert, num_episodes: int, steps: int | None = None,
     return SynthProgram(env=env, expert=expert, num_episodes=num_episodes, steps=steps,
                         profiles=names, randomize=randomize, record=record,
                         _fn=jax.jit(run), exploration=exploration, executor=executor)
+
+
+def demonstrated_suffix(out: SynthOutput) -> tuple[SynthOutput, np.ndarray]:
+    """Each episode of a host output cut to its *demonstrated* part: the rows after the last one whose
+    executed action differed from the recorded one (`trace["executed_differs"]`), moved to the front, the
+    rest padding (`length` shortened, `time_ns` restarted at 0). Returns (output, first kept row [N]);
+    an episode that deviated up to its last row gets length 0 (drop it: `length` must be >= 1).
+
+    Why: a policy is trained on action *chunks* (rows t..t+H-1) and executes them open loop. While an
+    executor deviates, row t+k's label is the expert's correction from where the executor went next, not
+    from where following row t's label would have gone, so a chunk that overlaps a deviation asks for the
+    deviation and its correction at once. On fixed-socket insert_usb with the deliberate miss, the recorded
+    target a_t was 27 mrad (p95) from the next executed joint state q_{t+1}, against 2 mrad without it, and
+    the policies trained on the whole episodes wandered beside the socket
+    (experiments/results/study_insert_usb_only_cpu_fixedsocket_miss3.5mm_*). After the last deviation the
+    executed and the recorded actions are the same, so every chunk of the suffix is one the expert would
+    have executed: a demonstration that starts in the deviated state.
+    """
+    if "executed_differs" not in (out.trace or {}):
+        raise ValueError("demonstrated_suffix needs trace['executed_differs']: synthesise with an executor")
+    differs = np.asarray(out.trace["executed_differs"], bool)
+    n, t = differs.shape
+    start = np.where(differs.any(axis=1), t - np.argmax(differs[:, ::-1], axis=1), 0).astype(np.int32)
+    rows = np.minimum(start[:, None] + np.arange(t)[None, :], t - 1)
+    take = lambda x: np.take_along_axis(np.asarray(x), rows.reshape(rows.shape + (1,) * (np.ndim(x) - 2)), axis=1)
+    eps = jax.tree.map(take, out.batch.episodes)
+    eps = dataclasses.replace(eps, time_ns=np.broadcast_to(episode_lib.control_times_ns(t), (n, t)).copy())
+    length = np.minimum(np.asarray(out.batch.length), t - start).astype(np.int32)
+    trace = {k: take(v) for k, v in out.trace.items()}
+    batch = dataclasses.replace(out.batch, episodes=eps, length=length)
+    return dataclasses.replace(out, batch=batch, trace=trace), start
 
 
 def to_host(out: SynthOutput) -> SynthOutput:

@@ -37,6 +37,10 @@ class DataConfig:
     # ("task.field=value", e.g. insert_usb.miss_offset=0.0035); the episodes keep the unchanged expert's
     # actions from every state the executed one led to as labels (synth.make_program(executor=...)).
     executor_params: tuple[str, ...] = ()
+    # What of an executor's episodes to keep: "demonstrated" (the rows after its last deviation, where the
+    # executed and the recorded actions agree, so every action chunk is consistent: synth.demonstrated_suffix)
+    # or "all" (the whole episode, its labels the expert's corrections from the deviated states).
+    executor_keep: str = "demonstrated"
     # Task (scene) parameter overrides, "task.field=value" (e.g. insert_usb.socket_yaw_range=0): fields of
     # the task's dataclass in unitac_jax/sim/tasks/. They apply to synthesis and to the closed-loop
     # evaluation alike, so a policy is evaluated on the scene distribution it was trained on.

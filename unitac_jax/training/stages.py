@@ -402,6 +402,9 @@ def expert_overrides(entries, tasks) -> dict[str, dict[str, float]]:
     return task_field_overrides(entries, tasks, "--data.expert_params")
 
 
+EXECUTOR_KEEP = ("demonstrated", "all")
+
+
 def task_experts(cfg: TrainConfig, tasks, task: str, env, make_expert):
     """(labelling expert, its --data.expert_params, executing expert or None, its --data.executor_params)
     for one task's synthesis; a bad field is named with the option it came from."""
@@ -414,6 +417,8 @@ def task_experts(cfg: TrainConfig, tasks, task: str, env, make_expert):
     executor_params = task_field_overrides(d.executor_params, tasks, "--data.executor_params",
                                            example="insert_usb.miss_offset=0.0035").get(task, {})
     executor = None
+    if d.executor_keep not in EXECUTOR_KEEP:
+        raise ValueError(f"--data.executor_keep={d.executor_keep!r}: expected one of {list(EXECUTOR_KEEP)}")
     if executor_params:
         try:
             executor = make_expert(task, env, **{**params, **executor_params})
@@ -442,6 +447,11 @@ def _synthesise_task(ctx: StageContext, ti: int, task: str, make_env, make_exper
     out = to_host(out)
     wall = time.perf_counter() - t0
     success = np.asarray(out.success)
+    demonstrated_from = None
+    if executor is not None and d.executor_keep == "demonstrated":
+        from unitac_jax.data.synth import demonstrated_suffix
+
+        out, demonstrated_from = demonstrated_suffix(out)
     metas = [
         episode_lib.EpisodeMeta(
             task=task, instruction=env.task.instruction, seed=int(out.episode_index[i]),
@@ -449,12 +459,16 @@ def _synthesise_task(ctx: StageContext, ti: int, task: str, make_env, make_exper
             perturbation_profile=profiles[profile_index[i]], obs_spec=env.obs_spec,
             extra={**({"exploration": exploration.describe()} if exploration.enabled else {}),
                    **({"executor_params": ",".join(f"{k}={v}" for k, v in executor_params.items())}
-                      if executor_params else {})},
+                      if executor_params else {}),
+                   **({"demonstrated_from_step": str(int(demonstrated_from[i]))}
+                      if demonstrated_from is not None else {})},
         )
         for i in range(n_clean + n_rec)
     ]
     # Failed expert episodes are not demonstrations: keep only the successful ones.
-    keep = np.arange(len(success)) if d.keep_failed_episodes else np.nonzero(success)[0]
+    # An executor's episode that deviated up to its last row demonstrates nothing (length 0).
+    usable = np.asarray(out.batch.length) > 0
+    keep = np.nonzero(usable if d.keep_failed_episodes else success & usable)[0]
     if len(keep) == 0:
         raise RuntimeError(f"{task}: the scripted expert failed every episode of {program.steps} steps; no "
                            "demonstrations to train on (a longer --data.episode_steps, or "
@@ -469,6 +483,10 @@ def _synthesise_task(ctx: StageContext, ti: int, task: str, make_env, make_exper
         "exploration": exploration.describe(),
         "expert_params": params,
         "executor_params": executor_params,
+        "executor_keep": d.executor_keep if executor is not None else None,
+        "demonstrated_from_step": ({"median": float(np.median(demonstrated_from)),
+                                    "share_cut": float(np.mean(demonstrated_from > 0))}
+                                   if demonstrated_from is not None else None),
         "task_params": _task_params(cfg, task),
     }
     print(f"[synth] {task}: {n_clean + n_rec} episodes x {program.steps} steps in {wall:.1f}s; expert success "
