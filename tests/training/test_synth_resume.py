@@ -57,7 +57,7 @@ class _FakeEnv:
 @pytest.fixture
 def fake_synth(monkeypatch):
     calls = []
-    monkeypatch.setattr(stages, "_synth_program", lambda env, expert, n, profiles, exploration: _FakeProgram(n, calls))
+    monkeypatch.setattr(stages, "_synth_program", lambda env, expert, n, profiles, exploration, executor=None: _FakeProgram(n, calls))
     import unitac_jax.data.experts as experts
     import unitac_jax.data.synth as synth
     import unitac_jax.sim as sim
