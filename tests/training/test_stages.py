@@ -13,7 +13,7 @@ from unitac_jax.schema import ObsSpec
 from unitac_jax.training import batches as batches_lib
 from unitac_jax.training import steps as steps_lib
 from unitac_jax.training.config import OptimConfig, StageConfig
-from unitac_jax.training.loop import LoopConfig, run_stage
+from unitac_jax.training.loop import LoopConfig, commit_to_device, run_stage
 from unitac_jax.training.model_setup import fit_to_data
 from unitac_jax.models.variants import make_variant
 
@@ -164,10 +164,15 @@ def test_donating_stage1_step_frees_the_old_state_and_computes_the_same(setup, t
     assert step == 6
     for a, b in zip(jax.tree.leaves(full.params), jax.tree.leaves(resumed.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    fresh = lambda: steps_lib.init_state(jax.tree.map(jnp.copy, setup["params0"]), tx, 0, ema=False)  # noqa: E731
+    # Committed, as run_stage commits them: an uncommitted argument would compile both steps once more.
+    fresh = lambda: commit_to_device(steps_lib.init_state(jax.tree.map(jnp.copy, setup["params0"]), tx, 0,  # noqa: E731
+                                                          ema=False))
+    ds = commit_to_device(ds)
     want, m_want = setup["step1"](fresh(), ds, np.int32(0))
     given = fresh()
     got, m_got = donating(given, ds, np.int32(0))
+    if hasattr(donating, "_cache_size"):  # the donated resume and this call reused the one executable
+        assert donating._cache_size() == 1 and setup["step1"]._cache_size() == 1
     assert float(m_got["loss"]) == float(m_want["loss"])
     for a, b in zip(jax.tree.leaves(got.params), jax.tree.leaves(want.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
