@@ -42,6 +42,17 @@ def test_query_block_size_keeps_scores_under_the_cap():
     assert bq * 7200 <= layers.ATTENTION_BLOCK_SCORES < (bq + 1) * 7200
 
 
+def test_query_block_size_also_caps_the_whole_batchs_score_bytes():
+    # The sim-small DiT at batch 64 (1152 tokens, 4 heads): one shot would hold 1.27 GiB of fp32 scores per
+    # tensor although each sample is under the per-sample cap.
+    bq = layers.query_block_size(1152, 1152, batch_heads=64 * 4)
+    assert bq < 1152
+    assert 64 * 4 * bq * 1152 * 4 <= layers.ATTENTION_BLOCK_BYTES < 64 * 4 * (bq + 1) * 1152 * 4
+    assert layers.query_block_size(1152, 1152, batch_heads=4) == 1152  # batch 1 (inference) stays one shot
+    # the paper DiT at its per-GPU batch of 8 (6 heads) keeps the per-sample cap's blocks
+    assert layers.query_block_size(7200, 7200, batch_heads=8 * 6) == layers.query_block_size(7200, 7200)
+
+
 def test_blocked_attention_backward_memory_does_not_hold_all_scores():
     tq = tk = 2048
     b, h, d = 1, 4, 16

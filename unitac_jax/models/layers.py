@@ -87,6 +87,12 @@ class MLP(nn.Module):
 # experiments/results/probe_memory_paper_cpu_2026-12-17.md).  Every query row still sees all keys, so the
 # result is the same softmax, only computed a block of rows at a time.
 ATTENTION_BLOCK_SCORES = 1 << 21
+# ... and above this many bytes of fp32 scores over the whole batch and all heads.  The per-sample cap alone
+# leaves a wide batch of mid-length attention one shot: the sim-small DiT (K*P = 12 * 96 = 1152 tokens, 4 heads)
+# at batch 64 holds 1.27 GiB of scores per tensor, several per block alive in the backward pass, 36 GiB for the
+# stage-1 step (XLA:CPU's count, experiments/results/probe_memory_small_b64_cpu_2026-12-22.json), which does not
+# fit two concurrent runs on one H100.  512 MiB leaves the paper DiT at batch 8 to the per-sample cap.
+ATTENTION_BLOCK_BYTES = 1 << 29
 
 
 def _attend(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None) -> jax.Array:
@@ -98,10 +104,14 @@ def _attend(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None) ->
     return jnp.einsum("bhqk,bkhd->bqhd", weights, v)
 
 
-def query_block_size(tq: int, tk: int, max_scores: int | None = None) -> int:
+def query_block_size(tq: int, tk: int, max_scores: int | None = None, batch_heads: int = 1,
+                     max_bytes: int | None = None) -> int:
     """Rows per query block so that one block holds at most `max_scores` (default ATTENTION_BLOCK_SCORES)
-    scores per head; tq if all fit."""
+    scores per (sample, head) and at most `max_bytes` (default ATTENTION_BLOCK_BYTES) bytes of fp32 scores
+    over `batch_heads` = batch * heads; tq if all fit."""
     max_scores = ATTENTION_BLOCK_SCORES if max_scores is None else max_scores
+    max_bytes = ATTENTION_BLOCK_BYTES if max_bytes is None else max_bytes
+    max_scores = min(max_scores, max_bytes // (4 * max(1, batch_heads)))
     if tq * tk <= max_scores:
         return tq
     return max(1, min(tq, max_scores // tk))
@@ -115,7 +125,7 @@ def dot_product_attention(
     Long attention runs `q_block` query rows at a time (default: `query_block_size`), each block recomputed
     in the backward pass, so memory grows with q_block * Tk instead of Tq * Tk."""
     b, tq, h, d = q.shape
-    q_block = query_block_size(tq, k.shape[1]) if q_block is None else min(q_block, tq)
+    q_block = query_block_size(tq, k.shape[1], batch_heads=b * h) if q_block is None else min(q_block, tq)
     if q_block >= tq:
         return _attend(q, k, v, mask)
     pad = -tq % q_block

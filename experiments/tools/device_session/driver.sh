@@ -2,7 +2,7 @@
 # Runs on the device in its own session: the jobs in priority order; results in /tmp/gpu/results.
 # JOBS (comma-separated, in order) picks the jobs; default order: the sim-small touch study first (issue 5 acceptance, stopped after STUDY_TIMEOUT s; run again on
 # the same warm machine and it resumes), then bench_train small, bench_synth, bench_train paper (batch 8: the paper's per-GPU batch; 32 needs ~337 GiB), bench_sim at 12 iterations, pi05 runtime;
-# scaling1 (issue 7's bench_scaling.py on the one GPU, mesh of size one), probe (compile-only memory of the paper stage-1 step, abl_coarse vs full, at PROBE_BATCH, default 8), models_pi05 (bench_models pi05 latency) and graphs (latency at GRAPHS_SIZE, default small, with XLA's default command
+# scaling1 (issue 7's bench_scaling.py on the one GPU, mesh of size one), probe (compile-only memory of the stage-1 step at PROBE_SIZE, default paper, PROBE_VARIANTS at PROBE_BATCH, default 8, PROBE_MODE grad|train), models_pi05 (bench_models pi05 latency) and graphs (latency at GRAPHS_SIZE, default small, with XLA's default command
 # buffers vs CUDA graphs for every op kind incl. while loops, and with the layer scan unrolled) run only when named.
 set -u
 cd /tmp/gpu/repo
@@ -18,7 +18,7 @@ job() {
     train_paper) PB=${PAPER_BATCH:-$([ "$CARD" = h100 ] && echo 2 || echo 8)}  # by XLA:CPU's count b8 needs ~114 GiB (an H200), b2 ~65 GiB
       # jax's default pool is 75% of the card (104 GiB of an H200, 58 of an H100): too little for either
       XLA_PYTHON_CLIENT_MEM_FRACTION=0.95 step bench_train_paper python3 experiments/bench_train.py --sizes paper --batch $PB --iters 10 --out $R/bench_train_paper_b${PB}_$CARD.json ;;
-    probe) step probe_memory python3 experiments/probe_memory.py --size paper --batch ${PROBE_BATCH:-8} --variants ${PROBE_VARIANTS:-abl_coarse,unitac} --out $R/probe_memory_paper_b${PROBE_BATCH:-8}_$CARD.json ;;
+    probe) PS=${PROBE_SIZE:-paper}; step probe_memory python3 experiments/probe_memory.py --size $PS --batch ${PROBE_BATCH:-8} --variants ${PROBE_VARIANTS:-abl_coarse,unitac} --mode ${PROBE_MODE:-grad} --out $R/probe_memory_${PS}_b${PROBE_BATCH:-8}_$CARD.json ;;
     sim12) step bench_sim12 python3 experiments/bench_sim.py --tasks insert_usb,wipe_vase --variants all --batch-sizes 4096 --steps 30 --repeats 2 --out $R/bench_sim_${CARD}_iters12.json ;;
     models_pi05) step bench_models_pi05 python3 experiments/bench_models.py --latency-only --init random --sizes pi05 --iters 100 --chunk-iters-div 2 --only "^(sample_actions|sample_actions_fp32_params|infer_chunk|infer_chunk_control|controller_step|controller_step_subtree|encode_context|denoise_10_steps|denoise_10_steps_unrolled|denoise_1_step)$" --out $R/bench_models_latency_pi05_$CARD.json ;;
     graphs) for g in ${GRAPHS_MODES:-0 1}; do  # the small model's batch-1 latency with XLA's default command buffers vs CUDA graphs for every op kind
