@@ -132,16 +132,22 @@ class SharedDevicePolicy(RecordingPolicy):
 
     # 20 ms of queueing: the note needs busy p99 > 2 x idle p99, and on a loaded 2-core CI box (another
     # xdist worker compiling) the idle p99 reached 4+ ms, which an 8 ms queue did not clear.
-    def __init__(self, policy, chunk_s=0.2, queue_s=0.020):
+    # compute=False: after the first chunk, later ones return its output without computing. On a 2-core box
+    # a real chunk computing on the CPU slows the controller beside it (a genuine slowdown the note reports),
+    # so a run meant to have nothing to report must not compute one.
+    def __init__(self, policy, chunk_s=0.2, queue_s=0.020, compute=True):
         super().__init__(policy)
-        self.chunk_s, self.queue_s = chunk_s, queue_s
+        self.chunk_s, self.queue_s, self.compute = chunk_s, queue_s, compute
         self.computing = threading.Event()
+        self._first = None
 
     def chunk(self, obs, ids, rng):
         self.computing.set()
         try:
             time.sleep(self.chunk_s)
-            return super().chunk(obs, ids, rng)
+            if self.compute or self._first is None:
+                self._first = super().chunk(obs, ids, rng)
+            return self._first
         finally:
             self.computing.clear()
 
@@ -162,8 +168,8 @@ def test_controller_time_is_split_by_chunk_in_flight_and_queueing_is_reported(po
     note = next(n for n in report.notes if "while a chunk was computing" in n)
     assert "cuda:0" in note and "controller_platform='cpu'" in note
     # Without the queueing there is nothing to report.
-    calm = run_control_loop(SharedDevicePolicy(policy, queue_s=0.0), LaggedJointTestRobot(policy.obs_spec), IDS,
-                            LoopConfig(duration_s=1.0))
+    calm = run_control_loop(SharedDevicePolicy(policy, queue_s=0.0, compute=False), LaggedJointTestRobot(policy.obs_spec),
+                            IDS, LoopConfig(duration_s=2.0))
     assert not any("while a chunk was computing" in n for n in calm.notes)
 
 
