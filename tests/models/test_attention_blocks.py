@@ -39,15 +39,24 @@ def test_blocked_attention_matches_one_shot_values_and_gradients(mask_kind):
 def test_query_block_size_keeps_scores_under_the_cap():
     assert layers.query_block_size(300, 300) == 300  # the paper VMAE (301 tokens) stays one shot
     bq = layers.query_block_size(7200, 7200)  # the paper DiT
-    assert bq * 7200 <= layers.ATTENTION_BLOCK_SCORES < (bq + 1) * 7200
+    assert bq * 7200 <= layers.ATTENTION_BLOCK_SCORES
+    blocks = -(-7200 // bq)
+    # the fewest blocks under the cap, and equal ones: the padding is under one row per block
+    assert (blocks - 1) * layers.ATTENTION_BLOCK_SCORES < 7200 * 7200
+    assert blocks * bq - 7200 < blocks
+    assert bq == 288  # 25 blocks of 288 = 7200 rows (the largest size that fits, 291, would pad to 7275)
+    for tq in (37, 1000, 1153, 5000):  # any row count: fewest blocks, each under the cap, padding < one per block
+        bq = layers.query_block_size(tq, 64, max_scores=64 * 100)
+        n = -(-tq // bq)
+        assert bq <= 100 and n == -(-tq // 100) and n * bq - tq < n
 
 
 def test_query_block_size_also_caps_the_whole_batchs_score_bytes():
     # The sim-small DiT at batch 64 (1152 tokens, 4 heads): one shot would hold 1.27 GiB of fp32 scores per
     # tensor although each sample is under the per-sample cap.
     bq = layers.query_block_size(1152, 1152, batch_heads=64 * 4)
-    assert bq < 1152
-    assert 64 * 4 * bq * 1152 * 4 <= layers.ATTENTION_BLOCK_BYTES < 64 * 4 * (bq + 1) * 1152 * 4
+    assert 64 * 4 * bq * 1152 * 4 <= layers.ATTENTION_BLOCK_BYTES < 64 * 4 * (1152 // 2) * 1152 * 4
+    assert bq == 384  # three blocks of 384 rows, none padded (two would be over the cap)
     assert layers.query_block_size(1152, 1152, batch_heads=4) == 1152  # batch 1 (inference) stays one shot
     # the paper DiT at its per-GPU batch of 8 (6 heads) keeps the per-sample cap's blocks
     assert layers.query_block_size(7200, 7200, batch_heads=8 * 6) == layers.query_block_size(7200, 7200)

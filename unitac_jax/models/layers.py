@@ -108,13 +108,19 @@ def query_block_size(tq: int, tk: int, max_scores: int | None = None, batch_head
                      max_bytes: int | None = None) -> int:
     """Rows per query block so that one block holds at most `max_scores` (default ATTENTION_BLOCK_SCORES)
     scores per (sample, head) and at most `max_bytes` (default ATTENTION_BLOCK_BYTES) bytes of fp32 scores
-    over `batch_heads` = batch * heads; tq if all fit."""
+    over `batch_heads` = batch * heads; tq if all fit.
+
+    Of the fewest blocks that fit, it returns the smallest equal size: the largest size that fits would pad
+    the last block (the sim-small DiT's 1152 rows in blocks of 455 computed 1365 rows, 18% wasted; three
+    blocks of 384 compute exactly 1152)."""
     max_scores = ATTENTION_BLOCK_SCORES if max_scores is None else max_scores
     max_bytes = ATTENTION_BLOCK_BYTES if max_bytes is None else max_bytes
     max_scores = min(max_scores, max_bytes // (4 * max(1, batch_heads)))
     if tq * tk <= max_scores:
         return tq
-    return max(1, min(tq, max_scores // tk))
+    largest = max(1, min(tq, max_scores // tk))
+    blocks = -(-tq // largest)
+    return -(-tq // blocks)
 
 
 def dot_product_attention(
