@@ -6,6 +6,7 @@ MJX compiles dominate CI time on 2 cores, so each program is built once per pyte
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -32,6 +33,25 @@ def insert_env():
 def insert_program():
     env = insert_env()
     return synth.make_program(env, make_expert("insert_usb", env), len(INSERT_INDEX), INSERT_STEPS, INSERT_PROFILES)
+
+
+@functools.cache
+def insert_program_remembering_calls():
+    """insert_program whose calls are kept by their arguments. The program is deterministic (checked by
+    test_deterministic_for_a_seed_and_batch_independent), so a test that synthesises the same batches twice,
+    e.g. the CLI's serial and pooled writers, runs the MJX program once per batch (each call costs ~25 s at
+    the tests' -O0 on CI's 2 cores)."""
+    prog = insert_program()
+    kept: dict = {}
+
+    def call(key, first_index, profile_index):
+        arg = (np.asarray(jax.random.key_data(key) if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
+                          else key).tobytes(), int(first_index), np.asarray(profile_index, np.int32).tobytes())
+        if arg not in kept:
+            kept[arg] = prog._fn(key, first_index, profile_index)
+        return kept[arg]
+
+    return dataclasses.replace(prog, _fn=call)
 
 
 @functools.cache

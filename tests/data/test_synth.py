@@ -27,14 +27,23 @@ def test_output_validates_against_episode_layout():
 
 
 def test_deterministic_for_a_seed_and_batch_independent():
+    # Episode i depends on (key, index) only: a second call with first_index 1 computes episodes 1..5 again,
+    # each at another position of the batch, and every output of theirs is the same to the bit (so a call is
+    # also deterministic: a repeat of the same call would prove less).
     prog = fx.insert_program()
     a = fx.insert_run(0)
-    b = synth.to_host(prog(jax.random.PRNGKey(0), 0, fx.INSERT_INDEX))
-    for (path, x), (_, y) in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree_util.tree_leaves_with_path(b)):
-        np.testing.assert_array_equal(x, y, err_msg=str(path))
-    # Episode i depends on (key, index) only: shifting first_index by 1 shifts the episodes by one.
     c = synth.to_host(prog(jax.random.PRNGKey(0), 1, np.roll(fx.INSERT_INDEX, -1)))
-    np.testing.assert_array_equal(c.batch.episodes.proprio[:-1], a.batch.episodes.proprio[1:])
+    n = len(fx.INSERT_INDEX)
+    checked = 0
+    for (path, x), (_, y) in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree_util.tree_leaves_with_path(c)):
+        x, y = np.asarray(x), np.asarray(y)
+        if x.ndim and x.shape[0] == n:  # per episode
+            np.testing.assert_array_equal(y[:-1], x[1:], err_msg=jax.tree_util.keystr(path))
+            checked += 1
+        else:
+            np.testing.assert_array_equal(y, x, err_msg=jax.tree_util.keystr(path))
+    assert checked >= 10, checked  # every episode field, the trace and the outcome
+    assert not np.array_equal(c.batch.episodes.proprio[-1], a.batch.episodes.proprio[-1]), "episode 6 is new"
 
 
 def test_program_is_one_jitted_call():
@@ -74,7 +83,9 @@ def test_cli_writes_dataset(tmp_path, capsys, monkeypatch):
     # clean/default mix), so the CLI's writing path runs without another MJX compile.
     args = cli.parse_args(["--task", "insert_usb", "--episodes", "8", "--batch", "6", "--out", str(tmp_path),
                            "--profile", "default", "--perturbed-fraction", "0.5"])
-    summary = cli.write_dataset(args, fx.insert_program())
+    # The serial and the pooled run below synthesise the same two batches: the program runs each once.
+    program = fx.insert_program_remembering_calls()
+    summary = cli.write_dataset(args, program)
     ds = mcap_io.Dataset(tmp_path)
     assert len(ds) == 8 and ds.total_steps == 8 * fx.INSERT_STEPS
     profiles = sorted(e.perturbation_profile for e in ds.entries)
@@ -104,7 +115,7 @@ def test_cli_writes_dataset(tmp_path, capsys, monkeypatch):
     args = cli.parse_args(["--task", "insert_usb", "--episodes", "8", "--batch", "6", "--out", str(pooled),
                            "--profile", "default", "--perturbed-fraction", "0.5", "--workers", "2",
                            "--tactile-encoding", "float16le"])
-    pooled_summary = cli.write_dataset(args, fx.insert_program())
+    pooled_summary = cli.write_dataset(args, program)
     assert pooled_summary["labels"] == summary["labels"]
     assert pooled_summary["writer_handover"] == {"shared memory": 2, "pickled": 0}
     assert list(shm.iterdir()) == []
