@@ -104,6 +104,45 @@ def test_early_step_weighting_draws_the_first_steps_that_many_times_as_often(set
         StageConfig(early_steps=5, early_weight=-1.0)
 
 
+def test_early_weighting_of_retried_episodes_only_leaves_the_others_uniform(setup):
+    ds = setup["ds"].replace(retried=jnp.array([False, True, False, True]))  # episodes of 20, 30, 25, 18 steps
+    length = np.asarray(ds.length)
+    n = 200_000
+    early = steps_lib.early_draws(5, 4.0, "retried")
+    ep, t = jax.jit(lambda k: batches_lib._draw_steps(ds, k, n, None, early))(jax.random.PRNGKey(1))
+    ep, t = np.asarray(ep), np.asarray(t)
+    assert np.all(t < length[ep])
+    valid = np.arange(length.max())[None] < length[:, None]
+    step_w = np.where((np.arange(length.max())[None] < 5) & np.asarray(ds.retried)[:, None], 4.0, 1.0) * valid
+    counts = np.zeros_like(step_w)
+    np.add.at(counts, (ep, t), 1)
+    p = step_w / step_w.sum()
+    assert np.all(np.abs(counts / n - p) <= 5 * np.sqrt(p / n)), "frequencies within 5 sigma of the weights"
+    # Stage 2's clean draws: the same rule over the clean episodes (0 and 1); episode 1 is retried.
+    ep2, t2 = jax.jit(lambda k: batches_lib._draw_steps(ds, k, n, 1.0, early))(jax.random.PRNGKey(2))
+    ep2, t2 = np.asarray(ep2), np.asarray(t2)
+    assert set(np.unique(ep2)) == {0, 1}
+    share0 = np.mean(t2[ep2 == 0] < 5)
+    share1 = np.mean(t2[ep2 == 1] < 5)
+    assert abs(share0 - 5 / 20) < 0.01 and abs(share1 - 20 / 45) < 0.01
+    with pytest.raises(ValueError, match="early_episodes"):
+        StageConfig(early_steps=5, early_weight=4.0, early_episodes="cut")
+    with pytest.raises(ValueError, match="has none"):  # the fixture's dataset: no episode retried
+        steps_lib.stage_early_draws(StageConfig(early_steps=5, early_weight=4.0, early_episodes="retried"), setup["ds"])
+    assert steps_lib.stage_early_draws(StageConfig(early_steps=5, early_weight=4.0), setup["ds"]) == (5, 4.0)
+
+
+def test_retried_episodes_come_from_the_metadata_the_synth_stage_writes():
+    from unitac_jax.data.episode import EpisodeMeta
+    from unitac_jax.training.stages import retried_episodes
+
+    metas = [EpisodeMeta(task="insert_usb", instruction="x", seed=i, success=True, expert_success=True, obs_spec=SPEC,
+                         extra={"demonstrated_from_step": s} if s is not None else {})
+             for i, s in enumerate(["0", "41", None, "3"])]
+    back = [EpisodeMeta.from_strings(m.to_strings(10), where="test") for m in metas]  # as MCAP stores them
+    np.testing.assert_array_equal(retried_episodes(back), [False, True, False, True])
+
+
 def _run(setup, tmp_path, name, stop_after=None, step_fn=None, checkpoint_every=100, async_checkpoint=False):
     cfg, ds = setup["cfg"], setup["ds"]
     steps = 6

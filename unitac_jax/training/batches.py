@@ -174,6 +174,7 @@ class DeviceDataset:
     length: jax.Array  # i32 [N]
     task: jax.Array  # i32 [N]
     clean: jax.Array  # bool [N]: a clean demonstration (no perturbation profile)
+    retried: jax.Array  # bool [N]: kept from after an executor's deviation (its first rows are the retry)
     instr_ids: jax.Array  # i32 [n_tasks, L]
     instr_mask: jax.Array
     tcot_ids: jax.Array  # i32 [codes * variants, Lt]
@@ -200,8 +201,10 @@ def build_device_dataset(
     seed: int = 0,
     action_space: str = "absolute",
     action_horizon: int | None = None,
+    retried: np.ndarray | None = None,
 ) -> DeviceDataset:
-    """`action_space="delta"` needs norm stats computed with `action_horizon` = the model's chunk length."""
+    """`action_space="delta"` needs norm stats computed with `action_horizon` = the model's chunk length.
+    `retried` bool [N]: episodes cut to the part after an executor's deviation (default: none)."""
     horizon = action_horizon if action_horizon is not None else norm.action_horizon
     check_action_space(action_space, norm, horizon)
     ep = episodes.episodes
@@ -222,6 +225,8 @@ def build_device_dataset(
         pad_force=jnp.asarray(ep.pad_wrench, jnp.float32),
         recovery=jnp.asarray(ep.perturbed) | jnp.asarray(ep.recovery),
         length=jnp.asarray(episodes.length, jnp.int32),
+        retried=(jnp.zeros(np.shape(episodes.length), bool) if retried is None
+                 else jnp.asarray(np.asarray(retried, bool).reshape(np.shape(episodes.length)))),
         task=jnp.asarray(task_index, jnp.int32),
         clean=jnp.asarray(clean, bool),
         instr_ids=jnp.asarray(instr_ids),
@@ -239,20 +244,29 @@ def build_device_dataset(
     )
 
 
-def _episode_weights(length: jax.Array, early: tuple[int, float] | None) -> jax.Array:
+def _early_steps(early: tuple, retried: jax.Array):
+    """(steps, weight) of `early`; steps per episode [N] when only the retried episodes are weighted."""
+    steps, weight = early[:2]
+    if len(early) > 2 and early[2] == "retried":
+        return jnp.where(retried, steps, 0), weight
+    return steps, weight
+
+
+def _episode_weights(length: jax.Array, early: tuple | None, retried: jax.Array | None = None) -> jax.Array:
     """Each episode's total step weight: its length, plus (w - 1) per step of its first `early_steps`."""
     weights = length.astype(jnp.float32)  # uniform over steps, not over episodes
     if early is None:
         return weights
-    steps, weight = early
+    steps, weight = _early_steps(early, retried)
     return weights + (weight - 1.0) * jnp.minimum(length, steps).astype(jnp.float32)
 
 
-def _draw_t(key, length: jax.Array, early: tuple[int, float] | None) -> jax.Array:
-    """A step of each episode of `length` [B]: uniform, or the first `early_steps` with weight w each."""
+def _draw_t(key, length: jax.Array, early: tuple | None, retried: jax.Array | None = None) -> jax.Array:
+    """A step of each episode of `length` [B]: uniform, or the first `early_steps` with weight w each
+    (`retried` [B]: of the drawn episodes, for an early weighting of the retried ones only)."""
     if early is None:
         return jnp.floor(jax.random.uniform(key, length.shape) * length).astype(jnp.int32)
-    steps, weight = early
+    steps, weight = _early_steps(early, retried)
     k_seg, k_t = jax.random.split(key)
     n_early = jnp.minimum(length, steps).astype(jnp.float32)
     n_late = length.astype(jnp.float32) - n_early
@@ -263,18 +277,18 @@ def _draw_t(key, length: jax.Array, early: tuple[int, float] | None) -> jax.Arra
 
 
 def _draw_steps(ds: DeviceDataset, key, batch_size: int, clean_fraction: float | None,
-                early: tuple[int, float] | None = None):
+                early: tuple | None = None):
     """(episode, step) pairs: uniform over valid steps, or the stage-2 clean/recovery mix. `early`:
     (early_steps, early_weight), the first steps of each episode drawn that many times as often."""
     k_ep, k_t, k_mix, k_rec_ep, k_rec_t = jax.random.split(key, 5)
-    weights = _episode_weights(ds.length, early)
+    weights = _episode_weights(ds.length, early, ds.retried)
     if clean_fraction is None:
         ep = jax.random.categorical(k_ep, jnp.log(weights + 1e-9), shape=(batch_size,))
-        return ep, _draw_t(k_t, ds.length[ep], early)
+        return ep, _draw_t(k_t, ds.length[ep], early, ds.retried[ep])
     # Stage 2: clean_fraction of the batch from clean demonstrations, the rest from perturbed/recovery steps.
     clean_w = jnp.where(ds.clean, weights, 0.0)
     ep_c = jax.random.categorical(k_ep, jnp.log(clean_w + 1e-9), shape=(batch_size,))
-    t_c = _draw_t(k_t, ds.length[ep_c], early)
+    t_c = _draw_t(k_t, ds.length[ep_c], early, ds.retried[ep_c])
     steps = jnp.arange(ds.recovery.shape[1])
     rec_mask = ds.recovery & ~ds.clean[:, None] & (steps[None] < ds.length[:, None])
     rec_w = rec_mask.sum(axis=1).astype(jnp.float32)
@@ -293,11 +307,11 @@ def sample_batch(
     tactile_horizon: int,
     clean_fraction: float | None = None,
     history_len: int = 0,
-    early: tuple[int, float] | None = None,
+    early: tuple | None = None,
 ) -> dict[str, Any]:
     """One model batch (docs/MODELS.md layout) drawn on device. `early` = (early_steps, early_weight):
     the first early_steps control steps of every episode are drawn early_weight times as often (None:
-    uniform over steps)."""
+    uniform over steps); (early_steps, early_weight, "retried"): of the `ds.retried` episodes only."""
     k_steps, k_var = jax.random.split(key)
     ep, t = _draw_steps(ds, k_steps, batch_size, clean_fraction, early)
     return batch_at(ds, ep, t, k_var, action_horizon, tactile_horizon, history_len)

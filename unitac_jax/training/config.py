@@ -59,6 +59,9 @@ class OptimConfig:
     ema_decay: float = 0.0  # 0 disables EMA; else the inference params are the EMA
 
 
+EARLY_EPISODES = ("all", "retried")
+
+
 @dataclasses.dataclass(frozen=True)
 class StageConfig:
     steps: int = 100
@@ -72,8 +75,15 @@ class StageConfig:
     # training/batches.py. 0 = uniform over steps (the paper).
     early_steps: int = 0
     early_weight: float = 1.0
+    # Which episodes' first steps get early_weight: "all", or "retried": only the episodes whose kept part
+    # starts after an executor's deviation (data.executor_params with a miss, data.executor_keep=demonstrated),
+    # whose first rows are the expert's retry from where the miss left the plug (lift, re-align) rather than
+    # the approach from reset.
+    early_episodes: str = "all"
 
     def __post_init__(self):
+        if self.early_episodes not in EARLY_EPISODES:
+            raise ValueError(f"early_episodes must be one of {list(EARLY_EPISODES)}, got {self.early_episodes!r}")
         if self.early_steps < 0:
             raise ValueError(f"early_steps must be >= 0 (0: uniform over steps), got {self.early_steps}")
         if not self.early_weight >= 0:

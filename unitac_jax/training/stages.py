@@ -136,12 +136,13 @@ class StageContext:
 
     def dataset_on_device(self):
         if self.device_data is None:
-            batch, task_index, clean, _ = self.load_data()
+            batch, task_index, clean, metas = self.load_data()
             mcfg = self.model_config()
             self.device_data = self._replicated(batches_lib.build_device_dataset(
                 batch, task_index, clean, self.instructions(), self.load_norm(), self.load_tokenizer(),
                 instruction_len=mcfg.instruction_len, tcot_len=mcfg.tcot_len, seed=self.cfg.seed,
                 action_space=mcfg.action_space, action_horizon=mcfg.backbone.action_horizon,
+                retried=retried_episodes(metas),
             ))
         return self.device_data
 
@@ -278,6 +279,13 @@ def _load_task_npz(path: str) -> episode_lib.EpisodeBatch:
         raise RuntimeError(f"{path}: cannot read the synthesised episodes ({e}); delete it and its .json record "
                            "beside it, then rerun with --resume to synthesise that task again") from None
     return episode_lib.EpisodeBatch(episodes=episode_lib.from_flat(fields), length=length)
+
+
+def retried_episodes(metas) -> np.ndarray:
+    """bool [N]: the episodes kept from after an executor's deviation (their metadata's
+    demonstrated_from_step > 0, written by the synth stage and carried through MCAP), whose first rows are
+    the expert's retry. An MCAP dataset recorded elsewhere has no such key: none retried."""
+    return np.array([int(m.extra.get("demonstrated_from_step", "0")) > 0 for m in metas], bool)
 
 
 def _assemble(batches, task_index, metas):
@@ -558,7 +566,7 @@ def run_stage1(ctx: StageContext) -> dict:
         return ctx.place(steps_lib.init_state(params, tx, ctx.cfg.seed + 3, ema=sc.optim.ema_decay > 0))
 
     step_fn = steps_lib.make_stage1_step(mcfg, tx, sc.batch_size, sc.optim.ema_decay, mesh=ctx.mesh(), donate=True,
-                                         early=steps_lib.early_draws(sc.early_steps, sc.early_weight))
+                                         early=steps_lib.stage_early_draws(sc, ds))
     norm, cfgd = ctx.assets()
     state, step = run_stage("stage1", ctx.run.dir, ctx.loop_config(sc), init, step_fn, ds,
                             _inference_params, norm, cfgd, resume=ctx.resume)
@@ -588,7 +596,7 @@ def run_stage2(ctx: StageContext) -> dict:
     def init():
         return ctx.place(steps_lib.init_state(params0, tx, ctx.cfg.seed + 4, ema=sc.optim.ema_decay > 0))
     step_fn = steps_lib.make_stage2_step(mcfg, tx, sc.batch_size, ctx.cfg.clean_fraction, sc.optim.ema_decay,
-                                         mesh=ctx.mesh(), early=steps_lib.early_draws(sc.early_steps, sc.early_weight))
+                                         mesh=ctx.mesh(), early=steps_lib.stage_early_draws(sc, ds))
     norm, cfgd = ctx.assets()
     state, step = run_stage("stage2", ctx.run.dir, ctx.loop_config(sc), init, step_fn, ds,
                             _inference_params, norm, cfgd, resume=ctx.resume)

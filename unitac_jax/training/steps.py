@@ -124,13 +124,28 @@ def inference_extras(batch) -> dict:
 
 
 # ---- stage 1 ---------------------------------------------------------------------------------------------------
-def early_draws(early_steps: int, early_weight: float) -> tuple[int, float] | None:
+def early_draws(early_steps: int, early_weight: float, early_episodes: str = "all") -> tuple | None:
     """sample_batch's `early` argument from a StageConfig's fields (None: uniform over steps)."""
-    return (int(early_steps), float(early_weight)) if early_steps and early_weight != 1.0 else None
+    if not early_steps or early_weight == 1.0:
+        return None
+    if early_episodes == "all":
+        return (int(early_steps), float(early_weight))
+    return (int(early_steps), float(early_weight), early_episodes)
+
+
+def stage_early_draws(sc, ds=None) -> tuple | None:
+    """`early_draws` of a StageConfig; with `ds`, refuses a "retried" weighting that has no episode to act on."""
+    early = early_draws(sc.early_steps, sc.early_weight, sc.early_episodes)
+    if early is not None and len(early) == 3 and ds is not None and not bool(jnp.any(ds.retried)):
+        raise ValueError("early_episodes='retried' weights the first steps of episodes cut after an executor's "
+                         "deviation, and this dataset has none: synthesise with a missing executor "
+                         "(--data.executor_params=insert_usb.miss_offset=0.0035,insert_usb.miss_fraction=0.5) and "
+                         "--data.executor_keep=demonstrated, or use --stage1.early_episodes=all")
+    return early
 
 
 def make_stage1_step(cfg: UniTacVLAConfig, tx, batch_size: int, ema_decay: float = 0.0, mesh=None,
-                     donate: bool = False, early: tuple[int, float] | None = None):
+                     donate: bool = False, early: tuple | None = None):
     """The jitted stage-1 step. `donate=True` gives the input train state's buffers to the output, so old and
     new state are not alive together (at paper size that is 60 GiB of parameters, gradients' worth of
     moments and EMA): the caller must not read the state it passed in, nor any array that shares its buffers."""
@@ -180,7 +195,7 @@ def check_dataset_actions(cfg: UniTacVLAConfig, ds: DeviceDataset) -> None:
 
 
 def make_stage2_step(cfg: UniTacVLAConfig, tx, batch_size: int, clean_fraction: float, ema_decay: float = 0.0, mesh=None,
-                     early: tuple[int, float] | None = None):
+                     early: tuple | None = None):
     model = UniTacVLA(cfg)
     bc = cfg.backbone
 
