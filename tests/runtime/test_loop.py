@@ -282,3 +282,30 @@ def test_sim_robot_session_logs_a_complete_episode(tmp_path):
 
     np.testing.assert_array_equal(ep.time_ns, control_times_ns(30))  # stamped with sim time of each observation
     assert meta.task == "insert_usb"
+
+
+def test_a_chunk_cancelled_by_the_loops_shutdown_is_not_counted_and_does_not_raise():
+    # The race behind a CI failure: a chunk requested on one of the last ticks still waits in the executor's
+    # queue when the loop shuts the executor down, which cancels it; asking a cancelled future for its
+    # exception raises CancelledError, so the loop's end-of-session accounting failed with it.
+    import concurrent.futures
+
+    from unitac_jax.runtime.loop import _finished_latency
+
+    release = threading.Event()
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
+    running = pool.submit(release.wait)
+    queued = pool.submit(lambda: ({}, 0.1))
+    pool.shutdown(wait=False, cancel_futures=True)
+    release.set()
+    running.result()
+    assert queued.cancelled()
+    assert _finished_latency(queued) is None
+    done = concurrent.futures.Future()
+    done.set_result(({}, 0.25))
+    assert _finished_latency(done) == 0.25
+    failed = concurrent.futures.Future()
+    failed.set_exception(RuntimeError("inference failed"))
+    assert _finished_latency(failed) is None and _finished_latency(None) is None
+    pending = concurrent.futures.Future()
+    assert _finished_latency(pending) is None

@@ -170,6 +170,15 @@ def _batched(obs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     return {k: np.asarray(v)[None] for k, v in obs.items()}
 
 
+def _finished_latency(future: concurrent.futures.Future | None) -> float | None:
+    """The latency of the chunk still pending when the loop ended, if it finished and did not fail. A chunk
+    requested on one of the last ticks may still wait in the executor's queue when the loop shuts it down, and
+    the shutdown cancels it: a cancelled future's exception() raises instead of returning."""
+    if future is None or not future.done() or future.cancelled() or future.exception() is not None:
+        return None
+    return future.result()[1]
+
+
 def run_control_loop(policy: Any, robot: Robot, instruction_ids: np.ndarray, config: LoopConfig = LoopConfig(),
                      logger: SessionLogger | None = None, clock: Callable[[], float] = time.perf_counter,
                      sleep: Callable[[float], None] = time.sleep) -> LoopReport:
@@ -279,8 +288,9 @@ def run_control_loop(policy: Any, robot: Robot, instruction_ids: np.ndarray, con
             scheduled = monitor.next_schedule(scheduled, end) if config.realtime else end
     finally:
         executor.shutdown(wait=True, cancel_futures=True)
-    if pending is not None and pending[0].done() and pending[0].exception() is None:
-        chunk_latencies.append(pending[0].result()[1])
+    latency = _finished_latency(pending[0] if pending is not None else None)
+    if latency is not None:
+        chunk_latencies.append(latency)
     wall = clock() - t0
     notes = []
     if nonfinite_obs or held_nonfinite:
