@@ -133,10 +133,10 @@ def early_draws(early_steps: int, early_weight: float, early_episodes: str = "al
     return (int(early_steps), float(early_weight), early_episodes)
 
 
-def stage_early_draws(sc, ds=None) -> tuple | None:
-    """`early_draws` of a StageConfig; with `ds`, refuses a "retried" weighting that has no episode to act on."""
+def stage_early_draws(sc, ds: DeviceDataset) -> tuple | None:
+    """`early_draws` of a StageConfig; refuses a "retried" weighting when `ds` has no episode for it to act on."""
     early = early_draws(sc.early_steps, sc.early_weight, sc.early_episodes)
-    if early is not None and len(early) == 3 and ds is not None and not bool(jnp.any(ds.retried)):
+    if early is not None and len(early) == 3 and not bool(jnp.any(ds.retried)):
         raise ValueError("early_episodes='retried' weights the first steps of episodes cut after an executor's "
                          "deviation, and this dataset has none: synthesise with a missing executor "
                          "(--data.executor_params=insert_usb.miss_offset=0.0035,insert_usb.miss_fraction=0.5) and "
