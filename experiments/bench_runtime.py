@@ -184,6 +184,11 @@ def main(argv=None) -> dict:
     chunk_times = _time(lambda: policy.chunk(ex["obs"], ex["instruction_ids"], ex["rng"]), args.chunk_iters)
     control_times = _time(lambda: policy.control(chunk["actions"], chunk["future_latents"], ex["obs"]["tactile"], step),
                           args.iters)
+    # The control loop's own path: the chunk staged once on the controller's device, only the tactile frame
+    # copied per call (Policy.stage_for_control).
+    staged = policy.stage_for_control(chunk["actions"], chunk["future_latents"])
+    staged_times = _time(lambda: policy.control(staged.actions, staged.future_latents, ex["obs"]["tactile"],
+                                                staged.step_indices[0]), args.iters)
 
     # Where the controller's time goes, against controller_step (the whole Policy.control: schema checks, copies
     # both ways, the wait for the result): the exported call alone with its inputs already on the device, and
@@ -194,6 +199,8 @@ def main(argv=None) -> dict:
     dev_args = jax.device_put(host_args, ctrl.device)
     breakdown = {
         "exported_call_device_inputs": _percentiles(_time(lambda: jax.block_until_ready(ctrl(*dev_args)), args.iters)),
+        # the same plus the read-back of the action to numpy (what a caller needs to send it to the arm)
+        "exported_call_device_inputs_read_back": _percentiles(_time(lambda: np.asarray(ctrl(*dev_args)), args.iters)),
         "exported_call_numpy_inputs": _percentiles(_time(lambda: jax.block_until_ready(ctrl(*host_args)), args.iters)),
     }
 
@@ -234,7 +241,8 @@ def main(argv=None) -> dict:
         "artifact_warnings": policy.warnings,
         "batch": 1,
         "chunk_fn": _percentiles(chunk_times),
-        "controller_step": _percentiles(control_times),
+        "controller_step": _percentiles(control_times),  # numpy inputs (all four copied every call)
+        "controller_step_staged": _percentiles(staged_times),  # the loop's path: only the tactile frame copied
         "controller_breakdown": breakdown,
         "server": server,
         "loop": {"robot": args.robot, **report.to_dict()},
@@ -245,10 +253,12 @@ def main(argv=None) -> dict:
     os.makedirs(os.path.dirname(out), exist_ok=True)
     with open(out, "w") as f:
         json.dump(result, f, indent=1)
-    print(json.dumps({k: result[k] for k in ("device", "model_name", "chunk_fn", "controller_step")}, indent=1))
-    c, k = result["chunk_fn"], result["controller_step"]
+    print(json.dumps({k: result[k] for k in ("device", "model_name", "chunk_fn", "controller_step",
+                                             "controller_step_staged")}, indent=1))
+    c, k, st = result["chunk_fn"], result["controller_step"], result["controller_step_staged"]
     print(f"[{result['model_name']} on {result['device']}] chunk p50 {c['p50_ms']:.2f} ms p99 {c['p99_ms']:.2f} ms "
-          f"(n={c['n']}); controller p50 {k['p50_ms']:.3f} ms p99 {k['p99_ms']:.3f} ms (n={k['n']})")
+          f"(n={c['n']}); controller p50 {k['p50_ms']:.3f} ms p99 {k['p99_ms']:.3f} ms (n={k['n']}), staged chunk "
+          f"p50 {st['p50_ms']:.3f} ms p99 {st['p99_ms']:.3f} ms")
     print(f"loop: {report.ticks} ticks, overruns {report.overruns}, missed {report.missed_ticks}, start jitter "
           f"p50 {report.start_jitter_ms['p50']:.3f} ms p99 {report.start_jitter_ms['p99']:.3f} ms, controller in loop "
           f"p99 {report.controller_ms['p99']:.3f} ms (while a chunk computes: "

@@ -5,6 +5,7 @@ import os
 import shutil
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -212,3 +213,25 @@ def test_controller_platform_places_the_controller_and_refuses_a_backend_this_pr
     with pytest.raises(ArtifactError, match="controller is to run on 'tpu'") as e:  # not lowered for it
         load_artifact(artifact_dir, controller_platform="tpu")
     assert e.value.check == "platform"
+
+
+def test_a_staged_chunk_gives_the_numpy_path_actions_and_is_checked(policy):
+    """The 30 Hz path keeps the chunk on the controller's device (stage_for_control): same actions as numpy
+    inputs, the step index taken from the staged table; wrong shapes and dtypes are refused by name."""
+    ex = policy.example_inputs(1, seed=5)
+    chunk = policy.chunk(ex["obs"], ex["instruction_ids"], ex["rng"])
+    staged = policy.stage_for_control(chunk["actions"], chunk["future_latents"])
+    assert len(staged.step_indices) == policy.action_horizon
+    assert isinstance(staged.actions, jax.Array) and staged.actions.devices() == {policy._variant("controller", 1).device}
+    for i in (0, 6, policy.action_horizon - 1):
+        want = policy.control(chunk["actions"], chunk["future_latents"], ex["obs"]["tactile"], np.array([i], np.int32))
+        got = policy.control(staged.actions, staged.future_latents, ex["obs"]["tactile"], staged.step_indices[i])
+        np.testing.assert_array_equal(got, want)
+    assert not np.array_equal(  # the index is really used: another step gives another action
+        policy.control(*staged[:2], ex["obs"]["tactile"], staged.step_indices[0]),
+        policy.control(*staged[:2], ex["obs"]["tactile"], staged.step_indices[9]))
+    with pytest.raises(SchemaError, match=r"stage_for_control: field 'future_latents' has shape \(1, 3, 32\)"):
+        policy.stage_for_control(chunk["actions"], chunk["future_latents"][:, :3])
+    with pytest.raises(SchemaError, match="a jax array input has dtype int32, expected float32"):
+        policy.control(staged.step_indices[0][:, None, None] + jnp.zeros((1, 15, 8), jnp.int32), staged.future_latents,
+                       ex["obs"]["tactile"], staged.step_indices[0])

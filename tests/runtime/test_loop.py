@@ -4,6 +4,7 @@ import os
 import threading
 import time
 
+import jax
 import numpy as np
 import pytest
 
@@ -122,6 +123,43 @@ def test_slow_chunk_inference_starves_holds_last_action_and_is_reported(policy):
     assert report.chunk_overruns >= 1 and report.starved_ticks > 0
     assert max(s for _, s in rec.calls) == 14  # held at the chunk's last action, never past it
     assert report.chunk_age_at_swap_ticks["max"] >= 20
+
+
+def test_a_policy_that_stages_chunks_gets_every_tick_its_staged_chunk_and_step(policy):
+    """With a runtime.Policy the loop stages each chunk once on the controller's device (in the chunk thread)
+    and passes the staged arrays and step index every tick; the actions sent are the numpy path's."""
+
+    class StagingRecorder(RecordingPolicy):
+        def __init__(self, policy):
+            super().__init__(policy)
+            self.staged = []  # (numpy actions, StagedChunk)
+
+        def stage_for_control(self, actions, latents):
+            s = self.policy.stage_for_control(actions, latents)
+            with self._lock:
+                self.staged.append((actions, s))
+            return s
+
+        def control(self, base_chunk, latents, tactile, step_idx):
+            with self._lock:
+                actions, s = next((a, s) for a, s in self.staged if s.actions is base_chunk)
+                origin = next(o for o, a in self.chunks if a is actions)
+            assert latents is s.future_latents and isinstance(step_idx, jax.Array)
+            step = int(step_idx[0])
+            assert step_idx is s.step_indices[step]
+            self.calls.append((origin, step))
+            got = self.policy.control(base_chunk, latents, tactile, step_idx)
+            want = self.policy.control(actions, np.asarray(latents), tactile, np.array([step], np.int32))
+            np.testing.assert_array_equal(got, want)
+            return got
+
+    robot = LaggedJointTestRobot(policy.obs_spec)
+    rec = StagingRecorder(policy)
+    report = run_control_loop(rec, robot, IDS, LoopConfig(duration_s=1.0))
+    assert len(rec.staged) == len(rec.chunks) >= 2  # every chunk staged once
+    assert len(rec.calls) == report.ticks + 1  # + the warm-up call
+    for tick, (origin, step) in enumerate(rec.calls[1:]):
+        assert step == min(tick - origin, 14)
 
 
 class SharedDevicePolicy(RecordingPolicy):
@@ -302,7 +340,7 @@ def test_a_chunk_cancelled_by_the_loops_shutdown_is_not_counted_and_does_not_rai
     assert queued.cancelled()
     assert _finished_latency(queued) is None
     done = concurrent.futures.Future()
-    done.set_result(({}, 0.25))
+    done.set_result(({}, None, 0.25))
     assert _finished_latency(done) == 0.25
     failed = concurrent.futures.Future()
     failed.set_exception(RuntimeError("inference failed"))

@@ -21,7 +21,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from typing import Any, Mapping
+from typing import Any, Mapping, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -115,6 +115,24 @@ class ExportedFunction:
         return self._call(self.params, *args)
 
 
+def _control_input(x: Any, dtype: Any, device: Any) -> Any:
+    """A numpy input as numpy (jit copies it), a jax array as itself, moved only if it lives elsewhere."""
+    if isinstance(x, jax.Array):
+        if x.dtype != dtype:
+            raise SchemaError(f"control: a jax array input has dtype {x.dtype}, expected {np.dtype(dtype).name}")
+        return x if x.devices() == {device} else jax.device_put(x, device)
+    return np.asarray(x, dtype)
+
+
+class StagedChunk(NamedTuple):
+    """A chunk resident on the controller's device: ``control(s.actions, s.future_latents, tactile,
+    s.step_indices[i])`` for the i-th control step since the chunk started (0 <= i < action_horizon)."""
+
+    actions: jax.Array
+    future_latents: jax.Array
+    step_indices: tuple[jax.Array, ...]
+
+
 class Policy:
     """A loaded artefact. `chunk` runs at 2 Hz, `control` at 30 Hz; both take and return numpy arrays.
 
@@ -130,6 +148,7 @@ class Policy:
         self.norm_stats = norm_stats
         self.warnings = warnings
         self._functions = functions
+        self._staged_steps: dict[tuple, tuple[jax.Array, ...]] = {}
         self.obs_spec = ObsSpec(image_hw=tuple(schema_info["image_hw"]), tactile_hw=tuple(schema_info["tactile_hw"]))
         self.action_horizon = int(schema_info["action_horizon"])
         self.tactile_horizon = int(schema_info["tactile_horizon"])
@@ -185,22 +204,44 @@ class Policy:
         return {k: np.asarray(v) for k, v in out.items()}
 
     def control(self, base_chunk: Any, future_latents: Any, tactile: Any, step_idx: Any) -> np.ndarray:
-        """base_chunk f32[B,H,8], future_latents f32[B,K,D], tactile f32[B,2,Ht,Wt,3], step_idx i32[B] -> f32[B,8]."""
-        base_chunk = np.asarray(base_chunk, np.float32)
+        """base_chunk f32[B,H,8], future_latents f32[B,K,D], tactile f32[B,2,Ht,Wt,3], step_idx i32[B] -> f32[B,8].
+
+        Inputs are numpy arrays, or jax arrays (those of `stage_for_control`: already on the controller's
+        device, they are not copied again)."""
         b = self._batch(base_chunk, "base_chunk", "control")
-        expected = {
-            "base_chunk": (b, self.action_horizon, schema.ACTION_DIM),
-            "future_latents": (b, self.tactile_horizon, self.latent_dim),
-            "tactile": (b, *self.obs_spec.shapes()["tactile"][0]),
-            "step_idx": (b,),
-        }
-        given = {"base_chunk": base_chunk, "future_latents": np.asarray(future_latents, np.float32),
-                 "tactile": np.asarray(tactile, np.float32), "step_idx": np.asarray(step_idx, np.int32)}
-        for k, shape in expected.items():
-            if given[k].shape != shape:
-                raise SchemaError(f"control: field {k!r} has shape {given[k].shape}, expected {shape}")
         fn = self._variant("controller", b)
+        expected = {
+            "base_chunk": ((b, self.action_horizon, schema.ACTION_DIM), np.float32),
+            "future_latents": ((b, self.tactile_horizon, self.latent_dim), np.float32),
+            "tactile": ((b, *self.obs_spec.shapes()["tactile"][0]), np.float32),
+            "step_idx": ((b,), np.int32),
+        }
+        given = {k: _control_input(v, expected[k][1], fn.device) for k, v in
+                 (("base_chunk", base_chunk), ("future_latents", future_latents), ("tactile", tactile),
+                  ("step_idx", step_idx))}
+        for k, (shape, _) in expected.items():
+            if tuple(given[k].shape) != shape:
+                raise SchemaError(f"control: field {k!r} has shape {tuple(given[k].shape)}, expected {shape}")
         return np.asarray(fn(*given.values()))
+
+    def stage_for_control(self, base_chunk: Any, future_latents: Any) -> "StagedChunk":
+        """Copy a chunk's actions and future latents to the controller's device once, for the ~15 `control`
+        calls at 30 Hz that use them; with the step indices kept there too, a tick then copies only its
+        tactile frame to the device. Pass the result's fields to `control` (see `StagedChunk`)."""
+        base_chunk = np.asarray(base_chunk, np.float32)
+        b = self._batch(base_chunk, "base_chunk", "stage_for_control")
+        future_latents = np.asarray(future_latents, np.float32)
+        for k, arr, shape in (("base_chunk", base_chunk, (b, self.action_horizon, schema.ACTION_DIM)),
+                              ("future_latents", future_latents, (b, self.tactile_horizon, self.latent_dim))):
+            if arr.shape != shape:
+                raise SchemaError(f"stage_for_control: field {k!r} has shape {arr.shape}, expected {shape}")
+        device = self._variant("controller", b).device
+        key = (b, device)
+        if key not in self._staged_steps:  # built once per batch size: the indices never change
+            self._staged_steps[key] = tuple(jax.device_put(np.full((b,), i, np.int32), device)
+                                            for i in range(self.action_horizon))
+        return StagedChunk(jax.device_put(base_chunk, device), jax.device_put(future_latents, device),
+                           self._staged_steps[key])
 
     def warmup(self, batch: int = 1) -> None:
         """Compile both functions for ``batch`` so the first real call meets its deadline."""

@@ -176,7 +176,7 @@ def _finished_latency(future: concurrent.futures.Future | None) -> float | None:
     the shutdown cancels it: a cancelled future's exception() raises instead of returning."""
     if future is None or not future.done() or future.cancelled() or future.exception() is not None:
         return None
-    return future.result()[1]
+    return future.result()[-1]  # (out, staged, latency)
 
 
 def run_control_loop(policy: Any, robot: Robot, instruction_ids: np.ndarray, config: LoopConfig = LoopConfig(),
@@ -201,10 +201,21 @@ def run_control_loop(policy: Any, robot: Robot, instruction_ids: np.ndarray, con
     held_nonfinite = 0
     last_sent = None
 
-    def infer_chunk(obs_b: dict[str, np.ndarray], key: np.ndarray) -> tuple[dict[str, np.ndarray], float]:
+    # A runtime.Policy keeps each chunk on the controller's device (`stage_for_control`, done in the chunk's
+    # thread), so a tick copies only its tactile frame there; other policies (a server client, a test
+    # double) get the numpy arrays every tick.
+    stage = getattr(policy, "stage_for_control", None)
+
+    def infer_chunk(obs_b: dict[str, np.ndarray], key: np.ndarray) -> tuple[dict[str, np.ndarray], Any, float]:
         t = clock()
         out = policy.chunk(obs_b, ids, key)
-        return out, clock() - t
+        staged = stage(out["actions"], out["future_latents"]) if stage is not None else None
+        return out, staged, clock() - t
+
+    def control(staged: Any, actions: np.ndarray, latents: np.ndarray, tactile: np.ndarray, step_idx: int):
+        if staged is not None:
+            return policy.control(staged.actions, staged.future_latents, tactile, staged.step_indices[step_idx])
+        return policy.control(actions, latents, tactile, np.array([step_idx], np.int32))
 
     def next_key() -> np.ndarray:
         return rng_stream.integers(0, 2**32, (2,), dtype=np.uint32)
@@ -213,8 +224,8 @@ def run_control_loop(policy: Any, robot: Robot, instruction_ids: np.ndarray, con
     t_warm = clock()
     obs = robot.read_observation()
     schema.check_obs(obs, spec or robot.obs_spec, where="robot observation")
-    first, _ = infer_chunk(_batched(obs), next_key())
-    policy.control(first["actions"], first["future_latents"], _batched(obs)["tactile"], np.zeros((1,), np.int32))
+    first, active_staged, _ = infer_chunk(_batched(obs), next_key())
+    control(active_staged, first["actions"], first["future_latents"], _batched(obs)["tactile"], 0)
     warmup_s = clock() - t_warm
     active_actions, active_latents, active_origin = first["actions"], first["future_latents"], 0
     horizon = active_actions.shape[1]
@@ -247,9 +258,10 @@ def run_control_loop(policy: Any, robot: Robot, instruction_ids: np.ndarray, con
             obs_b = _batched(obs)
 
             if pending is not None and pending[0].done():
-                out, latency = pending[0].result()  # re-raises an inference error here, in the loop thread
+                out, staged, latency = pending[0].result()  # re-raises an inference error here, in the loop thread
                 chunk_latencies.append(latency)
                 active_actions, active_latents, active_origin = out["actions"], out["future_latents"], pending[1]
+                active_staged = staged
                 swap_ages.append(k - active_origin)
                 if logger is not None:
                     logger.log_chunk(robot.clock_ns(), active_actions[0], active_latents[0])
@@ -266,7 +278,7 @@ def run_control_loop(policy: Any, robot: Robot, instruction_ids: np.ndarray, con
                 nonfinite_obs += 1
             chunk_in_flight = pending is not None and not pending[0].done()
             t_ctrl = clock()
-            action = policy.control(active_actions, active_latents, obs_b["tactile"], np.array([step_idx], np.int32))[0]
+            action = control(active_staged, active_actions, active_latents, obs_b["tactile"], step_idx)[0]
             t_ctrl_end = clock()
             if not np.isfinite(action).all():
                 # Never command a NaN: hold the last finite command (the chunk's own action before any has been sent).

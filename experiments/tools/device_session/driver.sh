@@ -27,7 +27,9 @@ job() {
     scaling1) step bench_scaling_1gpu python3 experiments/bench_scaling.py --devices 1 --size small --batch 64 --synth-episodes 1024 --synth-steps 60 --synth-sensors --out $R/bench_scaling_1${CARD}.json ;;  # issue 7's script, mesh of one
     pi05) step bench_runtime_pi05 python3 experiments/bench_runtime.py --model pi05 --iters 200 --chunk-iters 30 --loop-seconds 5 --keep-artifact /tmp/gpu/art_pi05 --out $R/bench_runtime_pi05_$CARD.json
       # the same artefact with the 30 Hz controller on the host CPU, off the GPU stream the chunk occupies
-      step bench_runtime_pi05_ctrl_cpu python3 experiments/bench_runtime.py --artifact /tmp/gpu/art_pi05 --controller-platform cpu --iters 200 --chunk-iters 30 --loop-seconds 5 --out $R/bench_runtime_pi05_ctrl_cpu_$CARD.json ;;
+      step bench_runtime_pi05_ctrl_cpu python3 experiments/bench_runtime.py --artifact /tmp/gpu/art_pi05 --controller-platform cpu --iters 200 --chunk-iters 30 --loop-seconds 5 --out $R/bench_runtime_pi05_ctrl_cpu_$CARD.json
+      # and on the GPU with CUDA graphs for every op kind (XLA's default captures fusions and cuBLAS calls only)
+      XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1" step bench_runtime_pi05_graphs python3 experiments/bench_runtime.py --artifact /tmp/gpu/art_pi05 --iters 200 --chunk-iters 30 --loop-seconds 5 --out $R/bench_runtime_pi05_graphs_$CARD.json ;;
     *) echo "unknown job $1" ;;
   esac
 }
