@@ -51,12 +51,40 @@ def _collect(run_dir: str) -> dict:
     if os.path.exists(p):
         with open(p) as f:
             out["eval"] = json.load(f)
+    p = os.path.join(run_dir, "eval_stage1", "eval.json")  # --eval-stage1: the backbone without its controller
+    if os.path.exists(p):
+        with open(p) as f:
+            out["eval_stage1"] = json.load(f)
     return out
 
 
 def _tail(path: str, n: int = 6) -> list[str]:
     with open(path, errors="replace") as f:
         return [ln.rstrip("\n") for ln in f.readlines()[-n:]]
+
+
+def _eval_stage1(args, procs, rc, env, extra, t0) -> None:
+    """After the runs: `--stages=eval --eval.stage=stage1 --resume` in every finished run with a stage 2,
+    concurrently, inside what is left of --timeout. A failure is reported, not fatal to the study."""
+    evals = {}
+    for v, (_, log, run_dir) in procs.items():
+        if rc[v] != 0 or not os.path.isdir(os.path.join(run_dir, "checkpoints", "stage2")):
+            continue
+        cmd = [sys.executable, "-m", "unitac_jax.train", "--config", args.config, f"--model.variant={v}",
+               f"--run_dir={run_dir}", "--stages=eval", "--progress=false", *extra, "--eval.stage=stage1", "--resume"]
+        elog = open(os.path.join(args.runs, f"{v}_eval_stage1.log"), "a")
+        print(f"[study] {v} stage-1 evaluation: {' '.join(cmd)}  (log {elog.name})", flush=True)
+        evals[v] = (subprocess.Popen(cmd, cwd=REPO, env=env, stdout=elog, stderr=subprocess.STDOUT), elog)
+    for v, (p, elog) in evals.items():
+        try:
+            remaining = None if args.timeout is None else max(1.0, args.timeout - (time.time() - t0))
+            code = p.wait(timeout=remaining)
+        except subprocess.TimeoutExpired:
+            p.terminate()
+            code = p.wait()
+        elog.close()
+        if code != 0:
+            print(f"[study] {v}: the stage-1 evaluation failed (rc {code}); see {elog.name}")
 
 
 def main(argv=None) -> int:
@@ -68,6 +96,9 @@ def main(argv=None) -> int:
     ap.add_argument("--stages", default="synth,vmae,stage1,stage2,eval")
     ap.add_argument("--timeout", type=float, default=None, help="seconds before the runs are stopped (SIGTERM: "
                     "they checkpoint and can be resumed with --resume)")
+    ap.add_argument("--eval-stage1", action="store_true",
+                    help="also evaluate the stage-1 checkpoint of every variant that has a stage 2 (the backbone "
+                         "with the controller's residual at exactly 0), into <run>/eval_stage1, on the same seeds")
     args, extra = ap.parse_known_args(argv)
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     env = dict(os.environ, XLA_PYTHON_CLIENT_MEM_FRACTION=f"{0.9 / len(variants):.2f}", PYTHONUNBUFFERED="1")
@@ -93,6 +124,8 @@ def main(argv=None) -> int:
             rc[v] = p.wait()
             print(f"[study] {v}: stopped after the {args.timeout} s timeout (resume by running this again)")
         log.close()
+    if args.eval_stage1:
+        _eval_stage1(args, procs, rc, env, extra, t0)
     import jax
 
     dev = jax.devices()[0]
@@ -109,7 +142,7 @@ def main(argv=None) -> int:
         json.dump(report, f, indent=2)
     from unitac_jax.evaluation.closed_loop import success_table
 
-    rows = [r for v in report["variants"].values() for r in v.get("eval", [])]
+    rows = [r for v in report["variants"].values() for r in v.get("eval", []) + v.get("eval_stage1", [])]
     if rows:
         from unitac_jax.evaluation.plots import plot_success
 

@@ -151,3 +151,28 @@ def test_exported_checkpoint_drives_the_sim_robot_and_the_session_log_reads_back
     assert ep.action.shape == (30, 8) and np.isfinite(ep.action).all()
     np.testing.assert_array_equal(ep.time_ns, control_times_ns(30))
     assert meta.task == "insert_usb" and ep.labels is not None
+
+
+def test_eval_of_the_stage1_checkpoint_is_the_backbone_alone_and_keeps_the_final_eval(finished_run):
+    """--stages=eval --eval.stage=stage1 --resume on a finished run: the full model's stage-1 checkpoint (its
+    controller untrained, zero-initialised head: residual exactly 0) evaluated into eval_stage1/, on the
+    same seeds, without touching the final evaluation or its marker."""
+    from unitac_jax.training.pipeline import run_pipeline
+
+    run_dir, cfg, _ = finished_run
+    final_marker = os.path.join(run_dir, "stages", "eval.json")
+    before = os.path.getmtime(final_marker)
+    again = run_pipeline(config_lib.apply_overrides(cfg, ["--stages=eval", "--eval.stage=stage1"]), resume=True)
+    assert list(again) == ["eval"] and os.path.exists(os.path.join(run_dir, "stages", "eval_stage1.json"))
+    assert os.path.getmtime(final_marker) == before
+    with open(os.path.join(run_dir, "eval_stage1", "eval.json")) as f:
+        rows1 = json.load(f)
+    with open(os.path.join(run_dir, "eval", "eval.json")) as f:
+        rows2 = json.load(f)
+    assert [r["policy"] for r in rows1] == ["unitac/stage1"] * 2 and [r["policy"] for r in rows2] == ["unitac/stage2"] * 2
+    assert [(r["task"], r["condition"], r["episodes"]) for r in rows1] == [(r["task"], r["condition"], r["episodes"])
+                                                                             for r in rows2]
+    assert all(r["mean_residual"] == 0.0 for r in rows1)  # the controller adds nothing before stage 2
+    assert any(r["mean_residual"] != 0.0 for r in rows2)
+    with pytest.raises(ValueError, match=r"eval.stage must be one of \['final', 'stage1', 'stage2'\]"):
+        config_lib.apply_overrides(cfg, ["--eval.stage=stage3"])

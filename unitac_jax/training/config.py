@@ -60,6 +60,7 @@ class OptimConfig:
 
 
 EARLY_EPISODES = ("all", "retried")
+EVAL_STAGES = ("final", "stage1", "stage2")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -115,6 +116,15 @@ class EvalConfig:
     seed: int = 1000  # evaluation seeds are disjoint from training seeds
     num_flow_steps: int = 10
     trace_episodes: int = 4  # per condition: step-by-step progress traces (eval/trace_<task>.{npz,png}); 0 = off
+    # Which checkpoint to evaluate: "final" (stage 2's where the variant has a controller and stage 2 ran,
+    # else stage 1's; results in eval/), or "stage1" / "stage2" explicitly (results in eval_<stage>/, e.g.
+    # the full model's stage-1 checkpoint, whose untrained controller adds exactly 0: the backbone alone).
+    # On a finished run: --stages=eval --eval.stage=stage1 --resume.
+    stage: str = "final"
+
+    def __post_init__(self):
+        if self.stage not in EVAL_STAGES:
+            raise ValueError(f"eval.stage must be one of {list(EVAL_STAGES)}, got {self.stage!r}")
 
 
 @dataclasses.dataclass(frozen=True)

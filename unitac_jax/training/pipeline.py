@@ -59,7 +59,9 @@ class Run:
             with open(cfg_path) as f:
                 old = json.load(f)
             fo, fn = _flat(old), _flat(json.loads(json.dumps(new, default=str)))
-            diff = sorted(k for k in set(fo) | set(fn) if fo.get(k) != fn.get(k) and k not in ("stages", "progress"))
+            # eval.stage only picks which checkpoint an evaluation reads (and its own results folder)
+            diff = sorted(k for k in set(fo) | set(fn)
+                          if fo.get(k) != fn.get(k) and k not in ("stages", "progress", "eval.stage"))
             if diff and not allow_config_change:
                 raise PipelineError(
                     f"{cfg_path}: resuming with a different config ({', '.join(diff[:6])}); rerun with the same "
@@ -99,14 +101,15 @@ def run_pipeline(cfg: TrainConfig, resume: bool = False, allow_config_change: bo
     for stage in STAGE_ORDER:
         if stage not in cfg.stages:
             continue
-        prev = run.done(stage)
+        marker = stages.eval_marker(cfg) if stage == "eval" else stage
+        prev = run.done(marker)
         if prev is not None and resume:
-            print(f"[unitac] {stage}: done earlier, skipped ({run.path('stages', stage + '.json')})")
+            print(f"[unitac] {marker}: done earlier, skipped ({run.path('stages', marker + '.json')})")
             results[stage] = prev
             continue
         t0 = time.perf_counter()
         summary = getattr(stages, f"run_{stage}")(ctx)
         summary["wall_s"] = time.perf_counter() - t0
-        run.mark_done(stage, summary)
+        run.mark_done(marker, summary)
         results[stage] = summary
     return results

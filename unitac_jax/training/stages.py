@@ -611,12 +611,33 @@ def final_params(ctx: StageContext, mcfg):
     return stage, ctx.stage_params(stage, _model_param_target(mcfg))
 
 
+def eval_marker(cfg) -> str:
+    """The stages/ marker and results folder of an evaluation: "eval" for the final checkpoint, else
+    "eval_<stage>", so evaluating another checkpoint of a finished run neither skips nor overwrites it."""
+    return "eval" if cfg.eval.stage == "final" else f"eval_{cfg.eval.stage}"
+
+
+def eval_params(ctx: StageContext, mcfg):
+    """(stage, params) of the checkpoint `cfg.eval.stage` names; refuses a stage this run cannot have."""
+    want = ctx.cfg.eval.stage
+    if want == "final":
+        return final_params(ctx, mcfg)
+    if want == "stage2" and not mcfg.has_stage2:
+        raise config_lib.ConfigError(f"eval.stage=stage2: variant {ctx.cfg.model.variant!r} has no controller, "
+                                     "so no stage 2; evaluate stage1 (or final)")
+    if want not in ctx.params and not os.path.isdir(ctx.run.path("checkpoints", want)):
+        raise FileNotFoundError(f"eval.stage={want}: no {want} checkpoints in {ctx.run.path('checkpoints', want)}; "
+                                f"run --stages={want} first")
+    return want, ctx.stage_params(want, _model_param_target(mcfg))
+
+
 def run_eval(ctx: StageContext) -> dict:
     from unitac_jax.evaluation.closed_loop import PolicyBundle, evaluate, success_table, write_results
     from unitac_jax.sim import make_env
 
     mcfg = ctx.model_config()
-    stage, params = final_params(ctx, mcfg)
+    stage, params = eval_params(ctx, mcfg)
+    out_dir = eval_marker(ctx.cfg)
     tok = ctx.load_tokenizer()
     ids, mask = batches_lib.encode_texts(tok, ctx.instructions(), mcfg.instruction_len, "instruction")
     instructions = {t: (ids[i], mask[i]) for i, t in enumerate(ctx.tasks)}
@@ -624,11 +645,11 @@ def run_eval(ctx: StageContext) -> dict:
     rows = evaluate(lambda task, **kw: _task_env(make_env, ctx.cfg, task, **kw), ctx.tasks, ctx.cfg.eval.conditions, policy,
                     instructions, ctx.cfg.eval.episodes_per_task, ctx.cfg.eval.seed,
                     label=f"{ctx.cfg.model.variant}/{stage}", trace_episodes=ctx.cfg.eval.trace_episodes,
-                    trace_dir=ctx.run.path("eval") if is_main_process() else None)
-    jpath, mpath = ctx.run.path("eval", "eval.json"), ctx.run.path("eval", "eval.md")
+                    trace_dir=ctx.run.path(out_dir) if is_main_process() else None)
+    jpath, mpath = ctx.run.path(out_dir, "eval.json"), ctx.run.path(out_dir, "eval.md")
     if is_main_process():
-        write_results(rows, ctx.run.path("eval"))
-    plot = ctx.run.path("eval", "eval.png")
+        write_results(rows, ctx.run.path(out_dir))
+    plot = ctx.run.path(out_dir, "eval.png")
     print("\n" + success_table(rows) + "\n" + (f"\n[eval] plot: {plot}\n" if rows else ""))
     return {"results": jpath, "table": mpath, "plot": plot if rows else None, "rows": rows}
 
