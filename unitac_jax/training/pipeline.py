@@ -36,6 +36,16 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return out
 
 
+def _with_defaults(old: dict) -> dict:
+    """A saved config with the fields added to TrainConfig since it was written filled in with their defaults
+    (which reproduce what the older code did), so resuming an older run is not refused for them. A field
+    removed since stays as it was and is named by the comparison."""
+    try:
+        return json.loads(json.dumps(config_lib.to_dict(config_lib.from_dict(TrainConfig, old)), default=str))
+    except (config_lib.ConfigError, TypeError, ValueError):
+        return old
+
+
 def write_json(path: str, obj: Any) -> None:
     """Atomic JSON write (temp file + rename), on the main process only."""
     if not is_main_process():
@@ -58,7 +68,7 @@ class Run:
         if os.path.exists(cfg_path) and resume:
             with open(cfg_path) as f:
                 old = json.load(f)
-            fo, fn = _flat(old), _flat(json.loads(json.dumps(new, default=str)))
+            fo, fn = _flat(_with_defaults(old)), _flat(json.loads(json.dumps(new, default=str)))
             # eval.stage only picks which checkpoint an evaluation reads (and its own results folder)
             diff = sorted(k for k in set(fo) | set(fn)
                           if fo.get(k) != fn.get(k) and k not in ("stages", "progress", "eval.stage"))

@@ -1,0 +1,40 @@
+"""Resuming a run compares its saved config.json with the new one: fields added to the config since the run
+was made (absent from its file) count as their defaults; real changes and removed fields are named."""
+
+import json
+import os
+
+import pytest
+
+from unitac_jax import config as config_lib
+from unitac_jax.training.config import get_preset
+from unitac_jax.training.pipeline import PipelineError, Run
+
+
+def _saved(run_dir, cfg, drop=(), add=None):
+    d = config_lib.to_dict(cfg)
+    for section, key in drop:
+        del d[section][key]
+    if add:
+        d.update(add)
+    os.makedirs(run_dir, exist_ok=True)
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump(d, f, default=str)
+
+
+def test_a_run_saved_before_a_field_existed_resumes_and_a_real_change_is_named(tmp_path):
+    cfg = config_lib.apply_overrides(get_preset("quickstart"), [f"--run_dir={tmp_path / 'run'}"])
+    # written by code that had no early_episodes and no eval.stage: the defaults are what that code did
+    _saved(cfg.run_dir, cfg, drop=[("stage1", "early_episodes"), ("stage2", "early_episodes"), ("eval", "stage")])
+    Run(cfg, resume=True)
+    _saved(cfg.run_dir, cfg, drop=[("stage1", "early_episodes")])
+    changed = config_lib.apply_overrides(cfg, ["--stage1.early_episodes=retried"])
+    with pytest.raises(PipelineError, match=r"different config \(stage1.early_episodes\)"):
+        Run(changed, resume=True)
+    # a field the config no longer has is a difference too
+    _saved(cfg.run_dir, cfg, add={"retired_field": 3})
+    with pytest.raises(PipelineError, match="retired_field"):
+        Run(cfg, resume=True)
+    # and eval.stage is free to change on a resume (it picks the checkpoint an evaluation reads)
+    _saved(cfg.run_dir, cfg)
+    Run(config_lib.apply_overrides(cfg, ["--eval.stage=stage1"]), resume=True)
