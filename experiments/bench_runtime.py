@@ -197,12 +197,25 @@ def main(argv=None) -> dict:
     host_args = (np.asarray(chunk["actions"], np.float32), np.asarray(chunk["future_latents"], np.float32),
                  np.asarray(ex["obs"]["tactile"], np.float32), step)
     dev_args = jax.device_put(host_args, ctrl.device)
+    # ctrl._call: the plain jit of the exported call, its outputs in device memory (whatever Policy.control uses)
+    plain = lambda *a: ctrl._call(ctrl.params, *a)  # noqa: E731
     breakdown = {
-        "exported_call_device_inputs": _percentiles(_time(lambda: jax.block_until_ready(ctrl(*dev_args)), args.iters)),
+        "exported_call_device_inputs": _percentiles(_time(lambda: jax.block_until_ready(plain(*dev_args)), args.iters)),
         # the same plus the read-back of the action to numpy (what a caller needs to send it to the arm)
-        "exported_call_device_inputs_read_back": _percentiles(_time(lambda: np.asarray(ctrl(*dev_args)), args.iters)),
-        "exported_call_numpy_inputs": _percentiles(_time(lambda: jax.block_until_ready(ctrl(*host_args)), args.iters)),
+        "exported_call_device_inputs_read_back": _percentiles(_time(lambda: np.asarray(plain(*dev_args)), args.iters)),
+        "exported_call_numpy_inputs": _percentiles(_time(lambda: jax.block_until_ready(plain(*host_args)), args.iters)),
     }
+    # The program writing its output straight to pinned host memory (XLA's host memory kind), so the read-back
+    # is not a separate device-to-host transfer: what Policy.control does on a GPU (controller_host_output).
+    try:
+        from jax.sharding import SingleDeviceSharding
+
+        pinned = jax.jit(ctrl.exported.call, out_shardings=SingleDeviceSharding(ctrl.device, memory_kind="pinned_host"))
+        np.asarray(pinned(ctrl.params, *dev_args))
+        breakdown["exported_call_device_inputs_pinned_host_output_read_back"] = _percentiles(
+            _time(lambda: np.asarray(pinned(ctrl.params, *dev_args)), args.iters))
+    except Exception as e:  # noqa: BLE001 — a backend without the memory kind: recorded, not fatal
+        breakdown["pinned_host_output_error"] = f"{type(e).__name__}: {e}"[:400]
 
     server = {}
     if args.server:
@@ -244,6 +257,8 @@ def main(argv=None) -> dict:
         "controller_step": _percentiles(control_times),  # numpy inputs (all four copied every call)
         "controller_step_staged": _percentiles(staged_times),  # the loop's path: only the tactile frame copied
         "controller_breakdown": breakdown,
+        "controller_host_output": policy.controller_host_output,
+        "controller_host_output_error": ctrl.host_output_error,
         "server": server,
         "loop": {"robot": args.robot, **report.to_dict()},
         "goals_h100": {"controller_step_p99_ms": 1.0, "chunk_p99_ms_pi05": 20.0, "chunk_period_ms": 500.0},

@@ -235,3 +235,33 @@ def test_a_staged_chunk_gives_the_numpy_path_actions_and_is_checked(policy):
     with pytest.raises(SchemaError, match="a jax array input has dtype int32, expected float32"):
         policy.control(staged.step_indices[0][:, None, None] + jnp.zeros((1, 15, 8), jnp.int32), staged.future_latents,
                        ex["obs"]["tactile"], staged.step_indices[0])
+
+
+def test_controller_outputs_in_pinned_host_memory_match_and_fall_back_when_the_backend_cannot(policy):
+    """ExportedFunction(host_output=True) (what load_artifact picks for a GPU controller) returns the same
+    action from pinned host memory; a backend that cannot compile it falls back to device outputs at the first
+    call and says why, and after one success a failing call is the call's own error, raised."""
+    from unitac_jax.runtime.artifact import ExportedFunction
+
+    assert policy.controller_host_output is False  # CPU: the host needs no pinned copy
+    plain = policy._variant("controller", 1)
+    ex = policy.example_inputs(1, seed=6)
+    chunk = policy.chunk(ex["obs"], ex["instruction_ids"], ex["rng"])
+    args = (chunk["actions"], chunk["future_latents"], ex["obs"]["tactile"], np.array([4], np.int32))
+    want = np.asarray(plain(*args))
+    pinned = ExportedFunction(plain.exported, plain.params, plain.device, host_output=True)
+    out = pinned(*args)
+    np.testing.assert_array_equal(np.asarray(out), want)
+    assert pinned.host_output and pinned.host_output_error is None
+    assert {s.memory_kind for s in [out.sharding]} == {"pinned_host"}
+
+    def refuses(*a):
+        raise RuntimeError("pinned_host is not supported here")
+
+    broken = ExportedFunction(plain.exported, plain.params, plain.device, host_output=True)
+    broken._host_call = refuses
+    np.testing.assert_array_equal(np.asarray(broken(*args)), want)
+    assert not broken.host_output and "pinned_host is not supported here" in broken.host_output_error
+    pinned._host_call = refuses
+    with pytest.raises(RuntimeError, match="pinned_host is not supported"):
+        pinned(*args)

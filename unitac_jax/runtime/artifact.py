@@ -100,18 +100,52 @@ def _jax_platform(platform: str | None) -> str:
     return {"gpu": "cuda"}.get(p, p)
 
 
-class ExportedFunction:
-    """One deserialised function with its parameters resident on the device, jitted once per input shape."""
+def _has_pinned_host(device: Any) -> bool:
+    """An accelerator whose runtime can place outputs in pinned host memory (CUDA has it; the host needs none)."""
+    try:
+        return device.platform != "cpu" and any(m.kind == "pinned_host" for m in device.addressable_memories())
+    except Exception:  # noqa: BLE001 — an older or partial backend without memory kinds: no host output
+        return False
 
-    def __init__(self, exported: jax_export.Exported, params: dict[str, Any], device: Any):
+
+class ExportedFunction:
+    """One deserialised function with its parameters resident on the device, jitted once per input shape.
+
+    With ``host_output`` the program writes its outputs to pinned host memory, so reading them into numpy is
+    not a separate device-to-host transfer. For the 30 Hz controller on an H100 the separate read-back took
+    0.25–0.65 ms of a 1.0–1.6 ms step at p50, and writing to pinned host memory instead saved 0.47 ms of it
+    (`experiments/results/gpu_h100_2026-12-22b.md`). If the backend cannot compile
+    it, the first call falls back to device outputs and `host_output_error` says why.
+    """
+
+    def __init__(self, exported: jax_export.Exported, params: dict[str, Any], device: Any, host_output: bool = False):
         self.exported = exported
         self.device = device
         # Resident once: the 30 Hz path moves only its inputs. The committed parameters also pin where jit
         # runs the call: its numpy inputs follow them to this device.
         self.params = jax.device_put(params, device)
         self._call = jax.jit(exported.call)
+        self._host_call = None
+        self.host_output = False  # True once a call has returned its outputs in pinned host memory
+        self.host_output_error: str | None = None
+        if host_output:
+            from jax.sharding import SingleDeviceSharding
+
+            self._host_call = jax.jit(exported.call,
+                                      out_shardings=SingleDeviceSharding(device, memory_kind="pinned_host"))
 
     def __call__(self, *args):
+        if self._host_call is not None:
+            try:
+                out = self._host_call(self.params, *args)
+            except Exception as e:  # noqa: BLE001 — see below
+                if self.host_output:
+                    raise  # it worked before: this is the call's own error, not the memory kind's
+                self._host_call = None
+                self.host_output_error = f"{type(e).__name__}: {e}"[:500]
+            else:
+                self.host_output = True
+                return out
         return self._call(self.params, *args)
 
 
@@ -162,6 +196,11 @@ class Policy:
     def devices(self) -> dict[str, str]:
         """Where each function runs, e.g. {"chunk": "cuda:0", "controller": "cpu:0"}."""
         return {name: f"{fn['batch1'].device.platform}:{fn['batch1'].device.id}" for name, fn in self._functions.items()}
+
+    @property
+    def controller_host_output(self) -> bool:
+        """Whether the batch-1 controller returns its action in pinned host memory (see ExportedFunction)."""
+        return self._functions["controller"]["batch1"].host_output
 
     @property
     def has_symbolic_batch(self) -> bool:
@@ -423,7 +462,8 @@ def load_artifact(directory: str, expected_obs_spec: ObsSpec | None = None, plat
                 raise ArtifactError("deserialize", f"{vinfo['file']} cannot be deserialised by jax "
                                     f"{jax.__version__}: {type(e).__name__}: {e}") from None
             _check_params_match(exported, params, name, vinfo["file"])
-            functions[name][variant] = ExportedFunction(exported, params, devices[name])
+            functions[name][variant] = ExportedFunction(exported, params, devices[name],
+                                                        host_output=name == "controller" and _has_pinned_host(devices[name]))
     return Policy(directory, manifest, schema_info, norm_stats, functions, warnings)
 
 
