@@ -42,6 +42,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from unitac_jax.runtime import LoopConfig, load_artifact, run_control_loop  # noqa: E402
+from unitac_jax.runtime.artifact import ExportedFunction  # noqa: E402
 
 
 class StaticObservationRobot:
@@ -207,15 +208,14 @@ def main(argv=None) -> dict:
     }
     # The program writing its output straight to pinned host memory (XLA's host memory kind), so the read-back
     # is not a separate device-to-host transfer: what Policy.control does on a GPU (controller_host_output).
-    try:
-        from jax.sharding import SingleDeviceSharding
-
-        pinned = jax.jit(ctrl.exported.call, out_shardings=SingleDeviceSharding(ctrl.device, memory_kind="pinned_host"))
-        np.asarray(pinned(ctrl.params, *dev_args))
+    # Built here on any backend (load_artifact turns it on only where the device has pinned host memory).
+    pinned = ExportedFunction(ctrl.exported, ctrl.params, ctrl.device, host_output=True)
+    np.asarray(pinned(*dev_args))
+    if pinned.host_output:
         breakdown["exported_call_device_inputs_pinned_host_output_read_back"] = _percentiles(
-            _time(lambda: np.asarray(pinned(ctrl.params, *dev_args)), args.iters))
-    except Exception as e:  # noqa: BLE001 — a backend without the memory kind: recorded, not fatal
-        breakdown["pinned_host_output_error"] = f"{type(e).__name__}: {e}"[:400]
+            _time(lambda: np.asarray(pinned(*dev_args)), args.iters))
+    else:
+        breakdown["pinned_host_output_error"] = pinned.host_output_error
 
     server = {}
     if args.server:
