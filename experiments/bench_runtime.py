@@ -104,15 +104,15 @@ def build_artifact(args, out_dir: str, robot=None) -> str:
                                        "action_std": [0.02] * 7 + [0.002]}
         export_policy(make_selftest_policy_functions(**kw), out_dir, platforms=("cpu", "cuda"))
     elif args.model:
-        build_model_artifact(args.model, out_dir, args.symbolic_batch)
+        build_model_artifact(args.model, out_dir, args.symbolic_batch, args.flow_steps)
     else:  # the real model, through the same path as `python -m unitac_jax.export`
         from unitac_jax.export import export_from_checkpoint
 
-        export_from_checkpoint(args.checkpoint, out_dir, platforms=("cpu", "cuda"))
+        export_from_checkpoint(args.checkpoint, out_dir, platforms=("cpu", "cuda"), num_flow_steps=args.flow_steps)
     return out_dir
 
 
-def build_model_artifact(spec: str, out_dir: str, symbolic_batch: bool = False) -> str:
+def build_model_artifact(spec: str, out_dir: str, symbolic_batch: bool = False, num_flow_steps: int | None = None) -> str:
     """Export UniTacVLA at size[:variant] with random weights (see the module docstring)."""
     from unitac_jax import config as config_lib
     from unitac_jax.data import episode as episode_lib
@@ -131,7 +131,7 @@ def build_model_artifact(spec: str, out_dir: str, symbolic_batch: bool = False) 
                                                                                       ObsSpec(image_hw=(16, 16)))])])
     config = {"model": config_lib.to_dict(cfg), "train": {"model": {"variant": variant, "size": f"{size}-random"}}}
     t = time.time()
-    pf = make_policy_functions(config, random_params(cfg), norm.to_dict())
+    pf = make_policy_functions(config, random_params(cfg), norm.to_dict(), num_flow_steps=num_flow_steps)
     export_policy(pf, out_dir, platforms=("cpu", "cuda"), symbolic_batch=symbolic_batch)
     print(f"exported {variant}/{size} (random weights) in {time.time() - t:.0f} s to {out_dir}", flush=True)
     return out_dir
@@ -145,6 +145,8 @@ def main(argv=None) -> dict:
     src.add_argument("--checkpoint", help="a training checkpoint: exported first (needs the model-side factory)")
     src.add_argument("--model", help="SIZE[:VARIANT]: UniTacVLA with random weights, exported first")
     ap.add_argument("--symbolic-batch", action="store_true", help="--model: also export the symbolic-batch variant")
+    ap.add_argument("--flow-steps", type=int, default=None,
+                    help="--model / --checkpoint: Euler steps of the action flow in the exported chunk (default: the model's)")
     ap.add_argument("--keep-artifact", default=None, help="build the artefact here (kept) instead of a temp dir")
     ap.add_argument("--iters", type=int, default=300, help="controller steps timed")
     ap.add_argument("--chunk-iters", type=int, default=200, help="chunk calls timed")
@@ -243,6 +245,7 @@ def main(argv=None) -> dict:
         "python": sys.version.split()[0],
         "load_average_1_5_15": load,
         "model_name": policy.model_name,
+        "inference": policy.manifest.get("inference", {}),
         "function_devices": policy.devices,
         "artifact": os.path.abspath(artifact) if args.artifact else "built for this run",
         "obs_spec": {"image_hw": list(policy.obs_spec.image_hw), "tactile_hw": list(policy.obs_spec.tactile_hw)},

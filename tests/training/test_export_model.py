@@ -59,3 +59,25 @@ def test_checkpoint_exports_and_runtime_matches(checkpoint, tmp_path):
     span = hi - lo
     a = np.asarray(rt["actions"])[0]
     assert np.all(a >= lo - 3 * span) and np.all(a <= hi + 3 * span)
+
+
+def test_export_with_fewer_flow_steps_records_them_and_computes_with_them(checkpoint, tmp_path):
+    from unitac_jax.export.exporter import export_from_checkpoint, restore_for_export
+    from unitac_jax.export.model_policy import make_policy_functions
+    from unitac_jax.runtime import load_artifact
+
+    ckpt, cfg, params, norm = checkpoint
+    manifest = export_from_checkpoint(str(ckpt), str(tmp_path / "art2"), platforms=("cpu",), num_flow_steps=2)
+    assert manifest["inference"] == {"num_flow_steps": 2}
+    policy = load_artifact(str(tmp_path / "art2"))
+    assert policy.manifest["inference"] == {"num_flow_steps": 2}
+    restored = restore_for_export(str(ckpt))
+    two, ten = make_policy_functions(*restored, num_flow_steps=2), make_policy_functions(*restored)
+    assert ten.inference == {"num_flow_steps": cfg.num_flow_steps}
+    ex = two.example_inputs(batch=1, seed=4)
+    rt = policy.chunk(ex["obs"], ex["instruction_ids"], ex["rng"])["actions"]
+    run = lambda pf: np.asarray(jax.jit(pf.chunk_fn)(pf.chunk_params, ex["obs"], ex["instruction_ids"], ex["rng"])["actions"])  # noqa: E731
+    np.testing.assert_allclose(np.asarray(rt), run(two), rtol=1e-5, atol=1e-5)
+    assert np.max(np.abs(run(two) - run(ten))) > 1e-4  # the step count reaches the sampler
+    with pytest.raises(ValueError, match="num_flow_steps must be >= 1"):
+        make_policy_functions(*restored, num_flow_steps=0)

@@ -38,3 +38,21 @@ def test_a_run_saved_before_a_field_existed_resumes_and_a_real_change_is_named(t
     # and eval.stage is free to change on a resume (it picks the checkpoint an evaluation reads)
     _saved(cfg.run_dir, cfg)
     Run(config_lib.apply_overrides(cfg, ["--eval.stage=stage1"]), resume=True)
+
+
+def test_eval_flow_steps_is_free_on_resume_and_gets_its_own_results_folder(tmp_path):
+    from unitac_jax.training.stages import eval_marker
+
+    cfg = config_lib.apply_overrides(get_preset("quickstart"), [f"--run_dir={tmp_path / 'run'}"])
+    _saved(cfg.run_dir, cfg)
+    fewer = config_lib.apply_overrides(cfg, ["--eval.num_flow_steps=5", "--eval.stage=stage2"])
+    Run(fewer, resume=True)  # no "different config"
+    assert [eval_marker(c) for c in (cfg, fewer, config_lib.apply_overrides(cfg, ["--eval.num_flow_steps=3"]),
+                                     config_lib.apply_overrides(cfg, ["--eval.stage=stage1"]))] == [
+        "eval", "eval_stage2_flow5", "eval_flow3", "eval_stage1"]
+    # other eval fields still count as a change of the run (they would overwrite eval/ with other numbers)
+    _saved(cfg.run_dir, cfg)
+    with pytest.raises(PipelineError, match=r"different config \(eval.episodes_per_task\)"):
+        Run(config_lib.apply_overrides(cfg, ["--eval.episodes_per_task=3"]), resume=True)
+    with pytest.raises(ValueError, match="eval.num_flow_steps must be >= 1"):
+        config_lib.apply_overrides(cfg, ["--eval.num_flow_steps=0"])

@@ -22,11 +22,15 @@ def main(argv=None) -> int:
     ap.add_argument("--step", type=int, default=None, help="checkpoint step (default: latest)")
     ap.add_argument("--platforms", default="cpu,cuda", help="comma-separated jax platforms to lower for")
     ap.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
+    ap.add_argument("--num-flow-steps", type=int, default=None,
+                    help="Euler steps of the action flow in the chunk function (default: the checkpoint's model config)")
     args = ap.parse_args(argv)
     platforms = tuple(p.strip() for p in args.platforms.split(",") if p.strip())
 
     from unitac_jax.export import export_from_checkpoint, export_policy
 
+    if args.selftest and args.num_flow_steps is not None:
+        ap.error("--num-flow-steps applies to a checkpoint's model, not to the self-test network")
     if args.selftest:
         from unitac_jax.export.selftest_policy import make_selftest_policy_functions
 
@@ -34,10 +38,10 @@ def main(argv=None) -> int:
                                  overwrite=args.overwrite)
     else:
         manifest = export_from_checkpoint(args.checkpoint, args.out, step=args.step, platforms=platforms,
-                                          overwrite=args.overwrite)
+                                          overwrite=args.overwrite, num_flow_steps=args.num_flow_steps)
     summary = {name: {v: info.get("batch", info.get("error")) for v, info in fn["variants"].items()}
                for name, fn in manifest["functions"].items()}
-    print(json.dumps({"out": args.out, "model_name": manifest["model_name"],
+    print(json.dumps({"out": args.out, "model_name": manifest["model_name"], "inference": manifest["inference"],
                       "platforms": manifest["jax_export"]["platforms"], "variants": summary}, indent=1))
     return 0
 

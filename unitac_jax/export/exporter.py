@@ -230,6 +230,7 @@ def export_policy(pf: PolicyFunctions, out_dir: str, platforms: Sequence[str] = 
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "model_name": pf.model_name,
+        "inference": dict(pf.inference),
         "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "exported_by": {
             "unitac_jax": unitac_jax.__version__,
@@ -294,19 +295,21 @@ def schema_dict(pf: PolicyFunctions) -> dict:
 
 
 def export_from_checkpoint(checkpoint_dir: str, out_dir: str, step: int | None = None,
-                           platforms: Sequence[str] = DEFAULT_PLATFORMS, overwrite: bool = False) -> dict:
+                           platforms: Sequence[str] = DEFAULT_PLATFORMS, overwrite: bool = False,
+                           num_flow_steps: int | None = None) -> dict:
     """Checkpoint (unitac_jax.training's Orbax layout) -> artefact, through the model side's factory.
 
     Contract with the model side: ``unitac_jax.export.model_policy.make_policy_functions(config, params,
     norm_stats) -> PolicyFunctions``, where ``config`` is the checkpoint's ``config`` asset (the JSON dict
     training saved), ``params`` its ``params`` item restored as saved (nested dicts of arrays), and
     ``norm_stats`` its ``norm_stats`` asset. The returned functions take and return raw units
-    (see policy_fns.py: normalisation inside, statistics as arrays in the params).
+    (see policy_fns.py: normalisation inside, statistics as arrays in the params). ``num_flow_steps``
+    overrides the model's Euler step count for the action flow (the chunk's latency lever, docs/RUNTIME.md).
     """
     from unitac_jax.export.model_policy import make_policy_functions
 
     config, params, norm_stats = restore_for_export(checkpoint_dir, step)
-    pf = make_policy_functions(config, params, norm_stats)
+    pf = make_policy_functions(config, params, norm_stats, num_flow_steps=num_flow_steps)
     if not isinstance(pf, PolicyFunctions):
         raise TypeError(f"make_policy_functions returned {type(pf).__name__}, expected PolicyFunctions")
     return export_policy(pf, out_dir, platforms=platforms, overwrite=overwrite)

@@ -32,10 +32,15 @@ def model_config_from_asset(config: dict) -> UniTacVLAConfig:
     return config_lib.from_dict(UniTacVLAConfig, model)
 
 
-def make_policy_functions(config: dict, params: Any, norm_stats: dict) -> PolicyFunctions:
+def make_policy_functions(config: dict, params: Any, norm_stats: dict,
+                          num_flow_steps: int | None = None) -> PolicyFunctions:
+    """`num_flow_steps`: Euler steps of the action flow in the chunk function (default: the model config's)."""
     if NORM_MODE != "quantile":
         raise NotImplementedError(f"export assumes quantile normalisation, training uses {NORM_MODE!r}")
     cfg = model_config_from_asset(config)
+    flow_steps = cfg.num_flow_steps if num_flow_steps is None else int(num_flow_steps)
+    if flow_steps < 1:
+        raise ValueError(f"num_flow_steps must be >= 1 (Euler steps of the action flow), got {num_flow_steps}")
     if cfg.tactile_history == "ssm":
         raise NotImplementedError(
             "TacMamba exports need the tactile history as a chunk-function input; the runtime's chunk function "
@@ -60,7 +65,7 @@ def make_policy_functions(config: dict, params: Any, norm_stats: dict) -> Policy
         obs_n = dict(obs, proprio=batches_lib.to_unit(obs["proprio"].astype(jnp.float32), p["proprio"]["q01"], p["proprio"]["q99"]),
                      tactile=obs["tactile"] / p["tactile_scale"])
         instruction = {"ids": instruction_ids, "mask": instruction_ids != cfg.tcot_pad_id}
-        out = inference.infer_chunk(p["model"], cfg, obs_n, instruction, rng, num_steps=cfg.num_flow_steps,
+        out = inference.infer_chunk(p["model"], cfg, obs_n, instruction, rng, num_steps=flow_steps,
                                     extras={"contact": contact_from_tactile(obs["tactile"])})
         actions = out["actions"]
         if cfg.action_space in batches_lib.DELTA_SPACES:  # motion from the joint state now → absolute-normalised targets
@@ -88,5 +93,6 @@ def make_policy_functions(config: dict, params: Any, norm_stats: dict) -> Policy
         controller_params=controller_params, norm_stats=norm_stats, obs_spec=obs_spec,
         action_horizon=cfg.backbone.action_horizon, tactile_horizon=cfg.backbone.tactile_horizon,
         instruction_len=cfg.instruction_len, latent_dim=cfg.vmae.latent_dim,
+        inference={"num_flow_steps": flow_steps},
         model_name=f"unitac_jax/{train.get('model', {}).get('variant', 'unitac')}/{train.get('model', {}).get('size', '?')}",
     )

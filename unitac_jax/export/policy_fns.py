@@ -48,6 +48,9 @@ class PolicyFunctions:
     instruction_len: int
     latent_dim: int = LATENT_DIM
     model_name: str = "unknown"  # written to the manifest so a benchmark says what it timed
+    # how the functions compute where a choice was made at export (e.g. {"num_flow_steps": 10}): the manifest's
+    # "inference" section, so a latency or a success rate can be traced to it
+    inference: dict = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
         for name in ("action_horizon", "tactile_horizon", "instruction_len", "latent_dim"):

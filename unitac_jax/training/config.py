@@ -114,6 +114,8 @@ class EvalConfig:
     episodes_per_task: int = 16
     conditions: tuple[str, ...] = ("clean", "default")  # perturbation profiles
     seed: int = 1000  # evaluation seeds are disjoint from training seeds
+    # Euler steps of the action flow per chunk; another count evaluates into eval[_<stage>]_flow<n>/ (a resume may
+    # change it, like stage: fewer steps is the chunk's latency lever, docs/RUNTIME.md)
     num_flow_steps: int = 10
     trace_episodes: int = 4  # per condition: step-by-step progress traces (eval/trace_<task>.{npz,png}); 0 = off
     # Which checkpoint to evaluate: "final" (stage 2's where the variant has a controller and stage 2 ran,
@@ -125,6 +127,8 @@ class EvalConfig:
     def __post_init__(self):
         if self.stage not in EVAL_STAGES:
             raise ValueError(f"eval.stage must be one of {list(EVAL_STAGES)}, got {self.stage!r}")
+        if self.num_flow_steps < 1:
+            raise ValueError(f"eval.num_flow_steps must be >= 1 (Euler steps of the action flow), got {self.num_flow_steps}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -56,6 +56,9 @@ def write_json(path: str, obj: Any) -> None:
     os.replace(tmp, path)
 
 
+_FREE_ON_RESUME = ("stages", "progress", "eval.stage", "eval.num_flow_steps")
+
+
 class Run:
     """Paths, the resolved config and the stage markers of one run directory."""
 
@@ -69,9 +72,10 @@ class Run:
             with open(cfg_path) as f:
                 old = json.load(f)
             fo, fn = _flat(_with_defaults(old)), _flat(json.loads(json.dumps(new, default=str)))
-            # eval.stage only picks which checkpoint an evaluation reads (and its own results folder)
+            # eval.stage and eval.num_flow_steps only pick which checkpoint an evaluation reads and how many
+            # Euler steps it samples with; each combination has its own results folder (stages.eval_marker)
             diff = sorted(k for k in set(fo) | set(fn)
-                          if fo.get(k) != fn.get(k) and k not in ("stages", "progress", "eval.stage"))
+                          if fo.get(k) != fn.get(k) and k not in _FREE_ON_RESUME)
             if diff and not allow_config_change:
                 raise PipelineError(
                     f"{cfg_path}: resuming with a different config ({', '.join(diff[:6])}); rerun with the same "

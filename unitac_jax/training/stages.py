@@ -612,9 +612,15 @@ def final_params(ctx: StageContext, mcfg):
 
 
 def eval_marker(cfg) -> str:
-    """The stages/ marker and results folder of an evaluation: "eval" for the final checkpoint, else
-    "eval_<stage>", so evaluating another checkpoint of a finished run neither skips nor overwrites it."""
-    return "eval" if cfg.eval.stage == "final" else f"eval_{cfg.eval.stage}"
+    """The stages/ marker and results folder of an evaluation: "eval" for the final checkpoint at the default
+    flow step count, else "eval[_<stage>][_flow<n>]" (e.g. eval_stage1, eval_flow5, eval_stage2_flow3), so
+    evaluating another checkpoint or another step count of a finished run neither skips nor overwrites it."""
+    from unitac_jax.training.config import EvalConfig
+
+    name = "eval" if cfg.eval.stage == "final" else f"eval_{cfg.eval.stage}"
+    if cfg.eval.num_flow_steps != EvalConfig.num_flow_steps:
+        name += f"_flow{cfg.eval.num_flow_steps}"
+    return name
 
 
 def eval_params(ctx: StageContext, mcfg):

@@ -3,7 +3,8 @@
 # JOBS (comma-separated, in order) picks the jobs; default order: the sim-small touch study first (issue 5 acceptance, stopped after STUDY_TIMEOUT s; run again on
 # the same warm machine and it resumes), then bench_train small, bench_synth, bench_train paper (batch 8: the paper's per-GPU batch; 32 needs ~337 GiB), bench_sim at 12 iterations, pi05 runtime;
 # scaling1 (issue 7's bench_scaling.py on the one GPU, mesh of size one), probe (compile-only memory of the stage-1 step at PROBE_SIZE, default paper, PROBE_VARIANTS at PROBE_BATCH, default 8, PROBE_MODE grad|train), models_pi05 (bench_models pi05 latency) and graphs (latency at GRAPHS_SIZE, default small, with XLA's default command
-# buffers vs CUDA graphs for every op kind incl. while loops, and with the layer scan unrolled) run only when named.
+# buffers vs CUDA graphs for every op kind incl. while loops, and with the layer scan unrolled), profile_pi05 (experiments/profile_chunk.py: where the pi05 chunk's
+# time goes, device-side) and pi05_gpu (the pi05 job's first run alone) run only when named.
 set -u
 cd /tmp/gpu/repo
 export PYTHONPATH=/tmp/site:/tmp/gpu/repo PYTHONUNBUFFERED=1
@@ -30,6 +31,9 @@ job() {
       step bench_runtime_pi05_ctrl_cpu python3 experiments/bench_runtime.py --artifact /tmp/gpu/art_pi05 --controller-platform cpu --iters 200 --chunk-iters 30 --loop-seconds 5 --out $R/bench_runtime_pi05_ctrl_cpu_$CARD.json
       # and on the GPU with CUDA graphs for every op kind (XLA's default captures fusions and cuBLAS calls only)
       XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1" step bench_runtime_pi05_graphs python3 experiments/bench_runtime.py --artifact /tmp/gpu/art_pi05 --iters 200 --chunk-iters 30 --loop-seconds 5 --out $R/bench_runtime_pi05_graphs_$CARD.json ;;
+    profile_pi05) step profile_chunk_pi05 python3 experiments/profile_chunk.py --size pi05 --iters ${PROFILE_ITERS:-30} --profile-calls 3 --steps ${PROFILE_STEPS:-10,5} ${PROFILE_ARGS:-} --out $R/profile_chunk_pi05_$CARD.json ;;
+    pi05_gpu) for n in ${PI05_FLOWS:-10}; do  # the pi05 job's first run alone, at each action-flow step count
+        step bench_runtime_pi05_flow$n python3 experiments/bench_runtime.py --model pi05 --flow-steps $n --iters 300 --chunk-iters 30 --loop-seconds 5 --keep-artifact /tmp/gpu/art_pi05_flow$n --out $R/bench_runtime_pi05_flow${n}_$CARD.json; done ;;
     *) echo "unknown job $1" ;;
   esac
 }

@@ -1,0 +1,229 @@
+"""Where the batch-1 chunk's time goes on a GPU: a device-side profile of the 2 Hz chunk function's parts.
+
+    python experiments/profile_chunk.py --size pi05 --out experiments/results/profile_chunk_pi05_h100.json
+
+For each function (random weights, `inference_params`, inputs on the device) it reports the wall time per
+call (p50 / p99 over --iters blocking calls) and, from a `jax.profiler` trace of --profile-calls calls read
+back with `jax.profiler.ProfileData`:
+- kernels per call and the GPU's busy time per call (the union of kernel intervals on every stream), so
+  `idle = wall - busy` is time the GPU waited for the host (launch-bound) rather than computed;
+- the largest kernels by total time, and the time per model scope (the Flax module path of the XLA op
+  that launched each kernel, where the trace has it).
+
+Functions: `encode_context` (the prefix pass: cameras, text, state, tactile, queries through the VLM
+expert, keys/values cached), `denoise_<n>` (n Euler steps of the action expert against that cache) and
+`chunk_<n>` (what the runtime's exported chunk function computes: actions + the controller's future
+latents, n flow steps), each also with the layer scan unrolled (`_lu`). This script changes nothing; it
+says what to change.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from unitac_jax._xla import configure_cpu_flags  # noqa: E402
+
+configure_cpu_flags()
+
+import argparse  # noqa: E402
+import collections  # noqa: E402
+import dataclasses  # noqa: E402
+import glob  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import re  # noqa: E402
+import shutil  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from unitac_jax.models import inference as inf  # noqa: E402
+from unitac_jax.models.unitac import UniTacVLA, dummy_batch, random_params  # noqa: E402
+from unitac_jax.models.variants import make_variant  # noqa: E402
+
+_NON_KERNEL_LINES = ("XLA Modules", "XLA Ops", "Steps", "XLA TraceMe", "Framework", "Source code")
+
+
+def _percentiles(times_s) -> dict:
+    a = np.asarray(times_s) * 1e3
+    return {"n": int(a.size), "p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
+            "mean_ms": float(a.mean())}
+
+
+def _union_ns(intervals) -> float:
+    total, end = 0.0, -np.inf
+    for s, e in sorted(intervals):
+        if s > end:
+            total += e - s
+            end = e
+        elif e > end:
+            total += e - end
+            end = e
+    return total
+
+
+def _scope(stats: dict) -> str | None:
+    """The model path of the op that launched a kernel: jax's name stack, jit(...) frames and the op dropped."""
+    for key in ("tf_op", "long_name", "name_scope", "hlo_op_path"):
+        val = stats.get(key)
+        if isinstance(val, str) and "/" in val:
+            parts = [p for p in val.split("/") if p and not p.startswith(("jit(", "pjit(", "while", "body", "cond",
+                                                                            "checkpoint", "remat", "scan"))]
+            parts = [re.sub(r"\[.*\]$", "", p) for p in parts]
+            return "/".join(parts[:-1][:5]) or parts[-1]
+    return None
+
+
+def summarise_trace(xplane_path: str, calls: int, top: int = 25) -> dict:
+    from jax.profiler import ProfileData
+
+    data = ProfileData.from_file(xplane_path)
+    gpu_planes = [p for p in data.planes if p.name.startswith("/device:GPU")]
+    if not gpu_planes:
+        return {"error": f"no /device:GPU plane in the trace (planes: {[p.name for p in data.planes]})"}
+    plane = gpu_planes[0]
+    lines = {line.name: list(line.events) for line in plane.lines}
+    kernels, by_name, by_scope, stat_keys = [], collections.Counter(), collections.Counter(), set()
+    counts = collections.Counter()
+    ops_scope = {}
+    for ev in lines.get("XLA Ops", []):
+        st = dict(ev.stats)
+        ops_scope.setdefault(ev.name, _scope(st))
+    for name, events in lines.items():
+        if name.startswith(_NON_KERNEL_LINES):
+            continue
+        for ev in events:
+            st = dict(ev.stats)
+            stat_keys.update(st)
+            kernels.append((ev.start_ns, ev.start_ns + ev.duration_ns))
+            by_name[ev.name] += ev.duration_ns
+            counts[ev.name] += 1
+            hlo = st.get("hlo_op")
+            scope = _scope(st) or (ops_scope.get(hlo) if isinstance(hlo, str) else None) or "(unknown)"
+            by_scope[scope] += ev.duration_ns
+    busy = _union_ns(kernels)
+    summed = sum(e - s for s, e in kernels)
+    return {
+        "lines": {k: len(v) for k, v in lines.items()},
+        "kernel_stat_keys": sorted(stat_keys),
+        "kernels_per_call": len(kernels) / calls,
+        "busy_ms_per_call": busy / calls / 1e6,
+        "summed_kernel_ms_per_call": summed / calls / 1e6,
+        "span_ms_per_call": (max(e for _, e in kernels) - min(s for s, _ in kernels)) / calls / 1e6 if kernels else 0.0,
+        "top_kernels": [{"name": n[:160], "ms_per_call": t / calls / 1e6, "count_per_call": counts[n] / calls}
+                        for n, t in by_name.most_common(top)],
+        "by_scope_ms_per_call": {s: t / calls / 1e6 for s, t in by_scope.most_common(top)},
+    }
+
+
+def profile(fn, calls: int, keep_dir: str | None, tag: str) -> dict:
+    jax.block_until_ready(fn())
+    d = tempfile.mkdtemp(prefix=f"prof_{tag}_")
+    jax.profiler.start_trace(d)
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        jax.block_until_ready(fn())
+    wall = (time.perf_counter() - t0) / calls
+    jax.profiler.stop_trace()
+    paths = glob.glob(os.path.join(d, "**", "*.xplane.pb"), recursive=True)
+    if not paths:
+        return {"error": f"no xplane.pb written under {d}"}
+    out = summarise_trace(paths[0], calls)
+    out["wall_ms_per_call_while_profiling"] = wall * 1e3
+    if keep_dir:
+        os.makedirs(keep_dir, exist_ok=True)
+        shutil.copy(paths[0], os.path.join(keep_dir, f"{tag}.xplane.pb"))
+    shutil.rmtree(d, ignore_errors=True)
+    return out
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--size", default="pi05")
+    ap.add_argument("--variant", default="unitac")
+    ap.add_argument("--iters", type=int, default=30)
+    ap.add_argument("--profile-calls", type=int, default=3)
+    ap.add_argument("--steps", default="10,5", help="flow step counts to time")
+    ap.add_argument("--only", default=None, help="regex: profile only the functions whose name matches")
+    ap.add_argument("--keep-traces", default=None, help="copy each xplane.pb here")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+
+    cfg = make_variant(args.variant, args.size)
+    b = cfg.backbone
+    cfg_lu = dataclasses.replace(cfg, backbone=dataclasses.replace(b, layer_unroll=b.vlm.depth))
+    t0 = time.perf_counter()
+    params = jax.block_until_ready(inf.inference_params(random_params(cfg), cfg))
+    init_s = time.perf_counter() - t0
+    one = dummy_batch(cfg, 1)
+    ks = jax.random.split(jax.random.key(1), 4)
+    obs = dict(one["obs"], images=jax.random.randint(ks[3], one["obs"]["images"].shape, 0, 256, jnp.int32).astype(jnp.uint8),
+               tactile=jax.random.normal(ks[0], one["obs"]["tactile"].shape),
+               proprio=jax.random.uniform(ks[1], one["obs"]["proprio"].shape, minval=-1.0, maxval=1.0))
+    obs, ins = jax.device_put((obs, one["instruction"]))
+    key = jax.random.key(0)
+    noise = jax.device_put(jax.random.normal(ks[2], (1, b.action_horizon, b.action_dim)))
+    steps = [int(s) for s in args.steps.split(",")]
+
+    fns = {}
+    for tag, c in (("", cfg), ("_lu", cfg_lu)):
+        model = UniTacVLA(c)
+        encode = jax.jit(lambda p, o, i, model=model: model.apply(p, {"obs": o, "instruction": i}, True,
+                                                                  method=UniTacVLA.encode_context))
+        ctx = jax.block_until_ready(encode(params, obs, ins))
+        denoise = jax.jit(inf._sample_from_context, static_argnames=("cfg", "num_steps", "unroll"))
+        fns[f"encode_context{tag}"] = lambda encode=encode: encode(params, obs, ins)
+        for n in [1] + steps:
+            fns[f"denoise_{n}{tag}"] = lambda n=n, c=c, ctx=ctx, denoise=denoise: denoise(params, c, ctx, noise, n)
+        for n in steps:
+            chunk = jax.jit(lambda p, o, i, k, n=n, c=c: {
+                name: inf.infer_chunk(p, c, o, i, k, n)[name] for name in ("actions", "future_latents")})
+            fns[f"chunk_{n}{tag}"] = lambda chunk=chunk: chunk(params, obs, ins, key)
+    if args.only:
+        fns = {k: v for k, v in fns.items() if re.search(args.only, k)}
+
+    dev = jax.devices()[0]
+    results = {}
+    for name, fn in fns.items():
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        first = time.perf_counter() - t0
+        for _ in range(3):
+            jax.block_until_ready(fn())
+        times = []
+        for _ in range(args.iters):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn())
+            times.append(time.perf_counter() - t0)
+        r = {"first_call_s": first, **_percentiles(times)}
+        if dev.platform == "gpu":
+            try:
+                r["profile"] = profile(fn, args.profile_calls, args.keep_traces, name)
+            except Exception as e:  # a profiler failure must not lose the timings
+                r["profile"] = {"error": f"{type(e).__name__}: {e}"}
+        results[name] = r
+        p = r.get("profile", {})
+        print(f"{name:22s} p50 {r['p50_ms']:8.3f} p99 {r['p99_ms']:8.3f} ms | kernels/call {p.get('kernels_per_call', 0):7.0f}"
+              f" busy {p.get('busy_ms_per_call', 0):7.3f} ms (first call {first:.1f} s)", flush=True)
+        for k in p.get("top_kernels", [])[:8]:
+            print(f"      {k['ms_per_call']:7.3f} ms  x{k['count_per_call']:5.0f}  {k['name'][:100]}", flush=True)
+        for s, t in list(p.get("by_scope_ms_per_call", {}).items())[:8]:
+            print(f"      scope {t:7.3f} ms  {s}", flush=True)
+    out = {"device": {"platform": dev.platform, "kind": dev.device_kind}, "size": args.size, "variant": args.variant,
+           "dtype": cfg.dtype, "jax": jax.__version__, "python": platform.python_version(),
+           "xla_flags": os.environ.get("XLA_FLAGS", ""), "init_s": init_s, "results": results}
+    if args.out:
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out, "w") as f:
+            json.dump(out, f, indent=1)
+    return out
+
+
+if __name__ == "__main__":
+    main()
