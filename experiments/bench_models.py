@@ -209,7 +209,11 @@ def bench_latency(size: str, args) -> dict:
         fns["infer_chunk"] = (lambda: inf.infer_chunk(fast, cfg, obs, ins, key), itc)
         # What the runtime's exported chunk function computes: the actions and the controller's future latents.
         # XLA drops the T-CoT decode and the fine DiT's sampling, whose outputs nothing reads (inspection only).
-        control = jax.jit(lambda p, o, i, k: {n: inf.infer_chunk(p, cfg, o, i, k)[n] for n in ("actions", "future_latents")})
+        def _control(p, o, i, k):
+            out = inf.infer_chunk(p, cfg, o, i, k)  # once: a comprehension calling it per key traced it twice
+            return {n: out[n] for n in ("actions", "future_latents")}
+
+        control = jax.jit(_control)
         fns["infer_chunk_control"] = (lambda: control(fast, obs, ins, key), itc)
     if cfg.use_tcot:  # the greedy T-CoT decode alone: fixed-length scan vs the while_loop that stops at <eos>
         from unitac_jax.models.layers import resolve_dtype

@@ -13,8 +13,9 @@ back with `jax.profiler.ProfileData`:
 Functions: `encode_context` (the prefix pass: cameras, text, state, tactile, queries through the VLM
 expert, keys/values cached), `denoise_<n>` (n Euler steps of the action expert against that cache) and
 `chunk_<n>` (what the runtime's exported chunk function computes: actions + the controller's future
-latents, n flow steps), each also with the layer scan unrolled (`_lu`). This script changes nothing; it
-says what to change.
+latents, n flow steps), each also with the layer scan unrolled (`_lu`) and with one parameter set per layer
+(`_pl`, `inference.per_layer_inference`: what the exporter uses). It also checks that `_pl` computes the
+stacked model's chunk (max |difference| of the actions, bf16 at pi05).
 """
 
 from __future__ import annotations
@@ -90,6 +91,7 @@ def summarise_trace(xplane_path: str, calls: int, top: int = 25) -> dict:
     plane = gpu_planes[0]
     lines = {line.name: list(line.events) for line in plane.lines}
     kernels, by_name, by_scope, stat_keys = [], collections.Counter(), collections.Counter(), set()
+    by_op, samples = collections.Counter(), []
     counts = collections.Counter()
     ops_scope = {}
     for ev in lines.get("XLA Ops", []):
@@ -107,6 +109,9 @@ def summarise_trace(xplane_path: str, calls: int, top: int = 25) -> dict:
             hlo = st.get("hlo_op")
             scope = _scope(st) or (ops_scope.get(hlo) if isinstance(hlo, str) else None) or "(unknown)"
             by_scope[scope] += ev.duration_ns
+            by_op[f"{ev.name[:60]} <- {str(hlo)[:60]} | {str(st.get('tf_op'))[:160]}"] += ev.duration_ns
+            if len(samples) < 4:
+                samples.append({k: str(v)[:300] for k, v in st.items()})
     busy = _union_ns(kernels)
     summed = sum(e - s for s, e in kernels)
     return {
@@ -119,6 +124,8 @@ def summarise_trace(xplane_path: str, calls: int, top: int = 25) -> dict:
         "top_kernels": [{"name": n[:160], "ms_per_call": t / calls / 1e6, "count_per_call": counts[n] / calls}
                         for n, t in by_name.most_common(top)],
         "by_scope_ms_per_call": {s: t / calls / 1e6 for s, t in by_scope.most_common(top)},
+        "top_kernel_hlo_ops": {s: t / calls / 1e6 for s, t in by_op.most_common(2 * top)},
+        "sample_kernel_stats": samples,
     }
 
 
@@ -171,22 +178,35 @@ def main(argv=None) -> dict:
     noise = jax.device_put(jax.random.normal(ks[2], (1, b.action_horizon, b.action_dim)))
     steps = [int(s) for s in args.steps.split(",")]
 
+    params_pl, cfg_pl = inf.per_layer_inference(params, cfg)
     fns = {}
-    for tag, c in (("", cfg), ("_lu", cfg_lu)):
+    for tag, c, p in (("", cfg, params), ("_lu", cfg_lu, params), ("_pl", cfg_pl, params_pl)):
         model = UniTacVLA(c)
         encode = jax.jit(lambda p, o, i, model=model: model.apply(p, {"obs": o, "instruction": i}, True,
                                                                   method=UniTacVLA.encode_context))
-        ctx = jax.block_until_ready(encode(params, obs, ins))
+        ctx = jax.block_until_ready(encode(p, obs, ins))
         denoise = jax.jit(inf._sample_from_context, static_argnames=("cfg", "num_steps", "unroll"))
-        fns[f"encode_context{tag}"] = lambda encode=encode: encode(params, obs, ins)
+        fns[f"encode_context{tag}"] = lambda encode=encode, p=p: encode(p, obs, ins)
         for n in [1] + steps:
-            fns[f"denoise_{n}{tag}"] = lambda n=n, c=c, ctx=ctx, denoise=denoise: denoise(params, c, ctx, noise, n)
+            fns[f"denoise_{n}{tag}"] = lambda n=n, c=c, ctx=ctx, denoise=denoise, p=p: denoise(p, c, ctx, noise, n)
         for n in steps:
-            chunk = jax.jit(lambda p, o, i, k, n=n, c=c: {
-                name: inf.infer_chunk(p, c, o, i, k, n)[name] for name in ("actions", "future_latents")})
-            fns[f"chunk_{n}{tag}"] = lambda chunk=chunk: chunk(params, obs, ins, key)
+            def chunk_fn(p, o, i, k, n=n, c=c):
+                out = inf.infer_chunk(p, c, o, i, k, n)
+                return {name: out[name] for name in ("actions", "future_latents")}
+
+            chunk = jax.jit(chunk_fn)
+            fns[f"chunk_{n}{tag}"] = lambda chunk=chunk, p=p: chunk(p, obs, ins, key)
     if args.only:
         fns = {k: v for k, v in fns.items() if re.search(args.only, k)}
+    # the per-layer layout must compute the stacked model's chunk (bf16 at pi05: rounding-level differences)
+    check = {}
+    for n in steps:
+        if f"chunk_{n}" in fns and f"chunk_{n}_pl" in fns:
+            a, b = fns[f"chunk_{n}"](), fns[f"chunk_{n}_pl"]()
+            check[f"chunk_{n}"] = {k: float(jnp.max(jnp.abs(a[k].astype(jnp.float32) - b[k].astype(jnp.float32))))
+                                   for k in a}
+            check[f"chunk_{n}"]["actions_max_abs"] = float(jnp.max(jnp.abs(a["actions"])))
+    print("per-layer vs stacked:", check, flush=True)
 
     dev = jax.devices()[0]
     results = {}
@@ -217,7 +237,8 @@ def main(argv=None) -> dict:
             print(f"      scope {t:7.3f} ms  {s}", flush=True)
     out = {"device": {"platform": dev.platform, "kind": dev.device_kind}, "size": args.size, "variant": args.variant,
            "dtype": cfg.dtype, "jax": jax.__version__, "python": platform.python_version(),
-           "xla_flags": os.environ.get("XLA_FLAGS", ""), "init_s": init_s, "results": results}
+           "xla_flags": os.environ.get("XLA_FLAGS", ""), "init_s": init_s, "per_layer_vs_stacked_max_abs_diff": check,
+           "results": results}
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
         with open(args.out, "w") as f:

@@ -16,7 +16,7 @@ import pytest
 from unitac_jax.models import inference as inf
 from unitac_jax.models.controller import CONTROLLER_PRESETS, MixedController
 from unitac_jax.models.qwen3 import QWEN3_PRESETS, Qwen3, generate
-from unitac_jax.models.unitac import dummy_batch, init_params, random_params
+from unitac_jax.models.unitac import UniTacVLA, dummy_batch, init_params, random_params
 from unitac_jax.models.variants import make_variant, with_dtype
 from unitac_jax.models.vmae import VMAE_PRESETS, VMAEEncoder, synthetic_tactile_fields
 
@@ -233,7 +233,10 @@ def test_exported_policy_functions_store_bf16_weights_and_match_fp32(tiny_params
     ex = pf.example_inputs(batch=1, seed=0)
     chunk = jax.jit(pf.chunk_fn)
     out = chunk(pf.chunk_params, ex["obs"], ex["instruction_ids"], ex["rng"])
-    ref = chunk({**pf.chunk_params, "model": tiny_params}, ex["obs"], ex["instruction_ids"], ex["rng"])
+    # the chunk's transformer is exported with one parameter set per layer (inference.per_layer_inference)
+    assert "layers_0" in pf.chunk_params["model"]["params"]["backbone"]["transformer"]
+    fp32_per_layer, _ = inf.per_layer_inference(tiny_params, cfg)
+    ref = chunk({**pf.chunk_params, "model": fp32_per_layer}, ex["obs"], ex["instruction_ids"], ex["rng"])
     for k in out:
         np.testing.assert_array_equal(np.asarray(out[k]), np.asarray(ref[k]), err_msg=k)
     ctrl = jax.jit(pf.controller_fn)
@@ -241,3 +244,35 @@ def test_exported_policy_functions_store_bf16_weights_and_match_fp32(tiny_params
     fp32_ctrl = {k: tiny_params["params"][k] for k in ("tactile_encoder", "controller")}
     np.testing.assert_array_equal(np.asarray(ctrl(pf.controller_params, *args)),
                                   np.asarray(ctrl({**pf.controller_params, "model": {"params": fp32_ctrl}}, *args)))
+
+
+def test_per_layer_parameters_compute_the_stacked_models_chunk(tiny_params):
+    """inference.per_layer_inference splits the layer-stacked transformer weights into one set per layer (no
+    per-call slice copies on a GPU): its config's own parameter tree, and the same chunk and controller step."""
+    from unitac_jax.models.unitac import abstract_params
+
+    per_layer, cfg_pl = inf.per_layer_inference(tiny_params, CFG)
+    assert cfg_pl.backbone.per_layer_params and not CFG.backbone.per_layer_params
+    assert jax.tree.structure(abstract_params(cfg_pl)) == jax.tree.structure(per_layer)
+    tr = per_layer["params"]["backbone"]["transformer"]
+    assert "layers" not in tr and sorted(k for k in tr if k.startswith("layers_")) == [
+        f"layers_{i}" for i in range(CFG.backbone.vlm.depth)]
+    assert inf.per_layer_inference(per_layer, cfg_pl)[0] is per_layer  # idempotent
+    one = dummy_batch(CFG, 2)
+    ks = jax.random.split(jax.random.key(5), 3)
+    obs = dict(one["obs"], tactile=jax.random.normal(ks[0], one["obs"]["tactile"].shape),
+               proprio=jax.random.uniform(ks[1], one["obs"]["proprio"].shape, minval=-1, maxval=1),
+               images=jax.random.randint(ks[2], one["obs"]["images"].shape, 0, 256).astype(jnp.uint8))
+    key = jax.random.key(7)
+    a = inf.infer_chunk(tiny_params, CFG, obs, one["instruction"], key)
+    b = inf.infer_chunk(per_layer, cfg_pl, obs, one["instruction"], key)
+    assert float(jnp.max(jnp.abs(a["actions"]))) > 0.1
+    for k in a:
+        np.testing.assert_allclose(np.asarray(b[k], np.float32), np.asarray(a[k], np.float32), atol=2e-5, err_msg=k)
+    # a stacked cache handed to the per-layer transformer is refused by name
+    model = UniTacVLA(cfg_pl)
+    ctx = UniTacVLA(CFG).apply(tiny_params, {"obs": obs, "instruction": one["instruction"]}, True,
+                               method=UniTacVLA.encode_context)
+    x = jnp.zeros((2, CFG.backbone.action_horizon, CFG.backbone.action_dim))
+    with pytest.raises(ValueError, match="kv_cache must be"):
+        model.apply(per_layer, ctx["kv_cache"], ctx["context_mask"], x, jnp.ones((2,)), method=UniTacVLA.action_velocity)

@@ -52,9 +52,12 @@ def make_policy_functions(config: dict, params: Any, norm_stats: dict,
     # half the bytes in the artefact and per call, no cast kernels; see inference.inference_params).
     model_params = inference.inference_params(params, cfg)
     inner = model_params["params"]
+    # The chunk's transformer with one parameter set per layer: no per-call slicing of the layer-stacked
+    # weights, which XLA:GPU copies before every matmul (inference.per_layer_inference; same outputs).
+    chunk_model_params, chunk_cfg = inference.per_layer_inference(model_params, cfg)
     ctrl_modules = {k: inner[k] for k in ("tactile_encoder", "controller") if k in inner}
     scale = jnp.asarray(tactile_scale(norm))
-    chunk_params = {"model": model_params, "proprio": prop, "action": act, "tactile_scale": scale}
+    chunk_params = {"model": chunk_model_params, "proprio": prop, "action": act, "tactile_scale": scale}
     if cfg.action_space in batches_lib.DELTA_SPACES:
         chunk_params["action_delta"] = batches_lib.delta_stats_arrays(norm, cfg.action_space, cfg.backbone.action_horizon)
     controller_params = {"model": {"params": ctrl_modules}, "action": act, "tactile_scale": scale}
@@ -65,14 +68,14 @@ def make_policy_functions(config: dict, params: Any, norm_stats: dict,
         obs_n = dict(obs, proprio=batches_lib.to_unit(obs["proprio"].astype(jnp.float32), p["proprio"]["q01"], p["proprio"]["q99"]),
                      tactile=obs["tactile"] / p["tactile_scale"])
         instruction = {"ids": instruction_ids, "mask": instruction_ids != cfg.tcot_pad_id}
-        out = inference.infer_chunk(p["model"], cfg, obs_n, instruction, rng, num_steps=flow_steps,
+        out = inference.infer_chunk(p["model"], chunk_cfg, obs_n, instruction, rng, num_steps=flow_steps,
                                     extras={"contact": contact_from_tactile(obs["tactile"])})
         actions = out["actions"]
         if cfg.action_space in batches_lib.DELTA_SPACES:  # motion from the joint state now → absolute-normalised targets
             actions = batches_lib.delta_to_absolute_unit(actions, obs["proprio"].astype(jnp.float32),
                                                          p["action_delta"], p["action"])
         if cfg.bridge is not None:  # VLA-Touch refines the whole chunk once per cycle
-            actions = inference.refine_chunk(p["model"], cfg, actions, obs_n["tactile"])
+            actions = inference.refine_chunk(p["model"], chunk_cfg, actions, obs_n["tactile"])
         return {"actions": batches_lib.from_unit(actions, p["action"]["q01"], p["action"]["q99"]),
                 "future_latents": out["future_latents"].astype(jnp.float32)}
 

@@ -60,6 +60,10 @@ class BackboneConfig:
     # Unroll of the scan over transformer layers (1: a loop; depth: straight-line code). The parameter tree
     # is the same either way; at batch-1 inference a loop's per-layer overhead can dominate (bench_models).
     layer_unroll: int = 1
+    # Inference layout of the transformer's parameters: one set per layer instead of arrays stacked over
+    # layers (see gemma.MultiExpertTransformer.per_layer; `inference.per_layer_inference` converts a stacked
+    # model's params and config). Training and checkpoints keep the stacked layout.
+    per_layer_params: bool = False
 
     def __post_init__(self):
         check_compatible([self.vlm, self.action_expert])
@@ -101,7 +105,8 @@ class Backbone(nn.Module):
                 "tactile_queries", nn.initializers.normal(0.02), (c.num_queries, c.vlm.width), jnp.float32
             )
         self.transformer = MultiExpertTransformer(
-            (c.vlm, c.action_expert), adaptive=(False, True), dtype=dtype, remat=c.remat, unroll=c.layer_unroll
+            (c.vlm, c.action_expert), adaptive=(False, True), dtype=dtype, remat=c.remat, unroll=c.layer_unroll,
+            per_layer=c.per_layer_params,
         )
         self.action_in_proj = nn.Dense(c.action_expert.width, dtype=dtype)
         self.time_mlp_in = nn.Dense(c.action_expert.width, dtype=jnp.float32)

@@ -228,6 +228,12 @@ class MultiExpertTransformer(nn.Module):
     dtype: Any = jnp.float32
     remat: bool = False  # rematerialise each block in the backward pass (saves activation memory at pi05 size)
     unroll: int = 1  # scan unroll over layers (same parameters; see BackboneConfig.layer_unroll)
+    # Inference layout: one parameter set per layer ("layers_0", "layers_1", ...) instead of arrays stacked
+    # over layers ("layers", what training and checkpoints use; `unstack_layer_params` converts). A stacked
+    # array is sliced per layer at every call, and XLA:GPU copies each slice before its matmul: at batch 1
+    # those copies were a quarter of an action-expert step (experiments/profile_chunk.py). kv_cache is then
+    # a pair of per-layer tuples, (k_0..k_{depth-1}), (v_0..), not stacked arrays.
+    per_layer: bool = False
 
     @nn.compact
     def __call__(self, xs, positions, attn_mask, adarms_cond=None, kv_cache=None, adarms_mod=None):
@@ -245,6 +251,9 @@ class MultiExpertTransformer(nn.Module):
         block = Block
         if self.remat:
             block = nn.remat(Block, prevent_cse=False, policy=jax.checkpoint_policies.nothing_saveable)
+        if self.per_layer:
+            xs, kv_cache = self._per_layer(block, xs, kv_cache, positions, attn_mask, adarms_cond, layer_mod)
+            return self._final_norms(xs, adarms_cond, adarms_mod), kv_cache
         layers = nn.scan(
             block,
             variable_axes={"params": 0},
@@ -254,6 +263,24 @@ class MultiExpertTransformer(nn.Module):
             unroll=min(self.unroll, self.configs[0].depth),
         )(self.configs, tuple(self.adaptive), self.dtype, name="layers")
         xs, kv_cache = layers(xs, kv_cache, positions, attn_mask, adarms_cond, layer_mod)
+        return self._final_norms(xs, adarms_cond, adarms_mod), kv_cache
+
+    def _per_layer(self, block, xs, kv_cache, positions, attn_mask, adarms_cond, layer_mod):
+        depth = self.configs[0].depth
+        if kv_cache is not None and not (isinstance(kv_cache[0], (tuple, list)) and len(kv_cache[0]) == depth):
+            raise ValueError("per-layer transformer: kv_cache must be (k per layer, v per layer) as this layout's "
+                             "encode_context returns it, not stacked arrays")
+        ks, vs = [], []
+        for i in range(depth):
+            cache_i = None if kv_cache is None else (kv_cache[0][i], kv_cache[1][i])
+            mod_i = [None if m is None else {"attn": m["attn"][i], "ffw": m["ffw"][i]} for m in layer_mod]
+            xs, (k, v) = block(self.configs, tuple(self.adaptive), self.dtype, name=f"layers_{i}")(
+                xs, cache_i, positions, attn_mask, adarms_cond, mod_i)
+            ks.append(k)
+            vs.append(v)
+        return xs, (tuple(ks), tuple(vs))
+
+    def _final_norms(self, xs, adarms_cond, adarms_mod):
         outs = []
         for i, x in enumerate(xs):
             if x is None:
@@ -262,7 +289,20 @@ class MultiExpertTransformer(nn.Module):
             n, _ = RMSNorm(self.adaptive[i], name=_name("final_norm", i))(
                 x, adarms_cond[i], None if adarms_mod[i] is None else adarms_mod[i]["final"])
             outs.append(n)
-        return outs, kv_cache
+        return outs
+
+
+def unstack_layer_params(transformer_params) -> dict:
+    """A MultiExpertTransformer's params with the layer-stacked "layers" subtree split into "layers_0" ..
+    "layers_{depth-1}" (the per_layer=True layout; every other entry unchanged). Done once, at load time."""
+    if "layers" not in transformer_params:
+        raise ValueError(f"no stacked 'layers' entry to split; this transformer's params have {sorted(transformer_params)}")
+    stacked = transformer_params["layers"]
+    depth = jax.tree_util.tree_leaves(stacked)[0].shape[0]
+    out = {k: v for k, v in transformer_params.items() if k != "layers"}
+    for i in range(depth):
+        out[f"layers_{i}"] = jax.tree_util.tree_map(lambda x, i=i: x[i], stacked)
+    return out
 
 
 def adarms_modulations(transformer_params, cond: jax.Array, expert: int) -> dict:
@@ -275,12 +315,15 @@ def adarms_modulations(transformer_params, cond: jax.Array, expert: int) -> dict
     modulation weights (at pi05 0.11 B fp32 values) again in every step."""
     c = jnp.asarray(cond, jnp.float32)
     lead = (1,) * (c.ndim - 1)
-    layers = transformer_params["layers"]
 
     def per_layer(name):
-        p = layers[_name(name, expert)]["modulation"]
-        k, b = p["kernel"], p["bias"]  # [depth, width, 3 * width], [depth, 3 * width]
-        return jnp.einsum("...w,lwo->l...o", c, k) + b.reshape(b.shape[:1] + lead + b.shape[1:])
+        if "layers" in transformer_params:  # stacked: one einsum over every layer
+            p = transformer_params["layers"][_name(name, expert)]["modulation"]
+            k, b = p["kernel"], p["bias"]  # [depth, width, 3 * width], [depth, 3 * width]
+            return jnp.einsum("...w,lwo->l...o", c, k) + b.reshape(b.shape[:1] + lead + b.shape[1:])
+        depth = sum(1 for key in transformer_params if key.startswith("layers_"))
+        mods = [transformer_params[f"layers_{i}"][_name(name, expert)]["modulation"] for i in range(depth)]
+        return jnp.stack([c @ p["kernel"] + p["bias"] for p in mods])
 
     final = transformer_params[_name("final_norm", expert)]["modulation"]
     return {"attn": per_layer("pre_attention_norm"), "ffw": per_layer("pre_ffw_norm"),

@@ -355,3 +355,23 @@ def inference_params(params, cfg: UniTacVLAConfig):
     castable = _castable_paths(cfg, sig)
     leaves = [x.astype(dtype) if jax.tree_util.keystr(p) in castable else x for p, x in flat]
     return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+def per_layer_inference(params, cfg: UniTacVLAConfig):
+    """(params, cfg) with the backbone transformer's layer-stacked parameters split into one set per layer and
+    the config saying so (BackboneConfig.per_layer_params), for every inference function here. The outputs
+    are those of the stacked model (same arithmetic, no slicing of the stacked weights at every call, which
+    XLA:GPU copies before each matmul: on an H200 at pi05 size, 5 copies per layer and Euler step).
+    Apply after `inference_params`; not for training (the optimiser state is stacked)."""
+    import dataclasses
+
+    from unitac_jax.models.gemma import unstack_layer_params
+
+    if cfg.backbone.per_layer_params:
+        return params, cfg
+    inner = dict(params["params"])
+    backbone = dict(inner["backbone"])
+    backbone["transformer"] = unstack_layer_params(backbone["transformer"])
+    inner["backbone"] = backbone
+    cfg = dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone, per_layer_params=True))
+    return {**params, "params": inner}, cfg
