@@ -255,6 +255,7 @@ def test_per_layer_parameters_compute_the_stacked_models_chunk(tiny_params):
     assert cfg_pl.backbone.per_layer_params and not CFG.backbone.per_layer_params
     assert jax.tree.structure(abstract_params(cfg_pl)) == jax.tree.structure(per_layer)
     tr = per_layer["params"]["backbone"]["transformer"]
+    assert "blocks_0" in per_layer["params"]["backbone"]["image_encoder"]
     assert "layers" not in tr and sorted(k for k in tr if k.startswith("layers_")) == [
         f"layers_{i}" for i in range(CFG.backbone.vlm.depth)]
     assert inf.per_layer_inference(per_layer, cfg_pl)[0] is per_layer  # idempotent

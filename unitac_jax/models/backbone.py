@@ -60,9 +60,9 @@ class BackboneConfig:
     # Unroll of the scan over transformer layers (1: a loop; depth: straight-line code). The parameter tree
     # is the same either way; at batch-1 inference a loop's per-layer overhead can dominate (bench_models).
     layer_unroll: int = 1
-    # Inference layout of the transformer's parameters: one set per layer instead of arrays stacked over
-    # layers (see gemma.MultiExpertTransformer.per_layer; `inference.per_layer_inference` converts a stacked
-    # model's params and config). Training and checkpoints keep the stacked layout.
+    # Inference layout of the transformer's and the SigLIP tower's parameters: one set per layer instead of
+    # arrays stacked over layers (see gemma.MultiExpertTransformer.per_layer; `inference.per_layer_inference`
+    # converts a stacked model's params and config). Training and checkpoints keep the stacked layout.
     per_layer_params: bool = False
 
     def __post_init__(self):
@@ -97,7 +97,7 @@ class Backbone(nn.Module):
     def setup(self):
         c = self.cfg
         dtype = resolve_dtype(c.dtype)
-        self.image_encoder = SigLIP(c.vision, c.vlm.width, dtype)
+        self.image_encoder = SigLIP(c.vision, c.vlm.width, dtype, per_layer=c.per_layer_params)
         self.embedder = Embedder(c.text_vocab_size + c.state_bins, c.vlm.width, dtype)
         self.tactile_in_proj = nn.Dense(c.vlm.width, dtype=dtype)
         if c.use_queries:

@@ -292,16 +292,16 @@ class MultiExpertTransformer(nn.Module):
         return outs
 
 
-def unstack_layer_params(transformer_params) -> dict:
-    """A MultiExpertTransformer's params with the layer-stacked "layers" subtree split into "layers_0" ..
-    "layers_{depth-1}" (the per_layer=True layout; every other entry unchanged). Done once, at load time."""
-    if "layers" not in transformer_params:
-        raise ValueError(f"no stacked 'layers' entry to split; this transformer's params have {sorted(transformer_params)}")
-    stacked = transformer_params["layers"]
+def unstack_layer_params(module_params, key: str = "layers") -> dict:
+    """A module's params with the layer-stacked `key` subtree (nn.scan's layout) split into "<key>_0" ..
+    "<key>_{depth-1}" (the per-layer layout; every other entry unchanged). Done once, at load time."""
+    if key not in module_params:
+        raise ValueError(f"no stacked {key!r} entry to split; these params have {sorted(module_params)}")
+    stacked = module_params[key]
     depth = jax.tree_util.tree_leaves(stacked)[0].shape[0]
-    out = {k: v for k, v in transformer_params.items() if k != "layers"}
+    out = {k: v for k, v in module_params.items() if k != key}
     for i in range(depth):
-        out[f"layers_{i}"] = jax.tree_util.tree_map(lambda x, i=i: x[i], stacked)
+        out[f"{key}_{i}"] = jax.tree_util.tree_map(lambda x, i=i: x[i], stacked)
     return out
 
 

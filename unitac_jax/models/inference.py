@@ -358,8 +358,8 @@ def inference_params(params, cfg: UniTacVLAConfig):
 
 
 def per_layer_inference(params, cfg: UniTacVLAConfig):
-    """(params, cfg) with the backbone transformer's layer-stacked parameters split into one set per layer and
-    the config saying so (BackboneConfig.per_layer_params), for every inference function here. The outputs
+    """(params, cfg) with the backbone transformer's and SigLIP tower's layer-stacked parameters split into one
+    set per layer and the config saying so (BackboneConfig.per_layer_params), for every inference function here. The outputs
     are those of the stacked model (same arithmetic, no slicing of the stacked weights at every call, which
     XLA:GPU copies before each matmul: on an H200 at pi05 size, 5 copies per layer and Euler step).
     Apply after `inference_params`; not for training (the optimiser state is stacked)."""
@@ -371,7 +371,8 @@ def per_layer_inference(params, cfg: UniTacVLAConfig):
         return params, cfg
     inner = dict(params["params"])
     backbone = dict(inner["backbone"])
-    backbone["transformer"] = unstack_layer_params(backbone["transformer"])
+    backbone["transformer"] = unstack_layer_params(backbone["transformer"], "layers")
+    backbone["image_encoder"] = unstack_layer_params(backbone["image_encoder"], "blocks")
     inner["backbone"] = backbone
     cfg = dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone, per_layer_params=True))
     return {**params, "params": inner}, cfg

@@ -67,6 +67,9 @@ class SigLIP(nn.Module):
     cfg: SigLIPConfig
     out_dim: int
     dtype: Any = jnp.float32
+    # one parameter set per block ("blocks_0", ...) instead of arrays stacked over blocks ("blocks"); the
+    # inference layout, see gemma.MultiExpertTransformer.per_layer and inference.per_layer_inference
+    per_layer: bool = False
 
     @nn.compact
     def __call__(self, images: jax.Array) -> jax.Array:
@@ -83,9 +86,13 @@ class SigLIP(nn.Module):
         x = x.reshape(x.shape[0], -1, self.cfg.width)
         pos = self.param("pos_embedding", nn.initializers.normal(stddev=1 / self.cfg.width**0.5), x.shape[1:])
         x = x + pos.astype(self.dtype)
-        x, _ = nn.scan(
-            _EncoderBlock, variable_axes={"params": 0}, split_rngs={"params": True}, length=self.cfg.depth
-        )(self.cfg, self.dtype, name="blocks")(x, None)
+        if self.per_layer:
+            for i in range(self.cfg.depth):
+                x, _ = _EncoderBlock(self.cfg, self.dtype, name=f"blocks_{i}")(x, None)
+        else:
+            x, _ = nn.scan(
+                _EncoderBlock, variable_axes={"params": 0}, split_rngs={"params": True}, length=self.cfg.depth
+            )(self.cfg, self.dtype, name="blocks")(x, None)
         x = nn.LayerNorm(dtype=jnp.float32, name="encoder_norm")(x).astype(self.dtype)
         x = nn.Dense(self.out_dim, dtype=self.dtype, name="head")(x)
         return x.reshape(lead + x.shape[1:])
