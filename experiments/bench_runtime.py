@@ -64,10 +64,13 @@ class StaticObservationRobot:
         return self._ticks * 33_333_333
 
 
-def _percentiles(times_s):
+def _percentiles(times_s, goal_ms: float = 1.0):
+    """p50 / p99 / p99.9 / mean / max (ms), and how many calls took longer than `goal_ms` (the controller's
+    goal): a p99 of 300 calls is the third-worst call, so the count says whether a tail is a few calls or many."""
     a = np.asarray(times_s) * 1e3
     return {"n": int(a.size), "p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
-            "mean_ms": float(a.mean()), "max_ms": float(a.max())}
+            "p999_ms": float(np.percentile(a, 99.9)), "mean_ms": float(a.mean()), "max_ms": float(a.max()),
+            f"calls_over_{goal_ms:g}_ms": int(np.sum(a > goal_ms))}
 
 
 def _time(fn, iters, warmup=5):
@@ -148,7 +151,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--flow-steps", type=int, default=None,
                     help="--model / --checkpoint: Euler steps of the action flow in the exported chunk (default: the model's)")
     ap.add_argument("--keep-artifact", default=None, help="build the artefact here (kept) instead of a temp dir")
-    ap.add_argument("--iters", type=int, default=300, help="controller steps timed")
+    ap.add_argument("--iters", type=int, default=2000,
+                    help="controller steps timed (a p99 needs well over 100 calls; 2000 take ~2 s on a GPU)")
     ap.add_argument("--chunk-iters", type=int, default=200, help="chunk calls timed")
     ap.add_argument("--loop-seconds", type=float, default=10.0)
     ap.add_argument("--robot", default="static", help="static | sim:TASK")
@@ -256,7 +260,7 @@ def main(argv=None) -> dict:
         "reference_check": reference,
         "artifact_warnings": policy.warnings,
         "batch": 1,
-        "chunk_fn": _percentiles(chunk_times),
+        "chunk_fn": _percentiles(chunk_times, goal_ms=20.0),
         "controller_step": _percentiles(control_times),  # numpy inputs (all four copied every call)
         "controller_step_staged": _percentiles(staged_times),  # the loop's path: only the tactile frame copied
         "controller_breakdown": breakdown,
