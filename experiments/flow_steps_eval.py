@@ -41,7 +41,6 @@ def evaluate(run_dir: str, steps: int) -> list[dict]:
     from unitac_jax import config as config_lib
     from unitac_jax.training.config import TrainConfig
     from unitac_jax.training.pipeline import run_pipeline
-    from unitac_jax.training.stages import eval_marker
 
     with open(os.path.join(run_dir, "config.json")) as f:
         cfg = config_lib.from_dict(TrainConfig, json.load(f))
@@ -50,12 +49,10 @@ def evaluate(run_dir: str, steps: int) -> list[dict]:
                          "it was trained, or edit run_dir in its config.json")
     cfg = config_lib.apply_overrides(cfg, ["--stages=eval", "--eval.stage=final",
                                            f"--eval.num_flow_steps={steps}", "--progress=false"])
-    path = os.path.join(run_dir, eval_marker(cfg), "eval.json")
-    if not os.path.exists(path):
-        t0 = time.time()
-        run_pipeline(cfg, resume=True)
-        print(f"{run_dir}: {steps} flow steps evaluated in {time.time() - t0:.0f} s", flush=True)
-    with open(path) as f:
+    t0 = time.time()
+    result = run_pipeline(cfg, resume=True)["eval"]  # skipped if this count was evaluated before
+    print(f"{run_dir}: {steps} flow steps: {result['results']} ({time.time() - t0:.0f} s)", flush=True)
+    with open(result["results"]) as f:
         return json.load(f)
 
 

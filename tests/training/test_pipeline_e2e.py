@@ -47,6 +47,8 @@ def test_every_stage_ran_and_left_its_outputs(finished_run):
     assert results["synth"]["episodes"] == 4 and results["synth"]["steps"] == 4 * 150
     assert len([f for f in os.listdir(os.path.join(run_dir, "data")) if f.endswith(".mcap")]) == 4  # one per episode
     assert results["stage1"]["steps"] == 6 and results["stage2"]["steps"] == 4
+    # the run's own evaluation is eval/ at its configured flow step count, and its marker records the count
+    assert results["eval"]["num_flow_steps"] == 2 and results["eval"]["results"] == os.path.join(run_dir, "eval", "eval.json")
     for stage in ("vmae", "stage1", "stage2"):
         assert os.path.exists(os.path.join(run_dir, f"loss_{stage}.png")), stage
         with open(os.path.join(run_dir, f"metrics_{stage}.jsonl")) as f:

@@ -40,16 +40,26 @@ def test_a_run_saved_before_a_field_existed_resumes_and_a_real_change_is_named(t
     Run(config_lib.apply_overrides(cfg, ["--eval.stage=stage1"]), resume=True)
 
 
-def test_eval_flow_steps_is_free_on_resume_and_gets_its_own_results_folder(tmp_path):
+def test_eval_flow_steps_is_free_on_resume_and_a_reevaluation_gets_its_own_results_folder(tmp_path):
+    from unitac_jax.training.pipeline import write_json
     from unitac_jax.training.stages import eval_marker
 
     cfg = config_lib.apply_overrides(get_preset("quickstart"), [f"--run_dir={tmp_path / 'run'}"])
     _saved(cfg.run_dir, cfg)
     fewer = config_lib.apply_overrides(cfg, ["--eval.num_flow_steps=5", "--eval.stage=stage2"])
     Run(fewer, resume=True)  # no "different config"
-    assert [eval_marker(c) for c in (cfg, fewer, config_lib.apply_overrides(cfg, ["--eval.num_flow_steps=3"]),
-                                     config_lib.apply_overrides(cfg, ["--eval.stage=stage1"]))] == [
-        "eval", "eval_stage2_flow5", "eval_flow3", "eval_stage1"]
+    over = lambda *o: config_lib.apply_overrides(cfg, list(o))  # noqa: E731
+    run = cfg.run_dir
+    # a run's own evaluation is eval/ whatever its step count
+    assert [eval_marker(c, run) for c in (cfg, over("--eval.num_flow_steps=2"), over("--eval.stage=stage1"))] == [
+        "eval", "eval", "eval_stage1"]
+    # once eval/ holds one (its marker records the count; an older marker without it counts as 10), another
+    # count goes beside it, the same count is that evaluation
+    write_json(os.path.join(run, "stages", "eval.json"), {"results": "x"})
+    write_json(os.path.join(run, "stages", "eval_stage2.json"), {"results": "x", "num_flow_steps": 3})
+    assert [eval_marker(c, run) for c in (cfg, over("--eval.num_flow_steps=5"), fewer,
+                                          over("--eval.stage=stage2", "--eval.num_flow_steps=3"))] == [
+        "eval", "eval_flow5", "eval_stage2_flow5", "eval_stage2"]
     # other eval fields still count as a change of the run (they would overwrite eval/ with other numbers)
     _saved(cfg.run_dir, cfg)
     with pytest.raises(PipelineError, match=r"different config \(eval.episodes_per_task\)"):

@@ -114,8 +114,9 @@ class EvalConfig:
     episodes_per_task: int = 16
     conditions: tuple[str, ...] = ("clean", "default")  # perturbation profiles
     seed: int = 1000  # evaluation seeds are disjoint from training seeds
-    # Euler steps of the action flow per chunk; another count evaluates into eval[_<stage>]_flow<n>/ (a resume may
-    # change it, like stage: fewer steps is the chunk's latency lever, docs/RUNTIME.md)
+    # Euler steps of the action flow per chunk. A resume may change it, like stage: re-evaluating a finished run
+    # with another count writes eval[_<stage>]_flow<n>/ beside its eval/ (stages.eval_marker). Fewer steps is the
+    # chunk's latency lever (docs/RUNTIME.md).
     num_flow_steps: int = 10
     trace_episodes: int = 4  # per condition: step-by-step progress traces (eval/trace_<task>.{npz,png}); 0 = off
     # Which checkpoint to evaluate: "final" (stage 2's where the variant has a controller and stage 2 ran,

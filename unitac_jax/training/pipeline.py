@@ -115,7 +115,7 @@ def run_pipeline(cfg: TrainConfig, resume: bool = False, allow_config_change: bo
     for stage in STAGE_ORDER:
         if stage not in cfg.stages:
             continue
-        marker = stages.eval_marker(cfg) if stage == "eval" else stage
+        marker = stages.eval_marker(cfg, run.dir) if stage == "eval" else stage
         prev = run.done(marker)
         if prev is not None and resume:
             print(f"[unitac] {marker}: done earlier, skipped ({run.path('stages', marker + '.json')})")

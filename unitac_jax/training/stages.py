@@ -611,15 +611,23 @@ def final_params(ctx: StageContext, mcfg):
     return stage, ctx.stage_params(stage, _model_param_target(mcfg))
 
 
-def eval_marker(cfg) -> str:
-    """The stages/ marker and results folder of an evaluation: "eval" for the final checkpoint at the default
-    flow step count, else "eval[_<stage>][_flow<n>]" (e.g. eval_stage1, eval_flow5, eval_stage2_flow3), so
-    evaluating another checkpoint or another step count of a finished run neither skips nor overwrites it."""
+def eval_marker(cfg, run_dir: str) -> str:
+    """The stages/ marker and results folder of an evaluation, so that evaluating another checkpoint or another
+    flow step count of a finished run neither skips nor overwrites the earlier results:
+    - "eval" for the final checkpoint, "eval_<stage>" for an explicit eval.stage;
+    - with "_flow<n>" appended when that folder already holds an evaluation made with another
+      eval.num_flow_steps (each marker records its count; markers from before that count as the default 10).
+    So a run's own evaluation is always eval/, whatever its step count."""
     from unitac_jax.training.config import EvalConfig
 
     name = "eval" if cfg.eval.stage == "final" else f"eval_{cfg.eval.stage}"
-    if cfg.eval.num_flow_steps != EvalConfig.num_flow_steps:
-        name += f"_flow{cfg.eval.num_flow_steps}"
+    n = cfg.eval.num_flow_steps
+    marker = os.path.join(run_dir, "stages", f"{name}.json")
+    if os.path.exists(marker):
+        with open(marker) as f:
+            recorded = json.load(f).get("num_flow_steps", EvalConfig.num_flow_steps)
+        if recorded != n:
+            name += f"_flow{n}"
     return name
 
 
@@ -643,7 +651,7 @@ def run_eval(ctx: StageContext) -> dict:
 
     mcfg = ctx.model_config()
     stage, params = eval_params(ctx, mcfg)
-    out_dir = eval_marker(ctx.cfg)
+    out_dir = eval_marker(ctx.cfg, ctx.run.dir)
     tok = ctx.load_tokenizer()
     ids, mask = batches_lib.encode_texts(tok, ctx.instructions(), mcfg.instruction_len, "instruction")
     instructions = {t: (ids[i], mask[i]) for i, t in enumerate(ctx.tasks)}
@@ -657,7 +665,8 @@ def run_eval(ctx: StageContext) -> dict:
         write_results(rows, ctx.run.path(out_dir))
     plot = ctx.run.path(out_dir, "eval.png")
     print("\n" + success_table(rows) + "\n" + (f"\n[eval] plot: {plot}\n" if rows else ""))
-    return {"results": jpath, "table": mpath, "plot": plot if rows else None, "rows": rows}
+    return {"results": jpath, "table": mpath, "plot": plot if rows else None, "rows": rows,
+            "num_flow_steps": ctx.cfg.eval.num_flow_steps}
 
 
 # ---- export ------------------------------------------------------------------------------------------------
