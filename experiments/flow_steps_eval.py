@@ -26,15 +26,8 @@ configure_cpu_flags()
 import argparse  # noqa: E402
 import json  # noqa: E402
 import time  # noqa: E402
-from math import comb  # noqa: E402
 
-
-def fisher_two_sided(a: int, n1: int, b: int, n2: int) -> float:
-    """Two-sided Fisher exact p of a/n1 successes against b/n2."""
-    k, n = a + b, n1 + n2
-    prob = lambda x: comb(k, x) * comb(n - k, n1 - x) / comb(n, n1)  # noqa: E731
-    p0 = prob(a)
-    return min(1.0, sum(prob(x) for x in range(max(0, k - n2), min(k, n1) + 1) if prob(x) <= p0 * (1 + 1e-9)))
+from unitac_jax.evaluation.stats import fisher_exact_two_sided, wilson_interval  # noqa: E402
 
 
 def evaluate(run_dir: str, steps: int) -> list[dict]:
@@ -85,7 +78,7 @@ def main(argv=None) -> dict:
         if int(n) == base:
             continue
         b = totals[f"{base}|{task}|{cond}"]
-        tests[key] = {"vs_flow_steps": base, "p_fisher": fisher_two_sided(t["successes"], t["episodes"],
+        tests[key] = {"vs_flow_steps": base, "p_fisher": fisher_exact_two_sided(t["successes"], t["episodes"],
                                                                           b["successes"], b["episodes"])}
     pooled = {}
     for n in counts:
@@ -94,7 +87,7 @@ def main(argv=None) -> dict:
         pooled[str(n)] = {"successes": s, "episodes": e}
     for n in counts[1:]:
         a, b = pooled[str(n)], pooled[str(base)]
-        pooled[str(n)]["p_fisher_vs_baseline"] = fisher_two_sided(a["successes"], a["episodes"], b["successes"], b["episodes"])
+        pooled[str(n)]["p_fisher_vs_baseline"] = fisher_exact_two_sided(a["successes"], a["episodes"], b["successes"], b["episodes"])
     out = {"steps": counts, "runs": args.runs, "rows": rows, "totals": totals, "tests": tests, "pooled": pooled}
     for key, t in totals.items():
         p = tests.get(key, {}).get("p_fisher")
@@ -105,15 +98,6 @@ def main(argv=None) -> dict:
     if args.plot:
         plot(out, args.latency, args.plot)
     return out
-
-
-def _wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    if n == 0:
-        return 0.0, 0.0
-    p = k / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * ((p * (1 - p) / n + z * z / (4 * n * n)) ** 0.5) / (1 + z * z / n)
-    return centre - half, centre + half
 
 
 def plot(out: dict, latency_files: list[str], path: str) -> None:
@@ -130,7 +114,7 @@ def plot(out: dict, latency_files: list[str], path: str) -> None:
         xs, ys, lo, hi = [], [], [], []
         for n in out["steps"]:
             t = out["totals"][f"{n}|{key}"]
-            a, b = _wilson(t["successes"], t["episodes"])
+            a, b = wilson_interval(t["successes"], t["episodes"])
             r = t["successes"] / t["episodes"]
             xs.append(n + 0.08 * (j - (len(keys) - 1) / 2))
             ys.append(100 * r)

@@ -7,8 +7,8 @@ call (p50 / p99 over --iters blocking calls) and, from a `jax.profiler` trace of
 back with `jax.profiler.ProfileData`:
 - kernels per call and the GPU's busy time per call (the union of kernel intervals on every stream), so
   `idle = wall - busy` is time the GPU waited for the host (launch-bound) rather than computed;
-- the largest kernels by total time, and the time per model scope (the Flax module path of the XLA op
-  that launched each kernel, where the trace has it).
+- the largest kernels by total time. (Which model scope launched a kernel is not in the trace on the GPU
+  image: its kernels run inside XLA's command buffers, and their stats name only the buffer.)
 
 Functions: `encode_context` (the prefix pass: cameras, text, state, tactile, queries through the VLM
 expert, keys/values cached), `denoise_<n>` (n Euler steps of the action expert against that cache) and
@@ -44,17 +44,12 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from experiments.bench_models import _latency  # noqa: E402
 from unitac_jax.models import inference as inf  # noqa: E402
 from unitac_jax.models.unitac import UniTacVLA, dummy_batch, random_params  # noqa: E402
 from unitac_jax.models.variants import make_variant  # noqa: E402
 
 _NON_KERNEL_LINES = ("XLA Modules", "XLA Ops", "Steps", "XLA TraceMe", "Framework", "Source code")
-
-
-def _percentiles(times_s) -> dict:
-    a = np.asarray(times_s) * 1e3
-    return {"n": int(a.size), "p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
-            "mean_ms": float(a.mean())}
 
 
 def _union_ns(intervals) -> float:
@@ -69,18 +64,6 @@ def _union_ns(intervals) -> float:
     return total
 
 
-def _scope(stats: dict) -> str | None:
-    """The model path of the op that launched a kernel: jax's name stack, jit(...) frames and the op dropped."""
-    for key in ("tf_op", "long_name", "name_scope", "hlo_op_path"):
-        val = stats.get(key)
-        if isinstance(val, str) and "/" in val:
-            parts = [p for p in val.split("/") if p and not p.startswith(("jit(", "pjit(", "while", "body", "cond",
-                                                                            "checkpoint", "remat", "scan"))]
-            parts = [re.sub(r"\[.*\]$", "", p) for p in parts]
-            return "/".join(parts[:-1][:5]) or parts[-1]
-    return None
-
-
 def summarise_trace(xplane_path: str, calls: int, top: int = 25) -> dict:
     from jax.profiler import ProfileData
 
@@ -90,28 +73,15 @@ def summarise_trace(xplane_path: str, calls: int, top: int = 25) -> dict:
         return {"error": f"no /device:GPU plane in the trace (planes: {[p.name for p in data.planes]})"}
     plane = gpu_planes[0]
     lines = {line.name: list(line.events) for line in plane.lines}
-    kernels, by_name, by_scope, stat_keys = [], collections.Counter(), collections.Counter(), set()
-    by_op, samples = collections.Counter(), []
-    counts = collections.Counter()
-    ops_scope = {}
-    for ev in lines.get("XLA Ops", []):
-        st = dict(ev.stats)
-        ops_scope.setdefault(ev.name, _scope(st))
+    kernels, by_name, counts, stat_keys = [], collections.Counter(), collections.Counter(), set()
     for name, events in lines.items():
         if name.startswith(_NON_KERNEL_LINES):
             continue
         for ev in events:
-            st = dict(ev.stats)
-            stat_keys.update(st)
+            stat_keys.update(dict(ev.stats))
             kernels.append((ev.start_ns, ev.start_ns + ev.duration_ns))
             by_name[ev.name] += ev.duration_ns
             counts[ev.name] += 1
-            hlo = st.get("hlo_op")
-            scope = _scope(st) or (ops_scope.get(hlo) if isinstance(hlo, str) else None) or "(unknown)"
-            by_scope[scope] += ev.duration_ns
-            by_op[f"{ev.name[:60]} <- {str(hlo)[:60]} | {str(st.get('tf_op'))[:160]}"] += ev.duration_ns
-            if len(samples) < 4:
-                samples.append({k: str(v)[:300] for k, v in st.items()})
     busy = _union_ns(kernels)
     summed = sum(e - s for s, e in kernels)
     return {
@@ -123,9 +93,6 @@ def summarise_trace(xplane_path: str, calls: int, top: int = 25) -> dict:
         "span_ms_per_call": (max(e for _, e in kernels) - min(s for s, _ in kernels)) / calls / 1e6 if kernels else 0.0,
         "top_kernels": [{"name": n[:160], "ms_per_call": t / calls / 1e6, "count_per_call": counts[n] / calls}
                         for n, t in by_name.most_common(top)],
-        "by_scope_ms_per_call": {s: t / calls / 1e6 for s, t in by_scope.most_common(top)},
-        "top_kernel_hlo_ops": {s: t / calls / 1e6 for s, t in by_op.most_common(2 * top)},
-        "sample_kernel_stats": samples,
     }
 
 
@@ -211,17 +178,7 @@ def main(argv=None) -> dict:
     dev = jax.devices()[0]
     results = {}
     for name, fn in fns.items():
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        first = time.perf_counter() - t0
-        for _ in range(3):
-            jax.block_until_ready(fn())
-        times = []
-        for _ in range(args.iters):
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn())
-            times.append(time.perf_counter() - t0)
-        r = {"first_call_s": first, **_percentiles(times)}
+        r = _latency(fn, args.iters, warmup=3)
         if dev.platform == "gpu":
             try:
                 r["profile"] = profile(fn, args.profile_calls, args.keep_traces, name)
@@ -230,11 +187,9 @@ def main(argv=None) -> dict:
         results[name] = r
         p = r.get("profile", {})
         print(f"{name:22s} p50 {r['p50_ms']:8.3f} p99 {r['p99_ms']:8.3f} ms | kernels/call {p.get('kernels_per_call', 0):7.0f}"
-              f" busy {p.get('busy_ms_per_call', 0):7.3f} ms (first call {first:.1f} s)", flush=True)
+              f" busy {p.get('busy_ms_per_call', 0):7.3f} ms (first call {r['first_call_s']:.1f} s)", flush=True)
         for k in p.get("top_kernels", [])[:8]:
             print(f"      {k['ms_per_call']:7.3f} ms  x{k['count_per_call']:5.0f}  {k['name'][:100]}", flush=True)
-        for s, t in list(p.get("by_scope_ms_per_call", {}).items())[:8]:
-            print(f"      scope {t:7.3f} ms  {s}", flush=True)
     out = {"device": {"platform": dev.platform, "kind": dev.device_kind}, "size": args.size, "variant": args.variant,
            "dtype": cfg.dtype, "jax": jax.__version__, "python": platform.python_version(),
            "xla_flags": os.environ.get("XLA_FLAGS", ""), "init_s": init_s, "per_layer_vs_stacked_max_abs_diff": check,

@@ -1,7 +1,7 @@
 import pytest
 import numpy as np
 
-from unitac_jax.evaluation.stats import markdown_table, wilson_interval
+from unitac_jax.evaluation.stats import fisher_exact_two_sided, markdown_table, wilson_interval
 
 
 def test_wilson_interval_known_values_and_coverage():
@@ -12,6 +12,14 @@ def test_wilson_interval_known_values_and_coverage():
     p, n = 0.3, 50
     hits = sum(lo <= p <= hi for lo, hi in (wilson_interval(int(rng.binomial(n, p)), n) for _ in range(2000)))
     assert 0.93 < hits / 2000 < 0.975
+
+
+def test_fisher_exact_two_sided_matches_known_tables():
+    fisher = fisher_exact_two_sided
+    assert fisher(3, 4, 1, 4) == pytest.approx(0.4857, abs=1e-4)  # Fisher's tea tasting, two-sided
+    assert fisher(10, 20, 10, 20) == pytest.approx(1.0)
+    assert fisher(0, 10, 10, 10) == pytest.approx(1.0825e-5, rel=1e-3)  # 2 / C(20, 10)
+    assert fisher(117, 384, 83, 384) < 0.01 < fisher(59, 192, 42, 192)
 
 
 def test_markdown_table():

@@ -16,6 +16,15 @@ def wilson_interval(successes: int, trials: int, z: float = 1.959963984540054) -
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
+def fisher_exact_two_sided(a: int, n1: int, b: int, n2: int) -> float:
+    """Two-sided Fisher exact p of a/n1 successes against b/n2 (the tables as or less likely than the observed
+    one, margins fixed): for comparing two policies' or settings' closed-loop success counts."""
+    k, n = a + b, n1 + n2
+    prob = lambda x: math.comb(k, x) * math.comb(n - k, n1 - x) / math.comb(n, n1)  # noqa: E731
+    p0 = prob(a)
+    return min(1.0, sum(prob(x) for x in range(max(0, k - n2), min(k, n1) + 1) if prob(x) <= p0 * (1 + 1e-9)))
+
+
 def markdown_table(rows: list[dict], columns: list[str]) -> str:
     head = "| " + " | ".join(columns) + " |"
     sep = "| " + " | ".join("---" for _ in columns) + " |"

@@ -15,6 +15,7 @@ holds what some variants need: "contact" (TacVLA), "tactile_history" (TacMamba).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Any, Mapping
 
@@ -23,7 +24,7 @@ import jax.numpy as jnp
 
 from unitac_jax.models import flow
 from unitac_jax.models.bridge import tactile_force_estimate
-from unitac_jax.models.gemma import adarms_modulations
+from unitac_jax.models.gemma import adarms_modulations, unstack_layer_params
 from unitac_jax.models.layers import resolve_dtype
 from unitac_jax.models.qwen3 import Qwen3, generate
 from unitac_jax.models.unitac import UniTacVLA, UniTacVLAConfig
@@ -363,10 +364,6 @@ def per_layer_inference(params, cfg: UniTacVLAConfig):
     are those of the stacked model (same arithmetic, no slicing of the stacked weights at every call, which
     XLA:GPU copies before each matmul: on an H200 at pi05 size, 5 copies per layer and Euler step).
     Apply after `inference_params`; not for training (the optimiser state is stacked)."""
-    import dataclasses
-
-    from unitac_jax.models.gemma import unstack_layer_params
-
     if cfg.backbone.per_layer_params:
         return params, cfg
     inner = dict(params["params"])
