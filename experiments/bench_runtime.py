@@ -35,6 +35,7 @@ configure_cpu_flags()
 import argparse  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
+import shutil  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 
@@ -107,15 +108,21 @@ def build_artifact(args, out_dir: str, robot=None) -> str:
                                        "action_std": [0.02] * 7 + [0.002]}
         export_policy(make_selftest_policy_functions(**kw), out_dir, platforms=("cpu", "cuda"))
     elif args.model:
-        build_model_artifact(args.model, out_dir, args.symbolic_batch, args.flow_steps)
+        build_model_artifact(args.model, out_dir, args.symbolic_batch, args.flow_steps, args.attention)
     else:  # the real model, through the same path as `python -m unitac_jax.export`
         from unitac_jax.export import export_from_checkpoint
 
-        export_from_checkpoint(args.checkpoint, out_dir, platforms=("cpu", "cuda"), num_flow_steps=args.flow_steps)
+        export_from_checkpoint(args.checkpoint, out_dir, platforms=_platforms(args.attention),
+                               num_flow_steps=args.flow_steps, attention_impl=args.attention)
     return out_dir
 
 
-def build_model_artifact(spec: str, out_dir: str, symbolic_batch: bool = False, num_flow_steps: int | None = None) -> str:
+def _platforms(attention_impl: str) -> tuple[str, ...]:
+    return ("cuda",) if attention_impl == "cudnn" else ("cpu", "cuda")  # cuDNN attention lowers for CUDA only
+
+
+def build_model_artifact(spec: str, out_dir: str, symbolic_batch: bool = False, num_flow_steps: int | None = None,
+                         attention_impl: str = "xla") -> str:
     """Export UniTacVLA at size[:variant] with random weights (see the module docstring)."""
     from unitac_jax import config as config_lib
     from unitac_jax.data import episode as episode_lib
@@ -134,8 +141,9 @@ def build_model_artifact(spec: str, out_dir: str, symbolic_batch: bool = False, 
                                                                                       ObsSpec(image_hw=(16, 16)))])])
     config = {"model": config_lib.to_dict(cfg), "train": {"model": {"variant": variant, "size": f"{size}-random"}}}
     t = time.time()
-    pf = make_policy_functions(config, random_params(cfg), norm.to_dict(), num_flow_steps=num_flow_steps)
-    export_policy(pf, out_dir, platforms=("cpu", "cuda"), symbolic_batch=symbolic_batch)
+    pf = make_policy_functions(config, random_params(cfg), norm.to_dict(), num_flow_steps=num_flow_steps,
+                               attention_impl=attention_impl)
+    export_policy(pf, out_dir, platforms=_platforms(attention_impl), symbolic_batch=symbolic_batch)
     print(f"exported {variant}/{size} (random weights) in {time.time() - t:.0f} s to {out_dir}", flush=True)
     return out_dir
 
@@ -150,6 +158,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--symbolic-batch", action="store_true", help="--model: also export the symbolic-batch variant")
     ap.add_argument("--flow-steps", type=int, default=None,
                     help="--model / --checkpoint: Euler steps of the action flow in the exported chunk (default: the model's)")
+    ap.add_argument("--attention", choices=("xla", "cudnn"), default="xla",
+                    help="--model / --checkpoint: the exported chunk's attention kernel (cudnn: CUDA-only artefact)")
     ap.add_argument("--keep-artifact", default=None, help="build the artefact here (kept) instead of a temp dir")
     ap.add_argument("--iters", type=int, default=2000,
                     help="controller steps timed (a p99 needs well over 100 calls; 2000 take ~2 s on a GPU)")
@@ -170,9 +180,11 @@ def main(argv=None) -> dict:
     elif args.robot != "static":
         raise SystemExit(f"--robot must be 'static' or 'sim:TASK', got {args.robot!r}")
     t0 = time.time()
-    artifact = args.artifact
+    artifact, temp_root = args.artifact, None
     if artifact is None:
-        dest = args.keep_artifact or os.path.join(tempfile.mkdtemp(prefix="bench_runtime_"), "artifact")
+        if not args.keep_artifact:  # removed at the end: a pi05 artefact is several GB
+            temp_root = tempfile.mkdtemp(prefix="bench_runtime_")
+        dest = args.keep_artifact or os.path.join(temp_root, "artifact")
         artifact = build_artifact(args, dest, sim_robot)
     build_s = time.time() - t0
     policy = load_artifact(artifact, controller_platform=args.controller_platform)
@@ -287,6 +299,8 @@ def main(argv=None) -> dict:
           f"{report.controller_ms_chunk_in_flight['p99']:.3f} ms, n={report.controller_ms_chunk_in_flight['n']}; "
           f"otherwise {report.controller_ms_chunk_idle['p99']:.3f} ms), chunk in loop p99 "
           f"{report.chunk_latency_ms['p99']:.2f} ms; functions on {policy.devices}; wrote {out}")
+    if temp_root is not None:
+        shutil.rmtree(temp_root, ignore_errors=True)
     return result
 
 

@@ -13,9 +13,12 @@ back with `jax.profiler.ProfileData`:
 Functions: `encode_context` (the prefix pass: cameras, text, state, tactile, queries through the VLM
 expert, keys/values cached), `denoise_<n>` (n Euler steps of the action expert against that cache) and
 `chunk_<n>` (what the runtime's exported chunk function computes: actions + the controller's future
-latents, n flow steps), each also with the layer scan unrolled (`_lu`) and with one parameter set per layer
-(`_pl`, `inference.per_layer_inference`: what the exporter uses). It also checks that `_pl` computes the
-stacked model's chunk (max |difference| of the actions, bf16 at pi05).
+latents, n flow steps), each in the training layout (stacked layers, no suffix) and in the inference layouts:
+the layer scan unrolled (`_lu`), one parameter set per layer (`_pl`, `inference.per_layer_inference(...,
+fuse_projections=False)`), per layer with fused projections (`_fu`: q/k/v and the GeGLU halves as one matmul
+each; what the exporter uses), and `_fu` with cuDNN flash attention (`_cu`, BackboneConfig.attention_impl).
+It also checks that the layouts compute the same chunk (max |difference| of each output, bf16 at pi05), and
+reports a layout that fails to compile (cuDNN attention on a card without it) instead of stopping.
 """
 
 from __future__ import annotations
@@ -145,13 +148,26 @@ def main(argv=None) -> dict:
     noise = jax.device_put(jax.random.normal(ks[2], (1, b.action_horizon, b.action_dim)))
     steps = [int(s) for s in args.steps.split(",")]
 
-    params_pl, cfg_pl = inf.per_layer_inference(params, cfg)
-    fns = {}
-    for tag, c, p in (("", cfg, params), ("_lu", cfg_lu, params), ("_pl", cfg_pl, params_pl)):
+    params_pl, cfg_pl = inf.per_layer_inference(params, cfg, fuse_projections=False)
+    params_fu, cfg_fu = inf.per_layer_inference(params, cfg)
+    cfg_cu = dataclasses.replace(cfg_fu, backbone=dataclasses.replace(cfg_fu.backbone, attention_impl="cudnn"))
+    layouts = {"": (cfg, params), "_lu": (cfg_lu, params), "_pl": (cfg_pl, params_pl), "_fu": (cfg_fu, params_fu),
+               "_cu": (cfg_cu, params_fu)}
+    if args.only:  # build only the layouts some selected function uses (each costs a context pass here)
+        layouts = {t: v for t, v in layouts.items()
+                   if any(re.search(args.only, f"{f}{t}") for f in ["encode_context", "denoise_1"]
+                          + [f"{k}_{n}" for k in ("denoise", "chunk") for n in steps])}
+    fns, failed = {}, {}
+    for tag, (c, p) in layouts.items():
         model = UniTacVLA(c)
         encode = jax.jit(lambda p, o, i, model=model: model.apply(p, {"obs": o, "instruction": i}, True,
                                                                   method=UniTacVLA.encode_context))
-        ctx = jax.block_until_ready(encode(p, obs, ins))
+        try:
+            ctx = jax.block_until_ready(encode(p, obs, ins))
+        except Exception as e:  # e.g. cuDNN attention on a card or cuDNN that lacks it: report, go on
+            print(f"layout {tag}: the context pass failed: {type(e).__name__}: {str(e)[:400]}", flush=True)
+            failed[tag] = f"{type(e).__name__}: {str(e)[:400]}"
+            continue
         denoise = jax.jit(inf._sample_from_context, static_argnames=("cfg", "num_steps", "unroll"))
         fns[f"encode_context{tag}"] = lambda encode=encode, p=p: encode(p, obs, ins)
         for n in [1] + steps:
@@ -165,20 +181,36 @@ def main(argv=None) -> dict:
             fns[f"chunk_{n}{tag}"] = lambda chunk=chunk, p=p: chunk(p, obs, ins, key)
     if args.only:
         fns = {k: v for k, v in fns.items() if re.search(args.only, k)}
-    # the per-layer layout must compute the stacked model's chunk (bf16 at pi05: rounding-level differences)
+    # every inference layout must compute the per-layer layout's chunk (itself tested equal to the stacked
+    # model's; bf16 at pi05: rounding-level differences), or the stacked one where that is timed instead
     check = {}
     for n in steps:
-        if f"chunk_{n}" in fns and f"chunk_{n}_pl" in fns:
-            a, b = fns[f"chunk_{n}"](), fns[f"chunk_{n}_pl"]()
-            check[f"chunk_{n}"] = {k: float(jnp.max(jnp.abs(a[k].astype(jnp.float32) - b[k].astype(jnp.float32))))
-                                   for k in a}
-            check[f"chunk_{n}"]["actions_max_abs"] = float(jnp.max(jnp.abs(a["actions"])))
-    print("per-layer vs stacked:", check, flush=True)
+        ref_tag = "_pl" if f"chunk_{n}_pl" in fns else ""
+        if f"chunk_{n}{ref_tag}" not in fns:
+            continue
+        a = fns[f"chunk_{n}{ref_tag}"]()
+        for tag in ("", "_pl", "_fu", "_cu"):
+            if tag == ref_tag or f"chunk_{n}{tag}" not in fns:
+                continue
+            try:
+                b = fns[f"chunk_{n}{tag}"]()
+            except Exception as e:  # noqa: BLE001
+                check[f"chunk_{n}{tag}"] = {"error": f"{type(e).__name__}: {str(e)[:400]}"}
+                fns.pop(f"chunk_{n}{tag}")
+                continue
+            d = {k: float(jnp.max(jnp.abs(a[k].astype(jnp.float32) - b[k].astype(jnp.float32)))) for k in a}
+            check[f"chunk_{n}{tag} vs chunk_{n}{ref_tag}"] = dict(d, actions_max_abs=float(jnp.max(jnp.abs(a["actions"]))))
+    print("layouts against each other:", check, "failed:", failed, flush=True)
 
     dev = jax.devices()[0]
     results = {}
     for name, fn in fns.items():
-        r = _latency(fn, args.iters, warmup=3)
+        try:
+            r = _latency(fn, args.iters, warmup=3)
+        except Exception as e:  # noqa: BLE001 — one failing layout must not lose the others' timings
+            results[name] = {"error": f"{type(e).__name__}: {str(e)[:400]}"}
+            print(f"{name}: failed: {results[name]['error']}", flush=True)
+            continue
         if dev.platform == "gpu":
             try:
                 r["profile"] = profile(fn, args.profile_calls, args.keep_traces, name)
@@ -192,7 +224,8 @@ def main(argv=None) -> dict:
             print(f"      {k['ms_per_call']:7.3f} ms  x{k['count_per_call']:5.0f}  {k['name'][:100]}", flush=True)
     out = {"device": {"platform": dev.platform, "kind": dev.device_kind}, "size": args.size, "variant": args.variant,
            "dtype": cfg.dtype, "jax": jax.__version__, "python": platform.python_version(),
-           "xla_flags": os.environ.get("XLA_FLAGS", ""), "init_s": init_s, "per_layer_vs_stacked_max_abs_diff": check,
+           "xla_flags": os.environ.get("XLA_FLAGS", ""), "init_s": init_s, "layout_max_abs_diff": check,
+           "layouts_failed": failed,
            "results": results}
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)

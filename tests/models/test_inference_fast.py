@@ -246,19 +246,31 @@ def test_exported_policy_functions_store_bf16_weights_and_match_fp32(tiny_params
                                   np.asarray(ctrl({**pf.controller_params, "model": {"params": fp32_ctrl}}, *args)))
 
 
-def test_per_layer_parameters_compute_the_stacked_models_chunk(tiny_params):
+@pytest.mark.parametrize("fuse", [False, True], ids=["per_layer", "per_layer_fused"])
+def test_per_layer_parameters_compute_the_stacked_models_chunk(tiny_params, fuse):
     """inference.per_layer_inference splits the layer-stacked transformer weights into one set per layer (no
-    per-call slice copies on a GPU): its config's own parameter tree, and the same chunk and controller step."""
+    per-call slice copies on a GPU) and, with `fuse_projections`, puts q/k/v and the GeGLU halves side by side
+    (one matmul each, no weight transposes): its config's own parameter tree, and the same chunk."""
     from unitac_jax.models.unitac import abstract_params
 
-    per_layer, cfg_pl = inf.per_layer_inference(tiny_params, CFG)
+    per_layer, cfg_pl = inf.per_layer_inference(tiny_params, CFG, fuse_projections=fuse)
     assert cfg_pl.backbone.per_layer_params and not CFG.backbone.per_layer_params
-    assert jax.tree.structure(abstract_params(cfg_pl)) == jax.tree.structure(per_layer)
+    assert cfg_pl.backbone.fused_projections == fuse
+    shapes = lambda t: jax.tree.map(lambda x: tuple(x.shape), t)  # noqa: E731
+    assert shapes(abstract_params(cfg_pl)) == shapes(per_layer)  # the modules declare exactly the converted tree
     tr = per_layer["params"]["backbone"]["transformer"]
-    assert "blocks_0" in per_layer["params"]["backbone"]["image_encoder"]
+    vision = per_layer["params"]["backbone"]["image_encoder"]
+    assert "blocks_0" in vision
     assert "layers" not in tr and sorted(k for k in tr if k.startswith("layers_")) == [
         f"layers_{i}" for i in range(CFG.backbone.vlm.depth)]
-    assert inf.per_layer_inference(per_layer, cfg_pl)[0] is per_layer  # idempotent
+    assert ("qkv_fused_1" in tr["layers_0"]["attn"]) == fuse and ("q_einsum" in tr["layers_0"]["attn"]) != fuse
+    assert ("gating_fused" in tr["layers_0"]["mlp_1"]) == fuse and ("qkv" in vision["blocks_0"]["attn"]) == fuse
+    assert inf.per_layer_inference(per_layer, cfg_pl, fuse_projections=fuse)[0] is per_layer  # idempotent
+    if not fuse:  # an unfused per-layer model converts to the fused layout as a stacked one does
+        fused, cfg_fu = inf.per_layer_inference(per_layer, cfg_pl)
+        direct, _ = inf.per_layer_inference(tiny_params, CFG)
+        assert cfg_fu.backbone.fused_projections
+        jax.tree.map(np.testing.assert_array_equal, fused, direct)
     one = dummy_batch(CFG, 2)
     ks = jax.random.split(jax.random.key(5), 3)
     obs = dict(one["obs"], tactile=jax.random.normal(ks[0], one["obs"]["tactile"].shape),
@@ -277,3 +289,10 @@ def test_per_layer_parameters_compute_the_stacked_models_chunk(tiny_params):
     x = jnp.zeros((2, CFG.backbone.action_horizon, CFG.backbone.action_dim))
     with pytest.raises(ValueError, match="kv_cache must be"):
         model.apply(per_layer, ctx["kv_cache"], ctx["context_mask"], x, jnp.ones((2,)), method=UniTacVLA.action_velocity)
+
+
+def test_inference_layout_options_are_validated():
+    with pytest.raises(ValueError, match="fused_projections needs per_layer_params"):
+        dataclasses.replace(CFG.backbone, fused_projections=True)
+    with pytest.raises(ValueError, match="attention_impl must be 'xla' or 'cudnn'"):
+        dataclasses.replace(CFG.backbone, attention_impl="flash")

@@ -68,12 +68,12 @@ def test_export_with_fewer_flow_steps_records_them_and_computes_with_them(checkp
 
     ckpt, cfg, params, norm = checkpoint
     manifest = export_from_checkpoint(str(ckpt), str(tmp_path / "art2"), platforms=("cpu",), num_flow_steps=2)
-    assert manifest["inference"] == {"num_flow_steps": 2}
+    assert manifest["inference"] == {"num_flow_steps": 2, "attention_impl": "xla"}
     policy = load_artifact(str(tmp_path / "art2"))
-    assert policy.manifest["inference"] == {"num_flow_steps": 2}
+    assert policy.manifest["inference"] == {"num_flow_steps": 2, "attention_impl": "xla"}
     restored = restore_for_export(str(ckpt))
     two, ten = make_policy_functions(*restored, num_flow_steps=2), make_policy_functions(*restored)
-    assert ten.inference == {"num_flow_steps": cfg.num_flow_steps}
+    assert ten.inference == {"num_flow_steps": cfg.num_flow_steps, "attention_impl": "xla"}
     ex = two.example_inputs(batch=1, seed=4)
     rt = policy.chunk(ex["obs"], ex["instruction_ids"], ex["rng"])["actions"]
     run = lambda pf: np.asarray(jax.jit(pf.chunk_fn)(pf.chunk_params, ex["obs"], ex["instruction_ids"], ex["rng"])["actions"])  # noqa: E731
@@ -81,3 +81,22 @@ def test_export_with_fewer_flow_steps_records_them_and_computes_with_them(checkp
     assert np.max(np.abs(run(two) - run(ten))) > 1e-4  # the step count reaches the sampler
     with pytest.raises(ValueError, match="num_flow_steps must be >= 1"):
         make_policy_functions(*restored, num_flow_steps=0)
+
+
+def test_cudnn_attention_is_a_cuda_only_export_and_refused_elsewhere(checkpoint, tmp_path):
+    """--attention cudnn: the exporter asks for platforms=('cuda',) by name; on a host without cuDNN the
+    chunk's trace names the option to change."""
+    from unitac_jax.export.exporter import ExportError, export_policy, restore_for_export
+    from unitac_jax.export.model_policy import make_policy_functions
+
+    restored = restore_for_export(str(checkpoint[0]))
+    with pytest.raises(ValueError, match="attention_impl must be 'xla' or 'cudnn'"):
+        make_policy_functions(*restored, attention_impl="flash")
+    pf = make_policy_functions(*restored, attention_impl="cudnn")
+    assert pf.inference["attention_impl"] == "cudnn"
+    with pytest.raises(ExportError, match=r"runs on CUDA only; export it with platforms=\('cuda',\)"):
+        export_policy(pf, str(tmp_path / "art_cpu"), platforms=("cpu", "cuda"))
+    if jax.default_backend() == "cpu":
+        ex = pf.example_inputs(batch=1, seed=0)
+        with pytest.raises(RuntimeError, match="attention_impl='cudnn'.*use attention_impl='xla'"):
+            jax.jit(pf.chunk_fn)(pf.chunk_params, ex["obs"], ex["instruction_ids"], ex["rng"])

@@ -24,13 +24,16 @@ def main(argv=None) -> int:
     ap.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
     ap.add_argument("--num-flow-steps", type=int, default=None,
                     help="Euler steps of the action flow in the chunk function (default: the checkpoint's model config)")
+    ap.add_argument("--attention", choices=("xla", "cudnn"), default="xla",
+                    help="the chunk transformer's attention kernel: xla (every platform) or cudnn (cuDNN flash "
+                         "attention; CUDA only, so with --platforms cuda)")
     args = ap.parse_args(argv)
     platforms = tuple(p.strip() for p in args.platforms.split(",") if p.strip())
 
     from unitac_jax.export import export_from_checkpoint, export_policy
 
-    if args.selftest and args.num_flow_steps is not None:
-        ap.error("--num-flow-steps applies to a checkpoint's model, not to the self-test network")
+    if args.selftest and (args.num_flow_steps is not None or args.attention != "xla"):
+        ap.error("--num-flow-steps and --attention apply to a checkpoint's model, not to the self-test network")
     if args.selftest:
         from unitac_jax.export.selftest_policy import make_selftest_policy_functions
 
@@ -38,7 +41,8 @@ def main(argv=None) -> int:
                                  overwrite=args.overwrite)
     else:
         manifest = export_from_checkpoint(args.checkpoint, args.out, step=args.step, platforms=platforms,
-                                          overwrite=args.overwrite, num_flow_steps=args.num_flow_steps)
+                                          overwrite=args.overwrite, num_flow_steps=args.num_flow_steps,
+                                          attention_impl=args.attention)
     summary = {name: {v: info.get("batch", info.get("error")) for v, info in fn["variants"].items()}
                for name, fn in manifest["functions"].items()}
     print(json.dumps({"out": args.out, "model_name": manifest["model_name"], "inference": manifest["inference"],

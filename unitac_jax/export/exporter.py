@@ -134,6 +134,10 @@ def _serialization_version() -> int | None:
         return None
 
 
+# jax's custom-call targets for cuDNN's fused attention, forward pass (jax/_src/cudnn/fused_attention_stablehlo.py).
+_CUDNN_ATTENTION_TARGETS = ("__cudnn$fmhaSoftmax", "__cudnn$fmhaScaleBiasSoftmax")
+
+
 def export_policy(pf: PolicyFunctions, out_dir: str, platforms: Sequence[str] = DEFAULT_PLATFORMS,
                   symbolic_batch: bool = True, overwrite: bool = False, check_atol: float = 1e-5,
                   check_rtol: float = 1e-5) -> dict:
@@ -147,6 +151,14 @@ def export_policy(pf: PolicyFunctions, out_dir: str, platforms: Sequence[str] = 
     platforms = tuple(platforms)
     if not platforms:
         raise ExportError("platforms is empty; pass e.g. ('cpu', 'cuda')")
+    disabled_checks = ()
+    if pf.inference.get("attention_impl", "xla") == "cudnn":
+        if platforms != ("cuda",):
+            raise ExportError(f"a chunk function with cuDNN attention runs on CUDA only; export it with "
+                              f"platforms=('cuda',) (--platforms cuda), not {platforms}")
+        # jax.export refuses custom calls without a compatibility guarantee; cuDNN's fused attention is one. The
+        # manifest's jax version window is what keeps such an artefact to the jax that wrote it.
+        disabled_checks = tuple(jax_export.DisabledSafetyCheck.custom_call(t) for t in _CUDNN_ATTENTION_TARGETS)
     if os.path.exists(out_dir) and os.listdir(out_dir):
         if not overwrite:
             raise ExportError(f"{out_dir} exists and is not empty; pass overwrite=True (--overwrite) or another --out")
@@ -182,7 +194,8 @@ def export_policy(pf: PolicyFunctions, out_dir: str, platforms: Sequence[str] = 
                 continue
             in_specs = _input_specs(pf, batch)[name]
             try:
-                exp = jax_export.export(jitted, platforms=platforms)(param_specs, *in_specs.values())
+                exp = jax_export.export(jitted, platforms=platforms, disabled_checks=disabled_checks)(
+                    param_specs, *in_specs.values())
             except Exception as e:  # noqa: BLE001 — symbolic batch may legitimately fail to lower
                 if variant == "batchN":
                     variants[variant] = {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"}
@@ -296,7 +309,7 @@ def schema_dict(pf: PolicyFunctions) -> dict:
 
 def export_from_checkpoint(checkpoint_dir: str, out_dir: str, step: int | None = None,
                            platforms: Sequence[str] = DEFAULT_PLATFORMS, overwrite: bool = False,
-                           num_flow_steps: int | None = None) -> dict:
+                           num_flow_steps: int | None = None, attention_impl: str = "xla") -> dict:
     """Checkpoint (unitac_jax.training's Orbax layout) -> artefact, through the model side's factory.
 
     Contract with the model side: ``unitac_jax.export.model_policy.make_policy_functions(config, params,
@@ -309,7 +322,7 @@ def export_from_checkpoint(checkpoint_dir: str, out_dir: str, step: int | None =
     from unitac_jax.export.model_policy import make_policy_functions
 
     config, params, norm_stats = restore_for_export(checkpoint_dir, step)
-    pf = make_policy_functions(config, params, norm_stats, num_flow_steps=num_flow_steps)
+    pf = make_policy_functions(config, params, norm_stats, num_flow_steps=num_flow_steps, attention_impl=attention_impl)
     if not isinstance(pf, PolicyFunctions):
         raise TypeError(f"make_policy_functions returned {type(pf).__name__}, expected PolicyFunctions")
     return export_policy(pf, out_dir, platforms=platforms, overwrite=overwrite)

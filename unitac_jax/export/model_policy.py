@@ -8,6 +8,7 @@ arrays (not constants), exactly as training's `batches.NORM_MODE` does.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import jax.numpy as jnp
@@ -32,9 +33,13 @@ def model_config_from_asset(config: dict) -> UniTacVLAConfig:
     return config_lib.from_dict(UniTacVLAConfig, model)
 
 
-def make_policy_functions(config: dict, params: Any, norm_stats: dict,
-                          num_flow_steps: int | None = None) -> PolicyFunctions:
-    """`num_flow_steps`: Euler steps of the action flow in the chunk function (default: the model config's)."""
+def make_policy_functions(config: dict, params: Any, norm_stats: dict, num_flow_steps: int | None = None,
+                          attention_impl: str = "xla") -> PolicyFunctions:
+    """`num_flow_steps`: Euler steps of the action flow in the chunk function (default: the model config's).
+    `attention_impl`: the chunk transformer's attention kernel, "xla" (every platform) or "cudnn" (cuDNN flash
+    attention: the artefact then runs on CUDA only; export it with platforms=("cuda",))."""
+    if attention_impl not in ("xla", "cudnn"):
+        raise ValueError(f"attention_impl must be 'xla' or 'cudnn', got {attention_impl!r}")
     if NORM_MODE != "quantile":
         raise NotImplementedError(f"export assumes quantile normalisation, training uses {NORM_MODE!r}")
     cfg = model_config_from_asset(config)
@@ -55,6 +60,9 @@ def make_policy_functions(config: dict, params: Any, norm_stats: dict,
     # The chunk's transformer with one parameter set per layer: no per-call slicing of the layer-stacked
     # weights, which XLA:GPU copies before every matmul (inference.per_layer_inference; same outputs).
     chunk_model_params, chunk_cfg = inference.per_layer_inference(model_params, cfg)
+    if attention_impl != chunk_cfg.backbone.attention_impl:
+        chunk_cfg = dataclasses.replace(chunk_cfg, backbone=dataclasses.replace(chunk_cfg.backbone,
+                                                                                attention_impl=attention_impl))
     ctrl_modules = {k: inner[k] for k in ("tactile_encoder", "controller") if k in inner}
     scale = jnp.asarray(tactile_scale(norm))
     chunk_params = {"model": chunk_model_params, "proprio": prop, "action": act, "tactile_scale": scale}
@@ -96,6 +104,6 @@ def make_policy_functions(config: dict, params: Any, norm_stats: dict,
         controller_params=controller_params, norm_stats=norm_stats, obs_spec=obs_spec,
         action_horizon=cfg.backbone.action_horizon, tactile_horizon=cfg.backbone.tactile_horizon,
         instruction_len=cfg.instruction_len, latent_dim=cfg.vmae.latent_dim,
-        inference={"num_flow_steps": flow_steps},
+        inference={"num_flow_steps": flow_steps, "attention_impl": attention_impl},
         model_name=f"unitac_jax/{train.get('model', {}).get('variant', 'unitac')}/{train.get('model', {}).get('size', '?')}",
     )

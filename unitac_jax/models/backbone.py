@@ -64,9 +64,21 @@ class BackboneConfig:
     # arrays stacked over layers (see gemma.MultiExpertTransformer.per_layer; `inference.per_layer_inference`
     # converts a stacked model's params and config). Training and checkpoints keep the stacked layout.
     per_layer_params: bool = False
+    # With per_layer_params: the projections that read one input as several matmuls (q/k/v, the GeGLU's two
+    # input halves, SigLIP's q/k/v) as one matmul over side-by-side weights that need no transpose at call time
+    # (gemma.fuse_projection_params, siglip.fuse_attention_params; `inference.per_layer_inference` converts).
+    fused_projections: bool = False
+    # The transformer's attention kernel: "xla" (einsums and a softmax, every backend) or "cudnn" (cuDNN flash
+    # attention, NVIDIA GPUs and bf16 only; an inference option, see gemma.Attention).
+    attention_impl: Literal["xla", "cudnn"] = "xla"
 
     def __post_init__(self):
         check_compatible([self.vlm, self.action_expert])
+        if self.fused_projections and not self.per_layer_params:
+            raise ValueError("BackboneConfig.fused_projections needs per_layer_params=True (both are the inference "
+                             "layout that inference.per_layer_inference converts a trained model's params to)")
+        if self.attention_impl not in ("xla", "cudnn"):
+            raise ValueError(f"BackboneConfig.attention_impl must be 'xla' or 'cudnn', got {self.attention_impl!r}")
         for name in ("state_bins", "queries_per_step", "tactile_horizon", "action_horizon", "action_dim", "layer_unroll"):
             if getattr(self, name) < 1:
                 raise ValueError(f"BackboneConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -97,7 +109,8 @@ class Backbone(nn.Module):
     def setup(self):
         c = self.cfg
         dtype = resolve_dtype(c.dtype)
-        self.image_encoder = SigLIP(c.vision, c.vlm.width, dtype, per_layer=c.per_layer_params)
+        self.image_encoder = SigLIP(c.vision, c.vlm.width, dtype, per_layer=c.per_layer_params,
+                                    fused=c.fused_projections)
         self.embedder = Embedder(c.text_vocab_size + c.state_bins, c.vlm.width, dtype)
         self.tactile_in_proj = nn.Dense(c.vlm.width, dtype=dtype)
         if c.use_queries:
@@ -106,7 +119,7 @@ class Backbone(nn.Module):
             )
         self.transformer = MultiExpertTransformer(
             (c.vlm, c.action_expert), adaptive=(False, True), dtype=dtype, remat=c.remat, unroll=c.layer_unroll,
-            per_layer=c.per_layer_params,
+            per_layer=c.per_layer_params, fused_projections=c.fused_projections, attention_impl=c.attention_impl,
         )
         self.action_in_proj = nn.Dense(c.action_expert.width, dtype=dtype)
         self.time_mlp_in = nn.Dense(c.action_expert.width, dtype=jnp.float32)

@@ -115,10 +115,32 @@ def apply_rope(x: jax.Array, positions: jax.Array, max_wavelength: float = 10_00
 
 
 class Attention(nn.Module):
-    """One attention over the concatenation of all present experts' tokens; per-expert projections."""
+    """One attention over the concatenation of all present experts' tokens; per-expert projections.
+
+    `fused`: the inference layout's projection weights (`fuse_projection_params`): per expert one
+    `qkv_fused` [width, (num_heads + 2 * num_kv_heads) * head_dim] matrix, so q, k and v come from one matmul
+    whose weight needs no transpose. The training layout's `q_einsum` [N, D, H] and `kv_einsum` [2, K, D, H]
+    contract over a middle axis, which XLA:GPU transposes (a copy of the weight) before every matmul.
+    `impl`: "xla" (einsums and a softmax, any backend) or "cudnn" (jax.nn.dot_product_attention's cuDNN flash
+    attention: one kernel instead of about ten at batch 1; NVIDIA GPUs with bf16/fp16 only)."""
 
     configs: Sequence[GemmaConfig]
     dtype: Any = jnp.float32
+    fused: bool = False
+    impl: str = "xla"
+
+    def _project(self, x, cfg: GemmaConfig, i: int):
+        if self.fused:
+            n, kh, h = cfg.num_heads * cfg.head_dim, cfg.num_kv_heads * cfg.head_dim, cfg.head_dim
+            w = _weight(self, _name("qkv_fused", i), (cfg.width, n + 2 * kh), 0, 1)
+            y = x @ w.astype(self.dtype)
+            split = lambda a, heads: a.reshape(a.shape[:-1] + (heads, h))  # noqa: E731
+            return (split(y[..., :n], cfg.num_heads), split(y[..., n:n + kh], cfg.num_kv_heads),
+                    split(y[..., n + kh:], cfg.num_kv_heads))
+        wq = _weight(self, _name("q_einsum", i), (cfg.num_heads, cfg.width, cfg.head_dim), -2, -1, (0,))
+        wkv = _weight(self, _name("kv_einsum", i), (2, cfg.num_kv_heads, cfg.width, cfg.head_dim), -2, -1, (0, 1))
+        k, v = jnp.einsum("BSD,CKDH->CBSKH", x, wkv.astype(self.dtype))
+        return jnp.einsum("BTD,NDH->BTNH", x, wq.astype(self.dtype)), k, v
 
     @nn.compact
     def __call__(self, xs, positions, attn_mask, kv_cache):
@@ -127,10 +149,8 @@ class Attention(nn.Module):
         for i, (x, cfg) in enumerate(zip(xs, self.configs)):
             if x is None:
                 continue
-            wq = _weight(self, _name("q_einsum", i), (cfg.num_heads, cfg.width, cfg.head_dim), -2, -1, (0,))
-            wkv = _weight(self, _name("kv_einsum", i), (2, cfg.num_kv_heads, cfg.width, cfg.head_dim), -2, -1, (0, 1))
-            qs.append(jnp.einsum("BTD,NDH->BTNH", x, wq.astype(self.dtype)))
-            k, v = jnp.einsum("BSD,CKDH->CBSKH", x, wkv.astype(self.dtype))
+            q, k, v = self._project(x, cfg, i)
+            qs.append(q)
             ks.append(k)
             vs.append(v)
         q, k, v = (jnp.concatenate(parts, axis=1) for parts in (qs, ks, vs))
@@ -146,11 +166,22 @@ class Attention(nn.Module):
                 f"attention mask has shape {attn_mask.shape}, expected {(b, 1, t, k.shape[1])} for {t} queries over "
                 f"{k.shape[1]} keys (cached + new)"
             )
-        q = q.reshape(b, t, c0.num_kv_heads, c0.num_heads // c0.num_kv_heads, c0.head_dim)
-        logits = jnp.einsum("BTKGH,BSKH->BKGTS", q, k, preferred_element_type=jnp.float32)
-        logits = jnp.where(attn_mask[:, :, None, :, :], logits, _MASK_VALUE)
-        probs = jax.nn.softmax(logits, axis=-1).astype(self.dtype)
-        encoded = jnp.einsum("BKGTS,BSKH->BTKGH", probs, v).reshape(b, t, c0.num_heads, c0.head_dim)
+        if self.impl == "cudnn":
+            # q is already scaled; the mask [B, 1, T, S] broadcasts over heads; grouped kv heads are native.
+            try:
+                encoded = jax.nn.dot_product_attention(q, k, v, mask=attn_mask, scale=1.0, implementation="cudnn")
+            except (RuntimeError, NotImplementedError) as e:
+                raise RuntimeError(
+                    f"attention_impl='cudnn' (cuDNN flash attention) cannot run here: {str(e).rstrip('.')}. It needs an NVIDIA GPU "
+                    f"with cuDNN, bf16/fp16 compute and head_dim <= 256; use attention_impl='xla' (the default)") from e
+        elif self.impl == "xla":
+            q = q.reshape(b, t, c0.num_kv_heads, c0.num_heads // c0.num_kv_heads, c0.head_dim)
+            logits = jnp.einsum("BTKGH,BSKH->BKGTS", q, k, preferred_element_type=jnp.float32)
+            logits = jnp.where(attn_mask[:, :, None, :, :], logits, _MASK_VALUE)
+            probs = jax.nn.softmax(logits, axis=-1).astype(self.dtype)
+            encoded = jnp.einsum("BKGTS,BSKH->BTKGH", probs, v).reshape(b, t, c0.num_heads, c0.head_dim)
+        else:
+            raise ValueError(f"attention impl must be 'xla' or 'cudnn', got {self.impl!r}")
 
         outs, start = [], 0
         for i, (x, cfg) in enumerate(zip(xs, self.configs)):
@@ -165,17 +196,24 @@ class Attention(nn.Module):
 
 
 class FeedForward(nn.Module):
-    """Gemma's GeGLU MLP."""
+    """Gemma's GeGLU MLP. `fused`: the inference layout's `gating_fused` [width, 2 * hidden] (both input
+    projections side by side, one matmul) instead of `gating_einsum` [2, width, hidden], whose two halves
+    XLA:GPU copies out before their matmuls (at pi05 64 MB each per VLM layer)."""
 
     hidden_dim: int
     dtype: Any = jnp.float32
+    fused: bool = False
 
     @nn.compact
     def __call__(self, x):
         width = x.shape[-1]
-        w_in = _weight(self, "gating_einsum", (2, width, self.hidden_dim), -2, -1, (0,)).astype(self.dtype)
         w_out = _weight(self, "linear", (self.hidden_dim, width), -2, -1).astype(self.dtype)
-        hidden = nn.gelu(x @ w_in[0]) * (x @ w_in[1])
+        if self.fused:
+            y = x @ _weight(self, "gating_fused", (width, 2 * self.hidden_dim), 0, 1).astype(self.dtype)
+            hidden = nn.gelu(y[..., :self.hidden_dim]) * y[..., self.hidden_dim:]
+        else:
+            w_in = _weight(self, "gating_einsum", (2, width, self.hidden_dim), -2, -1, (0,)).astype(self.dtype)
+            hidden = nn.gelu(x @ w_in[0]) * (x @ w_in[1])
         return hidden @ w_out
 
 
@@ -187,6 +225,8 @@ class Block(nn.Module):
     configs: Sequence[GemmaConfig]
     adaptive: Sequence[bool]
     dtype: Any = jnp.float32
+    fused: bool = False
+    attention_impl: str = "xla"
 
     @nn.compact
     def __call__(self, xs, kv_cache, positions, attn_mask, adarms_cond, adarms_mod):
@@ -200,7 +240,8 @@ class Block(nn.Module):
             n, g = RMSNorm(self.adaptive[i], name=_name("pre_attention_norm", i))(x, adarms_cond[i], mods[i]["attn"])
             normed.append(n)
             gates.append(g)
-        attn_out, kv_cache = Attention(self.configs, self.dtype, name="attn")(normed, positions, attn_mask, kv_cache)
+        attn_out, kv_cache = Attention(self.configs, self.dtype, self.fused, self.attention_impl, name="attn")(
+            normed, positions, attn_mask, kv_cache)
         xs = [None if x is None else _gated_residual(x, y, g) for x, y, g in zip(xs, attn_out, gates)]
 
         out = []
@@ -209,7 +250,7 @@ class Block(nn.Module):
                 out.append(None)
                 continue
             n, g = RMSNorm(self.adaptive[i], name=_name("pre_ffw_norm", i))(x, adarms_cond[i], mods[i]["ffw"])
-            y = FeedForward(cfg.mlp_dim, self.dtype, name=_name("mlp", i))(n)
+            y = FeedForward(cfg.mlp_dim, self.dtype, self.fused, name=_name("mlp", i))(n)
             out.append(_gated_residual(x, y, g))
         return out, kv_cache
 
@@ -234,12 +275,19 @@ class MultiExpertTransformer(nn.Module):
     # those copies were a quarter of an action-expert step (experiments/profile_chunk.py). kv_cache is then
     # a pair of per-layer tuples, (k_0..k_{depth-1}), (v_0..), not stacked arrays.
     per_layer: bool = False
+    # Inference layout's fused projection weights (see Attention, FeedForward; `fuse_projection_params`
+    # converts). Only with `per_layer`: the converter works on one layer's params.
+    fused_projections: bool = False
+    attention_impl: str = "xla"  # "xla" | "cudnn" (see Attention)
 
     @nn.compact
     def __call__(self, xs, positions, attn_mask, adarms_cond=None, kv_cache=None, adarms_mod=None):
         """`adarms_mod`: per expert None or `adarms_modulations(...)`'s dict for this call (one condition),
         used instead of computing the adaptive norms' modulations from `adarms_cond`."""
         check_compatible(self.configs)
+        if self.fused_projections and not self.per_layer:
+            raise ValueError("fused_projections needs per_layer=True (the inference layout; inference.per_layer_inference "
+                             "converts a trained model's params to it)")
         if len(xs) != len(self.configs):
             raise ValueError(f"got {len(xs)} token groups for {len(self.configs)} experts; pass None for absent ones")
         adarms_cond = list(adarms_cond) if adarms_cond is not None else [None] * len(self.configs)
@@ -261,7 +309,7 @@ class MultiExpertTransformer(nn.Module):
             in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast, 0),
             length=self.configs[0].depth,
             unroll=min(self.unroll, self.configs[0].depth),
-        )(self.configs, tuple(self.adaptive), self.dtype, name="layers")
+        )(self.configs, tuple(self.adaptive), self.dtype, False, self.attention_impl, name="layers")
         xs, kv_cache = layers(xs, kv_cache, positions, attn_mask, adarms_cond, layer_mod)
         return self._final_norms(xs, adarms_cond, adarms_mod), kv_cache
 
@@ -274,7 +322,8 @@ class MultiExpertTransformer(nn.Module):
         for i in range(depth):
             cache_i = None if kv_cache is None else (kv_cache[0][i], kv_cache[1][i])
             mod_i = [None if m is None else {"attn": m["attn"][i], "ffw": m["ffw"][i]} for m in layer_mod]
-            xs, (k, v) = block(self.configs, tuple(self.adaptive), self.dtype, name=f"layers_{i}")(
+            xs, (k, v) = block(self.configs, tuple(self.adaptive), self.dtype, self.fused_projections,
+                               self.attention_impl, name=f"layers_{i}")(
                 xs, cache_i, positions, attn_mask, adarms_cond, mod_i)
             ks.append(k)
             vs.append(v)
@@ -302,6 +351,31 @@ def unstack_layer_params(module_params, key: str = "layers") -> dict:
     out = {k: v for k, v in module_params.items() if k != key}
     for i in range(depth):
         out[f"{key}_{i}"] = jax.tree_util.tree_map(lambda x, i=i: x[i], stacked)
+    return out
+
+
+def fuse_projection_params(layer_params) -> dict:
+    """One layer's params (the per-layer layout's `layers_<i>`) with every expert's `q_einsum` [N, D, H] and
+    `kv_einsum` [2, K, D, H] replaced by `qkv_fused` [D, (N + 2K) * H] (columns: q heads, then k, then v),
+    and every `gating_einsum` [2, D, F] by `gating_fused` [D, 2F] (gate half first): the weights the
+    `fused` Attention and FeedForward read, with the same products. Done once, at load time."""
+    out = {k: v for k, v in layer_params.items()}
+    attn = dict(out["attn"])
+    for key in [k for k in attn if k.startswith("q_einsum")]:
+        suffix = key[len("q_einsum"):]
+        wq, wkv = attn.pop(key), attn.pop("kv_einsum" + suffix)
+        n, d, h = wq.shape
+        two, kh = wkv.shape[:2]
+        attn["qkv_fused" + suffix] = jnp.concatenate(
+            [jnp.transpose(wq, (1, 0, 2)).reshape(d, n * h), jnp.transpose(wkv, (2, 0, 1, 3)).reshape(d, two * kh * h)],
+            axis=1)
+    out["attn"] = attn
+    for key in [k for k in out if k == "mlp" or k.startswith("mlp_")]:
+        mlp = dict(out[key])
+        w = mlp.pop("gating_einsum")
+        two, d, f = w.shape
+        mlp["gating_fused"] = jnp.transpose(w, (1, 0, 2)).reshape(d, two * f)
+        out[key] = mlp
     return out
 
 

@@ -24,9 +24,10 @@ import jax.numpy as jnp
 
 from unitac_jax.models import flow
 from unitac_jax.models.bridge import tactile_force_estimate
-from unitac_jax.models.gemma import adarms_modulations, unstack_layer_params
+from unitac_jax.models.gemma import adarms_modulations, fuse_projection_params, unstack_layer_params
 from unitac_jax.models.layers import resolve_dtype
 from unitac_jax.models.qwen3 import Qwen3, generate
+from unitac_jax.models.siglip import fuse_attention_params
 from unitac_jax.models.unitac import UniTacVLA, UniTacVLAConfig
 
 
@@ -358,18 +359,33 @@ def inference_params(params, cfg: UniTacVLAConfig):
     return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
-def per_layer_inference(params, cfg: UniTacVLAConfig):
-    """(params, cfg) with the backbone transformer's and SigLIP tower's layer-stacked parameters split into one
-    set per layer and the config saying so (BackboneConfig.per_layer_params), for every inference function here. The outputs
-    are those of the stacked model (same arithmetic, no slicing of the stacked weights at every call, which
-    XLA:GPU copies before each matmul: on an H200 at pi05 size, 5 copies per layer and Euler step).
+def per_layer_inference(params, cfg: UniTacVLAConfig, fuse_projections: bool = True):
+    """(params, cfg) in the inference layout, with the config saying so, for every inference function here.
+    The outputs are those of the stacked model (the same products; rounding-level differences in bf16).
+
+    - The backbone transformer's and SigLIP tower's layer-stacked parameters split into one set per layer
+      (BackboneConfig.per_layer_params): no slicing of the stacked weights at every call, which XLA:GPU copies
+      before each matmul (an H200 profile at pi05: 3 copies per layer and Euler step).
+    - `fuse_projections` (BackboneConfig.fused_projections): per layer, q/k/v in one matrix and the GeGLU's two
+      input halves in one matrix, laid out so that no weight is transposed or sliced at call time (the H100
+      profile of the per-layer layout still showed two 64 MB copies per VLM layer in the prefix and two per
+      action-expert layer and Euler step: the GeGLU halves).
+
     Apply after `inference_params`; not for training (the optimiser state is stacked)."""
-    if cfg.backbone.per_layer_params:
+    b = cfg.backbone
+    if b.per_layer_params and (b.fused_projections or not fuse_projections):
         return params, cfg
     inner = dict(params["params"])
     backbone = dict(inner["backbone"])
-    backbone["transformer"] = unstack_layer_params(backbone["transformer"], "layers")
-    backbone["image_encoder"] = unstack_layer_params(backbone["image_encoder"], "blocks")
+    transformer, vision = backbone["transformer"], backbone["image_encoder"]
+    if not b.per_layer_params:
+        transformer = unstack_layer_params(transformer, "layers")
+        vision = unstack_layer_params(vision, "blocks")
+    if fuse_projections:
+        transformer = {k: fuse_projection_params(v) if k.startswith("layers_") else v for k, v in transformer.items()}
+        vision = {k: fuse_attention_params(v) if k.startswith("blocks_") else v for k, v in vision.items()}
+    backbone["transformer"], backbone["image_encoder"] = transformer, vision
     inner["backbone"] = backbone
-    cfg = dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone, per_layer_params=True))
+    cfg = dataclasses.replace(cfg, backbone=dataclasses.replace(b, per_layer_params=True,
+                                                                fused_projections=bool(fuse_projections)))
     return {**params, "params": inner}, cfg

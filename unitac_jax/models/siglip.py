@@ -35,18 +35,38 @@ SIGLIP_PRESETS: dict[str, SigLIPConfig] = {
 }
 
 
+class _FusedSelfAttention(nn.Module):
+    """nn.MultiHeadDotProductAttention's self-attention with q, k and v from one matmul: `qkv` kernel
+    [D, 3 * D] (query, key, value columns side by side; `fuse_attention_params` converts), `out` as MHA's."""
+
+    num_heads: int
+    dtype: Any
+
+    @nn.compact
+    def __call__(self, x):
+        d = x.shape[-1]
+        y = nn.Dense(3 * d, dtype=self.dtype, name="qkv")(x)
+        q, k, v = (a.reshape(a.shape[:-1] + (self.num_heads, d // self.num_heads)) for a in jnp.split(y, 3, axis=-1))
+        out = _fp32_softmax_attention(q, k, v)
+        return nn.DenseGeneral(d, axis=(-2, -1), dtype=self.dtype, name="out")(out)
+
+
 class _EncoderBlock(nn.Module):
     cfg: SigLIPConfig
     dtype: Any
+    fused: bool = False
 
     @nn.compact
     def __call__(self, x, _):
         # LayerNorms in fp32; attention logits/softmax in fp32 via the float32 softmax below.
         h = nn.LayerNorm(dtype=jnp.float32, name="ln_attn")(x).astype(self.dtype)
-        h = nn.MultiHeadDotProductAttention(
-            num_heads=self.cfg.num_heads, dtype=self.dtype, param_dtype=jnp.float32, name="attn",
-            attention_fn=_fp32_softmax_attention,
-        )(h, h)
+        if self.fused:
+            h = _FusedSelfAttention(self.cfg.num_heads, self.dtype, name="attn")(h)
+        else:
+            h = nn.MultiHeadDotProductAttention(
+                num_heads=self.cfg.num_heads, dtype=self.dtype, param_dtype=jnp.float32, name="attn",
+                attention_fn=_fp32_softmax_attention,
+            )(h, h)
         x = x + h
         h = nn.LayerNorm(dtype=jnp.float32, name="ln_mlp")(x).astype(self.dtype)
         h = nn.Dense(self.cfg.mlp_dim, dtype=self.dtype, name="mlp_in")(h)
@@ -70,6 +90,7 @@ class SigLIP(nn.Module):
     # one parameter set per block ("blocks_0", ...) instead of arrays stacked over blocks ("blocks"); the
     # inference layout, see gemma.MultiExpertTransformer.per_layer and inference.per_layer_inference
     per_layer: bool = False
+    fused: bool = False  # with per_layer: `_FusedSelfAttention` (see fuse_attention_params)
 
     @nn.compact
     def __call__(self, images: jax.Array) -> jax.Array:
@@ -88,7 +109,9 @@ class SigLIP(nn.Module):
         x = x + pos.astype(self.dtype)
         if self.per_layer:
             for i in range(self.cfg.depth):
-                x, _ = _EncoderBlock(self.cfg, self.dtype, name=f"blocks_{i}")(x, None)
+                x, _ = _EncoderBlock(self.cfg, self.dtype, self.fused, name=f"blocks_{i}")(x, None)
+        elif self.fused:
+            raise ValueError("SigLIP(fused=True) needs per_layer=True (the inference layout)")
         else:
             x, _ = nn.scan(
                 _EncoderBlock, variable_axes={"params": 0}, split_rngs={"params": True}, length=self.cfg.depth
@@ -96,3 +119,15 @@ class SigLIP(nn.Module):
         x = nn.LayerNorm(dtype=jnp.float32, name="encoder_norm")(x).astype(self.dtype)
         x = nn.Dense(self.out_dim, dtype=self.dtype, name="head")(x)
         return x.reshape(lead + x.shape[1:])
+
+
+def fuse_attention_params(block_params) -> dict:
+    """One block's params (the per-layer layout's `blocks_<i>`) with the attention's `query`, `key` and
+    `value` DenseGeneral kernels [D, N, H] (biases [N, H]) replaced by one `qkv` Dense [D, 3 * N * H]: what
+    `_FusedSelfAttention` reads, with the same products. Done once, at load time."""
+    attn = dict(block_params["attn"])
+    parts = [attn.pop(name) for name in ("query", "key", "value")]
+    d = parts[0]["kernel"].shape[0]
+    attn["qkv"] = {"kernel": jnp.concatenate([p["kernel"].reshape(d, -1) for p in parts], axis=1),
+                   "bias": jnp.concatenate([p["bias"].reshape(-1) for p in parts])}
+    return {**block_params, "attn": attn}
