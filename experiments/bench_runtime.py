@@ -5,7 +5,8 @@ server's round trip, and the jitter of the 30 Hz loop.
     python experiments/bench_runtime.py --selftest                # build the export self-test artefact first
     python experiments/bench_runtime.py --checkpoint DIR          # export a training checkpoint first (real model)
     python experiments/bench_runtime.py --model pi05[:VARIANT]    # export UniTacVLA at a size with random weights
-    [--iters 300] [--chunk-iters 200] [--loop-seconds 10] [--robot static|sim:TASK] [--keep-artifact DIR]
+    [--flow-steps N] [--attention xla|cudnn]                     # --model / --checkpoint: what the chunk exports with
+    [--iters 2000] [--chunk-iters 200] [--loop-seconds 10] [--robot static|sim:TASK] [--keep-artifact DIR]
     [--out experiments/results/bench_runtime_cpu.json]
 
 `--model SIZE` builds the real UniTacVLA program (any `MODEL_PRESETS` size, `:VARIANT` optional) with random
@@ -14,7 +15,9 @@ weights and placeholder normalisation statistics, exports it through the same pa
 the artefact: latency does not depend on the weights (the T-CoT length aside), so this gives the H100
 numbers of issues 4/6 without a trained checkpoint.
 
-Latencies are end to end as the loop sees them (numpy in, numpy out, inputs checked against the schema).
+Latencies are end to end as the loop sees them (numpy in, numpy out, inputs checked against the schema);
+`controller_breakdown` and `chunk_breakdown` split each function's time into the bare exported call with its
+inputs on the device, with the read-back of its outputs, and with numpy inputs.
 The loop's default robot is `StaticObservationRobot` (below): it returns one fixed, schema-valid observation
 and discards the targets, so the loop numbers are the runtime's alone; ``--robot sim:insert_usb`` drives
 the MJX scene instead (its step cost then shows in robot_send_ms). The JSON names the device (CPU model
@@ -235,6 +238,22 @@ def main(argv=None) -> dict:
     else:
         breakdown["pinned_host_output_error"] = pinned.host_output_error
 
+    # The same split for the chunk: Policy.chunk (schema checks, numpy inputs copied in, outputs read back)
+    # against the bare exported call with its inputs already on the device.
+    chunk_var = policy._variant("chunk", 1)
+    chunk_host_args = ({k: np.asarray(ex["obs"][k], dtype) for k, (_, dtype) in policy.obs_spec.shapes().items()},
+                       np.asarray(ex["instruction_ids"], np.int32), np.asarray(ex["rng"]))
+    chunk_dev_args = jax.device_put(chunk_host_args, chunk_var.device)
+    bare_chunk = lambda *a: chunk_var._call(chunk_var.params, *a)  # noqa: E731
+    chunk_breakdown = {
+        "exported_call_device_inputs": _percentiles(_time(lambda: jax.block_until_ready(bare_chunk(*chunk_dev_args)),
+                                                          args.chunk_iters), goal_ms=20.0),
+        "exported_call_device_inputs_read_back": _percentiles(_time(
+            lambda: {k: np.asarray(v) for k, v in bare_chunk(*chunk_dev_args).items()}, args.chunk_iters), goal_ms=20.0),
+        "exported_call_numpy_inputs": _percentiles(_time(lambda: jax.block_until_ready(bare_chunk(*chunk_host_args)),
+                                                         args.chunk_iters), goal_ms=20.0),
+    }
+
     server = {}
     if args.server:
         from unitac_jax.runtime.client import PolicyClient
@@ -272,7 +291,8 @@ def main(argv=None) -> dict:
         "reference_check": reference,
         "artifact_warnings": policy.warnings,
         "batch": 1,
-        "chunk_fn": _percentiles(chunk_times, goal_ms=20.0),
+        "chunk_fn": _percentiles(chunk_times, goal_ms=20.0),  # Policy.chunk: numpy in, numpy out
+        "chunk_breakdown": chunk_breakdown,
         "controller_step": _percentiles(control_times),  # numpy inputs (all four copied every call)
         "controller_step_staged": _percentiles(staged_times),  # the loop's path: only the tactile frame copied
         "controller_breakdown": breakdown,

@@ -19,6 +19,7 @@ fuse_projections=False)`), per layer with fused projections (`_fu`: q/k/v and th
 each; what the exporter uses), and `_fu` with cuDNN flash attention (`_cu`, BackboneConfig.attention_impl).
 It also checks that the layouts compute the same chunk (max |difference| of each output, bf16 at pi05), and
 reports a layout that fails to compile (cuDNN attention on a card without it) instead of stopping.
+`controller_step` profiles the 30 Hz controller step the same way (inputs on the device).
 """
 
 from __future__ import annotations
@@ -179,6 +180,13 @@ def main(argv=None) -> dict:
 
             chunk = jax.jit(chunk_fn)
             fns[f"chunk_{n}{tag}"] = lambda chunk=chunk, p=p: chunk(p, obs, ins, key)
+    # the 30 Hz controller step (the tactile encoder's class token + one controller row; no backbone, so one
+    # layout): its inputs on the device, as the loop stages them
+    ctrl = jax.jit(inf.controller_step, static_argnames=("cfg",))
+    ctrl_in = jax.device_put((jnp.zeros((1, b.action_horizon, b.action_dim)),
+                              jnp.zeros((1, b.tactile_horizon, cfg.vmae.latent_dim)), obs["tactile"],
+                              jnp.zeros((1,), jnp.int32)))
+    fns["controller_step"] = lambda: ctrl(params, cfg, *ctrl_in)
     if args.only:
         fns = {k: v for k, v in fns.items() if re.search(args.only, k)}
     # every inference layout must compute the per-layer layout's chunk (itself tested equal to the stacked
