@@ -5,7 +5,7 @@ server's round trip, and the jitter of the 30 Hz loop.
     python experiments/bench_runtime.py --selftest                # build the export self-test artefact first
     python experiments/bench_runtime.py --checkpoint DIR          # export a training checkpoint first (real model)
     python experiments/bench_runtime.py --model pi05[:VARIANT]    # export UniTacVLA at a size with random weights
-    [--flow-steps N] [--attention xla|cudnn]                     # --model / --checkpoint: what the chunk exports with
+    [--flow-steps N] [--attention xla|cudnn] [--platforms cpu,cuda]  # --model / --checkpoint: how the chunk is exported
     [--iters 2000] [--chunk-iters 200] [--loop-seconds 10] [--robot static|sim:TASK] [--keep-artifact DIR]
     [--out experiments/results/bench_runtime_cpu.json]
 
@@ -111,21 +111,23 @@ def build_artifact(args, out_dir: str, robot=None) -> str:
                                        "action_std": [0.02] * 7 + [0.002]}
         export_policy(make_selftest_policy_functions(**kw), out_dir, platforms=("cpu", "cuda"))
     elif args.model:
-        build_model_artifact(args.model, out_dir, args.symbolic_batch, args.flow_steps, args.attention)
+        build_model_artifact(args.model, out_dir, args.symbolic_batch, args.flow_steps, args.attention, args.platforms)
     else:  # the real model, through the same path as `python -m unitac_jax.export`
         from unitac_jax.export import export_from_checkpoint
 
-        export_from_checkpoint(args.checkpoint, out_dir, platforms=_platforms(args.attention),
+        export_from_checkpoint(args.checkpoint, out_dir, platforms=_platforms(args.attention, args.platforms),
                                num_flow_steps=args.flow_steps, attention_impl=args.attention)
     return out_dir
 
 
-def _platforms(attention_impl: str) -> tuple[str, ...]:
+def _platforms(attention_impl: str, platforms: str | None = None) -> tuple[str, ...]:
+    if platforms:
+        return tuple(p.strip() for p in platforms.split(",") if p.strip())
     return ("cuda",) if attention_impl == "cudnn" else ("cpu", "cuda")  # cuDNN attention lowers for CUDA only
 
 
 def build_model_artifact(spec: str, out_dir: str, symbolic_batch: bool = False, num_flow_steps: int | None = None,
-                         attention_impl: str = "xla") -> str:
+                         attention_impl: str = "xla", platforms: str | None = None) -> str:
     """Export UniTacVLA at size[:variant] with random weights (see the module docstring)."""
     from unitac_jax import config as config_lib
     from unitac_jax.data import episode as episode_lib
@@ -146,7 +148,7 @@ def build_model_artifact(spec: str, out_dir: str, symbolic_batch: bool = False, 
     t = time.time()
     pf = make_policy_functions(config, random_params(cfg), norm.to_dict(), num_flow_steps=num_flow_steps,
                                attention_impl=attention_impl)
-    export_policy(pf, out_dir, platforms=_platforms(attention_impl), symbolic_batch=symbolic_batch)
+    export_policy(pf, out_dir, platforms=_platforms(attention_impl, platforms), symbolic_batch=symbolic_batch)
     print(f"exported {variant}/{size} (random weights) in {time.time() - t:.0f} s to {out_dir}", flush=True)
     return out_dir
 
@@ -163,6 +165,9 @@ def main(argv=None) -> dict:
                     help="--model / --checkpoint: Euler steps of the action flow in the exported chunk (default: the model's)")
     ap.add_argument("--attention", choices=("xla", "cudnn"), default="xla",
                     help="--model / --checkpoint: the exported chunk's attention kernel (cudnn: CUDA-only artefact)")
+    ap.add_argument("--platforms", default=None,
+                    help="--model / --checkpoint: platforms to lower for (default cpu,cuda; cuda with --attention "
+                         "cudnn). A multi-platform export wraps each dot in a platform `case`; cuda alone has none")
     ap.add_argument("--keep-artifact", default=None, help="build the artefact here (kept) instead of a temp dir")
     ap.add_argument("--iters", type=int, default=2000,
                     help="controller steps timed (a p99 needs well over 100 calls; 2000 take ~2 s on a GPU)")
@@ -281,6 +286,7 @@ def main(argv=None) -> dict:
         "load_average_1_5_15": load,
         "model_name": policy.model_name,
         "inference": policy.manifest.get("inference", {}),
+        "export_platforms": policy.manifest["jax_export"]["platforms"],
         "function_devices": policy.devices,
         "artifact": os.path.abspath(artifact) if args.artifact else "built for this run",
         "obs_spec": {"image_hw": list(policy.obs_spec.image_hw), "tactile_hw": list(policy.obs_spec.tactile_hw)},

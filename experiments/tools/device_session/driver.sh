@@ -34,7 +34,8 @@ job() {
     profile_pi05) step profile_chunk_pi05 python3 experiments/profile_chunk.py --size pi05 --iters ${PROFILE_ITERS:-30} --profile-calls 3 --steps ${PROFILE_STEPS:-10,5} ${PROFILE_ARGS:-} --out $R/profile_chunk_pi05_$CARD.json ;;
     profile_pi05_flags) XLA_FLAGS="${PROFILE_FLAGS:---xla_gpu_enable_dynamic_slice_fusion=true}" step profile_chunk_pi05_flags python3 experiments/profile_chunk.py --size pi05 --iters ${PROFILE_ITERS:-30} --profile-calls 3 --steps 10 --only "${PROFILE_FLAGS_ONLY:-^(encode_context|denoise_10)}" --out $R/profile_chunk_pi05_flags_$CARD.json ;;  # the same under other XLA flags
     pi05_gpu) for n in ${PI05_FLOWS:-10}; do for a in ${PI05_ATTNS:-xla}; do  # the pi05 job's first run alone, at each action-flow step count and attention kernel (PI05_ATTNS: xla cudnn)
-        step bench_runtime_pi05_flow${n}_$a python3 experiments/bench_runtime.py --model pi05 --flow-steps $n --attention $a --iters 2000 --chunk-iters 30 --loop-seconds 5 --out $R/bench_runtime_pi05_flow${n}_${a}_$CARD.json; done; done ;;
+        P=${PI05_PLATFORMS:+--platforms $PI05_PLATFORMS}; PT=${PI05_PLATFORMS:+_$(echo $PI05_PLATFORMS | tr , -)}
+        step bench_runtime_pi05_flow${n}_$a$PT python3 experiments/bench_runtime.py --model pi05 --flow-steps $n --attention $a $P --iters 2000 --chunk-iters 30 --loop-seconds 5 --out $R/bench_runtime_pi05_flow${n}_${a}${PT}_$CARD.json; done; done ;;
     *) echo "unknown job $1" ;;
   esac
 }
