@@ -16,7 +16,9 @@ expert, keys/values cached), `denoise_<n>` (n Euler steps of the action expert a
 latents, n flow steps), each in the training layout (stacked layers, no suffix) and in the inference layouts:
 the layer scan unrolled (`_lu`), one parameter set per layer (`_pl`, `inference.per_layer_inference(...,
 fuse_projections=False)`), per layer with fused projections (`_fu`: q/k/v and the GeGLU halves as one matmul
-each; what the exporter uses), and `_fu` with cuDNN flash attention (`_cu`, BackboneConfig.attention_impl).
+each; what the exporter uses), `_fu` with cuDNN flash attention (`_cu`, BackboneConfig.attention_impl), and
+`_fu` with the cached context padded to a multiple of 128 keys with the action tokens (`_fa`,
+BackboneConfig.kv_cache_align).
 It also checks that the layouts compute the same chunk (max |difference| of each output, bf16 at pi05), and
 reports a layout that fails to compile (cuDNN attention on a card without it) instead of stopping.
 `controller_step` profiles the 30 Hz controller step the same way (inputs on the device).
@@ -152,8 +154,9 @@ def main(argv=None) -> dict:
     params_pl, cfg_pl = inf.per_layer_inference(params, cfg, fuse_projections=False)
     params_fu, cfg_fu = inf.per_layer_inference(params, cfg)
     cfg_cu = dataclasses.replace(cfg_fu, backbone=dataclasses.replace(cfg_fu.backbone, attention_impl="cudnn"))
+    cfg_fa = dataclasses.replace(cfg_fu, backbone=dataclasses.replace(cfg_fu.backbone, kv_cache_align=128))
     layouts = {"": (cfg, params), "_lu": (cfg_lu, params), "_pl": (cfg_pl, params_pl), "_fu": (cfg_fu, params_fu),
-               "_cu": (cfg_cu, params_fu)}
+               "_cu": (cfg_cu, params_fu), "_fa": (cfg_fa, params_fu)}
     if args.only:  # build only the layouts some selected function uses (each costs a context pass here)
         layouts = {t: v for t, v in layouts.items()
                    if any(re.search(args.only, f"{f}{t}") for f in ["encode_context", "denoise_1"]
@@ -193,11 +196,11 @@ def main(argv=None) -> dict:
     # model's; bf16 at pi05: rounding-level differences), or the stacked one where that is timed instead
     check = {}
     for n in steps:
-        ref_tag = "_pl" if f"chunk_{n}_pl" in fns else ""
-        if f"chunk_{n}{ref_tag}" not in fns:
+        ref_tag = next((t for t in ("_pl", "", "_fu") if f"chunk_{n}{t}" in fns), None)
+        if ref_tag is None:
             continue
         a = fns[f"chunk_{n}{ref_tag}"]()
-        for tag in ("", "_pl", "_fu", "_cu"):
+        for tag in ("", "_pl", "_fu", "_cu", "_fa"):
             if tag == ref_tag or f"chunk_{n}{tag}" not in fns:
                 continue
             try:

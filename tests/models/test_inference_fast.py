@@ -296,3 +296,24 @@ def test_inference_layout_options_are_validated():
         dataclasses.replace(CFG.backbone, fused_projections=True)
     with pytest.raises(ValueError, match="attention_impl must be 'xla' or 'cudnn'"):
         dataclasses.replace(CFG.backbone, attention_impl="flash")
+
+
+def test_aligned_kv_cache_samples_the_same_actions(tiny_params):
+    """BackboneConfig.kv_cache_align pads the cached context with masked keys (cache + action tokens a multiple
+    of it): the same chunk, in the stacked and the per-layer layout."""
+    obs, ins, _, _ = _inputs(CFG, jax.random.key(11))
+    noise = jax.random.normal(jax.random.key(12), (2, CFG.backbone.action_horizon, CFG.backbone.action_dim))
+    ctx = UniTacVLA(CFG).apply(tiny_params, {"obs": obs, "instruction": ins}, True, method=UniTacVLA.encode_context)
+    s, h = ctx["context_mask"].shape[1], CFG.backbone.action_horizon
+    kv, mask = inf.align_kv_cache(ctx["kv_cache"], ctx["context_mask"], h, 64)
+    assert (mask.shape[1] + h) % 64 == 0 and mask.shape[1] > s and not bool(jnp.any(mask[:, s:]))
+    assert kv[0].shape[2] == mask.shape[1] and inf.align_kv_cache(kv, mask, h, 64)[1] is mask
+    per_layer, cfg_pl = inf.per_layer_inference(tiny_params, CFG)
+    for params, cfg in ((tiny_params, CFG), (per_layer, cfg_pl)):
+        aligned = dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone, kv_cache_align=64))
+        a = inf.sample_actions(params, cfg, obs, ins, None, noise=noise)
+        b = inf.sample_actions(params, aligned, obs, ins, None, noise=noise)
+        assert float(jnp.max(jnp.abs(a))) > 0.1
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), atol=2e-5)
+    with pytest.raises(ValueError, match="kv_cache_align must be >= 1"):
+        dataclasses.replace(CFG.backbone, kv_cache_align=0)

@@ -71,6 +71,12 @@ class BackboneConfig:
     # The transformer's attention kernel: "xla" (einsums and a softmax, every backend) or "cudnn" (cuDNN flash
     # attention, NVIDIA GPUs and bf16 only; an inference option, see gemma.Attention).
     attention_impl: Literal["xla", "cudnn"] = "xla"
+    # Inference: the sampler pads the cached context with masked keys so that cache + action tokens is a
+    # multiple of this (1: no padding). XLA:GPU pads a bf16 matmul's odd dimensions itself, inside every
+    # Euler step and layer (pi05: 864 cached + 17 action keys = 881; the H100 profile shows two pad kernels per
+    # layer and step, gone when cuDNN does the attention); padding once per chunk may save them. Unmeasured
+    # on a GPU so far: experiments/profile_chunk.py's `_fa` layout (128) times it.
+    kv_cache_align: int = 1
 
     def __post_init__(self):
         check_compatible([self.vlm, self.action_expert])
@@ -79,7 +85,8 @@ class BackboneConfig:
                              "layout that inference.per_layer_inference converts a trained model's params to)")
         if self.attention_impl not in ("xla", "cudnn"):
             raise ValueError(f"BackboneConfig.attention_impl must be 'xla' or 'cudnn', got {self.attention_impl!r}")
-        for name in ("state_bins", "queries_per_step", "tactile_horizon", "action_horizon", "action_dim", "layer_unroll"):
+        for name in ("state_bins", "queries_per_step", "tactile_horizon", "action_horizon", "action_dim", "layer_unroll",
+                     "kv_cache_align"):
             if getattr(self, name) < 1:
                 raise ValueError(f"BackboneConfig.{name} must be >= 1, got {getattr(self, name)}")
 

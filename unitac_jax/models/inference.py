@@ -39,10 +39,23 @@ def _action_noise(cfg: UniTacVLAConfig, rng: jax.Array, batch_size: int) -> jax.
     return jax.random.normal(rng, (batch_size, cfg.backbone.action_horizon, cfg.backbone.action_dim), jnp.float32)
 
 
+def align_kv_cache(kv_cache, context_mask: jax.Array, suffix_len: int, multiple: int):
+    """(kv_cache, context_mask) with masked zero keys/values appended to the context so that its length plus
+    `suffix_len` is a multiple of `multiple` (BackboneConfig.kv_cache_align). Either kv_cache layout (stacked
+    [depth, B, S, K, H] arrays or per-layer tuples of [B, S, K, H]): S is the third axis from the end. The
+    suffix's positions count the mask's True entries, so they do not move; the padded keys are masked."""
+    extra = (-(context_mask.shape[1] + suffix_len)) % multiple
+    if extra == 0:
+        return kv_cache, context_mask
+    pad = lambda x: jnp.pad(x, [(0, 0)] * (x.ndim - 3) + [(0, extra), (0, 0), (0, 0)])  # noqa: E731
+    return jax.tree_util.tree_map(pad, kv_cache), jnp.pad(context_mask, [(0, 0), (0, extra)])
+
+
 def _sample_from_context(params, cfg: UniTacVLAConfig, ctx, noise: jax.Array, num_steps: int,
                          unroll: bool | int = 1) -> jax.Array:
     model = UniTacVLA(cfg)
-    kv_cache, context_mask = ctx["kv_cache"], ctx["context_mask"]
+    kv_cache, context_mask = align_kv_cache(ctx["kv_cache"], ctx["context_mask"], noise.shape[1],
+                                            cfg.backbone.kv_cache_align)
     # The action expert's adaptive-norm modulations depend on the flow time alone: those of all the Euler steps
     # come from one matmul per norm here, not from re-reading the modulation weights in every step.
     times = jnp.broadcast_to(flow.euler_times(num_steps)[:, None], (num_steps, noise.shape[0]))
