@@ -38,11 +38,11 @@ def make_policy_functions(config: dict, params: Any, norm_stats: dict, num_flow_
     """`num_flow_steps`: Euler steps of the action flow in the chunk function (default: the model config's).
     `attention_impl`: the chunk transformer's attention kernel, "xla" (every platform) or "cudnn" (cuDNN flash
     attention: the artefact then runs on CUDA only; export it with platforms=("cuda",))."""
-    if attention_impl not in ("xla", "cudnn"):
-        raise ValueError(f"attention_impl must be 'xla' or 'cudnn', got {attention_impl!r}")
     if NORM_MODE != "quantile":
         raise NotImplementedError(f"export assumes quantile normalisation, training uses {NORM_MODE!r}")
     cfg = model_config_from_asset(config)
+    # the chunk's attention kernel (BackboneConfig validates the name); the controller has no backbone
+    chunk_base_cfg = dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone, attention_impl=attention_impl))
     flow_steps = cfg.num_flow_steps if num_flow_steps is None else int(num_flow_steps)
     if flow_steps < 1:
         raise ValueError(f"num_flow_steps must be >= 1 (Euler steps of the action flow), got {num_flow_steps}")
@@ -57,12 +57,10 @@ def make_policy_functions(config: dict, params: Any, norm_stats: dict, num_flow_
     # half the bytes in the artefact and per call, no cast kernels; see inference.inference_params).
     model_params = inference.inference_params(params, cfg)
     inner = model_params["params"]
-    # The chunk's transformer with one parameter set per layer: no per-call slicing of the layer-stacked
-    # weights, which XLA:GPU copies before every matmul (inference.per_layer_inference; same outputs).
-    chunk_model_params, chunk_cfg = inference.per_layer_inference(model_params, cfg)
-    if attention_impl != chunk_cfg.backbone.attention_impl:
-        chunk_cfg = dataclasses.replace(chunk_cfg, backbone=dataclasses.replace(chunk_cfg.backbone,
-                                                                                attention_impl=attention_impl))
+    # The chunk's transformer and SigLIP in the inference layout: one parameter set per layer with fused
+    # projections, so no weight is sliced, copied or transposed at call time (inference.per_layer_inference;
+    # same outputs).
+    chunk_model_params, chunk_cfg = inference.per_layer_inference(model_params, chunk_base_cfg)
     ctrl_modules = {k: inner[k] for k in ("tactile_encoder", "controller") if k in inner}
     scale = jnp.asarray(tactile_scale(norm))
     chunk_params = {"model": chunk_model_params, "proprio": prop, "action": act, "tactile_scale": scale}
