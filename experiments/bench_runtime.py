@@ -5,7 +5,8 @@ server's round trip, and the jitter of the 30 Hz loop.
     python experiments/bench_runtime.py --selftest                # build the export self-test artefact first
     python experiments/bench_runtime.py --checkpoint DIR          # export a training checkpoint first (real model)
     python experiments/bench_runtime.py --model pi05[:VARIANT]    # export UniTacVLA at a size with random weights
-    [--flow-steps N] [--attention xla|cudnn] [--platforms cpu,cuda]  # --model / --checkpoint: how the chunk is exported
+    [--flow-steps N] [--attention xla|cudnn] [--platforms cpu,cuda] [--kv-cache-align N] [--flow-unroll N]
+        # --model / --checkpoint: how the chunk is exported
     [--iters 2000] [--chunk-iters 200] [--loop-seconds 10] [--robot static|sim:TASK] [--keep-artifact DIR]
     [--out experiments/results/bench_runtime_cpu.json]
 
@@ -111,12 +112,14 @@ def build_artifact(args, out_dir: str, robot=None) -> str:
                                        "action_std": [0.02] * 7 + [0.002]}
         export_policy(make_selftest_policy_functions(**kw), out_dir, platforms=("cpu", "cuda"))
     elif args.model:
-        build_model_artifact(args.model, out_dir, args.symbolic_batch, args.flow_steps, args.attention, args.platforms)
+        build_model_artifact(args.model, out_dir, args.symbolic_batch, args.flow_steps, args.attention, args.platforms,
+                             args.kv_cache_align, args.flow_unroll)
     else:  # the real model, through the same path as `python -m unitac_jax.export`
         from unitac_jax.export import export_from_checkpoint
 
         export_from_checkpoint(args.checkpoint, out_dir, platforms=_platforms(args.attention, args.platforms),
-                               num_flow_steps=args.flow_steps, attention_impl=args.attention)
+                               num_flow_steps=args.flow_steps, attention_impl=args.attention,
+                               kv_cache_align=args.kv_cache_align, flow_unroll=args.flow_unroll)
     return out_dir
 
 
@@ -127,7 +130,8 @@ def _platforms(attention_impl: str, platforms: str | None = None) -> tuple[str, 
 
 
 def build_model_artifact(spec: str, out_dir: str, symbolic_batch: bool = False, num_flow_steps: int | None = None,
-                         attention_impl: str = "xla", platforms: str | None = None) -> str:
+                         attention_impl: str = "xla", platforms: str | None = None, kv_cache_align: int = 1,
+                         flow_unroll: int = 1) -> str:
     """Export UniTacVLA at size[:variant] with random weights (see the module docstring)."""
     from unitac_jax import config as config_lib
     from unitac_jax.data import episode as episode_lib
@@ -147,7 +151,7 @@ def build_model_artifact(spec: str, out_dir: str, symbolic_batch: bool = False, 
     config = {"model": config_lib.to_dict(cfg), "train": {"model": {"variant": variant, "size": f"{size}-random"}}}
     t = time.time()
     pf = make_policy_functions(config, random_params(cfg), norm.to_dict(), num_flow_steps=num_flow_steps,
-                               attention_impl=attention_impl)
+                               attention_impl=attention_impl, kv_cache_align=kv_cache_align, flow_unroll=flow_unroll)
     export_policy(pf, out_dir, platforms=_platforms(attention_impl, platforms), symbolic_batch=symbolic_batch)
     print(f"exported {variant}/{size} (random weights) in {time.time() - t:.0f} s to {out_dir}", flush=True)
     return out_dir
@@ -168,6 +172,11 @@ def main(argv=None) -> dict:
     ap.add_argument("--platforms", default=None,
                     help="--model / --checkpoint: platforms to lower for (default cpu,cuda; cuda with --attention "
                          "cudnn). A multi-platform export wraps each dot in a platform `case`; cuda alone has none")
+    ap.add_argument("--kv-cache-align", type=int, default=1,
+                    help="--model / --checkpoint: pad the chunk's cached context to a multiple of this with the action "
+                         "tokens (python -m unitac_jax.export --kv-cache-align)")
+    ap.add_argument("--flow-unroll", type=int, default=1,
+                    help="--model / --checkpoint: unroll of the chunk's Euler loop (python -m unitac_jax.export --flow-unroll)")
     ap.add_argument("--keep-artifact", default=None, help="build the artefact here (kept) instead of a temp dir")
     ap.add_argument("--iters", type=int, default=2000,
                     help="controller steps timed (a p99 needs well over 100 calls; 2000 take ~2 s on a GPU)")

@@ -18,10 +18,12 @@ the layer scan unrolled (`_lu`), one parameter set per layer (`_pl`, `inference.
 fuse_projections=False)`), per layer with fused projections (`_fu`: q/k/v and the GeGLU halves as one matmul
 each; what the exporter uses), `_fu` with cuDNN flash attention (`_cu`, BackboneConfig.attention_impl), and
 `_fu` with the cached context padded to a multiple of 128 keys with the action tokens (`_fa`,
-BackboneConfig.kv_cache_align).
+BackboneConfig.kv_cache_align), `_fu` with the Euler loop unrolled into straight-line code (`_ur`,
+BackboneConfig.flow_unroll) and both (`_fau`).
 It also checks that the layouts compute the same chunk (max |difference| of each output, bf16 at pi05), and
 reports a layout that fails to compile (cuDNN attention on a card without it) instead of stopping.
-`controller_step` profiles the 30 Hz controller step the same way (inputs on the device).
+`controller_step` profiles the 30 Hz controller step the same way (inputs on the device), in the training layout
+and with q/k/v fused in the tactile encoder's and the controller's blocks (`controller_step_fq`, the exporter's).
 """
 
 from __future__ import annotations
@@ -70,7 +72,7 @@ def _union_ns(intervals) -> float:
     return total
 
 
-def summarise_trace(xplane_path: str, calls: int, top: int = 25) -> dict:
+def summarise_trace(xplane_path: str, calls: int, top: int = 25, sequence: int = 0) -> dict:
     from jax.profiler import ProfileData
 
     data = ProfileData.from_file(xplane_path)
@@ -79,16 +81,18 @@ def summarise_trace(xplane_path: str, calls: int, top: int = 25) -> dict:
         return {"error": f"no /device:GPU plane in the trace (planes: {[p.name for p in data.planes]})"}
     plane = gpu_planes[0]
     lines = {line.name: list(line.events) for line in plane.lines}
-    kernels, by_name, counts, stat_keys = [], collections.Counter(), collections.Counter(), set()
+    kernels, named, by_name, counts, stat_keys = [], [], collections.Counter(), collections.Counter(), set()
     for name, events in lines.items():
         if name.startswith(_NON_KERNEL_LINES):
             continue
         for ev in events:
             stat_keys.update(dict(ev.stats))
             kernels.append((ev.start_ns, ev.start_ns + ev.duration_ns))
+            named.append((ev.start_ns, ev.duration_ns, ev.name))
             by_name[ev.name] += ev.duration_ns
             counts[ev.name] += 1
     busy = _union_ns(kernels)
+    first = sorted(named)[:sequence]
     summed = sum(e - s for s, e in kernels)
     return {
         "lines": {k: len(v) for k, v in lines.items()},
@@ -99,10 +103,14 @@ def summarise_trace(xplane_path: str, calls: int, top: int = 25) -> dict:
         "span_ms_per_call": (max(e for _, e in kernels) - min(s for s, _ in kernels)) / calls / 1e6 if kernels else 0.0,
         "top_kernels": [{"name": n[:160], "ms_per_call": t / calls / 1e6, "count_per_call": counts[n] / calls}
                         for n, t in by_name.most_common(top)],
+        # the first `sequence` kernels in launch order (one layer's pattern: what a fusion could remove), each
+        # with the idle time since the previous one ended
+        "kernel_sequence": [{"name": n[:120], "us": d / 1e3, "gap_us": (s - prev_end) / 1e3}
+                            for (s, d, n), prev_end in zip(first, [first[0][0] if first else 0] + [s + d for s, d, _ in first])],
     }
 
 
-def profile(fn, calls: int, keep_dir: str | None, tag: str) -> dict:
+def profile(fn, calls: int, keep_dir: str | None, tag: str, sequence: int = 0) -> dict:
     jax.block_until_ready(fn())
     d = tempfile.mkdtemp(prefix=f"prof_{tag}_")
     jax.profiler.start_trace(d)
@@ -114,7 +122,7 @@ def profile(fn, calls: int, keep_dir: str | None, tag: str) -> dict:
     paths = glob.glob(os.path.join(d, "**", "*.xplane.pb"), recursive=True)
     if not paths:
         return {"error": f"no xplane.pb written under {d}"}
-    out = summarise_trace(paths[0], calls)
+    out = summarise_trace(paths[0], calls, sequence=sequence)
     out["wall_ms_per_call_while_profiling"] = wall * 1e3
     if keep_dir:
         os.makedirs(keep_dir, exist_ok=True)
@@ -132,6 +140,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--steps", default="10,5", help="flow step counts to time")
     ap.add_argument("--only", default=None, help="regex: profile only the functions whose name matches")
     ap.add_argument("--keep-traces", default=None, help="copy each xplane.pb here")
+    ap.add_argument("--kernel-sequence", type=int, default=0,
+                    help="record each function's first N kernels in launch order (name, duration, gap before it)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
 
@@ -155,8 +165,12 @@ def main(argv=None) -> dict:
     params_fu, cfg_fu = inf.per_layer_inference(params, cfg)
     cfg_cu = dataclasses.replace(cfg_fu, backbone=dataclasses.replace(cfg_fu.backbone, attention_impl="cudnn"))
     cfg_fa = dataclasses.replace(cfg_fu, backbone=dataclasses.replace(cfg_fu.backbone, kv_cache_align=128))
+    unrolled = max(steps + [1])  # every timed step count straight-line
+    cfg_ur = dataclasses.replace(cfg_fu, backbone=dataclasses.replace(cfg_fu.backbone, flow_unroll=unrolled))
+    cfg_fau = dataclasses.replace(cfg_fa, backbone=dataclasses.replace(cfg_fa.backbone, flow_unroll=unrolled))
     layouts = {"": (cfg, params), "_lu": (cfg_lu, params), "_pl": (cfg_pl, params_pl), "_fu": (cfg_fu, params_fu),
-               "_cu": (cfg_cu, params_fu), "_fa": (cfg_fa, params_fu)}
+               "_cu": (cfg_cu, params_fu), "_fa": (cfg_fa, params_fu), "_ur": (cfg_ur, params_fu),
+               "_fau": (cfg_fau, params_fu)}
     if args.only:  # build only the layouts some selected function uses (each costs a context pass here)
         layouts = {t: v for t, v in layouts.items()
                    if any(re.search(args.only, f"{f}{t}") for f in ["encode_context", "denoise_1"]
@@ -190,6 +204,7 @@ def main(argv=None) -> dict:
                               jnp.zeros((1, b.tactile_horizon, cfg.vmae.latent_dim)), obs["tactile"],
                               jnp.zeros((1,), jnp.int32)))
     fns["controller_step"] = lambda: ctrl(params, cfg, *ctrl_in)
+    fns["controller_step_fq"] = lambda: ctrl(params_fu, cfg_fu, *ctrl_in)
     if args.only:
         fns = {k: v for k, v in fns.items() if re.search(args.only, k)}
     # every inference layout must compute the per-layer layout's chunk (itself tested equal to the stacked
@@ -200,7 +215,7 @@ def main(argv=None) -> dict:
         if ref_tag is None:
             continue
         a = fns[f"chunk_{n}{ref_tag}"]()
-        for tag in ("", "_pl", "_fu", "_cu", "_fa"):
+        for tag in ("", "_pl", "_fu", "_cu", "_fa", "_ur", "_fau"):
             if tag == ref_tag or f"chunk_{n}{tag}" not in fns:
                 continue
             try:
@@ -211,6 +226,9 @@ def main(argv=None) -> dict:
                 continue
             d = {k: float(jnp.max(jnp.abs(a[k].astype(jnp.float32) - b[k].astype(jnp.float32)))) for k in a}
             check[f"chunk_{n}{tag} vs chunk_{n}{ref_tag}"] = dict(d, actions_max_abs=float(jnp.max(jnp.abs(a["actions"]))))
+    if "controller_step" in fns and "controller_step_fq" in fns:
+        a, b = fns["controller_step"](), fns["controller_step_fq"]()
+        check["controller_step_fq vs controller_step"] = {"action": float(jnp.max(jnp.abs(a - b)))}
     print("layouts against each other:", check, "failed:", failed, flush=True)
 
     dev = jax.devices()[0]
@@ -224,7 +242,7 @@ def main(argv=None) -> dict:
             continue
         if dev.platform == "gpu":
             try:
-                r["profile"] = profile(fn, args.profile_calls, args.keep_traces, name)
+                r["profile"] = profile(fn, args.profile_calls, args.keep_traces, name, args.kernel_sequence)
             except Exception as e:  # a profiler failure must not lose the timings
                 r["profile"] = {"error": f"{type(e).__name__}: {e}"}
         results[name] = r

@@ -76,3 +76,32 @@ def test_blocked_attention_backward_memory_does_not_hold_all_scores():
     assert one_shot >= scores_bytes  # the one-shot backward keeps at least one full score tensor
     # blocked: a few 256-row blocks of scores in flight (8 MiB each), never the whole tensor
     assert blocked < scores_bytes and 4 * blocked < one_shot, (blocked, one_shot)
+
+
+@pytest.mark.parametrize("rows", [None, 1, "array"])
+def test_fused_qkv_block_computes_the_unfused_block(rows):
+    """The inference layout (layers.fuse_block_params: q/k/v as one matmul) gives the training layout's
+    block output, with and without the last block's row selection; fused cross-attention (k/v as one
+    matmul) gives the unfused cross-attention."""
+    x = jax.random.normal(jax.random.key(1), (2, 9, 24))
+    rows = jnp.array([[0, 4], [8, 2]]) if rows == "array" else rows
+    block = layers.TransformerBlock(num_heads=3)
+    params = block.init(jax.random.key(2), x)
+    fused_params = {"params": layers.fuse_block_params({"block_0": params["params"]})["block_0"]}
+    assert sorted(fused_params["params"]["attn"]) == ["out", "qkv"]
+    fused = layers.TransformerBlock(num_heads=3, fused=True)
+    shapes = lambda t: jax.tree.map(lambda a: a.shape, t)  # noqa: E731
+    assert shapes(fused.init(jax.random.key(2), x)) == shapes(fused_params)
+    want = block.apply(params, x, rows=rows)
+    np.testing.assert_allclose(fused.apply(fused_params, x, rows=rows), want, atol=1e-5)
+    assert layers.fuse_attention_params(fused_params["params"]["attn"]) is fused_params["params"]["attn"]
+
+    ctx = jax.random.normal(jax.random.key(3), (2, 5, 16))
+    cross = layers.Attention(num_heads=3)
+    cp = cross.init(jax.random.key(4), x, kv=ctx)
+    fcp = {"params": layers.fuse_attention_params(cp["params"], cross=True)}
+    assert sorted(fcp["params"]) == ["kv", "out", "query"]
+    np.testing.assert_allclose(layers.Attention(num_heads=3, fused=True).apply(fcp, x, kv=ctx),
+                               cross.apply(cp, x, kv=ctx), atol=1e-5)
+    with pytest.raises(ValueError, match="query_rows selects rows of a self-attention"):
+        cross.apply(cp, x, kv=ctx, query_rows=1)

@@ -241,7 +241,7 @@ def test_exported_policy_functions_store_bf16_weights_and_match_fp32(tiny_params
         np.testing.assert_array_equal(np.asarray(out[k]), np.asarray(ref[k]), err_msg=k)
     ctrl = jax.jit(pf.controller_fn)
     args = (ex["base_chunk"], ex["future_latents"], ex["tactile"], ex["step_idx"])
-    fp32_ctrl = {k: tiny_params["params"][k] for k in ("tactile_encoder", "controller")}
+    fp32_ctrl = {k: fp32_per_layer["params"][k] for k in ("tactile_encoder", "controller")}  # q/k/v fused too
     np.testing.assert_array_equal(np.asarray(ctrl(pf.controller_params, *args)),
                                   np.asarray(ctrl({**pf.controller_params, "model": {"params": fp32_ctrl}}, *args)))
 
@@ -265,6 +265,9 @@ def test_per_layer_parameters_compute_the_stacked_models_chunk(tiny_params, fuse
         f"layers_{i}" for i in range(CFG.backbone.vlm.depth)]
     assert ("qkv_fused_1" in tr["layers_0"]["attn"]) == fuse and ("q_einsum" in tr["layers_0"]["attn"]) != fuse
     assert ("gating_fused" in tr["layers_0"]["mlp_1"]) == fuse and ("qkv" in vision["blocks_0"]["attn"]) == fuse
+    for module in ("tactile_encoder", "controller"):  # and the 30 Hz path's blocks: q/k/v as one matmul
+        assert ("qkv" in per_layer["params"][module]["block_0"]["attn"]) == fuse
+        assert getattr(cfg_pl, "vmae" if module == "tactile_encoder" else "controller").fused_qkv == fuse
     assert inf.per_layer_inference(per_layer, cfg_pl, fuse_projections=fuse)[0] is per_layer  # idempotent
     if not fuse:  # an unfused per-layer model converts to the fused layout as a stacked one does
         fused, cfg_fu = inf.per_layer_inference(per_layer, cfg_pl)
@@ -282,6 +285,11 @@ def test_per_layer_parameters_compute_the_stacked_models_chunk(tiny_params, fuse
     assert float(jnp.max(jnp.abs(a["actions"]))) > 0.1
     for k in a:
         np.testing.assert_allclose(np.asarray(b[k], np.float32), np.asarray(a[k], np.float32), atol=2e-5, err_msg=k)
+    _, _, chunk, future = _inputs(CFG, jax.random.key(8))
+    for idx in (0, jnp.array([3, 9])):
+        want = inf.controller_step(tiny_params, CFG, chunk, future, obs["tactile"], idx)
+        np.testing.assert_allclose(inf.controller_step(per_layer, cfg_pl, chunk, future, obs["tactile"], idx), want,
+                                   atol=2e-5)
     # a stacked cache handed to the per-layer transformer is refused by name
     model = UniTacVLA(cfg_pl)
     ctx = UniTacVLA(CFG).apply(tiny_params, {"obs": obs, "instruction": one["instruction"]}, True,
@@ -298,9 +306,10 @@ def test_inference_layout_options_are_validated():
         dataclasses.replace(CFG.backbone, attention_impl="flash")
 
 
-def test_aligned_kv_cache_samples_the_same_actions(tiny_params):
+def test_aligned_kv_cache_and_unrolled_flow_sample_the_same_actions(tiny_params):
     """BackboneConfig.kv_cache_align pads the cached context with masked keys (cache + action tokens a multiple
-    of it): the same chunk, in the stacked and the per-layer layout."""
+    of it), BackboneConfig.flow_unroll unrolls the Euler loop: the same chunk, in the stacked and the per-layer
+    layout."""
     obs, ins, _, _ = _inputs(CFG, jax.random.key(11))
     noise = jax.random.normal(jax.random.key(12), (2, CFG.backbone.action_horizon, CFG.backbone.action_dim))
     ctx = UniTacVLA(CFG).apply(tiny_params, {"obs": obs, "instruction": ins}, True, method=UniTacVLA.encode_context)
@@ -315,5 +324,11 @@ def test_aligned_kv_cache_samples_the_same_actions(tiny_params):
         b = inf.sample_actions(params, aligned, obs, ins, None, noise=noise)
         assert float(jnp.max(jnp.abs(a))) > 0.1
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), atol=2e-5)
+    unrolled = dataclasses.replace(aligned, backbone=dataclasses.replace(aligned.backbone, flow_unroll=10))
+    np.testing.assert_allclose(np.asarray(inf.sample_actions(per_layer, unrolled, obs, ins, None, noise=noise, num_steps=10)),
+                               np.asarray(inf.sample_actions(per_layer, cfg_pl, obs, ins, None, noise=noise, num_steps=10)),
+                               atol=2e-5)
     with pytest.raises(ValueError, match="kv_cache_align must be >= 1"):
         dataclasses.replace(CFG.backbone, kv_cache_align=0)
+    with pytest.raises(ValueError, match="flow_unroll must be >= 1"):
+        dataclasses.replace(CFG.backbone, flow_unroll=0)

@@ -27,13 +27,20 @@ def main(argv=None) -> int:
     ap.add_argument("--attention", choices=("xla", "cudnn"), default="xla",
                     help="the chunk transformer's attention kernel: xla (every platform) or cudnn (cuDNN flash "
                          "attention; CUDA only, so with --platforms cuda)")
+    ap.add_argument("--kv-cache-align", type=int, default=1,
+                    help="pad the chunk's cached context with masked keys so cache + action tokens is a multiple of "
+                         "this (1: off; BackboneConfig.kv_cache_align)")
+    ap.add_argument("--flow-unroll", type=int, default=1,
+                    help="unroll of the chunk's Euler loop (1: a loop; >= the step count: straight-line code)")
     args = ap.parse_args(argv)
     platforms = tuple(p.strip() for p in args.platforms.split(",") if p.strip())
 
     from unitac_jax.export import export_from_checkpoint, export_policy
 
-    if args.selftest and (args.num_flow_steps is not None or args.attention != "xla"):
-        ap.error("--num-flow-steps and --attention apply to a checkpoint's model, not to the self-test network")
+    if args.selftest and (args.num_flow_steps is not None or args.attention != "xla" or args.kv_cache_align != 1
+                          or args.flow_unroll != 1):
+        ap.error("--num-flow-steps, --attention, --kv-cache-align and --flow-unroll apply to a checkpoint's model, "
+                 "not to the self-test network")
     if args.selftest:
         from unitac_jax.export.selftest_policy import make_selftest_policy_functions
 
@@ -42,7 +49,8 @@ def main(argv=None) -> int:
     else:
         manifest = export_from_checkpoint(args.checkpoint, args.out, step=args.step, platforms=platforms,
                                           overwrite=args.overwrite, num_flow_steps=args.num_flow_steps,
-                                          attention_impl=args.attention)
+                                          attention_impl=args.attention, kv_cache_align=args.kv_cache_align,
+                                          flow_unroll=args.flow_unroll)
     summary = {name: {v: info.get("batch", info.get("error")) for v, info in fn["variants"].items()}
                for name, fn in manifest["functions"].items()}
     print(json.dumps({"out": args.out, "model_name": manifest["model_name"], "inference": manifest["inference"],

@@ -309,7 +309,8 @@ def schema_dict(pf: PolicyFunctions) -> dict:
 
 def export_from_checkpoint(checkpoint_dir: str, out_dir: str, step: int | None = None,
                            platforms: Sequence[str] = DEFAULT_PLATFORMS, overwrite: bool = False,
-                           num_flow_steps: int | None = None, attention_impl: str = "xla") -> dict:
+                           num_flow_steps: int | None = None, attention_impl: str = "xla", kv_cache_align: int = 1,
+                           flow_unroll: int = 1) -> dict:
     """Checkpoint (unitac_jax.training's Orbax layout) -> artefact, through the model side's factory.
 
     Contract with the model side: ``unitac_jax.export.model_policy.make_policy_functions(config, params,
@@ -317,12 +318,14 @@ def export_from_checkpoint(checkpoint_dir: str, out_dir: str, step: int | None =
     training saved), ``params`` its ``params`` item restored as saved (nested dicts of arrays), and
     ``norm_stats`` its ``norm_stats`` asset. The returned functions take and return raw units
     (see policy_fns.py: normalisation inside, statistics as arrays in the params). ``num_flow_steps``
-    overrides the model's Euler step count for the action flow (the chunk's latency lever, docs/RUNTIME.md).
+    overrides the model's Euler step count for the action flow (the chunk's latency lever, docs/RUNTIME.md);
+    ``attention_impl``, ``kv_cache_align`` and ``flow_unroll`` choose how the chunk is compiled (same actions).
     """
     from unitac_jax.export.model_policy import make_policy_functions
 
     config, params, norm_stats = restore_for_export(checkpoint_dir, step)
-    pf = make_policy_functions(config, params, norm_stats, num_flow_steps=num_flow_steps, attention_impl=attention_impl)
+    pf = make_policy_functions(config, params, norm_stats, num_flow_steps=num_flow_steps, attention_impl=attention_impl,
+                               kv_cache_align=kv_cache_align, flow_unroll=flow_unroll)
     if not isinstance(pf, PolicyFunctions):
         raise TypeError(f"make_policy_functions returned {type(pf).__name__}, expected PolicyFunctions")
     return export_policy(pf, out_dir, platforms=platforms, overwrite=overwrite)

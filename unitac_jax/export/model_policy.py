@@ -34,15 +34,18 @@ def model_config_from_asset(config: dict) -> UniTacVLAConfig:
 
 
 def make_policy_functions(config: dict, params: Any, norm_stats: dict, num_flow_steps: int | None = None,
-                          attention_impl: str = "xla") -> PolicyFunctions:
+                          attention_impl: str = "xla", kv_cache_align: int = 1, flow_unroll: int = 1) -> PolicyFunctions:
     """`num_flow_steps`: Euler steps of the action flow in the chunk function (default: the model config's).
     `attention_impl`: the chunk transformer's attention kernel, "xla" (every platform) or "cudnn" (cuDNN flash
-    attention: the artefact then runs on CUDA only; export it with platforms=("cuda",))."""
+    attention: the artefact then runs on CUDA only; export it with platforms=("cuda",)).
+    `kv_cache_align` (BackboneConfig.kv_cache_align) and `flow_unroll` (BackboneConfig.flow_unroll): how the
+    chunk's Euler loop is compiled; the same actions to rounding. All four are recorded in the manifest."""
     if NORM_MODE != "quantile":
         raise NotImplementedError(f"export assumes quantile normalisation, training uses {NORM_MODE!r}")
     cfg = model_config_from_asset(config)
     # the chunk's attention kernel (BackboneConfig validates the name); the controller has no backbone
-    chunk_base_cfg = dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone, attention_impl=attention_impl))
+    chunk_base_cfg = dataclasses.replace(cfg, backbone=dataclasses.replace(
+        cfg.backbone, attention_impl=attention_impl, kv_cache_align=int(kv_cache_align), flow_unroll=int(flow_unroll)))
     flow_steps = cfg.num_flow_steps if num_flow_steps is None else int(num_flow_steps)
     if flow_steps < 1:
         raise ValueError(f"num_flow_steps must be >= 1 (Euler steps of the action flow), got {num_flow_steps}")
@@ -56,12 +59,13 @@ def make_policy_functions(config: dict, params: Any, norm_stats: dict, num_flow_
     # bf16 presets: weights stored in the compute dtype where every use casts them (bit-identical outputs,
     # half the bytes in the artefact and per call, no cast kernels; see inference.inference_params).
     model_params = inference.inference_params(params, cfg)
-    inner = model_params["params"]
-    # The chunk's transformer and SigLIP in the inference layout: one parameter set per layer with fused
-    # projections, so no weight is sliced, copied or transposed at call time (inference.per_layer_inference;
-    # same outputs).
+    # Both functions in the inference layout (inference.per_layer_inference; same outputs): the chunk's
+    # transformer and SigLIP with one parameter set per layer and fused projections, so no weight is sliced,
+    # copied or transposed at call time; the tactile encoder's and the controller's q/k/v as one matmul.
     chunk_model_params, chunk_cfg = inference.per_layer_inference(model_params, chunk_base_cfg)
+    inner = chunk_model_params["params"]
     ctrl_modules = {k: inner[k] for k in ("tactile_encoder", "controller") if k in inner}
+    ctrl_cfg = dataclasses.replace(cfg, vmae=chunk_cfg.vmae, controller=chunk_cfg.controller)
     scale = jnp.asarray(tactile_scale(norm))
     chunk_params = {"model": chunk_model_params, "proprio": prop, "action": act, "tactile_scale": scale}
     if cfg.action_space in batches_lib.DELTA_SPACES:
@@ -93,7 +97,7 @@ def make_policy_functions(config: dict, params: Any, norm_stats: dict, num_flow_
         a = jnp.take_along_axis(base, idx[:, None, None], axis=1)[:, 0]
         if cfg.use_controller:
             # only the current step's residual (the controller's and the VMAE's last blocks compute one row)
-            a = a + UniTacVLA(cfg).apply(p["model"], base, future_latents, tactile / p["tactile_scale"], idx[:, None],
+            a = a + UniTacVLA(ctrl_cfg).apply(p["model"], base, future_latents, tactile / p["tactile_scale"], idx[:, None],
                                          method=UniTacVLA.controller_residual)[:, 0]
         return batches_lib.from_unit(a, lo, hi)
 
@@ -102,6 +106,7 @@ def make_policy_functions(config: dict, params: Any, norm_stats: dict, num_flow_
         controller_params=controller_params, norm_stats=norm_stats, obs_spec=obs_spec,
         action_horizon=cfg.backbone.action_horizon, tactile_horizon=cfg.backbone.tactile_horizon,
         instruction_len=cfg.instruction_len, latent_dim=cfg.vmae.latent_dim,
-        inference={"num_flow_steps": flow_steps, "attention_impl": attention_impl},
+        inference={"num_flow_steps": flow_steps, "attention_impl": attention_impl,
+                   "kv_cache_align": chunk_cfg.backbone.kv_cache_align, "flow_unroll": chunk_cfg.backbone.flow_unroll},
         model_name=f"unitac_jax/{train.get('model', {}).get('variant', 'unitac')}/{train.get('model', {}).get('size', '?')}",
     )

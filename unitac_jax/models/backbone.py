@@ -74,9 +74,12 @@ class BackboneConfig:
     # Inference: the sampler pads the cached context with masked keys so that cache + action tokens is a
     # multiple of this (1: no padding). XLA:GPU pads a bf16 matmul's odd dimensions itself, inside every
     # Euler step and layer (pi05: 864 cached + 17 action keys = 881; the H100 profile shows two pad kernels per
-    # layer and step, gone when cuDNN does the attention); padding once per chunk may save them. Unmeasured
-    # on a GPU so far: experiments/profile_chunk.py's `_fa` layout (128) times it.
+    # layer and step, gone when cuDNN does the attention); padding once per chunk may save them
+    # (experiments/profile_chunk.py's `_fa` layout times it).
     kv_cache_align: int = 1
+    # Inference: unroll of the action flow's Euler loop (1: a while loop; the step count: straight-line code,
+    # no loop-carried buffers or per-iteration thunks; `_ur` layouts in experiments/profile_chunk.py).
+    flow_unroll: int = 1
 
     def __post_init__(self):
         check_compatible([self.vlm, self.action_expert])
@@ -86,7 +89,7 @@ class BackboneConfig:
         if self.attention_impl not in ("xla", "cudnn"):
             raise ValueError(f"BackboneConfig.attention_impl must be 'xla' or 'cudnn', got {self.attention_impl!r}")
         for name in ("state_bins", "queries_per_step", "tactile_horizon", "action_horizon", "action_dim", "layer_unroll",
-                     "kv_cache_align"):
+                     "kv_cache_align", "flow_unroll"):
             if getattr(self, name) < 1:
                 raise ValueError(f"BackboneConfig.{name} must be >= 1, got {getattr(self, name)}")
 

@@ -37,6 +37,9 @@ class ControllerConfig:
     latent_dim: int = 32
     num_pads: int = len(PADS)
     compute_dtype: str = "float32"
+    # Inference layout: q/k/v as one matmul per block (layers.Attention `fused`; inference.per_layer_inference
+    # converts a trained controller's params). Training keeps it off.
+    fused_qkv: bool = False
 
     def __post_init__(self):
         if self.width % self.num_heads:
@@ -79,7 +82,8 @@ class MixedController(nn.Module):
         x = jnp.concatenate([a, f, r], axis=1)
         for i in range(cfg.depth):
             last_rows = rows if i == cfg.depth - 1 else None
-            x = TransformerBlock(cfg.num_heads, cfg.mlp_ratio, dtype=dtype, name=f"block_{i}")(x, rows=last_rows)
+            x = TransformerBlock(cfg.num_heads, cfg.mlp_ratio, dtype=dtype, fused=cfg.fused_qkv, name=f"block_{i}")(
+                x, rows=last_rows)
         if rows is not None and cfg.depth == 0:
             x = jnp.take_along_axis(x, rows[..., None], axis=1)
         x = LayerNorm(dtype=dtype, name="norm")(x if rows is not None else x[:, :h])

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from unitac_jax.models import flow
 from unitac_jax.models.bridge import tactile_force_estimate
 from unitac_jax.models.gemma import adarms_modulations, fuse_projection_params, unstack_layer_params
-from unitac_jax.models.layers import resolve_dtype
+from unitac_jax.models.layers import fuse_block_params, resolve_dtype
 from unitac_jax.models.qwen3 import Qwen3, generate
 from unitac_jax.models.siglip import fuse_attention_params
 from unitac_jax.models.unitac import UniTacVLA, UniTacVLAConfig
@@ -52,8 +52,10 @@ def align_kv_cache(kv_cache, context_mask: jax.Array, suffix_len: int, multiple:
 
 
 def _sample_from_context(params, cfg: UniTacVLAConfig, ctx, noise: jax.Array, num_steps: int,
-                         unroll: bool | int = 1) -> jax.Array:
+                         unroll: bool | int | None = None) -> jax.Array:
+    """`unroll` of the Euler loop; None: the config's (BackboneConfig.flow_unroll)."""
     model = UniTacVLA(cfg)
+    unroll = cfg.backbone.flow_unroll if unroll is None else unroll
     kv_cache, context_mask = align_kv_cache(ctx["kv_cache"], ctx["context_mask"], noise.shape[1],
                                             cfg.backbone.kv_cache_align)
     # The action expert's adaptive-norm modulations depend on the flow time alone: those of all the Euler steps
@@ -71,9 +73,9 @@ def _sample_from_context(params, cfg: UniTacVLAConfig, ctx, noise: jax.Array, nu
 
 @functools.partial(jax.jit, static_argnames=("cfg", "num_steps", "unroll"))
 def sample_actions(params, cfg: UniTacVLAConfig, obs, instruction, rng, num_steps: int = 10, extras=None, noise=None,
-                   unroll: bool | int = 1):
+                   unroll: bool | int | None = None):
     """Action chunk [B, H, A] (fp32, normalised units). `noise` [B, H, A] overrides the draw from `rng`;
-    `unroll` unrolls the Euler loop (see flow.euler_sample)."""
+    `unroll` unrolls the Euler loop (see flow.euler_sample; None: BackboneConfig.flow_unroll)."""
     model = UniTacVLA(cfg)
     batch = _batch(obs, instruction, extras)
     ctx = model.apply(params, batch, True, method=UniTacVLA.encode_context)
@@ -382,11 +384,14 @@ def per_layer_inference(params, cfg: UniTacVLAConfig, fuse_projections: bool = T
     - `fuse_projections` (BackboneConfig.fused_projections): per layer, q/k/v in one matrix and the GeGLU's two
       input halves in one matrix, laid out so that no weight is transposed or sliced at call time (the H100
       profile of the per-layer layout still showed two 64 MB copies per VLM layer in the prefix and two per
-      action-expert layer and Euler step: the GeGLU halves).
+      action-expert layer and Euler step: the GeGLU halves). Also q/k/v as one matmul in the tactile
+      encoder's and the mixed controller's blocks (VMAEConfig / ControllerConfig.fused_qkv): two kernels fewer
+      per block in the 30 Hz controller step, which is a string of tiny kernels at batch 1.
 
     Apply after `inference_params`; not for training (the optimiser state is stacked)."""
     b = cfg.backbone
-    if b.per_layer_params and (b.fused_projections or not fuse_projections):
+    small_fused = cfg.vmae.fused_qkv and cfg.controller.fused_qkv
+    if b.per_layer_params and ((b.fused_projections and small_fused) or not fuse_projections):
         return params, cfg
     inner = dict(params["params"])
     backbone = dict(inner["backbone"])
@@ -394,11 +399,17 @@ def per_layer_inference(params, cfg: UniTacVLAConfig, fuse_projections: bool = T
     if not b.per_layer_params:
         transformer = unstack_layer_params(transformer, "layers")
         vision = unstack_layer_params(vision, "blocks")
-    if fuse_projections:
+    if fuse_projections and not b.fused_projections:
         transformer = {k: fuse_projection_params(v) if k.startswith("layers_") else v for k, v in transformer.items()}
         vision = {k: fuse_attention_params(v) if k.startswith("blocks_") else v for k, v in vision.items()}
     backbone["transformer"], backbone["image_encoder"] = transformer, vision
     inner["backbone"] = backbone
     cfg = dataclasses.replace(cfg, backbone=dataclasses.replace(b, per_layer_params=True,
                                                                 fused_projections=bool(fuse_projections)))
+    if fuse_projections:
+        for name in ("tactile_encoder", "controller"):  # fuse_block_params leaves a fused module as it is
+            if name in inner:
+                inner[name] = fuse_block_params(inner[name])
+        cfg = dataclasses.replace(cfg, vmae=dataclasses.replace(cfg.vmae, fused_qkv=True),
+                                  controller=dataclasses.replace(cfg.controller, fused_qkv=True))
     return {**params, "params": inner}, cfg

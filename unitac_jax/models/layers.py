@@ -150,32 +150,80 @@ class Attention(nn.Module):
     """Multi-head attention; self-attention when `kv` is None, cross-attention to `kv` otherwise.
 
     `kv` may have a different width than `x`; keys/values are projected to x's width.
+
+    `fused` (the inference layout, `fuse_attention_params` converts): the projections that read one input
+    are one matmul: self-attention's q, k, v from a `qkv` Dense [d, 3d], cross-attention's k, v from a `kv`
+    Dense [d_kv, 2d] (q stays `query`). At batch 1 a ViT block is a string of tiny kernels and each
+    projection is one of them. With `query_rows` (self-attention only), only those rows query (every row
+    is still a key): an int n (the first n rows) or an int array [B, R] of row indices.
     """
 
     num_heads: int
     dtype: Dtype = jnp.float32
+    fused: bool = False
 
     @nn.compact
-    def __call__(self, x: jax.Array, kv: jax.Array | None = None, mask: jax.Array | None = None) -> jax.Array:
+    def __call__(self, x: jax.Array, kv: jax.Array | None = None, mask: jax.Array | None = None,
+                 query_rows: int | jax.Array | None = None) -> jax.Array:
         d = x.shape[-1]
         if d % self.num_heads:
             raise ValueError(f"attention width {d} is not divisible by num_heads={self.num_heads}")
+        if query_rows is not None and kv is not None:
+            raise ValueError("Attention: query_rows selects rows of a self-attention; pass kv=None with it")
         head_dim = d // self.num_heads
-        src = x if kv is None else kv
+        heads = lambda a: a.reshape(a.shape[:-1] + (self.num_heads, head_dim))  # noqa: E731
         dense = lambda name: nn.DenseGeneral((self.num_heads, head_dim), dtype=self.dtype, name=name)  # noqa: E731
-        q = dense("query")(x)
-        k = dense("key")(src)
-        v = dense("value")(src)
+        if self.fused and kv is None:
+            q, k, v = (heads(a) for a in jnp.split(nn.Dense(3 * d, dtype=self.dtype, name="qkv")(x), 3, axis=-1))
+        elif self.fused:
+            q = dense("query")(x)
+            k, v = (heads(a) for a in jnp.split(nn.Dense(2 * d, dtype=self.dtype, name="kv")(kv), 2, axis=-1))
+        else:
+            src = x if kv is None else kv
+            q, k, v = dense("query")(x), dense("key")(src), dense("value")(src)
+        q = _select_rows(q, query_rows)
         o = dot_product_attention(q, k, v, mask)
         return nn.DenseGeneral(d, axis=(-2, -1), dtype=self.dtype, name="out")(o)
 
 
+def _select_rows(x: jax.Array, rows: int | jax.Array | None) -> jax.Array:
+    """x [B, T, ...] -> its rows: all (None), the first n (int), or per-sample indices (int array [B, R])."""
+    if rows is None:
+        return x
+    if isinstance(rows, int):
+        return x[:, :rows]
+    return jnp.take_along_axis(x, rows.reshape(rows.shape + (1,) * (x.ndim - 2)), axis=1)
+
+
+def fuse_attention_params(attn_params, cross: bool = False) -> dict:
+    """One `Attention`'s params in the fused layout: `query`, `key`, `value` DenseGeneral kernels [d, N, H]
+    (biases [N, H]) -> one `qkv` Dense [d, 3·N·H] (or, `cross`, `query` kept and `key`, `value` -> `kv`
+    [d_kv, 2·N·H]): the same products, done once at load time. A fused tree comes back unchanged."""
+    names = ("key", "value") if cross else ("query", "key", "value")
+    if not all(n in attn_params for n in names):
+        return attn_params
+    attn = dict(attn_params)
+    parts = [attn.pop(n) for n in names]
+    d = parts[0]["kernel"].shape[0]
+    attn["kv" if cross else "qkv"] = {"kernel": jnp.concatenate([p["kernel"].reshape(d, -1) for p in parts], axis=1),
+                                      "bias": jnp.concatenate([p["bias"].reshape(-1) for p in parts])}
+    return attn
+
+
+def fuse_block_params(module_params) -> dict:
+    """`fuse_attention_params` applied to the `attn` of every `block_<i>` (TransformerBlock) in a module's
+    params (the VMAE encoder, the mixed controller)."""
+    return {k: dict(v, attn=fuse_attention_params(v["attn"])) if k.startswith("block_") and "attn" in v else v
+            for k, v in module_params.items()}
+
+
 class TransformerBlock(nn.Module):
-    """Pre-norm transformer block: x + Attn(LN(x)); x + MLP(LN(x))."""
+    """Pre-norm transformer block: x + Attn(LN(x)); x + MLP(LN(x)). `fused`: Attention's fused layout."""
 
     num_heads: int
     mlp_ratio: float = 4.0
     dtype: Dtype = jnp.float32
+    fused: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array, mask: jax.Array | None = None, rows: int | jax.Array | None = None) -> jax.Array:
@@ -187,14 +235,13 @@ class TransformerBlock(nn.Module):
         if rows is not None and mask is not None and mask.shape[-2] != 1:
             raise ValueError("TransformerBlock: `rows` with a per-query mask is not supported (select its rows too)")
         h = LayerNorm(dtype=self.dtype, name="norm1")(x)
+        attn = Attention(self.num_heads, dtype=self.dtype, fused=self.fused, name="attn")
         if rows is None:
-            xq, hq = x, h
-        elif isinstance(rows, int):
-            xq, hq = x[:, :rows], h[:, :rows]
+            x = x + attn(h, mask=mask)
+        elif self.fused:  # q, k, v of every row from the one matmul, then the query rows
+            x = _select_rows(x, rows) + attn(h, mask=mask, query_rows=rows)
         else:
-            xq = jnp.take_along_axis(x, rows[..., None], axis=1)
-            hq = jnp.take_along_axis(h, rows[..., None], axis=1)
-        x = xq + Attention(self.num_heads, dtype=self.dtype, name="attn")(hq, kv=None if rows is None else h, mask=mask)
+            x = _select_rows(x, rows) + attn(_select_rows(h, rows), kv=h, mask=mask)
         h = LayerNorm(dtype=self.dtype, name="norm2")(x)
         return x + MLP(int(d * self.mlp_ratio), dtype=self.dtype, name="mlp")(h)
 

@@ -49,6 +49,9 @@ class VMAEConfig:
     decoder_heads: int = 4
     kl_weight: float = 1e-3
     compute_dtype: str = "float32"
+    # Inference layout of the encoder's attention: q/k/v as one matmul (layers.Attention `fused`;
+    # inference.per_layer_inference converts a trained encoder's params). Training keeps it off.
+    fused_qkv: bool = False
 
     def __post_init__(self):
         h, w = self.image_hw
@@ -127,7 +130,8 @@ class VMAEEncoder(nn.Module):
         x = jnp.concatenate([cls, tokens], axis=2).reshape(b * pads, -1, cfg.width)
         for i in range(cfg.depth):
             rows = 1 if global_only and i == cfg.depth - 1 else None
-            x = TransformerBlock(cfg.num_heads, cfg.mlp_ratio, dtype=dtype, name=f"block_{i}")(x, rows=rows)
+            x = TransformerBlock(cfg.num_heads, cfg.mlp_ratio, dtype=dtype, fused=cfg.fused_qkv, name=f"block_{i}")(
+                x, rows=rows)
         if global_only:
             x = x[:, :1]  # depth 0: nothing ran the row selection
         x = LayerNorm(dtype=dtype, name="norm")(x).reshape(b, pads, -1, cfg.width)

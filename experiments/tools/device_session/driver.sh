@@ -4,7 +4,8 @@
 # the same warm machine and it resumes), then bench_train small, bench_synth, bench_train paper (batch 8: the paper's per-GPU batch; 32 needs ~337 GiB), bench_sim at 12 iterations, pi05 runtime;
 # scaling1 (issue 7's bench_scaling.py on the one GPU, mesh of size one), probe (compile-only memory of the stage-1 step at PROBE_SIZE, default paper, PROBE_VARIANTS at PROBE_BATCH, default 8, PROBE_MODE grad|train), models_pi05 (bench_models pi05 latency) and graphs (latency at GRAPHS_SIZE, default small, with XLA's default command
 # buffers vs CUDA graphs for every op kind incl. while loops, and with the layer scan unrolled), profile_pi05 (experiments/profile_chunk.py: where the pi05 chunk's
-# time goes, device-side) and pi05_gpu (the pi05 job's first run alone) run only when named.
+# time goes, device-side), pi05_gpu (the pi05 job's first run alone) and pi05_var (the same per export variant:
+# PI05_VARIANTS="tag|bench_runtime args;...", e.g. "fau|--platforms cuda --kv-cache-align 128 --flow-unroll 10") run only when named.
 set -u
 cd /tmp/gpu/repo
 export PYTHONPATH=/tmp/site:/tmp/gpu/repo PYTHONUNBUFFERED=1
@@ -36,6 +37,9 @@ job() {
     pi05_gpu) for n in ${PI05_FLOWS:-10}; do for a in ${PI05_ATTNS:-xla}; do  # the pi05 job's first run alone, at each action-flow step count and attention kernel (PI05_ATTNS: xla cudnn)
         P=${PI05_PLATFORMS:+--platforms $PI05_PLATFORMS}; PT=${PI05_PLATFORMS:+_$(echo $PI05_PLATFORMS | tr , -)}
         step bench_runtime_pi05_flow${n}_$a$PT python3 experiments/bench_runtime.py --model pi05 --flow-steps $n --attention $a $P --iters 2000 --chunk-iters 30 --loop-seconds 5 --out $R/bench_runtime_pi05_flow${n}_${a}${PT}_$CARD.json; done; done ;;
+    pi05_var) IFS=';' read -ra VARS <<< "${PI05_VARIANTS:-cuda|--platforms cuda}"  # "tag|bench_runtime export args;..."
+      for n in ${PI05_FLOWS:-10}; do for v in "${VARS[@]}"; do t=${v%%|*}; a=${v#*|}
+        step bench_runtime_pi05_flow${n}_$t python3 experiments/bench_runtime.py --model pi05 --flow-steps $n $a --iters 2000 --chunk-iters 30 --loop-seconds 5 --out $R/bench_runtime_pi05_flow${n}_${t}_$CARD.json; done; done ;;
     *) echo "unknown job $1" ;;
   esac
 }
