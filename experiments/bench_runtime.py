@@ -267,6 +267,14 @@ def main(argv=None) -> dict:
         "exported_call_numpy_inputs": _percentiles(_time(lambda: jax.block_until_ready(bare_chunk(*chunk_host_args)),
                                                          args.chunk_iters), goal_ms=20.0),
     }
+    # and with its outputs written to pinned host memory (what Policy.chunk does where the device has it)
+    pinned_chunk = ExportedFunction(chunk_var.exported, chunk_var.params, chunk_var.device, host_output=True)
+    jax.block_until_ready(pinned_chunk(*chunk_dev_args))
+    if pinned_chunk.host_output:
+        chunk_breakdown["exported_call_device_inputs_pinned_host_output_read_back"] = _percentiles(_time(
+            lambda: {k: np.asarray(v) for k, v in pinned_chunk(*chunk_dev_args).items()}, args.chunk_iters), goal_ms=20.0)
+    else:
+        chunk_breakdown["pinned_host_output_error"] = pinned_chunk.host_output_error
 
     server = {}
     if args.server:
@@ -293,10 +301,12 @@ def main(argv=None) -> dict:
         "jax": jax.__version__,
         "python": sys.version.split()[0],
         "load_average_1_5_15": load,
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "model_name": policy.model_name,
         "inference": policy.manifest.get("inference", {}),
         "export_platforms": policy.manifest["jax_export"]["platforms"],
         "function_devices": policy.devices,
+        "host_output": {"chunk": policy.chunk_host_output, "controller": policy.controller_host_output},
         "artifact": os.path.abspath(artifact) if args.artifact else "built for this run",
         "obs_spec": {"image_hw": list(policy.obs_spec.image_hw), "tactile_hw": list(policy.obs_spec.tactile_hw)},
         "action_horizon": policy.action_horizon,

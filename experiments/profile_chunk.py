@@ -20,6 +20,10 @@ each; what the exporter uses), `_fu` with cuDNN flash attention (`_cu`, Backbone
 `_fu` with the cached context padded to a multiple of 128 keys with the action tokens (`_fa`,
 BackboneConfig.kv_cache_align), `_fu` with the Euler loop unrolled into straight-line code (`_ur`,
 BackboneConfig.flow_unroll) and both (`_fau`).
+While a profile is active XLA:GPU runs op by op instead of through its command buffers (CUDA graphs) unless
+XLA_FLAGS has --xla_enable_command_buffers_during_profiling=true: kernel durations and counts carry over, but
+the gaps between kernels (`kernel_sequence`'s gap_us) and `wall_ms_per_call_while_profiling` are those of op-by-op
+launches, not of the production run that the p50 / p99 wall times measure.
 It also checks that the layouts compute the same chunk (max |difference| of each output, bf16 at pi05), and
 reports a layout that fails to compile (cuDNN attention on a card without it) instead of stopping.
 `controller_step` profiles the 30 Hz controller step the same way (inputs on the device), in the training layout

@@ -265,3 +265,13 @@ def test_controller_outputs_in_pinned_host_memory_match_and_fall_back_when_the_b
     pinned._host_call = refuses
     with pytest.raises(RuntimeError, match="pinned_host is not supported"):
         pinned(*args)
+    # the chunk function's dict of outputs, too (load_artifact turns it on for both functions on a GPU)
+    assert policy.chunk_host_output is False
+    plain_chunk = policy._variant("chunk", 1)
+    chunk_args = ({k: np.asarray(ex["obs"][k], d) for k, (_, d) in policy.obs_spec.shapes().items()},
+                  np.asarray(ex["instruction_ids"], np.int32), np.asarray(ex["rng"]))
+    pinned_chunk = ExportedFunction(plain_chunk.exported, plain_chunk.params, plain_chunk.device, host_output=True)
+    got, want = pinned_chunk(*chunk_args), plain_chunk(*chunk_args)
+    assert pinned_chunk.host_output and {v.sharding.memory_kind for v in got.values()} == {"pinned_host"}
+    for k in want:
+        np.testing.assert_array_equal(np.asarray(got[k]), np.asarray(want[k]), err_msg=k)

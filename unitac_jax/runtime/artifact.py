@@ -114,8 +114,9 @@ class ExportedFunction:
     With ``host_output`` the program writes its outputs to pinned host memory, so reading them into numpy is
     not a separate device-to-host transfer. For the 30 Hz controller on an H100 the separate read-back took
     0.25–0.65 ms of a 1.0–1.6 ms step at p50, and writing to pinned host memory instead saved 0.47 ms of it
-    (`experiments/results/gpu_h100_2026-12-22b.md`). If the backend cannot compile
-    it, the first call falls back to device outputs and `host_output_error` says why.
+    (`experiments/results/gpu_h100_2026-12-22b.md`); reading the pi05 chunk's two small outputs back took
+    1.7 ms of its 24.9 (`gpu_h100_2026-12-22e.md`), so load_artifact turns it on for both functions. If the
+    backend cannot compile it, the first call falls back to device outputs and `host_output_error` says why.
     """
 
     def __init__(self, exported: jax_export.Exported, params: dict[str, Any], device: Any, host_output: bool = False):
@@ -201,6 +202,11 @@ class Policy:
     def controller_host_output(self) -> bool:
         """Whether the batch-1 controller returns its action in pinned host memory (see ExportedFunction)."""
         return self._functions["controller"]["batch1"].host_output
+
+    @property
+    def chunk_host_output(self) -> bool:
+        """Whether the batch-1 chunk function returns its outputs in pinned host memory (see ExportedFunction)."""
+        return self._functions["chunk"]["batch1"].host_output
 
     @property
     def has_symbolic_batch(self) -> bool:
@@ -463,7 +469,7 @@ def load_artifact(directory: str, expected_obs_spec: ObsSpec | None = None, plat
                                     f"{jax.__version__}: {type(e).__name__}: {e}") from None
             _check_params_match(exported, params, name, vinfo["file"])
             functions[name][variant] = ExportedFunction(exported, params, devices[name],
-                                                        host_output=name == "controller" and _has_pinned_host(devices[name]))
+                                                        host_output=_has_pinned_host(devices[name]))
     return Policy(directory, manifest, schema_info, norm_stats, functions, warnings)
 
 

@@ -5,7 +5,8 @@
 # scaling1 (issue 7's bench_scaling.py on the one GPU, mesh of size one), probe (compile-only memory of the stage-1 step at PROBE_SIZE, default paper, PROBE_VARIANTS at PROBE_BATCH, default 8, PROBE_MODE grad|train), models_pi05 (bench_models pi05 latency) and graphs (latency at GRAPHS_SIZE, default small, with XLA's default command
 # buffers vs CUDA graphs for every op kind incl. while loops, and with the layer scan unrolled), profile_pi05 (experiments/profile_chunk.py: where the pi05 chunk's
 # time goes, device-side), pi05_gpu (the pi05 job's first run alone) and pi05_var (the same per export variant:
-# PI05_VARIANTS="tag|bench_runtime args;...", e.g. "fau|--platforms cuda --kv-cache-align 128 --flow-unroll 10") run only when named.
+# PI05_VARIANTS="tag|bench_runtime args;...", e.g. "fau|--platforms cuda --kv-cache-align 128 --flow-unroll 10") and pi05_flags
+# (one CUDA export timed under each of PI05_FLAG_SETS="tag|XLA_FLAGS;...") run only when named.
 set -u
 cd /tmp/gpu/repo
 export PYTHONPATH=/tmp/site:/tmp/gpu/repo PYTHONUNBUFFERED=1
@@ -40,6 +41,13 @@ job() {
     pi05_var) IFS=';' read -ra VARS <<< "${PI05_VARIANTS:-cuda|--platforms cuda}"  # "tag|bench_runtime export args;..."
       for n in ${PI05_FLOWS:-10}; do for v in "${VARS[@]}"; do t=${v%%|*}; a=${v#*|}
         step bench_runtime_pi05_flow${n}_$t python3 experiments/bench_runtime.py --model pi05 --flow-steps $n $a --iters 2000 --chunk-iters 30 --loop-seconds 5 --out $R/bench_runtime_pi05_flow${n}_${t}_$CARD.json; done; done ;;
+    pi05_flags) # one pi05 export (PI05_FLOWS' first count), then the same artefact timed under each XLA flag set:
+      # PI05_FLAG_SETS="tag|XLA_FLAGS;..." (flags apply at load/compile time, so one export serves all)
+      n=$(echo ${PI05_FLOWS:-10} | cut -d' ' -f1); A=/tmp/gpu/art_pi05_flags
+      [ -d $A ] || step bench_runtime_pi05_flow${n}_flags_base python3 experiments/bench_runtime.py --model pi05 --flow-steps $n --platforms cuda --keep-artifact $A --iters 2000 --chunk-iters 30 --loop-seconds 5 --out $R/bench_runtime_pi05_flow${n}_flags_base_$CARD.json
+      IFS=';' read -ra SETS <<< "${PI05_FLAG_SETS:-varemap|--xla_gpu_enable_command_buffer_va_remapping=true}"
+      for v in "${SETS[@]}"; do t=${v%%|*}; f=${v#*|}
+        XLA_FLAGS="$f" step bench_runtime_pi05_flow${n}_flags_$t python3 experiments/bench_runtime.py --artifact $A --iters 2000 --chunk-iters 30 --loop-seconds 5 --out $R/bench_runtime_pi05_flow${n}_flags_${t}_$CARD.json; done ;;
     *) echo "unknown job $1" ;;
   esac
 }
