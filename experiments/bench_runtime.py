@@ -6,6 +6,7 @@ server's round trip, and the jitter of the 30 Hz loop.
     python experiments/bench_runtime.py --checkpoint DIR          # export a training checkpoint first (real model)
     python experiments/bench_runtime.py --model pi05[:VARIANT]    # export UniTacVLA at a size with random weights
     [--flow-steps N] [--attention xla|cudnn] [--platforms cpu,cuda] [--kv-cache-align N] [--flow-unroll N]
+    [--pack-params controller]
         # --model / --checkpoint: how the chunk is exported
     [--iters 2000] [--chunk-iters 200] [--loop-seconds 10] [--robot static|sim:TASK] [--keep-artifact DIR]
     [--out experiments/results/bench_runtime_cpu.json]
@@ -110,17 +111,22 @@ def build_artifact(args, out_dir: str, robot=None) -> str:
         # drive the scene into states no policy would reach), at its observation resolution.
         kw = {} if robot is None else {"obs_spec": robot.obs_spec, "action_mean": robot.env.home_ctrl,
                                        "action_std": [0.02] * 7 + [0.002]}
-        export_policy(make_selftest_policy_functions(**kw), out_dir, platforms=("cpu", "cuda"))
+        export_policy(make_selftest_policy_functions(**kw), out_dir, platforms=("cpu", "cuda"), packed_params=_packed(args))
     elif args.model:
         build_model_artifact(args.model, out_dir, args.symbolic_batch, args.flow_steps, args.attention, args.platforms,
-                             args.kv_cache_align, args.flow_unroll)
+                             args.kv_cache_align, args.flow_unroll, _packed(args))
     else:  # the real model, through the same path as `python -m unitac_jax.export`
         from unitac_jax.export import export_from_checkpoint
 
         export_from_checkpoint(args.checkpoint, out_dir, platforms=_platforms(args.attention, args.platforms),
                                num_flow_steps=args.flow_steps, attention_impl=args.attention,
-                               kv_cache_align=args.kv_cache_align, flow_unroll=args.flow_unroll)
+                               kv_cache_align=args.kv_cache_align, flow_unroll=args.flow_unroll,
+                               packed_params=_packed(args))
     return out_dir
+
+
+def _packed(args) -> tuple[str, ...]:
+    return tuple(p.strip() for p in args.pack_params.split(",") if p.strip())
 
 
 def _platforms(attention_impl: str, platforms: str | None = None) -> tuple[str, ...]:
@@ -131,7 +137,7 @@ def _platforms(attention_impl: str, platforms: str | None = None) -> tuple[str, 
 
 def build_model_artifact(spec: str, out_dir: str, symbolic_batch: bool = False, num_flow_steps: int | None = None,
                          attention_impl: str = "xla", platforms: str | None = None, kv_cache_align: int = 1,
-                         flow_unroll: int = 1) -> str:
+                         flow_unroll: int = 1, packed_params: tuple[str, ...] = ()) -> str:
     """Export UniTacVLA at size[:variant] with random weights (see the module docstring)."""
     from unitac_jax import config as config_lib
     from unitac_jax.data import episode as episode_lib
@@ -152,7 +158,8 @@ def build_model_artifact(spec: str, out_dir: str, symbolic_batch: bool = False, 
     t = time.time()
     pf = make_policy_functions(config, random_params(cfg), norm.to_dict(), num_flow_steps=num_flow_steps,
                                attention_impl=attention_impl, kv_cache_align=kv_cache_align, flow_unroll=flow_unroll)
-    export_policy(pf, out_dir, platforms=_platforms(attention_impl, platforms), symbolic_batch=symbolic_batch)
+    export_policy(pf, out_dir, platforms=_platforms(attention_impl, platforms), symbolic_batch=symbolic_batch,
+                  packed_params=packed_params)
     print(f"exported {variant}/{size} (random weights) in {time.time() - t:.0f} s to {out_dir}", flush=True)
     return out_dir
 
@@ -177,6 +184,9 @@ def main(argv=None) -> dict:
                          "tokens (python -m unitac_jax.export --kv-cache-align)")
     ap.add_argument("--flow-unroll", type=int, default=1,
                     help="--model / --checkpoint: unroll of the chunk's Euler loop (python -m unitac_jax.export --flow-unroll)")
+    ap.add_argument("--pack-params", default="",
+                    help="functions (controller, chunk) exported with one parameter buffer per dtype "
+                         "(python -m unitac_jax.export --pack-params)")
     ap.add_argument("--keep-artifact", default=None, help="build the artefact here (kept) instead of a temp dir")
     ap.add_argument("--iters", type=int, default=2000,
                     help="controller steps timed (a p99 needs well over 100 calls; 2000 take ~2 s on a GPU)")
@@ -311,6 +321,7 @@ def main(argv=None) -> dict:
         "obs_spec": {"image_hw": list(policy.obs_spec.image_hw), "tactile_hw": list(policy.obs_spec.tactile_hw)},
         "action_horizon": policy.action_horizon,
         "params": {n: f["n_params"] for n, f in policy.manifest["functions"].items()},
+        "param_arrays": {n: len(fn["batch1"].params) for n, fn in policy._functions.items()},
         "build_s": build_s,
         "warmup_compile_s": warmup_s,
         "reference_check": reference,

@@ -275,3 +275,35 @@ def test_controller_outputs_in_pinned_host_memory_match_and_fall_back_when_the_b
     assert pinned_chunk.host_output and {v.sharding.memory_kind for v in got.values()} == {"pinned_host"}
     for k in want:
         np.testing.assert_array_equal(np.asarray(got[k]), np.asarray(want[k]), err_msg=k)
+
+
+def test_packed_parameters_give_the_same_outputs_with_fewer_arrays(selftest_pf, policy, tmp_path):
+    """export_policy(packed_params=("controller",)): the controller's parameters as one buffer per dtype (each
+    piece aligned, its place in the manifest), the same actions as the per-leaf artefact; bad names refused."""
+    from unitac_jax.export.exporter import PACK_ALIGN, pack_params
+
+    flat = {"a/w": np.arange(6, dtype=np.float32).reshape(2, 3), "b": jnp.ones((5,), jnp.bfloat16) * 3,
+            "c": np.full((3, 1), 7, np.float32)}
+    buffers, layout, unpack = pack_params(flat)
+    assert sorted(buffers) == ["packed_bfloat16", "packed_float32"]
+    assert all(e["offset"] % PACK_ALIGN == 0 for e in layout)
+    back = jax.jit(unpack)(buffers)
+    for k, v in flat.items():
+        np.testing.assert_array_equal(np.asarray(back[k]), np.asarray(v), err_msg=k)
+        assert back[k].dtype == jnp.asarray(v).dtype
+
+    out = str(tmp_path / "packed")
+    m = export_policy(selftest_pf, out, platforms=("cpu",), symbolic_batch=False, packed_params=("controller",))
+    assert {e["buffer"] for e in m["functions"]["controller"]["packed_params"]} == {"packed_float32"}
+    assert m["functions"]["controller"]["n_params"] == sum(int(np.prod(e["shape"]))
+                                                           for e in m["functions"]["controller"]["packed_params"])
+    packed = load_artifact(out)
+    assert list(packed._functions["controller"]["batch1"].params) == ["packed_float32"]
+    assert len(policy._functions["controller"]["batch1"].params) > 3
+    ex = policy.example_inputs(1, seed=8)
+    chunk = policy.chunk(ex["obs"], ex["instruction_ids"], ex["rng"])
+    args = (chunk["actions"], chunk["future_latents"], ex["obs"]["tactile"], np.array([2], np.int32))
+    np.testing.assert_array_equal(packed.control(*args), policy.control(*args))
+    with pytest.raises(ExportError, match="unknown function"):
+        export_policy(selftest_pf, str(tmp_path / "bad"), platforms=("cpu",), packed_params=("controler",))
+    assert not os.path.exists(tmp_path / "bad")

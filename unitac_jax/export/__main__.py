@@ -32,8 +32,12 @@ def main(argv=None) -> int:
                          "this (1: off; BackboneConfig.kv_cache_align)")
     ap.add_argument("--flow-unroll", type=int, default=1,
                     help="unroll of the chunk's Euler loop (1: a loop; >= the step count: straight-line code)")
+    ap.add_argument("--pack-params", default="",
+                    help="comma-separated functions (controller, chunk) whose parameters travel as one buffer per "
+                         "dtype instead of one array per leaf: fewer arguments for the runtime to dispatch per call")
     args = ap.parse_args(argv)
     platforms = tuple(p.strip() for p in args.platforms.split(",") if p.strip())
+    packed = tuple(p.strip() for p in args.pack_params.split(",") if p.strip())
 
     from unitac_jax.export import export_from_checkpoint, export_policy
 
@@ -45,12 +49,12 @@ def main(argv=None) -> int:
         from unitac_jax.export.selftest_policy import make_selftest_policy_functions
 
         manifest = export_policy(make_selftest_policy_functions(), args.out, platforms=platforms,
-                                 overwrite=args.overwrite)
+                                 overwrite=args.overwrite, packed_params=packed)
     else:
         manifest = export_from_checkpoint(args.checkpoint, args.out, step=args.step, platforms=platforms,
                                           overwrite=args.overwrite, num_flow_steps=args.num_flow_steps,
                                           attention_impl=args.attention, kv_cache_align=args.kv_cache_align,
-                                          flow_unroll=args.flow_unroll)
+                                          flow_unroll=args.flow_unroll, packed_params=packed)
     summary = {name: {v: info.get("batch", info.get("error")) for v, info in fn["variants"].items()}
                for name, fn in manifest["functions"].items()}
     print(json.dumps({"out": args.out, "model_name": manifest["model_name"], "inference": manifest["inference"],

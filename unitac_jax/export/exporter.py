@@ -104,17 +104,60 @@ def _describe(tree: Any) -> list[dict]:
             for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]]
 
 
-def _flat_wrappers(pf: PolicyFunctions):
+# Elements each packed piece starts on (pack_params): 128 is 256 bytes of bf16, so no piece is misaligned for
+# vector loads.
+PACK_ALIGN = 128
+
+
+def pack_params(flat: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], list[dict], Callable[[dict], dict]]:
+    """{path: array} -> ({"packed_<dtype>": 1-D buffer}, layout, unpack): every array of one dtype in one buffer,
+    each piece starting at a multiple of PACK_ALIGN elements. `unpack` (traced inside the exported function)
+    slices the buffers back into {path: array} with static offsets.
+
+    Why: a call's host cost grows with its argument count (about 1 µs per array on an H100 machine, while
+    the 30 Hz controller's GPU work is about 0.2 ms; experiments/results/gpu_h100_2026-12-22e.md)."""
+    layout, sizes = [], {}
+    for path in sorted(flat):
+        arr = flat[path]
+        name = f"packed_{jnp.dtype(arr.dtype).name}"
+        start = sizes.get(name, 0)
+        start += (-start) % PACK_ALIGN
+        layout.append({"path": path, "buffer": name, "offset": start, "shape": list(arr.shape),
+                       "dtype": jnp.dtype(arr.dtype).name})
+        sizes[name] = start + arr.size
+    buffers = {name: np.zeros(size, flat[next(e["path"] for e in layout if e["buffer"] == name)].dtype)
+               for name, size in sizes.items()}
+    for e in layout:
+        a = np.asarray(flat[e["path"]])
+        buffers[e["buffer"]][e["offset"]:e["offset"] + a.size] = a.reshape(-1)
+
+    def unpack(packed: dict) -> dict:
+        return {e["path"]: jax.lax.slice(packed[e["buffer"]], (e["offset"],),
+                                         (e["offset"] + int(np.prod(e["shape"], dtype=np.int64)),)).reshape(e["shape"])
+                for e in layout}
+
+    return buffers, layout, unpack
+
+
+def _flat_wrappers(pf: PolicyFunctions, packed: Sequence[str] = ()):
+    """{name: (fn(flat_params, *inputs), flat_params, packing layout or None)}; the functions named in `packed`
+    take their parameters as pack_params' few buffers instead of one array per leaf."""
     chunk_flat, chunk_unflatten = flatten_params(pf.chunk_params)
     ctrl_flat, ctrl_unflatten = flatten_params(pf.controller_params)
+    layouts = {"chunk": None, "controller": None}
+    read = {"chunk": lambda p: p, "controller": lambda p: p}
+    flats = {"chunk": chunk_flat, "controller": ctrl_flat}
+    for name in packed:  # export_policy has checked the names
+        flats[name], layouts[name], read[name] = pack_params(flats[name])
 
     def chunk(params, obs, instruction_ids, rng):
-        return pf.chunk_fn(chunk_unflatten(params), obs, instruction_ids, rng)
+        return pf.chunk_fn(chunk_unflatten(read["chunk"](params)), obs, instruction_ids, rng)
 
     def controller(params, base_chunk, future_latents, tactile, step_idx):
-        return pf.controller_fn(ctrl_unflatten(params), base_chunk, future_latents, tactile, step_idx)
+        return pf.controller_fn(ctrl_unflatten(read["controller"](params)), base_chunk, future_latents, tactile, step_idx)
 
-    return {"chunk": (chunk, chunk_flat), "controller": (controller, ctrl_flat)}
+    return {"chunk": (chunk, flats["chunk"], layouts["chunk"]),
+            "controller": (controller, flats["controller"], layouts["controller"])}
 
 
 def sha256_file(path: str) -> str:
@@ -140,8 +183,12 @@ _CUDNN_ATTENTION_TARGETS = ("__cudnn$fmhaSoftmax", "__cudnn$fmhaScaleBiasSoftmax
 
 def export_policy(pf: PolicyFunctions, out_dir: str, platforms: Sequence[str] = DEFAULT_PLATFORMS,
                   symbolic_batch: bool = True, overwrite: bool = False, check_atol: float = 1e-5,
-                  check_rtol: float = 1e-5) -> dict:
+                  check_rtol: float = 1e-5, packed_params: Sequence[str] = ()) -> dict:
     """Write the artefact for ``pf`` to ``out_dir`` and return its manifest.
+
+    ``packed_params`` names functions ("controller", "chunk") whose parameters are stored and passed as one
+    buffer per dtype (`pack_params`; the manifest's ``packed_params`` holds each leaf's place) instead of one
+    array per leaf: fewer arguments per call for the runtime to dispatch.
 
     After writing, every exported variant is deserialised and run on example inputs (on this host's platform)
     and compared with the in-process functions; a mismatch above ``check_atol + check_rtol * max|output|`` fails
@@ -151,6 +198,9 @@ def export_policy(pf: PolicyFunctions, out_dir: str, platforms: Sequence[str] = 
     platforms = tuple(platforms)
     if not platforms:
         raise ExportError("platforms is empty; pass e.g. ('cpu', 'cuda')")
+    unknown = set(packed_params) - {"chunk", "controller"}
+    if unknown:  # before anything is written
+        raise ExportError(f"packed_params: unknown function(s) {sorted(unknown)}; choose from 'chunk', 'controller'")
     disabled_checks = ()
     if pf.inference.get("attention_impl", "xla") == "cudnn":
         if platforms != ("cuda",):
@@ -165,7 +215,7 @@ def export_policy(pf: PolicyFunctions, out_dir: str, platforms: Sequence[str] = 
         shutil.rmtree(out_dir)
     os.makedirs(out_dir, exist_ok=True)
 
-    wrappers = _flat_wrappers(pf)
+    wrappers = _flat_wrappers(pf, tuple(packed_params))
     files: list[str] = []
     functions: dict[str, Any] = {}
     calling_conventions = set()
@@ -177,7 +227,7 @@ def export_policy(pf: PolicyFunctions, out_dir: str, platforms: Sequence[str] = 
     reference: dict[str, np.ndarray] = {}
     sym_batch = jax_export.symbolic_shape("b")[0] if symbolic_batch else None
 
-    for name, (fn, flat) in wrappers.items():
+    for name, (fn, flat, layout) in wrappers.items():
         param_file = f"{name}_params"
         write_params(flat, os.path.join(out_dir, param_file + ".bin"), os.path.join(out_dir, param_file + ".json"))
         files += [param_file + ".bin", param_file + ".json"]
@@ -226,8 +276,11 @@ def export_policy(pf: PolicyFunctions, out_dir: str, platforms: Sequence[str] = 
                        "dtype": jnp.dtype(exp.out_avals[0].dtype).name}],
                 "export_check_max_abs_diff": diff,
             }
-        functions[name] = {"params": param_file, "n_params": int(sum(v.size for v in flat.values())),
-                           "variants": variants}
+        functions[name] = {"params": param_file, "variants": variants,
+                           "n_params": int(sum(np.prod(e["shape"], dtype=np.int64) for e in layout)) if layout
+                           else int(sum(v.size for v in flat.values()))}
+        if layout:
+            functions[name]["packed_params"] = layout
         reference.update(_reference_entries(name, ex_args[name], expected))
 
     np.savez(os.path.join(out_dir, "reference_io.npz"), **reference)
@@ -310,7 +363,7 @@ def schema_dict(pf: PolicyFunctions) -> dict:
 def export_from_checkpoint(checkpoint_dir: str, out_dir: str, step: int | None = None,
                            platforms: Sequence[str] = DEFAULT_PLATFORMS, overwrite: bool = False,
                            num_flow_steps: int | None = None, attention_impl: str = "xla", kv_cache_align: int = 1,
-                           flow_unroll: int = 1) -> dict:
+                           flow_unroll: int = 1, packed_params: Sequence[str] = ()) -> dict:
     """Checkpoint (unitac_jax.training's Orbax layout) -> artefact, through the model side's factory.
 
     Contract with the model side: ``unitac_jax.export.model_policy.make_policy_functions(config, params,
@@ -319,7 +372,8 @@ def export_from_checkpoint(checkpoint_dir: str, out_dir: str, step: int | None =
     ``norm_stats`` its ``norm_stats`` asset. The returned functions take and return raw units
     (see policy_fns.py: normalisation inside, statistics as arrays in the params). ``num_flow_steps``
     overrides the model's Euler step count for the action flow (the chunk's latency lever, docs/RUNTIME.md);
-    ``attention_impl``, ``kv_cache_align`` and ``flow_unroll`` choose how the chunk is compiled (same actions).
+    ``attention_impl``, ``kv_cache_align`` and ``flow_unroll`` choose how the chunk is compiled (same actions);
+    ``packed_params`` is export_policy's.
     """
     from unitac_jax.export.model_policy import make_policy_functions
 
@@ -328,7 +382,7 @@ def export_from_checkpoint(checkpoint_dir: str, out_dir: str, step: int | None =
                                kv_cache_align=kv_cache_align, flow_unroll=flow_unroll)
     if not isinstance(pf, PolicyFunctions):
         raise TypeError(f"make_policy_functions returned {type(pf).__name__}, expected PolicyFunctions")
-    return export_policy(pf, out_dir, platforms=platforms, overwrite=overwrite)
+    return export_policy(pf, out_dir, platforms=platforms, overwrite=overwrite, packed_params=packed_params)
 
 
 def restore_for_export(checkpoint_dir: str, step: int | None = None) -> tuple[dict, Any, dict]:
