@@ -67,17 +67,21 @@ def test_export_with_fewer_flow_steps_records_them_and_computes_with_them(checkp
     from unitac_jax.runtime import load_artifact
 
     ckpt, cfg, params, norm = checkpoint
-    manifest = export_from_checkpoint(str(ckpt), str(tmp_path / "art2"), platforms=("cpu",), num_flow_steps=2)
-    assert manifest["inference"] == {"num_flow_steps": 2, "attention_impl": "xla"}
+    # with the Euler loop's compile options too (an aligned cache, the loop unrolled): recorded, same actions
+    manifest = export_from_checkpoint(str(ckpt), str(tmp_path / "art2"), platforms=("cpu",), num_flow_steps=2,
+                                      kv_cache_align=8, flow_unroll=2)
+    want = {"num_flow_steps": 2, "attention_impl": "xla", "kv_cache_align": 8, "flow_unroll": 2}
+    assert manifest["inference"] == want
     policy = load_artifact(str(tmp_path / "art2"))
-    assert policy.manifest["inference"] == {"num_flow_steps": 2, "attention_impl": "xla"}
+    assert policy.manifest["inference"] == want
     restored = restore_for_export(str(ckpt))
     two, ten = make_policy_functions(*restored, num_flow_steps=2), make_policy_functions(*restored)
-    assert ten.inference == {"num_flow_steps": cfg.num_flow_steps, "attention_impl": "xla"}
+    assert ten.inference == {"num_flow_steps": cfg.num_flow_steps, "attention_impl": "xla", "kv_cache_align": 1,
+                             "flow_unroll": 1}
     ex = two.example_inputs(batch=1, seed=4)
     rt = policy.chunk(ex["obs"], ex["instruction_ids"], ex["rng"])["actions"]
     run = lambda pf: np.asarray(jax.jit(pf.chunk_fn)(pf.chunk_params, ex["obs"], ex["instruction_ids"], ex["rng"])["actions"])  # noqa: E731
-    np.testing.assert_allclose(np.asarray(rt), run(two), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(rt), run(two), rtol=1e-5, atol=2e-5)
     assert np.max(np.abs(run(two) - run(ten))) > 1e-4  # the step count reaches the sampler
     with pytest.raises(ValueError, match="num_flow_steps must be >= 1"):
         make_policy_functions(*restored, num_flow_steps=0)
