@@ -48,6 +48,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from unitac_jax.runtime import LoopConfig, load_artifact, run_control_loop  # noqa: E402
+from unitac_jax.export.cli import add_compile_options, comma_list  # noqa: E402
 from unitac_jax.runtime.artifact import ExportedFunction  # noqa: E402
 
 
@@ -111,27 +112,24 @@ def build_artifact(args, out_dir: str, robot=None) -> str:
         # drive the scene into states no policy would reach), at its observation resolution.
         kw = {} if robot is None else {"obs_spec": robot.obs_spec, "action_mean": robot.env.home_ctrl,
                                        "action_std": [0.02] * 7 + [0.002]}
-        export_policy(make_selftest_policy_functions(**kw), out_dir, platforms=("cpu", "cuda"), packed_params=_packed(args))
+        export_policy(make_selftest_policy_functions(**kw), out_dir, platforms=("cpu", "cuda"),
+                      packed_params=comma_list(args.pack_params))
     elif args.model:
         build_model_artifact(args.model, out_dir, args.symbolic_batch, args.flow_steps, args.attention, args.platforms,
-                             args.kv_cache_align, args.flow_unroll, _packed(args))
+                             args.kv_cache_align, args.flow_unroll, comma_list(args.pack_params))
     else:  # the real model, through the same path as `python -m unitac_jax.export`
         from unitac_jax.export import export_from_checkpoint
 
         export_from_checkpoint(args.checkpoint, out_dir, platforms=_platforms(args.attention, args.platforms),
                                num_flow_steps=args.flow_steps, attention_impl=args.attention,
                                kv_cache_align=args.kv_cache_align, flow_unroll=args.flow_unroll,
-                               packed_params=_packed(args))
+                               packed_params=comma_list(args.pack_params))
     return out_dir
-
-
-def _packed(args) -> tuple[str, ...]:
-    return tuple(p.strip() for p in args.pack_params.split(",") if p.strip())
 
 
 def _platforms(attention_impl: str, platforms: str | None = None) -> tuple[str, ...]:
     if platforms:
-        return tuple(p.strip() for p in platforms.split(",") if p.strip())
+        return comma_list(platforms)
     return ("cuda",) if attention_impl == "cudnn" else ("cpu", "cuda")  # cuDNN attention lowers for CUDA only
 
 
@@ -179,14 +177,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--platforms", default=None,
                     help="--model / --checkpoint: platforms to lower for (default cpu,cuda; cuda with --attention "
                          "cudnn). A multi-platform export wraps each dot in a platform `case`; cuda alone has none")
-    ap.add_argument("--kv-cache-align", type=int, default=1,
-                    help="--model / --checkpoint: pad the chunk's cached context to a multiple of this with the action "
-                         "tokens (python -m unitac_jax.export --kv-cache-align)")
-    ap.add_argument("--flow-unroll", type=int, default=1,
-                    help="--model / --checkpoint: unroll of the chunk's Euler loop (python -m unitac_jax.export --flow-unroll)")
-    ap.add_argument("--pack-params", default="",
-                    help="functions (controller, chunk) exported with one parameter buffer per dtype "
-                         "(python -m unitac_jax.export --pack-params)")
+    add_compile_options(ap, scope="--model / --checkpoint: ")
     ap.add_argument("--keep-artifact", default=None, help="build the artefact here (kept) instead of a temp dir")
     ap.add_argument("--iters", type=int, default=2000,
                     help="controller steps timed (a p99 needs well over 100 calls; 2000 take ~2 s on a GPU)")

@@ -23,22 +23,15 @@ configure_cpu_flags()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-
+from experiments.bench_models import _latency  # noqa: E402
 from unitac_jax.models import inference as inf  # noqa: E402
 from unitac_jax.models.unitac import dummy_batch, random_params  # noqa: E402
 from unitac_jax.models.variants import make_variant  # noqa: E402
 
 
 def _blocking(fn, n: int) -> str:
-    for _ in range(50):
-        jax.block_until_ready(fn())
-    ts = []
-    for _ in range(n):
-        s = time.perf_counter()
-        jax.block_until_ready(fn())
-        ts.append(time.perf_counter() - s)
-    return f"p50 {np.percentile(ts, 50) * 1e3:.3f} p99 {np.percentile(ts, 99) * 1e3:.3f} ms"
+    r = _latency(fn, n, warmup=50)
+    return f"p50 {r['p50_ms']:.3f} p99 {r['p99_ms']:.3f} ms"
 
 
 def main(argv=None) -> None:

@@ -12,6 +12,8 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
 
+from unitac_jax.export.cli import add_compile_options, comma_list  # noqa: E402
+
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m unitac_jax.export", description=__doc__.splitlines()[0])
@@ -27,17 +29,9 @@ def main(argv=None) -> int:
     ap.add_argument("--attention", choices=("xla", "cudnn"), default="xla",
                     help="the chunk transformer's attention kernel: xla (every platform) or cudnn (cuDNN flash "
                          "attention; CUDA only, so with --platforms cuda)")
-    ap.add_argument("--kv-cache-align", type=int, default=1,
-                    help="pad the chunk's cached context with masked keys so cache + action tokens is a multiple of "
-                         "this (1: off; BackboneConfig.kv_cache_align)")
-    ap.add_argument("--flow-unroll", type=int, default=1,
-                    help="unroll of the chunk's Euler loop (1: a loop; >= the step count: straight-line code)")
-    ap.add_argument("--pack-params", default="",
-                    help="comma-separated functions (controller, chunk) whose parameters travel as one buffer per "
-                         "dtype instead of one array per leaf: fewer arguments for the runtime to dispatch per call")
+    add_compile_options(ap)
     args = ap.parse_args(argv)
-    platforms = tuple(p.strip() for p in args.platforms.split(",") if p.strip())
-    packed = tuple(p.strip() for p in args.pack_params.split(",") if p.strip())
+    platforms, packed = comma_list(args.platforms), comma_list(args.pack_params)
 
     from unitac_jax.export import export_from_checkpoint, export_policy
 

@@ -116,7 +116,7 @@ def pack_params(flat: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], lis
 
     Why: a call's host cost grows with its argument count (about 1 µs per array on an H100 machine, while
     the 30 Hz controller's GPU work is about 0.2 ms; experiments/results/gpu_h100_2026-12-22e.md)."""
-    layout, sizes = [], {}
+    layout, sizes, dtypes = [], {}, {}
     for path in sorted(flat):
         arr = flat[path]
         name = f"packed_{jnp.dtype(arr.dtype).name}"
@@ -124,9 +124,8 @@ def pack_params(flat: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], lis
         start += (-start) % PACK_ALIGN
         layout.append({"path": path, "buffer": name, "offset": start, "shape": list(arr.shape),
                        "dtype": jnp.dtype(arr.dtype).name})
-        sizes[name] = start + arr.size
-    buffers = {name: np.zeros(size, flat[next(e["path"] for e in layout if e["buffer"] == name)].dtype)
-               for name, size in sizes.items()}
+        sizes[name], dtypes[name] = start + arr.size, arr.dtype
+    buffers = {name: np.zeros(size, dtypes[name]) for name, size in sizes.items()}
     for e in layout:
         a = np.asarray(flat[e["path"]])
         buffers[e["buffer"]][e["offset"]:e["offset"] + a.size] = a.reshape(-1)

@@ -14,6 +14,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from unitac_jax.models import layers
+
 
 @dataclasses.dataclass(frozen=True)
 class SigLIPConfig:
@@ -125,9 +127,4 @@ def fuse_attention_params(block_params) -> dict:
     """One block's params (the per-layer layout's `blocks_<i>`) with the attention's `query`, `key` and
     `value` DenseGeneral kernels [D, N, H] (biases [N, H]) replaced by one `qkv` Dense [D, 3 * N * H]: what
     `_FusedSelfAttention` reads, with the same products. Done once, at load time."""
-    attn = dict(block_params["attn"])
-    parts = [attn.pop(name) for name in ("query", "key", "value")]
-    d = parts[0]["kernel"].shape[0]
-    attn["qkv"] = {"kernel": jnp.concatenate([p["kernel"].reshape(d, -1) for p in parts], axis=1),
-                   "bias": jnp.concatenate([p["bias"].reshape(-1) for p in parts])}
-    return {**block_params, "attn": attn}
+    return {**block_params, "attn": layers.fuse_attention_params(block_params["attn"])}
