@@ -26,6 +26,8 @@ the gaps between kernels (`kernel_sequence`'s gap_us) and `wall_ms_per_call_whil
 launches, not of the production run that the p50 / p99 wall times measure.
 It also checks that the layouts compute the same chunk (max |difference| of each output, bf16 at pi05), and
 reports a layout that fails to compile (cuDNN attention on a card without it) instead of stopping.
+`--hlo-top N` records, for each function's N largest kernels, the HLO fusion behind each (its shapes and the jax
+ops fused into it, from the compiled module's text): what a pad or concatenate kernel in the trace is for.
 `controller_step` profiles the 30 Hz controller step the same way (inputs on the device), in the training layout
 and with q/k/v fused in the tactile encoder's and the controller's blocks (`controller_step_fq`, the exporter's).
 """
@@ -114,6 +116,43 @@ def summarise_trace(xplane_path: str, calls: int, top: int = 25, sequence: int =
     }
 
 
+_COMPUTATION_HEAD = re.compile(r"^(?:ENTRY )?%?([\w.\-]+) \(.*\{\s*$")
+
+
+def hlo_fusions(hlo_text: str, kernel_names, max_chars: int = 2500) -> dict:
+    """What XLA fused into each named kernel, from a compiled module's text (`.as_text()` after optimisation).
+
+    A GPU trace names a fusion's kernel after its HLO instruction with '.' written '_' (`loop_pad_fusion.34` runs
+    as `loop_pad_fusion_34`). For each name found: the instruction's line (result shape, kind, operands) and the
+    body of the computation it calls, whose `op_name` metadata names the jax op that produced each HLO op.
+    cuBLAS and cuDNN kernels (nvjet_*, cutlass_*, ...) have no instruction of their name and are skipped."""
+    computations, current, lines_of = {}, None, {}
+    for line in hlo_text.splitlines():
+        m = _COMPUTATION_HEAD.match(line)
+        if m:
+            current = m.group(1)
+            computations[current] = [line]
+            continue
+        if current is not None:
+            computations[current].append(line)
+            if line.startswith("}"):
+                current = None
+        m = re.match(r"\s*(?:ROOT )?%?([\w.\-]+) = ", line)
+        if m:
+            lines_of.setdefault(m.group(1).replace(".", "_"), line.strip())
+    out = {}
+    for name in kernel_names:
+        line = lines_of.get(name)
+        if line is None:
+            continue
+        called = re.search(r"calls=%?([\w.\-]+)", line)
+        body = "\n".join(computations.get(called.group(1), [])) if called else ""
+        short = lambda t: re.sub(r", metadata=\{[^}]*\}", "", t)  # noqa: E731
+        out[name] = {"instruction": short(line)[:600], "body": short(body)[:max_chars],
+                     "jax_ops": sorted(set(re.findall(r'op_name="([^"]+)"', line + body)))[:20]}
+    return out
+
+
 def profile(fn, calls: int, keep_dir: str | None, tag: str, sequence: int = 0) -> dict:
     jax.block_until_ready(fn())
     d = tempfile.mkdtemp(prefix=f"prof_{tag}_")
@@ -146,6 +185,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--keep-traces", default=None, help="copy each xplane.pb here")
     ap.add_argument("--kernel-sequence", type=int, default=0,
                     help="record each function's first N kernels in launch order (name, duration, gap before it)")
+    ap.add_argument("--hlo-top", type=int, default=0,
+                    help="for each function's N largest kernels, record what XLA fused into them (hlo_fusions)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
 
@@ -180,6 +221,7 @@ def main(argv=None) -> dict:
                    if any(re.search(args.only, f"{f}{t}") for f in ["encode_context", "denoise_1"]
                           + [f"{k}_{n}" for k in ("denoise", "chunk") for n in steps])}
     fns, failed = {}, {}
+    lowered = {}  # name -> a thunk that lowers the function that fns[name] calls, for --hlo-top
     for tag, (c, p) in layouts.items():
         model = UniTacVLA(c)
         encode = jax.jit(lambda p, o, i, model=model: model.apply(p, {"obs": o, "instruction": i}, True,
@@ -192,8 +234,10 @@ def main(argv=None) -> dict:
             continue
         denoise = jax.jit(inf._sample_from_context, static_argnames=("cfg", "num_steps", "unroll"))
         fns[f"encode_context{tag}"] = lambda encode=encode, p=p: encode(p, obs, ins)
+        lowered[f"encode_context{tag}"] = lambda encode=encode, p=p: encode.lower(p, obs, ins)
         for n in [1] + steps:
             fns[f"denoise_{n}{tag}"] = lambda n=n, c=c, ctx=ctx, denoise=denoise, p=p: denoise(p, c, ctx, noise, n)
+            lowered[f"denoise_{n}{tag}"] = lambda n=n, c=c, ctx=ctx, denoise=denoise, p=p: denoise.lower(p, c, ctx, noise, n)
         for n in steps:
             def chunk_fn(p, o, i, k, n=n, c=c):
                 out = inf.infer_chunk(p, c, o, i, k, n)
@@ -201,6 +245,7 @@ def main(argv=None) -> dict:
 
             chunk = jax.jit(chunk_fn)
             fns[f"chunk_{n}{tag}"] = lambda chunk=chunk, p=p: chunk(p, obs, ins, key)
+            lowered[f"chunk_{n}{tag}"] = lambda chunk=chunk, p=p: chunk.lower(p, obs, ins, key)
     # the 30 Hz controller step (the tactile encoder's class token + one controller row; no backbone, so one
     # layout): its inputs on the device, as the loop stages them
     ctrl = jax.jit(inf.controller_step, static_argnames=("cfg",))
@@ -209,6 +254,8 @@ def main(argv=None) -> dict:
                               jnp.zeros((1,), jnp.int32)))
     fns["controller_step"] = lambda: ctrl(params, cfg, *ctrl_in)
     fns["controller_step_fq"] = lambda: ctrl(params_fu, cfg_fu, *ctrl_in)
+    lowered["controller_step"] = lambda: ctrl.lower(params, cfg, *ctrl_in)
+    lowered["controller_step_fq"] = lambda: ctrl.lower(params_fu, cfg_fu, *ctrl_in)
     if args.only:
         fns = {k: v for k, v in fns.items() if re.search(args.only, k)}
     # every inference layout must compute the per-layer layout's chunk (itself tested equal to the stacked
@@ -249,6 +296,12 @@ def main(argv=None) -> dict:
                 r["profile"] = profile(fn, args.profile_calls, args.keep_traces, name, args.kernel_sequence)
             except Exception as e:  # a profiler failure must not lose the timings
                 r["profile"] = {"error": f"{type(e).__name__}: {e}"}
+        if args.hlo_top and r.get("profile", {}).get("top_kernels"):
+            try:  # jit's cache holds the executable, so this recompiles: seconds at pi05, once per function
+                text = lowered[name]().compile().as_text()
+                r["hlo_fusions"] = hlo_fusions(text, [k["name"] for k in r["profile"]["top_kernels"][:args.hlo_top]])
+            except Exception as e:  # noqa: BLE001
+                r["hlo_fusions"] = {"error": f"{type(e).__name__}: {str(e)[:400]}"}
         results[name] = r
         p = r.get("profile", {})
         print(f"{name:22s} p50 {r['p50_ms']:8.3f} p99 {r['p99_ms']:8.3f} ms | kernels/call {p.get('kernels_per_call', 0):7.0f}"
