@@ -46,6 +46,7 @@ configure_cpu_flags()
 import argparse  # noqa: E402
 import collections  # noqa: E402
 import dataclasses  # noqa: E402
+import functools  # noqa: E402
 import glob  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
@@ -119,6 +120,10 @@ def summarise_trace(xplane_path: str, calls: int, top: int = 25, sequence: int =
 _COMPUTATION_HEAD = re.compile(r"^(?:ENTRY )?%?([\w.\-]+) \(.*\{\s*$")
 
 
+def _without_metadata(hlo: str) -> str:
+    return re.sub(r", metadata=\{[^}]*\}", "", hlo)
+
+
 def hlo_fusions(hlo_text: str, kernel_names, max_chars: int = 2500) -> dict:
     """What XLA fused into each named kernel, from a compiled module's text (`.as_text()` after optimisation).
 
@@ -147,10 +152,16 @@ def hlo_fusions(hlo_text: str, kernel_names, max_chars: int = 2500) -> dict:
             continue
         called = re.search(r"calls=%?([\w.\-]+)", line)
         body = "\n".join(computations.get(called.group(1), [])) if called else ""
-        short = lambda t: re.sub(r", metadata=\{[^}]*\}", "", t)  # noqa: E731
-        out[name] = {"instruction": short(line)[:600], "body": short(body)[:max_chars],
+        out[name] = {"instruction": _without_metadata(line)[:600], "body": _without_metadata(body)[:max_chars],
                      "jax_ops": sorted(set(re.findall(r'op_name="([^"]+)"', line + body)))[:20]}
     return out
+
+
+def _bound(jitted, *args):
+    """`jitted(*args)` as a thunk whose `.lower()` lowers the same call (for --hlo-top)."""
+    call = functools.partial(jitted, *args)
+    call.lower = lambda: jitted.lower(*args)
+    return call
 
 
 def profile(fn, calls: int, keep_dir: str | None, tag: str, sequence: int = 0) -> dict:
@@ -221,7 +232,6 @@ def main(argv=None) -> dict:
                    if any(re.search(args.only, f"{f}{t}") for f in ["encode_context", "denoise_1"]
                           + [f"{k}_{n}" for k in ("denoise", "chunk") for n in steps])}
     fns, failed = {}, {}
-    lowered = {}  # name -> a thunk that lowers the function that fns[name] calls, for --hlo-top
     for tag, (c, p) in layouts.items():
         model = UniTacVLA(c)
         encode = jax.jit(lambda p, o, i, model=model: model.apply(p, {"obs": o, "instruction": i}, True,
@@ -233,29 +243,24 @@ def main(argv=None) -> dict:
             failed[tag] = f"{type(e).__name__}: {str(e)[:400]}"
             continue
         denoise = jax.jit(inf._sample_from_context, static_argnames=("cfg", "num_steps", "unroll"))
-        fns[f"encode_context{tag}"] = lambda encode=encode, p=p: encode(p, obs, ins)
-        lowered[f"encode_context{tag}"] = lambda encode=encode, p=p: encode.lower(p, obs, ins)
+        fns[f"encode_context{tag}"] = _bound(encode, p, obs, ins)
         for n in [1] + steps:
-            fns[f"denoise_{n}{tag}"] = lambda n=n, c=c, ctx=ctx, denoise=denoise, p=p: denoise(p, c, ctx, noise, n)
-            lowered[f"denoise_{n}{tag}"] = lambda n=n, c=c, ctx=ctx, denoise=denoise, p=p: denoise.lower(p, c, ctx, noise, n)
+            fns[f"denoise_{n}{tag}"] = _bound(denoise, p, c, ctx, noise, n)
         for n in steps:
             def chunk_fn(p, o, i, k, n=n, c=c):
                 out = inf.infer_chunk(p, c, o, i, k, n)
                 return {name: out[name] for name in ("actions", "future_latents")}
 
             chunk = jax.jit(chunk_fn)
-            fns[f"chunk_{n}{tag}"] = lambda chunk=chunk, p=p: chunk(p, obs, ins, key)
-            lowered[f"chunk_{n}{tag}"] = lambda chunk=chunk, p=p: chunk.lower(p, obs, ins, key)
+            fns[f"chunk_{n}{tag}"] = _bound(chunk, p, obs, ins, key)
     # the 30 Hz controller step (the tactile encoder's class token + one controller row; no backbone, so one
     # layout): its inputs on the device, as the loop stages them
     ctrl = jax.jit(inf.controller_step, static_argnames=("cfg",))
     ctrl_in = jax.device_put((jnp.zeros((1, b.action_horizon, b.action_dim)),
                               jnp.zeros((1, b.tactile_horizon, cfg.vmae.latent_dim)), obs["tactile"],
                               jnp.zeros((1,), jnp.int32)))
-    fns["controller_step"] = lambda: ctrl(params, cfg, *ctrl_in)
-    fns["controller_step_fq"] = lambda: ctrl(params_fu, cfg_fu, *ctrl_in)
-    lowered["controller_step"] = lambda: ctrl.lower(params, cfg, *ctrl_in)
-    lowered["controller_step_fq"] = lambda: ctrl.lower(params_fu, cfg_fu, *ctrl_in)
+    fns["controller_step"] = _bound(ctrl, params, cfg, *ctrl_in)
+    fns["controller_step_fq"] = _bound(ctrl, params_fu, cfg_fu, *ctrl_in)
     if args.only:
         fns = {k: v for k, v in fns.items() if re.search(args.only, k)}
     # every inference layout must compute the per-layer layout's chunk (itself tested equal to the stacked
@@ -298,7 +303,7 @@ def main(argv=None) -> dict:
                 r["profile"] = {"error": f"{type(e).__name__}: {e}"}
         if args.hlo_top and r.get("profile", {}).get("top_kernels"):
             try:  # jit's cache holds the executable, so this recompiles: seconds at pi05, once per function
-                text = lowered[name]().compile().as_text()
+                text = fn.lower().compile().as_text()
                 r["hlo_fusions"] = hlo_fusions(text, [k["name"] for k in r["profile"]["top_kernels"][:args.hlo_top]])
             except Exception as e:  # noqa: BLE001
                 r["hlo_fusions"] = {"error": f"{type(e).__name__}: {str(e)[:400]}"}
