@@ -1,11 +1,11 @@
-"""experiments/profile_chunk.py's HLO look-up: a GPU trace's kernel names map back to the fusions behind them."""
+"""experiments/bench/profile_chunk.py's HLO look-up: a GPU trace's kernel names map back to the fusions behind them."""
 
 import re
 
 import jax
 import jax.numpy as jnp
 
-from experiments.profile_chunk import hlo_fusions
+from experiments.bench.profile_chunk import hlo_fusions
 
 
 def _compiled_text():

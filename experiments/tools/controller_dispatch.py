@@ -5,7 +5,7 @@ inference layout, inputs on the device.
 
     python experiments/tools/controller_dispatch.py [--size small] [--iters 3000]
 
-Recorded in experiments/results/gpu_h100_2026-12-22e.md (section 3).
+Recorded in experiments/results/gpu_runs/gpu_h100_2026-12-22e.md (section 3).
 """
 
 from __future__ import annotations
@@ -15,22 +15,17 @@ import os
 import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-from unitac_jax._xla import configure_cpu_flags  # noqa: E402
-
-configure_cpu_flags()
-
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-from experiments.bench_models import _latency  # noqa: E402
-from unitac_jax.models import inference as inf  # noqa: E402
-from unitac_jax.models.unitac import dummy_batch, random_params  # noqa: E402
-from unitac_jax.models.variants import make_variant  # noqa: E402
+import jax
+import jax.numpy as jnp
+from experiments.bench.bench_models import latency
+from unitac_jax.models import inference as inf
+from unitac_jax.models.unitac import dummy_batch, random_params
+from unitac_jax.models.variants import make_variant
 
 
 def _blocking(fn, n: int) -> str:
-    r = _latency(fn, n, warmup=50)
+    r = latency(fn, n, warmup=50)
     return f"p50 {r['p50_ms']:.3f} p99 {r['p99_ms']:.3f} ms"
 
 

@@ -1,5 +1,5 @@
 """The in-hand adjustment experts on small batches, above floors their 256-seed figures support
-(experiments/results/expert_success_256_adjust_held_cpu.json: adjust_tube 100% clean / 86% pushed,
+(experiments/results/expert_success/expert_success_256_adjust_held_cpu.json: adjust_tube 100% clean / 86% pushed,
 adjust_pencil 100% / 85% at 180 steps), with the slide or turn itself checked, not only the predicate."""
 
 import functools

@@ -1,5 +1,5 @@
 """Scripted experts: success on small batches above floors the full 256-seed figures support
-(experiments/results/expert_success_cpu.json), closed-loop recovery, and the interface contract."""
+(experiments/results/expert_success/expert_success_cpu.json), closed-loop recovery, and the interface contract."""
 
 import jax
 import jax.numpy as jnp
