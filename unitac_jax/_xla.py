@@ -1,7 +1,7 @@
 """XLA flags that must be set before jax is imported.
 
-On CPU, vmapped MJX is ~100x slower and compiles for minutes with XLA's fusion emitters on
-(SPEC §7), so every entry point (CLI, tests, benchmarks) calls `configure_cpu_flags()` first.
+On CPU, vmapped MJX is ~100x slower and compiles for minutes with XLA's fusion emitters on,
+so importing `unitac_jax` calls `configure_cpu_flags()` (XLA reads the flags when jax creates its first backend).
 The flag exists in the XLA of jaxlib 0.10 only: jaxlib 0.11 (the GPU image) aborts at start-up on an
 unknown XLA flag, so it is set only where the installed jaxlib knows it.
 

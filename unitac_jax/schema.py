@@ -1,4 +1,4 @@
-"""The one observation / action / label contract used by sim, datasets, models and runtime (SPEC §4).
+"""The one observation / action / label contract used by sim, datasets, models and runtime (docs/CONTRACT.md).
 
 Shapes depend on a small number of resolution settings (`ObsSpec`); everything else is fixed here.
 `check_obs` / `check_action` validate arrays at boundaries (dataset readers, runtime, env inputs) and
@@ -21,8 +21,8 @@ CONTROL_HZ = 30  # actions, sensors and controller corrections (paper)
 CHUNK_HZ = 2  # action chunks from the VLA backbone (paper)
 STEPS_PER_CHUNK = CONTROL_HZ // CHUNK_HZ  # 15 control steps executed per chunk
 # Default action-chunk length: one 2 Hz cycle (15 steps) + 2 steps of slack, so the 30 Hz loop still has an
-# action for the ticks while the next chunk is being inferred (with exactly 15 the exported runtime held the
-# last action on 9 of 150 ticks on an H100: experiments/results/gpu_h100_2026-12-14.md).
+# action for the ticks while the next chunk is being inferred (with exactly 15 the runtime holds the last
+# action whenever a chunk arrives late).
 CHUNK_SLACK_STEPS = 2
 ACTION_HORIZON = STEPS_PER_CHUNK + CHUNK_SLACK_STEPS
 TACTILE_HORIZON = 12  # K future tactile steps (paper: K = 12)
@@ -31,7 +31,7 @@ CAMERAS = ("wrist", "first_person")  # D405-like wrist camera, L515-like first-p
 PADS = ("left", "right")
 TACTILE_CHANNELS = ("normal", "shear_x", "shear_y")
 
-# Contact labels (SPEC §3): categorical fields and their vocabularies, in index order.
+# Contact labels: categorical fields and their vocabularies, in index order.
 STAGES = ("loose", "holding", "contact")
 INTENSITIES = ("none", "light", "moderate", "strong")
 SLIP_RISKS = ("low", "medium", "high")

@@ -4,9 +4,8 @@ Robust Imitation Learning", CoRL 2017).
 A scripted expert that never errs demonstrates only its own nominal path. The policy trained on it never sees
 a state a little off that path, nor the correction from there, so its first small error compounds; and the
 quantities that only the cameras show (where the socket is) explain the demonstrated actions only in the
-few steps before the expert has removed them. The insert_usb diagnosis measured exactly that: the alignment
-is about 4% of the samples, and the policies learn to ignore the images (experiments/results/
-insert_usb_diagnosis_cpu_2026-12-18.md).
+few steps before the expert has removed them. In insert_usb the alignment is a few per cent of
+the samples, and policies trained on such data ignore the images (docs/STATUS.md).
 
 With exploration noise, synthesis executes `expert action + noise` on the seven arm joints while the
 dataset records the expert's clean action as the label. The expert is closed-loop (it replans from the

@@ -1,4 +1,4 @@
-"""Contact labels at every control step, from the sim state (SPEC §3), in `episode.Labels` form.
+"""Contact labels at every control step, from the sim state, in `episode.Labels` form.
 
 All quantities come from MJX's contact list and constraint forces (`unitac_jax.sim.tactile`), the pad
 wrenches the env already computes (`state.info["pad_wrench"]`: fx, fy, fn per pad) and the object's pose
@@ -230,7 +230,7 @@ def make_labeler(env, cfg: LabelConfig = LabelConfig()) -> Labeler:
         sel = np.nonzero((other >= 0) & (geom_body[np.maximum(other, 0)] == obj))[0]
         pairs.append(sel.astype(np.int32))
     if mj.mat_rgba.shape[0] == 0:
-        raise ValueError("labels: the scene has no materials; mjx.ray needs at least one (SPEC §7)")
+        raise ValueError("labels: the scene has no materials; mjx.ray needs at least one")
     cam_ids = tuple(int(c) for c in env.cam_ids)
     h, w = env.obs_spec.image_hw
     tans = []

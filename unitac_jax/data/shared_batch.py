@@ -1,9 +1,8 @@
 """A host EpisodeBatch in a shared-memory file, so that MCAP writer processes read their episodes in place.
 
-Handing episodes to a process pool pickles each one and sends it through the pool's single call pipe. On the
-2-core dev VM that cost 14-21 ms per 4.5 MB episode, including a worker reading it (0.22-0.33 GB/s), and more
-workers do not raise it (`experiments/bench_handover.py`). At that rate the hand-over alone would hold the
-synthesis CLI below the 18.5 k control steps/s that 100 h of demonstrations in 10 minutes need. Here the parent
+Handing episodes to a process pool pickles each one and sends it through the pool's single call pipe. That
+pipe is one stream whatever the number of workers, and its rate alone would hold the synthesis CLI below the
+rate that 100 h of demonstrations in 10 minutes need (docs/DATASET.md, Throughput). Here the parent
 copies the batch once into a file in /dev/shm (tmpfs: memory, not disk) and each job carries only a small
 `SharedEpisode` reference; the worker maps the file read-only and writes views of its episode. Files are
 reused batch after batch (`SharedArena`) because a fresh tmpfs page costs a fault and zeroing on first

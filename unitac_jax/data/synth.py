@@ -239,10 +239,9 @@ def demonstrated_suffix(out: SynthOutput) -> tuple[SynthOutput, np.ndarray]:
     Why: a policy is trained on action *chunks* (rows t..t+H-1) and executes them open loop. While an
     executor deviates, row t+k's label is the expert's correction from where the executor went next, not
     from where following row t's label would have gone, so a chunk that overlaps a deviation asks for the
-    deviation and its correction at once. On fixed-socket insert_usb with the deliberate miss, the recorded
-    target a_t was 27 mrad (p95) from the next executed joint state q_{t+1}, against 2 mrad without it, and
-    the policies trained on the whole episodes wandered beside the socket
-    (experiments/results/study_insert_usb_only_cpu_fixedsocket_miss3.5mm_*). After the last deviation the
+    deviation and its correction at once. With the insertion
+    expert's deliberate miss, the recorded target is far from the next executed joint state, and policies
+    trained on the whole episodes wander beside the socket (docs/EXPERTS.md). After the last deviation the
     executed and the recorded actions are the same, so every chunk of the suffix is one the expert would
     have executed: a demonstration that starts in the deviated state.
     """

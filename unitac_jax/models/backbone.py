@@ -73,12 +73,10 @@ class BackboneConfig:
     attention_impl: Literal["xla", "cudnn"] = "xla"
     # Inference: the sampler pads the cached context with masked keys so that cache + action tokens is a
     # multiple of this (1: no padding). XLA:GPU pads a bf16 matmul's odd dimensions itself, inside every
-    # Euler step and layer (pi05: 864 cached + 17 action keys = 881; the H100 profile shows two pad kernels per
-    # layer and step, gone when cuDNN does the attention); padding once per chunk may save them
-    # (experiments/profile_chunk.py's `_fa` layout times it).
+    # Euler step and layer (pi05: 864 cached + 17 action keys = 881); padding once per chunk may save those pad kernels.
     kv_cache_align: int = 1
     # Inference: unroll of the action flow's Euler loop (1: a while loop; the step count: straight-line code,
-    # no loop-carried buffers or per-iteration thunks; `_ur` layouts in experiments/profile_chunk.py).
+    # no loop-carried buffers or per-iteration thunks).
     flow_unroll: int = 1
 
     def __post_init__(self):

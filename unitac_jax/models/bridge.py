@@ -1,4 +1,4 @@
-"""VLA-Touch-style action refinement (arXiv 2507.17294; SPEC §2): the base VLA is left untouched and a small
+"""VLA-Touch-style action refinement (arXiv 2507.17294): the base VLA is left untouched and a small
 controller refines each action chunk from the VLA's chunk x0 toward the expert's chunk x1, conditioned on a
 tactile force estimate (a 3-vector).
 

@@ -1,4 +1,4 @@
-"""Action-tactile mixed controller (SPEC §1, issue 4 item 6).
+"""Action-tactile mixed controller (docs/CONTRACT.md).
 
 A small bidirectional transformer over three token groups:
 - H base-action tokens (the backbone's chunk, one per control step),

@@ -1,5 +1,5 @@
 """Fine future-tactile predictor: a Diffusion Transformer with adaLN-Zero blocks, trained by flow matching
-(SPEC §1, issue 4 item 5).
+(docs/CONTRACT.md).
 
 It denoises spatial tactile latents for K future steps, x [B, K, P, latent] (P = patch latents per step,
 both pads concatenated), conditioned on

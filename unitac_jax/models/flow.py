@@ -69,7 +69,7 @@ def euler_sample(
     traced once whatever `num_steps` is.  The state is carried in fp32 so low-precision networks do not
     accumulate rounding across steps. `unroll` (True: all steps) lets the compiler see several steps at
     once: at batch 1 the loop body is many small kernels, and a while loop's per-iteration launch overhead
-    is what an unrolled body avoids (experiments/bench_models.py times both). `pass_step`: call
+    is what an unrolled body avoids. `pass_step`: call
     `velocity_fn(x, t, i)` with the step index i as well (to read per-step precomputed values).
     """
     if num_steps < 1:

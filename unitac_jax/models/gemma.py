@@ -272,7 +272,7 @@ class MultiExpertTransformer(nn.Module):
     # Inference layout: one parameter set per layer ("layers_0", "layers_1", ...) instead of arrays stacked
     # over layers ("layers", what training and checkpoints use; `unstack_layer_params` converts). A stacked
     # array is sliced per layer at every call, and XLA:GPU copies each slice before its matmul: at batch 1
-    # those copies were a quarter of an action-expert step (experiments/profile_chunk.py). kv_cache is then
+    # those copies are a large share of an action-expert step. kv_cache is then
     # a pair of per-layer tuples, (k_0..k_{depth-1}), (v_0..), not stacked arrays.
     per_layer: bool = False
     # Inference layout's fused projection weights (see Attention, FeedForward; `fuse_projection_params`

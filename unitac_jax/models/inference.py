@@ -380,11 +380,10 @@ def per_layer_inference(params, cfg: UniTacVLAConfig, fuse_projections: bool = T
 
     - The backbone transformer's and SigLIP tower's layer-stacked parameters split into one set per layer
       (BackboneConfig.per_layer_params): no slicing of the stacked weights at every call, which XLA:GPU copies
-      before each matmul (an H200 profile at pi05: 3 copies per layer and Euler step).
+      before each matmul.
     - `fuse_projections` (BackboneConfig.fused_projections): per layer, q/k/v in one matrix and the GeGLU's two
-      input halves in one matrix, laid out so that no weight is transposed or sliced at call time (the H100
-      profile of the per-layer layout still showed two 64 MB copies per VLM layer in the prefix and two per
-      action-expert layer and Euler step: the GeGLU halves). Also q/k/v as one matmul in the tactile
+      input halves in one matrix, laid out so that no weight is transposed or sliced at call time (XLA:GPU
+      otherwise copies the GeGLU halves in every layer and Euler step). Also q/k/v as one matmul in the tactile
       encoder's and the mixed controller's blocks (VMAEConfig / ControllerConfig.fused_qkv): two kernels fewer
       per block in the 30 Hz controller step, which is a string of tiny kernels at batch 1.
 

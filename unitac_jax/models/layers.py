@@ -83,15 +83,13 @@ class MLP(nn.Module):
 
 # Above this many query x key scores per (batch, head), attention runs over blocks of queries, each block
 # rematerialised in the backward pass: the paper DiT's joint attention over K*P = 12 * 600 tokens would otherwise
-# keep 7200^2 fp32 scores per head and block for the backward pass (about 32 GiB per sample over 8 blocks; see
-# experiments/results/probe_memory_paper_cpu_2026-12-17.md).  Every query row still sees all keys, so the
+# keep 7200^2 fp32 scores per head and block for the backward pass (tens of GiB per sample over 8 blocks).  Every query row still sees all keys, so the
 # result is the same softmax, only computed a block of rows at a time.
 ATTENTION_BLOCK_SCORES = 1 << 21
 # ... and above this many bytes of fp32 scores over the whole batch and all heads.  The per-sample cap alone
 # leaves a wide batch of mid-length attention one shot: the sim-small DiT (K*P = 12 * 96 = 1152 tokens, 4 heads)
-# at batch 64 holds 1.27 GiB of scores per tensor, several per block alive in the backward pass, 36 GiB for the
-# stage-1 step (XLA:CPU's count, experiments/results/probe_memory_small_b64_cpu_2026-12-22.json), which does not
-# fit two concurrent runs on one H100.  512 MiB leaves the paper DiT at batch 8 to the per-sample cap.
+# at batch 64 holds 1.27 GiB of scores per tensor, several per block alive in the backward pass, too much for
+# one GPU.  512 MiB leaves the paper DiT at batch 8 to the per-sample cap.
 ATTENTION_BLOCK_BYTES = 1 << 29
 
 

@@ -1,4 +1,4 @@
-"""Coarse future-tactile predictor (SPEC §1): per future step, the step's 16 unified tactile tokens -> the
+"""Coarse future-tactile predictor: per future step, the step's 16 unified tactile tokens -> the
 global tactile latent of that step, through a 2-layer MLP width -> 512 -> 32, trained with L1.
 
 The fine predictor (`dit.FineDiT`) then refines this coarse estimate into spatial latents.

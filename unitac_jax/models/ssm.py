@@ -1,4 +1,4 @@
-"""TacMamba-style tactile history encoder (arXiv 2603.01700; SPEC §2): a stack of selective state-space
+"""TacMamba-style tactile history encoder (arXiv 2603.01700): a stack of selective state-space
 (Mamba S6) blocks runs over the 30 Hz history of both pads' tactile latents, and its last output becomes
 `n_prompt` soft-prompt tokens for the VLA backbone.
 

@@ -477,8 +477,8 @@ def abstract_params(cfg: UniTacVLAConfig):
 
 
 def random_params(cfg: UniTacVLAConfig, seed: int = 0, scale: float = 0.02):
-    """Parameters of `init_params`' shapes drawn N(0, scale^2) leaf by leaf, without compiling init (about a
-    minute at every size on the H100): for benchmarks whose timings do not depend on the values."""
+    """Parameters of `init_params`' shapes drawn N(0, scale^2) leaf by leaf, without compiling init (which takes
+    minutes at the large sizes): for benchmarks whose timings do not depend on the values."""
     leaves, treedef = jax.tree_util.tree_flatten(abstract_params(cfg))
     keys = jax.random.split(jax.random.key(seed), len(leaves))
     return jax.tree_util.tree_unflatten(

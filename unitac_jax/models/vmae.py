@@ -1,4 +1,4 @@
-"""Variational masked autoencoder (VMAE) for the gel pads' deformation fields (SPEC §1, issue 4 item 1).
+"""Variational masked autoencoder (VMAE) for the gel pads' deformation fields (docs/CONTRACT.md).
 
 One ViT encoder, shared by both pads (a learned pad embedding says which pad a token came from), turns each
 H_T × W_T × 3 field (normal, shear_x, shear_y) into per-patch Gaussian latents (mean, log-variance) and a

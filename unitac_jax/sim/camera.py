@@ -1,8 +1,8 @@
-"""Ray-cast cameras inside the JAX program (SPEC §3), plus the ray/geom intersection core they share
+"""Ray-cast cameras inside the JAX program, plus the ray/geom intersection core they share
 with the gel sensor (`unitac_jax.sim.tactile`).
 
 Why our own ray caster rather than `mujoco.mjx.ray`: `mjx.ray` returns only the nearest hit of one ray,
-indexes the material table (so it crashes on a model with no materials, SPEC §7), drops transparent
+indexes the material table (so it crashes on a model with no materials), drops transparent
 geoms (collision-only geoms are often transparent, yet the gel must feel them) and has no cylinder.
 `geom_ray_distances` returns the distance to *every* candidate geom at once, with analytic surface
 normals on request, for plane, sphere, capsule, ellipsoid, cylinder, box and (convex or not) mesh

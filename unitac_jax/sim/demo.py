@@ -13,15 +13,11 @@ import argparse
 import json
 import os
 
-from unitac_jax import _xla
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-_xla.configure_cpu_flags()
-
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-
-from unitac_jax.sim import ik, make_env  # noqa: E402
+from unitac_jax.sim import ik, make_env
 
 _DOWN = jnp.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
 

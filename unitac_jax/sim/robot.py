@@ -1,6 +1,6 @@
 """RealMan RM75 arm + parallel gripper + two gel pads, built into a `mujoco.MjSpec`.
 
-Kinematics and inertias are the SPEC §3 table (RealMan's public rm_75.urdf). Frames are URDF-style:
+Kinematics and inertias are RealMan's public rm_75.urdf (docs/CONTRACT.md). Frames are URDF-style:
 each link body sits at its joint's origin (pos = origin xyz, quat = origin rpy), the hinge at the body
 origin with the table's axis. Link shapes are capsules between consecutive joint origins (the real STL
 meshes are not available); they are visible to the ray-cast cameras but collide with nothing, because
@@ -56,7 +56,7 @@ class LinkRow:
     inertia: tuple[float, float, float]
 
 
-# SPEC §3 (rm_75.urdf): parent of row i is the child of row i-1 (base_link for joint1).
+# rm_75.urdf: parent of row i is the child of row i-1 (base_link for joint1).
 RM75_JOINTS = (
     JointRow("joint1", "Link1", (0, 0, 0.2405), (-1.5708, 0, 0), (0, -1, 0), 3.1, 60, 3.14),
     JointRow("joint2", "Link2", (0, 0, 0), (1.5708, 0, 0), (0, 1, 0), 2.268, 60, 3.14),

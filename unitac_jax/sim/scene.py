@@ -3,7 +3,7 @@
 World frame: z up, the table top is the z = 0 plane, the robot base stands on it at the origin and the
 workspace is in front of it (+x). The first-person camera (L515-like) sits above and behind the base.
 
-Collision policy (MJX cost is per candidate pair, SPEC §7): every geom has contype = conaffinity = 0 and
+Collision policy (MJX cost is per candidate pair): every geom has contype = conaffinity = 0 and
 the task lists the explicit contact pairs that can matter (pads ↔ held object, object ↔ fixture, object
 ↔ table). Nothing else collides, so the contact count is fixed by the task, never overflows silently,
 and `contact_capacity(mj_model)` is exact.
@@ -28,11 +28,9 @@ TABLE_CENTER = (0.3, 0.0, -0.02)
 @dataclasses.dataclass(frozen=True)
 class PhysicsConfig:
     substeps: int = 10  # physics steps per 30 Hz control step: timestep = 1 / (30 · substeps)
-    # Newton iterations per physics step (MJX stops earlier once converged). 4 was not enough: a push on a
-    # small, stiffly held part jammed in a fixture (a plug in its socket, a gear on its shaft) left the
-    # solve unconverged and the step diverged (27 of 32 pushed insert_usb episodes had rejected steps);
-    # 12 removed nearly all of them (4 of 32) and lifted the pushed success of insert_usb 6 -> 18/32 and of
-    # assemble_gear_large 21 -> 27/32 (docs/EXPERTS.md, experiments/results/expert_solver_iterations_cpu.json).
+    # Newton iterations per physics step (MJX stops earlier once converged). A push on a small, stiffly held
+    # part jammed in a fixture (a plug in its socket, a gear on its shaft) needs many of them: an unconverged
+    # solve makes the step diverge (docs/EXPERTS.md has the measurement).
     solver_iterations: int = 12
     ls_iterations: int = 6
     integrator: str = "implicitfast"

@@ -1,4 +1,4 @@
-"""Gel tactile sensor model (SPEC §3): per pad an H x W taxel field of (normal, shear_x, shear_y) in mm.
+"""Gel tactile sensor model : per pad an H x W taxel field of (normal, shear_x, shear_y) in mm.
 
 Pad convention (shared with the scene builder): each gel pad is a `box` geom with half-sizes (sx, sy, sz);
 the gel surface is its local +z face. Taxel columns span local x in [-sx, sx] (W columns), rows span
@@ -7,7 +7,7 @@ local y from +sy (row 0) to -sy, so an image of the field shows the pad upright.
   channel 1, 2: shear displacement of the gel surface along local +x, +y (mm), positive where the
              object drags the surface that way (the tangential force on the pad points there).
 
-Why not the solver's penetration: MJX contacts penetrate ~0.5 mm whatever the force (SPEC §7), so the
+Why not the solver's penetration: MJX contacts penetrate ~0.5 mm whatever the force, so the
 field is built from the contact *forces* and the object's *geometry* instead:
 
 1. Forces. Per contact, the 6-D force is decoded from the constraint forces (`contact_forces`), moved
@@ -84,10 +84,10 @@ class GelConfig:
 
 GEL_PRESETS = {
     "small": GelConfig(),
-    # DM-Tac W: 240 x 320 field (SPEC §6), solved on 60 x 80 (0.3-0.5 mm pitch on a 2-3 cm pad, under
+    # DM-Tac W: 240 x 320 field, solved on 60 x 80 (0.3-0.5 mm pitch on a 2-3 cm pad, under
     # the 1 mm spread) and spread onto the full grid.
     "dmtac": GelConfig(height=240, width=320, solve_scale=0.25),
-    # TacVLA's 15 x 8 taxel array (SPEC §6); a coarse grid wants a slightly wider spread.
+    # TacVLA's 15 x 8 taxel array; a coarse grid wants a slightly wider spread.
     "tacvla": GelConfig(height=15, width=8, spread=0.7, solve_scale=4.0),
 }
 

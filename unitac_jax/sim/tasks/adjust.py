@@ -15,11 +15,10 @@ which the tactile fields report and the cameras barely see.
   the table pivots it in the grasp. Success: |angle − target| ≤ 4° and still held (`held`).
   Targets stop at 29°: the arm cannot tilt the hand much past 0.55 rad here (see `target_range`).
 
-"Held" means both pads press on the part (≥ 0.5 N each) and its axis crosses the pad faces. Until
-2026-12-17 it meant the part's centre within 3 mm (pencil, across its axis) or 5 mm (tube) of the TCP,
-which counted a pencil that had crept 4 mm down a 25 mm pad, still gripped at 22 N, as dropped: MuJoCo's
-soft friction lets a held part creep a few hundredths of a mm per step, and that test failed every clean
-pencil episode (docs/EXPERTS.md). `held_test="radius"` keeps the old test for comparison.
+"Held" means both pads press on the part (≥ 0.5 N each) and its axis crosses the pad faces. A radius test
+(the part's centre within 3 mm, pencil, or 5 mm, tube, of the TCP) would count a part that has crept down
+the pad while still gripped as dropped: MuJoCo's soft friction lets a held part creep (docs/SIM.md).
+`held_test="radius"` keeps that test for comparison.
 """
 
 from __future__ import annotations
@@ -54,7 +53,7 @@ class _Adjust(base.Task):
     start_range: float = 0.003
     tolerance: float = 0.002
     # "Still held" (see `held`): "grasp" (both pads press on the object, its axis crossing the pad faces)
-    # or "radius" (the object's centre within `held_radius` of the TCP: the test used until 2026-12-17).
+    # or "radius" (the object's centre within `held_radius` of the TCP).
     held_test: str = "grasp"
     held_min_force: float = 0.5  # N per pad: an object the pads only graze is not held
     held_radius: float = 0.003
