@@ -2,7 +2,7 @@
 
 `export_policy(policy_fns, out_dir)` works on any `PolicyFunctions`; `export_from_checkpoint(dir, out)` (and
 `python -m unitac_jax.export --checkpoint DIR --out ARTIFACT_DIR`) builds them through the model side's
-`unitac_jax.models.inference.make_policy_functions`. Layout and checks: docs/RUNTIME.md.
+`unitac_jax.export.model_policy.make_policy_functions`. Layout and checks: docs/RUNTIME.md.
 """
 
 from unitac_jax._xla import configure_cpu_flags

@@ -1,6 +1,6 @@
 """The policy interface the exporter serialises: two pure functions, their parameters and their schema.
 
-The model side (``unitac_jax.models.inference.make_policy_functions``) builds one of these from a trained
+The model side (``unitac_jax.export.model_policy.make_policy_functions``) builds one of these from a trained
 checkpoint; the exporter turns it into a runtime artefact. Keeping this contract small and explicit lets the
 export/runtime machinery be built and tested independently of the model's internals.
 
@@ -21,7 +21,7 @@ import numpy as np
 
 from unitac_jax.schema import ACTION_DIM, ObsSpec, SchemaError
 
-LATENT_DIM = 32  # global tactile latent per future step (SPEC §1: VMAE latent 32)
+LATENT_DIM = 32  # global tactile latent per future step (the VMAE latent, docs/CONTRACT.md)
 
 
 @dataclasses.dataclass(frozen=True)
