@@ -4,7 +4,7 @@ against copied once into a reused shared-memory file (`unitac_jax.data.shared_ba
     python experiments/bench_handover.py --workers 2 --episodes 128 --steps 180 --reps 3 --out FILE.json
 
 A batch of random episodes of the default `ObsSpec` (what the synthesis CLI writes) is handed to a warm
-`mcap_io.writer_pool`; each worker reads every byte of its episode (a sum) and writes nothing, so only the hand-over is timed. Rep 0 of the shared path includes the
+`mcap.writer_pool`; each worker reads every byte of its episode (a sum) and writes nothing, so only the hand-over is timed. Rep 0 of the shared path includes the
 first-touch cost of the arena's fresh tmpfs pages; later reps reuse them, as the CLI does from its second
 batch on.
 """
@@ -24,7 +24,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from unitac_jax.data import episode as ep_lib  # noqa: E402
-from unitac_jax.data import mcap_io, shared_batch  # noqa: E402
+from unitac_jax.data import mcap, shared_batch  # noqa: E402
 from unitac_jax.schema import ObsSpec  # noqa: E402
 
 
@@ -48,7 +48,7 @@ def main(argv=None) -> int:
     result = {"host": platform.node(), "cpus": os.cpu_count(), "workers": args.workers, "episodes": args.episodes,
               "steps": args.steps, "bytes_per_episode": shared_batch.nbytes(batch) // args.episodes,
               "shm_free_bytes": shared_batch.shm_free_bytes(), "reps": []}
-    pool = mcap_io.writer_pool(args.workers)
+    pool = mcap.writer_pool(args.workers)
     arena = shared_batch.SharedArena()
     try:
         list(pool.map(read_all, [(0, ep_lib.unstack_one(batch, 0))] * args.workers))  # start the workers

@@ -6,7 +6,7 @@ and of MCAP writing: episodes/s, control steps/s and hours of 30 Hz demonstratio
 
 Figures: `synthesis` times the compiled program only (device arrays ready, the first call — compile —
 excluded and reported separately); `to_host` the device → numpy copy; `mcap_one_process` writing the
-episodes of one batch with `mcap_io.write_episodes` in this process, once per tactile encoding (T-CoT
+episodes of one batch with `mcap.write_episodes` in this process, once per tactile encoding (T-CoT
 rendering included: the per-core cost); `sequential_one_writer` synthesis + to_host + one writer back to
 back; `pipeline` (with --pipeline-batches N) runs what `python -m unitac_jax.synth --workers W` runs —
 `write_dataset`, double-buffered synthesis feeding a warm pool of W writer processes, norm stats and
@@ -34,7 +34,7 @@ import time  # noqa: E402
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from unitac_jax.data import mcap_io  # noqa: E402
+from unitac_jax.data import mcap  # noqa: E402
 from unitac_jax.data import synth as synth_lib  # noqa: E402
 from unitac_jax.data.episode import EpisodeMeta  # noqa: E402
 from unitac_jax.data.experts import make_expert  # noqa: E402
@@ -67,7 +67,7 @@ def _pipeline(args, program) -> dict:
         cli_args = cli.parse_args(["--task", args.task, "--episodes", str(episodes), "--batch", str(args.batch),
                                    "--out", tmp, "--profile", args.profile, "--workers", str(args.mcap_workers),
                                    "--tactile-encoding", args.tactile_encoding])
-        pool = mcap_io.writer_pool(args.mcap_workers) if args.mcap_workers > 1 else None
+        pool = mcap.writer_pool(args.mcap_workers) if args.mcap_workers > 1 else None
         try:
             t0 = time.perf_counter()
             if pool is not None:
@@ -79,7 +79,7 @@ def _pipeline(args, program) -> dict:
         finally:
             if pool is not None:
                 pool.shutdown()
-        mcap_bytes = sum(os.path.getsize(p) for p in mcap_io.Dataset(tmp).paths)
+        mcap_bytes = sum(os.path.getsize(p) for p in mcap.Dataset(tmp).paths)
     steps = summary["steps"]
     return {"batches": args.pipeline_batches, "episodes": episodes, "workers": args.mcap_workers,
             "tactile_encoding": args.tactile_encoding, "writer_pool_start_s": round(pool_s, 2),
@@ -103,7 +103,7 @@ def main(argv=None) -> int:
     p.add_argument("--pipeline-batches", type=int, default=0,
                    help="also run the synth CLI's own loop (`write_dataset`: double-buffered synthesis, writer pool, "
                         "index, norm stats) for this many batches and time it end to end")
-    p.add_argument("--tactile-encoding", default="float16le", choices=tuple(mcap_io.TACTILE_ENCODINGS),
+    p.add_argument("--tactile-encoding", default="float16le", choices=tuple(mcap.TACTILE_ENCODINGS),
                    help="tactile encoding of the pipeline run and of the sequential figure")
     p.add_argument("--no-sensors", action="store_true", help="cameras and tactile off (physics + expert + labels)")
     p.add_argument("--env", action="append", default=[], metavar="KEY=VALUE")
@@ -148,18 +148,18 @@ def main(argv=None) -> int:
                          expert_success=bool(host.success[i]), perturbation_profile=args.profile,
                          obs_spec=env.obs_spec) for i in range(n_write)]
     sub = jax.tree.map(lambda a: a[:n_write], host.batch)
-    mcap = {}
-    for encoding in mcap_io.TACTILE_ENCODINGS:  # one process: the per-core cost of each tactile encoding
+    one_process = {}
+    for encoding in mcap.TACTILE_ENCODINGS:  # one process: the per-core cost of each tactile encoding
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
-            paths = mcap_io.write_episodes(tmp, sub, metas, tactile_encoding=encoding)
+            paths = mcap.write_episodes(tmp, sub, metas, tactile_encoding=encoding)
             write_s = time.perf_counter() - t0
             mcap_bytes = sum(os.path.getsize(p) for p in paths)
-        mcap[encoding] = {"episodes_written": n_write, "workers": 1, "seconds": round(write_s, 3),
+        one_process[encoding] = {"episodes_written": n_write, "workers": 1, "seconds": round(write_s, 3),
                           "episodes_per_s": n_write / write_s, "control_steps_per_s": n_write * args.steps / write_s,
                           "hours_per_minute": _hours_per_minute(n_write * args.steps / write_s),
                           "bytes_per_episode": mcap_bytes / n_write}
-    write_per_ep = mcap[args.tactile_encoding]["seconds"] / n_write
+    write_per_ep = one_process[args.tactile_encoding]["seconds"] / n_write
     combined_per_batch = sim + to_host + write_per_ep * args.batch
     pipeline = _pipeline(args, program) if args.pipeline_batches > 0 else None
 
@@ -182,7 +182,7 @@ def main(argv=None) -> int:
         "synthesis": {"seconds_per_batch": round(sim, 4), "episodes_per_s": args.batch / sim,
                       "control_steps_per_s": steps / sim, "hours_per_minute": _hours_per_minute(steps / sim)},
         "to_host_seconds_per_batch": round(to_host, 4),
-        "mcap_one_process": mcap,
+        "mcap_one_process": one_process,
         # synthesis + host copy + one process writing, back to back: the floor any pipelining improves on
         "sequential_one_writer": {"seconds_per_batch": round(combined_per_batch, 4),
                      "episodes_per_s": args.batch / combined_per_batch,
@@ -190,7 +190,7 @@ def main(argv=None) -> int:
                      "hours_per_minute": _hours_per_minute(steps / combined_per_batch)},
         "expert_success_in_timed_batches": float(np.mean(host.success)),
     }
-    rows = {"synthesis": res["synthesis"], **{f"mcap 1 proc {k}": v for k, v in mcap.items()},
+    rows = {"synthesis": res["synthesis"], **{f"mcap 1 proc {k}": v for k, v in one_process.items()},
             "sequential, 1 writer": res["sequential_one_writer"]}
     if pipeline is not None:
         res["pipeline"] = pipeline

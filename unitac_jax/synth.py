@@ -1,7 +1,7 @@
 """`python -m unitac_jax.synth --task insert_usb --episodes 256 --out DIR [--profile default] [--batch 64]`
 
 Runs the compiled synthesis program (`unitac_jax.data.synth`) batch by batch, writes one MCAP file per
-episode (`unitac_jax.data.mcap_io.write_episodes`, with index.json), the dataset's normalisation
+episode (`unitac_jax.data.mcap.write_episodes`, with index.json), the dataset's normalisation
 statistics (norm_stats.json) and a summary (synth_summary.json), and prints the summary: episodes,
 steps, expert success per condition (clean / perturbed), label histogram, perturbed / recovery steps.
 
@@ -17,6 +17,7 @@ from unitac_jax._xla import configure_cpu_flags
 configure_cpu_flags()
 
 import argparse  # noqa: E402
+import functools  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -123,13 +124,13 @@ def build_program(args):
 def write_dataset(args, program, pool=None) -> dict:
     """Run `program` batch by batch for `args.episodes` episodes; write MCAP, norm stats and the summary.
 
-    `pool`: an already started `mcap_io.writer_pool` to write with (left open; benchmarks pass a warm one);
+    `pool`: an already started `mcap.writer_pool` to write with (left open; benchmarks pass a warm one);
     otherwise one of `args.workers` processes is started when `args.workers > 1` and shut down at the end."""
     import jax
     import numpy as np
     from tqdm import tqdm
 
-    from unitac_jax.data import mcap_io, normstats, shared_batch
+    from unitac_jax.data import mcap, normstats, shared_batch
     from unitac_jax.data import synth as synth_lib
     from unitac_jax.data.episode import EpisodeMeta
 
@@ -153,7 +154,7 @@ def write_dataset(args, program, pool=None) -> dict:
     if (own_pool or pool is not None) and any(out_dir.glob("*.mcap")):
         raise SystemExit(f"--workers > 1 writes into a new directory only; {out_dir} already holds episodes")
     if own_pool:
-        pool = mcap_io.writer_pool(args.workers)
+        pool = mcap.writer_pool(args.workers)
 
     def launch(first: int):
         """Dispatch the batch of episodes first.. (JAX runs it asynchronously; the first call compiles)."""
@@ -219,7 +220,7 @@ def write_dataset(args, program, pool=None) -> dict:
                     for i in range(n)
                 ]
                 if pool is None:
-                    mcap_io.write_episodes(out_dir, host.batch, metas, tactile_encoding=args.tactile_encoding)
+                    mcap.write_episodes(out_dir, host.batch, metas, tactile_encoding=args.tactile_encoding)
                 else:
                     while len(written) >= 2:  # back-pressure: host memory holds at most two batches in the pool
                         finish(written.pop(0))
@@ -234,7 +235,7 @@ def write_dataset(args, program, pool=None) -> dict:
             t1 = time.perf_counter()
             while written:
                 finish(written.pop(0))
-            mcap_io.Dataset.reindex(out_dir)
+            mcap.Dataset.reindex(out_dir)
             t_write += time.perf_counter() - t1
     finally:
         if own_pool:
@@ -278,7 +279,7 @@ def write_parallel(pool, out_dir, batch, metas, first: int, tactile_encoding: st
     batch). Otherwise `shared` is None and each episode is pickled through the pool's pipe. The caller
     rebuilds index.json when all are done."""
     from unitac_jax.data import episode as ep_lib
-    from unitac_jax.data import mcap_io
+    from unitac_jax.data import mcap, normstats
     from unitac_jax.data import shared_batch
 
     shared = None
@@ -289,9 +290,9 @@ def write_parallel(pool, out_dir, batch, metas, first: int, tactile_encoding: st
     else:
         episodes = ep_lib.unstack_episodes(batch)
     try:
-        futures = [pool.submit(mcap_io._write_one_with_stats, (Path(out_dir) / mcap_io.EPISODE_FILE.format(first + i),
-                                                               ep, meta, None, "zstd", tactile_encoding,
-                                                               tuple(stats_fields)))
+        summarise = functools.partial(normstats.fields_running_stats, names=tuple(stats_fields))
+        futures = [pool.submit(mcap.write_job_with_summary, (Path(out_dir) / mcap.EPISODE_FILE.format(first + i),
+                                                             ep, meta, None, "zstd", tactile_encoding, summarise))
                    for i, (ep, meta) in enumerate(zip(episodes, metas))]
     except BaseException:
         if shared is not None:

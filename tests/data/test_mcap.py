@@ -3,7 +3,6 @@
 import base64
 import dataclasses
 import json
-import re
 
 import jax
 import numpy as np
@@ -11,29 +10,13 @@ import pytest
 from mcap.reader import NonSeekingReader, make_reader
 from mcap.writer import Writer
 
+from tests.data.mcap_fixtures import SPEC, STEPS, make_meta
 from unitac_jax.data import episode as ep_lib
-from unitac_jax.data import mcap_io
+from unitac_jax.data import mcap
 from unitac_jax.data import tcot
-from unitac_jax.data.mcap_io import DatasetError
+from unitac_jax.data.mcap import DatasetError
+from unitac_jax.data.mcap.writer import message_index_record
 from unitac_jax.schema import ObsSpec
-
-STEPS = 40
-SPEC = ObsSpec(image_hw=(12, 16), tactile_hw=(6, 8))
-
-
-def make_meta(seed=3, spec=SPEC, **kw):
-    return ep_lib.EpisodeMeta(
-        task="insert_usb",
-        instruction="insert the USB stick into the port",
-        seed=seed,
-        success=True,
-        expert_success=False,
-        perturbation_profile="push_default",
-        obs_spec=spec,
-        scene_mjcf="<mujoco model='scene'><worldbody/></mujoco>",
-        extra={"source": "sim"},
-        **kw,
-    )
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +24,7 @@ def written(tmp_path_factory):
     rng = np.random.default_rng(0)
     episode = ep_lib.random_episode(rng, STEPS, SPEC, start_ns=1_000_000_007)
     path = tmp_path_factory.mktemp("mcap") / "episode.mcap"
-    mcap_io.write_episode(path, episode, make_meta())
+    mcap.write_episode(path, episode, make_meta())
     return path, episode
 
 
@@ -55,11 +38,11 @@ def assert_same(a, b):
 
 def test_round_trip_is_bit_exact(written):
     path, episode = written
-    back, meta = mcap_io.read_episode(path)
+    back, meta = mcap.read_episode(path)
     assert_same(back, episode)
     assert meta == make_meta()
     assert meta.scene_mjcf.startswith("<mujoco")
-    times, texts = mcap_io.read_tcot(path)
+    times, texts = mcap.read_tcot(path)
     np.testing.assert_array_equal(times, episode.time_ns)
     parsed = [tcot.parse_tcot(t) for t in texts]
     assert [p["stage"] for p in parsed] == episode.labels.stage.tolist()
@@ -81,8 +64,8 @@ def test_special_float_values_round_trip(tmp_path):
                                  slip_score=fill(episode.labels.slip_score.shape, unit[::-1]))
     fields = {k: fill(getattr(episode, k).shape) for k in ("action", "proprio", "pad_wrench", "perturbation")}
     episode = ep_lib.Episode(**{**episode.__dict__, **fields, "labels": labels})
-    mcap_io.write_episode(tmp_path / "e.mcap", episode, make_meta())
-    back, _ = mcap_io.read_episode(tmp_path / "e.mcap")
+    mcap.write_episode(tmp_path / "e.mcap", episode, make_meta())
+    back, _ = mcap.read_episode(tmp_path / "e.mcap")
     for name in ("action", "proprio", "pad_wrench", "perturbation", "labels.intensity", "labels.slip_score"):
         assert ep_lib.get_field(back, name).tobytes() == ep_lib.get_field(episode, name).tobytes(), name
 
@@ -94,13 +77,13 @@ def test_message_index_records_match_the_mcap_library():
     times, offsets = [0, 33_333_333, 2**40 + 5], [0, 812, 2**33]
     builder = RecordBuilder()
     MessageIndex(channel_id=7, records=list(zip(times, offsets))).write(builder)
-    assert mcap_io._message_index(7, times, offsets) == builder.end()
+    assert message_index_record(7, times, offsets) == builder.end()
 
 
 def test_float16_tactile_halves_the_file_and_reads_back_as_its_rounding(written, tmp_path):
     path, episode = written
-    half = mcap_io.write_episode(tmp_path / "half.mcap", episode, make_meta(), tactile_encoding="float16le")
-    back, _ = mcap_io.read_episode(half)
+    half = mcap.write_episode(tmp_path / "half.mcap", episode, make_meta(), tactile_encoding="float16le")
+    back, _ = mcap.read_episode(half)
     assert back.tactile.dtype == np.float32
     assert back.tactile.tobytes() == episode.tactile.astype(np.float16).astype(np.float32).tobytes()
     assert_same(ep_lib.Episode(**{**back.__dict__, "tactile": episode.tactile}), episode)  # every other field exact
@@ -108,7 +91,7 @@ def test_float16_tactile_halves_the_file_and_reads_back_as_its_rounding(written,
         encodings = {json.loads(m.data)["encoding"] for _, c, m in NonSeekingReader(f).iter_messages() if c.topic.startswith("/tactile/")}
     assert encodings == {"float16le"}
     data_chars = lambda p: sum(  # noqa: E731
-        len(json.loads(m.data)["data"]) for _, c, m in make_reader(open(p, "rb")).iter_messages(topics=list(mcap_io.TACTILE_TOPICS)))
+        len(json.loads(m.data)["data"]) for _, c, m in make_reader(open(p, "rb")).iter_messages(topics=list(mcap.TACTILE_TOPICS)))
     assert data_chars(half) * 2 == data_chars(path)
 
 
@@ -118,29 +101,29 @@ def test_float16_overflow_and_unknown_encoding_refused(tmp_path):
     big[2, 1, 0, 0, 0] = 1e5
     episode = ep_lib.Episode(**{**episode.__dict__, "tactile": big})
     with pytest.raises(ep_lib.EpisodeError, match=r"/tactile/right: step 2 .*float16.*tactile_encoding='float32le'"):
-        mcap_io.write_episode(tmp_path / "e.mcap", episode, make_meta(), tactile_encoding="float16le")
+        mcap.write_episode(tmp_path / "e.mcap", episode, make_meta(), tactile_encoding="float16le")
     assert not list(tmp_path.iterdir())  # nothing half-written
     with pytest.raises(ValueError, match="tactile_encoding 'uint8' unknown"):
-        mcap_io.write_episode(tmp_path / "e.mcap", episode, make_meta(), tactile_encoding="uint8")
+        mcap.write_episode(tmp_path / "e.mcap", episode, make_meta(), tactile_encoding="uint8")
 
 
 def test_topic_subset_and_time_window(written):
     path, episode = written
-    part, _ = mcap_io.read_episode(path, topics=["/joint_states", "/labels", "/tactile/left", "/tactile/right"])
+    part, _ = mcap.read_episode(path, topics=["/joint_states", "/labels", "/tactile/left", "/tactile/right"])
     assert part.images is None and part.action is None and part.perturbation is None
     assert part.proprio.tobytes() == episode.proprio.tobytes()
     assert part.tactile.tobytes() == episode.tactile.tobytes()
     assert_same(part.labels, episode.labels)
 
     t = episode.time_ns
-    window, _ = mcap_io.read_episode(path, start_ns=int(t[5]), end_ns=int(t[17]))
+    window, _ = mcap.read_episode(path, start_ns=int(t[5]), end_ns=int(t[17]))
     assert_same(window, ep_lib.take_steps(episode, slice(5, 17)))
     # a window between step times selects the steps inside it
-    window, _ = mcap_io.read_episode(path, topics=["/action"], start_ns=int(t[30]) + 1, end_ns=int(t[-1]) + 1)
+    window, _ = mcap.read_episode(path, topics=["/action"], start_ns=int(t[30]) + 1, end_ns=int(t[-1]) + 1)
     np.testing.assert_array_equal(window.time_ns, t[31:])
     assert window.action.tobytes() == episode.action[31:].tobytes()
     with pytest.raises(DatasetError, match="no messages in the time window"):
-        mcap_io.read_episode(path, start_ns=0, end_ns=int(t[0]))
+        mcap.read_episode(path, start_ns=0, end_ns=int(t[0]))
 
 
 def test_standard_reader_decodes_every_message(written):
@@ -157,7 +140,7 @@ def test_standard_reader_decodes_every_message(written):
                 assert schema.name == "foxglove.RawImage" and body["encoding"] == "rgb8"
                 img = np.frombuffer(base64.b64decode(body["data"]), np.uint8).reshape(body["height"], body["width"], 3)
                 np.testing.assert_array_equal(img, episode.images[message.sequence, 1])
-    assert counts == {t: STEPS for t in mcap_io.TOPICS}
+    assert counts == {t: STEPS for t in mcap.TOPICS}
     with open(path, "rb") as f:
         reader = make_reader(f)
         assert [a.name for a in reader.iter_attachments()] == ["scene.xml"]
@@ -172,7 +155,7 @@ def test_truncated_file_rejected(written, tmp_path):
         bad = tmp_path / f"cut{cut}.mcap"
         bad.write_bytes(data[:cut])
         with pytest.raises(DatasetError, match="truncated") as err:
-            mcap_io.read_episode(bad)
+            mcap.read_episode(bad)
         assert str(bad) in str(err.value) and "topic '/" in str(err.value)
 
 
@@ -187,8 +170,12 @@ def test_every_corrupted_byte_is_detected(written, tmp_path):
         damaged[off] ^= 0x5A
         bad.write_bytes(bytes(damaged))
         with pytest.raises(DatasetError) as err:
-            mcap_io.read_episode(bad)
+            mcap.read_episode(bad)
         assert str(bad) in str(err.value), off
+        with pytest.raises(DatasetError) as err:  # the whole-file check without decoding sees it too
+            mcap.verify(bad)
+        assert str(bad) in str(err.value), off
+    assert mcap.verify(path) == len(mcap.describe(path)["topics"])  # one chunk per topic at this size
 
 
 def test_corrupted_chunk_names_its_topics(written, tmp_path):
@@ -200,7 +187,7 @@ def test_corrupted_chunk_names_its_topics(written, tmp_path):
     bad = tmp_path / "chunk.mcap"
     bad.write_bytes(bytes(data))
     with pytest.raises(DatasetError, match="corrupt") as err:
-        mcap_io.read_episode(bad, topics=["/camera/wrist/image"])
+        mcap.read_episode(bad, topics=["/camera/wrist/image"])
     assert str(bad) in str(err.value) and "/camera/wrist/image" in str(err.value)
 
 
@@ -232,23 +219,23 @@ def test_missing_topic_rejected(written, tmp_path):
     bad = tmp_path / "missing.mcap"
     rewrite(path, bad, drop_topic="/pad_wrench")
     with pytest.raises(DatasetError, match="topic missing") as err:
-        mcap_io.read_episode(bad)
+        mcap.read_episode(bad)
     assert str(bad) in str(err.value) and "'/pad_wrench'" in str(err.value)
-    ep, _ = mcap_io.read_episode(bad, topics=["/action"])  # what is there stays readable
+    ep, _ = mcap.read_episode(bad, topics=["/action"])  # what is there stays readable
     assert ep.action.shape == (STEPS, 8)
 
 
 def test_shape_mismatch_rejected(written, tmp_path):
     path, _ = written
     with pytest.raises(DatasetError, match="expected ObsSpec") as err:
-        mcap_io.read_episode(path, spec=ObsSpec(image_hw=(32, 32), tactile_hw=(6, 8)))
+        mcap.read_episode(path, spec=ObsSpec(image_hw=(32, 32), tactile_hw=(6, 8)))
     assert str(path) in str(err.value)
 
     bad = tmp_path / "shape.mcap"
     claims = json.dumps({"image_hw": [12, 16], "tactile_hw": [8, 8]})
     rewrite(path, bad, metadata_update={"obs_spec": claims})
     with pytest.raises(DatasetError, match=r"field is 6x8 .* expected 8x8") as err:
-        mcap_io.read_episode(bad)
+        mcap.read_episode(bad)
     assert str(bad) in str(err.value) and "topic '/tactile/left'" in str(err.value)
 
     def short_joints(topic, data):
@@ -260,7 +247,7 @@ def test_shape_mismatch_rejected(written, tmp_path):
 
     rewrite(path, bad, tweak=short_joints)
     with pytest.raises(DatasetError, match="list of 8 numbers") as err:
-        mcap_io.read_episode(bad)
+        mcap.read_episode(bad)
     assert "topic '/joint_states'" in str(err.value)
 
     def relabel_tactile(encoding):
@@ -270,10 +257,10 @@ def test_shape_mismatch_rejected(written, tmp_path):
 
     rewrite(path, bad, tweak=relabel_tactile("float16le"))  # float32 bytes under a float16 label
     with pytest.raises(DatasetError, match=r"576 data bytes, expected 6\*8\*3\*2 = 288 for float16le"):
-        mcap_io.read_episode(bad)
+        mcap.read_episode(bad)
     rewrite(path, bad, tweak=relabel_tactile("float64le"))
     with pytest.raises(DatasetError, match="float64le HWC, expected 6x8 .* float32le or float16le HWC"):
-        mcap_io.read_episode(bad)
+        mcap.read_episode(bad)
 
 
 def test_misaligned_topic_rejected(written, tmp_path):
@@ -296,7 +283,7 @@ def test_misaligned_topic_rejected(written, tmp_path):
             w.add_message(ids[channel.topic], message.log_time, message.data, message.publish_time, message.sequence)
         w.finish()
     with pytest.raises(DatasetError, match="39 messages, expected 40") as err:
-        mcap_io.read_episode(bad)
+        mcap.read_episode(bad)
     assert "topic '/action'" in str(err.value)
 
 
@@ -304,12 +291,12 @@ def test_invalid_episode_refused_before_writing(tmp_path):
     episode = ep_lib.random_episode(np.random.default_rng(2), 4, SPEC)
     bad = ep_lib.Episode(**{**episode.__dict__, "proprio": episode.proprio.astype(np.float64)})
     with pytest.raises(ep_lib.EpisodeError, match="'proprio' has dtype float64, expected float32"):
-        mcap_io.write_episode(tmp_path / "x.mcap", bad, make_meta())
+        mcap.write_episode(tmp_path / "x.mcap", bad, make_meta())
     labels = ep_lib.Labels(**{**episode.labels.__dict__, "stage": np.full(4, 3, np.int8)})
     with pytest.raises(ep_lib.EpisodeError, match="labels.stage.*value 3"):
-        mcap_io.write_episode(tmp_path / "x.mcap", ep_lib.Episode(**{**episode.__dict__, "labels": labels}), make_meta())
+        mcap.write_episode(tmp_path / "x.mcap", ep_lib.Episode(**{**episode.__dict__, "labels": labels}), make_meta())
     with pytest.raises(ep_lib.EpisodeError, match="shape"):
-        mcap_io.write_episode(tmp_path / "x.mcap", episode, make_meta(spec=ObsSpec()))
+        mcap.write_episode(tmp_path / "x.mcap", episode, make_meta(spec=ObsSpec()))
     assert not list(tmp_path.iterdir())
 
 
@@ -322,42 +309,23 @@ def test_dataset_directory_round_trip(tmp_path):
     import concurrent.futures
 
     with concurrent.futures.ThreadPoolExecutor(2) as pool:  # the executor path (writer_pool gives processes)
-        paths = mcap_io.write_episodes(tmp_path, batch, [make_meta(seed=i) for i in range(3)], executor=pool)
+        paths = mcap.write_episodes(tmp_path, batch, [make_meta(seed=i) for i in range(3)], executor=pool)
     assert [p.name for p in paths] == ["episode_000000.mcap", "episode_000001.mcap", "episode_000002.mcap"]
-    more = mcap_io.write_episodes(tmp_path, [episodes[0]], [make_meta(seed=9)])
+    more = mcap.write_episodes(tmp_path, [episodes[0]], [make_meta(seed=9)])
     assert more[0].name == "episode_000003.mcap"
 
-    ds = mcap_io.Dataset(tmp_path)
+    ds = mcap.Dataset(tmp_path)
     assert len(ds) == 4 and ds.total_steps == 9 + 14 + 5 + 9
     assert [e.seed for e in ds.entries] == [0, 1, 2, 9]
     for i, original in enumerate(episodes + [episodes[0]]):
         back, meta = ds[i]
         assert_same(back, original)
         assert meta.seed == ds.entries[i].seed
-    (tmp_path / mcap_io.INDEX_FILE).unlink()
-    assert [e.file for e in mcap_io.Dataset(tmp_path).entries] == [p.name for p in paths + more]
+    (tmp_path / mcap.INDEX_FILE).unlink()
+    assert [e.file for e in mcap.Dataset(tmp_path).entries] == [p.name for p in paths + more]
     (tmp_path / "episode_000001.mcap").unlink()
-    mcap_io.Dataset.reindex(tmp_path)
-    assert len(mcap_io.Dataset(tmp_path)) == 3
-
-
-def test_inspect_cli_summary_and_png(written, tmp_path, capsys):
-    from unitac_jax.data import inspect as inspect_cli
-
-    path, episode = written
-    png = tmp_path / "episode.png"
-    assert inspect_cli.main([str(path), "--png", str(png)]) == 0
-    out = capsys.readouterr().out
-    assert f"episodes: 1   steps: {STEPS}" in out
-    assert re.search(rf"/tactile/left\s+unitac.TactileField\s+{STEPS} messages", out)
-    n_contact = int((episode.labels.stage == 2).sum())
-    assert f"contact {n_contact} " in out and "tasks: {'insert_usb': 1}" in out
-    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
-
-    bad = tmp_path / "cut.mcap"
-    bad.write_bytes(path.read_bytes()[:1000])
-    assert inspect_cli.main([str(bad)]) == 1
-    assert "truncated" in capsys.readouterr().err
+    mcap.Dataset.reindex(tmp_path)
+    assert len(mcap.Dataset(tmp_path)) == 3
 
 
 def test_damaged_message_index_names_its_topic(written, tmp_path):
@@ -371,7 +339,7 @@ def test_damaged_message_index_names_its_topic(written, tmp_path):
     bad = tmp_path / "index.mcap"
     bad.write_bytes(bytes(data))
     with pytest.raises(DatasetError, match="message-index record") as err:
-        mcap_io.read_episode(bad)
+        mcap.read_episode(bad)
     assert f"topic '{summary.channels[cid].topic}'" in str(err.value)
 
 
@@ -402,10 +370,10 @@ def test_writer_pool_processes_write_with_cpu_only_jax(tmp_path, monkeypatch):
     episode = ep_lib.random_episode(rng, 6, SPEC)
     import os
 
-    with mcap_io.writer_pool(1) as pool:
+    with mcap.writer_pool(1) as pool:
         assert pool.submit(os.getenv, "JAX_PLATFORMS").result() == "cpu"
-        paths = mcap_io.write_episodes(tmp_path, [episode], [make_meta(seed=3)], executor=pool)
+        paths = mcap.write_episodes(tmp_path, [episode], [make_meta(seed=3)], executor=pool)
     assert "JAX_PLATFORMS" not in os.environ
-    back, meta = mcap_io.Dataset(tmp_path)[0]
+    back, meta = mcap.Dataset(tmp_path)[0]
     assert_same(back, episode)
     assert meta.seed == 3 and paths[0].name == "episode_000000.mcap"

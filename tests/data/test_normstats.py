@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from unitac_jax.data import episode as ep_lib
-from unitac_jax.data import mcap_io
+from unitac_jax.data import mcap
 from unitac_jax.data.normstats import NormStats, NormStatsAccumulator, NormStatsError, RunningStats, compute_norm_stats, normalize, unnormalize
 from unitac_jax.schema import ObsSpec
 
@@ -150,8 +150,8 @@ def test_json_round_trip_and_normalisation(tmp_path):
 def test_stats_from_a_dataset_directory_match_the_episodes(tmp_path):
     episodes = scaled_episodes()
     metas = [ep_lib.EpisodeMeta(task="wipe_board", instruction="wipe", seed=i, success=True, expert_success=True, obs_spec=SPEC) for i in range(3)]
-    mcap_io.write_episodes(tmp_path, episodes, metas)
-    from_files = compute_norm_stats(mcap_io.Dataset(tmp_path))
+    mcap.write_episodes(tmp_path, episodes, metas)
+    from_files = compute_norm_stats(mcap.Dataset(tmp_path))
     direct = compute_norm_stats(episodes)
     for name in ("proprio", "action", "tactile"):
         np.testing.assert_array_equal(from_files[name].q99, direct[name].q99)

@@ -9,7 +9,7 @@ import pytest
 
 from tests.data import synth_fixtures as fx
 from unitac_jax.data import episode as ep_lib
-from unitac_jax.data import exploration, mcap_io, synth
+from unitac_jax.data import exploration, mcap, synth
 from unitac_jax.data.experts import make_expert
 from unitac_jax.data.exploration import ExplorationNoise
 from unitac_jax.sim import make_env
@@ -68,8 +68,8 @@ def test_mcap_round_trip_of_synthesised_episode(tmp_path):
     meta = ep_lib.EpisodeMeta(task="insert_usb", instruction=env.task.instruction, seed=3,
                               success=bool(out.success[3]), expert_success=bool(out.success[3]),
                               perturbation_profile="default", obs_spec=env.obs_spec)
-    path = mcap_io.write_episode(tmp_path / "ep.mcap", ep, meta)
-    back, meta_back = mcap_io.read_episode(path)
+    path = mcap.write_episode(tmp_path / "ep.mcap", ep, meta)
+    back, meta_back = mcap.read_episode(path)
     for name, value in ep_lib.iter_fields(ep):
         np.testing.assert_array_equal(ep_lib.get_field(back, name), value, err_msg=name)
     assert meta_back.perturbation_profile == "default"
@@ -86,7 +86,7 @@ def test_cli_writes_dataset(tmp_path, capsys, monkeypatch):
     # The serial and the pooled run below synthesise the same two batches: the program runs each once.
     program = fx.insert_program_remembering_calls()
     summary = cli.write_dataset(args, program)
-    ds = mcap_io.Dataset(tmp_path)
+    ds = mcap.Dataset(tmp_path)
     assert len(ds) == 8 and ds.total_steps == 8 * fx.INSERT_STEPS
     profiles = sorted(e.perturbation_profile for e in ds.entries)
     assert profiles == ["clean"] * 4 + ["default"] * 4
@@ -129,7 +129,7 @@ def test_cli_writes_dataset(tmp_path, capsys, monkeypatch):
         for key in ("mean", "std"):
             np.testing.assert_allclose(pooled_stats["fields"][field][key], stats["fields"][field][key], rtol=1e-12,
                                        atol=1e-15, err_msg=f"{field} {key}")
-    ds16 = mcap_io.Dataset(pooled)
+    ds16 = mcap.Dataset(pooled)
     assert [e.file for e in ds16.entries] == [e.file for e in ds.entries]
     for i in (0, 7):
         (a, meta_a), (b, meta_b) = ds[i], ds16[i]
@@ -167,7 +167,7 @@ def test_parallel_mcap_writing_matches_serial(tmp_path, monkeypatch, handover):
         if shared is not None:
             shared.close()
     assert list(shm.iterdir()) == []
-    ds = mcap_io.Dataset.reindex(out)
+    ds = mcap.Dataset.reindex(out)
     assert len(ds) == 3 and [p.split("/")[-1] for p in paths] == [e.file for e in ds.entries]
     from unitac_jax.data import normstats
 

@@ -265,7 +265,7 @@ class LabelledTestRobot(LaggedJointTestRobot):
 
 
 def test_session_mcap_reads_back_through_the_dataset_reader(policy, tmp_path):
-    from unitac_jax.data import mcap_io
+    from unitac_jax.data import mcap
     from unitac_jax.runtime.mcap_log import SessionLogger
 
     robot = LabelledTestRobot(policy.obs_spec)
@@ -274,7 +274,7 @@ def test_session_mcap_reads_back_through_the_dataset_reader(policy, tmp_path):
     report = run_control_loop(policy, robot, IDS, LoopConfig(duration_s=1.0), logger=logger)
     logger.close()
     assert [os.path.basename(p) for p in logger.paths] == ["episode_000000.mcap", "episode_000001.mcap"]
-    episodes = [mcap_io.read_episode(p) for p in logger.paths]
+    episodes = [mcap.read_episode(p) for p in logger.paths]
     actions = np.concatenate([ep.action for ep, _ in episodes])
     times = np.concatenate([ep.time_ns for ep, _ in episodes])
     assert actions.shape == (report.ticks, 8)
@@ -294,7 +294,7 @@ def test_session_mcap_reads_back_through_the_dataset_reader(policy, tmp_path):
                     reason="compiling the MJX scene costs ~40 s of CPU (~2 min on a busy 2-core machine): opt in with "
                            "UNITAC_RUN_SIM_TESTS=1")
 def test_sim_robot_session_logs_a_complete_episode(tmp_path):
-    from unitac_jax.data import mcap_io
+    from unitac_jax.data import mcap
     from unitac_jax.export import export_policy
     from unitac_jax.export.selftest_policy import make_selftest_policy_functions
     from unitac_jax.runtime import load_artifact
@@ -314,7 +314,7 @@ def test_sim_robot_session_logs_a_complete_episode(tmp_path):
     report = run_control_loop(policy, robot, IDS, LoopConfig(duration_s=1.0, realtime=False), logger=logger)
     logger.close()
     assert report.ticks == 30 and robot.steps == 30 and report.nonfinite_observations == 0
-    ep, meta = mcap_io.read_episode(logger.paths[0])
+    ep, meta = mcap.read_episode(logger.paths[0])
     assert ep.action.shape == (30, 8) and ep.labels is not None and ep.pad_wrench.shape == (30, 2, 3)
     from unitac_jax.data.episode import control_times_ns
 

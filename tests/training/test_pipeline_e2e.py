@@ -126,7 +126,7 @@ def test_resume_of_a_finished_run_skips_every_stage(finished_run, capsys):
 
 
 def test_exported_checkpoint_drives_the_sim_robot_and_the_session_log_reads_back(finished_run, tmp_path):
-    from unitac_jax.data import mcap_io
+    from unitac_jax.data import mcap
     from unitac_jax.data.episode import control_times_ns
     from unitac_jax.runtime import LoopConfig, load_artifact, run_control_loop
     from unitac_jax.runtime.mcap_log import SessionLogger
@@ -149,7 +149,7 @@ def test_exported_checkpoint_drives_the_sim_robot_and_the_session_log_reads_back
     report = run_control_loop(policy, robot, ids, LoopConfig(duration_s=1.0, realtime=False), logger=logger)
     logger.close()
     assert report.ticks == 30 and report.nonfinite_observations == 0
-    ep, meta = mcap_io.read_episode(logger.paths[0])
+    ep, meta = mcap.read_episode(logger.paths[0])
     assert ep.action.shape == (30, 8) and np.isfinite(ep.action).all()
     np.testing.assert_array_equal(ep.time_ns, control_times_ns(30))
     assert meta.task == "insert_usb" and ep.labels is not None

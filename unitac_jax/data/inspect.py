@@ -1,17 +1,23 @@
-"""Inspect an episode file or a dataset directory: summary on stdout, optional PNG of one episode.
+"""Inspect an episode file or a dataset directory: check it, summarise it on stdout, optionally plot one episode.
 
     python -m unitac_jax.data.inspect FILE.mcap [--png OUT.png]
     python -m unitac_jax.data.inspect DATASET_DIR [--png OUT.png] [--episode N]
 
-The summary lists episodes, steps, duration, topics with message counts, metadata (tasks, success,
-perturbation profiles) and a histogram of every label. The PNG shows one episode's tactile fields over
-time (both pads, normal deformation and shear, at evenly spaced steps), per-pad force curves, and the
-labels as a timeline.
+Every file is checked whole before anything is summarised (its structure, every chunk against its CRC, the
+data-section CRC: `mcap.verify`), because the summary reads only the index, the labels and the perturbations
+and would describe a file whose other chunks are damaged as healthy. The summary lists episodes, steps,
+duration, topics with message counts, metadata (tasks, success, perturbation profiles) and a histogram of
+every label. The PNG shows one episode's tactile fields over time (both pads, normal deformation and shear,
+at evenly spaced steps), per-pad force curves, and the labels as a timeline.
+
+Exit status: 0 for a healthy file or dataset; 1 for a damaged or unreadable one (one line on stderr per
+damaged file, naming it and the damaged chunk's topics); 2 for bad usage (no such path, a directory without
+episode files, bad arguments). Errors are one line; --debug raises them with their traceback instead.
 """
 
 from unitac_jax import _xla
 
-_xla.configure_cpu_flags()  # before anything imports jax (SPEC §7)
+_xla.configure_cpu_flags()  # before anything imports jax: XLA reads its flags once
 
 import argparse  # noqa: E402
 import collections  # noqa: E402
@@ -21,24 +27,46 @@ from typing import Sequence  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from unitac_jax.data import mcap_io  # noqa: E402
+from unitac_jax.data import mcap  # noqa: E402
 from unitac_jax.data.episode import Episode, EpisodeMeta  # noqa: E402
 from unitac_jax.schema import CAMERAS, CONTROL_HZ, DOMINANT_MODALITIES, INTENSITIES, PADS, SLIP_RISKS, STAGES  # noqa: E402
 
 _CATEGORICAL = (("stage", STAGES), ("intensity_level", INTENSITIES), ("slip_risk", SLIP_RISKS), ("dominant", DOMINANT_MODALITIES))
 
 
-def _files(target: Path) -> list[Path]:
-    if target.is_dir():
-        return mcap_io.Dataset(target).paths
-    return [target]
+class UsageError(ValueError):
+    """The target is no episode file or dataset directory (exit status 2, not the data's fault)."""
+
+
+def episode_files(target: Path) -> list[Path]:
+    """The episode files of a target: the file itself, or a dataset directory's files (index.json or a scan)."""
+    if not target.exists():
+        raise UsageError(f"{target} does not exist; pass an episode .mcap file or a dataset directory")
+    if not target.is_dir():
+        return [target]
+    paths = mcap.Dataset(target).paths
+    if not paths:
+        raise UsageError(f"{target} holds no episode files (no *.mcap, no {mcap.INDEX_FILE} entries); pass a "
+                         "directory that `python -m unitac_jax.synth` or `mcap.write_episodes` wrote")
+    return paths
+
+
+def damaged_files(paths: Sequence[Path]) -> list[mcap.DatasetError]:
+    """One error for each file that fails `mcap.verify` (all are checked, so every damaged one is named)."""
+    errors = []
+    for path in paths:
+        try:
+            mcap.verify(path)
+        except mcap.DatasetError as e:
+            errors.append(e)
+    return errors
 
 
 def label_histogram(paths: Sequence[Path]) -> dict[str, collections.Counter]:
     """Counts of every label value (and of visible / perturbed / recovery steps) over the files."""
     hist: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
     for path in paths:
-        ep, _ = mcap_io.read_episode(path, topics=["/labels", "/perturbation"])
+        ep, _ = mcap.read_episode(path, topics=["/labels", "/perturbation"])
         lab = ep.labels
         for name, vocab in _CATEGORICAL:
             values = np.asarray(getattr(lab, name))
@@ -52,11 +80,9 @@ def label_histogram(paths: Sequence[Path]) -> dict[str, collections.Counter]:
     return hist
 
 
-def summary(target: Path) -> str:
-    paths = _files(target)
-    if not paths:
-        return f"{target}: no episodes"
-    infos = [mcap_io.describe(p) for p in paths]
+def summary(target: Path, paths: Sequence[Path]) -> str:
+    """The summary of `paths`, the episode files of `target`."""
+    infos = [mcap.describe(p) for p in paths]
     steps = sum(int(i["metadata"].get("num_steps", 0)) for i in infos)
     topics: dict[str, list] = {}
     for info in infos:
@@ -184,23 +210,48 @@ def plot_episode(episode: Episode, meta: EpisodeMeta, out: Path, frames: int = 6
     return out
 
 
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, as every error of this CLI (argparse adds the usage text)
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def _one_line(error: BaseException) -> str:
+    return " ".join(str(error).splitlines())
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m unitac_jax.data.inspect", description=__doc__.split("\n")[0])
+    parser = _Parser(prog="python -m unitac_jax.data.inspect", description=__doc__.split("\n")[0])
     parser.add_argument("target", type=Path, help="an episode .mcap file or a dataset directory")
     parser.add_argument("--png", type=Path, default=None, help="write a PNG of one episode's tactile fields and labels")
     parser.add_argument("--episode", type=int, default=0, help="which episode of a directory to plot (default 0)")
+    parser.add_argument("--debug", action="store_true", help="raise errors with their traceback")
     args = parser.parse_args(argv)
     try:
-        print(summary(args.target))
+        paths = episode_files(args.target)
+        damaged = damaged_files(paths)
+        if damaged:
+            if args.debug:
+                raise damaged[0]
+            for e in damaged:
+                print(f"error: {_one_line(e)}", file=sys.stderr)
+            return 1
+        print(summary(args.target, paths))
         if args.png is not None:
-            paths = _files(args.target)
             if not 0 <= args.episode < len(paths):
-                print(f"error: --episode {args.episode} out of range; {args.target} has {len(paths)} episode(s)", file=sys.stderr)
-                return 2
-            episode, meta = mcap_io.read_episode(paths[args.episode])
+                raise UsageError(f"--episode {args.episode} out of range; {args.target} has {len(paths)} episode(s)")
+            episode, meta = mcap.read_episode(paths[args.episode])
             print(f"wrote {plot_episode(episode, meta, args.png)} (episode {args.episode}: {paths[args.episode].name})")
-    except mcap_io.DatasetError as e:
-        print(f"error: {e}", file=sys.stderr)
+    except UsageError as e:
+        if args.debug:
+            raise
+        print(f"error: {_one_line(e)}", file=sys.stderr)
+        return 2
+    except Exception as e:  # noqa: BLE001 — a CLI error is one line; --debug shows the traceback
+        if args.debug:
+            raise
+        known = isinstance(e, (mcap.DatasetError, OSError))  # their messages name the file and what is wrong
+        detail = _one_line(e) if known else f"{type(e).__name__}: {_one_line(e)} (--debug shows the traceback)"
+        print(f"error: {detail}", file=sys.stderr)
         return 1
     return 0
 

@@ -33,6 +33,7 @@ import numpy as np
 
 from unitac_jax.data import episode as ep_lib
 from unitac_jax.data.episode import Episode, EpisodeBatch
+from unitac_jax.data.mcap import TACTILE_TOPICS, Dataset
 from unitac_jax.schema import ACTION_DIM, PROPRIO_DIM, TACTILE_CHANNELS
 
 FORMAT = "unitac-normstats/1"
@@ -377,14 +378,18 @@ def field_running_stats(episode: Episode, name: str, bins: int = 2048) -> Runnin
     return RunningStats(FIELD_DIMS[name], bins).update(np.asarray(value).reshape(-1, FIELD_DIMS[name]), where=name)
 
 
+def fields_running_stats(episode: Episode, names: Iterable[str], bins: int = 2048) -> dict[str, RunningStats]:
+    """{name: `field_running_stats(episode, name)`} for each field in `names`: a `summarise` function for
+    `mcap.write_job_with_summary` (bind `names` with functools.partial), so writer processes compute them."""
+    return {name: field_running_stats(episode, name, bins) for name in names}
+
+
 def compute_norm_stats(episodes: Iterable[Any], bins: int = 2048, action_horizon: int | None = None) -> NormStats:
     """Stats over episodes: an iterable of Episode, (Episode, meta) pairs or EpisodeBatch, or a Dataset.
 
     `action_horizon` H adds the `action_delta` field (chunks of H targets relative to the chunk-start joint
     state). For a Dataset only the topics the statistics need are read.
     """
-    from unitac_jax.data.mcap_io import Dataset, TACTILE_TOPICS
-
     acc = NormStatsAccumulator(bins, action_horizon)
     if isinstance(episodes, Dataset):
         episodes = episodes.iter_episodes(topics=["/joint_states", "/action", *TACTILE_TOPICS])

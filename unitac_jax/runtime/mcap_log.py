@@ -1,6 +1,6 @@
 """Session logging in the dataset layout, so a run can be replayed and retrained on.
 
-An optional component: it writes through ``unitac_jax.data.mcap_io.write_episode`` (the dataset's own
+An optional component: it writes through ``unitac_jax.data.mcap.write_episode`` (the dataset's own
 writer, so the layout cannot drift), which imports mcap — hence this module is not imported by
 ``unitac_jax.runtime`` and the data package is imported only when a `SessionLogger` is created. A robot
 computer that does not log needs neither.
@@ -15,7 +15,7 @@ policy's own decisions needs.
 
 Fields a real arm cannot measure (contact labels, pad wrenches, perturbations) come from the robot's
 ``step_extras()`` when it has one (the simulated robot does). Without them the episode is partial; writing
-partial episodes needs ``write_episode(..., partial=True)`` support in unitac_jax.data.mcap_io, and the
+partial episodes needs ``write_episode(..., partial=True)`` support in unitac_jax.data.mcap, and the
 logger refuses at construction, naming that, where the writer lacks it.
 """
 
@@ -39,15 +39,15 @@ class SessionLogger:
                  segment_steps: int = 60 * CONTROL_HZ, robot: Any = None, extra_meta: Mapping[str, str] | None = None,
                  perturbation_profile: str = "clean"):
         from unitac_jax.data import episode as ep_lib
-        from unitac_jax.data import mcap_io
+        from unitac_jax.data import mcap
 
-        self._ep_lib, self._mcap_io = ep_lib, mcap_io
-        self._partial_supported = "partial" in inspect.signature(mcap_io.write_episode).parameters
+        self._ep_lib, self._mcap = ep_lib, mcap
+        self._partial_supported = "partial" in inspect.signature(mcap.write_episode).parameters
         self._robot_has_extras = robot is not None and hasattr(robot, "step_extras")
         if not self._robot_has_extras and not self._partial_supported:
             raise NotImplementedError(
                 "logging a robot without step_extras() (no contact labels / pad wrenches / perturbations) needs "
-                "partial-episode support in unitac_jax.data.mcap_io.write_episode (a partial=True argument that "
+                "partial-episode support in unitac_jax.data.mcap.write_episode (a partial=True argument that "
                 "skips topics whose fields are None), which the data part does not provide yet")
         if segment_steps < 1:
             raise ValueError(f"segment_steps must be >= 1, got {segment_steps}")
@@ -111,10 +111,10 @@ class SessionLogger:
             scene_mjcf=getattr(self.robot, "scene_mjcf", None),
             extra={**self.extra_meta, "segment": str(index)},
         )
-        path = os.path.join(self.out_dir, self._mcap_io.EPISODE_FILE.format(index))
+        path = os.path.join(self.out_dir, self._mcap.EPISODE_FILE.format(index))
         kwargs = {"partial": True} if episode.labels is None else {}
         try:
-            self._mcap_io.write_episode(path, episode, meta, **kwargs)
+            self._mcap.write_episode(path, episode, meta, **kwargs)
         except self._ep_lib.EpisodeError as e:
             # The dataset refuses it (e.g. a NaN from a sensor): keep the raw segment rather than lose the session.
             raw = os.path.join(self.out_dir, f"failed_segment_{index:06d}.npz")

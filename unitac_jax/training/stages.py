@@ -52,7 +52,7 @@ class StageContext:
     def load_data(self):
         if self.data is not None:
             return self.data
-        from unitac_jax.data.mcap_io import Dataset
+        from unitac_jax.data.mcap import Dataset
 
         d = self.cfg.data
         if d.source == "synth" and all(os.path.exists(_task_record_path(self, t)) for t in self.tasks):
@@ -300,7 +300,7 @@ def _load_recorded_task(ctx: StageContext, task: str, record: dict):
     metas = [episode_lib.EpisodeMeta.from_strings(m, where=f"{_task_record_path(ctx, task)}") for m in record["metas"]]
     if record["store"] == "npz":
         return _load_task_npz(ctx.run.path("synth", f"{task}.npz")), metas
-    from unitac_jax.data.mcap_io import Dataset
+    from unitac_jax.data.mcap import Dataset
 
     ds = Dataset(ctx.run.path("data"))
     eps = [ds.read(i)[0] for i in ds.select(lambda e: e.task == task)]
@@ -319,7 +319,7 @@ def run_synth(ctx: StageContext) -> dict:
         ctx.load_norm()
         return {"source": d.mcap_dir, "episodes": int(len(task_index)), "steps": int(np.sum(batch.length))}
     from unitac_jax.data.experts import make_expert
-    from unitac_jax.data.mcap_io import write_episodes
+    from unitac_jax.data.mcap import write_episodes
     from unitac_jax.data.synth import to_host
     from unitac_jax.sim import make_env
 
@@ -334,7 +334,7 @@ def run_synth(ctx: StageContext) -> dict:
         elif os.path.exists(path) and is_main_process():  # a fresh run does not inherit another's episodes
             os.remove(path)
     if d.write_mcap and is_main_process():
-        from unitac_jax.data.mcap_io import prune_to_tasks
+        from unitac_jax.data.mcap import prune_to_tasks
 
         removed = prune_to_tasks(out_dir, {t for t, r in records.items() if r["store"] == "mcap"})
         if removed:
