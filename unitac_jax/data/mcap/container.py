@@ -31,8 +31,10 @@ from unitac_jax.data.mcap.layout import (
 from unitac_jax.data.mcap.schemas import TOPICS
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(frozen=True)
 class Opened:
+    """An episode file whose footer and summary passed their checks; the caller closes `stream`."""
+
     path: Path
     stream: Any
     size: int
