@@ -18,6 +18,8 @@ from typing import Any, Iterable, Mapping
 class ConfigError(ValueError):
     """A bad config key or value; the message says what is wrong and how to fix it."""
 
+    exit_code = 2  # a usage error, as argparse exits for its own (unitac_jax.cli)
+
 
 def _field_paths(cfg: Any, prefix: str = "") -> list[str]:
     out = []
