@@ -6,12 +6,22 @@ Each step directory holds four items:
   - ``norm_stats`` and ``config``: JSON assets, so a checkpoint carries its own normalisation (openpi's habit).
 Saves are asynchronous (training continues while the previous step is written) and keep the newest N.
 Restoring into a model of another shape fails with a message naming the mismatched parameter.
+
+Every step directory also gets ``checksums.json`` (sha256 of each file in it), written once its save has
+completed; a restore verifies it first. A step that fails the check or cannot be read is passed over, with a
+one-line warning, for the newest earlier step that can; a corrupt checkpoint is never trained on. A step
+without checksums (written by older code, or by a process killed between the save and its checksums) is
+read unverified.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
-from typing import Any
+import shutil
+import sys
+from typing import Any, Callable
 
 import jax
 import numpy as np
@@ -20,6 +30,58 @@ import orbax.checkpoint as ocp
 
 class CheckpointError(ValueError):
     """A checkpoint is missing, incomplete or does not fit the model it is restored into."""
+
+
+class CheckpointMismatchError(CheckpointError):
+    """A readable checkpoint written for another model: an earlier step of it would not fit either."""
+
+
+CHECKSUMS = "checksums.json"
+_HASH_CHUNK_BYTES = 1 << 20  # read files in pieces so a multi-gigabyte array file is never in memory whole
+
+
+def _file_sha256(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(_HASH_CHUNK_BYTES), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def step_checksums(step_dir: str) -> dict[str, str]:
+    """{relative path: sha256} of every file of a step directory but the checksums file itself."""
+    out = {}
+    for root, _, files in os.walk(step_dir):
+        for name in files:
+            path = os.path.join(root, name)
+            rel = os.path.relpath(path, step_dir)
+            if not rel.startswith(CHECKSUMS):  # itself, or its temporary file while it is being written
+                out[rel] = _file_sha256(path)
+    return dict(sorted(out.items()))
+
+
+def verify_step(step_dir: str) -> str | None:
+    """None when the step's files match its checksums.json (or it has none), else what differs."""
+    path = os.path.join(step_dir, CHECKSUMS)
+    if not os.path.exists(path):
+        return None
+    try:
+        with open(path) as f:
+            want = json.load(f)
+    except (OSError, ValueError) as e:
+        return f"unreadable {CHECKSUMS} ({e})"
+    got = step_checksums(step_dir)
+    missing = sorted(set(want) - set(got))
+    if missing:
+        return f"file {missing[0]} is missing"
+    changed = sorted(k for k in want if want[k] != got[k])
+    if changed:
+        return f"file {changed[0]} does not match its checksum"
+    return None
+
+
+def _is_main_process() -> bool:
+    return jax.process_index() == 0
 
 
 def _keystr(path) -> str:
@@ -38,7 +100,7 @@ def check_tree_compatible(expected: Any, stored_metadata: Any, what: str, direct
             parts.append(f"missing from checkpoint: {missing[:5]}{' …' if len(missing) > 5 else ''}")
         if unexpected:
             parts.append(f"not in the model: {unexpected[:5]}{' …' if len(unexpected) > 5 else ''}")
-        raise CheckpointError(
+        raise CheckpointMismatchError(
             f"checkpoint {directory} ({what}) has a different parameter structure than the model: "
             + "; ".join(parts)
             + ". Was it written by another model config? Compare its config.json with yours."
@@ -47,7 +109,7 @@ def check_tree_compatible(expected: Any, stored_metadata: Any, what: str, direct
         es = tuple(np.shape(exp[k]))
         gs = tuple(getattr(got[k], "shape", np.shape(got[k])))
         if es != gs:
-            raise CheckpointError(
+            raise CheckpointMismatchError(
                 f"checkpoint {directory} ({what}): parameter {k!r} has shape {gs} in the checkpoint but {es} in "
                 f"the model. The checkpoint was written by a model of another shape; use its config.json "
                 f"(saved beside it) or a matching preset."
@@ -74,6 +136,7 @@ class Checkpointer:
                 "config": ocp.JsonCheckpointHandler(),
             },
         )
+        self._unhashed: list[int] = []  # saved steps whose checksums are written once their save completes
 
     def latest_step(self) -> int | None:
         return self._mngr.latest_step()
@@ -81,8 +144,12 @@ class Checkpointer:
     def all_steps(self) -> list[int]:
         return list(self._mngr.all_steps())
 
+    def step_dir(self, step: int) -> str:
+        return os.path.join(self.directory, str(step))
+
     def save(self, step: int, train_state: Any, params: Any, norm_stats: dict, config: dict, force: bool = False) -> bool:
-        return self._mngr.save(
+        self._write_checksums()
+        saved = self._mngr.save(
             step,
             args=ocp.args.Composite(
                 train_state=ocp.args.StandardSave(train_state),
@@ -92,21 +159,84 @@ class Checkpointer:
             ),
             force=force,
         )
+        if saved:
+            self._unhashed.append(step)
+        return saved
+
+    def _write_checksums(self) -> None:
+        """checksums.json for every completed save that has none yet (the files are final only then)."""
+        if not self._unhashed:
+            return
+        self._mngr.wait_until_finished()
+        for step in self._unhashed:
+            d = self.step_dir(step)
+            if os.path.isdir(d) and _is_main_process():  # a kept-N cleanup may have removed it already
+                sums = step_checksums(d)
+                tmp = os.path.join(d, CHECKSUMS + ".partial")
+                with open(tmp, "w") as f:
+                    json.dump(sums, f, indent=1)
+                os.replace(tmp, os.path.join(d, CHECKSUMS))
+        self._unhashed = []
 
     def wait(self) -> None:
         self._mngr.wait_until_finished()
+        self._write_checksums()
 
     def close(self) -> None:
-        self._mngr.wait_until_finished()
+        self.wait()
         self._mngr.close()
 
-    def _step_or_latest(self, step: int | None) -> int:
-        step = self.latest_step() if step is None else step
-        if step is None:
+    def _candidates(self, step: int | None) -> list[int]:
+        """[step] when one is asked for, else every step, newest first."""
+        self._write_checksums()
+        if step is not None:
+            if step not in self._mngr.all_steps():
+                raise CheckpointError(f"no step {step} in {self.directory}; available: {self.all_steps()}")
+            return [step]
+        steps = sorted(self._mngr.all_steps(), reverse=True)
+        if not steps:
             raise CheckpointError(f"no checkpoint in {self.directory}: nothing to resume from (run without --resume)")
-        if step not in self._mngr.all_steps():
-            raise CheckpointError(f"no step {step} in {self.directory}; available: {self.all_steps()}")
-        return step
+        return steps
+
+    def _restore_verified(self, step: int | None, read: Callable[[int], Any]) -> tuple[int, Any]:
+        """(step, read(step)) of `step`, or of the newest step that passes its checksums and reads; a step that
+        does not is named in a one-line warning, and an error names every step when none is good."""
+        problems = []
+        for s in self._candidates(step):
+            try:
+                bad = verify_step(self.step_dir(s))
+                if bad is not None:
+                    raise CheckpointError(bad)
+                return s, read(s)
+            except CheckpointMismatchError:
+                raise
+            except Exception as e:  # noqa: BLE001 - any failure to read a step (TensorStore, OSError, JSON) is
+                # a damaged step, whatever the library raising it: the next older one may be whole
+                reason = (str(e).strip().splitlines() or [type(e).__name__])[0]
+                problems.append(f"step {s}: {reason}")
+                if step is not None:
+                    break
+                print(f"[checkpoint] warning: {self.step_dir(s)} is damaged ({reason}); trying an earlier step",
+                      file=sys.stderr)
+        raise CheckpointError(f"no usable checkpoint in {self.directory} ({'; '.join(problems)}); delete the damaged "
+                              "step directories to start over from the newest good one, or the whole directory to "
+                              "train the stage from scratch")
+
+    def _set_aside_newer(self, step: int) -> None:
+        """Move the (damaged) steps newer than `step` to <directory>.damaged/, so that training on from `step`
+        can save those step numbers again; they stay there for inspection."""
+        newer = [s for s in self.all_steps() if s > step]
+        if not newer or not _is_main_process():
+            return
+        aside = self.directory + ".damaged"
+        os.makedirs(aside, exist_ok=True)
+        for s in newer:
+            target = os.path.join(aside, str(s))
+            if os.path.exists(target):
+                shutil.rmtree(target)
+            os.replace(self.step_dir(s), target)
+        print(f"[checkpoint] moved damaged step(s) {newer} to {aside}", file=sys.stderr)
+        self._mngr.reload()
 
     def _restore_item(self, step: int, name: str, target: Any) -> Any:
         meta = self._mngr.item_metadata(step)
@@ -119,16 +249,20 @@ class Checkpointer:
         return out[name]
 
     def restore_train_state(self, target: Any, step: int | None = None) -> tuple[int, Any]:
-        step = self._step_or_latest(step)
-        return step, self._restore_item(step, "train_state", target)
+        """(step, train state) of `step` or the newest good step; damaged newer steps are set aside."""
+        found, state = self._restore_verified(step, lambda s: self._restore_item(s, "train_state", target))
+        if step is None:
+            self._set_aside_newer(found)
+        return found, state
 
     def restore_params(self, target: Any, step: int | None = None) -> Any:
-        step = self._step_or_latest(step)
-        return self._restore_item(step, "params", target)
+        return self._restore_verified(step, lambda s: self._restore_item(s, "params", target))[1]
 
     def restore_assets(self, step: int | None = None) -> tuple[dict, dict]:
-        step = self._step_or_latest(step)
-        out = self._mngr.restore(
-            step, args=ocp.args.Composite(norm_stats=ocp.args.JsonRestore(), config=ocp.args.JsonRestore())
-        )
-        return out["norm_stats"], out["config"]
+        def read(s):
+            out = self._mngr.restore(
+                s, args=ocp.args.Composite(norm_stats=ocp.args.JsonRestore(), config=ocp.args.JsonRestore())
+            )
+            return out["norm_stats"], out["config"]
+
+        return self._restore_verified(step, read)[1]

@@ -5,6 +5,12 @@ device from ``data`` with a key folded from the step number; the loop owns check
 progress bar and resume.  Because the batch depends only on (seed, step) and the whole train state
 (params, optimiser state, rng) is checkpointed, a run killed and resumed from step s continues exactly as
 the uninterrupted run would (tested bit-for-bit).
+
+A stage never trains on, or saves, bad state: a non-finite loss at a log step, or a non-finite loss or train
+state at a checkpoint, stops it with `NonFiniteError` before anything is saved (so its newest checkpoint is
+the last good state), and a damaged checkpoint is passed over on resume (training/checkpoint.py). SIGTERM or
+SIGINT finishes the current step, checkpoints and raises `StageInterrupted`, so the pipeline does not count
+the stage as done and `--resume` continues it.
 """
 
 from __future__ import annotations
@@ -16,6 +22,7 @@ import time
 from typing import Any, Callable
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from unitac_jax.training.checkpoint import Checkpointer
@@ -32,16 +39,54 @@ class LoopConfig:
     progress: bool = True
 
 
+class StageInterrupted(RuntimeError):
+    """A stage stopped by SIGTERM / SIGINT after checkpointing `step`: not finished, `--resume` continues it.
+
+    `exit_code` is the shell's for death by that signal (128 + signum: 130 for SIGINT, 143 for SIGTERM), so a
+    scheduler that sent it sees the usual status (unitac_jax.cli)."""
+
+    def __init__(self, stage: str, step: int, steps: int, signum: int):
+        self.stage, self.step, self.signum = stage, step, signum
+        self.exit_code = 128 + signum
+        super().__init__(f"stopped at step {step} of {steps} of {stage} ({signal.Signals(signum).name}); "
+                         "resume with --resume")
+
+
+class NonFiniteError(RuntimeError):
+    """A stage's loss or train state became NaN / inf: training on would only spread it, so the stage stops
+    without checkpointing it."""
+
+    def __init__(self, stage: str, step: int, what: str, last_saved: int | None):
+        self.stage, self.step = stage, step
+        kept = (f"its newest checkpoint (step {last_saved}) is the last good state" if last_saved is not None
+                else "no checkpoint was saved")
+        super().__init__(f"[{stage}] {what} at step {step}: stopped, {kept}; lower --{stage}.optim.lr or check the "
+                         f"data, then rerun the stage")
+
+
+def _loss_keys(metrics: dict) -> list[str]:
+    return sorted(k for k in metrics if "loss" in k)
+
+
+@jax.jit
+def _all_finite(tree: Any) -> jax.Array:
+    """True when every floating-point leaf of `tree` is finite (one fused reduction, one scalar fetched)."""
+    leaves = [x for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.inexact)]
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves])) if leaves else jnp.bool_(True)
+
+
 class _StopRequested:
-    """SIGTERM/SIGINT → finish the current step, checkpoint, exit cleanly (nothing lost on interruption)."""
+    """SIGTERM/SIGINT → finish the current step, checkpoint, raise StageInterrupted (nothing lost)."""
 
     def __init__(self):
         self.requested = False
+        self.signum: int | None = None
         self._old = {}
 
     def __enter__(self):
         def handler(signum, frame):
             self.requested = True
+            self.signum = signum
 
         for sig in (signal.SIGTERM, signal.SIGINT):
             try:
@@ -88,7 +133,9 @@ def run_stage(
 ) -> Any:
     """Train ``cfg.steps`` steps of one stage; return (final train state, last step reached).
 
-    ``stop_after`` ends the loop early after that global step (used by the resume test to simulate a kill).
+    Raises `StageInterrupted` after checkpointing when SIGTERM / SIGINT arrives, `NonFiniteError` (saving
+    nothing) when the loss or the state stops being finite. ``stop_after`` ends the loop early, returning
+    normally, after that global step (the resume tests' simulated kill).
     """
     ckpt_dir = os.path.join(run_dir, "checkpoints", name)
     ckpt = Checkpointer(ckpt_dir, keep=cfg.keep_checkpoints, async_save=cfg.async_checkpoint)
@@ -97,32 +144,47 @@ def run_stage(
     if resume and ckpt.latest_step() is not None:
         start, state = ckpt.restore_train_state(state)
         print(f"[{name}] resumed from step {start} ({ckpt_dir})")
+    last_saved = start if start else None
     state, data = commit_to_device((state, data))
-    logger = MetricsLogger(run_dir, name)
+    # the rows a killed run logged after its newest checkpoint are logged again by this one
+    logger = MetricsLogger(run_dir, name, truncate_after=start)
     bar = Progress(cfg.steps, desc=name, initial=start, disable=not cfg.progress)
     t_last, n_last = time.perf_counter(), start
     step = shown = start
-    with _StopRequested() as stop:
-        while step < cfg.steps:
-            state, metrics = step_fn(state, data, np.int32(step))
-            step += 1
-            if step % cfg.log_every == 0 or step == cfg.steps:
-                metrics = jax.device_get(metrics)
-                now = time.perf_counter()
-                metrics = dict(metrics, steps_per_s=(step - n_last) / max(now - t_last, 1e-9))
-                t_last, n_last = now, step
-                logger.log(step, metrics)
-                bar.update(step - shown, {k: v for k, v in metrics.items() if "loss" in k})
-                shown = step
-            last = step == cfg.steps or stop.requested or (stop_after is not None and step >= stop_after)
-            if step % cfg.checkpoint_every == 0 or last:
-                ckpt.save(step, state, inference_params(state), norm_stats, config_dict, force=True)
-            if last and step < cfg.steps:
-                print(f"[{name}] stopped at step {step}; resume with --resume")
-                break
-    bar.close()
-    ckpt.close()
-    logger.close()
+    try:
+        with _StopRequested() as stop:
+            while step < cfg.steps:
+                state, metrics = step_fn(state, data, np.int32(step))
+                step += 1
+                if step % cfg.log_every == 0 or step == cfg.steps:
+                    metrics = jax.device_get(metrics)
+                    bad = [k for k in _loss_keys(metrics) if not np.all(np.isfinite(metrics[k]))]
+                    if bad:
+                        raise NonFiniteError(name, step, f"{bad[0]} is {float(np.asarray(metrics[bad[0]]))}",
+                                             last_saved)
+                    now = time.perf_counter()
+                    metrics = dict(metrics, steps_per_s=(step - n_last) / max(now - t_last, 1e-9))
+                    t_last, n_last = now, step
+                    logger.log(step, metrics)
+                    bar.update(step - shown, {k: v for k, v in metrics.items() if "loss" in k})
+                    shown = step
+                last = step == cfg.steps or stop.requested or (stop_after is not None and step >= stop_after)
+                if step % cfg.checkpoint_every == 0 or last:
+                    # the loss of a step between log steps has not been looked at, and a finite loss can
+                    # still leave NaN parameters behind (a NaN learning rate): check both before saving
+                    if not bool(_all_finite((state, {k: metrics[k] for k in _loss_keys(metrics)}))):
+                        raise NonFiniteError(name, step, "the loss or the train state is not finite", last_saved)
+                    ckpt.save(step, state, inference_params(state), norm_stats, config_dict, force=True)
+                    last_saved = step
+                if stop.requested and step < cfg.steps:
+                    raise StageInterrupted(name, step, cfg.steps, stop.signum)
+                if last and step < cfg.steps:
+                    print(f"[{name}] stopped at step {step}; resume with --resume")
+                    break
+    finally:
+        bar.close()
+        ckpt.close()
+        logger.close()
     if logger.writes and os.path.exists(logger.path):
         try:
             plot_loss_curves(logger.path, os.path.join(run_dir, f"loss_{name}.png"), title=f"{name} losses")

@@ -16,10 +16,13 @@ def _scalar(v: Any) -> float:
 
 
 class MetricsLogger:
-    """Appends one JSON object per logged step to ``metrics.jsonl`` (resumes append, never truncate)."""
+    """Appends one JSON object per logged step to ``metrics_<stage>.jsonl``."""
 
-    def __init__(self, run_dir: str, stage: str, tensorboard: bool = True, write: bool | None = None):
-        """``write=None``: write only on process 0 of a multi-host run (the others log nothing)."""
+    def __init__(self, run_dir: str, stage: str, tensorboard: bool = True, write: bool | None = None,
+                 truncate_after: int | None = None):
+        """``write=None``: write only on process 0 of a multi-host run (the others log nothing).
+        ``truncate_after=s``: first drop the rows of steps after s, which a run resumed from its step-s
+        checkpoint logs again (so every step has one row)."""
         if write is None:
             from unitac_jax.training.distributed import is_main_process
 
@@ -32,6 +35,8 @@ class MetricsLogger:
         if not write:
             return
         os.makedirs(run_dir, exist_ok=True)
+        if truncate_after is not None and os.path.exists(self.path):
+            _drop_rows_after(self.path, truncate_after)
         self._file = open(self.path, "a", buffering=1)
         if tensorboard:
             try:  # optional: only if the user has a writer installed
@@ -60,6 +65,25 @@ class MetricsLogger:
             self._tb.close()
 
 
+def _drop_rows_after(path: str, step: int) -> None:
+    """Rewrite a metrics file without its rows of steps after `step` (and any line a kill cut short)."""
+    with open(path) as f:
+        lines = [ln for ln in f if ln.strip()]
+    kept = []
+    for ln in lines:
+        try:
+            if int(json.loads(ln)["step"]) <= step:
+                kept.append(ln if ln.endswith("\n") else ln + "\n")
+        except (ValueError, KeyError, TypeError):
+            continue
+    if len(kept) == len(lines):
+        return
+    tmp = path + ".partial"
+    with open(tmp, "w") as f:
+        f.writelines(kept)
+    os.replace(tmp, path)
+
+
 def read_jsonl(path: str) -> list[dict]:
     rows = []
     with open(path) as f:
@@ -78,7 +102,7 @@ def plot_loss_curves(jsonl_path: str, png_path: str, title: str | None = None) -
     import matplotlib.pyplot as plt
 
     rows = read_jsonl(jsonl_path)
-    # Keep the last row per step: a resumed run re-logs nothing, but be robust to duplicates anyway.
+    # Keep the last row per step: a resume drops the rows it logs again, but a file may predate that.
     by_step = {r["step"]: r for r in rows}
     steps = sorted(by_step)
     keys = sorted({k for r in rows for k in r if "loss" in k})
