@@ -66,3 +66,19 @@ def test_eval_flow_steps_is_free_on_resume_and_a_reevaluation_gets_its_own_resul
         Run(config_lib.apply_overrides(cfg, ["--eval.episodes_per_task=3"]), resume=True)
     with pytest.raises(ValueError, match="eval.num_flow_steps must be >= 1"):
         config_lib.apply_overrides(cfg, ["--eval.num_flow_steps=0"])
+
+
+def test_the_same_run_spelled_differently_or_moved_resumes(tmp_path, monkeypatch):
+    import shutil
+
+    cfg = config_lib.apply_overrides(get_preset("quickstart"), [f"--run_dir={tmp_path / 'run'}"])
+    Run(cfg, resume=False)
+    monkeypatch.chdir(tmp_path)
+    for spelling in (f"{tmp_path / 'run'}/", "run", "./run/", "../" + tmp_path.name + "/run"):
+        Run(config_lib.apply_overrides(cfg, [f"--run_dir={spelling}"]), resume=True)
+    shutil.copytree(tmp_path / "run", tmp_path / "copied")
+    shutil.move(tmp_path / "run", tmp_path / "moved")
+    for where in ("moved", "copied"):
+        Run(config_lib.apply_overrides(cfg, [f"--run_dir={where}"]), resume=True)
+    with pytest.raises(PipelineError, match=r"different config \(seed\)"):  # what the run is still counts
+        Run(config_lib.apply_overrides(cfg, ["--run_dir=moved", "--seed=1"]), resume=True)

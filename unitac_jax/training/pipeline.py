@@ -56,7 +56,9 @@ def write_json(path: str, obj: Any) -> None:
     os.replace(tmp, path)
 
 
-_FREE_ON_RESUME = ("stages", "progress", "eval.stage", "eval.num_flow_steps")
+# run_dir is where the run lives, not what it is: the config.json found in the directory being resumed is that
+# run's, however the directory is spelled (a trailing slash, a relative path) or wherever it was moved or copied.
+_FREE_ON_RESUME = ("run_dir", "stages", "progress", "eval.stage", "eval.num_flow_steps")
 
 
 class Run:
