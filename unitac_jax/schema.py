@@ -48,6 +48,16 @@ TASKS = (
     "assemble_gear_small",
 )
 
+# The names a config may give, here so that config (below sim and models) can type its fields with them
+# (unitac_jax.config: Literal fields are checked at parse time); the registries (sim.perturb.PROFILES,
+# models.variants.MODEL_PRESETS and VARIANTS) are keyed by exactly these, which tests/test_config.py checks.
+PERTURB_PROFILES = ("clean", "default", "strong", "object_only", "hand_only")
+MODEL_SIZES = ("tiny", "small", "pi05", "paper")
+MODEL_VARIANTS = (
+    "unitac", "vision_only", "tacvla", "vla_touch", "tacmamba", "unitac_dagger",
+    "abl_tactile_only", "abl_tcot", "abl_coarse", "abl_fine", "abl_full",
+)
+
 
 class SchemaError(ValueError):
     """An array at a boundary does not match the contract; the message names field, expected, actual."""

@@ -16,16 +16,26 @@ import argparse
 import sys
 
 from unitac_jax._xla import configure_cpu_flags
+from unitac_jax.cli import add_debug_flag, run_cli
+
+EPILOG = """exit status: 0 done; 1 a failed stage or a run dir, checkpoint or dataset that cannot be used (one line
+says which; --debug for the traceback); 2 a bad option or value; 130 / 143 stopped by SIGINT (Ctrl-C) / SIGTERM
+after checkpointing the stage (rerun with --resume to continue it)."""
 
 
 def main(argv: list[str] | None = None) -> int:
+    return run_cli(_main, argv)
+
+
+def _main(argv: list[str]) -> int:
     configure_cpu_flags()
-    parser = argparse.ArgumentParser(prog="python -m unitac_jax.train", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m unitac_jax.train", description=__doc__, epilog=EPILOG,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default="quickstart", help="preset: quickstart | sim-small | paper")
     parser.add_argument("--resume", action="store_true", help="continue the run in --run_dir (skips finished stages)")
     parser.add_argument("--allow_config_change", action="store_true", help="resume even if the config differs")
     parser.add_argument("--print_config", action="store_true", help="print the resolved config and exit")
+    add_debug_flag(parser)
     from unitac_jax.training import distributed
 
     distributed.add_cli_flags(parser)
@@ -34,27 +44,18 @@ def main(argv: list[str] | None = None) -> int:
     from unitac_jax import config as config_lib
     from unitac_jax.training.config import get_preset
 
-    try:
-        cfg = get_preset(args.config)
-        cfg = config_lib.apply_overrides(cfg, overrides)
-    except config_lib.ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    # every option is checked here, before a device is touched or anything compiles (ConfigError: exit 2)
+    cfg = config_lib.apply_overrides(get_preset(args.config), overrides)
     if args.print_config:
         print(config_lib.to_json(cfg))
         return 0
     try:  # before anything touches a device: one process per host joins the multi-host runtime
         distributed.from_cli_args(args)
     except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    from unitac_jax.training.pipeline import PipelineError, run_pipeline
+        raise config_lib.ConfigError(str(e)) from None
+    from unitac_jax.training.pipeline import run_pipeline
 
-    try:
-        run_pipeline(cfg, resume=args.resume, allow_config_change=args.allow_config_change)
-    except (PipelineError, config_lib.ConfigError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    run_pipeline(cfg, resume=args.resume, allow_config_change=args.allow_config_change)
     return 0
 
 

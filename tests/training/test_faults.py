@@ -142,15 +142,21 @@ def _train_cli(*args, tmp_path):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--eval.stage=stag1"], "did you mean 'stage1'?"),
-    (["--data.tasks=wipe_bord"], "did you mean 'wipe_board'?"),
+    (["--eval.stage=stag1"], "--eval.stage=stag1: 'stag1' is not one of ['final', 'stage1', 'stage2']. "
+                             "Did you mean 'stage1'"),
+    (["--data.tasks=wipe_bord"], "Did you mean 'wipe_board'"),
+    (["--data.task_params.insrt_usb.socket_yaw_range=0"], "Did you mean 'insert_usb'"),
+    (["--data.task_params.wipe_board.wipe_speed=0"], "task 'wipe_board' is not in --data.tasks"),
+    (["--data.task_params=insert_usb.socket_xy_range=0:0"], "--data.task_params.insert_usb.socket_xy_range=0,0"),
+    (["--model.variant=vison_only"], "Did you mean 'vision_only'"),
+    (["--data.perturb_profile=strnog"], "Did you mean 'strong'"),
     (["--stage1.batch_size=0"], "--stage1.batch_size=0: must be >= 1"),
     (["--stage1.steps=-1"], "--stage1.steps=-1: must be >= 1"),
     (["--vmae.log_every=0"], "--vmae.log_every=0: must be >= 1"),
     (["--stage2.checkpoint_every=0"], "--stage2.checkpoint_every=0: must be >= 1"),
     (["--vmae.optim.lr=nan"], "--vmae.optim.lr=nan: must be a finite number"),
     (["--clean_fraction=1.5"], "--clean_fraction=1.5: must be in [0, 1]"),
-    (["--stage1.optim.ema_decay=1"], "--stage1.optim.ema_decay=1.0: must be in [0, 1)"),
+    (["--stage1.optim.ema_decay=1"], "--stage1.optim.ema_decay=1: must be in [0, 1)"),
     (["--config=sim-smal"], "Did you mean 'sim-small'?"),
 ])
 def test_the_train_cli_answers_bad_input_with_one_line(tmp_path, args, message):

@@ -64,7 +64,7 @@ def test_eval_flow_steps_is_free_on_resume_and_a_reevaluation_gets_its_own_resul
     _saved(cfg.run_dir, cfg)
     with pytest.raises(PipelineError, match=r"different config \(eval.episodes_per_task\)"):
         Run(config_lib.apply_overrides(cfg, ["--eval.episodes_per_task=3"]), resume=True)
-    with pytest.raises(ValueError, match="eval.num_flow_steps must be >= 1"):
+    with pytest.raises(ValueError, match="--eval.num_flow_steps=0: must be >= 1"):
         config_lib.apply_overrides(cfg, ["--eval.num_flow_steps=0"])
 
 

@@ -218,29 +218,13 @@ def test_donating_stage1_step_frees_the_old_state_and_computes_the_same(setup, t
     assert all(x.is_deleted() for x in jax.tree.leaves(given.params))
 
 
-def test_expert_params_overrides_parse_and_name_what_is_wrong():
-    from unitac_jax.training.stages import expert_overrides
-
-    got = expert_overrides(("insert_usb.max_turn=0.03", "insert_usb.retry_steps=90"), ("insert_usb", "wipe_board"))
-    assert got == {"insert_usb": {"max_turn": 0.03, "retry_steps": 90}}
-    assert isinstance(got["insert_usb"]["retry_steps"], int)
-    for bad, match in (("max_turn=0.1", "task.field=value"), ("adjust_tube.x=1", "not in --data.tasks"),
-                       ("insert_usb.max_turn=fast", "must be a number")):
-        with pytest.raises(ValueError, match=match):
-            expert_overrides((bad,), ("insert_usb",))
-
-
 def test_task_params_reach_the_scene_and_name_what_is_wrong():
     from unitac_jax.config import ConfigError
     from unitac_jax.training import stages
     from unitac_jax.training.config import DataConfig, TrainConfig
 
-    cfg = TrainConfig(data=DataConfig(tasks=("insert_usb",), task_params=("insert_usb.socket_yaw_range=0",
-                                                                          "insert_usb.socket_xy_range=x:0.004")))
-    with pytest.raises(ValueError, match="must be a number, or numbers joined by ':'"):
-        stages._env_overrides(cfg, "insert_usb")
-    cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, task_params=(
-        "insert_usb.socket_yaw_range=0", "insert_usb.socket_xy_range=0.004:0.002")))
+    cfg = TrainConfig(data=DataConfig(tasks=("insert_usb",), task_params={
+        "insert_usb": {"socket_yaw_range": 0, "socket_xy_range": (0.004, 0.002)}}))
     got = stages._env_overrides(cfg, "insert_usb")
     assert got["task.socket_yaw_range"] == 0 and got["task.socket_xy_range"] == (0.004, 0.002)
     assert not any(k.startswith("task.") for k in stages._env_overrides(cfg, "wipe_board"))
@@ -250,7 +234,7 @@ def test_task_params_reach_the_scene_and_name_what_is_wrong():
 
     env = stages._task_env(make_env, cfg, "insert_usb", cameras=False, tactile=False)
     assert env.task.socket_yaw_range == 0.0 and env.task.socket_xy_range == (0.004, 0.002)
-    bad = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, task_params=("insert_usb.socket_yaw=0",)))
+    bad = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, task_params={"insert_usb": {"socket_yaw": 0}}))
     with pytest.raises(ConfigError, match=r"--data.task_params: .*no field 'socket_yaw'.*socket_yaw_range"):
         stages._task_env(make_env, bad, "insert_usb", cameras=False, tactile=False)
     # the experiment scripts' one-task form: the same values, an error that names the script's option
@@ -268,16 +252,15 @@ def test_executor_params_build_a_changed_executing_expert_and_name_what_is_wrong
     from unitac_jax.training.config import DataConfig, TrainConfig
 
     env = make_env("insert_usb", cameras=False, tactile=False)
-    cfg = TrainConfig(data=DataConfig(tasks=("insert_usb",), expert_params=("insert_usb.max_turn=0.05",),
-                                      executor_params=("insert_usb.miss_offset=0.0035",)))
+    cfg = TrainConfig(data=DataConfig(tasks=("insert_usb",), expert_params={"insert_usb": {"max_turn": 0.05}},
+                                      executor_params={"insert_usb": {"miss_offset": 0.0035}}))
     expert, params, executor, executor_params = stages.task_experts(cfg, ("insert_usb",), "insert_usb", env, make_expert)
     assert params == {"max_turn": 0.05} and executor_params == {"miss_offset": 0.0035}
     assert executor is not None and executor.env is env and expert.env is env
-    plain = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, executor_params=()))
+    plain = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, executor_params={}))
     assert stages.task_experts(plain, ("insert_usb",), "insert_usb", env, make_expert)[2] is None
-    for bad, match in (("insert_usb.miss=0.003", r"--data.executor_params for insert_usb: .*no field.*miss_offset"),
-                       ("insert_usb.miss_offset=-0.001", r"--data.executor_params for insert_usb: .*miss_offset"),
-                       ("miss_offset=0.003", r"--data.executor_params: .*task.field=value")):
-        wrong = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, executor_params=(bad,)))
+    for bad, match in (({"miss": 0.003}, r"--data.executor_params for insert_usb: .*no field.*miss_offset"),
+                       ({"miss_offset": -0.001}, r"--data.executor_params for insert_usb: .*miss_offset")):
+        wrong = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, executor_params={"insert_usb": bad}))
         with pytest.raises(ValueError, match=match):
             stages.task_experts(wrong, ("insert_usb",), "insert_usb", env, make_expert)

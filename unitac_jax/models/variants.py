@@ -35,6 +35,7 @@ from unitac_jax.models.siglip import SIGLIP_PRESETS
 from unitac_jax.models.ssm import SSM_PRESETS
 from unitac_jax.models.unitac import UniTacVLAConfig
 from unitac_jax.models.vmae import VMAE_PRESETS, num_patches
+from unitac_jax import schema
 from unitac_jax.schema import ACTION_DIM, ACTION_HORIZON, PADS, TACTILE_HORIZON
 
 PALIGEMMA_VOCAB_SIZE = 257_152
@@ -139,10 +140,7 @@ def _variant(cfg: UniTacVLAConfig, name: str, bridge_kind: str) -> UniTacVLAConf
     return _switches(cfg, kw.pop("queries"), use_tactile_input=True, **kw)
 
 
-VARIANTS = (
-    "unitac", "vision_only", "tacvla", "vla_touch", "tacmamba", "unitac_dagger",
-    "abl_tactile_only", "abl_tcot", "abl_coarse", "abl_fine", "abl_full",
-)
+VARIANTS = schema.MODEL_VARIANTS  # the names are the config's (unitac_jax.schema); _variant builds each
 BASELINES = ("vision_only", "tacvla", "vla_touch", "tacmamba", "unitac_dagger")
 ABLATION_LADDER = ("abl_tactile_only", "abl_tcot", "abl_coarse", "abl_fine", "abl_full")
 

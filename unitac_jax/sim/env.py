@@ -28,7 +28,6 @@ Conventions
 from __future__ import annotations
 
 import dataclasses
-import difflib
 from typing import Any
 
 import jax
@@ -39,7 +38,7 @@ from flax import struct
 from mujoco import mjx
 
 from unitac_jax import schema
-from unitac_jax.config import ConfigError, apply_overrides, replace_path
+from unitac_jax.config import ConfigError, apply_overrides, did_you_mean, replace_path
 from unitac_jax.sim import camera as camera_lib
 from unitac_jax.sim import perturb as perturb_lib
 from unitac_jax.sim import robot as robot_lib
@@ -302,9 +301,7 @@ def make_env(task: str, **overrides: Any) -> Env:
     if task not in REGISTRY:
         if task in schema.TASKS:
             raise NotImplementedError(f"task {task!r} is in the schema but its scene is not implemented yet")
-        close = difflib.get_close_matches(task, list(REGISTRY), n=3, cutoff=0.4)
-        hint = f" Did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
-        raise ConfigError(f"unknown task {task!r}; known: {sorted(REGISTRY)}.{hint}")
+        raise ConfigError(f"unknown task {task!r}; known: {sorted(REGISTRY)}.{did_you_mean(task, REGISTRY)}")
     cfg = EnvConfig()
     names = {f.name for f in dataclasses.fields(EnvConfig)}
     task_obj = REGISTRY[task]
@@ -315,9 +312,7 @@ def make_env(task: str, **overrides: Any) -> Env:
             continue
         if dataclasses.is_dataclass(v):  # a whole sub-config, e.g. camera=CameraConfig(height=64, width=64)
             if key not in names:
-                close = difflib.get_close_matches(key, sorted(names), n=3, cutoff=0.5)
-                hint = f" Did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
-                raise ConfigError(f"unknown env override {key!r} for EnvConfig.{hint}")
+                raise ConfigError(f"unknown env override {key!r} for EnvConfig.{did_you_mean(key, sorted(names))}")
             cfg = dataclasses.replace(cfg, **{key: v})
         else:
             cfg = apply_overrides(cfg, [f"--{key}={_as_text(v)}"])
@@ -328,8 +323,7 @@ def _override_task(task_obj: base.Task, field: str, value: Any) -> base.Task:
     """`task_obj` with one of its own dataclass fields set, parsed as the config CLI parses a value."""
     fields = {f.name for f in dataclasses.fields(task_obj)}
     if field not in fields or field in ("name", "category"):
-        close = difflib.get_close_matches(field, sorted(fields), n=3, cutoff=0.5)
-        hint = f" Did you mean {' or '.join(repr('task.' + c) for c in close)}?" if close else ""
+        hint = did_you_mean(field, sorted(fields - {"name", "category"}), prefix="task.")
         raise ConfigError(f"task {task_obj.name!r} has no field {field!r}.{hint}")
     try:
         return replace_path(task_obj, field, _as_text(value), _prefix="task.")

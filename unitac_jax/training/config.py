@@ -6,135 +6,201 @@
 from __future__ import annotations
 
 import dataclasses
+import typing
+from typing import Annotated, Any, Literal
 
-from unitac_jax.config import select_preset
+from unitac_jax import schema
+from unitac_jax.config import (
+    ConfigError,
+    Decay,
+    FieldsByName,
+    Fraction,
+    NonNegativeFloat,
+    NonNegativeInt,
+    PositiveFloat,
+    PositiveInt,
+    check_fields,
+    parse_number,
+    select_preset,
+)
+
+# The names of tasks, perturbation profiles, model variants and sizes are the schema's, which the registries
+# in sim/ and models/ are keyed by: config sits below both and cannot import them.
+TaskName = Literal[schema.TASKS]
+ProfileName = Literal[schema.PERTURB_PROFILES]
+VariantName = Literal[schema.MODEL_VARIANTS]
+SizeName = Literal[schema.MODEL_SIZES]
+StageName = Literal["synth", "vmae", "stage1", "stage2", "eval", "export"]
+# {task: {field: number or tuple of numbers}}, set one entry at a time: --data.task_params.insert_usb.socket_yaw_range=0
+TaskFields = Annotated[FieldsByName, TaskName]
+ExecutorKeep = Literal["demonstrated", "all"]
+EarlyEpisodes = Literal["all", "retried"]
+EvalStage = Literal["final", "stage1", "stage2"]
+Schedule = Literal["cosine", "constant"]
+ComputeDtype = Literal["float32", "bfloat16"]
+ActionSpace = Literal["delta", "delta_step", "absolute"]
+
+EARLY_EPISODES = typing.get_args(EarlyEpisodes)
+EVAL_STAGES = typing.get_args(EvalStage)
+EXECUTOR_KEEP = typing.get_args(ExecutorKeep)
+
+_TASK_FIELD_OPTIONS = ("task_params", "expert_params", "executor_params")
+
+
+def _legacy_task_fields(key: str, entries: Any) -> dict:
+    """A config.json written when these options were "task.field=value" strings (a tuple joined by ':'),
+    read as the {task: {field: value}} they meant."""
+    out: dict = {}
+    for entry in entries:
+        head, sep, value = str(entry).partition("=")
+        task, dot, field = head.partition(".")
+        try:
+            if not (sep and dot and field):
+                raise ValueError
+            numbers = tuple(parse_number(v) for v in value.split(":"))
+        except ValueError:
+            raise ConfigError(f"data.{key}: the saved entry {entry!r} is not task.field=value; set it again as "
+                              f"--data.{key}.TASK.FIELD=VALUE") from None
+        out.setdefault(task, {})[field] = numbers[0] if len(numbers) == 1 else numbers
+    return out
 
 
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
-    source: str = "synth"  # "synth": run the jitted expert program; "mcap": read --data.mcap_dir
+    source: Literal["synth", "mcap"] = "synth"  # "synth": run the jitted expert program; "mcap": read --data.mcap_dir
     mcap_dir: str = ""  # dataset directory (ours or recorded on a real rig in the same layout)
-    tasks: tuple[str, ...] = ("insert_usb",)
-    episodes_per_task: int = 16  # clean demonstrations per task
-    recovery_episodes_per_task: int = 8  # expert under perturbation (disturbance-recovery trajectories)
-    perturb_profile: str = "default"
-    episode_steps: int = 0  # 0: the task's default episode length
+    tasks: tuple[TaskName, ...] = ("insert_usb",)
+    episodes_per_task: NonNegativeInt = 16  # clean demonstrations per task
+    recovery_episodes_per_task: NonNegativeInt = 8  # expert under perturbation (disturbance-recovery trajectories)
+    perturb_profile: ProfileName = "default"
+    episode_steps: NonNegativeInt = 0  # 0: the task's default episode length
     write_mcap: bool = True  # also write the synthesised episodes to <run>/data as MCAP
     # Failed expert episodes are not demonstrations and are dropped; True keeps them (smoke tests with
     # episodes too short to succeed, or studies of what failure looks like).
     keep_failed_episodes: bool = False
-    image_hw: tuple[int, int] = (32, 32)
-    tactile_hw: tuple[int, int] = (24, 32)
+    image_hw: tuple[PositiveInt, PositiveInt] = (32, 32)
+    tactile_hw: tuple[PositiveInt, PositiveInt] = (24, 32)
     # DART exploration noise on the expert's executed arm targets (unitac_jax.data.exploration); the
     # episodes keep the expert's clean actions as labels. 0 = off (the paper's demonstrations).
-    exploration_std_rad: float = 0.0
-    exploration_tau_steps: float = 10.0
-    exploration_steps: int = 0  # noise only in the first N control steps (0: the whole episode)
-    # Scripted-expert parameter overrides, "task.field=value" (e.g. insert_usb.max_turn=0.03); the fields
-    # are those of the task's expert parameter dataclass (unitac_jax/data/experts/, docs/EXPERTS.md).
-    expert_params: tuple[str, ...] = ()
+    exploration_std_rad: NonNegativeFloat = 0.0
+    exploration_tau_steps: PositiveFloat = 10.0
+    exploration_steps: NonNegativeInt = 0  # noise only in the first N control steps (0: the whole episode)
+    # Scripted-expert parameter overrides per task, e.g. --data.expert_params.insert_usb.max_turn=0.03; the
+    # fields are those of the task's expert parameter dataclass (unitac_jax/data/experts/, docs/EXPERTS.md).
+    expert_params: TaskFields = FieldsByName()
     # Structured exploration: an *executing* expert with these parameter changes on top of expert_params
-    # ("task.field=value", e.g. insert_usb.miss_offset=0.0035); the episodes keep the unchanged expert's
+    # (e.g. --data.executor_params.insert_usb.miss_offset=0.0035); the episodes keep the unchanged expert's
     # actions from every state the executed one led to as labels (synth.make_program(executor=...)).
-    executor_params: tuple[str, ...] = ()
+    executor_params: TaskFields = FieldsByName()
     # What of an executor's episodes to keep: "demonstrated" (the rows after its last deviation, where the
     # executed and the recorded actions agree, so every action chunk is consistent: synth.demonstrated_suffix)
     # or "all" (the whole episode, its labels the expert's corrections from the deviated states).
-    executor_keep: str = "demonstrated"
-    # Task (scene) parameter overrides, "task.field=value" (e.g. insert_usb.socket_yaw_range=0): fields of
-    # the task's dataclass in unitac_jax/sim/tasks/. They apply to synthesis and to the closed-loop
-    # evaluation alike, so a policy is evaluated on the scene distribution it was trained on.
-    task_params: tuple[str, ...] = ()
+    executor_keep: ExecutorKeep = "demonstrated"
+    # Task (scene) parameter overrides per task (e.g. --data.task_params.insert_usb.socket_yaw_range=0, a tuple
+    # field as --data.task_params.insert_usb.socket_xy_range=0.004,0.004): fields of the task's dataclass in
+    # unitac_jax/sim/tasks/. They apply to synthesis and to the closed-loop evaluation alike, so a policy is
+    # evaluated on the scene distribution it was trained on.
+    task_params: TaskFields = FieldsByName()
+
+    def __post_init__(self):
+        check_fields(self)
+
+    @staticmethod
+    def from_legacy(key: str, value: Any) -> Any:
+        if key in _TASK_FIELD_OPTIONS and isinstance(value, (list, tuple)):
+            return _legacy_task_fields(key, value)
+        return value
 
 
 @dataclasses.dataclass(frozen=True)
 class OptimConfig:
-    lr: float = 2.5e-5  # paper
-    weight_decay: float = 0.01  # paper
-    warmup_steps: int = 100
-    schedule: str = "cosine"  # paper: cosine decay
-    grad_clip: float = 1.0
-    b1: float = 0.9
-    b2: float = 0.95
-    ema_decay: float = 0.0  # 0 disables EMA; else the inference params are the EMA
+    lr: NonNegativeFloat = 2.5e-5  # paper
+    weight_decay: NonNegativeFloat = 0.01  # paper
+    warmup_steps: NonNegativeInt = 100
+    schedule: Schedule = "cosine"  # paper: cosine decay
+    grad_clip: PositiveFloat = 1.0
+    b1: Decay = 0.9
+    b2: Decay = 0.95
+    ema_decay: Decay = 0.0  # 0 disables EMA; else the inference params are the EMA
 
-
-EARLY_EPISODES = ("all", "retried")
-EVAL_STAGES = ("final", "stage1", "stage2")
+    def __post_init__(self):
+        check_fields(self)
 
 
 @dataclasses.dataclass(frozen=True)
 class StageConfig:
-    steps: int = 100
-    batch_size: int = 32
+    steps: PositiveInt = 100
+    batch_size: PositiveInt = 32
     optim: OptimConfig = OptimConfig()
-    log_every: int = 10
-    checkpoint_every: int = 100
+    log_every: PositiveInt = 10
+    checkpoint_every: PositiveInt = 100
     # Stage 1 and 2 draw the first `early_steps` control steps of every episode `early_weight` times as
     # often as the rest (of the clean draws, in stage 2). The approach, where what only the cameras show
     # decides the action (where the socket is), is a few % of an episode's steps; see
     # training/batches.py. 0 = uniform over steps (the paper).
-    early_steps: int = 0
-    early_weight: float = 1.0
+    early_steps: NonNegativeInt = 0
+    # how many times as often the first early_steps steps are drawn
+    early_weight: NonNegativeFloat = 1.0
     # Which episodes' first steps get early_weight: "all", or "retried": only the episodes whose kept part
     # starts after an executor's deviation (data.executor_params with a miss, data.executor_keep=demonstrated),
     # whose first rows are the expert's retry from where the miss left the plug (lift, re-align) rather than
     # the approach from reset.
-    early_episodes: str = "all"
+    early_episodes: EarlyEpisodes = "all"
 
     def __post_init__(self):
-        if self.early_episodes not in EARLY_EPISODES:
-            raise ValueError(f"early_episodes must be one of {list(EARLY_EPISODES)}, got {self.early_episodes!r}")
-        if self.early_steps < 0:
-            raise ValueError(f"early_steps must be >= 0 (0: uniform over steps), got {self.early_steps}")
-        if not self.early_weight >= 0:
-            raise ValueError(f"early_weight must be >= 0 (how many times as often the first early_steps steps "
-                             f"are drawn), got {self.early_weight}")
+        check_fields(self)
 
 
 @dataclasses.dataclass(frozen=True)
 class LossWeights:
-    sem: float = 0.1  # paper λ_sem
-    coarse: float = 0.1  # paper λ_coarse
-    fine: float = 0.1  # paper λ_fine
+    sem: NonNegativeFloat = 0.1  # paper λ_sem
+    coarse: NonNegativeFloat = 0.1  # paper λ_coarse
+    fine: NonNegativeFloat = 0.1  # paper λ_fine
+
+    def __post_init__(self):
+        check_fields(self)
 
 
 @dataclasses.dataclass(frozen=True)
 class ModelSelect:
-    variant: str = "unitac"  # see unitac_jax.models.variants (vision_only, tacvla, vla_touch, tacmamba, ...)
-    size: str = "tiny"  # tiny | small | pi05 | paper
-    dtype: str = "float32"  # compute dtype: float32 | bfloat16 (params and norms stay fp32)
+    variant: VariantName = "unitac"  # see unitac_jax.models.variants (vision_only, tacvla, vla_touch, tacmamba, ...)
+    size: SizeName = "tiny"  # tiny | small | pi05 | paper
+    dtype: ComputeDtype = "float32"  # compute dtype (params and norms stay fp32)
     # delta: the backbone predicts arm targets relative to the chunk-start joint state (openpi DeltaActions);
-    # absolute: the targets themselves (what runs before 2026-12-14 trained). See training/batches.py.
-    action_space: str = "delta"  # delta | delta_step (per-position normalisation) | absolute
+    # delta_step: the same, normalised per chunk position; absolute: the targets themselves (what runs before
+    # 2026-12-14 trained). See training/batches.py.
+    action_space: ActionSpace = "delta"
+
+    def __post_init__(self):
+        check_fields(self)
 
 
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
-    episodes_per_task: int = 16
-    conditions: tuple[str, ...] = ("clean", "default")  # perturbation profiles
+    episodes_per_task: PositiveInt = 16
+    conditions: tuple[ProfileName, ...] = ("clean", "default")  # perturbation profiles
     seed: int = 1000  # evaluation seeds are disjoint from training seeds
     # Euler steps of the action flow per chunk. A resume may change it, like stage: re-evaluating a finished run
     # with another count writes eval[_<stage>]_flow<n>/ beside its eval/ (stages.eval_marker). Fewer steps is the
     # chunk's latency lever (docs/RUNTIME.md).
-    num_flow_steps: int = 10
-    trace_episodes: int = 4  # per condition: step-by-step progress traces (eval/trace_<task>.{npz,png}); 0 = off
+    num_flow_steps: PositiveInt = 10
+    trace_episodes: NonNegativeInt = 4  # per condition: step-by-step progress traces (eval/trace_<task>.{npz,png}); 0 = off
     # Which checkpoint to evaluate: "final" (stage 2's where the variant has a controller and stage 2 ran,
     # else stage 1's; results in eval/), or "stage1" / "stage2" explicitly (results in eval_<stage>/, e.g.
     # the full model's stage-1 checkpoint, whose untrained controller adds exactly 0: the backbone alone).
     # On a finished run: --stages=eval --eval.stage=stage1 --resume.
-    stage: str = "final"
+    stage: EvalStage = "final"
 
     def __post_init__(self):
-        if self.stage not in EVAL_STAGES:
-            raise ValueError(f"eval.stage must be one of {list(EVAL_STAGES)}, got {self.stage!r}")
-        if self.num_flow_steps < 1:
-            raise ValueError(f"eval.num_flow_steps must be >= 1 (Euler steps of the action flow), got {self.num_flow_steps}")
+        check_fields(self)
 
 
 @dataclasses.dataclass(frozen=True)
 class MeshConfig:
-    fsdp: int = 1  # >1 shards large parameters over that many devices
+    fsdp: PositiveInt = 1  # >1 shards large parameters over that many devices
+
+    def __post_init__(self):
+        check_fields(self)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,17 +208,30 @@ class TrainConfig:
     name: str = "quickstart"
     run_dir: str = "runs/quickstart"
     seed: int = 0
-    stages: tuple[str, ...] = ("synth", "vmae", "stage1", "stage2", "eval", "export")
+    stages: tuple[StageName, ...] = ("synth", "vmae", "stage1", "stage2", "eval", "export")
     data: DataConfig = DataConfig()
     model: ModelSelect = ModelSelect()
     vmae: StageConfig = StageConfig(steps=100, batch_size=64, optim=OptimConfig(lr=3e-4, warmup_steps=10))
     stage1: StageConfig = StageConfig(steps=200, batch_size=32, optim=OptimConfig(lr=3e-4, warmup_steps=20))
     stage2: StageConfig = StageConfig(steps=100, batch_size=32, optim=OptimConfig(lr=3e-4, warmup_steps=10))
     loss: LossWeights = LossWeights()
-    clean_fraction: float = 0.8  # stage 2 mix: 80% clean / 20% disturbance-recovery (paper)
+    clean_fraction: Fraction = 0.8  # stage 2 mix: 80% clean / 20% disturbance-recovery (paper)
     eval: EvalConfig = EvalConfig()
     mesh: MeshConfig = MeshConfig()
     progress: bool = True
+
+    def __post_init__(self):
+        check_fields(self)
+
+    def validate(self) -> None:
+        """What spans several fields (apply_overrides calls it once every override is in): the per-task
+        options name only tasks the run has."""
+        for key in _TASK_FIELD_OPTIONS:
+            for task, fields in getattr(self.data, key).items():
+                if task not in self.data.tasks:
+                    field = next(iter(fields), "FIELD")
+                    raise ConfigError(f"--data.{key}.{task}.{field}: task {task!r} is not in --data.tasks "
+                                      f"{list(self.data.tasks)}; add it there or drop the option")
 
 
 QUICKSTART = TrainConfig()

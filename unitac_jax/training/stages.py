@@ -210,8 +210,7 @@ def _env_overrides(cfg: TrainConfig, task: str | None = None) -> dict:
 
 def _task_params(cfg: TrainConfig, task: str) -> dict:
     """`task`'s `--data.task_params` as {field: value}."""
-    return task_field_overrides(cfg.data.task_params, cfg.data.tasks, "--data.task_params",
-                                example="insert_usb.socket_yaw_range=0").get(task, {})
+    return dict(cfg.data.task_params.get(task, {}))
 
 
 def _task_env(make_env, cfg: TrainConfig, task: str, **kw):
@@ -371,9 +370,10 @@ def run_synth(ctx: StageContext) -> dict:
     return summary
 
 
-def task_field_overrides(entries, tasks, option: str = "--data.expert_params",
+def task_field_overrides(entries, tasks, option: str = "--task-params",
                          example: str = "insert_usb.max_turn=0.03") -> dict[str, dict[str, float]]:
-    """`option`'s entries "task.field=value" → {task: {field: value}} (numbers only)."""
+    """A script option's entries "task.field=value" → {task: {field: value}} (numbers only; the training
+    config's --data.task_params / expert_params / executor_params are mappings, config.FieldsByName)."""
     out: dict[str, dict[str, float]] = {}
     for entry in entries:
         head, sep, value = entry.partition("=")
@@ -405,11 +405,6 @@ def _number(text: str) -> float | int:
     return int(number) if number.is_integer() and "." not in text and "e" not in text.lower() else number
 
 
-def expert_overrides(entries, tasks) -> dict[str, dict[str, float]]:
-    """`--data.expert_params` entries "task.field=value" → {task: {field: value}} (numbers only)."""
-    return task_field_overrides(entries, tasks, "--data.expert_params")
-
-
 EXECUTOR_KEEP = ("demonstrated", "all")
 
 
@@ -417,13 +412,12 @@ def task_experts(cfg: TrainConfig, tasks, task: str, env, make_expert):
     """(labelling expert, its --data.expert_params, executing expert or None, its --data.executor_params)
     for one task's synthesis; a bad field is named with the option it came from."""
     d = cfg.data
-    params = expert_overrides(d.expert_params, tasks).get(task, {})
+    params = dict(d.expert_params.get(task, {}))
     try:
         expert = make_expert(task, env, **params)
     except ValueError as e:  # an unknown field of the task's parameter dataclass (the message lists them)
         raise ValueError(f"--data.expert_params for {task}: {e}") from None
-    executor_params = task_field_overrides(d.executor_params, tasks, "--data.executor_params",
-                                           example="insert_usb.miss_offset=0.0035").get(task, {})
+    executor_params = dict(d.executor_params.get(task, {}))
     executor = None
     if d.executor_keep not in EXECUTOR_KEEP:
         raise ValueError(f"--data.executor_keep={d.executor_keep!r}: expected one of {list(EXECUTOR_KEEP)}")

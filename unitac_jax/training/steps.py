@@ -139,8 +139,9 @@ def stage_early_draws(sc, ds: DeviceDataset) -> tuple | None:
     if early is not None and len(early) == 3 and not bool(jnp.any(ds.retried)):
         raise ValueError("early_episodes='retried' weights the first steps of episodes cut after an executor's "
                          "deviation, and this dataset has none: synthesise with a missing executor "
-                         "(--data.executor_params=insert_usb.miss_offset=0.0035,insert_usb.miss_fraction=0.5) and "
-                         "--data.executor_keep=demonstrated, or use --stage1.early_episodes=all")
+                         "(--data.executor_params.insert_usb.miss_offset=0.0035 "
+                         "--data.executor_params.insert_usb.miss_fraction=0.5) and --data.executor_keep=demonstrated, "
+                         "or use --stage1.early_episodes=all")
     return early
 
 

@@ -10,9 +10,7 @@ and its measured success.
 
 from __future__ import annotations
 
-import difflib
-
-from unitac_jax.config import ConfigError
+from unitac_jax.config import ConfigError, did_you_mean
 from unitac_jax.data.experts.common import Expert, ExpertState
 from unitac_jax.schema import TASKS
 
@@ -52,9 +50,7 @@ def make_expert(task_name: str, env, **params) -> Expert:
         if task_name in TASKS:
             raise NotImplementedError(f"no scripted expert for {task_name!r} yet: its scene is not implemented "
                                       "in unitac_jax.sim (experts exist for " + ", ".join(sorted(builders)) + ")")
-        close = difflib.get_close_matches(task_name, list(TASKS), n=3, cutoff=0.4)
-        hint = f" Did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
-        raise ConfigError(f"unknown task {task_name!r}; known: {list(TASKS)}.{hint}")
+        raise ConfigError(f"unknown task {task_name!r}; known: {list(TASKS)}.{did_you_mean(task_name, TASKS)}")
     if getattr(env, "task", None) is None or env.task.name != task_name:
         got = getattr(getattr(env, "task", None), "name", type(env).__name__)
         raise ValueError(f"make_expert({task_name!r}, env): env is for {got!r}; build it with make_env({task_name!r})")
