@@ -26,6 +26,7 @@ import traceback
 from typing import Callable, Sequence
 
 DEBUG_FLAG = "--debug"
+USAGE_ERROR = 2  # a bad option or value, the status argparse exits with for its own
 
 # The failures a user can cause and fix: bad values (ConfigError and CheckpointError are ValueErrors, as are
 # TensorStore's read errors), files (FileNotFoundError, PermissionError, IsADirectoryError are OSErrors) and
@@ -76,6 +77,8 @@ def run_cli(main: Callable[[list[str]], int | None], argv: Sequence[str] | None 
         if isinstance(getattr(e, "signum", None), int):  # a stop the user asked for, not a failure
             print(one_line(e), file=sys.stderr)
             return exit_code(e)
-        hint = "" if debug else f" (rerun with {DEBUG_FLAG} for the traceback)"
+        code = exit_code(e)
+        # a usage error's message is the whole story; any other failure may need its traceback
+        hint = "" if debug or code == USAGE_ERROR else f" (rerun with {DEBUG_FLAG} for the traceback)"
         print(f"error: {one_line(e)}{hint}", file=sys.stderr)
-        return exit_code(e)
+        return code

@@ -51,6 +51,9 @@ def parse_args(argv):
                    help="exploration noise only in the first N control steps (0: the whole episode)")
     p.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
                    help="env override, e.g. --env camera.height=64 --env tactile=false (repeatable)")
+    from unitac_jax.cli import add_debug_flag
+
+    add_debug_flag(p)
     return p.parse_args(argv)
 
 
@@ -305,7 +308,13 @@ SHM_MARGIN_BYTES = 1 << 30
 
 
 def main(argv=None) -> int:
-    args = parse_args(sys.argv[1:] if argv is None else argv)
+    from unitac_jax.cli import run_cli
+
+    return run_cli(_main, argv)
+
+
+def _main(argv: list[str]) -> int:
+    args = parse_args(argv)
     write_dataset(args, build_program(args))
     return 0
 

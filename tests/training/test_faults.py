@@ -163,3 +163,15 @@ def test_the_train_cli_answers_bad_input_with_one_line(tmp_path, args, message):
     out = _train_cli(*args, tmp_path=tmp_path)
     assert out.returncode == 2, out.stderr
     assert out.stderr.count("\n") == 1 and message in out.stderr and "Traceback" not in out.stderr, out.stderr
+
+
+def test_the_train_cli_answers_an_unusable_run_dir_or_a_missing_checkpoint_with_one_line(tmp_path):
+    env = dict(os.environ, PYTHONPATH=os.getcwd(), JAX_PLATFORMS="cpu")
+    (tmp_path / "a_file").write_text("")
+    for args, message in (([f"--run_dir={tmp_path / 'a_file'}", "--stages=eval"], "a_file"),
+                          ([f"--run_dir={tmp_path / 'empty'}", "--stages=export"], "no checkpoints in")):
+        out = subprocess.run([sys.executable, "-m", "unitac_jax.train", "--progress=false", *args],
+                             capture_output=True, text=True, env=env, cwd=tmp_path)
+        err = [ln for ln in out.stderr.splitlines() if ln.startswith("error: ")]
+        assert out.returncode == 1 and len(err) == 1 and message in err[0], out.stderr
+        assert "Traceback" not in out.stderr and "--debug" in err[0]
