@@ -175,3 +175,25 @@ def test_the_train_cli_answers_an_unusable_run_dir_or_a_missing_checkpoint_with_
         err = [ln for ln in out.stderr.splitlines() if ln.startswith("error: ")]
         assert out.returncode == 1 and len(err) == 1 and message in err[0], out.stderr
         assert "Traceback" not in out.stderr and "--debug" in err[0]
+
+
+def test_an_interrupted_stage_is_not_marked_done_and_resume_runs_it_again(tmp_path, monkeypatch):
+    from unitac_jax import config as config_lib
+    from unitac_jax.training import stages
+    from unitac_jax.training.config import get_preset
+    from unitac_jax.training.pipeline import run_pipeline
+
+    cfg = config_lib.apply_overrides(get_preset("quickstart"), [f"--run_dir={tmp_path / 'run'}", "--stages=vmae"])
+    calls = []
+
+    def interrupted(ctx):
+        calls.append(ctx.resume)
+        raise StageInterrupted("vmae", 3, 100, signal.SIGTERM)
+
+    monkeypatch.setattr(stages, "run_vmae", interrupted)
+    with pytest.raises(StageInterrupted):
+        run_pipeline(cfg)
+    assert not (tmp_path / "run" / "stages" / "vmae.json").exists()
+    monkeypatch.setattr(stages, "run_vmae", lambda ctx: calls.append(ctx.resume) or {"steps": 100})
+    run_pipeline(cfg, resume=True)
+    assert calls == [False, True] and (tmp_path / "run" / "stages" / "vmae.json").exists()
