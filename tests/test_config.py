@@ -4,8 +4,18 @@ from typing import Annotated, Literal
 
 import pytest
 
-from unitac_jax.config import (ConfigError, Decay, FieldsByName, Fraction, PositiveInt, apply_overrides, check_fields,
-                               from_dict, select_preset, to_dict)
+from unitac_jax.config import (
+    ConfigError,
+    Decay,
+    FieldsByName,
+    Fraction,
+    PositiveInt,
+    apply_overrides,
+    check_fields,
+    from_dict,
+    select_preset,
+    to_dict,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,12 +89,15 @@ class Checked:
 
 
 def test_numbers_are_checked_at_parse_time_naming_the_key():
-    for override, message in (("--count=0", "--count=0: must be >= 1"), ("--share=1.5", r"--share=1.5: must be in \[0, 1\]"),
-                              ("--decay=1", r"--decay=1: must be in \[0, 1\)"), ("--rate=nan", "--rate=nan: must be a finite"),
+    for override, message in (("--count=0", "--count=0: must be >= 1"),
+                              ("--share=1.5", r"--share=1.5: must be in \[0, 1\]"),
+                              ("--decay=1", r"--decay=1: must be in \[0, 1\)"),
+                              ("--rate=nan", "--rate=nan: must be a finite"),
                               ("--rate=inf", "must be a finite"), ("--kinds=x,z", "'z' is not one of")):
         with pytest.raises(ConfigError, match=message):
             apply_overrides(Checked(), [override])
-    assert apply_overrides(Checked(), ["--count=3", "--share=1", "--decay=0.99"]) == Checked(count=3, share=1.0, decay=0.99)
+    assert apply_overrides(Checked(), ["--count=3", "--share=1", "--decay=0.99"]) == Checked(count=3, share=1.0,
+                                                                                             decay=0.99)
     # a config built in code (or read from JSON) is held to the same checks
     with pytest.raises(ConfigError, match="count=0: must be >= 1"):
         Checked(count=0)

@@ -311,7 +311,8 @@ def replace_path(cfg: Any, path: str, value_text: str, _prefix: str = "") -> Any
             raise ConfigError(f"{head!r} is a plain value, it has no sub-key {rest!r}")
         return dataclasses.replace(cfg, **{head: replace_path(current, rest, value_text, _prefix + head + ".")})
     if dataclasses.is_dataclass(current):
-        raise ConfigError(f"{full!r} is a group; set one of its fields, e.g. --{full}.{dataclasses.fields(current)[0].name}=...")
+        example = dataclasses.fields(current)[0].name
+        raise ConfigError(f"{full!r} is a group; set one of its fields, e.g. --{full}.{example}=...")
     return dataclasses.replace(cfg, **{head: _parse_value(value_text, hints[head], full)})
 
 

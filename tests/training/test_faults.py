@@ -75,7 +75,7 @@ def test_a_stop_signal_checkpoints_raises_and_resume_ends_equal_to_an_uninterrup
     with pytest.raises(StageInterrupted) as e:
         _run(tmp_path / "stopped", step_fn=_signalling_at(2, signum))
     assert (e.value.step, e.value.stage, e.value.exit_code) == (3, "stage1", 128 + signum)
-    assert str(e.value).startswith("stopped at step 3 of 8 of stage1") and "resume with --resume" in str(e.value)
+    assert str(e.value).startswith("stopped at step 3 of stage1 (3/8") and "resume with --resume" in str(e.value)
     assert _saved_steps(tmp_path / "stopped")[-1] == 3  # the step it stopped at is checkpointed
     resumed, step = _run(tmp_path / "stopped")
     assert step == STEPS

@@ -147,7 +147,8 @@ class Checkpointer:
     def step_dir(self, step: int) -> str:
         return os.path.join(self.directory, str(step))
 
-    def save(self, step: int, train_state: Any, params: Any, norm_stats: dict, config: dict, force: bool = False) -> bool:
+    def save(self, step: int, train_state: Any, params: Any, norm_stats: dict, config: dict,
+             force: bool = False) -> bool:
         self._write_checksums()
         saved = self._mngr.save(
             step,

@@ -167,8 +167,8 @@ class ModelSelect:
     size: SizeName = "tiny"  # tiny | small | pi05 | paper
     dtype: ComputeDtype = "float32"  # compute dtype (params and norms stay fp32)
     # delta: the backbone predicts arm targets relative to the chunk-start joint state (openpi DeltaActions);
-    # delta_step: the same, normalised per chunk position; absolute: the targets themselves (what runs before
-    # 2026-12-14 trained). See training/batches.py.
+    # delta_step: the same, normalised per chunk position; absolute: the targets themselves (what older runs
+    # trained). See training/batches.py.
     action_space: ActionSpace = "delta"
 
     def __post_init__(self):
@@ -184,7 +184,8 @@ class EvalConfig:
     # with another count writes eval[_<stage>]_flow<n>/ beside its eval/ (stages.eval_marker). Fewer steps is the
     # chunk's latency lever (docs/RUNTIME.md).
     num_flow_steps: PositiveInt = 10
-    trace_episodes: NonNegativeInt = 4  # per condition: step-by-step progress traces (eval/trace_<task>.{npz,png}); 0 = off
+    # per condition: step-by-step progress traces (eval/trace_<task>.{npz,png}); 0 = off
+    trace_episodes: NonNegativeInt = 4
     # Which checkpoint to evaluate: "final" (stage 2's where the variant has a controller and stage 2 ran,
     # else stage 1's; results in eval/), or "stage1" / "stage2" explicitly (results in eval_<stage>/, e.g.
     # the full model's stage-1 checkpoint, whose untrained controller adds exactly 0: the backbone alone).

@@ -48,7 +48,7 @@ class StageInterrupted(RuntimeError):
     def __init__(self, stage: str, step: int, steps: int, signum: int):
         self.stage, self.step, self.signum = stage, step, signum
         self.exit_code = 128 + signum
-        super().__init__(f"stopped at step {step} of {steps} of {stage} ({signal.Signals(signum).name}); "
+        super().__init__(f"stopped at step {step} of {stage} ({step}/{steps}, {signal.Signals(signum).name}); "
                          "resume with --resume")
 
 
@@ -58,10 +58,12 @@ class NonFiniteError(RuntimeError):
 
     def __init__(self, stage: str, step: int, what: str, last_saved: int | None):
         self.stage, self.step = stage, step
-        kept = (f"its newest checkpoint (step {last_saved}) is the last good state" if last_saved is not None
-                else "no checkpoint was saved")
-        super().__init__(f"[{stage}] {what} at step {step}: stopped, {kept}; lower --{stage}.optim.lr or check the "
-                         f"data, then rerun the stage")
+        if last_saved is not None:
+            kept = (f"its newest checkpoint (step {last_saved}) is the last good state; lower --{stage}.optim.lr "
+                    "or check the data, and --resume --allow_config_change continues from it")
+        else:
+            kept = f"no checkpoint was saved; lower --{stage}.optim.lr or check the data"
+        super().__init__(f"[{stage}] {what} at step {step}: stopped, {kept}")
 
 
 def _loss_keys(metrics: dict) -> list[str]:
