@@ -176,5 +176,5 @@ def test_eval_of_the_stage1_checkpoint_is_the_backbone_alone_and_keeps_the_final
                                                                              for r in rows2]
     assert all(r["mean_residual"] == 0.0 for r in rows1)  # the controller adds nothing before stage 2
     assert any(r["mean_residual"] != 0.0 for r in rows2)
-    with pytest.raises(ValueError, match=r"eval.stage must be one of \['final', 'stage1', 'stage2'\]"):
+    with pytest.raises(ValueError, match=r"--eval.stage=stage3: 'stage3' is not one of \['final', 'stage1', 'stage2'\]"):
         config_lib.apply_overrides(cfg, ["--eval.stage=stage3"])
