@@ -197,3 +197,13 @@ def test_an_interrupted_stage_is_not_marked_done_and_resume_runs_it_again(tmp_pa
     monkeypatch.setattr(stages, "run_vmae", lambda ctx: calls.append(ctx.resume) or {"steps": 100})
     run_pipeline(cfg, resume=True)
     assert calls == [False, True] and (tmp_path / "run" / "stages" / "vmae.json").exists()
+
+
+def test_a_stopped_stage_under_the_cli_prints_one_line_and_exits_143(tmp_path, capsys):
+    from unitac_jax.cli import run_cli
+
+    assert run_cli(lambda argv: _run(tmp_path / "run", step_fn=_signalling_at(4, signal.SIGTERM)), []) == 143
+    assert capsys.readouterr().err == "stopped at step 5 of stage1 (5/8, SIGTERM); resume with --resume\n"
+    assert run_cli(lambda argv: _run(tmp_path / "nan", lr=float("nan")), []) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: [stage1] ") and "loss is nan at step 2" in err
