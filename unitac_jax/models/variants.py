@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from unitac_jax.config import ConfigError, select_preset
+from unitac_jax.config import ConfigError, check_choice, select_preset
 from unitac_jax.models.backbone import BackboneConfig
 from unitac_jax.models.bridge import BridgeConfig
 from unitac_jax.models.controller import CONTROLLER_PRESETS
@@ -149,8 +149,7 @@ def make_variant(name: str, size: str = "small", bridge_kind: str = "interpolant
     """The config of variant `name` (see VARIANTS) at model size `size` (see MODEL_PRESETS)."""
     cfg = select_preset(MODEL_PRESETS, size, "model size")
     select_preset({v: v for v in VARIANTS}, name, "model variant")
-    if bridge_kind not in ("interpolant", "mlp", "lstm"):
-        raise ConfigError(f"bridge_kind must be 'interpolant', 'mlp' or 'lstm', got {bridge_kind!r}")
+    check_choice(bridge_kind, ("interpolant", "mlp", "lstm"), "bridge_kind")
     return _variant(cfg, name, bridge_kind)
 
 
@@ -168,8 +167,7 @@ def with_tactile_horizon(cfg: UniTacVLAConfig, k: int) -> UniTacVLAConfig:
 
 def with_dtype(cfg: UniTacVLAConfig, dtype: str) -> UniTacVLAConfig:
     """bf16 or fp32 compute for every part (parameters stay fp32)."""
-    if dtype not in ("float32", "bfloat16"):
-        raise ConfigError(f"dtype must be 'float32' or 'bfloat16', got {dtype!r}")
+    check_choice(dtype, ("float32", "bfloat16"), "dtype")
     return dataclasses.replace(cfg, dtype=dtype)
 
 
