@@ -96,7 +96,9 @@ def test_an_unreadable_step_without_checksums_falls_back_too(tmp_path, capsys):
     _saved_steps(tmp_path / "ck")
     os.remove(tmp_path / "ck" / "3" / "checksums.json")  # written by older code: read unverified
     open(tmp_path / "ck" / "3" / "train_state" / "manifest.ocdbt", "w").close()  # emptied
-    step, _ = Checkpointer(str(tmp_path / "ck")).restore_train_state(jax.tree_util.tree_map(jnp.zeros_like, _state()))
+    ck = Checkpointer(str(tmp_path / "ck"))
+    step, _ = ck.restore_train_state(jax.tree_util.tree_map(jnp.zeros_like, _state()))
+    ck.close()
     assert step == 2 and "3 is damaged" in capsys.readouterr().err
 
 

@@ -21,6 +21,7 @@ import json
 import os
 import shutil
 import sys
+import threading
 from typing import Any, Callable
 
 import jax
@@ -137,6 +138,7 @@ class Checkpointer:
             },
         )
         self._unhashed: list[int] = []  # saved steps whose checksums are written once their save completes
+        self._hashing: threading.Thread | None = None
 
     def latest_step(self) -> int | None:
         return self._mngr.latest_step()
@@ -149,7 +151,9 @@ class Checkpointer:
 
     def save(self, step: int, train_state: Any, params: Any, norm_stats: dict, config: dict,
              force: bool = False) -> bool:
-        self._write_checksums()
+        # the previous step's save is complete once this one may start (Orbax waits for it too); its files are
+        # hashed on a thread while this one is written, so training never waits on the hashing
+        self._write_checksums(background=True)
         saved = self._mngr.save(
             step,
             args=ocp.args.Composite(
@@ -164,20 +168,35 @@ class Checkpointer:
             self._unhashed.append(step)
         return saved
 
-    def _write_checksums(self) -> None:
-        """checksums.json for every completed save that has none yet (the files are final only then)."""
+    def _write_checksums(self, background: bool = False) -> None:
+        """checksums.json for every completed save that has none yet (the files are final only then); with
+        `background`, on a thread that the next call joins."""
+        if self._hashing is not None:
+            self._hashing.join()
+            self._hashing = None
         if not self._unhashed:
             return
         self._mngr.wait_until_finished()
-        for step in self._unhashed:
+        steps, self._unhashed = self._unhashed, []
+        if not _is_main_process():
+            return
+        if background:
+            self._hashing = threading.Thread(target=self._hash_steps, args=(steps,), daemon=True)
+            self._hashing.start()
+        else:
+            self._hash_steps(steps)
+
+    def _hash_steps(self, steps: list[int]) -> None:
+        for step in steps:
             d = self.step_dir(step)
-            if os.path.isdir(d) and _is_main_process():  # a kept-N cleanup may have removed it already
+            try:
                 sums = step_checksums(d)
                 tmp = os.path.join(d, CHECKSUMS + ".partial")
                 with open(tmp, "w") as f:
                     json.dump(sums, f, indent=1)
                 os.replace(tmp, os.path.join(d, CHECKSUMS))
-        self._unhashed = []
+            except FileNotFoundError:  # the keep-N cleanup of a later save removed the step meanwhile
+                continue
 
     def wait(self) -> None:
         self._mngr.wait_until_finished()
