@@ -207,3 +207,12 @@ def test_a_stopped_stage_under_the_cli_prints_one_line_and_exits_143(tmp_path, c
     assert run_cli(lambda argv: _run(tmp_path / "nan", lr=float("nan")), []) == 1
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("error: [stage1] ") and "loss is nan at step 2" in err
+
+
+def test_a_loop_with_a_zero_interval_or_no_steps_is_refused_before_it_compiles():
+    from unitac_jax.config import ConfigError
+
+    for kw, message in ((dict(steps=0), "steps=0: must be >= 1"), (dict(steps=4, log_every=0), "log_every=0"),
+                        (dict(steps=4, checkpoint_every=0), "checkpoint_every=0: must be >= 1")):
+        with pytest.raises(ConfigError, match=message):
+            LoopConfig(**kw)

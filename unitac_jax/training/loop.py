@@ -25,18 +25,22 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from unitac_jax.config import PositiveInt, check_fields
 from unitac_jax.training.checkpoint import Checkpointer
 from unitac_jax.training.metrics import MetricsLogger, Progress, plot_loss_curves
 
 
 @dataclasses.dataclass(frozen=True)
 class LoopConfig:
-    steps: int
-    log_every: int = 10
-    checkpoint_every: int = 100
-    keep_checkpoints: int = 2
+    steps: PositiveInt
+    log_every: PositiveInt = 10
+    checkpoint_every: PositiveInt = 100
+    keep_checkpoints: PositiveInt = 2
     async_checkpoint: bool = True
     progress: bool = True
+
+    def __post_init__(self):
+        check_fields(self)  # a zero interval would divide by zero only after the stage's compile
 
 
 class StageInterrupted(RuntimeError):
