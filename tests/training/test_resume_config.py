@@ -82,3 +82,21 @@ def test_the_same_run_spelled_differently_or_moved_resumes(tmp_path, monkeypatch
         Run(config_lib.apply_overrides(cfg, [f"--run_dir={where}"]), resume=True)
     with pytest.raises(PipelineError, match=r"different config \(seed\)"):  # what the run is still counts
         Run(config_lib.apply_overrides(cfg, ["--run_dir=moved", "--seed=1"]), resume=True)
+
+
+def test_a_run_saved_with_the_string_form_of_the_per_task_options_resumes_with_the_mapping(tmp_path):
+    cfg = config_lib.apply_overrides(get_preset("quickstart"), [
+        f"--run_dir={tmp_path / 'run'}", "--data.task_params.insert_usb.socket_xy_range=0,0",
+        "--data.task_params.insert_usb.socket_yaw_range=0", "--data.expert_params.insert_usb.max_turn=0.03"])
+    d = config_lib.to_dict(cfg)
+    d["data"].update(task_params=["insert_usb.socket_xy_range=0:0", "insert_usb.socket_yaw_range=0"],
+                     expert_params=["insert_usb.max_turn=0.03"], executor_params=[])
+    os.makedirs(cfg.run_dir)
+    with open(os.path.join(cfg.run_dir, "config.json"), "w") as f:
+        json.dump(d, f)
+    Run(cfg, resume=True)  # the same run
+    with open(os.path.join(cfg.run_dir, "config.json"), "w") as f:
+        json.dump(d, f)
+    other = config_lib.apply_overrides(cfg, ["--data.task_params.insert_usb.socket_yaw_range=0.1"])
+    with pytest.raises(PipelineError, match=r"different config \(data.task_params.insert_usb.socket_yaw_range\)"):
+        Run(other, resume=True)
