@@ -25,9 +25,10 @@ def selftest_pf():
 @pytest.fixture(scope="session")
 def artifact_dir(selftest_pf, tmp_path_factory):
     from unitac_jax.export import export_policy
+    from unitac_jax.export.selftest_policy import VOCAB_SIZE
 
     out = str(tmp_path_factory.mktemp("artifact") / "selftest")
-    export_policy(selftest_pf, out, platforms=("cpu", "cuda"))
+    export_policy(selftest_pf, out, platforms=("cpu", "cuda"), instruction_vocab_size=VOCAB_SIZE)
     return out
 
 

@@ -14,6 +14,8 @@ from unitac_jax.runtime import ArtifactError, load_artifact
 from unitac_jax.runtime.artifact import _sha256
 from unitac_jax.schema import ObsSpec, SchemaError
 
+from . import rewrite_manifest
+
 
 def _in_process(pf, inputs, b):
     p = f"b{b}."
@@ -30,7 +32,7 @@ def test_manifest_describes_every_file_platform_and_rate(artifact_dir):
     assert m["jax_export"]["platforms"] == ["cpu", "cuda"]
     assert m["exported_by"]["jax"] == jax.__version__
     assert m["rates"] == {"chunk_hz": 2, "control_hz": 30, "steps_per_chunk": 15}
-    on_disk = sorted(f for f in os.listdir(artifact_dir) if f != "manifest.json")
+    on_disk = sorted(f for f in os.listdir(artifact_dir) if f not in ("manifest.json", "manifest.sha256"))
     assert sorted(m["files"]) == on_disk
     for name, info in m["files"].items():
         assert info["sha256"] == _sha256(os.path.join(artifact_dir, name))
@@ -69,13 +71,7 @@ def copy_of(artifact_dir, tmp_path):
     return make
 
 
-def _rewrite_manifest(d, edit):
-    path = os.path.join(d, "manifest.json")
-    with open(path) as f:
-        m = json.load(f)
-    edit(m)
-    with open(path, "w") as f:
-        json.dump(m, f)
+_rewrite_manifest = rewrite_manifest
 
 
 @pytest.mark.parametrize("victim", ["chunk_params.bin", "controller_batch1.jaxexport", "schema.json"])
@@ -131,6 +127,74 @@ def test_incompatible_manifest_is_refused(copy_of, edit, check, message):
     with pytest.raises(ArtifactError, match=message) as e:
         load_artifact(d)
     assert e.value.check == check
+
+
+def test_an_edited_manifest_is_refused_by_its_hash(copy_of):
+    d = copy_of()
+    _rewrite_manifest(d, lambda m: m["functions"]["chunk"]["variants"]["batch1"]["inputs"][-1].update(shape=[1, 9]),
+                      rehash=False)
+    with pytest.raises(ArtifactError, match=r"check 'sha256' failed: manifest.json has sha256 .* manifest.sha256 says"):
+        load_artifact(d)
+    os.remove(os.path.join(d, "manifest.sha256"))
+    with pytest.raises(ArtifactError, match=r"check 'files' failed: manifest.sha256 is missing"):
+        load_artifact(d)
+
+
+def _field(m, fn, variant, side, name):
+    return next(e for e in m["functions"][fn]["variants"][variant][side] if e["name"] == name)
+
+
+@pytest.mark.parametrize("fn, variant, side, name, shape", [
+    ("chunk", "batch1", "inputs", "instruction_ids", [1, 9]),
+    ("chunk", "batch1", "outputs", "actions", [1, 16, 8]),
+    ("chunk", "batchN", "outputs", "actions", ["b", 16, 8]),
+    ("controller", "batch1", "inputs", "tactile", [1, 2, 8, 9, 3]),
+])
+def test_manifest_shapes_that_differ_from_the_exported_program_are_refused_naming_the_field(copy_of, fn, variant, side,
+                                                                                            name, shape):
+    d = copy_of()
+    _rewrite_manifest(d, lambda m: _field(m, fn, variant, side, name).update(shape=shape))  # hash fixed up
+    with pytest.raises(ArtifactError, match=rf"check 'signature' failed: manifest functions.{fn}.variants.{variant}."
+                                            rf"{side} field '{name}' is shape \[{', '.join(map(repr, shape))}\]"):
+        load_artifact(d)
+
+
+def test_a_manifest_dtype_that_differs_from_the_program_is_refused(copy_of):
+    d = copy_of()
+    _rewrite_manifest(d, lambda m: _field(m, "controller", "batch1", "inputs", "step_idx").update(dtype="int64"))
+    with pytest.raises(ArtifactError, match=r"check 'signature' failed: .*'step_idx' is shape \[1\] int64"):
+        load_artifact(d)
+
+
+def test_schema_sizes_that_differ_from_the_programs_are_refused(copy_of):
+    d = copy_of()
+    path = os.path.join(d, "schema.json")
+    with open(path) as f:
+        info = json.load(f)
+    info["instruction_len"] += 1  # the runtime would then demand ids the program cannot take
+    with open(path, "w") as f:
+        json.dump(info, f)
+    _rewrite_manifest(d, lambda m: m["files"]["schema.json"].update(sha256=_sha256(path)))
+    with pytest.raises(ArtifactError, match=r"check 'schema' failed: schema.json implies chunk input 'instruction_ids'"):
+        load_artifact(d)
+
+
+def test_out_of_range_instruction_ids_and_step_indices_are_refused_not_clamped(policy):
+    ex = policy.example_inputs(1)
+    assert policy.instruction_vocab_size is not None
+    for bad in (-1, policy.instruction_vocab_size):
+        ids = ex["instruction_ids"].copy()
+        ids[0, 2] = bad
+        with pytest.raises(SchemaError, match=rf"instruction_ids holds .*outside the model's vocabulary "
+                                              rf"\[0, {policy.instruction_vocab_size}\)"):
+            policy.chunk(ex["obs"], ids, ex["rng"])
+    out = policy.chunk(ex["obs"], ex["instruction_ids"], ex["rng"])
+    for bad in (-1, policy.action_horizon):
+        with pytest.raises(SchemaError, match=rf"'step_idx' holds {bad}..{bad}, outside \[0, {policy.action_horizon}\)"):
+            policy.control(out["actions"], out["future_latents"], ex["obs"]["tactile"], np.array([bad], np.int32))
+    last = policy.control(out["actions"], out["future_latents"], ex["obs"]["tactile"],
+                          np.array([policy.action_horizon - 1], np.int32))
+    assert np.isfinite(last).all()
 
 
 def test_params_that_do_not_fit_the_function_are_refused(copy_of):

@@ -16,7 +16,7 @@ import os
 import platform as _platform
 import shutil
 import sys
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -31,6 +31,7 @@ FORMAT = "unitac_jax.runtime-artifact"
 FORMAT_VERSION = 1
 DEFAULT_PLATFORMS = ("cpu", "cuda")
 PARAM_ALIGN = 64  # bytes; lets np.frombuffer views be aligned for any dtype
+TOKENIZER_TYPE = "unitac_jax.SimTokenizer"  # the one tokenizer format the runtime reads (runtime/tokenizer.py)
 
 
 class ExportError(RuntimeError):
@@ -182,7 +183,8 @@ _CUDNN_ATTENTION_TARGETS = ("__cudnn$fmhaSoftmax", "__cudnn$fmhaScaleBiasSoftmax
 
 def export_policy(pf: PolicyFunctions, out_dir: str, platforms: Sequence[str] = DEFAULT_PLATFORMS,
                   symbolic_batch: bool = True, overwrite: bool = False, check_atol: float = 1e-5,
-                  check_rtol: float = 1e-5, packed_params: Sequence[str] = ()) -> dict:
+                  check_rtol: float = 1e-5, packed_params: Sequence[str] = (), tokenizer: Mapping | None = None,
+                  instructions: Mapping[str, str] | None = None, instruction_vocab_size: int | None = None) -> dict:
     """Write the artefact for ``pf`` to ``out_dir`` and return its manifest.
 
     ``packed_params`` names functions ("controller", "chunk") whose parameters are stored and passed as one
@@ -193,6 +195,12 @@ def export_policy(pf: PolicyFunctions, out_dir: str, platforms: Sequence[str] = 
     and compared with the in-process functions; a mismatch above ``check_atol + check_rtol * max|output|`` fails
     the export.
     Those inputs and the in-process outputs are stored as ``reference_io.npz`` so a deployment can re-check.
+
+    ``tokenizer`` (the run's SimTokenizer as its JSON dict, `SimTokenizer.to_json`) is written as tokenizer.json,
+    with ``instructions`` ({task: instruction text}) in the manifest, so the robot side turns an instruction into
+    the chunk function's ids with the training encoding (`unitac_jax.runtime.tokenizer`).
+    ``instruction_vocab_size`` (ids the model's text embedding covers) goes into schema.json; the runtime then
+    refuses instruction ids outside it rather than letting the model clamp them.
     """
     platforms = tuple(platforms)
     if not platforms:
@@ -208,6 +216,13 @@ def export_policy(pf: PolicyFunctions, out_dir: str, platforms: Sequence[str] = 
         # jax.export refuses custom calls without a compatibility guarantee; cuDNN's fused attention is one. The
         # manifest's jax version window is what keeps such an artefact to the jax that wrote it.
         disabled_checks = tuple(jax_export.DisabledSafetyCheck.custom_call(t) for t in _CUDNN_ATTENTION_TARGETS)
+    if tokenizer is not None and (not isinstance(tokenizer, Mapping) or tokenizer.get("type") != TOKENIZER_TYPE
+                                  or not isinstance(tokenizer.get("tokens"), list)):
+        raise ExportError(f"tokenizer must be a {TOKENIZER_TYPE} JSON dict (SimTokenizer.to_json), got "
+                          f"{type(tokenizer).__name__} of type {tokenizer.get('type') if isinstance(tokenizer, Mapping) else None!r}")
+    if tokenizer is not None and instruction_vocab_size is not None and len(tokenizer["tokens"]) > instruction_vocab_size:
+        raise ExportError(f"the tokenizer has {len(tokenizer['tokens'])} tokens, more than the model's text vocabulary "
+                          f"({instruction_vocab_size}): its ids would not all reach the model")
     if os.path.exists(out_dir) and os.listdir(out_dir):
         if not overwrite:
             raise ExportError(f"{out_dir} exists and is not empty; pass overwrite=True (--overwrite) or another --out")
@@ -283,12 +298,21 @@ def export_policy(pf: PolicyFunctions, out_dir: str, platforms: Sequence[str] = 
         reference.update(_reference_entries(name, ex_args[name], expected))
 
     np.savez(os.path.join(out_dir, "reference_io.npz"), **reference)
+    tokenizer_info = None
+    if tokenizer is not None:
+        with open(os.path.join(out_dir, "tokenizer.json"), "w", encoding="utf-8") as f:
+            json.dump(dict(tokenizer), f, ensure_ascii=False, indent=0)
+        files.append("tokenizer.json")
+        # The encoding training uses for instructions (training.batches.encode_texts): <bos> text <eos>, right-padded
+        # with <pad> to instruction_len.
+        tokenizer_info = {"file": "tokenizer.json", "type": TOKENIZER_TYPE, "add_bos": True, "add_eos": True,
+                          "padding": "right", "instructions": dict(instructions or {})}
     files.append("reference_io.npz")
     with open(os.path.join(out_dir, "norm_stats.json"), "w") as f:
         json.dump(pf.norm_stats, f, indent=1, sort_keys=True)
     files.append("norm_stats.json")
     with open(os.path.join(out_dir, "schema.json"), "w") as f:
-        json.dump(schema_dict(pf), f, indent=1, sort_keys=True)
+        json.dump(schema_dict(pf, instruction_vocab_size), f, indent=1, sort_keys=True)
     files.append("schema.json")
 
     manifest = {
@@ -312,12 +336,25 @@ def export_policy(pf: PolicyFunctions, out_dir: str, platforms: Sequence[str] = 
         "rates": {"chunk_hz": schema.CHUNK_HZ, "control_hz": schema.CONTROL_HZ,
                   "steps_per_chunk": schema.STEPS_PER_CHUNK},
         "functions": functions,
+        "tokenizer": tokenizer_info,
         "files": {fn: {"sha256": sha256_file(os.path.join(out_dir, fn)),
                        "bytes": os.path.getsize(os.path.join(out_dir, fn))} for fn in sorted(files)},
     }
     with open(os.path.join(out_dir, "manifest.json"), "w") as f:
         json.dump(manifest, f, indent=1)
+    write_manifest_hash(out_dir)
     return manifest
+
+
+MANIFEST_HASH_FILE = "manifest.sha256"
+
+
+def write_manifest_hash(out_dir: str) -> None:
+    """manifest.sha256 beside manifest.json, in `sha256sum` format (so `sha256sum -c manifest.sha256` checks it):
+    the manifest holds every other file's hash, and this one covers the manifest itself."""
+    digest = sha256_file(os.path.join(out_dir, "manifest.json"))
+    with open(os.path.join(out_dir, MANIFEST_HASH_FILE), "w") as f:
+        f.write(f"{digest}  manifest.json\n")
 
 
 _ARG_NAMES = {"chunk": ("obs", "instruction_ids", "rng"),
@@ -339,7 +376,7 @@ def _reference_entries(name: str, args: tuple, out: Any) -> dict[str, np.ndarray
     return entries
 
 
-def schema_dict(pf: PolicyFunctions) -> dict:
+def schema_dict(pf: PolicyFunctions, instruction_vocab_size: int | None = None) -> dict:
     return {
         "obs": {k: {"shape": list(s), "dtype": np.dtype(d).name} for k, (s, d) in pf.obs_spec.shapes().items()},
         "image_hw": list(pf.obs_spec.image_hw),
@@ -353,6 +390,7 @@ def schema_dict(pf: PolicyFunctions) -> dict:
         "tactile_horizon": pf.tactile_horizon,
         "latent_dim": pf.latent_dim,
         "instruction_len": pf.instruction_len,
+        "instruction_vocab_size": None if instruction_vocab_size is None else int(instruction_vocab_size),
         "units": {"action": "joint-position targets: 7 arm joints (rad) + gripper opening (m), raw (unnormalised)",
                   "images": "uint8 RGB", "tactile": "raw gel fields (normal, shear_x, shear_y)",
                   "proprio": "[q_arm(7), q_gripper(1), qd_arm(7), qd_gripper(1)], raw"},
@@ -381,7 +419,9 @@ def export_from_checkpoint(checkpoint_dir: str, out_dir: str, step: int | None =
                                kv_cache_align=kv_cache_align, flow_unroll=flow_unroll)
     if not isinstance(pf, PolicyFunctions):
         raise TypeError(f"make_policy_functions returned {type(pf).__name__}, expected PolicyFunctions")
-    return export_policy(pf, out_dir, platforms=platforms, overwrite=overwrite, packed_params=packed_params)
+    return export_policy(pf, out_dir, platforms=platforms, overwrite=overwrite, packed_params=packed_params,
+                         tokenizer=config.get("tokenizer"), instructions=config.get("instructions"),
+                         instruction_vocab_size=config.get("model", {}).get("backbone", {}).get("text_vocab_size"))
 
 
 def restore_for_export(checkpoint_dir: str, step: int | None = None) -> tuple[dict, Any, dict]:

@@ -20,7 +20,7 @@ from unitac_jax.export.policy_fns import LATENT_DIM, PolicyFunctions, example_in
 from unitac_jax.schema import ACTION_DIM, PROPRIO_DIM, ObsSpec
 
 SELFTEST_MODEL_NAME = "export-selftest"
-_VOCAB = 128
+VOCAB_SIZE = 128
 _EULER_STEPS = 3
 
 
@@ -47,7 +47,7 @@ class _ChunkNet(nn.Module):
         tac = obs["tactile"]
         tac_feat = _ConvEncoder(self.width, name="tactile_enc")(tac.reshape(-1, *tac.shape[2:])).reshape(b, -1)
         proprio = (obs["proprio"] - norm["proprio_mean"]) / norm["proprio_std"]
-        text = nn.Embed(_VOCAB, self.width, name="embed")(instruction_ids % _VOCAB).mean(axis=1)
+        text = nn.Embed(VOCAB_SIZE, self.width, name="embed")(instruction_ids % VOCAB_SIZE).mean(axis=1)
         ctx = nn.gelu(nn.Dense(self.width, name="fuse")(jnp.concatenate([img, tac_feat, proprio, text], -1)))
         latents = nn.Dense(self.tactile_horizon * LATENT_DIM, name="latent_head")(ctx)
         latents = latents.reshape(b, self.tactile_horizon, LATENT_DIM)

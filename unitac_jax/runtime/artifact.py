@@ -4,7 +4,9 @@ Imports jax, numpy, the stdlib and ``unitac_jax.schema`` only (no Flax/Optax/Orb
 runs on the robot computer. The loader refuses an artefact unless every check passes, in this order, and the
 `ArtifactError` it raises names the failed check (``err.check``):
 
-  manifest     manifest.json exists, parses, is this format and a known format_version
+  manifest     manifest.json exists
+  sha256       manifest.json's hash matches manifest.sha256 (an edited manifest is caught here)
+  manifest     manifest.json parses, is this format and a known format_version
   files        every file the manifest lists, and every file the functions need, is present
   sha256       every file's hash matches the manifest (a flipped byte anywhere is caught here)
   jax version  this jax lies in the supported window and can run the artefact's calling convention
@@ -12,8 +14,18 @@ runs on the robot computer. The loader refuses an artefact unless every check pa
   schema       schema.json agrees with the exported signatures and, if given, with the expected ObsSpec
   params       the parameter files hold exactly the arrays (shapes, dtypes) the functions take
   deserialize  jax.export can read each function
+  signature    the inputs and outputs the manifest declares for each exported variant are the program's own
+               (its in_avals/out_avals: shapes and dtypes, field by field)
+  schema       schema.json's sizes (instruction_len, action_horizon, tactile_horizon, latent_dim, the tactile
+               frame) are those of the programs' inputs and outputs, which the call checks below rely on
+  tokenizer    tokenizer.json, where the artefact carries one, is a tokenizer this runtime reads
 
-Calls check their inputs against the schema and raise `unitac_jax.schema.SchemaError` naming the field.
+The hashes catch corruption and accidental edits; they are no signature: whoever can write the artefact can
+rewrite a hash too, so keep artefacts where only the deployment can write them.
+
+Calls check their inputs against the schema and raise `unitac_jax.schema.SchemaError` naming the field; that
+includes the value ranges the model would otherwise clamp silently (instruction ids within the vocabulary,
+``step_idx`` within the chunk).
 """
 
 from __future__ import annotations
@@ -29,6 +41,7 @@ import numpy as np
 from jax import export as jax_export
 
 from unitac_jax import schema
+from unitac_jax.runtime.tokenizer import InstructionTokenizer, TokenizerError
 from unitac_jax.schema import ObsSpec, SchemaError
 
 FORMAT = "unitac_jax.runtime-artifact"
@@ -40,6 +53,9 @@ SUPPORTED_FORMAT_VERSIONS = (1,)
 # (refused with strict=True).
 JAX_WINDOW = ((0, 10), (0, 12))  # [min, max)
 REQUIRED_FUNCTIONS = ("chunk", "controller")
+MANIFEST_HASH_FILE = "manifest.sha256"  # "<sha256 hex>  manifest.json", the format `sha256sum -c` reads
+ARG_NAMES = {"chunk": ("obs", "instruction_ids", "rng"),
+             "controller": ("base_chunk", "future_latents", "tactile", "step_idx")}
 
 
 class ArtifactError(RuntimeError):
@@ -176,8 +192,10 @@ class Policy:
     """
 
     def __init__(self, directory: str, manifest: dict, schema_info: dict, norm_stats: dict,
-                 functions: dict[str, dict[str, ExportedFunction]], warnings: list[str]):
+                 functions: dict[str, dict[str, ExportedFunction]], warnings: list[str],
+                 tokenizer: InstructionTokenizer | None = None):
         self.directory = directory
+        self.tokenizer = tokenizer
         self.manifest = manifest
         self.schema = schema_info
         self.norm_stats = norm_stats
@@ -189,6 +207,9 @@ class Policy:
         self.tactile_horizon = int(schema_info["tactile_horizon"])
         self.latent_dim = int(schema_info["latent_dim"])
         self.instruction_len = int(schema_info["instruction_len"])
+        # ids the model's embedding covers; None for artefacts that do not record it (then only ids >= 0 are checked)
+        vocab = schema_info.get("instruction_vocab_size")
+        self.instruction_vocab_size = None if vocab is None else int(vocab)
         self.chunk_hz = manifest["rates"]["chunk_hz"]
         self.control_hz = manifest["rates"]["control_hz"]
         self.model_name = manifest.get("model_name", "unknown")
@@ -222,6 +243,17 @@ class Policy:
         raise SchemaError(f"{name}: batch {batch} needs the symbolic-batch export, which this artefact lacks "
                           f"({reason}); call with batch 1")
 
+    def instruction_ids(self, text: str, strict: bool = False) -> np.ndarray:
+        """i32[instruction_len] for an instruction string, encoded as training encoded it (the artefact's
+        tokenizer); `strict` refuses words outside the vocabulary instead of sending <unk>."""
+        if self.tokenizer is None:
+            raise SchemaError("this artefact carries no tokenizer (exported without one); re-export it from a "
+                              "checkpoint whose config holds the run's tokenizer, or encode the ids yourself")
+        try:
+            return self.tokenizer.encode(text, strict=strict)
+        except TokenizerError as e:
+            raise SchemaError(f"instruction: {e}") from None
+
     def _batch(self, arr: Any, field: str, where: str) -> int:
         shape = np.shape(arr)
         if len(shape) == 0:
@@ -236,6 +268,10 @@ class Policy:
         if ids.shape != (b, self.instruction_len) or not np.issubdtype(ids.dtype, np.integer):
             raise SchemaError(f"chunk: instruction_ids has shape {ids.shape} dtype {ids.dtype}, expected "
                               f"({b}, {self.instruction_len}) int32 (pad or truncate to instruction_len)")
+        hi = self.instruction_vocab_size
+        if ids.size and (ids.min() < 0 or (hi is not None and ids.max() >= hi)):
+            raise SchemaError(f"chunk: instruction_ids holds {int(ids.min())}..{int(ids.max())}, outside the model's "
+                              f"vocabulary [0, {hi if hi is not None else 'inf'}); the model would clamp them silently")
         rng = np.asarray(rng)
         if rng.shape != (2,) or rng.dtype != np.uint32:
             raise SchemaError(f"chunk: rng has shape {rng.shape} dtype {rng.dtype}, expected (2,) uint32 key data")
@@ -267,6 +303,13 @@ class Policy:
         for k, (shape, _) in expected.items():
             if tuple(given[k].shape) != shape:
                 raise SchemaError(f"control: field {k!r} has shape {tuple(given[k].shape)}, expected {shape}")
+        step = given["step_idx"]
+        # numpy indices are checked here; jax arrays are `stage_for_control`'s, in range by construction, and
+        # reading them back would cost the 30 Hz step a device-to-host copy
+        if isinstance(step, np.ndarray) and step.size and (step.min() < 0 or step.max() >= self.action_horizon):
+            raise SchemaError(f"control: field 'step_idx' holds {int(step.min())}..{int(step.max())}, outside "
+                              f"[0, {self.action_horizon}) (the chunk's action_horizon); the controller would clamp it "
+                              f"silently")
         return np.asarray(fn(*given.values()))
 
     def stage_for_control(self, base_chunk: Any, future_latents: Any) -> "StagedChunk":
@@ -371,7 +414,7 @@ def load_artifact(directory: str, expected_obs_spec: ObsSpec | None = None, plat
     directory = os.path.abspath(directory)
     if not os.path.isdir(directory):
         raise ArtifactError("manifest", f"{directory} is not a directory")
-    manifest = _read_json(os.path.join(directory, "manifest.json"), "manifest")
+    manifest = _read_hashed_manifest(directory)
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         raise ArtifactError("manifest", f"manifest.json is not a {FORMAT} manifest (format={manifest.get('format') if isinstance(manifest, dict) else None!r})")
     if manifest.get("format_version") not in SUPPORTED_FORMAT_VERSIONS:
@@ -389,6 +432,11 @@ def load_artifact(directory: str, expected_obs_spec: ObsSpec | None = None, plat
         raise ArtifactError("manifest", f"manifest lists file names that are not plain names in the artefact: {odd}")
     # files: what the manifest lists and what the functions need must all be present.
     needed = {"schema.json", "norm_stats.json"}
+    tok_info = manifest.get("tokenizer")
+    if tok_info is not None:
+        if not isinstance(tok_info, dict) or not isinstance(tok_info.get("file"), str):
+            raise ArtifactError("manifest", f"manifest.json's 'tokenizer' section is malformed ({tok_info!r})")
+        needed.add(tok_info["file"])
     for name in REQUIRED_FUNCTIONS:
         fn = manifest["functions"][name]
         needed |= {fn["params"] + ".bin", fn["params"] + ".json"}
@@ -468,9 +516,103 @@ def load_artifact(directory: str, expected_obs_spec: ObsSpec | None = None, plat
                 raise ArtifactError("deserialize", f"{vinfo['file']} cannot be deserialised by jax "
                                     f"{jax.__version__}: {type(e).__name__}: {e}") from None
             _check_params_match(exported, params, name, vinfo["file"])
+            _check_signature(exported, vinfo, name, variant, schema_info)
             functions[name][variant] = ExportedFunction(exported, params, devices[name],
                                                         host_output=_has_pinned_host(devices[name]))
-    return Policy(directory, manifest, schema_info, norm_stats, functions, warnings)
+    tokenizer = None
+    if tok_info is not None:
+        try:
+            tokenizer = InstructionTokenizer.from_file(
+                os.path.join(directory, tok_info["file"]), int(schema_info["instruction_len"]),
+                add_bos=tok_info.get("add_bos", True), add_eos=tok_info.get("add_eos", True),
+                instructions=tok_info.get("instructions"))
+        except (TokenizerError, ValueError, UnicodeDecodeError) as e:
+            raise ArtifactError("tokenizer", f"{tok_info['file']}: {e}") from None
+    return Policy(directory, manifest, schema_info, norm_stats, functions, warnings, tokenizer)
+
+
+def _read_hashed_manifest(directory: str) -> Any:
+    """manifest.json, parsed from the very bytes whose hash matched manifest.sha256."""
+    path = os.path.join(directory, "manifest.json")
+    try:
+        with open(path, "rb") as f:
+            raw = f.read()
+    except FileNotFoundError:
+        raise ArtifactError("manifest", f"manifest.json is missing from {directory}") from None
+    try:
+        with open(os.path.join(directory, MANIFEST_HASH_FILE), encoding="ascii") as f:
+            line = f.read().split()
+    except FileNotFoundError:
+        raise ArtifactError("files", f"{MANIFEST_HASH_FILE} is missing from {directory}: the artefact is incomplete "
+                            f"or older than hashed manifests; copy it again or re-export") from None
+    except UnicodeDecodeError:
+        line = []
+    if len(line) != 2 or line[1] != "manifest.json" or len(line[0]) != 64:
+        raise ArtifactError("sha256", f"{MANIFEST_HASH_FILE} is not one '<sha256>  manifest.json' line; re-export")
+    got = hashlib.sha256(raw).hexdigest()
+    if got != line[0].lower():
+        raise ArtifactError("sha256", f"manifest.json has sha256 {got[:16]}…, {MANIFEST_HASH_FILE} says "
+                            f"{line[0][:16]}…; the manifest is corrupt or was edited: copy the artefact again or "
+                            f"re-export")
+    try:
+        return json.loads(raw)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ArtifactError("manifest", f"manifest.json is not valid JSON ({e})") from None
+
+
+def _dims(shape) -> list:
+    return [d if isinstance(d, int) else str(d) for d in shape]  # a symbolic dim by its name, e.g. "b"
+
+
+def _describe(tree: Any) -> dict[str, tuple[list, str]]:
+    """{field path: (shape, dtype name)}, field paths as the exporter writes them ("obs/images", "actions")."""
+    return {jax.tree_util.keystr(path, simple=True, separator="/"): (_dims(leaf.shape), jnp.dtype(leaf.dtype).name)
+            for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+
+def _program_signature(exported: jax_export.Exported, name: str) -> dict[str, dict[str, tuple[list, str]]]:
+    args = jax.tree_util.tree_unflatten(exported.in_tree, exported.in_avals)[0][1:]  # ((params, *args), kwargs)
+    outs = jax.tree_util.tree_unflatten(exported.out_tree, exported.out_avals)
+    return {"inputs": _describe(dict(zip(ARG_NAMES[name], args))),
+            "outputs": _describe(outs) if isinstance(outs, dict) else _describe({"action": outs})}
+
+
+def _schema_signature(schema_info: dict, name: str, batch: Any) -> dict[str, dict[str, tuple[list, str]]]:
+    """What schema.json (the sizes the calls check against) says the program's inputs and outputs are."""
+    h, k, d = schema_info["action_horizon"], schema_info["tactile_horizon"], schema_info["latent_dim"]
+    if name == "chunk":
+        inputs = {f"obs/{f}": ([batch, *v["shape"]], v["dtype"]) for f, v in schema_info["obs"].items()}
+        inputs.update({"instruction_ids": ([batch, schema_info["instruction_len"]], "int32"), "rng": ([2], "uint32")})
+        outputs = {"actions": ([batch, h, schema.ACTION_DIM], "float32"), "future_latents": ([batch, k, d], "float32")}
+    else:
+        inputs = {"base_chunk": ([batch, h, schema.ACTION_DIM], "float32"), "future_latents": ([batch, k, d], "float32"),
+                  "tactile": ([batch, *schema_info["obs"]["tactile"]["shape"]], "float32"), "step_idx": ([batch], "int32")}
+        outputs = {"action": ([batch, schema.ACTION_DIM], "float32")}
+    return {"inputs": inputs, "outputs": outputs}
+
+
+def _check_signature(exported: jax_export.Exported, vinfo: dict, name: str, variant: str, schema_info: dict) -> None:
+    """The manifest's declared fields, and schema.json's sizes, against the deserialised program's avals."""
+    program = _program_signature(exported, name)
+    for side in ("inputs", "outputs"):
+        declared = {e.get("name"): (list(e.get("shape", [])), e.get("dtype")) for e in vinfo.get(side, [])}
+        for field in sorted(set(declared) | set(program[side])):
+            if declared.get(field) != program[side].get(field):
+                raise ArtifactError("signature", f"manifest functions.{name}.variants.{variant}.{side} field "
+                                    f"{field!r} is {_fmt(declared.get(field))}, the exported program {vinfo['file']} "
+                                    f"has {_fmt(program[side].get(field))}; the manifest does not describe its "
+                                    f"program: re-export")
+    batch = program["inputs"]["step_idx" if name == "controller" else "instruction_ids"][0][0]
+    expected = _schema_signature(schema_info, name, batch)
+    for side in ("inputs", "outputs"):
+        for field, want in expected[side].items():
+            if program[side].get(field) != want:
+                raise ArtifactError("schema", f"schema.json implies {name} {side[:-1]} {field!r} is {_fmt(want)}, the "
+                                    f"exported program {vinfo['file']} has {_fmt(program[side].get(field))}: re-export")
+
+
+def _fmt(sig: tuple[list, str] | None) -> str:
+    return "absent" if sig is None else f"shape {sig[0]} {sig[1]}"
 
 
 def _check_params_match(exported: jax_export.Exported, params: dict[str, np.ndarray], name: str, fname: str) -> None:

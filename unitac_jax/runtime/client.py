@@ -28,9 +28,12 @@ class PolicyServerError(RuntimeError):
 
 
 class PolicyClient:
-    """Synchronous client: ``tcp://host:port`` or ``ws://host:port``. One request in flight at a time."""
+    """Synchronous client: ``tcp://host:port`` or ``ws://host:port``. One request in flight at a time.
 
-    def __init__(self, address: str, timeout_s: float = 10.0):
+    ``token``: the server's shared token, sent with every request (servers started with one refuse requests
+    without it)."""
+
+    def __init__(self, address: str, timeout_s: float = 10.0, token: str | None = None):
         url = urlparse(address)
         if url.scheme not in ("tcp", "ws") or not url.hostname or not url.port:
             raise ValueError(f"address must look like tcp://127.0.0.1:8765 or ws://127.0.0.1:8765, got {address!r}")
@@ -38,6 +41,7 @@ class PolicyClient:
         self.scheme = url.scheme
         self._ids = itertools.count()
         self.last_timing: dict[str, float] = {}
+        self._token = token
         if self.scheme == "tcp":
             self._sock = socket.create_connection((url.hostname, url.port), timeout=timeout_s)
             self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
@@ -66,16 +70,20 @@ class PolicyClient:
     def call(self, method: str, **args: Any) -> Any:
         request_id = next(self._ids)
         t0 = time.perf_counter()
-        response = self.send_raw(wire.pack({"id": request_id, "method": method, "args": args}))
+        request = {"id": request_id, "method": method, "args": args}
+        if self._token is not None:
+            request["token"] = self._token
+        response = self.send_raw(wire.pack(request))
         rtt_ms = (time.perf_counter() - t0) * 1e3
         timing = dict(response.get("timing", {}))
         timing["round_trip_ms"] = rtt_ms
         self.last_timing = timing
-        if response.get("id") != request_id:
-            raise PolicyServerError("ProtocolError", f"response id {response.get('id')!r} != request id {request_id}")
-        if not response.get("ok"):
+        # An error without an id is the connection's, not a request's (ServerBusy, IdleTimeout, a bad frame).
+        if not response.get("ok") and response.get("id") in (request_id, None):
             err = response.get("error", {})
             raise PolicyServerError(err.get("type", "?"), err.get("message", ""), timing)
+        if response.get("id") != request_id:
+            raise PolicyServerError("ProtocolError", f"response id {response.get('id')!r} != request id {request_id}")
         return wire.unpack(response["result"])
 
     def health(self) -> dict:
@@ -111,9 +119,9 @@ class RemotePolicy:
     delays, the 30 Hz controller requests.
     """
 
-    def __init__(self, address: str, timeout_s: float = 10.0):
-        self._chunk_client = PolicyClient(address, timeout_s)
-        self._control_client = PolicyClient(address, timeout_s)
+    def __init__(self, address: str, timeout_s: float = 10.0, token: str | None = None):
+        self._chunk_client = PolicyClient(address, timeout_s, token)
+        self._control_client = PolicyClient(address, timeout_s, token)
         meta = self._chunk_client.metadata()
         s = meta["schema"]
         self.obs_spec = ObsSpec(image_hw=tuple(s["image_hw"]), tactile_hw=tuple(s["tactile_hw"]))

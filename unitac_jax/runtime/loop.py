@@ -12,7 +12,9 @@ H >= control_hz/chunk_hz + (inference latency in ticks) + 1; with H = 15 at 2 Hz
 default) every cycle holds for a tick or more, and the report says so (``starved_ticks``, ``notes``).
 The deadline monitor counts ticks whose work ended after the next tick's
 scheduled start (overruns), measures start jitter, and drops whole periods that were missed instead of
-bursting catch-up commands at the arm. A non-finite action is never sent: the last finite command is
+bursting catch-up commands at the arm. With ``realtime=False`` (offline, e.g. a simulator stepped as fast as
+it goes) the swap does not depend on thread timing: a chunk requested at tick k becomes active at tick k + 1,
+the loop waiting for it there if need be, so identical runs send identical targets. A non-finite action is never sent: the last finite command is
 repeated and the tick counted (``held_nonfinite_actions``).
 """
 
@@ -63,7 +65,7 @@ class LoopConfig:
     duration_s: float = 10.0
     control_hz: int = schema.CONTROL_HZ
     chunk_hz: int = schema.CHUNK_HZ
-    realtime: bool = True  # False: no sleeping between ticks (offline / faster-than-real-time sim)
+    realtime: bool = True  # False: no sleeping between ticks, chunk swaps at fixed ticks (offline, deterministic)
     seed: int = 0  # chunk rng keys are drawn from this seed, so a session is reproducible
 
     def __post_init__(self):
@@ -257,7 +259,9 @@ def run_control_loop(policy: Any, robot: Robot, instruction_ids: np.ndarray, con
             schema.check_obs(obs, spec or robot.obs_spec, where="robot observation")
             obs_b = _batched(obs)
 
-            if pending is not None and pending[0].done():
+            # Offline, the swap waits for the chunk (tick k + 1 for a chunk requested at tick k): wall-clock thread
+            # timing must not decide which chunk a tick uses, or two identical runs would send different targets.
+            if pending is not None and (pending[0].done() or not config.realtime):
                 out, staged, latency = pending[0].result()  # re-raises an inference error here, in the loop thread
                 chunk_latencies.append(latency)
                 active_actions, active_latents, active_origin = out["actions"], out["future_latents"], pending[1]

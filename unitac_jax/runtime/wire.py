@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import socket
 import struct
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -93,14 +93,21 @@ def _recv_exact(sock: socket.socket, n: int) -> bytes | None:
     return b"".join(chunks)
 
 
-def recv_frame(sock: socket.socket) -> bytes | None:
-    """One length-prefixed frame, or None when the peer closed the connection cleanly between frames."""
+def recv_frame(sock: socket.socket, max_bytes: int = MAX_FRAME_BYTES,
+               on_length: Callable[[int], None] | None = None) -> bytes | None:
+    """One length-prefixed frame, or None when the peer closed the connection cleanly between frames.
+
+    A header announcing more than ``max_bytes`` raises WireError before any of the payload is read;
+    ``on_length(n)``, called between the header and the payload, may raise to refuse the frame likewise (the
+    server's bound on bytes in flight)."""
     header = _recv_exact(sock, _LEN.size)
     if header is None:
         return None
     (n,) = _LEN.unpack(header)
-    if n > MAX_FRAME_BYTES:
-        raise WireError(f"frame header announces {n} bytes, over the {MAX_FRAME_BYTES}-byte limit")
+    if n > max_bytes:
+        raise WireError(f"frame header announces {n} bytes, over the {max_bytes}-byte limit")
+    if on_length is not None:
+        on_length(n)
     payload = _recv_exact(sock, n)
     if payload is None:
         raise WireError(f"connection closed mid-frame ({n} bytes announced)")
