@@ -105,3 +105,16 @@ def test_fused_qkv_block_computes_the_unfused_block(rows):
                                cross.apply(cp, x, kv=ctx), atol=1e-5)
     with pytest.raises(ValueError, match="query_rows selects rows of a self-attention"):
         cross.apply(cp, x, kv=ctx, query_rows=1)
+
+
+def test_attention_exports_with_a_symbolic_batch_and_gives_the_concrete_batchs_values():
+    # Block sizes are static: a symbolic batch used to meet the byte cap's batch x heads product and fail
+    # the export (InconclusiveDimensionOperation), so UniTacVLA artefacts had no symbolic-batch variant.
+    from jax import export as jax_export
+
+    q, k, v, mask = _qkv()
+    b = jax_export.symbolic_shape("b")[0]
+    specs = [jax.ShapeDtypeStruct((b, *x.shape[1:]), x.dtype) for x in (q, k, v, mask)]
+    exported = jax_export.export(jax.jit(layers.dot_product_attention))(*specs)
+    np.testing.assert_allclose(exported.call(q, k, v, mask), layers.dot_product_attention(q, k, v, mask),
+                               rtol=1e-6, atol=1e-6)

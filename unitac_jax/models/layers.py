@@ -131,7 +131,10 @@ def dot_product_attention(
     Long attention runs `q_block` query rows at a time (default: `query_block_size`), each block recomputed
     in the backward pass, so memory grows with q_block * Tk instead of Tq * Tk."""
     b, tq, h, d = q.shape
-    q_block = query_block_size(tq, k.shape[1], batch_heads=b * h) if q_block is None else min(q_block, tq)
+    # Block sizes are static shapes, so a symbolic batch (a batch-polymorphic export) cannot enter them: the
+    # byte cap then counts one sample's heads.
+    batch_heads = b * h if isinstance(b, int) else h
+    q_block = query_block_size(tq, k.shape[1], batch_heads=batch_heads) if q_block is None else min(q_block, tq)
     if q_block >= tq:
         return _attend(q, k, v, mask)
     pad = -tq % q_block
