@@ -18,3 +18,40 @@ def rewrite_manifest(d, edit, rehash=True):
     if rehash:
         write_manifest_hash(d)
 
+
+
+def _norm(name):
+    return name.lower().replace("_", "-").replace(".", "-")
+
+
+def runtime_requirements():
+    """The `runtime` extra's requirement strings, from pyproject.toml."""
+    import tomllib
+
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    with open(os.path.join(root, "pyproject.toml"), "rb") as f:
+        return tomllib.load(f)["project"]["optional-dependencies"]["runtime"]
+
+
+def runtime_distributions():
+    """Normalised names of the distributions `pip install <the runtime extra's list>` brings in: that list and,
+    recursively, the installed distributions' own unconditional requirements."""
+    import importlib.metadata as md
+
+    from packaging.requirements import Requirement
+
+    todo = [Requirement(r).name for r in runtime_requirements()]
+    seen = set()
+    while todo:
+        name = _norm(todo.pop())
+        if name in seen:
+            continue
+        seen.add(name)
+        try:
+            reqs = md.requires(name) or []
+        except md.PackageNotFoundError:
+            continue
+        for r in map(Requirement, reqs):
+            if r.marker is None or r.marker.evaluate({"extra": ""}):
+                todo.append(r.name)
+    return seen

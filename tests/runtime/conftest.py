@@ -53,7 +53,10 @@ def fresh_process_run(selftest_pf, artifact_dir, tmp_path_factory):
         for k in ("instruction_ids", "rng", "base_chunk", "future_latents", "tactile", "step_idx"):
             inputs[f"b{b}.{k}"] = ex[k]
     np.savez(d / "in.npz", **inputs)
-    env = dict(os.environ, PYTHONPATH=REPO + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    from . import runtime_distributions
+
+    env = dict(os.environ, PYTHONPATH=REPO + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               UNITAC_RUNTIME_ONLY_DISTS=",".join(sorted(runtime_distributions())))
     proc = subprocess.run([sys.executable, os.path.join(REPO, "tests", "runtime", "fresh_process_check.py"),
                            artifact_dir, str(d / "in.npz"), str(d / "out.npz"), str(d / "report.json")],
                           capture_output=True, text=True, env=env, timeout=300)

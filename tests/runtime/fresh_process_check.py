@@ -2,12 +2,19 @@
 
 Usage: python fresh_process_check.py ARTIFACT_DIR INPUTS.npz OUTPUTS.npz REPORT.json
 A meta-path finder refuses the training-side packages before anything else is imported, so any import of
-them anywhere in the runtime's graph fails loudly here.
+them anywhere in the runtime's graph fails loudly here. With UNITAC_RUNTIME_ONLY_DISTS (comma-separated
+distribution names) it refuses every other installed distribution too, as if only those were installed: the
+robot-side install of the `runtime` extra's list.
 """
 
 import importlib.abc
+import importlib.metadata
 import json
+import os
 import sys
+
+_ONLY = {d for d in os.environ.get("UNITAC_RUNTIME_ONLY_DISTS", "").split(",") if d}
+_DISTS = importlib.metadata.packages_distributions() if _ONLY else {}
 
 BLOCKED = ("flax", "optax", "orbax", "mujoco", "mcap", "tensorflow", "torch")
 BLOCKED_PROJECT = ("unitac_jax.export", "unitac_jax.models", "unitac_jax.training", "unitac_jax.sim", "unitac_jax.data")
@@ -15,8 +22,12 @@ BLOCKED_PROJECT = ("unitac_jax.export", "unitac_jax.models", "unitac_jax.trainin
 
 class _Blocker(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path=None, target=None):
-        if name.split(".")[0] in BLOCKED or any(name == p or name.startswith(p + ".") for p in BLOCKED_PROJECT):
+        top = name.split(".")[0]
+        if top in BLOCKED or any(name == p or name.startswith(p + ".") for p in BLOCKED_PROJECT):
             raise ImportError(f"import of {name!r} blocked: the runtime must run without it")
+        dists = {d.lower().replace("_", "-").replace(".", "-") for d in _DISTS.get(top, ())}
+        if _ONLY and top != "unitac_jax" and dists and not dists & _ONLY:
+            raise ImportError(f"import of {name!r} blocked: {sorted(dists)} is not in the runtime extra's install")
         return None
 
 
@@ -58,8 +69,10 @@ def main(artifact, inputs_path, outputs_path, report_path):
     np.savez(outputs_path, **out)
     offending = sorted(m for m in sys.modules if m.split(".")[0] in BLOCKED
                        or any(m == q or m.startswith(q + ".") for q in BLOCKED_PROJECT))
+    third_party = sorted({m.split(".")[0] for m in sys.modules} - set(sys.stdlib_module_names) - {"unitac_jax", "__main__"})
     with open(report_path, "w") as f:
         json.dump({"blocker_works": blocker_works, "offending_modules": offending, "reference_diff": ref_diff,
+                   "third_party_modules": third_party,
                    "health": health["status"], "warnings": policy.warnings}, f)
 
 

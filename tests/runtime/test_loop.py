@@ -347,3 +347,31 @@ def test_a_chunk_cancelled_by_the_loops_shutdown_is_not_counted_and_does_not_rai
     assert _finished_latency(failed) is None and _finished_latency(None) is None
     pending = concurrent.futures.Future()
     assert _finished_latency(pending) is None
+
+
+class JitteryChunkPolicy:
+    """Wraps a runtime.Policy; each chunk takes a different, unpredictable extra time, as a loaded machine's would."""
+
+    def __init__(self, policy, seed):
+        self.policy = policy
+        self.obs_spec = policy.obs_spec
+        self._rs = np.random.default_rng(seed)
+
+    def chunk(self, obs, ids, rng):
+        time.sleep(float(self._rs.uniform(0.0, 0.03)))
+        return self.policy.chunk(obs, ids, rng)
+
+    def control(self, base_chunk, latents, tactile, step_idx):
+        return self.policy.control(base_chunk, latents, tactile, step_idx)
+
+
+def test_offline_runs_are_deterministic_whatever_the_chunk_timing(policy):
+    # realtime=False: a chunk requested at tick k is swapped in at tick k + 1, however long it took, so two
+    # identical sessions send identical targets (the swap used to be whichever tick found the chunk done).
+    runs = []
+    for seed in (0, 1):
+        robot = LaggedJointTestRobot(policy.obs_spec)
+        report = run_control_loop(JitteryChunkPolicy(policy, seed), robot, IDS, LoopConfig(duration_s=2.0, realtime=False))
+        assert report.ticks == 60 and report.chunk_age_at_swap_ticks["max"] == 1
+        runs.append(np.stack(robot.sent))
+    np.testing.assert_array_equal(runs[0], runs[1])

@@ -22,3 +22,9 @@ def add_compile_options(ap: argparse.ArgumentParser, scope: str = "") -> None:
 def comma_list(text: str | None) -> tuple[str, ...]:
     """'a, b,' -> ('a', 'b')."""
     return tuple(p.strip() for p in (text or "").split(",") if p.strip())
+
+
+def one_line(err: BaseException, limit: int = 600) -> str:
+    """An error's message on one line (jax and Orbax errors run over many), cut at `limit` characters."""
+    text = " ".join(str(err).split())
+    return text if len(text) <= limit else text[:limit] + "…"

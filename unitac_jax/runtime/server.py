@@ -506,7 +506,7 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:  # noqa: BLE001 — a CLI error is one line; --debug shows where it came from
         if args.debug:
             raise
-        what = str(e) if isinstance(e, ArtifactError) else f"{type(e).__name__}: {e}"
+        what = " ".join((str(e) if isinstance(e, ArtifactError) else f"{type(e).__name__}: {e}").split())
         print(f"error: {what} (--debug for the traceback)", file=sys.stderr)
         return 2
     auth = "shared token required" if limits.token else "NO authentication (see docs/RUNTIME.md)"
