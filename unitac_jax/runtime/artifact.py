@@ -346,7 +346,8 @@ class Policy:
                 "tactile": rs.normal(0, 0.5, (batch, *shapes["tactile"][0])).astype(np.float32),
                 "proprio": rs.normal(0, 0.5, (batch, *shapes["proprio"][0])).astype(np.float32),
             },
-            "instruction_ids": rs.integers(1, 100, (batch, self.instruction_len), dtype=np.int32),
+            "instruction_ids": rs.integers(1, max(2, min(100, self.instruction_vocab_size or 100)),
+                                           (batch, self.instruction_len), dtype=np.int32),
             "rng": rs.integers(0, 2**32, (2,), dtype=np.uint32),
         }
 
