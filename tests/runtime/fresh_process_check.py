@@ -69,7 +69,8 @@ def main(artifact, inputs_path, outputs_path, report_path):
     np.savez(outputs_path, **out)
     offending = sorted(m for m in sys.modules if m.split(".")[0] in BLOCKED
                        or any(m == q or m.startswith(q + ".") for q in BLOCKED_PROJECT))
-    third_party = sorted({m.split(".")[0] for m in sys.modules} - set(sys.stdlib_module_names) - {"unitac_jax", "__main__"})
+    tops = {m.split(".")[0] for m in sys.modules}
+    third_party = sorted(tops - set(sys.stdlib_module_names) - {"unitac_jax", "__main__"})
     with open(report_path, "w") as f:
         json.dump({"blocker_works": blocker_works, "offending_modules": offending, "reference_diff": ref_diff,
                    "third_party_modules": third_party,

@@ -175,7 +175,8 @@ def test_schema_sizes_that_differ_from_the_programs_are_refused(copy_of):
     with open(path, "w") as f:
         json.dump(info, f)
     _rewrite_manifest(d, lambda m: m["files"]["schema.json"].update(sha256=_sha256(path)))
-    with pytest.raises(ArtifactError, match=r"check 'schema' failed: schema.json implies chunk input 'instruction_ids'"):
+    with pytest.raises(ArtifactError,
+                       match=r"check 'schema' failed: schema.json implies chunk input 'instruction_ids'"):
         load_artifact(d)
 
 
@@ -190,7 +191,8 @@ def test_out_of_range_instruction_ids_and_step_indices_are_refused_not_clamped(p
             policy.chunk(ex["obs"], ids, ex["rng"])
     out = policy.chunk(ex["obs"], ex["instruction_ids"], ex["rng"])
     for bad in (-1, policy.action_horizon):
-        with pytest.raises(SchemaError, match=rf"'step_idx' holds {bad}..{bad}, outside \[0, {policy.action_horizon}\)"):
+        with pytest.raises(SchemaError,
+                           match=rf"'step_idx' holds {bad}..{bad}, outside \[0, {policy.action_horizon}\)"):
             policy.control(out["actions"], out["future_latents"], ex["obs"]["tactile"], np.array([bad], np.int32))
     last = policy.control(out["actions"], out["future_latents"], ex["obs"]["tactile"],
                           np.array([policy.action_horizon - 1], np.int32))

@@ -371,7 +371,8 @@ def test_offline_runs_are_deterministic_whatever_the_chunk_timing(policy):
     runs = []
     for seed in (0, 1):
         robot = LaggedJointTestRobot(policy.obs_spec)
-        report = run_control_loop(JitteryChunkPolicy(policy, seed), robot, IDS, LoopConfig(duration_s=2.0, realtime=False))
+        report = run_control_loop(JitteryChunkPolicy(policy, seed), robot, IDS,
+                                  LoopConfig(duration_s=2.0, realtime=False))
         assert report.ticks == 60 and report.chunk_age_at_swap_ticks["max"] == 1
         runs.append(np.stack(robot.sent))
     np.testing.assert_array_equal(runs[0], runs[1])

@@ -101,7 +101,8 @@ def test_a_server_with_a_token_refuses_requests_without_it(guarded, policy):
     ex = policy.example_inputs(1, seed=2)
     with PolicyClient(guarded.url, token="s3cret") as c:
         out = c.chunk(ex["obs"], ex["instruction_ids"], ex["rng"])
-        np.testing.assert_array_equal(out["actions"], policy.chunk(ex["obs"], ex["instruction_ids"], ex["rng"])["actions"])
+        local = policy.chunk(ex["obs"], ex["instruction_ids"], ex["rng"])
+        np.testing.assert_array_equal(out["actions"], local["actions"])
 
 
 def test_non_finite_inputs_out_of_range_indices_and_unserved_batches_are_refused(served, policy):

@@ -89,7 +89,8 @@ def test_an_edited_tokenizer_is_refused(tokenized_artifact, tmp_path):
     with open(path, "w") as f:
         json.dump(data, f)
     rewrite_manifest(d, lambda m: m["files"]["tokenizer.json"].update(sha256=_sha256(path)))
-    with pytest.raises(ArtifactError, match=r"check 'tokenizer' failed: tokenizer.json: .*not a unitac_jax.SimTokenizer"):
+    with pytest.raises(ArtifactError,
+                       match=r"check 'tokenizer' failed: tokenizer.json: .*not a unitac_jax.SimTokenizer"):
         load_artifact(d)
 
 

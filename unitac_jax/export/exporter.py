@@ -218,9 +218,11 @@ def export_policy(pf: PolicyFunctions, out_dir: str, platforms: Sequence[str] = 
         disabled_checks = tuple(jax_export.DisabledSafetyCheck.custom_call(t) for t in _CUDNN_ATTENTION_TARGETS)
     if tokenizer is not None and (not isinstance(tokenizer, Mapping) or tokenizer.get("type") != TOKENIZER_TYPE
                                   or not isinstance(tokenizer.get("tokens"), list)):
+        kind = tokenizer.get("type") if isinstance(tokenizer, Mapping) else None
         raise ExportError(f"tokenizer must be a {TOKENIZER_TYPE} JSON dict (SimTokenizer.to_json), got "
-                          f"{type(tokenizer).__name__} of type {tokenizer.get('type') if isinstance(tokenizer, Mapping) else None!r}")
-    if tokenizer is not None and instruction_vocab_size is not None and len(tokenizer["tokens"]) > instruction_vocab_size:
+                          f"{type(tokenizer).__name__} of type {kind!r}")
+    if (tokenizer is not None and instruction_vocab_size is not None
+            and len(tokenizer["tokens"]) > instruction_vocab_size):
         raise ExportError(f"the tokenizer has {len(tokenizer['tokens'])} tokens, more than the model's text vocabulary "
                           f"({instruction_vocab_size}): its ids would not all reach the model")
     if os.path.exists(out_dir) and os.listdir(out_dir):

@@ -586,8 +586,10 @@ def _schema_signature(schema_info: dict, name: str, batch: Any) -> dict[str, dic
         inputs.update({"instruction_ids": ([batch, schema_info["instruction_len"]], "int32"), "rng": ([2], "uint32")})
         outputs = {"actions": ([batch, h, schema.ACTION_DIM], "float32"), "future_latents": ([batch, k, d], "float32")}
     else:
-        inputs = {"base_chunk": ([batch, h, schema.ACTION_DIM], "float32"), "future_latents": ([batch, k, d], "float32"),
-                  "tactile": ([batch, *schema_info["obs"]["tactile"]["shape"]], "float32"), "step_idx": ([batch], "int32")}
+        inputs = {"base_chunk": ([batch, h, schema.ACTION_DIM], "float32"),
+                  "future_latents": ([batch, k, d], "float32"),
+                  "tactile": ([batch, *schema_info["obs"]["tactile"]["shape"]], "float32"),
+                  "step_idx": ([batch], "int32")}
         outputs = {"action": ([batch, schema.ACTION_DIM], "float32")}
     return {"inputs": inputs, "outputs": outputs}
 

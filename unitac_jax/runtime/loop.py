@@ -14,8 +14,8 @@ The deadline monitor counts ticks whose work ended after the next tick's
 scheduled start (overruns), measures start jitter, and drops whole periods that were missed instead of
 bursting catch-up commands at the arm. With ``realtime=False`` (offline, e.g. a simulator stepped as fast as
 it goes) the swap does not depend on thread timing: a chunk requested at tick k becomes active at tick k + 1,
-the loop waiting for it there if need be, so identical runs send identical targets. A non-finite action is never sent: the last finite command is
-repeated and the tick counted (``held_nonfinite_actions``).
+the loop waiting for it there if need be, so identical runs send identical targets. A non-finite action is
+never sent: the last finite command is repeated and the tick counted (``held_nonfinite_actions``).
 """
 
 from __future__ import annotations

@@ -70,7 +70,7 @@ class ServerLimits:
 
     max_connections: int = 16
     idle_timeout_s: float = 60.0  # a connection silent this long is closed (a robot at 30 Hz is never near it)
-    max_frame_bytes: int = 32 * 1024 * 1024  # one request; a batch-1 chunk request at 224x224 is about 0.6 MB
+    max_frame_bytes: int = 32 * 1024 * 1024  # one request: room for a chunk request of several batch items
     max_inflight_bytes: int = 256 * 1024 * 1024  # request frames being received or processed, all connections
     batch_sizes: tuple[int, ...] = (1,)
     allow_nonfinite: bool = False

@@ -36,7 +36,8 @@ class InstructionTokenizer:
                                  f"(type={data.get('type') if isinstance(data, Mapping) else None!r})")
         tokens = data.get("tokens")
         if not isinstance(tokens, list) or tuple(tokens[:4]) != SPECIAL_TOKENS or len(set(tokens)) != len(tokens):
-            raise TokenizerError(f"tokenizer.json's vocabulary must be unique tokens starting with {list(SPECIAL_TOKENS)}")
+            raise TokenizerError(f"tokenizer.json's vocabulary must be unique tokens starting with "
+                                 f"{list(SPECIAL_TOKENS)}")
         self.tokens = tokens
         self.index = {t: i for i, t in enumerate(tokens)}
         self.pad_id, self.bos_id, self.eos_id, self.unk_id = 0, 1, 2, 3
@@ -69,5 +70,6 @@ class InstructionTokenizer:
     def encode_task(self, task: str, strict: bool = True) -> np.ndarray:
         """The ids of a training task's instruction, by task name (the manifest's ``tokenizer.instructions``)."""
         if task not in self.instructions:
-            raise TokenizerError(f"task {task!r} is not one the model was trained on; known: {sorted(self.instructions)}")
+            raise TokenizerError(f"task {task!r} is not one the model was trained on; "
+                                 f"known: {sorted(self.instructions)}")
         return self.encode(self.instructions[task], strict=strict)
