@@ -1,4 +1,4 @@
-"""Command-line options shared by `python -m unitac_jax.export` and experiments/bench_runtime.py: how the
+"""Command-line options shared by `python -m unitac_jax.export` and experiments/bench/bench_runtime.py: how the
 functions are compiled into the artefact (same outputs either way)."""
 
 from __future__ import annotations
@@ -22,3 +22,9 @@ def add_compile_options(ap: argparse.ArgumentParser, scope: str = "") -> None:
 def comma_list(text: str | None) -> tuple[str, ...]:
     """'a, b,' -> ('a', 'b')."""
     return tuple(p.strip() for p in (text or "").split(",") if p.strip())
+
+
+def one_line(err: BaseException, limit: int = 600) -> str:
+    """An error's message on one line (jax and Orbax errors run over many), cut at `limit` characters."""
+    text = " ".join(str(err).split())
+    return text if len(text) <= limit else text[:limit] + "…"

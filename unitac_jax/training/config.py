@@ -239,7 +239,7 @@ QUICKSTART = TrainConfig()
 
 # One GPU, minutes: two tasks where touch should matter (a sub-millimetre insertion, a force-banded wipe),
 # a few hundred demonstrations each, the `small` model. Sized so that a full run and the vision-only
-# baseline, side by side on one H100 (experiments/study_touch.py), finish inside ten minutes.
+# baseline, side by side on one H100 (experiments/studies/study_touch.py), finish inside ten minutes.
 SIM_SMALL = dataclasses.replace(
     QUICKSTART,
     name="sim-small",
