@@ -51,11 +51,12 @@ from unitac_jax.data.normstats import compute_norm_stats  # noqa: E402
 from unitac_jax.models.unitac import init_params  # noqa: E402
 from unitac_jax.models.variants import make_variant  # noqa: E402
 from unitac_jax.schema import ObsSpec  # noqa: E402
+from unitac_jax.policy.text import build_tokenizer  # noqa: E402
 from unitac_jax.training import batches as batches_lib  # noqa: E402
 from unitac_jax.training import steps as steps_lib  # noqa: E402
 from unitac_jax.training.config import OptimConfig  # noqa: E402
 from unitac_jax.training.mesh import make_mesh, place_train_state, replicate  # noqa: E402
-from unitac_jax.training.model_setup import fit_to_data  # noqa: E402
+from unitac_jax.pipeline.model_setup import fit_to_data  # noqa: E402
 
 INSTRUCTION = "insert the usb plug into the port"
 
@@ -74,7 +75,7 @@ def stage1_setup(size: str, episodes: int, steps: int):
     spec = ObsSpec(image_hw=tuple(base.image_hw), tactile_hw=tuple(base.vmae.image_hw))
     rng = np.random.default_rng(0)
     data = episode_lib.stack_episodes([episode_lib.random_episode(rng, steps, spec) for _ in range(episodes)])
-    tok = batches_lib.build_tokenizer([INSTRUCTION])
+    tok = build_tokenizer([INSTRUCTION])
     cfg = fit_to_data(base, spec.image_hw, spec.tactile_hw, tok.vocab_size, 15, instruction_len=16, tcot_len=72)
     ds = batches_lib.build_device_dataset(data, np.zeros(episodes, np.int32), np.arange(episodes) % 5 != 0,
                                           [INSTRUCTION], compute_norm_stats([data]), tok, cfg.instruction_len,

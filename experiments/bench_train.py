@@ -33,11 +33,12 @@ from unitac_jax.data.normstats import compute_norm_stats  # noqa: E402
 from unitac_jax.models.unitac import dummy_batch, init_params  # noqa: E402
 from unitac_jax.models.variants import make_variant  # noqa: E402
 from unitac_jax.schema import ACTION_HORIZON, ObsSpec  # noqa: E402
+from unitac_jax.policy.text import build_tokenizer  # noqa: E402
 from unitac_jax.training import batches as batches_lib  # noqa: E402
 from unitac_jax.training import steps as steps_lib  # noqa: E402
 from unitac_jax.training.config import OptimConfig  # noqa: E402
 from unitac_jax.training.loop import commit_to_device  # noqa: E402
-from unitac_jax.training.model_setup import fit_to_data  # noqa: E402
+from unitac_jax.pipeline.model_setup import fit_to_data  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from bench_models import _peak, stage1_forward_flops  # noqa: E402
@@ -70,7 +71,7 @@ def bench(size: str, batch: int, iters: int, episodes: int, steps: int) -> dict:
     eps = [episode_lib.random_episode(rng, steps, spec) for _ in range(episodes)]
     data = episode_lib.stack_episodes(eps)
     norm = compute_norm_stats([data])
-    tok = batches_lib.build_tokenizer(["insert the usb plug into the port"])
+    tok = build_tokenizer(["insert the usb plug into the port"])
     cfg = fit_to_data(base, spec.image_hw, spec.tactile_hw, tok.vocab_size, ACTION_HORIZON, instruction_len=16,
                       tcot_len=72)
     ds = batches_lib.build_device_dataset(data, np.zeros(episodes, np.int32), np.arange(episodes) % 5 != 0,
@@ -83,7 +84,7 @@ def bench(size: str, batch: int, iters: int, episodes: int, steps: int) -> dict:
     tx1 = steps_lib.make_optimizer(OptimConfig(), 1000)
     state = steps_lib.init_state(params, tx1, 0, ema=False)
     t0 = time.perf_counter()
-    # Donated as in the trainer (training/stages.py): old and new state are never alive together.
+    # Donated as in the trainer (pipeline/train_stages.py): old and new state are never alive together.
     s1, state, m1 = _time(steps_lib.make_stage1_step(cfg, tx1, batch, donate=True), state, ds, iters)
     flops = 3.0 * stage1_forward_flops(cfg, dummy_batch(cfg, batch))
     peak = _peak(cfg.dtype, None)

@@ -43,8 +43,10 @@ import numpy as np  # noqa: E402
 from unitac_jax import config as config_lib  # noqa: E402
 from unitac_jax.data.normstats import ARM_DIMS  # noqa: E402
 from unitac_jax.schema import SLIP_RISKS, STAGES  # noqa: E402
+from unitac_jax.pipeline import context as context_lib  # noqa: E402
+from unitac_jax.policy import plan as plan_lib  # noqa: E402
+from unitac_jax.policy.transforms import NORM_MODE  # noqa: E402
 from unitac_jax.training import batches as batches_lib  # noqa: E402
-from unitac_jax.training import stages as stages_lib  # noqa: E402
 from unitac_jax.training.config import TrainConfig  # noqa: E402
 
 
@@ -58,14 +60,14 @@ class _ReadOnlyRun:
         return os.path.join(self.dir, *parts)
 
 
-def open_run(run_dir: str) -> stages_lib.StageContext:
+def open_run(run_dir: str) -> context_lib.StageContext:
     path = os.path.join(run_dir, "config.json")
     if not os.path.exists(path):
         raise FileNotFoundError(f"{run_dir}: no config.json; pass a run dir made by python -m unitac_jax.train")
     with open(path) as f:
         cfg = config_lib.from_dict(TrainConfig, json.load(f))
     cfg = dataclasses.replace(cfg, run_dir=os.path.abspath(run_dir))
-    return stages_lib.StageContext(run=_ReadOnlyRun(run_dir), cfg=cfg, resume=True)
+    return context_lib.StageContext(run=_ReadOnlyRun(run_dir), cfg=cfg, resume=True)
 
 
 def step_groups(episodes, ep: np.ndarray, t: np.ndarray, clean_episode: np.ndarray) -> dict[str, np.ndarray]:
@@ -94,23 +96,22 @@ def step_groups(episodes, ep: np.ndarray, t: np.ndarray, clean_episode: np.ndarr
 
 def make_scorer(mcfg, norm, num_flow_steps: int):
     """A jitted (params, ds, ep [B], t [B], key) -> per-pair errors, the closed loop's computation per pair."""
-    from unitac_jax.evaluation.closed_loop import plan_absolute_chunk
     from unitac_jax.models import inference
 
     bb = mcfg.backbone
     hist = mcfg.history_len if mcfg.tactile_history == "ssm" else 0
-    action_stats = batches_lib.quantile_arrays(norm, "action")
+    stats = plan_lib.policy_stats(norm, mcfg.action_space, bb.action_horizon)
     arm = slice(0, ARM_DIMS)
 
     def raw(x):  # absolute-normalised -> joint targets (rad) and gripper command
-        return batches_lib.from_unit(x, action_stats["q01"], action_stats["q99"])
+        return plan_lib.actions_from_unit(x, stats)
 
     @jax.jit
     def score(params, ds, ep, t, key):
         batch = batches_lib.batch_at(ds, ep, t, jax.random.key(0), bb.action_horizon, bb.tactile_horizon, hist)
         extras = {k: batch[k] for k in ("contact", "tactile_history") if k in batch}
-        chunk = plan_absolute_chunk(params, mcfg, norm, batch["obs"], batch["instruction"], key, batch["joint_pos"],
-                                    num_flow_steps, extras)
+        chunk = plan_lib.plan_normalized_chunk(params, mcfg, stats, batch["obs"], batch["instruction"], key,
+                                               batch["joint_pos"], num_flow_steps, extras)
         actions = chunk["actions"]
         first = inference.controller_step(params, mcfg, actions, chunk["future_latents"], batch["obs"]["tactile"], 0)
         target = batch["expert_actions"]
@@ -127,7 +128,7 @@ def make_scorer(mcfg, norm, num_flow_steps: int):
 def held_norm_actions(episodes, run_dir: str) -> np.ndarray:
     """The held-out expert actions [N, T, 8] in the reference run's absolute-normalised units."""
     norm = open_run(run_dir).load_norm()
-    return np.asarray(norm.normalize("action", np.asarray(episodes.episodes.action, np.float32), batches_lib.NORM_MODE))
+    return np.asarray(norm.normalize("action", np.asarray(episodes.episodes.action, np.float32), NORM_MODE))
 
 
 def mean_sem(x: np.ndarray) -> tuple[float, float]:
@@ -170,9 +171,9 @@ def main(argv=None) -> int:
         ctx.data = (episodes, task_index, clean, metas)  # held-out episodes, this run's norm stats and tokenizer
         mcfg = ctx.model_config()
         if stage_name:
-            stage, params = stage_name, ctx.stage_params(stage_name, stages_lib._model_param_target(mcfg))
+            stage, params = stage_name, ctx.stage_params(stage_name, context_lib.model_param_target(mcfg))
         else:
-            stage, params = stages_lib.final_params(ctx, mcfg)
+            stage, params = context_lib.final_params(ctx, mcfg)
         if stage == "stage1" and mcfg.use_controller:  # the backbone alone: the controller is untrained here
             mcfg = dataclasses.replace(mcfg, use_controller=False)
         ds = ctx.dataset_on_device()

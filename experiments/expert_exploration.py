@@ -39,7 +39,7 @@ from unitac_jax.data import synth as synth_lib  # noqa: E402
 from unitac_jax.data.experts import make_expert  # noqa: E402
 from unitac_jax.data.exploration import ExplorationNoise  # noqa: E402
 from unitac_jax.sim import make_env  # noqa: E402
-from unitac_jax.training.stages import single_task_fields  # noqa: E402
+from unitac_jax.pipeline.task_setup import single_task_fields  # noqa: E402
 
 
 def main(argv=None) -> int:

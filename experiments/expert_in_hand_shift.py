@@ -20,11 +20,11 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from unitac_jax.data.experts import make_expert  # noqa: E402
-from unitac_jax.data.synth import _reset  # noqa: E402
+from unitac_jax.data.synth import reset_episode  # noqa: E402
 from unitac_jax.evaluation.closed_loop import eval_reset_keys, in_hand_offset  # noqa: E402
 from unitac_jax.sim import make_env  # noqa: E402
 from unitac_jax.sim import perturb as perturb_lib  # noqa: E402
-from unitac_jax.training.stages import single_task_fields  # noqa: E402
+from unitac_jax.pipeline.task_setup import single_task_fields  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -45,7 +45,7 @@ def main(argv=None) -> int:
 
     @jax.jit
     def run(keys, profile_index):
-        states = jax.vmap(lambda k, p: _reset(env, profiles, k, None, p))(keys, profile_index)
+        states = jax.vmap(lambda k, p: reset_episode(env, profiles, k, None, p))(keys, profile_index)
         grasp0 = in_hand_offset(jax.vmap(env.privileged)(states))
 
         def body(carry, _):

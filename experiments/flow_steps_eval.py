@@ -33,7 +33,7 @@ from unitac_jax.evaluation.stats import fisher_exact_two_sided, wilson_interval 
 def evaluate(run_dir: str, steps: int) -> list[dict]:
     from unitac_jax import config as config_lib
     from unitac_jax.training.config import TrainConfig
-    from unitac_jax.training.pipeline import run_pipeline
+    from unitac_jax.pipeline.run import run_pipeline
 
     with open(os.path.join(run_dir, "config.json")) as f:
         cfg = config_lib.from_dict(TrainConfig, json.load(f))

@@ -1,7 +1,7 @@
 """Does a trained policy's first action chunk depend on the images? A counterfactual at reset.
 
 For `--episodes` evaluation scenes of a task, at reset, this plans the first 2 Hz chunk as the closed loop
-does (`closed_loop.plan_absolute_chunk`), then plans it again with one thing changed:
+does (`policy.plan.plan_chunk`), then plans it again with one thing changed:
 - the flow noise (another key): how far two samples of the same policy on the same input lie apart;
 - the wrist image, the first-person image or both, taken from another scene (the batch rolled by one);
 - the tactile fields, or the proprio (joint state), taken from another scene.
@@ -41,12 +41,11 @@ import numpy as np  # noqa: E402
 
 from diagnose_touch import open_run  # noqa: E402
 from unitac_jax.data.experts import make_expert  # noqa: E402
-from unitac_jax.evaluation.closed_loop import (  # noqa: E402
-    _normalize_obs, chunk_extras, initial_tactile_history, plan_absolute_chunk)
 from unitac_jax.sim import make_env  # noqa: E402
-from unitac_jax.training import batches as batches_lib  # noqa: E402
-from unitac_jax.training import stages as stages_lib  # noqa: E402
-from unitac_jax.training.batches import NORM_MODE, tactile_scale  # noqa: E402
+from unitac_jax.pipeline import context as context_lib  # noqa: E402
+from unitac_jax.pipeline.task_setup import env_overrides  # noqa: E402
+from unitac_jax.policy.plan import actions_from_unit, initial_tactile_history, plan_chunk, policy_stats  # noqa: E402
+from unitac_jax.policy.text import encode_texts  # noqa: E402
 
 ARM = slice(0, 7)
 
@@ -65,28 +64,27 @@ def main(argv=None) -> int:
 
     ctx = open_run(args.run)
     mcfg = ctx.model_config()
-    stage, params = stages_lib.final_params(ctx, mcfg)
+    stage, params = context_lib.final_params(ctx, mcfg)
     norm = ctx.load_norm()
     if args.task not in ctx.tasks:
         raise SystemExit(f"{args.run} was trained on {list(ctx.tasks)}, not {args.task!r}")
     tok = ctx.load_tokenizer()
-    ids, mask = batches_lib.encode_texts(tok, ctx.instructions(), mcfg.instruction_len, "instruction")
+    ids, mask = encode_texts(tok, ctx.instructions(), mcfg.instruction_len, "instruction")
     ti = list(ctx.tasks).index(args.task)
     n = args.episodes
     instruction = {"ids": jnp.broadcast_to(jnp.asarray(ids[ti]), (n,) + ids[ti].shape),
                    "mask": jnp.broadcast_to(jnp.asarray(mask[ti]), (n,) + mask[ti].shape)}
-    env = make_env(args.task, **stages_lib._env_overrides(ctx.cfg))
+    env = make_env(args.task, **env_overrides(ctx.cfg.data))
     expert = make_expert(args.task, env)
-    scale = jnp.asarray(tactile_scale(norm))
+    stats = policy_stats(norm, mcfg.action_space, mcfg.backbone.action_horizon)
+    scale = stats["tactile_scale"]
     hist_len = mcfg.history_len if mcfg.tactile_history == "ssm" else 0
 
     def plan(obs_raw, key):
-        obs = _normalize_obs(obs_raw, norm)
         history = initial_tactile_history(obs_raw["tactile"], scale, hist_len) if hist_len else None
-        extras = chunk_extras(obs_raw["tactile"], history)  # at reset, as the closed loop's first plan
-        chunk = plan_absolute_chunk(params, mcfg, norm, obs, instruction, key, obs_raw["proprio"],
-                                    ctx.cfg.eval.num_flow_steps, extras)
-        return norm.unnormalize("action", chunk["actions"][:, :args.steps], NORM_MODE)[..., ARM]  # rad
+        # at reset, as the closed loop's first plan
+        chunk = plan_chunk(params, mcfg, stats, obs_raw, instruction, key, ctx.cfg.eval.num_flow_steps, history)
+        return actions_from_unit(chunk["actions"][:, :args.steps], stats)[..., ARM]  # rad
 
     if args.scenes == "train":  # the synth stage's keys: episode i of task ti is fold_in(fold_in(seed, ti), i)
         task_key = jax.random.fold_in(jax.random.PRNGKey(ctx.cfg.seed), ti)

@@ -22,8 +22,8 @@ import numpy as np  # noqa: E402
 
 from unitac_jax import schema  # noqa: E402
 from unitac_jax.data.experts import make_expert  # noqa: E402
-from unitac_jax.data.synth import _reset  # noqa: E402
-from unitac_jax.evaluation.closed_loop import _progress, _target_offset, eval_reset_keys  # noqa: E402
+from unitac_jax.data.synth import reset_episode  # noqa: E402
+from unitac_jax.evaluation.closed_loop import eval_reset_keys, progress_measures, target_offset  # noqa: E402
 from unitac_jax.evaluation.plots import plot_traces  # noqa: E402
 from unitac_jax.sim import make_env  # noqa: E402
 from unitac_jax.sim import perturb as perturb_lib  # noqa: E402
@@ -39,7 +39,7 @@ def expert_traces(task: str, episodes: int, conditions: tuple[str, ...], seed: i
 
     @jax.jit
     def run(keys, profile_index):
-        states = jax.vmap(lambda k, p: _reset(env, profiles, k, None, p))(keys, profile_index)
+        states = jax.vmap(lambda k, p: reset_episode(env, profiles, k, None, p))(keys, profile_index)
         es = jax.vmap(expert.init)(states)
 
         def body(carry, _):
@@ -47,9 +47,9 @@ def expert_traces(task: str, episodes: int, conditions: tuple[str, ...], seed: i
             es, action = jax.vmap(expert.act)(es, states)
             states = jax.vmap(env.step)(states, action)
             priv = jax.vmap(env.privileged)(states)
-            out = {k.removeprefix("final_"): v for k, v in _progress(env, states, priv).items()}
+            out = {k.removeprefix("final_"): v for k, v in progress_measures(env, states, priv).items()}
             out["perturbed"] = jnp.any(states.perturb.active, axis=-1)
-            offset = _target_offset(env, priv)
+            offset = target_offset(env, priv)
             if offset is not None:
                 out["offset_mm"] = 1e3 * offset
             return (states, es), out

@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    from unitac_jax.training.pipeline import PipelineError, run_pipeline
+    from unitac_jax.pipeline.run import PipelineError, run_pipeline
 
     try:
         run_pipeline(cfg, resume=args.resume, allow_config_change=args.allow_config_change)

@@ -12,8 +12,10 @@ from unitac_jax.data import episode as episode_lib
 from unitac_jax.data.normstats import NormStats, compute_norm_stats, delta_chunks
 from unitac_jax.models.variants import make_variant
 from unitac_jax.schema import ObsSpec
+from unitac_jax.pipeline.model_setup import fit_to_data
+from unitac_jax.policy import transforms
+from unitac_jax.policy.text import build_tokenizer
 from unitac_jax.training import batches as batches_lib
-from unitac_jax.training.model_setup import fit_to_data
 
 SPEC = ObsSpec(image_hw=(16, 16), tactile_hw=(8, 8))
 INSTRUCTIONS = ["insert the usb plug into the port"]
@@ -61,9 +63,9 @@ def test_norm_stats_carry_the_delta_field_and_survive_a_round_trip(tmp_path):
     assert loaded.action_horizon == H
     np.testing.assert_array_equal(loaded["action_delta"].q01, delta.q01)
     with pytest.raises(ValueError, match="action_delta"):
-        batches_lib.check_action_space("delta", compute_norm_stats(eps), H)
+        transforms.check_action_space("delta", compute_norm_stats(eps), H)
     with pytest.raises(ValueError, match="action_horizon is 16"):
-        batches_lib.check_action_space("delta", stats, 16)
+        transforms.check_action_space("delta", stats, 16)
 
 
 def test_per_position_delta_stats_are_each_positions_own_quantiles():
@@ -72,7 +74,7 @@ def test_per_position_delta_stats_are_each_positions_own_quantiles():
     step = stats["action_delta_step"]
     ref = np.concatenate([delta_chunks(e.proprio, e.action, H) for e in eps]).reshape(-1, H, 8)
     np.testing.assert_allclose(step.mean.reshape(H, 8), ref.mean(axis=0), rtol=1e-9, atol=1e-12)
-    q = batches_lib.delta_stats_arrays(stats, "delta_step", H)
+    q = transforms.delta_stats_arrays(stats, "delta_step", H)
     assert q["q01"].shape == (H, 8)
     # lattice-histogram quantiles: within a bin of np.quantile, position by position
     width = (ref.max(axis=0) - ref.min(axis=0)) / 2048 + 1e-9
@@ -84,7 +86,7 @@ def test_per_position_delta_stats_are_each_positions_own_quantiles():
     with pytest.raises(ValueError, match="action_delta_step"):
         old = NormStats(fields={k: v for k, v in stats.fields.items() if k != "action_delta_step"},
                         action_horizon=H)
-        batches_lib.check_action_space("delta_step", old, H)
+        transforms.check_action_space("delta_step", old, H)
 
 
 @pytest.mark.parametrize("space", ["delta", "delta_step"])
@@ -92,14 +94,14 @@ def test_delta_batches_convert_back_to_the_absolute_chunk(space):
     eps = _episodes()
     batch = episode_lib.stack_episodes(eps)
     norm = compute_norm_stats([batch], action_horizon=H)
-    tok = batches_lib.build_tokenizer(INSTRUCTIONS)
+    tok = build_tokenizer(INSTRUCTIONS)
     cfg = fit_to_data(make_variant("unitac", "tiny"), SPEC.image_hw, SPEC.tactile_hw, tok.vocab_size, H,
                       instruction_len=12, tcot_len=72)
     ds = batches_lib.build_device_dataset(batch, np.array([0, 0]), np.array([True, False]), INSTRUCTIONS, norm, tok,
                                           cfg.instruction_len, cfg.tcot_len, tcot_variants=2, action_space=space,
                                           action_horizon=H)
     b = jax.jit(lambda k: batches_lib.sample_batch(ds, k, 16, H, 2))(jax.random.PRNGKey(0))
-    back = batches_lib.delta_to_absolute_unit(b["actions"], b["joint_pos"], ds.delta_stats, ds.action_stats)
+    back = transforms.delta_to_absolute_unit(b["actions"], b["joint_pos"], ds.delta_stats, ds.action_stats)
     np.testing.assert_allclose(np.asarray(back), np.asarray(b["expert_actions"]), atol=2e-5)
     # and they differ from the absolute chunk (so the model really sees deltas)
     assert float(jnp.max(jnp.abs(b["actions"] - b["expert_actions"]))) > 0.1
@@ -124,7 +126,7 @@ def test_exported_delta_policy_returns_absolute_targets_that_follow_the_arm():
 
     eps = _episodes()
     norm = compute_norm_stats(eps, action_horizon=H)
-    tok = batches_lib.build_tokenizer(INSTRUCTIONS)
+    tok = build_tokenizer(INSTRUCTIONS)
     cfg = fit_to_data(make_variant("unitac", "tiny"), SPEC.image_hw, SPEC.tactile_hw, tok.vocab_size, H,
                       instruction_len=8, tcot_len=72)
     cfg = dataclasses.replace(cfg, action_space="delta")
@@ -136,9 +138,9 @@ def test_exported_delta_policy_returns_absolute_targets_that_follow_the_arm():
     out = jax.jit(pf.chunk_fn)(pf.chunk_params, ex["obs"], ex["instruction_ids"], ex["rng"])
     # the same network output read as absolute targets, mapped back to unit space and reinterpreted as deltas
     raw = jax.jit(absolute_pf.chunk_fn)(absolute_pf.chunk_params, ex["obs"], ex["instruction_ids"], ex["rng"])
-    unit = batches_lib.to_unit(raw["actions"], norm["action"].q01, norm["action"].q99)
-    expect = batches_lib.from_unit(unit, norm["action_delta"].q01, norm["action_delta"].q99)
-    expect = expect + batches_lib.action_anchor(ex["obs"]["proprio"])[:, None]
+    unit = transforms.to_unit(raw["actions"], norm["action"].q01, norm["action"].q99)
+    expect = transforms.from_unit(unit, norm["action_delta"].q01, norm["action_delta"].q99)
+    expect = expect + transforms.action_anchor(ex["obs"]["proprio"])[:, None]
     np.testing.assert_allclose(np.asarray(out["actions"]), np.asarray(expect), rtol=1e-4, atol=1e-4)
     # a checkpoint config without the key is an absolute-action model (written before delta actions)
     from unitac_jax.export.model_policy import model_config_from_asset

@@ -30,7 +30,8 @@ TRAIN_SCRIPT = PRELUDE + textwrap.dedent(
     from unitac_jax.schema import ObsSpec
     from unitac_jax.training import batches as batches_lib, steps as steps_lib
     from unitac_jax.training.config import OptimConfig
-    from unitac_jax.training.model_setup import fit_to_data
+    from unitac_jax.pipeline.model_setup import fit_to_data
+    from unitac_jax.policy.text import build_tokenizer
     from unitac_jax.training.mesh import make_mesh, place_train_state, replicate, FSDP_AXIS
     from unitac_jax.training.loop import commit_to_device
     from unitac_jax.models.variants import make_variant
@@ -40,7 +41,7 @@ TRAIN_SCRIPT = PRELUDE + textwrap.dedent(
     instr = ["insert the usb plug into the port", "wipe the board"]
     rng = np.random.default_rng(0)
     batch = episode_lib.stack_episodes([episode_lib.random_episode(rng, n, spec) for n in (20, 30, 25, 18)])
-    tok = batches_lib.build_tokenizer(instr)
+    tok = build_tokenizer(instr)
     cfg = fit_to_data(make_variant("unitac", "tiny"), spec.image_hw, spec.tactile_hw, tok.vocab_size, 15,
                       instruction_len=12, tcot_len=72)
     ds = batches_lib.build_device_dataset(batch, np.array([0, 1, 0, 1]), np.array([True, True, False, False]),

@@ -1,7 +1,5 @@
 """Training steps on a tiny model and random episodes (no sim): batches, stage 1/2 steps, bit-exact resume."""
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -14,7 +12,8 @@ from unitac_jax.training import batches as batches_lib
 from unitac_jax.training import steps as steps_lib
 from unitac_jax.training.config import OptimConfig, StageConfig
 from unitac_jax.training.loop import LoopConfig, commit_to_device, run_stage
-from unitac_jax.training.model_setup import fit_to_data
+from unitac_jax.pipeline.model_setup import fit_to_data
+from unitac_jax.policy.text import build_tokenizer
 from unitac_jax.models.variants import make_variant
 
 SPEC = ObsSpec(image_hw=(16, 16), tactile_hw=(8, 8))
@@ -27,7 +26,7 @@ def setup():
     eps = [episode_lib.random_episode(rng, n, SPEC) for n in (20, 30, 25, 18)]
     batch = episode_lib.stack_episodes(eps)
     norm = compute_norm_stats([batch])
-    tok = batches_lib.build_tokenizer(INSTRUCTIONS)
+    tok = build_tokenizer(INSTRUCTIONS)
     cfg = fit_to_data(make_variant("unitac", "tiny"), SPEC.image_hw, SPEC.tactile_hw, tok.vocab_size, 15,
                       instruction_len=12, tcot_len=72)
     ds = batches_lib.build_device_dataset(batch, np.array([0, 1, 0, 1]), np.array([True, True, False, False]),
@@ -132,17 +131,6 @@ def test_early_weighting_of_retried_episodes_only_leaves_the_others_uniform(setu
     assert steps_lib.stage_early_draws(StageConfig(early_steps=5, early_weight=4.0), setup["ds"]) == (5, 4.0)
 
 
-def test_retried_episodes_come_from_the_metadata_the_synth_stage_writes():
-    from unitac_jax.data.episode import EpisodeMeta
-    from unitac_jax.training.stages import retried_episodes
-
-    metas = [EpisodeMeta(task="insert_usb", instruction="x", seed=i, success=True, expert_success=True, obs_spec=SPEC,
-                         extra={"demonstrated_from_step": s} if s is not None else {})
-             for i, s in enumerate(["0", "41", None, "3"])]
-    back = [EpisodeMeta.from_strings(m.to_strings(10), where="test") for m in metas]  # as MCAP stores them
-    np.testing.assert_array_equal(retried_episodes(back), [False, True, False, True])
-
-
 def _run(setup, tmp_path, name, stop_after=None, step_fn=None, checkpoint_every=100, async_checkpoint=False):
     cfg, ds = setup["cfg"], setup["ds"]
     steps = 6
@@ -216,68 +204,3 @@ def test_donating_stage1_step_frees_the_old_state_and_computes_the_same(setup, t
     for a, b in zip(jax.tree.leaves(got.params), jax.tree.leaves(want.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert all(x.is_deleted() for x in jax.tree.leaves(given.params))
-
-
-def test_expert_params_overrides_parse_and_name_what_is_wrong():
-    from unitac_jax.training.stages import expert_overrides
-
-    got = expert_overrides(("insert_usb.max_turn=0.03", "insert_usb.retry_steps=90"), ("insert_usb", "wipe_board"))
-    assert got == {"insert_usb": {"max_turn": 0.03, "retry_steps": 90}}
-    assert isinstance(got["insert_usb"]["retry_steps"], int)
-    for bad, match in (("max_turn=0.1", "task.field=value"), ("adjust_tube.x=1", "not in --data.tasks"),
-                       ("insert_usb.max_turn=fast", "must be a number")):
-        with pytest.raises(ValueError, match=match):
-            expert_overrides((bad,), ("insert_usb",))
-
-
-def test_task_params_reach_the_scene_and_name_what_is_wrong():
-    from unitac_jax.config import ConfigError
-    from unitac_jax.training import stages
-    from unitac_jax.training.config import DataConfig, TrainConfig
-
-    cfg = TrainConfig(data=DataConfig(tasks=("insert_usb",), task_params=("insert_usb.socket_yaw_range=0",
-                                                                          "insert_usb.socket_xy_range=x:0.004")))
-    with pytest.raises(ValueError, match="must be a number, or numbers joined by ':'"):
-        stages._env_overrides(cfg, "insert_usb")
-    cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, task_params=(
-        "insert_usb.socket_yaw_range=0", "insert_usb.socket_xy_range=0.004:0.002")))
-    got = stages._env_overrides(cfg, "insert_usb")
-    assert got["task.socket_yaw_range"] == 0 and got["task.socket_xy_range"] == (0.004, 0.002)
-    assert not any(k.startswith("task.") for k in stages._env_overrides(cfg, "wipe_board"))
-    assert not any(k.startswith("task.") for k in stages._env_overrides(cfg))
-
-    from unitac_jax.sim import make_env
-
-    env = stages._task_env(make_env, cfg, "insert_usb", cameras=False, tactile=False)
-    assert env.task.socket_yaw_range == 0.0 and env.task.socket_xy_range == (0.004, 0.002)
-    bad = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, task_params=("insert_usb.socket_yaw=0",)))
-    with pytest.raises(ConfigError, match=r"--data.task_params: .*no field 'socket_yaw'.*socket_yaw_range"):
-        stages._task_env(make_env, bad, "insert_usb", cameras=False, tactile=False)
-    # the experiment scripts' one-task form: the same values, an error that names the script's option
-    assert stages.single_task_fields("insert_usb", "socket_yaw_range=0,socket_xy_range=0.004:0.002") == {
-        "socket_yaw_range": 0, "socket_xy_range": (0.004, 0.002)}
-    assert stages.single_task_fields("insert_usb", "") == {}
-    with pytest.raises(ValueError, match="--task-params: .*must be a number"):
-        stages.single_task_fields("insert_usb", "socket_yaw_range=zero")
-
-
-def test_executor_params_build_a_changed_executing_expert_and_name_what_is_wrong():
-    from unitac_jax.sim import make_env
-    from unitac_jax.data.experts import make_expert
-    from unitac_jax.training import stages
-    from unitac_jax.training.config import DataConfig, TrainConfig
-
-    env = make_env("insert_usb", cameras=False, tactile=False)
-    cfg = TrainConfig(data=DataConfig(tasks=("insert_usb",), expert_params=("insert_usb.max_turn=0.05",),
-                                      executor_params=("insert_usb.miss_offset=0.0035",)))
-    expert, params, executor, executor_params = stages.task_experts(cfg, ("insert_usb",), "insert_usb", env, make_expert)
-    assert params == {"max_turn": 0.05} and executor_params == {"miss_offset": 0.0035}
-    assert executor is not None and executor.env is env and expert.env is env
-    plain = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, executor_params=()))
-    assert stages.task_experts(plain, ("insert_usb",), "insert_usb", env, make_expert)[2] is None
-    for bad, match in (("insert_usb.miss=0.003", r"--data.executor_params for insert_usb: .*no field.*miss_offset"),
-                       ("insert_usb.miss_offset=-0.001", r"--data.executor_params for insert_usb: .*miss_offset"),
-                       ("miss_offset=0.003", r"--data.executor_params: .*task.field=value")):
-        wrong = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, executor_params=(bad,)))
-        with pytest.raises(ValueError, match=match):
-            stages.task_experts(wrong, ("insert_usb",), "insert_usb", env, make_expert)

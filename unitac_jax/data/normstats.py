@@ -410,8 +410,7 @@ def normalize(x: Any, stats: FieldStats, mode: str = "zscore", eps: float = 1e-6
     dtype = getattr(x, "dtype", np.float32)
     if mode == "zscore":
         return (x - stats.mean.astype(dtype)) / (stats.std.astype(dtype) + eps)
-    lo, hi = stats.q01.astype(dtype), stats.q99.astype(dtype)
-    return (x - lo) / (hi - lo + eps) * 2.0 - 1.0
+    return to_unit(x, stats.q01.astype(dtype), stats.q99.astype(dtype), eps)
 
 
 def unnormalize(x: Any, stats: FieldStats, mode: str = "zscore", eps: float = 1e-6) -> Any:
@@ -421,5 +420,16 @@ def unnormalize(x: Any, stats: FieldStats, mode: str = "zscore", eps: float = 1e
     dtype = getattr(x, "dtype", np.float32)
     if mode == "zscore":
         return x * (stats.std.astype(dtype) + eps) + stats.mean.astype(dtype)
-    lo, hi = stats.q01.astype(dtype), stats.q99.astype(dtype)
+    return from_unit(x, stats.q01.astype(dtype), stats.q99.astype(dtype), eps)
+
+
+# The quantile maps on bare arrays, the one implementation: `normalize` above and the policy's transforms
+# (`unitac_jax.policy.transforms`, which take the quantiles as parameter arrays) both call these.
+def to_unit(x: Any, lo: Any, hi: Any, eps: float = 1e-6) -> Any:
+    """Quantile normalisation 2 (x − lo) / (hi − lo + eps) − 1 to ≈[-1, 1], lo/hi the q01/q99 arrays."""
+    return (x - lo) / (hi - lo + eps) * 2.0 - 1.0
+
+
+def from_unit(x: Any, lo: Any, hi: Any, eps: float = 1e-6) -> Any:
+    """The inverse of `to_unit`."""
     return (x + 1.0) / 2.0 * (hi - lo + eps) + lo

@@ -58,7 +58,7 @@ def _episode_key(key, index):
     return jax.random.fold_in(key, index)
 
 
-def _reset(env, profiles, key, model, profile_index):
+def reset_episode(env, profiles, key, model, profile_index):
     """env.reset, with the push schedule drawn from `profiles[profile_index]` from the sub-key the env
     itself would use (so the same seed gives the same scene under every profile)."""
     state = env.reset(key, model)
@@ -132,7 +132,7 @@ def rollout(env, expert, labeler, profiles, steps: int, keys, models=None, model
     """
     n = keys.shape[0]
     profile_index = jnp.zeros((n,), jnp.int32) if profile_index is None else profile_index
-    state = jax.vmap(lambda k, m, p: _reset(env, profiles, k, m, p), in_axes=(0, model_axes, 0))(keys, models, profile_index)
+    state = jax.vmap(lambda k, m, p: reset_episode(env, profiles, k, m, p), in_axes=(0, model_axes, 0))(keys, models, profile_index)
     es = jax.vmap(expert.init)(state)
     lcarry = jax.vmap(labeler.init)(state)
     noise_state = jax.vmap(lambda k: exploration_lib.init(exploration, jax.random.fold_in(k, NOISE_KEY)))(keys)

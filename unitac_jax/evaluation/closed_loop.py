@@ -28,8 +28,7 @@ from unitac_jax.data.normstats import NormStats
 from unitac_jax.evaluation.stats import markdown_table, wilson_interval
 from unitac_jax.models import inference
 from unitac_jax.models.unitac import UniTacVLAConfig
-from unitac_jax.training import batches as batches_lib
-from unitac_jax.training.batches import NORM_MODE, contact_from_tactile, tactile_scale
+from unitac_jax.policy.plan import actions_from_unit, initial_tactile_history, normalize_obs, plan_chunk, policy_stats
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,44 +39,6 @@ class PolicyBundle:
     params: Any
     norm: NormStats
     num_flow_steps: int = 10
-
-
-def _normalize_obs(obs, norm: NormStats):
-    """What the model was trained on: quantile-normalised proprio, gel fields over the dataset's scale."""
-    return dict(obs, proprio=norm.normalize("proprio", obs["proprio"], NORM_MODE),
-                tactile=obs["tactile"] / jnp.asarray(tactile_scale(norm)))
-
-
-def plan_absolute_chunk(params, cfg: UniTacVLAConfig, norm: NormStats, obs, instruction, key, joint_state,
-                        num_flow_steps: int, extras) -> dict[str, jax.Array]:
-    """The 2 Hz plan as the closed loop executes it: `infer_chunk` on the normalised observation; a delta
-    chunk turned into absolute-normalised targets from the raw joint state [B, >=7] at the chunk's start;
-    VLA-Touch's bridge refinement of the whole chunk. -> {"actions" [B, H, 8], "future_latents"}."""
-    chunk = inference.infer_chunk(params, cfg, obs, instruction, key, num_steps=num_flow_steps, extras=extras)
-    actions = chunk["actions"]
-    if cfg.action_space in batches_lib.DELTA_SPACES:
-        actions = batches_lib.delta_to_absolute_unit(
-            actions, joint_state, batches_lib.delta_stats_arrays(norm, cfg.action_space, cfg.backbone.action_horizon),
-            batches_lib.quantile_arrays(norm, "action"))
-    if cfg.bridge is not None:  # VLA-Touch refines the whole chunk once, from the tactile force estimate
-        actions = inference.refine_chunk(params, cfg, actions, obs["tactile"])
-    return {"actions": actions, "future_latents": chunk["future_latents"]}
-
-
-def chunk_extras(raw_tactile, history=None) -> dict:
-    """The extra model inputs a 2 Hz plan takes besides the observation: the contact flag from the raw gel
-    fields and, for the SSM tactile-history variants, the history of normalised fields [E, L, ...]."""
-    out = {"contact": contact_from_tactile(raw_tactile)}
-    if history is not None:
-        out["tactile_history"] = history
-    return out
-
-
-def initial_tactile_history(raw_tactile, scale, hist_len: int):
-    """The history at reset: the first normalised field repeated `hist_len` times ([E, 0] when none)."""
-    if not hist_len:
-        return jnp.zeros((raw_tactile.shape[0], 0))
-    return jnp.repeat(raw_tactile[:, None] / scale, hist_len, axis=1)
 
 
 def eval_reset_keys(key, per_condition: int, n_cond: int):
@@ -95,11 +56,11 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
     of `env` under each of `conditions` (perturbation profile names), condition-major, same seeds per condition.
 
     With `trace`, the results also hold "trace/<name>" [C * E, steps]: every control step's progress measures
-    (`_progress`: distance, lateral, height for point targets, coverage, in-hand error), the grasp (the
+    (`progress_measures`: distance, lateral, height for point targets, coverage, in-hand error), the grasp (the
     commanded gripper opening, the weaker pad's normal force and, outside the adjust tasks, how far the held
     object has moved in the hand since reset), "trace/perturbed", and for point targets "trace/offset_mm"
     [C * E, steps, 3], the target-to-working-point vector."""
-    from unitac_jax.data.synth import _reset
+    from unitac_jax.data.synth import reset_episode
     from unitac_jax.sim import perturb as perturb_lib
 
     if not conditions:
@@ -123,24 +84,24 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
     instruction = {"ids": ids, "mask": mask}
     step_env = jax.vmap(env.step)
 
-    scale = jnp.asarray(tactile_scale(norm))
-    batches_lib.check_action_space(cfg.action_space, norm, cfg.backbone.action_horizon)  # before any compile
+    stats = policy_stats(norm, cfg.action_space, cfg.backbone.action_horizon)  # checked before any compile
+    scale = stats["tactile_scale"]
 
     def rollout(params, key):
         keys, profile_index, k_plan = eval_reset_keys(key, per_condition, n_cond)
-        states = jax.vmap(lambda k, p: _reset(env, profiles, k, None, p))(keys, profile_index)
+        states = jax.vmap(lambda k, p: reset_episode(env, profiles, k, None, p))(keys, profile_index)
         grasp0 = in_hand_offset(jax.vmap(env.privileged)(states))
         history = initial_tactile_history(states.obs["tactile"], scale, hist_len)
 
         def control_step(carry, i):
             states, history, chunk = carry
-            obs = _normalize_obs(states.obs, norm)
+            obs = normalize_obs(states.obs, stats)
             before = _object_pos(env, states)
             if cfg.use_controller:
                 a = inference.controller_step(params, cfg, chunk["actions"], chunk["future_latents"], obs["tactile"], i)
             else:
                 a = jnp.take(chunk["actions"], jnp.minimum(i, chunk["actions"].shape[1] - 1), axis=1)
-            action = norm.unnormalize("action", a, NORM_MODE)
+            action = actions_from_unit(a, stats)
             states = step_env(states, action.astype(jnp.float32))
             if hist_len:
                 history = jnp.concatenate([history[:, 1:], states.obs["tactile"][:, None] / scale], axis=1)
@@ -152,11 +113,11 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
                 "object_jump": jnp.linalg.norm(_object_pos(env, states) - before, axis=-1),
             }
             priv = jax.vmap(env.privileged)(states)
-            offset = _target_offset(env, priv)
+            offset = target_offset(env, priv)
             if offset is not None:  # closest approach: a policy that got there and lost it is not one that never came
                 metrics["target_distance"] = jnp.linalg.norm(offset, axis=-1)
             if trace:
-                metrics.update({f"trace/{k}": v for k, v in _progress(env, states, priv).items()})
+                metrics.update({f"trace/{k}": v for k, v in progress_measures(env, states, priv).items()})
                 # The grasp, to tell where a held part slips: while carried, or when pressed on the target.
                 metrics["trace/grip_command_mm"] = 1e3 * action[:, -1]
                 metrics["trace/grip_force_n"] = jnp.min(priv["pad_wrench"][:, :, 2], axis=-1)
@@ -166,25 +127,23 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
                     metrics["trace/offset_mm"] = 1e3 * offset
             return (states, history, chunk), metrics
 
-        def plan_chunk(carry, k):
+        def plan_step(carry, k):
             states, history = carry
-            obs = _normalize_obs(states.obs, norm)
-            chunk = plan_absolute_chunk(params, cfg, norm, obs, instruction, k, states.obs["proprio"],
-                                        policy.num_flow_steps,
-                                        chunk_extras(states.obs["tactile"], history if hist_len else None))
+            chunk = plan_chunk(params, cfg, stats, states.obs, instruction, k, policy.num_flow_steps,
+                               history if hist_len else None)
             (states, history, _), metrics = jax.lax.scan(
                 control_step, (states, history, chunk), jnp.arange(steps_per_chunk)
             )
             return (states, history), metrics
 
-        (states, _), metrics = jax.lax.scan(plan_chunk, (states, history), jax.random.split(k_plan, n_chunks))
+        (states, _), metrics = jax.lax.scan(plan_step, (states, history), jax.random.split(k_plan, n_chunks))
         perturbed = metrics["perturbed"]  # [chunks, steps, E]
         shift = {}
         if env.task.category != "adjust":  # adjusting slides the object in the hand on purpose
             end = in_hand_offset(jax.vmap(env.privileged)(states))
             shift["in_hand_shift_mm"] = 1e3 * jnp.linalg.norm(end - grasp0, axis=-1)
         return {
-            **_progress(env, states),
+            **progress_measures(env, states),
             **shift,
             "success": states.success,
             "ever_success": states.ever_success,
@@ -222,7 +181,7 @@ def _object_pos(env, states) -> jax.Array:
     return jax.vmap(lambda d: d.xpos[env.task.held_body(env.ids)])(states.data)
 
 
-def _target_offset(env, priv) -> jax.Array | None:
+def target_offset(env, priv) -> jax.Array | None:
     """[E, 3] metres from the task's target to the manipulated part's working point (the insertion tip,
     else the object), from the batched privileged state `priv`, for the tasks whose goal is a point in space
     (insertion, assembly); None for the wiping tasks (a path of waypoints) and the in-hand adjustment tasks
@@ -235,7 +194,7 @@ def _target_offset(env, priv) -> jax.Array | None:
     return point - priv["target_pos"]
 
 
-def _progress(env, states, priv=None) -> dict[str, jax.Array]:
+def progress_measures(env, states, priv=None) -> dict[str, jax.Array]:
     """How close each episode came, for policies that fail the binary predicate: for point-target tasks the
     distance (mm) from the working point to the target at the end, split into its horizontal part and its
     height above the target (negative: below it, i.e. inserted); for wiping tasks the fraction of waypoints
@@ -246,7 +205,7 @@ def _progress(env, states, priv=None) -> dict[str, jax.Array]:
     out = {}
     if env.task.category == "adjust":
         out["final_measure_error"] = env.task.measure_scale * jnp.abs(priv["measure"] - priv["target"])
-    offset = _target_offset(env, priv)
+    offset = target_offset(env, priv)
     if offset is not None:
         out["final_target_distance_mm"] = 1e3 * jnp.linalg.norm(offset, axis=-1)
         out["final_lateral_mm"] = 1e3 * jnp.linalg.norm(offset[:, :2], axis=-1)

@@ -1,9 +1,9 @@
 """UniTacVLA checkpoint → `PolicyFunctions` (the exporter's contract, see policy_fns.py).
 
-The chunk function wraps `inference.infer_chunk` (and, for VLA-Touch, `refine_chunk`); the controller
-function wraps the mixed controller's residual for one control step. Both take and return raw units:
-proprio is normalised and actions unnormalised inside, with the quantile statistics passed as parameter
-arrays (not constants), exactly as training's `batches.NORM_MODE` does.
+The chunk function is the policy's `plan_chunk` (the closed-loop evaluation's plan, with raw targets out);
+the controller function wraps the mixed controller's residual for one control step. Both take and return raw
+units: proprio is normalised and actions unnormalised inside, with the statistics (`policy.plan.policy_stats`)
+passed as parameter arrays (not constants), exactly as training normalises (`policy.transforms.NORM_MODE`).
 """
 
 from __future__ import annotations
@@ -18,9 +18,9 @@ from unitac_jax.data.normstats import NormStats
 from unitac_jax.export.policy_fns import PolicyFunctions
 from unitac_jax.models import inference
 from unitac_jax.models.unitac import UniTacVLA, UniTacVLAConfig
+from unitac_jax.policy.plan import actions_from_unit, actions_to_unit, plan_chunk, policy_stats
+from unitac_jax.policy.transforms import NORM_MODE
 from unitac_jax.schema import ObsSpec
-from unitac_jax.training import batches as batches_lib
-from unitac_jax.training.batches import NORM_MODE, contact_from_tactile, tactile_scale
 
 
 def model_config_from_asset(config: dict) -> UniTacVLAConfig:
@@ -55,7 +55,7 @@ def make_policy_functions(config: dict, params: Any, norm_stats: dict, num_flow_
             "takes only the current observation (PolicyFunctions contract)"
         )
     norm = NormStats.from_dict(norm_stats)
-    prop, act = batches_lib.quantile_arrays(norm, "proprio"), batches_lib.quantile_arrays(norm, "action")
+    stats = policy_stats(norm, cfg.action_space, cfg.backbone.action_horizon)
     # bf16 presets: weights stored in the compute dtype where every use casts them (bit-identical outputs,
     # half the bytes in the artefact and per call, no cast kernels; see inference.inference_params).
     model_params = inference.inference_params(params, cfg)
@@ -66,32 +66,20 @@ def make_policy_functions(config: dict, params: Any, norm_stats: dict, num_flow_
     inner = chunk_model_params["params"]
     ctrl_modules = {k: inner[k] for k in ("tactile_encoder", "controller") if k in inner}
     ctrl_cfg = dataclasses.replace(cfg, vmae=chunk_cfg.vmae, controller=chunk_cfg.controller)
-    scale = jnp.asarray(tactile_scale(norm))
-    chunk_params = {"model": chunk_model_params, "proprio": prop, "action": act, "tactile_scale": scale}
-    if cfg.action_space in batches_lib.DELTA_SPACES:
-        chunk_params["action_delta"] = batches_lib.delta_stats_arrays(norm, cfg.action_space, cfg.backbone.action_horizon)
-    controller_params = {"model": {"params": ctrl_modules}, "action": act, "tactile_scale": scale}
+    chunk_params = {"model": chunk_model_params, **stats}
+    controller_params = {"model": {"params": ctrl_modules}, "action": stats["action"],
+                         "tactile_scale": stats["tactile_scale"]}
     train = config.get("train", {})
     obs_spec = ObsSpec(image_hw=tuple(cfg.image_hw), tactile_hw=tuple(cfg.vmae.image_hw))
 
     def chunk_fn(p, obs, instruction_ids, rng):
-        obs_n = dict(obs, proprio=batches_lib.to_unit(obs["proprio"].astype(jnp.float32), p["proprio"]["q01"], p["proprio"]["q99"]),
-                     tactile=obs["tactile"] / p["tactile_scale"])
         instruction = {"ids": instruction_ids, "mask": instruction_ids != cfg.tcot_pad_id}
-        out = inference.infer_chunk(p["model"], chunk_cfg, obs_n, instruction, rng, num_steps=flow_steps,
-                                    extras={"contact": contact_from_tactile(obs["tactile"])})
-        actions = out["actions"]
-        if cfg.action_space in batches_lib.DELTA_SPACES:  # motion from the joint state now → absolute-normalised targets
-            actions = batches_lib.delta_to_absolute_unit(actions, obs["proprio"].astype(jnp.float32),
-                                                         p["action_delta"], p["action"])
-        if cfg.bridge is not None:  # VLA-Touch refines the whole chunk once per cycle
-            actions = inference.refine_chunk(p["model"], chunk_cfg, actions, obs_n["tactile"])
-        return {"actions": batches_lib.from_unit(actions, p["action"]["q01"], p["action"]["q99"]),
-                "future_latents": out["future_latents"].astype(jnp.float32)}
+        out = plan_chunk(p["model"], chunk_cfg, {k: v for k, v in p.items() if k != "model"}, obs, instruction, rng,
+                         flow_steps, raw_actions=True)
+        return {"actions": out["actions"], "future_latents": out["future_latents"].astype(jnp.float32)}
 
     def controller_fn(p, base_chunk, future_latents, tactile, step_idx):
-        lo, hi = p["action"]["q01"], p["action"]["q99"]
-        base = batches_lib.to_unit(base_chunk.astype(jnp.float32), lo, hi)
+        base = actions_to_unit(base_chunk.astype(jnp.float32), p)
         b, h = base.shape[:2]
         idx = jnp.clip(jnp.broadcast_to(jnp.asarray(step_idx, jnp.int32), (b,)), 0, h - 1)
         a = jnp.take_along_axis(base, idx[:, None, None], axis=1)[:, 0]
@@ -99,7 +87,7 @@ def make_policy_functions(config: dict, params: Any, norm_stats: dict, num_flow_
             # only the current step's residual (the controller's and the VMAE's last blocks compute one row)
             a = a + UniTacVLA(ctrl_cfg).apply(p["model"], base, future_latents, tactile / p["tactile_scale"], idx[:, None],
                                          method=UniTacVLA.controller_residual)[:, 0]
-        return batches_lib.from_unit(a, lo, hi)
+        return actions_from_unit(a, p)
 
     return PolicyFunctions(
         chunk_fn=chunk_fn, controller_fn=controller_fn, chunk_params=chunk_params,

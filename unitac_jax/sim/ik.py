@@ -61,7 +61,7 @@ def solve_ik_c(m: mujoco.MjModel, target_pos, target_mat, q0, site: str = "tcp",
                        "the pose may be out of reach or the seed q0 poor")
 
 
-def _rotvec(r: jax.Array) -> jax.Array:
+def rotvec(r: jax.Array) -> jax.Array:
     # Rotation vector of a rotation matrix (angle·axis), stable near 0; adequate below ~170°.
     cos = jnp.clip((jnp.trace(r) - 1.0) / 2.0, -1.0, 1.0)
     angle = jnp.arccos(cos)
@@ -83,7 +83,7 @@ def ik_step(m: mjx.Model, d: mjx.Data, site_id: int, target_pos: jax.Array, targ
     """One DLS step: arm joint targets (7,) moving the site toward the target pose, clipped to limits."""
     jp, jr = site_jacobian(m, d, site_id)
     e_pos = target_pos - d.site_xpos[site_id]
-    e_rot = _rotvec(target_mat @ d.site_xmat[site_id].T)
+    e_rot = rotvec(target_mat @ d.site_xmat[site_id].T)
     e = jnp.concatenate([e_pos, rot_weight * e_rot])
     j = jnp.concatenate([jp[:N_ARM].T, rot_weight * jr[:N_ARM].T])  # (6, 7)
     dq = j.T @ jnp.linalg.solve(j @ j.T + damping * jnp.eye(6), e)

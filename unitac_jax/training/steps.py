@@ -20,7 +20,7 @@ from flax import struct
 from unitac_jax.models import inference
 from unitac_jax.models.unitac import UniTacVLA, UniTacVLAConfig
 from unitac_jax.models.vmae import TactileVMAE, VMAEConfig
-from unitac_jax.training import batches as batches_lib
+from unitac_jax.policy.transforms import DELTA_SPACES, delta_to_absolute_unit
 from unitac_jax.training.batches import DeviceDataset, sample_batch
 from unitac_jax.training.config import OptimConfig
 
@@ -211,8 +211,8 @@ def make_stage2_step(cfg: UniTacVLAConfig, tx, batch_size: int, clean_fraction: 
             jax.lax.stop_gradient(state.params), cfg, batch["obs"], batch["instruction"], k_base,
             num_steps=cfg.num_flow_steps, extras=inference_extras(batch),
         )
-        if cfg.action_space in batches_lib.DELTA_SPACES:  # the refiners correct absolute-normalised chunks
-            base = batches_lib.delta_to_absolute_unit(base, batch["joint_pos"], ds.delta_stats, ds.action_stats)
+        if cfg.action_space in DELTA_SPACES:  # the refiners correct absolute-normalised chunks
+            base = delta_to_absolute_unit(base, batch["joint_pos"], ds.delta_stats, ds.action_stats)
         batch = dict(batch, base_actions=jax.lax.stop_gradient(base))
 
         def loss_fn(p):

@@ -60,7 +60,7 @@ def _plan(task, params: AssembleParams, env, es, state, priv, m):
     k = jnp.array([[0.0, -up[2], up[1]], [up[2], 0.0, -up[0]], [-up[1], up[0], 0.0]])
     r_yaw = jnp.eye(3) - jnp.sin(yaw_err) * k + (1 - jnp.cos(yaw_err)) * (k @ k)  # rotation by -yaw_err
     r_delta = r_yaw @ r_tilt
-    angle_err = jnp.linalg.norm(ik_lib._rotvec(r_delta))  # pylint: disable=protected-access
+    angle_err = jnp.linalg.norm(ik_lib.rotvec(r_delta))
 
     hover = assemble_task.SHAFT_TOP - task.seat_z + assemble_task.TOOTH_Z_HALF + params.hover_clearance
     above_shaft = height > assemble_task.SHAFT_TOP - task.seat_z + assemble_task.TOOTH_Z_HALF

@@ -58,7 +58,7 @@ class _Adjust(base.Task):
     held_test: str = "grasp"
     held_min_force: float = 0.5  # N per pad: an object the pads only graze is not held
     held_radius: float = 0.003
-    # How evaluation reports |measure − target| (closed_loop._progress): scale from the measure's SI unit.
+    # How evaluation reports |measure − target| (closed_loop.progress_measures): scale from the measure's SI unit.
     measure_unit: str = "mm"
     measure_scale: float = 1e3
     # None: the scene's PAIR_SOLIMP for the pad–object pairs.

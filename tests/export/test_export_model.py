@@ -11,9 +11,9 @@ from unitac_jax.data.normstats import compute_norm_stats
 from unitac_jax.models.unitac import init_params
 from unitac_jax.models.variants import make_variant
 from unitac_jax.schema import ObsSpec
-from unitac_jax.training import batches as batches_lib
+from unitac_jax.pipeline.model_setup import fit_to_data
+from unitac_jax.policy.text import build_tokenizer
 from unitac_jax.training.checkpoint import Checkpointer
-from unitac_jax.training.model_setup import fit_to_data
 
 SPEC = ObsSpec(image_hw=(16, 16), tactile_hw=(8, 8))
 
@@ -23,7 +23,7 @@ def checkpoint(tmp_path_factory):
     d = tmp_path_factory.mktemp("ckpt")
     rng = np.random.default_rng(0)
     norm = compute_norm_stats([episode_lib.stack_episodes([episode_lib.random_episode(rng, 40, SPEC)])])
-    tok = batches_lib.build_tokenizer(["insert the usb plug"])
+    tok = build_tokenizer(["insert the usb plug"])
     cfg = fit_to_data(make_variant("unitac", "tiny"), SPEC.image_hw, SPEC.tactile_hw, tok.vocab_size, 15,
                       instruction_len=8, tcot_len=72)
     params = init_params(cfg, jax.random.PRNGKey(0))

@@ -1,4 +1,4 @@
-"""The two-stage UniTacVLA pipeline: data → VMAE pretraining → stage 1 → stage 2 → closed-loop eval → export.
+"""The run of the two-stage UniTacVLA pipeline: data → VMAE pretraining → stage 1 → stage 2 → closed-loop eval → export.
 
 Every stage is selectable (`--stages`) and resumable: a finished stage leaves `stages/<name>.json` with its
 summary and is skipped on `--resume`; an interrupted training stage continues from its newest checkpoint.
@@ -73,7 +73,7 @@ class Run:
                 old = json.load(f)
             fo, fn = _flat(_with_defaults(old)), _flat(json.loads(json.dumps(new, default=str)))
             # eval.stage and eval.num_flow_steps only pick which checkpoint an evaluation reads and how many
-            # Euler steps it samples with; each combination has its own results folder (stages.eval_marker)
+            # Euler steps it samples with; each combination has its own results folder (evaluate.eval_marker)
             diff = sorted(k for k in set(fo) | set(fn)
                           if fo.get(k) != fn.get(k) and k not in _FREE_ON_RESUME)
             if diff and not allow_config_change:
@@ -101,8 +101,20 @@ class Run:
         write_json(self.path("stages", f"{stage}.json"), dict(summary, finished=time.time()))
 
 
+def _stage_functions() -> dict:
+    """Each stage's `run_<stage>(ctx) -> summary`, in STAGE_ORDER."""
+    from unitac_jax.pipeline.evaluate import run_eval
+    from unitac_jax.pipeline.export import run_export
+    from unitac_jax.pipeline.synthesis import run_synth
+    from unitac_jax.pipeline.train_stages import run_stage1, run_stage2, run_vmae
+
+    return {"synth": run_synth, "vmae": run_vmae, "stage1": run_stage1, "stage2": run_stage2, "eval": run_eval,
+            "export": run_export}
+
+
 def run_pipeline(cfg: TrainConfig, resume: bool = False, allow_config_change: bool = False) -> dict:
-    from unitac_jax.training import stages
+    from unitac_jax.pipeline.context import StageContext
+    from unitac_jax.pipeline.evaluate import eval_marker
 
     unknown = [s for s in cfg.stages if s not in STAGE_ORDER]
     if unknown:
@@ -110,19 +122,20 @@ def run_pipeline(cfg: TrainConfig, resume: bool = False, allow_config_change: bo
     run = Run(cfg, resume, allow_config_change)
     print(f"[unitac] run {cfg.name} in {run.dir} on {jax.devices()[0].platform} x{jax.device_count()}; "
           f"stages {', '.join(cfg.stages)}")
-    ctx = stages.StageContext(run=run, cfg=cfg, resume=resume)
+    ctx = StageContext(run=run, cfg=cfg, resume=resume)
+    run_stage_fn = _stage_functions()
     results = {}
     for stage in STAGE_ORDER:
         if stage not in cfg.stages:
             continue
-        marker = stages.eval_marker(cfg, run.dir) if stage == "eval" else stage
+        marker = eval_marker(cfg, run.dir) if stage == "eval" else stage
         prev = run.done(marker)
         if prev is not None and resume:
             print(f"[unitac] {marker}: done earlier, skipped ({run.path('stages', marker + '.json')})")
             results[stage] = prev
             continue
         t0 = time.perf_counter()
-        summary = getattr(stages, f"run_{stage}")(ctx)
+        summary = run_stage_fn[stage](ctx)
         summary["wall_s"] = time.perf_counter() - t0
         run.mark_done(marker, summary)
         results[stage] = summary

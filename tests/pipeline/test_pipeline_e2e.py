@@ -31,7 +31,7 @@ def micro_config(run_dir):
 
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory):
-    from unitac_jax.training.pipeline import run_pipeline
+    from unitac_jax.pipeline.run import run_pipeline
 
     run_dir = str(tmp_path_factory.mktemp("pipeline") / "run")
     cfg = micro_config(run_dir)
@@ -108,7 +108,7 @@ def test_closed_loop_eval_reports_both_conditions_on_the_same_seeds(finished_run
 
 
 def test_resume_of_a_finished_run_skips_every_stage(finished_run, capsys):
-    from unitac_jax.training.pipeline import PipelineError, run_pipeline
+    from unitac_jax.pipeline.run import PipelineError, run_pipeline
 
     run_dir, cfg, results = finished_run
     marker = lambda stage: os.path.join(run_dir, "stages", f"{stage}.json")  # noqa: E731
@@ -139,7 +139,7 @@ def test_exported_checkpoint_drives_the_sim_robot_and_the_session_log_reads_back
     assert policy.check_reference() < 1e-4  # the artefact reproduces the exporting process's outputs
     policy.warmup()
     from unitac_jax.models.tokenizer import SimTokenizer
-    from unitac_jax.training.batches import encode_texts
+    from unitac_jax.policy.text import encode_texts
 
     tok = SimTokenizer.load(os.path.join(run_dir, "tokenizer.json"))
     ids, _ = encode_texts(tok, [robot.env.task.instruction], policy.instruction_len, "instruction")
@@ -159,7 +159,7 @@ def test_eval_of_the_stage1_checkpoint_is_the_backbone_alone_and_keeps_the_final
     """--stages=eval --eval.stage=stage1 --resume on a finished run: the full model's stage-1 checkpoint (its
     controller untrained, zero-initialised head: residual exactly 0) evaluated into eval_stage1/, on the
     same seeds, without touching the final evaluation or its marker."""
-    from unitac_jax.training.pipeline import run_pipeline
+    from unitac_jax.pipeline.run import run_pipeline
 
     run_dir, cfg, _ = finished_run
     final_marker = os.path.join(run_dir, "stages", "eval.json")

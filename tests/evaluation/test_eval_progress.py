@@ -11,7 +11,7 @@ from unitac_jax.sim import make_env
 def test_adjust_progress_is_the_in_hand_error_in_the_tasks_unit():
     env = make_env("adjust_tube", tactile=False, cameras=False)
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(3), 2))
-    out = jax.device_get(jax.jit(lambda s: closed_loop._progress(env, s))(states))
+    out = jax.device_get(jax.jit(lambda s: closed_loop.progress_measures(env, s))(states))
     assert set(out) == {"final_measure_error"}
     priv = jax.device_get(jax.vmap(env.privileged)(states))
     expected = np.degrees(np.abs(priv["measure"] - priv["target"]))
@@ -26,7 +26,7 @@ def test_insert_progress_splits_the_distance_into_lateral_and_height():
     """For a point target the row says where the tip stands: beside the socket or above its mouth."""
     env = make_env("insert_usb", tactile=False, cameras=False)
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(4), 2))
-    out = jax.device_get(jax.jit(lambda s: closed_loop._progress(env, s))(states))
+    out = jax.device_get(jax.jit(lambda s: closed_loop.progress_measures(env, s))(states))
     assert set(out) == {"final_target_distance_mm", "final_lateral_mm", "final_height_mm"}
     np.testing.assert_allclose(np.hypot(out["final_lateral_mm"], out["final_height_mm"]),
                                out["final_target_distance_mm"], rtol=1e-5)

@@ -18,9 +18,10 @@ from unitac_jax import config as config_lib
 from unitac_jax.data import episode as episode_lib
 from unitac_jax.data.synth import SynthOutput
 from unitac_jax.schema import ObsSpec
-from unitac_jax.training import stages
+from unitac_jax.pipeline import synthesis
+from unitac_jax.pipeline.context import StageContext
+from unitac_jax.pipeline.run import Run
 from unitac_jax.training.config import get_preset
-from unitac_jax.training.pipeline import Run
 
 SPEC = ObsSpec(image_hw=(8, 8), tactile_hw=(8, 8))
 TASKS = ("insert_usb", "wipe_board")
@@ -57,7 +58,8 @@ class _FakeEnv:
 @pytest.fixture
 def fake_synth(monkeypatch):
     calls = []
-    monkeypatch.setattr(stages, "_synth_program", lambda env, expert, n, profiles, exploration, executor=None: _FakeProgram(n, calls))
+    monkeypatch.setattr(synthesis, "synth_program",
+                        lambda env, expert, n, profiles, exploration, executor=None: _FakeProgram(n, calls))
     import unitac_jax.data.experts as experts
     import unitac_jax.data.synth as synth
     import unitac_jax.sim as sim
@@ -73,7 +75,7 @@ def _ctx(run_dir, write_mcap, resume):
         f"--run_dir={run_dir}", f"--data.tasks={','.join(TASKS)}", "--data.episodes_per_task=4",
         "--data.recovery_episodes_per_task=2", f"--data.write_mcap={str(write_mcap).lower()}",
         "--data.image_hw=8,8", "--data.tactile_hw=8,8", "--progress=false"])
-    return stages.StageContext(run=Run(cfg, resume), cfg=cfg, resume=resume)
+    return StageContext(run=Run(cfg, resume), cfg=cfg, resume=resume)
 
 
 def _same_data(a, b):
@@ -89,7 +91,7 @@ def _same_data(a, b):
 @pytest.mark.parametrize("write_mcap", [False, True])
 def test_killed_synth_resumes_at_the_next_task_with_identical_data(tmp_path, fake_synth, monkeypatch, write_mcap):
     ref = _ctx(tmp_path / "ref", write_mcap, resume=False)
-    stages.run_synth(ref)
+    synthesis.run_synth(ref)
     ref_seeds = list(fake_synth)
     assert len(ref_seeds) == 2
 
@@ -97,7 +99,7 @@ def test_killed_synth_resumes_at_the_next_task_with_identical_data(tmp_path, fak
     monkeypatch.setenv("_FAKE_SYNTH_KILL", "2")  # killed while synthesising the second task
     killed = _ctx(tmp_path / "run", write_mcap, resume=False)
     with pytest.raises(KeyboardInterrupt):
-        stages.run_synth(killed)
+        synthesis.run_synth(killed)
     run_dir = tmp_path / "run"
     assert (run_dir / "synth" / f"{TASKS[0]}.json").exists()
     assert not (run_dir / "synth" / f"{TASKS[1]}.json").exists()
@@ -107,7 +109,7 @@ def test_killed_synth_resumes_at_the_next_task_with_identical_data(tmp_path, fak
     fake_synth.clear()
     monkeypatch.delenv("_FAKE_SYNTH_KILL")
     resumed = _ctx(run_dir, write_mcap, resume=True)
-    summary = stages.run_synth(resumed)
+    summary = synthesis.run_synth(resumed)
     assert fake_synth == ref_seeds[1:]  # only the second task was synthesised again
     assert summary["tasks"][TASKS[0]]["resumed"] is True
     _same_data(resumed.data, ref.data)
@@ -123,15 +125,15 @@ def test_killed_synth_resumes_at_the_next_task_with_identical_data(tmp_path, fak
 def test_a_fresh_run_does_not_inherit_an_interrupted_runs_episodes(tmp_path, fake_synth, monkeypatch):
     monkeypatch.setenv("_FAKE_SYNTH_KILL", "2")
     with pytest.raises(KeyboardInterrupt):
-        stages.run_synth(_ctx(tmp_path / "run", False, resume=False))
+        synthesis.run_synth(_ctx(tmp_path / "run", False, resume=False))
     fake_synth.clear()
     monkeypatch.delenv("_FAKE_SYNTH_KILL")
-    stages.run_synth(_ctx(tmp_path / "run", False, resume=False))
+    synthesis.run_synth(_ctx(tmp_path / "run", False, resume=False))
     assert len(fake_synth) == 2  # both tasks synthesised again
 
 
 def test_a_damaged_task_file_names_itself_and_the_fix(tmp_path, fake_synth):
-    stages.run_synth(_ctx(tmp_path / "run", False, resume=False))
+    synthesis.run_synth(_ctx(tmp_path / "run", False, resume=False))
     (tmp_path / "run" / "synth" / f"{TASKS[1]}.npz").write_bytes(b"not an npz")
     with pytest.raises(RuntimeError, match=rf"{TASKS[1]}\.npz.*delete it"):
         _ctx(tmp_path / "run", False, resume=True).load_data()

@@ -8,7 +8,7 @@ import pytest
 
 from unitac_jax import config as config_lib
 from unitac_jax.training.config import get_preset
-from unitac_jax.training.pipeline import PipelineError, Run
+from unitac_jax.pipeline.run import PipelineError, Run
 
 
 def _saved(run_dir, cfg, drop=(), add=None):
@@ -41,8 +41,8 @@ def test_a_run_saved_before_a_field_existed_resumes_and_a_real_change_is_named(t
 
 
 def test_eval_flow_steps_is_free_on_resume_and_a_reevaluation_gets_its_own_results_folder(tmp_path):
-    from unitac_jax.training.pipeline import write_json
-    from unitac_jax.training.stages import eval_marker
+    from unitac_jax.pipeline.evaluate import eval_marker
+    from unitac_jax.pipeline.run import write_json
 
     cfg = config_lib.apply_overrides(get_preset("quickstart"), [f"--run_dir={tmp_path / 'run'}"])
     _saved(cfg.run_dir, cfg)

@@ -1,0 +1,73 @@
+"""The eval stage: the final (or a named) checkpoint driven closed loop in the scenes the run trained on, every
+task under every `--eval.conditions` profile, written to its own results folder (`eval_marker`)."""
+
+from __future__ import annotations
+
+import json
+import os
+
+from unitac_jax import config as config_lib
+from unitac_jax.pipeline.context import StageContext, final_params, model_param_target
+from unitac_jax.pipeline.task_setup import task_env
+from unitac_jax.policy.text import encode_texts
+from unitac_jax.training.distributed import is_main_process
+
+
+def eval_marker(cfg, run_dir: str) -> str:
+    """The stages/ marker and results folder of an evaluation, so that evaluating another checkpoint or another
+    flow step count of a finished run neither skips nor overwrites the earlier results:
+    - "eval" for the final checkpoint, "eval_<stage>" for an explicit eval.stage;
+    - with "_flow<n>" appended when that folder already holds an evaluation made with another
+      eval.num_flow_steps (each marker records its count; markers from before that count as the default 10).
+    So a run's own evaluation is always eval/, whatever its step count."""
+    from unitac_jax.training.config import EvalConfig
+
+    name = "eval" if cfg.eval.stage == "final" else f"eval_{cfg.eval.stage}"
+    n = cfg.eval.num_flow_steps
+    marker = os.path.join(run_dir, "stages", f"{name}.json")
+    if os.path.exists(marker):
+        with open(marker) as f:
+            recorded = json.load(f).get("num_flow_steps", EvalConfig.num_flow_steps)
+        if recorded != n:
+            name += f"_flow{n}"
+    return name
+
+
+def eval_params(ctx: StageContext, mcfg):
+    """(stage, params) of the checkpoint `cfg.eval.stage` names; refuses a stage this run cannot have."""
+    want = ctx.cfg.eval.stage
+    if want == "final":
+        return final_params(ctx, mcfg)
+    if want == "stage2" and not mcfg.has_stage2:
+        raise config_lib.ConfigError(f"eval.stage=stage2: variant {ctx.cfg.model.variant!r} has no controller, "
+                                     "so no stage 2; evaluate stage1 (or final)")
+    if want not in ctx.params and not os.path.isdir(ctx.run.path("checkpoints", want)):
+        raise FileNotFoundError(f"eval.stage={want}: no {want} checkpoints in {ctx.run.path('checkpoints', want)}; "
+                                f"run --stages={want} first")
+    return want, ctx.stage_params(want, model_param_target(mcfg))
+
+
+def run_eval(ctx: StageContext) -> dict:
+    from unitac_jax.evaluation.closed_loop import PolicyBundle, evaluate, success_table, write_results
+    from unitac_jax.sim import make_env
+
+    mcfg = ctx.model_config()
+    stage, params = eval_params(ctx, mcfg)
+    out_dir = eval_marker(ctx.cfg, ctx.run.dir)
+    tok = ctx.load_tokenizer()
+    ids, mask = encode_texts(tok, ctx.instructions(), mcfg.instruction_len, "instruction")
+    instructions = {t: (ids[i], mask[i]) for i, t in enumerate(ctx.tasks)}
+    policy = PolicyBundle(mcfg, params, ctx.load_norm(), ctx.cfg.eval.num_flow_steps)
+    rows = evaluate(lambda task, **kw: task_env(make_env, ctx.cfg.data, task, **kw), ctx.tasks, ctx.cfg.eval.conditions,
+                    policy,
+                    instructions, ctx.cfg.eval.episodes_per_task, ctx.cfg.eval.seed,
+                    label=f"{ctx.cfg.model.variant}/{stage}", trace_episodes=ctx.cfg.eval.trace_episodes,
+                    trace_dir=ctx.run.path(out_dir) if is_main_process() else None)
+    jpath, mpath = ctx.run.path(out_dir, "eval.json"), ctx.run.path(out_dir, "eval.md")
+    if is_main_process():
+        write_results(rows, ctx.run.path(out_dir))
+    plot = ctx.run.path(out_dir, "eval.png")
+    print("\n" + success_table(rows) + "\n" + (f"\n[eval] plot: {plot}\n" if rows else ""))
+    return {"results": jpath, "table": mpath, "plot": plot if rows else None, "rows": rows,
+            "num_flow_steps": ctx.cfg.eval.num_flow_steps}
+
