@@ -64,8 +64,11 @@ def _pipeline(args, program) -> dict:
 
     with tempfile.TemporaryDirectory() as tmp:
         episodes = args.pipeline_batches * args.batch
-        cli_args = cli.parse_args(["--task", args.task, "--episodes", str(episodes), "--batch", str(args.batch),
-                                   "--out", tmp, "--profile", args.profile, "--workers", str(args.mcap_workers),
+        clean, pushed = (episodes, 0) if args.profile == "clean" else (0, episodes)  # every episode under --profile
+        cli_args = cli.parse_args([f"--data.tasks={args.task}", f"--data.episodes_per_task={clean}",
+                                   f"--data.recovery_episodes_per_task={pushed}",
+                                   f"--data.perturb_profile={args.profile}",
+                                   "--batch", str(args.batch), "--out", tmp, "--workers", str(args.mcap_workers),
                                    "--tactile-encoding", args.tactile_encoding])
         pool = mcap_io.writer_pool(args.mcap_workers) if args.mcap_workers > 1 else None
         try:

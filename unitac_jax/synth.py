@@ -1,13 +1,20 @@
-"""`python -m unitac_jax.synth --task insert_usb --episodes 256 --out DIR [--profile default] [--batch 64]`
+"""`python -m unitac_jax.synth --out DIR [--data.<field>=value ...] [--batch 64] [--workers 8]`
 
 Runs the compiled synthesis program (`unitac_jax.data.synth`) batch by batch, writes one MCAP file per
 episode (`unitac_jax.data.mcap_io.write_episodes`, with index.json), the dataset's normalisation
 statistics (norm_stats.json) and a summary (synth_summary.json), and prints the summary: episodes,
 steps, expert success per condition (clean / perturbed), label histogram, perturbed / recovery steps.
 
-`--perturbed-fraction F` makes a mixed dataset from one compiled program: episode i runs under
-`--profile` when floor((i+1)·F) > floor(i·F) (so every prefix of the dataset holds the share F exactly)
-and clean otherwise; each file's metadata names its profile. Without it every episode uses `--profile`.
+What to synthesise is said with the training config's own keys (`DataConfig`, docs/TRAINING.md), so a dataset
+written here is the one the pipeline's synth stage would make with the same `--data.*` options: the task
+(`--data.tasks=insert_usb`, one per dataset), `--data.episodes_per_task` clean episodes and
+`--data.recovery_episodes_per_task` under `--data.perturb_profile`, the scene (`--data.image_hw`,
+`--data.tactile_hw`, `--data.episode_steps`, `--data.task_params`), the expert (`--data.expert_params`,
+`--data.executor_params` with `--data.executor_keep=all`) and its exploration noise
+(`--data.exploration_std_rad`, `--data.exploration_tau_steps`, `--data.exploration_steps`).
+With both clean and perturbed episodes, episode i runs perturbed when floor((i+1)·r/n) > floor(i·r/n) (r
+perturbed of n episodes), so every prefix of the dataset holds the perturbed share exactly; each file's
+metadata names its profile. The other options are this CLI's own: where and how it writes.
 """
 
 from __future__ import annotations
@@ -23,38 +30,67 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
+import numpy as np  # noqa: E402
+
+
+# The DataConfig fields that say how the training pipeline reads or keeps data, not what to synthesise.
+PIPELINE_ONLY = ("source", "mcap_dir", "write_mcap", "keep_failed_episodes")
+
 
 def parse_args(argv):
-    p = argparse.ArgumentParser(prog="python -m unitac_jax.synth", description=__doc__.split("\n\n")[0])
-    p.add_argument("--task", required=True, help="task name (unitac_jax.schema.TASKS)")
-    p.add_argument("--episodes", type=int, required=True, help="number of episodes to write")
+    """The CLI-only options, plus `args.data` (the DataConfig of every `--data.<field>=value`) and what it
+    implies: `task`, `episodes`, `profiles` (("clean",), (profile,) or ("clean", profile)), `perturbed`
+    (episodes under the profile of a mixed dataset)."""
+    import dataclasses
+
+    from unitac_jax import config as config_lib
+    from unitac_jax.training.config import DataConfig
+
+    @dataclasses.dataclass(frozen=True)
+    class Options:
+        data: DataConfig = DataConfig()
+
+    p = argparse.ArgumentParser(prog="python -m unitac_jax.synth", description=__doc__.split("\n\n")[0],
+                                epilog="what to synthesise: --data.<field>=value, the fields of "
+                                       "unitac_jax.training.config.DataConfig (e.g. --data.tasks=insert_usb "
+                                       "--data.episodes_per_task=256 --data.recovery_episodes_per_task=64)")
     p.add_argument("--out", required=True, help="dataset directory (created; numbering continues if it exists)")
-    p.add_argument("--profile", default="clean", help="perturbation profile (unitac_jax.sim.perturb.PROFILES)")
-    p.add_argument("--perturbed-fraction", type=float, default=None,
-                   help="share of episodes run under --profile, the rest clean (e.g. 0.2 for stage 2's mix)")
     p.add_argument("--batch", type=int, default=32, help="episodes per compiled batch")
-    p.add_argument("--steps", type=int, default=None, help="control steps per episode (default: env's episode_steps)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-randomize", action="store_true", help="no domain randomisation of friction/mass")
     p.add_argument("--no-mcap", action="store_true", help="run and summarise only (benchmarks, success figures)")
     p.add_argument("--workers", type=int, default=1,
                    help="processes writing MCAP files in parallel (JSON/base64 encoding is the bottleneck)")
     p.add_argument("--tactile-encoding", default="float32le", choices=("float32le", "float16le"),
-                   help="element type of the /tactile/* messages: float32le is bit-exact; float16le halves the gel fields' bytes "
-                        "and their compression time (rounding far below the gel's noise floor; docs/DATASET.md)")
-    p.add_argument("--exploration-std", type=float, default=0.0, metavar="RAD",
-                   help="DART noise on the executed arm targets: stationary std per joint (0: off; the episodes "
-                        "keep the expert's clean actions; unitac_jax.data.exploration)")
-    p.add_argument("--exploration-tau", type=float, default=10.0, metavar="STEPS",
-                   help="correlation time of the exploration noise, control steps")
-    p.add_argument("--exploration-steps", type=int, default=0, metavar="N",
-                   help="exploration noise only in the first N control steps (0: the whole episode)")
+                   help="element type of the /tactile/* messages: float32le is bit-exact; float16le halves the gel "
+                        "fields' bytes and their compression time (rounding far below the gel's noise floor; "
+                        "docs/DATASET.md)")
     p.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
-                   help="env override, e.g. --env camera.height=64 --env tactile=false (repeatable)")
-    return p.parse_args(argv)
+                   help="any other env override, on top of the --data ones, e.g. --env tactile=false (repeatable)")
+    args, rest = p.parse_known_args(argv)
+    try:
+        data = config_lib.apply_overrides(Options(), rest).data
+    except config_lib.ConfigError as e:
+        p.error(f"{e} (give what to synthesise as --data.<field>=value, e.g. --data.tasks=insert_usb)")
+    given = [f for f in PIPELINE_ONLY if getattr(data, f) != getattr(DataConfig(), f)]
+    if given:
+        p.error(f"--data.{given[0]} is a training-pipeline option; this CLI writes every episode it synthesises "
+                "as MCAP (its metadata records the expert's success): drop it")
+    if len(data.tasks) != 1:
+        p.error(f"--data.tasks={','.join(data.tasks)}: one task per dataset; run the CLI once per task")
+    clean, perturbed = data.episodes_per_task, data.recovery_episodes_per_task
+    if clean < 0 or perturbed < 0 or clean + perturbed < 1 or args.batch < 1:
+        p.error("--data.episodes_per_task and --data.recovery_episodes_per_task must be >= 0 with at least one "
+                "episode, and --batch >= 1")
+    args.data, args.task, args.episodes = data, data.tasks[0], clean + perturbed
+    args.profiles = (("clean",) if not perturbed else (data.perturb_profile,) if not clean
+                     else ("clean", data.perturb_profile))
+    args.perturbed = perturbed if len(args.profiles) == 2 else None
+    return args
 
 
 def _env_overrides(items):
+    """`--env KEY=VALUE` items → {key: value}."""
     out = {}
     for item in items:
         if "=" not in item:
@@ -96,28 +132,26 @@ def merge_histograms(a: dict, b: dict) -> dict:
 
 
 def build_program(args):
-    """The env, expert and compiled program the arguments ask for."""
+    """The env, expert and compiled program the arguments ask for: the scene, expert and exploration noise of
+    `args.data` as the pipeline's synth stage builds them (`unitac_jax.pipeline.task_setup`)."""
     from unitac_jax.data import synth as synth_lib
     from unitac_jax.data.experts import make_expert
-    from unitac_jax.data.exploration import ExplorationNoise
+    from unitac_jax.pipeline import task_setup
     from unitac_jax.sim import make_env
 
-    if args.episodes < 1 or args.batch < 1:
-        raise SystemExit("--episodes and --batch must be >= 1")
-    if args.perturbed_fraction is not None and not 0.0 <= args.perturbed_fraction <= 1.0:
-        raise SystemExit(f"--perturbed-fraction must be in [0, 1], got {args.perturbed_fraction}")
-    overrides = _env_overrides(args.env)
-    if args.steps is not None:
-        overrides["episode_steps"] = args.steps
-    env = make_env(args.task, **overrides)
-    expert = make_expert(args.task, env)
-    profiles = (args.profile,) if args.perturbed_fraction is None else ("clean", args.profile)
+    data = args.data
+    extra = _env_overrides(args.env)
     try:
-        exploration = ExplorationNoise(args.exploration_std, args.exploration_tau, args.exploration_steps)
-    except ValueError as e:
-        raise SystemExit(f"--exploration-*: {e}") from None
-    return synth_lib.make_program(env, expert, min(args.batch, args.episodes), None, profiles,
-                                  randomize=not args.no_randomize, exploration=exploration)
+        env = task_setup.task_env(make_env, data, args.task, **extra)
+        expert, _, executor, _ = task_setup.task_experts(data, args.task, env, make_expert)
+        exploration = task_setup.exploration_noise(data)
+    except ValueError as e:  # ConfigError too: the message names the option
+        raise SystemExit(f"error: {e}") from None
+    if executor is not None and data.executor_keep != "all":
+        raise SystemExit("error: --data.executor_params: this CLI writes whole episodes; add --data.executor_keep=all "
+                         "(the pipeline's synth stage can also cut them to the demonstrated rows)")
+    return synth_lib.make_program(env, expert, min(args.batch, args.episodes), None, args.profiles,
+                                  randomize=not args.no_randomize, exploration=exploration, executor=executor)
 
 
 def write_dataset(args, program, pool=None) -> dict:
@@ -126,18 +160,18 @@ def write_dataset(args, program, pool=None) -> dict:
     `pool`: an already started `mcap_io.writer_pool` to write with (left open; benchmarks pass a warm one);
     otherwise one of `args.workers` processes is started when `args.workers > 1` and shut down at the end."""
     import jax
-    import numpy as np
     from tqdm import tqdm
 
+    from unitac_jax import config as config_lib
     from unitac_jax.data import mcap_io, normstats, shared_batch
     from unitac_jax.data import synth as synth_lib
     from unitac_jax.data.episode import EpisodeMeta
 
     env, expert, batch, profiles = program.env, program.expert, program.num_episodes, program.profiles
     if args.task != env.task.name:
-        raise SystemExit(f"--task {args.task!r} but the program was built for {env.task.name!r}")
-    if (args.perturbed_fraction is not None) != (len(profiles) == 2):
-        raise SystemExit(f"program profiles {profiles} do not match --perturbed-fraction {args.perturbed_fraction}")
+        raise SystemExit(f"--data.tasks={args.task} but the program was built for {env.task.name!r}")
+    if tuple(profiles) != tuple(args.profiles):
+        raise SystemExit(f"program profiles {profiles} do not match the --data episode counts' {args.profiles}")
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     scene_xml = env.spec.to_xml()
@@ -159,7 +193,7 @@ def write_dataset(args, program, pool=None) -> dict:
         """Dispatch the batch of episodes first.. (JAX runs it asynchronously; the first call compiles)."""
         nonlocal t_sim
         t0 = time.perf_counter()
-        which_all = synth_lib.profile_assignment(first + np.arange(batch), len(profiles), args.perturbed_fraction)
+        which_all = synth_lib.profile_assignment(first + np.arange(batch), args.episodes, args.perturbed)
         device_out = program(key, first, which_all)
         t_sim += time.perf_counter() - t0
         return first, which_all, device_out
@@ -260,6 +294,7 @@ def write_dataset(args, program, pool=None) -> dict:
         # batches handed to the writer processes through /dev/shm or pickled through the pool's pipe
         "writer_handover": handover if pool is not None else None,
         "out": str(out_dir),
+        "data": config_lib.to_dict(args.data),
         "env": list(args.env),
     }
     (out_dir / "synth_summary.json").write_text(json.dumps(summary, indent=1))

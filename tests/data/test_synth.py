@@ -54,9 +54,13 @@ def test_program_is_one_jitted_call():
 
 
 def test_profile_assignment_exact_share():
-    which = synth.profile_assignment(np.arange(100), 2, 0.2)
+    which = synth.profile_assignment(np.arange(100), 100, 20)
     assert which.sum() == 20 and which[:10].sum() == 2
-    assert synth.profile_assignment(np.arange(5), 1, None).sum() == 0
+    assert synth.profile_assignment(np.arange(5), 5, None).sum() == 0
+    # integer arithmetic: 1 of 49 is one episode (a float share 1/49 times 49 rounds below 1)
+    assert synth.profile_assignment(np.arange(49), 49, 1).sum() == 1
+    with pytest.raises(ValueError, match="perturbed"):
+        synth.profile_assignment(np.arange(3), 3, 4)
     with pytest.raises(ValueError, match="profile_index"):
         fx.insert_program()(jax.random.PRNGKey(0), 0, np.array([0, 5, 0, 0, 0, 0]))
 
@@ -81,8 +85,9 @@ def test_cli_writes_dataset(tmp_path, capsys, monkeypatch):
 
     # The fixture's compiled program stands in for build_program (same task, 6 episodes a batch, a
     # clean/default mix), so the CLI's writing path runs without another MJX compile.
-    args = cli.parse_args(["--task", "insert_usb", "--episodes", "8", "--batch", "6", "--out", str(tmp_path),
-                           "--profile", "default", "--perturbed-fraction", "0.5"])
+    mix = ["--data.tasks=insert_usb", "--data.episodes_per_task=4", "--data.recovery_episodes_per_task=4",
+           "--data.perturb_profile=default"]
+    args = cli.parse_args([*mix, "--batch", "6", "--out", str(tmp_path)])
     # The serial and the pooled run below synthesise the same two batches: the program runs each once.
     program = fx.insert_program_remembering_calls()
     summary = cli.write_dataset(args, program)
@@ -90,6 +95,7 @@ def test_cli_writes_dataset(tmp_path, capsys, monkeypatch):
     assert len(ds) == 8 and ds.total_steps == 8 * fx.INSERT_STEPS
     profiles = sorted(e.perturbation_profile for e in ds.entries)
     assert profiles == ["clean"] * 4 + ["default"] * 4
+    assert [e.perturbation_profile for e in ds.entries][:4] == ["clean", "default"] * 2  # interleaved: every prefix
     on_disk = json.loads((tmp_path / "synth_summary.json").read_text())
     assert on_disk["episodes"] == 8 and on_disk["steps"] == 8 * fx.INSERT_STEPS
     assert sum(on_disk["labels"]["stage"].values()) == on_disk["steps"]
@@ -100,8 +106,9 @@ def test_cli_writes_dataset(tmp_path, capsys, monkeypatch):
     assert meta.task == "insert_usb" and meta.scene_mjcf and "usb_plug" in meta.scene_mjcf
     printed = capsys.readouterr().out
     assert "expert success clean" in printed and "stage" in printed and "h of 30 Hz demonstration per minute" in printed
-    with pytest.raises(SystemExit, match="--task"):
-        cli.write_dataset(cli.parse_args(["--task", "wipe_board", "--episodes", "1", "--out", str(tmp_path)]),
+    with pytest.raises(SystemExit, match="--data.tasks"):
+        cli.write_dataset(cli.parse_args(["--data.tasks=wipe_board", "--data.episodes_per_task=1",
+                                          "--data.recovery_episodes_per_task=0", "--out", str(tmp_path)]),
                           fx.insert_program())
 
     # The writer-pool path (back-pressure over the double-buffered batches) with float16 gel fields writes
@@ -112,8 +119,7 @@ def test_cli_writes_dataset(tmp_path, capsys, monkeypatch):
     shm.mkdir()
     monkeypatch.setattr(shared_batch, "SHM_DIR", shm)
     monkeypatch.setattr(cli, "SHM_MARGIN_BYTES", 0)
-    args = cli.parse_args(["--task", "insert_usb", "--episodes", "8", "--batch", "6", "--out", str(pooled),
-                           "--profile", "default", "--perturbed-fraction", "0.5", "--workers", "2",
+    args = cli.parse_args([*mix, "--batch", "6", "--out", str(pooled), "--workers", "2",
                            "--tactile-encoding", "float16le"])
     pooled_summary = cli.write_dataset(args, program)
     assert pooled_summary["labels"] == summary["labels"]

@@ -70,16 +70,16 @@ def reset_episode(env, profiles, key, model, profile_index):
     return state
 
 
-def profile_assignment(episode_index, num_profiles: int, perturbed_fraction: float | None) -> np.ndarray:
-    """Profile index per episode: 0 for all with one profile; with two (clean, perturbed) episode i gets 1
-    when floor((i+1)·f) > floor(i·f), so any prefix of a dataset holds the perturbed share f exactly."""
+def profile_assignment(episode_index, episodes: int, perturbed: int | None) -> np.ndarray:
+    """Profile index per episode of a dataset of `episodes`: 0 for all with one profile (`perturbed` None);
+    with `perturbed` of them under the second profile, episode i gets 1 when floor((i+1)·r/n) > floor(i·r/n),
+    computed in integers, so every prefix holds the share r/n exactly and the whole dataset exactly r."""
     i = np.asarray(episode_index, np.int64)
-    if num_profiles == 1 or perturbed_fraction is None:
+    if perturbed is None:
         return np.zeros(i.shape, np.int32)
-    if num_profiles != 2:
-        raise ValueError(f"perturbed_fraction mixes two profiles (clean, perturbed), got {num_profiles}")
-    f = float(perturbed_fraction)
-    return (np.floor((i + 1) * f) > np.floor(i * f)).astype(np.int32)
+    if not 0 <= perturbed <= episodes:
+        raise ValueError(f"perturbed: {perturbed} of {episodes} episodes")
+    return (((i + 1) * perturbed) // episodes > (i * perturbed) // episodes).astype(np.int32)
 
 
 def _episode_step(env, expert, labeler, record: bool, exploration: ExplorationNoise, executor, carry, model):
@@ -132,7 +132,8 @@ def rollout(env, expert, labeler, profiles, steps: int, keys, models=None, model
     """
     n = keys.shape[0]
     profile_index = jnp.zeros((n,), jnp.int32) if profile_index is None else profile_index
-    state = jax.vmap(lambda k, m, p: reset_episode(env, profiles, k, m, p), in_axes=(0, model_axes, 0))(keys, models, profile_index)
+    state = jax.vmap(lambda k, m, p: reset_episode(env, profiles, k, m, p),
+                     in_axes=(0, model_axes, 0))(keys, models, profile_index)
     es = jax.vmap(expert.init)(state)
     lcarry = jax.vmap(labeler.init)(state)
     noise_state = jax.vmap(lambda k: exploration_lib.init(exploration, jax.random.fold_in(k, NOISE_KEY)))(keys)
