@@ -24,6 +24,7 @@ from unitac_jax._xla import configure_cpu_flags
 configure_cpu_flags()
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -31,6 +32,15 @@ from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
+
+from unitac_jax.training.config import DataConfig  # noqa: E402
+
+
+@dataclasses.dataclass(frozen=True)
+class SynthOptions:
+    """What `--data.<field>=value` options set: the training config's data section."""
+
+    data: DataConfig = DataConfig()
 
 
 # The DataConfig fields that say how the training pipeline reads or keeps data, not what to synthesise.
@@ -41,14 +51,7 @@ def parse_args(argv):
     """The CLI-only options, plus `args.data` (the DataConfig of every `--data.<field>=value`) and what it
     implies: `task`, `episodes`, `profiles` (("clean",), (profile,) or ("clean", profile)), `perturbed`
     (episodes under the profile of a mixed dataset)."""
-    import dataclasses
-
     from unitac_jax import config as config_lib
-    from unitac_jax.training.config import DataConfig
-
-    @dataclasses.dataclass(frozen=True)
-    class Options:
-        data: DataConfig = DataConfig()
 
     p = argparse.ArgumentParser(prog="python -m unitac_jax.synth", description=__doc__.split("\n\n")[0],
                                 epilog="what to synthesise: --data.<field>=value, the fields of "
@@ -69,7 +72,7 @@ def parse_args(argv):
                    help="any other env override, on top of the --data ones, e.g. --env tactile=false (repeatable)")
     args, rest = p.parse_known_args(argv)
     try:
-        data = config_lib.apply_overrides(Options(), rest).data
+        data = config_lib.apply_overrides(SynthOptions(), rest).data
     except config_lib.ConfigError as e:
         p.error(f"{e} (give what to synthesise as --data.<field>=value, e.g. --data.tasks=insert_usb)")
     given = [f for f in PIPELINE_ONLY if getattr(data, f) != getattr(DataConfig(), f)]
