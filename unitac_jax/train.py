@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import sys
 
-from unitac_jax._xla import configure_cpu_flags
 from unitac_jax.cli import add_debug_flag, run_cli
 
 EPILOG = """exit status: 0 done; 1 a failed stage or a run dir, checkpoint or dataset that cannot be used (one line
@@ -28,7 +27,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str]) -> int:
-    configure_cpu_flags()
     parser = argparse.ArgumentParser(prog="python -m unitac_jax.train", description=__doc__, epilog=EPILOG,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default="quickstart", help="preset: quickstart | sim-small | paper")
@@ -53,7 +51,7 @@ def _main(argv: list[str]) -> int:
         distributed.from_cli_args(args)
     except ValueError as e:
         raise config_lib.ConfigError(str(e)) from None
-    from unitac_jax.training.pipeline import run_pipeline
+    from unitac_jax.pipeline.run import run_pipeline
 
     run_pipeline(cfg, resume=args.resume, allow_config_change=args.allow_config_change)
     return 0

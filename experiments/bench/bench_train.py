@@ -32,7 +32,10 @@ from unitac_jax.training import batches as batches_lib
 from unitac_jax.training import steps as steps_lib
 from unitac_jax.training.config import OptimConfig
 from unitac_jax.training.loop import commit_to_device
-from unitac_jax.training.model_setup import fit_to_data
+
+
+from unitac_jax.policy.text import build_tokenizer
+from unitac_jax.pipeline.model_setup import fit_to_data
 
 from experiments.bench.bench_models import peak_flops, stage1_forward_flops
 
@@ -64,7 +67,7 @@ def bench(size: str, batch: int, iters: int, episodes: int, steps: int) -> dict:
     eps = [episode_lib.random_episode(rng, steps, spec) for _ in range(episodes)]
     data = episode_lib.stack_episodes(eps)
     norm = compute_norm_stats([data])
-    tok = batches_lib.build_tokenizer(["insert the usb plug into the port"])
+    tok = build_tokenizer(["insert the usb plug into the port"])
     cfg = fit_to_data(base, spec.image_hw, spec.tactile_hw, tok.vocab_size, ACTION_HORIZON, instruction_len=16,
                       tcot_len=72)
     ds = batches_lib.build_device_dataset(data, np.zeros(episodes, np.int32), np.arange(episodes) % 5 != 0,
@@ -77,7 +80,7 @@ def bench(size: str, batch: int, iters: int, episodes: int, steps: int) -> dict:
     tx1 = steps_lib.make_optimizer(OptimConfig(), 1000)
     state = steps_lib.init_state(params, tx1, 0, ema=False)
     t0 = time.perf_counter()
-    # Donated as in the trainer (training/stages.py): old and new state are never alive together.
+    # Donated as in the trainer (pipeline/train_stages.py): old and new state are never alive together.
     s1, state, m1 = _time(steps_lib.make_stage1_step(cfg, tx1, batch, donate=True), state, ds, iters)
     flops = 3.0 * stage1_forward_flops(cfg, dummy_batch(cfg, batch))
     peak = peak_flops(cfg.dtype, None)

@@ -39,7 +39,7 @@ from unitac_jax.data import synth as synth_lib
 from unitac_jax.data.experts import make_expert
 from unitac_jax.data.exploration import ExplorationNoise
 from unitac_jax.sim import make_env
-from unitac_jax.training.stages import single_task_fields
+from unitac_jax.pipeline.task_setup import single_task_fields
 
 
 def main(argv=None) -> int:

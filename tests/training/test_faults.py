@@ -179,9 +179,9 @@ def test_the_train_cli_answers_an_unusable_run_dir_or_a_missing_checkpoint_with_
 
 def test_an_interrupted_stage_is_not_marked_done_and_resume_runs_it_again(tmp_path, monkeypatch):
     from unitac_jax import config as config_lib
-    from unitac_jax.training import stages
+    from unitac_jax.pipeline import train_stages
+    from unitac_jax.pipeline.run import run_pipeline
     from unitac_jax.training.config import get_preset
-    from unitac_jax.training.pipeline import run_pipeline
 
     cfg = config_lib.apply_overrides(get_preset("quickstart"), [f"--run_dir={tmp_path / 'run'}", "--stages=vmae"])
     calls = []
@@ -190,11 +190,11 @@ def test_an_interrupted_stage_is_not_marked_done_and_resume_runs_it_again(tmp_pa
         calls.append(ctx.resume)
         raise StageInterrupted("vmae", 3, 100, signal.SIGTERM)
 
-    monkeypatch.setattr(stages, "run_vmae", interrupted)
+    monkeypatch.setattr(train_stages, "run_vmae", interrupted)
     with pytest.raises(StageInterrupted):
         run_pipeline(cfg)
     assert not (tmp_path / "run" / "stages" / "vmae.json").exists()
-    monkeypatch.setattr(stages, "run_vmae", lambda ctx: calls.append(ctx.resume) or {"steps": 100})
+    monkeypatch.setattr(train_stages, "run_vmae", lambda ctx: calls.append(ctx.resume) or {"steps": 100})
     run_pipeline(cfg, resume=True)
     assert calls == [False, True] and (tmp_path / "run" / "stages" / "vmae.json").exists()
 

@@ -14,22 +14,17 @@ Exit status: 0 for a healthy file or dataset; 1 for a damaged or unreadable one 
 damaged file, naming it and the damaged chunk's topics); 2 for bad usage (no such path, a directory without
 episode files, bad arguments). Errors are one line; --debug raises them with their traceback instead.
 """
+import argparse
+import collections
+import sys
+from pathlib import Path
+from typing import Sequence
 
-from unitac_jax import _xla
+import numpy as np
 
-_xla.configure_cpu_flags()  # before anything imports jax: XLA reads its flags once
-
-import argparse  # noqa: E402
-import collections  # noqa: E402
-import sys  # noqa: E402
-from pathlib import Path  # noqa: E402
-from typing import Sequence  # noqa: E402
-
-import numpy as np  # noqa: E402
-
-from unitac_jax.data import mcap  # noqa: E402
-from unitac_jax.data.episode import Episode, EpisodeMeta  # noqa: E402
-from unitac_jax.schema import CAMERAS, CONTROL_HZ, DOMINANT_MODALITIES, INTENSITIES, PADS, SLIP_RISKS, STAGES  # noqa: E402
+from unitac_jax.data import mcap
+from unitac_jax.data.episode import Episode, EpisodeMeta
+from unitac_jax.schema import CAMERAS, CONTROL_HZ, DOMINANT_MODALITIES, INTENSITIES, PADS, SLIP_RISKS, STAGES
 
 _CATEGORICAL = (("stage", STAGES), ("intensity_level", INTENSITIES), ("slip_risk", SLIP_RISKS), ("dominant", DOMINANT_MODALITIES))
 

@@ -3,16 +3,11 @@
 Also: --selftest builds the artefact from the export self-test network (no checkpoint), to check a machine's
 export -> runtime path end to end.
 """
+import argparse
+import json
+import sys
 
-from unitac_jax._xla import configure_cpu_flags
-
-configure_cpu_flags()
-
-import argparse  # noqa: E402
-import json  # noqa: E402
-import sys  # noqa: E402
-
-from unitac_jax.export.cli import add_compile_options, comma_list, one_line  # noqa: E402
+from unitac_jax.export.cli import add_compile_options, comma_list, one_line
 
 
 def main(argv=None) -> int:

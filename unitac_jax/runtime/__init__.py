@@ -8,12 +8,7 @@ Optional pieces import their extra dependency lazily, on use:
   - ``unitac_jax.runtime.mcap_log``: mcap, only when a session logger is created;
   - ``unitac_jax.runtime.sim_robot``: the MuJoCo scene (a development tool, never on the robot).
 """
-
-from unitac_jax._xla import configure_cpu_flags
-
-configure_cpu_flags()  # before jax is first imported (by .artifact), so `python -m unitac_jax.runtime.*` gets it
-
-from unitac_jax.runtime.artifact import ArtifactError, Policy, load_artifact  # noqa: E402
+from unitac_jax.runtime.artifact import ArtifactError, Policy, load_artifact
 from unitac_jax.runtime.loop import LoopConfig, LoopReport, Robot, run_control_loop
 
 __all__ = ["ArtifactError", "Policy", "load_artifact", "LoopConfig", "LoopReport", "Robot", "run_control_loop"]
