@@ -218,7 +218,7 @@ def test_frames_over_the_size_or_in_flight_bound_are_refused_without_reading_the
 
 
 def test_bounded_load_many_clients_idle_clients_an_oversized_frame_and_the_cap(policy):
-    from experiments.bench_server_load import run_load
+    from experiments.bench.bench_server_load import run_load
 
     report = run_load(policy, clients=10, requests=20, idle_clients=3, oversized=1, idle_timeout_s=1.0,
                       deadline_s=120)
