@@ -70,23 +70,39 @@ def pytest_unconfigure(config):
 # `--durations` run on the 2-core VM (2026-12-17). They only order the files: a wrong figure costs
 # balance, never a test. Files not listed keep their collection order, after these.
 _FILE_SECONDS = {
-    "tests/pipeline/test_pipeline_e2e.py": 330, "tests/data/test_experts.py": 280,
-    "tests/training/test_distributed.py": 240, "tests/sim/test_parity.py": 210,
-    "tests/data/test_adjust_experts.py": 165, "tests/data/test_synth.py": 155, "tests/models/test_unitac.py": 135,
-    "tests/sim/test_env.py": 120, "tests/data/test_labels.py": 105, "tests/models/test_inference_fast.py": 70,
-    "tests/training/test_stages.py": 65, "tests/models/test_vmae.py": 55, "tests/sim/test_camera.py": 50,
-    "tests/models/test_backbone.py": 50, "tests/sim/test_tactile.py": 35, "tests/models/test_dit.py": 35,
-    "tests/export/test_export_model.py": 35, "tests/evaluation/test_eval_progress.py": 30,
-    "tests/training/test_delta_actions.py": 25, "tests/sim/test_scene.py": 15, "tests/models/test_masks.py": 12,
-    "tests/models/test_controller.py": 11, "tests/models/test_flow.py": 10,
+    "tests/pipeline/test_pipeline_e2e.py": 330,
+    "tests/data/test_experts.py": 280,
+    "tests/training/test_distributed.py": 240,
+    "tests/sim/test_parity.py": 210,
+    "tests/data/test_adjust_experts.py": 165,
+    "tests/data/test_synth.py": 155,
+    "tests/models/test_unitac.py": 135,
+    "tests/sim/test_env.py": 120,
+    "tests/data/test_labels.py": 105,
+    "tests/models/test_inference_fast.py": 70,
+    "tests/training/test_stages.py": 65,
+    "tests/models/test_vmae.py": 55,
+    "tests/sim/test_camera.py": 50,
+    "tests/models/test_backbone.py": 50,
+    "tests/sim/test_tactile.py": 35,
+    "tests/models/test_dit.py": 35,
+    "tests/export/test_export_model.py": 35,
+    "tests/evaluation/test_eval_progress.py": 30,
+    "tests/training/test_delta_actions.py": 25,
+    "tests/sim/test_scene.py": 15,
+    "tests/models/test_masks.py": 12,
+    "tests/models/test_controller.py": 11,
+    "tests/models/test_flow.py": 10,
 }
 # Files that build the same compiled program through a per-process cache share one xdist group, so one
 # worker traces and compiles it once (on two workers each paid ~70 s for it): synth_fixtures.insert_program
 # serves these three, and the sim conftest's session env `usb_sensing` test_env and test_perturb.
 _SHARED_GROUPS = {
-    "tests/data/test_experts.py": "insert_program", "tests/data/test_labels.py": "insert_program",
+    "tests/data/test_experts.py": "insert_program",
+    "tests/data/test_labels.py": "insert_program",
     "tests/data/test_synth.py": "insert_program",
-    "tests/sim/test_env.py": "usb_sensing", "tests/sim/test_perturb.py": "usb_sensing",
+    "tests/sim/test_env.py": "usb_sensing",
+    "tests/sim/test_perturb.py": "usb_sensing",
 }
 
 

@@ -89,15 +89,19 @@ class Checked:
 
 
 def test_numbers_are_checked_at_parse_time_naming_the_key():
-    for override, message in (("--count=0", "--count=0: must be >= 1"),
-                              ("--share=1.5", r"--share=1.5: must be in \[0, 1\]"),
-                              ("--decay=1", r"--decay=1: must be in \[0, 1\)"),
-                              ("--rate=nan", "--rate=nan: must be a finite"),
-                              ("--rate=inf", "must be a finite"), ("--kinds=x,z", "'z' is not one of")):
+    for override, message in (
+        ("--count=0", "--count=0: must be >= 1"),
+        ("--share=1.5", r"--share=1.5: must be in \[0, 1\]"),
+        ("--decay=1", r"--decay=1: must be in \[0, 1\)"),
+        ("--rate=nan", "--rate=nan: must be a finite"),
+        ("--rate=inf", "must be a finite"),
+        ("--kinds=x,z", "'z' is not one of"),
+    ):
         with pytest.raises(ConfigError, match=message):
             apply_overrides(Checked(), [override])
-    assert apply_overrides(Checked(), ["--count=3", "--share=1", "--decay=0.99"]) == Checked(count=3, share=1.0,
-                                                                                             decay=0.99)
+    assert apply_overrides(Checked(), ["--count=3", "--share=1", "--decay=0.99"]) == Checked(
+        count=3, share=1.0, decay=0.99
+    )
     # a config built in code (or read from JSON) is held to the same checks
     with pytest.raises(ConfigError, match="count=0: must be >= 1"):
         Checked(count=0)
@@ -106,18 +110,26 @@ def test_numbers_are_checked_at_parse_time_naming_the_key():
 
 
 def test_a_mapping_field_is_set_one_entry_at_a_time_and_round_trips():
-    cfg = apply_overrides(Checked(), ["--params.insert_usb.socket_xy_range=0.004,0.002", "--params.insert_usb.n=3",
-                                      "--params.wipe_board.speed=1e-3"])
+    cfg = apply_overrides(
+        Checked(),
+        [
+            "--params.insert_usb.socket_xy_range=0.004,0.002",
+            "--params.insert_usb.n=3",
+            "--params.wipe_board.speed=1e-3",
+        ],
+    )
     assert cfg.params == {"insert_usb": {"socket_xy_range": (0.004, 0.002), "n": 3}, "wipe_board": {"speed": 0.001}}
     assert isinstance(cfg.params["insert_usb"]["n"], int) and hash(cfg) == hash(from_dict(Checked, to_dict(cfg)))
     assert from_dict(Checked, json.loads(json.dumps(to_dict(cfg)))) == cfg  # config.json's lists become tuples
     with pytest.raises(TypeError):
         cfg.params["wipe_board"] = {}
-    for override, message in (("--params.insrt_usb.n=1", "Did you mean 'insert_usb'"),
-                              ("--params.insert_usb.n=fast", "--params.insert_usb.n=fast: expected a finite number"),
-                              ("--params.insert_usb.n=nan", "expected a finite number"),
-                              ("--params.insert_usb=1", "set one entry at a time"),
-                              ("--params=insert_usb.n=1:2", r"as --params.insert_usb.n=1,2 ")):
+    for override, message in (
+        ("--params.insrt_usb.n=1", "Did you mean 'insert_usb'"),
+        ("--params.insert_usb.n=fast", "--params.insert_usb.n=fast: expected a finite number"),
+        ("--params.insert_usb.n=nan", "expected a finite number"),
+        ("--params.insert_usb=1", "set one entry at a time"),
+        ("--params=insert_usb.n=1:2", r"as --params.insert_usb.n=1,2 "),
+    ):
         with pytest.raises(ConfigError, match=message):
             apply_overrides(Checked(), [override])
     with pytest.raises(ConfigError, match="'insrt_usb' is not one of"):
@@ -127,19 +139,28 @@ def test_a_mapping_field_is_set_one_entry_at_a_time_and_round_trips():
 def test_train_config_per_task_options_and_an_older_run_s_string_form():
     from unitac_jax.training.config import TrainConfig, get_preset
 
-    cfg = apply_overrides(get_preset("quickstart"), ["--data.tasks=insert_usb,wipe_board",
-                                                     "--data.expert_params.insert_usb.max_turn=0.03",
-                                                     "--data.expert_params.insert_usb.retry_steps=90"])
+    cfg = apply_overrides(
+        get_preset("quickstart"),
+        [
+            "--data.tasks=insert_usb,wipe_board",
+            "--data.expert_params.insert_usb.max_turn=0.03",
+            "--data.expert_params.insert_usb.retry_steps=90",
+        ],
+    )
     assert cfg.data.expert_params == {"insert_usb": {"max_turn": 0.03, "retry_steps": 90}}
     # a task the run does not have is refused once every override is in (so the order of options is free)
     apply_overrides(get_preset("quickstart"), ["--data.task_params.wipe_board.x=1", "--data.tasks=wipe_board"])
-    with pytest.raises(ConfigError, match=r"--data.executor_params.adjust_tube.x: task 'adjust_tube' is not in "
-                                          r"--data.tasks \['insert_usb'\]"):
+    with pytest.raises(
+        ConfigError,
+        match=r"--data.executor_params.adjust_tube.x: task 'adjust_tube' is not in "
+        r"--data.tasks \['insert_usb'\]",
+    ):
         apply_overrides(get_preset("quickstart"), ["--data.executor_params.adjust_tube.x=1"])
     old = to_dict(get_preset("quickstart"))
     old["data"]["task_params"] = ["insert_usb.socket_xy_range=0:0", "insert_usb.socket_yaw_range=0"]
-    assert from_dict(TrainConfig, old).data.task_params == {"insert_usb": {"socket_xy_range": (0, 0),
-                                                                           "socket_yaw_range": 0}}
+    assert from_dict(TrainConfig, old).data.task_params == {
+        "insert_usb": {"socket_xy_range": (0, 0), "socket_yaw_range": 0}
+    }
     old["data"]["task_params"] = ["socket_yaw_range=0"]
     with pytest.raises(ConfigError, match="data.task_params: the saved entry 'socket_yaw_range=0' is not task.field"):
         from_dict(TrainConfig, old)

@@ -16,11 +16,20 @@ ROOT = Path(__file__).resolve().parents[1] / PACKAGE
 # Rank of each room: a room may import its own and lower-ranked rooms only. Equal ranks do not import each
 # other. The foundation modules are importable from everywhere.
 RANKS = {
-    "_xla": 0, "config": 0, "schema": 0, "cli": 0,
-    "sim": 1, "data": 2, "models": 3, "policy": 4, "training": 5,
-    "evaluation": 6, "export": 6,
+    "_xla": 0,
+    "config": 0,
+    "schema": 0,
+    "cli": 0,
+    "sim": 1,
+    "data": 2,
+    "models": 3,
+    "policy": 4,
+    "training": 5,
+    "evaluation": 6,
+    "export": 6,
     "pipeline": 7,
-    "train": 8, "synth": 8,  # the CLIs
+    "train": 8,
+    "synth": 8,  # the CLIs
 }
 APART = {"runtime"}  # imports nothing of the other rooms (and no room but the CLIs imports it)
 FOUNDATION = {"_xla", "config", "schema", "cli"}  # cli: every entry point's one-line errors, standard library only
@@ -89,8 +98,13 @@ def import_edges():
                     if mod == sub:
                         aliases[(path, a.asname or a.name)] = sub
         for node in ast.walk(tree):  # `alias._private` on a module of another room
-            if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.attr.startswith("_") \
-                    and not node.attr.startswith("__") and (path, node.value.id) in aliases:
+            if (
+                isinstance(node, ast.Attribute)
+                and isinstance(node.value, ast.Name)
+                and node.attr.startswith("_")
+                and not node.attr.startswith("__")
+                and (path, node.value.id) in aliases
+            ):
                 mod = aliases[(path, node.value.id)]
                 edges.append((importer, room, mod, _room(mod), node.lineno, (node.attr,)))
     return edges
@@ -131,20 +145,30 @@ def _violations(edges) -> list[str]:
 
 
 def _private_crossings(edges) -> list[str]:
-    return [f"{importer}:{line} uses {module}.{name}" for importer, room, module, target, line, names in edges
-            for name in names if name.startswith("_") and not name.startswith("__") and room != target
-            and target not in ("", "_xla") and (importer, f"{module}.{name}") not in PRIVATE_EXCEPTIONS]
+    return [
+        f"{importer}:{line} uses {module}.{name}"
+        for importer, room, module, target, line, names in edges
+        for name in names
+        if name.startswith("_")
+        and not name.startswith("__")
+        and room != target
+        and target not in ("", "_xla")
+        and (importer, f"{module}.{name}") not in PRIVATE_EXCEPTIONS
+    ]
 
 
 def test_rooms_import_only_downward():
     assert _violations(EDGES) == []
 
 
-@pytest.mark.parametrize("room,forbidden", [
-    ("training", {"evaluation", "export", "pipeline"}),
-    ("evaluation", {"training", "pipeline"}),
-    ("export", {"training", "pipeline"}),
-])
+@pytest.mark.parametrize(
+    "room,forbidden",
+    [
+        ("training", {"evaluation", "export", "pipeline"}),
+        ("evaluation", {"training", "pipeline"}),
+        ("export", {"training", "pipeline"}),
+    ],
+)
 def test_the_named_rooms_keep_out_of_each_other(room, forbidden):
     assert not room_graph().get(room, set()) & forbidden
 
@@ -162,7 +186,8 @@ def test_a_violation_is_caught():
     """The rules bite: an upward import and a private name reached across rooms are both reported."""
     upward = ("unitac_jax.data.x", "data", "unitac_jax.training.steps", "training", 1, ())
     private = ("unitac_jax.evaluation.y", "evaluation", "unitac_jax.data.synth", "data", 2, ("_hidden",))
-    assert _violations([upward]) == ["unitac_jax.data.x:1 imports unitac_jax.training.steps (data may not import "
-                                     "training)"]
+    assert _violations([upward]) == [
+        "unitac_jax.data.x:1 imports unitac_jax.training.steps (data may not import training)"
+    ]
     assert _private_crossings([private]) == ["unitac_jax.evaluation.y:2 uses unitac_jax.data.synth._hidden"]
     assert _violations([private]) == [] and _private_crossings([upward]) == []

@@ -11,8 +11,18 @@ from unitac_jax.pipeline import task_setup
 
 
 def test_data_keys_set_the_task_the_counts_and_the_profile_mix():
-    args = cli.parse_args(["--out", "d", "--data.tasks=wipe_board", "--data.episodes_per_task=6",
-                           "--data.recovery_episodes_per_task=2", "--data.perturb_profile=strong", "--batch", "4"])
+    args = cli.parse_args(
+        [
+            "--out",
+            "d",
+            "--data.tasks=wipe_board",
+            "--data.episodes_per_task=6",
+            "--data.recovery_episodes_per_task=2",
+            "--data.perturb_profile=strong",
+            "--batch",
+            "4",
+        ]
+    )
     assert (args.task, args.episodes, args.profiles, args.perturbed) == ("wipe_board", 8, ("clean", "strong"), 2)
     assert args.data.tasks == ("wipe_board",) and args.batch == 4
     only_clean = cli.parse_args(["--out", "d", "--data.recovery_episodes_per_task=0"])
@@ -21,14 +31,17 @@ def test_data_keys_set_the_task_the_counts_and_the_profile_mix():
     assert only_pushed.profiles == ("default",) and only_pushed.perturbed is None
 
 
-@pytest.mark.parametrize("argv,match", [
-    (["--exploration-std", "0.01"], "unrecognized arguments|--data"),
-    (["--data.exploration_std"], "--key=value"),
-    (["--data.exploration_std=0.01"], "exploration_std_rad"),
-    (["--data.tasks=insert_usb,wipe_board"], "one task per dataset"),
-    (["--data.source=mcap"], "training-pipeline option"),
-    (["--data.episodes_per_task=0", "--data.recovery_episodes_per_task=0"], "at least one episode"),
-])
+@pytest.mark.parametrize(
+    "argv,match",
+    [
+        (["--exploration-std", "0.01"], "unrecognized arguments|--data"),
+        (["--data.exploration_std"], "--key=value"),
+        (["--data.exploration_std=0.01"], "exploration_std_rad"),
+        (["--data.tasks=insert_usb,wipe_board"], "one task per dataset"),
+        (["--data.source=mcap"], "training-pipeline option"),
+        (["--data.episodes_per_task=0", "--data.recovery_episodes_per_task=0"], "at least one episode"),
+    ],
+)
 def test_options_outside_the_vocabulary_are_refused_in_one_line(argv, match, capsys):
     with pytest.raises(SystemExit):
         cli.parse_args(["--out", "d", *argv])
@@ -61,10 +74,16 @@ def test_the_cli_builds_the_scene_expert_and_noise_the_synth_stage_builds(monkey
     monkeypatch.setattr(sim, "make_env", lambda task, **kw: seen.setdefault("env", (task, kw)) and Env())
     monkeypatch.setattr(experts, "make_expert", lambda task, env, **kw: seen.setdefault("expert", (task, kw)))
     monkeypatch.setattr(synth_lib, "make_program", lambda *a, **kw: seen.setdefault("program", (a, kw)))
-    data_args = ["--data.tasks=insert_usb", "--data.image_hw=16,16", "--data.tactile_hw=8,8",
-                 "--data.episode_steps=30", "--data.task_params.insert_usb.socket_yaw_range=0",
-                 "--data.expert_params.insert_usb.max_turn=0.03", "--data.exploration_std_rad=0.004",
-                 "--data.exploration_steps=20"]
+    data_args = [
+        "--data.tasks=insert_usb",
+        "--data.image_hw=16,16",
+        "--data.tactile_hw=8,8",
+        "--data.episode_steps=30",
+        "--data.task_params.insert_usb.socket_yaw_range=0",
+        "--data.expert_params.insert_usb.max_turn=0.03",
+        "--data.exploration_std_rad=0.004",
+        "--data.exploration_steps=20",
+    ]
     args = cli.parse_args(["--out", "d", *data_args, "--env", "tactile=false", "--batch", "64"])
     cli.build_program(args)
     task, overrides = seen["env"]

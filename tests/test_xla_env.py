@@ -12,14 +12,17 @@ from unitac_jax import _xla
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-@pytest.mark.parametrize("cpus, preset, expected", [
-    (2, {}, str(_xla.MIN_CPU_POOL)),  # the dev VM and CI: raised to the minimum
-    (1, {}, str(_xla.MIN_CPU_POOL)),
-    (_xla.MIN_CPU_POOL, {}, None),  # big enough already: jaxlib's own default (the core count)
-    (16, {}, None),
-    (2, {"PJRT_NPROC": "2"}, "2"),  # the user's choice stands
-    (2, {"NPROC": "3"}, None),
-])
+@pytest.mark.parametrize(
+    "cpus, preset, expected",
+    [
+        (2, {}, str(_xla.MIN_CPU_POOL)),  # the dev VM and CI: raised to the minimum
+        (1, {}, str(_xla.MIN_CPU_POOL)),
+        (_xla.MIN_CPU_POOL, {}, None),  # big enough already: jaxlib's own default (the core count)
+        (16, {}, None),
+        (2, {"PJRT_NPROC": "2"}, "2"),  # the user's choice stands
+        (2, {"NPROC": "3"}, None),
+    ],
+)
 def test_cpu_pool_size(monkeypatch, cpus, preset, expected):
     for name in ("PJRT_NPROC", "NPROC"):
         monkeypatch.delenv(name, raising=False)
@@ -51,10 +54,13 @@ _CHOLESKY_PROGRAM = textwrap.dedent("""
 def test_batched_cholesky_does_not_deadlock_the_cpu_pool():
     env = {k: v for k, v in os.environ.items() if k not in ("PJRT_NPROC", "NPROC")}
     try:
-        out = subprocess.run([sys.executable, "-c", _CHOLESKY_PROGRAM], env=env, cwd=REPO, capture_output=True,
-                             text=True, timeout=120)
+        out = subprocess.run(
+            [sys.executable, "-c", _CHOLESKY_PROGRAM], env=env, cwd=REPO, capture_output=True, text=True, timeout=120
+        )
     except subprocess.TimeoutExpired:
-        pytest.fail("independent batched Cholesky factorisations hung XLA:CPU's thread pool: "
-                    "unitac_jax._xla.configure_cpu_pool no longer keeps a pool thread free (see its comment)")
+        pytest.fail(
+            "independent batched Cholesky factorisations hung XLA:CPU's thread pool: "
+            "unitac_jax._xla.configure_cpu_pool no longer keeps a pool thread free (see its comment)"
+        )
     assert out.returncode == 0, out.stderr[-2000:]
     assert "done" in out.stdout

@@ -58,8 +58,11 @@ def add_debug_flag(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(DEBUG_FLAG, action="store_true", help="on an error, print the traceback too")
 
 
-def run_cli(main: Callable[[list[str]], int | None], argv: Sequence[str] | None = None,
-            expected: tuple[type[BaseException], ...] = EXPECTED_ERRORS) -> int:
+def run_cli(
+    main: Callable[[list[str]], int | None],
+    argv: Sequence[str] | None = None,
+    expected: tuple[type[BaseException], ...] = EXPECTED_ERRORS,
+) -> int:
     """``main(argv)``'s exit status; an `expected` error is printed as one line ``error: ...`` on stderr."""
     args = list(sys.argv[1:] if argv is None else argv)
     debug = DEBUG_FLAG in args

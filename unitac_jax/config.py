@@ -66,8 +66,12 @@ class Bounds:
             return f"must be in [{_num(self.ge)}, {_num(self.le)}]"
         if self.ge is not None and self.lt is not None and not self.ge <= value < self.lt:
             return f"must be in [{_num(self.ge)}, {_num(self.lt)})"
-        for bound, ok, sign in ((self.ge, lambda b: value >= b, ">="), (self.gt, lambda b: value > b, ">"),
-                                (self.le, lambda b: value <= b, "<="), (self.lt, lambda b: value < b, "<")):
+        for bound, ok, sign in (
+            (self.ge, lambda b: value >= b, ">="),
+            (self.gt, lambda b: value > b, ">"),
+            (self.le, lambda b: value <= b, "<="),
+            (self.lt, lambda b: value < b, "<"),
+        ):
             if bound is not None and not ok(bound):
                 return f"must be {sign} {_num(bound)}"
         return None
@@ -300,8 +304,9 @@ def replace_path(cfg: Any, path: str, value_text: str, _prefix: str = "") -> Any
     names = {f.name: f for f in dataclasses.fields(cfg)}
     if head not in names:
         candidates = [_prefix + c for c in _field_paths(cfg)]
-        raise ConfigError(f"unknown config key {'--' + full!r} for {type(cfg).__name__}."
-                          f"{did_you_mean(full, candidates, prefix='--')}")
+        raise ConfigError(
+            f"unknown config key {'--' + full!r} for {type(cfg).__name__}.{did_you_mean(full, candidates, prefix='--')}"
+        )
     current = getattr(cfg, head)
     hints = typing.get_type_hints(type(cfg), include_extras=True)
     if isinstance(current, FieldsByName):
@@ -322,10 +327,15 @@ def _set_entry(current: FieldsByName, hint: Any, rest: str, value_text: str, key
     choices = _key_choices(hint)
     if not rest or not field or "." in field or not _IDENTIFIER.match(field):
         old = [e.partition("=") for e in value_text.split(",") if e]  # the older "name.field=a:b,..." form
-        example = (" ".join(f"--{key}.{h}={v.replace(':', ',')}" for h, _, v in old)
-                   if not rest and old and all(sep and "." in h for h, sep, _ in old) else f"--{key}.NAME.FIELD=VALUE")
-        raise ConfigError(f"--{key}{'.' + rest if rest else ''}={value_text}: set one entry at a time, as "
-                          f"{example} (numbers joined by ',' for a tuple field)")
+        example = (
+            " ".join(f"--{key}.{h}={v.replace(':', ',')}" for h, _, v in old)
+            if not rest and old and all(sep and "." in h for h, sep, _ in old)
+            else f"--{key}.NAME.FIELD=VALUE"
+        )
+        raise ConfigError(
+            f"--{key}{'.' + rest if rest else ''}={value_text}: set one entry at a time, as "
+            f"{example} (numbers joined by ',' for a tuple field)"
+        )
     if choices is not None:
         check_choice(name, choices, f"--{key}.{rest}")
     return current.with_entry(name, field, _parse_field_value(value_text, f"{key}.{rest}"))

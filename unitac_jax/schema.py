@@ -54,8 +54,17 @@ TASKS = (
 PERTURB_PROFILES = ("clean", "default", "strong", "object_only", "hand_only")
 MODEL_SIZES = ("tiny", "small", "pi05", "paper")
 MODEL_VARIANTS = (
-    "unitac", "vision_only", "tacvla", "vla_touch", "tacmamba", "unitac_dagger",
-    "abl_tactile_only", "abl_tcot", "abl_coarse", "abl_fine", "abl_full",
+    "unitac",
+    "vision_only",
+    "tacvla",
+    "vla_touch",
+    "tacmamba",
+    "unitac_dagger",
+    "abl_tactile_only",
+    "abl_tcot",
+    "abl_coarse",
+    "abl_fine",
+    "abl_full",
 )
 
 
@@ -90,7 +99,9 @@ def _check(name: str, arr: Any, shape: tuple[int, ...], dtype: Any, batch_dims: 
         raise SchemaError(f"{where}: field {name!r} has dtype {got_dtype}, expected {np.dtype(dtype)}")
 
 
-def check_obs(obs: Mapping[str, Any], spec: ObsSpec = ObsSpec(), batch_dims: int = 0, where: str = "observation") -> None:
+def check_obs(
+    obs: Mapping[str, Any], spec: ObsSpec = ObsSpec(), batch_dims: int = 0, where: str = "observation"
+) -> None:
     shapes = spec.shapes()
     missing = [k for k in shapes if k not in obs]
     if missing:

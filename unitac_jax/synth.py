@@ -18,11 +18,11 @@ metadata names its profile. The other options are this CLI's own: where and how 
 """
 
 from __future__ import annotations
+
 import argparse
 import dataclasses
 import functools
 import json
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -49,23 +49,39 @@ def parse_args(argv):
     (episodes under the profile of a mixed dataset)."""
     from unitac_jax import config as config_lib
 
-    p = argparse.ArgumentParser(prog="python -m unitac_jax.synth", description=__doc__.split("\n\n")[0],
-                                epilog="what to synthesise: --data.<field>=value, the fields of "
-                                       "unitac_jax.training.config.DataConfig (e.g. --data.tasks=insert_usb "
-                                       "--data.episodes_per_task=256 --data.recovery_episodes_per_task=64)")
+    p = argparse.ArgumentParser(
+        prog="python -m unitac_jax.synth",
+        description=__doc__.split("\n\n")[0],
+        epilog="what to synthesise: --data.<field>=value, the fields of "
+        "unitac_jax.training.config.DataConfig (e.g. --data.tasks=insert_usb "
+        "--data.episodes_per_task=256 --data.recovery_episodes_per_task=64)",
+    )
     p.add_argument("--out", required=True, help="dataset directory (created; numbering continues if it exists)")
     p.add_argument("--batch", type=int, default=32, help="episodes per compiled batch")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-randomize", action="store_true", help="no domain randomisation of friction/mass")
     p.add_argument("--no-mcap", action="store_true", help="run and summarise only (benchmarks, success figures)")
-    p.add_argument("--workers", type=int, default=1,
-                   help="processes writing MCAP files in parallel (JSON/base64 encoding is the bottleneck)")
-    p.add_argument("--tactile-encoding", default="float32le", choices=("float32le", "float16le"),
-                   help="element type of the /tactile/* messages: float32le is bit-exact; float16le halves the gel "
-                        "fields' bytes and their compression time (rounding far below the gel's noise floor; "
-                        "docs/DATASET.md)")
-    p.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
-                   help="any other env override, on top of the --data ones, e.g. --env tactile=false (repeatable)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="processes writing MCAP files in parallel (JSON/base64 encoding is the bottleneck)",
+    )
+    p.add_argument(
+        "--tactile-encoding",
+        default="float32le",
+        choices=("float32le", "float16le"),
+        help="element type of the /tactile/* messages: float32le is bit-exact; float16le halves the gel "
+        "fields' bytes and their compression time (rounding far below the gel's noise floor; "
+        "docs/DATASET.md)",
+    )
+    p.add_argument(
+        "--env",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="any other env override, on top of the --data ones, e.g. --env tactile=false (repeatable)",
+    )
     from unitac_jax.cli import add_debug_flag
 
     add_debug_flag(p)
@@ -76,17 +92,22 @@ def parse_args(argv):
         p.error(f"{e} (give what to synthesise as --data.<field>=value, e.g. --data.tasks=insert_usb)")
     given = [f for f in PIPELINE_ONLY if getattr(data, f) != getattr(DataConfig(), f)]
     if given:
-        p.error(f"--data.{given[0]} is a training-pipeline option; this CLI writes every episode it synthesises "
-                "as MCAP (its metadata records the expert's success): drop it")
+        p.error(
+            f"--data.{given[0]} is a training-pipeline option; this CLI writes every episode it synthesises "
+            "as MCAP (its metadata records the expert's success): drop it"
+        )
     if len(data.tasks) != 1:
         p.error(f"--data.tasks={','.join(data.tasks)}: one task per dataset; run the CLI once per task")
     clean, perturbed = data.episodes_per_task, data.recovery_episodes_per_task
     if clean < 0 or perturbed < 0 or clean + perturbed < 1 or args.batch < 1:
-        p.error("--data.episodes_per_task and --data.recovery_episodes_per_task must be >= 0 with at least one "
-                "episode, and --batch >= 1")
+        p.error(
+            "--data.episodes_per_task and --data.recovery_episodes_per_task must be >= 0 with at least one "
+            "episode, and --batch >= 1"
+        )
     args.data, args.task, args.episodes = data, data.tasks[0], clean + perturbed
-    args.profiles = (("clean",) if not perturbed else (data.perturb_profile,) if not clean
-                     else ("clean", data.perturb_profile))
+    args.profiles = (
+        ("clean",) if not perturbed else (data.perturb_profile,) if not clean else ("clean", data.perturb_profile)
+    )
     args.perturbed = perturbed if len(args.profiles) == 2 else None
     return args
 
@@ -150,10 +171,20 @@ def build_program(args):
     except ValueError as e:  # ConfigError too: the message names the option
         raise SystemExit(f"error: {e}") from None
     if executor is not None and data.executor_keep != "all":
-        raise SystemExit("error: --data.executor_params: this CLI writes whole episodes; add --data.executor_keep=all "
-                         "(the pipeline's synth stage can also cut them to the demonstrated rows)")
-    return synth_lib.make_program(env, expert, min(args.batch, args.episodes), None, args.profiles,
-                                  randomize=not args.no_randomize, exploration=exploration, executor=executor)
+        raise SystemExit(
+            "error: --data.executor_params: this CLI writes whole episodes; add --data.executor_keep=all "
+            "(the pipeline's synth stage can also cut them to the demonstrated rows)"
+        )
+    return synth_lib.make_program(
+        env,
+        expert,
+        min(args.batch, args.episodes),
+        None,
+        args.profiles,
+        randomize=not args.no_randomize,
+        exploration=exploration,
+        executor=executor,
+    )
 
 
 def write_dataset(args, program, pool=None) -> dict:
@@ -244,14 +275,24 @@ def write_dataset(args, program, pool=None) -> dict:
             acc.add_batch(host.batch, skip=worker_stats)
             if not args.no_mcap:
                 metas = [
-                    EpisodeMeta(task=args.task, instruction=env.task.instruction, seed=int(host.episode_index[i]),
-                                success=bool(success[i]), expert_success=bool(success[i]),
-                                perturbation_profile=profiles[int(which[i])], obs_spec=env.obs_spec,
-                                scene_mjcf=scene_xml,
-                                extra={"source": "sim", "key_seed": str(args.seed), "expert": expert.name,
-                                       "ever_success": str(bool(host.ever_success[i])).lower(),
-                                       "domain_randomized": str(program.randomize).lower(),
-                                       "exploration": program.exploration.describe()})
+                    EpisodeMeta(
+                        task=args.task,
+                        instruction=env.task.instruction,
+                        seed=int(host.episode_index[i]),
+                        success=bool(success[i]),
+                        expert_success=bool(success[i]),
+                        perturbation_profile=profiles[int(which[i])],
+                        obs_spec=env.obs_spec,
+                        scene_mjcf=scene_xml,
+                        extra={
+                            "source": "sim",
+                            "key_seed": str(args.seed),
+                            "expert": expert.name,
+                            "ever_success": str(bool(host.ever_success[i])).lower(),
+                            "domain_randomized": str(program.randomize).lower(),
+                            "exploration": program.exploration.describe(),
+                        },
+                    )
                     for i in range(n)
                 ]
                 if pool is None:
@@ -259,8 +300,9 @@ def write_dataset(args, program, pool=None) -> dict:
                 else:
                     while len(written) >= 2:  # back-pressure: host memory holds at most two batches in the pool
                         finish(written.pop(0))
-                    entry = write_parallel(pool, out_dir, host.batch, metas, first, args.tactile_encoding, arena,
-                                           stats_fields=worker_stats)
+                    entry = write_parallel(
+                        pool, out_dir, host.batch, metas, first, args.tactile_encoding, arena, stats_fields=worker_stats
+                    )
                     handover["shared memory" if entry[1] is not None else "pickled"] += 1
                     written.append(entry)
             t_write += time.perf_counter() - t1
@@ -285,13 +327,21 @@ def write_dataset(args, program, pool=None) -> dict:
         "episodes": done,
         "steps": steps,
         "hours_of_demonstration": steps / env_hz() / 3600.0,
-        "expert_success": {("clean" if p == "clean" else "perturbed") + f" ({p})": {
-            "success": s, "episodes": e, "rate": (s / e if e else None)} for p, (s, e) in outcome.items()},
+        "expert_success": {
+            ("clean" if p == "clean" else "perturbed") + f" ({p})": {
+                "success": s,
+                "episodes": e,
+                "rate": (s / e if e else None),
+            }
+            for p, (s, e) in outcome.items()
+        },
         "labels": hist,
         # the device keeps synthesising while the host works, so the parts overlap and need not add up to wall
-        "seconds": {"wall": round(time.perf_counter() - t_start, 2),
-                    "dispatch + waiting for synthesis (incl. first compile, host copy)": round(t_sim, 2),
-                    "labels, stats, mcap (incl. waiting for writers)": round(t_write, 2)},
+        "seconds": {
+            "wall": round(time.perf_counter() - t_start, 2),
+            "dispatch + waiting for synthesis (incl. first compile, host copy)": round(t_sim, 2),
+            "labels, stats, mcap (incl. waiting for writers)": round(t_write, 2),
+        },
         "tactile_encoding": None if args.no_mcap else args.tactile_encoding,
         # batches handed to the writer processes through /dev/shm or pickled through the pool's pipe
         "writer_handover": handover if pool is not None else None,
@@ -304,8 +354,16 @@ def write_dataset(args, program, pool=None) -> dict:
     return summary
 
 
-def write_parallel(pool, out_dir, batch, metas, first: int, tactile_encoding: str = "float32le",
-                   arena: Any = None, stats_fields: tuple[str, ...] = ()) -> tuple[list, Any]:
+def write_parallel(
+    pool,
+    out_dir,
+    batch,
+    metas,
+    first: int,
+    tactile_encoding: str = "float32le",
+    arena: Any = None,
+    stats_fields: tuple[str, ...] = (),
+) -> tuple[list, Any]:
     """Submit each episode of a host batch to a process pool as its own MCAP file (numbered from `first`).
     Each future gives (path, {field: normstats.RunningStats}) for the fields in `stats_fields`.
 
@@ -315,21 +373,34 @@ def write_parallel(pool, out_dir, batch, metas, first: int, tactile_encoding: st
     batch). Otherwise `shared` is None and each episode is pickled through the pool's pipe. The caller
     rebuilds index.json when all are done."""
     from unitac_jax.data import episode as ep_lib
-    from unitac_jax.data import mcap, normstats
-    from unitac_jax.data import shared_batch
+    from unitac_jax.data import mcap, normstats, shared_batch
 
     shared = None
-    if arena is not None and (shared_batch.shm_free_bytes(arena.directory)
-                              >= arena.free_bytes_needed(shared_batch.nbytes(batch)) + SHM_MARGIN_BYTES):
+    if arena is not None and (
+        shared_batch.shm_free_bytes(arena.directory)
+        >= arena.free_bytes_needed(shared_batch.nbytes(batch)) + SHM_MARGIN_BYTES
+    ):
         shared = shared_batch.SharedBatch(batch, arena)
         episodes = shared.episodes()
     else:
         episodes = ep_lib.unstack_episodes(batch)
     try:
         summarise = functools.partial(normstats.fields_running_stats, names=tuple(stats_fields))
-        futures = [pool.submit(mcap.write_job_with_summary, (Path(out_dir) / mcap.EPISODE_FILE.format(first + i),
-                                                             ep, meta, None, "zstd", tactile_encoding, summarise))
-                   for i, (ep, meta) in enumerate(zip(episodes, metas))]
+        futures = [
+            pool.submit(
+                mcap.write_job_with_summary,
+                (
+                    Path(out_dir) / mcap.EPISODE_FILE.format(first + i),
+                    ep,
+                    meta,
+                    None,
+                    "zstd",
+                    tactile_encoding,
+                    summarise,
+                ),
+            )
+            for i, (ep, meta) in enumerate(zip(episodes, metas))
+        ]
     except BaseException:
         if shared is not None:
             shared.close()
@@ -360,8 +431,10 @@ def env_hz() -> int:
 
 
 def _print_summary(s: dict) -> None:
-    print(f"task {s['task']}: {s['episodes']} episodes, {s['steps']} steps "
-          f"({s['hours_of_demonstration']:.3f} h at 30 Hz) -> {s['out']}")
+    print(
+        f"task {s['task']}: {s['episodes']} episodes, {s['steps']} steps "
+        f"({s['hours_of_demonstration']:.3f} h at 30 Hz) -> {s['out']}"
+    )
     for cond, r in s["expert_success"].items():
         rate = "n/a" if r["rate"] is None else f"{100 * r['rate']:.1f}%"
         print(f"  expert success {cond}: {r['success']}/{r['episodes']} = {rate}")
@@ -370,12 +443,16 @@ def _print_summary(s: dict) -> None:
     for name in ("stage", "intensity_level", "slip_risk", "dominant", "visible"):
         parts = ", ".join(f"{k} {100 * v / total:.1f}%" for k, v in lab[name].items())
         print(f"  {name:16s} {parts}")
-    print(f"  perturbed steps {100 * lab['perturbed'] / total:.1f}%, recovery steps {100 * lab['recovery'] / total:.1f}%")
+    print(
+        f"  perturbed steps {100 * lab['perturbed'] / total:.1f}%, recovery steps {100 * lab['recovery'] / total:.1f}%"
+    )
     wall = s["seconds"]["wall"]
     if wall > 0:
         rate = s["steps"] / wall
-        print(f"  {rate:.0f} control steps/s = {rate * 60 / env_hz() / 3600:.3f} h of {env_hz()} Hz demonstration "
-              f"per minute (wall, first compile included)")
+        print(
+            f"  {rate:.0f} control steps/s = {rate * 60 / env_hz() / 3600:.3f} h of {env_hz()} Hz demonstration "
+            f"per minute (wall, first compile included)"
+        )
     print(f"  time: {s['seconds']}")
 
 

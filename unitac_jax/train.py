@@ -27,8 +27,12 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="python -m unitac_jax.train", description=__doc__, epilog=EPILOG,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m unitac_jax.train",
+        description=__doc__,
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--config", default="quickstart", help="preset: quickstart | sim-small | paper")
     parser.add_argument("--resume", action="store_true", help="continue the run in --run_dir (skips finished stages)")
     parser.add_argument("--allow_config_change", action="store_true", help="resume even if the config differs")

@@ -18,7 +18,6 @@ import platform
 import sys
 import time
 
-
 import jax
 import numpy as np
 
@@ -44,9 +43,16 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     rng = np.random.default_rng(0)
     batch = ep_lib.stack_episodes([ep_lib.random_episode(rng, args.steps, ObsSpec()) for _ in range(args.episodes)])
-    result = {"host": platform.node(), "cpus": os.cpu_count(), "workers": args.workers, "episodes": args.episodes,
-              "steps": args.steps, "bytes_per_episode": shared_batch.nbytes(batch) // args.episodes,
-              "shm_free_bytes": shared_batch.shm_free_bytes(), "reps": []}
+    result = {
+        "host": platform.node(),
+        "cpus": os.cpu_count(),
+        "workers": args.workers,
+        "episodes": args.episodes,
+        "steps": args.steps,
+        "bytes_per_episode": shared_batch.nbytes(batch) // args.episodes,
+        "shm_free_bytes": shared_batch.shm_free_bytes(),
+        "reps": [],
+    }
     pool = mcap.writer_pool(args.workers)
     arena = shared_batch.SharedArena()
     try:
@@ -61,9 +67,14 @@ def main(argv=None) -> int:
                 wall = time.perf_counter() - t0
                 if shared is not None:
                     shared.close()
-                row = {"rep": rep, "mode": mode, "wall_s": round(wall, 3), "main_process_prepare_s": round(t_prepare, 3),
-                       "ms_per_episode": round(1e3 * wall / args.episodes, 2),
-                       "GB_per_s": round(args.episodes * result["bytes_per_episode"] / wall / 1e9, 3)}
+                row = {
+                    "rep": rep,
+                    "mode": mode,
+                    "wall_s": round(wall, 3),
+                    "main_process_prepare_s": round(t_prepare, 3),
+                    "ms_per_episode": round(1e3 * wall / args.episodes, 2),
+                    "GB_per_s": round(args.episodes * result["bytes_per_episode"] / wall / 1e9, 3),
+                }
                 assert len(sums) == args.episodes
                 result["reps"].append(row)
                 print(json.dumps(row))

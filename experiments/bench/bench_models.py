@@ -29,13 +29,10 @@ Measured per size (the full UniTacVLA variant unless --variant says otherwise):
 
 from __future__ import annotations
 
-import os
-import sys
-
-
 import argparse
 import dataclasses
 import json
+import os
 import platform
 import re
 import statistics
@@ -81,12 +78,21 @@ def stage1_forward_flops(cfg: UniTacVLAConfig, batch: Mapping) -> float:
     p = num_patches(cfg.vmae)
     n_tactile = len(PADS) * p if cfg.use_tactile_input else 0
     n_soft = cfg.ssm.n_prompt if cfg.tactile_history == "ssm" else 0
-    n_ctx = len(CAMERAS) * img_tokens + batch["instruction"]["ids"].shape[1] + (bc.state_dim if bc.use_state_tokens else 0) + n_tactile + n_soft + bc.num_queries
+    n_ctx = (
+        len(CAMERAS) * img_tokens
+        + batch["instruction"]["ids"].shape[1]
+        + (bc.state_dim if bc.use_state_tokens else 0)
+        + n_tactile
+        + n_soft
+        + bc.num_queries
+    )
     n_act = bc.action_horizon
     total = n_ctx + n_act
 
     def expert_matmuls(c, tokens):
-        per_layer = c.num_heads * c.width * c.head_dim * 2 + 2 * c.num_kv_heads * c.width * c.head_dim + 3 * c.width * c.mlp_dim
+        per_layer = (
+            c.num_heads * c.width * c.head_dim * 2 + 2 * c.num_kv_heads * c.width * c.head_dim + 3 * c.width * c.mlp_dim
+        )
         return 2.0 * tokens * per_layer * c.depth
 
     g = bc.vlm
@@ -95,18 +101,32 @@ def stage1_forward_flops(cfg: UniTacVLAConfig, batch: Mapping) -> float:
     backbone += 2.0 * n_tactile * cfg.vmae.latent_dim * g.width
 
     vm = cfg.vmae
-    frames = (1 if cfg.use_tactile_input else 0) + (bc.tactile_horizon if cfg.use_coarse else 0) + (cfg.history_len if n_soft else 0)
-    vmae = frames * len(PADS) * (
-        2.0 * p * vm.patch_size**2 * vm.channels * vm.width + vm.depth * _vit_block(p + 1, vm.width, int(vm.mlp_ratio * vm.width), vm.num_heads)
-        + 2.0 * (p + 1) * vm.width * 2 * vm.latent_dim
+    frames = (
+        (1 if cfg.use_tactile_input else 0)
+        + (bc.tactile_horizon if cfg.use_coarse else 0)
+        + (cfg.history_len if n_soft else 0)
+    )
+    vmae = (
+        frames
+        * len(PADS)
+        * (
+            2.0 * p * vm.patch_size**2 * vm.channels * vm.width
+            + vm.depth * _vit_block(p + 1, vm.width, int(vm.mlp_ratio * vm.width), vm.num_heads)
+            + 2.0 * (p + 1) * vm.width * 2 * vm.latent_dim
+        )
     )
     heads = 0.0
     if cfg.use_tcot:
         q = cfg.tcot
         lt = batch["tcot"]["ids"].shape[1]
         n = bc.num_queries + lt
-        per_layer = q.hidden_size * q.head_dim * (2 * q.num_attention_heads + 2 * q.num_key_value_heads) + 3 * q.hidden_size * q.intermediate_size
-        heads += 2.0 * n * per_layer * q.num_hidden_layers + q.num_hidden_layers * _attn(n, n, q.num_attention_heads, q.head_dim)
+        per_layer = (
+            q.hidden_size * q.head_dim * (2 * q.num_attention_heads + 2 * q.num_key_value_heads)
+            + 3 * q.hidden_size * q.intermediate_size
+        )
+        heads += 2.0 * n * per_layer * q.num_hidden_layers + q.num_hidden_layers * _attn(
+            n, n, q.num_attention_heads, q.head_dim
+        )
         heads += 2.0 * lt * q.hidden_size * q.vocab_size + 2.0 * bc.num_queries * g.width * q.hidden_size
     if cfg.use_coarse:
         heads += 2.0 * bc.tactile_horizon * (g.width * cfg.coarse_hidden + cfg.coarse_hidden * vm.latent_dim)
@@ -135,8 +155,14 @@ def latency(fn, iters: int, warmup: int = 5) -> dict:
         jax.block_until_ready(fn())
         times.append(time.perf_counter() - t0)
     a = np.asarray(times) * 1e3
-    return {"first_call_s": first_s, "n": int(a.size), "p50_ms": float(np.percentile(a, 50)),
-            "p99_ms": float(np.percentile(a, 99)), "mean_ms": float(a.mean()), "max_ms": float(a.max())}
+    return {
+        "first_call_s": first_s,
+        "n": int(a.size),
+        "p50_ms": float(np.percentile(a, 50)),
+        "p99_ms": float(np.percentile(a, 99)),
+        "mean_ms": float(a.mean()),
+        "max_ms": float(a.max()),
+    }
 
 
 def bench_latency(size: str, args) -> dict:
@@ -156,23 +182,34 @@ def bench_latency(size: str, args) -> dict:
     n_cast = sum(int(a.dtype != b.dtype) for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(fast)))
     one = dummy_batch(cfg, 1)
     ks = jax.random.split(jax.random.key(1), 4)
-    obs = dict(one["obs"], tactile=jax.random.normal(ks[0], one["obs"]["tactile"].shape),
-               proprio=jax.random.uniform(ks[1], one["obs"]["proprio"].shape, minval=-1.0, maxval=1.0))
+    obs = dict(
+        one["obs"],
+        tactile=jax.random.normal(ks[0], one["obs"]["tactile"].shape),
+        proprio=jax.random.uniform(ks[1], one["obs"]["proprio"].shape, minval=-1.0, maxval=1.0),
+    )
     obs, ins = jax.device_put((obs, one["instruction"]))
     key = jax.random.key(0)
     b = cfg.backbone
     chunk = jax.device_put(jax.random.normal(ks[2], (1, b.action_horizon, b.action_dim)))
     future = jax.device_put(jax.random.normal(ks[3], (1, b.tactile_horizon, cfg.vmae.latent_dim)))
     step = jax.device_put(jnp.asarray(3, jnp.int32))
-    sub = lambda p: {"params": {k: p["params"][k] for k in ("tactile_encoder", "controller", "bridge") if k in p["params"]}}  # noqa: E731
+    sub = lambda p: {
+        "params": {k: p["params"][k] for k in ("tactile_encoder", "controller", "bridge") if k in p["params"]}
+    }
     fast_sub = sub(fast)
     it, itc = args.iters, max(20, args.iters // max(1, args.chunk_iters_div))
     fns = {
         # the 30 Hz step: reference = the full computation with the whole fp32 pytree (what controller_step was)
-        "controller_step_reference": (lambda: inf.controller_step_reference(params, cfg, chunk, future, obs["tactile"], step), it),
+        "controller_step_reference": (
+            lambda: inf.controller_step_reference(params, cfg, chunk, future, obs["tactile"], step),
+            it,
+        ),
         "controller_step": (lambda: inf.controller_step(fast, cfg, chunk, future, obs["tactile"], step), it),
         # what the runtime's exported controller gets: the VMAE + controller sub-tree only
-        "controller_step_subtree": (lambda: inf.controller_step(fast_sub, cfg, chunk, future, obs["tactile"], step), it),
+        "controller_step_subtree": (
+            lambda: inf.controller_step(fast_sub, cfg, chunk, future, obs["tactile"], step),
+            it,
+        ),
         "sample_actions_fp32_params": (lambda: inf.sample_actions(params, cfg, obs, ins, key), itc),
         "sample_actions": (lambda: inf.sample_actions(fast, cfg, obs, ins, key), itc),
     }
@@ -180,28 +217,34 @@ def bench_latency(size: str, args) -> dict:
     # expert, keys/values cached) vs the Euler steps of the action expert against that cache, as a while loop
     # and unrolled.
     model = UniTacVLA(cfg)
-    encode = jax.jit(lambda p, o, i: model.apply(p, {"obs": o, "instruction": i}, True,
-                                                 method=UniTacVLA.encode_context))
+    encode = jax.jit(
+        lambda p, o, i: model.apply(p, {"obs": o, "instruction": i}, True, method=UniTacVLA.encode_context)
+    )
     ctx = jax.block_until_ready(encode(fast, obs, ins))
     noise = jax.device_put(jax.random.normal(ks[2], (1, b.action_horizon, b.action_dim)))
     denoise = jax.jit(inf._sample_from_context, static_argnames=("cfg", "num_steps", "unroll"))
-    fns.update({
-        "encode_context": (lambda: encode(fast, obs, ins), itc),
-        "denoise_10_steps": (lambda: denoise(fast, cfg, ctx, noise, 10), itc),
-        "denoise_10_steps_unrolled": (lambda: denoise(fast, cfg, ctx, noise, 10, True), itc),
-        "denoise_1_step": (lambda: denoise(fast, cfg, ctx, noise, 1), itc),
-        "sample_actions_unrolled": (lambda: inf.sample_actions(fast, cfg, obs, ins, key, unroll=True), itc),
-    })
+    fns.update(
+        {
+            "encode_context": (lambda: encode(fast, obs, ins), itc),
+            "denoise_10_steps": (lambda: denoise(fast, cfg, ctx, noise, 10), itc),
+            "denoise_10_steps_unrolled": (lambda: denoise(fast, cfg, ctx, noise, 10, True), itc),
+            "denoise_1_step": (lambda: denoise(fast, cfg, ctx, noise, 1), itc),
+            "sample_actions_unrolled": (lambda: inf.sample_actions(fast, cfg, obs, ins, key, unroll=True), itc),
+        }
+    )
     # The same with the scan over transformer layers unrolled (same parameters, straight-line layers).
     cfg_lu = dataclasses.replace(cfg, backbone=dataclasses.replace(b, layer_unroll=b.vlm.depth))
-    fns.update({
-        "denoise_10_steps_layers_unrolled": (lambda: denoise(fast, cfg_lu, ctx, noise, 10), itc),
-        "sample_actions_layers_unrolled": (lambda: inf.sample_actions(fast, cfg_lu, obs, ins, key), itc),
-        "sample_actions_all_unrolled": (lambda: inf.sample_actions(fast, cfg_lu, obs, ins, key, unroll=True), itc),
-    })
+    fns.update(
+        {
+            "denoise_10_steps_layers_unrolled": (lambda: denoise(fast, cfg_lu, ctx, noise, 10), itc),
+            "sample_actions_layers_unrolled": (lambda: inf.sample_actions(fast, cfg_lu, obs, ins, key), itc),
+            "sample_actions_all_unrolled": (lambda: inf.sample_actions(fast, cfg_lu, obs, ins, key, unroll=True), itc),
+        }
+    )
     if cfg.use_coarse:
         fns["infer_chunk_fp32_params"] = (lambda: inf.infer_chunk(params, cfg, obs, ins, key), itc)
         fns["infer_chunk"] = (lambda: inf.infer_chunk(fast, cfg, obs, ins, key), itc)
+
         # What the runtime's exported chunk function computes: the actions and the controller's future latents.
         # XLA drops the T-CoT decode and the fine DiT's sampling, whose outputs nothing reads (inspection only).
         def _control(p, o, i, k):
@@ -220,14 +263,26 @@ def bench_latency(size: str, args) -> dict:
         tp = {"params": fast["params"]["tcot"]}
         for mode in (False, True):
             fns[f"tcot_generate_{'stop_at_eos' if mode else 'scan'}"] = (
-                lambda mode=mode: generate(qwen, tp, prefix, bos, cfg.tcot_max_new_tokens, eos_id=cfg.tcot_eos_id,
-                                           pad_id=cfg.tcot_pad_id, stop_at_eos=mode), itc)
+                lambda mode=mode: generate(
+                    qwen,
+                    tp,
+                    prefix,
+                    bos,
+                    cfg.tcot_max_new_tokens,
+                    eos_id=cfg.tcot_eos_id,
+                    pad_id=cfg.tcot_pad_id,
+                    stop_at_eos=mode,
+                ),
+                itc,
+            )
     if args.uncached:
         fns["sample_actions_uncached"] = (lambda: inf.sample_actions_uncached(fast, cfg, obs, ins, key), itc)
     hlo = {}
     if args.hlo_counts:  # what the compiler made of the 30 Hz step and the denoise loop (kernels, CUDA graphs)
         lowered = {
-            "controller_step_reference": lambda: inf.controller_step_reference.lower(params, cfg, chunk, future, obs["tactile"], step),
+            "controller_step_reference": lambda: inf.controller_step_reference.lower(
+                params, cfg, chunk, future, obs["tactile"], step
+            ),
             "controller_step": lambda: inf.controller_step.lower(fast, cfg, chunk, future, obs["tactile"], step),
             "denoise_1_step": lambda: denoise.lower(fast, cfg, ctx, noise, 1, 1),
             "denoise_10_steps": lambda: denoise.lower(fast, cfg, ctx, noise, 10, 1),
@@ -246,17 +301,33 @@ def bench_latency(size: str, args) -> dict:
     for name, (fn, n) in fns.items():
         lat[name] = latency(fn, n)
         r = lat[name]
-        print(f"[{size}/{cfg.dtype}] {name:28s} p50 {r['p50_ms']:8.3f} ms  p99 {r['p99_ms']:8.3f} ms  "
-              f"(n={r['n']}, first call {r['first_call_s']:.1f} s)", flush=True)
-    out = {"size": size, "variant": args.variant, "dtype": cfg.dtype, "init": args.init, "init_s": init_s,
-           "inference_params_s": prep_s, "leaves_stored_in_compute_dtype": n_cast,
-           "leaves": len(jax.tree.leaves(params)), "compiled_ops": hlo, "latency_batch1": lat}
+        print(
+            f"[{size}/{cfg.dtype}] {name:28s} p50 {r['p50_ms']:8.3f} ms  p99 {r['p99_ms']:8.3f} ms  "
+            f"(n={r['n']}, first call {r['first_call_s']:.1f} s)",
+            flush=True,
+        )
+    out = {
+        "size": size,
+        "variant": args.variant,
+        "dtype": cfg.dtype,
+        "init": args.init,
+        "init_s": init_s,
+        "inference_params_s": prep_s,
+        "leaves_stored_in_compute_dtype": n_cast,
+        "leaves": len(jax.tree.leaves(params)),
+        "compiled_ops": hlo,
+        "latency_batch1": lat,
+    }
     if cfg.use_tcot:
         res = inf.infer_chunk(fast, cfg, obs, ins, key)
         out["tcot_generated_tokens"] = int(jnp.sum(res["tcot_mask"])) - 1
-        print(f"[{size}] T-CoT generated {out['tcot_generated_tokens']} of {cfg.tcot_max_new_tokens} tokens "
-              "(stop at <eos>; random weights rarely emit it)", flush=True)
+        print(
+            f"[{size}] T-CoT generated {out['tcot_generated_tokens']} of {cfg.tcot_max_new_tokens} tokens "
+            "(stop at <eos>; random weights rarely emit it)",
+            flush=True,
+        )
     return out
+
 
 def _median_time(fn, iters: int) -> float:
     times = []
@@ -331,14 +402,18 @@ def bench_size(size: str, args) -> dict:
             continue
         t0 = time.perf_counter()
         jax.block_until_ready(fn(params, cfg, obs, ins, key))
-        lat[name] = {"compile_s": time.perf_counter() - t0, "latency_ms": 1e3 * _median_time(lambda: fn(params, cfg, obs, ins, key), args.iters)}
+        lat[name] = {
+            "compile_s": time.perf_counter() - t0,
+            "latency_ms": 1e3 * _median_time(lambda: fn(params, cfg, obs, ins, key), args.iters),
+        }
     chunk = inf.sample_actions(params, cfg, obs, ins, key)
     future = jnp.zeros((1, cfg.backbone.tactile_horizon, cfg.vmae.latent_dim), jnp.float32)
     t0 = time.perf_counter()
     jax.block_until_ready(inf.controller_step(params, cfg, chunk, future, obs["tactile"], 0))
     lat["controller_step"] = {
         "compile_s": time.perf_counter() - t0,
-        "latency_ms": 1e3 * _median_time(lambda: inf.controller_step(params, cfg, chunk, future, obs["tactile"], 3), args.iters),
+        "latency_ms": 1e3
+        * _median_time(lambda: inf.controller_step(params, cfg, chunk, future, obs["tactile"], 3), args.iters),
     }
     if cfg.use_coarse:
         t0 = time.perf_counter()
@@ -361,14 +436,29 @@ def main(argv=None):
     ap.add_argument("--peak_tflops", type=float, default=None, help="device peak for MFU when the kind is unknown")
     ap.add_argument("--uncached", action="store_true", help="also time the uncached sample_actions reference")
     ap.add_argument("--out", default=None, help="write the JSON here")
-    ap.add_argument("--latency-only", action="store_true",
-                    help="only the batch-1 inference latencies (p50/p99), optimised next to reference paths")
-    ap.add_argument("--init", default=None, choices=["random", "model"],
-                    help="parameters for --latency-only: random leaves (default, no init compile) or the model's init")
-    ap.add_argument("--hlo-counts", action="store_true", help="--latency-only: count the compiled controller step's ops")
-    ap.add_argument("--only", default=None, help="--latency-only: time only the functions whose name matches this regex")
-    ap.add_argument("--chunk-iters-div", type=int, default=1,
-                    help="--latency-only: chunk functions run iters / this many times (at least 20)")
+    ap.add_argument(
+        "--latency-only",
+        action="store_true",
+        help="only the batch-1 inference latencies (p50/p99), optimised next to reference paths",
+    )
+    ap.add_argument(
+        "--init",
+        default=None,
+        choices=["random", "model"],
+        help="parameters for --latency-only: random leaves (default, no init compile) or the model's init",
+    )
+    ap.add_argument(
+        "--hlo-counts", action="store_true", help="--latency-only: count the compiled controller step's ops"
+    )
+    ap.add_argument(
+        "--only", default=None, help="--latency-only: time only the functions whose name matches this regex"
+    )
+    ap.add_argument(
+        "--chunk-iters-div",
+        type=int,
+        default=1,
+        help="--latency-only: chunk functions run iters / this many times (at least 20)",
+    )
     args = ap.parse_args(argv)
     if args.latency_only:
         args.init = args.init or "random"

@@ -21,7 +21,6 @@ import statistics
 import sys
 import time
 
-
 import numpy as np
 
 from unitac_jax import synth
@@ -72,8 +71,15 @@ def main(argv=None) -> int:
         if name.startswith("parent"):
             rows[name]["parent_cap_control_steps_per_s"] = round(1e3 / ms * args.steps)
         print(name, json.dumps(rows[name]), flush=True)
-    result = {"host": platform.node(), "cpus": os.cpu_count(), "episodes": args.episodes, "steps": args.steps,
-              "reps": args.reps, "command": " ".join(sys.argv), "rows": rows}
+    result = {
+        "host": platform.node(),
+        "cpus": os.cpu_count(),
+        "episodes": args.episodes,
+        "steps": args.steps,
+        "reps": args.reps,
+        "command": " ".join(sys.argv),
+        "rows": rows,
+    }
     if args.out:
         with open(args.out, "w") as f:
             json.dump(result, f, indent=1)

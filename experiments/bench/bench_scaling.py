@@ -15,11 +15,11 @@ Synthesis also checks the per-episode success flags agree across device counts.
 K "devices" share the host's CPU cores, so that run checks correctness of the sharded programs, NOT speed.
 """
 
+# ruff: noqa: E402 (the fake device count must be set before jax is imported)
 from __future__ import annotations
 
 import os
 import sys
-
 
 
 def _early_flags(argv):
@@ -49,13 +49,13 @@ from unitac_jax.data import episode as episode_lib
 from unitac_jax.data.normstats import compute_norm_stats
 from unitac_jax.models.unitac import init_params
 from unitac_jax.models.variants import make_variant
-from unitac_jax.schema import ObsSpec
+from unitac_jax.pipeline.model_setup import fit_to_data
 from unitac_jax.policy.text import build_tokenizer
+from unitac_jax.schema import ObsSpec
 from unitac_jax.training import batches as batches_lib
 from unitac_jax.training import steps as steps_lib
 from unitac_jax.training.config import OptimConfig
 from unitac_jax.training.mesh import make_mesh, place_train_state, replicate
-from unitac_jax.pipeline.model_setup import fit_to_data
 
 INSTRUCTION = "insert the usb plug into the port"
 
@@ -76,9 +76,16 @@ def stage1_setup(size: str, episodes: int, steps: int):
     data = episode_lib.stack_episodes([episode_lib.random_episode(rng, steps, spec) for _ in range(episodes)])
     tok = build_tokenizer([INSTRUCTION])
     cfg = fit_to_data(base, spec.image_hw, spec.tactile_hw, tok.vocab_size, 15, instruction_len=16, tcot_len=72)
-    ds = batches_lib.build_device_dataset(data, np.zeros(episodes, np.int32), np.arange(episodes) % 5 != 0,
-                                          [INSTRUCTION], compute_norm_stats([data]), tok, cfg.instruction_len,
-                                          cfg.tcot_len)
+    ds = batches_lib.build_device_dataset(
+        data,
+        np.zeros(episodes, np.int32),
+        np.arange(episodes) % 5 != 0,
+        [INSTRUCTION],
+        compute_norm_stats([data]),
+        tok,
+        cfg.instruction_len,
+        cfg.tcot_len,
+    )
     params = jax.device_get(init_params(cfg, jax.random.PRNGKey(0)))  # host copy: each run places its own
     return cfg, jax.device_get(ds), params
 
@@ -103,9 +110,16 @@ def bench_stage1(cfg, ds_host, params_host, devices, batch: int, fsdp: int, iter
         jax.block_until_ready(m)
         times.append(time.perf_counter() - t0)
     s = statistics.median(times)
-    return {"devices": n, "mesh": dict(mesh.shape), "global_batch": batch, "per_device_batch": batch / n,
-            "step_s": s, "samples_per_s": batch / s, "first_losses": losses,
-            "wall_first_steps_incl_compile_s": compile_and_first}
+    return {
+        "devices": n,
+        "mesh": dict(mesh.shape),
+        "global_batch": batch,
+        "per_device_batch": batch / n,
+        "step_s": s,
+        "samples_per_s": batch / s,
+        "first_losses": losses,
+        "wall_first_steps_incl_compile_s": compile_and_first,
+    }
 
 
 # ---- synthesis -------------------------------------------------------------------------------------------------
@@ -128,10 +142,16 @@ def bench_synth(task: str, devices, episodes: int, steps: int, iters: int, camer
         times.append(time.perf_counter() - t0)
     s = statistics.median(times)
     host = host_local(out)
-    return {"devices": len(devices), "episodes": episodes, "steps": steps, "step_s": s,
-            "episode_steps_per_s": episodes * steps / s, "wall_first_call_incl_compile_s": first,
-            "success": np.asarray(host.success).astype(int).tolist(),
-            "proprio_checksum": float(np.asarray(host.batch.episodes.proprio, np.float64).sum())}
+    return {
+        "devices": len(devices),
+        "episodes": episodes,
+        "steps": steps,
+        "step_s": s,
+        "episode_steps_per_s": episodes * steps / s,
+        "wall_first_call_incl_compile_s": first,
+        "success": np.asarray(host.success).astype(int).tolist(),
+        "proprio_checksum": float(np.asarray(host.batch.episodes.proprio, np.float64).sum()),
+    }
 
 
 def main():
@@ -158,12 +178,20 @@ def main():
     counts = [int(c) for c in args.devices.split(",")]
     present = [c for c in counts if c <= len(all_devices)]
     dev = all_devices[0]
-    res = {"device": getattr(dev, "device_kind", dev.platform), "platform": dev.platform,
-           "device_count": len(all_devices), "fake_cpu_devices": args.fake_cpu_devices, "jax": jax.__version__,
-           "skipped_counts": [c for c in counts if c not in present], "args": vars(args)}
+    res = {
+        "device": getattr(dev, "device_kind", dev.platform),
+        "platform": dev.platform,
+        "device_count": len(all_devices),
+        "fake_cpu_devices": args.fake_cpu_devices,
+        "jax": jax.__version__,
+        "skipped_counts": [c for c in counts if c not in present],
+        "args": vars(args),
+    }
     if args.fake_cpu_devices:
-        res["note"] = ("fake CPU devices share the host's CPU cores: this run checks that the sharded programs "
-                       "compute the same results; its times and efficiencies say nothing about GPU scaling")
+        res["note"] = (
+            "fake CPU devices share the host's CPU cores: this run checks that the sharded programs "
+            "compute the same results; its times and efficiencies say nothing about GPU scaling"
+        )
     if not args.skip_stage1:
         cfg, ds, params = stage1_setup(args.size, args.episodes, args.episode_len)
         rows = []
@@ -171,15 +199,17 @@ def main():
             if args.batch % c:
                 rows.append({"devices": c, "error": f"global batch {args.batch} not divisible by {c}"})
                 continue
-            rows.append(bench_stage1(cfg, ds, params, all_devices[:c], args.batch, args.fsdp, args.iters,
-                                     args.loss_steps))
+            rows.append(
+                bench_stage1(cfg, ds, params, all_devices[:c], args.batch, args.fsdp, args.iters, args.loss_steps)
+            )
             print(json.dumps(rows[-1]), flush=True)
         _efficiency(rows)
         ref = next((r["first_losses"] for r in rows if r["devices"] == 1 and "first_losses" in r), None)
         for r in rows:
             if ref is not None and "first_losses" in r:
-                r["loss_max_rel_diff_vs_1"] = float(np.max(np.abs(np.subtract(r["first_losses"], ref)) /
-                                                           np.maximum(np.abs(ref), 1e-12)))
+                r["loss_max_rel_diff_vs_1"] = float(
+                    np.max(np.abs(np.subtract(r["first_losses"], ref)) / np.maximum(np.abs(ref), 1e-12))
+                )
         diffs = [r.get("loss_max_rel_diff_vs_1", 0.0) for r in rows]
         res["stage1"] = {"size": args.size, "rows": rows, "losses_agree_rtol_1e-4": bool(max(diffs or [0]) < 1e-4)}
     if args.synth_episodes:
@@ -188,14 +218,27 @@ def main():
             if args.synth_episodes % c:
                 rows.append({"devices": c, "error": f"{args.synth_episodes} episodes not divisible by {c}"})
                 continue
-            rows.append(bench_synth(args.synth_task, all_devices[:c], args.synth_episodes, args.synth_steps,
-                                    args.synth_iters, args.synth_sensors, args.synth_sensors))
+            rows.append(
+                bench_synth(
+                    args.synth_task,
+                    all_devices[:c],
+                    args.synth_episodes,
+                    args.synth_steps,
+                    args.synth_iters,
+                    args.synth_sensors,
+                    args.synth_sensors,
+                )
+            )
             print(json.dumps(rows[-1]), flush=True)
         _efficiency(rows)
         ok = [r for r in rows if "success" in r]
-        res["synth"] = {"task": args.synth_task, "sensors": args.synth_sensors, "rows": rows,
-                        "success_agrees": all(r["success"] == ok[0]["success"] for r in ok),
-                        "proprio_checksum_max_abs_diff": float(np.ptp([r["proprio_checksum"] for r in ok])) if ok else None}
+        res["synth"] = {
+            "task": args.synth_task,
+            "sensors": args.synth_sensors,
+            "rows": rows,
+            "success_agrees": all(r["success"] == ok[0]["success"] for r in ok),
+            "proprio_checksum_max_abs_diff": float(np.ptp([r["proprio_checksum"] for r in ok])) if ok else None,
+        }
     print(json.dumps({k: v for k, v in res.items() if k not in ("stage1", "synth")}))
     if args.out:
         os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)

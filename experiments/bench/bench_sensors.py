@@ -59,16 +59,20 @@ def main() -> None:
         cfg = tactile.GEL_PRESETS[name]
         fn = jax.jit(jax.vmap(lambda d, k, cfg=cfg: tactile.tactile_fields(cfg, mx, d, ids["pads"], k)))
         c, t = _time(fn, ds, keys, repeats=args.repeats)
-        print(f"tactile_fields {name:6s} {cfg.height}x{cfg.width}: {t * 1e3:9.2f} ms/batch  "
-              f"{t / args.batch * 1e6:9.1f} us/state  (compile {c:.1f} s)")
+        print(
+            f"tactile_fields {name:6s} {cfg.height}x{cfg.width}: {t * 1e3:9.2f} ms/batch  "
+            f"{t / args.batch * 1e6:9.1f} us/state  (compile {c:.1f} s)"
+        )
     fn = jax.jit(jax.vmap(lambda d: tactile.pad_wrenches(mx, d, ids["pads"])))
     c, t = _time(fn, ds, repeats=args.repeats)
     print(f"pad_wrenches:                {t * 1e3:9.2f} ms/batch  {t / args.batch * 1e6:9.1f} us/state")
     cfg = camera.CameraConfig()
     fn = jax.jit(jax.vmap(lambda d: camera.render_cameras(cfg, mx, d, ids["cams"])))
     c, t = _time(fn, ds, repeats=args.repeats)
-    print(f"render_cameras {cfg.height}x{cfg.width} x{len(ids['cams'])} cams: {t * 1e3:9.2f} ms/batch  "
-          f"{t / args.batch * 1e6:9.1f} us/state  (compile {c:.1f} s)")
+    print(
+        f"render_cameras {cfg.height}x{cfg.width} x{len(ids['cams'])} cams: {t * 1e3:9.2f} ms/batch  "
+        f"{t / args.batch * 1e6:9.1f} us/state  (compile {c:.1f} s)"
+    )
 
 
 if __name__ == "__main__":

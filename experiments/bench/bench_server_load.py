@@ -18,14 +18,13 @@ It prints a JSON report (p50/p99 round trip, lost requests, refusals, idle close
 
 from __future__ import annotations
 
-import os
-import sys
-
 import argparse
 import json
+import os
 import platform
 import socket
 import struct
+import sys
 import tempfile
 import threading
 import time
@@ -44,8 +43,12 @@ def _stats(values: list[float]) -> dict[str, float]:
     if not values:
         return {"n": 0, "p50": float("nan"), "p99": float("nan"), "max": float("nan")}
     a = np.asarray(values)
-    return {"n": int(a.size), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
-            "max": float(a.max())}
+    return {
+        "n": int(a.size),
+        "p50": float(np.percentile(a, 50)),
+        "p99": float(np.percentile(a, 99)),
+        "max": float(a.max()),
+    }
 
 
 def _read_reply(sock: socket.socket) -> dict | None:
@@ -63,24 +66,46 @@ def _closed(sock: socket.socket) -> bool:
         return True
 
 
-def run_load(policy: Any, clients: int = 50, requests: int = 100, idle_clients: int = 5, oversized: int = 5,
-             idle_timeout_s: float = 2.0, method: str = "control", transport: str = "tcp",
-             max_frame_bytes: int = 4 * 1024 * 1024, deadline_s: float = 300.0) -> dict:
+def run_load(
+    policy: Any,
+    clients: int = 50,
+    requests: int = 100,
+    idle_clients: int = 5,
+    oversized: int = 5,
+    idle_timeout_s: float = 2.0,
+    method: str = "control",
+    transport: str = "tcp",
+    max_frame_bytes: int = 4 * 1024 * 1024,
+    deadline_s: float = 300.0,
+) -> dict:
     """Run the load test against a fresh server for ``policy``; return the report (see module docstring)."""
     if method not in ("control", "chunk"):
         raise ValueError(f"method must be 'control' or 'chunk', got {method!r}")
     if transport != "tcp" and (idle_clients or oversized):
         raise ValueError("idle clients and oversized frames are raw TCP sockets: use transport='tcp' with them")
-    limits = ServerLimits(max_connections=clients + idle_clients, idle_timeout_s=idle_timeout_s,
-                          max_frame_bytes=max_frame_bytes, max_inflight_bytes=max(max_frame_bytes, 64 * 2**20))
+    limits = ServerLimits(
+        max_connections=clients + idle_clients,
+        idle_timeout_s=idle_timeout_s,
+        max_frame_bytes=max_frame_bytes,
+        max_inflight_bytes=max(max_frame_bytes, 64 * 2**20),
+    )
     ex = policy.example_inputs(1, seed=0)
     chunk = policy.chunk(ex["obs"], ex["instruction_ids"], ex["rng"])
     t_end = time.monotonic() + deadline_s
     threads_before = threading.active_count()
-    report: dict[str, Any] = {"clients": clients, "requests_per_client": requests, "idle_clients": idle_clients,
-                              "oversized_frames": oversized, "method": method, "transport": transport,
-                              "limits": {"max_connections": limits.max_connections, "idle_timeout_s": idle_timeout_s,
-                                         "max_frame_bytes": max_frame_bytes}}
+    report: dict[str, Any] = {
+        "clients": clients,
+        "requests_per_client": requests,
+        "idle_clients": idle_clients,
+        "oversized_frames": oversized,
+        "method": method,
+        "transport": transport,
+        "limits": {
+            "max_connections": limits.max_connections,
+            "idle_timeout_s": idle_timeout_s,
+            "max_frame_bytes": max_frame_bytes,
+        },
+    }
     with PolicyServer(policy, HOST, 0, transport, limits) as srv:
         idle = [socket.create_connection((HOST, srv.port), timeout=idle_timeout_s + 10) for _ in range(idle_clients)]
         t_idle_open = time.monotonic()
@@ -109,8 +134,9 @@ def run_load(policy: Any, clients: int = 50, requests: int = 100, idle_clients: 
                     t0 = time.perf_counter()
                     try:
                         if method == "control":
-                            c.control(chunk["actions"], chunk["future_latents"], ex["obs"]["tactile"],
-                                      np.array([3], np.int32))
+                            c.control(
+                                chunk["actions"], chunk["future_latents"], ex["obs"]["tactile"], np.array([3], np.int32)
+                            )
                         else:
                             c.chunk(ex["obs"], ex["instruction_ids"], ex["rng"])
                     except (OSError, PolicyServerError, wire.WireError) as e:
@@ -138,9 +164,17 @@ def run_load(policy: Any, clients: int = 50, requests: int = 100, idle_clients: 
         wall = time.perf_counter() - t0
         all_ms = [x for per in latencies for x in per]
         sent = clients * requests
-        report.update({"requests_sent": sent, "requests_ok": len(all_ms), "lost_requests": sent - len(all_ms),
-                       "round_trip_ms": _stats(all_ms), "requests_per_s": len(all_ms) / wall if wall > 0 else 0.0,
-                       "load_wall_s": wall, "failures": failures})
+        report.update(
+            {
+                "requests_sent": sent,
+                "requests_ok": len(all_ms),
+                "lost_requests": sent - len(all_ms),
+                "round_trip_ms": _stats(all_ms),
+                "requests_per_s": len(all_ms) / wall if wall > 0 else 0.0,
+                "load_wall_s": wall,
+                "failures": failures,
+            }
+        )
 
         refused = 0
         for _ in range(oversized):
@@ -162,8 +196,7 @@ def run_load(policy: Any, clients: int = 50, requests: int = 100, idle_clients: 
         with PolicyClient(srv.url) as c:
             h = c.health()
         report["server"] = {k: h[k] for k in ("requests", "errors", "connections", "refused_connections")}
-        report["threads"] = {"before": threads_before, "loaded": threads_loaded,
-                             "after": threading.active_count()}
+        report["threads"] = {"before": threads_before, "loaded": threads_loaded, "after": threading.active_count()}
     return report
 
 
@@ -190,20 +223,39 @@ def main(argv=None) -> int:
         from unitac_jax.export.selftest_policy import VOCAB_SIZE, make_selftest_policy_functions
 
         tmp = tempfile.TemporaryDirectory()
-        export_policy(make_selftest_policy_functions(), os.path.join(tmp.name, "art"), platforms=("cpu",),
-                      symbolic_batch=False, instruction_vocab_size=VOCAB_SIZE)
+        export_policy(
+            make_selftest_policy_functions(),
+            os.path.join(tmp.name, "art"),
+            platforms=("cpu",),
+            symbolic_batch=False,
+            instruction_vocab_size=VOCAB_SIZE,
+        )
         artifact = os.path.join(tmp.name, "art")
     else:
         artifact = args.artifact
     policy = load_artifact(artifact)
     policy.warmup()
-    report = run_load(policy, args.clients, args.requests, args.idle_clients, args.oversized, args.idle_timeout_s,
-                      args.method, args.transport)
+    report = run_load(
+        policy,
+        args.clients,
+        args.requests,
+        args.idle_clients,
+        args.oversized,
+        args.idle_timeout_s,
+        args.method,
+        args.transport,
+    )
     import jax
 
-    report["machine"] = {"cpu": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
-                         "loadavg": os.getloadavg(), "jax": jax.__version__, "backend": jax.default_backend(),
-                         "artifact": "selftest" if args.selftest else args.artifact, "model": policy.model_name}
+    report["machine"] = {
+        "cpu": platform.processor() or platform.machine(),
+        "cpus": os.cpu_count(),
+        "loadavg": os.getloadavg(),
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "artifact": "selftest" if args.selftest else args.artifact,
+        "model": policy.model_name,
+    }
     text = json.dumps(report, indent=1)
     print(text)
     if args.out:
@@ -212,8 +264,12 @@ def main(argv=None) -> int:
             f.write(text + "\n")
     if tmp is not None:
         tmp.cleanup()
-    ok = (report["lost_requests"] == 0 and report["cap_refused"] and report["oversized_refused"] == args.oversized
-          and report["idle_closed"] == args.idle_clients)
+    ok = (
+        report["lost_requests"] == 0
+        and report["cap_refused"]
+        and report["oversized_refused"] == args.oversized
+        and report["idle_closed"] == args.idle_clients
+    )
     return 0 if ok else 1
 
 

@@ -51,8 +51,11 @@ def bench_one(task: str, variant: str, batch: int, steps: int, repeats: int, ove
 
         states, _ = jax.lax.scan(body, states, noise)
         # Reduce to a scalar that depends on every sensor output, so nothing is dead-code eliminated.
-        return (jnp.sum(states.data.qpos) + jnp.sum(states.obs["tactile"])
-                + jnp.sum(states.obs["images"].astype(jnp.float32)))
+        return (
+            jnp.sum(states.data.qpos)
+            + jnp.sum(states.obs["tactile"])
+            + jnp.sum(states.obs["images"].astype(jnp.float32))
+        )
 
     t0 = time.perf_counter()
     jax.block_until_ready(run(jax.random.PRNGKey(0)))
@@ -71,12 +74,21 @@ def bench_one(task: str, variant: str, batch: int, steps: int, repeats: int, ove
     step_s = max(best - best_reset, 1e-9)
     ctrl = batch * steps / step_s
     return {
-        "task": task, "variant": variant, "batch": batch, "control_steps": steps,
-        "seconds": step_s, "reset_seconds": best_reset, "compile_seconds": compile_s,
-        "control_steps_per_s": ctrl, "physics_steps_per_s": ctrl * env.cfg.physics.substeps,
-        "substeps": env.cfg.physics.substeps, "contact_slots": env.contact_capacity,
-        "image_hw": list(env.obs_spec.image_hw), "tactile_hw": list(env.obs_spec.tactile_hw),
-        "solver_iterations": env.cfg.physics.solver_iterations, "env_overrides": dict(overrides or {}),
+        "task": task,
+        "variant": variant,
+        "batch": batch,
+        "control_steps": steps,
+        "seconds": step_s,
+        "reset_seconds": best_reset,
+        "compile_seconds": compile_s,
+        "control_steps_per_s": ctrl,
+        "physics_steps_per_s": ctrl * env.cfg.physics.substeps,
+        "substeps": env.cfg.physics.substeps,
+        "contact_slots": env.contact_capacity,
+        "image_hw": list(env.obs_spec.image_hw),
+        "tactile_hw": list(env.obs_spec.tactile_hw),
+        "solver_iterations": env.cfg.physics.solver_iterations,
+        "env_overrides": dict(overrides or {}),
     }
 
 
@@ -88,8 +100,13 @@ def main(argv=None) -> None:
     p.add_argument("--steps", type=int, default=30, help="control steps per timed run (30 = 1 s of sim)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--out", default="experiments/results/bench_sim/bench_sim.json")
-    p.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
-                   help="make_env override, repeatable (e.g. --env physics.solver_iterations=12)")
+    p.add_argument(
+        "--env",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="make_env override, repeatable (e.g. --env physics.solver_iterations=12)",
+    )
     args = p.parse_args(argv)
     overrides = dict(kv.split("=", 1) for kv in args.env)
     variants = args.variants.split(",")
@@ -97,10 +114,15 @@ def main(argv=None) -> None:
         if v not in VARIANTS:
             raise SystemExit(f"unknown variant {v!r}; choose from {sorted(VARIANTS)}")
     dev = jax.devices()[0]
-    device = {"platform": dev.platform, "device_kind": dev.device_kind, "count": jax.device_count(),
-              "host": platform.node(), "cpu_count": os.cpu_count(),
-              # Other jobs on the machine slow CPU numbers down: recorded so a reader can judge them.
-              "load_average_at_start": list(os.getloadavg())}
+    device = {
+        "platform": dev.platform,
+        "device_kind": dev.device_kind,
+        "count": jax.device_count(),
+        "host": platform.node(),
+        "cpu_count": os.cpu_count(),
+        # Other jobs on the machine slow CPU numbers down: recorded so a reader can judge them.
+        "load_average_at_start": list(os.getloadavg()),
+    }
     print(f"device: {dev.device_kind} ({dev.platform}) x{jax.device_count()}", flush=True)
     results = []
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
@@ -108,17 +130,18 @@ def main(argv=None) -> None:
     def write():
         # Rewritten after every configuration so a run cut off by a time limit keeps what it measured.
         with open(args.out, "w") as f:
-            json.dump({"device": device, "jax": jax.__version__, "argv": sys.argv[1:], "results": results}, f,
-                      indent=2)
+            json.dump({"device": device, "jax": jax.__version__, "argv": sys.argv[1:], "results": results}, f, indent=2)
 
     for task in args.tasks.split(","):
         for v in variants:
             for b in (int(x) for x in args.batch_sizes.split(",")):
                 r = bench_one(task, v, b, args.steps, args.repeats, overrides)
                 results.append(r)
-                print(f"{task:12s} {v:8s} batch {b:6d}: {r['control_steps_per_s']:10.1f} control steps/s, "
-                      f"{r['physics_steps_per_s']:11.1f} physics steps/s (compile {r['compile_seconds']:.1f} s)",
-                      flush=True)
+                print(
+                    f"{task:12s} {v:8s} batch {b:6d}: {r['control_steps_per_s']:10.1f} control steps/s, "
+                    f"{r['physics_steps_per_s']:11.1f} physics steps/s (compile {r['compile_seconds']:.1f} s)",
+                    flush=True,
+                )
                 write()
     write()
     print(f"wrote {args.out}")

@@ -11,33 +11,27 @@ expert, which bench_models does not model, so stage 2 reports step time and samp
 
 from __future__ import annotations
 
-import os
-import sys
-
-
 import argparse
 import json
+import os
 import statistics
 import time
 
 import jax
 import numpy as np
 
+from experiments.bench.bench_models import peak_flops, stage1_forward_flops
 from unitac_jax.data import episode as episode_lib
 from unitac_jax.data.normstats import compute_norm_stats
 from unitac_jax.models.unitac import dummy_batch, init_params
 from unitac_jax.models.variants import make_variant
+from unitac_jax.pipeline.model_setup import fit_to_data
+from unitac_jax.policy.text import build_tokenizer
 from unitac_jax.schema import ACTION_HORIZON, ObsSpec
 from unitac_jax.training import batches as batches_lib
 from unitac_jax.training import steps as steps_lib
 from unitac_jax.training.config import OptimConfig
 from unitac_jax.training.loop import commit_to_device
-
-
-from unitac_jax.policy.text import build_tokenizer
-from unitac_jax.pipeline.model_setup import fit_to_data
-
-from experiments.bench.bench_models import peak_flops, stage1_forward_flops
 
 
 def _time(fn, state, ds, iters):
@@ -68,11 +62,19 @@ def bench(size: str, batch: int, iters: int, episodes: int, steps: int) -> dict:
     data = episode_lib.stack_episodes(eps)
     norm = compute_norm_stats([data])
     tok = build_tokenizer(["insert the usb plug into the port"])
-    cfg = fit_to_data(base, spec.image_hw, spec.tactile_hw, tok.vocab_size, ACTION_HORIZON, instruction_len=16,
-                      tcot_len=72)
-    ds = batches_lib.build_device_dataset(data, np.zeros(episodes, np.int32), np.arange(episodes) % 5 != 0,
-                                          ["insert the usb plug into the port"], norm, tok, cfg.instruction_len,
-                                          cfg.tcot_len)
+    cfg = fit_to_data(
+        base, spec.image_hw, spec.tactile_hw, tok.vocab_size, ACTION_HORIZON, instruction_len=16, tcot_len=72
+    )
+    ds = batches_lib.build_device_dataset(
+        data,
+        np.zeros(episodes, np.int32),
+        np.arange(episodes) % 5 != 0,
+        ["insert the usb plug into the port"],
+        norm,
+        tok,
+        cfg.instruction_len,
+        cfg.tcot_len,
+    )
     t0 = time.perf_counter()
     params = init_params(cfg, jax.random.PRNGKey(0))
     n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params))
@@ -84,9 +86,15 @@ def bench(size: str, batch: int, iters: int, episodes: int, steps: int) -> dict:
     s1, state, m1 = _time(steps_lib.make_stage1_step(cfg, tx1, batch, donate=True), state, ds, iters)
     flops = 3.0 * stage1_forward_flops(cfg, dummy_batch(cfg, batch))
     peak = peak_flops(cfg.dtype, None)
-    out["stage1"] = {"step_s": s1, "samples_per_s": batch / s1, "flops_per_step": flops,
-                     "mfu": None if peak is None else flops / s1 / peak, "loss": m1.get("loss"),
-                     "wall_incl_compile_s": time.perf_counter() - t0, "peak_bytes_in_use": _peak_bytes()}
+    out["stage1"] = {
+        "step_s": s1,
+        "samples_per_s": batch / s1,
+        "flops_per_step": flops,
+        "mfu": None if peak is None else flops / s1 / peak,
+        "loss": m1.get("loss"),
+        "wall_incl_compile_s": time.perf_counter() - t0,
+        "peak_bytes_in_use": _peak_bytes(),
+    }
     params1 = state.params
     del state  # stage 1's optimiser moments (2x the parameters) need not stay alive through stage 2
     mask = steps_lib.stage2_trainable_mask(params1)
@@ -94,8 +102,13 @@ def bench(size: str, batch: int, iters: int, episodes: int, steps: int) -> dict:
     state2 = steps_lib.init_state(params1, tx2, 0, ema=False)
     t0 = time.perf_counter()
     s2, _, m2 = _time(steps_lib.make_stage2_step(cfg, tx2, batch, 0.8), state2, ds, iters)
-    out["stage2"] = {"step_s": s2, "samples_per_s": batch / s2, "loss": m2.get("loss"),
-                     "wall_incl_compile_s": time.perf_counter() - t0, "peak_bytes_in_use": _peak_bytes()}
+    out["stage2"] = {
+        "step_s": s2,
+        "samples_per_s": batch / s2,
+        "loss": m2.get("loss"),
+        "wall_incl_compile_s": time.perf_counter() - t0,
+        "peak_bytes_in_use": _peak_bytes(),
+    }
     print(json.dumps(out), flush=True)
     return out
 
@@ -110,8 +123,12 @@ def main():
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     dev = jax.devices()[0]
-    res = {"device": getattr(dev, "device_kind", dev.platform), "platform": dev.platform, "jax": jax.__version__,
-           "results": []}
+    res = {
+        "device": getattr(dev, "device_kind", dev.platform),
+        "platform": dev.platform,
+        "jax": jax.__version__,
+        "results": [],
+    }
     for size in args.sizes.split(","):
         try:
             res["results"].append(bench(size, args.batch, args.iters, args.episodes, args.steps))

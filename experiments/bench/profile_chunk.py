@@ -34,16 +34,13 @@ and with q/k/v fused in the tactile encoder's and the controller's blocks (`cont
 
 from __future__ import annotations
 
-import os
-import sys
-
-
 import argparse
 import collections
 import dataclasses
 import functools
 import glob
 import json
+import os
 import platform
 import re
 import shutil
@@ -103,12 +100,16 @@ def summarise_trace(xplane_path: str, calls: int, top: int = 25, sequence: int =
         "busy_ms_per_call": busy / calls / 1e6,
         "summed_kernel_ms_per_call": summed / calls / 1e6,
         "span_ms_per_call": (max(e for _, e in kernels) - min(s for s, _ in kernels)) / calls / 1e6 if kernels else 0.0,
-        "top_kernels": [{"name": n[:160], "ms_per_call": t / calls / 1e6, "count_per_call": counts[n] / calls}
-                        for n, t in by_name.most_common(top)],
+        "top_kernels": [
+            {"name": n[:160], "ms_per_call": t / calls / 1e6, "count_per_call": counts[n] / calls}
+            for n, t in by_name.most_common(top)
+        ],
         # the first `sequence` kernels in launch order (one layer's pattern: what a fusion could remove), each
         # with the idle time since the previous one ended
-        "kernel_sequence": [{"name": n[:120], "us": d / 1e3, "gap_us": (s - prev_end) / 1e3}
-                            for (s, d, n), prev_end in zip(first, [first[0][0] if first else 0] + [s + d for s, d, _ in first])],
+        "kernel_sequence": [
+            {"name": n[:120], "us": d / 1e3, "gap_us": (s - prev_end) / 1e3}
+            for (s, d, n), prev_end in zip(first, [first[0][0] if first else 0] + [s + d for s, d, _ in first])
+        ],
     }
 
 
@@ -147,8 +148,11 @@ def hlo_fusions(hlo_text: str, kernel_names, max_chars: int = 2500) -> dict:
             continue
         called = re.search(r"calls=%?([\w.\-]+)", line)
         body = "\n".join(computations.get(called.group(1), [])) if called else ""
-        out[name] = {"instruction": _without_metadata(line)[:600], "body": _without_metadata(body)[:max_chars],
-                     "jax_ops": sorted(set(re.findall(r'op_name="([^"]+)"', line + body)))[:20]}
+        out[name] = {
+            "instruction": _without_metadata(line)[:600],
+            "body": _without_metadata(body)[:max_chars],
+            "jax_ops": sorted(set(re.findall(r'op_name="([^"]+)"', line + body)))[:20],
+        }
     return out
 
 
@@ -189,10 +193,18 @@ def main(argv=None) -> dict:
     ap.add_argument("--steps", default="10,5", help="flow step counts to time")
     ap.add_argument("--only", default=None, help="regex: profile only the functions whose name matches")
     ap.add_argument("--keep-traces", default=None, help="copy each xplane.pb here")
-    ap.add_argument("--kernel-sequence", type=int, default=0,
-                    help="record each function's first N kernels in launch order (name, duration, gap before it)")
-    ap.add_argument("--hlo-top", type=int, default=0,
-                    help="for each function's N largest kernels, record what XLA fused into them (hlo_fusions)")
+    ap.add_argument(
+        "--kernel-sequence",
+        type=int,
+        default=0,
+        help="record each function's first N kernels in launch order (name, duration, gap before it)",
+    )
+    ap.add_argument(
+        "--hlo-top",
+        type=int,
+        default=0,
+        help="for each function's N largest kernels, record what XLA fused into them (hlo_fusions)",
+    )
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
 
@@ -204,9 +216,12 @@ def main(argv=None) -> dict:
     init_s = time.perf_counter() - t0
     one = dummy_batch(cfg, 1)
     ks = jax.random.split(jax.random.key(1), 4)
-    obs = dict(one["obs"], images=jax.random.randint(ks[3], one["obs"]["images"].shape, 0, 256, jnp.int32).astype(jnp.uint8),
-               tactile=jax.random.normal(ks[0], one["obs"]["tactile"].shape),
-               proprio=jax.random.uniform(ks[1], one["obs"]["proprio"].shape, minval=-1.0, maxval=1.0))
+    obs = dict(
+        one["obs"],
+        images=jax.random.randint(ks[3], one["obs"]["images"].shape, 0, 256, jnp.int32).astype(jnp.uint8),
+        tactile=jax.random.normal(ks[0], one["obs"]["tactile"].shape),
+        proprio=jax.random.uniform(ks[1], one["obs"]["proprio"].shape, minval=-1.0, maxval=1.0),
+    )
     obs, ins = jax.device_put((obs, one["instruction"]))
     key = jax.random.key(0)
     noise = jax.device_put(jax.random.normal(ks[2], (1, b.action_horizon, b.action_dim)))
@@ -219,18 +234,33 @@ def main(argv=None) -> dict:
     unrolled = max(steps + [1])  # every timed step count straight-line
     cfg_ur = dataclasses.replace(cfg_fu, backbone=dataclasses.replace(cfg_fu.backbone, flow_unroll=unrolled))
     cfg_fau = dataclasses.replace(cfg_fa, backbone=dataclasses.replace(cfg_fa.backbone, flow_unroll=unrolled))
-    layouts = {"": (cfg, params), "_lu": (cfg_lu, params), "_pl": (cfg_pl, params_pl), "_fu": (cfg_fu, params_fu),
-               "_cu": (cfg_cu, params_fu), "_fa": (cfg_fa, params_fu), "_ur": (cfg_ur, params_fu),
-               "_fau": (cfg_fau, params_fu)}
+    layouts = {
+        "": (cfg, params),
+        "_lu": (cfg_lu, params),
+        "_pl": (cfg_pl, params_pl),
+        "_fu": (cfg_fu, params_fu),
+        "_cu": (cfg_cu, params_fu),
+        "_fa": (cfg_fa, params_fu),
+        "_ur": (cfg_ur, params_fu),
+        "_fau": (cfg_fau, params_fu),
+    }
     if args.only:  # build only the layouts some selected function uses (each costs a context pass here)
-        layouts = {t: v for t, v in layouts.items()
-                   if any(re.search(args.only, f"{f}{t}") for f in ["encode_context", "denoise_1"]
-                          + [f"{k}_{n}" for k in ("denoise", "chunk") for n in steps])}
+        layouts = {
+            t: v
+            for t, v in layouts.items()
+            if any(
+                re.search(args.only, f"{f}{t}")
+                for f in ["encode_context", "denoise_1"] + [f"{k}_{n}" for k in ("denoise", "chunk") for n in steps]
+            )
+        }
     fns, failed = {}, {}
     for tag, (c, p) in layouts.items():
         model = UniTacVLA(c)
-        encode = jax.jit(lambda p, o, i, model=model: model.apply(p, {"obs": o, "instruction": i}, True,
-                                                                  method=UniTacVLA.encode_context))
+        encode = jax.jit(
+            lambda p, o, i, model=model: model.apply(
+                p, {"obs": o, "instruction": i}, True, method=UniTacVLA.encode_context
+            )
+        )
         try:
             ctx = jax.block_until_ready(encode(p, obs, ins))
         except Exception as e:  # e.g. cuDNN attention on a card or cuDNN that lacks it: report, go on
@@ -242,6 +272,7 @@ def main(argv=None) -> dict:
         for n in [1] + steps:
             fns[f"denoise_{n}{tag}"] = _bound(denoise, p, c, ctx, noise, n)
         for n in steps:
+
             def chunk_fn(p, o, i, k, n=n, c=c):
                 out = inf.infer_chunk(p, c, o, i, k, n)
                 return {name: out[name] for name in ("actions", "future_latents")}
@@ -251,9 +282,14 @@ def main(argv=None) -> dict:
     # the 30 Hz controller step (the tactile encoder's class token + one controller row; no backbone, so one
     # layout): its inputs on the device, as the loop stages them
     ctrl = jax.jit(inf.controller_step, static_argnames=("cfg",))
-    ctrl_in = jax.device_put((jnp.zeros((1, b.action_horizon, b.action_dim)),
-                              jnp.zeros((1, b.tactile_horizon, cfg.vmae.latent_dim)), obs["tactile"],
-                              jnp.zeros((1,), jnp.int32)))
+    ctrl_in = jax.device_put(
+        (
+            jnp.zeros((1, b.action_horizon, b.action_dim)),
+            jnp.zeros((1, b.tactile_horizon, cfg.vmae.latent_dim)),
+            obs["tactile"],
+            jnp.zeros((1,), jnp.int32),
+        )
+    )
     fns["controller_step"] = _bound(ctrl, params, cfg, *ctrl_in)
     fns["controller_step_fq"] = _bound(ctrl, params_fu, cfg_fu, *ctrl_in)
     if args.only:
@@ -276,7 +312,9 @@ def main(argv=None) -> dict:
                 fns.pop(f"chunk_{n}{tag}")
                 continue
             d = {k: float(jnp.max(jnp.abs(a[k].astype(jnp.float32) - b[k].astype(jnp.float32)))) for k in a}
-            check[f"chunk_{n}{tag} vs chunk_{n}{ref_tag}"] = dict(d, actions_max_abs=float(jnp.max(jnp.abs(a["actions"]))))
+            check[f"chunk_{n}{tag} vs chunk_{n}{ref_tag}"] = dict(
+                d, actions_max_abs=float(jnp.max(jnp.abs(a["actions"])))
+            )
     if "controller_step" in fns and "controller_step_fq" in fns:
         a, b = fns["controller_step"](), fns["controller_step_fq"]()
         check["controller_step_fq vs controller_step"] = {"action": float(jnp.max(jnp.abs(a - b)))}
@@ -299,20 +337,31 @@ def main(argv=None) -> dict:
         if args.hlo_top and r.get("profile", {}).get("top_kernels"):
             try:  # jit's cache holds the executable, so this recompiles: seconds at pi05, once per function
                 text = fn.lower().compile().as_text()
-                r["hlo_fusions"] = hlo_fusions(text, [k["name"] for k in r["profile"]["top_kernels"][:args.hlo_top]])
+                r["hlo_fusions"] = hlo_fusions(text, [k["name"] for k in r["profile"]["top_kernels"][: args.hlo_top]])
             except Exception as e:  # noqa: BLE001
                 r["hlo_fusions"] = {"error": f"{type(e).__name__}: {str(e)[:400]}"}
         results[name] = r
         p = r.get("profile", {})
-        print(f"{name:22s} p50 {r['p50_ms']:8.3f} p99 {r['p99_ms']:8.3f} ms | kernels/call {p.get('kernels_per_call', 0):7.0f}"
-              f" busy {p.get('busy_ms_per_call', 0):7.3f} ms (first call {r['first_call_s']:.1f} s)", flush=True)
+        print(
+            f"{name:22s} p50 {r['p50_ms']:8.3f} p99 {r['p99_ms']:8.3f} ms | kernels/call {p.get('kernels_per_call', 0):7.0f}"
+            f" busy {p.get('busy_ms_per_call', 0):7.3f} ms (first call {r['first_call_s']:.1f} s)",
+            flush=True,
+        )
         for k in p.get("top_kernels", [])[:8]:
             print(f"      {k['ms_per_call']:7.3f} ms  x{k['count_per_call']:5.0f}  {k['name'][:100]}", flush=True)
-    out = {"device": {"platform": dev.platform, "kind": dev.device_kind}, "size": args.size, "variant": args.variant,
-           "dtype": cfg.dtype, "jax": jax.__version__, "python": platform.python_version(),
-           "xla_flags": os.environ.get("XLA_FLAGS", ""), "init_s": init_s, "layout_max_abs_diff": check,
-           "layouts_failed": failed,
-           "results": results}
+    out = {
+        "device": {"platform": dev.platform, "kind": dev.device_kind},
+        "size": args.size,
+        "variant": args.variant,
+        "dtype": cfg.dtype,
+        "jax": jax.__version__,
+        "python": platform.python_version(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "init_s": init_s,
+        "layout_max_abs_diff": check,
+        "layouts_failed": failed,
+        "results": results,
+    }
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
         with open(args.out, "w") as f:

@@ -38,8 +38,8 @@ import numpy as np
 from unitac_jax.data import synth as synth_lib
 from unitac_jax.data.experts import make_expert
 from unitac_jax.data.exploration import ExplorationNoise
-from unitac_jax.sim import make_env
 from unitac_jax.pipeline.task_setup import single_task_fields
+from unitac_jax.sim import make_env
 
 
 def main(argv=None) -> int:
@@ -47,19 +47,26 @@ def main(argv=None) -> int:
     p.add_argument("--task", default="insert_usb")
     p.add_argument("--episodes", type=int, default=32)
     p.add_argument("--steps", type=int, default=None, help="control steps per episode (default: the task's)")
-    p.add_argument("--settings", default="0:0,0.003:0,0.003:60,0.006:60,0.01:60",
-                   help="comma-separated STD_RAD:STEPS pairs (STEPS 0 = noise over the whole episode)")
+    p.add_argument(
+        "--settings",
+        default="0:0,0.003:0,0.003:60,0.006:60,0.01:60",
+        help="comma-separated STD_RAD:STEPS pairs (STEPS 0 = noise over the whole episode)",
+    )
     p.add_argument("--tau", type=float, default=10.0, help="correlation time, control steps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--task-params", default="", help="field=value,… as --data.task_params without the task")
-    p.add_argument("--executor-params", default="",
-                   help="field=value,… of the expert's parameters for an executing expert (labels stay the default "
-                        "expert's), e.g. miss_offset=0.003")
+    p.add_argument(
+        "--executor-params",
+        default="",
+        help="field=value,… of the expert's parameters for an executing expert (labels stay the default "
+        "expert's), e.g. miss_offset=0.003",
+    )
     p.add_argument("--out", default="")
     args = p.parse_args(argv)
     try:
-        settings = [ExplorationNoise(float(s.split(":")[0]), args.tau, int(s.split(":")[1]))
-                    for s in args.settings.split(",")]
+        settings = [
+            ExplorationNoise(float(s.split(":")[0]), args.tau, int(s.split(":")[1])) for s in args.settings.split(",")
+        ]
     except (ValueError, IndexError) as e:
         p.error(f"--settings: STD_RAD:STEPS pairs, e.g. 0.006:60 ({e})")
     task_params = single_task_fields(args.task, args.task_params)
@@ -69,20 +76,27 @@ def main(argv=None) -> int:
     executor = make_expert(args.task, env, **executor_params) if executor_params else None
     rows = []
     for noise in settings:
-        prog = synth_lib.make_program(env, expert, args.episodes, args.steps, "clean", record=False, exploration=noise,
-                                      executor=executor)
+        prog = synth_lib.make_program(
+            env, expert, args.episodes, args.steps, "clean", record=False, exploration=noise, executor=executor
+        )
         t0 = time.perf_counter()
         out = jax.device_get(prog(jax.random.PRNGKey(args.seed)))
         phase = np.asarray(out.trace["executor_phase" if executor else "phase"])
-        row = {"noise": noise.describe(), "std_rad": noise.std_rad, "noise_steps": noise.steps,
-               "executor_params": executor_params,
-               "success": int(np.sum(out.success)), "episodes": args.episodes,
-               "phase_share": {name: float(np.mean(phase == i)) for i, name in enumerate(expert.phases)},
-               "wall_s": round(time.perf_counter() - t0, 1)}
+        row = {
+            "noise": noise.describe(),
+            "std_rad": noise.std_rad,
+            "noise_steps": noise.steps,
+            "executor_params": executor_params,
+            "success": int(np.sum(out.success)),
+            "episodes": args.episodes,
+            "phase_share": {name: float(np.mean(phase == i)) for i, name in enumerate(expert.phases)},
+            "wall_s": round(time.perf_counter() - t0, 1),
+        }
         for i in range(1, len(expert.phases)):
             reached = phase >= i
-            row[f"median_first_step_of_phase_{i}"] = (float(np.median(np.argmax(reached, axis=1)[reached.any(1)]))
-                                                     if reached.any() else None)
+            row[f"median_first_step_of_phase_{i}"] = (
+                float(np.median(np.argmax(reached, axis=1)[reached.any(1)])) if reached.any() else None
+            )
         row["back_to_phase_0_per_episode"] = [int(n) for n in np.sum((phase[:, :-1] > 0) & (phase[:, 1:] == 0), axis=1)]
         if executor is not None:
             label_phase = np.asarray(out.trace["phase"])
@@ -94,10 +108,22 @@ def main(argv=None) -> int:
         print(json.dumps(row), flush=True)
     if args.out:
         with open(args.out, "w") as f:
-            json.dump({"task": args.task, "task_params": task_params, "phases": list(expert.phases),
-                       "tau_steps": args.tau, "seed": args.seed, "host": platform.node(),
-                       "device": str(jax.devices()[0]), "jax": jax.__version__,
-                       "command": " ".join([os.path.basename(sys.executable)] + sys.argv), "rows": rows}, f, indent=1)
+            json.dump(
+                {
+                    "task": args.task,
+                    "task_params": task_params,
+                    "phases": list(expert.phases),
+                    "tau_steps": args.tau,
+                    "seed": args.seed,
+                    "host": platform.node(),
+                    "device": str(jax.devices()[0]),
+                    "jax": jax.__version__,
+                    "command": " ".join([os.path.basename(sys.executable)] + sys.argv),
+                    "rows": rows,
+                },
+                f,
+                indent=1,
+            )
     return 0
 
 

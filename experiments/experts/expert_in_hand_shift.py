@@ -22,9 +22,9 @@ import numpy as np
 from unitac_jax.data.experts import make_expert
 from unitac_jax.data.synth import reset_episode
 from unitac_jax.evaluation.closed_loop import eval_reset_keys, in_hand_offset
+from unitac_jax.pipeline.task_setup import single_task_fields
 from unitac_jax.sim import make_env
 from unitac_jax.sim import perturb as perturb_lib
-from unitac_jax.pipeline.task_setup import single_task_fields
 
 
 def main(argv=None) -> int:
@@ -54,8 +54,9 @@ def main(argv=None) -> int:
             states = jax.vmap(env.step)(states, action)
             return (states, es), in_hand_offset(jax.vmap(env.privileged)(states))
 
-        (states, _), offsets = jax.lax.scan(body, (states, jax.vmap(expert.init)(states)), None,
-                                            length=env.cfg.episode_steps)
+        (states, _), offsets = jax.lax.scan(
+            body, (states, jax.vmap(expert.init)(states)), None, length=env.cfg.episode_steps
+        )
         return offsets[-1] - grasp0, states.success
 
     end_minus_start, success = jax.device_get(run(keys, profile_index))
@@ -63,9 +64,13 @@ def main(argv=None) -> int:
     result = {"task": args.task, "task_params": params, "device": str(jax.devices()[0]), "rows": []}
     for ci, c in enumerate(conditions):
         sl = slice(ci * args.episodes, (ci + 1) * args.episodes)
-        row = {"condition": c, "successes": int(success[sl].sum()), "episodes": args.episodes,
-               "in_hand_shift_mm": [round(float(x), 2) for x in shift[sl]],
-               "median_in_hand_shift_mm": float(np.median(shift[sl]))}
+        row = {
+            "condition": c,
+            "successes": int(success[sl].sum()),
+            "episodes": args.episodes,
+            "in_hand_shift_mm": [round(float(x), 2) for x in shift[sl]],
+            "median_in_hand_shift_mm": float(np.median(shift[sl])),
+        }
         result["rows"].append(row)
         print(json.dumps(row))
     if args.out:

@@ -15,12 +15,9 @@ fling a part at > 1000 m/s without a NaN; the env keeps the previous state then,
 
 from __future__ import annotations
 
-import os
-import sys
-
-
 import argparse
 import json
+import os
 import time
 
 import jax
@@ -41,20 +38,42 @@ def main(argv=None) -> int:
     p.add_argument("--profile", default="default")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None)
-    p.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
-                   help="EnvConfig override, repeatable (e.g. --env physics.impratio=10)")
-    p.add_argument("--expert", action="append", default=[], metavar="KEY=VALUE",
-                   help="expert parameter override, repeatable (e.g. --expert stop_early=0.001)")
+    p.add_argument(
+        "--env",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="EnvConfig override, repeatable (e.g. --env physics.impratio=10)",
+    )
+    p.add_argument(
+        "--expert",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="expert parameter override, repeatable (e.g. --expert stop_early=0.001)",
+    )
     args = p.parse_args(argv)
     overrides = dict(kv.split("=", 1) for kv in args.env)
-    expert_params = {k: (int(v) if v.lstrip("-").isdigit() else float(v))
-                     for k, v in (kv.split("=", 1) for kv in args.expert)}
+    expert_params = {
+        k: (int(v) if v.lstrip("-").isdigit() else float(v)) for k, v in (kv.split("=", 1) for kv in args.expert)
+    }
     env = make_env(args.task, episode_steps=args.steps, tactile=False, cameras=False, **overrides)
     expert = make_expert(args.task, env, **expert_params)
     prog = synth_lib.make_program(env, expert, args.batch, args.steps, ("clean", args.profile), record=False)
     key = jax.random.PRNGKey(args.seed)
-    res = {c: {"success": 0, "ever": 0, "nan": 0, "sim_error_episodes": 0, "sim_error_steps": 0, "episodes": 0, "recovery_steps": 0, "perturbed_steps": 0}
-           for c in ("clean", args.profile)}
+    res = {
+        c: {
+            "success": 0,
+            "ever": 0,
+            "nan": 0,
+            "sim_error_episodes": 0,
+            "sim_error_steps": 0,
+            "episodes": 0,
+            "recovery_steps": 0,
+            "perturbed_steps": 0,
+        }
+        for c in ("clean", args.profile)
+    }
     t0 = time.perf_counter()
     first_call = None
     for start in range(0, args.seeds, args.batch):
@@ -73,18 +92,31 @@ def main(argv=None) -> int:
             r["episodes"] += n
             r["recovery_steps"] += int(eps.recovery[:n].sum())
             r["perturbed_steps"] += int(eps.perturbed[:n].sum())
-        print(f"{args.task}: {start + n}/{args.seeds} seeds, " + ", ".join(
-            f"{c} {v['success']}/{v['episodes']}" for c, v in res.items()), flush=True)
+        print(
+            f"{args.task}: {start + n}/{args.seeds} seeds, "
+            + ", ".join(f"{c} {v['success']}/{v['episodes']}" for c, v in res.items()),
+            flush=True,
+        )
     total = time.perf_counter() - t0
     for c, v in res.items():
         lo, hi = wilson_interval(v["success"], v["episodes"])
         v["rate"] = v["success"] / v["episodes"]
         v["wilson95"] = [lo, hi]
-    entry = {"task": args.task, "seeds": args.seeds, "steps": args.steps, "profile": args.profile,
-             "sensors": False, "domain_randomized": True, "device": jax.devices()[0].device_kind,
-             "env_overrides": overrides, "expert_params": expert_params, "batch": args.batch,
-             "seconds_total": round(total, 1), "seconds_first_call_incl_compile": round(first_call, 1),
-             "conditions": res}
+    entry = {
+        "task": args.task,
+        "seeds": args.seeds,
+        "steps": args.steps,
+        "profile": args.profile,
+        "sensors": False,
+        "domain_randomized": True,
+        "device": jax.devices()[0].device_kind,
+        "env_overrides": overrides,
+        "expert_params": expert_params,
+        "batch": args.batch,
+        "seconds_total": round(total, 1),
+        "seconds_first_call_incl_compile": round(first_call, 1),
+        "conditions": res,
+    }
     print(json.dumps(entry, indent=1))
     if args.out:
         data = {}

@@ -77,8 +77,13 @@ def main(argv=None) -> int:
     arrays = expert_traces(args.task, args.episodes, conditions, args.seed, args.steps or None)
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     np.savez_compressed(args.out + ".npz", conditions=np.array(conditions), **arrays)
-    plot_traces(arrays, conditions, args.out + ".png", title=f"scripted expert {args.task}: {args.episodes} episodes per "
-                "condition", dt=1.0 / schema.CONTROL_HZ)
+    plot_traces(
+        arrays,
+        conditions,
+        args.out + ".png",
+        title=f"scripted expert {args.task}: {args.episodes} episodes per condition",
+        dt=1.0 / schema.CONTROL_HZ,
+    )
     for ci, c in enumerate(conditions):
         print(f"{args.task} {c}: expert success {int(arrays['success'][ci].sum())}/{args.episodes}")
     print(f"wrote {args.out}.npz and {args.out}.png")

@@ -31,8 +31,12 @@ def alignment_gain(offset_mm: np.ndarray, at_step: int) -> dict:
         raise ValueError(f"--at: step {at_step} is outside the trace's {xy.shape[1]} steps")
     o0, o1 = xy[:, 0], xy[:, at_step]
     gain = -float(np.sum((o1 - o0) * o0) / np.sum(o0 * o0))
-    return {"episodes": len(xy), "gain": gain, "median_lateral_start_mm": float(np.median(np.linalg.norm(o0, axis=-1))),
-            "median_lateral_at_mm": float(np.median(np.linalg.norm(o1, axis=-1)))}
+    return {
+        "episodes": len(xy),
+        "gain": gain,
+        "median_lateral_start_mm": float(np.median(np.linalg.norm(o0, axis=-1))),
+        "median_lateral_at_mm": float(np.median(np.linalg.norm(o1, axis=-1))),
+    }
 
 
 def main(argv=None) -> int:
@@ -44,11 +48,15 @@ def main(argv=None) -> int:
     for path in args.traces:
         with np.load(path) as f:
             if "offset_mm" not in f:
-                raise SystemExit(f"{path}: no offset_mm array (a trace of a point-target task, written by this "
-                                 "version of the evaluation or experiments/experts/trace_expert.py, is needed)")
+                raise SystemExit(
+                    f"{path}: no offset_mm array (a trace of a point-target task, written by this "
+                    "version of the evaluation or experiments/experts/trace_expert.py, is needed)"
+                )
             r = alignment_gain(f["offset_mm"], at_step)
-        print(f"{path}: gain {r['gain']:+.2f} over {r['episodes']} episodes; median lateral "
-              f"{r['median_lateral_start_mm']:.1f} mm at the start, {r['median_lateral_at_mm']:.1f} mm at {args.at:g} s")
+        print(
+            f"{path}: gain {r['gain']:+.2f} over {r['episodes']} episodes; median lateral "
+            f"{r['median_lateral_start_mm']:.1f} mm at the start, {r['median_lateral_at_mm']:.1f} mm at {args.at:g} s"
+        )
     return 0
 
 

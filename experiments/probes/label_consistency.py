@@ -36,8 +36,10 @@ def target_gaps(action: np.ndarray, proprio: np.ndarray, length: np.ndarray, ste
 def load(run_dir: str, task: str):
     npz = os.path.join(run_dir, "synth", f"{task}.npz")
     if not os.path.exists(npz):
-        raise SystemExit(f"{npz}: not found; this script reads the synth stage's npz store (a run trained with "
-                         "--data.write_mcap=false)")
+        raise SystemExit(
+            f"{npz}: not found; this script reads the synth stage's npz store (a run trained with "
+            "--data.write_mcap=false)"
+        )
     with np.load(npz) as z:
         return z["f:action"], z["f:proprio"], z["__length__"]
 

@@ -11,9 +11,6 @@ from the MJX rollout after the first contact, so compare variants with each othe
 
 from __future__ import annotations
 
-import os
-import sys
-
 import argparse
 import json
 
@@ -43,9 +40,9 @@ def record(env, sigma: float, episodes: int, steps: int, seed: int):
         def body(c, _):
             state, es = c
             es, act = expert.act(es, state)
-            p0 = state.data.qpos[a:a + 3]
+            p0 = state.data.qpos[a : a + 3]
             state = env.step(state, act + off)
-            return (state, es), (state.data.ctrl, jnp.linalg.norm(state.data.qpos[a:a + 3] - p0), state.sim_error)
+            return (state, es), (state.data.ctrl, jnp.linalg.norm(state.data.qpos[a : a + 3] - p0), state.sim_error)
 
         _, (ctrls, jump, err) = jax.lax.scan(body, (state, es), None, length=steps)
         return d0.qpos, d0.qvel, d0.mocap_pos, d0.mocap_quat, ctrls, jump, err
@@ -74,11 +71,11 @@ def replay(env, rec, modify=None, substeps=None):
         max_jump = max_w = 0.0
         for t in range(rec["ctrls"].shape[1]):
             d.ctrl[:] = rec["ctrls"][e, t]
-            p0 = d.qpos[a:a + 3].copy()
+            p0 = d.qpos[a : a + 3].copy()
             for _ in range(n):
                 mujoco.mj_step(m, d)
                 max_w = max(max_w, float(np.abs(d.qvel[-3:]).max()))
-            max_jump = max(max_jump, float(np.linalg.norm(d.qpos[a:a + 3] - p0)))
+            max_jump = max(max_jump, float(np.linalg.norm(d.qpos[a : a + 3] - p0)))
         launched += max_jump > LAUNCH_M
         spin += max_w > SPIN_RAD_S
     return {"launched": int(launched), "spin>50": int(spin)}
@@ -94,10 +91,15 @@ VARIANTS = {
     "elliptic cone": lambda m, env: setattr(m.opt, "cone", mujoco.mjtCone.mjCONE_ELLIPTIC),
     "pad pairs condim 3": lambda m, env: [m.pair_dim.__setitem__(i, 3) for i in _pad_pairs(m, env)],
     "pad pairs solref 20 ms": lambda m, env: [m.pair_solref.__setitem__((i, 0), 0.02) for i in _pad_pairs(m, env)],
-    "plug inertia x100": lambda m, env: m.body_inertia.__setitem__(env.ids["object_body"], m.body_inertia[env.ids["object_body"]] * 100),
+    "plug inertia x100": lambda m, env: m.body_inertia.__setitem__(
+        env.ids["object_body"], m.body_inertia[env.ids["object_body"]] * 100
+    ),
     "arm joint damping x3": lambda m, env: m.dof_damping.__setitem__(slice(0, 7), m.dof_damping[:7] * 3),
-    "no pin-table contact": lambda m, env: [m.pair_margin.__setitem__(i, -1.0) for i in range(m.npair)
-                                            if m.geom("table").id in (m.pair_geom1[i], m.pair_geom2[i])],
+    "no pin-table contact": lambda m, env: [
+        m.pair_margin.__setitem__(i, -1.0)
+        for i in range(m.npair)
+        if m.geom("table").id in (m.pair_geom1[i], m.pair_geom2[i])
+    ],
 }
 
 
@@ -121,8 +123,18 @@ def main(argv=None) -> int:
     print(f"C replay, 30 substeps: {rows['C replay: 30 substeps']}", flush=True)
     if args.out:
         with open(args.out, "w") as f:
-            json.dump({"task": args.task, "sigma_rad": args.sigma, "episodes": args.episodes, "steps": args.steps,
-                       "mujoco": mujoco.__version__, "rows": rows}, f, indent=1)
+            json.dump(
+                {
+                    "task": args.task,
+                    "sigma_rad": args.sigma,
+                    "episodes": args.episodes,
+                    "steps": args.steps,
+                    "mujoco": mujoco.__version__,
+                    "rows": rows,
+                },
+                f,
+                indent=1,
+            )
     return 0
 
 

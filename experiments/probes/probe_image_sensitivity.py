@@ -27,22 +27,17 @@ import json
 import os
 import sys
 
-REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-configure_cpu_flags()  # before jax is imported (SPEC §7)
-
-
 from experiments.studies.diagnose_touch import open_run
 from unitac_jax.data.experts import make_expert
-from unitac_jax.sim import make_env
 from unitac_jax.pipeline import context as context_lib
 from unitac_jax.pipeline.task_setup import env_overrides
 from unitac_jax.policy.plan import actions_from_unit, initial_tactile_history, plan_chunk, policy_stats
 from unitac_jax.policy.text import encode_texts
+from unitac_jax.sim import make_env
 
 ARM = slice(0, 7)
 
@@ -54,8 +49,12 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", type=int, default=64)
     p.add_argument("--steps", type=int, default=12, help="chunk steps compared (default 12: the expert's alignment)")
     p.add_argument("--seed", type=int, default=1000, help="evaluation scenes' key (--scenes eval)")
-    p.add_argument("--scenes", default="eval", choices=("eval", "train"),
-                   help="fresh scenes, or the reset scenes of the run's first demonstrations of the task")
+    p.add_argument(
+        "--scenes",
+        default="eval",
+        choices=("eval", "train"),
+        help="fresh scenes, or the reset scenes of the run's first demonstrations of the task",
+    )
     p.add_argument("--out", default="")
     args = p.parse_args(argv)
 
@@ -69,8 +68,10 @@ def main(argv=None) -> int:
     ids, mask = encode_texts(tok, ctx.instructions(), mcfg.instruction_len, "instruction")
     ti = list(ctx.tasks).index(args.task)
     n = args.episodes
-    instruction = {"ids": jnp.broadcast_to(jnp.asarray(ids[ti]), (n,) + ids[ti].shape),
-                   "mask": jnp.broadcast_to(jnp.asarray(mask[ti]), (n,) + mask[ti].shape)}
+    instruction = {
+        "ids": jnp.broadcast_to(jnp.asarray(ids[ti]), (n,) + ids[ti].shape),
+        "mask": jnp.broadcast_to(jnp.asarray(mask[ti]), (n,) + mask[ti].shape),
+    }
     env = make_env(args.task, **env_overrides(ctx.cfg.data))
     expert = make_expert(args.task, env)
     stats = policy_stats(norm, mcfg.action_space, mcfg.backbone.action_horizon)
@@ -81,7 +82,7 @@ def main(argv=None) -> int:
         history = initial_tactile_history(obs_raw["tactile"], scale, hist_len) if hist_len else None
         # at reset, as the closed loop's first plan
         chunk = plan_chunk(params, mcfg, stats, obs_raw, instruction, key, ctx.cfg.eval.num_flow_steps, history)
-        return actions_from_unit(chunk["actions"][:, :args.steps], stats)[..., ARM]  # rad
+        return actions_from_unit(chunk["actions"][:, : args.steps], stats)[..., ARM]  # rad
 
     if args.scenes == "train":  # the synth stage's keys: episode i of task ti is fold_in(fold_in(seed, ti), i)
         task_key = jax.random.fold_in(jax.random.PRNGKey(ctx.cfg.seed), ti)
@@ -104,12 +105,14 @@ def main(argv=None) -> int:
             "tactile": plan(dict(obs, tactile=rolled["tactile"]), k1),
             "proprio": plan(dict(obs, proprio=rolled["proprio"]), k1),
         }
+
         # the expert's motion over the same steps, and how much it differs between the same pairs of scenes
         def expert_steps(carry, _):
             s, es = carry
             es, a = jax.vmap(expert.act)(es, s)
             s = jax.vmap(env.step)(s, a)
             return (s, es), a[:, ARM]
+
         _, expert_actions = jax.lax.scan(expert_steps, (states, jax.vmap(expert.init)(states)), None, length=args.steps)
         expert_actions = jnp.swapaxes(expert_actions, 0, 1)  # [n, steps, 7]
         q0 = obs["proprio"][:, None, ARM]
@@ -117,15 +120,22 @@ def main(argv=None) -> int:
         return base, variants, expert_motion, q0
 
     base, variants, expert_motion, q0 = jax.device_get(run(jax.random.PRNGKey(args.seed), reset_keys))
-    mrad = lambda a, b: float(1e3 * np.mean(np.abs(a - b)))  # noqa: E731
+    mrad = lambda a, b: float(1e3 * np.mean(np.abs(a - b)))
     rows = {name: mrad(v, base) for name, v in variants.items()}
     rows["expert motion, scene vs another scene"] = mrad(expert_motion, np.roll(expert_motion, 1, axis=0))
     rows["policy motion, scene vs another scene"] = mrad(base - q0, np.roll(base - q0, 1, axis=0))
     rows["policy vs expert"] = mrad(base - q0, expert_motion)
     rows["scene-blind vs expert"] = mrad(np.broadcast_to(expert_motion.mean(0), expert_motion.shape), expert_motion)
-    result = {"run": os.path.abspath(args.run), "stage": stage, "task": args.task, "scenes": args.scenes,
-              "episodes": n, "steps": args.steps,
-              "mean_abs_change_mrad": rows, "device": str(jax.devices()[0])}
+    result = {
+        "run": os.path.abspath(args.run),
+        "stage": stage,
+        "task": args.task,
+        "scenes": args.scenes,
+        "episodes": n,
+        "steps": args.steps,
+        "mean_abs_change_mrad": rows,
+        "device": str(jax.devices()[0]),
+    }
     for name, v in rows.items():
         print(f"{name:40s} {v:7.3f} mrad")
     if args.out:

@@ -14,19 +14,25 @@ rematerialise differently, so compare rows of one backend only, and treat CPU ro
 GPU memory prediction.
 """
 
+# ruff: noqa: E402 (the fake device count must be set before jax is imported)
 from __future__ import annotations
 
 import os
 import sys
 
 
-
 def _fake_devices_for_fsdp(argv) -> None:
     """--fsdp N on CPU needs N host devices, which XLA reads from its flags before jax starts."""
     for i, a in enumerate(argv):
-        n = a.split("=", 1)[1] if a.startswith("--fsdp=") else (argv[i + 1] if a == "--fsdp" and i + 1 < len(argv) else None)
+        n = (
+            a.split("=", 1)[1]
+            if a.startswith("--fsdp=")
+            else (argv[i + 1] if a == "--fsdp" and i + 1 < len(argv) else None)
+        )
         if n is not None and int(n) > 1:  # only the CPU platform reads it, so it is harmless on a GPU
-            os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={int(n)}").strip()
+            os.environ["XLA_FLAGS"] = (
+                os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={int(n)}"
+            ).strip()
 
 
 _fake_devices_for_fsdp(sys.argv[1:])
@@ -90,18 +96,40 @@ def probe(variant: str, size: str, batch: int, mode: str, fsdp: int = 1, donate:
     compiled = jax.jit(fn, **jit_kw).lower(*args).compile()
     compile_s = time.perf_counter() - t0
     mem = compiled.memory_analysis()
-    row = {"variant": variant, "size": size, "batch": batch, "mode": mode, "fsdp": fsdp,
-           "backend": jax.default_backend(), "device_kind": jax.devices()[0].device_kind,
-           "compile_s": round(compile_s, 1), "param_bytes": _bytes(params), "batch_bytes": _bytes(abstract_batch),
-           "optimizer_state_bytes": _bytes(opt_state) if mode == "train" else 0,
-           "donated": mode == "train" and donate}
-    for name in ("temp_size_in_bytes", "argument_size_in_bytes", "output_size_in_bytes", "alias_size_in_bytes",
-                 "generated_code_size_in_bytes"):
+    row = {
+        "variant": variant,
+        "size": size,
+        "batch": batch,
+        "mode": mode,
+        "fsdp": fsdp,
+        "backend": jax.default_backend(),
+        "device_kind": jax.devices()[0].device_kind,
+        "compile_s": round(compile_s, 1),
+        "param_bytes": _bytes(params),
+        "batch_bytes": _bytes(abstract_batch),
+        "optimizer_state_bytes": _bytes(opt_state) if mode == "train" else 0,
+        "donated": mode == "train" and donate,
+    }
+    for name in (
+        "temp_size_in_bytes",
+        "argument_size_in_bytes",
+        "output_size_in_bytes",
+        "alias_size_in_bytes",
+        "generated_code_size_in_bytes",
+    ):
         row[name] = int(getattr(mem, name, -1)) if mem is not None else None
     if mem is not None:
         row["temp_gib"] = round(row["temp_size_in_bytes"] / GIB, 3)
-        row["total_gib"] = round((row["temp_size_in_bytes"] + row["argument_size_in_bytes"]
-                                  + row["output_size_in_bytes"] - row["alias_size_in_bytes"]) / GIB, 3)
+        row["total_gib"] = round(
+            (
+                row["temp_size_in_bytes"]
+                + row["argument_size_in_bytes"]
+                + row["output_size_in_bytes"]
+                - row["alias_size_in_bytes"]
+            )
+            / GIB,
+            3,
+        )
     return row
 
 
@@ -111,18 +139,35 @@ def main(argv=None) -> None:
     ap.add_argument("--batch", type=int, default=2)
     ap.add_argument("--variants", default="vision_only,abl_tcot,abl_coarse,unitac")
     ap.add_argument("--mode", choices=("grad", "forward", "train"), default="grad")
-    ap.add_argument("--fsdp", type=int, default=1, help="shard parameters over this many devices (fake CPU "
-                    "devices when run on CPU); memory figures are per device")
-    ap.add_argument("--no-donate", action="store_true", help="--mode train without donating parameters and "
-                    "moments: old and new train state are both alive, as in a step jitted without donate_argnums")
+    ap.add_argument(
+        "--fsdp",
+        type=int,
+        default=1,
+        help="shard parameters over this many devices (fake CPU "
+        "devices when run on CPU); memory figures are per device",
+    )
+    ap.add_argument(
+        "--no-donate",
+        action="store_true",
+        help="--mode train without donating parameters and "
+        "moments: old and new train state are both alive, as in a step jitted without donate_argnums",
+    )
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     rows = []
     for v in a.variants.split(","):
         row = probe(v, a.size, a.batch, a.mode, a.fsdp, donate=not a.no_donate)
         rows.append(row)
-        print(json.dumps({k: row[k] for k in ("variant", "batch", "mode", "fsdp", "compile_s", "temp_gib", "total_gib")
-                          if k in row}), flush=True)
+        print(
+            json.dumps(
+                {
+                    k: row[k]
+                    for k in ("variant", "batch", "mode", "fsdp", "compile_s", "temp_gib", "total_gib")
+                    if k in row
+                }
+            ),
+            flush=True,
+        )
         if a.out:  # after every row, so an interrupted probe keeps what it compiled
             os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
             with open(a.out, "w") as f:

@@ -32,7 +32,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from unitac_jax.data.experts import common
-
 from unitac_jax.sim import make_env
 from unitac_jax.sim.camera import CameraConfig
 
@@ -47,8 +46,9 @@ def relative_yaw(priv) -> jax.Array:
     return common.wrap_angle(jax.vmap(common.heading)(r_sock) - jax.vmap(common.heading)(r_obj), np.pi)
 
 
-def render_resets(task: str, hw: int, episodes: int, seed: int, chunk: int,
-                  with_yaw: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def render_resets(
+    task: str, hw: int, episodes: int, seed: int, chunk: int, with_yaw: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
     """Images [N, 2, hw, hw, 3] uint8 and the tip-to-mouth horizontal offset [N, 2] in mm, at reset;
     `with_yaw`: [N, 3], the third column the plug-to-socket yaw in mrad (`relative_yaw`)."""
     env = make_env(task, tactile=False, camera=CameraConfig(height=hw, width=hw))
@@ -65,7 +65,7 @@ def render_resets(task: str, hw: int, episodes: int, seed: int, chunk: int,
 
     images, offsets = [], []
     for i in range(0, episodes, chunk):
-        im, off = jax.device_get(one_chunk(keys[i:i + chunk]))
+        im, off = jax.device_get(one_chunk(keys[i : i + chunk]))
         images.append(im)
         offsets.append(off)
     return np.concatenate(images), np.concatenate(offsets)
@@ -86,8 +86,10 @@ def ridge_rmse(x: np.ndarray, y: np.ndarray, n_train: int, alphas=(1e-4, 1e-3, 1
         w = np.linalg.solve(k + alpha * np.mean(np.diag(k)) * np.eye(len(k)), ya)
         return (xb @ xa.T) @ w
 
-    val = {a: float(np.sqrt(np.mean((fit_predict(x[:n_fit], y[:n_fit], x[n_fit:n_train], a) - y[n_fit:n_train]) ** 2)))
-           for a in alphas}
+    val = {
+        a: float(np.sqrt(np.mean((fit_predict(x[:n_fit], y[:n_fit], x[n_fit:n_train], a) - y[n_fit:n_train]) ** 2)))
+        for a in alphas
+    }
     best = min(val, key=val.get)
     pred = fit_predict(x[:n_train], y[:n_train], x[n_train:], best)
     return {"rmse_mm": float(np.sqrt(np.mean((pred - y[n_train:]) ** 2))), "alpha": best}
@@ -112,9 +114,14 @@ def main(argv=None) -> int:
         images, targets = render_resets(args.task, hw, args.episodes, args.seed, args.chunk, with_yaw=True)
         offsets, yaw = targets[:, :2], targets[:, 2:]
         spread = float(np.sqrt(np.mean((offsets[n_train:] - offsets[:n_train].mean(0)) ** 2)))
-        row = {"resolution": hw, "episodes": args.episodes, "test_episodes": args.episodes - n_train,
-               "offset_rmse_of_mean_guess_mm": spread, "render_s": round(time.perf_counter() - t0, 1),
-               "yaw_rmse_of_mean_guess_mrad": float(np.sqrt(np.mean((yaw[n_train:] - yaw[:n_train].mean(0)) ** 2)))}
+        row = {
+            "resolution": hw,
+            "episodes": args.episodes,
+            "test_episodes": args.episodes - n_train,
+            "offset_rmse_of_mean_guess_mm": spread,
+            "render_s": round(time.perf_counter() - t0, 1),
+            "yaw_rmse_of_mean_guess_mrad": float(np.sqrt(np.mean((yaw[n_train:] - yaw[:n_train].mean(0)) ** 2))),
+        }
         for ci, cam in enumerate(CAMERAS):
             row[cam] = ridge_rmse(images[:, ci], offsets, n_train)
         row["both"] = ridge_rmse(images, offsets, n_train)
@@ -124,8 +131,14 @@ def main(argv=None) -> int:
         row["yaw_mrad"]["both"] = ridge_rmse(images, yaw, n_train)["rmse_mm"]
         rows.append(row)
         print(json.dumps(row), flush=True)
-    result = {"task": args.task, "host": platform.node(), "device": str(jax.devices()[0]), "jax": jax.__version__,
-              "command": " ".join([os.path.basename(sys.executable)] + sys.argv), "rows": rows}
+    result = {
+        "task": args.task,
+        "host": platform.node(),
+        "device": str(jax.devices()[0]),
+        "jax": jax.__version__,
+        "command": " ".join([os.path.basename(sys.executable)] + sys.argv),
+        "rows": rows,
+    }
     if args.out:
         with open(args.out, "w") as f:
             json.dump(result, f, indent=1)

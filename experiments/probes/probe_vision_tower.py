@@ -37,7 +37,6 @@ import numpy as np
 import optax
 
 from experiments.probes.probe_socket_localisation import render_resets, ridge_rmse
-
 from unitac_jax.models.siglip import SIGLIP_PRESETS, SigLIP
 
 
@@ -80,7 +79,7 @@ def train_probe(images, offsets, n_train, args, seed) -> dict:
     predict = jax.jit(model.apply)
 
     def rmse_mm(lo, hi):
-        pred = np.concatenate([np.asarray(predict(params, images[i:min(i + 256, hi)])) for i in range(lo, hi, 256)])
+        pred = np.concatenate([np.asarray(predict(params, images[i : min(i + 256, hi)])) for i in range(lo, hi, 256)])
         return float(np.sqrt(np.mean((pred * y_sd + y_mu - offsets[lo:hi]) ** 2)))
 
     key = jax.random.PRNGKey(seed + 1)
@@ -90,19 +89,32 @@ def train_probe(images, offsets, n_train, args, seed) -> dict:
         key, sub = jax.random.split(key)
         params, opt_state, loss = step(params, opt_state, sub, images_dev, y_dev)
         if i % args.log_every == 0 or i == args.steps:
-            point = {"step": i, "train_loss": float(loss), "train_rmse_mm": rmse_mm(0, n_train),
-                     "test_rmse_mm": rmse_mm(len(images) - args.test_scenes, len(images))}
+            point = {
+                "step": i,
+                "train_loss": float(loss),
+                "train_rmse_mm": rmse_mm(0, n_train),
+                "test_rmse_mm": rmse_mm(len(images) - args.test_scenes, len(images)),
+            }
             curve.append(point)
             print(json.dumps(point), flush=True)
-    return {"curve": curve, "final_test_rmse_mm": curve[-1]["test_rmse_mm"],
-            "final_train_rmse_mm": curve[-1]["train_rmse_mm"], "train_s": round(time.perf_counter() - t0, 1)}
+    return {
+        "curve": curve,
+        "final_test_rmse_mm": curve[-1]["test_rmse_mm"],
+        "final_train_rmse_mm": curve[-1]["train_rmse_mm"],
+        "train_s": round(time.perf_counter() - t0, 1),
+    }
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--task", default="insert_usb")
     p.add_argument("--siglip", default="tiny", choices=sorted(SIGLIP_PRESETS))
-    p.add_argument("--token-dim", type=int, default=32, help="the tower's output width (the VLM width: 32 at the quickstart size, 384 at small)")
+    p.add_argument(
+        "--token-dim",
+        type=int,
+        default=32,
+        help="the tower's output width (the VLM width: 32 at the quickstart size, 384 at small)",
+    )
     p.add_argument("--resolution", type=int, default=32)
     p.add_argument("--train-scenes", default="192,768", help="comma-separated; each uses the first N scenes")
     p.add_argument("--test-scenes", type=int, default=256)
@@ -111,9 +123,13 @@ def main(argv=None) -> int:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--shift", type=int, default=0, help="random image shift in pixels (0 = no augmentation)")
     p.add_argument("--log-every", type=int, default=500)
-    p.add_argument("--target", default="offset", choices=("offset", "yaw"),
-                   help="offset: tip-to-mouth [dx, dy] in mm; yaw: plug-to-socket yaw in mrad (the turn the "
-                        "expert makes with the wrist joint in its first two steps)")
+    p.add_argument(
+        "--target",
+        default="offset",
+        choices=("offset", "yaw"),
+        help="offset: tip-to-mouth [dx, dy] in mm; yaw: plug-to-socket yaw in mrad (the turn the "
+        "expert makes with the wrist joint in its first two steps)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="")
     args = p.parse_args(argv)
@@ -130,21 +146,39 @@ def main(argv=None) -> int:
         sub_images = np.concatenate([images[:n], images[test]])
         sub_offsets = np.concatenate([offsets[:n], offsets[test]])
         mean_guess = float(np.sqrt(np.mean((offsets[test] - offsets[:n].mean(0)) ** 2)))
-        row = {"train_scenes": n, "test_scenes": args.test_scenes, "mean_guess_rmse_mm": mean_guess,
-               "ridge_pixels_rmse_mm": ridge_rmse(sub_images, sub_offsets, n)["rmse_mm"]}
+        row = {
+            "train_scenes": n,
+            "test_scenes": args.test_scenes,
+            "mean_guess_rmse_mm": mean_guess,
+            "ridge_pixels_rmse_mm": ridge_rmse(sub_images, sub_offsets, n)["rmse_mm"],
+        }
         print(json.dumps(row), flush=True)
         row["tower"] = train_probe(sub_images, sub_offsets, n, args, args.seed)
         rows.append(row)
-    result = {"task": args.task, "target": args.target, "units": "mm" if args.target == "offset" else "mrad",
-              "siglip": args.siglip, "resolution": args.resolution, "steps": args.steps,
-              "batch": args.batch, "lr": args.lr, "shift": args.shift, "render_s": round(render_s, 1),
-              "host": platform.node(), "device": str(jax.devices()[0]), "jax": jax.__version__,
-              "command": " ".join([os.path.basename(sys.executable)] + sys.argv), "rows": rows}
+    result = {
+        "task": args.task,
+        "target": args.target,
+        "units": "mm" if args.target == "offset" else "mrad",
+        "siglip": args.siglip,
+        "resolution": args.resolution,
+        "steps": args.steps,
+        "batch": args.batch,
+        "lr": args.lr,
+        "shift": args.shift,
+        "render_s": round(render_s, 1),
+        "host": platform.node(),
+        "device": str(jax.devices()[0]),
+        "jax": jax.__version__,
+        "command": " ".join([os.path.basename(sys.executable)] + sys.argv),
+        "rows": rows,
+    }
     u = result["units"]
     for r in rows:
-        print(f"{r['train_scenes']:5d} scenes: tower {r['tower']['final_test_rmse_mm']:.2f} {u} "
-              f"(train {r['tower']['final_train_rmse_mm']:.2f}), ridge {r['ridge_pixels_rmse_mm']:.2f} {u}, "
-              f"mean guess {r['mean_guess_rmse_mm']:.2f} {u}")
+        print(
+            f"{r['train_scenes']:5d} scenes: tower {r['tower']['final_test_rmse_mm']:.2f} {u} "
+            f"(train {r['tower']['final_train_rmse_mm']:.2f}), ridge {r['ridge_pixels_rmse_mm']:.2f} {u}, "
+            f"mean guess {r['mean_guess_rmse_mm']:.2f} {u}"
+        )
     if args.out:
         with open(args.out, "w") as f:
             json.dump(result, f, indent=1)

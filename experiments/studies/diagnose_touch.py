@@ -22,27 +22,21 @@ is scored with its own norm stats and tokenizer; the held-out episodes are the s
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
-import sys
 import time
-
-REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-import dataclasses
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-
-
 from unitac_jax import config as config_lib
 from unitac_jax.data.normstats import ARM_DIMS
-from unitac_jax.schema import SLIP_RISKS, STAGES
 from unitac_jax.pipeline import context as context_lib
 from unitac_jax.policy import plan as plan_lib
 from unitac_jax.policy.transforms import NORM_MODE
+from unitac_jax.schema import SLIP_RISKS, STAGES
 from unitac_jax.training import batches as batches_lib
 from unitac_jax.training.config import TrainConfig
 
@@ -107,8 +101,9 @@ def make_scorer(mcfg, norm, num_flow_steps: int):
     def score(params, ds, ep, t, key):
         batch = batches_lib.batch_at(ds, ep, t, jax.random.key(0), bb.action_horizon, bb.tactile_horizon, hist)
         extras = {k: batch[k] for k in ("contact", "tactile_history") if k in batch}
-        chunk = plan_lib.plan_normalized_chunk(params, mcfg, stats, batch["obs"], batch["instruction"], key,
-                                               batch["joint_pos"], num_flow_steps, extras)
+        chunk = plan_lib.plan_normalized_chunk(
+            params, mcfg, stats, batch["obs"], batch["instruction"], key, batch["joint_pos"], num_flow_steps, extras
+        )
         actions = chunk["actions"]
         first = inference.controller_step(params, mcfg, actions, chunk["future_latents"], batch["obs"]["tactile"], 0)
         target = batch["expert_actions"]
@@ -163,8 +158,10 @@ def main(argv=None) -> int:
         run_dir, _, stage_name = spec.partition("@")
         ctx = open_run(run_dir)
         if tuple(ctx.tasks) != tuple(held.tasks):
-            raise ValueError(f"{run_dir} trained on tasks {ctx.tasks}, the held-out run has {held.tasks}: the "
-                             "task index of each episode would mean another task")
+            raise ValueError(
+                f"{run_dir} trained on tasks {ctx.tasks}, the held-out run has {held.tasks}: the "
+                "task index of each episode would mean another task"
+            )
         ctx.data = (episodes, task_index, clean, metas)  # held-out episodes, this run's norm stats and tokenizer
         mcfg = ctx.model_config()
         if stage_name:
@@ -179,7 +176,7 @@ def main(argv=None) -> int:
         parts = []
         for i in range(0, len(ep_p), args.batch):
             key = jax.random.fold_in(jax.random.key(args.seed), i)  # same noise per pair for every run
-            out = score(params, ds, jnp.asarray(ep_p[i:i + args.batch]), jnp.asarray(t_p[i:i + args.batch]), key)
+            out = score(params, ds, jnp.asarray(ep_p[i : i + args.batch]), jnp.asarray(t_p[i : i + args.batch]), key)
             parts.append(jax.device_get(out))
             if i == 0:
                 print(f"[diagnose] {run_dir}: first batch (compile) {time.perf_counter() - t0:.1f} s", flush=True)
@@ -188,8 +185,11 @@ def main(argv=None) -> int:
         if label in results:
             raise ValueError(f"{label} is given twice in --runs")
         results[label] = {"run_dir": run_dir, "per_pair": per_pair, "wall_s": time.perf_counter() - t0}
-        print(f"[diagnose] {label}: {n} pairs in {results[label]['wall_s']:.1f} s; all steps: first_arm_mrad "
-              f"{per_pair['first_arm_mrad'].mean():.3f}, chunk_arm_mrad {per_pair['chunk_arm_mrad'].mean():.3f}", flush=True)
+        print(
+            f"[diagnose] {label}: {n} pairs in {results[label]['wall_s']:.1f} s; all steps: first_arm_mrad "
+            f"{per_pair['first_arm_mrad'].mean():.3f}, chunk_arm_mrad {per_pair['chunk_arm_mrad'].mean():.3f}",
+            flush=True,
+        )
 
     # References without a model. "zero motion": every arm target = the joint state now (a policy that holds
     # still; it has no gripper analogue). "expert's last action": the expert's previous command repeated
@@ -207,8 +207,8 @@ def main(argv=None) -> int:
         "expert's last action": {
             "first_arm_mrad": 1e3 * np.abs(raw_act[ep, prev_t, :ARM_DIMS] - raw_act[ep, t, :ARM_DIMS]).mean(-1),
             "first_grip_l1": np.abs(act[ep, prev_t, -1] - act[ep, t, -1]),
-            "chunk_arm_mrad": 1e3 * np.abs(raw_act[ep, prev_t, :ARM_DIMS][:, None]
-                                           - raw_act[ep[:, None], h, :ARM_DIMS]).mean((1, 2)),
+            "chunk_arm_mrad": 1e3
+            * np.abs(raw_act[ep, prev_t, :ARM_DIMS][:, None] - raw_act[ep[:, None], h, :ARM_DIMS]).mean((1, 2)),
             "first_l1": np.abs(act[ep, prev_t] - act[ep, t]).mean(-1),
         },
     }
@@ -217,17 +217,24 @@ def main(argv=None) -> int:
         results[k] = {"run_dir": None, "wall_s": 0.0, "per_pair": v}
     labels = models + list(refs)
     ref = labels[0]
-    report = {"runs": {k: v["run_dir"] for k, v in results.items()}, "heldout": args.heldout, "pairs": n,
-              "stride": args.stride, "flow_steps": args.flow_steps, "device": jax.devices()[0].platform,
-              "groups": {}}
+    report = {
+        "runs": {k: v["run_dir"] for k, v in results.items()},
+        "heldout": args.heldout,
+        "pairs": n,
+        "stride": args.stride,
+        "flow_steps": args.flow_steps,
+        "device": jax.devices()[0].platform,
+        "groups": {},
+    }
     metrics = ("first_arm_mrad", "first_grip_l1", "chunk_arm_mrad", "first_l1")
     nan = np.full(n, np.nan)
     groups = {g: m for g, m in groups.items() if m.any()}
     for g, mask in groups.items():
         row = {"n": int(mask.sum())}
         for lab in labels:
-            row[lab] = {m: dict(zip(("mean", "sem"), mean_sem(results[lab]["per_pair"].get(m, nan)[mask])))
-                        for m in metrics}
+            row[lab] = {
+                m: dict(zip(("mean", "sem"), mean_sem(results[lab]["per_pair"].get(m, nan)[mask]))) for m in metrics
+            }
         for lab in models[1:]:
             row[f"{lab} - {ref}"] = {}
             for m in metrics:
@@ -239,21 +246,26 @@ def main(argv=None) -> int:
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out + ".json", "w") as f:
         json.dump(report, f, indent=2)
-    lines = [f"# Open-loop touch diagnosis ({report['device']})", "",
-             f"Runs: {', '.join(f'{k} ({v})' for k, v in report['runs'].items())}; held-out episodes from "
-             f"{args.heldout}; {n} (episode, step) pairs (every {args.stride}th step); {args.flow_steps} flow steps, "
-             "the same noise for every run. Errors are mean |policy − expert|: `*_arm_mrad` over the 7 arm joint "
-             "targets in mrad, `first_grip_l1` and `first_l1` in absolute-normalised units (≈[-1, 1] per dimension). "
-             f"A negative difference means that run's actions are closer to the expert's than {ref}'s. 'zero motion': "
-             "every arm target = the joint state now; 'expert's last action': the expert's previous command (privileged).",
-             ""]
+    lines = [
+        f"# Open-loop touch diagnosis ({report['device']})",
+        "",
+        f"Runs: {', '.join(f'{k} ({v})' for k, v in report['runs'].items())}; held-out episodes from "
+        f"{args.heldout}; {n} (episode, step) pairs (every {args.stride}th step); {args.flow_steps} flow steps, "
+        "the same noise for every run. Errors are mean |policy − expert|: `*_arm_mrad` over the 7 arm joint "
+        "targets in mrad, `first_grip_l1` and `first_l1` in absolute-normalised units (≈[-1, 1] per dimension). "
+        f"A negative difference means that run's actions are closer to the expert's than {ref}'s. 'zero motion': "
+        "every arm target = the joint state now; 'expert's last action': the expert's previous command (privileged).",
+        "",
+    ]
     for m in metrics:
         head = ["group", "n"] + [f"{lab}" for lab in labels] + [f"{lab} − {ref} (95% CI)" for lab in models[1:]]
         lines += [f"## {m}", "", "| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
         for g, row in report["groups"].items():
             cells = [g, str(row["n"])]
-            cells += ["—" if np.isnan(row[lab][m]["mean"]) else f"{row[lab][m]['mean']:.4f} ± {row[lab][m]['sem']:.4f}"
-                      for lab in labels]
+            cells += [
+                "—" if np.isnan(row[lab][m]["mean"]) else f"{row[lab][m]['mean']:.4f} ± {row[lab][m]['sem']:.4f}"
+                for lab in labels
+            ]
             for lab in models[1:]:
                 d = row[f"{lab} - {ref}"][m]
                 cells.append(f"{d['mean']:+.4f} ({d['ci95'][0]:+.4f} … {d['ci95'][1]:+.4f})")

@@ -14,12 +14,9 @@ totals per step count and a two-sided Fisher exact test of each count against th
 
 from __future__ import annotations
 
-import os
-import sys
-
-
 import argparse
 import json
+import os
 import time
 
 from unitac_jax.evaluation.stats import fisher_exact_two_sided, wilson_interval
@@ -27,16 +24,19 @@ from unitac_jax.evaluation.stats import fisher_exact_two_sided, wilson_interval
 
 def evaluate(run_dir: str, steps: int) -> list[dict]:
     from unitac_jax import config as config_lib
-    from unitac_jax.training.config import TrainConfig
     from unitac_jax.pipeline.run import run_pipeline
+    from unitac_jax.training.config import TrainConfig
 
     with open(os.path.join(run_dir, "config.json")) as f:
         cfg = config_lib.from_dict(TrainConfig, json.load(f))
     if os.path.abspath(cfg.run_dir) != os.path.abspath(run_dir):
-        raise SystemExit(f"{run_dir}/config.json says run_dir={cfg.run_dir!r}: the run was moved; evaluate it where "
-                         "it was trained, or edit run_dir in its config.json")
-    cfg = config_lib.apply_overrides(cfg, ["--stages=eval", "--eval.stage=final",
-                                           f"--eval.num_flow_steps={steps}", "--progress=false"])
+        raise SystemExit(
+            f"{run_dir}/config.json says run_dir={cfg.run_dir!r}: the run was moved; evaluate it where "
+            "it was trained, or edit run_dir in its config.json"
+        )
+    cfg = config_lib.apply_overrides(
+        cfg, ["--stages=eval", "--eval.stage=final", f"--eval.num_flow_steps={steps}", "--progress=false"]
+    )
     t0 = time.time()
     result = run_pipeline(cfg, resume=True)["eval"]  # skipped if this count was evaluated before
     print(f"{run_dir}: {steps} flow steps: {result['results']} ({time.time() - t0:.0f} s)", flush=True)
@@ -46,23 +46,41 @@ def evaluate(run_dir: str, steps: int) -> list[dict]:
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--steps", default="10,5,3,2,1", help="comma-separated Euler step counts; the first is the baseline")
+    ap.add_argument(
+        "--steps", default="10,5,3,2,1", help="comma-separated Euler step counts; the first is the baseline"
+    )
     ap.add_argument("--runs", nargs="+", required=True, help="finished run directories")
     ap.add_argument("--out", default=None)
-    ap.add_argument("--plot", default=None, help="PNG: success against flow steps (Wilson 95%% intervals), and the "
-                    "chunk latency of the --latency bench_runtime JSONs beside it")
-    ap.add_argument("--latency", nargs="*", default=[], help="bench_runtime JSONs (their manifest's num_flow_steps, "
-                    "chunk p50/p99) for the plot's second panel")
+    ap.add_argument(
+        "--plot",
+        default=None,
+        help="PNG: success against flow steps (Wilson 95%% intervals), and the "
+        "chunk latency of the --latency bench_runtime JSONs beside it",
+    )
+    ap.add_argument(
+        "--latency",
+        nargs="*",
+        default=[],
+        help="bench_runtime JSONs (their manifest's num_flow_steps, chunk p50/p99) for the plot's second panel",
+    )
     args = ap.parse_args(argv)
     counts = [int(s) for s in args.steps.split(",")]
     rows, totals = [], {}
     for n in counts:
         for run in args.runs:
             for r in evaluate(os.path.abspath(run), n):
-                rows.append({"run": run, "flow_steps": n, "task": r["task"], "condition": r["condition"],
-                             "successes": r["successes"], "episodes": r["episodes"],
-                             "median_min_target_distance_mm": r.get("median_min_target_distance_mm"),
-                             "median_final_target_distance_mm": r.get("median_final_target_distance_mm")})
+                rows.append(
+                    {
+                        "run": run,
+                        "flow_steps": n,
+                        "task": r["task"],
+                        "condition": r["condition"],
+                        "successes": r["successes"],
+                        "episodes": r["episodes"],
+                        "median_min_target_distance_mm": r.get("median_min_target_distance_mm"),
+                        "median_final_target_distance_mm": r.get("median_final_target_distance_mm"),
+                    }
+                )
                 t = totals.setdefault(f"{n}|{r['task']}|{r['condition']}", {"successes": 0, "episodes": 0})
                 t["successes"] += r["successes"]
                 t["episodes"] += r["episodes"]
@@ -73,8 +91,10 @@ def main(argv=None) -> dict:
         if int(n) == base:
             continue
         b = totals[f"{base}|{task}|{cond}"]
-        tests[key] = {"vs_flow_steps": base, "p_fisher": fisher_exact_two_sided(t["successes"], t["episodes"],
-                                                                          b["successes"], b["episodes"])}
+        tests[key] = {
+            "vs_flow_steps": base,
+            "p_fisher": fisher_exact_two_sided(t["successes"], t["episodes"], b["successes"], b["episodes"]),
+        }
     pooled = {}
     for n in counts:
         s = sum(t["successes"] for k, t in totals.items() if k.startswith(f"{n}|"))
@@ -82,7 +102,9 @@ def main(argv=None) -> dict:
         pooled[str(n)] = {"successes": s, "episodes": e}
     for n in counts[1:]:
         a, b = pooled[str(n)], pooled[str(base)]
-        pooled[str(n)]["p_fisher_vs_baseline"] = fisher_exact_two_sided(a["successes"], a["episodes"], b["successes"], b["episodes"])
+        pooled[str(n)]["p_fisher_vs_baseline"] = fisher_exact_two_sided(
+            a["successes"], a["episodes"], b["successes"], b["episodes"]
+        )
     out = {"steps": counts, "runs": args.runs, "rows": rows, "totals": totals, "tests": tests, "pooled": pooled}
     for key, t in totals.items():
         p = tests.get(key, {}).get("p_fisher")
@@ -127,7 +149,14 @@ def plot(out: dict, latency_files: list[str], path: str) -> None:
         for f in latency_files:
             with open(f) as fh:
                 d = json.load(fh)
-            pts.append((d.get("inference", {}).get("num_flow_steps"), d["chunk_fn"]["p50_ms"], d["chunk_fn"]["p99_ms"], d["device"]))
+            pts.append(
+                (
+                    d.get("inference", {}).get("num_flow_steps"),
+                    d["chunk_fn"]["p50_ms"],
+                    d["chunk_fn"]["p99_ms"],
+                    d["device"],
+                )
+            )
         pts = sorted(p for p in pts if p[0] is not None)
         ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label="chunk p50")
         ax.plot([p[0] for p in pts], [p[2] for p in pts], "s--", label="chunk p99")

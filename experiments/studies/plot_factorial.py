@@ -12,10 +12,7 @@ dots on a bar are the single seeds, so the seed spread stays visible next to the
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 from collections import defaultdict
-
 
 from experiments.studies.plot_study import rows_of
 from unitac_jax.evaluation.stats import wilson_interval
@@ -33,8 +30,14 @@ def _counts(files: list[str], task: str) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cell", nargs="+", action="append", required=True, metavar=("LABEL", "FILE"),
-                    help="a cell's label, then its report files (one per training seed)")
+    ap.add_argument(
+        "--cell",
+        nargs="+",
+        action="append",
+        required=True,
+        metavar=("LABEL", "FILE"),
+        help="a cell's label, then its report files (one per training seed)",
+    )
     ap.add_argument("--task", required=True)
     ap.add_argument("--out", required=True)
     ap.add_argument("--title", default=None)
@@ -53,8 +56,9 @@ def main(argv=None) -> int:
     conditions = sorted({c for _, counts in cells for _, c in counts}, key=lambda c: (c != "clean", c))
     if not policies:
         raise SystemExit(f"no rows for task {args.task!r} in the given files")
-    fig, axes = plt.subplots(1, len(conditions), figsize=(max(4.5, 1.1 * len(cells) + 1) * len(conditions), 4.0),
-                             sharey=True, squeeze=False)
+    fig, axes = plt.subplots(
+        1, len(conditions), figsize=(max(4.5, 1.1 * len(cells) + 1) * len(conditions), 4.0), sharey=True, squeeze=False
+    )
     width = 0.8 / len(policies)
     for ax, cond in zip(axes[0], conditions):
         for j, policy in enumerate(policies):
@@ -66,8 +70,9 @@ def main(argv=None) -> int:
                 lo, hi = wilson_interval(s, n)
                 x = i + (j - (len(policies) - 1) / 2) * width
                 ax.bar(x, 100 * s / n, width, color=f"C{j}", label=policy if i == 0 else None)
-                ax.errorbar(x, 100 * s / n, yerr=[[100 * (s / n - lo)], [100 * (hi - s / n)]], color="k",
-                            capsize=3, lw=1)
+                ax.errorbar(
+                    x, 100 * s / n, yerr=[[100 * (s / n - lo)], [100 * (hi - s / n)]], color="k", capsize=3, lw=1
+                )
                 ax.scatter([x] * len(runs), [100 * a / b for a, b in runs], color="k", s=8, zorder=3)
                 ax.text(x, 100 * hi + 2, f"{s}/{n}", ha="center", fontsize=7)
         ax.set_xticks(range(len(cells)), [label.replace(", ", "\n") for label, _ in cells], fontsize=8)

@@ -14,7 +14,6 @@ import json
 import os
 import sys
 
-
 from unitac_jax.evaluation.plots import plot_success
 
 

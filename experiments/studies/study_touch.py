@@ -69,8 +69,20 @@ def _eval_stage1(args, procs, rc, env, extra, t0) -> None:
     for v, (_, log, run_dir) in procs.items():
         if rc[v] != 0 or not os.path.isdir(os.path.join(run_dir, "checkpoints", "stage2")):
             continue
-        cmd = [sys.executable, "-m", "unitac_jax.train", "--config", args.config, f"--model.variant={v}",
-               f"--run_dir={run_dir}", "--stages=eval", "--progress=false", *extra, "--eval.stage=stage1", "--resume"]
+        cmd = [
+            sys.executable,
+            "-m",
+            "unitac_jax.train",
+            "--config",
+            args.config,
+            f"--model.variant={v}",
+            f"--run_dir={run_dir}",
+            "--stages=eval",
+            "--progress=false",
+            *extra,
+            "--eval.stage=stage1",
+            "--resume",
+        ]
         elog = open(os.path.join(args.runs, f"{v}_eval_stage1.log"), "a")
         print(f"[study] {v} stage-1 evaluation: {' '.join(cmd)}  (log {elog.name})", flush=True)
         evals[v] = (subprocess.Popen(cmd, cwd=REPO, env=env, stdout=elog, stderr=subprocess.STDOUT), elog)
@@ -91,13 +103,22 @@ def main(argv=None) -> int:
     ap.add_argument("--config", default="sim-small")
     ap.add_argument("--variants", default="unitac,vision_only")
     ap.add_argument("--runs", default="runs/study_touch", help="parent of the per-variant run dirs")
-    ap.add_argument("--out", default="experiments/results/study_touch/study_touch", help="report path stem (.json, .md, .png)")
+    ap.add_argument(
+        "--out", default="experiments/results/study_touch/study_touch", help="report path stem (.json, .md, .png)"
+    )
     ap.add_argument("--stages", default="synth,vmae,stage1,stage2,eval")
-    ap.add_argument("--timeout", type=float, default=None, help="seconds before the runs are stopped (SIGTERM: "
-                    "they checkpoint and can be resumed with --resume)")
-    ap.add_argument("--eval-stage1", action="store_true",
-                    help="also evaluate the stage-1 checkpoint of every variant that has a stage 2 (the backbone "
-                         "with the controller's residual at exactly 0), into <run>/eval_stage1, on the same seeds")
+    ap.add_argument(
+        "--timeout",
+        type=float,
+        default=None,
+        help="seconds before the runs are stopped (SIGTERM: they checkpoint and can be resumed with --resume)",
+    )
+    ap.add_argument(
+        "--eval-stage1",
+        action="store_true",
+        help="also evaluate the stage-1 checkpoint of every variant that has a stage 2 (the backbone "
+        "with the controller's residual at exactly 0), into <run>/eval_stage1, on the same seeds",
+    )
     args, extra = ap.parse_known_args(argv)
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     env = dict(os.environ, XLA_PYTHON_CLIENT_MEM_FRACTION=f"{0.9 / len(variants):.2f}", PYTHONUNBUFFERED="1")
@@ -106,8 +127,18 @@ def main(argv=None) -> int:
     os.makedirs(args.runs, exist_ok=True)
     for v in variants:
         run_dir = os.path.join(args.runs, v)
-        cmd = [sys.executable, "-m", "unitac_jax.train", "--config", args.config, f"--model.variant={v}",
-               f"--run_dir={run_dir}", f"--stages={args.stages}", "--progress=false", *extra]
+        cmd = [
+            sys.executable,
+            "-m",
+            "unitac_jax.train",
+            "--config",
+            args.config,
+            f"--model.variant={v}",
+            f"--run_dir={run_dir}",
+            f"--stages={args.stages}",
+            "--progress=false",
+            *extra,
+        ]
         if os.path.exists(os.path.join(run_dir, "config.json")):
             cmd.append("--resume")
         log = open(os.path.join(args.runs, f"{v}.log"), "a")
@@ -129,12 +160,17 @@ def main(argv=None) -> int:
 
     dev = jax.devices()[0]
     report = {
-        "config": args.config, "extra_overrides": extra, "device": {"platform": dev.platform, "kind": dev.device_kind},
-        "wall_s": time.time() - t0, "return_codes": rc,
+        "config": args.config,
+        "extra_overrides": extra,
+        "device": {"platform": dev.platform, "kind": dev.device_kind},
+        "wall_s": time.time() - t0,
+        "return_codes": rc,
         # A run that failed may leave an eval/ from an earlier run in the same dir: only a run that finished
         # (rc 0: it ran, or resumed under the same config, to the end) has results of this study.
-        "variants": {v: _collect(run_dir) if rc[v] == 0 else {"stages": {}, "losses": {}, "failed": _tail(log.name)}
-                     for v, (_, log, run_dir) in procs.items()},
+        "variants": {
+            v: _collect(run_dir) if rc[v] == 0 else {"stages": {}, "losses": {}, "failed": _tail(log.name)}
+            for v, (_, log, run_dir) in procs.items()
+        },
     }
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out + ".json", "w") as f:
@@ -146,18 +182,30 @@ def main(argv=None) -> int:
         from unitac_jax.evaluation.plots import plot_success
 
         plot_success(rows, args.out + ".png", title=f"touch study: {args.config} on {dev.device_kind}")
-    lines = [f"# Touch study: {args.config} on {dev.device_kind}", "",
-             f"Variants {', '.join(variants)}; overrides {' '.join(extra) or '(none)'}; total wall {report['wall_s']:.0f} s.",
-             "", success_table(rows) if rows else "(no evaluation finished)", ""]
+    lines = [
+        f"# Touch study: {args.config} on {dev.device_kind}",
+        "",
+        f"Variants {', '.join(variants)}; overrides {' '.join(extra) or '(none)'}; total wall {report['wall_s']:.0f} s.",
+        "",
+        success_table(rows) if rows else "(no evaluation finished)",
+        "",
+    ]
     for v, r in report["variants"].items():
         if "failed" in r:
-            lines.append(f"- **{v}** (rc {rc[v]}): failed, no results; the end of its log:\n\n"
-                         + "\n".join("      " + ln for ln in r["failed"]) + "\n")
+            lines.append(
+                f"- **{v}** (rc {rc[v]}): failed, no results; the end of its log:\n\n"
+                + "\n".join("      " + ln for ln in r["failed"])
+                + "\n"
+            )
             continue
         walls = ", ".join(f"{k} {s['wall_s']:.0f} s" for k, s in r["stages"].items() if s.get("wall_s") is not None)
-        lines.append(f"- **{v}** (rc {rc[v]}): {walls}; last losses: "
-                     + "; ".join(f"{k}: " + ", ".join(f"{n}={x:.4g}" for n, x in m.items() if n not in ("step",))
-                                 for k, m in r["losses"].items()))
+        lines.append(
+            f"- **{v}** (rc {rc[v]}): {walls}; last losses: "
+            + "; ".join(
+                f"{k}: " + ", ".join(f"{n}={x:.4g}" for n, x in m.items() if n not in ("step",))
+                for k, m in r["losses"].items()
+            )
+        )
     with open(args.out + ".md", "w") as f:
         f.write("\n".join(lines) + "\n")
     print("\n".join(lines))

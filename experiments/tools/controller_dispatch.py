@@ -11,13 +11,11 @@ Recorded in experiments/results/gpu_runs/gpu_h100_2026-12-22e.md (section 3).
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 import time
-
 
 import jax
 import jax.numpy as jnp
+
 from experiments.bench.bench_models import latency
 from unitac_jax.models import inference as inf
 from unitac_jax.models.unitac import dummy_batch, random_params
@@ -38,15 +36,22 @@ def main(argv=None) -> None:
     b = cfg.backbone
     params, icfg = inf.per_layer_inference(inf.inference_params(random_params(cfg), cfg), cfg)
     one = dummy_batch(cfg, 1)
-    x = jax.device_put((jnp.zeros((1, b.action_horizon, b.action_dim)),
-                        jnp.zeros((1, b.tactile_horizon, cfg.vmae.latent_dim)), one["obs"]["tactile"],
-                        jnp.zeros((1,), jnp.int32)))
+    x = jax.device_put(
+        (
+            jnp.zeros((1, b.action_horizon, b.action_dim)),
+            jnp.zeros((1, b.tactile_horizon, cfg.vmae.latent_dim)),
+            one["obs"]["tactile"],
+            jnp.zeros((1,), jnp.int32),
+        )
+    )
     sub = {"params": {k: params["params"][k] for k in ("tactile_encoder", "controller")}}
     step = jax.jit(inf.controller_step, static_argnames=("cfg",))
     own = jax.jit(lambda p, *a: inf.controller_step(p, icfg, *a))
     compiled = own.lower(sub, *x).compile()
-    print(f"{jax.devices()[0].device_kind}: parameter leaves, whole model {len(jax.tree.leaves(params))}, "
-          f"controller + tactile encoder {len(jax.tree.leaves(sub))}")
+    print(
+        f"{jax.devices()[0].device_kind}: parameter leaves, whole model {len(jax.tree.leaves(params))}, "
+        f"controller + tactile encoder {len(jax.tree.leaves(sub))}"
+    )
     print("whole model's params, static cfg:", _blocking(lambda: step(params, icfg, *x), args.iters))
     print("controller's params only:        ", _blocking(lambda: own(sub, *x), args.iters))
     print("pre-compiled executable:         ", _blocking(lambda: compiled(sub, *x), args.iters))

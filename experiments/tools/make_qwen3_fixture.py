@@ -50,13 +50,26 @@ def make_tokenizer(out: str):
     tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
     tok.decoder = decoders.ByteLevel()
     specials = ["<|endoftext|>", "<|im_start|>", "<|im_end|>"]
-    trainer = trainers.BpeTrainer(vocab_size=320, special_tokens=specials, min_frequency=2,
-                                  initial_alphabet=pre_tokenizers.ByteLevel.alphabet(), show_progress=False)
+    trainer = trainers.BpeTrainer(
+        vocab_size=320,
+        special_tokens=specials,
+        min_frequency=2,
+        initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
+        show_progress=False,
+    )
     tok.train_from_iterator(SENTENCES * 4, trainer)
     tok.save(os.path.join(out, "tokenizer.json"))
     with open(os.path.join(out, "tokenizer_config.json"), "w") as f:
-        json.dump({"eos_token": "<|im_end|>", "pad_token": "<|endoftext|>", "bos_token": None,
-                   "tokenizer_class": "PreTrainedTokenizerFast"}, f, indent=2)
+        json.dump(
+            {
+                "eos_token": "<|im_end|>",
+                "pad_token": "<|endoftext|>",
+                "bos_token": None,
+                "tokenizer_class": "PreTrainedTokenizerFast",
+            },
+            f,
+            indent=2,
+        )
     return tok
 
 
@@ -81,7 +94,9 @@ def prefix_lm_mask(torch, valid: np.ndarray, prefix_len: int):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "..", "..", "tests", "fixtures", "qwen3_tiny"))
+    ap.add_argument(
+        "--out", default=os.path.join(os.path.dirname(__file__), "..", "..", "tests", "fixtures", "qwen3_tiny")
+    )
     args = ap.parse_args()
     out = os.path.abspath(args.out)
     os.makedirs(out, exist_ok=True)
@@ -115,28 +130,62 @@ def main():
     left = rng.integers(0, vocab, (3, length))
     left_pos = np.maximum(np.cumsum(left_mask, axis=1) - 1, 0)
     prefix_len, prefix_text = 5, rng.integers(0, vocab, (2, 9))
-    ref.update(plain_ids=plain, right_ids=right, right_mask=right_mask, left_ids=left, left_mask=left_mask,
-               left_positions=left_pos, prefix_text_ids=prefix_text)
+    ref.update(
+        plain_ids=plain,
+        right_ids=right,
+        right_mask=right_mask,
+        left_ids=left,
+        left_mask=left_mask,
+        left_positions=left_pos,
+        prefix_text_ids=prefix_text,
+    )
 
     variants = {
-        "tied": dict(hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=4,
-                     num_key_value_heads=2, head_dim=32, rope_theta=1_000_000.0, rms_norm_eps=1e-6,
-                     tie_word_embeddings=True, store=torch.float32),
-        "untied": dict(hidden_size=48, intermediate_size=96, num_hidden_layers=3, num_attention_heads=6,
-                       num_key_value_heads=2, head_dim=16, rope_theta=10_000.0, rms_norm_eps=1e-5,
-                       tie_word_embeddings=False, store=torch.bfloat16),
+        "tied": dict(
+            hidden_size=64,
+            intermediate_size=128,
+            num_hidden_layers=2,
+            num_attention_heads=4,
+            num_key_value_heads=2,
+            head_dim=32,
+            rope_theta=1_000_000.0,
+            rms_norm_eps=1e-6,
+            tie_word_embeddings=True,
+            store=torch.float32,
+        ),
+        "untied": dict(
+            hidden_size=48,
+            intermediate_size=96,
+            num_hidden_layers=3,
+            num_attention_heads=6,
+            num_key_value_heads=2,
+            head_dim=16,
+            rope_theta=10_000.0,
+            rms_norm_eps=1e-5,
+            tie_word_embeddings=False,
+            store=torch.bfloat16,
+        ),
     }
     manifest = {
         "made_by": "experiments/tools/make_qwen3_fixture.py",
-        "torch": torch.__version__, "transformers": transformers.__version__, "tokenizers": tokenizers.__version__,
-        "numpy": np.__version__, "python": platform.python_version(),
-        "attn_implementation": "eager", "variants": {},
+        "torch": torch.__version__,
+        "transformers": transformers.__version__,
+        "tokenizers": tokenizers.__version__,
+        "numpy": np.__version__,
+        "python": platform.python_version(),
+        "attn_implementation": "eager",
+        "variants": {},
     }
     for name, spec in variants.items():
         store = spec.pop("store")
-        cfg = Qwen3Config(vocab_size=vocab, max_position_embeddings=128, attention_bias=False,
-                          pad_token_id=tok.token_to_id("<|endoftext|>"), eos_token_id=tok.token_to_id("<|im_end|>"),
-                          **spec)
+        cfg = Qwen3Config(
+            vocab_size=vocab,
+            max_position_embeddings=128,
+            attention_bias=False,
+            pad_token_id=tok.token_to_id("<|endoftext|>"),
+            eos_token_id=tok.token_to_id("<|im_end|>"),
+            **spec,
+        )
         cfg._attn_implementation = "eager"
         model = Qwen3ForCausalLM(cfg).eval()
         randomise(model, torch, gen)
@@ -177,9 +226,12 @@ def main():
         ref[f"{name}_prefix_logits"] = logits[:, prefix_len:]
 
         model.to(store).save_pretrained(os.path.join(out, name), safe_serialization=True)
-        manifest["variants"][name] = {"stored_dtype": str(store).replace("torch.", ""), "vocab_size": vocab,
-                                      **{k: v for k, v in spec.items()},
-                                      "logit_abs_mean": float(np.abs(ref[f"{name}_plain_logits"]).mean())}
+        manifest["variants"][name] = {
+            "stored_dtype": str(store).replace("torch.", ""),
+            "vocab_size": vocab,
+            **{k: v for k, v in spec.items()},
+            "logit_abs_mean": float(np.abs(ref[f"{name}_plain_logits"]).mean()),
+        }
         # transformers may write a generation_config.json; the fixture needs only config + weights.
         gc = os.path.join(out, name, "generation_config.json")
         if os.path.exists(gc):

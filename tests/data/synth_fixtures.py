@@ -25,8 +25,11 @@ WIPE_STEPS = 130
 
 @functools.cache
 def insert_env():
-    return make_env("insert_usb", episode_steps=INSERT_STEPS, **{"camera.height": 12, "camera.width": 12,
-                                                               "gel.height": 6, "gel.width": 8})
+    return make_env(
+        "insert_usb",
+        episode_steps=INSERT_STEPS,
+        **{"camera.height": 12, "camera.width": 12, "gel.height": 6, "gel.width": 8},
+    )
 
 
 @functools.cache
@@ -45,8 +48,13 @@ def insert_program_remembering_calls():
     kept: dict = {}
 
     def call(key, first_index, profile_index):
-        arg = (np.asarray(jax.random.key_data(key) if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
-                          else key).tobytes(), int(first_index), np.asarray(profile_index, np.int32).tobytes())
+        arg = (
+            np.asarray(
+                jax.random.key_data(key) if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key) else key
+            ).tobytes(),
+            int(first_index),
+            np.asarray(profile_index, np.int32).tobytes(),
+        )
         if arg not in kept:
             kept[arg] = prog._fn(key, first_index, profile_index)
         return kept[arg]

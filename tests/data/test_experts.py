@@ -9,8 +9,7 @@ from mujoco import mjx
 
 from tests.data import synth_fixtures as fx
 from unitac_jax.config import ConfigError
-from unitac_jax.data.experts import make_expert
-from unitac_jax.data.experts import common
+from unitac_jax.data.experts import common, make_expert
 from unitac_jax.data.experts import insert as insert_expert
 from unitac_jax.sim import make_env
 
@@ -85,8 +84,10 @@ def test_act_is_pure_and_vmappable():
     grip = out.batch.episodes.action[..., 7]
     params = insert_expert.InsertParams()
     seated = out.trace["phase"] == insert_expert.PHASES.index("seated")
-    gentle, firm = (np.clip(env.task.grasp_width - sq, env.ctrl_lo[7], env.ctrl_hi[7])
-                    for sq in (params.insert_squeeze, params.grip_squeeze))
+    gentle, firm = (
+        np.clip(env.task.grasp_width - sq, env.ctrl_lo[7], env.ctrl_hi[7])
+        for sq in (params.insert_squeeze, params.grip_squeeze)
+    )
     assert firm < 0.0
     np.testing.assert_allclose(grip[~seated], gentle, atol=1e-6)
     either = np.isclose(grip[seated], gentle, atol=1e-6) | np.isclose(grip[seated], firm, atol=1e-6)
@@ -96,8 +97,12 @@ def test_act_is_pure_and_vmappable():
 
 def test_rotation_between_is_finite_for_opposite_vectors():
     up, down = jnp.array([0.0, 0.0, 1.0]), jnp.array([0.0, 0.0, -1.0])
-    for a, b in ((down, up), (up, down), (jnp.array([1.0, 0, 0]), jnp.array([-1.0, 0, 0])),
-                 (up, jnp.array([0.0, 0.6, 0.8]))):
+    for a, b in (
+        (down, up),
+        (up, down),
+        (jnp.array([1.0, 0, 0]), jnp.array([-1.0, 0, 0])),
+        (up, jnp.array([0.0, 0.6, 0.8])),
+    ):
         r = np.asarray(common.rotation_between(a, b))
         assert np.isfinite(r).all()
         np.testing.assert_allclose(r @ np.asarray(a), np.asarray(b), atol=1e-5)
@@ -119,7 +124,7 @@ def usb_act():
     def reset_with_plug_quat(key, quat):  # one program for reset + pose change (each MJX forward is a compile)
         state = env.reset(key)
         a = env.ids["object_qadr"]
-        d = state.data.replace(qpos=state.data.qpos.at[a + 3:a + 7].set(quat))
+        d = state.data.replace(qpos=state.data.qpos.at[a + 3 : a + 7].set(quat))
         return state.replace(data=mjx.forward(env.mjx_model, d))
 
     return env, reset_with_plug_quat(jax.random.PRNGKey(5), jnp.array([0.0, 1.0, 0.0, 0.0])), act

@@ -50,8 +50,9 @@ def test_wipe_stage_matches_sim_and_has_contact():
     assert ((stage == CONTACT).mean(axis=1) > 0.25).all(), "wiping presses the sponge on the board"
     contact = stage == CONTACT
     lv = out.batch.episodes.labels.intensity
-    np.testing.assert_allclose(lv[contact], np.clip(out.trace["task_force"][contact] / CFG.force_scale, 0, 1),
-                               rtol=0.05, atol=0.01)
+    np.testing.assert_allclose(
+        lv[contact], np.clip(out.trace["task_force"][contact] / CFG.force_scale, 0, 1), rtol=0.05, atol=0.01
+    )
 
 
 def test_seated_plug_tip_is_hidden_from_both_cameras():
@@ -98,8 +99,11 @@ def _push_trace():
         p = state.perturb
         t0, t1 = PUSH_STEPS
         wrench = jnp.zeros_like(p.schedule_wrench).at[0, 0, 2].set(-PUSH_N)  # object, first event, -z
-        push = p.replace(onset=jnp.full_like(p.onset, t0 * dt), duration=jnp.full_like(p.duration, (t1 - t0) * dt),
-                         schedule_wrench=wrench)
+        push = p.replace(
+            onset=jnp.full_like(p.onset, t0 * dt),
+            duration=jnp.full_like(p.duration, (t1 - t0) * dt),
+            schedule_wrench=wrench,
+        )
         state = state.replace(perturb=push)
         carry = labeler.init(state)
 
@@ -125,7 +129,7 @@ def test_slip_risk_rises_when_the_object_slides_in_the_grasp():
     # While pushed (and still between the pads) the plug slides down through the light grasp ...
     loaded = (pad[:, :, 2] >= CFG.touch_force).all(-1)
     during = np.zeros(len(loaded), bool)
-    during[t0 + 1:t1] = True
+    during[t0 + 1 : t1] = True
     during &= loaded
     assert during.sum() >= 3, loaded
     last = np.nonzero(during)[0][-1]

@@ -12,8 +12,7 @@ from mcap.writer import Writer
 
 from tests.data.mcap_fixtures import SPEC, STEPS, make_meta
 from unitac_jax.data import episode as ep_lib
-from unitac_jax.data import mcap
-from unitac_jax.data import tcot
+from unitac_jax.data import mcap, tcot
 from unitac_jax.data.mcap import DatasetError
 from unitac_jax.data.mcap.writer import message_index_record
 from unitac_jax.schema import ObsSpec
@@ -60,8 +59,11 @@ def test_special_float_values_round_trip(tmp_path):
     def fill(shape, values=special):
         return np.resize(values, int(np.prod(shape))).reshape(shape).astype(np.float32)
 
-    labels = dataclasses.replace(episode.labels, intensity=fill(episode.labels.intensity.shape, unit),
-                                 slip_score=fill(episode.labels.slip_score.shape, unit[::-1]))
+    labels = dataclasses.replace(
+        episode.labels,
+        intensity=fill(episode.labels.intensity.shape, unit),
+        slip_score=fill(episode.labels.slip_score.shape, unit[::-1]),
+    )
     fields = {k: fill(getattr(episode, k).shape) for k in ("action", "proprio", "pad_wrench", "perturbation")}
     episode = ep_lib.Episode(**{**episode.__dict__, **fields, "labels": labels})
     mcap.write_episode(tmp_path / "e.mcap", episode, make_meta())
@@ -88,10 +90,16 @@ def test_float16_tactile_halves_the_file_and_reads_back_as_its_rounding(written,
     assert back.tactile.tobytes() == episode.tactile.astype(np.float16).astype(np.float32).tobytes()
     assert_same(ep_lib.Episode(**{**back.__dict__, "tactile": episode.tactile}), episode)  # every other field exact
     with open(half, "rb") as f:  # a standard reader sees the element type in each message
-        encodings = {json.loads(m.data)["encoding"] for _, c, m in NonSeekingReader(f).iter_messages() if c.topic.startswith("/tactile/")}
+        encodings = {
+            json.loads(m.data)["encoding"]
+            for _, c, m in NonSeekingReader(f).iter_messages()
+            if c.topic.startswith("/tactile/")
+        }
     assert encodings == {"float16le"}
-    data_chars = lambda p: sum(  # noqa: E731
-        len(json.loads(m.data)["data"]) for _, c, m in make_reader(open(p, "rb")).iter_messages(topics=list(mcap.TACTILE_TOPICS)))
+    data_chars = lambda p: sum(
+        len(json.loads(m.data)["data"])
+        for _, c, m in make_reader(open(p, "rb")).iter_messages(topics=list(mcap.TACTILE_TOPICS))
+    )
     assert data_chars(half) * 2 == data_chars(path)
 
 
@@ -134,7 +142,9 @@ def test_standard_reader_decodes_every_message(written):
             assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
             json.loads(schema.data)
             body = json.loads(message.data)
-            assert body["timestamp"]["sec"] * 10**9 + body["timestamp"]["nsec"] == message.log_time == message.publish_time
+            assert (
+                body["timestamp"]["sec"] * 10**9 + body["timestamp"]["nsec"] == message.log_time == message.publish_time
+            )
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
             if channel.topic == "/camera/first_person/image":
                 assert schema.name == "foxglove.RawImage" and body["encoding"] == "rgb8"
@@ -253,6 +263,7 @@ def test_shape_mismatch_rejected(written, tmp_path):
     def relabel_tactile(encoding):
         def tweak(topic, data):
             return data.replace(b'"float32le"', f'"{encoding}"'.encode()) if topic.startswith("/tactile/") else data
+
         return tweak
 
     rewrite(path, bad, tweak=relabel_tactile("float16le"))  # float32 bytes under a float16 label
@@ -277,7 +288,9 @@ def test_misaligned_topic_rejected(written, tmp_path):
         ids = {}
         for schema, channel, message in messages:
             if channel.topic not in ids:
-                ids[channel.topic] = w.register_channel(channel.topic, "json", w.register_schema(schema.name, "jsonschema", schema.data))
+                ids[channel.topic] = w.register_channel(
+                    channel.topic, "json", w.register_schema(schema.name, "jsonschema", schema.data)
+                )
             if channel.topic == "/action" and message.sequence == 7:
                 continue
             w.add_message(ids[channel.topic], message.log_time, message.data, message.publish_time, message.sequence)
@@ -334,7 +347,7 @@ def test_damaged_message_index_names_its_topic(written, tmp_path):
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
     chunk = summary.chunk_indexes[3]
-    (cid, offset), = chunk.message_index_offsets.items()
+    ((cid, offset),) = chunk.message_index_offsets.items()
     data[offset + 1 + 8 + 2 + 4 + 8 + 3] ^= 0x01  # a low byte of the first entry's offset: still plausible
     bad = tmp_path / "index.mcap"
     bad.write_bytes(bytes(data))

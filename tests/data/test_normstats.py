@@ -6,7 +6,15 @@ import pytest
 
 from unitac_jax.data import episode as ep_lib
 from unitac_jax.data import mcap
-from unitac_jax.data.normstats import NormStats, NormStatsAccumulator, NormStatsError, RunningStats, compute_norm_stats, normalize, unnormalize
+from unitac_jax.data.normstats import (
+    NormStats,
+    NormStatsAccumulator,
+    NormStatsError,
+    RunningStats,
+    compute_norm_stats,
+    normalize,
+    unnormalize,
+)
 from unitac_jax.schema import ObsSpec
 
 SPEC = ObsSpec(image_hw=(4, 4), tactile_hw=(5, 6))
@@ -101,7 +109,13 @@ def test_merging_batches_equals_one_pass():
 def test_histogram_rebinning_is_lossless():
     # narrow data first, then wide data: the lattice grows by many octaves
     rng = np.random.default_rng(3)
-    parts = [np.zeros((20, 2)), rng.normal(0, 1e-4, (500, 2)), np.zeros((50, 2)), rng.normal(50, 200, (800, 2)), -rng.exponential(1e3, (100, 2))]
+    parts = [
+        np.zeros((20, 2)),
+        rng.normal(0, 1e-4, (500, 2)),
+        np.zeros((50, 2)),
+        rng.normal(50, 200, (800, 2)),
+        -rng.exponential(1e3, (100, 2)),
+    ]
     streamed = RunningStats(2, bins=256)
     for p in parts:
         streamed.update(p)
@@ -149,7 +163,12 @@ def test_json_round_trip_and_normalisation(tmp_path):
 
 def test_stats_from_a_dataset_directory_match_the_episodes(tmp_path):
     episodes = scaled_episodes()
-    metas = [ep_lib.EpisodeMeta(task="wipe_board", instruction="wipe", seed=i, success=True, expert_success=True, obs_spec=SPEC) for i in range(3)]
+    metas = [
+        ep_lib.EpisodeMeta(
+            task="wipe_board", instruction="wipe", seed=i, success=True, expert_success=True, obs_spec=SPEC
+        )
+        for i in range(3)
+    ]
     mcap.write_episodes(tmp_path, episodes, metas)
     from_files = compute_norm_stats(mcap.Dataset(tmp_path))
     direct = compute_norm_stats(episodes)

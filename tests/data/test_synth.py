@@ -69,9 +69,15 @@ def test_mcap_round_trip_of_synthesised_episode(tmp_path):
     out = fx.insert_run()
     env = fx.insert_env()
     ep = ep_lib.unstack_one(out.batch, 3)
-    meta = ep_lib.EpisodeMeta(task="insert_usb", instruction=env.task.instruction, seed=3,
-                              success=bool(out.success[3]), expert_success=bool(out.success[3]),
-                              perturbation_profile="default", obs_spec=env.obs_spec)
+    meta = ep_lib.EpisodeMeta(
+        task="insert_usb",
+        instruction=env.task.instruction,
+        seed=3,
+        success=bool(out.success[3]),
+        expert_success=bool(out.success[3]),
+        perturbation_profile="default",
+        obs_spec=env.obs_spec,
+    )
     path = mcap.write_episode(tmp_path / "ep.mcap", ep, meta)
     back, meta_back = mcap.read_episode(path)
     for name, value in ep_lib.iter_fields(ep):
@@ -85,8 +91,12 @@ def test_cli_writes_dataset(tmp_path, capsys, monkeypatch):
 
     # The fixture's compiled program stands in for build_program (same task, 6 episodes a batch, a
     # clean/default mix), so the CLI's writing path runs without another MJX compile.
-    mix = ["--data.tasks=insert_usb", "--data.episodes_per_task=4", "--data.recovery_episodes_per_task=4",
-           "--data.perturb_profile=default"]
+    mix = [
+        "--data.tasks=insert_usb",
+        "--data.episodes_per_task=4",
+        "--data.recovery_episodes_per_task=4",
+        "--data.perturb_profile=default",
+    ]
     args = cli.parse_args([*mix, "--batch", "6", "--out", str(tmp_path)])
     # The serial and the pooled run below synthesise the same two batches: the program runs each once.
     program = fx.insert_program_remembering_calls()
@@ -107,9 +117,18 @@ def test_cli_writes_dataset(tmp_path, capsys, monkeypatch):
     printed = capsys.readouterr().out
     assert "expert success clean" in printed and "stage" in printed and "h of 30 Hz demonstration per minute" in printed
     with pytest.raises(SystemExit, match="--data.tasks"):
-        cli.write_dataset(cli.parse_args(["--data.tasks=wipe_board", "--data.episodes_per_task=1",
-                                          "--data.recovery_episodes_per_task=0", "--out", str(tmp_path)]),
-                          fx.insert_program())
+        cli.write_dataset(
+            cli.parse_args(
+                [
+                    "--data.tasks=wipe_board",
+                    "--data.episodes_per_task=1",
+                    "--data.recovery_episodes_per_task=0",
+                    "--out",
+                    str(tmp_path),
+                ]
+            ),
+            fx.insert_program(),
+        )
 
     # The writer-pool path (back-pressure over the double-buffered batches) with float16 gel fields writes
     # the same episodes; only the tactile fields are rounded, to float16.
@@ -119,8 +138,9 @@ def test_cli_writes_dataset(tmp_path, capsys, monkeypatch):
     shm.mkdir()
     monkeypatch.setattr(shared_batch, "SHM_DIR", shm)
     monkeypatch.setattr(cli, "SHM_MARGIN_BYTES", 0)
-    args = cli.parse_args([*mix, "--batch", "6", "--out", str(pooled), "--workers", "2",
-                           "--tactile-encoding", "float16le"])
+    args = cli.parse_args(
+        [*mix, "--batch", "6", "--out", str(pooled), "--workers", "2", "--tactile-encoding", "float16le"]
+    )
     pooled_summary = cli.write_dataset(args, program)
     assert pooled_summary["labels"] == summary["labels"]
     assert pooled_summary["writer_handover"] == {"shared memory": 2, "pickled": 0}
@@ -133,8 +153,13 @@ def test_cli_writes_dataset(tmp_path, capsys, monkeypatch):
         for key in ("q01", "q99", "min", "max", "quantile_bin_width"):
             assert pooled_stats["fields"][field][key] == stats["fields"][field][key], (field, key)
         for key in ("mean", "std"):
-            np.testing.assert_allclose(pooled_stats["fields"][field][key], stats["fields"][field][key], rtol=1e-12,
-                                       atol=1e-15, err_msg=f"{field} {key}")
+            np.testing.assert_allclose(
+                pooled_stats["fields"][field][key],
+                stats["fields"][field][key],
+                rtol=1e-12,
+                atol=1e-15,
+                err_msg=f"{field} {key}",
+            )
     ds16 = mcap.Dataset(pooled)
     assert [e.file for e in ds16.entries] == [e.file for e in ds.entries]
     for i in (0, 7):
@@ -158,15 +183,19 @@ def test_parallel_mcap_writing_matches_serial(tmp_path, monkeypatch, handover):
     rng = np.random.default_rng(0)
     episodes = [ep_lib.random_episode(rng, t, spec) for t in (5, 3, 4)]  # padded to 5 in the batch
     batch = ep_lib.stack_episodes(episodes)
-    metas = [ep_lib.EpisodeMeta(task="insert_usb", instruction="x", seed=i, success=True, expert_success=True,
-                                obs_spec=spec) for i in range(3)]
+    metas = [
+        ep_lib.EpisodeMeta(task="insert_usb", instruction="x", seed=i, success=True, expert_success=True, obs_spec=spec)
+        for i in range(3)
+    ]
     shm = tmp_path / "shm"
     shm.mkdir()
     # "pickled": the shared-memory file system has too little room for the batch plus the margin
     monkeypatch.setattr(cli, "SHM_MARGIN_BYTES", 0 if handover == "shared memory" else 1 << 62)
     out = tmp_path / "out"
-    with concurrent.futures.ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool, \
-            shared_batch.SharedArena(shm) as arena:
+    with (
+        concurrent.futures.ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool,
+        shared_batch.SharedArena(shm) as arena,
+    ):
         futures, shared = cli.write_parallel(pool, out, batch, metas, 0, arena=arena, stats_fields=("tactile",))
         assert (shared is not None) == (handover == "shared memory")
         paths, stats = zip(*[f.result() for f in futures])
@@ -202,7 +231,9 @@ def test_shared_batch_gives_each_episode_cut_to_its_length_and_says_when_it_is_g
         for i, ref in enumerate(refs):
             want = ep_lib.unstack_one(batch, i)
             got = ref.load()
-            for (path, a), (_, b) in zip(jax.tree_util.tree_leaves_with_path(want), jax.tree_util.tree_leaves_with_path(got)):
+            for (path, a), (_, b) in zip(
+                jax.tree_util.tree_leaves_with_path(want), jax.tree_util.tree_leaves_with_path(got)
+            ):
                 assert a.dtype == b.dtype, path
                 np.testing.assert_array_equal(b, a, err_msg=str(path))
         assert shared_batch.nbytes(batch) >= sum(np.asarray(a).nbytes for a in jax.tree.leaves(batch.episodes))
@@ -270,8 +301,11 @@ def test_exploration_noise_moves_the_arm_but_not_the_scene_and_the_labels_stay_t
 def test_draw_miss_has_the_offset_the_share_and_every_direction():
     from unitac_jax.data.experts.insert import InsertParams, draw_miss
 
-    misses = np.asarray(jax.vmap(lambda k: draw_miss(InsertParams(miss_offset=0.003, miss_fraction=0.25), k))(
-        jax.random.split(jax.random.PRNGKey(1), 4000)))
+    misses = np.asarray(
+        jax.vmap(lambda k: draw_miss(InsertParams(miss_offset=0.003, miss_fraction=0.25), k))(
+            jax.random.split(jax.random.PRNGKey(1), 4000)
+        )
+    )
     radius = np.linalg.norm(misses, axis=1)
     on = radius > 0
     np.testing.assert_allclose(radius[on], 0.003, rtol=1e-5)
@@ -284,8 +318,9 @@ def test_draw_miss_has_the_offset_the_share_and_every_direction():
 
 
 def test_a_missing_executor_lands_beside_the_mouth_and_retries_while_the_labels_stay_the_experts():
-    env = make_env("insert_usb", tactile=False, cameras=False,
-                   **{"task.socket_xy_range": (0.0, 0.0), "task.socket_yaw_range": 0.0})
+    env = make_env(
+        "insert_usb", tactile=False, cameras=False, **{"task.socket_xy_range": (0.0, 0.0), "task.socket_yaw_range": 0.0}
+    )
     expert = make_expert("insert_usb", env)
     executor = make_expert("insert_usb", env, miss_offset=0.0035, miss_fraction=0.5)
     prog = synth.make_program(env, expert, 4, 80, "clean", record=False, executor=executor)
@@ -313,12 +348,19 @@ def test_a_missing_executor_lands_beside_the_mouth_and_retries_while_the_labels_
         assert (s > np.argmax(executed[i] == 1)) if missed[i] else s == 0
         assert not differs[i, s:].any() and (s == 0 or differs[i, s - 1])
         assert cut.batch.length[i] == 80 - s
-        np.testing.assert_array_equal(cut.batch.episodes.proprio[i, :80 - s], out.batch.episodes.proprio[i, s:])
-        np.testing.assert_array_equal(cut.batch.episodes.action[i, :80 - s], out.batch.episodes.action[i, s:])
-        np.testing.assert_array_equal(cut.trace["phase"][i, :80 - s], labelled[i, s:])
+        np.testing.assert_array_equal(cut.batch.episodes.proprio[i, : 80 - s], out.batch.episodes.proprio[i, s:])
+        np.testing.assert_array_equal(cut.batch.episodes.action[i, : 80 - s], out.batch.episodes.action[i, s:])
+        np.testing.assert_array_equal(cut.trace["phase"][i, : 80 - s], labelled[i, s:])
     assert np.array_equal(cut.batch.episodes.time_ns[0], ep_lib.control_times_ns(80))
     with pytest.raises(ValueError, match="executed_differs"):
         synth.demonstrated_suffix(fx.wipe_run())
     with pytest.raises(ValueError, match="executor 'insert_usb' was made for another env"):
-        synth.make_program(env, expert, 2, 80, "clean", record=False,
-                           executor=make_expert("insert_usb", make_env("insert_usb", tactile=False, cameras=False)))
+        synth.make_program(
+            env,
+            expert,
+            2,
+            80,
+            "clean",
+            record=False,
+            executor=make_expert("insert_usb", make_env("insert_usb", tactile=False, cameras=False)),
+        )

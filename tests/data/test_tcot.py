@@ -12,14 +12,21 @@ from unitac_jax.schema import DOMINANT_MODALITIES, INTENSITIES, SLIP_RISKS, STAG
 ALL_LABELS = [
     {"stage": s, "intensity_level": i, "slip_risk": sl, "dominant": d, "visible": (vw, vf)}
     for s, i, sl, d, vw, vf in itertools.product(
-        range(len(STAGES)), range(len(INTENSITIES)), range(len(SLIP_RISKS)), range(len(DOMINANT_MODALITIES)), (False, True), (False, True)
+        range(len(STAGES)),
+        range(len(INTENSITIES)),
+        range(len(SLIP_RISKS)),
+        range(len(DOMINANT_MODALITIES)),
+        (False, True),
+        (False, True),
     )
 ]
 
 
 def expected(labels):
     out = dict(labels)
-    out["guidance"] = tcot.guidance_index(labels["stage"], labels["intensity_level"], labels["slip_risk"], *labels["visible"])
+    out["guidance"] = tcot.guidance_index(
+        labels["stage"], labels["intensity_level"], labels["slip_risk"], *labels["visible"]
+    )
     return out
 
 
@@ -54,7 +61,13 @@ def test_variant_digits_are_a_bijection():
 
 
 def test_example_wording_from_the_brief_is_a_variant():
-    labels = {"stage": "contact", "intensity_level": "strong", "slip_risk": "high", "dominant": "tactile", "visible": (False, False)}
+    labels = {
+        "stage": "contact",
+        "intensity_level": "strong",
+        "slip_risk": "high",
+        "dominant": "tactile",
+        "visible": (False, False),
+    }
     text = tcot.render_tcot(labels, tcot.variant_index([0] * 6, 1))
     assert "Physical interaction takes place." in text
     assert "Vision is largely occluded, while tactile signals exhibit rapid changes and potential slip." in text
@@ -87,7 +100,11 @@ GOOD = tcot.render_tcot(ALL_LABELS[100], 0)
         (GOOD.replace("Contact force is", "Contact pressure is"), "Contact pressure is", "cannot parse clause"),
         (GOOD + " The robot sings.", "The robot sings", "cannot parse clause"),
         (". ".join(GOOD.split(". ")[:3]) + ".", None, "missing"),
-        (". ".join([GOOD.split(". ")[1], GOOD.split(". ")[0]] + GOOD.split(". ")[2:]), GOOD.split(". ")[1], "was expected"),
+        (
+            ". ".join([GOOD.split(". ")[1], GOOD.split(". ")[0]] + GOOD.split(". ")[2:]),
+            GOOD.split(". ")[1],
+            "was expected",
+        ),
         (GOOD.rstrip("."), None, "full stop"),
     ],
 )

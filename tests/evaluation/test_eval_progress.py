@@ -28,8 +28,9 @@ def test_insert_progress_splits_the_distance_into_lateral_and_height():
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(4), 2))
     out = jax.device_get(jax.jit(lambda s: closed_loop.progress_measures(env, s))(states))
     assert set(out) == {"final_target_distance_mm", "final_lateral_mm", "final_height_mm"}
-    np.testing.assert_allclose(np.hypot(out["final_lateral_mm"], out["final_height_mm"]),
-                               out["final_target_distance_mm"], rtol=1e-5)
+    np.testing.assert_allclose(
+        np.hypot(out["final_lateral_mm"], out["final_height_mm"]), out["final_target_distance_mm"], rtol=1e-5
+    )
     assert (out["final_height_mm"] > 0).all(), out  # it starts grasped above the socket: ~10 mm aside, ~36 mm up
     row = {"median_final_target_distance_mm": 20.04, "median_min_target_distance_mm": 3.21}
     assert closed_loop._progress_cell(row) == "20.0 mm to target (closest 3.2)"
@@ -47,8 +48,12 @@ def test_in_hand_offset_follows_the_grasp_not_the_arm():
     yaw = 0.7
     rot = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
     move = np.array([0.05, -0.02, 0.1])
-    carried = dict(priv, tcp_pos=priv["tcp_pos"] @ rot.T + move, object_pos=priv["object_pos"] @ rot.T + move,
-                   tcp_mat=np.einsum("ij,ejk->eik", rot, priv["tcp_mat"].reshape(-1, 3, 3)))
+    carried = dict(
+        priv,
+        tcp_pos=priv["tcp_pos"] @ rot.T + move,
+        object_pos=priv["object_pos"] @ rot.T + move,
+        tcp_mat=np.einsum("ij,ejk->eik", rot, priv["tcp_mat"].reshape(-1, 3, 3)),
+    )
     np.testing.assert_allclose(closed_loop.in_hand_offset(carried), grasp, atol=1e-6)
     dropped = dict(priv, object_pos=priv["object_pos"] + np.array([0.0, 0.0, -0.03]))
     np.testing.assert_allclose(np.linalg.norm(closed_loop.in_hand_offset(dropped) - grasp, axis=-1), 0.03, rtol=1e-5)

@@ -1,5 +1,5 @@
-import pytest
 import numpy as np
+import pytest
 
 from unitac_jax.evaluation.stats import fisher_exact_two_sided, markdown_table, wilson_interval
 
@@ -31,8 +31,16 @@ def _row(policy, task, condition, successes, episodes=32):
     from unitac_jax.evaluation.stats import wilson_interval
 
     lo, hi = wilson_interval(successes, episodes)
-    return {"policy": policy, "task": task, "condition": condition, "successes": successes, "episodes": episodes,
-            "success_rate": successes / episodes, "ci95_low": lo, "ci95_high": hi}
+    return {
+        "policy": policy,
+        "task": task,
+        "condition": condition,
+        "successes": successes,
+        "episodes": episodes,
+        "success_rate": successes / episodes,
+        "ci95_low": lo,
+        "ci95_high": hi,
+    }
 
 
 def test_success_plot_draws_each_rate_with_its_interval(tmp_path):
@@ -40,9 +48,14 @@ def test_success_plot_draws_each_rate_with_its_interval(tmp_path):
 
     from unitac_jax.evaluation.plots import plot_success, success_figure
 
-    rows = [_row("unitac", "wipe_board", "clean", 11), _row("unitac", "wipe_board", "default", 8),
-            _row("vision_only", "wipe_board", "clean", 2), _row("vision_only", "wipe_board", "default", 2),
-            _row("unitac", "insert_usb", "clean", 0), _row("vision_only", "insert_usb", "clean", 1)]
+    rows = [
+        _row("unitac", "wipe_board", "clean", 11),
+        _row("unitac", "wipe_board", "default", 8),
+        _row("vision_only", "wipe_board", "clean", 2),
+        _row("vision_only", "wipe_board", "default", 2),
+        _row("unitac", "insert_usb", "clean", 0),
+        _row("vision_only", "insert_usb", "clean", 1),
+    ]
     fig = success_figure(rows)
     try:
         wipe, usb = fig.axes[:2]

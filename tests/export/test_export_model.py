@@ -1,6 +1,5 @@
 """A UniTacVLA checkpoint (tiny, as training writes it) exports and the runtime reproduces it."""
 
-
 import jax
 import numpy as np
 import pytest
@@ -10,9 +9,9 @@ from unitac_jax.data import episode as episode_lib
 from unitac_jax.data.normstats import compute_norm_stats
 from unitac_jax.models.unitac import init_params
 from unitac_jax.models.variants import make_variant
-from unitac_jax.schema import ObsSpec
 from unitac_jax.pipeline.model_setup import fit_to_data
 from unitac_jax.policy.text import build_tokenizer
+from unitac_jax.schema import ObsSpec
 from unitac_jax.training.checkpoint import Checkpointer
 
 SPEC = ObsSpec(image_hw=(16, 16), tactile_hw=(8, 8))
@@ -24,12 +23,24 @@ def checkpoint(tmp_path_factory):
     rng = np.random.default_rng(0)
     norm = compute_norm_stats([episode_lib.stack_episodes([episode_lib.random_episode(rng, 40, SPEC)])])
     tok = build_tokenizer(["insert the usb plug"])
-    cfg = fit_to_data(make_variant("unitac", "tiny"), SPEC.image_hw, SPEC.tactile_hw, tok.vocab_size, 15,
-                      instruction_len=8, tcot_len=72)
+    cfg = fit_to_data(
+        make_variant("unitac", "tiny"),
+        SPEC.image_hw,
+        SPEC.tactile_hw,
+        tok.vocab_size,
+        15,
+        instruction_len=8,
+        tcot_len=72,
+    )
     params = init_params(cfg, jax.random.PRNGKey(0))
     ck = Checkpointer(str(d / "stage2"), async_save=False)
-    ck.save(1, {"params": params}, params, norm.to_dict(),
-            {"model": config_lib.to_dict(cfg), "train": {"model": {"variant": "unitac", "size": "tiny"}}})
+    ck.save(
+        1,
+        {"params": params},
+        params,
+        norm.to_dict(),
+        {"model": config_lib.to_dict(cfg), "train": {"model": {"variant": "unitac", "size": "tiny"}}},
+    )
     ck.close()
     return d / "stage2", cfg, params, norm
 
@@ -49,10 +60,12 @@ def test_checkpoint_exports_and_runtime_matches(checkpoint, tmp_path):
     rt = policy.chunk(ex["obs"], ex["instruction_ids"], ex["rng"])
     ref = jax.jit(pf.chunk_fn)(pf.chunk_params, ex["obs"], ex["instruction_ids"], ex["rng"])
     np.testing.assert_allclose(np.asarray(rt["actions"]), np.asarray(ref["actions"]), rtol=1e-5, atol=1e-5)
-    ctrl = policy.control(np.asarray(rt["actions"]), np.asarray(rt["future_latents"]), ex["obs"]["tactile"],
-                          np.zeros((1,), np.int32))
-    ref_c = jax.jit(pf.controller_fn)(pf.controller_params, ref["actions"], ref["future_latents"],
-                                      ex["obs"]["tactile"], np.zeros((1,), np.int32))
+    ctrl = policy.control(
+        np.asarray(rt["actions"]), np.asarray(rt["future_latents"]), ex["obs"]["tactile"], np.zeros((1,), np.int32)
+    )
+    ref_c = jax.jit(pf.controller_fn)(
+        pf.controller_params, ref["actions"], ref["future_latents"], ex["obs"]["tactile"], np.zeros((1,), np.int32)
+    )
     np.testing.assert_allclose(np.asarray(ctrl), np.asarray(ref_c), rtol=1e-5, atol=1e-5)
     # Raw units: the chunk lives in the data's action range, not in [-1, 1] normalised units.
     lo, hi = norm["action"].q01, norm["action"].q99
@@ -68,19 +81,26 @@ def test_export_with_fewer_flow_steps_records_them_and_computes_with_them(checkp
 
     ckpt, cfg, params, norm = checkpoint
     # with the Euler loop's compile options too (an aligned cache, the loop unrolled): recorded, same actions
-    manifest = export_from_checkpoint(str(ckpt), str(tmp_path / "art2"), platforms=("cpu",), num_flow_steps=2,
-                                      kv_cache_align=8, flow_unroll=2)
+    manifest = export_from_checkpoint(
+        str(ckpt), str(tmp_path / "art2"), platforms=("cpu",), num_flow_steps=2, kv_cache_align=8, flow_unroll=2
+    )
     want = {"num_flow_steps": 2, "attention_impl": "xla", "kv_cache_align": 8, "flow_unroll": 2}
     assert manifest["inference"] == want
     policy = load_artifact(str(tmp_path / "art2"))
     assert policy.manifest["inference"] == want
     restored = restore_for_export(str(ckpt))
     two, ten = make_policy_functions(*restored, num_flow_steps=2), make_policy_functions(*restored)
-    assert ten.inference == {"num_flow_steps": cfg.num_flow_steps, "attention_impl": "xla", "kv_cache_align": 1,
-                             "flow_unroll": 1}
+    assert ten.inference == {
+        "num_flow_steps": cfg.num_flow_steps,
+        "attention_impl": "xla",
+        "kv_cache_align": 1,
+        "flow_unroll": 1,
+    }
     ex = two.example_inputs(batch=1, seed=4)
     rt = policy.chunk(ex["obs"], ex["instruction_ids"], ex["rng"])["actions"]
-    run = lambda pf: np.asarray(jax.jit(pf.chunk_fn)(pf.chunk_params, ex["obs"], ex["instruction_ids"], ex["rng"])["actions"])  # noqa: E731
+    run = lambda pf: np.asarray(
+        jax.jit(pf.chunk_fn)(pf.chunk_params, ex["obs"], ex["instruction_ids"], ex["rng"])["actions"]
+    )
     np.testing.assert_allclose(np.asarray(rt), run(two), rtol=1e-5, atol=2e-5)
     assert np.max(np.abs(run(two) - run(ten))) > 1e-4  # the step count reaches the sampler
     with pytest.raises(ValueError, match="num_flow_steps must be >= 1"):

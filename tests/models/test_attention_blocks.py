@@ -90,7 +90,7 @@ def test_fused_qkv_block_computes_the_unfused_block(rows):
     fused_params = {"params": layers.fuse_block_params({"block_0": params["params"]})["block_0"]}
     assert sorted(fused_params["params"]["attn"]) == ["out", "qkv"]
     fused = layers.TransformerBlock(num_heads=3, fused=True)
-    shapes = lambda t: jax.tree.map(lambda a: a.shape, t)  # noqa: E731
+    shapes = lambda t: jax.tree.map(lambda a: a.shape, t)
     assert shapes(fused.init(jax.random.key(2), x)) == shapes(fused_params)
     want = block.apply(params, x, rows=rows)
     np.testing.assert_allclose(fused.apply(fused_params, x, rows=rows), want, atol=1e-5)
@@ -101,8 +101,9 @@ def test_fused_qkv_block_computes_the_unfused_block(rows):
     cp = cross.init(jax.random.key(4), x, kv=ctx)
     fcp = {"params": layers.fuse_attention_params(cp["params"], cross=True)}
     assert sorted(fcp["params"]) == ["kv", "out", "query"]
-    np.testing.assert_allclose(layers.Attention(num_heads=3, fused=True).apply(fcp, x, kv=ctx),
-                               cross.apply(cp, x, kv=ctx), atol=1e-5)
+    np.testing.assert_allclose(
+        layers.Attention(num_heads=3, fused=True).apply(fcp, x, kv=ctx), cross.apply(cp, x, kv=ctx), atol=1e-5
+    )
     with pytest.raises(ValueError, match="query_rows selects rows of a self-attention"):
         cross.apply(cp, x, kv=ctx, query_rows=1)
 
@@ -116,5 +117,6 @@ def test_attention_exports_with_a_symbolic_batch_and_gives_the_concrete_batchs_v
     b = jax_export.symbolic_shape("b")[0]
     specs = [jax.ShapeDtypeStruct((b, *x.shape[1:]), x.dtype) for x in (q, k, v, mask)]
     exported = jax_export.export(jax.jit(layers.dot_product_attention))(*specs)
-    np.testing.assert_allclose(exported.call(q, k, v, mask), layers.dot_product_attention(q, k, v, mask),
-                               rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(
+        exported.call(q, k, v, mask), layers.dot_product_attention(q, k, v, mask), rtol=1e-6, atol=1e-6
+    )

@@ -75,7 +75,13 @@ def test_cached_context_gives_the_same_velocity_as_the_full_pass(backbone):
     np.testing.assert_allclose(np.asarray(v_cached), np.asarray(out["velocity"]), rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(np.asarray(enc["queries"]), np.asarray(out["queries"]), rtol=1e-4, atol=1e-5)
     k_cache = enc["kv_cache"][0]
-    n_ctx = 2 * (MODEL_PRESETS["tiny"].image_hw[0] // CFG.vision.patch_size) ** 2 + L_TEXT + CFG.state_dim + N_TACTILE + CFG.num_queries
+    n_ctx = (
+        2 * (MODEL_PRESETS["tiny"].image_hw[0] // CFG.vision.patch_size) ** 2
+        + L_TEXT
+        + CFG.state_dim
+        + N_TACTILE
+        + CFG.num_queries
+    )
     assert k_cache.shape == (CFG.vlm.depth, B, n_ctx, CFG.vlm.num_kv_heads, CFG.vlm.head_dim)
     assert out["queries"].shape == (B, CFG.tactile_horizon, CFG.queries_per_step, CFG.vlm.width)
 
@@ -139,8 +145,14 @@ def test_bf16_compute_stays_close_to_fp32(backbone):
 def test_action_flow_matching_learns_a_2d_mixture_and_10_euler_steps_land_on_it():
     """Action head alone (fixed observation, action_dim 2, horizon 1): fit 4 Gaussian modes, then sample."""
     cfg = BackboneConfig(
-        vlm=GEMMA_PRESETS["tiny"], action_expert=GEMMA_PRESETS["tiny_action"], vision=SIGLIP_PRESETS["tiny"],
-        text_vocab_size=8, use_state_tokens=False, use_queries=False, action_horizon=1, action_dim=2,
+        vlm=GEMMA_PRESETS["tiny"],
+        action_expert=GEMMA_PRESETS["tiny_action"],
+        vision=SIGLIP_PRESETS["tiny"],
+        text_vocab_size=8,
+        use_state_tokens=False,
+        use_queries=False,
+        action_horizon=1,
+        action_dim=2,
     )
     model = Backbone(cfg)
     n = 128
@@ -176,7 +188,9 @@ def test_action_flow_matching_learns_a_2d_mixture_and_10_euler_steps_land_on_it(
     @jax.jit
     def sample(params, noise):
         enc = model.apply(params, obs, method=Backbone.encode_context)
-        vel = lambda x, t: model.apply(params, enc["kv_cache"], enc["context_mask"], x, t, method=Backbone.velocity_from_cache)  # noqa: E731
+        vel = lambda x, t: model.apply(
+            params, enc["kv_cache"], enc["context_mask"], x, t, method=Backbone.velocity_from_cache
+        )
         return flow.euler_sample(vel, noise, 10)[:, 0]
 
     samples = sample(params, jax.random.normal(jax.random.key(5), (n, 1, 2)))
@@ -185,5 +199,9 @@ def test_action_flow_matching_learns_a_2d_mixture_and_10_euler_steps_land_on_it(
     counts = np.bincount(np.asarray(dist.argmin(axis=1)), minlength=4)
     assert near > 0.85, (near, counts)
     assert counts.min() >= n // 8, counts  # every mode is found, none collapses
-    noise_near = float((jnp.linalg.norm(jax.random.normal(jax.random.key(5), (n, 2))[:, None] - modes[None], axis=-1).min(1) < 0.35).mean())
+    noise_near = float(
+        (
+            jnp.linalg.norm(jax.random.normal(jax.random.key(5), (n, 2))[:, None] - modes[None], axis=-1).min(1) < 0.35
+        ).mean()
+    )
     assert noise_near < 0.3  # the check is not trivially met by the starting noise

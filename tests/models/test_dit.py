@@ -112,7 +112,9 @@ def test_dit_flow_samples_land_on_conditional_modes(trained_toy_dit):
     samples = jax.jit(lambda c, k: model.sample(params, jax.random.key(3), c, k, num_steps=10))(coarse, ctx)
     noise = jax.random.normal(jax.random.key(3), samples.shape)
     dist, noise_dist = _mode_distance(samples, coarse), _mode_distance(noise, coarse)
-    print(f"DiT toy: sample distance {dist:.3f}, noise distance {noise_dist:.3f}, loss {losses[:50].mean():.3f} -> {losses[-50:].mean():.3f}")
+    print(
+        f"DiT toy: sample distance {dist:.3f}, noise distance {noise_dist:.3f}, loss {losses[:50].mean():.3f} -> {losses[-50:].mean():.3f}"
+    )
     assert dist < 0.25 * noise_dist, f"DiT samples {dist:.3f} vs noise {noise_dist:.3f} from the modes"
     assert dist < 0.3  # well inside half the mode separation (0.6)
     # the coarse conditioning is used: the same samples scored against shuffled coarse latents are far off

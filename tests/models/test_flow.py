@@ -43,7 +43,7 @@ def test_euler_with_exact_velocity_lands_on_the_point():
 def test_unrolled_euler_equals_the_loop():
     # A nonlinear velocity, so that a wrong time grid or step order in the unrolled path would show.
     noise = jax.random.normal(jax.random.PRNGKey(0), (3, 5))
-    v = lambda x, t: jnp.sin(3.0 * x) * t[:, None] + x * x  # noqa: E731
+    v = lambda x, t: jnp.sin(3.0 * x) * t[:, None] + x * x
     looped = jax.jit(lambda n: flow.euler_sample(v, n, 7))(noise)
     unrolled = jax.jit(lambda n: flow.euler_sample(v, n, 7, unroll=True))(noise)
     np.testing.assert_allclose(unrolled, looped, rtol=1e-6, atol=1e-6)

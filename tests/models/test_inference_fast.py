@@ -40,8 +40,10 @@ def _inputs(cfg, key):
         proprio=jax.random.uniform(ks[2], batch["obs"]["proprio"].shape, minval=-1, maxval=1),
     )
     li = cfg.instruction_len
-    ins = dict(ids=jax.random.randint(ks[3], (B, li), 4, cfg.backbone.text_vocab_size),
-               mask=jnp.arange(li)[None] < jnp.array([li, li - 2])[:, None])
+    ins = dict(
+        ids=jax.random.randint(ks[3], (B, li), 4, cfg.backbone.text_vocab_size),
+        mask=jnp.arange(li)[None] < jnp.array([li, li - 2])[:, None],
+    )
     b = cfg.backbone
     chunk = jax.random.uniform(ks[4], (B, b.action_horizon, b.action_dim), minval=-1, maxval=1)
     future = jax.random.normal(ks[5], (B, b.tactile_horizon, cfg.vmae.latent_dim))
@@ -64,8 +66,19 @@ def test_inference_params_are_bit_identical_in_bf16_and_keep_fp32_reads(tiny_par
     assert len(bf16) > len(flat) // 2
     # read in fp32 somewhere, so they must stay fp32: norm scales, the fp32 heads, the scaled embedding table
     for k, x in flat.items():
-        if any(s in k for s in ("['scale']", "['modulation']", "['input_embedding']", "['controller']['head']", "['to_mean']",
-                                "['time_mlp_in']", "['action_out_proj']", "['cls_token']")):
+        if any(
+            s in k
+            for s in (
+                "['scale']",
+                "['modulation']",
+                "['input_embedding']",
+                "['controller']['head']",
+                "['to_mean']",
+                "['time_mlp_in']",
+                "['action_out_proj']",
+                "['cls_token']",
+            )
+        ):
             assert x.dtype == jnp.float32, k
     assert any("q_einsum" in k for k in bf16) and any("['fc1']" in k for k in bf16)
 
@@ -75,17 +88,23 @@ def test_inference_params_are_bit_identical_in_bf16_and_keep_fp32_reads(tiny_par
     assert set(ref) == set(out)
     for k in ref:
         np.testing.assert_array_equal(np.asarray(out[k]), np.asarray(ref[k]), err_msg=k)
-    np.testing.assert_array_equal(np.asarray(inf.sample_actions(fast, cfg, obs, ins, key)),
-                                  np.asarray(inf.sample_actions(tiny_params, cfg, obs, ins, key)))
+    np.testing.assert_array_equal(
+        np.asarray(inf.sample_actions(fast, cfg, obs, ins, key)),
+        np.asarray(inf.sample_actions(tiny_params, cfg, obs, ins, key)),
+    )
     idx = jnp.array([1, 3])
-    np.testing.assert_array_equal(np.asarray(inf.controller_step(fast, cfg, chunk, future, obs["tactile"], idx)),
-                                  np.asarray(inf.controller_step(tiny_params, cfg, chunk, future, obs["tactile"], idx)))
+    np.testing.assert_array_equal(
+        np.asarray(inf.controller_step(fast, cfg, chunk, future, obs["tactile"], idx)),
+        np.asarray(inf.controller_step(tiny_params, cfg, chunk, future, obs["tactile"], idx)),
+    )
 
 
 def _bf16_leaves(cfg):
     params = jax.eval_shape(lambda: init_params(cfg, jax.random.key(0)))
     fast = jax.eval_shape(lambda p: inf.inference_params(p, cfg), params)
-    return {jax.tree_util.keystr(p) for p, x in jax.tree_util.tree_flatten_with_path(fast)[0] if x.dtype == jnp.bfloat16}
+    return {
+        jax.tree_util.keystr(p) for p, x in jax.tree_util.tree_flatten_with_path(fast)[0] if x.dtype == jnp.bfloat16
+    }
 
 
 def test_rematerialised_layers_are_stored_in_bf16_too():
@@ -118,13 +137,15 @@ def test_precomputed_norm_modulations_equal_the_per_step_computation(tiny_params
 
     model = UniTacVLA(CFG)
     obs, ins, _, _ = _inputs(CFG, jax.random.key(6))
-    ctx = jax.jit(lambda p: model.apply(p, {"obs": obs, "instruction": ins}, True,
-                                        method=UniTacVLA.encode_context))(tiny_params)
+    ctx = jax.jit(lambda p: model.apply(p, {"obs": obs, "instruction": ins}, True, method=UniTacVLA.encode_context))(
+        tiny_params
+    )
     noise = jax.random.normal(jax.random.key(7), (B, CFG.backbone.action_horizon, CFG.backbone.action_dim))
 
     def per_step(p):
         def velocity(x, t):
             return model.apply(p, ctx["kv_cache"], ctx["context_mask"], x, t, method=UniTacVLA.action_velocity)
+
         return flow.euler_sample(velocity, noise, 10)
 
     ref = jax.jit(per_step)(tiny_params)
@@ -150,8 +171,10 @@ def test_one_row_controller_step_equals_the_full_reference(tiny_params, variant)
     assert np.abs(np.asarray(fast) - np.asarray(chunk)[np.arange(B), picked]).max() > 1e-3  # it did correct
     # the controller sub-tree alone (what the runtime exports) gives the same action
     sub = {"params": {k: params["params"][k] for k in ("tactile_encoder", "controller")}}
-    np.testing.assert_array_equal(np.asarray(inf.controller_step(sub, cfg, chunk, future, obs["tactile"], 2)),
-                                  np.asarray(inf.controller_step(params, cfg, chunk, future, obs["tactile"], 2)))
+    np.testing.assert_array_equal(
+        np.asarray(inf.controller_step(sub, cfg, chunk, future, obs["tactile"], 2)),
+        np.asarray(inf.controller_step(params, cfg, chunk, future, obs["tactile"], 2)),
+    )
 
 
 def test_controller_step_passes_through_and_bridges_as_before():
@@ -188,8 +211,9 @@ def test_vmae_global_only_and_controller_rows_equal_the_full_computation():
     rows = jnp.array([[0, 5], [14, 14], [7, 1]])
     sel = ctl.apply(cp, base, future, rt, rows=rows)
     assert sel.shape == (3, 2, ccfg.action_dim)
-    np.testing.assert_allclose(np.asarray(sel), np.asarray(res)[np.arange(3)[:, None], np.asarray(rows)],
-                               rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(sel), np.asarray(res)[np.arange(3)[:, None], np.asarray(rows)], rtol=1e-5, atol=1e-6
+    )
     assert float(jnp.abs(res).max()) > 1e-3
 
 
@@ -210,8 +234,9 @@ def test_generate_stop_at_eos_equals_the_fixed_length_scan():
         loop = np.asarray(generate(model, params, prefix, prompt, n, eos_id=eos, pad_id=-7, stop_at_eos=True))
         np.testing.assert_array_equal(loop, scan, err_msg=f"eos {eos}")
     for m in (1, 9):  # no decode block at all; blocks that end exactly at max_new_tokens
-        np.testing.assert_array_equal(np.asarray(generate(model, params, prefix, prompt, m, stop_at_eos=True)),
-                                      free[:, :m])
+        np.testing.assert_array_equal(
+            np.asarray(generate(model, params, prefix, prompt, m, stop_at_eos=True)), free[:, :m]
+        )
 
 
 def test_exported_policy_functions_store_bf16_weights_and_match_fp32(tiny_params):
@@ -223,8 +248,13 @@ def test_exported_policy_functions_store_bf16_weights_and_match_fp32(tiny_params
     from unitac_jax.schema import ObsSpec
 
     cfg = with_dtype(CFG, "bfloat16")
-    norm = compute_norm_stats([episode_lib.stack_episodes([episode_lib.random_episode(np.random.default_rng(0), 20,
-                                                                                      ObsSpec(image_hw=(16, 16)))])])
+    norm = compute_norm_stats(
+        [
+            episode_lib.stack_episodes(
+                [episode_lib.random_episode(np.random.default_rng(0), 20, ObsSpec(image_hw=(16, 16)))]
+            )
+        ]
+    )
     config = {"model": config_lib.to_dict(cfg), "train": {"model": {"variant": "unitac", "size": "tiny"}}}
     pf = make_policy_functions(config, tiny_params, norm.to_dict())
     dtypes = {jnp.dtype(x.dtype).name for x in jax.tree.leaves(pf.chunk_params["model"])}
@@ -242,8 +272,10 @@ def test_exported_policy_functions_store_bf16_weights_and_match_fp32(tiny_params
     ctrl = jax.jit(pf.controller_fn)
     args = (ex["base_chunk"], ex["future_latents"], ex["tactile"], ex["step_idx"])
     fp32_ctrl = {k: fp32_per_layer["params"][k] for k in ("tactile_encoder", "controller")}  # q/k/v fused too
-    np.testing.assert_array_equal(np.asarray(ctrl(pf.controller_params, *args)),
-                                  np.asarray(ctrl({**pf.controller_params, "model": {"params": fp32_ctrl}}, *args)))
+    np.testing.assert_array_equal(
+        np.asarray(ctrl(pf.controller_params, *args)),
+        np.asarray(ctrl({**pf.controller_params, "model": {"params": fp32_ctrl}}, *args)),
+    )
 
 
 @pytest.mark.parametrize("fuse", [False, True], ids=["per_layer", "per_layer_fused"])
@@ -256,13 +288,14 @@ def test_per_layer_parameters_compute_the_stacked_models_chunk(tiny_params, fuse
     per_layer, cfg_pl = inf.per_layer_inference(tiny_params, CFG, fuse_projections=fuse)
     assert cfg_pl.backbone.per_layer_params and not CFG.backbone.per_layer_params
     assert cfg_pl.backbone.fused_projections == fuse
-    shapes = lambda t: jax.tree.map(lambda x: tuple(x.shape), t)  # noqa: E731
+    shapes = lambda t: jax.tree.map(lambda x: tuple(x.shape), t)
     assert shapes(abstract_params(cfg_pl)) == shapes(per_layer)  # the modules declare exactly the converted tree
     tr = per_layer["params"]["backbone"]["transformer"]
     vision = per_layer["params"]["backbone"]["image_encoder"]
     assert "blocks_0" in vision
     assert "layers" not in tr and sorted(k for k in tr if k.startswith("layers_")) == [
-        f"layers_{i}" for i in range(CFG.backbone.vlm.depth)]
+        f"layers_{i}" for i in range(CFG.backbone.vlm.depth)
+    ]
     assert ("qkv_fused_1" in tr["layers_0"]["attn"]) == fuse and ("q_einsum" in tr["layers_0"]["attn"]) != fuse
     assert ("gating_fused" in tr["layers_0"]["mlp_1"]) == fuse and ("qkv" in vision["blocks_0"]["attn"]) == fuse
     for module in ("tactile_encoder", "controller"):  # and the 30 Hz path's blocks: q/k/v as one matmul
@@ -276,9 +309,12 @@ def test_per_layer_parameters_compute_the_stacked_models_chunk(tiny_params, fuse
         jax.tree.map(np.testing.assert_array_equal, fused, direct)
     one = dummy_batch(CFG, 2)
     ks = jax.random.split(jax.random.key(5), 3)
-    obs = dict(one["obs"], tactile=jax.random.normal(ks[0], one["obs"]["tactile"].shape),
-               proprio=jax.random.uniform(ks[1], one["obs"]["proprio"].shape, minval=-1, maxval=1),
-               images=jax.random.randint(ks[2], one["obs"]["images"].shape, 0, 256).astype(jnp.uint8))
+    obs = dict(
+        one["obs"],
+        tactile=jax.random.normal(ks[0], one["obs"]["tactile"].shape),
+        proprio=jax.random.uniform(ks[1], one["obs"]["proprio"].shape, minval=-1, maxval=1),
+        images=jax.random.randint(ks[2], one["obs"]["images"].shape, 0, 256).astype(jnp.uint8),
+    )
     key = jax.random.key(7)
     a = inf.infer_chunk(tiny_params, CFG, obs, one["instruction"], key)
     b = inf.infer_chunk(per_layer, cfg_pl, obs, one["instruction"], key)
@@ -288,15 +324,19 @@ def test_per_layer_parameters_compute_the_stacked_models_chunk(tiny_params, fuse
     _, _, chunk, future = _inputs(CFG, jax.random.key(8))
     for idx in (0, jnp.array([3, 9])):
         want = inf.controller_step(tiny_params, CFG, chunk, future, obs["tactile"], idx)
-        np.testing.assert_allclose(inf.controller_step(per_layer, cfg_pl, chunk, future, obs["tactile"], idx), want,
-                                   atol=2e-5)
+        np.testing.assert_allclose(
+            inf.controller_step(per_layer, cfg_pl, chunk, future, obs["tactile"], idx), want, atol=2e-5
+        )
     # a stacked cache handed to the per-layer transformer is refused by name
     model = UniTacVLA(cfg_pl)
-    ctx = UniTacVLA(CFG).apply(tiny_params, {"obs": obs, "instruction": one["instruction"]}, True,
-                               method=UniTacVLA.encode_context)
+    ctx = UniTacVLA(CFG).apply(
+        tiny_params, {"obs": obs, "instruction": one["instruction"]}, True, method=UniTacVLA.encode_context
+    )
     x = jnp.zeros((2, CFG.backbone.action_horizon, CFG.backbone.action_dim))
     with pytest.raises(ValueError, match="kv_cache must be"):
-        model.apply(per_layer, ctx["kv_cache"], ctx["context_mask"], x, jnp.ones((2,)), method=UniTacVLA.action_velocity)
+        model.apply(
+            per_layer, ctx["kv_cache"], ctx["context_mask"], x, jnp.ones((2,)), method=UniTacVLA.action_velocity
+        )
 
 
 def test_inference_layout_options_are_validated():
@@ -325,9 +365,11 @@ def test_aligned_kv_cache_and_unrolled_flow_sample_the_same_actions(tiny_params)
         assert float(jnp.max(jnp.abs(a))) > 0.1
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), atol=2e-5)
     unrolled = dataclasses.replace(aligned, backbone=dataclasses.replace(aligned.backbone, flow_unroll=10))
-    np.testing.assert_allclose(np.asarray(inf.sample_actions(per_layer, unrolled, obs, ins, None, noise=noise, num_steps=10)),
-                               np.asarray(inf.sample_actions(per_layer, cfg_pl, obs, ins, None, noise=noise, num_steps=10)),
-                               atol=2e-5)
+    np.testing.assert_allclose(
+        np.asarray(inf.sample_actions(per_layer, unrolled, obs, ins, None, noise=noise, num_steps=10)),
+        np.asarray(inf.sample_actions(per_layer, cfg_pl, obs, ins, None, noise=noise, num_steps=10)),
+        atol=2e-5,
+    )
     with pytest.raises(ValueError, match="kv_cache_align must be >= 1"):
         dataclasses.replace(CFG.backbone, kv_cache_align=0)
     with pytest.raises(ValueError, match="flow_unroll must be >= 1"):

@@ -71,8 +71,9 @@ def transformer():
 
     @jax.jit
     def init(key):
-        params = model.init(key, [ctx, act], masks.positions_from_mask(input_mask),
-                            masks.make_attn_mask(input_mask, ar), [None, cond])
+        params = model.init(
+            key, [ctx, act], masks.positions_from_mask(input_mask), masks.make_attn_mask(input_mask, ar), [None, cond]
+        )
         # The adaptive norms start at zero (identity blocks): randomise so every path carries signal.
         leaves, tree = jax.tree.flatten(params)
         keys = jax.random.split(jax.random.fold_in(key, 7), len(leaves))
@@ -143,5 +144,10 @@ def test_attention_refuses_a_mask_of_the_wrong_shape(transformer):
     model = MultiExpertTransformer(CFGS, adaptive=(False, True))
     n = N_PREFIX + N_QUERIES + N_ACTIONS
     with pytest.raises(ValueError, match="attention mask has shape"):
-        model.apply(params, [ctx, act], jnp.zeros((1, n), jnp.int32), jnp.ones((1, n, n - 1), bool),
-                    [None, jnp.zeros((1, CFGS[1].width))])
+        model.apply(
+            params,
+            [ctx, act],
+            jnp.zeros((1, n), jnp.int32),
+            jnp.ones((1, n, n - 1), bool),
+            [None, jnp.zeros((1, CFGS[1].width))],
+        )

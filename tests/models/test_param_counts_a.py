@@ -36,7 +36,9 @@ def test_vmae_paper():
     assert num_patches(cfg) == P
     encoder = (
         dense(p * p * 3, d)  # patch embedding
-        + P * d + 2 * d + d  # position table, pad embedding (2 pads), class token
+        + P * d
+        + 2 * d
+        + d  # position table, pad embedding (2 pads), class token
         + 12 * block(d)
         + 2 * d  # final LayerNorm
         + 2 * dense(d, L)  # mean and log-variance heads
@@ -54,12 +56,17 @@ def test_dit_paper():
     d, L, P, K, C = cfg.width, 32, cfg.num_patches, cfg.horizon, cfg.context_dim
     dit_block = dense(d, 9 * d) + 4 * dense(d, d) + 4 * dense(d, d) + dense(d, 4 * d) + dense(4 * d, d)
     want = (
-        dense(L, d) + K * d + P * d  # input projection, step and patch position tables
+        dense(L, d)
+        + K * d
+        + P * d  # input projection, step and patch position tables
         + dense(d, d) * 2  # time embedding MLP
-        + dense(L, d) + dense(d, d)  # coarse embedding MLP
-        + 2 * C + dense(C, d)  # context LayerNorm + projection
+        + dense(L, d)
+        + dense(d, d)  # coarse embedding MLP
+        + 2 * C
+        + dense(C, d)  # context LayerNorm + projection
         + 8 * dit_block
-        + dense(d, 2 * d) + dense(d, L)  # final adaLN + output projection
+        + dense(d, 2 * d)
+        + dense(d, L)  # final adaLN + output projection
     )
     got = shapes_count(
         lambda: FineDiT(cfg).init(

@@ -15,11 +15,24 @@ import pytest
 
 from unitac_jax.config import ConfigError
 from unitac_jax.models.hf_qwen3 import (
-    CheckpointError, load_qwen3, params_from_hf, read_checkpoint_tensors, read_safetensors, save_qwen3,
+    CheckpointError,
+    load_qwen3,
+    params_from_hf,
+    read_checkpoint_tensors,
+    read_safetensors,
+    save_qwen3,
 )
 from unitac_jax.models.qwen3 import (
-    QWEN3_PRESETS, Qwen3, Qwen3Config, abstract_params, flops_per_token, generate, next_token_targets, num_params,
-    qwen3_preset, tcot_loss,
+    QWEN3_PRESETS,
+    Qwen3,
+    Qwen3Config,
+    abstract_params,
+    flops_per_token,
+    generate,
+    next_token_targets,
+    num_params,
+    qwen3_preset,
+    tcot_loss,
 )
 from unitac_jax.models.tokenizer import SimTokenizer
 
@@ -53,8 +66,14 @@ def test_logits_match_transformers(hf_model, ref):
         "prefix": (ref["prefix_text_ids"], None, ref[f"{name}_prefix_embeds"], None),
     }
     for case, (ids, mask, prefix, valid) in cases.items():
-        got = np.asarray(fwd(params, jnp.asarray(ids, jnp.int32), None if mask is None else jnp.asarray(mask),
-                             None if prefix is None else jnp.asarray(prefix)))
+        got = np.asarray(
+            fwd(
+                params,
+                jnp.asarray(ids, jnp.int32),
+                None if mask is None else jnp.asarray(mask),
+                None if prefix is None else jnp.asarray(prefix),
+            )
+        )
         want = ref[f"{name}_{case}_logits"]
         assert got.shape == want.shape, case
         if valid is not None:  # padded query rows are undefined in both implementations
@@ -69,22 +88,49 @@ def test_config_from_hf_dict_both_layouts():
     assert "rope_parameters" in fixture_cfg  # transformers 5 layout
     c = Qwen3Config.from_hf_dict(fixture_cfg)
     assert (c.hidden_size, c.head_dim, c.num_key_value_heads, c.rope_theta, c.tie_word_embeddings) == (
-        64, 32, 2, 1e6, True)
+        64,
+        32,
+        2,
+        1e6,
+        True,
+    )
     # Qwen/Qwen3-0.6B's config.json as published (transformers 4.51 layout).
     hub = {
-        "architectures": ["Qwen3ForCausalLM"], "attention_bias": False, "attention_dropout": 0.0,
-        "bos_token_id": 151643, "eos_token_id": 151645, "head_dim": 128, "hidden_act": "silu",
-        "hidden_size": 1024, "initializer_range": 0.02, "intermediate_size": 3072, "max_position_embeddings": 40960,
-        "max_window_layers": 28, "model_type": "qwen3", "num_attention_heads": 16, "num_hidden_layers": 28,
-        "num_key_value_heads": 8, "rms_norm_eps": 1e-06, "rope_scaling": None, "rope_theta": 1000000,
-        "sliding_window": None, "tie_word_embeddings": True, "torch_dtype": "bfloat16",
-        "transformers_version": "4.51.0", "use_cache": True, "use_sliding_window": False, "vocab_size": 151936,
+        "architectures": ["Qwen3ForCausalLM"],
+        "attention_bias": False,
+        "attention_dropout": 0.0,
+        "bos_token_id": 151643,
+        "eos_token_id": 151645,
+        "head_dim": 128,
+        "hidden_act": "silu",
+        "hidden_size": 1024,
+        "initializer_range": 0.02,
+        "intermediate_size": 3072,
+        "max_position_embeddings": 40960,
+        "max_window_layers": 28,
+        "model_type": "qwen3",
+        "num_attention_heads": 16,
+        "num_hidden_layers": 28,
+        "num_key_value_heads": 8,
+        "rms_norm_eps": 1e-06,
+        "rope_scaling": None,
+        "rope_theta": 1000000,
+        "sliding_window": None,
+        "tie_word_embeddings": True,
+        "torch_dtype": "bfloat16",
+        "transformers_version": "4.51.0",
+        "use_cache": True,
+        "use_sliding_window": False,
+        "vocab_size": 151936,
     }
     assert Qwen3Config.from_hf_dict(hub) == QWEN3_PRESETS["qwen3-0.6b"]
     assert Qwen3Config.from_hf_dict(QWEN3_PRESETS["sim"].to_hf_dict()) == QWEN3_PRESETS["sim"]
-    for bad, word in [({"attention_bias": True}, "attention_bias"), ({"use_sliding_window": True}, "sliding"),
-                      ({"rope_scaling": {"rope_type": "yarn", "factor": 4.0}}, "yarn"),
-                      ({"model_type": "llama"}, "llama")]:
+    for bad, word in [
+        ({"attention_bias": True}, "attention_bias"),
+        ({"use_sliding_window": True}, "sliding"),
+        ({"rope_scaling": {"rope_type": "yarn", "factor": 4.0}}, "yarn"),
+        ({"model_type": "llama"}, "llama"),
+    ]:
         with pytest.raises(ConfigError, match=word):
             Qwen3Config.from_hf_dict({**hub, **bad})
     with pytest.raises(ConfigError, match="multiple of"):
@@ -166,7 +212,7 @@ def test_prefix_lm_mask(tiny):
     # Changing text token 5 changes nothing before it (prefix included) and something from it on.
     changed = hidden(params, ids.at[:, 5].set((ids[:, 5] + 1) % config.vocab_size), prefix, *ones)
     diff = np.abs(np.asarray(changed - base)).max(axis=(0, 2))
-    assert diff[: 4 + 5].max() == 0.0 and diff[4 + 5:].min() > 1e-4
+    assert diff[: 4 + 5].max() == 0.0 and diff[4 + 5 :].min() > 1e-4
     # Changing the LAST prefix token changes the first prefix token's state: the prefix is bidirectional.
     changed = hidden(params, ids, prefix.at[:, 3].add(1.0), *ones)
     diff = np.abs(np.asarray(changed - base)).max(axis=(0, 2))
@@ -185,8 +231,13 @@ def test_padding_does_not_change_real_positions(tiny):
     alone = jax.jit(model.apply)(params, ids)
     # One batch: right padding, left padding, and right padding with other junk in the padded slots.
     real = jnp.arange(9) < 6
-    rows = jnp.concatenate([
-        jnp.pad(ids, ((0, 0), (0, 3))), jnp.pad(ids, ((0, 0), (3, 0))), jnp.pad(ids, ((0, 0), (0, 3)), constant_values=9)])
+    rows = jnp.concatenate(
+        [
+            jnp.pad(ids, ((0, 0), (0, 3))),
+            jnp.pad(ids, ((0, 0), (3, 0))),
+            jnp.pad(ids, ((0, 0), (0, 3)), constant_values=9),
+        ]
+    )
     mask = jnp.stack([real, jnp.roll(real, 3), real])
     logits = jax.jit(lambda p, i, m: model.apply(p, i, attention_mask=m))(params, rows, mask)
     np.testing.assert_allclose(logits[0, :6], alone[0], atol=1e-5)
@@ -247,7 +298,7 @@ def test_cached_generation_equals_full_reforward(ref):
     eos = int(out[0, 2])
     first = out[0].tolist().index(eos)
     out_eos = np.asarray(generate(model, params, prefix, prompt, n, prompt_mask=pmask, eos_id=eos, pad_id=-1))
-    assert out_eos[0, : first + 1].tolist() == out[0, : first + 1].tolist() and (out_eos[0, first + 1:] == -1).all()
+    assert out_eos[0, : first + 1].tolist() == out[0, : first + 1].tolist() and (out_eos[0, first + 1 :] == -1).all()
     sampled = generate(model, params, prefix, prompt, n, prompt_mask=pmask, temperature=1.0, rng=jax.random.key(1))
     assert sampled.shape == (2, n) and int(sampled.min()) >= 0 and int(sampled.max()) < config.vocab_size
 
@@ -257,11 +308,11 @@ def test_cached_generation_equals_full_reforward(ref):
 
 def test_qwen3_0p6b_param_count_by_hand():
     d, inter, layers, heads, kv, hd, vocab = 1024, 3072, 28, 16, 8, 128, 151936
-    embed = vocab * d                                   # 155,582,464 (tied: also the LM head)
+    embed = vocab * d  # 155,582,464 (tied: also the LM head)
     attn = d * heads * hd + 2 * d * kv * hd + heads * hd * d + 2 * hd  # q, k, v, o + q_norm, k_norm
-    mlp = 3 * d * inter                                 # gate, up, down
-    norms = 2 * d                                       # input_layernorm, post_attention_layernorm
-    total = embed + layers * (attn + mlp + norms) + d   # + final norm
+    mlp = 3 * d * inter  # gate, up, down
+    norms = 2 * d  # input_layernorm, post_attention_layernorm
+    total = embed + layers * (attn + mlp + norms) + d  # + final norm
     assert total == 596_049_920
     shapes = abstract_params(QWEN3_PRESETS["qwen3-0.6b"])
     assert num_params(shapes) == total
@@ -310,7 +361,8 @@ def test_overfit_tcot_sentences_and_greedy_reproduces_them():
     @jax.jit
     def step(params, state):
         loss, grads = jax.value_and_grad(
-            lambda p: tcot_loss(model.apply(p, ids, prefix, attention_mask=mask), targets, tmask))(params)
+            lambda p: tcot_loss(model.apply(p, ids, prefix, attention_mask=mask), targets, tmask)
+        )(params)
         updates, state = opt.update(grads, state)
         return optax.apply_updates(params, updates), state, loss
 

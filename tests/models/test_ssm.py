@@ -23,7 +23,9 @@ def _naive_scan(x, delta, A, B, C, D):
         for t in range(T):
             for c in range(di):
                 for n in range(A.shape[1]):
-                    h[b, c, n] = np.exp(delta[b, t, c] * A[c, n]) * h[b, c, n] + delta[b, t, c] * B[b, t, n] * x[b, t, c]
+                    h[b, c, n] = (
+                        np.exp(delta[b, t, c] * A[c, n]) * h[b, c, n] + delta[b, t, c] * B[b, t, n] * x[b, t, c]
+                    )
                 ys[b, t, c] = np.dot(C[b, t], h[b, c]) + D[c] * x[b, t, c]
     return ys, h
 
@@ -77,7 +79,10 @@ def test_associative_and_sequential_encoders_agree(encoder):
     _, params, history = encoder
     assoc = TacMambaEncoder(dataclasses.replace(CFG, scan_impl="associative"))
     np.testing.assert_allclose(
-        jax.jit(assoc.apply)(params, history), jax.jit(TacMambaEncoder(CFG).apply)(params, history), rtol=1e-5, atol=1e-5
+        jax.jit(assoc.apply)(params, history),
+        jax.jit(TacMambaEncoder(CFG).apply)(params, history),
+        rtol=1e-5,
+        atol=1e-5,
     )
 
 

@@ -42,7 +42,9 @@ def random_batch(cfg, key, b=B):
         mask=jnp.arange(li)[None] < lengths[:, None],
     )
     tl = jnp.array([lt, lt - 3])[:b]
-    batch["tcot"] = dict(ids=jax.random.randint(next(ks), (b, lt), 1, cfg.tcot.vocab_size), mask=jnp.arange(lt)[None] < tl[:, None])
+    batch["tcot"] = dict(
+        ids=jax.random.randint(next(ks), (b, lt), 1, cfg.tcot.vocab_size), mask=jnp.arange(lt)[None] < tl[:, None]
+    )
     batch["actions"] = jax.random.uniform(next(ks), batch["actions"].shape, minval=-1, maxval=1)
     k = bc.tactile_horizon
     batch["future_tactile"] = synthetic_tactile_fields(next(ks), b * k, (th, tw)).reshape(b, k, 2, th, tw, 3)
@@ -72,7 +74,9 @@ def tiny():
 
 
 def _group_norms(grads):
-    return {k: float(jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree.leaves(v)))) for k, v in grads["params"].items()}
+    return {
+        k: float(jnp.sqrt(sum(jnp.sum(jnp.square(x)) for x in jax.tree.leaves(v)))) for k, v in grads["params"].items()
+    }
 
 
 def test_stage1_loss_is_the_weighted_sum_and_reaches_every_component(tiny):
@@ -91,7 +95,15 @@ def test_stage1_loss_is_the_weighted_sum_and_reaches_every_component(tiny):
     # Everything but the stage-2 controller learns in stage 1.
     assert norms.pop("controller") == 0.0
     assert min(norms.values()) > 0.0, norms
-    assert set(norms) == {"backbone", "tactile_encoder", "tcot", "tcot_in_proj", "coarse", "fine_dit", "tcot_context_proj"}
+    assert set(norms) == {
+        "backbone",
+        "tactile_encoder",
+        "tcot",
+        "tcot_in_proj",
+        "coarse",
+        "fine_dit",
+        "tcot_context_proj",
+    }
     # A small gradient step lowers the same loss (same noise/time draws).
     stepped = jax.tree.map(lambda p, g: p - 1e-3 * g, params, grads)
     assert float(fn(stepped, rng)[0][0]) < float(loss)
@@ -100,17 +112,25 @@ def test_stage1_loss_is_the_weighted_sum_and_reaches_every_component(tiny):
 def test_stage2_trains_only_the_controller_toward_expert_minus_base(tiny):
     params, batch = tiny
     model = UniTacVLA(CFG)
-    fn = jax.jit(jax.value_and_grad(lambda p: model.apply(p, batch, jax.random.key(0), method=UniTacVLA.stage2_loss), has_aux=True))
+    fn = jax.jit(
+        jax.value_and_grad(
+            lambda p: model.apply(p, batch, jax.random.key(0), method=UniTacVLA.stage2_loss), has_aux=True
+        )
+    )
     (loss, m), grads = fn(params)
     norms = _group_norms(grads)
     assert norms.pop("controller") > 0.0
     assert max(norms.values()) == 0.0, f"stage 2 must not move stage-1 weights: {norms}"
     # With a zero residual the loss is the base chunk's L1 error to the expert.
     zero_head = jax.tree.map(lambda x: x, params)
-    zero_head["params"]["controller"]["head"]["kernel"] = jnp.zeros_like(params["params"]["controller"]["head"]["kernel"])
+    zero_head["params"]["controller"]["head"]["kernel"] = jnp.zeros_like(
+        params["params"]["controller"]["head"]["kernel"]
+    )
     zero_head["params"]["controller"]["head"]["bias"] = jnp.zeros_like(params["params"]["controller"]["head"]["bias"])
     l0 = fn(zero_head)[0][0]
-    np.testing.assert_allclose(float(l0), float(jnp.mean(jnp.abs(batch["expert_actions"] - batch["base_actions"]))), rtol=1e-5)
+    np.testing.assert_allclose(
+        float(l0), float(jnp.mean(jnp.abs(batch["expert_actions"] - batch["base_actions"]))), rtol=1e-5
+    )
 
 
 def test_sample_actions_from_cached_prefix_equals_uncached(tiny):
@@ -162,7 +182,9 @@ def test_controller_step_is_bounded_and_picks_the_current_step(tiny):
     assert np.abs(diffs).max() <= bound + 1e-6
     assert np.abs(diffs).max() > 0.9 * bound  # saturated, so the bound is what held it
     per_row = inf.controller_step(loud, CFG, base, future, batch["obs"]["tactile"], jnp.array([0, 99]))
-    np.testing.assert_allclose(np.asarray(per_row), np.asarray(base[:, [0, h - 1]][[0, 1], [0, 1]] + diffs[[0, 1], [0, h - 1]]), atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(per_row), np.asarray(base[:, [0, h - 1]][[0, 1], [0, 1]] + diffs[[0, 1], [0, h - 1]]), atol=1e-6
+    )
 
 
 def test_dagger_removes_tactile_only_at_inference_and_tacvla_gates_per_pad(tiny):
@@ -173,14 +195,16 @@ def test_dagger_removes_tactile_only_at_inference_and_tacvla_gates_per_pad(tiny)
 
     @jax.jit
     def inputs(params, batch):
-        run = lambda cfg, inference: UniTacVLA(cfg).apply(params, batch, inference, method=UniTacVLA.backbone_inputs)  # noqa: E731
+        run = lambda cfg, inference: UniTacVLA(cfg).apply(params, batch, inference, method=UniTacVLA.backbone_inputs)
         return run(dagger, False), run(dagger, True), run(tacvla, False)
 
     train, infer, gate = inputs(params, gated)
     assert bool(train["tactile_mask"].all()) and not bool(infer["tactile_mask"].any())
     assert float(jnp.abs(infer["tactile"]).max()) == 0.0
     p = train["tactile"].shape[1] // 2
-    np.testing.assert_array_equal(np.asarray(gate["tactile_mask"]), np.repeat([[True, False], [False, False]], p, axis=1))
+    np.testing.assert_array_equal(
+        np.asarray(gate["tactile_mask"]), np.repeat([[True, False], [False, False]], p, axis=1)
+    )
     assert float(jnp.abs(gate["tactile"][0, p:]).max()) == 0.0 and float(jnp.abs(gate["tactile"][0, :p]).max()) > 0.0
 
 
@@ -207,7 +231,9 @@ def test_every_variant_traces_both_stages_with_the_right_components():
         assert ("tactile_queries" in backbone) == cfg.backbone.use_queries, name
         batch = dummy_batch(cfg, B)
         model = UniTacVLA(cfg)
-        stage = lambda method: jax.eval_shape(lambda p, b: model.apply(p, b, jax.random.key(0), method=method), params, batch)  # noqa: E731
+        stage = lambda method: jax.eval_shape(
+            lambda p, b: model.apply(p, b, jax.random.key(0), method=method), params, batch
+        )
         loss, metrics = stage(UniTacVLA.stage1_loss)
         assert loss.shape == () and loss.dtype == jnp.float32, name
         if cfg.has_stage2:
@@ -216,7 +242,10 @@ def test_every_variant_traces_both_stages_with_the_right_components():
         else:
             with pytest.raises(ConfigError, match="no stage-2 component"):
                 stage(UniTacVLA.stage2_loss)
-    ladder_switches = [(c.use_tcot, c.use_coarse, c.use_fine, c.use_controller) for c in map(lambda n: make_variant(n, "tiny"), ABLATION_LADDER)]
+    ladder_switches = [
+        (c.use_tcot, c.use_coarse, c.use_fine, c.use_controller)
+        for c in map(lambda n: make_variant(n, "tiny"), ABLATION_LADDER)
+    ]
     assert ladder_switches == [(0, 0, 0, 0), (1, 0, 0, 0), (1, 1, 0, 0), (1, 1, 1, 0), (1, 1, 1, 1)]
 
 
@@ -253,19 +282,30 @@ def test_config_validation_names_the_fix():
     with pytest.raises(ConfigError, match="unknown model variant"):
         make_variant("tacvlaa", "tiny")
     k16 = with_tactile_horizon(CFG, 16)
-    assert (k16.backbone.num_queries, k16.dit.horizon, k16.controller.tactile_horizon) == (16 * CFG.backbone.queries_per_step, 16, 16)
+    assert (k16.backbone.num_queries, k16.dit.horizon, k16.controller.tactile_horizon) == (
+        16 * CFG.backbone.queries_per_step,
+        16,
+        16,
+    )
 
 
 def test_pretrained_vmae_encoder_drops_in():
     params = abstract_params(CFG)
-    vmae_shapes = jax.eval_shape(lambda: TactileVMAE(CFG.vmae).init(jax.random.key(0), jnp.zeros((1, 2, *CFG.vmae.image_hw, 3)), jax.random.key(1)))
+    vmae_shapes = jax.eval_shape(
+        lambda: TactileVMAE(CFG.vmae).init(
+            jax.random.key(0), jnp.zeros((1, 2, *CFG.vmae.image_hw, 3)), jax.random.key(1)
+        )
+    )
     vmae = jax.tree.map(lambda s: np.full(s.shape, 0.5, s.dtype), vmae_shapes)
     zeros = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), params)
     loaded = load_pretrained_vmae(zeros, vmae)
     assert all(float(x.min()) == 0.5 for x in jax.tree.leaves(loaded["params"]["tactile_encoder"]))
     assert all(float(np.abs(x).max()) == 0.0 for x in jax.tree.leaves(loaded["params"]["backbone"]))
-    wrong = jax.eval_shape(lambda: TactileVMAE(dataclasses.replace(CFG.vmae, width=16)).init(
-        jax.random.key(0), jnp.zeros((1, 2, *CFG.vmae.image_hw, 3)), jax.random.key(1)))
+    wrong = jax.eval_shape(
+        lambda: TactileVMAE(dataclasses.replace(CFG.vmae, width=16)).init(
+            jax.random.key(0), jnp.zeros((1, 2, *CFG.vmae.image_hw, 3)), jax.random.key(1)
+        )
+    )
     with pytest.raises(ValueError, match="does not match"):
         load_pretrained_vmae(zeros, jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), wrong))
 
@@ -287,7 +327,9 @@ def test_bf16_variant_and_predict_tactile_trace_with_fp32_outputs():
         params = abstract_params(cfg)
         batch = dummy_batch(cfg, B)
         model = UniTacVLA(cfg)
-        loss, _ = jax.eval_shape(lambda p, b: model.apply(p, b, jax.random.key(0), method=UniTacVLA.stage1_loss), params, batch)
+        loss, _ = jax.eval_shape(
+            lambda p, b: model.apply(p, b, jax.random.key(0), method=UniTacVLA.stage1_loss), params, batch
+        )
         assert loss.dtype == jnp.float32
         obs, ins = batch["obs"], batch["instruction"]
         ctx = jax.eval_shape(lambda p: model.apply(p, batch, True, method=UniTacVLA.encode_context), params)

@@ -105,7 +105,9 @@ def trained(model_and_params, channel_stats):
     return params, np.asarray(losses)
 
 
-def test_vmae_reconstructs_heldout_fields_better_than_mean_field(model_and_params, trained, reference_fields, channel_stats):
+def test_vmae_reconstructs_heldout_fields_better_than_mean_field(
+    model_and_params, trained, reference_fields, channel_stats
+):
     model, _ = model_and_params
     params, losses = trained
     assert losses[-50:].mean() < 0.7 * losses[:20].mean()

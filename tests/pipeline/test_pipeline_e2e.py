@@ -16,12 +16,26 @@ from unitac_jax import config as config_lib
 from unitac_jax.training.config import get_preset
 
 MICRO = [
-    "--data.tasks=insert_usb", "--data.episodes_per_task=3", "--data.recovery_episodes_per_task=1",
-    "--data.episode_steps=150", "--data.keep_failed_episodes=true", "--data.image_hw=16,16", "--data.tactile_hw=8,8",
-    "--vmae.steps=4", "--vmae.batch_size=8", "--vmae.log_every=2",
-    "--stage1.steps=6", "--stage1.batch_size=4", "--stage1.log_every=2", "--stage1.checkpoint_every=3",
-    "--stage2.steps=4", "--stage2.batch_size=4", "--stage2.log_every=2",
-    "--eval.episodes_per_task=2", "--eval.num_flow_steps=2", "--progress=false",
+    "--data.tasks=insert_usb",
+    "--data.episodes_per_task=3",
+    "--data.recovery_episodes_per_task=1",
+    "--data.episode_steps=150",
+    "--data.keep_failed_episodes=true",
+    "--data.image_hw=16,16",
+    "--data.tactile_hw=8,8",
+    "--vmae.steps=4",
+    "--vmae.batch_size=8",
+    "--vmae.log_every=2",
+    "--stage1.steps=6",
+    "--stage1.batch_size=4",
+    "--stage1.log_every=2",
+    "--stage1.checkpoint_every=3",
+    "--stage2.steps=4",
+    "--stage2.batch_size=4",
+    "--stage2.log_every=2",
+    "--eval.episodes_per_task=2",
+    "--eval.num_flow_steps=2",
+    "--progress=false",
 ]
 
 
@@ -48,7 +62,9 @@ def test_every_stage_ran_and_left_its_outputs(finished_run):
     assert len([f for f in os.listdir(os.path.join(run_dir, "data")) if f.endswith(".mcap")]) == 4  # one per episode
     assert results["stage1"]["steps"] == 6 and results["stage2"]["steps"] == 4
     # the run's own evaluation is eval/ at its configured flow step count, and its marker records the count
-    assert results["eval"]["num_flow_steps"] == 2 and results["eval"]["results"] == os.path.join(run_dir, "eval", "eval.json")
+    assert results["eval"]["num_flow_steps"] == 2 and results["eval"]["results"] == os.path.join(
+        run_dir, "eval", "eval.json"
+    )
     for stage in ("vmae", "stage1", "stage2"):
         assert os.path.exists(os.path.join(run_dir, f"loss_{stage}.png")), stage
         with open(os.path.join(run_dir, f"metrics_{stage}.jsonl")) as f:
@@ -87,20 +103,25 @@ def test_closed_loop_eval_reports_both_conditions_on_the_same_seeds(finished_run
     steps = cfg.data.episode_steps
     assert trace["target_distance_mm"].shape == trace["lateral_mm"].shape == trace["perturbed"].shape == (2, 2, steps)
     for ci, r in enumerate(rows):
-        np.testing.assert_allclose(np.median(trace["target_distance_mm"][ci, :, -1]), r["median_final_target_distance_mm"],
-                                   rtol=1e-5)
-        np.testing.assert_allclose(np.median(trace["target_distance_mm"][ci].min(-1)), r["median_min_target_distance_mm"],
-                                   rtol=1e-5)
+        np.testing.assert_allclose(
+            np.median(trace["target_distance_mm"][ci, :, -1]), r["median_final_target_distance_mm"], rtol=1e-5
+        )
+        np.testing.assert_allclose(
+            np.median(trace["target_distance_mm"][ci].min(-1)), r["median_min_target_distance_mm"], rtol=1e-5
+        )
         assert trace["success"][ci].sum() == r["successes"]
     assert not trace["perturbed"][0].any() and trace["perturbed"][1].any()
     assert trace["offset_mm"].shape == (2, 2, steps, 3)  # the vector, for which way the policy moved
-    np.testing.assert_allclose(np.linalg.norm(trace["offset_mm"][..., :2], axis=-1), trace["lateral_mm"], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(
+        np.linalg.norm(trace["offset_mm"][..., :2], axis=-1), trace["lateral_mm"], rtol=1e-4, atol=1e-4
+    )
     np.testing.assert_allclose(trace["offset_mm"][..., 2], trace["height_mm"], rtol=1e-5)
     # the grasp over time: its last step is the row's in-hand shift; the commanded opening and pad force are
     # physical (a 0-100 mm gripper, forces that do not pull)
     for ci, r in enumerate(rows):
-        np.testing.assert_allclose(np.median(trace["in_hand_shift_mm"][ci, :, -1]), r["median_in_hand_shift_mm"],
-                                   rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(
+            np.median(trace["in_hand_shift_mm"][ci, :, -1]), r["median_in_hand_shift_mm"], rtol=1e-4, atol=1e-4
+        )
     assert trace["grip_command_mm"].shape == trace["grip_force_n"].shape == (2, 2, steps)
     assert np.all(np.abs(trace["grip_command_mm"]) < 200.0) and np.all(trace["grip_force_n"] >= 0.0)
     with open(os.path.join(run_dir, "eval", "trace_insert_usb.png"), "rb") as f:
@@ -111,7 +132,7 @@ def test_resume_of_a_finished_run_skips_every_stage(finished_run, capsys):
     from unitac_jax.pipeline.run import PipelineError, run_pipeline
 
     run_dir, cfg, results = finished_run
-    marker = lambda stage: os.path.join(run_dir, "stages", f"{stage}.json")  # noqa: E731
+    marker = lambda stage: os.path.join(run_dir, "stages", f"{stage}.json")
     before = {stage: os.path.getmtime(marker(stage)) for stage in results}
     again = run_pipeline(cfg, resume=True)
     assert list(again) == list(results)
@@ -133,8 +154,7 @@ def test_exported_checkpoint_drives_the_sim_robot_and_the_session_log_reads_back
     from unitac_jax.runtime.sim_robot import SimRobot
 
     run_dir, cfg, results = finished_run
-    robot = SimRobot("insert_usb", seed=3, **{"camera.height": 16, "camera.width": 16, "gel.height": 8,
-                                              "gel.width": 8})
+    robot = SimRobot("insert_usb", seed=3, **{"camera.height": 16, "camera.width": 16, "gel.height": 8, "gel.width": 8})
     policy = load_artifact(results["export"]["artifact"], expected_obs_spec=robot.obs_spec)
     assert policy.check_reference() < 1e-4  # the artefact reproduces the exporting process's outputs
     policy.warmup()
@@ -144,8 +164,14 @@ def test_exported_checkpoint_drives_the_sim_robot_and_the_session_log_reads_back
     tok = SimTokenizer.load(os.path.join(run_dir, "tokenizer.json"))
     ids, _ = encode_texts(tok, [robot.env.task.instruction], policy.instruction_len, "instruction")
     ids = np.asarray(ids[0], np.int32)
-    logger = SessionLogger(str(tmp_path / "log"), robot.obs_spec, task="insert_usb",
-                           instruction=robot.env.task.instruction, robot=robot, extra_meta={"source_robot": "sim"})
+    logger = SessionLogger(
+        str(tmp_path / "log"),
+        robot.obs_spec,
+        task="insert_usb",
+        instruction=robot.env.task.instruction,
+        robot=robot,
+        extra_meta={"source_robot": "sim"},
+    )
     report = run_control_loop(policy, robot, ids, LoopConfig(duration_s=1.0, realtime=False), logger=logger)
     logger.close()
     assert report.ticks == 30 and report.nonfinite_observations == 0
@@ -171,10 +197,15 @@ def test_eval_of_the_stage1_checkpoint_is_the_backbone_alone_and_keeps_the_final
         rows1 = json.load(f)
     with open(os.path.join(run_dir, "eval", "eval.json")) as f:
         rows2 = json.load(f)
-    assert [r["policy"] for r in rows1] == ["unitac/stage1"] * 2 and [r["policy"] for r in rows2] == ["unitac/stage2"] * 2
-    assert [(r["task"], r["condition"], r["episodes"]) for r in rows1] == [(r["task"], r["condition"], r["episodes"])
-                                                                             for r in rows2]
+    assert [r["policy"] for r in rows1] == ["unitac/stage1"] * 2 and [r["policy"] for r in rows2] == [
+        "unitac/stage2"
+    ] * 2
+    assert [(r["task"], r["condition"], r["episodes"]) for r in rows1] == [
+        (r["task"], r["condition"], r["episodes"]) for r in rows2
+    ]
     assert all(r["mean_residual"] == 0.0 for r in rows1)  # the controller adds nothing before stage 2
     assert any(r["mean_residual"] != 0.0 for r in rows2)
-    with pytest.raises(ValueError, match=r"--eval.stage=stage3: 'stage3' is not one of \['final', 'stage1', 'stage2'\]"):
+    with pytest.raises(
+        ValueError, match=r"--eval.stage=stage3: 'stage3' is not one of \['final', 'stage1', 'stage2'\]"
+    ):
         config_lib.apply_overrides(cfg, ["--eval.stage=stage3"])

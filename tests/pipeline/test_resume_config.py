@@ -7,8 +7,8 @@ import os
 import pytest
 
 from unitac_jax import config as config_lib
-from unitac_jax.training.config import get_preset
 from unitac_jax.pipeline.run import PipelineError, Run
+from unitac_jax.training.config import get_preset
 
 
 def _saved(run_dir, cfg, drop=(), add=None):
@@ -48,18 +48,22 @@ def test_eval_flow_steps_is_free_on_resume_and_a_reevaluation_gets_its_own_resul
     _saved(cfg.run_dir, cfg)
     fewer = config_lib.apply_overrides(cfg, ["--eval.num_flow_steps=5", "--eval.stage=stage2"])
     Run(fewer, resume=True)  # no "different config"
-    over = lambda *o: config_lib.apply_overrides(cfg, list(o))  # noqa: E731
+    over = lambda *o: config_lib.apply_overrides(cfg, list(o))
     run = cfg.run_dir
     # a run's own evaluation is eval/ whatever its step count
     assert [eval_marker(c, run) for c in (cfg, over("--eval.num_flow_steps=2"), over("--eval.stage=stage1"))] == [
-        "eval", "eval", "eval_stage1"]
+        "eval",
+        "eval",
+        "eval_stage1",
+    ]
     # once eval/ holds one (its marker records the count; an older marker without it counts as 10), another
     # count goes beside it, the same count is that evaluation
     write_json(os.path.join(run, "stages", "eval.json"), {"results": "x"})
     write_json(os.path.join(run, "stages", "eval_stage2.json"), {"results": "x", "num_flow_steps": 3})
-    assert [eval_marker(c, run) for c in (cfg, over("--eval.num_flow_steps=5"), fewer,
-                                          over("--eval.stage=stage2", "--eval.num_flow_steps=3"))] == [
-        "eval", "eval_flow5", "eval_stage2_flow5", "eval_stage2"]
+    assert [
+        eval_marker(c, run)
+        for c in (cfg, over("--eval.num_flow_steps=5"), fewer, over("--eval.stage=stage2", "--eval.num_flow_steps=3"))
+    ] == ["eval", "eval_flow5", "eval_stage2_flow5", "eval_stage2"]
     # other eval fields still count as a change of the run (they would overwrite eval/ with other numbers)
     _saved(cfg.run_dir, cfg)
     with pytest.raises(PipelineError, match=r"different config \(eval.episodes_per_task\)"):
@@ -85,12 +89,21 @@ def test_the_same_run_spelled_differently_or_moved_resumes(tmp_path, monkeypatch
 
 
 def test_a_run_saved_with_the_string_form_of_the_per_task_options_resumes_with_the_mapping(tmp_path):
-    cfg = config_lib.apply_overrides(get_preset("quickstart"), [
-        f"--run_dir={tmp_path / 'run'}", "--data.task_params.insert_usb.socket_xy_range=0,0",
-        "--data.task_params.insert_usb.socket_yaw_range=0", "--data.expert_params.insert_usb.max_turn=0.03"])
+    cfg = config_lib.apply_overrides(
+        get_preset("quickstart"),
+        [
+            f"--run_dir={tmp_path / 'run'}",
+            "--data.task_params.insert_usb.socket_xy_range=0,0",
+            "--data.task_params.insert_usb.socket_yaw_range=0",
+            "--data.expert_params.insert_usb.max_turn=0.03",
+        ],
+    )
     d = config_lib.to_dict(cfg)
-    d["data"].update(task_params=["insert_usb.socket_xy_range=0:0", "insert_usb.socket_yaw_range=0"],
-                     expert_params=["insert_usb.max_turn=0.03"], executor_params=[])
+    d["data"].update(
+        task_params=["insert_usb.socket_xy_range=0:0", "insert_usb.socket_yaw_range=0"],
+        expert_params=["insert_usb.max_turn=0.03"],
+        executor_params=[],
+    )
     os.makedirs(cfg.run_dir)
     with open(os.path.join(cfg.run_dir, "config.json"), "w") as f:
         json.dump(d, f)

@@ -17,10 +17,10 @@ import pytest
 from unitac_jax import config as config_lib
 from unitac_jax.data import episode as episode_lib
 from unitac_jax.data.synth import SynthOutput
-from unitac_jax.schema import ObsSpec
 from unitac_jax.pipeline import synthesis
 from unitac_jax.pipeline.context import StageContext
 from unitac_jax.pipeline.run import Run
+from unitac_jax.schema import ObsSpec
 from unitac_jax.training.config import get_preset
 
 SPEC = ObsSpec(image_hw=(8, 8), tactile_hw=(8, 8))
@@ -43,8 +43,9 @@ class _FakeProgram:
         batch = episode_lib.stack_episodes(eps)
         n = self.num_episodes
         success = np.arange(n) % 3 != 2  # a failed expert episode is dropped
-        return SynthOutput(batch=batch, success=success, ever_success=success,
-                           episode_index=np.arange(n, dtype=np.int32))
+        return SynthOutput(
+            batch=batch, success=success, ever_success=success, episode_index=np.arange(n, dtype=np.int32)
+        )
 
 
 class _FakeEnv:
@@ -58,8 +59,9 @@ class _FakeEnv:
 @pytest.fixture
 def fake_synth(monkeypatch):
     calls = []
-    monkeypatch.setattr(synthesis, "synth_program",
-                        lambda env, expert, n, profiles, exploration, executor=None: _FakeProgram(n, calls))
+    monkeypatch.setattr(
+        synthesis, "synth_program", lambda env, expert, n, profiles, exploration, executor=None: _FakeProgram(n, calls)
+    )
     import unitac_jax.data.experts as experts
     import unitac_jax.data.synth as synth
     import unitac_jax.sim as sim
@@ -71,10 +73,19 @@ def fake_synth(monkeypatch):
 
 
 def _ctx(run_dir, write_mcap, resume):
-    cfg = config_lib.apply_overrides(get_preset("quickstart"), [
-        f"--run_dir={run_dir}", f"--data.tasks={','.join(TASKS)}", "--data.episodes_per_task=4",
-        "--data.recovery_episodes_per_task=2", f"--data.write_mcap={str(write_mcap).lower()}",
-        "--data.image_hw=8,8", "--data.tactile_hw=8,8", "--progress=false"])
+    cfg = config_lib.apply_overrides(
+        get_preset("quickstart"),
+        [
+            f"--run_dir={run_dir}",
+            f"--data.tasks={','.join(TASKS)}",
+            "--data.episodes_per_task=4",
+            "--data.recovery_episodes_per_task=2",
+            f"--data.write_mcap={str(write_mcap).lower()}",
+            "--data.image_hw=8,8",
+            "--data.tactile_hw=8,8",
+            "--progress=false",
+        ],
+    )
     return StageContext(run=Run(cfg, resume), cfg=cfg, resume=resume)
 
 

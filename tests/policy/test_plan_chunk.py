@@ -31,15 +31,27 @@ def setup():
     batch = episode_lib.stack_episodes([episode_lib.random_episode(rng, n, SPEC) for n in (20, 30, 25)])
     norm = compute_norm_stats([batch], action_horizon=H)
     tok = build_tokenizer(INSTRUCTIONS)
-    cfg = fit_to_data(make_variant("unitac", "tiny"), SPEC.image_hw, SPEC.tactile_hw, tok.vocab_size, H,
-                      instruction_len=12, tcot_len=72)
+    cfg = fit_to_data(
+        make_variant("unitac", "tiny"),
+        SPEC.image_hw,
+        SPEC.tactile_hw,
+        tok.vocab_size,
+        H,
+        instruction_len=12,
+        tcot_len=72,
+    )
     params = init_params(cfg, jax.random.PRNGKey(0))
     ids, mask = encode_texts(tok, INSTRUCTIONS * 2, cfg.instruction_len, "instruction")
     # Raw observations of two episodes' steps (mm fields, raw joint state), one of them in contact.
     ep = batch.episodes
-    obs = {"images": jnp.asarray(ep.images[:2, 3]), "tactile": jnp.asarray(ep.tactile[:2, 3], jnp.float32),
-           "proprio": jnp.asarray(ep.proprio[:2, 3], jnp.float32)}
-    return dict(norm=norm, cfg=cfg, params=params, obs=obs, instruction={"ids": jnp.asarray(ids), "mask": jnp.asarray(mask)})
+    obs = {
+        "images": jnp.asarray(ep.images[:2, 3]),
+        "tactile": jnp.asarray(ep.tactile[:2, 3], jnp.float32),
+        "proprio": jnp.asarray(ep.proprio[:2, 3], jnp.float32),
+    }
+    return dict(
+        norm=norm, cfg=cfg, params=params, obs=obs, instruction={"ids": jnp.asarray(ids), "mask": jnp.asarray(mask)}
+    )
 
 
 @pytest.mark.parametrize("space", ["delta", "delta_step"])
@@ -56,8 +68,17 @@ def test_a_delta_plan_is_the_joint_state_plus_the_unnormalised_delta(setup, spac
     tactile_n = np.asarray(obs["tactile"]) / np.maximum(norm["tactile"].std, 1e-2)
     contact = np.asarray(obs["tactile"])[..., 0].max(axis=(-2, -1)) > 0.1
     obs_n = dict(obs, proprio=jnp.asarray(proprio_n, jnp.float32), tactile=jnp.asarray(tactile_n, jnp.float32))
-    delta = np.asarray(inference.infer_chunk(setup["params"], cfg, obs_n, setup["instruction"], key,
-                                             num_steps=FLOW_STEPS, extras={"contact": jnp.asarray(contact)})["actions"])
+    delta = np.asarray(
+        inference.infer_chunk(
+            setup["params"],
+            cfg,
+            obs_n,
+            setup["instruction"],
+            key,
+            num_steps=FLOW_STEPS,
+            extras={"contact": jnp.asarray(contact)},
+        )["actions"]
+    )
     q = norm["action_delta_step" if space == "delta_step" else "action_delta"]
     lo, hi = (q.q01.reshape(H, -1), q.q99.reshape(H, -1)) if space == "delta_step" else (q.q01, q.q99)
     expect = (delta + 1) / 2 * (hi - lo + 1e-6) + lo
@@ -67,8 +88,9 @@ def test_a_delta_plan_is_the_joint_state_plus_the_unnormalised_delta(setup, spac
     assert np.abs(expect[..., :ARM_DIMS] - delta[..., :ARM_DIMS]).max() > 0.1  # the anchor is not a no-op here
     # the controller's units: the same targets in absolute-normalised units
     a = norm["action"]
-    np.testing.assert_allclose(np.asarray(unit["actions"]), (expect - a.q01) / (a.q99 - a.q01 + 1e-6) * 2 - 1,
-                               rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(
+        np.asarray(unit["actions"]), (expect - a.q01) / (a.q99 - a.q01 + 1e-6) * 2 - 1, rtol=1e-4, atol=1e-4
+    )
     np.testing.assert_array_equal(np.asarray(unit["future_latents"]), np.asarray(got["future_latents"]))
 
 
@@ -76,8 +98,9 @@ def test_the_exported_chunk_function_is_plan_chunk(setup):
     from unitac_jax.export.model_policy import make_policy_functions
 
     cfg = dataclasses.replace(setup["cfg"], action_space="delta")
-    pf = make_policy_functions({"model": config_lib.to_dict(cfg)}, setup["params"], setup["norm"].to_dict(),
-                               num_flow_steps=FLOW_STEPS)
+    pf = make_policy_functions(
+        {"model": config_lib.to_dict(cfg)}, setup["params"], setup["norm"].to_dict(), num_flow_steps=FLOW_STEPS
+    )
     key = jax.random.PRNGKey(3)
     exported = jax.jit(pf.chunk_fn)(pf.chunk_params, setup["obs"], setup["instruction"]["ids"], key)
     # the exporter's params carry the statistics as arrays: exactly plan_chunk's
@@ -88,7 +111,8 @@ def test_the_exported_chunk_function_is_plan_chunk(setup):
             got = got[k.key]
         np.testing.assert_array_equal(np.asarray(got), np.asarray(leaf), err_msg=str(path))
     direct = jax.jit(lambda p, o, i, k: plan_lib.plan_chunk(p, cfg, stats, o, i, k, FLOW_STEPS, raw_actions=True))(
-        setup["params"], setup["obs"], setup["instruction"], key)
+        setup["params"], setup["obs"], setup["instruction"], key
+    )
     # the artefact's weights are in the inference layout (fused projections): the same actions to rounding
     np.testing.assert_allclose(np.asarray(exported["actions"]), np.asarray(direct["actions"]), rtol=1e-5, atol=1e-5)
 
@@ -105,8 +129,9 @@ def test_the_closed_loop_plans_through_plan_chunk_with_the_runs_statistics(setup
 
     monkeypatch.setattr(closed_loop, "plan_chunk", spy)
     cfg = dataclasses.replace(setup["cfg"], action_space="delta")
-    env = make_env("insert_usb", **{"camera.height": 16, "camera.width": 16, "gel.height": 8, "gel.width": 8,
-                                    "episode_steps": 15})
+    env = make_env(
+        "insert_usb", **{"camera.height": 16, "camera.width": 16, "gel.height": 8, "gel.width": 8, "episode_steps": 15}
+    )
     policy = closed_loop.PolicyBundle(cfg, setup["params"], setup["norm"], FLOW_STEPS)
     ids, mask = np.asarray(setup["instruction"]["ids"][0]), np.asarray(setup["instruction"]["mask"][0])
     fn = closed_loop.make_rollout(env, policy, ids, mask, 1)

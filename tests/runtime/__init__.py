@@ -19,7 +19,6 @@ def rewrite_manifest(d, edit, rehash=True):
         write_manifest_hash(d)
 
 
-
 def _norm(name):
     return name.lower().replace("_", "-").replace(".", "-")
 

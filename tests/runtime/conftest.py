@@ -18,8 +18,9 @@ TINY_SPEC = ObsSpec(image_hw=(16, 16), tactile_hw=(8, 8))
 def selftest_pf():
     from unitac_jax.export.selftest_policy import make_selftest_policy_functions
 
-    return make_selftest_policy_functions(obs_spec=TINY_SPEC, action_horizon=15, tactile_horizon=12,
-                                          instruction_len=8, width=8, seed=3)
+    return make_selftest_policy_functions(
+        obs_spec=TINY_SPEC, action_horizon=15, tactile_horizon=12, instruction_len=8, width=8, seed=3
+    )
 
 
 @pytest.fixture(scope="session")
@@ -55,11 +56,25 @@ def fresh_process_run(selftest_pf, artifact_dir, tmp_path_factory):
     np.savez(d / "in.npz", **inputs)
     from . import runtime_distributions
 
-    env = dict(os.environ, PYTHONPATH=REPO + os.pathsep + os.environ.get("PYTHONPATH", ""),
-               UNITAC_RUNTIME_ONLY_DISTS=",".join(sorted(runtime_distributions())))
-    proc = subprocess.run([sys.executable, os.path.join(REPO, "tests", "runtime", "fresh_process_check.py"),
-                           artifact_dir, str(d / "in.npz"), str(d / "out.npz"), str(d / "report.json")],
-                          capture_output=True, text=True, env=env, timeout=300)
+    env = dict(
+        os.environ,
+        PYTHONPATH=REPO + os.pathsep + os.environ.get("PYTHONPATH", ""),
+        UNITAC_RUNTIME_ONLY_DISTS=",".join(sorted(runtime_distributions())),
+    )
+    proc = subprocess.run(
+        [
+            sys.executable,
+            os.path.join(REPO, "tests", "runtime", "fresh_process_check.py"),
+            artifact_dir,
+            str(d / "in.npz"),
+            str(d / "out.npz"),
+            str(d / "report.json"),
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
     assert proc.returncode == 0, f"fresh-process check failed:\n{proc.stdout}\n{proc.stderr}"
     with np.load(d / "out.npz") as f:
         outputs = {k: f[k] for k in f.files}

@@ -56,25 +56,42 @@ def main(artifact, inputs_path, outputs_path, report_path):
         obs = {k: inp[p + k] for k in ("images", "tactile", "proprio")}
         chunk = policy.chunk(obs, inp[p + "instruction_ids"], inp[p + "rng"])
         act = policy.control(inp[p + "base_chunk"], inp[p + "future_latents"], inp[p + "tactile"], inp[p + "step_idx"])
-        out[p + "actions"], out[p + "future_latents"], out[p + "action"] = chunk["actions"], chunk["future_latents"], act
+        out[p + "actions"], out[p + "future_latents"], out[p + "action"] = (
+            chunk["actions"],
+            chunk["future_latents"],
+            act,
+        )
     ref_diff = policy.check_reference()
 
     # The server path too: a TCP round trip inside the blocked interpreter.
     with server.PolicyServer(policy, transport="tcp") as srv, client.PolicyClient(srv.url) as c:
         health = c.health()
         p = "b1."
-        remote = c.chunk({k: inp[p + k] for k in ("images", "tactile", "proprio")}, inp[p + "instruction_ids"], inp[p + "rng"])
+        remote = c.chunk(
+            {k: inp[p + k] for k in ("images", "tactile", "proprio")}, inp[p + "instruction_ids"], inp[p + "rng"]
+        )
         out["remote.b1.actions"] = remote["actions"]
 
     np.savez(outputs_path, **out)
-    offending = sorted(m for m in sys.modules if m.split(".")[0] in BLOCKED
-                       or any(m == q or m.startswith(q + ".") for q in BLOCKED_PROJECT))
+    offending = sorted(
+        m
+        for m in sys.modules
+        if m.split(".")[0] in BLOCKED or any(m == q or m.startswith(q + ".") for q in BLOCKED_PROJECT)
+    )
     tops = {m.split(".")[0] for m in sys.modules}
     third_party = sorted(tops - set(sys.stdlib_module_names) - {"unitac_jax", "__main__"})
     with open(report_path, "w") as f:
-        json.dump({"blocker_works": blocker_works, "offending_modules": offending, "reference_diff": ref_diff,
-                   "third_party_modules": third_party,
-                   "health": health["status"], "warnings": policy.warnings}, f)
+        json.dump(
+            {
+                "blocker_works": blocker_works,
+                "offending_modules": offending,
+                "reference_diff": ref_diff,
+                "third_party_modules": third_party,
+                "health": health["status"],
+                "warnings": policy.warnings,
+            },
+            f,
+        )
 
 
 if __name__ == "__main__":

@@ -21,8 +21,13 @@ def _in_process(pf, inputs, b):
     p = f"b{b}."
     obs = {k: inputs[p + k] for k in ("images", "tactile", "proprio")}
     chunk = jax.jit(pf.chunk_fn)(pf.chunk_params, obs, inputs[p + "instruction_ids"], inputs[p + "rng"])
-    act = jax.jit(pf.controller_fn)(pf.controller_params, inputs[p + "base_chunk"], inputs[p + "future_latents"],
-                                    inputs[p + "tactile"], inputs[p + "step_idx"])
+    act = jax.jit(pf.controller_fn)(
+        pf.controller_params,
+        inputs[p + "base_chunk"],
+        inputs[p + "future_latents"],
+        inputs[p + "tactile"],
+        inputs[p + "step_idx"],
+    )
     return {p + "actions": chunk["actions"], p + "future_latents": chunk["future_latents"], p + "action": act}
 
 
@@ -42,7 +47,8 @@ def test_manifest_describes_every_file_platform_and_rate(artifact_dir):
     assert chunk["batchN"]["outputs"][0]["shape"] == ["b", 15, 8]
     assert m["functions"]["controller"]["variants"]["batchN"]["inputs"][0]["shape"][0] == "b"
     assert m["functions"]["controller"]["variants"]["batch1"]["outputs"] == [
-        {"name": "action", "shape": [1, 8], "dtype": "float32"}]
+        {"name": "action", "shape": [1, 8], "dtype": "float32"}
+    ]
     # Params are arguments, not constants: the serialised function is much smaller than its weights would be
     # if they were baked in, and every weight is in the params file.
     n = m["functions"]["chunk"]["n_params"]
@@ -68,6 +74,7 @@ def copy_of(artifact_dir, tmp_path):
         dst = tmp_path / "copy"
         shutil.copytree(artifact_dir, dst)
         return str(dst)
+
     return make
 
 
@@ -114,13 +121,20 @@ def test_robot_schema_mismatch_is_refused_at_load(artifact_dir):
         load_artifact(artifact_dir, expected_obs_spec=ObsSpec(image_hw=(32, 32), tactile_hw=(8, 8)))
 
 
-@pytest.mark.parametrize("edit, check, message", [
-    (lambda m: m["exported_by"].update(jax="0.9.1"), "jax version", r"exporting jax 0.9.1 is outside"),
-    (lambda m: m["jax_export"].update(calling_convention_version=99), "jax version", r"calling convention version 99"),
-    (lambda m: m["jax_export"].update(platforms=["tpu"]), "platform", r"lowered for \['tpu'\]"),
-    (lambda m: m.update(format_version=7), "manifest", r"format_version 7"),
-    (lambda m: m["files"].pop("norm_stats.json"), "files", r"no hash for \['norm_stats.json'\]"),
-])
+@pytest.mark.parametrize(
+    "edit, check, message",
+    [
+        (lambda m: m["exported_by"].update(jax="0.9.1"), "jax version", r"exporting jax 0.9.1 is outside"),
+        (
+            lambda m: m["jax_export"].update(calling_convention_version=99),
+            "jax version",
+            r"calling convention version 99",
+        ),
+        (lambda m: m["jax_export"].update(platforms=["tpu"]), "platform", r"lowered for \['tpu'\]"),
+        (lambda m: m.update(format_version=7), "manifest", r"format_version 7"),
+        (lambda m: m["files"].pop("norm_stats.json"), "files", r"no hash for \['norm_stats.json'\]"),
+    ],
+)
 def test_incompatible_manifest_is_refused(copy_of, edit, check, message):
     d = copy_of()
     _rewrite_manifest(d, edit)
@@ -131,8 +145,9 @@ def test_incompatible_manifest_is_refused(copy_of, edit, check, message):
 
 def test_an_edited_manifest_is_refused_by_its_hash(copy_of):
     d = copy_of()
-    _rewrite_manifest(d, lambda m: m["functions"]["chunk"]["variants"]["batch1"]["inputs"][-1].update(shape=[1, 9]),
-                      rehash=False)
+    _rewrite_manifest(
+        d, lambda m: m["functions"]["chunk"]["variants"]["batch1"]["inputs"][-1].update(shape=[1, 9]), rehash=False
+    )
     with pytest.raises(ArtifactError, match=r"check 'sha256' failed: manifest.json has sha256 .* manifest.sha256 says"):
         load_artifact(d)
     os.remove(os.path.join(d, "manifest.sha256"))
@@ -144,18 +159,25 @@ def _field(m, fn, variant, side, name):
     return next(e for e in m["functions"][fn]["variants"][variant][side] if e["name"] == name)
 
 
-@pytest.mark.parametrize("fn, variant, side, name, shape", [
-    ("chunk", "batch1", "inputs", "instruction_ids", [1, 9]),
-    ("chunk", "batch1", "outputs", "actions", [1, 16, 8]),
-    ("chunk", "batchN", "outputs", "actions", ["b", 16, 8]),
-    ("controller", "batch1", "inputs", "tactile", [1, 2, 8, 9, 3]),
-])
-def test_manifest_shapes_that_differ_from_the_exported_program_are_refused_naming_the_field(copy_of, fn, variant, side,
-                                                                                            name, shape):
+@pytest.mark.parametrize(
+    "fn, variant, side, name, shape",
+    [
+        ("chunk", "batch1", "inputs", "instruction_ids", [1, 9]),
+        ("chunk", "batch1", "outputs", "actions", [1, 16, 8]),
+        ("chunk", "batchN", "outputs", "actions", ["b", 16, 8]),
+        ("controller", "batch1", "inputs", "tactile", [1, 2, 8, 9, 3]),
+    ],
+)
+def test_manifest_shapes_that_differ_from_the_exported_program_are_refused_naming_the_field(
+    copy_of, fn, variant, side, name, shape
+):
     d = copy_of()
     _rewrite_manifest(d, lambda m: _field(m, fn, variant, side, name).update(shape=shape))  # hash fixed up
-    with pytest.raises(ArtifactError, match=rf"check 'signature' failed: manifest functions.{fn}.variants.{variant}."
-                                            rf"{side} field '{name}' is shape \[{', '.join(map(repr, shape))}\]"):
+    with pytest.raises(
+        ArtifactError,
+        match=rf"check 'signature' failed: manifest functions.{fn}.variants.{variant}."
+        rf"{side} field '{name}' is shape \[{', '.join(map(repr, shape))}\]",
+    ):
         load_artifact(d)
 
 
@@ -175,8 +197,9 @@ def test_schema_sizes_that_differ_from_the_programs_are_refused(copy_of):
     with open(path, "w") as f:
         json.dump(info, f)
     _rewrite_manifest(d, lambda m: m["files"]["schema.json"].update(sha256=_sha256(path)))
-    with pytest.raises(ArtifactError,
-                       match=r"check 'schema' failed: schema.json implies chunk input 'instruction_ids'"):
+    with pytest.raises(
+        ArtifactError, match=r"check 'schema' failed: schema.json implies chunk input 'instruction_ids'"
+    ):
         load_artifact(d)
 
 
@@ -186,16 +209,21 @@ def test_out_of_range_instruction_ids_and_step_indices_are_refused_not_clamped(p
     for bad in (-1, policy.instruction_vocab_size):
         ids = ex["instruction_ids"].copy()
         ids[0, 2] = bad
-        with pytest.raises(SchemaError, match=rf"instruction_ids holds .*outside the model's vocabulary "
-                                              rf"\[0, {policy.instruction_vocab_size}\)"):
+        with pytest.raises(
+            SchemaError,
+            match=rf"instruction_ids holds .*outside the model's vocabulary "
+            rf"\[0, {policy.instruction_vocab_size}\)",
+        ):
             policy.chunk(ex["obs"], ids, ex["rng"])
     out = policy.chunk(ex["obs"], ex["instruction_ids"], ex["rng"])
     for bad in (-1, policy.action_horizon):
-        with pytest.raises(SchemaError,
-                           match=rf"'step_idx' holds {bad}..{bad}, outside \[0, {policy.action_horizon}\)"):
+        with pytest.raises(
+            SchemaError, match=rf"'step_idx' holds {bad}..{bad}, outside \[0, {policy.action_horizon}\)"
+        ):
             policy.control(out["actions"], out["future_latents"], ex["obs"]["tactile"], np.array([bad], np.int32))
-    last = policy.control(out["actions"], out["future_latents"], ex["obs"]["tactile"],
-                          np.array([policy.action_horizon - 1], np.int32))
+    last = policy.control(
+        out["actions"], out["future_latents"], ex["obs"]["tactile"], np.array([policy.action_horizon - 1], np.int32)
+    )
     assert np.isfinite(last).all()
 
 
@@ -233,13 +261,26 @@ def test_symbolic_batch_that_does_not_lower_is_recorded_and_batch1_still_served(
         if b >= 2:  # a Python branch on the batch size: undecidable for a symbolic batch
             raise AssertionError("unreachable at batch 1")
         actions = jnp.broadcast_to(obs["proprio"][:, None, :ACTION_DIM] * params["w"], (b, 15, ACTION_DIM))
-        return {"actions": actions, "future_latents": jnp.zeros((b, 12, 32), jnp.float32) + ids[:, :1].astype(jnp.float32)}
+        return {
+            "actions": actions,
+            "future_latents": jnp.zeros((b, 12, 32), jnp.float32) + ids[:, :1].astype(jnp.float32),
+        }
 
     def controller_fn(params, base_chunk, latents, tactile, step_idx):
         return jnp.take_along_axis(base_chunk, step_idx[:, None, None], axis=1)[:, 0] + params["b"]
 
-    pf = PolicyFunctions(chunk_fn, controller_fn, {"w": jnp.full((ACTION_DIM,), 2.0)}, {"b": jnp.ones((ACTION_DIM,))},
-                         {}, spec, action_horizon=15, tactile_horizon=12, instruction_len=4, model_name="branchy")
+    pf = PolicyFunctions(
+        chunk_fn,
+        controller_fn,
+        {"w": jnp.full((ACTION_DIM,), 2.0)},
+        {"b": jnp.ones((ACTION_DIM,))},
+        {},
+        spec,
+        action_horizon=15,
+        tactile_horizon=12,
+        instruction_len=4,
+        model_name="branchy",
+    )
     manifest = export_policy(pf, str(tmp_path / "a"), platforms=("cpu",))
     assert "InconclusiveDimensionOperation" in manifest["functions"]["chunk"]["variants"]["batchN"]["error"]
     assert manifest["functions"]["controller"]["variants"]["batchN"]["batch"] == "b"
@@ -288,19 +329,26 @@ def test_a_staged_chunk_gives_the_numpy_path_actions_and_is_checked(policy):
     chunk = policy.chunk(ex["obs"], ex["instruction_ids"], ex["rng"])
     staged = policy.stage_for_control(chunk["actions"], chunk["future_latents"])
     assert len(staged.step_indices) == policy.action_horizon
-    assert isinstance(staged.actions, jax.Array) and staged.actions.devices() == {policy._variant("controller", 1).device}
+    assert isinstance(staged.actions, jax.Array) and staged.actions.devices() == {
+        policy._variant("controller", 1).device
+    }
     for i in (0, 6, policy.action_horizon - 1):
         want = policy.control(chunk["actions"], chunk["future_latents"], ex["obs"]["tactile"], np.array([i], np.int32))
         got = policy.control(staged.actions, staged.future_latents, ex["obs"]["tactile"], staged.step_indices[i])
         np.testing.assert_array_equal(got, want)
     assert not np.array_equal(  # the index is really used: another step gives another action
         policy.control(*staged[:2], ex["obs"]["tactile"], staged.step_indices[0]),
-        policy.control(*staged[:2], ex["obs"]["tactile"], staged.step_indices[9]))
+        policy.control(*staged[:2], ex["obs"]["tactile"], staged.step_indices[9]),
+    )
     with pytest.raises(SchemaError, match=r"stage_for_control: field 'future_latents' has shape \(1, 3, 32\)"):
         policy.stage_for_control(chunk["actions"], chunk["future_latents"][:, :3])
     with pytest.raises(SchemaError, match="a jax array input has dtype int32, expected float32"):
-        policy.control(staged.step_indices[0][:, None, None] + jnp.zeros((1, 15, 8), jnp.int32), staged.future_latents,
-                       ex["obs"]["tactile"], staged.step_indices[0])
+        policy.control(
+            staged.step_indices[0][:, None, None] + jnp.zeros((1, 15, 8), jnp.int32),
+            staged.future_latents,
+            ex["obs"]["tactile"],
+            staged.step_indices[0],
+        )
 
 
 def test_controller_outputs_in_pinned_host_memory_match_and_fall_back_when_the_backend_cannot(policy):
@@ -334,8 +382,11 @@ def test_controller_outputs_in_pinned_host_memory_match_and_fall_back_when_the_b
     # the chunk function's dict of outputs, too (load_artifact turns it on for both functions on a GPU)
     assert policy.chunk_host_output is False
     plain_chunk = policy._variant("chunk", 1)
-    chunk_args = ({k: np.asarray(ex["obs"][k], d) for k, (_, d) in policy.obs_spec.shapes().items()},
-                  np.asarray(ex["instruction_ids"], np.int32), np.asarray(ex["rng"]))
+    chunk_args = (
+        {k: np.asarray(ex["obs"][k], d) for k, (_, d) in policy.obs_spec.shapes().items()},
+        np.asarray(ex["instruction_ids"], np.int32),
+        np.asarray(ex["rng"]),
+    )
     pinned_chunk = ExportedFunction(plain_chunk.exported, plain_chunk.params, plain_chunk.device, host_output=True)
     got, want = pinned_chunk(*chunk_args), plain_chunk(*chunk_args)
     assert pinned_chunk.host_output and {v.sharding.memory_kind for v in got.values()} == {"pinned_host"}
@@ -348,8 +399,11 @@ def test_packed_parameters_give_the_same_outputs_with_fewer_arrays(selftest_pf, 
     piece aligned, its place in the manifest), the same actions as the per-leaf artefact; bad names refused."""
     from unitac_jax.export.exporter import PACK_ALIGN, pack_params
 
-    flat = {"a/w": np.arange(6, dtype=np.float32).reshape(2, 3), "b": jnp.ones((5,), jnp.bfloat16) * 3,
-            "c": np.full((3, 1), 7, np.float32)}
+    flat = {
+        "a/w": np.arange(6, dtype=np.float32).reshape(2, 3),
+        "b": jnp.ones((5,), jnp.bfloat16) * 3,
+        "c": np.full((3, 1), 7, np.float32),
+    }
     buffers, layout, unpack = pack_params(flat)
     assert sorted(buffers) == ["packed_bfloat16", "packed_float32"]
     assert all(e["offset"] % PACK_ALIGN == 0 for e in layout)
@@ -361,8 +415,9 @@ def test_packed_parameters_give_the_same_outputs_with_fewer_arrays(selftest_pf, 
     out = str(tmp_path / "packed")
     m = export_policy(selftest_pf, out, platforms=("cpu",), symbolic_batch=False, packed_params=("controller",))
     assert {e["buffer"] for e in m["functions"]["controller"]["packed_params"]} == {"packed_float32"}
-    assert m["functions"]["controller"]["n_params"] == sum(int(np.prod(e["shape"]))
-                                                           for e in m["functions"]["controller"]["packed_params"])
+    assert m["functions"]["controller"]["n_params"] == sum(
+        int(np.prod(e["shape"])) for e in m["functions"]["controller"]["packed_params"]
+    )
     packed = load_artifact(out)
     assert list(packed._functions["controller"]["batch1"].params) == ["packed_float32"]
     assert len(policy._functions["controller"]["batch1"].params) > 3

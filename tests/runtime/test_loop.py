@@ -34,9 +34,11 @@ class LaggedJointTestRobot:
         proprio[15] = self.reads
         self.reads += 1
         level = np.uint8(int(abs(self.q[0]) * 100) % 256)
-        return {"images": np.full(shapes["images"][0], level, np.uint8),
-                "tactile": np.full(shapes["tactile"][0], float(self.q[7]), np.float32),
-                "proprio": proprio.astype(np.float32)}
+        return {
+            "images": np.full(shapes["images"][0], level, np.uint8),
+            "tactile": np.full(shapes["tactile"][0], float(self.q[7]), np.float32),
+            "proprio": proprio.astype(np.float32),
+        }
 
     def send_joint_targets(self, action):
         assert action.shape == (8,) and np.isfinite(action).all()
@@ -206,8 +208,12 @@ def test_controller_time_is_split_by_chunk_in_flight_and_queueing_is_reported(po
     note = next(n for n in report.notes if "while a chunk was computing" in n)
     assert "cuda:0" in note and "controller_platform='cpu'" in note
     # Without the queueing there is nothing to report.
-    calm = run_control_loop(SharedDevicePolicy(policy, queue_s=0.0, compute=False), LaggedJointTestRobot(policy.obs_spec),
-                            IDS, LoopConfig(duration_s=2.0))
+    calm = run_control_loop(
+        SharedDevicePolicy(policy, queue_s=0.0, compute=False),
+        LaggedJointTestRobot(policy.obs_spec),
+        IDS,
+        LoopConfig(duration_s=2.0),
+    )
     assert not any("while a chunk was computing" in n for n in calm.notes)
 
 
@@ -256,11 +262,19 @@ class LabelledTestRobot(LaggedJointTestRobot):
 
         k = self.reads
         return {
-            "labels": Labels(stage=np.int8(k % 3), intensity=np.float32(0.1), intensity_level=np.int8(1),
-                             slip_risk=np.int8(0), slip_score=np.float32(0.0), visible=np.array([True, False]),
-                             dominant=np.int8(2)),
-            "pad_wrench": np.full((2, 3), 0.5, np.float32), "perturbation": np.zeros((2, 6), np.float32),
-            "perturbed": np.bool_(False), "recovery": np.bool_(False),
+            "labels": Labels(
+                stage=np.int8(k % 3),
+                intensity=np.float32(0.1),
+                intensity_level=np.int8(1),
+                slip_risk=np.int8(0),
+                slip_score=np.float32(0.0),
+                visible=np.array([True, False]),
+                dominant=np.int8(2),
+            ),
+            "pad_wrench": np.full((2, 3), 0.5, np.float32),
+            "perturbation": np.zeros((2, 6), np.float32),
+            "perturbed": np.bool_(False),
+            "recovery": np.bool_(False),
         }
 
 
@@ -269,8 +283,15 @@ def test_session_mcap_reads_back_through_the_dataset_reader(policy, tmp_path):
     from unitac_jax.runtime.mcap_log import SessionLogger
 
     robot = LabelledTestRobot(policy.obs_spec)
-    logger = SessionLogger(str(tmp_path), policy.obs_spec, task="insert_usb", instruction="insert the usb",
-                           segment_steps=20, robot=robot, extra_meta={"model_name": policy.model_name})
+    logger = SessionLogger(
+        str(tmp_path),
+        policy.obs_spec,
+        task="insert_usb",
+        instruction="insert the usb",
+        segment_steps=20,
+        robot=robot,
+        extra_meta={"model_name": policy.model_name},
+    )
     report = run_control_loop(policy, robot, IDS, LoopConfig(duration_s=1.0), logger=logger)
     logger.close()
     assert [os.path.basename(p) for p in logger.paths] == ["episode_000000.mcap", "episode_000001.mcap"]
@@ -290,9 +311,11 @@ def test_session_mcap_reads_back_through_the_dataset_reader(policy, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(os.environ.get("UNITAC_RUN_SIM_TESTS") != "1",
-                    reason="compiling the MJX scene costs ~40 s of CPU (~2 min on a busy 2-core machine): opt in with "
-                           "UNITAC_RUN_SIM_TESTS=1")
+@pytest.mark.skipif(
+    os.environ.get("UNITAC_RUN_SIM_TESTS") != "1",
+    reason="compiling the MJX scene costs ~40 s of CPU (~2 min on a busy 2-core machine): opt in with "
+    "UNITAC_RUN_SIM_TESTS=1",
+)
 def test_sim_robot_session_logs_a_complete_episode(tmp_path):
     from unitac_jax.data import mcap
     from unitac_jax.export import export_policy
@@ -304,13 +327,24 @@ def test_sim_robot_session_logs_a_complete_episode(tmp_path):
     robot = SimRobot("insert_usb", seed=1)
     # Untrained weights around the home pose, as a trained policy would command (random joint targets far
     # from home drive the scene into states a policy would never reach).
-    pf = make_selftest_policy_functions(obs_spec=robot.obs_spec, instruction_len=8, width=8,
-                                        action_mean=robot.env.home_ctrl, action_std=[0.02] * 7 + [0.002])
+    pf = make_selftest_policy_functions(
+        obs_spec=robot.obs_spec,
+        instruction_len=8,
+        width=8,
+        action_mean=robot.env.home_ctrl,
+        action_std=[0.02] * 7 + [0.002],
+    )
     export_policy(pf, str(tmp_path / "art"))
     policy = load_artifact(str(tmp_path / "art"), expected_obs_spec=robot.obs_spec)
     policy.warmup()
-    logger = SessionLogger(str(tmp_path / "log"), robot.obs_spec, task="insert_usb", instruction="insert the usb",
-                           robot=robot, extra_meta={"source_robot": "sim"})
+    logger = SessionLogger(
+        str(tmp_path / "log"),
+        robot.obs_spec,
+        task="insert_usb",
+        instruction="insert the usb",
+        robot=robot,
+        extra_meta={"source_robot": "sim"},
+    )
     report = run_control_loop(policy, robot, IDS, LoopConfig(duration_s=1.0, realtime=False), logger=logger)
     logger.close()
     assert report.ticks == 30 and robot.steps == 30 and report.nonfinite_observations == 0
@@ -371,8 +405,9 @@ def test_offline_runs_are_deterministic_whatever_the_chunk_timing(policy):
     runs = []
     for seed in (0, 1):
         robot = LaggedJointTestRobot(policy.obs_spec)
-        report = run_control_loop(JitteryChunkPolicy(policy, seed), robot, IDS,
-                                  LoopConfig(duration_s=2.0, realtime=False))
+        report = run_control_loop(
+            JitteryChunkPolicy(policy, seed), robot, IDS, LoopConfig(duration_s=2.0, realtime=False)
+        )
         assert report.ticks == 60 and report.chunk_age_at_swap_ticks["max"] == 1
         runs.append(np.stack(robot.sent))
     np.testing.assert_array_equal(runs[0], runs[1])

@@ -35,7 +35,9 @@ def test_package_init_stays_import_light():
     import subprocess
     import sys
 
-    code = ("import sys, unitac_jax, unitac_jax.schema; "
-            "heavy = [m for m in ('jax', 'flax', 'mujoco', 'mcap', 'optax') if m in sys.modules]; "
-            "assert not heavy, heavy")
+    code = (
+        "import sys, unitac_jax, unitac_jax.schema; "
+        "heavy = [m for m in ('jax', 'flax', 'mujoco', 'mcap', 'optax') if m in sys.modules]; "
+        "assert not heavy, heavy"
+    )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)

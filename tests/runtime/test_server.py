@@ -11,8 +11,10 @@ from unitac_jax.runtime import wire
 from unitac_jax.runtime.client import PolicyClient, PolicyServerError
 from unitac_jax.runtime.server import PolicyServer, ServerLimits, websockets_available
 
-TRANSPORTS = ["tcp", pytest.param("websocket", marks=pytest.mark.skipif(not websockets_available(),
-                                                                         reason="websockets not installed"))]
+TRANSPORTS = [
+    "tcp",
+    pytest.param("websocket", marks=pytest.mark.skipif(not websockets_available(), reason="websockets not installed")),
+]
 
 
 @pytest.fixture(scope="module", params=TRANSPORTS)
@@ -32,8 +34,10 @@ def test_round_trip_matches_local_policy_and_reports_timing(served, policy):
             assert remote[k].dtype == np.float32
         assert 0 < timing["compute_ms"] <= timing["server_ms"] <= timing["round_trip_ms"]
         act = c.control(remote["actions"], remote["future_latents"], ex["obs"]["tactile"], np.array([4], np.int32))
-        np.testing.assert_array_equal(act, policy.control(local["actions"], local["future_latents"],
-                                                          ex["obs"]["tactile"], np.array([4], np.int32)))
+        np.testing.assert_array_equal(
+            act,
+            policy.control(local["actions"], local["future_latents"], ex["obs"]["tactile"], np.array([4], np.int32)),
+        )
         meta = c.metadata()
         assert meta["schema"]["tactile_hw"] == list(policy.obs_spec.tactile_hw)
         assert meta["rates"]["control_hz"] == 30
@@ -115,8 +119,11 @@ def test_non_finite_inputs_out_of_range_indices_and_unserved_batches_are_refused
             c.chunk(dict(ex["obs"], tactile=nan_tactile), ex["instruction_ids"], ex["rng"])
         with pytest.raises(PolicyServerError, match=r"control: field 'tactile' holds 1 NaN/inf"):
             c.control(out["actions"], out["future_latents"], nan_tactile, np.array([0], np.int32))
-        with pytest.raises(PolicyServerError, match=r"SchemaError: control: field 'step_idx' holds 15..15, outside "
-                                                    r"\[0, 15\)"):
+        with pytest.raises(
+            PolicyServerError,
+            match=r"SchemaError: control: field 'step_idx' holds 15..15, outside "
+            r"\[0, 15\)",
+        ):
             c.control(out["actions"], out["future_latents"], ex["obs"]["tactile"], np.array([15], np.int32))
         bad_ids = ex["instruction_ids"].copy()
         bad_ids[0, 0] = policy.instruction_vocab_size
@@ -220,8 +227,7 @@ def test_frames_over_the_size_or_in_flight_bound_are_refused_without_reading_the
 def test_bounded_load_many_clients_idle_clients_an_oversized_frame_and_the_cap(policy):
     from experiments.bench.bench_server_load import run_load
 
-    report = run_load(policy, clients=10, requests=20, idle_clients=3, oversized=1, idle_timeout_s=1.0,
-                      deadline_s=120)
+    report = run_load(policy, clients=10, requests=20, idle_clients=3, oversized=1, idle_timeout_s=1.0, deadline_s=120)
     assert report["lost_requests"] == 0 and report["requests_ok"] == 200, report["failures"]
     assert report["cap_refused"] and report["oversized_refused"] == 1 and report["idle_closed"] == 3
     assert 0.9 <= report["idle_closed_after_s"]["max"] < 10

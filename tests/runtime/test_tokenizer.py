@@ -33,8 +33,15 @@ def tokenized_artifact(trained_vocabulary, tmp_path_factory):
     tok, instructions = trained_vocabulary
     pf = make_selftest_policy_functions(obs_spec=TINY_SPEC, instruction_len=INSTRUCTION_LEN, width=8, seed=3)
     out = str(tmp_path_factory.mktemp("tok") / "art")
-    export_policy(pf, out, platforms=("cpu",), symbolic_batch=False, tokenizer=json.loads(tok.to_json()),
-                  instructions=instructions, instruction_vocab_size=tok.vocab_size)
+    export_policy(
+        pf,
+        out,
+        platforms=("cpu",),
+        symbolic_batch=False,
+        tokenizer=json.loads(tok.to_json()),
+        instructions=instructions,
+        instruction_vocab_size=tok.vocab_size,
+    )
     return out
 
 
@@ -89,8 +96,9 @@ def test_an_edited_tokenizer_is_refused(tokenized_artifact, tmp_path):
     with open(path, "w") as f:
         json.dump(data, f)
     rewrite_manifest(d, lambda m: m["files"]["tokenizer.json"].update(sha256=_sha256(path)))
-    with pytest.raises(ArtifactError,
-                       match=r"check 'tokenizer' failed: tokenizer.json: .*not a unitac_jax.SimTokenizer"):
+    with pytest.raises(
+        ArtifactError, match=r"check 'tokenizer' failed: tokenizer.json: .*not a unitac_jax.SimTokenizer"
+    ):
         load_artifact(d)
 
 
@@ -102,7 +110,10 @@ def test_export_refuses_a_tokenizer_it_cannot_carry(tmp_path, trained_vocabulary
     pf = make_selftest_policy_functions(obs_spec=TINY_SPEC, instruction_len=8, width=8)
     with pytest.raises(ExportError, match="tokenizer must be a unitac_jax.SimTokenizer"):
         export_policy(pf, str(tmp_path / "a"), tokenizer={"type": "hf", "model": {}})
-    with pytest.raises(ExportError, match=rf"the tokenizer has {tok.vocab_size} tokens, more than the model's text "
-                                          r"vocabulary \(8\)"):
+    with pytest.raises(
+        ExportError,
+        match=rf"the tokenizer has {tok.vocab_size} tokens, more than the model's text "
+        r"vocabulary \(8\)",
+    ):
         export_policy(pf, str(tmp_path / "b"), tokenizer=json.loads(tok.to_json()), instruction_vocab_size=8)
     assert not os.path.exists(tmp_path / "a") and not os.path.exists(tmp_path / "b")

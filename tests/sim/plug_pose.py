@@ -14,10 +14,10 @@ def plug_at_depth(env, depth, lateral=0.0, turned=False) -> mujoco.MjData:
     d.qpos[:] = np.asarray(env.ctx.qpos0)
     d.ctrl[:] = np.asarray(env.home_ctrl)
     a = env.ids["object_qadr"]
-    d.qpos[a + 3:a + 7] = [0.0, 0.0, 0.0, 1.0] if turned else [1.0, 0.0, 0.0, 0.0]
+    d.qpos[a + 3 : a + 7] = [0.0, 0.0, 0.0, 1.0] if turned else [1.0, 0.0, 0.0, 0.0]
     mujoco.mj_forward(m, d)
     end = d.site_xpos[list(env.ids["pin_end_sites"])].mean(axis=0)
     slot = d.site_xpos[list(env.ids["slot_sites"])].mean(axis=0)
-    d.qpos[a:a + 3] += slot - end + np.array([lateral, 0.0, -depth])
+    d.qpos[a : a + 3] += slot - end + np.array([lateral, 0.0, -depth])
     mujoco.mj_forward(m, d)
     return d

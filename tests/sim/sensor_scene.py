@@ -16,8 +16,8 @@ primitives of every ray-castable type (a cylinder included) sit behind the grasp
 
 from __future__ import annotations
 
-import numpy as np
 import mujoco
+import numpy as np
 
 PAD_HALF = (0.012, 0.016, 0.003)  # (sx, sy, sz): 24 x 32 mm gel face, 6 mm thick pad
 PAD_Z = 0.10
@@ -26,10 +26,22 @@ KP = 400.0  # N/m position-actuator gain: grip force ~ KP * (ctrl - contact trav
 # Per object: geom type, size, half-extent along the squeeze axis (world x), centre relative to the pad
 # centres (world) when grasped, local axes (columns: geom x, y, z in world), parking spot (world).
 OBJECTS = {
-    "box": dict(type=mujoco.mjtGeom.mjGEOM_BOX, size=(0.010, 0.004, 0.005), half_x=0.010,
-                offset=(0.0, 0.005, -0.004), axes=((1, 0, 0), (0, 1, 0), (0, 0, 1)), park=(0.15, 0.0, -0.3)),
-    "capsule": dict(type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=(0.006, 0.007, 0.0), half_x=0.006,
-                    offset=(0.0, 0.002, -0.003), axes=((0, 0, 1), (1, 0, 0), (0, 1, 0)), park=(-0.15, 0.0, -0.3)),
+    "box": dict(
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=(0.010, 0.004, 0.005),
+        half_x=0.010,
+        offset=(0.0, 0.005, -0.004),
+        axes=((1, 0, 0), (0, 1, 0), (0, 0, 1)),
+        park=(0.15, 0.0, -0.3),
+    ),
+    "capsule": dict(
+        type=mujoco.mjtGeom.mjGEOM_CAPSULE,
+        size=(0.006, 0.007, 0.0),
+        half_x=0.006,
+        offset=(0.0, 0.002, -0.003),
+        axes=((0, 0, 1), (1, 0, 0), (0, 1, 0)),
+        park=(-0.15, 0.0, -0.3),
+    ),
 }
 OBJ_HALF = OBJECTS["box"]["size"]
 # Slide travel at which a pad touches each object (the pads start GAP away from the box).
@@ -63,14 +75,23 @@ def build_spec() -> mujoco.MjSpec:
     for side, sign in (("left", -1.0), ("right", 1.0)):
         body = world.add_body(name=f"finger_{side}", pos=[sign * pad_x, 0.0, PAD_Z])
         body.add_joint(
-            name=f"slide_{side}", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[-sign, 0.0, 0.0], damping=8.0,
-            range=[-0.01, 0.03], limited=mujoco.mjtLimited.mjLIMITED_TRUE,
+            name=f"slide_{side}",
+            type=mujoco.mjtJoint.mjJNT_SLIDE,
+            axis=[-sign, 0.0, 0.0],
+            damping=8.0,
+            range=[-0.01, 0.03],
+            limited=mujoco.mjtLimited.mjLIMITED_TRUE,
         )
         z = np.array([-sign, 0.0, 0.0])
         y = np.array([0.0, 0.0, 1.0])
         body.add_geom(
-            name=f"pad_{side}", type=mujoco.mjtGeom.mjGEOM_BOX, size=list(PAD_HALF), mass=0.05,
-            quat=_quat_from_axes(np.cross(y, z), y, z), rgba=[0.8, 0.8, 0.8, 1.0], friction=[1.0, 0.005, 0.0001],
+            name=f"pad_{side}",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=list(PAD_HALF),
+            mass=0.05,
+            quat=_quat_from_axes(np.cross(y, z), y, z),
+            rgba=[0.8, 0.8, 0.8, 1.0],
+            friction=[1.0, 0.005, 0.0001],
         )
         act = spec.add_actuator(name=f"grip_{side}", target=f"slide_{side}", trntype=mujoco.mjtTrn.mjTRN_JOINT)
         act.set_to_position(kp=KP)
@@ -83,12 +104,18 @@ def build_spec() -> mujoco.MjSpec:
         body = world.add_body(name=name, pos=pos)
         body.add_freejoint(name=f"{name}_free")
         body.add_geom(
-            name="object" if name == "box" else name, type=o["type"], size=list(o["size"]), mass=0.05,
-            rgba=list(OBJ_COLOR), quat=_quat_from_axes(*(np.asarray(a, float) for a in o["axes"])),
+            name="object" if name == "box" else name,
+            type=o["type"],
+            size=list(o["size"]),
+            mass=0.05,
+            rgba=list(OBJ_COLOR),
+            quat=_quat_from_axes(*(np.asarray(a, float) for a in o["axes"])),
         )
 
     occ = world.add_body(name="occluder", mocap=True, pos=list(OCCLUDER_PARK))
-    g = occ.add_geom(name="occluder", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.02, 0.002, 0.02], rgba=list(OCCLUDER_COLOR))
+    g = occ.add_geom(
+        name="occluder", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.02, 0.002, 0.02], rgba=list(OCCLUDER_COLOR)
+    )
     g.contype = 0
     g.conaffinity = 0
 

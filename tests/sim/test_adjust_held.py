@@ -26,10 +26,11 @@ def _settled(env, down: float, opening: float | None = None, seconds: float = 0.
     m = env.mj_model
     d = mujoco.MjData(m)
     d.qpos[:] = np.asarray(env.ctx.qpos0)
-    pos, quat = base.place_in_grasp(env.ctx, np.array([0.0, 0.0, down]), np.asarray(env.task._start_offset(
-        jax.random.PRNGKey(0))[1]))
+    pos, quat = base.place_in_grasp(
+        env.ctx, np.array([0.0, 0.0, down]), np.asarray(env.task._start_offset(jax.random.PRNGKey(0))[1])
+    )
     a = env.ids["object_qadr"]
-    d.qpos[a:a + 3], d.qpos[a + 3:a + 7] = np.asarray(pos), np.asarray(quat)
+    d.qpos[a : a + 3], d.qpos[a + 3 : a + 7] = np.asarray(pos), np.asarray(quat)
     d.ctrl[:] = np.asarray(env.home_ctrl)
     if opening is not None:
         d.ctrl[7] = opening

@@ -70,7 +70,9 @@ def test_camera_sees_the_object_in_its_colour(scene):
         seg, rgb = scene["seg"][0, c], scene["rgb"][0, c]
         is_obj = seg == obj
         assert is_obj.sum() >= 4, f"camera {c} does not see the object"
-        row, col = _project(d.cam_xpos[cam], d.cam_xmat[cam].reshape(3, 3), m.cam_fovy[cam], d.geom_xpos[obj], CFG.height, CFG.width)
+        row, col = _project(
+            d.cam_xpos[cam], d.cam_xmat[cam].reshape(3, 3), m.cam_fovy[cam], d.geom_xpos[obj], CFG.height, CFG.width
+        )
         assert seg[row, col] == obj
         # Colour follows identity: object pixels are red, and nothing else in view is.
         assert np.all(_red(rgb)[is_obj])
@@ -145,7 +147,11 @@ def test_ray_caster_matches_mujoco_c(scene):
     hit = (theirs >= 0) & same
     np.testing.assert_allclose(t_best[hit], dist[hit], atol=1e-5)
     types = set(m.geom_type[theirs[hit]].tolist())
-    assert {int(mujoco.mjtGeom.mjGEOM_CYLINDER), int(mujoco.mjtGeom.mjGEOM_MESH), int(mujoco.mjtGeom.mjGEOM_ELLIPSOID)} <= types
+    assert {
+        int(mujoco.mjtGeom.mjGEOM_CYLINDER),
+        int(mujoco.mjtGeom.mjGEOM_MESH),
+        int(mujoco.mjtGeom.mjGEOM_ELLIPSOID),
+    } <= types
 
 
 def test_jit_vmap_batch_matches_unbatched(scene):

@@ -98,8 +98,10 @@ def test_randomized_models_vmap(usb_sensing, rollout):
     models, in_axes = env.randomized_models(jax.random.PRNGKey(5), 2)
     fr = np.asarray(models.pair_friction)
     assert fr.shape[0] == 2 and not np.allclose(fr[0], fr[1])
-    assert np.all((fr / np.asarray(env.mjx_model.pair_friction)[None] > 0.79)
-                  & (fr / np.asarray(env.mjx_model.pair_friction)[None] < 1.21))
+    assert np.all(
+        (fr / np.asarray(env.mjx_model.pair_friction)[None] > 0.79)
+        & (fr / np.asarray(env.mjx_model.pair_friction)[None] < 1.21)
+    )
     _, s = rollout
     out = jax.eval_shape(jax.vmap(env.step, in_axes=(0, 0, in_axes)), s, jnp.asarray(s.target), models)
     assert out.obs["tactile"].shape == s.obs["tactile"].shape

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from unitac_jax.sim import TASKS
 from tests.sim.env_fixtures import physics_only
+from unitac_jax.sim import TASKS
 
 N_CONTROL = 10
 QPOS_TOL = 2e-3

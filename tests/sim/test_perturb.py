@@ -8,8 +8,13 @@ import pytest
 from unitac_jax.config import ConfigError
 from unitac_jax.sim import perturb
 
-PUSH = perturb.PerturbProfile(targets=("object",), force_range=(6.0, 6.0), torque_range=(0.0, 0.0),
-                              onset_range=(0.0, 0.0), duration_range=(1.0, 1.0))
+PUSH = perturb.PerturbProfile(
+    targets=("object",),
+    force_range=(6.0, 6.0),
+    torque_range=(0.0, 0.0),
+    onset_range=(0.0, 0.0),
+    duration_range=(1.0, 1.0),
+)
 
 
 def test_profiles_are_seeded_and_clean_is_zero():
@@ -58,11 +63,12 @@ def test_same_seed_same_perturbed_trajectory_and_push_moves_the_object(usb_sensi
     np.testing.assert_array_equal(traj_a, traj_b)  # deterministic given the seed
 
     adr = env.ids["object_qadr"]
-    moved = np.linalg.norm(traj_a[-1, 1, adr:adr + 3] - traj_a[-1, 0, adr:adr + 3])
+    moved = np.linalg.norm(traj_a[-1, 1, adr : adr + 3] - traj_a[-1, 0, adr : adr + 3])
     assert moved > 1e-3, f"a 6 N push moved the plug only {moved * 1e3:.2f} mm relative to the clean run"
     # The record: row 1 active on the object with the scheduled wrench, row 0 all zeros.
     assert bool(s_a.perturb.active[1, 0]) and not bool(np.any(np.asarray(s_a.perturb.active[0])))
-    np.testing.assert_allclose(np.asarray(s_a.perturb.wrench[1, 0]), np.asarray(pushed.schedule_wrench[0, 0]),
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(s_a.perturb.wrench[1, 0]), np.asarray(pushed.schedule_wrench[0, 0]), atol=1e-6
+    )
     assert not np.any(np.asarray(s_a.perturb.wrench[0]))
     assert np.asarray(s_a.data.xfrc_applied)[1, env.ids["object_body"]].any()

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from unitac_jax.sim import camera, robot, scene
 from tests.sim.env_fixtures import physics_only
+from unitac_jax.sim import camera, robot, scene
 
 
 @pytest.fixture(scope="module")
@@ -73,7 +73,7 @@ def _c_data_without_object(env):
     d = mujoco.MjData(m)
     d.qpos[:] = env.ctx.qpos0
     adr = env.ids["object_qadr"]
-    d.qpos[adr:adr + 3] = [1.5, 1.5, 0.5]  # far from everything: free fingers
+    d.qpos[adr : adr + 3] = [1.5, 1.5, 0.5]  # far from everything: free fingers
     d.ctrl[:] = env.home_ctrl
     return m, d
 
@@ -131,7 +131,7 @@ def test_cameras_see_the_scene_and_the_hand_occludes(env):
     mid = env.ids["socket_mocap"]
     d.mocap_pos[mid, :2] = hit[:2]
     adr = env.ids["object_qadr"]
-    d.qpos[adr:adr + 3] = [1.5, 1.5, 0.5]  # take the plug out of the picture
+    d.qpos[adr : adr + 3] = [1.5, 1.5, 0.5]  # take the plug out of the picture
     mujoco.mj_forward(m, d)
     seg_hidden = _segment(env, d, "first_person")
     # Same socket pose, arm swung away (joint1 by 1.2 rad): now the camera sees it.
@@ -165,8 +165,8 @@ def test_two_blade_plug_counts_either_way_round():
         d.qpos[:] = np.asarray(qpos)
         d.mocap_pos[:], d.mocap_quat[:] = np.asarray(mocap_pos), np.asarray(mocap_quat)
         a = ids["object_qadr"]
-        d.qpos[a:a + 3] = pos
-        d.qpos[a + 3:a + 7] = [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
+        d.qpos[a : a + 3] = pos
+        d.qpos[a + 3 : a + 7] = [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
         mujoco.mj_kinematics(m, d)
         dx = mjx.put_data(m, d)
         pins = np.asarray(task.pins_in_slots(ids, dx))

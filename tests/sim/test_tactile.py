@@ -53,11 +53,14 @@ def box():
     ds = jax.jit(jax.vmap(rollout))(qpos, ctrls, pulls)
     keys = jax.random.split(jax.random.PRNGKey(0), len(NAMES))
     sense = jax.jit(
-        jax.vmap(lambda d, k: (tactile.tactile_fields(CFG, mx, d, ids["pads"], k), tactile.pad_wrenches(mx, d, ids["pads"])))
+        jax.vmap(
+            lambda d, k: (tactile.tactile_fields(CFG, mx, d, ids["pads"], k), tactile.pad_wrenches(mx, d, ids["pads"]))
+        )
     )
     fields, wrenches = sense(ds, keys)
-    return dict(m=m, mx=mx, ids=ids, ds=ds, keys=keys, sense=sense,
-                fields=np.asarray(fields), wrenches=np.asarray(wrenches))
+    return dict(
+        m=m, mx=mx, ids=ids, ds=ds, keys=keys, sense=sense, fields=np.asarray(fields), wrenches=np.asarray(wrenches)
+    )
 
 
 def _state(ds, i):
@@ -223,8 +226,11 @@ def test_coarser_solve_grid_spreads_onto_the_output_grid(box):
     2x supersampling is converged: a 4x solve (the reference) changes the field by little."""
     cfg = dataclasses.replace(CFG, solve_scale=2 * CFG.solve_scale)
     i = NAMES.index("pull_y")
-    fine = np.asarray(jax.jit(lambda d, k: tactile.tactile_fields(cfg, box["mx"], d, box["ids"]["pads"], k))(
-        _state(box["ds"], i), box["keys"][i]))
+    fine = np.asarray(
+        jax.jit(lambda d, k: tactile.tactile_fields(cfg, box["mx"], d, box["ids"]["pads"], k))(
+            _state(box["ds"], i), box["keys"][i]
+        )
+    )
     coarse = box["fields"][i]
     uu, vv = _taxel_grid(np.asarray(sc.PAD_HALF))
     for p in range(2):
@@ -237,8 +243,16 @@ def test_coarser_solve_grid_spreads_onto_the_output_grid(box):
         assert diff.max() < 0.2 * fine[p, ..., 0].max()  # at the imprint's edges
         assert diff.sum() < 0.12 * np.abs(fine[p, ..., 0]).sum()
     with pytest.raises(ConfigError, match="spread"):
-        tactile.tactile_fields(dataclasses.replace(cfg, spread=0.0), box["mx"], _state(box["ds"], i), box["ids"]["pads"], box["keys"][i])
-    tactile.tactile_fields(dataclasses.replace(cfg, spread=0.0, solve_scale=1.0), box["mx"], _state(box["ds"], i), box["ids"]["pads"], box["keys"][i])
+        tactile.tactile_fields(
+            dataclasses.replace(cfg, spread=0.0), box["mx"], _state(box["ds"], i), box["ids"]["pads"], box["keys"][i]
+        )
+    tactile.tactile_fields(
+        dataclasses.replace(cfg, spread=0.0, solve_scale=1.0),
+        box["mx"],
+        _state(box["ds"], i),
+        box["ids"]["pads"],
+        box["keys"][i],
+    )
 
 
 def test_jit_vmap_batch_matches_unbatched_and_batched_models(box):
@@ -247,7 +261,9 @@ def test_jit_vmap_batch_matches_unbatched_and_batched_models(box):
     for i in (NAMES.index(n) for n in ("open", "light", "pull_y", "capsule_firm")):
         d, k = _state(box["ds"], i), box["keys"][i]
         np.testing.assert_allclose(box["fields"][i], np.asarray(single(mx, d, k)), atol=1e-5)
-        np.testing.assert_allclose(box["wrenches"][i], np.asarray(tactile.pad_wrenches(mx, d, pads)), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(
+            box["wrenches"][i], np.asarray(tactile.pad_wrenches(mx, d, pads)), rtol=1e-5, atol=1e-6
+        )
     # A batch of models (pads of two sizes), one state: the taxel grid follows each model's pad.
     i = NAMES.index("firm")
     d, k = _state(box["ds"], i), box["keys"][i]
@@ -256,7 +272,9 @@ def test_jit_vmap_batch_matches_unbatched_and_batched_models(box):
     stacked = mx.replace(geom_size=jnp.stack(sizes))
     per_model = jax.jit(jax.vmap(lambda m: tactile.tactile_fields(CFG, m, d, pads, k), in_axes=(axes,)))(stacked)
     for j, size in enumerate(sizes):
-        np.testing.assert_allclose(np.asarray(per_model[j]), np.asarray(single(mx.replace(geom_size=size), d, k)), atol=1e-5)
+        np.testing.assert_allclose(
+            np.asarray(per_model[j]), np.asarray(single(mx.replace(geom_size=size), d, k)), atol=1e-5
+        )
     assert np.abs(np.asarray(per_model[0]) - np.asarray(per_model[1])).max() > 0.05
 
 
@@ -268,7 +286,13 @@ def test_presets_shapes_and_errors(box):
         out = jax.eval_shape(lambda d: tactile.tactile_fields(cfg, mx, d, pads, jax.random.PRNGKey(0)), d)
         assert out.shape == shape and out.dtype == jnp.float32
     with pytest.raises(ValueError, match="box"):
-        tactile.tactile_fields(CFG, mx, d, (box["ids"]["pads"][0], mujoco.mj_name2id(box["m"], mujoco.mjtObj.mjOBJ_GEOM, "d_sphere")), jax.random.PRNGKey(0))
+        tactile.tactile_fields(
+            CFG,
+            mx,
+            d,
+            (box["ids"]["pads"][0], mujoco.mj_name2id(box["m"], mujoco.mjtObj.mjOBJ_GEOM, "d_sphere")),
+            jax.random.PRNGKey(0),
+        )
     with pytest.raises(ValueError, match="2 pads"):
         tactile.pad_wrenches(mx, d, pads[:1])
     with pytest.raises(ConfigError, match="thickness"):

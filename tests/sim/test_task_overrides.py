@@ -10,7 +10,7 @@ def test_task_field_override_reaches_the_built_scene():
     base = make_env("insert_usb", tactile=False, cameras=False)
     deeper = make_env("insert_usb", tactile=False, cameras=False, **{"task.socket_depth": "0.015"})
     assert deeper.task.socket_depth == 0.015 and base.task.socket_depth == 0.012
-    mouth = lambda e: e.mj_model.site_pos[e.mj_model.site("usb_mouth").id][2]  # noqa: E731
+    mouth = lambda e: e.mj_model.site_pos[e.mj_model.site("usb_mouth").id][2]
     assert mouth(deeper) - mouth(base) == pytest.approx(0.003)
 
 

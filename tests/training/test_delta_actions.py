@@ -11,10 +11,10 @@ import pytest
 from unitac_jax.data import episode as episode_lib
 from unitac_jax.data.normstats import NormStats, compute_norm_stats, delta_chunks
 from unitac_jax.models.variants import make_variant
-from unitac_jax.schema import ObsSpec
 from unitac_jax.pipeline.model_setup import fit_to_data
 from unitac_jax.policy import transforms
 from unitac_jax.policy.text import build_tokenizer
+from unitac_jax.schema import ObsSpec
 from unitac_jax.training import batches as batches_lib
 
 SPEC = ObsSpec(image_hw=(16, 16), tactile_hw=(8, 8))
@@ -84,8 +84,7 @@ def test_per_position_delta_stats_are_each_positions_own_quantiles():
     pooled = (stats["action_delta"].q99 - stats["action_delta"].q01)[:7]
     assert np.all(span[0] < 0.3 * pooled) and np.all(span[-1] > 0.7 * pooled)
     with pytest.raises(ValueError, match="action_delta_step"):
-        old = NormStats(fields={k: v for k, v in stats.fields.items() if k != "action_delta_step"},
-                        action_horizon=H)
+        old = NormStats(fields={k: v for k, v in stats.fields.items() if k != "action_delta_step"}, action_horizon=H)
         transforms.check_action_space("delta_step", old, H)
 
 
@@ -95,11 +94,28 @@ def test_delta_batches_convert_back_to_the_absolute_chunk(space):
     batch = episode_lib.stack_episodes(eps)
     norm = compute_norm_stats([batch], action_horizon=H)
     tok = build_tokenizer(INSTRUCTIONS)
-    cfg = fit_to_data(make_variant("unitac", "tiny"), SPEC.image_hw, SPEC.tactile_hw, tok.vocab_size, H,
-                      instruction_len=12, tcot_len=72)
-    ds = batches_lib.build_device_dataset(batch, np.array([0, 0]), np.array([True, False]), INSTRUCTIONS, norm, tok,
-                                          cfg.instruction_len, cfg.tcot_len, tcot_variants=2, action_space=space,
-                                          action_horizon=H)
+    cfg = fit_to_data(
+        make_variant("unitac", "tiny"),
+        SPEC.image_hw,
+        SPEC.tactile_hw,
+        tok.vocab_size,
+        H,
+        instruction_len=12,
+        tcot_len=72,
+    )
+    ds = batches_lib.build_device_dataset(
+        batch,
+        np.array([0, 0]),
+        np.array([True, False]),
+        INSTRUCTIONS,
+        norm,
+        tok,
+        cfg.instruction_len,
+        cfg.tcot_len,
+        tcot_variants=2,
+        action_space=space,
+        action_horizon=H,
+    )
     b = jax.jit(lambda k: batches_lib.sample_batch(ds, k, 16, H, 2))(jax.random.PRNGKey(0))
     back = transforms.delta_to_absolute_unit(b["actions"], b["joint_pos"], ds.delta_stats, ds.action_stats)
     np.testing.assert_allclose(np.asarray(back), np.asarray(b["expert_actions"]), atol=2e-5)
@@ -120,20 +136,28 @@ def test_exported_delta_policy_returns_absolute_targets_that_follow_the_arm():
     """The chunk function of a delta model returns joint targets: shifting the observed joint state by δ
     shifts every arm target by δ (the model's input proprio changes too, so compare against the model's
     own delta output converted by hand)."""
-    from unitac_jax.export.model_policy import make_policy_functions
     from unitac_jax import config as config_lib
+    from unitac_jax.export.model_policy import make_policy_functions
     from unitac_jax.models.unitac import init_params
 
     eps = _episodes()
     norm = compute_norm_stats(eps, action_horizon=H)
     tok = build_tokenizer(INSTRUCTIONS)
-    cfg = fit_to_data(make_variant("unitac", "tiny"), SPEC.image_hw, SPEC.tactile_hw, tok.vocab_size, H,
-                      instruction_len=8, tcot_len=72)
+    cfg = fit_to_data(
+        make_variant("unitac", "tiny"),
+        SPEC.image_hw,
+        SPEC.tactile_hw,
+        tok.vocab_size,
+        H,
+        instruction_len=8,
+        tcot_len=72,
+    )
     cfg = dataclasses.replace(cfg, action_space="delta")
     params = init_params(cfg, jax.random.PRNGKey(0))
     pf = make_policy_functions({"model": config_lib.to_dict(cfg)}, params, norm.to_dict())
-    absolute_pf = make_policy_functions({"model": config_lib.to_dict(dataclasses.replace(cfg, action_space="absolute"))},
-                                        params, norm.to_dict())
+    absolute_pf = make_policy_functions(
+        {"model": config_lib.to_dict(dataclasses.replace(cfg, action_space="absolute"))}, params, norm.to_dict()
+    )
     ex = pf.example_inputs(batch=1, seed=3)
     out = jax.jit(pf.chunk_fn)(pf.chunk_params, ex["obs"], ex["instruction_ids"], ex["rng"])
     # the same network output read as absolute targets, mapped back to unit space and reinterpreted as deltas

@@ -139,9 +139,12 @@ def fake_device_runs():
     env = dict(os.environ)
     repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     env["PYTHONPATH"] = repo + os.pathsep + env.get("PYTHONPATH", "")
-    procs = {name: subprocess.Popen([sys.executable, "-c", script], env=env, stdout=subprocess.PIPE,
-                                    stderr=subprocess.PIPE, text=True)
-             for name, script in (("train", TRAIN_SCRIPT), ("synth", SYNTH_SCRIPT))}
+    procs = {
+        name: subprocess.Popen(
+            [sys.executable, "-c", script], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+        for name, script in (("train", TRAIN_SCRIPT), ("synth", SYNTH_SCRIPT))
+    }
     results = {}
     try:
         for name, p in procs.items():
@@ -175,10 +178,20 @@ def test_single_process_resolves_to_no_distributed_init():
 
 
 def test_coordinator_from_env_and_args():
-    spec = distributed.resolve_spec(environ={"UNITAC_COORDINATOR": "node0:1234", "UNITAC_NUM_PROCESSES": "4",
-                                             "UNITAC_PROCESS_ID": "2", "UNITAC_LOCAL_DEVICE_IDS": "0,1"})
-    assert spec.initialize_kwargs() == {"coordinator_address": "node0:1234", "num_processes": 4, "process_id": 2,
-                                        "local_device_ids": [0, 1]}
+    spec = distributed.resolve_spec(
+        environ={
+            "UNITAC_COORDINATOR": "node0:1234",
+            "UNITAC_NUM_PROCESSES": "4",
+            "UNITAC_PROCESS_ID": "2",
+            "UNITAC_LOCAL_DEVICE_IDS": "0,1",
+        }
+    )
+    assert spec.initialize_kwargs() == {
+        "coordinator_address": "node0:1234",
+        "num_processes": 4,
+        "process_id": 2,
+        "local_device_ids": [0, 1],
+    }
     # explicit arguments win over the environment
     spec = distributed.resolve_spec("h:9", 2, 1, environ={"UNITAC_COORDINATOR": "node0:1234"})
     assert (spec.coordinator, spec.num_processes, spec.process_id, spec.source) == ("h:9", 2, 1, "args")
@@ -186,13 +199,16 @@ def test_coordinator_from_env_and_args():
     assert slurm.source == "slurm" and slurm.initialize_kwargs() == {}
 
 
-@pytest.mark.parametrize("env,match", [
-    ({"UNITAC_COORDINATOR": "node0"}, "host:port"),
-    ({"UNITAC_COORDINATOR": "node0:1"}, "UNITAC_NUM_PROCESSES"),
-    ({"UNITAC_COORDINATOR": "node0:1", "UNITAC_NUM_PROCESSES": "2", "UNITAC_PROCESS_ID": "2"}, "0..1"),
-    ({"UNITAC_COORDINATOR": "node0:1", "UNITAC_NUM_PROCESSES": "two", "UNITAC_PROCESS_ID": "0"}, "integer"),
-    ({"SLURM_NTASKS": "2"}, "srun"),
-])
+@pytest.mark.parametrize(
+    "env,match",
+    [
+        ({"UNITAC_COORDINATOR": "node0"}, "host:port"),
+        ({"UNITAC_COORDINATOR": "node0:1"}, "UNITAC_NUM_PROCESSES"),
+        ({"UNITAC_COORDINATOR": "node0:1", "UNITAC_NUM_PROCESSES": "2", "UNITAC_PROCESS_ID": "2"}, "0..1"),
+        ({"UNITAC_COORDINATOR": "node0:1", "UNITAC_NUM_PROCESSES": "two", "UNITAC_PROCESS_ID": "0"}, "integer"),
+        ({"SLURM_NTASKS": "2"}, "srun"),
+    ],
+)
 def test_bad_distributed_settings_are_refused(env, match):
     with pytest.raises(ValueError, match=match):
         distributed.resolve_spec(environ=env)

@@ -46,10 +46,22 @@ def _problem(lr=0.1):
 
 def _run(run_dir, lr=0.1, step_fn=None, log_every=1, checkpoint_every=2, stop_after=None):
     init, plain, data = _problem(lr)
-    loop = LoopConfig(steps=STEPS, log_every=log_every, checkpoint_every=checkpoint_every, progress=False,
-                      async_checkpoint=False)
-    return run_stage("stage1", str(run_dir), loop, init, step_fn or plain, data, lambda s: s["params"], {}, {},
-                     resume=True, stop_after=stop_after)
+    loop = LoopConfig(
+        steps=STEPS, log_every=log_every, checkpoint_every=checkpoint_every, progress=False, async_checkpoint=False
+    )
+    return run_stage(
+        "stage1",
+        str(run_dir),
+        loop,
+        init,
+        step_fn or plain,
+        data,
+        lambda s: s["params"],
+        {},
+        {},
+        resume=True,
+        stop_after=stop_after,
+    )
 
 
 def _signalling_at(step_at, signum):
@@ -115,8 +127,11 @@ def test_corrupt_checkpoint_bytes_resume_from_the_previous_step_and_end_equal(tm
 def test_a_nan_learning_rate_stops_the_stage_without_saving_nan_state(tmp_path):
     # log_every beyond the checkpoint: the NaN params the first update leaves (its loss is still finite) are
     # caught at the checkpoint, before the save
-    with pytest.raises(NonFiniteError, match=r"\[stage1\] the loss or the train state is not finite at step 2: "
-                                             r"stopped, no checkpoint was saved; lower --stage1.optim.lr"):
+    with pytest.raises(
+        NonFiniteError,
+        match=r"\[stage1\] the loss or the train state is not finite at step 2: "
+        r"stopped, no checkpoint was saved; lower --stage1.optim.lr",
+    ):
         _run(tmp_path / "nan", lr=float("nan"), log_every=100)
     assert _saved_steps(tmp_path / "nan") == []
 
@@ -137,28 +152,38 @@ def test_a_nan_loss_at_a_log_step_stops_the_stage_and_keeps_the_last_good_checkp
 
 def _train_cli(*args, tmp_path):
     env = dict(os.environ, PYTHONPATH=os.getcwd(), JAX_PLATFORMS="cpu")
-    return subprocess.run([sys.executable, "-m", "unitac_jax.train", "--print_config", *args],
-                          capture_output=True, text=True, env=env, cwd=tmp_path)
+    return subprocess.run(
+        [sys.executable, "-m", "unitac_jax.train", "--print_config", *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+    )
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--eval.stage=stag1"], "--eval.stage=stag1: 'stag1' is not one of ['final', 'stage1', 'stage2']. "
-                             "Did you mean 'stage1'"),
-    (["--data.tasks=wipe_bord"], "Did you mean 'wipe_board'"),
-    (["--data.task_params.insrt_usb.socket_yaw_range=0"], "Did you mean 'insert_usb'"),
-    (["--data.task_params.wipe_board.wipe_speed=0"], "task 'wipe_board' is not in --data.tasks"),
-    (["--data.task_params=insert_usb.socket_xy_range=0:0"], "--data.task_params.insert_usb.socket_xy_range=0,0"),
-    (["--model.variant=vison_only"], "Did you mean 'vision_only'"),
-    (["--data.perturb_profile=strnog"], "Did you mean 'strong'"),
-    (["--stage1.batch_size=0"], "--stage1.batch_size=0: must be >= 1"),
-    (["--stage1.steps=-1"], "--stage1.steps=-1: must be >= 1"),
-    (["--vmae.log_every=0"], "--vmae.log_every=0: must be >= 1"),
-    (["--stage2.checkpoint_every=0"], "--stage2.checkpoint_every=0: must be >= 1"),
-    (["--vmae.optim.lr=nan"], "--vmae.optim.lr=nan: must be a finite number"),
-    (["--clean_fraction=1.5"], "--clean_fraction=1.5: must be in [0, 1]"),
-    (["--stage1.optim.ema_decay=1"], "--stage1.optim.ema_decay=1: must be in [0, 1)"),
-    (["--config=sim-smal"], "Did you mean 'sim-small'?"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (
+            ["--eval.stage=stag1"],
+            "--eval.stage=stag1: 'stag1' is not one of ['final', 'stage1', 'stage2']. Did you mean 'stage1'",
+        ),
+        (["--data.tasks=wipe_bord"], "Did you mean 'wipe_board'"),
+        (["--data.task_params.insrt_usb.socket_yaw_range=0"], "Did you mean 'insert_usb'"),
+        (["--data.task_params.wipe_board.wipe_speed=0"], "task 'wipe_board' is not in --data.tasks"),
+        (["--data.task_params=insert_usb.socket_xy_range=0:0"], "--data.task_params.insert_usb.socket_xy_range=0,0"),
+        (["--model.variant=vison_only"], "Did you mean 'vision_only'"),
+        (["--data.perturb_profile=strnog"], "Did you mean 'strong'"),
+        (["--stage1.batch_size=0"], "--stage1.batch_size=0: must be >= 1"),
+        (["--stage1.steps=-1"], "--stage1.steps=-1: must be >= 1"),
+        (["--vmae.log_every=0"], "--vmae.log_every=0: must be >= 1"),
+        (["--stage2.checkpoint_every=0"], "--stage2.checkpoint_every=0: must be >= 1"),
+        (["--vmae.optim.lr=nan"], "--vmae.optim.lr=nan: must be a finite number"),
+        (["--clean_fraction=1.5"], "--clean_fraction=1.5: must be in [0, 1]"),
+        (["--stage1.optim.ema_decay=1"], "--stage1.optim.ema_decay=1: must be in [0, 1)"),
+        (["--config=sim-smal"], "Did you mean 'sim-small'?"),
+    ],
+)
 def test_the_train_cli_answers_bad_input_with_one_line(tmp_path, args, message):
     out = _train_cli(*args, tmp_path=tmp_path)
     assert out.returncode == 2, out.stderr
@@ -168,10 +193,17 @@ def test_the_train_cli_answers_bad_input_with_one_line(tmp_path, args, message):
 def test_the_train_cli_answers_an_unusable_run_dir_or_a_missing_checkpoint_with_one_line(tmp_path):
     env = dict(os.environ, PYTHONPATH=os.getcwd(), JAX_PLATFORMS="cpu")
     (tmp_path / "a_file").write_text("")
-    for args, message in (([f"--run_dir={tmp_path / 'a_file'}", "--stages=eval"], "a_file"),
-                          ([f"--run_dir={tmp_path / 'empty'}", "--stages=export"], "no checkpoints in")):
-        out = subprocess.run([sys.executable, "-m", "unitac_jax.train", "--progress=false", *args],
-                             capture_output=True, text=True, env=env, cwd=tmp_path)
+    for args, message in (
+        ([f"--run_dir={tmp_path / 'a_file'}", "--stages=eval"], "a_file"),
+        ([f"--run_dir={tmp_path / 'empty'}", "--stages=export"], "no checkpoints in"),
+    ):
+        out = subprocess.run(
+            [sys.executable, "-m", "unitac_jax.train", "--progress=false", *args],
+            capture_output=True,
+            text=True,
+            env=env,
+            cwd=tmp_path,
+        )
         err = [ln for ln in out.stderr.splitlines() if ln.startswith("error: ")]
         assert out.returncode == 1 and len(err) == 1 and message in err[0], out.stderr
         assert "Traceback" not in out.stderr and "--debug" in err[0]
@@ -212,7 +244,10 @@ def test_a_stopped_stage_under_the_cli_prints_one_line_and_exits_143(tmp_path, c
 def test_a_loop_with_a_zero_interval_or_no_steps_is_refused_before_it_compiles():
     from unitac_jax.config import ConfigError
 
-    for kw, message in ((dict(steps=0), "steps=0: must be >= 1"), (dict(steps=4, log_every=0), "log_every=0"),
-                        (dict(steps=4, checkpoint_every=0), "checkpoint_every=0: must be >= 1")):
+    for kw, message in (
+        (dict(steps=0), "steps=0: must be >= 1"),
+        (dict(steps=4, log_every=0), "log_every=0"),
+        (dict(steps=4, checkpoint_every=0), "checkpoint_every=0: must be >= 1"),
+    ):
         with pytest.raises(ConfigError, match=message):
             LoopConfig(**kw)

@@ -7,14 +7,14 @@ import pytest
 
 from unitac_jax.data import episode as episode_lib
 from unitac_jax.data.normstats import compute_norm_stats
+from unitac_jax.models.variants import make_variant
+from unitac_jax.pipeline.model_setup import fit_to_data
+from unitac_jax.policy.text import build_tokenizer
 from unitac_jax.schema import ObsSpec
 from unitac_jax.training import batches as batches_lib
 from unitac_jax.training import steps as steps_lib
 from unitac_jax.training.config import OptimConfig, StageConfig
 from unitac_jax.training.loop import LoopConfig, commit_to_device, run_stage
-from unitac_jax.pipeline.model_setup import fit_to_data
-from unitac_jax.policy.text import build_tokenizer
-from unitac_jax.models.variants import make_variant
 
 SPEC = ObsSpec(image_hw=(16, 16), tactile_hw=(8, 8))
 INSTRUCTIONS = ["insert the usb plug into the port", "wipe the board"]
@@ -27,20 +27,45 @@ def setup():
     batch = episode_lib.stack_episodes(eps)
     norm = compute_norm_stats([batch])
     tok = build_tokenizer(INSTRUCTIONS)
-    cfg = fit_to_data(make_variant("unitac", "tiny"), SPEC.image_hw, SPEC.tactile_hw, tok.vocab_size, 15,
-                      instruction_len=12, tcot_len=72)
-    ds = batches_lib.build_device_dataset(batch, np.array([0, 1, 0, 1]), np.array([True, True, False, False]),
-                                          INSTRUCTIONS, norm, tok, cfg.instruction_len, cfg.tcot_len, tcot_variants=2)
+    cfg = fit_to_data(
+        make_variant("unitac", "tiny"),
+        SPEC.image_hw,
+        SPEC.tactile_hw,
+        tok.vocab_size,
+        15,
+        instruction_len=12,
+        tcot_len=72,
+    )
+    ds = batches_lib.build_device_dataset(
+        batch,
+        np.array([0, 1, 0, 1]),
+        np.array([True, True, False, False]),
+        INSTRUCTIONS,
+        norm,
+        tok,
+        cfg.instruction_len,
+        cfg.tcot_len,
+        tcot_variants=2,
+    )
     tx = steps_lib.make_optimizer(OptimConfig(lr=1e-3, warmup_steps=2), 6)
     # One compiled stage-1 step shared by every run below (a fresh closure would recompile).
     from unitac_jax.models.unitac import init_params
 
     params0 = init_params(cfg, jax.random.PRNGKey(0))
-    return dict(batch=batch, norm=norm, tok=tok, cfg=cfg, ds=ds, tx=tx, params0=params0, step1=steps_lib.make_stage1_step(cfg, tx, 4))
+    return dict(
+        batch=batch,
+        norm=norm,
+        tok=tok,
+        cfg=cfg,
+        ds=ds,
+        tx=tx,
+        params0=params0,
+        step1=steps_lib.make_stage1_step(cfg, tx, 4),
+    )
 
 
 def test_sample_batch_gathers_the_right_steps(setup):
-    ds, cfg = setup["ds"], setup["cfg"]
+    ds = setup["ds"]
     b = jax.jit(lambda k: batches_lib.sample_batch(ds, k, 8, 15, 2))(jax.random.PRNGKey(3))
     # Recover (episode, t) for each sample by matching proprio rows, then check chunk and futures.
     prop = np.asarray(ds.proprio)
@@ -132,17 +157,20 @@ def test_early_weighting_of_retried_episodes_only_leaves_the_others_uniform(setu
 
 
 def _run(setup, tmp_path, name, stop_after=None, step_fn=None, checkpoint_every=100, async_checkpoint=False):
-    cfg, ds = setup["cfg"], setup["ds"]
+    ds = setup["ds"]
     steps = 6
     tx = setup["tx"]
+
     def init():  # a copy: a donating step frees the state it is given
         return steps_lib.init_state(jax.tree.map(jnp.copy, setup["params0"]), tx, 7, ema=False)
 
     step_fn = setup["step1"] if step_fn is None else step_fn
-    loop = LoopConfig(steps=steps, log_every=1, checkpoint_every=checkpoint_every, progress=False,
-                      async_checkpoint=async_checkpoint)
-    return run_stage(name, str(tmp_path), loop, init, step_fn, ds, lambda s: s.params, {}, {}, resume=True,
-                     stop_after=stop_after)
+    loop = LoopConfig(
+        steps=steps, log_every=1, checkpoint_every=checkpoint_every, progress=False, async_checkpoint=async_checkpoint
+    )
+    return run_stage(
+        name, str(tmp_path), loop, init, step_fn, ds, lambda s: s.params, {}, {}, resume=True, stop_after=stop_after
+    )
 
 
 def test_resume_continues_bit_for_bit(setup, tmp_path):
@@ -157,7 +185,7 @@ def test_resume_continues_bit_for_bit(setup, tmp_path):
     assert step == 6
     for a, b in zip(jax.tree.leaves(full.params), jax.tree.leaves(resumed.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    rows = [l for l in open(tmp_path / "a" / "metrics_stage1.jsonl")]
+    rows = list(open(tmp_path / "a" / "metrics_stage1.jsonl"))
     assert len(rows) == 6 and "l_action" in rows[0]
     assert (tmp_path / "a" / "loss_stage1.png").exists()
 
@@ -192,8 +220,14 @@ def test_donating_stage1_step_frees_the_old_state_and_computes_the_same(setup, t
     for a, b in zip(jax.tree.leaves(full.params), jax.tree.leaves(resumed.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     # Committed, as run_stage commits them: an uncommitted argument would compile both steps once more.
-    fresh = lambda: commit_to_device(steps_lib.init_state(jax.tree.map(jnp.copy, setup["params0"]), tx, 0,  # noqa: E731
-                                                          ema=False))
+    fresh = lambda: commit_to_device(
+        steps_lib.init_state(
+            jax.tree.map(jnp.copy, setup["params0"]),
+            tx,
+            0,
+            ema=False,
+        )
+    )
     ds = commit_to_device(ds)
     want, m_want = setup["step1"](fresh(), ds, np.int32(0))
     given = fresh()

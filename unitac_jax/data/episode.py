@@ -64,10 +64,7 @@ PERTURBATION_TARGETS = ("object", "hand")  # rows of `perturbation`: held object
 WRENCH_DIM = 6  # force xyz + torque xyz
 PAD_WRENCH_COMPONENTS = ("fx", "fy", "fn")
 PROPRIO_NAMES = (
-    tuple(f"q_arm{i + 1}" for i in range(7))
-    + ("q_grip",)
-    + tuple(f"qd_arm{i + 1}" for i in range(7))
-    + ("qd_grip",)
+    tuple(f"q_arm{i + 1}" for i in range(7)) + ("q_grip",) + tuple(f"qd_arm{i + 1}" for i in range(7)) + ("qd_grip",)
 )
 ACTION_NAMES = tuple(f"joint{i + 1}" for i in range(7)) + ("gripper",)
 
@@ -234,7 +231,11 @@ def validate(
             expect = ("N",) * batch_dims + ("T",) + shape
             _fail(where, path, f"has shape {got_shape}, expected {expect} (spec {spec})")
         if got_dtype != dtype:
-            hint = " (fill time_ns on the host with control_times_ns: int64 does not fit device int32)" if path == "time_ns" else ""
+            hint = (
+                " (fill time_ns on the host with control_times_ns: int64 does not fit device int32)"
+                if path == "time_ns"
+                else ""
+            )
             _fail(where, path, f"has dtype {got_dtype}, expected {dtype}; cast it before writing{hint}")
         if lead_shape is None:
             lead_shape, steps = got_shape[:n_lead], got_shape[batch_dims]
@@ -255,7 +256,9 @@ def _check_values(where: str, path: str, arr: np.ndarray, batch_dims: int) -> No
         bad = (arr < 0) | (arr >= len(vocab))
         if bad.any():
             idx = tuple(int(i) for i in np.argwhere(bad)[0])
-            _fail(where, path, f"has value {int(arr[idx])} at {idx}; expected an index into {vocab} (0..{len(vocab) - 1})")
+            _fail(
+                where, path, f"has value {int(arr[idx])} at {idx}; expected an index into {vocab} (0..{len(vocab) - 1})"
+            )
     elif arr.dtype.kind == "f":
         bad = ~np.isfinite(arr)
         if bad.any():
@@ -361,7 +364,9 @@ class EpisodeMeta:
             "success": _bool_text(self.success),
             "expert_success": _bool_text(self.expert_success),
             "perturbation_profile": self.perturbation_profile,
-            "obs_spec": json.dumps({"image_hw": list(self.obs_spec.image_hw), "tactile_hw": list(self.obs_spec.tactile_hw)}),
+            "obs_spec": json.dumps(
+                {"image_hw": list(self.obs_spec.image_hw), "tactile_hw": list(self.obs_spec.tactile_hw)}
+            ),
             "control_hz": str(int(self.control_hz)),
             "num_steps": str(int(num_steps)),
             "cameras": ",".join(CAMERAS),
@@ -384,7 +389,10 @@ class EpisodeMeta:
             raise EpisodeError(f"{where}: format {data['format']!r}, this reader understands {FORMAT_VERSION!r}")
         try:
             spec_d = json.loads(data["obs_spec"])
-            spec = ObsSpec(image_hw=tuple(int(v) for v in spec_d["image_hw"]), tactile_hw=tuple(int(v) for v in spec_d["tactile_hw"]))
+            spec = ObsSpec(
+                image_hw=tuple(int(v) for v in spec_d["image_hw"]),
+                tactile_hw=tuple(int(v) for v in spec_d["tactile_hw"]),
+            )
             seed = int(data["seed"])
             control_hz = int(data.get("control_hz", CONTROL_HZ))
         except (ValueError, KeyError, TypeError) as e:

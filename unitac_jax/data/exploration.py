@@ -68,7 +68,8 @@ def advance(noise: ExplorationNoise, state: dict, t: jax.Array) -> tuple[dict, j
     decay = float(np.exp(-1.0 / noise.tau_steps))
     key, k = jax.random.split(state["key"])
     value = decay * state["value"] + noise.std_rad * float(np.sqrt(1.0 - decay**2)) * jax.random.normal(
-        k, (NUM_ARM_JOINTS,), jnp.float32)
+        k, (NUM_ARM_JOINTS,), jnp.float32
+    )
     active = (t < noise.steps) if noise.steps else jnp.ones((), bool)
     offset = jnp.where(active, state["value"], 0.0)
     return {"key": key, "value": value}, jnp.concatenate([offset, jnp.zeros((1,), jnp.float32)])

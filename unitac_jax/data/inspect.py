@@ -14,6 +14,7 @@ Exit status: 0 for a healthy file or dataset; 1 for a damaged or unreadable one 
 damaged file, naming it and the damaged chunk's topics); 2 for bad usage (no such path, a directory without
 episode files, bad arguments). Errors are one line; --debug raises them with their traceback instead.
 """
+
 import argparse
 import collections
 import sys
@@ -26,7 +27,12 @@ from unitac_jax.data import mcap
 from unitac_jax.data.episode import Episode, EpisodeMeta
 from unitac_jax.schema import CAMERAS, CONTROL_HZ, DOMINANT_MODALITIES, INTENSITIES, PADS, SLIP_RISKS, STAGES
 
-_CATEGORICAL = (("stage", STAGES), ("intensity_level", INTENSITIES), ("slip_risk", SLIP_RISKS), ("dominant", DOMINANT_MODALITIES))
+_CATEGORICAL = (
+    ("stage", STAGES),
+    ("intensity_level", INTENSITIES),
+    ("slip_risk", SLIP_RISKS),
+    ("dominant", DOMINANT_MODALITIES),
+)
 
 
 class UsageError(ValueError):
@@ -41,8 +47,10 @@ def episode_files(target: Path) -> list[Path]:
         return [target]
     paths = mcap.Dataset(target).paths
     if not paths:
-        raise UsageError(f"{target} holds no episode files (no *.mcap, no {mcap.INDEX_FILE} entries); pass a "
-                         "directory that `python -m unitac_jax.synth` or `mcap.write_episodes` wrote")
+        raise UsageError(
+            f"{target} holds no episode files (no *.mcap, no {mcap.INDEX_FILE} entries); pass a "
+            "directory that `python -m unitac_jax.synth` or `mcap.write_episodes` wrote"
+        )
     return paths
 
 
@@ -153,7 +161,15 @@ def plot_episode(episode: Episode, meta: EpisodeMeta, out: Path, frames: int = 6
             h, w = shear.shape[2:4]
             step = max(1, min(h, w) // 8)
             yy, xx = np.mgrid[0:h:step, 0:w:step]
-            ax.quiver(xx, yy, tac[t, p, ::step, ::step, 1], -tac[t, p, ::step, ::step, 2], color="cyan", scale=vmax_s * 5, width=0.008)
+            ax.quiver(
+                xx,
+                yy,
+                tac[t, p, ::step, ::step, 1],
+                -tac[t, p, ::step, ::step, 2],
+                color="cyan",
+                scale=vmax_s * 5,
+                width=0.008,
+            )
             ax.set_title(f"{pad} shear  t={t_sec[t]:.2f}s", fontsize=8)
             ax.set_xticks([]), ax.set_yticks([])
             shear_row.append(ax)
@@ -179,8 +195,13 @@ def plot_episode(episode: Episode, meta: EpisodeMeta, out: Path, frames: int = 6
     ax = fig.add_subplot(grid[5, :])
     lab = episode.labels
     rows = [(name, np.asarray(getattr(lab, name)), vocab) for name, vocab in _CATEGORICAL]
-    rows += [(f"visible {cam}", np.asarray(lab.visible[:, c], int), ("occluded", "visible")) for c, cam in enumerate(CAMERAS)]
-    rows += [("perturbed", np.asarray(episode.perturbed, int), ("no", "yes")), ("recovery", np.asarray(episode.recovery, int), ("no", "yes"))]
+    rows += [
+        (f"visible {cam}", np.asarray(lab.visible[:, c], int), ("occluded", "visible")) for c, cam in enumerate(CAMERAS)
+    ]
+    rows += [
+        ("perturbed", np.asarray(episode.perturbed, int), ("no", "yes")),
+        ("recovery", np.asarray(episode.recovery, int), ("no", "yes")),
+    ]
     dt = 1.0 / CONTROL_HZ
     cmap = plt.get_cmap("viridis")
     handles = []
@@ -197,7 +218,10 @@ def plot_episode(episode: Episode, meta: EpisodeMeta, out: Path, frames: int = 6
     ax.legend(handles=handles, loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=6, ncol=2, frameon=False)
     ax.set_title("labels", fontsize=9)
 
-    fig.suptitle(f"{meta.task} — seed {meta.seed}, {meta.perturbation_profile}, success {meta.success}\n{meta.instruction}", fontsize=11)
+    fig.suptitle(
+        f"{meta.task} — seed {meta.seed}, {meta.perturbation_profile}, success {meta.success}\n{meta.instruction}",
+        fontsize=11,
+    )
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=90, bbox_inches="tight")

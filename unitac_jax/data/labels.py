@@ -99,7 +99,9 @@ class Labeler:
         ft = jnp.linalg.norm(pad[:, :2], axis=-1)
         loaded = fn >= cfg.touch_force
         in_world = env_force >= cfg.touch_force
-        stage = jnp.where(jnp.any(loaded) & in_world, _CONTACT, jnp.where(jnp.all(loaded) & ~in_world, _HOLDING, _LOOSE))
+        stage = jnp.where(
+            jnp.any(loaded) & in_world, _CONTACT, jnp.where(jnp.all(loaded) & ~in_world, _HOLDING, _LOOSE)
+        )
 
         force = jnp.where(stage == _CONTACT, env_force, jnp.where(stage == _HOLDING, jnp.mean(fn), 0.0))
         intensity = jnp.clip(force / cfg.force_scale, 0.0, 1.0)
@@ -239,6 +241,14 @@ def make_labeler(env, cfg: LabelConfig = LabelConfig()) -> Labeler:
         tans.append((tan_y * w / h, tan_y))
     if len(cam_ids) != len(CAMERAS):
         raise ValueError(f"labels: env has cameras {cam_ids}, expected one per {CAMERAS}")
-    return Labeler(env=env, cfg=cfg, object_body=obj, pad_geoms=pads, pad_pairs=tuple(pairs),
-                   fallback_mu=float(env.cfg.robot.pad_friction), geom_body=geom_body, cams=cam_ids,
-                   cam_tan=tuple(tans))
+    return Labeler(
+        env=env,
+        cfg=cfg,
+        object_body=obj,
+        pad_geoms=pads,
+        pad_pairs=tuple(pairs),
+        fallback_mu=float(env.cfg.robot.pad_friction),
+        geom_body=geom_body,
+        cams=cam_ids,
+        cam_tan=tuple(tans),
+    )

@@ -80,7 +80,9 @@ class RunningStats:
         mag = np.maximum(np.abs(lo), np.abs(hi))
         floor_e = np.where(mag > 0, np.floor(np.log2(np.where(mag > 0, mag, 1.0))).astype(np.int64) - 52, _MIN_EXP)
         span = hi - lo
-        guess = np.where(span > 0, np.floor(np.log2(np.where(span > 0, span, 1.0) / self.bins)).astype(np.int64), _MIN_EXP)
+        guess = np.where(
+            span > 0, np.floor(np.log2(np.where(span > 0, span, 1.0) / self.bins)).astype(np.int64), _MIN_EXP
+        )
         e = np.maximum.reduce([self.exp, floor_e, guess])
         while True:
             width = np.ldexp(1.0, e)
@@ -135,7 +137,9 @@ class RunningStats:
     def merge(self, other: "RunningStats") -> "RunningStats":
         """A new accumulator holding both inputs' data (neither input is changed)."""
         if (other.dim, other.bins) != (self.dim, self.bins):
-            raise NormStatsError(f"cannot merge stats of dim/bins {(other.dim, other.bins)} into {(self.dim, self.bins)}")
+            raise NormStatsError(
+                f"cannot merge stats of dim/bins {(other.dim, other.bins)} into {(self.dim, self.bins)}"
+            )
         out = RunningStats(self.dim, self.bins)
         for src in (self, other):
             if src.count == 0:
@@ -250,8 +254,12 @@ class NormStats:
         if data.get("format") != FORMAT:
             raise NormStatsError(f"{where}: format {data.get('format')!r}, expected {FORMAT!r}")
         fields = {k: FieldStats.from_dict(v, f"{where}: field {k!r}") for k, v in data["fields"].items()}
-        return NormStats(fields=fields, num_episodes=int(data.get("num_episodes", 0)), num_steps=int(data.get("num_steps", 0)),
-                         action_horizon=int(data.get("action_horizon", 0)))
+        return NormStats(
+            fields=fields,
+            num_episodes=int(data.get("num_episodes", 0)),
+            num_steps=int(data.get("num_steps", 0)),
+            action_horizon=int(data.get("action_horizon", 0)),
+        )
 
     def save(self, path: str | os.PathLike) -> Path:
         path = Path(path)
@@ -326,8 +334,9 @@ class NormStatsAccumulator:
         if self.action_horizon is not None:
             chunks = delta_chunks(ep.proprio, ep.action, self.action_horizon)
             self.stats["action_delta"].update(chunks, where="action_delta")
-            self.stats["action_delta_step"].update(chunks.reshape(-1, ACTION_DIM * self.action_horizon),
-                                                   where="action_delta_step")
+            self.stats["action_delta_step"].update(
+                chunks.reshape(-1, ACTION_DIM * self.action_horizon), where="action_delta_step"
+            )
         self.num_episodes += 1
         self.num_steps += ep_lib.num_steps(ep)
         return self
@@ -343,15 +352,18 @@ class NormStatsAccumulator:
         if name not in self.stats:
             raise NormStatsError(f"no field {name!r}; fields are {sorted(self.stats)}")
         if stats.dim != self.stats[name].dim or stats.bins != self.bins:
-            raise NormStatsError(f"{name}: statistics of dim {stats.dim} with {stats.bins} bins, expected dim "
-                                 f"{self.stats[name].dim} with {self.bins}")
+            raise NormStatsError(
+                f"{name}: statistics of dim {stats.dim} with {stats.bins} bins, expected dim "
+                f"{self.stats[name].dim} with {self.bins}"
+            )
         self.stats[name] = self.stats[name].merge(stats)
         return self
 
     def merge(self, other: "NormStatsAccumulator") -> "NormStatsAccumulator":
         if other.action_horizon != self.action_horizon:
-            raise NormStatsError(f"cannot merge accumulators of action_horizon {other.action_horizon} and "
-                                 f"{self.action_horizon}")
+            raise NormStatsError(
+                f"cannot merge accumulators of action_horizon {other.action_horizon} and {self.action_horizon}"
+            )
         out = NormStatsAccumulator(self.bins, self.action_horizon)
         out.stats = {k: self.stats[k].merge(other.stats[k]) for k in self.stats}
         out.num_episodes = self.num_episodes + other.num_episodes
@@ -360,9 +372,15 @@ class NormStatsAccumulator:
 
     def finalize(self) -> NormStats:
         return NormStats(
-            fields={k: s.finalize(FIELD_NAMES.get(k, delta_step_names(self.action_horizon or 0)
-                                                  if k == "action_delta_step" else ep_lib.ACTION_NAMES))
-                    for k, s in self.stats.items()},
+            fields={
+                k: s.finalize(
+                    FIELD_NAMES.get(
+                        k,
+                        delta_step_names(self.action_horizon or 0) if k == "action_delta_step" else ep_lib.ACTION_NAMES,
+                    )
+                )
+                for k, s in self.stats.items()
+            },
             num_episodes=self.num_episodes,
             num_steps=self.num_steps,
             action_horizon=self.action_horizon or 0,
@@ -411,7 +429,9 @@ def _check_mode(mode: str) -> None:
 def normalize(x: Any, stats: FieldStats, mode: str = "zscore", eps: float = 1e-6) -> Any:
     _check_mode(mode)
     if np.shape(x)[-1] != np.shape(stats.mean)[0]:
-        raise NormStatsError(f"normalize: last axis of x is {np.shape(x)[-1]}, stats have {np.shape(stats.mean)[0]} dims")
+        raise NormStatsError(
+            f"normalize: last axis of x is {np.shape(x)[-1]}, stats have {np.shape(stats.mean)[0]} dims"
+        )
     dtype = getattr(x, "dtype", np.float32)
     if mode == "zscore":
         return (x - stats.mean.astype(dtype)) / (stats.std.astype(dtype) + eps)
@@ -421,7 +441,9 @@ def normalize(x: Any, stats: FieldStats, mode: str = "zscore", eps: float = 1e-6
 def unnormalize(x: Any, stats: FieldStats, mode: str = "zscore", eps: float = 1e-6) -> Any:
     _check_mode(mode)
     if np.shape(x)[-1] != np.shape(stats.mean)[0]:
-        raise NormStatsError(f"unnormalize: last axis of x is {np.shape(x)[-1]}, stats have {np.shape(stats.mean)[0]} dims")
+        raise NormStatsError(
+            f"unnormalize: last axis of x is {np.shape(x)[-1]}, stats have {np.shape(stats.mean)[0]} dims"
+        )
     dtype = getattr(x, "dtype", np.float32)
     if mode == "zscore":
         return x * (stats.std.astype(dtype) + eps) + stats.mean.astype(dtype)

@@ -17,10 +17,11 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
-from unitac_jax.data.exploration import ExplorationNoise
 from unitac_jax.data import synth as synth_lib
+from unitac_jax.data.exploration import ExplorationNoise
 from unitac_jax.data.labels import LabelConfig
 
 EPISODE_AXIS = "episodes"
@@ -68,14 +69,21 @@ class ShardedSynthProgram:
         profile_index = np.asarray(profile_index, np.int32)
         n_prof = len(self.profiles)
         if profile_index.shape != (self.num_episodes,) or not ((0 <= profile_index) & (profile_index < n_prof)).all():
-            raise ValueError(f"profile_index must be [{self.num_episodes}] ints in 0..{n_prof - 1} "
-                             f"(profiles {self.profiles}), got {profile_index!r}")
+            raise ValueError(
+                f"profile_index must be [{self.num_episodes}] ints in 0..{n_prof - 1} "
+                f"(profiles {self.profiles}), got {profile_index!r}"
+            )
         if jax.dtypes.issubdtype(getattr(key, "dtype", np.uint32), jax.dtypes.prng_key):
-            raise TypeError("pass a raw uint32 key (jax.random.PRNGKey(seed)), not a typed jax.random.key: "
-                            "the key is placed on every device as plain data")
+            raise TypeError(
+                "pass a raw uint32 key (jax.random.PRNGKey(seed)), not a typed jax.random.key: "
+                "the key is placed on every device as plain data"
+            )
         rep = NamedSharding(self.mesh, P())
-        return (self._global(jax.device_get(key), rep), self._global(np.int32(first_index), rep),
-                self._global(profile_index, self.sharding))
+        return (
+            self._global(jax.device_get(key), rep),
+            self._global(np.int32(first_index), rep),
+            self._global(profile_index, self.sharding),
+        )
 
     def __call__(self, key: jax.Array, first_index: int = 0, profile_index=None) -> synth_lib.SynthOutput:
         return self._fn(*self._inputs(key, first_index, profile_index))
@@ -84,11 +92,20 @@ class ShardedSynthProgram:
         return self._fn.lower(*self._inputs(key, 0, None))
 
 
-def make_sharded_program(env, expert, num_episodes: int, steps: int | None = None,
-                         profile: str | tuple[str, ...] | None = None, *, mesh: Mesh | None = None,
-                         randomize: bool = True, record: bool = True,
-                         label_config: LabelConfig = LabelConfig(),
-                         exploration: ExplorationNoise = ExplorationNoise(), executor=None) -> ShardedSynthProgram:
+def make_sharded_program(
+    env,
+    expert,
+    num_episodes: int,
+    steps: int | None = None,
+    profile: str | tuple[str, ...] | None = None,
+    *,
+    mesh: Mesh | None = None,
+    randomize: bool = True,
+    record: bool = True,
+    label_config: LabelConfig = LabelConfig(),
+    exploration: ExplorationNoise = ExplorationNoise(),
+    executor=None,
+) -> ShardedSynthProgram:
     """`synth.make_program` with the `num_episodes` batch split evenly over the devices of `mesh`
     (default `episode_mesh()`: all devices). A multi-axis mesh is flattened to one episode axis."""
     if mesh is None:
@@ -97,12 +114,24 @@ def make_sharded_program(env, expert, num_episodes: int, steps: int | None = Non
         mesh = episode_mesh(list(mesh.devices.flat))
     n_dev = mesh.devices.size
     if num_episodes < 1 or num_episodes % n_dev:
-        raise ValueError(f"num_episodes={num_episodes} must be a positive multiple of the {n_dev} devices of the "
-                         f"mesh (each device runs the same number of episodes); use "
-                         f"{max(n_dev, -(-num_episodes // n_dev) * n_dev)}")
+        raise ValueError(
+            f"num_episodes={num_episodes} must be a positive multiple of the {n_dev} devices of the "
+            f"mesh (each device runs the same number of episodes); use "
+            f"{max(n_dev, -(-num_episodes // n_dev) * n_dev)}"
+        )
     n_local = num_episodes // n_dev
-    local = synth_lib.make_program(env, expert, n_local, steps, profile, randomize=randomize, record=record,
-                                   label_config=label_config, exploration=exploration, executor=executor)
+    local = synth_lib.make_program(
+        env,
+        expert,
+        n_local,
+        steps,
+        profile,
+        randomize=randomize,
+        record=record,
+        label_config=label_config,
+        exploration=exploration,
+        executor=executor,
+    )
 
     def per_device(key, first_index, profile_index):
         offset = jax.lax.axis_index(EPISODE_AXIS).astype(jnp.int32) * n_local
@@ -110,8 +139,11 @@ def make_sharded_program(env, expert, num_episodes: int, steps: int | None = Non
 
     # check_vma off: the MJX rollout mixes replicated (model) and per-device values in ways the
     # varying-axis checker cannot type, and nothing here communicates across devices anyway.
-    fn = jax.jit(jax.shard_map(per_device, mesh=mesh, in_specs=(P(), P(), P(EPISODE_AXIS)),
-                               out_specs=P(EPISODE_AXIS), check_vma=False))
+    fn = jax.jit(
+        jax.shard_map(
+            per_device, mesh=mesh, in_specs=(P(), P(), P(EPISODE_AXIS)), out_specs=P(EPISODE_AXIS), check_vma=False
+        )
+    )
     return ShardedSynthProgram(local=local, mesh=mesh, num_episodes=num_episodes, _fn=fn)
 
 

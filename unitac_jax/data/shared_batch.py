@@ -11,6 +11,7 @@ touch: 2.4-3.2 ms per episode warm against 10-12 ms for the first batch, on the 
 A batch's file goes back to its arena when the batch is written (`SharedBatch.close`), and `SharedArena.close`
 removes the arena's files. A process killed hard leaves them behind; their names start with `unitac-synth-`.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -63,8 +64,10 @@ def _mapped(path: str, i: int) -> np.memmap:
         size = os.stat(path).st_size
     except FileNotFoundError:
         _READ_MAPS.pop(path, None)
-        raise FileNotFoundError(f"{path}: the shared batch was removed before episode {i} was read "
-                                "(its SharedBatch was closed while writers still needed it)") from None
+        raise FileNotFoundError(
+            f"{path}: the shared batch was removed before episode {i} was read "
+            "(its SharedBatch was closed while writers still needed it)"
+        ) from None
     cached = _READ_MAPS.get(path)
     if cached is None or cached[0] != size:
         for stale in [p for p in _READ_MAPS if p != path and not os.path.exists(p)]:  # a closed arena's files:
@@ -186,8 +189,12 @@ class SharedBatch:
         except BaseException:
             self.close()
             raise
-        self.ref = SharedBatchRef(path=self.path, treedef=treedef, layout=tuple(layout),
-                                  lengths=tuple(int(n) for n in np.asarray(batch.length)))
+        self.ref = SharedBatchRef(
+            path=self.path,
+            treedef=treedef,
+            layout=tuple(layout),
+            lengths=tuple(int(n) for n in np.asarray(batch.length)),
+        )
 
     def episodes(self) -> list[SharedEpisode]:
         return [SharedEpisode(self.ref, i) for i in range(len(self.ref.lengths))]

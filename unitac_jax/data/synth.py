@@ -47,8 +47,9 @@ class SynthOutput:
     trace: Any = None
 
 
-jax.tree_util.register_dataclass(SynthOutput, data_fields=["batch", "success", "ever_success", "episode_index", "trace"],
-                                 meta_fields=[])
+jax.tree_util.register_dataclass(
+    SynthOutput, data_fields=["batch", "success", "ever_success", "episode_index", "trace"], meta_fields=[]
+)
 
 
 NOISE_KEY = 0xDA27  # folded into an episode's key for its exploration noise
@@ -111,15 +112,27 @@ def _episode_step(env, expert, labeler, record: bool, exploration: ExplorationNo
     state = env.step(state, executed, model)
     trace = {"phase": es.phase, "task_force": task_force.astype(jnp.float32), "sim_error": state.sim_error}
     if exploration.enabled:
-        trace["exploration"] = (executed - action)[:exploration_lib.NUM_ARM_JOINTS]
+        trace["exploration"] = (executed - action)[: exploration_lib.NUM_ARM_JOINTS]
     if executor is not None:
         trace["executor_phase"] = xs.phase
         trace["executed_differs"] = jnp.any(executed != action)
     return (state, es, lcarry, noise_state, xs), (row, trace)
 
 
-def rollout(env, expert, labeler, profiles, steps: int, keys, models=None, model_axes=None, record: bool = True,
-            profile_index=None, exploration: ExplorationNoise = ExplorationNoise(), executor=None):
+def rollout(
+    env,
+    expert,
+    labeler,
+    profiles,
+    steps: int,
+    keys,
+    models=None,
+    model_axes=None,
+    record: bool = True,
+    profile_index=None,
+    exploration: ExplorationNoise = ExplorationNoise(),
+    executor=None,
+):
     """A batch of episodes (pure): `keys` [N], `models` batched along `model_axes` (None: the env's model).
     The exploration noise of episode i is seeded by `fold_in(keys[i], NOISE_KEY)`, so the scene and the
     push schedule do not depend on whether there is noise. `executor`: an expert whose actions are
@@ -132,14 +145,16 @@ def rollout(env, expert, labeler, profiles, steps: int, keys, models=None, model
     """
     n = keys.shape[0]
     profile_index = jnp.zeros((n,), jnp.int32) if profile_index is None else profile_index
-    state = jax.vmap(lambda k, m, p: reset_episode(env, profiles, k, m, p),
-                     in_axes=(0, model_axes, 0))(keys, models, profile_index)
+    state = jax.vmap(lambda k, m, p: reset_episode(env, profiles, k, m, p), in_axes=(0, model_axes, 0))(
+        keys, models, profile_index
+    )
     es = jax.vmap(expert.init)(state)
     lcarry = jax.vmap(labeler.init)(state)
     noise_state = jax.vmap(lambda k: exploration_lib.init(exploration, jax.random.fold_in(k, NOISE_KEY)))(keys)
     xs = None if executor is None else jax.vmap(executor.init)(state)
-    step = jax.vmap(functools.partial(_episode_step, env, expert, labeler, record, exploration, executor),
-                    in_axes=(0, model_axes))
+    step = jax.vmap(
+        functools.partial(_episode_step, env, expert, labeler, record, exploration, executor), in_axes=(0, model_axes)
+    )
 
     def body(carry, _):
         return step(carry, models)
@@ -169,19 +184,33 @@ class SynthProgram:
         if profile_index is None:
             profile_index = np.zeros((self.num_episodes,), np.int32)
         profile_index = np.asarray(profile_index, np.int32)
-        if profile_index.shape != (self.num_episodes,) or not ((0 <= profile_index) & (profile_index < len(self.profiles))).all():
-            raise ValueError(f"profile_index must be [{self.num_episodes}] ints in 0..{len(self.profiles) - 1} "
-                             f"(profiles {self.profiles}), got {profile_index!r}")
+        if (
+            profile_index.shape != (self.num_episodes,)
+            or not ((0 <= profile_index) & (profile_index < len(self.profiles))).all()
+        ):
+            raise ValueError(
+                f"profile_index must be [{self.num_episodes}] ints in 0..{len(self.profiles) - 1} "
+                f"(profiles {self.profiles}), got {profile_index!r}"
+            )
         return self._fn(key, jnp.int32(first_index), jnp.asarray(profile_index))
 
     def lower(self, key: jax.Array):
         return self._fn.lower(key, jnp.int32(0), jnp.zeros((self.num_episodes,), jnp.int32))
 
 
-def make_program(env, expert, num_episodes: int, steps: int | None = None,
-                 profile: str | tuple[str, ...] | None = None, *, randomize: bool = True, record: bool = True,
-                 label_config: LabelConfig = LabelConfig(),
-                 exploration: ExplorationNoise = ExplorationNoise(), executor=None) -> SynthProgram:
+def make_program(
+    env,
+    expert,
+    num_episodes: int,
+    steps: int | None = None,
+    profile: str | tuple[str, ...] | None = None,
+    *,
+    randomize: bool = True,
+    record: bool = True,
+    label_config: LabelConfig = LabelConfig(),
+    exploration: ExplorationNoise = ExplorationNoise(),
+    executor=None,
+) -> SynthProgram:
     """Build the jitted synthesis program for `num_episodes` episodes of `steps` control steps.
 
     `profile` names a perturbation profile (`unitac_jax.sim.perturb.PROFILES`), or a tuple of them that
@@ -220,15 +249,26 @@ def make_program(env, expert, num_episodes: int, steps: int | None = None,
             in_axes = jax.tree_util.tree_map(lambda _: None, env.mjx_model).tree_replace({k: 0 for k in fields})
         else:
             models, in_axes = None, None
-        rows, trace, final = rollout(env, expert, labeler, profs, steps, keys, models, in_axes, record, profile_index,
-                                     exploration, executor)
+        rows, trace, final = rollout(
+            env, expert, labeler, profs, steps, keys, models, in_axes, record, profile_index, exploration, executor
+        )
         batch = episode_lib.EpisodeBatch(episodes=rows, length=jnp.full((num_episodes,), steps, jnp.int32))
-        return SynthOutput(batch=batch, success=final.success, ever_success=final.ever_success, episode_index=index,
-                           trace=trace)
+        return SynthOutput(
+            batch=batch, success=final.success, ever_success=final.ever_success, episode_index=index, trace=trace
+        )
 
-    return SynthProgram(env=env, expert=expert, num_episodes=num_episodes, steps=steps,
-                        profiles=names, randomize=randomize, record=record,
-                        _fn=jax.jit(run), exploration=exploration, executor=executor)
+    return SynthProgram(
+        env=env,
+        expert=expert,
+        num_episodes=num_episodes,
+        steps=steps,
+        profiles=names,
+        randomize=randomize,
+        record=record,
+        _fn=jax.jit(run),
+        exploration=exploration,
+        executor=executor,
+    )
 
 
 def demonstrated_suffix(out: SynthOutput) -> tuple[SynthOutput, np.ndarray]:
@@ -271,8 +311,16 @@ def to_host(out: SynthOutput) -> SynthOutput:
     return dataclasses.replace(host, batch=dataclasses.replace(host.batch, episodes=eps))
 
 
-def synthesize(env, expert, key: jax.Array, num_episodes: int, steps: int | None = None,
-               profile: str | None = None, *, randomize: bool = True) -> episode_lib.EpisodeBatch:
+def synthesize(
+    env,
+    expert,
+    key: jax.Array,
+    num_episodes: int,
+    steps: int | None = None,
+    profile: str | None = None,
+    *,
+    randomize: bool = True,
+) -> episode_lib.EpisodeBatch:
     """Run the synthesis program once and return the EpisodeBatch as device arrays (time_ns = step index).
 
     For a host copy with real int64 times (what `episode.validate_batch` and the MCAP writer want) use

@@ -55,7 +55,11 @@ _PHRASES: dict[str, dict[Any, tuple[str, str, str]]] = {
     "intensity_level": {
         "none": ("contact force is absent", "the pads register no force", "no force is sensed"),
         "light": ("contact force is light", "the pads sense a light force", "a gentle force is applied"),
-        "moderate": ("contact force is moderate", "the pads sense a moderate force", "a firm but moderate force is applied"),
+        "moderate": (
+            "contact force is moderate",
+            "the pads sense a moderate force",
+            "a firm but moderate force is applied",
+        ),
         "strong": ("contact force is strong", "the pads sense a strong force", "a heavy force is applied"),
     },
     "visible": {
@@ -98,18 +102,58 @@ _PHRASES: dict[str, dict[Any, tuple[str, str, str]]] = {
         ),
     },
     "dominant": {
-        "vision": ("visual feedback should dominate the decision", "vision should lead the decision", "the decision should rely mainly on vision"),
-        "balanced": ("vision and touch should be weighed equally", "visual and tactile feedback should be balanced", "the decision should combine vision and touch"),
-        "tactile": ("tactile feedback should dominate the decision", "touch should lead the decision", "the decision should rely mainly on touch"),
+        "vision": (
+            "visual feedback should dominate the decision",
+            "vision should lead the decision",
+            "the decision should rely mainly on vision",
+        ),
+        "balanced": (
+            "vision and touch should be weighed equally",
+            "visual and tactile feedback should be balanced",
+            "the decision should combine vision and touch",
+        ),
+        "tactile": (
+            "tactile feedback should dominate the decision",
+            "touch should lead the decision",
+            "the decision should rely mainly on touch",
+        ),
     },
     "guidance": {
-        "approach": ("approach the target under visual guidance", "move toward the target using the camera view", "continue the approach guided by vision"),
-        "approach_blind": ("approach slowly and wait for the first touch", "move cautiously until contact is felt", "advance carefully until the pads detect contact"),
-        "transport": ("carry the object toward the target", "transport the object to the goal", "move the held object toward its target"),
-        "secure": ("keep the grip firm and move carefully", "hold the object securely and limit accelerations", "maintain grip force and move gently"),
-        "comply": ("keep contact steady and correct the pose by touch", "follow the contact with small compliant corrections", "maintain contact and let touch guide fine adjustments"),
-        "ease": ("reduce the pressing force to avoid damage", "back off slightly to lower the contact force", "ease the applied force and stay compliant"),
-        "regrip": ("tighten the grip and slow down to stop the slip", "increase grip force and reduce speed to prevent slip", "secure the grasp before moving any further"),
+        "approach": (
+            "approach the target under visual guidance",
+            "move toward the target using the camera view",
+            "continue the approach guided by vision",
+        ),
+        "approach_blind": (
+            "approach slowly and wait for the first touch",
+            "move cautiously until contact is felt",
+            "advance carefully until the pads detect contact",
+        ),
+        "transport": (
+            "carry the object toward the target",
+            "transport the object to the goal",
+            "move the held object toward its target",
+        ),
+        "secure": (
+            "keep the grip firm and move carefully",
+            "hold the object securely and limit accelerations",
+            "maintain grip force and move gently",
+        ),
+        "comply": (
+            "keep contact steady and correct the pose by touch",
+            "follow the contact with small compliant corrections",
+            "maintain contact and let touch guide fine adjustments",
+        ),
+        "ease": (
+            "reduce the pressing force to avoid damage",
+            "back off slightly to lower the contact force",
+            "ease the applied force and stay compliant",
+        ),
+        "regrip": (
+            "tighten the grip and slow down to stop the slip",
+            "increase grip force and reduce speed to prevent slip",
+            "secure the grasp before moving any further",
+        ),
     },
 }
 FIELDS = tuple(_PHRASES)  # clause order
@@ -190,7 +234,9 @@ def variant_index(paraphrases: Sequence[int], join: int) -> int:
     return v
 
 
-def guidance_index(stage: Any, intensity_level: Any, slip_risk: Any, visible_wrist: Any, visible_first_person: Any) -> Any:
+def guidance_index(
+    stage: Any, intensity_level: Any, slip_risk: Any, visible_wrist: Any, visible_first_person: Any
+) -> Any:
     """The guidance that follows from the labels (ints → int; numpy arrays → int8 array, vectorised).
 
     First rule that holds: high slip → regrip; contact with strong force → ease; contact → comply;
@@ -198,7 +244,9 @@ def guidance_index(stage: Any, intensity_level: Any, slip_risk: Any, visible_wri
     camera → approach; loose and unseen → approach_blind.
     """
     if all(np.ndim(a) == 0 for a in (stage, intensity_level, slip_risk, visible_wrist, visible_first_person)):
-        return _guidance_scalar(int(stage), int(intensity_level), int(slip_risk), bool(visible_wrist) or bool(visible_first_person))
+        return _guidance_scalar(
+            int(stage), int(intensity_level), int(slip_risk), bool(visible_wrist) or bool(visible_first_person)
+        )
     stage = np.asarray(stage)
     seen = np.asarray(visible_wrist, bool) | np.asarray(visible_first_person, bool)
     conditions = [
@@ -311,8 +359,14 @@ def parse_tcot(text: str, strict: bool = True) -> dict[str, Any]:
             if hit is None:
                 if strict:
                     expect = FIELDS[len(order)] if len(order) < len(FIELDS) else None
-                    what = f"expected a {expect!r} clause such as {_PHRASES[expect][_VOCABS[expect][0]][0]!r}" if expect else "expected nothing after the guidance"
-                    raise TCoTParseError(f"T-CoT: cannot parse clause {clause!r} in sentence {sentence!r}; {what}", sentence)
+                    what = (
+                        f"expected a {expect!r} clause such as {_PHRASES[expect][_VOCABS[expect][0]][0]!r}"
+                        if expect
+                        else "expected nothing after the guidance"
+                    )
+                    raise TCoTParseError(
+                        f"T-CoT: cannot parse clause {clause!r} in sentence {sentence!r}; {what}", sentence
+                    )
                 continue
             field, value = hit
             if strict:
@@ -327,7 +381,9 @@ def parse_tcot(text: str, strict: bool = True) -> dict[str, Any]:
             found[field].append(value)
     if strict and len(order) < len(FIELDS):
         last = _split(text)[-1][0] if _split(text) else ""
-        raise TCoTParseError(f"T-CoT: text ends after {order}; missing {list(FIELDS[len(order):])} (last sentence {last!r})", last)
+        raise TCoTParseError(
+            f"T-CoT: text ends after {order}; missing {list(FIELDS[len(order) :])} (last sentence {last!r})", last
+        )
 
     def pick(field: str) -> int | None:
         values = set(found[field])
@@ -337,9 +393,13 @@ def parse_tcot(text: str, strict: bool = True) -> dict[str, Any]:
     vis = pick("visible")
     out["visible"] = VISIBILITIES[vis] if vis is not None else None
     if strict:
-        expected = guidance_index(out["stage"], out["intensity_level"], out["slip_risk"], out["visible"][0], out["visible"][1])
+        expected = guidance_index(
+            out["stage"], out["intensity_level"], out["slip_risk"], out["visible"][0], out["visible"][1]
+        )
         if out["guidance"] != expected:
-            sentence = next(s for s, cl in _split(text) if any(_CLAUSE_TABLE.get(c.lower(), ("",))[0] == "guidance" for c in cl))
+            sentence = next(
+                s for s, cl in _split(text) if any(_CLAUSE_TABLE.get(c.lower(), ("",))[0] == "guidance" for c in cl)
+            )
             raise TCoTParseError(
                 f"T-CoT: guidance {GUIDANCES[out['guidance']]!r} in {sentence!r} does not follow from the labels; "
                 f"expected {GUIDANCES[expected]!r}",
@@ -348,7 +408,15 @@ def parse_tcot(text: str, strict: bool = True) -> dict[str, Any]:
     return out
 
 
-SCORE_FIELDS = ("stage", "intensity_level", "visible_wrist", "visible_first_person", "slip_risk", "dominant", "guidance")
+SCORE_FIELDS = (
+    "stage",
+    "intensity_level",
+    "visible_wrist",
+    "visible_first_person",
+    "slip_risk",
+    "dominant",
+    "guidance",
+)
 
 
 def score_tcot(generated: str, reference_labels: Any) -> dict[str, float]:
@@ -415,7 +483,12 @@ def render_tcot_episode(labels: Any, variants: int | np.random.Generator | np.nd
     vis = np.asarray(_get(labels, "visible")).astype(bool)
     if vis.shape != (t, len(CAMERAS)):
         raise ValueError(f"render_tcot_episode: visible has shape {vis.shape}, expected ({t}, {len(CAMERAS)})")
-    for name, arr, vocab in (("stage", stage, STAGES), ("intensity_level", level, INTENSITIES), ("slip_risk", slip, SLIP_RISKS), ("dominant", dom, DOMINANT_MODALITIES)):
+    for name, arr, vocab in (
+        ("stage", stage, STAGES),
+        ("intensity_level", level, INTENSITIES),
+        ("slip_risk", slip, SLIP_RISKS),
+        ("dominant", dom, DOMINANT_MODALITIES),
+    ):
         if ((arr < 0) | (arr >= len(vocab))).any():
             raise ValueError(f"render_tcot_episode: {name} has values outside 0..{len(vocab) - 1}")
     labels_key = np.stack([stage, level, slip, dom, vis[:, 0].astype(np.int64), vis[:, 1].astype(np.int64)], axis=1)
@@ -430,7 +503,7 @@ def render_tcot_episode(labels: Any, variants: int | np.random.Generator | np.nd
     key = np.concatenate([labels_key, var[:, None]], axis=1)
     unique, inverse = np.unique(key, axis=0, return_inverse=True)
     texts = [
-        render_tcot({"stage": s, "intensity_level": l, "slip_risk": sl, "dominant": d, "visible": (vw, vf)}, int(v))
-        for s, l, sl, d, vw, vf, v in unique
+        render_tcot({"stage": s, "intensity_level": lv, "slip_risk": sl, "dominant": d, "visible": (vw, vf)}, int(v))
+        for s, lv, sl, d, vw, vf, v in unique
     ]
     return [texts[i] for i in np.asarray(inverse).reshape(-1)]

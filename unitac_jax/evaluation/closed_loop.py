@@ -50,8 +50,15 @@ def eval_reset_keys(key, per_condition: int, n_cond: int):
     return keys, profile_index, k_plan
 
 
-def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: np.ndarray, num_episodes: int,
-                 conditions: Sequence[str] = ("clean",), trace: bool = False):
+def make_rollout(
+    env,
+    policy: PolicyBundle,
+    instr_ids: np.ndarray,
+    instr_mask: np.ndarray,
+    num_episodes: int,
+    conditions: Sequence[str] = ("clean",),
+    trace: bool = False,
+):
     """A jitted function (params, key) -> per-episode results [C * E] of `num_episodes` closed-loop episodes
     of `env` under each of `conditions` (perturbation profile names), condition-major, same seeds per condition.
 
@@ -129,8 +136,9 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
 
         def plan_step(carry, k):
             states, history = carry
-            chunk = plan_chunk(params, cfg, stats, states.obs, instruction, k, policy.num_flow_steps,
-                               history if hist_len else None)
+            chunk = plan_chunk(
+                params, cfg, stats, states.obs, instruction, k, policy.num_flow_steps, history if hist_len else None
+            )
             (states, history, _), metrics = jax.lax.scan(
                 control_step, (states, history, chunk), jnp.arange(steps_per_chunk)
             )
@@ -153,10 +161,18 @@ def make_rollout(env, policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: n
             "max_object_jump_mm": 1e3 * jnp.max(metrics["object_jump"].reshape(-1, num_episodes), axis=0),
             "first_jump_step": jnp.argmax(metrics["object_jump"].reshape(-1, num_episodes) > LAUNCH_JUMP_M, axis=0),
             "mean_residual": jnp.mean(metrics["residual"].reshape(-1, num_episodes), axis=0),
-            **({"min_target_distance_mm": 1e3 * jnp.min(metrics["target_distance"].reshape(-1, num_episodes), axis=0)}
-               if "target_distance" in metrics else {}),
-            **({k: jnp.swapaxes(v.reshape((-1, num_episodes) + v.shape[3:]), 0, 1)
-                for k, v in metrics.items() if k.startswith("trace/")}),
+            **(
+                {"min_target_distance_mm": 1e3 * jnp.min(metrics["target_distance"].reshape(-1, num_episodes), axis=0)}
+                if "target_distance" in metrics
+                else {}
+            ),
+            **(
+                {
+                    k: jnp.swapaxes(v.reshape((-1, num_episodes) + v.shape[3:]), 0, 1)
+                    for k, v in metrics.items()
+                    if k.startswith("trace/")
+                }
+            ),
             **({"trace/perturbed": perturbed.reshape(-1, num_episodes).T} if trace else {}),
         }
 
@@ -247,41 +263,61 @@ def evaluate(
         if n_trace:
             _write_trace(trace_dir, task, conditions, label, traces, out_all["success"], e, n_trace)
         for ci, condition in enumerate(conditions):
-            out = {k: v[ci * e:(ci + 1) * e] for k, v in out_all.items()}
+            out = {k: v[ci * e : (ci + 1) * e] for k, v in out_all.items()}
             succ = int(np.sum(out["success"]))
             lo, hi = wilson_interval(succ, episodes_per_task)
             launched = out["max_object_jump_mm"] > 1e3 * LAUNCH_JUMP_M
-            rows.append({
-                "policy": label, "task": task, "condition": condition, "episodes": episodes_per_task,
-                "successes": succ, "success_rate": succ / episodes_per_task, "ci95_low": lo, "ci95_high": hi,
-                "ever_success_rate": float(np.mean(out["ever_success"])),
-                "mean_perturbed_steps": float(np.mean(out["perturbed_steps"])),
-                "mean_residual": float(np.mean(out["mean_residual"])), "wall_s": wall / len(conditions),
-                "episodes_with_sim_errors": int(np.sum(out["sim_errors"] > 0)),
-                "episodes_object_launched": int(np.sum(launched)),
-                "median_max_object_jump_mm": float(np.median(out["max_object_jump_mm"])),
-            })
+            rows.append(
+                {
+                    "policy": label,
+                    "task": task,
+                    "condition": condition,
+                    "episodes": episodes_per_task,
+                    "successes": succ,
+                    "success_rate": succ / episodes_per_task,
+                    "ci95_low": lo,
+                    "ci95_high": hi,
+                    "ever_success_rate": float(np.mean(out["ever_success"])),
+                    "mean_perturbed_steps": float(np.mean(out["perturbed_steps"])),
+                    "mean_residual": float(np.mean(out["mean_residual"])),
+                    "wall_s": wall / len(conditions),
+                    "episodes_with_sim_errors": int(np.sum(out["sim_errors"] > 0)),
+                    "episodes_object_launched": int(np.sum(launched)),
+                    "median_max_object_jump_mm": float(np.median(out["max_object_jump_mm"])),
+                }
+            )
             if "in_hand_shift_mm" in out:
                 rows[-1]["episodes_grasp_slipped"] = int(np.sum(out["in_hand_shift_mm"] > 1e3 * SLIP_SHIFT_M))
                 rows[-1]["median_in_hand_shift_mm"] = float(np.median(out["in_hand_shift_mm"]))
             if launched.any():
-                print(f"[eval] warning: {task} {condition}: the object moved > {100 * LAUNCH_JUMP_M:.0f} cm in one control "
-                      f"step in {int(launched.sum())}/{e} episodes (first at control steps "
-                      f"{sorted(set(int(x) for x in out['first_jump_step'][launched]))[:5]}): a physics launch, not a policy "
-                      "outcome; their distances are not meaningful")
-            for key in ("final_target_distance_mm", "final_lateral_mm", "final_height_mm", "min_target_distance_mm",
-                        "covered_fraction", "final_measure_error"):
+                print(
+                    f"[eval] warning: {task} {condition}: the object moved > {100 * LAUNCH_JUMP_M:.0f} cm in one control "
+                    f"step in {int(launched.sum())}/{e} episodes (first at control steps "
+                    f"{sorted(set(int(x) for x in out['first_jump_step'][launched]))[:5]}): a physics launch, not a policy "
+                    "outcome; their distances are not meaningful"
+                )
+            for key in (
+                "final_target_distance_mm",
+                "final_lateral_mm",
+                "final_height_mm",
+                "min_target_distance_mm",
+                "covered_fraction",
+                "final_measure_error",
+            ):
                 if key in out:
                     rows[-1][f"median_{key}"] = float(np.median(out[key]))
             if "final_measure_error" in out:
                 rows[-1]["measure_unit"] = env.task.measure_unit
-            print(f"[eval] {label} {task} {condition}: {succ}/{episodes_per_task} "
-                  f"({100 * succ / episodes_per_task:.0f}%, 95% CI {100 * lo:.0f}-{100 * hi:.0f}%)  {wall:.1f}s")
+            print(
+                f"[eval] {label} {task} {condition}: {succ}/{episodes_per_task} "
+                f"({100 * succ / episodes_per_task:.0f}%, 95% CI {100 * lo:.0f}-{100 * hi:.0f}%)  {wall:.1f}s"
+            )
     return rows
 
 
-def _write_trace(out_dir: str, task: str, conditions: Sequence[str], label: str, traces: dict, success,
-                 per_condition: int, n: int) -> None:
+def _write_trace(
+    out_dir: str, task: str, conditions: Sequence[str], label: str, traces: dict, success, per_condition: int, n: int
+) -> None:
     from unitac_jax.evaluation.plots import plot_traces
 
     def first_n(x):  # [C * E, ...] condition-major -> [C, n, ...]
@@ -292,8 +328,13 @@ def _write_trace(out_dir: str, task: str, conditions: Sequence[str], label: str,
     arrays["success"] = first_n(success)
     os.makedirs(out_dir, exist_ok=True)
     np.savez_compressed(os.path.join(out_dir, f"trace_{task}.npz"), conditions=np.array(conditions), **arrays)
-    plot_traces(arrays, conditions, os.path.join(out_dir, f"trace_{task}.png"),
-                title=f"{label} {task}: first {n} episodes per condition", dt=1.0 / schema.CONTROL_HZ)
+    plot_traces(
+        arrays,
+        conditions,
+        os.path.join(out_dir, f"trace_{task}.png"),
+        title=f"{label} {task}: first {n} episodes per condition",
+        dt=1.0 / schema.CONTROL_HZ,
+    )
 
 
 def _progress_cell(r: dict) -> str:
@@ -313,8 +354,12 @@ def _progress_cell(r: dict) -> str:
 
 def success_table(rows: list[dict]) -> str:
     shown = [
-        dict(r, success=f"{100 * r['success_rate']:.0f}% ({r['successes']}/{r['episodes']})",
-             ci95=f"{100 * r['ci95_low']:.0f}–{100 * r['ci95_high']:.0f}%", median_progress=_progress_cell(r))
+        dict(
+            r,
+            success=f"{100 * r['success_rate']:.0f}% ({r['successes']}/{r['episodes']})",
+            ci95=f"{100 * r['ci95_low']:.0f}–{100 * r['ci95_high']:.0f}%",
+            median_progress=_progress_cell(r),
+        )
         for r in rows
     ]
     return markdown_table(shown, ["policy", "task", "condition", "success", "ci95", "median_progress"])

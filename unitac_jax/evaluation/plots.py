@@ -26,7 +26,9 @@ def success_figure(rows: Sequence[dict], title: str | None = None):
 
     if not rows:
         raise ValueError("success_figure: no evaluation rows to plot")
-    missing = {"policy", "task", "condition", "successes", "episodes", "success_rate", "ci95_low", "ci95_high"} - set(rows[0])
+    missing = {"policy", "task", "condition", "successes", "episodes", "success_rate", "ci95_low", "ci95_high"} - set(
+        rows[0]
+    )
     if missing:
         raise ValueError(f"success_figure: evaluation rows lack {sorted(missing)} (pass closed_loop.evaluate's rows)")
     tasks = _ordered(r["task"] for r in rows)
@@ -36,8 +38,13 @@ def success_figure(rows: Sequence[dict], title: str | None = None):
     cols = min(4, len(tasks))
     nrows = math.ceil(len(tasks) / cols)
     width = 0.8 / len(policies)
-    fig, axes = plt.subplots(nrows, cols, figsize=(1.2 + 1.1 * len(conditions) * max(2, len(policies)) * cols / 2,
-                                                    3.2 * nrows), squeeze=False, sharey=True)
+    fig, axes = plt.subplots(
+        nrows,
+        cols,
+        figsize=(1.2 + 1.1 * len(conditions) * max(2, len(policies)) * cols / 2, 3.2 * nrows),
+        squeeze=False,
+        sharey=True,
+    )
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for ax, task in zip(axes.flat, tasks):
         for pi, policy in enumerate(policies):
@@ -51,18 +58,32 @@ def success_figure(rows: Sequence[dict], title: str | None = None):
                 err_lo.append(100 * (r["success_rate"] - r["ci95_low"]))
                 err_hi.append(100 * (r["ci95_high"] - r["success_rate"]))
                 labels.append(f"{r['successes']}/{r['episodes']}")
-            bars = ax.bar(xs, heights, width * 0.92, yerr=[err_lo, err_hi], capsize=3, label=policy,
-                          color=colours[pi % len(colours)], error_kw={"lw": 1})
+            bars = ax.bar(
+                xs,
+                heights,
+                width * 0.92,
+                yerr=[err_lo, err_hi],
+                capsize=3,
+                label=policy,
+                color=colours[pi % len(colours)],
+                error_kw={"lw": 1},
+            )
             for bar, lab, hi in zip(bars, labels, err_hi):
-                ax.text(bar.get_x() + bar.get_width() / 2, bar.get_height() + hi + 1.5, lab, ha="center",
-                        va="bottom", fontsize=7)
+                ax.text(
+                    bar.get_x() + bar.get_width() / 2,
+                    bar.get_height() + hi + 1.5,
+                    lab,
+                    ha="center",
+                    va="bottom",
+                    fontsize=7,
+                )
         ax.set_xticks(range(len(conditions)), conditions)
         ax.set_ylim(0, 112)
         ax.set_title(task)
         ax.grid(axis="y", alpha=0.3)
     for ax in axes[:, 0]:
         ax.set_ylabel("success % (95% CI)")
-    for ax in list(axes.flat)[len(tasks):]:
+    for ax in list(axes.flat)[len(tasks) :]:
         ax.axis("off")
     axes.flat[0].legend(fontsize=7, loc="upper left")
     fig.suptitle(title or "closed-loop success")
@@ -81,9 +102,13 @@ def plot_success(rows: Sequence[dict], png_path: str, title: str | None = None) 
 
 
 _TRACE_LABELS = {
-    "target_distance_mm": "distance to target (mm)", "lateral_mm": "lateral offset (mm)",
-    "height_mm": "height above target (mm)", "covered_fraction": "waypoints covered", "measure_error": "in-hand error",
-    "grip_command_mm": "commanded gripper opening (mm)", "grip_force_n": "weaker pad's normal force (N)",
+    "target_distance_mm": "distance to target (mm)",
+    "lateral_mm": "lateral offset (mm)",
+    "height_mm": "height above target (mm)",
+    "covered_fraction": "waypoints covered",
+    "measure_error": "in-hand error",
+    "grip_command_mm": "commanded gripper opening (mm)",
+    "grip_force_n": "weaker pad's normal force (N)",
     "in_hand_shift_mm": "object moved in the hand (mm)",
 }
 
@@ -104,13 +129,14 @@ def plot_traces(arrays: dict, conditions: Sequence[str], png_path: str, title: s
 
     measures = [k for k in arrays if k not in ("success", "perturbed") and np.ndim(arrays[k]) == 3]
     if not measures:
-        raise ValueError("plot_traces: no progress measure to plot (arrays hold only "
-                         f"{sorted(arrays)}); the task defines none")
+        raise ValueError(
+            f"plot_traces: no progress measure to plot (arrays hold only {sorted(arrays)}); the task defines none"
+        )
     success = np.asarray(arrays["success"], bool)
     n_cols = min(len(measures), 3)  # progress and grasp measures: up to two rows of three
     n_rows = -(-len(measures) // n_cols)
     fig, axes = plt.subplots(n_rows, n_cols, figsize=(4.2 * n_cols, 3.2 * n_rows), squeeze=False)
-    for ax in axes.flat[len(measures):]:
+    for ax in axes.flat[len(measures) :]:
         ax.set_visible(False)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for ax, name in zip(axes.flat, measures):
@@ -120,8 +146,15 @@ def plot_traces(arrays: dict, conditions: Sequence[str], png_path: str, title: s
         for ci, condition in enumerate(conditions):
             colour = colours[ci % len(colours)]
             for ei in range(values.shape[1]):
-                ax.plot(t, values[ci, ei], color=colour, lw=1, alpha=0.8,
-                        ls="-" if success[ci, ei] else "--", label=condition if ei == 0 else None)
+                ax.plot(
+                    t,
+                    values[ci, ei],
+                    color=colour,
+                    lw=1,
+                    alpha=0.8,
+                    ls="-" if success[ci, ei] else "--",
+                    label=condition if ei == 0 else None,
+                )
                 on = pushed[ci, ei]
                 ax.plot(t[on], values[ci, ei][on], ".", color=colour, ms=3)
         ax.set_xlabel("time (s)")

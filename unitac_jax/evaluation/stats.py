@@ -38,7 +38,7 @@ def fisher_exact_two_sided(a: int, n1: int, b: int, n2: int) -> float:
     one, margins fixed). Independent samples only: two policies of one training seed on different scenes, never
     episodes pooled across seeds or conditions (use `compare` for those)."""
     k, n = a + b, n1 + n2
-    prob = lambda x: math.comb(k, x) * math.comb(n - k, n1 - x) / math.comb(n, n1)  # noqa: E731
+    prob = lambda x: math.comb(k, x) * math.comb(n - k, n1 - x) / math.comb(n, n1)
     p0 = prob(a)
     return min(1.0, sum(prob(x) for x in range(max(0, k - n2), min(k, n1) + 1) if prob(x) <= p0 * (1 + 1e-9)))
 
@@ -84,11 +84,19 @@ def paired_seed_test(a: Any, b: Any, conf: float = 0.95) -> dict:
       seeds its smallest possible p is 0.25, which is what three seeds can show)."""
     a, b = _success_array(a, "a"), _success_array(b, "b")
     if a.shape != b.shape:
-        raise ValueError(f"paired_seed_test: a {a.shape} and b {b.shape} must be evaluated on the same seeds and scenes")
+        raise ValueError(
+            f"paired_seed_test: a {a.shape} and b {b.shape} must be evaluated on the same seeds and scenes"
+        )
     d = a.mean(axis=1) - b.mean(axis=1)
     n = d.size
-    out = {"seeds": int(n), "scenes_per_seed": int(a.shape[1]), "rate_a": float(a.mean()), "rate_b": float(b.mean()),
-           "per_seed_diff": [float(x) for x in d], "mean_diff": float(d.mean())}
+    out = {
+        "seeds": int(n),
+        "scenes_per_seed": int(a.shape[1]),
+        "rate_a": float(a.mean()),
+        "rate_b": float(b.mean()),
+        "per_seed_diff": [float(x) for x in d],
+        "mean_diff": float(d.mean()),
+    }
     if n >= 2:
         from scipy import stats as sps
 
@@ -125,8 +133,15 @@ def hierarchical_bootstrap(a: Any, b: Any, n_boot: int = 10000, seed: int = 0, c
     reps = d[s[..., None], j].mean(axis=(1, 2))
     lo, hi = np.quantile(reps, [(1 - conf) / 2, (1 + conf) / 2])
     p = min(1.0, 2 * min(np.mean(reps <= 0), np.mean(reps >= 0)))
-    return {"seeds": int(n_seeds), "scenes_per_seed": int(n_scenes), "n_boot": int(n_boot),
-            "mean_diff": float(d.mean()), "ci_low": float(lo), "ci_high": float(hi), "p": float(p)}
+    return {
+        "seeds": int(n_seeds),
+        "scenes_per_seed": int(n_scenes),
+        "n_boot": int(n_boot),
+        "mean_diff": float(d.mean()),
+        "ci_low": float(lo),
+        "ci_high": float(hi),
+        "p": float(p),
+    }
 
 
 def compare(a: Any, b: Any, n_boot: int = 10000, seed: int = 0) -> dict:
@@ -137,8 +152,10 @@ def compare(a: Any, b: Any, n_boot: int = 10000, seed: int = 0) -> dict:
     boot = hierarchical_bootstrap(a_arr, b_arr, n_boot=n_boot, seed=seed)
     per_seed = [mcnemar_exact(x, y) for x, y in zip(a_arr, b_arr)]
     n_s, n_j = a_arr.shape
-    summary = (f"{100 * seed_level['rate_a']:.1f}% vs {100 * seed_level['rate_b']:.1f}% "
-               f"(n = {n_s} seeds x {n_j} scenes): diff {100 * seed_level['mean_diff']:+.1f} pp, "
-               f"seed-level paired t p = {seed_level['p_t']:.3g}, "
-               f"hierarchical bootstrap 95% CI [{100 * boot['ci_low']:+.1f}, {100 * boot['ci_high']:+.1f}] pp")
+    summary = (
+        f"{100 * seed_level['rate_a']:.1f}% vs {100 * seed_level['rate_b']:.1f}% "
+        f"(n = {n_s} seeds x {n_j} scenes): diff {100 * seed_level['mean_diff']:+.1f} pp, "
+        f"seed-level paired t p = {seed_level['p_t']:.3g}, "
+        f"hierarchical bootstrap 95% CI [{100 * boot['ci_low']:+.1f}, {100 * boot['ci_high']:+.1f}] pp"
+    )
     return {"seed_level": seed_level, "bootstrap": boot, "mcnemar_per_seed": per_seed, "summary": summary}

@@ -66,8 +66,15 @@ def write_params(flat: dict[str, np.ndarray], bin_path: str, index_path: str) ->
             offset += pad
             data = arr.tobytes()
             f.write(data)
-            entries.append({"path": path, "dtype": jnp.dtype(arr.dtype).name, "shape": list(arr.shape),
-                            "offset": offset, "nbytes": len(data)})
+            entries.append(
+                {
+                    "path": path,
+                    "dtype": jnp.dtype(arr.dtype).name,
+                    "shape": list(arr.shape),
+                    "offset": offset,
+                    "nbytes": len(data),
+                }
+            )
             offset += len(data)
     with open(index_path, "w") as f:
         json.dump({"total_bytes": offset, "leaves": entries}, f, indent=1)
@@ -101,8 +108,10 @@ def _dims(shape) -> list:
 
 
 def _describe(tree: Any) -> list[dict]:
-    return [{"name": _keystr(path), "shape": _dims(leaf.shape), "dtype": jnp.dtype(leaf.dtype).name}
-            for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]]
+    return [
+        {"name": _keystr(path), "shape": _dims(leaf.shape), "dtype": jnp.dtype(leaf.dtype).name}
+        for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]
+    ]
 
 
 # Elements each packed piece starts on (pack_params): 128 is 256 bytes of bf16, so no piece is misaligned for
@@ -123,18 +132,28 @@ def pack_params(flat: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], lis
         name = f"packed_{jnp.dtype(arr.dtype).name}"
         start = sizes.get(name, 0)
         start += (-start) % PACK_ALIGN
-        layout.append({"path": path, "buffer": name, "offset": start, "shape": list(arr.shape),
-                       "dtype": jnp.dtype(arr.dtype).name})
+        layout.append(
+            {
+                "path": path,
+                "buffer": name,
+                "offset": start,
+                "shape": list(arr.shape),
+                "dtype": jnp.dtype(arr.dtype).name,
+            }
+        )
         sizes[name], dtypes[name] = start + arr.size, arr.dtype
     buffers = {name: np.zeros(size, dtypes[name]) for name, size in sizes.items()}
     for e in layout:
         a = np.asarray(flat[e["path"]])
-        buffers[e["buffer"]][e["offset"]:e["offset"] + a.size] = a.reshape(-1)
+        buffers[e["buffer"]][e["offset"] : e["offset"] + a.size] = a.reshape(-1)
 
     def unpack(packed: dict) -> dict:
-        return {e["path"]: jax.lax.slice(packed[e["buffer"]], (e["offset"],),
-                                         (e["offset"] + int(np.prod(e["shape"], dtype=np.int64)),)).reshape(e["shape"])
-                for e in layout}
+        return {
+            e["path"]: jax.lax.slice(
+                packed[e["buffer"]], (e["offset"],), (e["offset"] + int(np.prod(e["shape"], dtype=np.int64)),)
+            ).reshape(e["shape"])
+            for e in layout
+        }
 
     return buffers, layout, unpack
 
@@ -154,10 +173,14 @@ def _flat_wrappers(pf: PolicyFunctions, packed: Sequence[str] = ()):
         return pf.chunk_fn(chunk_unflatten(read["chunk"](params)), obs, instruction_ids, rng)
 
     def controller(params, base_chunk, future_latents, tactile, step_idx):
-        return pf.controller_fn(ctrl_unflatten(read["controller"](params)), base_chunk, future_latents, tactile, step_idx)
+        return pf.controller_fn(
+            ctrl_unflatten(read["controller"](params)), base_chunk, future_latents, tactile, step_idx
+        )
 
-    return {"chunk": (chunk, flats["chunk"], layouts["chunk"]),
-            "controller": (controller, flats["controller"], layouts["controller"])}
+    return {
+        "chunk": (chunk, flats["chunk"], layouts["chunk"]),
+        "controller": (controller, flats["controller"], layouts["controller"]),
+    }
 
 
 def sha256_file(path: str) -> str:
@@ -181,10 +204,19 @@ def _serialization_version() -> int | None:
 _CUDNN_ATTENTION_TARGETS = ("__cudnn$fmhaSoftmax", "__cudnn$fmhaScaleBiasSoftmax")
 
 
-def export_policy(pf: PolicyFunctions, out_dir: str, platforms: Sequence[str] = DEFAULT_PLATFORMS,
-                  symbolic_batch: bool = True, overwrite: bool = False, check_atol: float = 1e-5,
-                  check_rtol: float = 1e-5, packed_params: Sequence[str] = (), tokenizer: Mapping | None = None,
-                  instructions: Mapping[str, str] | None = None, instruction_vocab_size: int | None = None) -> dict:
+def export_policy(
+    pf: PolicyFunctions,
+    out_dir: str,
+    platforms: Sequence[str] = DEFAULT_PLATFORMS,
+    symbolic_batch: bool = True,
+    overwrite: bool = False,
+    check_atol: float = 1e-5,
+    check_rtol: float = 1e-5,
+    packed_params: Sequence[str] = (),
+    tokenizer: Mapping | None = None,
+    instructions: Mapping[str, str] | None = None,
+    instruction_vocab_size: int | None = None,
+) -> dict:
     """Write the artefact for ``pf`` to ``out_dir`` and return its manifest.
 
     ``packed_params`` names functions ("controller", "chunk") whose parameters are stored and passed as one
@@ -211,20 +243,32 @@ def export_policy(pf: PolicyFunctions, out_dir: str, platforms: Sequence[str] = 
     disabled_checks = ()
     if pf.inference.get("attention_impl", "xla") == "cudnn":
         if platforms != ("cuda",):
-            raise ExportError(f"a chunk function with cuDNN attention runs on CUDA only; export it with "
-                              f"platforms=('cuda',) (--platforms cuda), not {platforms}")
+            raise ExportError(
+                f"a chunk function with cuDNN attention runs on CUDA only; export it with "
+                f"platforms=('cuda',) (--platforms cuda), not {platforms}"
+            )
         # jax.export refuses custom calls without a compatibility guarantee; cuDNN's fused attention is one. The
         # manifest's jax version window is what keeps such an artefact to the jax that wrote it.
         disabled_checks = tuple(jax_export.DisabledSafetyCheck.custom_call(t) for t in _CUDNN_ATTENTION_TARGETS)
-    if tokenizer is not None and (not isinstance(tokenizer, Mapping) or tokenizer.get("type") != TOKENIZER_TYPE
-                                  or not isinstance(tokenizer.get("tokens"), list)):
+    if tokenizer is not None and (
+        not isinstance(tokenizer, Mapping)
+        or tokenizer.get("type") != TOKENIZER_TYPE
+        or not isinstance(tokenizer.get("tokens"), list)
+    ):
         kind = tokenizer.get("type") if isinstance(tokenizer, Mapping) else None
-        raise ExportError(f"tokenizer must be a {TOKENIZER_TYPE} JSON dict (SimTokenizer.to_json), got "
-                          f"{type(tokenizer).__name__} of type {kind!r}")
-    if (tokenizer is not None and instruction_vocab_size is not None
-            and len(tokenizer["tokens"]) > instruction_vocab_size):
-        raise ExportError(f"the tokenizer has {len(tokenizer['tokens'])} tokens, more than the model's text vocabulary "
-                          f"({instruction_vocab_size}): its ids would not all reach the model")
+        raise ExportError(
+            f"tokenizer must be a {TOKENIZER_TYPE} JSON dict (SimTokenizer.to_json), got "
+            f"{type(tokenizer).__name__} of type {kind!r}"
+        )
+    if (
+        tokenizer is not None
+        and instruction_vocab_size is not None
+        and len(tokenizer["tokens"]) > instruction_vocab_size
+    ):
+        raise ExportError(
+            f"the tokenizer has {len(tokenizer['tokens'])} tokens, more than the model's text vocabulary "
+            f"({instruction_vocab_size}): its ids would not all reach the model"
+        )
     if os.path.exists(out_dir) and os.listdir(out_dir):
         if not overwrite:
             raise ExportError(f"{out_dir} exists and is not empty; pass overwrite=True (--overwrite) or another --out")
@@ -261,13 +305,16 @@ def export_policy(pf: PolicyFunctions, out_dir: str, platforms: Sequence[str] = 
             in_specs = _input_specs(pf, batch)[name]
             try:
                 exp = jax_export.export(jitted, platforms=platforms, disabled_checks=disabled_checks)(
-                    param_specs, *in_specs.values())
+                    param_specs, *in_specs.values()
+                )
             except Exception as e:  # noqa: BLE001 — symbolic batch may legitimately fail to lower
                 if variant == "batchN":
                     variants[variant] = {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"}
                     continue
-                raise ExportError(f"exporting {name} ({variant}) for platforms {platforms} failed: {e}. If a "
-                                  f"platform cannot be lowered here, export with fewer --platforms.") from e
+                raise ExportError(
+                    f"exporting {name} ({variant}) for platforms {platforms} failed: {e}. If a "
+                    f"platform cannot be lowered here, export with fewer --platforms."
+                ) from e
             fname = f"{name}_{variant}.jaxexport"
             with open(os.path.join(out_dir, fname), "wb") as f:
                 f.write(exp.serialize())
@@ -281,20 +328,32 @@ def export_policy(pf: PolicyFunctions, out_dir: str, platforms: Sequence[str] = 
             diff = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) for a, b in pairs)
             scale = max(float(np.max(np.abs(np.asarray(b)))) for _, b in pairs)
             if not diff <= check_atol + check_rtol * scale:
-                raise ExportError(f"{name} ({variant}): deserialised function differs from the in-process one by "
-                                  f"{diff:g} (> {check_atol:g} + {check_rtol:g} x {scale:g})")
+                raise ExportError(
+                    f"{name} ({variant}): deserialised function differs from the in-process one by "
+                    f"{diff:g} (> {check_atol:g} + {check_rtol:g} x {scale:g})"
+                )
             variants[variant] = {
                 "file": fname,
                 "batch": batch if isinstance(batch, int) else str(batch),
                 "inputs": _describe(in_specs),
-                "outputs": _describe(jax.tree_util.tree_unflatten(exp.out_tree, exp.out_avals)) if name == "chunk"
-                else [{"name": "action", "shape": _dims(exp.out_avals[0].shape),
-                       "dtype": jnp.dtype(exp.out_avals[0].dtype).name}],
+                "outputs": _describe(jax.tree_util.tree_unflatten(exp.out_tree, exp.out_avals))
+                if name == "chunk"
+                else [
+                    {
+                        "name": "action",
+                        "shape": _dims(exp.out_avals[0].shape),
+                        "dtype": jnp.dtype(exp.out_avals[0].dtype).name,
+                    }
+                ],
                 "export_check_max_abs_diff": diff,
             }
-        functions[name] = {"params": param_file, "variants": variants,
-                           "n_params": int(sum(np.prod(e["shape"], dtype=np.int64) for e in layout)) if layout
-                           else int(sum(v.size for v in flat.values()))}
+        functions[name] = {
+            "params": param_file,
+            "variants": variants,
+            "n_params": int(sum(np.prod(e["shape"], dtype=np.int64) for e in layout))
+            if layout
+            else int(sum(v.size for v in flat.values())),
+        }
         if layout:
             functions[name]["packed_params"] = layout
         reference.update(_reference_entries(name, ex_args[name], expected))
@@ -307,8 +366,14 @@ def export_policy(pf: PolicyFunctions, out_dir: str, platforms: Sequence[str] = 
         files.append("tokenizer.json")
         # The encoding training uses for instructions (training.batches.encode_texts): <bos> text <eos>, right-padded
         # with <pad> to instruction_len.
-        tokenizer_info = {"file": "tokenizer.json", "type": TOKENIZER_TYPE, "add_bos": True, "add_eos": True,
-                          "padding": "right", "instructions": dict(instructions or {})}
+        tokenizer_info = {
+            "file": "tokenizer.json",
+            "type": TOKENIZER_TYPE,
+            "add_bos": True,
+            "add_eos": True,
+            "padding": "right",
+            "instructions": dict(instructions or {}),
+        }
     files.append("reference_io.npz")
     with open(os.path.join(out_dir, "norm_stats.json"), "w") as f:
         json.dump(pf.norm_stats, f, indent=1, sort_keys=True)
@@ -335,12 +400,17 @@ def export_policy(pf: PolicyFunctions, out_dir: str, platforms: Sequence[str] = 
             "calling_convention_version": max(calling_conventions),
             "serialization_version": _serialization_version(),
         },
-        "rates": {"chunk_hz": schema.CHUNK_HZ, "control_hz": schema.CONTROL_HZ,
-                  "steps_per_chunk": schema.STEPS_PER_CHUNK},
+        "rates": {
+            "chunk_hz": schema.CHUNK_HZ,
+            "control_hz": schema.CONTROL_HZ,
+            "steps_per_chunk": schema.STEPS_PER_CHUNK,
+        },
         "functions": functions,
         "tokenizer": tokenizer_info,
-        "files": {fn: {"sha256": sha256_file(os.path.join(out_dir, fn)),
-                       "bytes": os.path.getsize(os.path.join(out_dir, fn))} for fn in sorted(files)},
+        "files": {
+            fn: {"sha256": sha256_file(os.path.join(out_dir, fn)), "bytes": os.path.getsize(os.path.join(out_dir, fn))}
+            for fn in sorted(files)
+        },
     }
     with open(os.path.join(out_dir, "manifest.json"), "w") as f:
         json.dump(manifest, f, indent=1)
@@ -359,8 +429,10 @@ def write_manifest_hash(out_dir: str) -> None:
         f.write(f"{digest}  manifest.json\n")
 
 
-_ARG_NAMES = {"chunk": ("obs", "instruction_ids", "rng"),
-              "controller": ("base_chunk", "future_latents", "tactile", "step_idx")}
+_ARG_NAMES = {
+    "chunk": ("obs", "instruction_ids", "rng"),
+    "controller": ("base_chunk", "future_latents", "tactile", "step_idx"),
+}
 
 
 def _reference_entries(name: str, args: tuple, out: Any) -> dict[str, np.ndarray]:
@@ -393,16 +465,27 @@ def schema_dict(pf: PolicyFunctions, instruction_vocab_size: int | None = None) 
         "latent_dim": pf.latent_dim,
         "instruction_len": pf.instruction_len,
         "instruction_vocab_size": None if instruction_vocab_size is None else int(instruction_vocab_size),
-        "units": {"action": "joint-position targets: 7 arm joints (rad) + gripper opening (m), raw (unnormalised)",
-                  "images": "uint8 RGB", "tactile": "raw gel fields (normal, shear_x, shear_y)",
-                  "proprio": "[q_arm(7), q_gripper(1), qd_arm(7), qd_gripper(1)], raw"},
+        "units": {
+            "action": "joint-position targets: 7 arm joints (rad) + gripper opening (m), raw (unnormalised)",
+            "images": "uint8 RGB",
+            "tactile": "raw gel fields (normal, shear_x, shear_y)",
+            "proprio": "[q_arm(7), q_gripper(1), qd_arm(7), qd_gripper(1)], raw",
+        },
     }
 
 
-def export_from_checkpoint(checkpoint_dir: str, out_dir: str, step: int | None = None,
-                           platforms: Sequence[str] = DEFAULT_PLATFORMS, overwrite: bool = False,
-                           num_flow_steps: int | None = None, attention_impl: str = "xla", kv_cache_align: int = 1,
-                           flow_unroll: int = 1, packed_params: Sequence[str] = ()) -> dict:
+def export_from_checkpoint(
+    checkpoint_dir: str,
+    out_dir: str,
+    step: int | None = None,
+    platforms: Sequence[str] = DEFAULT_PLATFORMS,
+    overwrite: bool = False,
+    num_flow_steps: int | None = None,
+    attention_impl: str = "xla",
+    kv_cache_align: int = 1,
+    flow_unroll: int = 1,
+    packed_params: Sequence[str] = (),
+) -> dict:
     """Checkpoint (unitac_jax.training's Orbax layout) -> artefact, through the model side's factory.
 
     Contract with the model side: ``unitac_jax.export.model_policy.make_policy_functions(config, params,
@@ -417,13 +500,27 @@ def export_from_checkpoint(checkpoint_dir: str, out_dir: str, step: int | None =
     from unitac_jax.export.model_policy import make_policy_functions
 
     config, params, norm_stats = restore_for_export(checkpoint_dir, step)
-    pf = make_policy_functions(config, params, norm_stats, num_flow_steps=num_flow_steps, attention_impl=attention_impl,
-                               kv_cache_align=kv_cache_align, flow_unroll=flow_unroll)
+    pf = make_policy_functions(
+        config,
+        params,
+        norm_stats,
+        num_flow_steps=num_flow_steps,
+        attention_impl=attention_impl,
+        kv_cache_align=kv_cache_align,
+        flow_unroll=flow_unroll,
+    )
     if not isinstance(pf, PolicyFunctions):
         raise TypeError(f"make_policy_functions returned {type(pf).__name__}, expected PolicyFunctions")
-    return export_policy(pf, out_dir, platforms=platforms, overwrite=overwrite, packed_params=packed_params,
-                         tokenizer=config.get("tokenizer"), instructions=config.get("instructions"),
-                         instruction_vocab_size=config.get("model", {}).get("backbone", {}).get("text_vocab_size"))
+    return export_policy(
+        pf,
+        out_dir,
+        platforms=platforms,
+        overwrite=overwrite,
+        packed_params=packed_params,
+        tokenizer=config.get("tokenizer"),
+        instructions=config.get("instructions"),
+        instruction_vocab_size=config.get("model", {}).get("backbone", {}).get("text_vocab_size"),
+    )
 
 
 def restore_for_export(checkpoint_dir: str, step: int | None = None) -> tuple[dict, Any, dict]:
@@ -434,16 +531,24 @@ def restore_for_export(checkpoint_dir: str, step: int | None = None) -> tuple[di
         raise FileNotFoundError(f"checkpoint directory {checkpoint_dir!r} does not exist")
     mngr = ocp.CheckpointManager(
         os.path.abspath(checkpoint_dir),
-        item_handlers={"params": ocp.StandardCheckpointHandler(), "norm_stats": ocp.JsonCheckpointHandler(),
-                       "config": ocp.JsonCheckpointHandler()},
+        item_handlers={
+            "params": ocp.StandardCheckpointHandler(),
+            "norm_stats": ocp.JsonCheckpointHandler(),
+            "config": ocp.JsonCheckpointHandler(),
+        },
     )
     try:
         step = mngr.latest_step() if step is None else step
         if step is None or step not in mngr.all_steps():
-            raise FileNotFoundError(f"no checkpoint step {step} in {checkpoint_dir}; available: {list(mngr.all_steps())}")
-        out = mngr.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore(),
-                                                         norm_stats=ocp.args.JsonRestore(),
-                                                         config=ocp.args.JsonRestore()))
+            raise FileNotFoundError(
+                f"no checkpoint step {step} in {checkpoint_dir}; available: {list(mngr.all_steps())}"
+            )
+        out = mngr.restore(
+            step,
+            args=ocp.args.Composite(
+                params=ocp.args.StandardRestore(), norm_stats=ocp.args.JsonRestore(), config=ocp.args.JsonRestore()
+            ),
+        )
     finally:
         mngr.close()
     return out["config"], out["params"], out["norm_stats"]

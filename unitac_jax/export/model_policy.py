@@ -25,16 +25,25 @@ from unitac_jax.schema import ObsSpec
 
 def model_config_from_asset(config: dict) -> UniTacVLAConfig:
     if "model" not in config:
-        raise ValueError("checkpoint config has no 'model' entry: it was written before model configs were saved "
-                         "with checkpoints; re-run the training stage")
+        raise ValueError(
+            "checkpoint config has no 'model' entry: it was written before model configs were saved "
+            "with checkpoints; re-run the training stage"
+        )
     model = dict(config["model"])
     # Checkpoints written before delta actions existed predicted absolute targets.
     model.setdefault("action_space", "absolute")
     return config_lib.from_dict(UniTacVLAConfig, model)
 
 
-def make_policy_functions(config: dict, params: Any, norm_stats: dict, num_flow_steps: int | None = None,
-                          attention_impl: str = "xla", kv_cache_align: int = 1, flow_unroll: int = 1) -> PolicyFunctions:
+def make_policy_functions(
+    config: dict,
+    params: Any,
+    norm_stats: dict,
+    num_flow_steps: int | None = None,
+    attention_impl: str = "xla",
+    kv_cache_align: int = 1,
+    flow_unroll: int = 1,
+) -> PolicyFunctions:
     """`num_flow_steps`: Euler steps of the action flow in the chunk function (default: the model config's).
     `attention_impl`: the chunk transformer's attention kernel, "xla" (every platform) or "cudnn" (cuDNN flash
     attention: the artefact then runs on CUDA only; export it with platforms=("cuda",)).
@@ -44,8 +53,15 @@ def make_policy_functions(config: dict, params: Any, norm_stats: dict, num_flow_
         raise NotImplementedError(f"export assumes quantile normalisation, training uses {NORM_MODE!r}")
     cfg = model_config_from_asset(config)
     # the chunk's attention kernel (BackboneConfig validates the name); the controller has no backbone
-    chunk_base_cfg = dataclasses.replace(cfg, backbone=dataclasses.replace(
-        cfg.backbone, attention_impl=attention_impl, kv_cache_align=int(kv_cache_align), flow_unroll=int(flow_unroll)))
+    chunk_base_cfg = dataclasses.replace(
+        cfg,
+        backbone=dataclasses.replace(
+            cfg.backbone,
+            attention_impl=attention_impl,
+            kv_cache_align=int(kv_cache_align),
+            flow_unroll=int(flow_unroll),
+        ),
+    )
     flow_steps = cfg.num_flow_steps if num_flow_steps is None else int(num_flow_steps)
     if flow_steps < 1:
         raise ValueError(f"num_flow_steps must be >= 1 (Euler steps of the action flow), got {num_flow_steps}")
@@ -67,15 +83,26 @@ def make_policy_functions(config: dict, params: Any, norm_stats: dict, num_flow_
     ctrl_modules = {k: inner[k] for k in ("tactile_encoder", "controller") if k in inner}
     ctrl_cfg = dataclasses.replace(cfg, vmae=chunk_cfg.vmae, controller=chunk_cfg.controller)
     chunk_params = {"model": chunk_model_params, **stats}
-    controller_params = {"model": {"params": ctrl_modules}, "action": stats["action"],
-                         "tactile_scale": stats["tactile_scale"]}
+    controller_params = {
+        "model": {"params": ctrl_modules},
+        "action": stats["action"],
+        "tactile_scale": stats["tactile_scale"],
+    }
     train = config.get("train", {})
     obs_spec = ObsSpec(image_hw=tuple(cfg.image_hw), tactile_hw=tuple(cfg.vmae.image_hw))
 
     def chunk_fn(p, obs, instruction_ids, rng):
         instruction = {"ids": instruction_ids, "mask": instruction_ids != cfg.tcot_pad_id}
-        out = plan_chunk(p["model"], chunk_cfg, {k: v for k, v in p.items() if k != "model"}, obs, instruction, rng,
-                         flow_steps, raw_actions=True)
+        out = plan_chunk(
+            p["model"],
+            chunk_cfg,
+            {k: v for k, v in p.items() if k != "model"},
+            obs,
+            instruction,
+            rng,
+            flow_steps,
+            raw_actions=True,
+        )
         return {"actions": out["actions"], "future_latents": out["future_latents"].astype(jnp.float32)}
 
     def controller_fn(p, base_chunk, future_latents, tactile, step_idx):
@@ -85,16 +112,35 @@ def make_policy_functions(config: dict, params: Any, norm_stats: dict, num_flow_
         a = jnp.take_along_axis(base, idx[:, None, None], axis=1)[:, 0]
         if cfg.use_controller:
             # only the current step's residual (the controller's and the VMAE's last blocks compute one row)
-            a = a + UniTacVLA(ctrl_cfg).apply(p["model"], base, future_latents, tactile / p["tactile_scale"], idx[:, None],
-                                         method=UniTacVLA.controller_residual)[:, 0]
+            a = (
+                a
+                + UniTacVLA(ctrl_cfg).apply(
+                    p["model"],
+                    base,
+                    future_latents,
+                    tactile / p["tactile_scale"],
+                    idx[:, None],
+                    method=UniTacVLA.controller_residual,
+                )[:, 0]
+            )
         return actions_from_unit(a, p)
 
     return PolicyFunctions(
-        chunk_fn=chunk_fn, controller_fn=controller_fn, chunk_params=chunk_params,
-        controller_params=controller_params, norm_stats=norm_stats, obs_spec=obs_spec,
-        action_horizon=cfg.backbone.action_horizon, tactile_horizon=cfg.backbone.tactile_horizon,
-        instruction_len=cfg.instruction_len, latent_dim=cfg.vmae.latent_dim,
-        inference={"num_flow_steps": flow_steps, "attention_impl": attention_impl,
-                   "kv_cache_align": chunk_cfg.backbone.kv_cache_align, "flow_unroll": chunk_cfg.backbone.flow_unroll},
+        chunk_fn=chunk_fn,
+        controller_fn=controller_fn,
+        chunk_params=chunk_params,
+        controller_params=controller_params,
+        norm_stats=norm_stats,
+        obs_spec=obs_spec,
+        action_horizon=cfg.backbone.action_horizon,
+        tactile_horizon=cfg.backbone.tactile_horizon,
+        instruction_len=cfg.instruction_len,
+        latent_dim=cfg.vmae.latent_dim,
+        inference={
+            "num_flow_steps": flow_steps,
+            "attention_impl": attention_impl,
+            "kv_cache_align": chunk_cfg.backbone.kv_cache_align,
+            "flow_unroll": chunk_cfg.backbone.flow_unroll,
+        },
         model_name=f"unitac_jax/{train.get('model', {}).get('variant', 'unitac')}/{train.get('model', {}).get('size', '?')}",
     )

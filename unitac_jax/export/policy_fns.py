@@ -58,18 +58,34 @@ class PolicyFunctions:
             if not isinstance(v, (int, np.integer)) or v <= 0:
                 raise ValueError(f"PolicyFunctions.{name} must be a positive int, got {v!r}")
         if not isinstance(self.obs_spec, ObsSpec):
-            raise ValueError(f"PolicyFunctions.obs_spec must be a unitac_jax.schema.ObsSpec, got {type(self.obs_spec).__name__}")
+            raise ValueError(
+                f"PolicyFunctions.obs_spec must be a unitac_jax.schema.ObsSpec, got {type(self.obs_spec).__name__}"
+            )
         if not callable(self.chunk_fn) or not callable(self.controller_fn):
             raise ValueError("PolicyFunctions.chunk_fn and controller_fn must be callables")
 
     def example_inputs(self, batch: int = 1, seed: int = 0) -> dict[str, Any]:
         """Random inputs that satisfy the schema (for export checks, tests and benchmarks)."""
-        return example_inputs(self.obs_spec, self.action_horizon, self.tactile_horizon, self.instruction_len,
-                              self.latent_dim, batch=batch, seed=seed)
+        return example_inputs(
+            self.obs_spec,
+            self.action_horizon,
+            self.tactile_horizon,
+            self.instruction_len,
+            self.latent_dim,
+            batch=batch,
+            seed=seed,
+        )
 
 
-def example_inputs(obs_spec: ObsSpec, action_horizon: int, tactile_horizon: int, instruction_len: int,
-                   latent_dim: int = LATENT_DIM, batch: int = 1, seed: int = 0) -> dict[str, Any]:
+def example_inputs(
+    obs_spec: ObsSpec,
+    action_horizon: int,
+    tactile_horizon: int,
+    instruction_len: int,
+    latent_dim: int = LATENT_DIM,
+    batch: int = 1,
+    seed: int = 0,
+) -> dict[str, Any]:
     rs = np.random.default_rng(seed)
     shapes = obs_spec.shapes()
     obs = {
@@ -88,8 +104,9 @@ def example_inputs(obs_spec: ObsSpec, action_horizon: int, tactile_horizon: int,
     }
 
 
-def check_policy_outputs(out: Any, batch: int, action_horizon: int, tactile_horizon: int, latent_dim: int,
-                         where: str = "chunk_fn") -> None:
+def check_policy_outputs(
+    out: Any, batch: int, action_horizon: int, tactile_horizon: int, latent_dim: int, where: str = "chunk_fn"
+) -> None:
     """The chunk function's outputs must match the contract the controller and runtime rely on."""
     if not isinstance(out, dict) or set(out) != {"actions", "future_latents"}:
         keys = sorted(out) if isinstance(out, dict) else type(out).__name__

@@ -96,9 +96,16 @@ def _numpy_init(shapes, rs: np.random.Generator):
     return jax.tree_util.tree_map(leaf, shapes)
 
 
-def make_selftest_policy_functions(obs_spec: ObsSpec = ObsSpec(), action_horizon: int = 15, tactile_horizon: int = 12,
-                                   instruction_len: int = 16, seed: int = 0, width: int = 32,
-                                   action_mean=None, action_std=None) -> PolicyFunctions:
+def make_selftest_policy_functions(
+    obs_spec: ObsSpec = ObsSpec(),
+    action_horizon: int = 15,
+    tactile_horizon: int = 12,
+    instruction_len: int = 16,
+    seed: int = 0,
+    width: int = 32,
+    action_mean=None,
+    action_std=None,
+) -> PolicyFunctions:
     """Initialise the self-test network and wrap it in the PolicyFunctions contract.
 
     ``action_mean`` / ``action_std`` (8 values) set the action statistics, e.g. a robot's home pose and a
@@ -121,8 +128,10 @@ def make_selftest_policy_functions(obs_spec: ObsSpec = ObsSpec(), action_horizon
     key = jax.random.PRNGKey(seed)
     noise = jnp.zeros((1, action_horizon, ACTION_DIM), jnp.float32)
     chunk_vars = _numpy_init(jax.eval_shape(chunk_net.init, key, ex["obs"], ex["instruction_ids"], noise, norm), rs)
-    ctrl_vars = _numpy_init(jax.eval_shape(ctrl_net.init, key, ex["base_chunk"], ex["future_latents"], ex["tactile"],
-                                           ex["step_idx"], norm), rs)
+    ctrl_vars = _numpy_init(
+        jax.eval_shape(ctrl_net.init, key, ex["base_chunk"], ex["future_latents"], ex["tactile"], ex["step_idx"], norm),
+        rs,
+    )
 
     def chunk_fn(params, obs, instruction_ids, rng):
         b = obs["proprio"].shape[0]

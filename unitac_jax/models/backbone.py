@@ -82,12 +82,22 @@ class BackboneConfig:
     def __post_init__(self):
         check_compatible([self.vlm, self.action_expert])
         if self.fused_projections and not self.per_layer_params:
-            raise ValueError("BackboneConfig.fused_projections needs per_layer_params=True (both are the inference "
-                             "layout that inference.per_layer_inference converts a trained model's params to)")
+            raise ValueError(
+                "BackboneConfig.fused_projections needs per_layer_params=True (both are the inference "
+                "layout that inference.per_layer_inference converts a trained model's params to)"
+            )
         if self.attention_impl not in ("xla", "cudnn"):
             raise ValueError(f"BackboneConfig.attention_impl must be 'xla' or 'cudnn', got {self.attention_impl!r}")
-        for name in ("state_bins", "queries_per_step", "tactile_horizon", "action_horizon", "action_dim", "layer_unroll",
-                     "kv_cache_align", "flow_unroll"):
+        for name in (
+            "state_bins",
+            "queries_per_step",
+            "tactile_horizon",
+            "action_horizon",
+            "action_dim",
+            "layer_unroll",
+            "kv_cache_align",
+            "flow_unroll",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f"BackboneConfig.{name} must be >= 1, got {getattr(self, name)}")
 
@@ -104,7 +114,9 @@ def discretize_state(state: jax.Array, bins: int) -> jax.Array:
 
 def _require(inputs: BackboneInputs, key: str, ndim: int) -> jax.Array:
     if key not in inputs or inputs[key] is None:
-        raise ValueError(f"backbone inputs are missing {key!r}; got keys {sorted(k for k, v in inputs.items() if v is not None)}")
+        raise ValueError(
+            f"backbone inputs are missing {key!r}; got keys {sorted(k for k, v in inputs.items() if v is not None)}"
+        )
     x = inputs[key]
     if x.ndim != ndim:
         raise ValueError(f"backbone input {key!r} must have {ndim} dims (batch first), got shape {x.shape}")
@@ -117,8 +129,9 @@ class Backbone(nn.Module):
     def setup(self):
         c = self.cfg
         dtype = resolve_dtype(c.dtype)
-        self.image_encoder = SigLIP(c.vision, c.vlm.width, dtype, per_layer=c.per_layer_params,
-                                    fused=c.fused_projections)
+        self.image_encoder = SigLIP(
+            c.vision, c.vlm.width, dtype, per_layer=c.per_layer_params, fused=c.fused_projections
+        )
         self.embedder = Embedder(c.text_vocab_size + c.state_bins, c.vlm.width, dtype)
         self.tactile_in_proj = nn.Dense(c.vlm.width, dtype=dtype)
         if c.use_queries:
@@ -126,8 +139,14 @@ class Backbone(nn.Module):
                 "tactile_queries", nn.initializers.normal(0.02), (c.num_queries, c.vlm.width), jnp.float32
             )
         self.transformer = MultiExpertTransformer(
-            (c.vlm, c.action_expert), adaptive=(False, True), dtype=dtype, remat=c.remat, unroll=c.layer_unroll,
-            per_layer=c.per_layer_params, fused_projections=c.fused_projections, attention_impl=c.attention_impl,
+            (c.vlm, c.action_expert),
+            adaptive=(False, True),
+            dtype=dtype,
+            remat=c.remat,
+            unroll=c.layer_unroll,
+            per_layer=c.per_layer_params,
+            fused_projections=c.fused_projections,
+            attention_impl=c.attention_impl,
         )
         self.action_in_proj = nn.Dense(c.action_expert.width, dtype=dtype)
         self.time_mlp_in = nn.Dense(c.action_expert.width, dtype=jnp.float32)
@@ -164,7 +183,11 @@ class Backbone(nn.Module):
                 raise ValueError(f"backbone input 'tactile' must be [B, Nt, F], got shape {tactile.shape}")
             tokens.append(self.tactile_in_proj(tactile))
             tmask = inputs.get("tactile_mask")
-            masks_.append(jnp.ones(tactile.shape[:2], bool) if tmask is None else jnp.broadcast_to(tmask.astype(bool), tactile.shape[:2]))
+            masks_.append(
+                jnp.ones(tactile.shape[:2], bool)
+                if tmask is None
+                else jnp.broadcast_to(tmask.astype(bool), tactile.shape[:2])
+            )
 
         soft = inputs.get("soft_prompt")
         if soft is not None:
@@ -201,8 +224,9 @@ class Backbone(nn.Module):
 
     def time_condition(self, t: jax.Array) -> jax.Array:
         """The adaptive-RMSNorm condition [..., Da] (fp32) of flow times t [...]."""
-        cond = sinusoidal_embedding(jnp.asarray(t, jnp.float32), self.cfg.action_expert.width, min_period=4e-3,
-                                    max_period=4.0)
+        cond = sinusoidal_embedding(
+            jnp.asarray(t, jnp.float32), self.cfg.action_expert.width, min_period=4e-3, max_period=4.0
+        )
         return nn.swish(self.time_mlp_out(nn.swish(self.time_mlp_in(cond))))
 
     # ---- forward passes --------------------------------------------------------------------------------------
@@ -238,8 +262,9 @@ class Backbone(nn.Module):
         (ctx_out, _), kv_cache = self.transformer([ctx, None], masks.positions_from_mask(ctx_mask), attn)
         return dict(kv_cache=kv_cache, context_mask=ctx_mask, queries=self._queries_out(ctx_out), context=ctx_out)
 
-    def velocity_from_cache(self, kv_cache, context_mask: jax.Array, noisy_actions: jax.Array, t: jax.Array,
-                            adarms_mod=None):
+    def velocity_from_cache(
+        self, kv_cache, context_mask: jax.Array, noisy_actions: jax.Array, t: jax.Array, adarms_mod=None
+    ):
         """One action-expert pass against the cached context: velocity [B, H, A] (fp32). `adarms_mod`: the
         action expert's norm modulations at t, precomputed (gemma.adarms_modulations); else computed from t."""
         act, cond = self.embed_suffix(noisy_actions, t)

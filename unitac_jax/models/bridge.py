@@ -81,7 +81,9 @@ def tactile_force_estimate(fields: jax.Array, stiffness: float = 1.0) -> jax.Arr
 def _check_chunks(cfg: BridgeConfig, where: str, force: jax.Array, *chunks: jax.Array) -> None:
     for c in chunks:
         if c.ndim != 3 or c.shape[1:] != (cfg.horizon, cfg.action_dim):
-            raise ValueError(f"{where}: action chunks must be [B, {cfg.horizon}, {cfg.action_dim}], got {tuple(c.shape)}")
+            raise ValueError(
+                f"{where}: action chunks must be [B, {cfg.horizon}, {cfg.action_dim}], got {tuple(c.shape)}"
+            )
     if force.shape != (chunks[0].shape[0], cfg.force_dim):
         raise ValueError(f"{where}: force must be [B, {cfg.force_dim}], got {tuple(force.shape)}")
 
@@ -121,7 +123,9 @@ class ResidualMLPRefiner(nn.Module):
         dtype = resolve_dtype(cfg.compute_dtype)
         b = x0.shape[0]
         h = _mlp_trunk(jnp.concatenate([x0.reshape(b, -1), force], -1).astype(dtype), cfg, dtype)
-        out = nn.Dense(cfg.horizon * cfg.action_dim, dtype=jnp.float32, kernel_init=nn.initializers.zeros, name="out")(h)
+        out = nn.Dense(cfg.horizon * cfg.action_dim, dtype=jnp.float32, kernel_init=nn.initializers.zeros, name="out")(
+            h
+        )
         return x0.astype(jnp.float32) + out.reshape(x0.shape)
 
 

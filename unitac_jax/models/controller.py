@@ -59,7 +59,10 @@ class MixedController(nn.Module):
 
     @nn.compact
     def __call__(
-        self, base_actions: jax.Array, future_latents: jax.Array, realtime_latents: jax.Array,
+        self,
+        base_actions: jax.Array,
+        future_latents: jax.Array,
+        realtime_latents: jax.Array,
         rows: jax.Array | None = None,
     ) -> jax.Array:
         """base_actions [B, H, A], future_latents [B, K, latent], realtime_latents [B, pads, latent]
@@ -83,7 +86,8 @@ class MixedController(nn.Module):
         for i in range(cfg.depth):
             last_rows = rows if i == cfg.depth - 1 else None
             x = TransformerBlock(cfg.num_heads, cfg.mlp_ratio, dtype=dtype, fused=cfg.fused_qkv, name=f"block_{i}")(
-                x, rows=last_rows)
+                x, rows=last_rows
+            )
         if rows is not None and cfg.depth == 0:
             x = jnp.take_along_axis(x, rows[..., None], axis=1)
         x = LayerNorm(dtype=dtype, name="norm")(x if rows is not None else x[:, :h])

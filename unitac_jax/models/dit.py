@@ -76,8 +76,8 @@ class AdaLNZeroBlock(nn.Module):
         mod = nn.Dense(9 * d, dtype=self.dtype, kernel_init=nn.initializers.zeros, name="adaLN")(nn.silu(cond))
         mod = mod[:, :, None, :]  # broadcast each step's modulation over its P tokens
         s1, c1, g1, s2, c2, g2, s3, c3, g3 = jnp.split(mod, 9, axis=-1)
-        norm = lambda name: LayerNorm(use_scale=False, use_bias=False, dtype=self.dtype, name=name)  # noqa: E731
-        flat = lambda y: y.reshape(b, k * p, d)  # noqa: E731
+        norm = lambda name: LayerNorm(use_scale=False, use_bias=False, dtype=self.dtype, name=name)
+        flat = lambda y: y.reshape(b, k * p, d)
         h = flat(modulate(norm("norm1")(x), s1, c1))
         x = x + g1 * Attention(self.num_heads, dtype=self.dtype, name="self_attn")(h).reshape(x.shape)
         h = flat(modulate(norm("norm2")(x), s2, c2))
@@ -122,7 +122,11 @@ class FineDiT(nn.Module):
         shift, scale = jnp.split(
             nn.Dense(2 * d, dtype=dtype, kernel_init=nn.initializers.zeros, name="final_adaLN")(nn.silu(cond)), 2, -1
         )
-        x = modulate(LayerNorm(use_scale=False, use_bias=False, dtype=dtype, name="final_norm")(x), shift[:, :, None], scale[:, :, None])
+        x = modulate(
+            LayerNorm(use_scale=False, use_bias=False, dtype=dtype, name="final_norm")(x),
+            shift[:, :, None],
+            scale[:, :, None],
+        )
         return nn.Dense(cfg.latent_dim, dtype=jnp.float32, kernel_init=nn.initializers.zeros, name="out_proj")(x)
 
     def _check(self, x_t, t, coarse, context) -> None:
@@ -188,5 +192,5 @@ def sample(
     cfg = model.cfg
     b, k = coarse.shape[:2]
     noise = jax.random.normal(rng, (b, k, cfg.num_patches, cfg.latent_dim), jnp.float32)
-    velocity = lambda x, t: model.apply(params, x, t, coarse, context, context_mask)  # noqa: E731
+    velocity = lambda x, t: model.apply(params, x, t, coarse, context, context_mask)
     return flow.euler_sample(velocity, noise, num_steps)

@@ -60,8 +60,11 @@ def euler_times(num_steps: int) -> jax.Array:
 
 
 def euler_sample(
-    velocity_fn: Callable[..., jax.Array], noise: jax.Array, num_steps: int = 10,
-    unroll: bool | int = 1, pass_step: bool = False,
+    velocity_fn: Callable[..., jax.Array],
+    noise: jax.Array,
+    num_steps: int = 10,
+    unroll: bool | int = 1,
+    pass_step: bool = False,
 ) -> jax.Array:
     """Integrate dx/dt = velocity_fn(x, t) from t = 1 (noise) to t = 0 with `num_steps` Euler steps.
 

@@ -82,8 +82,9 @@ class RMSNorm(nn.Module):
     adaptive: bool = False
 
     @nn.compact
-    def __call__(self, x: jax.Array, cond: jax.Array | None = None,
-                 mod: jax.Array | None = None) -> tuple[jax.Array, jax.Array | None]:
+    def __call__(
+        self, x: jax.Array, cond: jax.Array | None = None, mod: jax.Array | None = None
+    ) -> tuple[jax.Array, jax.Array | None]:
         """`mod` [B, 3 * width] (fp32): the modulation Dense's output, precomputed (`adarms_modulations`);
         when given, `cond` is not used and the Dense's weights are not read."""
         dtype = x.dtype
@@ -134,9 +135,12 @@ class Attention(nn.Module):
             n, kh, h = cfg.num_heads * cfg.head_dim, cfg.num_kv_heads * cfg.head_dim, cfg.head_dim
             w = _weight(self, _name("qkv_fused", i), (cfg.width, n + 2 * kh), 0, 1)
             y = x @ w.astype(self.dtype)
-            split = lambda a, heads: a.reshape(a.shape[:-1] + (heads, h))  # noqa: E731
-            return (split(y[..., :n], cfg.num_heads), split(y[..., n:n + kh], cfg.num_kv_heads),
-                    split(y[..., n + kh:], cfg.num_kv_heads))
+            split = lambda a, heads: a.reshape(a.shape[:-1] + (heads, h))
+            return (
+                split(y[..., :n], cfg.num_heads),
+                split(y[..., n : n + kh], cfg.num_kv_heads),
+                split(y[..., n + kh :], cfg.num_kv_heads),
+            )
         wq = _weight(self, _name("q_einsum", i), (cfg.num_heads, cfg.width, cfg.head_dim), -2, -1, (0,))
         wkv = _weight(self, _name("kv_einsum", i), (2, cfg.num_kv_heads, cfg.width, cfg.head_dim), -2, -1, (0, 1))
         k, v = jnp.einsum("BSD,CKDH->CBSKH", x, wkv.astype(self.dtype))
@@ -173,7 +177,8 @@ class Attention(nn.Module):
             except (RuntimeError, NotImplementedError) as e:
                 raise RuntimeError(
                     f"attention_impl='cudnn' (cuDNN flash attention) cannot run here: {str(e).rstrip('.')}. It needs an NVIDIA GPU "
-                    f"with cuDNN, bf16/fp16 compute and head_dim <= 256; use attention_impl='xla' (the default)") from e
+                    f"with cuDNN, bf16/fp16 compute and head_dim <= 256; use attention_impl='xla' (the default)"
+                ) from e
         elif self.impl == "xla":
             q = q.reshape(b, t, c0.num_kv_heads, c0.num_heads // c0.num_kv_heads, c0.head_dim)
             logits = jnp.einsum("BTKGH,BSKH->BKGTS", q, k, preferred_element_type=jnp.float32)
@@ -210,7 +215,7 @@ class FeedForward(nn.Module):
         w_out = _weight(self, "linear", (self.hidden_dim, width), -2, -1).astype(self.dtype)
         if self.fused:
             y = x @ _weight(self, "gating_fused", (width, 2 * self.hidden_dim), 0, 1).astype(self.dtype)
-            hidden = nn.gelu(y[..., :self.hidden_dim]) * y[..., self.hidden_dim:]
+            hidden = nn.gelu(y[..., : self.hidden_dim]) * y[..., self.hidden_dim :]
         else:
             w_in = _weight(self, "gating_einsum", (2, width, self.hidden_dim), -2, -1, (0,)).astype(self.dtype)
             hidden = nn.gelu(x @ w_in[0]) * (x @ w_in[1])
@@ -241,7 +246,8 @@ class Block(nn.Module):
             normed.append(n)
             gates.append(g)
         attn_out, kv_cache = Attention(self.configs, self.dtype, self.fused, self.attention_impl, name="attn")(
-            normed, positions, attn_mask, kv_cache)
+            normed, positions, attn_mask, kv_cache
+        )
         xs = [None if x is None else _gated_residual(x, y, g) for x, y, g in zip(xs, attn_out, gates)]
 
         out = []
@@ -286,8 +292,10 @@ class MultiExpertTransformer(nn.Module):
         used instead of computing the adaptive norms' modulations from `adarms_cond`."""
         check_compatible(self.configs)
         if self.fused_projections and not self.per_layer:
-            raise ValueError("fused_projections needs per_layer=True (the inference layout; inference.per_layer_inference "
-                             "converts a trained model's params to it)")
+            raise ValueError(
+                "fused_projections needs per_layer=True (the inference layout; inference.per_layer_inference "
+                "converts a trained model's params to it)"
+            )
         if len(xs) != len(self.configs):
             raise ValueError(f"got {len(xs)} token groups for {len(self.configs)} experts; pass None for absent ones")
         adarms_cond = list(adarms_cond) if adarms_cond is not None else [None] * len(self.configs)
@@ -316,15 +324,22 @@ class MultiExpertTransformer(nn.Module):
     def _per_layer(self, block, xs, kv_cache, positions, attn_mask, adarms_cond, layer_mod):
         depth = self.configs[0].depth
         if kv_cache is not None and not (isinstance(kv_cache[0], (tuple, list)) and len(kv_cache[0]) == depth):
-            raise ValueError("per-layer transformer: kv_cache must be (k per layer, v per layer) as this layout's "
-                             "encode_context returns it, not stacked arrays")
+            raise ValueError(
+                "per-layer transformer: kv_cache must be (k per layer, v per layer) as this layout's "
+                "encode_context returns it, not stacked arrays"
+            )
         ks, vs = [], []
         for i in range(depth):
             cache_i = None if kv_cache is None else (kv_cache[0][i], kv_cache[1][i])
             mod_i = [None if m is None else {"attn": m["attn"][i], "ffw": m["ffw"][i]} for m in layer_mod]
-            xs, (k, v) = block(self.configs, tuple(self.adaptive), self.dtype, self.fused_projections,
-                               self.attention_impl, name=f"layers_{i}")(
-                xs, cache_i, positions, attn_mask, adarms_cond, mod_i)
+            xs, (k, v) = block(
+                self.configs,
+                tuple(self.adaptive),
+                self.dtype,
+                self.fused_projections,
+                self.attention_impl,
+                name=f"layers_{i}",
+            )(xs, cache_i, positions, attn_mask, adarms_cond, mod_i)
             ks.append(k)
             vs.append(v)
         return xs, (tuple(ks), tuple(vs))
@@ -336,7 +351,8 @@ class MultiExpertTransformer(nn.Module):
                 outs.append(None)
                 continue
             n, _ = RMSNorm(self.adaptive[i], name=_name("final_norm", i))(
-                x, adarms_cond[i], None if adarms_mod[i] is None else adarms_mod[i]["final"])
+                x, adarms_cond[i], None if adarms_mod[i] is None else adarms_mod[i]["final"]
+            )
             outs.append(n)
         return outs
 
@@ -362,13 +378,14 @@ def fuse_projection_params(layer_params) -> dict:
     out = {k: v for k, v in layer_params.items()}
     attn = dict(out["attn"])
     for key in [k for k in attn if k.startswith("q_einsum")]:
-        suffix = key[len("q_einsum"):]
+        suffix = key[len("q_einsum") :]
         wq, wkv = attn.pop(key), attn.pop("kv_einsum" + suffix)
         n, d, h = wq.shape
         two, kh = wkv.shape[:2]
         attn["qkv_fused" + suffix] = jnp.concatenate(
             [jnp.transpose(wq, (1, 0, 2)).reshape(d, n * h), jnp.transpose(wkv, (2, 0, 1, 3)).reshape(d, two * kh * h)],
-            axis=1)
+            axis=1,
+        )
     out["attn"] = attn
     for key in [k for k in out if k == "mlp" or k.startswith("mlp_")]:
         mlp = dict(out[key])
@@ -400,8 +417,11 @@ def adarms_modulations(transformer_params, cond: jax.Array, expert: int) -> dict
         return jnp.stack([c @ p["kernel"] + p["bias"] for p in mods])
 
     final = transformer_params[_name("final_norm", expert)]["modulation"]
-    return {"attn": per_layer("pre_attention_norm"), "ffw": per_layer("pre_ffw_norm"),
-            "final": c @ final["kernel"] + final["bias"]}
+    return {
+        "attn": per_layer("pre_attention_norm"),
+        "ffw": per_layer("pre_ffw_norm"),
+        "final": c @ final["kernel"] + final["bias"],
+    }
 
 
 class Embedder(nn.Module):
@@ -420,4 +440,3 @@ class Embedder(nn.Module):
 def _name(name: str, i: int) -> str:
     # Expert 0 keeps the plain names (so a PaliGemma checkpoint's layout maps onto it); others get a suffix.
     return name if i == 0 else f"{name}_{i}"
-

@@ -24,10 +24,18 @@ import numpy as np
 from unitac_jax.models.qwen3 import Qwen3Config
 
 _ST_DTYPES = {
-    "F64": np.dtype("<f8"), "F32": np.dtype("<f4"), "F16": np.dtype("<f2"), "BF16": np.dtype(ml_dtypes.bfloat16),
-    "I64": np.dtype("<i8"), "I32": np.dtype("<i4"), "I16": np.dtype("<i2"), "I8": np.dtype("i1"),
-    "U8": np.dtype("u1"), "BOOL": np.dtype("?"),
-    "F8_E4M3": np.dtype(ml_dtypes.float8_e4m3fn), "F8_E5M2": np.dtype(ml_dtypes.float8_e5m2),
+    "F64": np.dtype("<f8"),
+    "F32": np.dtype("<f4"),
+    "F16": np.dtype("<f2"),
+    "BF16": np.dtype(ml_dtypes.bfloat16),
+    "I64": np.dtype("<i8"),
+    "I32": np.dtype("<i4"),
+    "I16": np.dtype("<i2"),
+    "I8": np.dtype("i1"),
+    "U8": np.dtype("u1"),
+    "BOOL": np.dtype("?"),
+    "F8_E4M3": np.dtype(ml_dtypes.float8_e4m3fn),
+    "F8_E5M2": np.dtype(ml_dtypes.float8_e5m2),
 }
 _ST_NAMES = {v: k for k, v in _ST_DTYPES.items()}
 
@@ -90,8 +98,11 @@ def write_safetensors(path: str, tensors: Mapping[str, np.ndarray], metadata: Ma
         if np.dtype(dt) not in _ST_NAMES:
             raise CheckpointError(f"write_safetensors: tensor {name!r} has unsupported dtype {arr.dtype}")
         raw = arr.astype(dt).tobytes()
-        header[name] = {"dtype": _ST_NAMES[np.dtype(dt)], "shape": list(arr.shape),
-                        "data_offsets": [offset, offset + len(raw)]}
+        header[name] = {
+            "dtype": _ST_NAMES[np.dtype(dt)],
+            "shape": list(arr.shape),
+            "data_offsets": [offset, offset + len(raw)],
+        }
         blobs.append(raw)
         offset += len(raw)
     text = json.dumps(header, separators=(",", ":")).encode()
@@ -116,8 +127,10 @@ def read_checkpoint_tensors(directory: str, backend: str = "auto") -> dict[str, 
         for shard in shards:
             out.update(read_safetensors(os.path.join(directory, shard), backend))
         return out
-    raise FileNotFoundError(f"{directory}: no model.safetensors or model.safetensors.index.json; download the "
-                            "checkpoint's safetensors weights (PyTorch .bin files are not read)")
+    raise FileNotFoundError(
+        f"{directory}: no model.safetensors or model.safetensors.index.json; download the "
+        "checkpoint's safetensors weights (PyTorch .bin files are not read)"
+    )
 
 
 # --------------------------------------------------------------------------------------- name mapping
@@ -183,18 +196,25 @@ def params_from_hf(config: Qwen3Config, tensors: Mapping[str, np.ndarray], dtype
         expected = {**expected, "lm_head.weight": (config.vocab_size, config.hidden_size)}
     missing = [k for k in expected if k not in tensors]
     if missing:
-        hint = (" (the config says tie_word_embeddings=false but the checkpoint has no separate head)"
-                if missing == ["lm_head.weight"] else "")
+        hint = (
+            " (the config says tie_word_embeddings=false but the checkpoint has no separate head)"
+            if missing == ["lm_head.weight"]
+            else ""
+        )
         raise CheckpointError(f"checkpoint lacks {len(missing)} tensor(s) the config needs, e.g. {missing[:3]}{hint}")
     unexpected = sorted(k for k in tensors if k not in expected)
     if unexpected:
-        raise CheckpointError(f"checkpoint has {len(unexpected)} tensor(s) this Qwen3 config does not use, e.g. "
-                              f"{unexpected[:3]}; is num_hidden_layers right, or does it have biases?")
+        raise CheckpointError(
+            f"checkpoint has {len(unexpected)} tensor(s) this Qwen3 config does not use, e.g. "
+            f"{unexpected[:3]}; is num_hidden_layers right, or does it have biases?"
+        )
     for name, shape in expected.items():
         got = tuple(tensors[name].shape)
         if got != shape:
-            raise CheckpointError(f"checkpoint tensor {name!r} has shape {got} but the config needs {shape}; "
-                                  "the config.json and the weights disagree")
+            raise CheckpointError(
+                f"checkpoint tensor {name!r} has shape {got} but the config needs {shape}; "
+                "the config.json and the weights disagree"
+            )
 
     def get(name, transpose=False):
         a = np.asarray(tensors[name]).astype(dtype)
@@ -220,8 +240,10 @@ def params_from_hf(config: Qwen3Config, tensors: Mapping[str, np.ndarray], dtype
 def params_to_hf(config: Qwen3Config, params: Mapping[str, Any], dtype: Any = np.float32) -> dict[str, np.ndarray]:
     """Inverse of `params_from_hf`: HF names and torch layouts (for export to transformers)."""
     p = params.get("params", params)
-    out = {"model.embed_tokens.weight": np.asarray(p["embed_tokens"]["embedding"], dtype),
-           "model.norm.weight": np.asarray(p["norm"]["scale"], dtype)}
+    out = {
+        "model.embed_tokens.weight": np.asarray(p["embed_tokens"]["embedding"], dtype),
+        "model.norm.weight": np.asarray(p["norm"]["scale"], dtype),
+    }
     for hf_name, (path, transpose) in _LAYER_MAP.items():
         node = p["layers"]
         for key in path:
@@ -262,8 +284,10 @@ def load_qwen3_pretrained(directory: str, dtype: Any = np.float32, backend: str 
     config, params = load_qwen3(directory, dtype, backend)
     tokenizer = HFTokenizer(directory)
     if tokenizer.vocab_size > config.vocab_size:
-        raise CheckpointError(f"{directory}: tokenizer.json has {tokenizer.vocab_size} tokens but the model's "
-                              f"vocab_size is {config.vocab_size}; the tokenizer belongs to another model")
+        raise CheckpointError(
+            f"{directory}: tokenizer.json has {tokenizer.vocab_size} tokens but the model's "
+            f"vocab_size is {config.vocab_size}; the tokenizer belongs to another model"
+        )
     return config, params, tokenizer
 
 
@@ -272,11 +296,21 @@ def save_qwen3(directory: str, config: Qwen3Config, params: Mapping[str, Any], d
     os.makedirs(directory, exist_ok=True)
     with open(os.path.join(directory, "config.json"), "w") as f:
         json.dump(config.to_hf_dict(), f, indent=2)
-    write_safetensors(os.path.join(directory, "model.safetensors"), params_to_hf(config, params, dtype),
-                      metadata={"format": "pt"})
+    write_safetensors(
+        os.path.join(directory, "model.safetensors"), params_to_hf(config, params, dtype), metadata={"format": "pt"}
+    )
 
 
 __all__ = [
-    "CheckpointError", "read_safetensors", "write_safetensors", "read_checkpoint_tensors", "hf_shapes",
-    "params_from_hf", "params_to_hf", "load_qwen3_config", "load_qwen3", "load_qwen3_pretrained", "save_qwen3",
+    "CheckpointError",
+    "read_safetensors",
+    "write_safetensors",
+    "read_checkpoint_tensors",
+    "hf_shapes",
+    "params_from_hf",
+    "params_to_hf",
+    "load_qwen3_config",
+    "load_qwen3",
+    "load_qwen3_pretrained",
+    "save_qwen3",
 ]

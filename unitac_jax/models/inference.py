@@ -47,17 +47,19 @@ def align_kv_cache(kv_cache, context_mask: jax.Array, suffix_len: int, multiple:
     extra = (-(context_mask.shape[1] + suffix_len)) % multiple
     if extra == 0:
         return kv_cache, context_mask
-    pad = lambda x: jnp.pad(x, [(0, 0)] * (x.ndim - 3) + [(0, extra), (0, 0), (0, 0)])  # noqa: E731
+    pad = lambda x: jnp.pad(x, [(0, 0)] * (x.ndim - 3) + [(0, extra), (0, 0), (0, 0)])
     return jax.tree_util.tree_map(pad, kv_cache), jnp.pad(context_mask, [(0, 0), (0, extra)])
 
 
-def _sample_from_context(params, cfg: UniTacVLAConfig, ctx, noise: jax.Array, num_steps: int,
-                         unroll: bool | int | None = None) -> jax.Array:
+def _sample_from_context(
+    params, cfg: UniTacVLAConfig, ctx, noise: jax.Array, num_steps: int, unroll: bool | int | None = None
+) -> jax.Array:
     """`unroll` of the Euler loop; None: the config's (BackboneConfig.flow_unroll)."""
     model = UniTacVLA(cfg)
     unroll = cfg.backbone.flow_unroll if unroll is None else unroll
-    kv_cache, context_mask = align_kv_cache(ctx["kv_cache"], ctx["context_mask"], noise.shape[1],
-                                            cfg.backbone.kv_cache_align)
+    kv_cache, context_mask = align_kv_cache(
+        ctx["kv_cache"], ctx["context_mask"], noise.shape[1], cfg.backbone.kv_cache_align
+    )
     # The action expert's adaptive-norm modulations depend on the flow time alone: those of all the Euler steps
     # come from one matmul per norm here, not from re-reading the modulation weights in every step.
     times = jnp.broadcast_to(flow.euler_times(num_steps)[:, None], (num_steps, noise.shape[0]))
@@ -72,8 +74,17 @@ def _sample_from_context(params, cfg: UniTacVLAConfig, ctx, noise: jax.Array, nu
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "num_steps", "unroll"))
-def sample_actions(params, cfg: UniTacVLAConfig, obs, instruction, rng, num_steps: int = 10, extras=None, noise=None,
-                   unroll: bool | int | None = None):
+def sample_actions(
+    params,
+    cfg: UniTacVLAConfig,
+    obs,
+    instruction,
+    rng,
+    num_steps: int = 10,
+    extras=None,
+    noise=None,
+    unroll: bool | int | None = None,
+):
     """Action chunk [B, H, A] (fp32, normalised units). `noise` [B, H, A] overrides the draw from `rng`;
     `unroll` unrolls the Euler loop (see flow.euler_sample; None: BackboneConfig.flow_unroll)."""
     model = UniTacVLA(cfg)
@@ -84,7 +95,9 @@ def sample_actions(params, cfg: UniTacVLAConfig, obs, instruction, rng, num_step
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "num_steps"))
-def sample_actions_uncached(params, cfg: UniTacVLAConfig, obs, instruction, rng, num_steps: int = 10, extras=None, noise=None):
+def sample_actions_uncached(
+    params, cfg: UniTacVLAConfig, obs, instruction, rng, num_steps: int = 10, extras=None, noise=None
+):
     """The same chunk, recomputing the whole sequence at every Euler step (reference for tests/benchmarks)."""
     model = UniTacVLA(cfg)
     batch = _batch(obs, instruction, extras)
@@ -116,8 +129,14 @@ def _predict_from_context(params, cfg: UniTacVLAConfig, ctx, rng, num_steps: int
         bos = jnp.full((b, 1), cfg.tcot_bos_id, jnp.int32)
         qwen = Qwen3(cfg.tcot, dtype=resolve_dtype(cfg.dtype))
         generated = generate(
-            qwen, {"params": params["params"]["tcot"]}, prefix, bos, cfg.tcot_max_new_tokens,
-            eos_id=cfg.tcot_eos_id, pad_id=cfg.tcot_pad_id, stop_at_eos=True,
+            qwen,
+            {"params": params["params"]["tcot"]},
+            prefix,
+            bos,
+            cfg.tcot_max_new_tokens,
+            eos_id=cfg.tcot_eos_id,
+            pad_id=cfg.tcot_pad_id,
+            stop_at_eos=True,
         )
         ids = jnp.concatenate([bos, generated], axis=1)
         tcot_mask = jnp.concatenate([jnp.ones((b, 1), bool), _valid_until_eos(generated, cfg.tcot_eos_id)], axis=1)
@@ -151,7 +170,9 @@ def infer_chunk(params, cfg: UniTacVLAConfig, obs, instruction, rng, num_steps: 
     model = UniTacVLA(cfg)
     ctx = model.apply(params, _batch(obs, instruction, extras), True, method=UniTacVLA.encode_context)
     k_act, k_tac = jax.random.split(rng)
-    out = {"actions": _sample_from_context(params, cfg, ctx, _action_noise(cfg, k_act, obs["proprio"].shape[0]), num_steps)}
+    out = {
+        "actions": _sample_from_context(params, cfg, ctx, _action_noise(cfg, k_act, obs["proprio"].shape[0]), num_steps)
+    }
     if cfg.use_coarse:
         out.update(_predict_from_context(params, cfg, ctx, k_tac, num_steps))
         out["future_latents"] = out["coarse"]
@@ -178,8 +199,9 @@ def controller_step(params, cfg: UniTacVLAConfig, base_chunk, future_latents, re
         # Only the current step's row is read: the VMAE's last block computes the class token alone and the
         # controller's last block the one action token (both still attend everything): controller_step_reference
         # is the full computation, equal to rounding (tested).
-        residual = model.apply(params, base, future_latents, realtime_tactile, idx[:, None],
-                               method=UniTacVLA.controller_residual)[:, 0]
+        residual = model.apply(
+            params, base, future_latents, realtime_tactile, idx[:, None], method=UniTacVLA.controller_residual
+        )[:, 0]
         return jnp.take_along_axis(base, idx[:, None, None], axis=1)[:, 0] + residual
     return _pick_step(params, cfg, base, realtime_tactile, idx)
 
@@ -244,8 +266,17 @@ def refine_chunk(params, cfg: UniTacVLAConfig, base_chunk, realtime_tactile):
 # becomes a no-op and the outputs are bit-identical; leaves read in fp32 anywhere (norm scales, the fp32
 # heads, the adaRMS modulation, the embedding table that is scaled before its cast) stay fp32.
 
-_LAYOUT_PRIMS = {"slice", "dynamic_slice", "reshape", "squeeze", "expand_dims", "broadcast_in_dim", "transpose",
-                 "copy", "copy_p"}
+_LAYOUT_PRIMS = {
+    "slice",
+    "dynamic_slice",
+    "reshape",
+    "squeeze",
+    "expand_dims",
+    "broadcast_in_dim",
+    "transpose",
+    "copy",
+    "copy_p",
+}
 
 
 def _scan_consts_carry(params) -> tuple[int, int] | None:
@@ -281,8 +312,18 @@ def _only_cast(jaxpr, var, dtype) -> bool:
             elif name in _LAYOUT_PRIMS and pos == 0:
                 if not all(_only_cast(jaxpr, o, dtype) for o in eqn.outvars):
                     return False
-            elif name in ("pjit", "jit", "closed_call", "core_call", "remat", "remat2", "checkpoint", "custom_jvp_call",
-                          "custom_vjp_call", "custom_vjp_call_jaxpr"):
+            elif name in (
+                "pjit",
+                "jit",
+                "closed_call",
+                "core_call",
+                "remat",
+                "remat2",
+                "checkpoint",
+                "custom_jvp_call",
+                "custom_vjp_call",
+                "custom_vjp_call_jaxpr",
+            ):
                 inner = eqn.params.get("jaxpr", eqn.params.get("call_jaxpr", eqn.params.get("fun_jaxpr")))
                 inner = getattr(inner, "jaxpr", inner)
                 if inner is None or pos >= len(inner.invars) or not _only_cast(inner, inner.invars[pos], dtype):
@@ -351,11 +392,16 @@ def _castable_paths(cfg: UniTacVLAConfig, tree_sig) -> frozenset:
     closed = jax.make_jaxpr(every_entry_point)(params, obs, ins, extras, key, chunk, future)
     n = len(leaves)
     invars = closed.jaxpr.invars[:n]
-    used = [any(v is iv for e in closed.jaxpr.eqns for iv in e.invars) or any(v is o for o in closed.jaxpr.outvars)
-            for v in invars]
+    used = [
+        any(v is iv for e in closed.jaxpr.eqns for iv in e.invars) or any(v is o for o in closed.jaxpr.outvars)
+        for v in invars
+    ]
     paths = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(params)[0]]
-    return frozenset(path for path, v, u, leaf in zip(paths, invars, used, leaves)
-                     if u and leaf.dtype == jnp.float32 and _only_cast(closed.jaxpr, v, dtype))
+    return frozenset(
+        path
+        for path, v, u, leaf in zip(paths, invars, used, leaves)
+        if u and leaf.dtype == jnp.float32 and _only_cast(closed.jaxpr, v, dtype)
+    )
 
 
 def inference_params(params, cfg: UniTacVLAConfig):
@@ -403,12 +449,16 @@ def per_layer_inference(params, cfg: UniTacVLAConfig, fuse_projections: bool = T
         vision = {k: fuse_attention_params(v) if k.startswith("blocks_") else v for k, v in vision.items()}
     backbone["transformer"], backbone["image_encoder"] = transformer, vision
     inner["backbone"] = backbone
-    cfg = dataclasses.replace(cfg, backbone=dataclasses.replace(b, per_layer_params=True,
-                                                                fused_projections=bool(fuse_projections)))
+    cfg = dataclasses.replace(
+        cfg, backbone=dataclasses.replace(b, per_layer_params=True, fused_projections=bool(fuse_projections))
+    )
     if fuse_projections:
         for name in ("tactile_encoder", "controller"):  # fuse_block_params leaves a fused module as it is
             if name in inner:
                 inner[name] = fuse_block_params(inner[name])
-        cfg = dataclasses.replace(cfg, vmae=dataclasses.replace(cfg.vmae, fused_qkv=True),
-                                  controller=dataclasses.replace(cfg.controller, fused_qkv=True))
+        cfg = dataclasses.replace(
+            cfg,
+            vmae=dataclasses.replace(cfg.vmae, fused_qkv=True),
+            controller=dataclasses.replace(cfg.controller, fused_qkv=True),
+        )
     return {**params, "params": inner}, cfg

@@ -102,8 +102,9 @@ def _attend(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None) ->
     return jnp.einsum("bhqk,bkhd->bqhd", weights, v)
 
 
-def query_block_size(tq: int, tk: int, max_scores: int | None = None, batch_heads: int = 1,
-                     max_bytes: int | None = None) -> int:
+def query_block_size(
+    tq: int, tk: int, max_scores: int | None = None, batch_heads: int = 1, max_bytes: int | None = None
+) -> int:
     """Rows per query block so that one block holds at most `max_scores` (default ATTENTION_BLOCK_SCORES)
     scores per (sample, head) and at most `max_bytes` (default ATTENTION_BLOCK_BYTES) bytes of fp32 scores
     over `batch_heads` = batch * heads; tq if all fit.
@@ -164,16 +165,21 @@ class Attention(nn.Module):
     fused: bool = False
 
     @nn.compact
-    def __call__(self, x: jax.Array, kv: jax.Array | None = None, mask: jax.Array | None = None,
-                 query_rows: int | jax.Array | None = None) -> jax.Array:
+    def __call__(
+        self,
+        x: jax.Array,
+        kv: jax.Array | None = None,
+        mask: jax.Array | None = None,
+        query_rows: int | jax.Array | None = None,
+    ) -> jax.Array:
         d = x.shape[-1]
         if d % self.num_heads:
             raise ValueError(f"attention width {d} is not divisible by num_heads={self.num_heads}")
         if query_rows is not None and kv is not None:
             raise ValueError("Attention: query_rows selects rows of a self-attention; pass kv=None with it")
         head_dim = d // self.num_heads
-        heads = lambda a: a.reshape(a.shape[:-1] + (self.num_heads, head_dim))  # noqa: E731
-        dense = lambda name: nn.DenseGeneral((self.num_heads, head_dim), dtype=self.dtype, name=name)  # noqa: E731
+        heads = lambda a: a.reshape(a.shape[:-1] + (self.num_heads, head_dim))
+        dense = lambda name: nn.DenseGeneral((self.num_heads, head_dim), dtype=self.dtype, name=name)
         if self.fused and kv is None:
             q, k, v = (heads(a) for a in jnp.split(nn.Dense(3 * d, dtype=self.dtype, name="qkv")(x), 3, axis=-1))
         elif self.fused:
@@ -206,16 +212,20 @@ def fuse_attention_params(attn_params, cross: bool = False) -> dict:
     attn = dict(attn_params)
     parts = [attn.pop(n) for n in names]
     d = parts[0]["kernel"].shape[0]
-    attn["kv" if cross else "qkv"] = {"kernel": jnp.concatenate([p["kernel"].reshape(d, -1) for p in parts], axis=1),
-                                      "bias": jnp.concatenate([p["bias"].reshape(-1) for p in parts])}
+    attn["kv" if cross else "qkv"] = {
+        "kernel": jnp.concatenate([p["kernel"].reshape(d, -1) for p in parts], axis=1),
+        "bias": jnp.concatenate([p["bias"].reshape(-1) for p in parts]),
+    }
     return attn
 
 
 def fuse_block_params(module_params) -> dict:
     """`fuse_attention_params` applied to the `attn` of every `block_<i>` (TransformerBlock) in a module's
     params (the VMAE encoder, the mixed controller)."""
-    return {k: dict(v, attn=fuse_attention_params(v["attn"])) if k.startswith("block_") and "attn" in v else v
-            for k, v in module_params.items()}
+    return {
+        k: dict(v, attn=fuse_attention_params(v["attn"])) if k.startswith("block_") and "attn" in v else v
+        for k, v in module_params.items()
+    }
 
 
 class TransformerBlock(nn.Module):

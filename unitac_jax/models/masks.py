@@ -56,7 +56,9 @@ def suffix_attn_mask(context_mask: jnp.ndarray, suffix_mask: jnp.ndarray, suffix
     The suffix opens a new block after everything cached, so it sees every real context token; within the
     suffix the same cumulative rule applies. This equals the corresponding rows of the full-sequence mask.
     """
-    to_context = jnp.broadcast_to(context_mask[:, None, :], (suffix_mask.shape[0], suffix_mask.shape[1], context_mask.shape[1]))
+    to_context = jnp.broadcast_to(
+        context_mask[:, None, :], (suffix_mask.shape[0], suffix_mask.shape[1], context_mask.shape[1])
+    )
     to_context = to_context & suffix_mask[:, :, None]
     return jnp.concatenate([to_context, make_attn_mask(suffix_mask, suffix_ar)], axis=-1)
 

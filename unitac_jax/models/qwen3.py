@@ -66,8 +66,16 @@ class Qwen3Config:
     max_position_embeddings: int = 1024
 
     def __post_init__(self):
-        for name in ("vocab_size", "hidden_size", "intermediate_size", "num_hidden_layers",
-                     "num_attention_heads", "num_key_value_heads", "head_dim", "max_position_embeddings"):
+        for name in (
+            "vocab_size",
+            "hidden_size",
+            "intermediate_size",
+            "num_hidden_layers",
+            "num_attention_heads",
+            "num_key_value_heads",
+            "head_dim",
+            "max_position_embeddings",
+        ):
             if int(getattr(self, name)) <= 0:
                 raise ConfigError(f"Qwen3Config.{name} must be a positive integer, got {getattr(self, name)!r}")
         if self.num_attention_heads % self.num_key_value_heads:
@@ -91,22 +99,29 @@ class Qwen3Config:
         if model_type != "qwen3":
             raise ConfigError(f"config.json has model_type={model_type!r}; this loader reads Qwen3 ('qwen3') only")
         if d.get("attention_bias", False):
-            raise ConfigError("config.json sets attention_bias=true; Qwen3 checkpoints have no attention biases "
-                              "and this implementation has none")
+            raise ConfigError(
+                "config.json sets attention_bias=true; Qwen3 checkpoints have no attention biases "
+                "and this implementation has none"
+            )
         if d.get("hidden_act", "silu") != "silu":
             raise ConfigError(f"config.json sets hidden_act={d['hidden_act']!r}; only 'silu' (SwiGLU) is implemented")
         sliding = [t for t in d.get("layer_types") or [] if t != "full_attention"]
         if d.get("use_sliding_window", False) or sliding:
-            raise ConfigError("config.json asks for sliding-window attention (use_sliding_window / layer_types); "
-                              "only full attention is implemented")
+            raise ConfigError(
+                "config.json asks for sliding-window attention (use_sliding_window / layer_types); "
+                "only full attention is implemented"
+            )
         rope = d.get("rope_parameters") or {}
         scaling = d.get("rope_scaling") or {}
         rope_type = rope.get("rope_type", scaling.get("rope_type", scaling.get("type", "default")))
         if rope_type != "default":
             raise ConfigError(f"config.json asks for rope_type={rope_type!r}; only default RoPE is implemented")
         theta = rope.get("rope_theta", d.get("rope_theta"))
-        missing = [k for k in ("vocab_size", "hidden_size", "intermediate_size", "num_hidden_layers",
-                               "num_attention_heads") if k not in d]
+        missing = [
+            k
+            for k in ("vocab_size", "hidden_size", "intermediate_size", "num_hidden_layers", "num_attention_heads")
+            if k not in d
+        ]
         if missing or theta is None:
             missing += [] if theta is not None else ["rope_theta (or rope_parameters.rope_theta)"]
             raise ConfigError(f"config.json lacks {missing}; is this a Qwen3 config?")
@@ -149,18 +164,44 @@ class Qwen3Config:
 
 QWEN3_PRESETS: dict[str, Qwen3Config] = {
     # Tests: small enough to compile in seconds on a 2-core CPU.
-    "tiny": Qwen3Config(vocab_size=128, hidden_size=32, intermediate_size=64, num_hidden_layers=2,
-                        num_attention_heads=4, num_key_value_heads=2, head_dim=8, rope_theta=10_000.0,
-                        max_position_embeddings=512),
+    "tiny": Qwen3Config(
+        vocab_size=128,
+        hidden_size=32,
+        intermediate_size=64,
+        num_hidden_layers=2,
+        num_attention_heads=4,
+        num_key_value_heads=2,
+        head_dim=8,
+        rope_theta=10_000.0,
+        max_position_embeddings=512,
+    ),
     # Our default T-CoT head (default): the sim T-CoT vocabulary is a few hundred words, texts ~100 tokens
     # after a 16*K = 192-token tactile prefix; vocab_size is set to the built SimTokenizer's size by callers.
-    "sim": Qwen3Config(vocab_size=512, hidden_size=256, intermediate_size=768, num_hidden_layers=4,
-                       num_attention_heads=4, num_key_value_heads=2, head_dim=64, rope_theta=1_000_000.0,
-                       max_position_embeddings=1024),
+    "sim": Qwen3Config(
+        vocab_size=512,
+        hidden_size=256,
+        intermediate_size=768,
+        num_hidden_layers=4,
+        num_attention_heads=4,
+        num_key_value_heads=2,
+        head_dim=64,
+        rope_theta=1_000_000.0,
+        max_position_embeddings=1024,
+    ),
     # Qwen/Qwen3-0.6B's config.json (paper: the T-CoT head has the Qwen3-0.6B architecture).
-    "qwen3-0.6b": Qwen3Config(vocab_size=151936, hidden_size=1024, intermediate_size=3072, num_hidden_layers=28,
-                              num_attention_heads=16, num_key_value_heads=8, head_dim=128, rms_norm_eps=1e-6,
-                              rope_theta=1_000_000.0, tie_word_embeddings=True, max_position_embeddings=40960),
+    "qwen3-0.6b": Qwen3Config(
+        vocab_size=151936,
+        hidden_size=1024,
+        intermediate_size=3072,
+        num_hidden_layers=28,
+        num_attention_heads=16,
+        num_key_value_heads=8,
+        head_dim=128,
+        rms_norm_eps=1e-6,
+        rope_theta=1_000_000.0,
+        tie_word_embeddings=True,
+        max_position_embeddings=40960,
+    ),
 }
 
 
@@ -190,8 +231,14 @@ def apply_rope(x: jax.Array, cos: jax.Array, sin: jax.Array) -> jax.Array:
 
 def _dense(features: int, dtype: Dtype, name: str) -> nn.Dense:
     # HF initialises every Linear with N(0, initializer_range=0.02); no biases in Qwen3.
-    return nn.Dense(features, use_bias=False, dtype=dtype, param_dtype=jnp.float32,
-                    kernel_init=nn.initializers.normal(0.02), name=name)
+    return nn.Dense(
+        features,
+        use_bias=False,
+        dtype=dtype,
+        param_dtype=jnp.float32,
+        kernel_init=nn.initializers.normal(0.02),
+        name=name,
+    )
 
 
 class Qwen3Attention(nn.Module):
@@ -225,7 +272,7 @@ class Qwen3Attention(nn.Module):
         # Query head h uses kv head h // num_groups (HF's repeat_kv order), so split H as (KV, G).
         q = q.reshape(b, t, c.num_key_value_heads, c.num_groups, c.head_dim)
         logits = jnp.einsum("btkgd,bskd->bkgts", q, k, preferred_element_type=jnp.float32)
-        logits = logits * (c.head_dim ** -0.5)
+        logits = logits * (c.head_dim**-0.5)
         logits = jnp.where(mask[:, None, None, :, :], logits, _NEG_INF)
         weights = jax.nn.softmax(logits, axis=-1).astype(self.dtype)
         out = jnp.einsum("bkgts,bskd->btkgd", weights, v).reshape(b, t, c.num_attention_heads * c.head_dim)
@@ -277,8 +324,13 @@ class Qwen3(nn.Module):
 
     def setup(self):
         c = self.config
-        self.embed_tokens = nn.Embed(c.vocab_size, c.hidden_size, dtype=self.dtype, param_dtype=jnp.float32,
-                                     embedding_init=nn.initializers.normal(0.02))
+        self.embed_tokens = nn.Embed(
+            c.vocab_size,
+            c.hidden_size,
+            dtype=self.dtype,
+            param_dtype=jnp.float32,
+            embedding_init=nn.initializers.normal(0.02),
+        )
         layer = nn.remat(Qwen3DecoderLayer) if self.remat else Qwen3DecoderLayer
         self.layers = nn.scan(
             layer,
@@ -295,8 +347,10 @@ class Qwen3(nn.Module):
 
     def _check_ids(self, ids, what):
         if ids.ndim != 2 or not jnp.issubdtype(ids.dtype, jnp.integer):
-            raise ValueError(f"Qwen3: {what} must be integer token ids of shape [batch, length], got "
-                             f"shape {ids.shape} dtype {ids.dtype}")
+            raise ValueError(
+                f"Qwen3: {what} must be integer token ids of shape [batch, length], got "
+                f"shape {ids.shape} dtype {ids.dtype}"
+            )
 
     def _embed_sequence(self, input_ids, prefix_embeds, prefix_mask, attention_mask):
         """[prefix | text] embeddings, validity mask and ar flags (0 = prefix block, 1 = causal text)."""
@@ -305,8 +359,10 @@ class Qwen3(nn.Module):
         x = self.embed_tokens(input_ids)
         text_mask = jnp.ones((b, length), bool) if attention_mask is None else attention_mask.astype(bool)
         if text_mask.shape != (b, length):
-            raise ValueError(f"Qwen3: attention_mask has shape {text_mask.shape}, expected {(b, length)} "
-                             "(one flag per input id, 1 = real token, 0 = padding)")
+            raise ValueError(
+                f"Qwen3: attention_mask has shape {text_mask.shape}, expected {(b, length)} "
+                "(one flag per input id, 1 = real token, 0 = padding)"
+            )
         if prefix_embeds is None:
             if prefix_mask is not None:
                 raise ValueError("Qwen3: prefix_mask given without prefix_embeds")
@@ -314,8 +370,10 @@ class Qwen3(nn.Module):
             return x, text_mask, jnp.ones((length,), jnp.int32)
         d = self.config.hidden_size
         if prefix_embeds.ndim != 3 or prefix_embeds.shape[0] != b or prefix_embeds.shape[2] != d:
-            raise ValueError(f"Qwen3: prefix_embeds must be [batch={b}, P, hidden_size={d}], got "
-                             f"{prefix_embeds.shape}; project the tactile tokens to the decoder width first")
+            raise ValueError(
+                f"Qwen3: prefix_embeds must be [batch={b}, P, hidden_size={d}], got "
+                f"{prefix_embeds.shape}; project the tactile tokens to the decoder width first"
+            )
         p = prefix_embeds.shape[1]
         pmask = jnp.ones((b, p), bool) if prefix_mask is None else prefix_mask.astype(bool)
         if pmask.shape != (b, p):
@@ -327,8 +385,10 @@ class Qwen3(nn.Module):
 
     def _check_length(self, n, what):
         if n > self.config.max_position_embeddings:
-            raise ValueError(f"Qwen3: {what} is {n} tokens, more than max_position_embeddings="
-                             f"{self.config.max_position_embeddings}; shorten it or raise the config's limit")
+            raise ValueError(
+                f"Qwen3: {what} is {n} tokens, more than max_position_embeddings="
+                f"{self.config.max_position_embeddings}; shorten it or raise the config's limit"
+            )
 
     def _stack(self, x, positions, mask, kv_cache=None, cache_index=None):
         cos, sin = rope_cos_sin(positions, self.config.head_dim, self.config.rope_theta)
@@ -344,8 +404,9 @@ class Qwen3(nn.Module):
 
     # -- public entry points (use through `model.apply(params, ..., method=...)`)
 
-    def __call__(self, input_ids, prefix_embeds=None, prefix_mask=None, attention_mask=None, positions=None,
-                 return_hidden=False):
+    def __call__(
+        self, input_ids, prefix_embeds=None, prefix_mask=None, attention_mask=None, positions=None, return_hidden=False
+    ):
         """Teacher-forced forward: logits [B, L, V] (fp32) for the text positions only, and with
         `return_hidden` also the final-norm hidden states of the text positions [B, L, D].
 
@@ -355,7 +416,7 @@ class Qwen3(nn.Module):
         HF generation for left-padded ones.
         """
         h = self.hidden_states(input_ids, prefix_embeds, prefix_mask, attention_mask, positions)
-        h = h[:, h.shape[1] - input_ids.shape[1]:]
+        h = h[:, h.shape[1] - input_ids.shape[1] :]
         logits = self._logits(h)
         return (logits, h) if return_hidden else logits
 
@@ -366,8 +427,10 @@ class Qwen3(nn.Module):
         if positions is None:
             positions = jnp.maximum(jnp.cumsum(valid.astype(jnp.int32), axis=1) - 1, 0)
         elif positions.shape != valid.shape:
-            raise ValueError(f"Qwen3: positions has shape {positions.shape}, expected {valid.shape} "
-                             "(one position per prefix + text token)")
+            raise ValueError(
+                f"Qwen3: positions has shape {positions.shape}, expected {valid.shape} "
+                "(one position per prefix + text token)"
+            )
         h, _ = self._stack(x, positions, make_attn_mask(valid, ar))
         return h
 
@@ -385,7 +448,8 @@ class Qwen3(nn.Module):
         mask = jnp.pad(make_attn_mask(valid, ar), ((0, 0), (0, 0), (0, size - t)))
         h, kv = self._stack(x, positions, mask, {"k": cache["k"], "v": cache["v"]}, 0)
         new_cache = {
-            "k": kv["k"], "v": kv["v"],
+            "k": kv["k"],
+            "v": kv["v"],
             "valid": jax.lax.dynamic_update_slice(cache["valid"], valid, (0, 0)),
             "index": jnp.asarray(t, jnp.int32),
             "next_position": jnp.sum(valid.astype(jnp.int32), axis=1),
@@ -402,8 +466,13 @@ class Qwen3(nn.Module):
         # A new token sees everything written before it (prefix and earlier text) and itself.
         mask = valid[:, None, :]
         h, kv = self._stack(x, positions, mask, {"k": cache["k"], "v": cache["v"]}, index)
-        new_cache = {"k": kv["k"], "v": kv["v"], "valid": valid, "index": index + 1,
-                     "next_position": cache["next_position"] + 1}
+        new_cache = {
+            "k": kv["k"],
+            "v": kv["v"],
+            "valid": valid,
+            "index": index + 1,
+            "next_position": cache["next_position"] + 1,
+        }
         return self._logits(h[:, 0]), new_cache
 
 
@@ -420,9 +489,21 @@ def init_cache(config: Qwen3Config, batch: int, max_len: int, dtype: Dtype = jnp
     }
 
 
-def generate(model: Qwen3, params, prefix, prompt_ids, max_new_tokens: int, *, prefix_mask=None,
-             prompt_mask=None, temperature: float = 0.0, rng=None, eos_id: int = -1, pad_id: int = 0,
-             stop_at_eos: bool = False):
+def generate(
+    model: Qwen3,
+    params,
+    prefix,
+    prompt_ids,
+    max_new_tokens: int,
+    *,
+    prefix_mask=None,
+    prompt_mask=None,
+    temperature: float = 0.0,
+    rng=None,
+    eos_id: int = -1,
+    pad_id: int = 0,
+    stop_at_eos: bool = False,
+):
     """Greedy (temperature 0) or temperature sampling of `max_new_tokens` tokens per row, with a KV cache.
 
     prefix: [B, P, hidden] prefix embeddings or None; prompt_ids: [B, Lp] (at least one token, e.g. <bos>;
@@ -445,20 +526,45 @@ def generate(model: Qwen3, params, prefix, prompt_ids, max_new_tokens: int, *, p
         raise ValueError(f"generate: prompt_ids must be [batch, >=1] (e.g. a <bos> column), got {prompt_ids.shape}")
     total = (0 if prefix is None else prefix.shape[1]) + prompt_ids.shape[1] + max_new_tokens
     if total > model.config.max_position_embeddings:
-        raise ValueError(f"generate: prefix + prompt + max_new_tokens = {total} tokens exceeds "
-                         f"max_position_embeddings={model.config.max_position_embeddings}")
+        raise ValueError(
+            f"generate: prefix + prompt + max_new_tokens = {total} tokens exceeds "
+            f"max_position_embeddings={model.config.max_position_embeddings}"
+        )
     rng = jax.random.key(0) if rng is None else rng
-    return _generate(model, params, prefix, prompt_ids, max_new_tokens, prefix_mask, prompt_mask,
-                     jnp.asarray(temperature, jnp.float32), rng, jnp.asarray(eos_id, jnp.int32),
-                     jnp.asarray(pad_id, jnp.int32), stop_at_eos)
+    return _generate(
+        model,
+        params,
+        prefix,
+        prompt_ids,
+        max_new_tokens,
+        prefix_mask,
+        prompt_mask,
+        jnp.asarray(temperature, jnp.float32),
+        rng,
+        jnp.asarray(eos_id, jnp.int32),
+        jnp.asarray(pad_id, jnp.int32),
+        stop_at_eos,
+    )
 
 
 _EOS_CHECK_EVERY = 8
 
 
 @functools.partial(jax.jit, static_argnames=("model", "max_new_tokens", "stop_at_eos"))
-def _generate(model, params, prefix, prompt_ids, max_new_tokens, prefix_mask, prompt_mask, temperature, rng,
-              eos_id, pad_id, stop_at_eos=False):
+def _generate(
+    model,
+    params,
+    prefix,
+    prompt_ids,
+    max_new_tokens,
+    prefix_mask,
+    prompt_mask,
+    temperature,
+    rng,
+    eos_id,
+    pad_id,
+    stop_at_eos=False,
+):
     b, lp = prompt_ids.shape
     p = 0 if prefix is None else prefix.shape[1]
     # stop_at_eos decodes in blocks of _EOS_CHECK_EVERY tokens between checks (a data-dependent loop condition
@@ -529,8 +635,10 @@ def next_token_targets(input_ids: jax.Array, attention_mask: jax.Array | None = 
 def tcot_loss(logits: jax.Array, targets: jax.Array, mask: jax.Array) -> jax.Array:
     """L_sem: mean token-level cross-entropy over the text positions where mask is 1 (fp32)."""
     if logits.shape[:-1] != targets.shape or targets.shape != mask.shape:
-        raise ValueError(f"tcot_loss: logits {logits.shape}, targets {targets.shape} and mask {mask.shape} must "
-                         "agree as [B, L, V], [B, L], [B, L]")
+        raise ValueError(
+            f"tcot_loss: logits {logits.shape}, targets {targets.shape} and mask {mask.shape} must "
+            "agree as [B, L, V], [B, L], [B, L]"
+        )
     logp = jax.nn.log_softmax(logits.astype(jnp.float32), axis=-1)
     nll = -jnp.take_along_axis(logp, targets[..., None].astype(jnp.int32), axis=-1)[..., 0]
     m = mask.astype(jnp.float32)
@@ -571,7 +679,18 @@ def flops_per_token(config: Qwen3Config, context: int) -> float:
 
 
 __all__ = [
-    "Qwen3Config", "QWEN3_PRESETS", "qwen3_preset", "Qwen3", "init_cache", "generate", "tcot_loss",
-    "next_token_targets", "expected_param_count", "abstract_params", "num_params", "rope_cos_sin", "apply_rope",
+    "Qwen3Config",
+    "QWEN3_PRESETS",
+    "qwen3_preset",
+    "Qwen3",
+    "init_cache",
+    "generate",
+    "tcot_loss",
+    "next_token_targets",
+    "expected_param_count",
+    "abstract_params",
+    "num_params",
+    "rope_cos_sin",
+    "apply_rope",
     "flops_per_token",
 ]

@@ -66,7 +66,10 @@ class _EncoderBlock(nn.Module):
             h = _FusedSelfAttention(self.cfg.num_heads, self.dtype, name="attn")(h)
         else:
             h = nn.MultiHeadDotProductAttention(
-                num_heads=self.cfg.num_heads, dtype=self.dtype, param_dtype=jnp.float32, name="attn",
+                num_heads=self.cfg.num_heads,
+                dtype=self.dtype,
+                param_dtype=jnp.float32,
+                name="attn",
                 attention_fn=_fp32_softmax_attention,
             )(h, h)
         x = x + h

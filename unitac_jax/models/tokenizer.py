@@ -66,16 +66,19 @@ def _join(tokens: Sequence[str]) -> str:
     return "".join(out)
 
 
-def _pad_rows(rows: Sequence[Sequence[int]], max_len: int | None, pad_id: int, truncate: bool,
-              left: bool) -> tuple[np.ndarray, np.ndarray]:
+def _pad_rows(
+    rows: Sequence[Sequence[int]], max_len: int | None, pad_id: int, truncate: bool, left: bool
+) -> tuple[np.ndarray, np.ndarray]:
     length = max((len(r) for r in rows), default=0) if max_len is None else max_len
     ids = np.full((len(rows), length), pad_id, np.int32)
     mask = np.zeros((len(rows), length), bool)
     for i, r in enumerate(rows):
         if len(r) > length:
             if not truncate:
-                raise ValueError(f"encode_batch: text {i} is {len(r)} tokens, longer than max_len={length}; "
-                                 "raise max_len or pass truncate=True")
+                raise ValueError(
+                    f"encode_batch: text {i} is {len(r)} tokens, longer than max_len={length}; "
+                    "raise max_len or pass truncate=True"
+                )
             r = r[:length]
         n = len(r)
         sl = slice(length - n, length) if left else slice(0, n)
@@ -128,8 +131,10 @@ class SimTokenizer:
             i = self.index.get(p)
             if i is None:
                 if strict:
-                    raise ValueError(f"SimTokenizer: tokens not in the vocabulary: {self.unknown_tokens(text)[:10]}; "
-                                     "rebuild the vocabulary from texts that include them")
+                    raise ValueError(
+                        f"SimTokenizer: tokens not in the vocabulary: {self.unknown_tokens(text)[:10]}; "
+                        "rebuild the vocabulary from texts that include them"
+                    )
                 i = self.unk_id
             ids.append(i)
         return ([self.bos_id] if add_bos else []) + ids + ([self.eos_id] if add_eos else [])
@@ -148,17 +153,25 @@ class SimTokenizer:
             out.append(self.tokens[i])
         return _join(out)
 
-    def encode_batch(self, texts: Sequence[str], max_len: int | None = None, add_bos: bool = True,
-                     add_eos: bool = True, truncate: bool = False, left_pad: bool = False,
-                     strict: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    def encode_batch(
+        self,
+        texts: Sequence[str],
+        max_len: int | None = None,
+        add_bos: bool = True,
+        add_eos: bool = True,
+        truncate: bool = False,
+        left_pad: bool = False,
+        strict: bool = False,
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(ids int32 [N, max_len], mask bool [N, max_len]) padded with <pad>; right padding for training,
         `left_pad=True` for generation prompts."""
         rows = [self.encode(t, add_bos, add_eos, strict) for t in texts]
         return _pad_rows(rows, max_len, self.pad_id, truncate, left_pad)
 
     def to_json(self) -> str:
-        return json.dumps({"type": "unitac_jax.SimTokenizer", "version": 1, "tokens": self.tokens},
-                          ensure_ascii=False, indent=0)
+        return json.dumps(
+            {"type": "unitac_jax.SimTokenizer", "version": 1, "tokens": self.tokens}, ensure_ascii=False, indent=0
+        )
 
     def save(self, path: str) -> None:
         with open(path, "w", encoding="utf-8") as f:
@@ -168,8 +181,9 @@ class SimTokenizer:
     def from_json(cls, text: str) -> "SimTokenizer":
         data = json.loads(text)
         if data.get("type") != "unitac_jax.SimTokenizer":
-            raise ValueError(f"not a SimTokenizer file (type={data.get('type')!r}); an HF tokenizer.json loads "
-                             "with HFTokenizer")
+            raise ValueError(
+                f"not a SimTokenizer file (type={data.get('type')!r}); an HF tokenizer.json loads with HFTokenizer"
+            )
         return cls(data["tokens"])
 
     @classmethod
@@ -185,13 +199,16 @@ class HFTokenizer:
     beside it when present (Qwen3: eos "<|im_end|>", pad "<|endoftext|>", no bos), else from arguments.
     """
 
-    def __init__(self, path: str, eos_token: str | None = None, pad_token: str | None = None,
-                 bos_token: str | None = None):
+    def __init__(
+        self, path: str, eos_token: str | None = None, pad_token: str | None = None, bos_token: str | None = None
+    ):
         try:
             from tokenizers import Tokenizer
         except ImportError:
-            raise ImportError("HFTokenizer needs the Hugging Face `tokenizers` package: "
-                              "pip install unitac_jax[hf]  (or pip install tokenizers)") from None
+            raise ImportError(
+                "HFTokenizer needs the Hugging Face `tokenizers` package: "
+                "pip install unitac_jax[hf]  (or pip install tokenizers)"
+            ) from None
         directory = path if os.path.isdir(path) else os.path.dirname(path)
         file = os.path.join(path, "tokenizer.json") if os.path.isdir(path) else path
         if not os.path.exists(file):
@@ -245,8 +262,15 @@ class HFTokenizer:
             ids = ids[: ids.index(self.eos_id)]
         return self._tok.decode(ids, skip_special_tokens=True)
 
-    def encode_batch(self, texts: Sequence[str], max_len: int | None = None, add_bos: bool = False,
-                     add_eos: bool = True, truncate: bool = False, left_pad: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    def encode_batch(
+        self,
+        texts: Sequence[str],
+        max_len: int | None = None,
+        add_bos: bool = False,
+        add_eos: bool = True,
+        truncate: bool = False,
+        left_pad: bool = False,
+    ) -> tuple[np.ndarray, np.ndarray]:
         rows = [self.encode(t, add_bos, add_eos) for t in texts]
         return _pad_rows(rows, max_len, self.pad_id, truncate, left_pad)
 

@@ -115,7 +115,12 @@ class UniTacVLAConfig:
         lat = self.vmae.latent_dim
         if self.use_fine:
             d = self.dit
-            if d.num_patches != p or d.latent_dim != lat or d.horizon < b.tactile_horizon or d.context_dim != b.vlm.width:
+            if (
+                d.num_patches != p
+                or d.latent_dim != lat
+                or d.horizon < b.tactile_horizon
+                or d.context_dim != b.vlm.width
+            ):
                 raise ConfigError(
                     f"dit must match the rest: num_patches={p} (2 pads x VMAE patches), latent_dim={lat}, "
                     f"horizon>={b.tactile_horizon}, context_dim={b.vlm.width}; got num_patches={d.num_patches}, "
@@ -123,12 +128,20 @@ class UniTacVLAConfig:
                 )
         if self.use_controller:
             c = self.controller
-            if (c.horizon, c.action_dim, c.latent_dim, c.num_pads) != (b.action_horizon, b.action_dim, lat, len(PADS)) or c.tactile_horizon < b.tactile_horizon:
+            if (c.horizon, c.action_dim, c.latent_dim, c.num_pads) != (
+                b.action_horizon,
+                b.action_dim,
+                lat,
+                len(PADS),
+            ) or c.tactile_horizon < b.tactile_horizon:
                 raise ConfigError(
                     f"controller must match: horizon={b.action_horizon}, action_dim={b.action_dim}, latent_dim={lat}, "
                     f"tactile_horizon>={b.tactile_horizon}; got {c}"
                 )
-        if self.bridge is not None and (self.bridge.horizon, self.bridge.action_dim) != (b.action_horizon, b.action_dim):
+        if self.bridge is not None and (self.bridge.horizon, self.bridge.action_dim) != (
+            b.action_horizon,
+            b.action_dim,
+        ):
             raise ConfigError(
                 f"bridge.horizon/action_dim must be {b.action_horizon}/{b.action_dim}, got "
                 f"{self.bridge.horizon}/{self.bridge.action_dim}"
@@ -146,7 +159,13 @@ class UniTacVLAConfig:
     @property
     def uses_tactile(self) -> bool:
         """Whether any part reads tactile fields (and so the model owns a VMAE encoder)."""
-        return self.use_tactile_input or self.use_coarse or self.use_fine or self.use_controller or self.tactile_history == "ssm"
+        return (
+            self.use_tactile_input
+            or self.use_coarse
+            or self.use_fine
+            or self.use_controller
+            or self.tactile_history == "ssm"
+        )
 
     @property
     def has_stage2(self) -> bool:
@@ -251,9 +270,7 @@ class UniTacVLA(nn.Module):
             if c.tactile_gate == "contact_mask":
                 if batch.get("contact") is None:
                     raise ValueError("tactile_gate='contact_mask' needs batch['contact']: bool [B] or [B, 2] (per pad)")
-                keep = jnp.broadcast_to(
-                    jnp.asarray(batch["contact"], bool).reshape(b, -1), (b, pads)
-                )
+                keep = jnp.broadcast_to(jnp.asarray(batch["contact"], bool).reshape(b, -1), (b, pads))
             if drop:
                 # Masked tokens neither attend nor are attended nor advance RoPE positions: the same as removed.
                 keep = jnp.zeros((b, pads), bool)
@@ -305,7 +322,9 @@ class UniTacVLA(nn.Module):
         t = flow.sample_time(k_time, actions.shape[:1])
         out = self.backbone(self.backbone_inputs(batch), flow.interpolate(actions, noise, t), t)
         action_mask = batch.get("action_mask")
-        l_action = flow.flow_loss(out["velocity"], actions, noise, None if action_mask is None else action_mask[..., None])
+        l_action = flow.flow_loss(
+            out["velocity"], actions, noise, None if action_mask is None else action_mask[..., None]
+        )
         loss = l_action
         metrics = {"l_action": l_action}
         queries = out["queries"]
@@ -331,7 +350,9 @@ class UniTacVLA(nn.Module):
                 fnoise = jax.random.normal(k_fine_noise, x.shape, jnp.float32)
                 ft = flow.sample_time(k_fine_time, x.shape[:1])
                 ctx, ctx_mask = self.fine_context(queries, tcot_hidden, tcot_mask)
-                v = self.fine_velocity(flow.interpolate(x, fnoise, ft), ft, jax.lax.stop_gradient(coarse), ctx, ctx_mask)
+                v = self.fine_velocity(
+                    flow.interpolate(x, fnoise, ft), ft, jax.lax.stop_gradient(coarse), ctx, ctx_mask
+                )
                 fmask = None if future_mask is None else future_mask[:, :, None, None]
                 l_fine = flow.flow_loss(v, x, fnoise, fmask)
                 loss = loss + c.lambda_fine * l_fine
@@ -438,8 +459,8 @@ def dummy_batch(cfg: UniTacVLAConfig, batch_size: int = 1) -> dict[str, Any]:
     h, w = cfg.image_hw
     th, tw = cfg.vmae.image_hw
     pads, ch = len(PADS), cfg.vmae.channels
-    tactile = lambda *lead: jnp.zeros((b, *lead, pads, th, tw, ch), jnp.float32)  # noqa: E731
-    ones = lambda n: jnp.ones((b, n), bool)  # noqa: E731
+    tactile = lambda *lead: jnp.zeros((b, *lead, pads, th, tw, ch), jnp.float32)
+    ones = lambda n: jnp.ones((b, n), bool)
     batch = {
         "obs": {
             "images": jnp.zeros((b, len(CAMERAS), h, w, 3), jnp.uint8),

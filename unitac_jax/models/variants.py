@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 
+from unitac_jax import schema
 from unitac_jax.config import ConfigError, check_choice, select_preset
 from unitac_jax.models.backbone import BackboneConfig
 from unitac_jax.models.bridge import BridgeConfig
@@ -35,7 +36,6 @@ from unitac_jax.models.siglip import SIGLIP_PRESETS
 from unitac_jax.models.ssm import SSM_PRESETS
 from unitac_jax.models.unitac import UniTacVLAConfig
 from unitac_jax.models.vmae import VMAE_PRESETS, num_patches
-from unitac_jax import schema
 from unitac_jax.schema import ACTION_DIM, ACTION_HORIZON, PADS, TACTILE_HORIZON
 
 PALIGEMMA_VOCAB_SIZE = 257_152
@@ -48,7 +48,10 @@ def _assemble(backbone: BackboneConfig, vmae, tcot, dit, controller, ssm, image_
         dit, num_patches=len(PADS) * num_patches(vmae), latent_dim=vmae.latent_dim, horizon=k, context_dim=w
     )
     controller = dataclasses.replace(
-        controller, horizon=backbone.action_horizon, action_dim=backbone.action_dim, tactile_horizon=k,
+        controller,
+        horizon=backbone.action_horizon,
+        action_dim=backbone.action_dim,
+        tactile_horizon=k,
         latent_dim=vmae.latent_dim,
     )
     ssm = dataclasses.replace(ssm, d_out=w, latent_dim=vmae.latent_dim)
@@ -59,54 +62,101 @@ def _assemble(backbone: BackboneConfig, vmae, tcot, dit, controller, ssm, image_
 
 def _tiny() -> UniTacVLAConfig:
     backbone = BackboneConfig(
-        vlm=GEMMA_PRESETS["tiny"], action_expert=GEMMA_PRESETS["tiny_action"], vision=SIGLIP_PRESETS["tiny"],
-        text_vocab_size=128, queries_per_step=4, tactile_horizon=2, action_horizon=4, action_dim=ACTION_DIM,
+        vlm=GEMMA_PRESETS["tiny"],
+        action_expert=GEMMA_PRESETS["tiny_action"],
+        vision=SIGLIP_PRESETS["tiny"],
+        text_vocab_size=128,
+        queries_per_step=4,
+        tactile_horizon=2,
+        action_horizon=4,
+        action_dim=ACTION_DIM,
     )
     # One block per python-looped part keeps the compile of a full stage-1 step short on a 2-core CI box.
-    one_block = lambda cfg: dataclasses.replace(cfg, depth=1)  # noqa: E731
+    one_block = lambda cfg: dataclasses.replace(cfg, depth=1)
     return _assemble(
-        backbone, one_block(VMAE_PRESETS["tiny"]), QWEN3_PRESETS["tiny"], one_block(DIT_PRESETS["tiny"]),
-        one_block(CONTROLLER_PRESETS["tiny"]), SSM_PRESETS["tiny"], image_hw=(16, 16), coarse_hidden=32,
-        instruction_len=6, tcot_len=8, history_len=3, tcot_max_new_tokens=4,
+        backbone,
+        one_block(VMAE_PRESETS["tiny"]),
+        QWEN3_PRESETS["tiny"],
+        one_block(DIT_PRESETS["tiny"]),
+        one_block(CONTROLLER_PRESETS["tiny"]),
+        SSM_PRESETS["tiny"],
+        image_hw=(16, 16),
+        coarse_hidden=32,
+        instruction_len=6,
+        tcot_len=8,
+        history_len=3,
+        tcot_max_new_tokens=4,
     )
 
 
 def _small() -> UniTacVLAConfig:
     backbone = BackboneConfig(
-        vlm=GEMMA_PRESETS["small"], action_expert=GEMMA_PRESETS["small_action"], vision=SIGLIP_PRESETS["small"],
-        text_vocab_size=512, queries_per_step=16, tactile_horizon=TACTILE_HORIZON, action_horizon=ACTION_HORIZON,
+        vlm=GEMMA_PRESETS["small"],
+        action_expert=GEMMA_PRESETS["small_action"],
+        vision=SIGLIP_PRESETS["small"],
+        text_vocab_size=512,
+        queries_per_step=16,
+        tactile_horizon=TACTILE_HORIZON,
+        action_horizon=ACTION_HORIZON,
     )
     return _assemble(
-        backbone, VMAE_PRESETS["small"], QWEN3_PRESETS["sim"], DIT_PRESETS["small"], CONTROLLER_PRESETS["paper"],
-        SSM_PRESETS["small"], image_hw=(32, 32),
+        backbone,
+        VMAE_PRESETS["small"],
+        QWEN3_PRESETS["sim"],
+        DIT_PRESETS["small"],
+        CONTROLLER_PRESETS["paper"],
+        SSM_PRESETS["small"],
+        image_hw=(32, 32),
     )
 
 
 def _pi05() -> UniTacVLAConfig:
     backbone = BackboneConfig(
-        vlm=GEMMA_PRESETS["gemma_2b"], action_expert=GEMMA_PRESETS["gemma_300m"], vision=SIGLIP_PRESETS["So400m/14"],
-        text_vocab_size=PALIGEMMA_VOCAB_SIZE - 256, queries_per_step=16, tactile_horizon=TACTILE_HORIZON,
-        action_horizon=ACTION_HORIZON, remat=True,
+        vlm=GEMMA_PRESETS["gemma_2b"],
+        action_expert=GEMMA_PRESETS["gemma_300m"],
+        vision=SIGLIP_PRESETS["So400m/14"],
+        text_vocab_size=PALIGEMMA_VOCAB_SIZE - 256,
+        queries_per_step=16,
+        tactile_horizon=TACTILE_HORIZON,
+        action_horizon=ACTION_HORIZON,
+        remat=True,
     )
     return _assemble(
-        backbone, VMAE_PRESETS["small"], QWEN3_PRESETS["sim"], DIT_PRESETS["small"], CONTROLLER_PRESETS["paper"],
-        SSM_PRESETS["small"], image_hw=(224, 224), instruction_len=48, dtype="bfloat16",
+        backbone,
+        VMAE_PRESETS["small"],
+        QWEN3_PRESETS["sim"],
+        DIT_PRESETS["small"],
+        CONTROLLER_PRESETS["paper"],
+        SSM_PRESETS["small"],
+        image_hw=(224, 224),
+        instruction_len=48,
+        dtype="bfloat16",
     )
 
 
 def _paper() -> UniTacVLAConfig:
     base = _pi05()
     return _assemble(
-        base.backbone, VMAE_PRESETS["paper"], QWEN3_PRESETS["qwen3-0.6b"], DIT_PRESETS["paper"],
-        CONTROLLER_PRESETS["paper"], SSM_PRESETS["paper"], image_hw=(224, 224), instruction_len=48, tcot_len=128,
-        tcot_max_new_tokens=128, dtype="bfloat16",
+        base.backbone,
+        VMAE_PRESETS["paper"],
+        QWEN3_PRESETS["qwen3-0.6b"],
+        DIT_PRESETS["paper"],
+        CONTROLLER_PRESETS["paper"],
+        SSM_PRESETS["paper"],
+        image_hw=(224, 224),
+        instruction_len=48,
+        tcot_len=128,
+        tcot_max_new_tokens=128,
+        dtype="bfloat16",
     )
 
 
 MODEL_PRESETS: dict[str, UniTacVLAConfig] = {"tiny": _tiny(), "small": _small(), "pi05": _pi05(), "paper": _paper()}
 
 # The state embeddings sit after the text vocabulary: at pi05 size text + 256 state bins = PaliGemma's table.
-assert MODEL_PRESETS["pi05"].backbone.text_vocab_size + MODEL_PRESETS["pi05"].backbone.state_bins == PALIGEMMA_VOCAB_SIZE
+assert (
+    MODEL_PRESETS["pi05"].backbone.text_vocab_size + MODEL_PRESETS["pi05"].backbone.state_bins == PALIGEMMA_VOCAB_SIZE
+)
 
 _NO_HEADS = dict(use_tcot=False, use_coarse=False, use_fine=False, use_controller=False)
 
@@ -172,6 +222,12 @@ def with_dtype(cfg: UniTacVLAConfig, dtype: str) -> UniTacVLAConfig:
 
 
 __all__ = [
-    "MODEL_PRESETS", "VARIANTS", "BASELINES", "ABLATION_LADDER", "make_variant", "with_tactile_horizon", "with_dtype",
+    "MODEL_PRESETS",
+    "VARIANTS",
+    "BASELINES",
+    "ABLATION_LADDER",
+    "make_variant",
+    "with_tactile_horizon",
+    "with_dtype",
     "PALIGEMMA_VOCAB_SIZE",
 ]

@@ -84,9 +84,13 @@ def num_masked(cfg: VMAEConfig) -> int:
 
 VMAE_PRESETS: dict[str, VMAEConfig] = {
     # tests: 12 patches of 8x8 per pad on the schema's default 24x32 field
-    "tiny": VMAEConfig(patch_size=8, width=32, depth=2, num_heads=2, decoder_width=32, decoder_depth=1, decoder_heads=2),
+    "tiny": VMAEConfig(
+        patch_size=8, width=32, depth=2, num_heads=2, decoder_width=32, decoder_depth=1, decoder_heads=2
+    ),
     # sim default: 48 patches of 4x4 per pad on 24x32
-    "small": VMAEConfig(patch_size=4, width=128, depth=4, num_heads=4, decoder_width=64, decoder_depth=2, decoder_heads=2),
+    "small": VMAEConfig(
+        patch_size=4, width=128, depth=4, num_heads=4, decoder_width=64, decoder_depth=2, decoder_heads=2
+    ),
     # paper: ViT-Small-like 12 layers / 8 heads / 192 wide, latent 32, 25% masking, on the DM-Tac 240x320 field
     "paper": VMAEConfig(image_hw=(240, 320), patch_size=16, width=192, depth=12, num_heads=8),
 }
@@ -107,7 +111,9 @@ class VMAEEncoder(nn.Module):
     cfg: VMAEConfig
 
     @nn.compact
-    def __call__(self, fields: jax.Array, keep_idx: jax.Array | None = None, global_only: bool = False) -> dict[str, jax.Array]:
+    def __call__(
+        self, fields: jax.Array, keep_idx: jax.Array | None = None, global_only: bool = False
+    ) -> dict[str, jax.Array]:
         """fields [B, pads, H, W, C]; keep_idx [B, pads, P_vis] (patch indices the encoder may see) or None.
 
         Returns patch_mean / patch_logvar [B, pads, P_vis (or P), latent], global_mean / global_logvar
@@ -131,7 +137,8 @@ class VMAEEncoder(nn.Module):
         for i in range(cfg.depth):
             rows = 1 if global_only and i == cfg.depth - 1 else None
             x = TransformerBlock(cfg.num_heads, cfg.mlp_ratio, dtype=dtype, fused=cfg.fused_qkv, name=f"block_{i}")(
-                x, rows=rows)
+                x, rows=rows
+            )
         if global_only:
             x = x[:, :1]  # depth 0: nothing ran the row selection
         x = LayerNorm(dtype=dtype, name="norm")(x).reshape(b, pads, -1, cfg.width)

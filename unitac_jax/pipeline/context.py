@@ -18,10 +18,10 @@ from unitac_jax import config as config_lib
 from unitac_jax.data import episode as episode_lib
 from unitac_jax.data.normstats import NormStats, compute_norm_stats
 from unitac_jax.pipeline import records
+from unitac_jax.policy.text import build_tokenizer
 from unitac_jax.training import batches as batches_lib
 from unitac_jax.training.config import TrainConfig
 from unitac_jax.training.distributed import is_main_process
-from unitac_jax.policy.text import build_tokenizer
 from unitac_jax.training.loop import LoopConfig
 
 
@@ -70,15 +70,19 @@ class StageContext:
             episodes.append(ep)
             metas.append(meta)
         if not episodes:
-            raise ValueError(f"{directory}: no episodes of tasks {self.tasks}; choose --data.tasks from the "
-                             f"tasks recorded there (python -m unitac_jax.data.inspect {directory})")
+            raise ValueError(
+                f"{directory}: no episodes of tasks {self.tasks}; choose --data.tasks from the "
+                f"tasks recorded there (python -m unitac_jax.data.inspect {directory})"
+            )
         batch = episode_lib.stack_episodes(episodes)
         wall = time.perf_counter() - t0
         steps = int(np.sum(batch.length))
         # The whole dataset then lives on the device and batches are gathered there, so this read is the
         # only host-side data cost of a run: training steps never wait on a loader.
-        print(f"[data] read {len(episodes)} episodes ({steps} steps) from {directory} in {wall:.1f}s "
-              f"({steps / max(wall, 1e-9):.0f} steps/s)")
+        print(
+            f"[data] read {len(episodes)} episodes ({steps} steps) from {directory} in {wall:.1f}s "
+            f"({steps / max(wall, 1e-9):.0f} steps/s)"
+        )
         task_index = np.array([self.tasks.index(m.task) for m in metas], np.int32)
         clean = np.array([m.perturbation_profile == records.CLEAN for m in metas], bool)
         self.data = (batch, task_index, clean, metas)
@@ -95,8 +99,10 @@ class StageContext:
             task_index.append(np.full(len(task_metas), ti, np.int32))
             metas.extend(task_metas)
         self.data = records.assemble(batches, task_index, metas)
-        print(f"[data] read {len(metas)} synthesised episodes ({int(np.sum(self.data[0].length))} steps) of "
-              f"{len(self.tasks)} task(s) in {time.perf_counter() - t0:.1f}s")
+        print(
+            f"[data] read {len(metas)} synthesised episodes ({int(np.sum(self.data[0].length))} steps) of "
+            f"{len(self.tasks)} task(s) in {time.perf_counter() - t0:.1f}s"
+        )
         return self.data
 
     def load_norm(self) -> NormStats:
@@ -136,12 +142,22 @@ class StageContext:
         if self.device_data is None:
             batch, task_index, clean, metas = self.load_data()
             mcfg = self.model_config()
-            self.device_data = self._replicated(batches_lib.build_device_dataset(
-                batch, task_index, clean, self.instructions(), self.load_norm(), self.load_tokenizer(),
-                instruction_len=mcfg.instruction_len, tcot_len=mcfg.tcot_len, seed=self.cfg.seed,
-                action_space=mcfg.action_space, action_horizon=mcfg.backbone.action_horizon,
-                retried=records.retried_episodes(metas),
-            ))
+            self.device_data = self._replicated(
+                batches_lib.build_device_dataset(
+                    batch,
+                    task_index,
+                    clean,
+                    self.instructions(),
+                    self.load_norm(),
+                    self.load_tokenizer(),
+                    instruction_len=mcfg.instruction_len,
+                    tcot_len=mcfg.tcot_len,
+                    seed=self.cfg.seed,
+                    action_space=mcfg.action_space,
+                    action_horizon=mcfg.backbone.action_horizon,
+                    retried=records.retried_episodes(metas),
+                )
+            )
         return self.device_data
 
     def _replicated(self, ds):
@@ -181,15 +197,19 @@ class StageContext:
         return place_train_state(state, mesh)
 
     def loop_config(self, sc) -> LoopConfig:
-        return LoopConfig(steps=sc.steps, log_every=sc.log_every, checkpoint_every=sc.checkpoint_every,
-                          progress=self.cfg.progress)
+        return LoopConfig(
+            steps=sc.steps, log_every=sc.log_every, checkpoint_every=sc.checkpoint_every, progress=self.cfg.progress
+        )
 
     def assets(self) -> tuple[dict, dict]:
         """(norm stats, config) saved beside every checkpoint: the model config travels with its params so
         an inference-only load (export, evaluation elsewhere) needs nothing else."""
-        cfg = {"train": config_lib.to_dict(self.cfg), "model": config_lib.to_dict(self.model_config()),
-               "instructions": dict(zip(self.tasks, self.instructions())),
-               "tokenizer": json.loads(self.load_tokenizer().to_json())}
+        cfg = {
+            "train": config_lib.to_dict(self.cfg),
+            "model": config_lib.to_dict(self.model_config()),
+            "instructions": dict(zip(self.tasks, self.instructions())),
+            "tokenizer": json.loads(self.load_tokenizer().to_json()),
+        }
         return self.load_norm().to_dict(), cfg
 
 
@@ -202,7 +222,9 @@ def model_param_target(mcfg):
 
 def final_params(ctx: StageContext, mcfg):
     """(stage, params) of the run's final checkpoint: stage 2's where the variant has one and it ran."""
-    stage = "stage2" if mcfg.has_stage2 and (
-        "stage2" in ctx.params or os.path.isdir(ctx.run.path("checkpoints", "stage2"))) else "stage1"
+    stage = (
+        "stage2"
+        if mcfg.has_stage2 and ("stage2" in ctx.params or os.path.isdir(ctx.run.path("checkpoints", "stage2")))
+        else "stage1"
+    )
     return stage, ctx.stage_params(stage, model_param_target(mcfg))
-

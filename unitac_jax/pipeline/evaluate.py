@@ -39,11 +39,15 @@ def eval_params(ctx: StageContext, mcfg):
     if want == "final":
         return final_params(ctx, mcfg)
     if want == "stage2" and not mcfg.has_stage2:
-        raise config_lib.ConfigError(f"eval.stage=stage2: variant {ctx.cfg.model.variant!r} has no controller, "
-                                     "so no stage 2; evaluate stage1 (or final)")
+        raise config_lib.ConfigError(
+            f"eval.stage=stage2: variant {ctx.cfg.model.variant!r} has no controller, "
+            "so no stage 2; evaluate stage1 (or final)"
+        )
     if want not in ctx.params and not os.path.isdir(ctx.run.path("checkpoints", want)):
-        raise FileNotFoundError(f"eval.stage={want}: no {want} checkpoints in {ctx.run.path('checkpoints', want)}; "
-                                f"run --stages={want} first")
+        raise FileNotFoundError(
+            f"eval.stage={want}: no {want} checkpoints in {ctx.run.path('checkpoints', want)}; "
+            f"run --stages={want} first"
+        )
     return want, ctx.stage_params(want, model_param_target(mcfg))
 
 
@@ -58,16 +62,27 @@ def run_eval(ctx: StageContext) -> dict:
     ids, mask = encode_texts(tok, ctx.instructions(), mcfg.instruction_len, "instruction")
     instructions = {t: (ids[i], mask[i]) for i, t in enumerate(ctx.tasks)}
     policy = PolicyBundle(mcfg, params, ctx.load_norm(), ctx.cfg.eval.num_flow_steps)
-    rows = evaluate(lambda task, **kw: task_env(make_env, ctx.cfg.data, task, **kw), ctx.tasks, ctx.cfg.eval.conditions,
-                    policy,
-                    instructions, ctx.cfg.eval.episodes_per_task, ctx.cfg.eval.seed,
-                    label=f"{ctx.cfg.model.variant}/{stage}", trace_episodes=ctx.cfg.eval.trace_episodes,
-                    trace_dir=ctx.run.path(out_dir) if is_main_process() else None)
+    rows = evaluate(
+        lambda task, **kw: task_env(make_env, ctx.cfg.data, task, **kw),
+        ctx.tasks,
+        ctx.cfg.eval.conditions,
+        policy,
+        instructions,
+        ctx.cfg.eval.episodes_per_task,
+        ctx.cfg.eval.seed,
+        label=f"{ctx.cfg.model.variant}/{stage}",
+        trace_episodes=ctx.cfg.eval.trace_episodes,
+        trace_dir=ctx.run.path(out_dir) if is_main_process() else None,
+    )
     jpath, mpath = ctx.run.path(out_dir, "eval.json"), ctx.run.path(out_dir, "eval.md")
     if is_main_process():
         write_results(rows, ctx.run.path(out_dir))
     plot = ctx.run.path(out_dir, "eval.png")
     print("\n" + success_table(rows) + "\n" + (f"\n[eval] plot: {plot}\n" if rows else ""))
-    return {"results": jpath, "table": mpath, "plot": plot if rows else None, "rows": rows,
-            "num_flow_steps": ctx.cfg.eval.num_flow_steps}
-
+    return {
+        "results": jpath,
+        "table": mpath,
+        "plot": plot if rows else None,
+        "rows": rows,
+        "num_flow_steps": ctx.cfg.eval.num_flow_steps,
+    }

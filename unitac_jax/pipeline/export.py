@@ -30,6 +30,8 @@ def run_export(ctx: StageContext) -> dict:
         shutil.rmtree(out)
     manifest = export_from_checkpoint(ckpt, out)
     functions = {name: sorted(fn["variants"]) for name, fn in manifest["functions"].items()}
-    print(f"[export] {stage} checkpoint -> {out} ({', '.join(manifest['jax_export']['platforms'])}); "
-          f"run it with unitac_jax.runtime (docs/RUNTIME.md)")
+    print(
+        f"[export] {stage} checkpoint -> {out} ({', '.join(manifest['jax_export']['platforms'])}); "
+        f"run it with unitac_jax.runtime (docs/RUNTIME.md)"
+    )
     return {"artifact": out, "stage": stage, "functions": functions}

@@ -13,8 +13,15 @@ from unitac_jax.models.unitac import UniTacVLAConfig
 from unitac_jax.models.vmae import num_patches
 
 
-def fit_to_data(cfg: UniTacVLAConfig, image_hw, tactile_hw, vocab_size: int, min_action_horizon: int,
-                instruction_len: int = 0, tcot_len: int = 0) -> UniTacVLAConfig:
+def fit_to_data(
+    cfg: UniTacVLAConfig,
+    image_hw,
+    tactile_hw,
+    vocab_size: int,
+    min_action_horizon: int,
+    instruction_len: int = 0,
+    tcot_len: int = 0,
+) -> UniTacVLAConfig:
     b = cfg.backbone
     horizon = max(b.action_horizon, min_action_horizon)
     backbone = dataclasses.replace(b, action_horizon=horizon, text_vocab_size=max(b.text_vocab_size, vocab_size))
@@ -28,17 +35,25 @@ def fit_to_data(cfg: UniTacVLAConfig, image_hw, tactile_hw, vocab_size: int, min
     dit = dataclasses.replace(cfg.dit, num_patches=len(schema.PADS) * num_patches(vmae))
     controller = dataclasses.replace(cfg.controller, horizon=horizon)
     bridge = None if cfg.bridge is None else dataclasses.replace(cfg.bridge, horizon=horizon)
-    return dataclasses.replace(cfg, backbone=backbone, vmae=vmae, tcot=tcot, dit=dit, controller=controller,
-                               bridge=bridge, image_hw=tuple(image_hw),
-                               instruction_len=max(cfg.instruction_len, instruction_len),
-                               tcot_len=max(cfg.tcot_len, tcot_len),
-                               tcot_max_new_tokens=max(cfg.tcot_max_new_tokens, tcot_len))
+    return dataclasses.replace(
+        cfg,
+        backbone=backbone,
+        vmae=vmae,
+        tcot=tcot,
+        dit=dit,
+        controller=controller,
+        bridge=bridge,
+        image_hw=tuple(image_hw),
+        instruction_len=max(cfg.instruction_len, instruction_len),
+        tcot_len=max(cfg.tcot_len, tcot_len),
+        tcot_max_new_tokens=max(cfg.tcot_max_new_tokens, tcot_len),
+    )
 
 
 def model_config_for(train_cfg, tokenizer, instructions) -> UniTacVLAConfig:
     """The run's model: preset + variant, fitted to the data and to the longest instruction / T-CoT text."""
-    from unitac_jax.training.batches import NUM_LABEL_CODES, decode_label_code
     from unitac_jax.data import tcot as tcot_lib
+    from unitac_jax.training.batches import NUM_LABEL_CODES, decode_label_code
 
     m = train_cfg.model
     cfg = variants.make_variant(m.variant, m.size)
@@ -52,5 +67,12 @@ def model_config_for(train_cfg, tokenizer, instructions) -> UniTacVLAConfig:
         for v in range(0, tcot_lib.NUM_VARIANTS, 97):
             n_tcot = max(n_tcot, len(tokenizer.encode(tcot_lib.render_tcot(labels, v), add_bos=True, add_eos=True)))
     n_tcot += 8  # margin for renderings not sampled above; batches.tcot_table checks the real ones
-    return fit_to_data(cfg, train_cfg.data.image_hw, train_cfg.data.tactile_hw, tokenizer.vocab_size,
-                       schema.ACTION_HORIZON, instruction_len=n_instr, tcot_len=n_tcot)
+    return fit_to_data(
+        cfg,
+        train_cfg.data.image_hw,
+        train_cfg.data.tactile_hw,
+        tokenizer.vocab_size,
+        schema.ACTION_HORIZON,
+        instruction_len=n_instr,
+        tcot_len=n_tcot,
+    )

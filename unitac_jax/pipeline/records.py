@@ -33,8 +33,10 @@ def load_task_npz(path: str) -> episode_lib.EpisodeBatch:
             fields = {k[2:]: z[k] for k in z.files if k.startswith("f:")}
             length = z["__length__"]
     except (OSError, ValueError, KeyError) as e:
-        raise RuntimeError(f"{path}: cannot read the synthesised episodes ({e}); delete it and its .json record "
-                           "beside it, then rerun with --resume to synthesise that task again") from None
+        raise RuntimeError(
+            f"{path}: cannot read the synthesised episodes ({e}); delete it and its .json record "
+            "beside it, then rerun with --resume to synthesise that task again"
+        ) from None
     return episode_lib.EpisodeBatch(episodes=episode_lib.from_flat(fields), length=length)
 
 
@@ -62,7 +64,9 @@ def load_recorded_task(run, task: str, record: dict):
     ds = Dataset(run.path("data"))
     eps = [ds.read(i)[0] for i in ds.select(lambda e: e.task == task)]
     if len(eps) != len(metas):
-        raise RuntimeError(f"{run.path('data')}: {len(eps)} episodes of {task} in the dataset, its record "
-                           f"{task_record_path(run, task)} says {len(metas)}; delete the record to synthesise "
-                           "the task again")
+        raise RuntimeError(
+            f"{run.path('data')}: {len(eps)} episodes of {task} in the dataset, its record "
+            f"{task_record_path(run, task)} says {len(metas)}; delete the record to synthesise "
+            "the task again"
+        )
     return episode_lib.stack_episodes(eps), metas

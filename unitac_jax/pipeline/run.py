@@ -76,14 +76,17 @@ class Run:
             fo, fn = _flat(_with_defaults(old)), _flat(json.loads(json.dumps(new, default=str)))
             # eval.stage and eval.num_flow_steps only pick which checkpoint an evaluation reads and how many
             # Euler steps it samples with; each combination has its own results folder (evaluate.eval_marker)
-            diff = sorted(k for k in set(fo) | set(fn)
-                          if fo.get(k) != fn.get(k) and k not in _FREE_ON_RESUME)
+            diff = sorted(k for k in set(fo) | set(fn) if fo.get(k) != fn.get(k) and k not in _FREE_ON_RESUME)
             if diff and not allow_config_change:
                 raise PipelineError(
                     f"{cfg_path}: resuming with a different config ({', '.join(diff[:6])}); rerun with the same "
                     "overrides, a new --run_dir, or --allow_config_change"
                 )
-        elif os.path.exists(os.path.join(self.dir, "stages")) and not resume and os.listdir(os.path.join(self.dir, "stages")):
+        elif (
+            os.path.exists(os.path.join(self.dir, "stages"))
+            and not resume
+            and os.listdir(os.path.join(self.dir, "stages"))
+        ):
             raise PipelineError(
                 f"{self.dir} already holds a run; pass --resume to continue it or choose another --run_dir"
             )
@@ -110,8 +113,14 @@ def _stage_functions() -> dict:
     from unitac_jax.pipeline.synthesis import run_synth
     from unitac_jax.pipeline.train_stages import run_stage1, run_stage2, run_vmae
 
-    return {"synth": run_synth, "vmae": run_vmae, "stage1": run_stage1, "stage2": run_stage2, "eval": run_eval,
-            "export": run_export}
+    return {
+        "synth": run_synth,
+        "vmae": run_vmae,
+        "stage1": run_stage1,
+        "stage2": run_stage2,
+        "eval": run_eval,
+        "export": run_export,
+    }
 
 
 def run_pipeline(cfg: TrainConfig, resume: bool = False, allow_config_change: bool = False) -> dict:
@@ -122,8 +131,10 @@ def run_pipeline(cfg: TrainConfig, resume: bool = False, allow_config_change: bo
     if unknown:
         raise config_lib.ConfigError(f"unknown stage(s) {unknown}; stages are {list(STAGE_ORDER)}")
     run = Run(cfg, resume, allow_config_change)
-    print(f"[unitac] run {cfg.name} in {run.dir} on {jax.devices()[0].platform} x{jax.device_count()}; "
-          f"stages {', '.join(cfg.stages)}")
+    print(
+        f"[unitac] run {cfg.name} in {run.dir} on {jax.devices()[0].platform} x{jax.device_count()}; "
+        f"stages {', '.join(cfg.stages)}"
+    )
     ctx = StageContext(run=run, cfg=cfg, resume=resume)
     run_stage_fn = _stage_functions()
     results = {}

@@ -33,10 +33,13 @@ def synth_program(env, expert, num_episodes: int, profiles, exploration, executo
         if num_episodes % n_dev == 0:
             from unitac_jax.data.sharded_synth import make_sharded_program
 
-            return make_sharded_program(env, expert, num_episodes, profile=profiles, exploration=exploration,
-                                        executor=executor)
-        print(f"[synth] {num_episodes} episodes do not split over {n_dev} devices: synthesising on one device "
-              f"(use a multiple of {n_dev} episodes per task to shard)")
+            return make_sharded_program(
+                env, expert, num_episodes, profile=profiles, exploration=exploration, executor=executor
+            )
+        print(
+            f"[synth] {num_episodes} episodes do not split over {n_dev} devices: synthesising on one device "
+            f"(use a multiple of {n_dev} episodes per task to shard)"
+        )
     return make_program(env, expert, num_episodes, profile=profiles, exploration=exploration, executor=executor)
 
 
@@ -83,8 +86,11 @@ def run_synth(ctx: StageContext) -> dict:
                     write_episodes(out_dir, kept, kept_metas)
                 else:
                     records.save_task_npz(ctx.run.path("synth", f"{task}.npz"), kept)
-                record = {"store": store, "summary": summary["tasks"][task],
-                          "metas": [m.to_strings(int(n)) for m, n in zip(kept_metas, np.asarray(kept.length))]}
+                record = {
+                    "store": store,
+                    "summary": summary["tasks"][task],
+                    "metas": [m.to_strings(int(n)) for m, n in zip(kept_metas, np.asarray(kept.length))],
+                }
                 write_json(records.task_record_path(ctx.run, task), record)
         all_batches.append(kept)
         all_task.append(np.full(len(kept_metas), ti, np.int32))
@@ -127,14 +133,22 @@ def synthesise_task(ctx: StageContext, ti: int, task: str, make_env, make_expert
         out, demonstrated_from = demonstrated_suffix(out)
     metas = [
         episode_lib.EpisodeMeta(
-            task=task, instruction=env.task.instruction, seed=int(out.episode_index[i]),
-            success=bool(success[i]), expert_success=bool(success[i]),
-            perturbation_profile=profiles[profile_index[i]], obs_spec=env.obs_spec,
-            extra={**({"exploration": exploration.describe()} if exploration.enabled else {}),
-                   **({"executor_params": ",".join(f"{k}={v}" for k, v in executor_params.items())}
-                      if executor_params else {}),
-                   **({"demonstrated_from_step": str(int(demonstrated_from[i]))}
-                      if demonstrated_from is not None else {})},
+            task=task,
+            instruction=env.task.instruction,
+            seed=int(out.episode_index[i]),
+            success=bool(success[i]),
+            expert_success=bool(success[i]),
+            perturbation_profile=profiles[profile_index[i]],
+            obs_spec=env.obs_spec,
+            extra={
+                **({"exploration": exploration.describe()} if exploration.enabled else {}),
+                **(
+                    {"executor_params": ",".join(f"{k}={v}" for k, v in executor_params.items())}
+                    if executor_params
+                    else {}
+                ),
+                **({"demonstrated_from_step": str(int(demonstrated_from[i]))} if demonstrated_from is not None else {}),
+            },
         )
         for i in range(n_clean + n_rec)
     ]
@@ -143,28 +157,35 @@ def synthesise_task(ctx: StageContext, ti: int, task: str, make_env, make_expert
     usable = np.asarray(out.batch.length) > 0
     keep = np.nonzero(usable if d.keep_failed_episodes else success & usable)[0]
     if len(keep) == 0:
-        raise RuntimeError(f"{task}: the scripted expert failed every episode of {program.steps} steps; no "
-                           "demonstrations to train on (a longer --data.episode_steps, or "
-                           "--data.keep_failed_episodes=true for a smoke test)")
+        raise RuntimeError(
+            f"{task}: the scripted expert failed every episode of {program.steps} steps; no "
+            "demonstrations to train on (a longer --data.episode_steps, or "
+            "--data.keep_failed_episodes=true for a smoke test)"
+        )
     kept = episode_lib.EpisodeBatch(
         episodes=jax.tree.map(lambda a: a[keep], out.batch.episodes), length=out.batch.length[keep]
     )
     task_summary = {
-        "episodes": int(n_clean + n_rec), "kept": int(len(keep)), "wall_s": wall,
+        "episodes": int(n_clean + n_rec),
+        "kept": int(len(keep)),
+        "wall_s": wall,
         "expert_success_clean": float(success[:n_clean].mean()) if n_clean else None,
         "expert_success_perturbed": float(success[n_clean:].mean()) if n_rec else None,
         "exploration": exploration.describe(),
         "expert_params": params,
         "executor_params": executor_params,
         "executor_keep": d.executor_keep if executor is not None else None,
-        "demonstrated_from_step": ({"median": float(np.median(demonstrated_from)),
-                                    "share_cut": float(np.mean(demonstrated_from > 0))}
-                                   if demonstrated_from is not None else None),
+        "demonstrated_from_step": (
+            {"median": float(np.median(demonstrated_from)), "share_cut": float(np.mean(demonstrated_from > 0))}
+            if demonstrated_from is not None
+            else None
+        ),
         "task_params": task_params(d, task),
     }
-    print(f"[synth] {task}: {n_clean + n_rec} episodes x {program.steps} steps in {wall:.1f}s; expert success "
-          f"clean {task_summary['expert_success_clean']}, perturbed {task_summary['expert_success_perturbed']}"
-          + (f"; exploration noise {exploration.describe()}" if exploration.enabled else "")
-          + (f"; executing expert {executor_params} (labels: the unchanged expert's)" if executor_params else ""))
+    print(
+        f"[synth] {task}: {n_clean + n_rec} episodes x {program.steps} steps in {wall:.1f}s; expert success "
+        f"clean {task_summary['expert_success_clean']}, perturbed {task_summary['expert_success_perturbed']}"
+        + (f"; exploration noise {exploration.describe()}" if exploration.enabled else "")
+        + (f"; executing expert {executor_params} (labels: the unchanged expert's)" if executor_params else "")
+    )
     return kept, [metas[i] for i in keep], task_summary
-

@@ -10,8 +10,12 @@ from unitac_jax.training.config import DataConfig
 def env_overrides(data: DataConfig, task: str | None = None) -> dict:
     """make_env overrides from the data config; with `task`, also that task's `--data.task_params`."""
     d = data
-    out = {"camera.height": d.image_hw[0], "camera.width": d.image_hw[1], "gel.height": d.tactile_hw[0],
-           "gel.width": d.tactile_hw[1]}
+    out = {
+        "camera.height": d.image_hw[0],
+        "camera.width": d.image_hw[1],
+        "gel.height": d.tactile_hw[0],
+        "gel.width": d.tactile_hw[1],
+    }
     if d.episode_steps:
         out["episode_steps"] = d.episode_steps
     if task is not None:
@@ -33,8 +37,9 @@ def task_env(make_env, data: DataConfig, task: str, **kw):
         return make_env(task, **env_overrides(data, task), **kw)
     except ConfigError as e:
         if data.task_params and "has no field" in str(e):
-            raise ConfigError(f"--data.task_params: {e} (the fields are those of the task's dataclass in "
-                              "unitac_jax/sim/tasks/)") from None
+            raise ConfigError(
+                f"--data.task_params: {e} (the fields are those of the task's dataclass in unitac_jax/sim/tasks/)"
+            ) from None
         raise
 
 
@@ -44,14 +49,16 @@ def exploration_noise(data: DataConfig):
 
     d = data
     try:
-        return ExplorationNoise(std_rad=d.exploration_std_rad, tau_steps=d.exploration_tau_steps,
-                                steps=d.exploration_steps)
+        return ExplorationNoise(
+            std_rad=d.exploration_std_rad, tau_steps=d.exploration_tau_steps, steps=d.exploration_steps
+        )
     except ValueError as e:
         raise ValueError(f"--data.exploration_*: {e}") from None
 
 
-def task_field_overrides(entries, tasks, option: str = "--task-params",
-                         example: str = "insert_usb.max_turn=0.03") -> dict[str, dict[str, float]]:
+def task_field_overrides(
+    entries, tasks, option: str = "--task-params", example: str = "insert_usb.max_turn=0.03"
+) -> dict[str, dict[str, float]]:
     """A script option's entries "task.field=value" → {task: {field: value}} (numbers only; the training
     config's --data.task_params / expert_params / executor_params are mappings, config.FieldsByName)."""
     out: dict[str, dict[str, float]] = {}
@@ -66,8 +73,10 @@ def task_field_overrides(entries, tasks, option: str = "--task-params",
             # A tuple field takes its numbers joined by ":" (the CLI splits the option itself on ",").
             numbers = tuple(_number(v) for v in value.split(":"))
         except ValueError:
-            raise ValueError(f"{option}: {entry!r}: the value must be a number, or numbers joined by ':' for "
-                             "a tuple field (e.g. insert_usb.socket_xy_range=0.004:0.004)") from None
+            raise ValueError(
+                f"{option}: {entry!r}: the value must be a number, or numbers joined by ':' for "
+                "a tuple field (e.g. insert_usb.socket_xy_range=0.004:0.004)"
+            ) from None
         out.setdefault(task, {})[field] = numbers[0] if len(numbers) == 1 else numbers
     return out
 
@@ -102,4 +111,3 @@ def task_experts(data: DataConfig, task: str, env, make_expert):
         except ValueError as e:
             raise ValueError(f"--data.executor_params for {task}: {e}") from None
     return expert, params, executor, executor_params
-

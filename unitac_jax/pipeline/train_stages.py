@@ -22,8 +22,10 @@ def run_vmae(ctx: StageContext) -> dict:
         return {"skipped": f"variant {ctx.cfg.model.variant!r} reads no tactile input"}
     sc = ctx.cfg.vmae
     if steps_lib.early_draws(sc.early_steps, sc.early_weight):
-        raise ValueError("--vmae.early_steps / --vmae.early_weight: the VMAE stage draws tactile frames uniformly; "
-                         "early-step weighting is a stage1 / stage2 setting (--stage1.early_steps=...)")
+        raise ValueError(
+            "--vmae.early_steps / --vmae.early_weight: the VMAE stage draws tactile frames uniformly; "
+            "early-step weighting is a stage1 / stage2 setting (--stage1.early_steps=...)"
+        )
     vcfg = mcfg.vmae
     ds = ctx.dataset_on_device()
     tx = steps_lib.make_optimizer(sc.optim, sc.steps)
@@ -36,8 +38,9 @@ def run_vmae(ctx: StageContext) -> dict:
 
     step_fn = steps_lib.make_vmae_step(vcfg, tx, sc.batch_size, sc.optim.ema_decay, mesh=ctx.mesh())
     norm, cfgd = ctx.assets()
-    state, step = run_stage("vmae", ctx.run.dir, ctx.loop_config(sc), init, step_fn, ds,
-                            inference_params, norm, cfgd, resume=ctx.resume)
+    state, step = run_stage(
+        "vmae", ctx.run.dir, ctx.loop_config(sc), init, step_fn, ds, inference_params, norm, cfgd, resume=ctx.resume
+    )
     ctx.params["vmae"] = inference_params(state)
     return {"steps": int(step)}
 
@@ -55,8 +58,9 @@ def _init_model_params(ctx: StageContext, mcfg, seed: int):
     pretrained = "vmae" in ctx.params or os.path.isdir(ctx.run.path("checkpoints", "vmae"))
     if mcfg.uses_tactile and pretrained:
         target = jax.eval_shape(
-            lambda: TactileVMAE(mcfg.vmae).init(jax.random.PRNGKey(0), jnp.zeros((1, 2, *mcfg.vmae.image_hw, 3)),
-                                                jax.random.PRNGKey(1))
+            lambda: TactileVMAE(mcfg.vmae).init(
+                jax.random.PRNGKey(0), jnp.zeros((1, 2, *mcfg.vmae.image_hw, 3)), jax.random.PRNGKey(1)
+            )
         )
         vmae = ctx.stage_params("vmae", jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), target))
         # copied: stage 1's step donates its state, which must not free the arrays ctx.params keeps
@@ -74,11 +78,19 @@ def run_stage1(ctx: StageContext) -> dict:
         params = _init_model_params(ctx, mcfg, ctx.cfg.seed + 2)
         return ctx.place(steps_lib.init_state(params, tx, ctx.cfg.seed + 3, ema=sc.optim.ema_decay > 0))
 
-    step_fn = steps_lib.make_stage1_step(mcfg, tx, sc.batch_size, sc.optim.ema_decay, mesh=ctx.mesh(), donate=True,
-                                         early=steps_lib.stage_early_draws(sc, ds))
+    step_fn = steps_lib.make_stage1_step(
+        mcfg,
+        tx,
+        sc.batch_size,
+        sc.optim.ema_decay,
+        mesh=ctx.mesh(),
+        donate=True,
+        early=steps_lib.stage_early_draws(sc, ds),
+    )
     norm, cfgd = ctx.assets()
-    state, step = run_stage("stage1", ctx.run.dir, ctx.loop_config(sc), init, step_fn, ds,
-                            inference_params, norm, cfgd, resume=ctx.resume)
+    state, step = run_stage(
+        "stage1", ctx.run.dir, ctx.loop_config(sc), init, step_fn, ds, inference_params, norm, cfgd, resume=ctx.resume
+    )
     ctx.params["stage1"] = inference_params(state)
     return {"steps": int(step)}
 
@@ -97,11 +109,19 @@ def run_stage2(ctx: StageContext) -> dict:
 
     def init():
         return ctx.place(steps_lib.init_state(params0, tx, ctx.cfg.seed + 4, ema=sc.optim.ema_decay > 0))
-    step_fn = steps_lib.make_stage2_step(mcfg, tx, sc.batch_size, ctx.cfg.clean_fraction, sc.optim.ema_decay,
-                                         mesh=ctx.mesh(), early=steps_lib.stage_early_draws(sc, ds))
+
+    step_fn = steps_lib.make_stage2_step(
+        mcfg,
+        tx,
+        sc.batch_size,
+        ctx.cfg.clean_fraction,
+        sc.optim.ema_decay,
+        mesh=ctx.mesh(),
+        early=steps_lib.stage_early_draws(sc, ds),
+    )
     norm, cfgd = ctx.assets()
-    state, step = run_stage("stage2", ctx.run.dir, ctx.loop_config(sc), init, step_fn, ds,
-                            inference_params, norm, cfgd, resume=ctx.resume)
+    state, step = run_stage(
+        "stage2", ctx.run.dir, ctx.loop_config(sc), init, step_fn, ds, inference_params, norm, cfgd, resume=ctx.resume
+    )
     ctx.params["stage2"] = inference_params(state)
     return {"steps": int(step)}
-

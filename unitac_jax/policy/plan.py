@@ -17,8 +17,15 @@ import jax.numpy as jnp
 from unitac_jax.data.normstats import NormStats
 from unitac_jax.models import inference
 from unitac_jax.policy.transforms import (
-    DELTA_SPACES, check_action_space, contact_from_tactile, delta_stats_arrays, delta_to_absolute_unit, from_unit,
-    quantile_arrays, tactile_scale, to_unit,
+    DELTA_SPACES,
+    check_action_space,
+    contact_from_tactile,
+    delta_stats_arrays,
+    delta_to_absolute_unit,
+    from_unit,
+    quantile_arrays,
+    tactile_scale,
+    to_unit,
 )
 
 # The keys of `policy_stats`: every quantile pair is {"q01", "q99"}; "action_delta" only for delta spaces.
@@ -28,8 +35,11 @@ STATS_KEYS = ("proprio", "action", "tactile_scale", "action_delta")
 def policy_stats(norm: NormStats, action_space: str, action_horizon: int) -> dict[str, Any]:
     """The statistics a policy reads, as float32 arrays: {"proprio", "action"} quantiles, "tactile_scale" [3]
     and, for a delta action space, "action_delta" (`delta_stats_arrays`). Checks the action space first."""
-    stats = {"proprio": quantile_arrays(norm, "proprio"), "action": quantile_arrays(norm, "action"),
-             "tactile_scale": jnp.asarray(tactile_scale(norm))}
+    stats = {
+        "proprio": quantile_arrays(norm, "proprio"),
+        "action": quantile_arrays(norm, "action"),
+        "tactile_scale": jnp.asarray(tactile_scale(norm)),
+    }
     if action_space in DELTA_SPACES:
         stats["action_delta"] = delta_stats_arrays(norm, action_space, action_horizon)
     else:  # an absolute space has no delta statistics; the name is still checked
@@ -40,8 +50,11 @@ def policy_stats(norm: NormStats, action_space: str, action_horizon: int) -> dic
 def normalize_obs(obs: dict, stats: dict) -> dict:
     """What the model was trained on: quantile-normalised proprio, gel fields over the dataset's scale."""
     proprio = stats["proprio"]
-    return dict(obs, proprio=to_unit(obs["proprio"].astype(jnp.float32), proprio["q01"], proprio["q99"]),
-                tactile=obs["tactile"] / stats["tactile_scale"])
+    return dict(
+        obs,
+        proprio=to_unit(obs["proprio"].astype(jnp.float32), proprio["q01"], proprio["q99"]),
+        tactile=obs["tactile"] / stats["tactile_scale"],
+    )
 
 
 def actions_to_unit(actions, stats: dict):
@@ -71,8 +84,17 @@ def initial_tactile_history(raw_tactile, scale, hist_len: int):
     return jnp.repeat(raw_tactile[:, None] / scale, hist_len, axis=1)
 
 
-def plan_normalized_chunk(params, cfg, stats: dict, obs_n: dict, instruction: dict, key: jax.Array, joint_state,
-                          num_flow_steps: int, extras: dict) -> dict[str, jax.Array]:
+def plan_normalized_chunk(
+    params,
+    cfg,
+    stats: dict,
+    obs_n: dict,
+    instruction: dict,
+    key: jax.Array,
+    joint_state,
+    num_flow_steps: int,
+    extras: dict,
+) -> dict[str, jax.Array]:
     """`plan_chunk` from an already normalised observation (a training batch's, say): `infer_chunk`; a delta
     chunk turned into absolute-normalised targets from the raw joint state [B, >=7] at the chunk's start;
     VLA-Touch's bridge refinement of the whole chunk. -> {"actions" [B, H, 8], "future_latents"}."""
@@ -85,16 +107,34 @@ def plan_normalized_chunk(params, cfg, stats: dict, obs_n: dict, instruction: di
     return {"actions": actions, "future_latents": chunk["future_latents"]}
 
 
-def plan_chunk(params, cfg, stats: dict, obs: dict, instruction: dict, key: jax.Array, num_flow_steps: int,
-               history=None, raw_actions: bool = False) -> dict[str, jax.Array]:
+def plan_chunk(
+    params,
+    cfg,
+    stats: dict,
+    obs: dict,
+    instruction: dict,
+    key: jax.Array,
+    num_flow_steps: int,
+    history=None,
+    raw_actions: bool = False,
+) -> dict[str, jax.Array]:
     """The 2 Hz plan of a raw observation batch (images uint8, tactile mm, proprio with the joint state first):
     a pure, jittable function of (model params, model config, `policy_stats` arrays, obs, instruction
     {"ids", "mask"} [B, L], key). `history`: the SSM variants' normalised tactile history [B, L, ...].
     -> {"actions" [B, H, 8]: absolute-normalised (the controller's units), raw targets with `raw_actions`;
     "future_latents" [B, K, latent]}."""
     joint_state = obs["proprio"].astype(jnp.float32)
-    chunk = plan_normalized_chunk(params, cfg, stats, normalize_obs(obs, stats), instruction, key, joint_state,
-                                  num_flow_steps, chunk_extras(obs["tactile"], history))
+    chunk = plan_normalized_chunk(
+        params,
+        cfg,
+        stats,
+        normalize_obs(obs, stats),
+        instruction,
+        key,
+        joint_state,
+        num_flow_steps,
+        chunk_extras(obs["tactile"], history),
+    )
     if raw_actions:
         chunk = dict(chunk, actions=actions_from_unit(chunk["actions"], stats))
     return chunk

@@ -22,8 +22,9 @@ def encode_texts(tokenizer: SimTokenizer, texts: Sequence[str], max_len: int, wh
     rows = [tokenizer.encode(t, add_bos=True, add_eos=True) for t in texts]
     longest = max(len(r) for r in rows)
     if longest > max_len:
-        raise ValueError(f"{what} needs {longest} tokens but the model's length is {max_len}: "
-                         "raise it (e.g. --model tcot_len)")
+        raise ValueError(
+            f"{what} needs {longest} tokens but the model's length is {max_len}: raise it (e.g. --model tcot_len)"
+        )
     ids = np.full((len(rows), max_len), tokenizer.pad_id, np.int32)
     mask = np.zeros((len(rows), max_len), bool)
     for i, r in enumerate(rows):

@@ -18,9 +18,20 @@ import numpy as np
 from unitac_jax.data.normstats import ARM_DIMS, NormStats, from_unit, to_unit
 
 __all__ = [
-    "NORM_MODE", "CONTACT_INDENT_MM", "TACTILE_SCALE_FLOOR_MM", "ACTION_SPACES", "DELTA_SPACES",
-    "tactile_scale", "contact_from_tactile", "to_unit", "from_unit", "action_anchor", "delta_to_absolute_unit",
-    "quantile_arrays", "delta_stats_arrays", "check_action_space",
+    "NORM_MODE",
+    "CONTACT_INDENT_MM",
+    "TACTILE_SCALE_FLOOR_MM",
+    "ACTION_SPACES",
+    "DELTA_SPACES",
+    "tactile_scale",
+    "contact_from_tactile",
+    "to_unit",
+    "from_unit",
+    "action_anchor",
+    "delta_to_absolute_unit",
+    "quantile_arrays",
+    "delta_stats_arrays",
+    "check_action_space",
 ]
 
 NORM_MODE = "quantile"  # actions and proprio to ≈[-1, 1] (openpi's quantile normalisation)
@@ -79,14 +90,20 @@ def check_action_space(action_space: str, norm: NormStats, action_horizon: int) 
     if action_space not in ACTION_SPACES:
         raise ValueError(f"action_space must be one of {ACTION_SPACES}, got {action_space!r}")
     if action_space == "delta_step" and "action_delta_step" not in norm.fields:
-        raise ValueError("delta_step actions need the 'action_delta_step' norm statistics, which this "
-                         "norm_stats.json lacks (written before per-position statistics existed): delete the run's "
-                         "norm_stats.json to recompute it, or train with --model.action_space=delta")
+        raise ValueError(
+            "delta_step actions need the 'action_delta_step' norm statistics, which this "
+            "norm_stats.json lacks (written before per-position statistics existed): delete the run's "
+            "norm_stats.json to recompute it, or train with --model.action_space=delta"
+        )
     if action_space in DELTA_SPACES:
         if "action_delta" not in norm.fields:
-            raise ValueError("delta actions need the 'action_delta' norm statistics, which this norm_stats.json "
-                             "lacks (written before delta actions existed): delete the run's norm_stats.json to "
-                             "recompute it, or train with --model.action_space=absolute")
+            raise ValueError(
+                "delta actions need the 'action_delta' norm statistics, which this norm_stats.json "
+                "lacks (written before delta actions existed): delete the run's norm_stats.json to "
+                "recompute it, or train with --model.action_space=absolute"
+            )
         if norm.action_horizon != action_horizon:
-            raise ValueError(f"norm stats' action_delta covers chunks of {norm.action_horizon} steps, the model's "
-                             f"action_horizon is {action_horizon}: delete norm_stats.json to recompute it")
+            raise ValueError(
+                f"norm stats' action_delta covers chunks of {norm.action_horizon} steps, the model's "
+                f"action_horizon is {action_horizon}: delete norm_stats.json to recompute it"
+            )

@@ -8,6 +8,7 @@ Optional pieces import their extra dependency lazily, on use:
   - ``unitac_jax.runtime.mcap_log``: mcap, only when a session logger is created;
   - ``unitac_jax.runtime.sim_robot``: the MuJoCo scene (a development tool, never on the robot).
 """
+
 from unitac_jax.runtime.artifact import ArtifactError, Policy, load_artifact
 from unitac_jax.runtime.loop import LoopConfig, LoopReport, Robot, run_control_loop
 

@@ -54,8 +54,10 @@ SUPPORTED_FORMAT_VERSIONS = (1,)
 JAX_WINDOW = ((0, 10), (0, 12))  # [min, max)
 REQUIRED_FUNCTIONS = ("chunk", "controller")
 MANIFEST_HASH_FILE = "manifest.sha256"  # "<sha256 hex>  manifest.json", the format `sha256sum -c` reads
-ARG_NAMES = {"chunk": ("obs", "instruction_ids", "rng"),
-             "controller": ("base_chunk", "future_latents", "tactile", "step_idx")}
+ARG_NAMES = {
+    "chunk": ("obs", "instruction_ids", "rng"),
+    "controller": ("base_chunk", "future_latents", "tactile", "step_idx"),
+}
 
 
 class ArtifactError(RuntimeError):
@@ -148,8 +150,9 @@ class ExportedFunction:
         if host_output:
             from jax.sharding import SingleDeviceSharding
 
-            self._host_call = jax.jit(exported.call,
-                                      out_shardings=SingleDeviceSharding(device, memory_kind="pinned_host"))
+            self._host_call = jax.jit(
+                exported.call, out_shardings=SingleDeviceSharding(device, memory_kind="pinned_host")
+            )
 
     def __call__(self, *args):
         if self._host_call is not None:
@@ -191,9 +194,16 @@ class Policy:
     symbolic-batch export (``has_symbolic_batch``). Calls from several threads are safe (jax dispatch is).
     """
 
-    def __init__(self, directory: str, manifest: dict, schema_info: dict, norm_stats: dict,
-                 functions: dict[str, dict[str, ExportedFunction]], warnings: list[str],
-                 tokenizer: InstructionTokenizer | None = None):
+    def __init__(
+        self,
+        directory: str,
+        manifest: dict,
+        schema_info: dict,
+        norm_stats: dict,
+        functions: dict[str, dict[str, ExportedFunction]],
+        warnings: list[str],
+        tokenizer: InstructionTokenizer | None = None,
+    ):
         self.directory = directory
         self.tokenizer = tokenizer
         self.manifest = manifest
@@ -217,7 +227,9 @@ class Policy:
     @property
     def devices(self) -> dict[str, str]:
         """Where each function runs, e.g. {"chunk": "cuda:0", "controller": "cpu:0"}."""
-        return {name: f"{fn['batch1'].device.platform}:{fn['batch1'].device.id}" for name, fn in self._functions.items()}
+        return {
+            name: f"{fn['batch1'].device.platform}:{fn['batch1'].device.id}" for name, fn in self._functions.items()
+        }
 
     @property
     def controller_host_output(self) -> bool:
@@ -240,15 +252,19 @@ class Policy:
         if "batchN" in variants:
             return variants["batchN"]
         reason = self.manifest["functions"][name]["variants"].get("batchN", {}).get("error", "not exported")
-        raise SchemaError(f"{name}: batch {batch} needs the symbolic-batch export, which this artefact lacks "
-                          f"({reason}); call with batch 1")
+        raise SchemaError(
+            f"{name}: batch {batch} needs the symbolic-batch export, which this artefact lacks "
+            f"({reason}); call with batch 1"
+        )
 
     def instruction_ids(self, text: str, strict: bool = False) -> np.ndarray:
         """i32[instruction_len] for an instruction string, encoded as training encoded it (the artefact's
         tokenizer); `strict` refuses words outside the vocabulary instead of sending <unk>."""
         if self.tokenizer is None:
-            raise SchemaError("this artefact carries no tokenizer (exported without one); re-export it from a "
-                              "checkpoint whose config holds the run's tokenizer, or encode the ids yourself")
+            raise SchemaError(
+                "this artefact carries no tokenizer (exported without one); re-export it from a "
+                "checkpoint whose config holds the run's tokenizer, or encode the ids yourself"
+            )
         try:
             return self.tokenizer.encode(text, strict=strict)
         except TokenizerError as e:
@@ -266,12 +282,16 @@ class Policy:
         b = self._batch(obs["proprio"], "proprio", "chunk observation")
         ids = np.asarray(instruction_ids)
         if ids.shape != (b, self.instruction_len) or not np.issubdtype(ids.dtype, np.integer):
-            raise SchemaError(f"chunk: instruction_ids has shape {ids.shape} dtype {ids.dtype}, expected "
-                              f"({b}, {self.instruction_len}) int32 (pad or truncate to instruction_len)")
+            raise SchemaError(
+                f"chunk: instruction_ids has shape {ids.shape} dtype {ids.dtype}, expected "
+                f"({b}, {self.instruction_len}) int32 (pad or truncate to instruction_len)"
+            )
         hi = self.instruction_vocab_size
         if ids.size and (ids.min() < 0 or (hi is not None and ids.max() >= hi)):
-            raise SchemaError(f"chunk: instruction_ids holds {int(ids.min())}..{int(ids.max())}, outside the model's "
-                              f"vocabulary [0, {hi if hi is not None else 'inf'}); the model would clamp them silently")
+            raise SchemaError(
+                f"chunk: instruction_ids holds {int(ids.min())}..{int(ids.max())}, outside the model's "
+                f"vocabulary [0, {hi if hi is not None else 'inf'}); the model would clamp them silently"
+            )
         rng = np.asarray(rng)
         if rng.shape != (2,) or rng.dtype != np.uint32:
             raise SchemaError(f"chunk: rng has shape {rng.shape} dtype {rng.dtype}, expected (2,) uint32 key data")
@@ -279,8 +299,11 @@ class Policy:
             if np.shape(obs[k])[0] != b:
                 raise SchemaError(f"chunk observation: field {k!r} has batch {np.shape(obs[k])[0]}, proprio has {b}")
         fn = self._variant("chunk", b)
-        args = ({k: np.asarray(obs[k], dtype) for k, (_, dtype) in self.obs_spec.shapes().items()},
-                ids.astype(np.int32), rng)
+        args = (
+            {k: np.asarray(obs[k], dtype) for k, (_, dtype) in self.obs_spec.shapes().items()},
+            ids.astype(np.int32),
+            rng,
+        )
         out = fn(*args)
         return {k: np.asarray(v) for k, v in out.items()}
 
@@ -297,9 +320,15 @@ class Policy:
             "tactile": ((b, *self.obs_spec.shapes()["tactile"][0]), np.float32),
             "step_idx": ((b,), np.int32),
         }
-        given = {k: _control_input(v, expected[k][1], fn.device) for k, v in
-                 (("base_chunk", base_chunk), ("future_latents", future_latents), ("tactile", tactile),
-                  ("step_idx", step_idx))}
+        given = {
+            k: _control_input(v, expected[k][1], fn.device)
+            for k, v in (
+                ("base_chunk", base_chunk),
+                ("future_latents", future_latents),
+                ("tactile", tactile),
+                ("step_idx", step_idx),
+            )
+        }
         for k, (shape, _) in expected.items():
             if tuple(given[k].shape) != shape:
                 raise SchemaError(f"control: field {k!r} has shape {tuple(given[k].shape)}, expected {shape}")
@@ -307,9 +336,11 @@ class Policy:
         # numpy indices are checked here; jax arrays are `stage_for_control`'s, in range by construction, and
         # reading them back would cost the 30 Hz step a device-to-host copy
         if isinstance(step, np.ndarray) and step.size and (step.min() < 0 or step.max() >= self.action_horizon):
-            raise SchemaError(f"control: field 'step_idx' holds {int(step.min())}..{int(step.max())}, outside "
-                              f"[0, {self.action_horizon}) (the chunk's action_horizon); the controller would clamp it "
-                              f"silently")
+            raise SchemaError(
+                f"control: field 'step_idx' holds {int(step.min())}..{int(step.max())}, outside "
+                f"[0, {self.action_horizon}) (the chunk's action_horizon); the controller would clamp it "
+                f"silently"
+            )
         return np.asarray(fn(*given.values()))
 
     def stage_for_control(self, base_chunk: Any, future_latents: Any) -> "StagedChunk":
@@ -319,17 +350,21 @@ class Policy:
         base_chunk = np.asarray(base_chunk, np.float32)
         b = self._batch(base_chunk, "base_chunk", "stage_for_control")
         future_latents = np.asarray(future_latents, np.float32)
-        for k, arr, shape in (("base_chunk", base_chunk, (b, self.action_horizon, schema.ACTION_DIM)),
-                              ("future_latents", future_latents, (b, self.tactile_horizon, self.latent_dim))):
+        for k, arr, shape in (
+            ("base_chunk", base_chunk, (b, self.action_horizon, schema.ACTION_DIM)),
+            ("future_latents", future_latents, (b, self.tactile_horizon, self.latent_dim)),
+        ):
             if arr.shape != shape:
                 raise SchemaError(f"stage_for_control: field {k!r} has shape {arr.shape}, expected {shape}")
         device = self._variant("controller", b).device
         key = (b, device)
         if key not in self._staged_steps:  # built once per batch size: the indices never change
-            self._staged_steps[key] = tuple(jax.device_put(np.full((b,), i, np.int32), device)
-                                            for i in range(self.action_horizon))
-        return StagedChunk(jax.device_put(base_chunk, device), jax.device_put(future_latents, device),
-                           self._staged_steps[key])
+            self._staged_steps[key] = tuple(
+                jax.device_put(np.full((b,), i, np.int32), device) for i in range(self.action_horizon)
+            )
+        return StagedChunk(
+            jax.device_put(base_chunk, device), jax.device_put(future_latents, device), self._staged_steps[key]
+        )
 
     def warmup(self, batch: int = 1) -> None:
         """Compile both functions for ``batch`` so the first real call meets its deadline."""
@@ -346,8 +381,9 @@ class Policy:
                 "tactile": rs.normal(0, 0.5, (batch, *shapes["tactile"][0])).astype(np.float32),
                 "proprio": rs.normal(0, 0.5, (batch, *shapes["proprio"][0])).astype(np.float32),
             },
-            "instruction_ids": rs.integers(1, max(2, min(100, self.instruction_vocab_size or 100)),
-                                           (batch, self.instruction_len), dtype=np.int32),
+            "instruction_ids": rs.integers(
+                1, max(2, min(100, self.instruction_vocab_size or 100)), (batch, self.instruction_len), dtype=np.int32
+            ),
             "rng": rs.integers(0, 2**32, (2,), dtype=np.uint32),
         }
 
@@ -357,14 +393,23 @@ class Policy:
         another one (e.g. a GPU using TF32 matmuls for a CPU-made reference) pass looser tolerances."""
         with np.load(os.path.join(self.directory, "reference_io.npz"), allow_pickle=False) as ref:
             r = {k: ref[k] for k in ref.files}
-        out = self.chunk({k: r[f"chunk.in.obs.{k}"] for k in ("images", "tactile", "proprio")},
-                         r["chunk.in.instruction_ids"], r["chunk.in.rng"])
-        act = self.control(r["controller.in.base_chunk"], r["controller.in.future_latents"],
-                           r["controller.in.tactile"], r["controller.in.step_idx"])
+        out = self.chunk(
+            {k: r[f"chunk.in.obs.{k}"] for k in ("images", "tactile", "proprio")},
+            r["chunk.in.instruction_ids"],
+            r["chunk.in.rng"],
+        )
+        act = self.control(
+            r["controller.in.base_chunk"],
+            r["controller.in.future_latents"],
+            r["controller.in.tactile"],
+            r["controller.in.step_idx"],
+        )
         worst = 0.0
-        for name, got, want in (("chunk actions", out["actions"], r["chunk.out.actions"]),
-                                ("chunk future_latents", out["future_latents"], r["chunk.out.future_latents"]),
-                                ("controller action", act, r["controller.out.action"])):
+        for name, got, want in (
+            ("chunk actions", out["actions"], r["chunk.out.actions"]),
+            ("chunk future_latents", out["future_latents"], r["chunk.out.future_latents"]),
+            ("controller action", act, r["controller.out.action"]),
+        ):
             diff = float(np.max(np.abs(got - want)))
             worst = max(worst, diff)
             if not diff <= atol + rtol * float(np.max(np.abs(want))):
@@ -380,14 +425,20 @@ def _check_schema(schema_info: dict, manifest: dict, expected_obs_spec: ObsSpec 
     except (KeyError, TypeError, ValueError) as e:
         raise ArtifactError("schema", f"schema.json is incomplete or malformed ({e!r})") from None
     if schema_info["action_dim"] != schema.ACTION_DIM or schema_info["proprio_dim"] != schema.PROPRIO_DIM:
-        raise ArtifactError("schema", f"artefact action/proprio dims {schema_info['action_dim']}/"
-                            f"{schema_info['proprio_dim']} differ from this runtime's "
-                            f"{schema.ACTION_DIM}/{schema.PROPRIO_DIM}")
+        raise ArtifactError(
+            "schema",
+            f"artefact action/proprio dims {schema_info['action_dim']}/"
+            f"{schema_info['proprio_dim']} differ from this runtime's "
+            f"{schema.ACTION_DIM}/{schema.PROPRIO_DIM}",
+        )
     for k, (shape, dtype) in spec.shapes().items():
         declared = schema_info["obs"].get(k, {})
         if tuple(declared.get("shape", ())) != shape or declared.get("dtype") != np.dtype(dtype).name:
-            raise ArtifactError("schema", f"schema.json field {k!r} is {declared}, but image_hw/tactile_hw imply "
-                                f"shape {shape} {np.dtype(dtype).name}")
+            raise ArtifactError(
+                "schema",
+                f"schema.json field {k!r} is {declared}, but image_hw/tactile_hw imply "
+                f"shape {shape} {np.dtype(dtype).name}",
+            )
     # The exported signatures must be the ones the schema describes.
     for variant in manifest["functions"]["chunk"]["variants"].values():
         if "inputs" not in variant:
@@ -396,16 +447,28 @@ def _check_schema(schema_info: dict, manifest: dict, expected_obs_spec: ObsSpec 
             if inp["name"].startswith("obs/"):
                 field = inp["name"][4:]
                 if tuple(inp["shape"][1:]) != spec.shapes()[field][0]:
-                    raise ArtifactError("schema", f"exported chunk input {inp['name']} has shape {inp['shape']}, "
-                                        f"schema.json says {spec.shapes()[field][0]} per item")
+                    raise ArtifactError(
+                        "schema",
+                        f"exported chunk input {inp['name']} has shape {inp['shape']}, "
+                        f"schema.json says {spec.shapes()[field][0]} per item",
+                    )
     if expected_obs_spec is not None and expected_obs_spec != spec:
-        raise ArtifactError("schema", f"the artefact's observation schema is {spec}, the robot provides "
-                            f"{expected_obs_spec}; export from a checkpoint trained at the robot's resolution "
-                            f"or configure the robot to match")
+        raise ArtifactError(
+            "schema",
+            f"the artefact's observation schema is {spec}, the robot provides "
+            f"{expected_obs_spec}; export from a checkpoint trained at the robot's resolution "
+            f"or configure the robot to match",
+        )
 
 
-def load_artifact(directory: str, expected_obs_spec: ObsSpec | None = None, platform: str | None = None,
-                  strict: bool = False, device: Any = None, controller_platform: str | None = None) -> Policy:
+def load_artifact(
+    directory: str,
+    expected_obs_spec: ObsSpec | None = None,
+    platform: str | None = None,
+    strict: bool = False,
+    device: Any = None,
+    controller_platform: str | None = None,
+) -> Policy:
     """Check and load an artefact (see module docstring for the checks). Raises ArtifactError naming the check.
 
     `controller_platform` runs the 30 Hz controller on another backend than the chunk function (default: the
@@ -417,10 +480,16 @@ def load_artifact(directory: str, expected_obs_spec: ObsSpec | None = None, plat
         raise ArtifactError("manifest", f"{directory} is not a directory")
     manifest = _read_hashed_manifest(directory)
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-        raise ArtifactError("manifest", f"manifest.json is not a {FORMAT} manifest (format={manifest.get('format') if isinstance(manifest, dict) else None!r})")
+        raise ArtifactError(
+            "manifest",
+            f"manifest.json is not a {FORMAT} manifest (format={manifest.get('format') if isinstance(manifest, dict) else None!r})",
+        )
     if manifest.get("format_version") not in SUPPORTED_FORMAT_VERSIONS:
-        raise ArtifactError("manifest", f"format_version {manifest.get('format_version')!r} is not one this runtime "
-                            f"reads ({SUPPORTED_FORMAT_VERSIONS}); update unitac_jax or re-export")
+        raise ArtifactError(
+            "manifest",
+            f"format_version {manifest.get('format_version')!r} is not one this runtime "
+            f"reads ({SUPPORTED_FORMAT_VERSIONS}); update unitac_jax or re-export",
+        )
     for key in ("files", "functions", "jax_export", "exported_by", "rates"):
         if key not in manifest:
             raise ArtifactError("manifest", f"manifest.json lacks the {key!r} section")
@@ -449,33 +518,47 @@ def load_artifact(directory: str, expected_obs_spec: ObsSpec | None = None, plat
         raise ArtifactError("files", f"manifest lists no hash for {unlisted}; the artefact is incomplete, re-export it")
     absent = sorted(f for f in manifest["files"] if not os.path.isfile(os.path.join(directory, f)))
     if absent:
-        raise ArtifactError("files", f"missing file(s) {absent} in {directory}; the artefact is incomplete, copy it "
-                            f"again or re-export")
+        raise ArtifactError(
+            "files", f"missing file(s) {absent} in {directory}; the artefact is incomplete, copy it again or re-export"
+        )
 
     for fname, info in sorted(manifest["files"].items()):
         path = os.path.join(directory, fname)
         got = _sha256(path)
         if got != info.get("sha256"):
-            raise ArtifactError("sha256", f"{fname} has sha256 {got[:16]}…, the manifest says "
-                                f"{str(info.get('sha256'))[:16]}… ({os.path.getsize(path)} bytes, manifest "
-                                f"{info.get('bytes')}); the file is corrupt or was modified")
+            raise ArtifactError(
+                "sha256",
+                f"{fname} has sha256 {got[:16]}…, the manifest says "
+                f"{str(info.get('sha256'))[:16]}… ({os.path.getsize(path)} bytes, manifest "
+                f"{info.get('bytes')}); the file is corrupt or was modified",
+            )
 
     warnings: list[str] = []
     here, exported_by = _version_tuple(jax.__version__), _version_tuple(str(manifest["exported_by"].get("jax", "")))
     lo, hi = JAX_WINDOW
     for who, v in (("this runtime's", here), ("the exporting", exported_by)):
         if not (lo <= v[:2] < hi):
-            raise ArtifactError("jax version", f"{who} jax {'.'.join(map(str, v)) or '?'} is outside the supported "
-                                f"window [{'.'.join(map(str, lo))}, {'.'.join(map(str, hi))})")
+            raise ArtifactError(
+                "jax version",
+                f"{who} jax {'.'.join(map(str, v)) or '?'} is outside the supported "
+                f"window [{'.'.join(map(str, lo))}, {'.'.join(map(str, hi))})",
+            )
     cc = manifest["jax_export"].get("calling_convention_version")
-    cc_lo, cc_hi = (jax_export.minimum_supported_calling_convention_version,
-                    jax_export.maximum_supported_calling_convention_version)
+    cc_lo, cc_hi = (
+        jax_export.minimum_supported_calling_convention_version,
+        jax_export.maximum_supported_calling_convention_version,
+    )
     if not isinstance(cc, int) or not cc_lo <= cc <= cc_hi:
-        raise ArtifactError("jax version", f"calling convention version {cc!r} is outside [{cc_lo}, {cc_hi}] that "
-                            f"jax {jax.__version__} can run; re-export with a jax in the window")
+        raise ArtifactError(
+            "jax version",
+            f"calling convention version {cc!r} is outside [{cc_lo}, {cc_hi}] that "
+            f"jax {jax.__version__} can run; re-export with a jax in the window",
+        )
     if exported_by > here:
-        msg = (f"exported by jax {manifest['exported_by']['jax']}, newer than this jax {jax.__version__}: relies on "
-               f"jax.export's ~1-month forward compatibility")
+        msg = (
+            f"exported by jax {manifest['exported_by']['jax']}, newer than this jax {jax.__version__}: relies on "
+            f"jax.export's ~1-month forward compatibility"
+        )
         if strict:
             raise ArtifactError("jax version", msg)
         warnings.append(msg)
@@ -484,8 +567,11 @@ def load_artifact(directory: str, expected_obs_spec: ObsSpec | None = None, plat
     ctrl_plat = plat if controller_platform is None else _jax_platform(controller_platform)
     for p, who in ((plat, "this host runs"), (ctrl_plat, "the controller is to run")):
         if p not in manifest["jax_export"].get("platforms", []):
-            raise ArtifactError("platform", f"{who} on {p!r}; the artefact was lowered for "
-                                f"{manifest['jax_export'].get('platforms')}; re-export with --platforms including {p}")
+            raise ArtifactError(
+                "platform",
+                f"{who} on {p!r}; the artefact was lowered for "
+                f"{manifest['jax_export'].get('platforms')}; re-export with --platforms including {p}",
+            )
 
     schema_info = _read_json(os.path.join(directory, "schema.json"), "schema")
     _check_schema(schema_info, manifest, expected_obs_spec)
@@ -498,9 +584,12 @@ def load_artifact(directory: str, expected_obs_spec: ObsSpec | None = None, plat
         try:
             devices["controller"] = jax.devices(ctrl_plat)[0]
         except RuntimeError as e:
-            raise ArtifactError("platform", f"controller_platform={controller_platform!r}: this process has no "
-                                f"{ctrl_plat!r} backend ({e}); available: {sorted({d.platform for d in jax.devices()})} "
-                                f"and cpu") from None
+            raise ArtifactError(
+                "platform",
+                f"controller_platform={controller_platform!r}: this process has no "
+                f"{ctrl_plat!r} backend ({e}); available: {sorted({d.platform for d in jax.devices()})} "
+                f"and cpu",
+            ) from None
     functions: dict[str, dict[str, ExportedFunction]] = {}
     for name in REQUIRED_FUNCTIONS:
         fn_info = manifest["functions"][name]
@@ -514,19 +603,25 @@ def load_artifact(directory: str, expected_obs_spec: ObsSpec | None = None, plat
             try:
                 exported = jax_export.deserialize(blob)
             except Exception as e:  # noqa: BLE001 — any failure here means "cannot read this function"
-                raise ArtifactError("deserialize", f"{vinfo['file']} cannot be deserialised by jax "
-                                    f"{jax.__version__}: {type(e).__name__}: {e}") from None
+                raise ArtifactError(
+                    "deserialize",
+                    f"{vinfo['file']} cannot be deserialised by jax {jax.__version__}: {type(e).__name__}: {e}",
+                ) from None
             _check_params_match(exported, params, name, vinfo["file"])
             _check_signature(exported, vinfo, name, variant, schema_info)
-            functions[name][variant] = ExportedFunction(exported, params, devices[name],
-                                                        host_output=_has_pinned_host(devices[name]))
+            functions[name][variant] = ExportedFunction(
+                exported, params, devices[name], host_output=_has_pinned_host(devices[name])
+            )
     tokenizer = None
     if tok_info is not None:
         try:
             tokenizer = InstructionTokenizer.from_file(
-                os.path.join(directory, tok_info["file"]), int(schema_info["instruction_len"]),
-                add_bos=tok_info.get("add_bos", True), add_eos=tok_info.get("add_eos", True),
-                instructions=tok_info.get("instructions"))
+                os.path.join(directory, tok_info["file"]),
+                int(schema_info["instruction_len"]),
+                add_bos=tok_info.get("add_bos", True),
+                add_eos=tok_info.get("add_eos", True),
+                instructions=tok_info.get("instructions"),
+            )
         except (TokenizerError, ValueError, UnicodeDecodeError) as e:
             raise ArtifactError("tokenizer", f"{tok_info['file']}: {e}") from None
     return Policy(directory, manifest, schema_info, norm_stats, functions, warnings, tokenizer)
@@ -544,17 +639,23 @@ def _read_hashed_manifest(directory: str) -> Any:
         with open(os.path.join(directory, MANIFEST_HASH_FILE), encoding="ascii") as f:
             line = f.read().split()
     except FileNotFoundError:
-        raise ArtifactError("files", f"{MANIFEST_HASH_FILE} is missing from {directory}: the artefact is incomplete "
-                            f"or older than hashed manifests; copy it again or re-export") from None
+        raise ArtifactError(
+            "files",
+            f"{MANIFEST_HASH_FILE} is missing from {directory}: the artefact is incomplete "
+            f"or older than hashed manifests; copy it again or re-export",
+        ) from None
     except UnicodeDecodeError:
         line = []
     if len(line) != 2 or line[1] != "manifest.json" or len(line[0]) != 64:
         raise ArtifactError("sha256", f"{MANIFEST_HASH_FILE} is not one '<sha256>  manifest.json' line; re-export")
     got = hashlib.sha256(raw).hexdigest()
     if got != line[0].lower():
-        raise ArtifactError("sha256", f"manifest.json has sha256 {got[:16]}…, {MANIFEST_HASH_FILE} says "
-                            f"{line[0][:16]}…; the manifest is corrupt or was edited: copy the artefact again or "
-                            f"re-export")
+        raise ArtifactError(
+            "sha256",
+            f"manifest.json has sha256 {got[:16]}…, {MANIFEST_HASH_FILE} says "
+            f"{line[0][:16]}…; the manifest is corrupt or was edited: copy the artefact again or "
+            f"re-export",
+        )
     try:
         return json.loads(raw)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
@@ -567,15 +668,19 @@ def _dims(shape) -> list:
 
 def _describe(tree: Any) -> dict[str, tuple[list, str]]:
     """{field path: (shape, dtype name)}, field paths as the exporter writes them ("obs/images", "actions")."""
-    return {jax.tree_util.keystr(path, simple=True, separator="/"): (_dims(leaf.shape), jnp.dtype(leaf.dtype).name)
-            for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
+    return {
+        jax.tree_util.keystr(path, simple=True, separator="/"): (_dims(leaf.shape), jnp.dtype(leaf.dtype).name)
+        for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]
+    }
 
 
 def _program_signature(exported: jax_export.Exported, name: str) -> dict[str, dict[str, tuple[list, str]]]:
     args = jax.tree_util.tree_unflatten(exported.in_tree, exported.in_avals)[0][1:]  # ((params, *args), kwargs)
     outs = jax.tree_util.tree_unflatten(exported.out_tree, exported.out_avals)
-    return {"inputs": _describe(dict(zip(ARG_NAMES[name], args))),
-            "outputs": _describe(outs) if isinstance(outs, dict) else _describe({"action": outs})}
+    return {
+        "inputs": _describe(dict(zip(ARG_NAMES[name], args))),
+        "outputs": _describe(outs) if isinstance(outs, dict) else _describe({"action": outs}),
+    }
 
 
 def _schema_signature(schema_info: dict, name: str, batch: Any) -> dict[str, dict[str, tuple[list, str]]]:
@@ -586,10 +691,12 @@ def _schema_signature(schema_info: dict, name: str, batch: Any) -> dict[str, dic
         inputs.update({"instruction_ids": ([batch, schema_info["instruction_len"]], "int32"), "rng": ([2], "uint32")})
         outputs = {"actions": ([batch, h, schema.ACTION_DIM], "float32"), "future_latents": ([batch, k, d], "float32")}
     else:
-        inputs = {"base_chunk": ([batch, h, schema.ACTION_DIM], "float32"),
-                  "future_latents": ([batch, k, d], "float32"),
-                  "tactile": ([batch, *schema_info["obs"]["tactile"]["shape"]], "float32"),
-                  "step_idx": ([batch], "int32")}
+        inputs = {
+            "base_chunk": ([batch, h, schema.ACTION_DIM], "float32"),
+            "future_latents": ([batch, k, d], "float32"),
+            "tactile": ([batch, *schema_info["obs"]["tactile"]["shape"]], "float32"),
+            "step_idx": ([batch], "int32"),
+        }
         outputs = {"action": ([batch, schema.ACTION_DIM], "float32")}
     return {"inputs": inputs, "outputs": outputs}
 
@@ -601,17 +708,23 @@ def _check_signature(exported: jax_export.Exported, vinfo: dict, name: str, vari
         declared = {e.get("name"): (list(e.get("shape", [])), e.get("dtype")) for e in vinfo.get(side, [])}
         for field in sorted(set(declared) | set(program[side])):
             if declared.get(field) != program[side].get(field):
-                raise ArtifactError("signature", f"manifest functions.{name}.variants.{variant}.{side} field "
-                                    f"{field!r} is {_fmt(declared.get(field))}, the exported program {vinfo['file']} "
-                                    f"has {_fmt(program[side].get(field))}; the manifest does not describe its "
-                                    f"program: re-export")
+                raise ArtifactError(
+                    "signature",
+                    f"manifest functions.{name}.variants.{variant}.{side} field "
+                    f"{field!r} is {_fmt(declared.get(field))}, the exported program {vinfo['file']} "
+                    f"has {_fmt(program[side].get(field))}; the manifest does not describe its "
+                    f"program: re-export",
+                )
     batch = program["inputs"]["step_idx" if name == "controller" else "instruction_ids"][0][0]
     expected = _schema_signature(schema_info, name, batch)
     for side in ("inputs", "outputs"):
         for field, want in expected[side].items():
             if program[side].get(field) != want:
-                raise ArtifactError("schema", f"schema.json implies {name} {side[:-1]} {field!r} is {_fmt(want)}, the "
-                                    f"exported program {vinfo['file']} has {_fmt(program[side].get(field))}: re-export")
+                raise ArtifactError(
+                    "schema",
+                    f"schema.json implies {name} {side[:-1]} {field!r} is {_fmt(want)}, the "
+                    f"exported program {vinfo['file']} has {_fmt(program[side].get(field))}: re-export",
+                )
 
 
 def _fmt(sig: tuple[list, str] | None) -> str:
@@ -624,10 +737,14 @@ def _check_params_match(exported: jax_export.Exported, params: dict[str, np.ndar
     if not isinstance(param_avals, dict) or set(param_avals) != set(params):
         extra = sorted(set(params) - set(param_avals or {}))[:3]
         lacking = sorted(set(param_avals or {}) - set(params))[:3]
-        raise ArtifactError("params", f"{fname} takes other parameters than the file holds "
-                            f"(missing {lacking}, unexpected {extra})")
+        raise ArtifactError(
+            "params", f"{fname} takes other parameters than the file holds (missing {lacking}, unexpected {extra})"
+        )
     for path, aval in param_avals.items():
         arr = params[path]
         if tuple(aval.shape) != arr.shape or jnp.dtype(aval.dtype) != arr.dtype:
-            raise ArtifactError("params", f"{name} parameter {path!r} is {arr.shape} {arr.dtype} in the file but "
-                                f"{tuple(aval.shape)} {aval.dtype} in {fname}")
+            raise ArtifactError(
+                "params",
+                f"{name} parameter {path!r} is {arr.shape} {arr.dtype} in the file but "
+                f"{tuple(aval.shape)} {aval.dtype} in {fname}",
+            )

@@ -50,8 +50,9 @@ class PolicyClient:
             from websockets.sync.client import connect
 
             # Entered as a context manager: websockets >= 16 deprecates using the connection without one.
-            self._ws = connect(address, max_size=wire.MAX_FRAME_BYTES, compression=None,
-                               open_timeout=timeout_s).__enter__()
+            self._ws = connect(
+                address, max_size=wire.MAX_FRAME_BYTES, compression=None, open_timeout=timeout_s
+            ).__enter__()
             self._sock = None
         self._timeout_s = timeout_s
 
@@ -96,8 +97,9 @@ class PolicyClient:
         return self.call("chunk", obs=dict(obs), instruction_ids=instruction_ids, rng=rng)
 
     def control(self, base_chunk, future_latents, tactile, step_idx) -> np.ndarray:
-        return self.call("control", base_chunk=base_chunk, future_latents=future_latents, tactile=tactile,
-                         step_idx=step_idx)["action"]
+        return self.call(
+            "control", base_chunk=base_chunk, future_latents=future_latents, tactile=tactile, step_idx=step_idx
+        )["action"]
 
     def close(self) -> None:
         if self._ws is not None:

@@ -52,8 +52,13 @@ class Robot(Protocol):
 
 
 class SessionLogger(Protocol):
-    def log_step(self, timestamp_ns: int, obs: Mapping[str, np.ndarray], action: np.ndarray,
-                 extras: Mapping[str, Any] | None = None) -> None: ...
+    def log_step(
+        self,
+        timestamp_ns: int,
+        obs: Mapping[str, np.ndarray],
+        action: np.ndarray,
+        extras: Mapping[str, Any] | None = None,
+    ) -> None: ...
 
     def log_chunk(self, timestamp_ns: int, actions: np.ndarray, future_latents: np.ndarray) -> None: ...
 
@@ -70,7 +75,9 @@ class LoopConfig:
 
     def __post_init__(self):
         if self.control_hz <= 0 or self.chunk_hz <= 0 or self.control_hz % self.chunk_hz:
-            raise ValueError(f"control_hz ({self.control_hz}) must be a positive multiple of chunk_hz ({self.chunk_hz})")
+            raise ValueError(
+                f"control_hz ({self.control_hz}) must be a positive multiple of chunk_hz ({self.chunk_hz})"
+            )
         if not self.duration_s > 0:
             raise ValueError(f"duration_s must be > 0, got {self.duration_s}")
 
@@ -87,8 +94,13 @@ def _stats_ms(values_s: list[float]) -> dict[str, float]:
     if not values_s:
         return {"n": 0, "p50": float("nan"), "p99": float("nan"), "max": float("nan"), "mean": float("nan")}
     a = np.asarray(values_s) * 1e3
-    return {"n": int(a.size), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
-            "max": float(a.max()), "mean": float(a.mean())}
+    return {
+        "n": int(a.size),
+        "p50": float(np.percentile(a, 50)),
+        "p99": float(np.percentile(a, 99)),
+        "max": float(a.max()),
+        "mean": float(a.mean()),
+    }
 
 
 class DeadlineMonitor:
@@ -108,8 +120,17 @@ class DeadlineMonitor:
         self.missed_ticks = 0
         self.worst_lateness_s = 0.0
 
-    def record(self, scheduled: float, start: float, end: float, control_s: float, read_s: float, send_s: float,
-               log_s: float, chunk_in_flight: bool = False) -> None:
+    def record(
+        self,
+        scheduled: float,
+        start: float,
+        end: float,
+        control_s: float,
+        read_s: float,
+        send_s: float,
+        log_s: float,
+        chunk_in_flight: bool = False,
+    ) -> None:
         self.start_jitter.append(start - scheduled)
         self.work.append(end - start)
         (self.control_chunk_in_flight if chunk_in_flight else self.control_chunk_idle).append(control_s)
@@ -181,9 +202,15 @@ def _finished_latency(future: concurrent.futures.Future | None) -> float | None:
     return future.result()[-1]  # (out, staged, latency)
 
 
-def run_control_loop(policy: Any, robot: Robot, instruction_ids: np.ndarray, config: LoopConfig = LoopConfig(),
-                     logger: SessionLogger | None = None, clock: Callable[[], float] = time.perf_counter,
-                     sleep: Callable[[float], None] = time.sleep) -> LoopReport:
+def run_control_loop(
+    policy: Any,
+    robot: Robot,
+    instruction_ids: np.ndarray,
+    config: LoopConfig = LoopConfig(),
+    logger: SessionLogger | None = None,
+    clock: Callable[[], float] = time.perf_counter,
+    sleep: Callable[[float], None] = time.sleep,
+) -> LoopReport:
     """Drive ``robot`` with ``policy`` (a runtime.Policy, or anything with its chunk/control methods)."""
     spec = getattr(policy, "obs_spec", None)
     if spec is not None and getattr(robot, "obs_spec", spec) != spec:
@@ -289,8 +316,10 @@ def run_control_loop(policy: Any, robot: Robot, instruction_ids: np.ndarray, con
                 held_nonfinite += 1
                 fallback = last_sent if last_sent is not None else active_actions[0, step_idx]
                 if not np.isfinite(fallback).all():
-                    raise FloatingPointError(f"tick {k}: the controller and the chunk both produced non-finite actions "
-                                             "and no finite command was sent before; stopping")
+                    raise FloatingPointError(
+                        f"tick {k}: the controller and the chunk both produced non-finite actions "
+                        "and no finite command was sent before; stopping"
+                    )
                 action = fallback
             robot.send_joint_targets(action)
             last_sent = action
@@ -298,8 +327,16 @@ def run_control_loop(policy: Any, robot: Robot, instruction_ids: np.ndarray, con
             if logger is not None:
                 logger.log_step(obs_time_ns, obs, action, extras)
             end = clock()
-            monitor.record(scheduled, start, end, t_ctrl_end - t_ctrl, t_read - start, t_sent - t_ctrl_end, end - t_sent,
-                           chunk_in_flight)
+            monitor.record(
+                scheduled,
+                start,
+                end,
+                t_ctrl_end - t_ctrl,
+                t_read - start,
+                t_sent - t_ctrl_end,
+                end - t_sent,
+                chunk_in_flight,
+            )
             ticks += 1
             scheduled = monitor.next_schedule(scheduled, end) if config.realtime else end
     finally:
@@ -310,34 +347,56 @@ def run_control_loop(policy: Any, robot: Robot, instruction_ids: np.ndarray, con
     wall = clock() - t0
     notes = []
     if nonfinite_obs or held_nonfinite:
-        notes.append(f"{nonfinite_obs} observation(s) held NaN/inf; {held_nonfinite} non-finite action(s) were replaced "
-                     f"by the last finite command")
+        notes.append(
+            f"{nonfinite_obs} observation(s) held NaN/inf; {held_nonfinite} non-finite action(s) were replaced "
+            f"by the last finite command"
+        )
     if starved:
-        notes.append(f"{starved} tick(s) held the last action of a chunk: action_horizon {horizon} < "
-                     f"{config.steps_per_chunk} ticks per chunk + inference latency; export with a longer horizon "
-                     f"(>= {config.steps_per_chunk + 1 + int(np.ceil(max(chunk_latencies or [0]) / period))})")
+        notes.append(
+            f"{starved} tick(s) held the last action of a chunk: action_horizon {horizon} < "
+            f"{config.steps_per_chunk} ticks per chunk + inference latency; export with a longer horizon "
+            f"(>= {config.steps_per_chunk + 1 + int(np.ceil(max(chunk_latencies or [0]) / period))})"
+        )
     busy, idle = _stats_ms(monitor.control_chunk_in_flight), _stats_ms(monitor.control_chunk_idle)
     devices = getattr(policy, "devices", None) or {}
     if busy["n"] and idle["n"] and busy["p99"] > max(2 * idle["p99"], idle["p99"] + 1.0):
         shared = devices.get("chunk") == devices.get("controller") and devices.get("chunk") is not None
-        notes.append(f"controller steps issued while a chunk was computing took p99 {busy['p99']:.2f} ms, against "
-                     f"{idle['p99']:.2f} ms otherwise" + (
-                         f": both run on {devices['chunk']}, so the step queues behind the chunk's kernels; load the "
-                         f"artefact with controller_platform='cpu' to keep the 30 Hz step off that device"
-                         if shared else ""))
+        notes.append(
+            f"controller steps issued while a chunk was computing took p99 {busy['p99']:.2f} ms, against "
+            f"{idle['p99']:.2f} ms otherwise"
+            + (
+                f": both run on {devices['chunk']}, so the step queues behind the chunk's kernels; load the "
+                f"artefact with controller_platform='cpu' to keep the 30 Hz step off that device"
+                if shared
+                else ""
+            )
+        )
     return LoopReport(
-        ticks=ticks, wall_s=wall, control_hz=config.control_hz, chunk_hz=config.chunk_hz,
-        overruns=monitor.overruns, missed_ticks=monitor.missed_ticks,
+        ticks=ticks,
+        wall_s=wall,
+        control_hz=config.control_hz,
+        chunk_hz=config.chunk_hz,
+        overruns=monitor.overruns,
+        missed_ticks=monitor.missed_ticks,
         worst_lateness_ms=monitor.worst_lateness_s * 1e3,
-        start_jitter_ms=_stats_ms(monitor.start_jitter), tick_work_ms=_stats_ms(monitor.work),
+        start_jitter_ms=_stats_ms(monitor.start_jitter),
+        tick_work_ms=_stats_ms(monitor.work),
         controller_ms=_stats_ms(monitor.control_chunk_in_flight + monitor.control_chunk_idle),
-        controller_ms_chunk_in_flight=busy, controller_ms_chunk_idle=idle, robot_read_ms=_stats_ms(monitor.robot_read),
-        robot_send_ms=_stats_ms(monitor.robot_send), logging_ms=_stats_ms(monitor.logging),
-        chunks=1 + len(chunk_latencies), chunk_latency_ms=_stats_ms(chunk_latencies),
-        chunk_overruns=sum(lat > chunk_period for lat in chunk_latencies), starved_ticks=starved,
-        nonfinite_observations=nonfinite_obs, held_nonfinite_actions=held_nonfinite,
-        chunk_age_at_swap_ticks={"mean": float(np.mean(swap_ages)) if swap_ages else float("nan"),
-                                 "max": int(max(swap_ages)) if swap_ages else 0},
+        controller_ms_chunk_in_flight=busy,
+        controller_ms_chunk_idle=idle,
+        robot_read_ms=_stats_ms(monitor.robot_read),
+        robot_send_ms=_stats_ms(monitor.robot_send),
+        logging_ms=_stats_ms(monitor.logging),
+        chunks=1 + len(chunk_latencies),
+        chunk_latency_ms=_stats_ms(chunk_latencies),
+        chunk_overruns=sum(lat > chunk_period for lat in chunk_latencies),
+        starved_ticks=starved,
+        nonfinite_observations=nonfinite_obs,
+        held_nonfinite_actions=held_nonfinite,
+        chunk_age_at_swap_ticks={
+            "mean": float(np.mean(swap_ages)) if swap_ages else float("nan"),
+            "max": int(max(swap_ages)) if swap_ages else 0,
+        },
         notes=notes,
         warmup_s=warmup_s,
     )

@@ -35,9 +35,18 @@ EXTRA_FIELDS = ("labels", "pad_wrench", "perturbation", "perturbed", "recovery")
 class SessionLogger:
     """Implements the loop's SessionLogger protocol (log_step / log_chunk / close)."""
 
-    def __init__(self, out_dir: str, obs_spec: ObsSpec, task: str, instruction: str, seed: int = 0,
-                 segment_steps: int = 60 * CONTROL_HZ, robot: Any = None, extra_meta: Mapping[str, str] | None = None,
-                 perturbation_profile: str = "clean"):
+    def __init__(
+        self,
+        out_dir: str,
+        obs_spec: ObsSpec,
+        task: str,
+        instruction: str,
+        seed: int = 0,
+        segment_steps: int = 60 * CONTROL_HZ,
+        robot: Any = None,
+        extra_meta: Mapping[str, str] | None = None,
+        perturbation_profile: str = "clean",
+    ):
         from unitac_jax.data import episode as ep_lib
         from unitac_jax.data import mcap
 
@@ -48,7 +57,8 @@ class SessionLogger:
             raise NotImplementedError(
                 "logging a robot without step_extras() (no contact labels / pad wrenches / perturbations) needs "
                 "partial-episode support in unitac_jax.data.mcap.write_episode (a partial=True argument that "
-                "skips topics whose fields are None), which the data part does not provide yet")
+                "skips topics whose fields are None), which the data part does not provide yet"
+            )
         if segment_steps < 1:
             raise ValueError(f"segment_steps must be >= 1, got {segment_steps}")
         os.makedirs(out_dir, exist_ok=True)
@@ -64,14 +74,25 @@ class SessionLogger:
         self._chunks: list[tuple[int, np.ndarray, np.ndarray]] = []
         self._closed = False
 
-    def log_step(self, timestamp_ns: int, obs: Mapping[str, np.ndarray], action: np.ndarray,
-                 extras: Mapping[str, Any] | None = None) -> None:
+    def log_step(
+        self,
+        timestamp_ns: int,
+        obs: Mapping[str, np.ndarray],
+        action: np.ndarray,
+        extras: Mapping[str, Any] | None = None,
+    ) -> None:
         if self._closed:
             raise RuntimeError("SessionLogger is closed")
         if self._steps and timestamp_ns <= self._steps[-1][0]:
             raise ValueError(f"timestamps must increase: {timestamp_ns} after {self._steps[-1][0]}")
-        self._steps.append((int(timestamp_ns), {k: np.array(v) for k, v in obs.items()}, np.array(action, np.float32),
-                            dict(extras) if extras is not None else None))
+        self._steps.append(
+            (
+                int(timestamp_ns),
+                {k: np.array(v) for k, v in obs.items()},
+                np.array(action, np.float32),
+                dict(extras) if extras is not None else None,
+            )
+        )
         if len(self._steps) >= self.segment_steps:
             self._flush()
 
@@ -81,18 +102,21 @@ class SessionLogger:
     def _episode(self):
         ep_lib = self._ep_lib
         steps = self._steps
-        stack = lambda key: np.stack([s[1][key] for s in steps])  # noqa: E731
+        stack = lambda key: np.stack([s[1][key] for s in steps])
         fields: dict[str, Any] = {
-            "images": stack("images").astype(np.uint8), "tactile": stack("tactile").astype(np.float32),
-            "proprio": stack("proprio").astype(np.float32), "action": np.stack([s[2] for s in steps]),
+            "images": stack("images").astype(np.uint8),
+            "tactile": stack("tactile").astype(np.float32),
+            "proprio": stack("proprio").astype(np.float32),
+            "action": np.stack([s[2] for s in steps]),
             "time_ns": np.array([s[0] for s in steps], np.int64),
         }
         if all(s[3] is not None for s in steps):
             for name in EXTRA_FIELDS:
                 if name == "labels":
                     labels = [s[3]["labels"] for s in steps]
-                    fields["labels"] = ep_lib.Labels(**{f: np.stack([np.asarray(getattr(lab, f)) for lab in labels])
-                                                       for f in ep_lib.LABEL_FIELDS})
+                    fields["labels"] = ep_lib.Labels(
+                        **{f: np.stack([np.asarray(getattr(lab, f)) for lab in labels]) for f in ep_lib.LABEL_FIELDS}
+                    )
                 else:
                     fields[name] = np.stack([np.asarray(s[3][name]) for s in steps])
         else:
@@ -106,8 +130,14 @@ class SessionLogger:
         episode = self._episode()
         success = bool(self.robot.success()) if self.robot is not None and hasattr(self.robot, "success") else False
         meta = self._ep_lib.EpisodeMeta(
-            task=self.task, instruction=self.instruction, seed=self.seed, success=success, expert_success=False,
-            perturbation_profile=self.perturbation_profile, obs_spec=self.obs_spec, control_hz=CONTROL_HZ,
+            task=self.task,
+            instruction=self.instruction,
+            seed=self.seed,
+            success=success,
+            expert_success=False,
+            perturbation_profile=self.perturbation_profile,
+            obs_spec=self.obs_spec,
+            control_hz=CONTROL_HZ,
             scene_mjcf=getattr(self.robot, "scene_mjcf", None),
             extra={**self.extra_meta, "segment": str(index)},
         )
@@ -120,13 +150,18 @@ class SessionLogger:
             raw = os.path.join(self.out_dir, f"failed_segment_{index:06d}.npz")
             np.savez(raw, **{k: v for k, v in self._ep_lib.to_flat(episode).items() if v is not None})
             self._steps = []
-            raise RuntimeError(f"segment {index} is not a valid dataset episode ({e}); its raw arrays are in {raw}") from e
+            raise RuntimeError(
+                f"segment {index} is not a valid dataset episode ({e}); its raw arrays are in {raw}"
+            ) from e
         end = self._steps[-1][0]
         chunks = [c for c in self._chunks if c[0] <= end]
         if chunks:
-            np.savez(os.path.join(self.out_dir, f"chunks_{index:06d}.npz"),
-                     time_ns=np.array([c[0] for c in chunks], np.int64),
-                     actions=np.stack([c[1] for c in chunks]), future_latents=np.stack([c[2] for c in chunks]))
+            np.savez(
+                os.path.join(self.out_dir, f"chunks_{index:06d}.npz"),
+                time_ns=np.array([c[0] for c in chunks], np.int64),
+                actions=np.stack([c[1] for c in chunks]),
+                future_latents=np.stack([c[2] for c in chunks]),
+            )
         self._chunks = [c for c in self._chunks if c[0] > end]
         self.paths.append(path)
         self._steps = []

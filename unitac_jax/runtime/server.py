@@ -78,11 +78,14 @@ class ServerLimits:
 
     def __post_init__(self):
         if self.max_connections < 1 or self.idle_timeout_s <= 0:
-            raise ValueError(f"max_connections ({self.max_connections}) must be >= 1 and idle_timeout_s "
-                             f"({self.idle_timeout_s}) > 0")
+            raise ValueError(
+                f"max_connections ({self.max_connections}) must be >= 1 and idle_timeout_s ({self.idle_timeout_s}) > 0"
+            )
         if not 0 < self.max_frame_bytes <= min(self.max_inflight_bytes, wire.MAX_FRAME_BYTES):
-            raise ValueError(f"max_frame_bytes ({self.max_frame_bytes}) must be > 0 and at most max_inflight_bytes "
-                             f"({self.max_inflight_bytes}) and the wire's {wire.MAX_FRAME_BYTES}")
+            raise ValueError(
+                f"max_frame_bytes ({self.max_frame_bytes}) must be > 0 and at most max_inflight_bytes "
+                f"({self.max_inflight_bytes}) and the wire's {wire.MAX_FRAME_BYTES}"
+            )
         if not self.batch_sizes or any(int(b) < 1 for b in self.batch_sizes):
             raise ValueError(f"batch_sizes must be positive integers, got {self.batch_sizes}")
         if self.token is not None and not self.token:
@@ -100,8 +103,10 @@ class _ByteBudget:
     def take(self, n: int) -> None:
         with self._lock:
             if self.used + n > self.limit:
-                raise ServerBusy(f"a {n}-byte frame would take the bytes in flight to {self.used + n}, over the "
-                                 f"server's max_inflight_bytes={self.limit}; retry later or send smaller requests")
+                raise ServerBusy(
+                    f"a {n}-byte frame would take the bytes in flight to {self.used + n}, over the "
+                    f"server's max_inflight_bytes={self.limit}; retry later or send smaller requests"
+                )
             self.used += n
 
     def give(self, n: int) -> None:
@@ -130,8 +135,10 @@ class RequestHandler:
         symbolic = getattr(policy, "has_symbolic_batch", False)
         unservable = sorted(b for b in limits.batch_sizes if b != 1 and not symbolic)
         if unservable:
-            raise ValueError(f"batch sizes {unservable} need the symbolic-batch export, which this artefact lacks; "
-                             f"serve batch_sizes=(1,)")
+            raise ValueError(
+                f"batch sizes {unservable} need the symbolic-batch export, which this artefact lacks; "
+                f"serve batch_sizes=(1,)"
+            )
         self._token = None if limits.token is None else limits.token.encode()
         self.started = time.time()
         self.requests = 0
@@ -157,10 +164,17 @@ class RequestHandler:
     def health(self) -> dict:
         import jax
 
-        return {"status": "ok", "model_name": self.policy.model_name, "uptime_s": time.time() - self.started,
-                "requests": self.requests, "errors": self.errors, "connections": self.connections,
-                "refused_connections": self.refused_connections, "backend": jax.default_backend(),
-                "jax": jax.__version__}
+        return {
+            "status": "ok",
+            "model_name": self.policy.model_name,
+            "uptime_s": time.time() - self.started,
+            "requests": self.requests,
+            "errors": self.errors,
+            "connections": self.connections,
+            "refused_connections": self.refused_connections,
+            "backend": jax.default_backend(),
+            "jax": jax.__version__,
+        }
 
     def _check_token(self, request: dict) -> None:
         if self._token is None:
@@ -168,8 +182,10 @@ class RequestHandler:
         given = request.get("token")
         given = given.encode() if isinstance(given, str) else b""
         if not hmac.compare_digest(given, self._token):
-            raise Unauthorized("the request's 'token' is missing or wrong; the client must send the server's "
-                               "shared token (PolicyClient(..., token=...))")
+            raise Unauthorized(
+                "the request's 'token' is missing or wrong; the client must send the server's "
+                "shared token (PolicyClient(..., token=...))"
+            )
 
     def _check_inputs(self, method: str, args: dict) -> None:
         """Batch sizes the server serves, and finite floating-point inputs (unless allowed)."""
@@ -180,16 +196,20 @@ class RequestHandler:
             first = np.shape(args["base_chunk"])
             arrays = {k: args[k] for k in ("base_chunk", "future_latents", "tactile")}
         if first and first[0] not in self.limits.batch_sizes:
-            raise BadRequest(f"{method}: batch {first[0]} is not served; this server serves batch sizes "
-                             f"{sorted(self.limits.batch_sizes)}")
+            raise BadRequest(
+                f"{method}: batch {first[0]} is not served; this server serves batch sizes "
+                f"{sorted(self.limits.batch_sizes)}"
+            )
         if self.limits.allow_nonfinite:
             return
         for field, arr in arrays.items():
             arr = np.asarray(arr)
             if arr.dtype.kind == "f" and not np.isfinite(arr).all():
-                raise BadRequest(f"{method}: field {field!r} holds {int(arr.size - np.isfinite(arr).sum())} "
-                                 f"NaN/inf value(s); the server refuses non-finite inputs (a NaN observation gives NaN "
-                                 f"actions); send finite values, or start the server with --allow-nonfinite")
+                raise BadRequest(
+                    f"{method}: field {field!r} holds {int(arr.size - np.isfinite(arr).sum())} "
+                    f"NaN/inf value(s); the server refuses non-finite inputs (a NaN observation gives NaN "
+                    f"actions); send finite values, or start the server with --allow-nonfinite"
+                )
 
     def _dispatch(self, request: Any) -> Any:
         if not isinstance(request, dict):
@@ -204,8 +224,9 @@ class RequestHandler:
         missing = [a for a in _METHOD_ARGS[method] if a not in args]
         unknown = sorted(set(args) - set(_METHOD_ARGS[method]))
         if missing or unknown:
-            raise BadRequest(f"{method}: missing args {missing}, unknown args {unknown}; "
-                             f"expects {list(_METHOD_ARGS[method])}")
+            raise BadRequest(
+                f"{method}: missing args {missing}, unknown args {unknown}; expects {list(_METHOD_ARGS[method])}"
+            )
         if method == "health":
             return self.health()
         if method == "metadata":
@@ -259,8 +280,10 @@ class RequestHandler:
             self.connections -= 1
 
     def busy_message(self) -> str:
-        return (f"the server has its max_connections={self.limits.max_connections} connections open; close one "
-                f"or retry later")
+        return (
+            f"the server has its max_connections={self.limits.max_connections} connections open; close one "
+            f"or retry later"
+        )
 
 
 _LINGER_S = 1.0  # how long a refused connection is drained before it is closed
@@ -315,8 +338,11 @@ class _TCPHandler(socketserver.BaseRequestHandler):
                     _refuse(sock, "BadRequest" if isinstance(e, wire.WireError) else "ServerBusy", str(e))
                     return
                 except TimeoutError:
-                    _refuse(sock, "IdleTimeout", f"no complete frame within idle_timeout_s={limits.idle_timeout_s:g}; "
-                            f"the connection is closed")
+                    _refuse(
+                        sock,
+                        "IdleTimeout",
+                        f"no complete frame within idle_timeout_s={limits.idle_timeout_s:g}; the connection is closed",
+                    )
                     return
                 except OSError:
                     return
@@ -344,15 +370,22 @@ _TRANSPORTS = ("websocket", "tcp")
 class PolicyServer:
     """Serve ``policy`` (a runtime.Policy) on host:port. Use as a context manager or call start()/stop()."""
 
-    def __init__(self, policy: Any, host: str = "127.0.0.1", port: int = 0, transport: str = "auto",
-                 limits: ServerLimits = ServerLimits()):
+    def __init__(
+        self,
+        policy: Any,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        transport: str = "auto",
+        limits: ServerLimits = ServerLimits(),
+    ):
         if transport == "auto":
             transport = "websocket" if websockets_available() else "tcp"
         if transport not in _TRANSPORTS:
             raise ValueError(f"transport must be 'websocket', 'tcp' or 'auto', got {transport!r}")
         if transport == "websocket" and not websockets_available():
-            raise ImportError("transport 'websocket' needs the websockets package (pip install websockets); "
-                              "or use transport='tcp'")
+            raise ImportError(
+                "transport 'websocket' needs the websockets package (pip install websockets); or use transport='tcp'"
+            )
         self.core = RequestHandler(policy, limits)
         self.limits = limits
         self.budget = _ByteBudget(limits.max_inflight_bytes)
@@ -393,8 +426,12 @@ class PolicyServer:
                     try:
                         message = ws.recv(timeout=limits.idle_timeout_s)
                     except TimeoutError:
-                        ws.send(_error_frame("IdleTimeout", f"no message within idle_timeout_s="
-                                             f"{limits.idle_timeout_s:g}; the connection is closed"))
+                        ws.send(
+                            _error_frame(
+                                "IdleTimeout",
+                                f"no message within idle_timeout_s={limits.idle_timeout_s:g}; the connection is closed",
+                            )
+                        )
                         ws.close(1000, "idle timeout")
                         return
                     except Exception:  # noqa: BLE001 — the peer closed or broke the connection
@@ -418,8 +455,9 @@ class PolicyServer:
         # max_size refuses an oversized message as it arrives (the library closes with 1009); max_queue=1 keeps
         # at most one received message waiting per connection, so the websocket side holds at most about
         # max_connections x 2 x max_frame_bytes.
-        srv = serve(handler, self.host, self._requested_port, max_size=limits.max_frame_bytes, max_queue=1,
-                    compression=None)
+        srv = serve(
+            handler, self.host, self._requested_port, max_size=limits.max_frame_bytes, max_queue=1, compression=None
+        )
         return srv, srv.serve_forever
 
     def bind(self) -> Callable[[], None]:
@@ -463,28 +501,43 @@ def _read_token(path: str | None) -> str | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m unitac_jax.runtime.server",
-                                 description="Serve a unitac_jax runtime artefact over a socket (docs/RUNTIME.md)")
+    ap = argparse.ArgumentParser(
+        prog="python -m unitac_jax.runtime.server",
+        description="Serve a unitac_jax runtime artefact over a socket (docs/RUNTIME.md)",
+    )
     ap.add_argument("--artifact", required=True)
-    ap.add_argument("--host", default="127.0.0.1",
-                    help="address to bind; keep 127.0.0.1 and reach it through an SSH tunnel (docs/RUNTIME.md)")
+    ap.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address to bind; keep 127.0.0.1 and reach it through an SSH tunnel (docs/RUNTIME.md)",
+    )
     ap.add_argument("--port", type=int, default=8765)
     ap.add_argument("--transport", default="auto", choices=("auto", *_TRANSPORTS))
     ap.add_argument("--platform", default=None, help="backend of the chunk function (default: jax's default backend)")
-    ap.add_argument("--controller-platform", default=None,
-                    help="backend of the 30 Hz controller, e.g. cpu to keep it from queueing behind chunks on one GPU")
+    ap.add_argument(
+        "--controller-platform",
+        default=None,
+        help="backend of the 30 Hz controller, e.g. cpu to keep it from queueing behind chunks on one GPU",
+    )
     d = ServerLimits()
-    ap.add_argument("--token-file", default=None,
-                    help="file whose first line is the shared token every request must carry (default: the "
-                         "UNITAC_SERVER_TOKEN environment variable; neither: no authentication)")
-    ap.add_argument("--batch-sizes", default=",".join(map(str, d.batch_sizes)),
-                    help="comma-separated batch sizes served (others are refused; each compiles its own program)")
+    ap.add_argument(
+        "--token-file",
+        default=None,
+        help="file whose first line is the shared token every request must carry (default: the "
+        "UNITAC_SERVER_TOKEN environment variable; neither: no authentication)",
+    )
+    ap.add_argument(
+        "--batch-sizes",
+        default=",".join(map(str, d.batch_sizes)),
+        help="comma-separated batch sizes served (others are refused; each compiles its own program)",
+    )
     ap.add_argument("--max-connections", type=int, default=d.max_connections)
     ap.add_argument("--idle-timeout-s", type=float, default=d.idle_timeout_s)
     ap.add_argument("--max-frame-mb", type=float, default=d.max_frame_bytes / 2**20)
     ap.add_argument("--max-inflight-mb", type=float, default=d.max_inflight_bytes / 2**20)
-    ap.add_argument("--allow-nonfinite", action="store_true", help="pass NaN/inf inputs to the policy instead of "
-                    "refusing them")
+    ap.add_argument(
+        "--allow-nonfinite", action="store_true", help="pass NaN/inf inputs to the policy instead of refusing them"
+    )
     ap.add_argument("--debug", action="store_true", help="show the traceback of an error")
     args = ap.parse_args(argv)
     from unitac_jax.runtime.artifact import ArtifactError, load_artifact
@@ -494,10 +547,15 @@ def main(argv: list[str] | None = None) -> int:
             batch_sizes = tuple(int(b) for b in args.batch_sizes.split(",") if b.strip())
         except ValueError:
             raise ValueError(f"--batch-sizes {args.batch_sizes!r} is not a comma-separated list of integers") from None
-        limits = ServerLimits(max_connections=args.max_connections, idle_timeout_s=args.idle_timeout_s,
-                              max_frame_bytes=int(args.max_frame_mb * 2**20),
-                              max_inflight_bytes=int(args.max_inflight_mb * 2**20), batch_sizes=batch_sizes,
-                              allow_nonfinite=args.allow_nonfinite, token=_read_token(args.token_file))
+        limits = ServerLimits(
+            max_connections=args.max_connections,
+            idle_timeout_s=args.idle_timeout_s,
+            max_frame_bytes=int(args.max_frame_mb * 2**20),
+            max_inflight_bytes=int(args.max_inflight_mb * 2**20),
+            batch_sizes=batch_sizes,
+            allow_nonfinite=args.allow_nonfinite,
+            token=_read_token(args.token_file),
+        )
         policy = load_artifact(args.artifact, platform=args.platform, controller_platform=args.controller_platform)
         for b in batch_sizes:
             policy.warmup(b)
@@ -510,9 +568,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {what} (--debug for the traceback)", file=sys.stderr)
         return 2
     auth = "shared token required" if limits.token else "NO authentication (see docs/RUNTIME.md)"
-    print(f"serving {policy.model_name} from {args.artifact} on {server.transport} {args.host}:{server.port} "
-          f"({', '.join(f'{k} on {v}' for k, v in policy.devices.items())}; batch sizes {list(batch_sizes)}; "
-          f"{auth})", flush=True)
+    print(
+        f"serving {policy.model_name} from {args.artifact} on {server.transport} {args.host}:{server.port} "
+        f"({', '.join(f'{k} on {v}' for k, v in policy.devices.items())}; batch sizes {list(batch_sizes)}; "
+        f"{auth})",
+        flush=True,
+    )
     try:
         loop()
     except KeyboardInterrupt:

@@ -39,9 +39,13 @@ class SimRobot:
             if labeler is None:
                 return carry, None
             carry, lab = labeler(carry, state)
-            return carry, {"labels": lab, "pad_wrench": state.info["pad_wrench"],
-                           "perturbation": state.perturb.wrench, "perturbed": jnp.any(state.perturb.active),
-                           "recovery": jnp.zeros((), bool)}
+            return carry, {
+                "labels": lab,
+                "pad_wrench": state.info["pad_wrench"],
+                "perturbation": state.perturb.wrench,
+                "perturbed": jnp.any(state.perturb.active),
+                "recovery": jnp.zeros((), bool),
+            }
 
         def reset(key):
             state = env.reset(key)

@@ -29,15 +29,24 @@ class TokenizerError(ValueError):
 class InstructionTokenizer:
     """Encodes instructions exactly as training did for the model this artefact holds."""
 
-    def __init__(self, data: Mapping, instruction_len: int, add_bos: bool = True, add_eos: bool = True,
-                 instructions: Mapping[str, str] | None = None):
+    def __init__(
+        self,
+        data: Mapping,
+        instruction_len: int,
+        add_bos: bool = True,
+        add_eos: bool = True,
+        instructions: Mapping[str, str] | None = None,
+    ):
         if not isinstance(data, Mapping) or data.get("type") != TOKENIZER_TYPE:
-            raise TokenizerError(f"tokenizer.json is not a {TOKENIZER_TYPE} file "
-                                 f"(type={data.get('type') if isinstance(data, Mapping) else None!r})")
+            raise TokenizerError(
+                f"tokenizer.json is not a {TOKENIZER_TYPE} file "
+                f"(type={data.get('type') if isinstance(data, Mapping) else None!r})"
+            )
         tokens = data.get("tokens")
         if not isinstance(tokens, list) or tuple(tokens[:4]) != SPECIAL_TOKENS or len(set(tokens)) != len(tokens):
-            raise TokenizerError(f"tokenizer.json's vocabulary must be unique tokens starting with "
-                                 f"{list(SPECIAL_TOKENS)}")
+            raise TokenizerError(
+                f"tokenizer.json's vocabulary must be unique tokens starting with {list(SPECIAL_TOKENS)}"
+            )
         self.tokens = tokens
         self.index = {t: i for i, t in enumerate(tokens)}
         self.pad_id, self.bos_id, self.eos_id, self.unk_id = 0, 1, 2, 3
@@ -61,15 +70,17 @@ class InstructionTokenizer:
         ids = [self.index.get(p, self.unk_id) for p in _TOKEN.findall(text.lower())]
         ids = ([self.bos_id] if self.add_bos else []) + ids + ([self.eos_id] if self.add_eos else [])
         if len(ids) > self.instruction_len:
-            raise TokenizerError(f"instruction needs {len(ids)} tokens, the model takes {self.instruction_len}; "
-                                 f"shorten it")
+            raise TokenizerError(
+                f"instruction needs {len(ids)} tokens, the model takes {self.instruction_len}; shorten it"
+            )
         out = np.full((self.instruction_len,), self.pad_id, np.int32)
-        out[:len(ids)] = ids
+        out[: len(ids)] = ids
         return out
 
     def encode_task(self, task: str, strict: bool = True) -> np.ndarray:
         """The ids of a training task's instruction, by task name (the manifest's ``tokenizer.instructions``)."""
         if task not in self.instructions:
-            raise TokenizerError(f"task {task!r} is not one the model was trained on; "
-                                 f"known: {sorted(self.instructions)}")
+            raise TokenizerError(
+                f"task {task!r} is not one the model was trained on; known: {sorted(self.instructions)}"
+            )
         return self.encode(self.instructions[task], strict=strict)

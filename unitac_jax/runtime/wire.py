@@ -55,9 +55,13 @@ def _decode_hook(obj: dict) -> Any:
             raise WireError(f"malformed array encoding ({e!r}); expected keys dtype, shape, data") from None
         if dtype.kind not in _ALLOWED_KINDS:
             raise WireError(f"array dtype {dtype} is not allowed on the wire")
-        if not isinstance(data, (bytes, bytearray)) or len(data) != dtype.itemsize * int(np.prod(shape, dtype=np.int64)):
-            raise WireError(f"array data has {len(data) if isinstance(data, (bytes, bytearray)) else '?'} bytes, "
-                            f"shape {shape} of {dtype} needs {dtype.itemsize * int(np.prod(shape, dtype=np.int64))}")
+        if not isinstance(data, (bytes, bytearray)) or len(data) != dtype.itemsize * int(
+            np.prod(shape, dtype=np.int64)
+        ):
+            raise WireError(
+                f"array data has {len(data) if isinstance(data, (bytes, bytearray)) else '?'} bytes, "
+                f"shape {shape} of {dtype} needs {dtype.itemsize * int(np.prod(shape, dtype=np.int64))}"
+            )
         return np.frombuffer(data, dtype=dtype).reshape(shape)
     return obj
 
@@ -93,8 +97,9 @@ def _recv_exact(sock: socket.socket, n: int) -> bytes | None:
     return b"".join(chunks)
 
 
-def recv_frame(sock: socket.socket, max_bytes: int = MAX_FRAME_BYTES,
-               on_length: Callable[[int], None] | None = None) -> bytes | None:
+def recv_frame(
+    sock: socket.socket, max_bytes: int = MAX_FRAME_BYTES, on_length: Callable[[int], None] | None = None
+) -> bytes | None:
     """One length-prefixed frame, or None when the peer closed the connection cleanly between frames.
 
     A header announcing more than ``max_bytes`` raises WireError before any of the payload is read;

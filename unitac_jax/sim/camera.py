@@ -243,7 +243,9 @@ def geom_ray_distances(
     gtype = np.asarray(m.geom_type)[geom_ids]
     if np.any(np.diff(gtype) < 0) or not np.all(np.isin(gtype, _RAYCAST_TYPES)):
         raise ValueError("geom_ids must come from raycast_geoms(m, ...) (castable types, grouped by type)")
-    as_soa = lambda x: tuple(jnp.asarray(c)[..., None] for c in (x if isinstance(x, tuple) else (x[..., 0], x[..., 1], x[..., 2])))
+    as_soa = lambda x: tuple(
+        jnp.asarray(c)[..., None] for c in (x if isinstance(x, tuple) else (x[..., 0], x[..., 1], x[..., 2]))
+    )
     o, r = as_soa(origins), as_soa(dirs)  # components [..., 1]
     batch_shape = jnp.broadcast_shapes(*(c.shape[:-1] for c in o + r))
     ts, ns = [], []
@@ -255,8 +257,10 @@ def geom_ray_distances(
         p = tuple(sum(rel[k] * xmat[:, k, j] for k in range(3)) for j in range(3))
         v = tuple(sum(r[k] * xmat[:, k, j] for k in range(3)) for j in range(3))
         if typ == int(_GT.mjGEOM_MESH):
-            per_mesh = [_ray_triangles(tuple(x[..., j] for x in p), tuple(x[..., j] for x in v), _mesh_triangles(m, int(g)))
-                        for j, g in enumerate(ids)]
+            per_mesh = [
+                _ray_triangles(tuple(x[..., j] for x in p), tuple(x[..., j] for x in v), _mesh_triangles(m, int(g)))
+                for j, g in enumerate(ids)
+            ]
             t = jnp.stack([jnp.broadcast_to(tm, batch_shape) for tm, _ in per_mesh], -1)
             n = tuple(jnp.stack([jnp.broadcast_to(nm[i], batch_shape) for _, nm in per_mesh], -1) for i in range(3))
         else:
@@ -265,7 +269,9 @@ def geom_ray_distances(
         full = batch_shape + (len(ids),)
         ts.append(jnp.broadcast_to(t, full))
         if with_normals:  # local -> world: world_k = sum_j R_kj n_j
-            ns.append(jnp.stack([jnp.broadcast_to(sum(xmat[:, k, j] * n[j] for j in range(3)), full) for k in range(3)], -1))
+            ns.append(
+                jnp.stack([jnp.broadcast_to(sum(xmat[:, k, j] * n[j] for j in range(3)), full) for k in range(3)], -1)
+            )
     if not ts:
         shape = batch_shape + (0,)
         return jnp.zeros(shape), (jnp.zeros(shape + (3,)) if with_normals else None)
@@ -313,7 +319,9 @@ def _check_camera_config(cfg: CameraConfig) -> None:
     if cfg.height < 1 or cfg.width < 1:
         raise ConfigError(f"CameraConfig: image size must be positive, got {cfg.height}x{cfg.width}")
     if len(cfg.geomgroup) > mujoco.mjNGROUP:
-        raise ConfigError(f"CameraConfig.geomgroup has {len(cfg.geomgroup)} entries; MuJoCo has {mujoco.mjNGROUP} groups")
+        raise ConfigError(
+            f"CameraConfig.geomgroup has {len(cfg.geomgroup)} entries; MuJoCo has {mujoco.mjNGROUP} groups"
+        )
     if cfg.max_distance <= 0:
         raise ConfigError(f"CameraConfig.max_distance must be > 0 (m), got {cfg.max_distance}")
 
@@ -335,7 +343,9 @@ def _visible_geoms(cfg: CameraConfig, m: mjx.Model) -> np.ndarray:
 def _check_cams(m: mjx.Model, cam_ids: Sequence[int]) -> tuple[int, ...]:
     cam_ids = tuple(int(c) for c in cam_ids)
     if not cam_ids:
-        raise ValueError("render: cam_ids is empty; pass the camera ids, e.g. (mjx.name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, 'wrist'),)")
+        raise ValueError(
+            "render: cam_ids is empty; pass the camera ids, e.g. (mjx.name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, 'wrist'),)"
+        )
     bad = [c for c in cam_ids if not 0 <= c < m.ncam]
     if bad:
         raise ValueError(f"render: camera ids {bad} out of range; the model has {m.ncam} cameras")
@@ -348,7 +358,9 @@ def _check_cams(m: mjx.Model, cam_ids: Sequence[int]) -> tuple[int, ...]:
     return cam_ids
 
 
-def camera_rays(cfg: CameraConfig, m: mjx.Model, d: mjx.Data, cam_ids: Sequence[int]) -> tuple[jax.Array, jax.Array, jax.Array]:
+def camera_rays(
+    cfg: CameraConfig, m: mjx.Model, d: mjx.Data, cam_ids: Sequence[int]
+) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Pinhole rays through pixel centres: origins [n, 3], unit world dirs [n, H, W, 3], optical axes [n, 3].
 
     Row 0 is the top of the image (camera +y), column 0 its left (camera -x).
@@ -383,7 +395,9 @@ def _geom_colors(m: mjx.Model, ids: np.ndarray) -> jax.Array:
     return jnp.where(((matid >= 0) & is_default)[:, None], mat, rgba)
 
 
-def render_rgbd(cfg: CameraConfig, m: mjx.Model, d: mjx.Data, cam_ids: Sequence[int]) -> tuple[jax.Array, jax.Array, jax.Array]:
+def render_rgbd(
+    cfg: CameraConfig, m: mjx.Model, d: mjx.Data, cam_ids: Sequence[int]
+) -> tuple[jax.Array, jax.Array, jax.Array]:
     """(rgb uint8 [n, H, W, 3], depth float32 [n, H, W], segmentation int32 [n, H, W]) from one ray set.
 
     Occlusion is the nearest hit; geoms with alpha 0 (geom or material) are invisible, as in MuJoCo.

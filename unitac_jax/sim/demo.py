@@ -46,8 +46,11 @@ def scripted_action(env, state, t):
         i = jnp.clip((t - 20) // 6, 0, wp.shape[0] - 1)
         sponge_bottom = p["object_pos"][2] - env.task.sponge_half[2]
         press = jnp.where(t < 20, 0.01, -0.004)
-        goal = tcp + (wp[i] - jnp.array([p["object_pos"][0], p["object_pos"][1], sponge_bottom])) \
+        goal = (
+            tcp
+            + (wp[i] - jnp.array([p["object_pos"][0], p["object_pos"][1], sponge_bottom]))
             + jnp.array([0.0, 0.0, press])
+        )
         yaw = 0.0
     step_goal = tcp + jnp.clip(goal - tcp, -0.01, 0.01)  # ≤ 1 cm per control step
     q = ik.ik_step(env.mjx_model, state.data, env.tcp_site, step_goal, _rz(yaw) @ _DOWN)
@@ -65,8 +68,9 @@ def main(argv=None) -> None:
     ap.add_argument("--perturbation", default="clean")
     args = ap.parse_args(argv)
 
-    env = make_env(args.task, perturbation=args.perturbation,
-                   **{"camera.height": args.image_size, "camera.width": args.image_size})
+    env = make_env(
+        args.task, perturbation=args.perturbation, **{"camera.height": args.image_size, "camera.width": args.image_size}
+    )
 
     @jax.jit
     def rollout(key):
@@ -75,8 +79,14 @@ def main(argv=None) -> None:
         def body(s, t):
             s = env.step(s, scripted_action(env, s, t))
             priv = env.privileged(s)
-            rec = {"images": s.obs["images"], "tactile": s.obs["tactile"], "pad_wrench": s.info["pad_wrench"],
-                   "success": s.success, "object_pos": priv["object_pos"], "contact_force": priv["contact_force"]}
+            rec = {
+                "images": s.obs["images"],
+                "tactile": s.obs["tactile"],
+                "pad_wrench": s.info["pad_wrench"],
+                "success": s.success,
+                "object_pos": priv["object_pos"],
+                "contact_force": priv["contact_force"],
+            }
             return s, rec
 
         return jax.lax.scan(body, s0, jnp.arange(args.steps))
@@ -87,7 +97,9 @@ def main(argv=None) -> None:
     png = os.path.join(args.out, f"{args.task}_contact_sheet.png")
     _contact_sheet(rec, png, args.task, args.frames)
     summary = {
-        "task": args.task, "steps": args.steps, "success_final": bool(final.success),
+        "task": args.task,
+        "steps": args.steps,
+        "success_final": bool(final.success),
         "ever_success": bool(final.ever_success),
         "max_pad_normal_force_N": float(rec["pad_wrench"][..., 2].max()),
         "max_object_contact_force_N": float(rec["contact_force"].max()),
@@ -138,8 +150,9 @@ def _contact_sheet(rec, path, task, n_frames):
     ax.plot(time, rec["pad_wrench"][:, 0, 2], label="left pad normal force (N)")
     ax.plot(time, rec["pad_wrench"][:, 1, 2], label="right pad normal force (N)")
     ax.plot(time, rec["contact_force"], label="object–fixture contact force (N)")
-    ax.plot(time, rec["success"].astype(float) * max(1.0, float(rec["pad_wrench"][..., 2].max())), "k--",
-            label="success")
+    ax.plot(
+        time, rec["success"].astype(float) * max(1.0, float(rec["pad_wrench"][..., 2].max())), "k--", label="success"
+    )
     ax.set_xlabel("time (s)")
     ax.legend(fontsize=8, loc="upper left")
     fig.suptitle(f"{task}: cameras and gel fields (normal 0–{lim_n:.2f} mm, shear ±{lim_s:.3f} mm)")

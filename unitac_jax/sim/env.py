@@ -117,8 +117,9 @@ class Env:
         self.perturb_bodies = np.array([task.held_body(self.ids), self.hand_body], np.int32)
         self.ctrl_lo = np.asarray(m.actuator_ctrlrange[:, 0], np.float32)
         self.ctrl_hi = np.asarray(m.actuator_ctrlrange[:, 1], np.float32)
-        self.obs_spec = schema.ObsSpec(image_hw=(cfg.camera.height, cfg.camera.width),
-                                       tactile_hw=(cfg.gel.height, cfg.gel.width))
+        self.obs_spec = schema.ObsSpec(
+            image_hw=(cfg.camera.height, cfg.camera.width), tactile_hw=(cfg.gel.height, cfg.gel.width)
+        )
         self.ctx, self.home_ctrl = self._home(m)
         _require_mjx_for_mujoco()
         self.mjx_model = mjx.put_model(m)
@@ -139,9 +140,13 @@ class Env:
         # one-sided impulse spins light objects differently in the two.
         d.qpos[self.finger_qadr] = (width - (GRASP_PRELOAD if task.grasp_width is not None else 0.0)) / 2
         mujoco.mj_kinematics(m, d)
-        ctx = base.ResetContext(qpos0=d.qpos.copy(), mocap_pos0=d.mocap_pos.copy(), mocap_quat0=d.mocap_quat.copy(),
-                                tcp_pos=d.site_xpos[self.tcp_site].copy(),
-                                tcp_mat=d.site_xmat[self.tcp_site].reshape(3, 3).copy())
+        ctx = base.ResetContext(
+            qpos0=d.qpos.copy(),
+            mocap_pos0=d.mocap_pos.copy(),
+            mocap_quat0=d.mocap_quat.copy(),
+            tcp_pos=d.site_xpos[self.tcp_site].copy(),
+            tcp_mat=d.site_xmat[self.tcp_site].reshape(3, 3).copy(),
+        )
         opening = width - task.grasp_squeeze if task.grasp_width is not None else width
         home_ctrl = np.concatenate([q_arm, [opening]]).astype(np.float32)
         return ctx, home_ctrl
@@ -160,23 +165,36 @@ class Env:
         k_task, k_perturb, k_noise = jax.random.split(key, 3)
         qpos, mocap_pos, mocap_quat, info = self.task.reset(self.ids, self.ctx, k_task)
         ctrl = jnp.asarray(self.home_ctrl)
-        d = self._data0.replace(qpos=qpos, qvel=jnp.zeros_like(self._data0.qvel), ctrl=ctrl,
-                                mocap_pos=mocap_pos, mocap_quat=mocap_quat)
+        d = self._data0.replace(
+            qpos=qpos, qvel=jnp.zeros_like(self._data0.qvel), ctrl=ctrl, mocap_pos=mocap_pos, mocap_quat=mocap_quat
+        )
         d = mjx.forward(m, d)
         p = perturb_lib.sample(self.profile, k_perturb)
         info = dict(info)
         info["pad_wrench"] = jnp.zeros((2, 3))
-        state = State(data=d, obs={}, step=jnp.zeros((), jnp.int32), key=k_noise, target=ctrl,
-                      success=jnp.zeros((), bool), ever_success=jnp.zeros((), bool), done=jnp.zeros((), bool),
-                      bad_action=jnp.zeros((), bool), n_bad_actions=jnp.zeros((), jnp.int32),
-                      sim_error=jnp.zeros((), bool), n_sim_errors=jnp.zeros((), jnp.int32), info=info, perturb=p)
+        state = State(
+            data=d,
+            obs={},
+            step=jnp.zeros((), jnp.int32),
+            key=k_noise,
+            target=ctrl,
+            success=jnp.zeros((), bool),
+            ever_success=jnp.zeros((), bool),
+            done=jnp.zeros((), bool),
+            bad_action=jnp.zeros((), bool),
+            n_bad_actions=jnp.zeros((), jnp.int32),
+            sim_error=jnp.zeros((), bool),
+            n_sim_errors=jnp.zeros((), jnp.int32),
+            info=info,
+            perturb=p,
+        )
         if self.cfg.settle_steps > 0:
-            d = jax.lax.fori_loop(0, self.cfg.settle_steps * self.cfg.physics.substeps,
-                                  lambda _, dd: mjx.step(m, dd), d)
+            d = jax.lax.fori_loop(
+                0, self.cfg.settle_steps * self.cfg.physics.substeps, lambda _, dd: mjx.step(m, dd), d
+            )
             state = state.replace(data=d)
         key, sub = jax.random.split(state.key)
-        return state.replace(obs=self._observe(m, d, sub), key=key,
-                             info=self._sense_info(m, d, state.info))
+        return state.replace(obs=self._observe(m, d, sub), key=key, info=self._sense_info(m, d, state.info))
 
     def step(self, state: State, action: jax.Array, model: mjx.Model | None = None) -> State:
         m = self.mjx_model if model is None else model
@@ -201,8 +219,7 @@ class Env:
         # as MuJoCo C resets on a bad qacc.
         # "Diverged" includes a finite blow-up: MJX's box–box collider on a pin jammed in a 0.3 mm socket
         # under a push can fling the plug at 1e8 m/s without a NaN; no body here moves at 1000 m/s or rad/s.
-        sane = (jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
-                & (jnp.max(jnp.abs(d.qvel)) < MAX_SPEED))
+        sane = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel)) & (jnp.max(jnp.abs(d.qvel)) < MAX_SPEED)
         fallback = state.data.replace(qvel=jnp.zeros_like(state.data.qvel), ctrl=target)
         d = jax.tree_util.tree_map(lambda new, old: jnp.where(sane, new, old), d, fallback)
 
@@ -213,10 +230,19 @@ class Env:
         key, sub = jax.random.split(state.key)
         step = state.step + 1
         return state.replace(
-            data=d, obs=self._observe(m, d, sub), step=step, key=key, target=target, success=success,
-            ever_success=state.ever_success | success, done=step >= self.cfg.episode_steps,
-            bad_action=~finite, n_bad_actions=state.n_bad_actions + (~finite).astype(jnp.int32),
-            sim_error=~sane, n_sim_errors=state.n_sim_errors + (~sane).astype(jnp.int32), info=info,
+            data=d,
+            obs=self._observe(m, d, sub),
+            step=step,
+            key=key,
+            target=target,
+            success=success,
+            ever_success=state.ever_success | success,
+            done=step >= self.cfg.episode_steps,
+            bad_action=~finite,
+            n_bad_actions=state.n_bad_actions + (~finite).astype(jnp.int32),
+            sim_error=~sane,
+            n_sim_errors=state.n_sim_errors + (~sane).astype(jnp.int32),
+            info=info,
             perturb=p,
         )
 
@@ -286,7 +312,8 @@ def _require_mjx_for_mujoco() -> None:
         raise ImportError(
             f"mujoco {mujoco_ver} with mujoco-mjx {mjx_ver}: this mjx predates the mujoco release and cannot "
             f"convert its models. Install the pair released together, e.g. pip install "
-            f"'mujoco-mjx=={mujoco_ver}' (or pip install 'mujoco<4.1' for mjx {mjx_ver}).")
+            f"'mujoco-mjx=={mujoco_ver}' (or pip install 'mujoco<4.1' for mjx {mjx_ver})."
+        )
 
 
 def make_env(task: str, **overrides: Any) -> Env:

@@ -31,8 +31,17 @@ def _rotvec_np(r: np.ndarray) -> np.ndarray:
     return v
 
 
-def solve_ik_c(m: mujoco.MjModel, target_pos, target_mat, q0, site: str = "tcp", iters: int = 300,
-               damping: float = 1e-3, rot_weight: float = 0.3, tol: float = 1e-5) -> np.ndarray:
+def solve_ik_c(
+    m: mujoco.MjModel,
+    target_pos,
+    target_mat,
+    q0,
+    site: str = "tcp",
+    iters: int = 300,
+    damping: float = 1e-3,
+    rot_weight: float = 0.3,
+    tol: float = 1e-5,
+) -> np.ndarray:
     """Arm joint angles (7,) putting `site` at the target pose; raises if it does not converge."""
     d = mujoco.MjData(m)
     sid = m.site(site).id
@@ -57,8 +66,10 @@ def solve_ik_c(m: mujoco.MjModel, target_pos, target_mat, q0, site: str = "tcp",
         j = np.concatenate([jp[:, :N_ARM], rot_weight * jr[:, :N_ARM]])
         dq = j.T @ np.linalg.solve(j @ j.T + damping * np.eye(6), e)
         q = np.clip(q + np.clip(dq, -0.2, 0.2), lo, hi)
-    raise RuntimeError(f"solve_ik_c: no convergence (residual {err:.2e}) for target {target_pos}; "
-                       "the pose may be out of reach or the seed q0 poor")
+    raise RuntimeError(
+        f"solve_ik_c: no convergence (residual {err:.2e}) for target {target_pos}; "
+        "the pose may be out of reach or the seed q0 poor"
+    )
 
 
 def rotvec(r: jax.Array) -> jax.Array:
@@ -78,8 +89,16 @@ def site_jacobian(m: mjx.Model, d: mjx.Data, site_id: int) -> tuple[jax.Array, j
     return support.jac(m, d, d.site_xpos[site_id], m.site_bodyid[site_id])
 
 
-def ik_step(m: mjx.Model, d: mjx.Data, site_id: int, target_pos: jax.Array, target_mat: jax.Array,
-            damping: float = 1e-3, rot_weight: float = 0.3, max_step: float = 0.1) -> jax.Array:
+def ik_step(
+    m: mjx.Model,
+    d: mjx.Data,
+    site_id: int,
+    target_pos: jax.Array,
+    target_mat: jax.Array,
+    damping: float = 1e-3,
+    rot_weight: float = 0.3,
+    max_step: float = 0.1,
+) -> jax.Array:
     """One DLS step: arm joint targets (7,) moving the site toward the target pose, clipped to limits."""
     jp, jr = site_jacobian(m, d, site_id)
     e_pos = target_pos - d.site_xpos[site_id]

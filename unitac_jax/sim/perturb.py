@@ -43,10 +43,12 @@ PROFILES = {
     # centre of mass, τ = r × F. With 1–3 N and the part's centre within a few mm of the grasp axis a
     # person's poke gives a few mN·m: 5 mN·m = 2.5 N at 2 mm. The earlier 20 mN·m (3 N at the edge of a
     # 16 g plug, 7 mm out) is a flick, ≈ 2·10⁴ rad/s² on its ≈ 1e-6 kg·m² inertia. The hand keeps 0.1 N·m.
-    "default": PerturbProfile(force_range=(1.0, 3.0), torque_range=(0.0, 0.005), hand_scale=5.0,
-                              hand_torque_range=(0.0, 0.1)),
-    "strong": PerturbProfile(events=2, force_range=(3.0, 8.0), torque_range=(0.02, 0.08), hand_scale=5.0,
-                             duration_range=(0.3, 1.2)),
+    "default": PerturbProfile(
+        force_range=(1.0, 3.0), torque_range=(0.0, 0.005), hand_scale=5.0, hand_torque_range=(0.0, 0.1)
+    ),
+    "strong": PerturbProfile(
+        events=2, force_range=(3.0, 8.0), torque_range=(0.02, 0.08), hand_scale=5.0, duration_range=(0.3, 1.2)
+    ),
     "object_only": PerturbProfile(targets=("object",), force_range=(1.0, 3.0), torque_range=(0.0, 0.005)),
     "hand_only": PerturbProfile(targets=("hand",), force_range=(5.0, 15.0)),
 }
@@ -96,8 +98,9 @@ def sample(profile: PerturbProfile, key: jax.Array) -> PerturbState:
     pushed = jnp.array([name in profile.targets for name in TARGETS])[:, None]
     on = (happens & pushed)[..., None]
     wrench = jnp.where(on, jnp.concatenate([force * scale, torque], -1), 0.0)
-    return PerturbState(onset=onset, duration=duration, schedule_wrench=wrench,
-                        wrench=jnp.zeros((t, 6)), active=jnp.zeros((t,), bool))
+    return PerturbState(
+        onset=onset, duration=duration, schedule_wrench=wrench, wrench=jnp.zeros((t, 6)), active=jnp.zeros((t,), bool)
+    )
 
 
 def at_time(p: PerturbState, time: jax.Array) -> PerturbState:

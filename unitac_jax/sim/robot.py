@@ -116,8 +116,16 @@ def axis_angle_quat(axis, angle: float) -> np.ndarray:
 
 
 # Link capsule radii (m) and the segment each link spans: from its origin to the next joint origin.
-_LINK_RADII = {"base_link": 0.05, "Link1": 0.045, "Link2": 0.04, "Link3": 0.04, "Link4": 0.035,
-               "Link5": 0.035, "Link6": 0.032, "Link7": 0.03}
+_LINK_RADII = {
+    "base_link": 0.05,
+    "Link1": 0.045,
+    "Link2": 0.04,
+    "Link3": 0.04,
+    "Link4": 0.035,
+    "Link5": 0.035,
+    "Link6": 0.032,
+    "Link7": 0.03,
+}
 
 
 def _visual_geom(body, name, **kw):
@@ -136,8 +144,14 @@ def add_robot(spec: mujoco.MjSpec, cfg: RobotConfig = RobotConfig(), base_pos=(0
     base = spec.worldbody.add_body(name="base_link", pos=list(base_pos))
     _set_inertial(base, RM75_LINKS["base_link"])
     segments = [j.origin_xyz for j in RM75_JOINTS[1:]] + [(0, 0, 0)]
-    _visual_geom(base, "base_link_geom", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[_LINK_RADII["base_link"], 0, 0],
-                 fromto=[0, 0, 0.03, 0, 0, RM75_JOINTS[0].origin_xyz[2]], material="robot_mat")
+    _visual_geom(
+        base,
+        "base_link_geom",
+        type=mujoco.mjtGeom.mjGEOM_CAPSULE,
+        size=[_LINK_RADII["base_link"], 0, 0],
+        fromto=[0, 0, 0.03, 0, 0, RM75_JOINTS[0].origin_xyz[2]],
+        material="robot_mat",
+    )
 
     parent = base
     for row, seg in zip(RM75_JOINTS, segments):
@@ -145,16 +159,29 @@ def add_robot(spec: mujoco.MjSpec, cfg: RobotConfig = RobotConfig(), base_pos=(0
         _set_inertial(body, RM75_LINKS[row.child])
         body.gravcomp = 1.0
         i = int(row.name[-1]) - 1
-        body.add_joint(name=row.name, type=mujoco.mjtJoint.mjJNT_HINGE, axis=list(row.axis),
-                       range=[-row.limit, row.limit], limited=mujoco.mjtLimited.mjLIMITED_TRUE,
-                       damping=cfg.damping[i], armature=cfg.armature[i])
+        body.add_joint(
+            name=row.name,
+            type=mujoco.mjtJoint.mjJNT_HINGE,
+            axis=list(row.axis),
+            range=[-row.limit, row.limit],
+            limited=mujoco.mjtLimited.mjLIMITED_TRUE,
+            damping=cfg.damping[i],
+            armature=cfg.armature[i],
+        )
         r = _LINK_RADII[row.child]
         if np.linalg.norm(seg) > 1e-6:
-            _visual_geom(body, row.child + "_geom", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[r, 0, 0],
-                         fromto=[0, 0, 0, *seg], material="robot_mat")
+            _visual_geom(
+                body,
+                row.child + "_geom",
+                type=mujoco.mjtGeom.mjGEOM_CAPSULE,
+                size=[r, 0, 0],
+                fromto=[0, 0, 0, *seg],
+                material="robot_mat",
+            )
         else:  # a joint-housing link of zero length: a sphere at the joint
-            _visual_geom(body, row.child + "_geom", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[r * 1.1, 0, 0],
-                         material="robot_mat")
+            _visual_geom(
+                body, row.child + "_geom", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[r * 1.1, 0, 0], material="robot_mat"
+            )
         act = spec.add_actuator(name="act_" + row.name, target=row.name, trntype=mujoco.mjtTrn.mjTRN_JOINT)
         act.set_to_position(kp=cfg.kp[i])
         act.ctrlrange = [-row.limit, row.limit]
@@ -180,15 +207,23 @@ def _add_gripper(spec: mujoco.MjSpec, flange, cfg: RobotConfig) -> None:
     hand.ipos = [0, 0, 0.02]
     hand.inertia = [4e-4, 3e-4, 3e-4]
     hand.explicitinertial = True
-    _visual_geom(hand, "palm", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.025, 0.05, 0.02], pos=[0, 0, 0.02],
-                 material="gripper_mat")
+    _visual_geom(
+        hand, "palm", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.025, 0.05, 0.02], pos=[0, 0, 0.02], material="gripper_mat"
+    )
     # D405-like camera on the palm's back, looking past the fingers (MuJoCo cameras look along -z).
     cam_pos = np.array([-0.055, 0.0, 0.005])
     look_at = np.array([0.0, 0.0, 0.11])
-    hand.add_camera(name=WRIST_CAMERA, pos=list(cam_pos), quat=list(lookat_quat(cam_pos, look_at, up=(1, 0, 0))),
-                    fovy=58.0)
-    _visual_geom(hand, "wrist_cam_housing", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.01, 0.021, 0.0115],
-                 pos=[-0.067, 0, 0.005], material="gripper_mat")  # behind the lens
+    hand.add_camera(
+        name=WRIST_CAMERA, pos=list(cam_pos), quat=list(lookat_quat(cam_pos, look_at, up=(1, 0, 0))), fovy=58.0
+    )
+    _visual_geom(
+        hand,
+        "wrist_cam_housing",
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=[0.01, 0.021, 0.0115],
+        pos=[-0.067, 0, 0.005],
+        material="gripper_mat",
+    )  # behind the lens
 
     px, py, pz = cfg.pad_half_size
     finger_half = (0.012, 0.005, 0.045)
@@ -199,18 +234,39 @@ def _add_gripper(spec: mujoco.MjSpec, flange, cfg: RobotConfig) -> None:
         finger.ipos = [0, sign * 0.01, 0.045]
         finger.inertia = [6e-5, 6e-5, 1e-5]
         finger.explicitinertial = True
-        finger.add_joint(name="finger_" + side, type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, sign, 0],
-                         range=[0.0, cfg.max_opening / 2], limited=mujoco.mjtLimited.mjLIMITED_TRUE,
-                         damping=cfg.gripper_damping, armature=0.01)
+        finger.add_joint(
+            name="finger_" + side,
+            type=mujoco.mjtJoint.mjJNT_SLIDE,
+            axis=[0, sign, 0],
+            range=[0.0, cfg.max_opening / 2],
+            limited=mujoco.mjtLimited.mjLIMITED_TRUE,
+            damping=cfg.gripper_damping,
+            armature=0.01,
+        )
         # At q = 0 the gel surface of each pad lies on the hand's y = 0 plane (opening 0).
-        finger.add_geom(name=f"finger_{side}_geom", type=mujoco.mjtGeom.mjGEOM_BOX, contype=0, conaffinity=0,
-                        size=list(finger_half), pos=[0, sign * (2 * pz + finger_half[1]), finger_half[2]],
-                        material="gripper_mat")
+        finger.add_geom(
+            name=f"finger_{side}_geom",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            contype=0,
+            conaffinity=0,
+            size=list(finger_half),
+            pos=[0, sign * (2 * pz + finger_half[1]), finger_half[2]],
+            material="gripper_mat",
+        )
         # Pad local +z toward the other finger: rotate +90° (left) / -90° (right) about hand x.
         pad_quat = axis_angle_quat((1, 0, 0), sign * math.pi / 2)
-        finger.add_geom(name="pad_" + side, type=mujoco.mjtGeom.mjGEOM_BOX, contype=0, conaffinity=0,
-                        size=[px, py, pz], pos=[0, sign * pz, PAD_CENTER_Z], quat=list(pad_quat),
-                        friction=[cfg.pad_friction, 0.01, 0.001], material="pad_mat", condim=3)
+        finger.add_geom(
+            name="pad_" + side,
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            contype=0,
+            conaffinity=0,
+            size=[px, py, pz],
+            pos=[0, sign * pz, PAD_CENTER_Z],
+            quat=list(pad_quat),
+            friction=[cfg.pad_friction, 0.01, 0.001],
+            material="pad_mat",
+            condim=3,
+        )
     hand.add_site(name=TCP_SITE, pos=[0, 0, 0.04 + PAD_CENTER_Z], size=[0.004, 0, 0])
 
     tendon = spec.add_tendon(name=GRIPPER_TENDON)
@@ -222,8 +278,14 @@ def _add_gripper(spec: mujoco.MjSpec, flange, cfg: RobotConfig) -> None:
     act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
     act.forcerange = [-cfg.gripper_force, cfg.gripper_force]
     act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
-    spec.add_equality(name="finger_sym", type=mujoco.mjtEq.mjEQ_JOINT, name1="finger_right", name2="finger_left",
-                      data=[0, 1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0], objtype=mujoco.mjtObj.mjOBJ_JOINT)
+    spec.add_equality(
+        name="finger_sym",
+        type=mujoco.mjtEq.mjEQ_JOINT,
+        name1="finger_right",
+        name2="finger_left",
+        data=[0, 1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0],
+        objtype=mujoco.mjtObj.mjOBJ_JOINT,
+    )
 
 
 PAD_CENTER_Z = 0.07  # pad centre along the finger, from the finger base (m); near the fingertip

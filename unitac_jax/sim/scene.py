@@ -73,15 +73,23 @@ def add_environment(spec: mujoco.MjSpec) -> None:
     """Table, light, first-person camera, and the shared materials."""
     spec.add_material(name="table_mat", rgba=[0.55, 0.42, 0.3, 1.0])
     spec.worldbody.add_light(name="key_light", pos=[0.2, -0.3, 1.5], dir=[0.1, 0.2, -1.0], diffuse=[0.8, 0.8, 0.8])
-    spec.worldbody.add_geom(name=TABLE_GEOM, type=mujoco.mjtGeom.mjGEOM_BOX, size=list(TABLE_HALF),
-                            pos=list(TABLE_CENTER), material="table_mat", contype=0, conaffinity=0,
-                            friction=[0.6, 0.005, 0.0001])
+    spec.worldbody.add_geom(
+        name=TABLE_GEOM,
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=list(TABLE_HALF),
+        pos=list(TABLE_CENTER),
+        material="table_mat",
+        contype=0,
+        conaffinity=0,
+        friction=[0.6, 0.005, 0.0001],
+    )
     # Behind the base and off to its right, so the arm (which works in the x-z plane at home) does not
     # fill the view, as a head-mounted L515 sees past the arm's shoulder.
     cam_pos = np.array([-0.2, -0.4, 0.75])
     target = np.array([0.35, 0.0, 0.03])
-    spec.worldbody.add_camera(name=FIRST_PERSON_CAMERA, pos=list(cam_pos),
-                              quat=list(robot_lib.lookat_quat(cam_pos, target)), fovy=55.0)
+    spec.worldbody.add_camera(
+        name=FIRST_PERSON_CAMERA, pos=list(cam_pos), quat=list(robot_lib.lookat_quat(cam_pos, target)), fovy=55.0
+    )
 
 
 # Contact softness: MuJoCo's default time constant (20 ms) lets the light task objects (10–50 g) sink
@@ -103,8 +111,9 @@ PAD_TORSIONAL = 0.004
 PAD_ROLLING = 0.0005
 
 
-def add_pair(spec: mujoco.MjSpec, geom1: str, geom2: str, friction=None, condim: int | None = None,
-             solimp=None) -> None:
+def add_pair(
+    spec: mujoco.MjSpec, geom1: str, geom2: str, friction=None, condim: int | None = None, solimp=None
+) -> None:
     """An explicit contact pair with the scene's solref / solimp (`solimp` None: PAIR_SOLIMP). `condim`
     None: 6 for a pair with a gel pad (torsional + rolling friction, see PAD_CONDIM), 3 otherwise."""
     pad_pair = geom1 in robot_lib.PAD_GEOMS or geom2 in robot_lib.PAD_GEOMS

@@ -26,8 +26,15 @@ from unitac_jax.data.normstats import ARM_DIMS, NormStats
 from unitac_jax.models.tokenizer import SimTokenizer
 from unitac_jax.policy.text import encode_texts
 from unitac_jax.policy.transforms import (
-    DELTA_SPACES, NORM_MODE, action_anchor, check_action_space, contact_from_tactile, delta_stats_arrays,
-    quantile_arrays, tactile_scale, to_unit,
+    DELTA_SPACES,
+    NORM_MODE,
+    action_anchor,
+    check_action_space,
+    contact_from_tactile,
+    delta_stats_arrays,
+    quantile_arrays,
+    tactile_scale,
+    to_unit,
 )
 from unitac_jax.schema import DOMINANT_MODALITIES, INTENSITIES, SLIP_RISKS, STAGES
 
@@ -49,8 +56,13 @@ def decode_label_code(code: int) -> dict[str, Any]:
         digits.append(code % radix)
         code //= radix
     stage, level, slip, dom, vw, vf = reversed(digits)
-    return {"stage": stage, "intensity_level": level, "slip_risk": slip, "dominant": dom,
-            "visible": np.array([bool(vw), bool(vf)])}
+    return {
+        "stage": stage,
+        "intensity_level": level,
+        "slip_risk": slip,
+        "dominant": dom,
+        "visible": np.array([bool(vw), bool(vf)]),
+    }
 
 
 def tcot_table(tokenizer: SimTokenizer, num_variants: int, max_len: int, seed: int = 0):
@@ -109,9 +121,12 @@ def build_device_dataset(
     ep = episodes.episodes
     lab = ep.labels
     code = label_code(
-        jnp.asarray(lab.stage, jnp.int32), jnp.asarray(lab.intensity_level, jnp.int32),
-        jnp.asarray(lab.slip_risk, jnp.int32), jnp.asarray(lab.dominant, jnp.int32),
-        jnp.asarray(lab.visible[..., 0], jnp.int32), jnp.asarray(lab.visible[..., 1], jnp.int32),
+        jnp.asarray(lab.stage, jnp.int32),
+        jnp.asarray(lab.intensity_level, jnp.int32),
+        jnp.asarray(lab.slip_risk, jnp.int32),
+        jnp.asarray(lab.dominant, jnp.int32),
+        jnp.asarray(lab.visible[..., 0], jnp.int32),
+        jnp.asarray(lab.visible[..., 1], jnp.int32),
     )
     instr_ids, instr_mask = encode_texts(tokenizer, list(instructions), instruction_len, what="instruction")
     t_ids, t_mask = tcot_table(tokenizer, tcot_variants, tcot_len, seed)
@@ -124,8 +139,11 @@ def build_device_dataset(
         pad_force=jnp.asarray(ep.pad_wrench, jnp.float32),
         recovery=jnp.asarray(ep.perturbed) | jnp.asarray(ep.recovery),
         length=jnp.asarray(episodes.length, jnp.int32),
-        retried=(jnp.zeros(np.shape(episodes.length), bool) if retried is None
-                 else jnp.asarray(np.asarray(retried, bool).reshape(np.shape(episodes.length)))),
+        retried=(
+            jnp.zeros(np.shape(episodes.length), bool)
+            if retried is None
+            else jnp.asarray(np.asarray(retried, bool).reshape(np.shape(episodes.length)))
+        ),
         task=jnp.asarray(task_index, jnp.int32),
         clean=jnp.asarray(clean, bool),
         instr_ids=jnp.asarray(instr_ids),
@@ -136,8 +154,11 @@ def build_device_dataset(
         joint_pos=jnp.asarray(ep.proprio, jnp.float32)[..., :ARM_DIMS],
         action_raw=jnp.asarray(ep.action, jnp.float32),
         action_stats=quantile_arrays(norm, "action"),
-        delta_stats=(delta_stats_arrays(norm, action_space, horizon) if action_space in DELTA_SPACES
-                     else quantile_arrays(norm, "action")),
+        delta_stats=(
+            delta_stats_arrays(norm, action_space, horizon)
+            if action_space in DELTA_SPACES
+            else quantile_arrays(norm, "action")
+        ),
         num_variants=tcot_variants,
         action_space=action_space,
     )
@@ -175,8 +196,7 @@ def _draw_t(key, length: jax.Array, early: tuple | None, retried: jax.Array | No
     return jnp.clip(t, 0, length - 1)
 
 
-def _draw_steps(ds: DeviceDataset, key, batch_size: int, clean_fraction: float | None,
-                early: tuple | None = None):
+def _draw_steps(ds: DeviceDataset, key, batch_size: int, clean_fraction: float | None, early: tuple | None = None):
     """(episode, step) pairs: uniform over valid steps, or the stage-2 clean/recovery mix. `early`:
     (early_steps, early_weight), the first steps of each episode drawn that many times as often."""
     k_ep, k_t, k_mix, k_rec_ep, k_rec_t = jax.random.split(key, 5)
@@ -216,8 +236,15 @@ def sample_batch(
     return batch_at(ds, ep, t, k_var, action_horizon, tactile_horizon, history_len)
 
 
-def batch_at(ds: DeviceDataset, ep: jax.Array, t: jax.Array, key: jax.Array, action_horizon: int,
-             tactile_horizon: int, history_len: int = 0) -> dict[str, Any]:
+def batch_at(
+    ds: DeviceDataset,
+    ep: jax.Array,
+    t: jax.Array,
+    key: jax.Array,
+    action_horizon: int,
+    tactile_horizon: int,
+    history_len: int = 0,
+) -> dict[str, Any]:
     """The model batch of the given (episode [B], step [B]) pairs; `key` draws the T-CoT wording variant."""
     batch_size = ep.shape[0]
     k_var = key

@@ -149,8 +149,9 @@ class Checkpointer:
     def step_dir(self, step: int) -> str:
         return os.path.join(self.directory, str(step))
 
-    def save(self, step: int, train_state: Any, params: Any, norm_stats: dict, config: dict,
-             force: bool = False) -> bool:
+    def save(
+        self, step: int, train_state: Any, params: Any, norm_stats: dict, config: dict, force: bool = False
+    ) -> bool:
         # the previous step's save is complete once this one may start (Orbax waits for it too); its files are
         # hashed on a thread while this one is written, so training never waits on the hashing
         self._write_checksums(background=True)
@@ -236,11 +237,15 @@ class Checkpointer:
                 problems.append(f"step {s}: {reason}")
                 if step is not None:
                     break
-                print(f"[checkpoint] warning: {self.step_dir(s)} is damaged ({reason}); trying an earlier step",
-                      file=sys.stderr)
-        raise CheckpointError(f"no usable checkpoint in {self.directory} ({'; '.join(problems)}); delete the damaged "
-                              "step directories to start over from the newest good one, or the whole directory to "
-                              "train the stage from scratch")
+                print(
+                    f"[checkpoint] warning: {self.step_dir(s)} is damaged ({reason}); trying an earlier step",
+                    file=sys.stderr,
+                )
+        raise CheckpointError(
+            f"no usable checkpoint in {self.directory} ({'; '.join(problems)}); delete the damaged "
+            "step directories to start over from the newest good one, or the whole directory to "
+            "train the stage from scratch"
+        )
 
     def _set_aside_newer(self, step: int) -> None:
         """Move the (damaged) steps newer than `step` to <directory>.damaged/, so that training on from `step`

@@ -1,6 +1,6 @@
 """Training-run configuration: one frozen dataclass tree, named presets, every field overridable.
 
-    python -m unitac_jax.train --config quickstart --stage1.steps=50 --model.variant=vision_only
+python -m unitac_jax.train --config quickstart --stage1.steps=50 --model.variant=vision_only
 """
 
 from __future__ import annotations
@@ -59,8 +59,10 @@ def _legacy_task_fields(key: str, entries: Any) -> dict:
                 raise ValueError
             numbers = tuple(parse_number(v) for v in value.split(":"))
         except ValueError:
-            raise ConfigError(f"data.{key}: the saved entry {entry!r} is not task.field=value; set it again as "
-                              f"--data.{key}.TASK.FIELD=VALUE") from None
+            raise ConfigError(
+                f"data.{key}: the saved entry {entry!r} is not task.field=value; set it again as "
+                f"--data.{key}.TASK.FIELD=VALUE"
+            ) from None
         out.setdefault(task, {})[field] = numbers[0] if len(numbers) == 1 else numbers
     return out
 
@@ -231,8 +233,10 @@ class TrainConfig:
             for task, fields in getattr(self.data, key).items():
                 if task not in self.data.tasks:
                     field = next(iter(fields), "FIELD")
-                    raise ConfigError(f"--data.{key}.{task}.{field}: task {task!r} is not in --data.tasks "
-                                      f"{list(self.data.tasks)}; add it there or drop the option")
+                    raise ConfigError(
+                        f"--data.{key}.{task}.{field}: task {task!r} is not in --data.tasks "
+                        f"{list(self.data.tasks)}; add it there or drop the option"
+                    )
 
 
 QUICKSTART = TrainConfig()
@@ -251,10 +255,12 @@ SIM_SMALL = dataclasses.replace(
     ),
     model=ModelSelect(variant="unitac", size="small"),
     vmae=StageConfig(steps=500, batch_size=128, optim=OptimConfig(lr=3e-4, warmup_steps=50)),
-    stage1=StageConfig(steps=2000, batch_size=64, optim=OptimConfig(lr=3e-4, warmup_steps=100), log_every=50,
-                       checkpoint_every=1000),
-    stage2=StageConfig(steps=500, batch_size=64, optim=OptimConfig(lr=3e-4, warmup_steps=50), log_every=50,
-                       checkpoint_every=500),
+    stage1=StageConfig(
+        steps=2000, batch_size=64, optim=OptimConfig(lr=3e-4, warmup_steps=100), log_every=50, checkpoint_every=1000
+    ),
+    stage2=StageConfig(
+        steps=500, batch_size=64, optim=OptimConfig(lr=3e-4, warmup_steps=50), log_every=50, checkpoint_every=500
+    ),
     eval=EvalConfig(episodes_per_task=64),
 )
 
@@ -262,10 +268,21 @@ PAPER = dataclasses.replace(
     SIM_SMALL,
     name="paper",
     run_dir="runs/paper",
-    data=dataclasses.replace(SIM_SMALL.data, tasks=(
-        "adjust_pencil", "adjust_tube", "wipe_board", "wipe_vase",
-        "insert_usb", "insert_plug", "assemble_gear_large", "assemble_gear_small",
-    ), image_hw=(224, 224), tactile_hw=(240, 320)),
+    data=dataclasses.replace(
+        SIM_SMALL.data,
+        tasks=(
+            "adjust_pencil",
+            "adjust_tube",
+            "wipe_board",
+            "wipe_vase",
+            "insert_usb",
+            "insert_plug",
+            "assemble_gear_large",
+            "assemble_gear_small",
+        ),
+        image_hw=(224, 224),
+        tactile_hw=(240, 320),
+    ),
     model=ModelSelect(variant="unitac", size="paper", dtype="bfloat16"),
     vmae=StageConfig(steps=10000, batch_size=256, optim=OptimConfig(lr=1.5e-4, warmup_steps=500)),
     # Paper: AdamW 2.5e-5, wd 0.01, cosine decay, 5k-10k steps (4 x A100).

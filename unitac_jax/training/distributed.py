@@ -40,8 +40,9 @@ class DistributedSpec:
     def initialize_kwargs(self) -> dict:
         kw = {}
         if self.coordinator is not None:
-            kw.update(coordinator_address=self.coordinator, num_processes=self.num_processes,
-                      process_id=self.process_id)
+            kw.update(
+                coordinator_address=self.coordinator, num_processes=self.num_processes, process_id=self.process_id
+            )
         if self.local_device_ids is not None:
             kw["local_device_ids"] = list(self.local_device_ids)
         return kw
@@ -64,16 +65,22 @@ def _validated(coordinator, num_processes, process_id, source, local=None) -> Di
     if ":" not in coordinator:
         raise ValueError(f"coordinator {coordinator!r} must be host:port (e.g. node001:12345)")
     if num_processes is None or process_id is None:
-        raise ValueError(f"coordinator {coordinator!r} given without the process count and this process's id: "
-                         f"set {ENV_NUM_PROCESSES} and {ENV_PROCESS_ID} (or --distributed.num_processes / "
-                         "--distributed.process_id)")
+        raise ValueError(
+            f"coordinator {coordinator!r} given without the process count and this process's id: "
+            f"set {ENV_NUM_PROCESSES} and {ENV_PROCESS_ID} (or --distributed.num_processes / "
+            "--distributed.process_id)"
+        )
     if num_processes < 1 or not 0 <= process_id < num_processes:
         raise ValueError(f"process_id {process_id} must be in 0..{num_processes - 1} (num_processes {num_processes})")
     return DistributedSpec(coordinator, num_processes, process_id, local, source)
 
 
-def resolve_spec(coordinator: str | None = None, num_processes: int | None = None, process_id: int | None = None,
-                 environ: Mapping[str, str] | None = None) -> DistributedSpec | None:
+def resolve_spec(
+    coordinator: str | None = None,
+    num_processes: int | None = None,
+    process_id: int | None = None,
+    environ: Mapping[str, str] | None = None,
+) -> DistributedSpec | None:
     """The spec this process should initialise with, or None for a single-process run (pure: reads `environ`)."""
     env = os.environ if environ is None else environ
     local = _device_ids(env.get(ENV_LOCAL_DEVICES))
@@ -82,22 +89,32 @@ def resolve_spec(coordinator: str | None = None, num_processes: int | None = Non
     if env.get(ENV_COORDINATOR):
         n = env.get(ENV_NUM_PROCESSES)
         i = env.get(ENV_PROCESS_ID)
-        return _validated(env[ENV_COORDINATOR], None if n is None else _int(n, ENV_NUM_PROCESSES),
-                          None if i is None else _int(i, ENV_PROCESS_ID), "env", local)
+        return _validated(
+            env[ENV_COORDINATOR],
+            None if n is None else _int(n, ENV_NUM_PROCESSES),
+            None if i is None else _int(i, ENV_PROCESS_ID),
+            "env",
+            local,
+        )
     ntasks = env.get("SLURM_NTASKS") or env.get("SLURM_NPROCS")
     if ntasks is not None and _int(ntasks, "SLURM_NTASKS") > 1:
         if "SLURM_STEP_NODELIST" not in env and "SLURM_JOB_NODELIST" not in env:
-            raise ValueError("SLURM_NTASKS > 1 but no SLURM_STEP_NODELIST/SLURM_JOB_NODELIST: launch with srun "
-                             f"inside an allocation, or set {ENV_COORDINATOR}")
+            raise ValueError(
+                "SLURM_NTASKS > 1 but no SLURM_STEP_NODELIST/SLURM_JOB_NODELIST: launch with srun "
+                f"inside an allocation, or set {ENV_COORDINATOR}"
+            )
         return DistributedSpec(None, None, None, local, "slurm")
     if num_processes not in (None, 1) or process_id not in (None, 0):
         raise ValueError("num_processes/process_id given without a coordinator address (host:port)")
     return None
 
 
-def maybe_initialize_distributed(coordinator: str | None = None, num_processes: int | None = None,
-                                 process_id: int | None = None, environ: Mapping[str, str] | None = None
-                                 ) -> DistributedSpec | None:
+def maybe_initialize_distributed(
+    coordinator: str | None = None,
+    num_processes: int | None = None,
+    process_id: int | None = None,
+    environ: Mapping[str, str] | None = None,
+) -> DistributedSpec | None:
     """Call `jax.distributed.initialize` once when this is one process of several; no-op otherwise.
 
     Must run before any other JAX call that touches devices. A second call with the same spec is a no-op;
@@ -107,8 +124,9 @@ def maybe_initialize_distributed(coordinator: str | None = None, num_processes: 
     spec = resolve_spec(coordinator, num_processes, process_id, environ)
     if _initialized is not None:
         if spec is not None and spec != _initialized:
-            raise RuntimeError(f"jax.distributed already initialised with {_initialized}; cannot re-initialise "
-                               f"with {spec}")
+            raise RuntimeError(
+                f"jax.distributed already initialised with {_initialized}; cannot re-initialise with {spec}"
+            )
         return _initialized
     if spec is None:
         return None
@@ -122,16 +140,23 @@ def maybe_initialize_distributed(coordinator: str | None = None, num_processes: 
 # ---- CLI flags -------------------------------------------------------------------------------------------------
 def add_cli_flags(parser) -> None:
     g = parser.add_argument_group("multi-host (jax.distributed); default: UNITAC_* or SLURM environment")
-    g.add_argument("--distributed.coordinator", dest="dist_coordinator", default=None, metavar="HOST:PORT",
-                   help="address of process 0's coordinator service")
+    g.add_argument(
+        "--distributed.coordinator",
+        dest="dist_coordinator",
+        default=None,
+        metavar="HOST:PORT",
+        help="address of process 0's coordinator service",
+    )
     g.add_argument("--distributed.num_processes", dest="dist_num_processes", type=int, default=None)
     g.add_argument("--distributed.process_id", dest="dist_process_id", type=int, default=None)
 
 
 def from_cli_args(args) -> DistributedSpec | None:
-    return maybe_initialize_distributed(getattr(args, "dist_coordinator", None),
-                                        getattr(args, "dist_num_processes", None),
-                                        getattr(args, "dist_process_id", None))
+    return maybe_initialize_distributed(
+        getattr(args, "dist_coordinator", None),
+        getattr(args, "dist_num_processes", None),
+        getattr(args, "dist_process_id", None),
+    )
 
 
 # ---- host-local data ---------------------------------------------------------------------------------------------
@@ -145,8 +170,10 @@ def process_episode_range(num_episodes: int, process_index: int, process_count: 
     if process_count < 1 or not 0 <= process_index < process_count:
         raise ValueError(f"process_index {process_index} must be in 0..{process_count - 1}")
     if num_episodes % process_count:
-        raise ValueError(f"{num_episodes} episodes do not split evenly over {process_count} processes; "
-                         f"use a multiple of {process_count}")
+        raise ValueError(
+            f"{num_episodes} episodes do not split evenly over {process_count} processes; "
+            f"use a multiple of {process_count}"
+        )
     per = num_episodes // process_count
     return range(process_index * per, (process_index + 1) * per)
 
@@ -161,7 +188,7 @@ def local_episode_range(num_episodes: int) -> range:
 def local_profile_index(profile_index, num_episodes: int) -> np.ndarray:
     """This process's slice of a global per-episode profile assignment."""
     r = local_episode_range(num_episodes)
-    return np.asarray(profile_index)[r.start:r.stop]
+    return np.asarray(profile_index)[r.start : r.stop]
 
 
 def is_main_process() -> bool:

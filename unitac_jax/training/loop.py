@@ -52,8 +52,9 @@ class StageInterrupted(RuntimeError):
     def __init__(self, stage: str, step: int, steps: int, signum: int):
         self.stage, self.step, self.signum = stage, step, signum
         self.exit_code = 128 + signum
-        super().__init__(f"stopped at step {step} of {stage} ({step}/{steps}, {signal.Signals(signum).name}); "
-                         "resume with --resume")
+        super().__init__(
+            f"stopped at step {step} of {stage} ({step}/{steps}, {signal.Signals(signum).name}); resume with --resume"
+        )
 
 
 class NonFiniteError(RuntimeError):
@@ -63,8 +64,10 @@ class NonFiniteError(RuntimeError):
     def __init__(self, stage: str, step: int, what: str, last_saved: int | None):
         self.stage, self.step = stage, step
         if last_saved is not None:
-            kept = (f"its newest checkpoint (step {last_saved}) is the last good state; lower --{stage}.optim.lr "
-                    "or check the data, and --resume --allow_config_change continues from it")
+            kept = (
+                f"its newest checkpoint (step {last_saved}) is the last good state; lower --{stage}.optim.lr "
+                "or check the data, and --resume --allow_config_change continues from it"
+            )
         else:
             kept = f"no checkpoint was saved; lower --{stage}.optim.lr or check the data"
         super().__init__(f"[{stage}] {what} at step {step}: stopped, {kept}")
@@ -166,8 +169,9 @@ def run_stage(
                     metrics = jax.device_get(metrics)
                     bad = [k for k in _loss_keys(metrics) if not np.all(np.isfinite(metrics[k]))]
                     if bad:
-                        raise NonFiniteError(name, step, f"{bad[0]} is {float(np.asarray(metrics[bad[0]]))}",
-                                             last_saved)
+                        raise NonFiniteError(
+                            name, step, f"{bad[0]} is {float(np.asarray(metrics[bad[0]]))}", last_saved
+                        )
                     now = time.perf_counter()
                     metrics = dict(metrics, steps_per_s=(step - n_last) / max(now - t_last, 1e-9))
                     t_last, n_last = now, step

@@ -18,8 +18,14 @@ def _scalar(v: Any) -> float:
 class MetricsLogger:
     """Appends one JSON object per logged step to ``metrics_<stage>.jsonl``."""
 
-    def __init__(self, run_dir: str, stage: str, tensorboard: bool = True, write: bool | None = None,
-                 truncate_after: int | None = None):
+    def __init__(
+        self,
+        run_dir: str,
+        stage: str,
+        tensorboard: bool = True,
+        write: bool | None = None,
+        truncate_after: int | None = None,
+    ):
         """``write=None``: write only on process 0 of a multi-host run (the others log nothing).
         ``truncate_after=s``: first drop the rows of steps after s, which a run resumed from its step-s
         checkpoint logs again (so every step has one row)."""

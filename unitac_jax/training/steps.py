@@ -37,9 +37,13 @@ class TrainState:
 def make_optimizer(cfg: OptimConfig, total_steps: int, trainable_mask: Any = None) -> optax.GradientTransformation:
     warmup = min(cfg.warmup_steps, max(total_steps - 1, 0))
     if cfg.schedule == "cosine":
-        lr = optax.warmup_cosine_decay_schedule(0.0, cfg.lr, warmup, max(total_steps, warmup + 1), end_value=cfg.lr * 0.1)
+        lr = optax.warmup_cosine_decay_schedule(
+            0.0, cfg.lr, warmup, max(total_steps, warmup + 1), end_value=cfg.lr * 0.1
+        )
     elif cfg.schedule == "constant":
-        lr = optax.join_schedules([optax.linear_schedule(0.0, cfg.lr, max(warmup, 1)), optax.constant_schedule(cfg.lr)], [warmup])
+        lr = optax.join_schedules(
+            [optax.linear_schedule(0.0, cfg.lr, max(warmup, 1)), optax.constant_schedule(cfg.lr)], [warmup]
+        )
     else:
         raise ValueError(f"optim.schedule must be 'cosine' or 'constant', got {cfg.schedule!r}")
     tx = optax.chain(
@@ -137,16 +141,25 @@ def stage_early_draws(sc, ds: DeviceDataset) -> tuple | None:
     """`early_draws` of a StageConfig; refuses a "retried" weighting when `ds` has no episode for it to act on."""
     early = early_draws(sc.early_steps, sc.early_weight, sc.early_episodes)
     if early is not None and len(early) == 3 and not bool(jnp.any(ds.retried)):
-        raise ValueError("early_episodes='retried' weights the first steps of episodes cut after an executor's "
-                         "deviation, and this dataset has none: synthesise with a missing executor "
-                         "(--data.executor_params.insert_usb.miss_offset=0.0035 "
-                         "--data.executor_params.insert_usb.miss_fraction=0.5) and --data.executor_keep=demonstrated, "
-                         "or use --stage1.early_episodes=all")
+        raise ValueError(
+            "early_episodes='retried' weights the first steps of episodes cut after an executor's "
+            "deviation, and this dataset has none: synthesise with a missing executor "
+            "(--data.executor_params.insert_usb.miss_offset=0.0035 "
+            "--data.executor_params.insert_usb.miss_fraction=0.5) and --data.executor_keep=demonstrated, "
+            "or use --stage1.early_episodes=all"
+        )
     return early
 
 
-def make_stage1_step(cfg: UniTacVLAConfig, tx, batch_size: int, ema_decay: float = 0.0, mesh=None,
-                     donate: bool = False, early: tuple | None = None):
+def make_stage1_step(
+    cfg: UniTacVLAConfig,
+    tx,
+    batch_size: int,
+    ema_decay: float = 0.0,
+    mesh=None,
+    donate: bool = False,
+    early: tuple | None = None,
+):
     """The jitted stage-1 step. `donate=True` gives the input train state's buffers to the output, so old and
     new state are not alive together (at paper size that is 60 GiB of parameters, gradients' worth of
     moments and EMA): the caller must not read the state it passed in, nor any array that shares its buffers."""
@@ -157,8 +170,18 @@ def make_stage1_step(cfg: UniTacVLAConfig, tx, batch_size: int, ema_decay: float
     def step_fn(state: TrainState, ds: DeviceDataset, step):
         check_dataset_actions(cfg, ds)
         k_batch, k_loss = _step_keys(state, step)
-        batch = _constrain(sample_batch(ds, k_batch, batch_size, bc.action_horizon, bc.tactile_horizon,
-                                        history_len=history_len(cfg), early=early), mesh)
+        batch = _constrain(
+            sample_batch(
+                ds,
+                k_batch,
+                batch_size,
+                bc.action_horizon,
+                bc.tactile_horizon,
+                history_len=history_len(cfg),
+                early=early,
+            ),
+            mesh,
+        )
 
         def loss_fn(p):
             return model.apply(p, batch, k_loss, method=UniTacVLA.stage1_loss)
@@ -190,13 +213,22 @@ def stage2_trainable_mask(params) -> Any:
 def check_dataset_actions(cfg: UniTacVLAConfig, ds: DeviceDataset) -> None:
     """Trace-time: the dataset's chunks are in the representation the model predicts."""
     if ds.action_space != cfg.action_space:
-        raise ValueError(f"the dataset holds {ds.action_space!r} action chunks, the model predicts "
-                         f"{cfg.action_space!r} ones: build it with build_device_dataset(..., "
-                         f"action_space={cfg.action_space!r})")
+        raise ValueError(
+            f"the dataset holds {ds.action_space!r} action chunks, the model predicts "
+            f"{cfg.action_space!r} ones: build it with build_device_dataset(..., "
+            f"action_space={cfg.action_space!r})"
+        )
 
 
-def make_stage2_step(cfg: UniTacVLAConfig, tx, batch_size: int, clean_fraction: float, ema_decay: float = 0.0, mesh=None,
-                     early: tuple | None = None):
+def make_stage2_step(
+    cfg: UniTacVLAConfig,
+    tx,
+    batch_size: int,
+    clean_fraction: float,
+    ema_decay: float = 0.0,
+    mesh=None,
+    early: tuple | None = None,
+):
     model = UniTacVLA(cfg)
     bc = cfg.backbone
 
@@ -205,12 +237,28 @@ def make_stage2_step(cfg: UniTacVLAConfig, tx, batch_size: int, clean_fraction: 
         check_dataset_actions(cfg, ds)
         k_batch, k_loss = _step_keys(state, step)
         k_base, k_loss = jax.random.split(k_loss)
-        batch = _constrain(sample_batch(ds, k_batch, batch_size, bc.action_horizon, bc.tactile_horizon,
-                                        clean_fraction, history_len=history_len(cfg), early=early), mesh)
+        batch = _constrain(
+            sample_batch(
+                ds,
+                k_batch,
+                batch_size,
+                bc.action_horizon,
+                bc.tactile_horizon,
+                clean_fraction,
+                history_len=history_len(cfg),
+                early=early,
+            ),
+            mesh,
+        )
         # The chunk the frozen backbone would have produced: what the controller corrects at inference.
         base = inference.sample_actions(
-            jax.lax.stop_gradient(state.params), cfg, batch["obs"], batch["instruction"], k_base,
-            num_steps=cfg.num_flow_steps, extras=inference_extras(batch),
+            jax.lax.stop_gradient(state.params),
+            cfg,
+            batch["obs"],
+            batch["instruction"],
+            k_base,
+            num_steps=cfg.num_flow_steps,
+            extras=inference_extras(batch),
         )
         if cfg.action_space in DELTA_SPACES:  # the refiners correct absolute-normalised chunks
             base = delta_to_absolute_unit(base, batch["joint_pos"], ds.delta_stats, ds.action_stats)
@@ -220,8 +268,9 @@ def make_stage2_step(cfg: UniTacVLAConfig, tx, batch_size: int, clean_fraction: 
             return model.apply(p, batch, k_loss, method=UniTacVLA.stage2_loss)
 
         (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-        metrics = dict(metrics, grad_norm=_global_norm(grads),
-                       base_l1=jnp.mean(jnp.abs(base - batch["expert_actions"])))
+        metrics = dict(
+            metrics, grad_norm=_global_norm(grads), base_l1=jnp.mean(jnp.abs(base - batch["expert_actions"]))
+        )
         return _apply_update(state, tx, grads, ema_decay), metrics
 
     return step_fn

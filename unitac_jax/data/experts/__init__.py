@@ -33,8 +33,9 @@ def _builders():
     try:
         from unitac_jax.data.experts import assemble
 
-        out.update({"assemble_gear_large": assemble.make_assemble_expert,
-                    "assemble_gear_small": assemble.make_assemble_expert})
+        out.update(
+            {"assemble_gear_large": assemble.make_assemble_expert, "assemble_gear_small": assemble.make_assemble_expert}
+        )
     except ImportError:
         pass
     return out
@@ -48,8 +49,10 @@ def make_expert(task_name: str, env, **params) -> Expert:
     builders = _builders()
     if task_name not in builders:
         if task_name in TASKS:
-            raise NotImplementedError(f"no scripted expert for {task_name!r} yet: its scene is not implemented "
-                                      "in unitac_jax.sim (experts exist for " + ", ".join(sorted(builders)) + ")")
+            raise NotImplementedError(
+                f"no scripted expert for {task_name!r} yet: its scene is not implemented "
+                "in unitac_jax.sim (experts exist for " + ", ".join(sorted(builders)) + ")"
+            )
         raise ConfigError(f"unknown task {task_name!r}; known: {list(TASKS)}.{did_you_mean(task_name, TASKS)}")
     if getattr(env, "task", None) is None or env.task.name != task_name:
         got = getattr(getattr(env, "task", None), "name", type(env).__name__)

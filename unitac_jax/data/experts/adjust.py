@@ -95,16 +95,24 @@ def _pencil_plan(task, params: PencilParams, env, es, state, priv, m):
     hold_x = jnp.where((phase == 2) & (es.phase != 2), along - params.retreat, es.memory["hold_along"])
     lifting = es.phase_steps >= params.regrip_steps
     goal_along = jnp.where(
-        phase == 0, along + gap - params.contact_gap,
-        jnp.where(phase == 1, along + jnp.where(pushed, 0.0, jnp.clip(remaining, 0.0, push_step)),
-                  jnp.where(lifting, hold_x, along)))
+        phase == 0,
+        along + gap - params.contact_gap,
+        jnp.where(
+            phase == 1,
+            along + jnp.where(pushed, 0.0, jnp.clip(remaining, 0.0, push_step)),
+            jnp.where(lifting, hold_x, along),
+        ),
+    )
     goal = home + u * goal_along
-    speed = jnp.where(phase == 0, params.approach_speed, jnp.where(phase == 1, params.push_speed, params.approach_speed))
+    speed = jnp.where(
+        phase == 0, params.approach_speed, jnp.where(phase == 1, params.push_speed, params.approach_speed)
+    )
     tcp_target = common.step_toward(tcp, goal, speed)
     loose = (phase == 1) & ~pushed
     squeeze_goal = jnp.where(loose, params.push_squeeze, params.grip_squeeze)
-    squeeze = es.memory["squeeze"] + jnp.clip(squeeze_goal - es.memory["squeeze"], -params.squeeze_rate,
-                                              params.tighten_rate)
+    squeeze = es.memory["squeeze"] + jnp.clip(
+        squeeze_goal - es.memory["squeeze"], -params.squeeze_rate, params.tighten_rate
+    )
     opening = task.grasp_width - squeeze
     on_track = (phase >= es.max_phase) & jnp.where(phase == 2, jnp.abs(remaining) < task.tolerance, True)
     return phase, {**es.memory, "hold_along": hold_x, "squeeze": squeeze}, tcp_target, r_goal, opening, on_track
@@ -143,8 +151,11 @@ def _tube_plan(task, params: TubeParams, env, es, state, priv, m):
     centre = priv["object_pos"]
     axis_w = r_tcp @ priv["axis_in_hand"]
     low_end = centre + axis_w * (task.half_length + task.radius)
-    low_end = jnp.where(low_end[2] < (centre - axis_w * (task.half_length + task.radius))[2], low_end,
-                        centre - axis_w * (task.half_length + task.radius))
+    low_end = jnp.where(
+        low_end[2] < (centre - axis_w * (task.half_length + task.radius))[2],
+        low_end,
+        centre - axis_w * (task.half_length + task.radius),
+    )
     end_height = low_end[2] - task.radius
     tilt_ok = jnp.linalg.norm(r_tcp[:, 2] - r_goal[:, 2]) < 0.03
     phase = es.phase
@@ -155,13 +166,19 @@ def _tube_plan(task, params: TubeParams, env, es, state, priv, m):
         ((phase == 2) & (angle < target - params.repress * task.tolerance), 1),
     )
     down = jnp.array([0.0, 0.0, 1.0])
-    goal = jnp.where(phase == 0, tcp + down * (params.hover - end_height),
-                     jnp.where(phase == 1, tcp - down * params.press_speed, tcp + down * params.lift))
+    goal = jnp.where(
+        phase == 0,
+        tcp + down * (params.hover - end_height),
+        jnp.where(phase == 1, tcp - down * params.press_speed, tcp + down * params.lift),
+    )
     # HOLD lifts once (to `lift` above where it stopped pressing): latch the height; then raise it while the
     # angle is past the target (the relief).
     over = (phase == 2) & (angle > target + params.relieve * task.tolerance)
-    hold_z = jnp.where((phase == 2) & (es.phase != 2), tcp[2] + params.lift,
-                       es.memory["hold_z"] + jnp.where(over, params.relieve_speed, 0.0))
+    hold_z = jnp.where(
+        (phase == 2) & (es.phase != 2),
+        tcp[2] + params.lift,
+        es.memory["hold_z"] + jnp.where(over, params.relieve_speed, 0.0),
+    )
     # Re-grip in place for `regrip_steps` before lifting: lifting a loosely held tube lets it swing.
     lifting = es.phase_steps >= params.regrip_steps
     goal = jnp.where(phase == 2, jnp.where(lifting, goal.at[2].set(hold_z), tcp), goal)
@@ -181,14 +198,25 @@ def make_adjust_expert(env, params=None) -> common.Expert:
         def pencil_policy(env, es, state, priv, m):
             return _pencil_plan(task, pp, env, es, state, priv, m)
 
-        return common.Expert(name=task.name, env=env, phases=PENCIL_PHASES,
-                             init_memory=lambda env, priv, key: {"hold_along": jnp.zeros((), jnp.float32),
-                                                             "squeeze": jnp.float32(pp.grip_squeeze)},
-                             policy=pencil_policy)
+        return common.Expert(
+            name=task.name,
+            env=env,
+            phases=PENCIL_PHASES,
+            init_memory=lambda env, priv, key: {
+                "hold_along": jnp.zeros((), jnp.float32),
+                "squeeze": jnp.float32(pp.grip_squeeze),
+            },
+            policy=pencil_policy,
+        )
     tp = params if params is not None else TubeParams()
 
     def policy(env, es, state, priv, m):
         return _tube_plan(task, tp, env, es, state, priv, m)
 
-    return common.Expert(name=task.name, env=env, phases=PHASES,
-                         init_memory=lambda env, priv, key: {"hold_z": priv["tcp_pos"][2]}, policy=policy)
+    return common.Expert(
+        name=task.name,
+        env=env,
+        phases=PHASES,
+        init_memory=lambda env, priv, key: {"hold_z": priv["tcp_pos"][2]},
+        policy=policy,
+    )

@@ -76,9 +76,11 @@ def _plan(task, params: AssembleParams, env, es, state, priv, m):
         ((phase == 1) & (height < params.seat_tol) & (lateral < task.success_lateral * 0.7), 2),
         ((phase == 2) & (height > 2 * params.seat_tol), 1),
     )
-    goal_height = jnp.where(phase == 0, hover,
-                            jnp.where(phase == 1, jnp.maximum(height - params.lower_speed, params.hold_above_seat),
-                                      params.hold_above_seat))
+    goal_height = jnp.where(
+        phase == 0,
+        hover,
+        jnp.where(phase == 1, jnp.maximum(height - params.lower_speed, params.hold_above_seat), params.hold_above_seat),
+    )
     gear_goal = seat + up * goal_height  # on the shaft axis: lateral error removed
     tcp_goal = gear_goal - r_delta @ (gear - tcp)
     speed = jnp.where(phase == 0, params.approach_speed, 0.003)

@@ -50,7 +50,9 @@ class Expert:
     env: Any
     phases: tuple[str, ...]
     init_memory: Callable[[Any, dict, jax.Array], dict]  # (env, privileged, key) -> memory
-    policy: Callable[..., tuple]  # (env, es, state, priv, model) -> (phase, memory, tcp_pos, tcp_mat, opening, on_track)
+    policy: Callable[
+        ..., tuple
+    ]  # (env, es, state, priv, model) -> (phase, memory, tcp_pos, tcp_mat, opening, on_track)
 
     def init(self, state) -> ExpertState:
         priv = self.env.privileged(state)
@@ -140,11 +142,13 @@ def rot_y(angle: jax.Array) -> jax.Array:
 
 def quat_to_mat(q: jax.Array) -> jax.Array:
     w, x, y, z = q[0], q[1], q[2], q[3]
-    return jnp.stack([
-        jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)]),
-        jnp.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)]),
-        jnp.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]),
-    ])
+    return jnp.stack(
+        [
+            jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)]),
+            jnp.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)]),
+            jnp.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]),
+        ]
+    )
 
 
 def heading(mat: jax.Array, axis: int = 0) -> jax.Array:

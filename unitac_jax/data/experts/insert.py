@@ -109,7 +109,10 @@ def _plan(task, params: InsertParams, env, es, state, priv, m):
     phase = common.set_phase(
         phase,
         ((phase == 0) & aligned & at_hover, 1),
-        ((phase == 1) & ((~inside & ((lateral > params.abort_lateral) | (angle_err > 3 * params.yaw_tol))) | jammed), 0),
+        (
+            (phase == 1) & ((~inside & ((lateral > params.abort_lateral) | (angle_err > 3 * params.yaw_tol))) | jammed),
+            0,
+        ),
         ((phase == 1) & (es.phase_steps > params.retry_steps), 0),
         ((phase == 1) & (depth >= task.success_depth + 0.0005) & (lateral <= task.success_lateral * 0.6), 2),
         ((phase == 2) & (depth < params.reseat_depth), 1),
@@ -158,5 +161,10 @@ def make_insert_expert(env, params: InsertParams = InsertParams()) -> common.Exp
     def policy(env, es, state, priv, m):
         return _plan(task, params, env, es, state, priv, m)
 
-    return common.Expert(name=task.name, env=env, phases=PHASES,
-                         init_memory=lambda env, priv, key: {"miss": draw_miss(params, key)}, policy=policy)
+    return common.Expert(
+        name=task.name,
+        env=env,
+        phases=PHASES,
+        init_memory=lambda env, priv, key: {"miss": draw_miss(params, key)},
+        policy=policy,
+    )

@@ -32,6 +32,8 @@ Modules, each one job (imports flow down the list):
   dataset     Dataset; write_episodes
 """
 
+from unitac_jax.data.mcap.dataset import Dataset, write_episodes
+from unitac_jax.data.mcap.index import DatasetEntry, prune_to_tasks
 from unitac_jax.data.mcap.layout import (
     EPISODE_FILE,
     INDEX_FILE,
@@ -42,6 +44,8 @@ from unitac_jax.data.mcap.layout import (
     TACTILE_ENCODINGS,
     DatasetError,
 )
+from unitac_jax.data.mcap.pool import write_job, write_job_with_summary, writer_pool
+from unitac_jax.data.mcap.reader import describe, read_episode, read_meta, read_tcot, read_topics, verify
 from unitac_jax.data.mcap.schemas import (
     ARRAY_TOPICS,
     CAMERA_TOPICS,
@@ -53,10 +57,6 @@ from unitac_jax.data.mcap.schemas import (
     Topic,
 )
 from unitac_jax.data.mcap.writer import write_episode
-from unitac_jax.data.mcap.reader import describe, read_episode, read_meta, read_tcot, read_topics, verify
-from unitac_jax.data.mcap.index import DatasetEntry, prune_to_tasks
-from unitac_jax.data.mcap.pool import write_job, write_job_with_summary, writer_pool
-from unitac_jax.data.mcap.dataset import Dataset, write_episodes
 
 __all__ = [
     "ARRAY_TOPICS",

@@ -80,7 +80,11 @@ def _scan_for_diagnosis(path: Path, data: bytes) -> tuple[dict[str, int], dict[s
 def _incomplete_report(counts: Mapping[str, int], meta: Mapping[str, str]) -> tuple[str | None, str]:
     """(first incomplete topic, per-topic counts of intact messages) for an error message."""
     expected = int(meta["num_steps"]) if meta.get("num_steps", "").isdigit() else None
-    short = [t for t in TOPICS if counts.get(t, 0) != expected] if expected is not None else [t for t in TOPICS if t not in counts]
+    short = (
+        [t for t in TOPICS if counts.get(t, 0) != expected]
+        if expected is not None
+        else [t for t in TOPICS if t not in counts]
+    )
     suffix = f" of {expected}" if expected is not None else ""
     parts = ", ".join(f"topic {t!r} has {counts.get(t, 0)}{suffix}" for t in TOPICS)
     state = "messages are missing" if short else "every message is intact, only the end of the file is missing"
@@ -95,7 +99,9 @@ def open_file(path: Path) -> Opened:
     try:
         head = stream.read(len(MCAP_MAGIC))
         if head != MCAP_MAGIC:
-            raise DatasetError(path, None, f"not an MCAP file: starts with {head!r}, expected the MCAP magic {MCAP_MAGIC!r}")
+            raise DatasetError(
+                path, None, f"not an MCAP file: starts with {head!r}, expected the MCAP magic {MCAP_MAGIC!r}"
+            )
         stream.seek(max(0, size - len(MCAP_MAGIC)))
         tail = stream.read()
         footer_ok = size >= len(MCAP_MAGIC) * 2 + FOOTER_SIZE and tail == MCAP_MAGIC
@@ -132,10 +138,16 @@ def open_file(path: Path) -> Opened:
         raise
     except (McapError, struct.error, ValueError, KeyError, OSError) as e:
         stream.close()
-        raise DatasetError(path, None, f"unreadable MCAP structure ({type(e).__name__}: {e}); expected an intact, indexed MCAP file") from None
+        raise DatasetError(
+            path, None, f"unreadable MCAP structure ({type(e).__name__}: {e}); expected an intact, indexed MCAP file"
+        ) from None
     if summary is None or not summary.chunk_indexes:
         stream.close()
-        raise DatasetError(path, None, "MCAP file has no summary/chunk index; expected a chunked, indexed file (re-write it with mcap's Writer defaults)")
+        raise DatasetError(
+            path,
+            None,
+            "MCAP file has no summary/chunk index; expected a chunked, indexed file (re-write it with mcap's Writer defaults)",
+        )
     topics = {cid: ch.topic for cid, ch in summary.channels.items()}
     return Opened(path, stream, size, summary, topics, Footer(summary_start, summary_offset_start, summary_crc))
 
@@ -157,7 +169,9 @@ def verify_data_crc(f: Opened) -> None:
         left -= len(block)
     if crc != expected:
         topic, where = _locate_damage(f, data_end)
-        raise DatasetError(f.path, topic, f"data section is corrupt (CRC {crc:#010x}, expected {expected:#010x}): {where}")
+        raise DatasetError(
+            f.path, topic, f"data section is corrupt (CRC {crc:#010x}, expected {expected:#010x}): {where}"
+        )
 
 
 def _serialise(record: Any) -> bytes:
@@ -197,7 +211,9 @@ def _locate_damage(f: Opened, data_end: int) -> tuple[str | None, str]:
             want = _serialise(MessageIndex(channel_id=cid, records=(chunk_index or {}).get(cid, [])))
             if record != want:
                 topic = f.topics.get(cid)
-                return topic, f"message-index record at byte {pos} does not match its chunk" + ("" if topic else f" (channel id {cid} unknown)")
+                return topic, f"message-index record at byte {pos} does not match its chunk" + (
+                    "" if topic else f" (channel id {cid} unknown)"
+                )
         elif opcode == 0x04:
             cid = struct.unpack_from("<H", data, body)[0]
             if cid not in f.summary.channels or record != _serialise(f.summary.channels[cid]):
@@ -205,7 +221,9 @@ def _locate_damage(f: Opened, data_end: int) -> tuple[str | None, str]:
         elif opcode == 0x03:
             sid = struct.unpack_from("<H", data, body)[0]
             if sid not in f.summary.schemas or record != _serialise(f.summary.schemas[sid]):
-                return ", ".join(schema_topics.get(sid, [])) or None, f"schema record at byte {pos} differs from the summary's"
+                return ", ".join(
+                    schema_topics.get(sid, [])
+                ) or None, f"schema record at byte {pos} differs from the summary's"
         pos = end
     return None, "the damage is in the header, metadata or attachment record (no topic's records are affected)"
 
@@ -247,7 +265,9 @@ def read_chunk(f: Opened, ci: ChunkIndex, wanted_ids: set[int]) -> list[tuple[in
         ) from None
 
 
-def read_messages(f: Opened, wanted: set[str], start_ns: int | None, end_ns: int | None) -> dict[str, list[tuple[int, int, bytes]]]:
+def read_messages(
+    f: Opened, wanted: set[str], start_ns: int | None, end_ns: int | None
+) -> dict[str, list[tuple[int, int, bytes]]]:
     out: dict[str, list[tuple[int, int, bytes]]] = {t: [] for t in wanted}
     wanted_ids = {cid for cid, t in f.topics.items() if t in wanted}
     for ci in f.summary.chunk_indexes:

@@ -32,7 +32,9 @@ def write_episodes(
     """
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    episodes = ep_lib.unstack_episodes(batch) if isinstance(batch, EpisodeBatch) else [ep_lib.to_numpy(e) for e in batch]
+    episodes = (
+        ep_lib.unstack_episodes(batch) if isinstance(batch, EpisodeBatch) else [ep_lib.to_numpy(e) for e in batch]
+    )
     if len(metas) != len(episodes):
         raise EpisodeError(f"write_episodes: {len(episodes)} episodes but {len(metas)} metadata entries")
     if tcot is not None and len(tcot) != len(episodes):
@@ -41,7 +43,14 @@ def write_episodes(
     numbers = [int(Path(e.file).stem.split("_")[-1]) for e in entries if Path(e.file).stem.split("_")[-1].isdigit()]
     start = 1 + max(numbers, default=-1)
     jobs = [
-        (directory / EPISODE_FILE.format(start + i), episode, meta, None if tcot is None else tcot[i], compression, tactile_encoding)
+        (
+            directory / EPISODE_FILE.format(start + i),
+            episode,
+            meta,
+            None if tcot is None else tcot[i],
+            compression,
+            tactile_encoding,
+        )
         for i, (episode, meta) in enumerate(zip(episodes, metas))
     ]
     if executor is not None:
@@ -51,8 +60,6 @@ def write_episodes(
     entries += [entry_of(directory, p) for p in paths]
     write_index(directory, entries)
     return paths
-
-
 
 
 class Dataset:
@@ -66,7 +73,11 @@ class Dataset:
             self.entries = load_index(self.directory)
             for e in self.entries:
                 if not (self.directory / e.file).exists():
-                    raise DatasetError(self.directory / e.file, None, f"listed in {INDEX_FILE} but missing; rebuild with Dataset.reindex")
+                    raise DatasetError(
+                        self.directory / e.file,
+                        None,
+                        f"listed in {INDEX_FILE} but missing; rebuild with Dataset.reindex",
+                    )
         else:
             self.entries = [entry_of(self.directory, p) for p in sorted(self.directory.glob("*.mcap"))]
 

@@ -41,14 +41,27 @@ def _signed_zeros(text: str) -> bytes:
 _JOINT_STATE = '{"timestamp":%s,"position":' + _floats(8) + ',"velocity":' + _floats(8) + "}"
 _JOINT_COMMAND = '{"timestamp":%s,"position":' + _floats(8) + "}"
 _PAD_WRENCH = '{"timestamp":%s,"left":' + _floats(3) + ',"right":' + _floats(3) + "}"
-_PERTURBATION = ('{"timestamp":%s,"object_force":' + _floats(3) + ',"object_torque":' + _floats(3) + ',"hand_force":'
-                 + _floats(3) + ',"hand_torque":' + _floats(3) + ',"perturbed":%s,"recovery":%s}')
-_LABELS = ('{"timestamp":%s,"stage":%d,"stage_name":"%s","intensity":%.9g,"intensity_level":%d,"intensity_level_name":"%s",'
-           '"slip_risk":%d,"slip_risk_name":"%s","slip_score":%.9g,"visible":%s,"dominant":%d,"dominant_name":"%s"}')
+_PERTURBATION = (
+    '{"timestamp":%s,"object_force":'
+    + _floats(3)
+    + ',"object_torque":'
+    + _floats(3)
+    + ',"hand_force":'
+    + _floats(3)
+    + ',"hand_torque":'
+    + _floats(3)
+    + ',"perturbed":%s,"recovery":%s}'
+)
+_LABELS = (
+    '{"timestamp":%s,"stage":%d,"stage_name":"%s","intensity":%.9g,"intensity_level":%d,"intensity_level_name":"%s",'
+    '"slip_risk":%d,"slip_risk_name":"%s","slip_score":%.9g,"visible":%s,"dominant":%d,"dominant_name":"%s"}'
+)
 _JSON_BOOL = {True: "true", False: "false"}
 
 
-def encode_topic(topic: str, ep: Episode, ts: list[str], tcot: Sequence[str] | None, tactile_encoding: str = "float32le") -> Iterator[bytes]:
+def encode_topic(
+    topic: str, ep: Episode, ts: list[str], tcot: Sequence[str] | None, tactile_encoding: str = "float32le"
+) -> Iterator[bytes]:
     """Yield one JSON payload per step. Big arrays go through tobytes + base64 once per message; small
     ones through one %-format per message (`_floats`; validate() has refused NaN and inf, not valid JSON)."""
     t_steps = len(ts)
@@ -66,8 +79,10 @@ def encode_topic(topic: str, ep: Episode, ts: list[str], tcot: Sequence[str] | N
             too_big = np.abs(source) >= 65520.0  # rounds to float16 infinity
             if too_big.any():
                 t_bad = int(np.argwhere(too_big)[0, 0])
-                raise EpisodeError(f"{topic}: step {t_bad} holds a value beyond float16's range (|x| > 65504); "
-                                   "write this episode with tactile_encoding='float32le'")
+                raise EpisodeError(
+                    f"{topic}: step {t_bad} holds a value beyond float16's range (|x| > 65504); "
+                    "write this episode with tactile_encoding='float32le'"
+                )
         fields = np.ascontiguousarray(source, dtype=TACTILE_ENCODINGS[tactile_encoding])
         h, w, c = fields.shape[1:]
         head = (
@@ -84,11 +99,28 @@ def encode_topic(topic: str, ep: Episode, ts: list[str], tcot: Sequence[str] | N
             yield _signed_zeros(_JOINT_COMMAND % (ts[t], *row))
     elif topic == "/labels":
         lab = ep.labels
-        stage, level, slip, dom = (np.asarray(a).tolist() for a in (lab.stage, lab.intensity_level, lab.slip_risk, lab.dominant))
+        stage, level, slip, dom = (
+            np.asarray(a).tolist() for a in (lab.stage, lab.intensity_level, lab.slip_risk, lab.dominant)
+        )
         inten, score, vis = lab.intensity.tolist(), lab.slip_score.tolist(), lab.visible.tolist()
         for t in range(t_steps):
-            yield _signed_zeros(_LABELS % (ts[t], stage[t], STAGES[stage[t]], inten[t], level[t], INTENSITIES[level[t]], slip[t],
-                                           SLIP_RISKS[slip[t]], score[t], dumps(vis[t]), dom[t], DOMINANT_MODALITIES[dom[t]]))
+            yield _signed_zeros(
+                _LABELS
+                % (
+                    ts[t],
+                    stage[t],
+                    STAGES[stage[t]],
+                    inten[t],
+                    level[t],
+                    INTENSITIES[level[t]],
+                    slip[t],
+                    SLIP_RISKS[slip[t]],
+                    score[t],
+                    dumps(vis[t]),
+                    dom[t],
+                    DOMINANT_MODALITIES[dom[t]],
+                )
+            )
     elif topic == "/pad_wrench":
         for t, row in enumerate(ep.pad_wrench.reshape(t_steps, 6).tolist()):
             yield _signed_zeros(_PAD_WRENCH % (ts[t], *row))

@@ -57,8 +57,9 @@ def load_index(directory: Path) -> list[DatasetEntry]:
             raise DatasetError(path, None, f"index format {data.get('format')!r}, expected {INDEX_FORMAT!r}")
         return [DatasetEntry(**e) for e in data["episodes"]]
     except (json.JSONDecodeError, KeyError, TypeError) as e:
-        raise DatasetError(path, None, f"unreadable dataset index ({e}); rebuild it with Dataset.reindex(directory)") from None
-
+        raise DatasetError(
+            path, None, f"unreadable dataset index ({e}); rebuild it with Dataset.reindex(directory)"
+        ) from None
 
 
 def prune_to_tasks(directory: str | os.PathLike, tasks: set[str] | frozenset[str]) -> int:

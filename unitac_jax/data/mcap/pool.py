@@ -42,7 +42,9 @@ def write_job(job: tuple) -> str:
     path, episode, meta, tcot, compression, tactile_encoding = job
     if isinstance(episode, SharedEpisode):
         episode = episode.load()
-    return str(write_episode(path, episode, meta, tcot=tcot, compression=compression, tactile_encoding=tactile_encoding))
+    return str(
+        write_episode(path, episode, meta, tcot=tcot, compression=compression, tactile_encoding=tactile_encoding)
+    )
 
 
 def write_job_with_summary(job: tuple) -> tuple[str, Any]:

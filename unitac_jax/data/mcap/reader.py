@@ -39,9 +39,13 @@ def _meta(f: Opened) -> tuple[EpisodeMeta, dict[str, str]]:
             if a.name == SCENE_ATTACHMENT:
                 scene = a.data.decode()
     except (McapError, struct.error, ValueError, UnicodeDecodeError) as e:
-        raise DatasetError(f.path, None, f"metadata or attachment record unreadable ({type(e).__name__}: {e})") from None
+        raise DatasetError(
+            f.path, None, f"metadata or attachment record unreadable ({type(e).__name__}: {e})"
+        ) from None
     if not records:
-        raise DatasetError(f.path, None, f"no {METADATA_NAME!r} metadata record; expected the episode metadata (docs/DATASET.md)")
+        raise DatasetError(
+            f.path, None, f"no {METADATA_NAME!r} metadata record; expected the episode metadata (docs/DATASET.md)"
+        )
     raw = dict(records[0].metadata)
     try:
         return EpisodeMeta.from_strings(raw, scene_mjcf=scene, where=str(f.path)), raw
@@ -76,7 +80,11 @@ def read_topics(
         present = set(f.topics.values())
         missing = [t for t in wanted if t not in present]
         if missing:
-            raise DatasetError(path, missing[0], f"topic missing from the file; expected topics {list(TOPICS)}, file has {sorted(present)}")
+            raise DatasetError(
+                path,
+                missing[0],
+                f"topic missing from the file; expected topics {list(TOPICS)}, file has {sorted(present)}",
+            )
         full = set(ARRAY_TOPICS) <= set(wanted) and start_ns is None and end_ns is None
         raw = read_messages(f, set(wanted), start_ns, end_ns)
         if verify or (verify is None and full):
@@ -91,7 +99,9 @@ def read_topics(
         out[topic] = decoded
         expected = raw_meta.get("num_steps", "")
         if start_ns is None and end_ns is None and expected.isdigit() and len(msgs) != int(expected):
-            raise DatasetError(path, topic, f"{len(msgs)} messages, expected {expected} (one per step, metadata num_steps)")
+            raise DatasetError(
+                path, topic, f"{len(msgs)} messages, expected {expected} (one per step, metadata num_steps)"
+            )
     return out, meta
 
 
@@ -119,7 +129,8 @@ def read_episode(
         other = decoded[topic]["time_ns"]
         if other.shape != time_ns.shape or not np.array_equal(other, time_ns):
             raise DatasetError(
-                path, topic,
+                path,
+                topic,
                 f"{other.size} messages at times not matching {ref_topic!r} ({time_ns.size} messages); expected one message "
                 "per control step on every topic, stamped with the step time",
             )
@@ -145,7 +156,9 @@ def read_episode(
     return episode, meta
 
 
-def read_tcot(path: str | os.PathLike, start_ns: int | None = None, end_ns: int | None = None) -> tuple[np.ndarray, list[str]]:
+def read_tcot(
+    path: str | os.PathLike, start_ns: int | None = None, end_ns: int | None = None
+) -> tuple[np.ndarray, list[str]]:
     """(time_ns [n], texts) of the /tcot topic."""
     decoded, _ = read_topics(path, [TCOT_TOPIC], start_ns, end_ns)
     return decoded[TCOT_TOPIC]["time_ns"], list(decoded[TCOT_TOPIC]["text"])
@@ -158,9 +171,14 @@ def describe(path: str | os.PathLike) -> dict[str, Any]:
     try:
         meta, raw_meta = _meta(f)
         stats = f.summary.statistics
-        schema_of = {cid: f.summary.schemas[ch.schema_id].name if ch.schema_id else "" for cid, ch in f.summary.channels.items()}
+        schema_of = {
+            cid: f.summary.schemas[ch.schema_id].name if ch.schema_id else "" for cid, ch in f.summary.channels.items()
+        }
         topics = {
-            f.topics[cid]: {"messages": int(stats.channel_message_counts.get(cid, 0)) if stats else None, "schema": schema_of[cid]}
+            f.topics[cid]: {
+                "messages": int(stats.channel_message_counts.get(cid, 0)) if stats else None,
+                "schema": schema_of[cid],
+            }
             for cid in sorted(f.topics)
         }
         return {

@@ -10,13 +10,15 @@ from unitac_jax.data.mcap.layout import TACTILE_ENCODINGS
 from unitac_jax.schema import CAMERAS, DOMINANT_MODALITIES, INTENSITIES, PADS, SLIP_RISKS, STAGES, TACTILE_CHANNELS
 
 
-
 def _time_schema(description: str) -> dict:
     return {
         "type": "object",
         "title": "Time",
         "description": description,
-        "properties": {"sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}},
+        "properties": {
+            "sec": {"type": "integer", "minimum": 0},
+            "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
+        },
     }
 
 
@@ -51,10 +53,18 @@ SCHEMAS: dict[str, dict] = {
             "frame_id": {"type": "string", "description": "Pad frame (left_pad / right_pad)"},
             "height": {"type": "integer", "minimum": 1},
             "width": {"type": "integer", "minimum": 1},
-            "channels": {"type": "array", "items": {"type": "string"}, "description": "Channel names, e.g. normal, shear_x, shear_y"},
+            "channels": {
+                "type": "array",
+                "items": {"type": "string"},
+                "description": "Channel names, e.g. normal, shear_x, shear_y",
+            },
             "encoding": {"type": "string", "enum": list(TACTILE_ENCODINGS), "description": "Element type of data"},
             "layout": {"type": "string", "const": "HWC"},
-            "data": {"type": "string", "contentEncoding": "base64", "description": "height*width*len(channels) elements of `encoding`"},
+            "data": {
+                "type": "string",
+                "contentEncoding": "base64",
+                "description": "height*width*len(channels) elements of `encoding`",
+            },
         },
     ),
     "unitac.JointState": _object(
@@ -76,23 +86,53 @@ SCHEMAS: dict[str, dict] = {
         "Ground-truth contact labels of the step (indices into the vocabularies; names for reading)",
         {
             "timestamp": _TS,
-            "stage": {"type": "integer", "minimum": 0, "maximum": len(STAGES) - 1, "description": f"index into {list(STAGES)}"},
+            "stage": {
+                "type": "integer",
+                "minimum": 0,
+                "maximum": len(STAGES) - 1,
+                "description": f"index into {list(STAGES)}",
+            },
             "stage_name": {"type": "string", "enum": list(STAGES)},
             "intensity": {"type": "number", "minimum": 0, "maximum": 1, "description": "contact intensity"},
-            "intensity_level": {"type": "integer", "minimum": 0, "maximum": len(INTENSITIES) - 1, "description": f"index into {list(INTENSITIES)}"},
+            "intensity_level": {
+                "type": "integer",
+                "minimum": 0,
+                "maximum": len(INTENSITIES) - 1,
+                "description": f"index into {list(INTENSITIES)}",
+            },
             "intensity_level_name": {"type": "string", "enum": list(INTENSITIES)},
-            "slip_risk": {"type": "integer", "minimum": 0, "maximum": len(SLIP_RISKS) - 1, "description": f"index into {list(SLIP_RISKS)}"},
+            "slip_risk": {
+                "type": "integer",
+                "minimum": 0,
+                "maximum": len(SLIP_RISKS) - 1,
+                "description": f"index into {list(SLIP_RISKS)}",
+            },
             "slip_risk_name": {"type": "string", "enum": list(SLIP_RISKS)},
             "slip_score": {"type": "number", "description": "continuous slip measure behind slip_risk"},
-            "visible": {"type": "array", "items": {"type": "boolean"}, "minItems": 2, "maxItems": 2, "description": f"contact region visible from {list(CAMERAS)}"},
-            "dominant": {"type": "integer", "minimum": 0, "maximum": len(DOMINANT_MODALITIES) - 1, "description": f"index into {list(DOMINANT_MODALITIES)}"},
+            "visible": {
+                "type": "array",
+                "items": {"type": "boolean"},
+                "minItems": 2,
+                "maxItems": 2,
+                "description": f"contact region visible from {list(CAMERAS)}",
+            },
+            "dominant": {
+                "type": "integer",
+                "minimum": 0,
+                "maximum": len(DOMINANT_MODALITIES) - 1,
+                "description": f"index into {list(DOMINANT_MODALITIES)}",
+            },
             "dominant_name": {"type": "string", "enum": list(DOMINANT_MODALITIES)},
         },
     ),
     "unitac.PadWrench": _object(
         "unitac.PadWrench",
         "Contact force on each gel pad in the pad frame: [fx, fy, fn] (N), fn along the pad normal",
-        {"timestamp": _TS, "left": _float_array(3, "left pad [fx, fy, fn]"), "right": _float_array(3, "right pad [fx, fy, fn]")},
+        {
+            "timestamp": _TS,
+            "left": _float_array(3, "left pad [fx, fy, fn]"),
+            "right": _float_array(3, "right pad [fx, fy, fn]"),
+        },
     ),
     "unitac.Perturbation": _object(
         "unitac.Perturbation",
@@ -122,7 +162,6 @@ SCHEMAS: dict[str, dict] = {
 }
 
 
-
 @dataclasses.dataclass(frozen=True)
 class Topic:
     name: str
@@ -136,14 +175,35 @@ TACTILE_TOPICS = tuple(f"/tactile/{p}" for p in PADS)
 TCOT_TOPIC = "/tcot"
 TOPICS: dict[str, Topic] = {}
 for _i, _c in enumerate(CAMERAS):
-    TOPICS[CAMERA_TOPICS[_i]] = Topic(CAMERA_TOPICS[_i], "foxglove.RawImage", ("images",), {"camera": _c, "slot": str(_i)})
+    TOPICS[CAMERA_TOPICS[_i]] = Topic(
+        CAMERA_TOPICS[_i], "foxglove.RawImage", ("images",), {"camera": _c, "slot": str(_i)}
+    )
 for _i, _p in enumerate(PADS):
-    TOPICS[TACTILE_TOPICS[_i]] = Topic(TACTILE_TOPICS[_i], "unitac.TactileField", ("tactile",), {"pad": _p, "slot": str(_i), "channels": ",".join(TACTILE_CHANNELS)})
-TOPICS["/joint_states"] = Topic("/joint_states", "unitac.JointState", ("proprio",), {"joint_names": ",".join(ep_lib.ACTION_NAMES)})
+    TOPICS[TACTILE_TOPICS[_i]] = Topic(
+        TACTILE_TOPICS[_i],
+        "unitac.TactileField",
+        ("tactile",),
+        {"pad": _p, "slot": str(_i), "channels": ",".join(TACTILE_CHANNELS)},
+    )
+TOPICS["/joint_states"] = Topic(
+    "/joint_states", "unitac.JointState", ("proprio",), {"joint_names": ",".join(ep_lib.ACTION_NAMES)}
+)
 TOPICS["/action"] = Topic("/action", "unitac.JointCommand", ("action",), {"joint_names": ",".join(ep_lib.ACTION_NAMES)})
-TOPICS["/labels"] = Topic("/labels", "unitac.ContactLabels", tuple("labels." + f for f in ep_lib.LABEL_FIELDS), {"cameras": ",".join(CAMERAS)})
-TOPICS["/pad_wrench"] = Topic("/pad_wrench", "unitac.PadWrench", ("pad_wrench",), {"frame": "pad", "components": ",".join(ep_lib.PAD_WRENCH_COMPONENTS)})
-TOPICS["/perturbation"] = Topic("/perturbation", "unitac.Perturbation", ("perturbation", "perturbed", "recovery"), {"frame": "world", "targets": ",".join(ep_lib.PERTURBATION_TARGETS)})
+TOPICS["/labels"] = Topic(
+    "/labels", "unitac.ContactLabels", tuple("labels." + f for f in ep_lib.LABEL_FIELDS), {"cameras": ",".join(CAMERAS)}
+)
+TOPICS["/pad_wrench"] = Topic(
+    "/pad_wrench",
+    "unitac.PadWrench",
+    ("pad_wrench",),
+    {"frame": "pad", "components": ",".join(ep_lib.PAD_WRENCH_COMPONENTS)},
+)
+TOPICS["/perturbation"] = Topic(
+    "/perturbation",
+    "unitac.Perturbation",
+    ("perturbation", "perturbed", "recovery"),
+    {"frame": "world", "targets": ",".join(ep_lib.PERTURBATION_TARGETS)},
+)
 TOPICS[TCOT_TOPIC] = Topic(TCOT_TOPIC, "foxglove.Log", (), {"content": "tcot"})
 ARRAY_TOPICS = tuple(t for t in TOPICS if t != TCOT_TOPIC)  # topics that fill Episode fields
 FIELD_TOPICS = {path: [t for t in ARRAY_TOPICS if path in TOPICS[t].fields] for path in ep_lib.field_specs()}

@@ -80,9 +80,19 @@ class EpisodeWriter:
         self.metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
 
     def attachment(self, name: str, media_type: str, data: bytes, log_time: int) -> None:
-        offset, length = self._record(Attachment(create_time=0, log_time=log_time, name=name, media_type=media_type, data=data))
+        offset, length = self._record(
+            Attachment(create_time=0, log_time=log_time, name=name, media_type=media_type, data=data)
+        )
         self.attachment_indexes.append(
-            AttachmentIndex(offset=offset, length=length, log_time=log_time, create_time=0, data_size=len(data), name=name, media_type=media_type)
+            AttachmentIndex(
+                offset=offset,
+                length=length,
+                log_time=log_time,
+                create_time=0,
+                data_size=len(data),
+                name=name,
+                media_type=media_type,
+            )
         )
 
     def schema(self, name: str, data: bytes) -> int:
@@ -91,8 +101,16 @@ class EpisodeWriter:
         self._record(schema)
         return schema.id
 
-    def topic(self, topic: str, schema_id: int, metadata: Mapping[str, str], payloads: Iterable[bytes], times: Sequence[int]) -> None:
-        channel = Channel(id=len(self.channels) + 1, topic=topic, message_encoding="json", metadata=dict(metadata), schema_id=schema_id)
+    def topic(
+        self, topic: str, schema_id: int, metadata: Mapping[str, str], payloads: Iterable[bytes], times: Sequence[int]
+    ) -> None:
+        channel = Channel(
+            id=len(self.channels) + 1,
+            topic=topic,
+            message_encoding="json",
+            metadata=dict(metadata),
+            schema_id=schema_id,
+        )
         self.channels.append(channel)
         self._record(channel)
         pending: list[bytes] = []
@@ -190,7 +208,13 @@ class EpisodeWriter:
             group_start = builder.count
             for r in records:
                 r.write(builder)
-            offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + group_start, group_length=builder.count - group_start))
+            offsets.append(
+                SummaryOffset(
+                    group_opcode=opcode,
+                    group_start=summary_start + group_start,
+                    group_length=builder.count - group_start,
+                )
+            )
         summary_offset_start = summary_start + builder.count
         for o in offsets:
             o.write(builder)
@@ -248,7 +272,13 @@ def write_episode(
             for name, topic in TOPICS.items():
                 if topic.schema not in schema_ids:
                     schema_ids[topic.schema] = writer.schema(topic.schema, dumps(SCHEMAS[topic.schema]).encode())
-                writer.topic(name, schema_ids[topic.schema], topic.metadata, encode_topic(name, ep, ts, tcot, tactile_encoding), times)
+                writer.topic(
+                    name,
+                    schema_ids[topic.schema],
+                    topic.metadata,
+                    encode_topic(name, ep, ts, tcot, tactile_encoding),
+                    times,
+                )
             writer.finish()
         os.replace(tmp, path)
     finally:

@@ -9,6 +9,14 @@ from unitac_jax.sim.tasks.wipe import WipeBoard, WipeVase
 # Ordered as unitac_jax.schema.TASKS.
 REGISTRY: dict[str, Task] = {
     t.name: t
-    for t in (AdjustPencil(), AdjustTube(), WipeBoard(), WipeVase(), InsertUSB(), InsertPlug(),
-              AssembleGearLarge(), AssembleGearSmall())
+    for t in (
+        AdjustPencil(),
+        AdjustTube(),
+        WipeBoard(),
+        WipeVase(),
+        InsertUSB(),
+        InsertPlug(),
+        AssembleGearLarge(),
+        AssembleGearSmall(),
+    )
 }

@@ -65,8 +65,14 @@ class _Adjust(base.Task):
 
     def _add_object(self, spec, material):
         body = base.add_free_body(spec, self.prefix, pos=(0.35, 0, 0.1))
-        g = body.add_geom(name=self.prefix + "_geom", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
-                          size=[self.radius, self.half_length, 0], contype=0, conaffinity=0, material=material)
+        g = body.add_geom(
+            name=self.prefix + "_geom",
+            type=mujoco.mjtGeom.mjGEOM_CAPSULE,
+            size=[self.radius, self.half_length, 0],
+            contype=0,
+            conaffinity=0,
+            material=material,
+        )
         g.mass = self.mass
         for pad in base.PADS:
             scene_lib.add_pair(spec, pad, self.prefix + "_geom", friction=self.pad_friction, solimp=self.pad_solimp)
@@ -92,7 +98,7 @@ class _Adjust(base.Task):
         offset, quat_local = self._start_offset(k_start)
         pos, quat = base.place_in_grasp(ctx, offset, quat_local)
         a = ids["object_qadr"]
-        qpos = qpos.at[a:a + 3].set(pos).at[a + 3:a + 7].set(quat)
+        qpos = qpos.at[a : a + 3].set(pos).at[a + 3 : a + 7].set(quat)
         lo, hi = self.target_range
         target = jax.random.uniform(k_target, (), minval=lo, maxval=hi)
         mocap_pos, mocap_quat = self._place_fixture(ids, ctx, k_fix)
@@ -188,8 +194,14 @@ class AdjustPencil(_Adjust):
         spec.add_material(name="stop_mat", rgba=[0.35, 0.35, 0.4, 1.0])
         self._add_object(spec, "pencil_mat")
         # In front of the pencil's far tip (world +x; the TCP x axis points to world −x at home).
-        x = (self.home_tcp_pos[0] + self.half_length + self.radius - self.start_interval[0] + self.stop_gap
-             + self.stop_half[0])
+        x = (
+            self.home_tcp_pos[0]
+            + self.half_length
+            + self.radius
+            - self.start_interval[0]
+            + self.stop_gap
+            + self.stop_half[0]
+        )
         stop = base.add_mocap_body(spec, "pencil_stop", pos=(x, self.home_tcp_pos[1], self.stop_half[2]))
         base.box(stop, "pencil_stop_geom", self.stop_half, material="stop_mat")
         scene_lib.add_pair(spec, "pencil_geom", "pencil_stop_geom", friction=0.5)

@@ -53,9 +53,13 @@ def _add_teeth(body, prefix, n, radius, phase, centre_xy, z, material):
     for i in range(n):
         th = phase + 2 * math.pi * i / n
         name = f"{prefix}{i}"
-        g = base.box(body, name, (TOOTH_RADIAL_HALF, _tooth_tangential_half(), TOOTH_Z_HALF),
-                     (centre_xy[0] + radius * math.cos(th), centre_xy[1] + radius * math.sin(th), z),
-                     material=material)
+        g = base.box(
+            body,
+            name,
+            (TOOTH_RADIAL_HALF, _tooth_tangential_half(), TOOTH_Z_HALF),
+            (centre_xy[0] + radius * math.cos(th), centre_xy[1] + radius * math.sin(th), z),
+            material=material,
+        )
         g.quat = [math.cos(th / 2), 0, 0, math.sin(th / 2)]
         names.append((name, th))
     return names
@@ -94,23 +98,43 @@ class _Gear(base.Task):
         # Fixture: shaft + collar at the origin, fixed gear one centre distance along +x.
         fix = base.add_mocap_body(spec, "gear_fixture", pos=(self.home_tcp_pos[0], self.home_tcp_pos[1], 0.0))
         base.box(fix, "gear_collar", (0.009, 0.009, COLLAR_TOP / 2), (0, 0, COLLAR_TOP / 2), material="fixed_gear_mat")
-        shaft = fix.add_geom(name="gear_shaft", type=mujoco.mjtGeom.mjGEOM_CAPSULE, contype=0, conaffinity=0,
-                             fromto=[0, 0, COLLAR_TOP, 0, 0, SHAFT_TOP], size=[SHAFT_RADIUS, 0, 0],
-                             material="fixed_gear_mat")
+        shaft = fix.add_geom(
+            name="gear_shaft",
+            type=mujoco.mjtGeom.mjGEOM_CAPSULE,
+            contype=0,
+            conaffinity=0,
+            fromto=[0, 0, COLLAR_TOP, 0, 0, SHAFT_TOP],
+            size=[SHAFT_RADIUS, 0, 0],
+            material="fixed_gear_mat",
+        )
         del shaft
         cx = self.centre_distance
-        fix.add_geom(name="fixed_gear_disc", type=mujoco.mjtGeom.mjGEOM_ELLIPSOID, contype=0, conaffinity=0,
-                     size=[FIXED_RADIUS - 0.002, FIXED_RADIUS - 0.002, 0.003], pos=[cx, 0, self.seat_z],
-                     material="fixed_gear_mat")
+        fix.add_geom(
+            name="fixed_gear_disc",
+            type=mujoco.mjtGeom.mjGEOM_ELLIPSOID,
+            contype=0,
+            conaffinity=0,
+            size=[FIXED_RADIUS - 0.002, FIXED_RADIUS - 0.002, 0.003],
+            pos=[cx, 0, self.seat_z],
+            material="fixed_gear_mat",
+        )
         # A fixed tooth points at the shaft (angle π about the fixed gear's centre).
-        fixed = _add_teeth(fix, "fixed_tooth", FIXED_TEETH, FIXED_RADIUS, math.pi, (cx, 0), self.seat_z,
-                           "fixed_gear_mat")
+        fixed = _add_teeth(
+            fix, "fixed_tooth", FIXED_TEETH, FIXED_RADIUS, math.pi, (cx, 0), self.seat_z, "fixed_gear_mat"
+        )
         facing = [n for n, th in fixed if abs(math.remainder(th - math.pi, 2 * math.pi)) < 2.1 * math.pi / FIXED_TEETH]
 
         gear = base.add_free_body(spec, "gear", pos=(0.35, 0, 0.1))
         base.box(gear, "gear_handle", self.handle_half, (0, 0, self.handle_z), material="gear_mat", mass=0.01)
-        gear.add_geom(name="gear_disc", type=mujoco.mjtGeom.mjGEOM_ELLIPSOID, contype=0, conaffinity=0,
-                      size=[self.radius - 0.002, self.radius - 0.002, 0.003], material="gear_mat", mass=0.02)
+        gear.add_geom(
+            name="gear_disc",
+            type=mujoco.mjtGeom.mjGEOM_ELLIPSOID,
+            contype=0,
+            conaffinity=0,
+            size=[self.radius - 0.002, self.radius - 0.002, 0.003],
+            material="gear_mat",
+            mass=0.02,
+        )
         t = BORE_WALL_HALF
         bore = {
             "gear_bore_xp": ((t, BORE_HALF + 2 * t, TOOTH_Z_HALF), (BORE_HALF + t, 0, 0)),
@@ -152,11 +176,14 @@ class _Gear(base.Task):
         offset = jnp.array([base.uniform(k_g, 0.002), 0.0, self.handle_z])
         pos, quat = base.place_in_grasp(ctx, offset, jnp.array([0.0, 1.0, 0.0, 0.0]))
         a = ids["object_qadr"]
-        qpos = qpos.at[a:a + 3].set(pos).at[a + 3:a + 7].set(quat)
+        qpos = qpos.at[a : a + 3].set(pos).at[a + 3 : a + 7].set(quat)
         mid = ids["fixture_mocap"]
         mocap_pos = jnp.asarray(ctx.mocap_pos0, jnp.float32).at[mid, :2].add(base.uniform(k_xy, self.fixture_xy_range))
-        mocap_quat = jnp.asarray(ctx.mocap_quat0, jnp.float32).at[mid].set(
-            base.yaw_quat(base.uniform(k_yaw, math.pi / self.teeth)))
+        mocap_quat = (
+            jnp.asarray(ctx.mocap_quat0, jnp.float32)
+            .at[mid]
+            .set(base.yaw_quat(base.uniform(k_yaw, math.pi / self.teeth)))
+        )
         return qpos, mocap_pos, mocap_quat, {}
 
     def gear_in_fixture(self, ids, d):

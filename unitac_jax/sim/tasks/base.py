@@ -71,12 +71,14 @@ def geom_id(m: mujoco.MjModel, name: str) -> int:
 def quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
     w1, x1, y1, z1 = a[0], a[1], a[2], a[3]
     w2, x2, y2, z2 = b[0], b[1], b[2], b[3]
-    return jnp.stack([
-        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-    ])
+    return jnp.stack(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ]
+    )
 
 
 def yaw_quat(yaw: jax.Array) -> jax.Array:
@@ -187,8 +189,9 @@ def add_mocap_body(spec: mujoco.MjSpec, name: str, pos=(0, 0, 0)):
 
 
 def box(body, name: str, half, pos=(0, 0, 0), material: str | None = None, mass: float | None = None, **kw):
-    g = body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_BOX, size=list(half), pos=list(pos), contype=0,
-                      conaffinity=0, **kw)
+    g = body.add_geom(
+        name=name, type=mujoco.mjtGeom.mjGEOM_BOX, size=list(half), pos=list(pos), contype=0, conaffinity=0, **kw
+    )
     if material:
         g.material = material
     if mass is not None:

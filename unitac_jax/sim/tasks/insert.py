@@ -28,8 +28,9 @@ CLEARANCE = 0.0003  # m per side (0.6 mm total < 1 mm)
 WALL_HALF_T = 0.00075
 
 
-def _slot_walls(body, prefix: str, hole_half_xy, center_xy, depth: float, floor_z: float, material: str,
-                wall_half_t: float):
+def _slot_walls(
+    body, prefix: str, hole_half_xy, center_xy, depth: float, floor_z: float, material: str, wall_half_t: float
+):
     """Four walls around a rectangular hole; returns their geom names."""
     hx, hy = hole_half_xy
     cx, cy = center_xy
@@ -85,8 +86,13 @@ class _Insert(base.Task):
         sock = base.add_mocap_body(spec, self._n("socket"), pos=(self.home_tcp_pos[0], self.home_tcp_pos[1], 0.0))
         span = max(abs(x) for x in self.pin_x) + self.pin_half[0] + 0.006
         floor = self._n("socket_floor")
-        base.box(sock, floor, (span, self.pin_half[1] + 0.006, self.floor_top / 2), (0, 0, self.floor_top / 2),
-                 material="socket_mat")
+        base.box(
+            sock,
+            floor,
+            (span, self.pin_half[1] + 0.006, self.floor_top / 2),
+            (0, 0, self.floor_top / 2),
+            material="socket_mat",
+        )
         sock.add_site(name=self._n("mouth"), pos=[0, 0, self.floor_top + self.socket_depth], size=[0.001, 0, 0])
         for pad in base.PADS:
             scene_lib.add_pair(spec, pad, self._n("housing"), friction=1.2)
@@ -96,8 +102,16 @@ class _Insert(base.Task):
             base.box(plug, pin, self.pin_half, (x, 0, pin_z), material="pin_mat", mass=self.pin_mass)
             plug.add_site(name=pin + "_end", pos=[x, 0, pin_z - self.pin_half[2]], size=[0.001, 0, 0])
             sock.add_site(name=self._n(f"slot{i}"), pos=[x, 0, self.floor_top + self.socket_depth], size=[0.001, 0, 0])
-            walls = _slot_walls(sock, self._n(f"slot{i}_wall"), hole, (x, 0), self.socket_depth, self.floor_top,
-                                "socket_mat", self.wall_half_thickness)
+            walls = _slot_walls(
+                sock,
+                self._n(f"slot{i}_wall"),
+                hole,
+                (x, 0),
+                self.socket_depth,
+                self.floor_top,
+                "socket_mat",
+                self.wall_half_thickness,
+            )
             for w in walls + [floor]:
                 scene_lib.add_pair(spec, pin, w, friction=0.3)
             scene_lib.add_pair(spec, pin, scene_lib.TABLE_GEOM, friction=0.5)
@@ -111,8 +125,9 @@ class _Insert(base.Task):
         connect per pin a seated two-blade plug cannot pivot about one latch point."""
         n = len(self.pin_x)
         for i, x in enumerate(self.pin_x):
-            sock.add_site(name=self._n(f"slot{i}_seat"), pos=[x, 0, self.floor_top + self.latch_seat],
-                          size=[0.001, 0, 0])
+            sock.add_site(
+                name=self._n(f"slot{i}_seat"), pos=[x, 0, self.floor_top + self.latch_seat], size=[0.001, 0, 0]
+            )
         for a, slots in enumerate(self._assignments()):
             for i in range(n):
                 eq = spec.add_equality(name=self._n(f"latch{a}_pin{i}"))
@@ -140,8 +155,12 @@ class _Insert(base.Task):
             mouth_site=int(m.site(self._n("mouth")).id),
             pin_geoms=tuple(base.geom_id(m, self._n(f"pin{i}")) for i in range(n)),
             # [assignment][pin] equality ids (empty without a latch)
-            latch_eqs=tuple(tuple(int(m.equality(self._n(f"latch{a}_pin{i}")).id) for i in range(n))
-                            for a in range(len(self._assignments()))) if self.latch_depth is not None else (),
+            latch_eqs=tuple(
+                tuple(int(m.equality(self._n(f"latch{a}_pin{i}")).id) for i in range(n))
+                for a in range(len(self._assignments()))
+            )
+            if self.latch_depth is not None
+            else (),
         )
 
     def latched(self, ids, d) -> jax.Array:
@@ -155,9 +174,12 @@ class _Insert(base.Task):
             return d
         eqs = jnp.asarray(ids["latch_eqs"])  # [assignments, pins]
         already = self.latched(ids, d)
-        seated = jnp.stack([jnp.all((-p[:, 2] >= self.latch_depth)
-                                    & (jnp.linalg.norm(p[:, :2], axis=-1) <= self.success_lateral))
-                            for p in self._assignment_offsets(ids, d)])
+        seated = jnp.stack(
+            [
+                jnp.all((-p[:, 2] >= self.latch_depth) & (jnp.linalg.norm(p[:, :2], axis=-1) <= self.success_lateral))
+                for p in self._assignment_offsets(ids, d)
+            ]
+        )
         # Latch the first seated assignment, once; a latched plug stays latched until the next reset.
         first = seated & (jnp.cumsum(seated) == 1)
         engage = (~already) & first
@@ -171,11 +193,14 @@ class _Insert(base.Task):
         offset = jnp.array([base.uniform(k_gx, self.grasp_x_range), 0.0, base.uniform(k_gz, self.grasp_z_range)])
         pos, quat = base.place_in_grasp(ctx, offset, jnp.array([0.0, 1.0, 0.0, 0.0]))
         a = ids["object_qadr"]
-        qpos = qpos.at[a:a + 3].set(pos).at[a + 3:a + 7].set(quat)
+        qpos = qpos.at[a : a + 3].set(pos).at[a + 3 : a + 7].set(quat)
         mid = ids["socket_mocap"]
         mocap_pos = jnp.asarray(ctx.mocap_pos0, jnp.float32).at[mid, :2].add(base.uniform(k_xy, self.socket_xy_range))
-        mocap_quat = jnp.asarray(ctx.mocap_quat0, jnp.float32).at[mid].set(
-            base.yaw_quat(base.uniform(k_yaw, self.socket_yaw_range)))
+        mocap_quat = (
+            jnp.asarray(ctx.mocap_quat0, jnp.float32)
+            .at[mid]
+            .set(base.yaw_quat(base.uniform(k_yaw, self.socket_yaw_range)))
+        )
         return qpos, mocap_pos, mocap_quat, {}
 
     def _assignment_offsets(self, ids, d) -> list[jax.Array]:
@@ -197,7 +222,7 @@ class _Insert(base.Task):
         if len(offsets) == 1:
             return offsets[0]
         direct, swapped = offsets
-        err = lambda p: jnp.sum(jnp.sum(p[:, :2] ** 2, axis=-1))  # noqa: E731
+        err = lambda p: jnp.sum(jnp.sum(p[:, :2] ** 2, axis=-1))
         return jnp.where(err(swapped) < err(direct), swapped, direct)
 
     def success(self, ids, m, d, info):

@@ -67,7 +67,7 @@ class _Wipe(base.Task):
         offset = jnp.array([base.uniform(k_g, 0.003), 0.0, self.sponge_offset_z])
         pos, quat = base.place_in_grasp(ctx, offset, jnp.array([0.0, 1.0, 0.0, 0.0]))
         a = ids["object_qadr"]
-        qpos = qpos.at[a:a + 3].set(pos).at[a + 3:a + 7].set(quat)
+        qpos = qpos.at[a : a + 3].set(pos).at[a + 3 : a + 7].set(quat)
         mocap_pos = jnp.asarray(ctx.mocap_pos0, jnp.float32)
         mocap_quat = jnp.asarray(ctx.mocap_quat0, jnp.float32)
         mocap_pos = mocap_pos.at[ids["fixture_mocap"], :2].add(base.uniform(k_xy, self.fixture_xy_range))
@@ -141,8 +141,14 @@ class WipeVase(_Wipe):
         self._build_sponge(spec)
         spec.add_material(name="vase_mat", rgba=[0.3, 0.55, 0.8, 1.0], specular=0.5)
         vase = base.add_mocap_body(spec, "wipe_surface", pos=self.center)
-        vase.add_geom(name="wipe_surface_geom", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[self.radius, 0, 0],
-                      contype=0, conaffinity=0, material="vase_mat")
+        vase.add_geom(
+            name="wipe_surface_geom",
+            type=mujoco.mjtGeom.mjGEOM_SPHERE,
+            size=[self.radius, 0, 0],
+            contype=0,
+            conaffinity=0,
+            material="vase_mat",
+        )
         scene_lib.add_pair(spec, "sponge_geom", "wipe_surface_geom", friction=self.surface_friction)
 
     def _waypoints_local(self):
