@@ -18,11 +18,11 @@ INSTRUCTION_LEN = 16
 
 @pytest.fixture(scope="module")
 def trained_vocabulary():
+    from unitac_jax.policy import text as text_lib
     from unitac_jax.sim.tasks import REGISTRY
-    from unitac_jax.training import batches
 
     instructions = {t: REGISTRY[t].instruction for t in REGISTRY}
-    return batches.build_tokenizer(list(instructions.values())), instructions
+    return text_lib.build_tokenizer(list(instructions.values())), instructions
 
 
 @pytest.fixture(scope="module")
@@ -46,13 +46,13 @@ def tokenized_artifact(trained_vocabulary, tmp_path_factory):
 
 
 def test_runtime_ids_for_each_task_instruction_equal_the_training_encoding(trained_vocabulary, tokenized_artifact):
-    from unitac_jax.training import batches
+    from unitac_jax.policy import text as text_lib
 
     tok, instructions = trained_vocabulary
     policy = load_artifact(tokenized_artifact)
     assert policy.tokenizer is not None and sorted(policy.tokenizer.instructions) == sorted(instructions)
     texts = list(instructions.values()) + ["Insert the USB, then 4.3 cm back/forth!"]
-    want, _ = batches.encode_texts(tok, texts, INSTRUCTION_LEN, what="instruction")
+    want, _ = text_lib.encode_texts(tok, texts, INSTRUCTION_LEN, what="instruction")
     for text, ids in zip(texts, want):
         got = policy.instruction_ids(text)
         assert got.dtype == np.int32 and got.shape == (INSTRUCTION_LEN,)

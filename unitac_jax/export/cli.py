@@ -1,4 +1,4 @@
-"""Command-line options shared by `python -m unitac_jax.export` and experiments/bench/bench_runtime.py: how the
+"""Command-line options shared by `python -m unitac_jax.export` and the runtime benchmark: how the
 functions are compiled into the artefact (same outputs either way)."""
 
 from __future__ import annotations

@@ -124,8 +124,8 @@ def pack_params(flat: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], lis
     each piece starting at a multiple of PACK_ALIGN elements. `unpack` (traced inside the exported function)
     slices the buffers back into {path: array} with static offsets.
 
-    Why: a call's host cost grows with its argument count (about 1 µs per array on an H100 machine, while
-    the 30 Hz controller's GPU work is about 0.2 ms; experiments/results/gpu_runs/gpu_h100_2026-12-22e.md)."""
+    Why: a call's host cost grows with its argument count (host dispatch per array), and at the
+    30 Hz controller's size that cost is comparable to its GPU work (docs/RUNTIME.md)."""
     layout, sizes, dtypes = [], {}, {}
     for path in sorted(flat):
         arr = flat[path]
@@ -364,7 +364,7 @@ def export_policy(
         with open(os.path.join(out_dir, "tokenizer.json"), "w", encoding="utf-8") as f:
             json.dump(dict(tokenizer), f, ensure_ascii=False, indent=0)
         files.append("tokenizer.json")
-        # The encoding training uses for instructions (training.batches.encode_texts): <bos> text <eos>, right-padded
+        # The encoding training uses for instructions (policy.text.encode_texts): <bos> text <eos>, right-padded
         # with <pad> to instruction_len.
         tokenizer_info = {
             "file": "tokenizer.json",

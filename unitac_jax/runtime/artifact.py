@@ -130,10 +130,9 @@ class ExportedFunction:
     """One deserialised function with its parameters resident on the device, jitted once per input shape.
 
     With ``host_output`` the program writes its outputs to pinned host memory, so reading them into numpy is
-    not a separate device-to-host transfer. For the 30 Hz controller on an H100 the separate read-back took
-    0.25–0.65 ms of a 1.0–1.6 ms step at p50, and writing to pinned host memory instead saved 0.47 ms of it
-    (`experiments/results/gpu_runs/gpu_h100_2026-12-22b.md`); reading the pi05 chunk's two small outputs back took
-    1.7 ms of its 24.9 (`gpu_h100_2026-12-22e.md`), so load_artifact turns it on for both functions. If the
+    not a separate device-to-host transfer. On a GPU that separate read-back is a large share of the 30 Hz
+    controller's step and a visible part of the chunk's (docs/RUNTIME.md), so load_artifact turns it on for
+    both functions. If the
     backend cannot compile it, the first call falls back to device outputs and `host_output_error` says why.
     """
 

@@ -66,7 +66,7 @@ class ServerLimits:
     """Bounds on what one server accepts; every one is refused with an error reply naming it.
 
     A robot's `RemotePolicy` holds two connections and sends a frame at a time on each, so the defaults leave
-    room for several clients and tools; the load test (experiments/bench/bench_server_load.py) raises them."""
+    room for several clients and tools; a load test raises them (docs/RUNTIME.md)."""
 
     max_connections: int = 16
     idle_timeout_s: float = 60.0  # a connection silent this long is closed (a robot at 30 Hz is never near it)

@@ -2,7 +2,7 @@
 
 It imports MuJoCo/MJX and Flax (through the sim), so it is deliberately not exported by
 ``unitac_jax.runtime``. Each `send_joint_targets` advances the sim by one 30 Hz control step
-(`env.step`, jitted with the model closed over — SPEC §7); `clock_ns` is sim time, so logs are stamped
+(`env.step`, jitted with the model closed over, since passing an mjx.Model to a fresh jit each call is slow); `clock_ns` is sim time, so logs are stamped
 like the dataset. On a CPU the sim may take longer than 33 ms a step: run the loop with
 ``LoopConfig(realtime=False)`` there, or read the sim's cost in the report's ``robot_send_ms``.
 

@@ -3,7 +3,7 @@
 Reads the SimTokenizer JSON the exporter copies into the artefact (tokenizer.json) with the stdlib and numpy
 only: the robot computer has no `unitac_jax.models`. The split rule and the ids must be those of
 `unitac_jax.models.tokenizer.SimTokenizer`, and the layout that of training's instruction encoding
-(`training.batches.encode_texts`: <bos> text <eos>, right-padded with <pad>); tests/runtime/test_tokenizer.py
+(`policy.text.encode_texts`: <bos> text <eos>, right-padded with <pad>); tests/runtime/test_tokenizer.py
 compares both on the task instructions.
 """
 

@@ -139,7 +139,7 @@ class StageConfig:
     # Stage 1 and 2 draw the first `early_steps` control steps of every episode `early_weight` times as
     # often as the rest (of the clean draws, in stage 2). The approach, where what only the cameras show
     # decides the action (where the socket is), is a few % of an episode's steps; see
-    # training/batches.py. 0 = uniform over steps (the paper).
+    # docs/TRAINING.md. 0 = uniform over steps (the paper).
     early_steps: NonNegativeInt = 0
     # how many times as often the first early_steps steps are drawn
     early_weight: NonNegativeFloat = 1.0
@@ -170,7 +170,7 @@ class ModelSelect:
     dtype: ComputeDtype = "float32"  # compute dtype (params and norms stay fp32)
     # delta: the backbone predicts arm targets relative to the chunk-start joint state (openpi DeltaActions);
     # delta_step: the same, normalised per chunk position; absolute: the targets themselves (what older runs
-    # trained). See training/batches.py.
+    # trained). See policy/transforms.py.
     action_space: ActionSpace = "delta"
 
     def __post_init__(self):
@@ -183,7 +183,7 @@ class EvalConfig:
     conditions: tuple[ProfileName, ...] = ("clean", "default")  # perturbation profiles
     seed: int = 1000  # evaluation seeds are disjoint from training seeds
     # Euler steps of the action flow per chunk. A resume may change it, like stage: re-evaluating a finished run
-    # with another count writes eval[_<stage>]_flow<n>/ beside its eval/ (stages.eval_marker). Fewer steps is the
+    # with another count writes eval[_<stage>]_flow<n>/ beside its eval/ (pipeline.evaluate.eval_marker). Fewer steps is the
     # chunk's latency lever (docs/RUNTIME.md).
     num_flow_steps: PositiveInt = 10
     # per condition: step-by-step progress traces (eval/trace_<task>.{npz,png}); 0 = off
@@ -243,7 +243,7 @@ QUICKSTART = TrainConfig()
 
 # One GPU, minutes: two tasks where touch should matter (a sub-millimetre insertion, a force-banded wipe),
 # a few hundred demonstrations each, the `small` model. Sized so that a full run and the vision-only
-# baseline, side by side on one H100 (experiments/studies/study_touch.py), finish inside ten minutes.
+# baseline, side by side on one GPU, finish in minutes (docs/TRAINING.md).
 SIM_SMALL = dataclasses.replace(
     QUICKSTART,
     name="sim-small",
