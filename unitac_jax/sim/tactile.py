@@ -22,7 +22,13 @@ field is built from the contact *forces* and the object's *geometry* instead:
    monotone from above). A flat face gives a uniform imprint of the overlap, a sphere a growing disc, an
    edge or a lying capsule a line: the footprint grows with force the way a real gel's does.
 4. Shear. Traction follows pressure (the tangential load is shared like the normal load), and a traction
-   tau shears the layer by tau h / G (G = shear modulus).
+   tau shears the layer by tau h / G (G = shear modulus). A twist adds a rotational pattern: per geom, the
+   contacts' torque about the pad normal, taken about their centre of pressure (their positions x their
+   tangential forces, plus the torsional friction of condim >= 4 contacts), becomes a traction
+   alpha_g p(x) z x (x - c_g) about the imprint's pressure centre c_g, with alpha_g chosen so that its
+   moment about c_g equals that torque. It adds no net force (c_g is the pressure centroid), so the
+   translational part still carries the tangential load alone; a real gel under torsion shears in
+   proportion to the distance from the centre the same way (`torsion=False` drops the pattern).
 5. Spread. The elastic layer couples neighbours over ~ its thickness: the fields are spread with a
    normalised Gaussian of width `spread * h` (mass-conserving, separable, two small matrix products).
    The same step maps the solve grid (`solve_scale` x the output grid) onto the output: the small preset
@@ -33,7 +39,9 @@ field is built from the contact *forces* and the object's *geometry* instead:
    all channels last (the noise floor of a real sensor).
 
 Integrals hold exactly (before saturation and noise): sum(normal) * A_taxel = F_n h / E and
-sum(shear) * A_taxel = F_t h / G per pad, in consistent units.
+sum(shear) * A_taxel = F_t h / G per pad, in consistent units; with one geom on the pad, the shear's moment
+about the pressure centre, (G / h) * A_taxel * sum (x - c) x shear, is the contacts' torque about the pad
+normal (up to the spread's truncation at the pad's edges).
 
 Limits (documented, not hidden): several geoms on one pad are independent rigid indenters (each its own
 delta_g, no interaction through the gel); load from a contact the rays cannot see (e.g. on the pad's side
@@ -80,6 +88,9 @@ class GelConfig:
     # instead of point-sampling an edge); < 1 saves work on fine grids, since the layer's response is
     # band-limited by its spread (spread * thickness = 1 mm by default).
     solve_scale: float = 2.0
+    # Add the rotational shear pattern of a twist about the pad normal (see the module docstring); off, a
+    # twisted part leaves only the translational shear, whose moment about the pressure centre is zero.
+    torsion: bool = True
 
 
 GEL_PRESETS = {
@@ -181,6 +192,17 @@ def _pad_loads(m: mjx.Model, d: mjx.Data, forces: jax.Array, pad: int) -> tuple[
     return f_pad * active[:, None], other, active
 
 
+def _pad_twist(d: mjx.Data, forces: jax.Array, pad: int) -> tuple[jax.Array, jax.Array]:
+    """Per contact slot: position in the pad frame [ncon, 2] (local x, y) and the contact's own torque on
+    the pad about the pad normal [ncon] (its torsional friction; zero below condim 4)."""
+    con = _jax_impl(d).contact
+    rot = d.geom_xmat[pad]
+    r_pad = (con.pos - d.geom_xpos[pad]) @ rot  # world -> pad frame
+    t_world = jnp.einsum("ci,cij->cj", forces[:, 3:], con.frame.reshape(-1, 3, 3))  # on geom[1]
+    sign = jnp.where(con.geom[:, 1] == pad, 1.0, -1.0)
+    return r_pad[:, :2], sign * (t_world @ rot[:, 2])
+
+
 def pad_wrenches(m: mjx.Model, d: mjx.Data, pad_geom_ids: Sequence[int]) -> jax.Array:
     """[2, 3] total contact force on each pad in its own frame: (fx, fy, fn).
 
@@ -196,6 +218,25 @@ def pad_wrenches(m: mjx.Model, d: mjx.Data, pad_geom_ids: Sequence[int]) -> jax.
         f_pad, _, _ = _pad_loads(m, d, forces, pad)
         total = f_pad.sum(0)
         out.append(jnp.stack([total[0], total[1], -total[2]]))
+    return jnp.stack(out)
+
+
+def pad_torques(m: mjx.Model, d: mjx.Data, pad_geom_ids: Sequence[int]) -> jax.Array:
+    """[2] torque of all contacts on each pad about the pad's normal (local +z) through their centre of
+    pressure (N m): positions x tangential forces plus the torsional friction of condim >= 4 contacts.
+
+    Taken about the centre of pressure, it is the twist alone: a tangential load shared like the normal
+    load (a pull, the part's weight) adds none. The gel field's shear moment about its own pressure centre
+    shows it (`GelConfig.torsion`).
+    """
+    pads = _check_pads(m, pad_geom_ids)
+    if _jax_impl(d).contact.dim.shape[0] == 0:
+        return jnp.zeros((2,))
+    forces = contact_forces(m, d)
+    out = []
+    for pad in pads:
+        f_pad, _, active = _pad_loads(m, d, forces, pad)
+        out.append(_twist_torque(d, forces, pad, f_pad, active[:, None].astype(f_pad.dtype))[0])
     return jnp.stack(out)
 
 
@@ -260,6 +301,47 @@ def _indentation(cfg: GelConfig, rel_gap: jax.Array, load: jax.Array, area: jax.
     return jnp.maximum(delta[:, None, None] - rel_gap, 0.0)
 
 
+def _twist_torque(d: mjx.Data, forces: jax.Array, pad: int, f_pad: jax.Array, onehot: jax.Array) -> jax.Array:
+    """[G] torque on the pad about its normal from the contacts of each group (`onehot` [ncon, G]), taken
+    about the group's own centre of pressure (the normal-load-weighted mean contact position)."""
+    r, t_own = _pad_twist(d, forces, pad)
+    fn = jnp.maximum(-f_pad[:, 2], 0.0)[:, None] * onehot  # [ncon, G] normal load per contact and group
+    cop = (fn.T @ r) / jnp.maximum(fn.sum(0), 1e-12)[:, None]  # [G, 2]
+    arm = r[:, None, :] - cop[None]  # [ncon, G, 2]
+    lever = arm[..., 0] * f_pad[:, None, 1] - arm[..., 1] * f_pad[:, None, 0]  # (r - c) x f, about +z
+    return jnp.sum(onehot * (lever + t_own[:, None]), axis=0)
+
+
+def _twist_traction(
+    d: mjx.Data,
+    forces: jax.Array,
+    pad: int,
+    f_pad: jax.Array,
+    onehot: jax.Array,
+    share: jax.Array,
+    u: jax.Array,
+    v: jax.Array,
+) -> jax.Array:
+    """[sh, sw, 2] rotational traction (N per taxel) carrying each geom's torque about the pad normal.
+
+    The torque is taken about the contacts' centre of pressure, so that a tangential load alone (a pull)
+    adds none; the pattern turns about the imprint's own pressure centre, so that it adds no net force.
+    """
+    torque = _twist_torque(d, forces, pad, f_pad, onehot)
+    # Pressure-weighted polar moment of the imprint about its centroid: the rotational traction
+    # alpha * share * z x (x - c) has moment alpha * polar about c.
+    cu = jnp.einsum("ghw,w->g", share, u)
+    cv = jnp.einsum("ghw,h->g", share, v)
+    du = u[None, None, :] - cu[:, None, None]  # [G, 1, sw]
+    dv = v[None, :, None] - cv[:, None, None]  # [G, sh, 1]
+    polar = jnp.sum(share * (du**2 + dv**2), axis=(1, 2))
+    # A one-taxel imprint has no lever arm to show a twist on.
+    alpha = jnp.where(polar > 1e-14, torque / jnp.maximum(polar, 1e-14), 0.0)
+    t_u = -jnp.einsum("g,ghw->hw", alpha, share * dv)
+    t_v = jnp.einsum("g,ghw->hw", alpha, share * du)
+    return jnp.stack([t_u, t_v], -1)
+
+
 def _pad_field(cfg: GelConfig, m: mjx.Model, d: mjx.Data, forces: jax.Array, pad: int) -> jax.Array:
     h_gel = cfg.thickness
     half = m.geom_size[pad]
@@ -288,7 +370,10 @@ def _pad_field(cfg: GelConfig, m: mjx.Model, d: mjx.Data, forces: jax.Array, pad
     w = _indentation(cfg, rel_gap, normal_load, area)  # [G, sh, sw], m
     # Traction follows pressure: each geom's tangential load is shared like its normal load.
     share = w / jnp.maximum(w.sum(axis=(1, 2), keepdims=True), 1e-15)
-    shear = jnp.einsum("ghw,gc->hwc", share, load[:, :2]) * (h_gel / (cfg.shear_stiffness * area))
+    traction = jnp.einsum("ghw,gc->hwc", share, load[:, :2])  # [sh, sw, 2] N per taxel
+    if cfg.torsion:
+        traction = traction + _twist_traction(d, forces, pad, f_pad, onehot, share, u, v)
+    shear = traction * (h_gel / (cfg.shear_stiffness * area))
     field = jnp.concatenate([w.sum(0)[..., None], shear], -1)  # [sh, sw, 3] m
 
     if cfg.spread > 0:
