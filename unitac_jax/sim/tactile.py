@@ -337,9 +337,11 @@ def _twist_traction(
     polar = jnp.sum(share * (du**2 + dv**2), axis=(1, 2))
     # A one-taxel imprint has no lever arm to show a twist on.
     alpha = jnp.where(polar > 1e-14, torque / jnp.maximum(polar, 1e-14), 0.0)
-    t_u = -jnp.einsum("g,ghw->hw", alpha, share * dv)
-    t_v = jnp.einsum("g,ghw->hw", alpha, share * du)
-    return jnp.stack([t_u, t_v], -1)
+    # sum_g alpha_g share_g (x - c_g), as products over the (few) geoms, without [G, sh, sw] temporaries.
+    s = jnp.einsum("g,ghw->hw", alpha, share)
+    s_cu = jnp.einsum("g,ghw->hw", alpha * cu, share)
+    s_cv = jnp.einsum("g,ghw->hw", alpha * cv, share)
+    return jnp.stack([s_cv - s * v[:, None], s * u[None, :] - s_cu], -1)
 
 
 def _pad_field(cfg: GelConfig, m: mjx.Model, d: mjx.Data, forces: jax.Array, pad: int) -> jax.Array:
