@@ -48,8 +48,8 @@ delta_g, no interaction through the gel); load from a contact the rays cannot se
 face) is in `pad_wrenches` but not in the field; height fields are not ray-cast.
 
 Cost: rays = 2 pads x solve grid x (candidate geoms that can collide with the pad); the Newton solve is
-`solver_iters` pairs of reductions over the grid; the spread is two small matrix products. All shapes
-are static; everything is jittable and vmappable (over data, keys and a batched model).
+`solver_iters` pairs of reductions over the grid; the twist pattern is a few more; the spread is two small
+matrix products. All shapes are static; everything is jittable and vmappable (over data, keys and a batched model).
 """
 
 from __future__ import annotations
