@@ -40,7 +40,7 @@ class SynthOptions:
 
 
 # The DataConfig fields that say how the training pipeline reads or keeps data, not what to synthesise.
-PIPELINE_ONLY = ("source", "mcap_dir", "write_mcap", "keep_failed_episodes")
+PIPELINE_ONLY = ("source", "mcap_dir", "write_mcap", "keep_failed_episodes", "cache_dir")
 
 
 def parse_args(argv):

@@ -6,8 +6,9 @@ synthesised demonstrations and evaluated closed loop on the same seeds, clean an
 
 Each variant is one `python -m unitac_jax.train` run (its own run dir under --runs); they run concurrently
 as subprocesses on the same device (each gets 1/len(variants) of the GPU memory), since most of a run's wall
-time is single-threaded XLA compilation. Every run synthesises the same episodes (same seed; the synthesis
-program is deterministic). Extra --field=value arguments go to every run. The report (JSON + markdown) holds
+time is single-threaded XLA compilation. The runs share one synthesis of the demonstrations through the
+dataset cache (--data-cache, docs/TRAINING.md): the first synthesises, the others wait for it and train on
+the very same episodes. Extra --field=value arguments go to every run. The report (JSON + markdown) holds
 per variant: the wall time of each stage, the last logged losses, and the success table; plus the device.
 """
 
@@ -108,6 +109,11 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--stages", default="synth,vmae,stage1,stage2,eval")
     ap.add_argument(
+        "--data-cache",
+        default="runs/data_cache",
+        help="--data.cache_dir of every run: the variants share one synthesis per data config (empty: off)",
+    )
+    ap.add_argument(
         "--timeout",
         type=float,
         default=None,
@@ -137,6 +143,7 @@ def main(argv=None) -> int:
             f"--run_dir={run_dir}",
             f"--stages={args.stages}",
             "--progress=false",
+            *([f"--data.cache_dir={args.data_cache}"] if args.data_cache else []),
             *extra,
         ]
         if os.path.exists(os.path.join(run_dir, "config.json")):

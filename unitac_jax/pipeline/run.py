@@ -58,7 +58,8 @@ def write_json(path: str, obj: Any) -> None:
 
 # run_dir is where the run lives, not what it is: the config.json found in the directory being resumed is that
 # run's, however the directory is spelled (a trailing slash, a relative path) or wherever it was moved or copied.
-_FREE_ON_RESUME = ("run_dir", "stages", "progress", "eval.stage", "eval.num_flow_steps")
+# data.cache_dir says where episodes may be shared from, not which: the cache's key pins those.
+_FREE_ON_RESUME = ("run_dir", "stages", "progress", "eval.stage", "eval.num_flow_steps", "data.cache_dir")
 
 
 class Run:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -68,16 +69,24 @@ def run_synth(ctx: StageContext) -> dict:
     if d.write_mcap and is_main_process():
         from unitac_jax.data.mcap import prune_to_tasks
 
-        removed = prune_to_tasks(out_dir, {t for t, r in done.items() if r["store"] == "mcap"})
+        removed = prune_to_tasks(out_dir, {t for t, r in done.items() if r["store"] == "mcap" or r.get("mcap")})
         if removed:
             print(f"[synth] removed {removed} episode file(s) of an interrupted write from {out_dir}")
+    cache = _cache(d)
     all_batches, all_task, all_metas = [], [], []
     summary = {"tasks": {}}
+    if cache is not None:
+        summary["cache"] = {"dir": str(cache.dir), "hits": 0, "misses": 0}
     for ti, task in enumerate(ctx.tasks):
         if task in done:
             kept, kept_metas = records.load_recorded_task(ctx.run, task, done[task])
             summary["tasks"][task] = dict(done[task]["summary"], resumed=True)
             print(f"[synth] {task}: {len(kept_metas)} episodes from the interrupted run ({done[task]['store']})")
+        elif cache is not None:
+            kept, kept_metas, summary["tasks"][task] = cached_task(
+                ctx, cache, ti, task, lambda: synthesise_task(ctx, ti, task, make_env, make_expert, to_host)
+            )
+            summary["cache"]["hits" if summary["tasks"][task]["cache"]["hit"] else "misses"] += 1
         else:
             kept, kept_metas, summary["tasks"][task] = synthesise_task(ctx, ti, task, make_env, make_expert, to_host)
             store = "mcap" if d.write_mcap else "npz"
@@ -104,6 +113,88 @@ def run_synth(ctx: StageContext) -> dict:
     summary["steps"] = int(np.sum(batch.length))
     summary["hours"] = summary["steps"] / schema.CONTROL_HZ / 3600
     return summary
+
+
+def _cache(d):
+    """The run's dataset cache, or None when --data.cache_dir is empty. Several processes each synthesise
+    the whole set and only the main one writes, so a multi-process run does not use it."""
+    if not d.cache_dir:
+        return None
+    if jax.process_count() > 1:
+        print(f"[synth] --data.cache_dir is not used by a run of {jax.process_count()} processes: synthesising")
+        return None
+    from unitac_jax.pipeline.data_cache import DataCache
+
+    return DataCache(d.cache_dir)
+
+
+def cached_task(ctx: StageContext, cache, ti: int, task: str, synthesise):
+    """A task's (kept EpisodeBatch, metas, summary) from its cache entry, `synthesise()`d into a new entry
+    when there is none, then installed in the run (synth/<task>.npz linked from the entry, its MCAP files in
+    data/ when --data.write_mcap) with the task's record. The summary names the key and whether it hit."""
+    from unitac_jax.pipeline import data_cache
+
+    cfg = ctx.cfg
+    d = cfg.data
+    material = data_cache.key_material(d, task, ti, cfg.seed)
+    key = data_cache.key_of(material)
+    with cache.locked(key):  # a concurrent run of the same data (a study's other variant) waits here
+        entry = cache.lookup(key, material)
+        if entry is None:
+            kept, kept_metas, task_summary = synthesise()
+            meta_strings = [m.to_strings(int(n)) for m, n in zip(kept_metas, np.asarray(kept.length))]
+
+            def fill(tmp):
+                records.save_task_npz(str(tmp / data_cache.EPISODES_FILE), kept)
+                write_json(str(tmp / data_cache.RECORD_FILE), {"summary": task_summary, "metas": meta_strings})
+                if d.write_mcap:
+                    from unitac_jax.data.mcap import write_episodes
+
+                    write_episodes(tmp / data_cache.MCAP_DIR, kept, kept_metas)
+
+            entry = cache.write(key, material, fill)
+            hit = False
+            print(f"[synth] {task}: cached as {entry}")
+        else:
+            with open(entry / data_cache.RECORD_FILE) as f:
+                cached = json.load(f)
+            task_summary, meta_strings = cached["summary"], cached["metas"]
+            where = str(entry / data_cache.RECORD_FILE)
+            kept_metas = [episode_lib.EpisodeMeta.from_strings(m, where=where) for m in meta_strings]
+            kept = records.load_task_npz(str(entry / data_cache.EPISODES_FILE))
+            hit = True
+            print(f"[synth] {task}: {len(kept_metas)} episodes from the dataset cache {entry} (nothing synthesised)")
+        task_summary = dict(task_summary, cache={"key": key, "hit": hit, "entry": str(entry)})
+        if is_main_process():
+            data_cache.link_or_copy(entry / data_cache.EPISODES_FILE, Path(ctx.run.path("synth", f"{task}.npz")))
+            if d.write_mcap:
+                _install_mcap(ctx, entry / data_cache.MCAP_DIR, kept, kept_metas)
+            record = {"store": "npz", "mcap": bool(d.write_mcap), "summary": task_summary, "metas": meta_strings}
+            write_json(records.task_record_path(ctx.run, task), record)
+    return kept, kept_metas, task_summary
+
+
+def _install_mcap(ctx: StageContext, cached_dir: Path, kept, kept_metas) -> None:
+    """The task's MCAP files into the run's data/: linked from the cache entry where it has them (in the
+    entry's order, numbered after the files already there), else written from the episodes."""
+    from unitac_jax.data.mcap import write_episodes
+    from unitac_jax.data.mcap.index import entry_of, load_index, write_index
+    from unitac_jax.data.mcap.layout import EPISODE_FILE, INDEX_FILE
+    from unitac_jax.pipeline.data_cache import link_or_copy
+
+    out_dir = Path(ctx.run.path("data"))
+    if not (cached_dir / INDEX_FILE).exists():
+        write_episodes(out_dir, kept, kept_metas)
+        return
+    out_dir.mkdir(parents=True, exist_ok=True)
+    entries = load_index(out_dir) if (out_dir / INDEX_FILE).exists() else []
+    numbers = [int(Path(e.file).stem.split("_")[-1]) for e in entries if Path(e.file).stem.split("_")[-1].isdigit()]
+    start = 1 + max(numbers, default=-1)
+    for i, e in enumerate(load_index(cached_dir)):
+        dst = out_dir / EPISODE_FILE.format(start + i)
+        link_or_copy(cached_dir / e.file, dst)
+        entries.append(entry_of(out_dir, dst))
+    write_index(out_dir, entries)
 
 
 def synthesise_task(ctx: StageContext, ti: int, task: str, make_env, make_expert, to_host):

@@ -77,6 +77,10 @@ class DataConfig:
     perturb_profile: ProfileName = "default"
     episode_steps: NonNegativeInt = 0  # 0: the task's default episode length
     write_mcap: bool = True  # also write the synthesised episodes to <run>/data as MCAP
+    # A content-addressed cache of synthesised episodes shared by runs (pipeline/data_cache.py): a run whose
+    # data config, seed and simulator code match an entry's reuses its episodes instead of synthesising.
+    # Empty: off. Studies pass runs/data_cache (docs/TRAINING.md).
+    cache_dir: str = ""
     # Failed expert episodes are not demonstrations and are dropped; True keeps them (smoke tests with
     # episodes too short to succeed, or studies of what failure looks like).
     keep_failed_episodes: bool = False
