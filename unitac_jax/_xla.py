@@ -7,6 +7,9 @@ unknown XLA flag, so it is set only where the installed jaxlib knows it.
 
 `configure_cpu_flags()` also sizes XLA:CPU's thread pool (`configure_cpu_pool`): on a machine of fewer
 than four cores jaxlib 0.10's batched LAPACK kernels can deadlock it (see there).
+
+`configure_compile_cache()` turns on JAX's persistent compilation cache (the pipeline calls it before its first
+compile, from `--compile_cache_dir`).
 """
 
 import os
@@ -61,3 +64,38 @@ def configure_cpu_pool() -> None:
         return
     if available_cpus() < MIN_CPU_POOL:
         os.environ["PJRT_NPROC"] = str(MIN_CPU_POOL)
+
+
+# JAX's persistent compilation cache: a program compiled once (the MJX closed loop, a train step) is read back
+# from disk by every later process that builds the same program (same HLO, compile options, jax version and
+# device), so a second evaluation of a model, a resumed run or a study's next seed compiles nothing.
+DEFAULT_COMPILE_CACHE = "~/.cache/unitac_jax/xla"
+COMPILE_CACHE_ENV = "UNITAC_JAX_COMPILE_CACHE"  # a directory, or "off"; read by the "auto" setting
+_OFF = ("", "off", "none")
+
+
+def configure_compile_cache(setting: str = "auto") -> str | None:
+    """Turn on JAX's persistent compilation cache before the first compile; returns its directory (None: off).
+
+    `setting`: a directory; "off"; or "auto": $UNITAC_JAX_COMPILE_CACHE where set, else a directory jax was
+    already given (JAX_COMPILATION_CACHE_DIR), else DEFAULT_COMPILE_CACHE on an accelerator and off on CPU
+    (where the suite and the quickstart run and compiles are of a different kind).
+    """
+    import jax
+
+    choice = setting.strip()
+    if choice == "auto":
+        env = os.environ.get(COMPILE_CACHE_ENV)
+        if env is not None:
+            choice = env.strip()
+        elif jax.config.jax_compilation_cache_dir:
+            return jax.config.jax_compilation_cache_dir
+        else:
+            choice = DEFAULT_COMPILE_CACHE if jax.default_backend() != "cpu" else "off"
+    if choice.lower() in _OFF:
+        jax.config.update("jax_compilation_cache_dir", None)
+        return None
+    path = os.path.abspath(os.path.expanduser(choice))
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    return path

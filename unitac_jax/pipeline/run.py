@@ -16,6 +16,7 @@ from typing import Any
 import jax
 
 from unitac_jax import config as config_lib
+from unitac_jax._xla import configure_compile_cache
 from unitac_jax.training.config import TrainConfig
 from unitac_jax.training.distributed import is_main_process
 
@@ -59,7 +60,16 @@ def write_json(path: str, obj: Any) -> None:
 # run_dir is where the run lives, not what it is: the config.json found in the directory being resumed is that
 # run's, however the directory is spelled (a trailing slash, a relative path) or wherever it was moved or copied.
 # data.cache_dir says where episodes may be shared from, not which: the cache's key pins those.
-_FREE_ON_RESUME = ("run_dir", "stages", "progress", "eval.stage", "eval.num_flow_steps", "data.cache_dir")
+# compile_cache_dir, where compiled programs are kept, changes no result either.
+_FREE_ON_RESUME = (
+    "run_dir",
+    "stages",
+    "progress",
+    "eval.stage",
+    "eval.num_flow_steps",
+    "data.cache_dir",
+    "compile_cache_dir",
+)
 
 
 class Run:
@@ -132,9 +142,10 @@ def run_pipeline(cfg: TrainConfig, resume: bool = False, allow_config_change: bo
     if unknown:
         raise config_lib.ConfigError(f"unknown stage(s) {unknown}; stages are {list(STAGE_ORDER)}")
     run = Run(cfg, resume, allow_config_change)
+    cache = configure_compile_cache(cfg.compile_cache_dir)  # before the first compile
     print(
         f"[unitac] run {cfg.name} in {run.dir} on {jax.devices()[0].platform} x{jax.device_count()}; "
-        f"stages {', '.join(cfg.stages)}"
+        f"stages {', '.join(cfg.stages)}" + (f"; compile cache {cache}" if cache else "")
     )
     ctx = StageContext(run=run, cfg=cfg, resume=resume)
     run_stage_fn = _stage_functions()

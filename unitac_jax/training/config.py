@@ -226,6 +226,9 @@ class TrainConfig:
     eval: EvalConfig = EvalConfig()
     mesh: MeshConfig = MeshConfig()
     progress: bool = True
+    # JAX's persistent compilation cache (unitac_jax._xla.configure_compile_cache): a directory, "off", or
+    # "auto" ($UNITAC_JAX_COMPILE_CACHE, else ~/.cache/unitac_jax/xla on a GPU, off on CPU).
+    compile_cache_dir: str = "auto"
 
     def __post_init__(self):
         check_fields(self)
