@@ -39,6 +39,8 @@ def test_data_keys_set_the_task_the_counts_and_the_profile_mix():
         (["--data.exploration_std=0.01"], "exploration_std_rad"),
         (["--data.tasks=insert_usb,wipe_board"], "one task per dataset"),
         (["--data.source=mcap"], "training-pipeline option"),
+        (["--data.cache_dir=c"], "training-pipeline option"),
+        (["--data.seed=3"], "pass --seed=3"),
         (["--data.episodes_per_task=0", "--data.recovery_episodes_per_task=0"], "at least one episode"),
     ],
 )

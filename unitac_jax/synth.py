@@ -90,6 +90,8 @@ def parse_args(argv):
         data = config_lib.apply_overrides(SynthOptions(), rest).data
     except config_lib.ConfigError as e:
         p.error(f"{e} (give what to synthesise as --data.<field>=value, e.g. --data.tasks=insert_usb)")
+    if data.seed != DataConfig().seed:
+        p.error(f"--data.seed={data.seed}: this CLI's synthesis seed is --seed; pass --seed={data.seed}")
     given = [f for f in PIPELINE_ONLY if getattr(data, f) != getattr(DataConfig(), f)]
     if given:
         p.error(

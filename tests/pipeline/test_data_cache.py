@@ -95,6 +95,17 @@ def test_a_changed_data_config_synthesises_anew(tmp_path, programs):
     assert len(programs) == len(TASKS)
 
 
+def test_training_seeds_share_the_demonstrations_of_one_data_seed(tmp_path, programs):
+    cache = tmp_path / "cache"
+    first = _ctx(tmp_path / "a", cache, "--seed=0")
+    synthesis.run_synth(first)
+    programs.clear()
+    other_seed = _ctx(tmp_path / "b", cache, "--seed=1", "--data.seed=0")
+    s = synthesis.run_synth(other_seed)
+    assert programs == [] and s["cache"]["hits"] == len(TASKS)
+    _same_data(first.data, other_seed.data)
+
+
 def test_a_changed_simulator_source_changes_the_key(tmp_path, monkeypatch):
     cfg = get_preset("quickstart").data
     code = data_cache.code_version()

@@ -2,7 +2,7 @@
 synthesis per data configuration (`--data.cache_dir`; empty: off).
 
 One entry per task, `<cache_dir>/<key>/`, where the key hashes everything that decides the task's episodes:
-the task and its place in `--data.tasks` (its synthesis key is folded from it), the run's seed, the data
+the task and its place in `--data.tasks` (its synthesis key is folded from it), the synthesis seed, the data
 config's fields that change the episodes (counts, profile, episode steps, image and tactile sizes,
 exploration, keep_failed_episodes, the task's expert/executor/task params), and the code version (the source
 of unitac_jax/sim, the experts, the synthesis and labelling code, the schema; the mujoco, mujoco-mjx, jax and
@@ -40,8 +40,9 @@ RECORD_FILE = "record.json"
 EPISODES_FILE = "episodes.npz"
 MCAP_DIR = "mcap"
 
-# The DataConfig fields that say how a run reads or keeps its data, not which episodes are synthesised.
-NOT_IN_KEY = ("source", "mcap_dir", "write_mcap", "cache_dir")
+# The DataConfig fields that say how a run reads or keeps its data, not which episodes are synthesised; and
+# data.seed, whose effect is the synthesis seed the key holds.
+NOT_IN_KEY = ("source", "mcap_dir", "write_mcap", "cache_dir", "seed")
 # Per-task mappings: only the entry of the task at hand goes into its key.
 PER_TASK = ("expert_params", "executor_params", "task_params")
 
@@ -86,7 +87,7 @@ def code_version() -> dict:
 
 
 def key_material(data: DataConfig, task: str, task_index: int, seed: int, code: dict | None = None) -> dict:
-    """What a task's cache key hashes (JSON-able)."""
+    """What a task's cache key hashes (JSON-able); `seed`: the synthesis seed (`synthesis.synth_seed`)."""
     fields = {}
     for f in dataclasses.fields(data):
         if f.name in NOT_IN_KEY or f.name == "tasks":

@@ -24,6 +24,11 @@ from unitac_jax.training.distributed import is_main_process
 CLEAN = records.CLEAN
 
 
+def synth_seed(cfg) -> int:
+    """The seed the demonstrations are synthesised from: --data.seed, else the run's --seed."""
+    return cfg.data.seed if cfg.data.seed >= 0 else cfg.seed
+
+
 def synth_program(env, expert, num_episodes: int, profiles, exploration, executor=None):
     """The synthesis program, its episodes sharded over every device when there are several (same
     episodes as the one-device program: each is seeded by its index)."""
@@ -136,7 +141,7 @@ def cached_task(ctx: StageContext, cache, ti: int, task: str, synthesise):
 
     cfg = ctx.cfg
     d = cfg.data
-    material = data_cache.key_material(d, task, ti, cfg.seed)
+    material = data_cache.key_material(d, task, ti, synth_seed(cfg))
     key = data_cache.key_of(material)
     with cache.locked(key):  # a concurrent run of the same data (a study's other variant) waits here
         entry = cache.lookup(key, material)
@@ -209,7 +214,7 @@ def synthesise_task(ctx: StageContext, ti: int, task: str, make_env, make_expert
     program = synth_program(env, expert, n_clean + n_rec, profiles, exploration, executor)
     profile_index = np.array([0] * n_clean + [1] * n_rec, np.int32)
     t0 = time.perf_counter()
-    out = program(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), ti), 0, profile_index)
+    out = program(jax.random.fold_in(jax.random.PRNGKey(synth_seed(cfg)), ti), 0, profile_index)
     if jax.process_count() > 1:  # every host keeps the whole (small) demonstration set
         from jax.experimental import multihost_utils
 

@@ -81,6 +81,10 @@ class DataConfig:
     # data config, seed and simulator code match an entry's reuses its episodes instead of synthesising.
     # Empty: off. Studies pass runs/data_cache (docs/TRAINING.md).
     cache_dir: str = ""
+    # The synthesis seed: -1 uses the run's --seed. A study over training seeds sets it once (e.g.
+    # --data.seed=0 --seed=s) so that every seed trains on the same demonstrations (and, with cache_dir, one
+    # synthesis of them).
+    seed: int = -1
     # Failed expert episodes are not demonstrations and are dropped; True keeps them (smoke tests with
     # episodes too short to succeed, or studies of what failure looks like).
     keep_failed_episodes: bool = False
