@@ -7,6 +7,16 @@ The dataset is random episodes in the episode layout (no sim: this times trainin
 preset's camera / tactile resolution. MFU uses bench_models' formula FLOP count of the stage-1 forward
 (×3 for forward + backward); stage 2's count adds the 10-step sampling of the frozen backbone's action
 expert, which bench_models does not model, so stage 2 reports step time and samples/s only.
+
+`--breakdown` adds where the stage-1 step goes: each component's forward + backward timed in isolation
+(jitted, block_until_ready, median of --iters): the VMAE on the current frames (the backbone's tactile
+tokens), the VMAE on the future frames (forward only: the coarse / fine targets are stop-gradient), the
+backbone (vision, VLM and action experts with the tactile tokens as inputs), the Qwen3 T-CoT head, the coarse
+predictor, the fine DiT, the on-device batch draw and the AdamW update over every parameter; each with XLA's
+own FLOP count (`cost_analysis()`; it costs a scanned layer stack's body once, so it undercounts the scanned
+experts, SigLIP and Qwen3) next to the whole step's, and the sum of the parts against the step.
+A component's backward is taken with respect to its own parameters and its differentiable inputs (the
+queries for the heads, the tactile tokens for the backbone), as in the whole step.
 """
 
 from __future__ import annotations
@@ -18,7 +28,9 @@ import statistics
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+import optax
 
 from experiments.bench.bench_models import peak_flops, stage1_forward_flops
 from unitac_jax.data import episode as episode_lib
@@ -54,7 +66,173 @@ def _peak_bytes() -> int | None:
     return stats.get("peak_bytes_in_use")
 
 
-def bench(size: str, batch: int, iters: int, episodes: int, steps: int) -> dict:
+def _xla_flops(compiled) -> float | None:
+    cost = compiled.cost_analysis()
+    if isinstance(cost, (list, tuple)):  # older jax: one dict per computation
+        cost = cost[0] if cost else None
+    return None if not cost else float(cost.get("flops", 0.0))
+
+
+def _timed(fn, args, iters: int) -> dict:
+    """compile, then the median of `iters` blocking calls, and XLA's FLOP count of the program."""
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(*args))
+    times = []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - t0)
+    return {"s": statistics.median(times), "compile_s": compile_s, "flops_xla": _xla_flops(compiled)}
+
+
+def _fsum(tree) -> jax.Array:
+    """A scalar of every float leaf: a cotangent for a component's outputs that feed later components."""
+    return sum(jnp.sum(x.astype(jnp.float32)) for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating))
+
+
+def stage1_breakdown(cfg, params, ds, batch_size: int, tx, iters: int, step_s: float) -> dict:
+    """Per-component forward + backward times of the stage-1 step (see the module docstring)."""
+    from unitac_jax.models import flow
+    from unitac_jax.models.predictors import coarse_loss
+    from unitac_jax.models.qwen3 import next_token_targets, tcot_loss
+    from unitac_jax.models.unitac import UniTacVLA
+
+    model = UniTacVLA(cfg)
+    bc = cfg.backbone
+    hist = steps_lib.history_len(cfg)
+
+    def draw(ds, key):
+        return batches_lib.sample_batch(ds, key, batch_size, bc.action_horizon, bc.tactile_horizon, history_len=hist)
+
+    key = jax.random.PRNGKey(1)
+    batch = jax.jit(draw)(ds, key)
+
+    def prepare(m, batch, rng):  # the intermediates stage1_loss computes, as the components' inputs
+        k_noise, k_time, k_fine_noise, k_fine_time = jax.random.split(rng, 4)
+        actions = jnp.asarray(batch["actions"], jnp.float32)
+        noise = jax.random.normal(k_noise, actions.shape, jnp.float32)
+        t = flow.sample_time(k_time, actions.shape[:1])
+        inputs = m.backbone_inputs(batch)
+        out = m.backbone(inputs, flow.interpolate(actions, noise, t), t)
+        d = {"inputs": inputs, "noise": noise, "t": t, "queries": out["queries"]}
+        if cfg.use_tcot:
+            d["tcot_hidden"] = m.tcot_forward(out["queries"], batch["tcot"]["ids"], batch["tcot"].get("mask"))[1]
+        if cfg.use_coarse:
+            d["targets"] = m.future_targets(batch["future_tactile"])
+            x = d["targets"]["patch_latents"]
+            d["fine_noise"] = jax.random.normal(k_fine_noise, x.shape, jnp.float32)
+            d["fine_t"] = flow.sample_time(k_fine_time, x.shape[:1])
+        return d
+
+    mid = jax.jit(lambda p, b, r: model.apply(p, b, r, method=prepare))(params, batch, key)
+    top = params["params"]
+
+    def component(names, method, diff, rest=None):
+        """(fn(sub params, all params, differentiable inputs, other inputs) -> grads, its args) of one
+        component: `method(module, diff, rest)` is its scalar loss."""
+        names = [n for n in names if n in top]
+
+        def loss(sub, p, x, r):
+            return model.apply({**p, "params": {**p["params"], **sub}}, x, r, method=method)
+
+        sub = {n: top[n] for n in names}
+        return (lambda sub, p, x, r: jax.grad(loss, argnums=(0, 2))(sub, p, x, r)), (sub, params, diff, rest)
+
+    def backbone_loss(m, x, r):
+        actions = jnp.asarray(r["actions"], jnp.float32)
+        out = m.backbone({**r["inputs"], **x}, flow.interpolate(actions, r["noise"], r["t"]), r["t"])
+        return flow.flow_loss(out["velocity"], actions, r["noise"], None) + _fsum(out["queries"])
+
+    parts = {}
+    if cfg.uses_tactile and cfg.use_tactile_input:
+        parts["vmae_tactile_tokens"] = component(
+            ["tactile_encoder"],
+            lambda m, x, r: _fsum(m.encode_tactile(x)["patch_mean"]),
+            batch["obs"]["tactile"],
+        )
+    if cfg.use_coarse:
+        parts["vmae_future_targets (forward only)"] = (
+            lambda p, x: model.apply(p, x, method=lambda m, x: m.future_targets(x)),
+            (params, batch["future_tactile"]),
+        )
+    floats = ("tactile", "soft_prompt")  # what upstream components feed the backbone
+    parts["backbone"] = component(
+        ["backbone"],
+        backbone_loss,
+        {k: v for k, v in mid["inputs"].items() if k in floats and v is not None},
+        {
+            "inputs": {k: v for k, v in mid["inputs"].items() if k not in floats},
+            "actions": batch["actions"],
+            "noise": mid["noise"],
+            "t": mid["t"],
+        },
+    )
+    if cfg.use_tcot:
+        ids, tmask = batch["tcot"]["ids"], batch["tcot"].get("mask")
+
+        def tcot_part(m, q, r):
+            logits, hidden = m.tcot_forward(q, r["ids"], r["mask"])
+            targets, tm = next_token_targets(r["ids"], r["mask"])
+            return tcot_loss(logits, targets, tm) + _fsum(hidden)
+
+        parts["tcot_head"] = component(["tcot", "tcot_in_proj"], tcot_part, mid["queries"], {"ids": ids, "mask": tmask})
+    if cfg.use_coarse:
+        fmask = batch.get("future_mask")
+        parts["coarse_predictor"] = component(
+            ["coarse"],
+            lambda m, q, r: coarse_loss(m.coarse_prediction(q), r, fmask),
+            mid["queries"],
+            mid["targets"]["global_latent"],
+        )
+    if cfg.use_fine:
+        x1 = mid["targets"]["patch_latents"]
+        fm = None if batch.get("future_mask") is None else batch["future_mask"][:, :, None, None]
+        coarse = jax.jit(lambda p, q: model.apply(p, q, method=lambda m, q: m.coarse_prediction(q)))(
+            params, mid["queries"]
+        )
+
+        def fine_part(m, x, r):
+            ctx, ctx_mask = m.fine_context(x["queries"], x.get("tcot_hidden"), r["tcot_mask"])
+            xt = flow.interpolate(r["x1"], r["noise"], r["t"])
+            v = m.fine_velocity(xt, r["t"], r["coarse"], ctx, ctx_mask)
+            return flow.flow_loss(v, r["x1"], r["noise"], r["mask"])
+
+        diff = {"queries": mid["queries"], **({"tcot_hidden": mid["tcot_hidden"]} if cfg.use_tcot else {})}
+        rest = {
+            "x1": x1,
+            "noise": mid["fine_noise"],
+            "t": mid["fine_t"],
+            "coarse": coarse,
+            "mask": fm,
+            "tcot_mask": tmask if cfg.use_tcot else None,
+        }
+        parts["fine_dit"] = component(["fine_dit", "tcot_context_proj"], fine_part, diff, rest)
+    parts["batch_draw"] = (draw, (ds, key))
+    opt_state = tx.init(params)
+    grads = jax.tree.map(jnp.ones_like, params)
+
+    def update(params, opt_state, grads):
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state
+
+    parts["optimizer"] = (update, (params, opt_state, grads))
+
+    out = {}
+    for name, (fn, args) in parts.items():
+        out[name] = _timed(fn, args, iters)
+        print(f"[bench_train] breakdown {name}: {out[name]['s'] * 1e3:.2f} ms", flush=True)
+    total = sum(v["s"] for v in out.values())
+    return {
+        "components": out,
+        "sum_of_components_s": total,
+        "step_s": step_s,
+        "share_of_step": {k: v["s"] / step_s for k, v in out.items()},
+    }
+
+
+def bench(size: str, batch: int, iters: int, episodes: int, steps: int, breakdown: bool = False) -> dict:
     base = make_variant("unitac", size)
     spec = ObsSpec(image_hw=tuple(base.image_hw), tactile_hw=tuple(base.vmae.image_hw))
     rng = np.random.default_rng(0)
@@ -83,19 +261,24 @@ def bench(size: str, batch: int, iters: int, episodes: int, steps: int) -> dict:
     state = steps_lib.init_state(params, tx1, 0, ema=False)
     t0 = time.perf_counter()
     # Donated as in the trainer (pipeline/train_stages.py): old and new state are never alive together.
-    s1, state, m1 = _time(steps_lib.make_stage1_step(cfg, tx1, batch, donate=True), state, ds, iters)
+    step1 = steps_lib.make_stage1_step(cfg, tx1, batch, donate=True)
+    s1, state, m1 = _time(step1, state, ds, iters)
     flops = 3.0 * stage1_forward_flops(cfg, dummy_batch(cfg, batch))
     peak = peak_flops(cfg.dtype, None)
     out["stage1"] = {
         "step_s": s1,
         "samples_per_s": batch / s1,
         "flops_per_step": flops,
+        # XLA's own count of the whole step (scanned layer stacks costed once: a lower bound)
+        "flops_xla": _xla_flops(step1.lower(state, ds, np.int32(0)).compile()) if breakdown else None,
         "mfu": None if peak is None else flops / s1 / peak,
         "loss": m1.get("loss"),
         "wall_incl_compile_s": time.perf_counter() - t0,
         "peak_bytes_in_use": _peak_bytes(),
     }
     params1 = state.params
+    if breakdown:
+        out["stage1"]["breakdown"] = stage1_breakdown(cfg, params1, ds, batch, tx1, iters, s1)
     del state  # stage 1's optimiser moments (2x the parameters) need not stay alive through stage 2
     mask = steps_lib.stage2_trainable_mask(params1)
     tx2 = steps_lib.make_optimizer(OptimConfig(), 1000, trainable_mask=mask)
@@ -121,6 +304,7 @@ def main():
     ap.add_argument("--episodes", type=int, default=16)
     ap.add_argument("--steps", type=int, default=60)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--breakdown", action="store_true", help="also time each stage-1 component (module docstring)")
     args = ap.parse_args()
     dev = jax.devices()[0]
     res = {
@@ -131,7 +315,7 @@ def main():
     }
     for size in args.sizes.split(","):
         try:
-            res["results"].append(bench(size, args.batch, args.iters, args.episodes, args.steps))
+            res["results"].append(bench(size, args.batch, args.iters, args.episodes, args.steps, args.breakdown))
         except Exception as e:  # record the failure (e.g. out of memory) and go on with the next size
             res["results"].append({"size": size, "error": f"{type(e).__name__}: {str(e)[:500]}"})
             print(res["results"][-1], flush=True)
