@@ -165,3 +165,17 @@ def test_an_interrupted_synthesis_leaves_no_entry(tmp_path, programs, monkeypatc
     programs.clear()
     s = synthesis.run_synth(_ctx(tmp_path / "b", cache))
     assert len(programs) == 1 and s["cache"]["hits"] == 1 and s["cache"]["misses"] == 1
+
+
+def test_a_hit_writes_the_mcap_an_entry_without_it_lacks(tmp_path, programs):
+    from unitac_jax.data.mcap import Dataset
+
+    cache = tmp_path / "cache"
+    first = _ctx(tmp_path / "a", cache, write_mcap=False)
+    synthesis.run_synth(first)
+    programs.clear()
+    second = _ctx(tmp_path / "b", cache, write_mcap=True)
+    s = synthesis.run_synth(second)
+    assert programs == [] and s["cache"]["hits"] == len(TASKS)
+    ds = Dataset(tmp_path / "b" / "data")
+    assert [e.task for e in ds.entries] == [m.task for m in first.data[3]]
