@@ -77,6 +77,14 @@ class DataConfig:
     perturb_profile: ProfileName = "default"
     episode_steps: NonNegativeInt = 0  # 0: the task's default episode length
     write_mcap: bool = True  # also write the synthesised episodes to <run>/data as MCAP
+    # A content-addressed cache of synthesised episodes shared by runs (pipeline/data_cache.py): a run whose
+    # data config, seed and simulator code match an entry's reuses its episodes instead of synthesising.
+    # Empty: off. Studies pass runs/data_cache (docs/TRAINING.md).
+    cache_dir: str = ""
+    # The synthesis seed: -1 uses the run's --seed. A study over training seeds sets it once (e.g.
+    # --data.seed=0 --seed=s) so that every seed trains on the same demonstrations (and, with cache_dir, one
+    # synthesis of them).
+    seed: int = -1
     # Failed expert episodes are not demonstrations and are dropped; True keeps them (smoke tests with
     # episodes too short to succeed, or studies of what failure looks like).
     keep_failed_episodes: bool = False
@@ -222,6 +230,9 @@ class TrainConfig:
     eval: EvalConfig = EvalConfig()
     mesh: MeshConfig = MeshConfig()
     progress: bool = True
+    # JAX's persistent compilation cache (unitac_jax._xla.configure_compile_cache): a directory, "off", or
+    # "auto" ($UNITAC_JAX_COMPILE_CACHE, else ~/.cache/unitac_jax/xla on a GPU, off on CPU).
+    compile_cache_dir: str = "auto"
 
     def __post_init__(self):
         check_fields(self)
