@@ -10,7 +10,8 @@
     (VLA-Touch) bridge: base chunk ──interpolant, conditioned on force──► refined chunk
 
 Stage 1 (`stage1_loss`): L = L_action + λ_sem L_sem + λ_coarse L_coarse + λ_fine L_fine.
-Stage 2 (`stage2_loss`): the controller's L1 on the residual target (expert − base), or the bridge's loss.
+Stage 2 (`stage2_loss`): the controller's L1 on the residual target (expert − base), or the bridge's loss; with
+"row_tactile" in the batch every row of the chunk is corrected from the frame of its own step.
 
 Conventions (see docs/MODELS.md for the batch pytree):
 - Actions and proprio are in the dataset's normalised units (≈[-1, 1]); the model never sees raw radians.
@@ -379,10 +380,23 @@ class UniTacVLA(nn.Module):
             loss = self.bridge_loss(base, expert, force, rng)
             return loss, {"loss": loss, "l_bridge": loss}
         future = jax.lax.stop_gradient(self.future_latents_for_controller(batch))
-        residual = self.controller(base, future, self.realtime_latents(obs["tactile"]))
+        if "row_tactile" in batch:  # every row corrected with its own step's frame, as the 30 Hz loop does
+            residual = self.rowwise_residual(base, future, self.realtime_latents(batch["row_tactile"]))
+        else:
+            residual = self.controller(base, future, self.realtime_latents(obs["tactile"]))
         loss = controller_loss(residual, base, expert, batch.get("action_mask"))
         metrics = {"loss": loss, "l_controller": loss, "residual_abs_mean": jnp.mean(jnp.abs(residual))}
         return loss, metrics
+
+    def rowwise_residual(self, base: jax.Array, future: jax.Array, row_latents: jax.Array) -> jax.Array:
+        """The controller's residual [B, H, A] where row j sees the real-time latents of its own step,
+        row_latents [B, H, pads, latent]: one controller call per (chunk, row) with `rows` = j, the call
+        `controller_step` makes at step j of the chunk."""
+        b, h = base.shape[:2]
+        rep = lambda x: jnp.repeat(x, h, axis=0)  # [B, ...] -> [B * H, ...], chunk-major
+        rows = jnp.tile(jnp.arange(h, dtype=jnp.int32), b)[:, None]
+        flat = row_latents.reshape((b * h,) + row_latents.shape[2:])
+        return self.controller(rep(base), rep(future), flat, rows=rows).reshape(base.shape)
 
     def future_latents_for_controller(self, batch: Batch, inference: bool = False) -> jax.Array:
         """The coarse future latents [B, K, latent] the controller reads (zeros without a coarse head)."""

@@ -5,7 +5,7 @@
 texts (every label combination × a few wording variants, rendered once on the host), the tokenised
 instruction of each task.  `sample_batch` then draws (episode, step) pairs with a key and gathers the
 model batch of `docs/MODELS.md` (observation at t, action chunk t..t+H-1, future tactile t+1..t+K, the
-T-CoT ids of step t, the contact mask and force estimate) — a pure, jittable function of (dataset, key).
+T-CoT ids of step t, the contact mask and force estimate; for stage 2 the frame of every chunk row t..t+H-1) — a pure, jittable function of (dataset, key).
 
 Action chunks are drawn in the model's action space (`unitac_jax.policy.transforms`): the backbone's target
 ("actions") in absolute or delta units, the stage-2 refiners' target ("expert_actions") always absolute.
@@ -227,13 +227,15 @@ def sample_batch(
     clean_fraction: float | None = None,
     history_len: int = 0,
     early: tuple | None = None,
+    row_frames: bool = False,
 ) -> dict[str, Any]:
     """One model batch (docs/MODELS.md layout) drawn on device. `early` = (early_steps, early_weight):
     the first early_steps control steps of every episode are drawn early_weight times as often (None:
-    uniform over steps); (early_steps, early_weight, "retried"): of the `ds.retried` episodes only."""
+    uniform over steps); (early_steps, early_weight, "retried"): of the `ds.retried` episodes only.
+    `row_frames`: also "row_tactile", every chunk row's own frame (see `batch_at`)."""
     k_steps, k_var = jax.random.split(key)
     ep, t = _draw_steps(ds, k_steps, batch_size, clean_fraction, early)
-    return batch_at(ds, ep, t, k_var, action_horizon, tactile_horizon, history_len)
+    return batch_at(ds, ep, t, k_var, action_horizon, tactile_horizon, history_len, row_frames)
 
 
 def batch_at(
@@ -244,8 +246,13 @@ def batch_at(
     action_horizon: int,
     tactile_horizon: int,
     history_len: int = 0,
+    row_frames: bool = False,
 ) -> dict[str, Any]:
-    """The model batch of the given (episode [B], step [B]) pairs; `key` draws the T-CoT wording variant."""
+    """The model batch of the given (episode [B], step [B]) pairs; `key` draws the T-CoT wording variant.
+
+    `row_frames` adds "row_tactile" [B, H, 2, Ht, Wt, 3]: row j holds the normalised frame of step t + j,
+    clamped at the episode's end like the action targets, because at inference the controller corrects row j
+    with the field observed at that step, not the one the chunk was planned from."""
     batch_size = ep.shape[0]
     k_var = key
     last = ds.length[ep] - 1
@@ -281,4 +288,6 @@ def batch_at(
         # TacMamba's tactile history: the last `history_len` frames up to t (clamped at the episode start).
         hist_t = jnp.maximum(t[:, None] - jnp.arange(history_len)[::-1][None], 0)
         batch["tactile_history"] = ds.tactile[ep[:, None], hist_t] / scale
+    if row_frames:
+        batch["row_tactile"] = ds.tactile[ep[:, None], chunk_t] / scale
     return batch

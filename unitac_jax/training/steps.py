@@ -3,7 +3,8 @@
 - VMAE pretraining: masked reconstruction + KL on single tactile frames (both pads).
 - Stage 1: every parameter, L = L_action + λ_sem L_sem + λ_coarse L_coarse + λ_fine L_fine.
 - Stage 2: only the controller (or the VLA-Touch bridge) is updated, on the 80/20 clean/recovery mix;
-  the base chunk it corrects comes from the frozen stage-1 model (`sample_actions`, 10 Euler steps).
+  the base chunk it corrects comes from the frozen stage-1 model (`sample_actions`, 10 Euler steps), and
+  row j of the chunk is corrected from the tactile frame of step t + j, the frame it acts on at inference.
 Each step draws its batch on device from the `DeviceDataset` with a key folded from the step number.
 """
 
@@ -228,9 +229,28 @@ def make_stage2_step(
     ema_decay: float = 0.0,
     mesh=None,
     early: tuple | None = None,
+    base_fn=None,
 ):
+    """The jitted stage-2 step. `base_fn(params, batch, key) -> [B, H, A]` (absolute-normalised) is the chunk
+    the controller corrects; None: the frozen backbone's own sample on the batch's observation, what the
+    controller corrects at inference. A caller whose base chunks are known otherwise (chunks recorded in a
+    student's rollout, a learner test with a fixed base) passes its own."""
     model = UniTacVLA(cfg)
     bc = cfg.backbone
+
+    def backbone_base(params, batch, key, ds):
+        base = inference.sample_actions(
+            params,
+            cfg,
+            batch["obs"],
+            batch["instruction"],
+            key,
+            num_steps=cfg.num_flow_steps,
+            extras=inference_extras(batch),
+        )
+        if cfg.action_space in DELTA_SPACES:  # the refiners correct absolute-normalised chunks
+            base = delta_to_absolute_unit(base, batch["joint_pos"], ds.delta_stats, ds.action_stats)
+        return base
 
     @jax.jit
     def step_fn(state: TrainState, ds: DeviceDataset, step):
@@ -247,21 +267,13 @@ def make_stage2_step(
                 clean_fraction,
                 history_len=history_len(cfg),
                 early=early,
+                row_frames=cfg.use_controller,
             ),
             mesh,
         )
         # The chunk the frozen backbone would have produced: what the controller corrects at inference.
-        base = inference.sample_actions(
-            jax.lax.stop_gradient(state.params),
-            cfg,
-            batch["obs"],
-            batch["instruction"],
-            k_base,
-            num_steps=cfg.num_flow_steps,
-            extras=inference_extras(batch),
-        )
-        if cfg.action_space in DELTA_SPACES:  # the refiners correct absolute-normalised chunks
-            base = delta_to_absolute_unit(base, batch["joint_pos"], ds.delta_stats, ds.action_stats)
+        frozen = jax.lax.stop_gradient(state.params)
+        base = backbone_base(frozen, batch, k_base, ds) if base_fn is None else base_fn(frozen, batch, k_base)
         batch = dict(batch, base_actions=jax.lax.stop_gradient(base))
 
         def loss_fn(p):
