@@ -4,6 +4,7 @@ unnormalised delta, and the closed-loop evaluation and the exported chunk functi
 import dataclasses
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -146,3 +147,55 @@ def test_the_closed_loop_plans_through_plan_chunk_with_the_runs_statistics(setup
     assert jax.tree.structure(call["stats"]) == jax.tree.structure(want)
     for a, b in zip(jax.tree.leaves(call["stats"]), jax.tree.leaves(want)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def _scans(jaxpr, depth=0):
+    """(depth, length, body) of every scan in `jaxpr`, the bodies of jit calls and scans searched too."""
+    out = []
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "scan":
+            out.append((depth, eqn.params["length"], eqn.params["jaxpr"].jaxpr))
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            out.extend(_scans(sub, depth + (eqn.primitive.name == "scan")))
+    return out
+
+
+def _plan_cadence(setup, monkeypatch, execute_steps, episode_steps):
+    """(plans traced per chunk body, chunks per episode, control steps per chunk) of the closed loop."""
+    from unitac_jax.evaluation import closed_loop
+    from unitac_jax.sim import make_env
+
+    plans = []
+
+    def spy(*args, **kwargs):
+        plans.append(1)
+        return plan_lib.plan_chunk(*args, **kwargs)
+
+    monkeypatch.setattr(closed_loop, "plan_chunk", spy)
+    env = make_env(
+        "insert_usb",
+        **{"camera.height": 16, "camera.width": 16, "gel.height": 8, "gel.width": 8, "episode_steps": episode_steps},
+    )
+    policy = closed_loop.PolicyBundle(setup["cfg"], setup["params"], setup["norm"], FLOW_STEPS, execute_steps)
+    ids, mask = np.asarray(setup["instruction"]["ids"][0]), np.asarray(setup["instruction"]["mask"][0])
+    fn = closed_loop.make_rollout(env, policy, ids, mask, 1)
+    scans = _scans(jax.make_jaxpr(fn)(setup["params"], jax.random.PRNGKey(0)).jaxpr)
+    # The control-step scan is the largest program (the MJX step inside), a direct child of the plan scan, whose
+    # other children are the plan's own loops (flow steps, layers).
+    nested = [(len(body.eqns), n, outer_n) for d, outer_n, b in scans if d == 0 for dd, n, body in _scans(b) if dd == 0]
+    _, steps, chunks = max(nested)
+    return len(plans), chunks, steps
+
+
+def test_the_closed_loop_replans_every_execute_steps(setup, monkeypatch):
+    plans, chunks, steps = _plan_cadence(setup, monkeypatch, 15, 30)
+    assert (plans, chunks, steps) == (1, 2, 15)  # the 2 Hz default: two plans in a 30-step episode
+    plans, chunks, steps = _plan_cadence(setup, monkeypatch, 5, 30)
+    assert (plans, chunks, steps) == (1, 6, 5)  # three times as many plans, each executing 5 rows
+
+
+@pytest.mark.parametrize("bad", [0, H + 1])
+def test_execute_steps_outside_the_chunk_is_refused(setup, bad):
+    with pytest.raises(config_lib.ConfigError, match=f"execute_steps={bad}.*1 <= N <= {H}"):
+        plan_lib.check_execute_steps(bad, H)
+    assert plan_lib.check_execute_steps(H, H) == H and plan_lib.check_execute_steps(1, H) == 1

@@ -1,8 +1,9 @@
 """Closed-loop evaluation: a trained policy drives the MJX scene, batched over episodes.
 
-Chunks come at 2 Hz (every `schema.STEPS_PER_CHUNK` = 15 control steps the backbone plans an action chunk
-and, where the variant has them, predicts future tactile latents); the controller corrects every 30 Hz
-step with the real-time tactile field.  One jitted program per task runs every condition (perturbation
+Chunks come every `PolicyBundle.execute_steps` control steps (`--model.execute_steps`; by default
+`schema.STEPS_PER_CHUNK` = 15, 2 Hz): the backbone plans an action chunk and, where the variant has them,
+predicts future tactile latents, the first `execute_steps` rows are executed, and the controller corrects
+every 30 Hz step with the real-time tactile field.  One jitted program per task runs every condition (perturbation
 profile) at once: the batch is conditions × episodes, condition c's episode i reset from the same key
 as every other condition's episode i (same scene, different pushes), then lax.scan over chunks →
 lax.scan over control steps, vmapped env, batch-first model calls.  One program rather than one per
@@ -28,7 +29,14 @@ from unitac_jax.data.normstats import NormStats
 from unitac_jax.evaluation.stats import markdown_table, wilson_interval
 from unitac_jax.models import inference
 from unitac_jax.models.unitac import UniTacVLAConfig
-from unitac_jax.policy.plan import actions_from_unit, initial_tactile_history, normalize_obs, plan_chunk, policy_stats
+from unitac_jax.policy.plan import (
+    actions_from_unit,
+    check_execute_steps,
+    initial_tactile_history,
+    normalize_obs,
+    plan_chunk,
+    policy_stats,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,6 +47,8 @@ class PolicyBundle:
     params: Any
     norm: NormStats
     num_flow_steps: int = 10
+    # control steps executed from each chunk before the next plan (`--model.execute_steps`)
+    execute_steps: int = schema.STEPS_PER_CHUNK
 
 
 def eval_reset_keys(key, per_condition: int, n_cond: int):
@@ -78,12 +88,8 @@ def make_rollout(
     num_episodes = n_cond * per_condition
     cfg = policy.cfg
     norm = policy.norm
-    steps_per_chunk = schema.STEPS_PER_CHUNK
-    if cfg.backbone.action_horizon < steps_per_chunk:
-        raise ValueError(
-            f"action_horizon {cfg.backbone.action_horizon} < {steps_per_chunk} control steps per 2 Hz chunk: the "
-            "chunk would run out before the next plan"
-        )
+    # Replanning cadence: each plan's first `execute_steps` rows are executed, the controller indexed by the row.
+    steps_per_chunk = check_execute_steps(policy.execute_steps, cfg.backbone.action_horizon)
     n_chunks = math.ceil(env.cfg.episode_steps / steps_per_chunk)
     hist_len = cfg.history_len if cfg.tactile_history == "ssm" else 0
     ids = jnp.broadcast_to(jnp.asarray(instr_ids, jnp.int32), (num_episodes,) + np.shape(instr_ids))

@@ -27,6 +27,13 @@ def main(argv=None) -> int:
         help="Euler steps of the action flow in the chunk function (default: the checkpoint's model config)",
     )
     ap.add_argument(
+        "--execute-steps",
+        type=int,
+        default=None,
+        help="control steps the runtime executes from each chunk before replanning, 1 .. the action horizon "
+        "(default: the training run's --model.execute_steps, 15 = 2 Hz)",
+    )
+    ap.add_argument(
         "--attention",
         choices=("xla", "cudnn"),
         default="xla",
@@ -83,6 +90,7 @@ def _export(args, platforms, packed) -> dict:
             overwrite=args.overwrite,
             packed_params=packed,
             instruction_vocab_size=VOCAB_SIZE,
+            **({} if args.execute_steps is None else {"execute_steps": args.execute_steps}),
         )
     return export_from_checkpoint(
         args.checkpoint,
@@ -95,6 +103,7 @@ def _export(args, platforms, packed) -> dict:
         kv_cache_align=args.kv_cache_align,
         flow_unroll=args.flow_unroll,
         packed_params=packed,
+        execute_steps=args.execute_steps,
     )
 
 

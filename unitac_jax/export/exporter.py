@@ -216,8 +216,13 @@ def export_policy(
     tokenizer: Mapping | None = None,
     instructions: Mapping[str, str] | None = None,
     instruction_vocab_size: int | None = None,
+    execute_steps: int = schema.STEPS_PER_CHUNK,
 ) -> dict:
     """Write the artefact for ``pf`` to ``out_dir`` and return its manifest.
+
+    ``execute_steps`` (1 .. the action horizon) is the number of control steps the runtime executes from each
+    chunk before it requests the next: the manifest's ``rates.steps_per_chunk``, with ``rates.chunk_hz`` =
+    control_hz / execute_steps, the cadence the policy was evaluated at (``--model.execute_steps``).
 
     ``packed_params`` names functions ("controller", "chunk") whose parameters are stored and passed as one
     buffer per dtype (`pack_params`; the manifest's ``packed_params`` holds each leaf's place) instead of one
@@ -237,6 +242,11 @@ def export_policy(
     platforms = tuple(platforms)
     if not platforms:
         raise ExportError("platforms is empty; pass e.g. ('cpu', 'cuda')")
+    if not isinstance(execute_steps, (int, np.integer)) or not 1 <= execute_steps <= pf.action_horizon:
+        raise ExportError(
+            f"execute_steps={execute_steps!r}: must be an integer from 1 to the action horizon {pf.action_horizon} "
+            "(past the chunk's end there is no planned action to execute)"
+        )
     unknown = set(packed_params) - {"chunk", "controller"}
     if unknown:  # before anything is written
         raise ExportError(f"packed_params: unknown function(s) {sorted(unknown)}; choose from 'chunk', 'controller'")
@@ -400,11 +410,7 @@ def export_policy(
             "calling_convention_version": max(calling_conventions),
             "serialization_version": _serialization_version(),
         },
-        "rates": {
-            "chunk_hz": schema.CHUNK_HZ,
-            "control_hz": schema.CONTROL_HZ,
-            "steps_per_chunk": schema.STEPS_PER_CHUNK,
-        },
+        "rates": chunk_rates(int(execute_steps)),
         "functions": functions,
         "tokenizer": tokenizer_info,
         "files": {
@@ -416,6 +422,17 @@ def export_policy(
         json.dump(manifest, f, indent=1)
     write_manifest_hash(out_dir)
     return manifest
+
+
+def chunk_rates(execute_steps: int) -> dict:
+    """The manifest's "rates": the 30 Hz control rate, `execute_steps` control steps executed per chunk
+    ("steps_per_chunk") and the chunk rate that makes (an int where it divides evenly, as 2 Hz does)."""
+    hz = schema.CONTROL_HZ / execute_steps
+    return {
+        "chunk_hz": int(hz) if hz == int(hz) else round(hz, 6),
+        "control_hz": schema.CONTROL_HZ,
+        "steps_per_chunk": execute_steps,
+    }
 
 
 MANIFEST_HASH_FILE = "manifest.sha256"
@@ -485,8 +502,11 @@ def export_from_checkpoint(
     kv_cache_align: int = 1,
     flow_unroll: int = 1,
     packed_params: Sequence[str] = (),
+    execute_steps: int | None = None,
 ) -> dict:
     """Checkpoint (unitac_jax.training's Orbax layout) -> artefact, through the model side's factory.
+    ``execute_steps``: export_policy's; None takes the training run's ``model.execute_steps`` (15 for
+    checkpoints that do not record it).
 
     Contract with the model side: ``unitac_jax.export.model_policy.make_policy_functions(config, params,
     norm_stats) -> PolicyFunctions``, where ``config`` is the checkpoint's ``config`` asset (the JSON dict
@@ -520,6 +540,11 @@ def export_from_checkpoint(
         tokenizer=config.get("tokenizer"),
         instructions=config.get("instructions"),
         instruction_vocab_size=config.get("model", {}).get("backbone", {}).get("text_vocab_size"),
+        execute_steps=(
+            config.get("train", {}).get("model", {}).get("execute_steps", schema.STEPS_PER_CHUNK)
+            if execute_steps is None
+            else execute_steps
+        ),
     )
 
 

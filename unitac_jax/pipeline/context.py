@@ -134,8 +134,12 @@ class StageContext:
     def model_config(self):
         if self._model_cfg is None:
             from unitac_jax.pipeline.model_setup import model_config_for
+            from unitac_jax.policy.plan import check_execute_steps
 
-            self._model_cfg = model_config_for(self.cfg, self.load_tokenizer(), self.instructions())
+            mcfg = model_config_for(self.cfg, self.load_tokenizer(), self.instructions())
+            # refused before training, not at the evaluation after it
+            check_execute_steps(self.cfg.model.execute_steps, mcfg.backbone.action_horizon)
+            self._model_cfg = mcfg
         return self._model_cfg
 
     def dataset_on_device(self):

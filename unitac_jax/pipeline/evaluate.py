@@ -61,7 +61,7 @@ def run_eval(ctx: StageContext) -> dict:
     tok = ctx.load_tokenizer()
     ids, mask = encode_texts(tok, ctx.instructions(), mcfg.instruction_len, "instruction")
     instructions = {t: (ids[i], mask[i]) for i, t in enumerate(ctx.tasks)}
-    policy = PolicyBundle(mcfg, params, ctx.load_norm(), ctx.cfg.eval.num_flow_steps)
+    policy = PolicyBundle(mcfg, params, ctx.load_norm(), ctx.cfg.eval.num_flow_steps, ctx.cfg.model.execute_steps)
     rows = evaluate(
         lambda task, **kw: task_env(make_env, ctx.cfg.data, task, **kw),
         ctx.tasks,

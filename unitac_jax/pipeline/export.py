@@ -28,7 +28,7 @@ def run_export(ctx: StageContext) -> dict:
         return {"artifact": out, "written_by": 0}
     if os.path.isdir(out):  # a re-run (e.g. --resume after an interrupted export) replaces a partial artefact
         shutil.rmtree(out)
-    manifest = export_from_checkpoint(ckpt, out)
+    manifest = export_from_checkpoint(ckpt, out, execute_steps=ctx.cfg.model.execute_steps)
     functions = {name: sorted(fn["variants"]) for name, fn in manifest["functions"].items()}
     print(
         f"[export] {stage} checkpoint -> {out} ({', '.join(manifest['jax_export']['platforms'])}); "

@@ -1,5 +1,6 @@
-"""The 2 Hz plan, written once: raw observation → normalised observation → `infer_chunk` → a delta chunk turned
-into absolute targets → VLA-Touch's bridge → (optionally) raw joint targets.
+"""The chunk plan (every `execute_steps` control steps; 2 Hz by default), written once: raw observation →
+normalised observation → `infer_chunk` → a delta chunk turned into absolute targets → VLA-Touch's bridge →
+(optionally) raw joint targets.
 
 The closed-loop evaluation, the exporter's chunk function and any other rollout (a DAgger student) call
 `plan_chunk`, so what the robot executes is what evaluation measured. The normalisation statistics come as
@@ -13,7 +14,9 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from unitac_jax.config import ConfigError
 from unitac_jax.data.normstats import NormStats
 from unitac_jax.models import inference
 from unitac_jax.policy.transforms import (
@@ -27,6 +30,17 @@ from unitac_jax.policy.transforms import (
     tactile_scale,
     to_unit,
 )
+
+def check_execute_steps(execute_steps: int, action_horizon: int) -> int:
+    """`execute_steps` (control steps executed per chunk before replanning) if it is in 1 .. `action_horizon`:
+    past the chunk's end there is no planned action to execute."""
+    if not isinstance(execute_steps, (int, np.integer)) or not 1 <= execute_steps <= action_horizon:
+        raise ConfigError(
+            f"model.execute_steps={execute_steps!r}: must be an integer from 1 to the action horizon "
+            f"{action_horizon} (set --model.execute_steps=N with 1 <= N <= {action_horizon})"
+        )
+    return int(execute_steps)
+
 
 # The keys of `policy_stats`: every quantile pair is {"q01", "q99"}; "action_delta" only for delta spaces.
 STATS_KEYS = ("proprio", "action", "tactile_scale", "action_delta")

@@ -221,6 +221,8 @@ class Policy:
         self.instruction_vocab_size = None if vocab is None else int(vocab)
         self.chunk_hz = manifest["rates"]["chunk_hz"]
         self.control_hz = manifest["rates"]["control_hz"]
+        # control steps executed from each chunk before the next is requested: the cadence evaluation measured
+        self.execute_steps = int(manifest["rates"].get("steps_per_chunk", self.control_hz // self.chunk_hz))
         self.model_name = manifest.get("model_name", "unknown")
 
     @property
@@ -423,6 +425,13 @@ def _check_schema(schema_info: dict, manifest: dict, expected_obs_spec: ObsSpec 
             int(schema_info[k])
     except (KeyError, TypeError, ValueError) as e:
         raise ArtifactError("schema", f"schema.json is incomplete or malformed ({e!r})") from None
+    steps = manifest.get("rates", {}).get("steps_per_chunk", schema.STEPS_PER_CHUNK)
+    if not isinstance(steps, int) or not 1 <= steps <= int(schema_info["action_horizon"]):
+        raise ArtifactError(
+            "schema",
+            f"manifest rates.steps_per_chunk {steps!r} is not a step count from 1 to the action horizon "
+            f"{schema_info['action_horizon']}; re-export with --execute-steps in that range",
+        )
     if schema_info["action_dim"] != schema.ACTION_DIM or schema_info["proprio_dim"] != schema.PROPRIO_DIM:
         raise ArtifactError(
             "schema",

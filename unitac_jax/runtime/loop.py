@@ -3,7 +3,8 @@
 Timing model (docs/RUNTIME.md §Loop): tick k is scheduled at t0 + k/30 s. At each tick the loop reads an
 observation, runs the controller on the active chunk at index ``k - origin`` (origin = the tick whose
 observation produced the chunk, so action i of a chunk always targets tick origin + i), sends the joint
-targets, and logs. Every ``control_hz / chunk_hz`` ticks a new chunk is requested from a worker thread
+targets, and logs. Every ``execute_steps`` ticks (the artefact's ``rates.steps_per_chunk``, the cadence the
+policy was evaluated at; ``control_hz / chunk_hz`` = 15 by default) a new chunk is requested from a worker thread
 with the current observation; it becomes active at the first tick after it is ready, and since it is
 indexed from its own origin, the ticks it took to compute are skipped rather than replayed late. If a
 chunk has not arrived by the time the active one runs out, the controller holds the last action of the
@@ -72,6 +73,9 @@ class LoopConfig:
     chunk_hz: int = schema.CHUNK_HZ
     realtime: bool = True  # False: no sleeping between ticks, chunk swaps at fixed ticks (offline, deterministic)
     seed: int = 0  # chunk rng keys are drawn from this seed, so a session is reproducible
+    # Ticks executed from each chunk before the next is requested. None: the policy's `execute_steps` (a loaded
+    # artefact's manifest), else control_hz // chunk_hz. The artefact's is what evaluation measured.
+    execute_steps: int | None = None
 
     def __post_init__(self):
         if self.control_hz <= 0 or self.chunk_hz <= 0 or self.control_hz % self.chunk_hz:
@@ -80,6 +84,8 @@ class LoopConfig:
             )
         if not self.duration_s > 0:
             raise ValueError(f"duration_s must be > 0, got {self.duration_s}")
+        if self.execute_steps is not None and not (isinstance(self.execute_steps, int) and self.execute_steps >= 1):
+            raise ValueError(f"execute_steps must be a positive int or None, got {self.execute_steps!r}")
 
     @property
     def n_ticks(self) -> int:
@@ -88,6 +94,12 @@ class LoopConfig:
     @property
     def steps_per_chunk(self) -> int:
         return self.control_hz // self.chunk_hz
+
+    def ticks_per_chunk(self, policy: Any = None) -> int:
+        """Ticks between chunk requests: `execute_steps`, else the policy's, else control_hz // chunk_hz."""
+        if self.execute_steps is not None:
+            return self.execute_steps
+        return int(getattr(policy, "execute_steps", None) or self.steps_per_chunk)
 
 
 def _stats_ms(values_s: list[float]) -> dict[str, float]:
@@ -157,7 +169,8 @@ class LoopReport:
     ticks: int
     wall_s: float
     control_hz: int
-    chunk_hz: int
+    chunk_hz: float  # control_hz / steps_per_chunk: the chunks requested per second
+    steps_per_chunk: int  # ticks executed from each chunk before the next was requested
     overruns: int
     missed_ticks: int
     worst_lateness_ms: float
@@ -173,7 +186,7 @@ class LoopReport:
     logging_ms: dict
     chunks: int
     chunk_latency_ms: dict
-    chunk_overruns: int  # chunk inferences slower than one chunk period (1/chunk_hz)
+    chunk_overruns: int  # chunk inferences slower than one chunk period (steps_per_chunk ticks)
     starved_ticks: int  # ticks that held the last action because no fresh chunk had arrived
     nonfinite_observations: int  # ticks whose tactile or proprio held a NaN/inf
     held_nonfinite_actions: int  # ticks whose computed action was non-finite: the last finite command was re-sent
@@ -220,7 +233,8 @@ def run_control_loop(
         raise schema.SchemaError(f"instruction_ids must be i32[L] for one robot, got shape {ids.shape}")
     ids = ids[None]
     period = 1.0 / config.control_hz
-    chunk_period = 1.0 / config.chunk_hz
+    every = config.ticks_per_chunk(policy)
+    chunk_period = every * period
     rng_stream = np.random.default_rng(config.seed)
     monitor = DeadlineMonitor(period)
     chunk_latencies: list[float] = []
@@ -297,7 +311,7 @@ def run_control_loop(
                 if logger is not None:
                     logger.log_chunk(robot.clock_ns(), active_actions[0], active_latents[0])
                 pending = None
-            if pending is None and k - last_request_tick >= config.steps_per_chunk:
+            if pending is None and k - last_request_tick >= every:
                 pending = (executor.submit(infer_chunk, obs_b, next_key()), k)
                 last_request_tick = k
 
@@ -354,8 +368,8 @@ def run_control_loop(
     if starved:
         notes.append(
             f"{starved} tick(s) held the last action of a chunk: action_horizon {horizon} < "
-            f"{config.steps_per_chunk} ticks per chunk + inference latency; export with a longer horizon "
-            f"(>= {config.steps_per_chunk + 1 + int(np.ceil(max(chunk_latencies or [0]) / period))})"
+            f"{every} ticks per chunk + inference latency; export with a longer horizon "
+            f"(>= {every + 1 + int(np.ceil(max(chunk_latencies or [0]) / period))}) or fewer execute_steps"
         )
     busy, idle = _stats_ms(monitor.control_chunk_in_flight), _stats_ms(monitor.control_chunk_idle)
     devices = getattr(policy, "devices", None) or {}
@@ -375,7 +389,8 @@ def run_control_loop(
         ticks=ticks,
         wall_s=wall,
         control_hz=config.control_hz,
-        chunk_hz=config.chunk_hz,
+        chunk_hz=config.control_hz / every,
+        steps_per_chunk=every,
         overruns=monitor.overruns,
         missed_ticks=monitor.missed_ticks,
         worst_lateness_ms=monitor.worst_lateness_s * 1e3,

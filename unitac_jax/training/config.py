@@ -172,6 +172,10 @@ class ModelSelect:
     # delta_step: the same, normalised per chunk position; absolute: the targets themselves (what older runs
     # trained). See policy/transforms.py.
     action_space: ActionSpace = "delta"
+    # Control steps executed from each chunk before the next plan (closed-loop evaluation, export, runtime):
+    # 15 replans at 2 Hz; fewer replans more often, so the backbone sees a push sooner, at that many more chunk
+    # inferences per second. 1 .. the action horizon.
+    execute_steps: PositiveInt = schema.STEPS_PER_CHUNK
 
     def __post_init__(self):
         check_fields(self)
