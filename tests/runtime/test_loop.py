@@ -57,6 +57,7 @@ class RecordingPolicy:
     def __init__(self, policy, chunk_delay_s=0.0):
         self.policy = policy
         self.obs_spec = policy.obs_spec
+        self.execute_steps = getattr(policy, "execute_steps", None)
         self.chunk_delay_s = chunk_delay_s
         self.chunks = []  # (origin tick, actions array)
         self.calls = []  # (origin tick of the chunk used, step_idx)
@@ -411,3 +412,28 @@ def test_offline_runs_are_deterministic_whatever_the_chunk_timing(policy):
         assert report.ticks == 60 and report.chunk_age_at_swap_ticks["max"] == 1
         runs.append(np.stack(robot.sent))
     np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def test_the_loop_replans_at_the_artefacts_execute_steps(selftest_pf, tmp_path):
+    from unitac_jax.export import export_policy
+    from unitac_jax.export.exporter import ExportError
+    from unitac_jax.runtime import load_artifact
+
+    manifest = export_policy(selftest_pf, str(tmp_path / "art"), platforms=("cpu",), execute_steps=5)
+    assert manifest["rates"] == {"chunk_hz": 6, "control_hz": 30, "steps_per_chunk": 5}
+    policy = load_artifact(str(tmp_path / "art"))
+    assert policy.execute_steps == 5
+    rec = RecordingPolicy(policy)
+    report = run_control_loop(rec, LaggedJointTestRobot(policy.obs_spec), IDS, LoopConfig(1.0, realtime=False))
+    # a chunk from every 5th tick's observation, swapped in at the next tick (offline), indexed from its origin
+    assert [o for o, _ in rec.chunks] == list(range(0, 30, 5))
+    assert report.steps_per_chunk == 5 and report.chunk_hz == 6 and report.chunks == 6
+    assert max(step for _, step in rec.calls) == 5 and report.starved_ticks == 0
+    # an explicit LoopConfig.execute_steps overrides the artefact's
+    rec = RecordingPolicy(policy)
+    report = run_control_loop(
+        rec, LaggedJointTestRobot(policy.obs_spec), IDS, LoopConfig(1.0, realtime=False, execute_steps=10)
+    )
+    assert [o for o, _ in rec.chunks] == [0, 10, 20] and report.steps_per_chunk == 10
+    with pytest.raises(ExportError, match="execute_steps=16.*action horizon 15"):
+        export_policy(selftest_pf, str(tmp_path / "bad"), platforms=("cpu",), execute_steps=16)

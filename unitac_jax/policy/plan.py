@@ -31,6 +31,7 @@ from unitac_jax.policy.transforms import (
     to_unit,
 )
 
+
 def check_execute_steps(execute_steps: int, action_horizon: int) -> int:
     """`execute_steps` (control steps executed per chunk before replanning) if it is in 1 .. `action_horizon`:
     past the chunk's end there is no planned action to execute."""

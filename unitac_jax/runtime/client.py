@@ -130,6 +130,9 @@ class RemotePolicy:
         self.action_horizon = int(s["action_horizon"])
         self.instruction_len = int(s["instruction_len"])
         self.model_name = meta["model_name"]
+        rates = meta.get("rates") or {}
+        # the served artefact's replanning cadence, which run_control_loop follows (None: its default)
+        self.execute_steps = rates.get("steps_per_chunk")
 
     def chunk(self, obs, instruction_ids, rng) -> dict:
         return self._chunk_client.chunk(obs, instruction_ids, rng)
