@@ -113,3 +113,19 @@ def test_a_run_saved_with_the_string_form_of_the_per_task_options_resumes_with_t
     other = config_lib.apply_overrides(cfg, ["--data.task_params.insert_usb.socket_yaw_range=0.1"])
     with pytest.raises(PipelineError, match=r"different config \(data.task_params.insert_usb.socket_yaw_range\)"):
         Run(other, resume=True)
+
+
+def test_execute_steps_is_free_on_resume_and_a_reevaluation_gets_its_own_results_folder(tmp_path):
+    from unitac_jax.pipeline.evaluate import eval_marker
+    from unitac_jax.pipeline.run import write_json
+
+    cfg = config_lib.apply_overrides(get_preset("quickstart"), [f"--run_dir={tmp_path / 'run'}"])
+    _saved(cfg.run_dir, cfg)
+    faster = config_lib.apply_overrides(cfg, ["--model.execute_steps=5"])
+    Run(faster, resume=True)  # replanning more often needs no retraining: no "different config"
+    assert eval_marker(faster, cfg.run_dir) == "eval"  # a run's own evaluation is eval/
+    # eval/ done at the default cadence (an older marker without the field counts as 15): 5 goes beside it
+    write_json(os.path.join(cfg.run_dir, "stages", "eval.json"), {"results": "x", "num_flow_steps": 10})
+    assert [eval_marker(c, cfg.run_dir) for c in (cfg, faster)] == ["eval", "eval_exec5"]
+    with pytest.raises(ValueError, match="--model.execute_steps=0: must be >= 1"):
+        config_lib.apply_overrides(cfg, ["--model.execute_steps=0"])

@@ -19,17 +19,20 @@ def eval_marker(cfg, run_dir: str) -> str:
     - "eval" for the final checkpoint, "eval_<stage>" for an explicit eval.stage;
     - with "_flow<n>" appended when that folder already holds an evaluation made with another
       eval.num_flow_steps (each marker records its count; markers from before that count as the default 10).
+    - with "_exec<n>" appended likewise for another model.execute_steps (replanning cadence; default 15).
     So a run's own evaluation is always eval/, whatever its step count."""
-    from unitac_jax.training.config import EvalConfig
+    from unitac_jax.training.config import EvalConfig, ModelSelect
 
     name = "eval" if cfg.eval.stage == "final" else f"eval_{cfg.eval.stage}"
-    n = cfg.eval.num_flow_steps
+    n, e = cfg.eval.num_flow_steps, cfg.model.execute_steps
     marker = os.path.join(run_dir, "stages", f"{name}.json")
     if os.path.exists(marker):
         with open(marker) as f:
-            recorded = json.load(f).get("num_flow_steps", EvalConfig.num_flow_steps)
-        if recorded != n:
+            recorded = json.load(f)
+        if recorded.get("num_flow_steps", EvalConfig.num_flow_steps) != n:
             name += f"_flow{n}"
+        if recorded.get("execute_steps", ModelSelect.execute_steps) != e:
+            name += f"_exec{e}"
     return name
 
 
@@ -85,4 +88,5 @@ def run_eval(ctx: StageContext) -> dict:
         "plot": plot if rows else None,
         "rows": rows,
         "num_flow_steps": ctx.cfg.eval.num_flow_steps,
+        "execute_steps": ctx.cfg.model.execute_steps,
     }
