@@ -199,3 +199,77 @@ def test_execute_steps_outside_the_chunk_is_refused(setup, bad):
     with pytest.raises(config_lib.ConfigError, match=f"execute_steps={bad}.*1 <= N <= {H}"):
         plan_lib.check_execute_steps(bad, H)
     assert plan_lib.check_execute_steps(H, H) == H and plan_lib.check_execute_steps(1, H) == 1
+
+
+@pytest.mark.parametrize("space", ["absolute", "delta"])
+def test_realtime_chunking_inpaints_the_rows_that_overlap_the_previous_chunk(setup, space):
+    cfg = dataclasses.replace(setup["cfg"], action_space=space)
+    stats, obs, ins = plan_lib.policy_stats(setup["norm"], space, H), setup["obs"], setup["instruction"]
+    steps, executed, frozen = 10, 5, 2
+
+    def plan(key, previous=None):
+        return plan_lib.plan_chunk(
+            setup["params"],
+            cfg,
+            stats,
+            obs,
+            ins,
+            jax.random.PRNGKey(key),
+            steps,
+            None,
+            False,
+            previous,
+            executed,
+            frozen,
+        )["actions"]
+
+    prev = plan(1)
+    tail = np.asarray(prev)[:, executed:]
+    free = np.asarray(plan(2))
+    rtc = np.asarray(plan(2, {"actions": prev, "valid": jnp.array([True, True])}))
+    # the rows in flight are the previous chunk's, exactly
+    np.testing.assert_allclose(rtc[:, :frozen], tail[:, :frozen], atol=1e-6)
+    # the guided rows after them agree with the previous chunk's unexecuted rows far better than an unguided plan,
+    # weighted as the guidance weights them (1 where the chunks must agree, decaying to 0 at the previous one's end)
+    w = np.asarray(plan_lib.rtc_weights(H, executed, frozen))
+    soft = w[frozen : H - executed, None]
+    assert 0 < soft.min() < soft.max() < 1
+
+    def weighted(chunk):
+        return float((np.abs(chunk[:, frozen : H - executed] - tail[:, frozen:]) * soft).sum())
+
+    assert weighted(rtc) < 0.3 * weighted(free), (weighted(rtc), weighted(free))
+    # rows past the previous chunk's end are free; before the first plan (valid False) nothing is guided
+    assert w[H - executed :].max() == 0 and w[:frozen].min() == 1
+    none = np.asarray(plan(2, {"actions": prev, "valid": jnp.array([False, False])}))
+    np.testing.assert_allclose(none, free, atol=1e-5)
+
+
+def test_the_closed_loop_carries_the_previous_chunk_into_each_plan_with_realtime_chunking(setup, monkeypatch):
+    from unitac_jax.evaluation import closed_loop
+    from unitac_jax.sim import make_env
+
+    calls = []
+
+    def spy(*args, **kwargs):
+        calls.append(kwargs)
+        return plan_lib.plan_chunk(*args, **kwargs)
+
+    monkeypatch.setattr(closed_loop, "plan_chunk", spy)
+    env = make_env(
+        "insert_usb", **{"camera.height": 16, "camera.width": 16, "gel.height": 8, "gel.width": 8, "episode_steps": 15}
+    )
+    ids, mask = np.asarray(setup["instruction"]["ids"][0]), np.asarray(setup["instruction"]["mask"][0])
+    policy = closed_loop.PolicyBundle(setup["cfg"], setup["params"], setup["norm"], FLOW_STEPS, 5, True, 2)
+    fn = closed_loop.make_rollout(env, policy, ids, mask, 1)
+    jax.make_jaxpr(fn)(setup["params"], jax.random.PRNGKey(0))
+    (kw,) = calls
+    assert kw["executed"] == 5 and kw["frozen"] == 2
+    assert kw["previous"]["actions"].shape == (1, H, 8) and kw["previous"]["valid"].dtype == bool
+    # off by default: plan_chunk gets no previous chunk
+    calls.clear()
+    fn = closed_loop.make_rollout(env, dataclasses.replace(policy, realtime_chunking=False), ids, mask, 1)
+    jax.make_jaxpr(fn)(setup["params"], jax.random.PRNGKey(0))
+    assert calls == [{}]
+    with pytest.raises(config_lib.ConfigError, match="rtc_frozen_steps=11.*0 .. 10"):
+        closed_loop.make_rollout(env, dataclasses.replace(policy, rtc_frozen_steps=11), ids, mask, 1)

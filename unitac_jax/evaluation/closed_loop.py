@@ -32,6 +32,7 @@ from unitac_jax.models.unitac import UniTacVLAConfig
 from unitac_jax.policy.plan import (
     actions_from_unit,
     check_execute_steps,
+    check_rtc,
     initial_tactile_history,
     normalize_obs,
     plan_chunk,
@@ -49,6 +50,9 @@ class PolicyBundle:
     num_flow_steps: int = 10
     # control steps executed from each chunk before the next plan (`--model.execute_steps`)
     execute_steps: int = schema.STEPS_PER_CHUNK
+    # real-time chunking: each plan inpainted to agree with the previous chunk (`policy.plan.plan_chunk`)
+    realtime_chunking: bool = False
+    rtc_frozen_steps: int = schema.CHUNK_SLACK_STEPS
 
 
 def eval_reset_keys(key, per_condition: int, n_cond: int):
@@ -91,6 +95,10 @@ def make_rollout(
     # Replanning cadence: each plan's first `execute_steps` rows are executed, the controller indexed by the row.
     steps_per_chunk = check_execute_steps(policy.execute_steps, cfg.backbone.action_horizon)
     n_chunks = math.ceil(env.cfg.episode_steps / steps_per_chunk)
+    rtc = {}
+    if policy.realtime_chunking:
+        check_rtc(steps_per_chunk, policy.rtc_frozen_steps, cfg.backbone.action_horizon)
+        rtc = {"executed": steps_per_chunk, "frozen": policy.rtc_frozen_steps}
     hist_len = cfg.history_len if cfg.tactile_history == "ssm" else 0
     ids = jnp.broadcast_to(jnp.asarray(instr_ids, jnp.int32), (num_episodes,) + np.shape(instr_ids))
     mask = jnp.broadcast_to(jnp.asarray(instr_mask, bool), (num_episodes,) + np.shape(instr_mask))
@@ -141,16 +149,32 @@ def make_rollout(
             return (states, history, chunk), metrics
 
         def plan_step(carry, k):
-            states, history = carry
+            states, history, previous = carry
             chunk = plan_chunk(
-                params, cfg, stats, states.obs, instruction, k, policy.num_flow_steps, history if hist_len else None
+                params,
+                cfg,
+                stats,
+                states.obs,
+                instruction,
+                k,
+                policy.num_flow_steps,
+                history if hist_len else None,
+                **({"previous": previous, **rtc} if rtc else {}),
             )
             (states, history, _), metrics = jax.lax.scan(
                 control_step, (states, history, chunk), jnp.arange(steps_per_chunk)
             )
-            return (states, history), metrics
+            return (states, history, {"actions": chunk["actions"], "valid": jnp.ones_like(previous["valid"])}), metrics
 
-        (states, _), metrics = jax.lax.scan(plan_step, (states, history), jax.random.split(k_plan, n_chunks))
+        # the chunk planned before the current one, for real-time chunking (none before the first plan)
+        h = cfg.backbone.action_horizon
+        previous = {
+            "actions": jnp.zeros((num_episodes, h, cfg.backbone.action_dim)),
+            "valid": jnp.zeros(num_episodes, bool),
+        }
+        (states, _, _), metrics = jax.lax.scan(
+            plan_step, (states, history, previous), jax.random.split(k_plan, n_chunks)
+        )
         perturbed = metrics["perturbed"]  # [chunks, steps, E]
         shift = {}
         if env.task.category != "adjust":  # adjusting slides the object in the hand on purpose

@@ -52,9 +52,16 @@ def align_kv_cache(kv_cache, context_mask: jax.Array, suffix_len: int, multiple:
 
 
 def _sample_from_context(
-    params, cfg: UniTacVLAConfig, ctx, noise: jax.Array, num_steps: int, unroll: bool | int | None = None
+    params,
+    cfg: UniTacVLAConfig,
+    ctx,
+    noise: jax.Array,
+    num_steps: int,
+    unroll: bool | int | None = None,
+    guide: Mapping[str, Any] | None = None,
 ) -> jax.Array:
-    """`unroll` of the Euler loop; None: the config's (BackboneConfig.flow_unroll)."""
+    """`unroll` of the Euler loop; None: the config's (BackboneConfig.flow_unroll). `guide`: see
+    `guided_velocity` (real-time chunking's inpainting of the rows that overlap the previous chunk)."""
     model = UniTacVLA(cfg)
     unroll = cfg.backbone.flow_unroll if unroll is None else unroll
     kv_cache, context_mask = align_kv_cache(
@@ -70,7 +77,35 @@ def _sample_from_context(
         mod = {"attn": table["attn"][:, i], "ffw": table["ffw"][:, i], "final": table["final"][i]}
         return model.apply(params, kv_cache, context_mask, x, t, mod, method=UniTacVLA.action_velocity)
 
+    if guide is not None:
+        velocity = guided_velocity(velocity, guide["target"], guide["weights"], guide["max_guidance"])
     return flow.euler_sample(velocity, noise, num_steps, unroll=unroll, pass_step=True)
+
+
+def guided_velocity(velocity, target: jax.Array, weights: jax.Array, max_guidance: float):
+    """Real-time chunking's guidance (Black et al. 2025, pseudo-inverse guidance on the flow's velocity): the
+    velocity `velocity(x, t, i)` plus a pull of the chunk's denoised estimate toward `target` [B, H, A] on the
+    rows `weights` [B, H] (or [H]) weight, so the new chunk agrees with the previous one where they overlap.
+
+    Here x_t = t * noise + (1 - t) * actions and v ≈ noise - actions, so the denoised estimate is x - t v; its
+    weighted error to the target, pulled back through d(x - t v)/dx (one VJP), is the direction that moves the
+    estimate toward the target, scaled by min(max_guidance, (1 - τ) / (τ r²)) with τ = 1 - t the paper's time
+    and r² = (1 - τ)² / (τ² + (1 - τ)²). The Euler step integrates toward t = 0, so the pull is subtracted."""
+    w = jnp.broadcast_to(jnp.asarray(weights, jnp.float32), target.shape[:2])[..., None]
+
+    def guided(x, t, i):
+        def denoised(x_):
+            v = velocity(x_, t, i)
+            return x_ - t[:, None, None] * v.astype(jnp.float32), v
+
+        estimate, pull_back, v = jax.vjp(denoised, x, has_aux=True)
+        (g,) = pull_back((target - estimate) * w)
+        tau = 1.0 - t
+        r2 = jnp.square(1.0 - tau) / (jnp.square(tau) + jnp.square(1.0 - tau))
+        scale = jnp.minimum(max_guidance, (1.0 - tau) / (tau * r2))  # inf at τ = 0 → the cap
+        return v.astype(jnp.float32) - scale[:, None, None] * g
+
+    return guided
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "num_steps", "unroll"))
@@ -164,15 +199,15 @@ def predict_tactile(params, cfg: UniTacVLAConfig, obs, instruction, rng, num_ste
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "num_steps"))
-def infer_chunk(params, cfg: UniTacVLAConfig, obs, instruction, rng, num_steps: int = 10, extras=None):
+def infer_chunk(params, cfg: UniTacVLAConfig, obs, instruction, rng, num_steps: int = 10, extras=None, guide=None):
     """One 2 Hz planning call: dict(actions [B, H, A], future_latents [B, K, latent] for the controller,
-    plus predict_tactile's outputs when the variant has them), from a single context pass."""
+    plus predict_tactile's outputs when the variant has them), from a single context pass. `guide`
+    {"target", "weights", "max_guidance"}: the action flow guided toward a previous chunk (`guided_velocity`)."""
     model = UniTacVLA(cfg)
     ctx = model.apply(params, _batch(obs, instruction, extras), True, method=UniTacVLA.encode_context)
     k_act, k_tac = jax.random.split(rng)
-    out = {
-        "actions": _sample_from_context(params, cfg, ctx, _action_noise(cfg, k_act, obs["proprio"].shape[0]), num_steps)
-    }
+    noise = _action_noise(cfg, k_act, obs["proprio"].shape[0])
+    out = {"actions": _sample_from_context(params, cfg, ctx, noise, num_steps, guide=guide)}
     if cfg.use_coarse:
         out.update(_predict_from_context(params, cfg, ctx, k_tac, num_steps))
         out["future_latents"] = out["coarse"]

@@ -134,11 +134,14 @@ class StageContext:
     def model_config(self):
         if self._model_cfg is None:
             from unitac_jax.pipeline.model_setup import model_config_for
-            from unitac_jax.policy.plan import check_execute_steps
+            from unitac_jax.policy.plan import check_execute_steps, check_rtc
 
             mcfg = model_config_for(self.cfg, self.load_tokenizer(), self.instructions())
             # refused before training, not at the evaluation after it
-            check_execute_steps(self.cfg.model.execute_steps, mcfg.backbone.action_horizon)
+            m, h = self.cfg.model, mcfg.backbone.action_horizon
+            check_execute_steps(m.execute_steps, h)
+            if m.realtime_chunking:
+                check_rtc(m.execute_steps, m.rtc_frozen_steps, h)
             self._model_cfg = mcfg
         return self._model_cfg
 

@@ -19,12 +19,14 @@ def eval_marker(cfg, run_dir: str) -> str:
     - "eval" for the final checkpoint, "eval_<stage>" for an explicit eval.stage;
     - with "_flow<n>" appended when that folder already holds an evaluation made with another
       eval.num_flow_steps (each marker records its count; markers from before that count as the default 10).
-    - with "_exec<n>" appended likewise for another model.execute_steps (replanning cadence; default 15).
+    - with "_exec<n>" appended likewise for another model.execute_steps (replanning cadence; default 15), and
+      "_rtc<frozen>" / "_nortc" for real-time chunking switched on / off against the recorded evaluation.
     So a run's own evaluation is always eval/, whatever its step count."""
     from unitac_jax.training.config import EvalConfig, ModelSelect
 
     name = "eval" if cfg.eval.stage == "final" else f"eval_{cfg.eval.stage}"
     n, e = cfg.eval.num_flow_steps, cfg.model.execute_steps
+    rtc = cfg.model.rtc_frozen_steps if cfg.model.realtime_chunking else None
     marker = os.path.join(run_dir, "stages", f"{name}.json")
     if os.path.exists(marker):
         with open(marker) as f:
@@ -33,6 +35,8 @@ def eval_marker(cfg, run_dir: str) -> str:
             name += f"_flow{n}"
         if recorded.get("execute_steps", ModelSelect.execute_steps) != e:
             name += f"_exec{e}"
+        if recorded.get("rtc_frozen_steps") != rtc:
+            name += "_nortc" if rtc is None else f"_rtc{rtc}"
     return name
 
 
@@ -64,7 +68,16 @@ def run_eval(ctx: StageContext) -> dict:
     tok = ctx.load_tokenizer()
     ids, mask = encode_texts(tok, ctx.instructions(), mcfg.instruction_len, "instruction")
     instructions = {t: (ids[i], mask[i]) for i, t in enumerate(ctx.tasks)}
-    policy = PolicyBundle(mcfg, params, ctx.load_norm(), ctx.cfg.eval.num_flow_steps, ctx.cfg.model.execute_steps)
+    m = ctx.cfg.model
+    policy = PolicyBundle(
+        mcfg,
+        params,
+        ctx.load_norm(),
+        ctx.cfg.eval.num_flow_steps,
+        m.execute_steps,
+        m.realtime_chunking,
+        m.rtc_frozen_steps,
+    )
     rows = evaluate(
         lambda task, **kw: task_env(make_env, ctx.cfg.data, task, **kw),
         ctx.tasks,
@@ -89,4 +102,5 @@ def run_eval(ctx: StageContext) -> dict:
         "rows": rows,
         "num_flow_steps": ctx.cfg.eval.num_flow_steps,
         "execute_steps": ctx.cfg.model.execute_steps,
+        "rtc_frozen_steps": ctx.cfg.model.rtc_frozen_steps if ctx.cfg.model.realtime_chunking else None,
     }

@@ -28,6 +28,11 @@ def run_export(ctx: StageContext) -> dict:
         return {"artifact": out, "written_by": 0}
     if os.path.isdir(out):  # a re-run (e.g. --resume after an interrupted export) replaces a partial artefact
         shutil.rmtree(out)
+    if ctx.cfg.model.realtime_chunking:
+        print(
+            "[export] note: real-time chunking is a closed-loop evaluation setting; the artefact's chunk function "
+            "plans every chunk from noise alone"
+        )
     manifest = export_from_checkpoint(ckpt, out, execute_steps=ctx.cfg.model.execute_steps)
     functions = {name: sorted(fn["variants"]) for name, fn in manifest["functions"].items()}
     print(

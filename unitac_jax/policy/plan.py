@@ -21,6 +21,7 @@ from unitac_jax.data.normstats import NormStats
 from unitac_jax.models import inference
 from unitac_jax.policy.transforms import (
     DELTA_SPACES,
+    action_anchor,
     check_action_space,
     contact_from_tactile,
     delta_stats_arrays,
@@ -99,6 +100,41 @@ def initial_tactile_history(raw_tactile, scale, hist_len: int):
     return jnp.repeat(raw_tactile[:, None] / scale, hist_len, axis=1)
 
 
+# Real-time chunking's cap on the guidance weight (Black et al. 2025 use 5): the uncapped weight grows without
+# bound at the start of the flow, where the denoised estimate is mostly noise.
+RTC_MAX_GUIDANCE = 5.0
+
+
+def rtc_weights(horizon: int, executed: int, frozen: int) -> jax.Array:
+    """[H] how strongly row j of the next chunk is pulled toward row `executed` + j of the previous one (Black et
+    al. 2025's soft mask): 1 for the first `frozen` rows (the steps in flight while the next chunk computes),
+    then decaying exponentially to 0 at the previous chunk's end, 0 past it (nothing there to agree with)."""
+    j = jnp.arange(horizon, dtype=jnp.float32)
+    overlap = horizon - executed
+    c = (overlap - j) / (overlap - frozen + 1)
+    soft = c * jnp.expm1(c) / jnp.expm1(1.0)
+    return jnp.where(j < frozen, 1.0, jnp.where(j < overlap, soft, 0.0))
+
+
+def check_rtc(executed: int, frozen: int, horizon: int) -> None:
+    """The rows in flight must lie in the previous chunk's unexecuted tail: executed + frozen <= horizon."""
+    if not 0 <= frozen or executed + frozen > horizon:
+        raise ConfigError(
+            f"model.rtc_frozen_steps={frozen}: with execute_steps={executed} the previous chunk has "
+            f"{horizon - executed} unexecuted rows, so at most that many are in flight (set "
+            f"--model.rtc_frozen_steps to 0 .. {max(horizon - executed, 0)})"
+        )
+
+
+def absolute_unit_to_model(actions, cfg, stats: dict, joint_state):
+    """Absolute-normalised actions [B, H, 8] → the backbone's action units (the inverse of the delta chunk's
+    conversion in `plan_normalized_chunk`), relative to the raw joint state [B, >=7] at the new chunk's start."""
+    if cfg.action_space not in DELTA_SPACES:
+        return actions
+    raw = from_unit(actions, stats["action"]["q01"], stats["action"]["q99"]) - action_anchor(joint_state)[:, None]
+    return to_unit(raw, stats["action_delta"]["q01"], stats["action_delta"]["q99"])
+
+
 def plan_normalized_chunk(
     params,
     cfg,
@@ -109,16 +145,40 @@ def plan_normalized_chunk(
     joint_state,
     num_flow_steps: int,
     extras: dict,
+    previous: dict | None = None,
+    executed: int = 0,
+    frozen: int = 0,
 ) -> dict[str, jax.Array]:
     """`plan_chunk` from an already normalised observation (a training batch's, say): `infer_chunk`; a delta
     chunk turned into absolute-normalised targets from the raw joint state [B, >=7] at the chunk's start;
-    VLA-Touch's bridge refinement of the whole chunk. -> {"actions" [B, H, 8], "future_latents"}."""
-    chunk = inference.infer_chunk(params, cfg, obs_n, instruction, key, num_steps=num_flow_steps, extras=extras)
+    VLA-Touch's bridge refinement of the whole chunk. -> {"actions" [B, H, 8], "future_latents"}.
+
+    Real-time chunking: `previous` {"actions": the last plan's absolute-normalised chunk [B, H, 8], "valid":
+    bool [B] (False before the first plan)} of which `executed` rows have run; the flow is guided so the new
+    chunk agrees with its unexecuted rows (`rtc_weights`), and its first `frozen` rows are the previous chunk's
+    exactly: they are the steps already in flight when the new chunk arrives."""
+    guide, tail = None, None
+    if previous is not None:
+        h = cfg.backbone.action_horizon
+        tail = jnp.take(previous["actions"], jnp.minimum(jnp.arange(h) + executed, h - 1), axis=1)
+        valid = jnp.asarray(previous["valid"], jnp.float32)[:, None]
+        guide = {
+            "target": absolute_unit_to_model(tail, cfg, stats, joint_state),
+            "weights": valid * rtc_weights(h, executed, frozen)[None],
+            # an Euler step of 1 / num_flow_steps with a larger weight would carry the estimate past the target
+            "max_guidance": min(RTC_MAX_GUIDANCE, float(num_flow_steps)),
+        }
+    chunk = inference.infer_chunk(
+        params, cfg, obs_n, instruction, key, num_steps=num_flow_steps, extras=extras, guide=guide
+    )
     actions = chunk["actions"]
     if cfg.action_space in DELTA_SPACES:
         actions = delta_to_absolute_unit(actions, joint_state, stats["action_delta"], stats["action"])
     if cfg.bridge is not None:  # VLA-Touch refines the whole chunk once, from the tactile force estimate
         actions = inference.refine_chunk(params, cfg, actions, obs_n["tactile"])
+    if previous is not None and frozen:
+        in_flight = (jnp.arange(actions.shape[1]) < frozen)[None, :, None] & previous["valid"][:, None, None]
+        actions = jnp.where(in_flight, tail, actions)
     return {"actions": actions, "future_latents": chunk["future_latents"]}
 
 
@@ -132,12 +192,16 @@ def plan_chunk(
     num_flow_steps: int,
     history=None,
     raw_actions: bool = False,
+    previous: dict | None = None,
+    executed: int = 0,
+    frozen: int = 0,
 ) -> dict[str, jax.Array]:
     """The 2 Hz plan of a raw observation batch (images uint8, tactile mm, proprio with the joint state first):
     a pure, jittable function of (model params, model config, `policy_stats` arrays, obs, instruction
     {"ids", "mask"} [B, L], key). `history`: the SSM variants' normalised tactile history [B, L, ...].
     -> {"actions" [B, H, 8]: absolute-normalised (the controller's units), raw targets with `raw_actions`;
-    "future_latents" [B, K, latent]}."""
+    "future_latents" [B, K, latent]}. `previous`, `executed`, `frozen`: real-time chunking, see
+    `plan_normalized_chunk`."""
     joint_state = obs["proprio"].astype(jnp.float32)
     chunk = plan_normalized_chunk(
         params,
@@ -149,6 +213,9 @@ def plan_chunk(
         joint_state,
         num_flow_steps,
         chunk_extras(obs["tactile"], history),
+        previous,
+        executed,
+        frozen,
     )
     if raw_actions:
         chunk = dict(chunk, actions=actions_from_unit(chunk["actions"], stats))

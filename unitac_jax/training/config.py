@@ -176,6 +176,11 @@ class ModelSelect:
     # 15 replans at 2 Hz; fewer replans more often, so the backbone sees a push sooner, at that many more chunk
     # inferences per second. 1 .. the action horizon.
     execute_steps: PositiveInt = schema.STEPS_PER_CHUNK
+    # Real-time chunking (Black et al. 2025) in the closed-loop evaluation: each plan's flow is guided to agree
+    # with the previous chunk's unexecuted rows, and its first rtc_frozen_steps rows (the steps in flight while
+    # it computes) are the previous chunk's. Off: every chunk is planned from noise alone, as trained.
+    realtime_chunking: bool = False
+    rtc_frozen_steps: NonNegativeInt = schema.CHUNK_SLACK_STEPS
 
     def __post_init__(self):
         check_fields(self)
