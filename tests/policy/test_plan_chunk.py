@@ -4,6 +4,7 @@ unnormalised delta, and the closed-loop evaluation and the exported chunk functi
 import dataclasses
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -146,3 +147,129 @@ def test_the_closed_loop_plans_through_plan_chunk_with_the_runs_statistics(setup
     assert jax.tree.structure(call["stats"]) == jax.tree.structure(want)
     for a, b in zip(jax.tree.leaves(call["stats"]), jax.tree.leaves(want)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def _scans(jaxpr, depth=0):
+    """(depth, length, body) of every scan in `jaxpr`, the bodies of jit calls and scans searched too."""
+    out = []
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "scan":
+            out.append((depth, eqn.params["length"], eqn.params["jaxpr"].jaxpr))
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            out.extend(_scans(sub, depth + (eqn.primitive.name == "scan")))
+    return out
+
+
+def _plan_cadence(setup, monkeypatch, execute_steps, episode_steps):
+    """(plans traced per chunk body, chunks per episode, control steps per chunk) of the closed loop."""
+    from unitac_jax.evaluation import closed_loop
+    from unitac_jax.sim import make_env
+
+    plans = []
+
+    def spy(*args, **kwargs):
+        plans.append(1)
+        return plan_lib.plan_chunk(*args, **kwargs)
+
+    monkeypatch.setattr(closed_loop, "plan_chunk", spy)
+    env = make_env(
+        "insert_usb",
+        **{"camera.height": 16, "camera.width": 16, "gel.height": 8, "gel.width": 8, "episode_steps": episode_steps},
+    )
+    policy = closed_loop.PolicyBundle(setup["cfg"], setup["params"], setup["norm"], FLOW_STEPS, execute_steps)
+    ids, mask = np.asarray(setup["instruction"]["ids"][0]), np.asarray(setup["instruction"]["mask"][0])
+    fn = closed_loop.make_rollout(env, policy, ids, mask, 1)
+    scans = _scans(jax.make_jaxpr(fn)(setup["params"], jax.random.PRNGKey(0)).jaxpr)
+    # The control-step scan is the largest program (the MJX step inside), a direct child of the plan scan, whose
+    # other children are the plan's own loops (flow steps, layers).
+    nested = [(len(body.eqns), n, outer_n) for d, outer_n, b in scans if d == 0 for dd, n, body in _scans(b) if dd == 0]
+    _, steps, chunks = max(nested)
+    return len(plans), chunks, steps
+
+
+def test_the_closed_loop_replans_every_execute_steps(setup, monkeypatch):
+    plans, chunks, steps = _plan_cadence(setup, monkeypatch, 15, 30)
+    assert (plans, chunks, steps) == (1, 2, 15)  # the 2 Hz default: two plans in a 30-step episode
+    plans, chunks, steps = _plan_cadence(setup, monkeypatch, 5, 30)
+    assert (plans, chunks, steps) == (1, 6, 5)  # three times as many plans, each executing 5 rows
+
+
+@pytest.mark.parametrize("bad", [0, H + 1])
+def test_execute_steps_outside_the_chunk_is_refused(setup, bad):
+    with pytest.raises(config_lib.ConfigError, match=f"execute_steps={bad}.*1 <= N <= {H}"):
+        plan_lib.check_execute_steps(bad, H)
+    assert plan_lib.check_execute_steps(H, H) == H and plan_lib.check_execute_steps(1, H) == 1
+
+
+@pytest.mark.parametrize("space", ["absolute", "delta"])
+def test_realtime_chunking_inpaints_the_rows_that_overlap_the_previous_chunk(setup, space):
+    cfg = dataclasses.replace(setup["cfg"], action_space=space)
+    stats, obs, ins = plan_lib.policy_stats(setup["norm"], space, H), setup["obs"], setup["instruction"]
+    steps, executed, frozen = 10, 5, 2
+
+    def plan(key, previous=None):
+        return plan_lib.plan_chunk(
+            setup["params"],
+            cfg,
+            stats,
+            obs,
+            ins,
+            jax.random.PRNGKey(key),
+            steps,
+            None,
+            False,
+            previous,
+            executed,
+            frozen,
+        )["actions"]
+
+    prev = plan(1)
+    tail = np.asarray(prev)[:, executed:]
+    free = np.asarray(plan(2))
+    rtc = np.asarray(plan(2, {"actions": prev, "valid": jnp.array([True, True])}))
+    # the rows in flight are the previous chunk's, exactly
+    np.testing.assert_allclose(rtc[:, :frozen], tail[:, :frozen], atol=1e-6)
+    # the guided rows after them agree with the previous chunk's unexecuted rows far better than an unguided plan,
+    # weighted as the guidance weights them (1 where the chunks must agree, decaying to 0 at the previous one's end)
+    w = np.asarray(plan_lib.rtc_weights(H, executed, frozen))
+    soft = w[frozen : H - executed, None]
+    assert 0 < soft.min() < soft.max() < 1
+
+    def weighted(chunk):
+        return float((np.abs(chunk[:, frozen : H - executed] - tail[:, frozen:]) * soft).sum())
+
+    assert weighted(rtc) < 0.3 * weighted(free), (weighted(rtc), weighted(free))
+    # rows past the previous chunk's end are free; before the first plan (valid False) nothing is guided
+    assert w[H - executed :].max() == 0 and w[:frozen].min() == 1
+    none = np.asarray(plan(2, {"actions": prev, "valid": jnp.array([False, False])}))
+    np.testing.assert_allclose(none, free, atol=1e-5)
+
+
+def test_the_closed_loop_carries_the_previous_chunk_into_each_plan_with_realtime_chunking(setup, monkeypatch):
+    from unitac_jax.evaluation import closed_loop
+    from unitac_jax.sim import make_env
+
+    calls = []
+
+    def spy(*args, **kwargs):
+        calls.append(kwargs)
+        return plan_lib.plan_chunk(*args, **kwargs)
+
+    monkeypatch.setattr(closed_loop, "plan_chunk", spy)
+    env = make_env(
+        "insert_usb", **{"camera.height": 16, "camera.width": 16, "gel.height": 8, "gel.width": 8, "episode_steps": 15}
+    )
+    ids, mask = np.asarray(setup["instruction"]["ids"][0]), np.asarray(setup["instruction"]["mask"][0])
+    policy = closed_loop.PolicyBundle(setup["cfg"], setup["params"], setup["norm"], FLOW_STEPS, 5, True, 2)
+    fn = closed_loop.make_rollout(env, policy, ids, mask, 1)
+    jax.make_jaxpr(fn)(setup["params"], jax.random.PRNGKey(0))
+    (kw,) = calls
+    assert kw["executed"] == 5 and kw["frozen"] == 2
+    assert kw["previous"]["actions"].shape == (1, H, 8) and kw["previous"]["valid"].dtype == bool
+    # off by default: plan_chunk gets no previous chunk
+    calls.clear()
+    fn = closed_loop.make_rollout(env, dataclasses.replace(policy, realtime_chunking=False), ids, mask, 1)
+    jax.make_jaxpr(fn)(setup["params"], jax.random.PRNGKey(0))
+    assert calls == [{}]
+    with pytest.raises(config_lib.ConfigError, match="rtc_frozen_steps=11.*0 .. 10"):
+        closed_loop.make_rollout(env, dataclasses.replace(policy, rtc_frozen_steps=11), ids, mask, 1)
