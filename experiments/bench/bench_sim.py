@@ -9,6 +9,7 @@ rays).
 
   python -m experiments.bench.bench_sim --batch-sizes 1,8,32 --out experiments/results/bench_sim/bench_sim_cpu.json
   python -m experiments.bench.bench_sim --batch-sizes 1024,4096,16384 --out experiments/results/bench_sim/bench_sim_h100.json
+  python -m experiments.bench.bench_sim --physics.cone=pyramidal --physics.impratio=1 --physics.ls_iterations=6  # old physics
 """
 
 from __future__ import annotations
@@ -107,8 +108,14 @@ def main(argv=None) -> None:
         metavar="KEY=VALUE",
         help="make_env override, repeatable (e.g. --env physics.solver_iterations=12)",
     )
-    args = p.parse_args(argv)
+    args, rest = p.parse_known_args(argv)
     overrides = dict(kv.split("=", 1) for kv in args.env)
+    # EnvConfig fields also as --section.field=value (e.g. --physics.impratio=1), as the training CLI spells them.
+    for arg in rest:
+        key, eq, value = arg.removeprefix("--").partition("=")
+        if not arg.startswith("--") or not eq or "." not in key:
+            p.error(f"unrecognized argument {arg!r}; EnvConfig overrides look like --physics.impratio=1")
+        overrides[key] = value
     variants = args.variants.split(",")
     for v in variants:
         if v not in VARIANTS:
