@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import functools
 import json
 import os
 import time
@@ -50,6 +51,13 @@ LEVERS = {
         "physics.impratio": 300.0,
         "physics.solver_iterations": 30,
         "physics.ls_iterations": 20,
+    },
+    "elliptic_100_ls20": {"physics.cone": "elliptic", "physics.impratio": 100.0, "physics.ls_iterations": 20},
+    "elliptic_300_it50": {
+        "physics.cone": "elliptic",
+        "physics.impratio": 300.0,
+        "physics.solver_iterations": 50,
+        "physics.ls_iterations": 50,
     },
     "elliptic_300_ls20": {"physics.cone": "elliptic", "physics.impratio": 300.0, "physics.ls_iterations": 20},
     "elliptic_1000_ls20": {"physics.cone": "elliptic", "physics.impratio": 1000.0, "physics.ls_iterations": 20},
@@ -167,39 +175,56 @@ def c_loads(env, m, grip: float, cases) -> tuple[dict, list[np.ndarray]]:
     return limits, [load_wrench(env, k, f, limits, d.xipos[b].copy(), p_tcp, axis, mass, g) for k, f in cases]
 
 
-def mjx_rollout(env, grips, wrenches, steps: int):
-    """One jitted, vmapped MJX run per case: settle the grip for `SETTLE_S`, then hold `steps` control steps
-    under the steady xfrc_applied `wrenches` [n, 6]. Returns (normal force per pad after settling [n, 2],
-    slip (m) [n, steps], rotation (rad) [n, steps]), slip and rotation in the TCP frame."""
-    m = env.mjx_model
-    b = env.task.held_body(env.ids)
-    qpos, mocap_pos, mocap_quat = initial_state(env)
-    ctrls = jnp.asarray(np.stack([grip_ctrl(env, g) for g in grips]), jnp.float32)
-    n_sub = env.cfg.physics.substeps
-    d0 = mjx.make_data(m).replace(
-        qpos=jnp.asarray(qpos, jnp.float32), mocap_pos=jnp.asarray(mocap_pos), mocap_quat=jnp.asarray(mocap_quat)
-    )
-
+@functools.partial(jax.jit, static_argnames=("body", "tcp", "pads", "settle", "steps"))
+def _rollout(m, d0, ctrls, wrenches, *, body: int, tcp: int, pads: tuple, settle: int, steps: int):
+    # The model is an argument, not a constant: levers that change only its values (impratio) share a compile.
     def pose(d):
-        r = d.site_xmat[env.tcp_site]
-        return r.T @ (d.xpos[b] - d.site_xpos[env.tcp_site]), r.T @ d.xmat[b]
+        r = d.site_xmat[tcp]
+        return r.T @ (d.xpos[body] - d.site_xpos[tcp]), r.T @ d.xmat[body]
+
+    def physics(n, d):
+        return jax.lax.fori_loop(0, n, lambda _, x: mjx.step(m, x), d)
 
     def one(ctrl, w):
-        d = jax.lax.fori_loop(0, round(SETTLE_S * 30) * n_sub, lambda _, x: mjx.step(m, x), d0.replace(ctrl=ctrl))
-        fn = tactile_lib.pad_wrenches(m, d, env.pad_geom_ids)[:, 2]
-        d = d.replace(xfrc_applied=d.xfrc_applied.at[b].set(w))
+        d = physics(settle, d0.replace(ctrl=ctrl))
+        fn = tactile_lib.pad_wrenches(m, d, pads)[:, 2]
+        d = d.replace(xfrc_applied=d.xfrc_applied.at[body].set(w))
         p0, r0 = pose(d)
 
-        def body(dd, _):
-            dd = jax.lax.fori_loop(0, n_sub, lambda _, x: mjx.step(m, x), dd)
+        def control_step(dd, _):
+            dd = physics(steps[1], dd)
             p, r = pose(dd)
             c = (jnp.trace(r0.T @ r) - 1.0) / 2.0
             return dd, (jnp.linalg.norm(p - p0), jnp.arccos(jnp.clip(c, -1.0, 1.0)))
 
-        slip, rot = jax.lax.scan(body, d, None, length=steps)[1]
+        slip, rot = jax.lax.scan(control_step, d, None, length=steps[0])[1]
         return fn, slip, rot
 
-    out = jax.jit(jax.vmap(one))(ctrls, jnp.asarray(np.stack(wrenches), jnp.float32))
+    return jax.vmap(one)(ctrls, wrenches)
+
+
+def mjx_rollout(env, grips, wrenches, steps: int):
+    """One vmapped MJX run per case: settle the grip for `SETTLE_S`, then hold `steps` control steps under
+    the steady xfrc_applied `wrenches` [n, 6]. Returns (normal force per pad after settling [n, 2], slip (m)
+    [n, steps], rotation (rad) [n, steps]), slip and rotation in the TCP frame."""
+    m = env.mjx_model
+    qpos, mocap_pos, mocap_quat = initial_state(env)
+    d0 = mjx.make_data(m)
+    dtype = d0.qpos.dtype  # float32, or float64 with JAX_ENABLE_X64=1 (a precision check)
+    ctrls = jnp.asarray(np.stack([grip_ctrl(env, g) for g in grips]), dtype)
+    n_sub = env.cfg.physics.substeps
+    d0 = d0.replace(
+        qpos=jnp.asarray(qpos, dtype),
+        mocap_pos=jnp.asarray(mocap_pos, dtype),
+        mocap_quat=jnp.asarray(mocap_quat, dtype),
+    )
+    # Under x64 mjx.step returns some index fields as int64: start from its own output types.
+    d0 = jax.tree.map(lambda a, b: jnp.asarray(a, b.dtype), d0, jax.eval_shape(mjx.step, m, d0))
+    out = _rollout(
+        m, d0, ctrls, jnp.asarray(np.stack(wrenches), dtype),
+        body=int(env.task.held_body(env.ids)), tcp=int(env.tcp_site), pads=tuple(env.pad_geom_ids),
+        settle=round(SETTLE_S * 30) * n_sub, steps=(steps, n_sub),
+    )  # fmt: skip
     return tuple(np.asarray(x) for x in out)
 
 

@@ -12,6 +12,7 @@ and `contact_capacity(mj_model)` is exact.
 from __future__ import annotations
 
 import dataclasses
+from typing import Literal
 
 import mujoco
 import numpy as np
@@ -32,10 +33,20 @@ class PhysicsConfig:
     # part jammed in a fixture (a plug in its socket, a gear on its shaft) needs many of them: an unconverged
     # solve makes the step diverge (docs/EXPERTS.md has the measurement).
     solver_iterations: int = 12
+    # Line-search steps per Newton iteration. Stiff friction rows (elliptic cone, impratio in the hundreds)
+    # need more than 6: MuJoCo C's unconverged line search then shoots a pencil or tube squeezed between
+    # the pads out of the grasp at a grip change; 20 converge.
     ls_iterations: int = 6
     integrator: str = "implicitfast"
-    # Frictional-to-normal impedance ratio (MJX uses it for pyramidal cones too): > 1 makes friction
-    # stiffer, so a held part creeps less through the grasp under a sustained load.
+    # Friction cone and frictional-to-normal impedance ratio. MuJoCo's friction is soft: under a tangential
+    # load L inside the cone a held part creeps at v ≈ R_f·L / b, with R_f the friction rows' regulariser
+    # (the normal row's divided by `impratio`) and b the reference damping, which the 2-timestep rule caps.
+    # So `impratio` is the lever that brings the creep down to Coulomb's "no slip below the limit"; in
+    # MuJoCo C it works with the elliptic cone (MuJoCo's advice for a large impratio), not the pyramidal
+    # one. MJX in float32 does not resolve such stiff friction rows (a held part jitters and the solve
+    # goes non-finite under load), so the scene keeps the pyramidal cone at impratio 1 until it does.
+    # docs/SIM.md "Friction" has the lever table (experiments/probes/friction_law.py).
+    cone: Literal["pyramidal", "elliptic"] = "pyramidal"
     impratio: float = 1.0
 
     @property
@@ -43,6 +54,7 @@ class PhysicsConfig:
         return 1.0 / (CONTROL_HZ * self.substeps)
 
 
+_CONES = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}
 _INTEGRATORS = {"euler": mujoco.mjtIntegrator.mjINT_EULER, "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST}
 
 
@@ -51,6 +63,10 @@ def new_spec(physics: PhysicsConfig, name: str) -> mujoco.MjSpec:
         raise ValueError(f"substeps must be a positive integer, got {physics.substeps}")
     if physics.integrator not in _INTEGRATORS:
         raise ValueError(f"integrator {physics.integrator!r} unknown; use one of {sorted(_INTEGRATORS)}")
+    if physics.cone not in _CONES:
+        raise ValueError(f"cone {physics.cone!r} unknown; use one of {sorted(_CONES)}")
+    if physics.impratio <= 0:
+        raise ValueError(f"impratio must be positive, got {physics.impratio}")
     spec = mujoco.MjSpec()
     spec.modelname = name
     spec.option.timestep = physics.timestep
@@ -58,7 +74,7 @@ def new_spec(physics: PhysicsConfig, name: str) -> mujoco.MjSpec:
     spec.option.ls_iterations = physics.ls_iterations
     spec.option.integrator = _INTEGRATORS[physics.integrator]
     spec.option.impratio = physics.impratio
-    spec.option.cone = mujoco.mjtCone.mjCONE_PYRAMIDAL
+    spec.option.cone = _CONES[physics.cone]
     spec.option.solver = mujoco.mjtSolver.mjSOL_NEWTON
     # Euler damping is implicit in implicitfast already; eulerdamp would add a solve MJX does not need.
     spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_EULERDAMP
@@ -101,8 +117,8 @@ PAIR_SOLIMP = (0.95, 0.99, 0.001, 0.5, 2.0)
 
 # Pad–object pairs get condim 6: torsional friction about the contact normal (without it a small part
 # held by two flat pads spins in the grasp under a light torque, since only the corner contacts' tangential
-# friction resists) and a little rolling friction. MJX 3.17 supports condim 1/3/4/6 with pyramidal cones
-# (2·(condim − 1) rows per contact; `tactile.contact_forces` decodes any of them). Torsional coefficient
+# friction resists) and a little rolling friction. MJX supports condim 3/4/6 with either cone (elliptic:
+# condim rows per contact, pyramidal: 2·(condim − 1); `tactile.contact_forces` decodes both). Torsional coefficient
 # (m): for a uniformly pressed disc patch of radius a the torsional limit is (2/3)·μ·a·fn; μ 1.2 and
 # a ≈ 5 mm give ≈ 4 mm. Rolling friction resists the part tipping about a pad tangent (a gel pad
 # wraps a little around the part): 0.5 mm, small against the 4-point patch's own lever.

@@ -1,0 +1,78 @@
+"""Coulomb's law for a held part, per held part (plug, pencil, tube, small gear) in its task's own scene.
+
+The arm holds still, the grip settles at ~8 N per pad, then a steady load acts through `xfrc_applied`
+(gravity on): a force along the pad face of 0.8 and 1.2 × 2μF, and a torque about the pad normal of 0.8 and
+1.2 × the contacts' torsional limit (experiments/probes/friction_law.py computes both and has the 10 s
+figures). Over `HOLD_S`:
+- below the limit the part stays put: ≤ `HOLD_MAX_M` of slip, ≤ `HOLD_MAX_RAD` of rotation;
+- above it the part slides: ≥ `SLIDE_MIN_M`, or turns ≥ `SLIDE_MIN_RAD`.
+
+`COULOMB` is the setting that obeys the law in MuJoCo C, with and without noslip iterations (the reference);
+the scene's default physics (pyramidal cone, impratio 1) slides out of the grasp at 0.8 of the limit within
+this horizon. MJX in float32 does not obey it at `COULOMB` yet (docs/SIM.md "Friction"): that test is a
+strict xfail, so it fails the day MJX does, and the scene default should change then.
+"""
+
+import numpy as np
+import pytest
+
+from experiments.probes import friction_law as fl
+from unitac_jax.sim import make_env
+
+PARTS = ("insert_usb", "adjust_pencil", "adjust_tube", "assemble_gear_small")
+COULOMB = fl.LEVERS["elliptic_1000_ls20"]
+GRIP_N = 8.0
+HOLD_S = 0.5
+HOLD_MAX_M = 1e-4  # the issue's 0.5 mm over 10 s, with room for the settling transient
+HOLD_MAX_RAD = 0.01  # 0.1 mm of arc at the pad's half length
+SLIDE_MIN_M = 0.005
+SLIDE_MIN_RAD = 0.02  # a light part turning from rest under 1.2 × its torsional limit
+CASES = (("tangential", 0.8), ("tangential", 1.2), ("torsion", 0.8), ("torsion", 1.2))
+
+
+def _violations(kind, frac, slip_m, rot_rad) -> list[str]:
+    if kind == "tangential":
+        bad = slip_m > HOLD_MAX_M if frac < 1 else not slip_m >= SLIDE_MIN_M
+        return [f"tangential ×{frac}: {1e3 * slip_m:.3f} mm"] if bad else []
+    bad = rot_rad > HOLD_MAX_RAD if frac < 1 else not rot_rad >= SLIDE_MIN_RAD
+    return [f"torsion ×{frac}: {1e3 * rot_rad:.1f} mrad"] if bad else []
+
+
+def _c_violations(env, noslip: int) -> list[str]:
+    out = []
+    for kind, frac in CASES:
+        r = fl.run_c(env, env.mj_model, GRIP_N, kind, frac, noslip)
+        out += _violations(kind, frac, 1e-3 * r["slip_mm"], 1e-3 * r["rot_mrad"])
+    return out
+
+
+@pytest.fixture(autouse=True)
+def _short_horizon(monkeypatch):
+    monkeypatch.setattr(fl, "HOLD_S", HOLD_S)
+    monkeypatch.setattr(fl, "SLIDE_S", HOLD_S)
+
+
+@pytest.mark.parametrize("task", PARTS)
+def test_coulomb_setting_obeys_the_law_in_c(task):
+    env = make_env(task, tactile=False, cameras=False, **COULOMB)
+    assert _c_violations(env, fl.NOSLIP_ITERATIONS) == [], "noslip reference"
+    assert _c_violations(env, 0) == [], "soft contacts (the model MJX runs)"
+
+
+@pytest.mark.parametrize("task", ["insert_usb"])
+def test_default_physics_creeps_below_the_limit(task):
+    # What the Coulomb setting fixes: at 0.8 of the limit today's default slides the part (so the test
+    # above is not passing by construction of the loads).
+    env = make_env(task, tactile=False, cameras=False)
+    assert "tangential ×0.8" in " ".join(_c_violations(env, 0))
+
+
+@pytest.mark.xfail(strict=True, reason="MJX float32 does not resolve the stiff friction rows (docs/SIM.md)")
+def test_mjx_obeys_the_law_like_c():
+    env = make_env("insert_usb", tactile=False, cameras=False, **COULOMB)
+    limits, wrenches = fl.c_loads(env, env.mj_model, GRIP_N, CASES)
+    fn, slip, rot = fl.mjx_rollout(env, [GRIP_N] * len(CASES), wrenches, round(HOLD_S * 30))
+    # Same grip as C's, so the loads are the same fraction of the limit in both engines.
+    np.testing.assert_allclose(fn.mean(axis=1), np.mean(limits["grip_n"]), rtol=0.1)
+    bad = [v for i, (k, f) in enumerate(CASES) for v in _violations(k, f, float(slip[i, -1]), float(rot[i, -1]))]
+    assert bad == []
