@@ -13,10 +13,12 @@ this horizon. MJX in float32 does not obey it at `COULOMB` yet (docs/SIM.md "Fri
 strict xfail, so it fails the day MJX does, and the scene default should change then.
 """
 
+import mujoco
 import numpy as np
 import pytest
 
 from experiments.probes import friction_law as fl
+from unitac_jax.config import ConfigError
 from unitac_jax.sim import make_env
 
 PARTS = ("insert_usb", "adjust_pencil", "adjust_tube", "assemble_gear_small")
@@ -57,6 +59,14 @@ def test_coulomb_setting_obeys_the_law_in_c(task):
     env = make_env(task, tactile=False, cameras=False, **COULOMB)
     assert _c_violations(env, fl.NOSLIP_ITERATIONS) == [], "noslip reference"
     assert _c_violations(env, 0) == [], "soft contacts (the model MJX runs)"
+
+
+def test_friction_levers_are_env_overrides():
+    env = make_env("insert_usb", tactile=False, cameras=False, **COULOMB)
+    opt = env.mj_model.opt
+    assert (opt.cone, opt.impratio, opt.ls_iterations) == (mujoco.mjtCone.mjCONE_ELLIPTIC, 1000.0, 20)
+    with pytest.raises(ConfigError, match="Did you mean 'elliptic'"):
+        make_env("insert_usb", tactile=False, cameras=False, **{"physics.cone": "eliptic"})
 
 
 @pytest.mark.parametrize("task", ["insert_usb"])
