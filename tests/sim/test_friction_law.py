@@ -77,6 +77,7 @@ def test_default_physics_creeps_below_the_limit(task):
     assert "tangential ×0.8" in " ".join(_c_violations(env, 0))
 
 
+@pytest.mark.slow  # one MJX compile of the elliptic scene
 @pytest.mark.xfail(strict=True, reason="MJX float32 does not resolve the stiff friction rows (docs/SIM.md)")
 def test_mjx_obeys_the_law_like_c():
     env = make_env("insert_usb", tactile=False, cameras=False, **COULOMB)
