@@ -59,10 +59,11 @@ def _episode_key(key, index):
     return jax.random.fold_in(key, index)
 
 
-def reset_episode(env, profiles, key, model, profile_index):
-    """env.reset, with the push schedule drawn from `profiles[profile_index]` from the sub-key the env
-    itself would use (so the same seed gives the same scene under every profile)."""
-    state = env.reset(key, model)
+def reset_episode(env, profiles, key, model, profile_index, fixture_shift=None):
+    """env.reset, with the push schedule drawn from `profiles[profile_index]` (PerturbProfile objects) from
+    the sub-key the env itself would use (so the same seed gives the same scene under every profile);
+    `fixture_shift` as `env.reset` takes it."""
+    state = env.reset(key, model, fixture_shift)
     if profiles:
         _, k_perturb, _ = jax.random.split(key, 3)
         options = [perturb_lib.sample(p, k_perturb) for p in profiles]
@@ -203,7 +204,7 @@ def make_program(
     expert,
     num_episodes: int,
     steps: int | None = None,
-    profile: str | tuple[str, ...] | None = None,
+    profile: "str | perturb_lib.PerturbProfile | tuple | None" = None,
     *,
     randomize: bool = True,
     record: bool = True,
@@ -213,7 +214,8 @@ def make_program(
 ) -> SynthProgram:
     """Build the jitted synthesis program for `num_episodes` episodes of `steps` control steps.
 
-    `profile` names a perturbation profile (`unitac_jax.sim.perturb.PROFILES`), or a tuple of them that
+    `profile` names a perturbation profile (`unitac_jax.sim.perturb.PROFILES`, or one of the env's own
+    `profiles`; a PerturbProfile is taken as it is), or a tuple of them that
     the call's `profile_index` chooses from per episode (one compiled program for a clean/perturbed
     mix); None uses the env's. `record=False` leaves images and tactile out (success measurements).
     `exploration`: DART-style noise on the executed arm targets (`unitac_jax.data.exploration`); the
@@ -233,10 +235,11 @@ def make_program(
         raise ValueError(f"expert {expert.name!r} was made for another env; build it with make_expert(task, env)")
     if executor is not None and executor.env is not env:
         raise ValueError(f"executor {executor.name!r} was made for another env; build it with make_expert(task, env)")
-    names = (env.cfg.perturbation,) if profile is None else ((profile,) if isinstance(profile, str) else tuple(profile))
+    single = isinstance(profile, (str, perturb_lib.PerturbProfile))
+    names = (env.cfg.perturbation,) if profile is None else ((profile,) if single else tuple(profile))
     if not names:
         raise ValueError("profile: give a profile name or a non-empty tuple of names")
-    profs = tuple(perturb_lib.get_profile(p) for p in names)
+    profs = tuple(env.check_profile(p) for p in names)
     labeler = make_labeler(env, label_config)
 
     def run(key, first_index, profile_index):

@@ -60,7 +60,8 @@ def make_rollout(
     trace: bool = False,
 ):
     """A jitted function (params, key) -> per-episode results [C * E] of `num_episodes` closed-loop episodes
-    of `env` under each of `conditions` (perturbation profile names), condition-major, same seeds per condition.
+    of `env` under each of `conditions` ("<profile>[+<physics>...]": a perturbation profile name, optionally with
+    evaluation-time physics randomisation, `condition_setups`), condition-major, same seeds per condition.
 
     With `trace`, the results also hold "trace/<name>" [C * E, steps]: every control step's progress measures
     (`progress_measures`: distance, lateral, height for point targets, coverage, in-hand error), the grasp (the
@@ -68,11 +69,11 @@ def make_rollout(
     object has moved in the hand since reset), "trace/perturbed", and for point targets "trace/offset_mm"
     [C * E, steps, 3], the target-to-working-point vector."""
     from unitac_jax.data.synth import reset_episode
-    from unitac_jax.sim import perturb as perturb_lib
 
     if not conditions:
         raise ValueError("conditions: give at least one perturbation profile name, e.g. ('clean', 'default')")
-    profiles = tuple(perturb_lib.get_profile(c) for c in conditions)
+    setups = condition_setups(env, conditions)
+    profiles = tuple(prof for prof, _ in setups)
     n_cond = len(conditions)
     per_condition = num_episodes
     num_episodes = n_cond * per_condition
@@ -89,14 +90,17 @@ def make_rollout(
     ids = jnp.broadcast_to(jnp.asarray(instr_ids, jnp.int32), (num_episodes,) + np.shape(instr_ids))
     mask = jnp.broadcast_to(jnp.asarray(instr_mask, bool), (num_episodes,) + np.shape(instr_mask))
     instruction = {"ids": ids, "mask": mask}
-    step_env = jax.vmap(env.step)
 
     stats = policy_stats(norm, cfg.action_space, cfg.backbone.action_horizon)  # checked before any compile
     scale = stats["tactile_scale"]
 
     def rollout(params, key):
         keys, profile_index, k_plan = eval_reset_keys(key, per_condition, n_cond)
-        states = jax.vmap(lambda k, p: reset_episode(env, profiles, k, None, p))(keys, profile_index)
+        models, in_axes, shifts = condition_physics(env, setups, keys, per_condition)
+        states = jax.vmap(lambda k, m, p, s: reset_episode(env, profiles, k, m, p, s), in_axes=(0, in_axes, 0, 0))(
+            keys, models, profile_index, shifts
+        )
+        step_env = lambda s, a: jax.vmap(env.step, in_axes=(0, 0, in_axes))(s, a, models)
         grasp0 = in_hand_offset(jax.vmap(env.privileged)(states))
         history = initial_tactile_history(states.obs["tactile"], scale, hist_len)
 
@@ -177,6 +181,57 @@ def make_rollout(
         }
 
     return jax.jit(rollout)
+
+
+PHYSICS_KEY = 0x9A75  # folded into an episode's reset key for its evaluation-time physics
+
+
+def condition_setups(env, conditions: Sequence[str]) -> tuple[tuple[Any, tuple[str, ...]], ...]:
+    """Per condition "<profile>[+<physics>...]": (its PerturbProfile, resolved by `env` with the env's user
+    profiles and checked against the task's phases; its physics randomisation kinds)."""
+    from unitac_jax.sim import perturb as perturb_lib
+
+    out = []
+    for c in conditions:
+        name, kinds = perturb_lib.split_condition(c)
+        out.append((env.check_profile(name), kinds))
+    return tuple(out)
+
+
+def condition_physics(env, setups, keys, per_condition: int):
+    """(models, in_axes, fixture shifts [C * E, 3]) of the conditions' physics randomisation; episode i of
+    every condition with the same kinds gets the same draw (from its reset key). Without any, the nominal
+    model closed over (None, None) and zero shifts."""
+    n = keys.shape[0]
+    if not any(kinds for _, kinds in setups):
+        return None, None, jnp.zeros((n, 3))
+    k_phys = jax.vmap(lambda k: jax.random.fold_in(k, PHYSICS_KEY))(keys)
+    parts = [
+        jax.vmap(env.physics_variation, in_axes=(0, None))(k_phys[c * per_condition : (c + 1) * per_condition], kinds)
+        for c, (_, kinds) in enumerate(setups)
+    ]
+    fields = jax.tree.map(lambda *xs: jnp.concatenate(xs), *[f for f, _ in parts])
+    shifts = jnp.concatenate([s for _, s in parts])
+    models = env.mjx_model.tree_replace(fields)
+    in_axes = jax.tree_util.tree_map(lambda _: None, env.mjx_model).tree_replace({k: 0 for k in fields})
+    return models, in_axes, shifts
+
+
+def condition_record(env, condition: str) -> dict:
+    """What a results row records of its condition: the profile's full parameters and the physics
+    randomisation with its ranges."""
+    from unitac_jax.sim import env as env_lib
+    from unitac_jax.sim import perturb as perturb_lib
+
+    ((prof, kinds),) = condition_setups(env, (condition,))
+    record = {"profile": perturb_lib.describe(prof), "physics": list(kinds)}
+    if kinds:
+        record["physics_ranges"] = {
+            "scale_band": list(env_lib.EVAL_SCALE_BAND),
+            "fixture_shift_m": list(env_lib.EVAL_FIXTURE_SHIFT_M),
+            "fixture_yaw_rad": list(env_lib.EVAL_FIXTURE_YAW_RAD),
+        }
+    return record
 
 
 LAUNCH_JUMP_M = 0.05  # an object that moves more than 5 cm in one control step (1.5 m/s) was launched
@@ -284,6 +339,7 @@ def evaluate(
                     "episodes_with_sim_errors": int(np.sum(out["sim_errors"] > 0)),
                     "episodes_object_launched": int(np.sum(launched)),
                     "median_max_object_jump_mm": float(np.median(out["max_object_jump_mm"])),
+                    **condition_record(env, condition),
                 }
             )
             if "in_hand_shift_mm" in out:

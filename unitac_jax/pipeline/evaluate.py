@@ -1,5 +1,7 @@
 """The eval stage: the final (or a named) checkpoint driven closed loop in the scenes the run trained on, every
-task under every `--eval.conditions` profile, written to its own results folder (`eval_marker`)."""
+task under every `--eval.conditions` condition (a perturbation profile, optionally with evaluation-time physics
+randomisation; each results row records the profile's full parameters), written to its own results folder
+(`eval_marker`)."""
 
 from __future__ import annotations
 
@@ -8,7 +10,7 @@ import os
 
 from unitac_jax import config as config_lib
 from unitac_jax.pipeline.context import StageContext, final_params, model_param_target
-from unitac_jax.pipeline.task_setup import task_env
+from unitac_jax.pipeline.task_setup import task_env, user_profiles
 from unitac_jax.policy.text import encode_texts
 from unitac_jax.training.distributed import is_main_process
 
@@ -62,8 +64,10 @@ def run_eval(ctx: StageContext) -> dict:
     ids, mask = encode_texts(tok, ctx.instructions(), mcfg.instruction_len, "instruction")
     instructions = {t: (ids[i], mask[i]) for i, t in enumerate(ctx.tasks)}
     policy = PolicyBundle(mcfg, params, ctx.load_norm(), ctx.cfg.eval.num_flow_steps)
+    # The conditions' profiles: named ones, --data.profiles and --eval.profiles (checked at parse time too).
+    user = user_profiles(ctx.cfg.data, ctx.cfg.eval.profiles)
     rows = evaluate(
-        lambda task, **kw: task_env(make_env, ctx.cfg.data, task, **kw),
+        lambda task, **kw: task_env(make_env, ctx.cfg.data, task, profiles=user, **kw),
         ctx.tasks,
         ctx.cfg.eval.conditions,
         policy,

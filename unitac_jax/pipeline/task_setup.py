@@ -28,11 +28,21 @@ def task_params(data: DataConfig, task: str) -> dict:
     return dict(data.task_params.get(task, {}))
 
 
+def user_profiles(data: DataConfig, eval_profiles: str = "") -> dict:
+    """The run's user-defined perturbation profiles {name: PerturbProfile}: `--data.profiles`, and with
+    `eval_profiles` (`--eval.profiles`) those too; a name defined in both must be the same profile."""
+    from unitac_jax.sim.perturb import merge_profiles
+
+    return merge_profiles(data.profiles, eval_profiles)
+
+
 def task_env(make_env, data: DataConfig, task: str, **kw):
-    """The env of `task` as this run's synthesis and evaluation build it; a bad `--data.task_params` field
-    is named with the option it came from."""
+    """The env of `task` as this run's synthesis and evaluation build it (with `--data.profiles` as its user
+    profiles unless `kw` gives them); a bad `--data.task_params` field is named with the option it came from."""
     from unitac_jax.config import ConfigError
 
+    if "profiles" not in kw and data.profiles:
+        kw["profiles"] = user_profiles(data)
     try:
         return make_env(task, **env_overrides(data, task), **kw)
     except ConfigError as e:

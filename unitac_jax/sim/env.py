@@ -18,6 +18,9 @@ Conventions
 - Reset: arm at the task's home pose (IK solved once at build time), the object placed from the episode
   key (grasped for adjust/insert/wipe), fixtures moved via mocap, a push schedule drawn from the
   perturbation profile; then `settle_steps` control steps let the grasp form before step 0.
+- Pushes: each step first reads the task's phase events (`Task.phase_events`) from the current state and
+  records the control step of the profile's onset phase in `State.perturb.phase_step`; the onsets count
+  from it (`unitac_jax.sim.perturb`).
 - Domain randomisation of model parameters: `models, in_axes = env.randomized_models(key, n)` gives a
   batched `mjx.Model`; run
       jax.vmap(env.reset, in_axes=(0, in_axes))(keys, models)
@@ -51,6 +54,13 @@ from unitac_jax.sim.tasks import REGISTRY, base
 _DOWN = np.diag([-1.0, 1.0, -1.0])
 _IK_SEED = (0.0, 0.6, 0.0, 1.2, 0.0, 1.0, 0.0)
 GRASP_PRELOAD = 0.0002  # m of total pad interpenetration at reset (0.1 mm per pad)
+# Evaluation-time physics randomisation (`Env.physics_variation`), outside the training domain randomisation
+# (task.randomize: friction and mass ±20%): a scale 1 ± U(EVAL_SCALE_BAND), either sign; the fixture moved by
+# U(EVAL_FIXTURE_SHIFT_M) in a uniform direction and turned by ±U(EVAL_FIXTURE_YAW_RAD) on top of the task's
+# own placement (the insertion socket's training range is ±12 mm, ±0.15 rad).
+EVAL_SCALE_BAND = (0.2, 0.4)
+EVAL_FIXTURE_SHIFT_M = (0.003, 0.006)
+EVAL_FIXTURE_YAW_RAD = (0.05, 0.1)
 MAX_SPEED = 1000.0  # m/s or rad/s in any dof after a control step: above it the step counts as diverged
 
 
@@ -62,7 +72,11 @@ class EnvConfig:
     gel: tactile_lib.GelConfig = tactile_lib.GEL_PRESETS["small"]
     episode_steps: int = 300  # 10 s at 30 Hz
     settle_steps: int = 0  # control steps run inside reset (each costs an extra compiled mjx.step loop)
-    perturbation: str = "clean"  # a name in unitac_jax.sim.perturb.PROFILES
+    # A name in unitac_jax.sim.perturb.PROFILES / HELD_OUT, or a PerturbProfile (e.g. from parse_profiles).
+    perturbation: str | perturb_lib.PerturbProfile = "clean"
+    # User-defined profiles (name, profile) that `perturbation` and callers' profile names may refer to;
+    # make_env takes a mapping or the text `perturb.parse_profiles` reads.
+    profiles: tuple[tuple[str, perturb_lib.PerturbProfile], ...] = ()
     tactile: bool = True  # compute the gel fields (off: zeros, for benchmarking the physics)
     cameras: bool = True  # ray-cast the two cameras (off: zeros)
     # Capacities for MJX's Warp implementation, passed to mjx.make_data(impl="warp") by callers that use
@@ -93,11 +107,11 @@ class Env:
     """One task scene; methods are pure functions of their arguments (jit / vmap them freely)."""
 
     def __init__(self, task: base.Task, cfg: EnvConfig):
-        self.task = task
         self.cfg = cfg
-        self.profile = perturb_lib.get_profile(cfg.perturbation)  # fails early on a bad name
         if cfg.episode_steps < 1:
             raise ConfigError(f"episode_steps must be >= 1, got {cfg.episode_steps}")
+        self.task = task
+        self.profile = self.check_profile(cfg.perturbation)  # fails early on a bad name or phase
         spec = scene_lib.new_spec(cfg.physics, task.name)
         scene_lib.add_environment(spec)
         robot_lib.add_robot(spec, cfg.robot)
@@ -125,6 +139,16 @@ class Env:
         self.mjx_model = mjx.put_model(m)
         self._data0 = mjx.make_data(self.mjx_model)
         self.contact_capacity = int(self._data0._impl.contact.dist.shape[0])  # pylint: disable=protected-access
+
+    def check_profile(self, profile: str | perturb_lib.PerturbProfile) -> perturb_lib.PerturbProfile:
+        """The profile `profile` names, refused when its onset phase is not one this task reports."""
+        prof = perturb_lib.get_profile(profile, dict(self.cfg.profiles))
+        if prof.onset_phase not in self.task.phases:
+            raise ConfigError(
+                f"perturbation profile {profile if isinstance(profile, str) else prof!r}: task {self.task.name!r} "
+                f"has no phase {prof.onset_phase!r}; its phases: {list(self.task.phases)}"
+            )
+        return prof
 
     # ------------------------------------------------------------------ build-time helpers
     def _home(self, m: mujoco.MjModel):
@@ -160,10 +184,15 @@ class Env:
     def dt(self) -> float:
         return 1.0 / schema.CONTROL_HZ
 
-    def reset(self, key: jax.Array, model: mjx.Model | None = None) -> State:
+    def reset(self, key: jax.Array, model: mjx.Model | None = None, fixture_shift: jax.Array | None = None) -> State:
+        """`fixture_shift` [3] (dx m, dy m, dyaw rad) moves every fixture (mocap body) on top of the task's
+        own placement: an evaluation-time fixture pose outside the training distribution."""
         m = self.mjx_model if model is None else model
         k_task, k_perturb, k_noise = jax.random.split(key, 3)
         qpos, mocap_pos, mocap_quat, info = self.task.reset(self.ids, self.ctx, k_task)
+        if fixture_shift is not None:
+            mocap_pos = mocap_pos.at[:, :2].add(fixture_shift[:2])
+            mocap_quat = jax.vmap(lambda q: base.quat_mul(base.yaw_quat(fixture_shift[2]), q))(mocap_quat)
         ctrl = jnp.asarray(self.home_ctrl)
         d = self._data0.replace(
             qpos=qpos, qvel=jnp.zeros_like(self._data0.qvel), ctrl=ctrl, mocap_pos=mocap_pos, mocap_quat=mocap_quat
@@ -210,7 +239,11 @@ class Env:
         target = jnp.where(finite, clipped, state.target)
 
         time = state.step.astype(jnp.float32) * self.dt
-        p = perturb_lib.at_time(state.perturb, time)
+        # The phase event is read from the state the action was chosen in, so a push tied to it is applied
+        # from this very control step when its onset is 0.
+        events = perturb_lib.phase_vector(self.task.phase_events(self.ids, m, state.data, state.info))
+        p = perturb_lib.observe_phase(state.perturb, events, state.step)
+        p = perturb_lib.at_time(p, time, self.dt)
         xfrc = perturb_lib.apply(jnp.zeros_like(state.data.xfrc_applied), self.perturb_bodies, p)
         d = state.data.replace(ctrl=target, xfrc_applied=xfrc)
         d = jax.lax.fori_loop(0, self.cfg.physics.substeps, lambda _, dd: mjx.step(m, dd), d)
@@ -266,6 +299,41 @@ class Env:
         in_axes = jax.tree_util.tree_map(lambda _: None, self.mjx_model)
         in_axes = in_axes.tree_replace({k: 0 for k in fields})
         return models, in_axes
+
+    def physics_variation(self, key: jax.Array, kinds: tuple[str, ...]) -> tuple[dict[str, jax.Array], jax.Array]:
+        """One episode's evaluation-time physics (`kinds` ⊆ perturb.PHYSICS): (model fields: every contact
+        pair's friction and the held object's mass and inertia, scaled where chosen and nominal otherwise;
+        the fixture shift [3] for `reset`, zero unless "fixture"). Vmap over keys for a batch."""
+        unknown = [k for k in kinds if k not in perturb_lib.PHYSICS]
+        if unknown:
+            raise ConfigError(f"physics randomisation {unknown}: use some of {list(perturb_lib.PHYSICS)}")
+        m = self.mjx_model
+        k_f, k_m, k_fix = jax.random.split(key, 3)
+
+        def scale(k, shape):
+            k1, k2 = jax.random.split(k)
+            mag = jax.random.uniform(k1, shape, minval=EVAL_SCALE_BAND[0], maxval=EVAL_SCALE_BAND[1])
+            return 1.0 + jnp.where(jax.random.bernoulli(k2, 0.5, shape), mag, -mag)
+
+        fr = (
+            scale(k_f, (m.pair_friction.shape[0], 1))
+            if "friction" in kinds
+            else jnp.ones((m.pair_friction.shape[0], 1))
+        )
+        ms = scale(k_m, ()) if "mass" in kinds else jnp.ones(())
+        body = self.task.held_body(self.ids)
+        fields = {
+            "pair_friction": m.pair_friction * fr,
+            "body_mass": m.body_mass.at[body].multiply(ms),
+            "body_inertia": m.body_inertia.at[body].multiply(ms),
+        }
+        k_d, k_r, k_y, k_s = jax.random.split(k_fix, 4)
+        angle = jax.random.uniform(k_d, (), minval=-jnp.pi, maxval=jnp.pi)
+        r = jax.random.uniform(k_r, (), minval=EVAL_FIXTURE_SHIFT_M[0], maxval=EVAL_FIXTURE_SHIFT_M[1])
+        yaw = jax.random.uniform(k_y, (), minval=EVAL_FIXTURE_YAW_RAD[0], maxval=EVAL_FIXTURE_YAW_RAD[1])
+        yaw = jnp.where(jax.random.bernoulli(k_s), yaw, -yaw)
+        shift = jnp.stack([r * jnp.cos(angle), r * jnp.sin(angle), yaw])
+        return fields, shift if "fixture" in kinds else jnp.zeros(3)
 
     def active_contacts(self, d: mjx.Data) -> jax.Array:
         """Number of contact slots currently touching (distance ≤ 0)."""
@@ -336,6 +404,10 @@ def make_env(task: str, **overrides: Any) -> Env:
         key = k.replace("__", ".")
         if key.startswith("task."):
             task_obj = _override_task(task_obj, key[5:], v)
+            continue
+        if key == "profiles":
+            user = perturb_lib.parse_profiles(v, "profiles") if isinstance(v, str) else dict(v)
+            cfg = dataclasses.replace(cfg, profiles=tuple(sorted(user.items())))
             continue
         if dataclasses.is_dataclass(v):  # a whole sub-config, e.g. camera=CameraConfig(height=64, width=64)
             if key not in names:

@@ -74,7 +74,12 @@ class DataConfig:
     tasks: tuple[TaskName, ...] = ("insert_usb",)
     episodes_per_task: NonNegativeInt = 16  # clean demonstrations per task
     recovery_episodes_per_task: NonNegativeInt = 8  # expert under perturbation (disturbance-recovery trajectories)
-    perturb_profile: ProfileName = "default"
+    # The recovery episodes' pushes: a profile in unitac_jax.sim.perturb.PROFILES / HELD_OUT or one of
+    # --data.profiles (checked in TrainConfig.validate, once the user profiles are known).
+    perturb_profile: str = "default"
+    # User-defined perturbation profiles: a JSON file, inline JSON {name: {field: value, "base": name}} or
+    # name:field=value;field=value|name2:... (docs/TRAINING.md, "Perturbation profiles").
+    profiles: str = ""
     episode_steps: NonNegativeInt = 0  # 0: the task's default episode length
     write_mcap: bool = True  # also write the synthesised episodes to <run>/data as MCAP
     # Failed expert episodes are not demonstrations and are dropped; True keeps them (smoke tests with
@@ -180,7 +185,11 @@ class ModelSelect:
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
     episodes_per_task: PositiveInt = 16
-    conditions: tuple[ProfileName, ...] = ("clean", "default")  # perturbation profiles
+    # Perturbation profiles, each optionally with evaluation-time physics randomisation:
+    # "<profile>[+friction][+mass][+fixture]" or "<profile>+physics" (all three); see docs/TRAINING.md.
+    conditions: tuple[str, ...] = ("clean", "default")
+    # Evaluation-only user profiles, in the forms --data.profiles takes (merged with those).
+    profiles: str = ""
     seed: int = 1000  # evaluation seeds are disjoint from training seeds
     # Euler steps of the action flow per chunk. A resume may change it, like stage: re-evaluating a finished run
     # with another count writes eval[_<stage>]_flow<n>/ beside its eval/ (pipeline.evaluate.eval_marker). Fewer steps is the
@@ -228,7 +237,9 @@ class TrainConfig:
 
     def validate(self) -> None:
         """What spans several fields (apply_overrides calls it once every override is in): the per-task
-        options name only tasks the run has."""
+        options name only tasks the run has; the perturbation profiles and evaluation conditions exist and
+        every task of the run has their onset phases."""
+        check_profiles(self)
         for key in _TASK_FIELD_OPTIONS:
             for task, fields in getattr(self.data, key).items():
                 if task not in self.data.tasks:
@@ -237,6 +248,39 @@ class TrainConfig:
                         f"--data.{key}.{task}.{field}: task {task!r} is not in --data.tasks "
                         f"{list(self.data.tasks)}; add it there or drop the option"
                     )
+
+
+def check_profiles(cfg: TrainConfig) -> None:
+    """Refuse, before anything compiles, a malformed `--data.profiles` / `--eval.profiles`, a
+    `--data.perturb_profile` or `--eval.conditions` entry naming no profile (with a close-match suggestion)
+    or an unknown physics randomisation, and a profile whose onset phase a task of the run lacks."""
+    from unitac_jax.sim import perturb
+    from unitac_jax.sim.tasks import REGISTRY
+
+    data_user = perturb.merge_profiles(cfg.data.profiles)
+    user = perturb.merge_profiles(cfg.data.profiles, cfg.eval.profiles)
+
+    def resolve(option: str, name: str, known: dict):
+        try:
+            prof = perturb.get_profile(name, known)
+        except ConfigError as e:
+            raise ConfigError(f"{option}: {e}") from None
+        for task in cfg.data.tasks:
+            phases = REGISTRY[task].phases if task in REGISTRY else ()
+            if phases and prof.onset_phase not in phases:
+                raise ConfigError(
+                    f"{option}: profile {name!r} starts at phase {prof.onset_phase!r}, which task {task!r} does not "
+                    f"have (its phases: {list(phases)}); pick another profile or drop the task"
+                )
+
+    resolve(f"--data.perturb_profile={cfg.data.perturb_profile}", cfg.data.perturb_profile, data_user)
+    for condition in cfg.eval.conditions:
+        option = f"--eval.conditions={','.join(cfg.eval.conditions)}"
+        try:
+            name, _ = perturb.split_condition(condition)
+        except ConfigError as e:
+            raise ConfigError(f"{option}: {e}") from None
+        resolve(option, name, user)
 
 
 QUICKSTART = TrainConfig()

@@ -24,6 +24,7 @@ the pad while still gripped as dropped: MuJoCo's soft friction lets a held part 
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -164,6 +165,15 @@ class _Adjust(base.Task):
             # N, object against the environment (stop block / table), not the pads
             "contact_force": jnp.sum(base.contact_normal_forces(m, d) * (mine & ~with_pad)),
         }
+
+    # Fine alignment: the in-hand measure within ALIGN_TOLERANCES × tolerance of its target, the last part
+    # of the slide or turn where the grip is loosened and a push shifts the part the most.
+    ALIGN_TOLERANCES: ClassVar[float] = 3.0
+    phases: ClassVar[tuple[str, ...]] = ("reset", "contact", "align")
+
+    def phase_events(self, ids, m, d, info):
+        near = jnp.abs(self.measure(ids, d) - info["target"]) <= self.ALIGN_TOLERANCES * self.tolerance
+        return {**super().phase_events(ids, m, d, info), "align": near}
 
 
 @dataclasses.dataclass(frozen=True)

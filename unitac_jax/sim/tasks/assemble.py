@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -215,6 +216,22 @@ class _Gear(base.Task):
             "gear_in_fixture": p,
             "mesh_yaw_error": yaw_err,
             "contact_force": jnp.sum(base.contact_normal_forces(m, d) * involved),  # N, tooth on tooth
+        }
+
+    # Fine alignment: the gear centre within ALIGN_LATERAL of the shaft and within ALIGN_HEIGHT above its
+    # seat; meshing: its teeth's plane overlaps the fixed gear's (centre within a tooth height of the seat).
+    ALIGN_LATERAL: ClassVar[float] = 0.003
+    ALIGN_HEIGHT: ClassVar[float] = 0.015
+    phases: ClassVar[tuple[str, ...]] = ("reset", "contact", "align", "mesh")
+
+    def phase_events(self, ids, m, d, info):
+        p, _ = self.gear_in_fixture(ids, d)
+        centred = jnp.linalg.norm(p[:2]) <= self.ALIGN_LATERAL
+        height = p[2] - self.seat_z
+        return {
+            **super().phase_events(ids, m, d, info),
+            "align": centred & (height <= self.ALIGN_HEIGHT),
+            "mesh": centred & (height <= 2 * TOOTH_Z_HALF),
         }
 
 

@@ -11,12 +11,14 @@ A task is a frozen dataclass with:
 - `update(ids, m, d, info) -> info` (once per control step), `success(ids, m, d, info) -> bool[]`,
   `privileged(ids, m, d, info) -> dict` (poses/forces a scripted expert needs).
 - `randomize(ids, m, key) -> dict of model fields` for domain randomisation by vmap.
+- `phase_events(ids, m, d, info) -> {phase: bool[]}`: which of the task's `phases` (a subset of
+  `sim.perturb.PHASES`) is under way in state `d`, for pushes whose onset is tied to one.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -129,6 +131,11 @@ def force_between(m: mjx.Model, d: mjx.Data, geom_a: int, geom_b_ids) -> tuple[j
     return total, where
 
 
+# A phase event's contact: the held part's normal force on the fixture or surface above the solver's
+# resting-contact noise (a few mN), well below any deliberate press (≥ 0.5 N in every task).
+CONTACT_EVENT_N = 0.1
+
+
 @dataclasses.dataclass(frozen=True)
 class Task:
     name: str = ""
@@ -176,6 +183,16 @@ class Task:
             "body_mass": m.body_mass.at[body].multiply(mass_scale),
             "body_inertia": m.body_inertia.at[body].multiply(mass_scale),
         }
+
+    # The onset phases `phase_events` reports ("reset" is always under way).
+    phases: ClassVar[tuple[str, ...]] = ("reset", "contact")
+
+    def phase_events(self, ids: TaskIds, m: mjx.Model, d: mjx.Data, info: Info) -> dict[str, jax.Array]:
+        """{phase: bool[]} of the phases under way in `d` (jittable): "contact" when the task's own
+        privileged contact force (the held part on the fixture or surface, not the pads) exceeds
+        CONTACT_EVENT_N. Tasks with an alignment or meshing phase add theirs."""
+        force = self.privileged(ids, m, d, info)["contact_force"]
+        return {"reset": jnp.ones((), bool), "contact": force > CONTACT_EVENT_N}
 
 
 def add_free_body(spec: mujoco.MjSpec, name: str, pos=(0, 0, 0)):

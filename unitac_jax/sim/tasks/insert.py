@@ -16,6 +16,7 @@ plugs are 180°-symmetric, so either pin→slot assignment counts (`pins_in_slot
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -247,6 +248,17 @@ class _Insert(base.Task):
             "contact_force": jnp.sum(base.contact_normal_forces(m, d) * involved),  # N, pins vs socket / table
             "latched": self.latched(ids, d),
         }
+
+    # Fine alignment: every pin end within ALIGN_LATERAL of its slot axis and at most ALIGN_HEIGHT above the
+    # mouth, the last few millimetres where a push can only be corrected by what the pads and the camera see.
+    ALIGN_LATERAL: ClassVar[float] = 0.002
+    ALIGN_HEIGHT: ClassVar[float] = 0.005
+    phases: ClassVar[tuple[str, ...]] = ("reset", "contact", "align")
+
+    def phase_events(self, ids, m, d, info):
+        p = self.pins_in_slots(ids, d)
+        near = jnp.all((jnp.linalg.norm(p[:, :2], axis=-1) <= self.ALIGN_LATERAL) & (p[:, 2] <= self.ALIGN_HEIGHT))
+        return {**super().phase_events(ids, m, d, info), "align": near}
 
 
 @dataclasses.dataclass(frozen=True)

@@ -14,6 +14,7 @@ count either, so the task needs the force signal (tactile shear/normal), not jus
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -106,6 +107,13 @@ class _Wipe(base.Task):
             "contact_pos": where,
             "force_band": jnp.array([self.force_lo, self.force_hi]),
         }
+
+    # "align" for wiping: a waypoint has been covered, i.e. the sponge presses within the force band on the
+    # path, the phase where a push changes the pressure that feedback must hold.
+    phases: ClassVar[tuple[str, ...]] = ("reset", "contact", "align")
+
+    def phase_events(self, ids, m, d, info):
+        return {**super().phase_events(ids, m, d, info), "align": jnp.any(info["covered"])}
 
 
 @dataclasses.dataclass(frozen=True)
