@@ -169,10 +169,11 @@ def test_train_config_per_task_options_and_an_older_run_s_string_form():
 def test_the_registries_are_keyed_by_the_names_configs_accept():
     from unitac_jax import schema
     from unitac_jax.models.variants import MODEL_PRESETS, VARIANTS, make_variant
-    from unitac_jax.sim.perturb import PROFILES
+    from unitac_jax.sim.perturb import HELD_OUT, PROFILES
     from unitac_jax.sim.tasks import REGISTRY
 
     assert tuple(PROFILES) == schema.PERTURB_PROFILES and tuple(MODEL_PRESETS) == schema.MODEL_SIZES
+    assert tuple(HELD_OUT) == schema.HELD_OUT_PROFILES
     assert VARIANTS == schema.MODEL_VARIANTS and set(REGISTRY) <= set(schema.TASKS)
     for variant in schema.MODEL_VARIANTS:  # every name a config accepts builds
         make_variant(variant, "tiny")

@@ -174,6 +174,8 @@ def _train_cli(*args, tmp_path):
         (["--data.task_params=insert_usb.socket_xy_range=0:0"], "--data.task_params.insert_usb.socket_xy_range=0,0"),
         (["--model.variant=vison_only"], "Did you mean 'vision_only'"),
         (["--data.perturb_profile=strnog"], "Did you mean 'strong'"),
+        (["--eval.conditions=clean,heldout_upp"], "Did you mean 'heldout_up'"),
+        (["--eval.conditions=up", "--eval.profiles=up:base=default;dirction=0,0,1"], "Did you mean 'direction'"),
         (["--stage1.batch_size=0"], "--stage1.batch_size=0: must be >= 1"),
         (["--stage1.steps=-1"], "--stage1.steps=-1: must be >= 1"),
         (["--vmae.log_every=0"], "--vmae.log_every=0: must be >= 1"),

@@ -53,9 +53,17 @@ def eval_params(ctx: StageContext, mcfg):
     return want, ctx.stage_params(want, model_param_target(mcfg))
 
 
+def eval_env_factory(cfg):
+    """task -> the env the evaluation runs `task` in: the run's scene (`--data.*`), with the named profiles,
+    `--data.profiles` and `--eval.profiles` for its conditions to refer to."""
+    from unitac_jax.sim import make_env
+
+    user = user_profiles(cfg.data, cfg.eval.profiles)
+    return lambda task, **kw: task_env(make_env, cfg.data, task, profiles=user, **kw)
+
+
 def run_eval(ctx: StageContext) -> dict:
     from unitac_jax.evaluation.closed_loop import PolicyBundle, evaluate, success_table, write_results
-    from unitac_jax.sim import make_env
 
     mcfg = ctx.model_config()
     stage, params = eval_params(ctx, mcfg)
@@ -64,10 +72,8 @@ def run_eval(ctx: StageContext) -> dict:
     ids, mask = encode_texts(tok, ctx.instructions(), mcfg.instruction_len, "instruction")
     instructions = {t: (ids[i], mask[i]) for i, t in enumerate(ctx.tasks)}
     policy = PolicyBundle(mcfg, params, ctx.load_norm(), ctx.cfg.eval.num_flow_steps)
-    # The conditions' profiles: named ones, --data.profiles and --eval.profiles (checked at parse time too).
-    user = user_profiles(ctx.cfg.data, ctx.cfg.eval.profiles)
     rows = evaluate(
-        lambda task, **kw: task_env(make_env, ctx.cfg.data, task, profiles=user, **kw),
+        eval_env_factory(ctx.cfg),
         ctx.tasks,
         ctx.cfg.eval.conditions,
         policy,
