@@ -41,13 +41,13 @@ OPEN_LOOP_FAIL = 0.5  # open-loop replay must fail in at least this share of see
 CLOSED_LOOP_SUCCESS = 0.8  # ... while the closed-loop expert succeeds in at least this share
 
 
-def make_calibration(env, expert, batch: int, steps: int, push: perturb_lib.PerturbProfile):
-    """A jitted (key, first_index) -> per-seed outcomes [batch] of the four runs for one push profile."""
-    clean = perturb_lib.PROFILES["clean"]
-    profiles = (clean, push)
+def make_calibration(env, expert, batch: int, steps: int, pushes: tuple):
+    """A jitted (key, first_index, push) -> per-seed outcomes [batch] of the four runs under `pushes[push]`:
+    one program per task for every profile and scale (the push is chosen by a traced index)."""
+    profiles = (perturb_lib.PROFILES["clean"],) + tuple(pushes)
     labeler = make_labeler(env)
 
-    def run(key, first_index):
+    def run(key, first_index, push):
         index = first_index + jnp.arange(batch, dtype=jnp.int32)
         keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, index)
         k_models = jax.vmap(lambda k: jax.random.fold_in(k, MODEL_KEY))(keys)
@@ -55,9 +55,8 @@ def make_calibration(env, expert, batch: int, steps: int, push: perturb_lib.Pert
         axes = jax.tree_util.tree_map(lambda _: None, env.mjx_model).tree_replace({k: 0 for k in fields})
         # Both conditions in one batch: rows [0, batch) clean, [batch, 2 batch) pushed, same seeds.
         keys2 = jnp.concatenate([keys, keys])
-        fields2 = jax.tree.map(lambda x: jnp.concatenate([x, x]), fields)
-        models2 = env.mjx_model.tree_replace(fields2)
-        which = jnp.repeat(jnp.arange(2, dtype=jnp.int32), batch)
+        models2 = env.mjx_model.tree_replace(jax.tree.map(lambda x: jnp.concatenate([x, x]), fields))
+        which = jnp.concatenate([jnp.zeros((batch,), jnp.int32), jnp.full((batch,), 1 + push, jnp.int32)])
         rows, _, closed = synth_lib.rollout(
             env, expert, labeler, profiles, steps, keys2, models2, axes, record=False, profile_index=which
         )
@@ -86,16 +85,12 @@ def make_calibration(env, expert, batch: int, steps: int, push: perturb_lib.Pert
     return jax.jit(run)
 
 
-def calibrate(task: str, push, seeds: int, batch: int, steps: int, seed: int) -> dict:
-    env = make_env(task, tactile=False, cameras=False, episode_steps=steps)
-    expert = make_expert(task, env)
-    env.check_profile(push)
-    fn = make_calibration(env, expert, batch, steps, push)
+def calibrate(fn, task: str, push_index: int, seeds: int, batch: int, steps: int, seed: int) -> dict:
     key = jax.random.PRNGKey(seed)
     parts = []
     t0 = time.perf_counter()
     for start in range(0, seeds, batch):
-        out = jax.device_get(fn(key, jnp.int32(start)))
+        out = jax.device_get(fn(key, jnp.int32(start), jnp.int32(push_index)))
         n = min(batch, seeds - start)
         parts.append({k: np.asarray(v)[:n] for k, v in out.items()})
         done = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
@@ -173,30 +168,42 @@ def main(argv=None) -> int:
     if os.path.exists(jpath):
         with open(jpath) as f:
             results = json.load(f)
+    combos = [(name, scale, prof.scaled(scale)) for name, prof in profiles.items() for scale in scales]
     for task in tasks:
-        for name, prof in profiles.items():
-            for scale in scales:
-                key = f"{task}/{name}/x{scale:g}"
-                old = results.get(key)
-                if old and old["result"]["seeds"] == args.seeds and old["result"]["steps"] == args.steps:
-                    print(f"[push_calibration] {key}: done earlier, skipped", flush=True)
-                    continue
-                push = prof.scaled(scale)
-                print(f"[push_calibration] {key}: {args.seeds} seeds x {args.steps} steps", flush=True)
-                res = calibrate(task, push, args.seeds, args.batch, args.steps, args.seed)
-                results[key] = {
-                    "task": task,
-                    "profile": name,
-                    "scale": scale,
-                    "profile_params": perturb_lib.describe(push),
-                    "device": jax.devices()[0].device_kind,
-                    "seed": args.seed,
-                    "result": res,
-                }
-                with open(jpath, "w") as f:
-                    json.dump(results, f, indent=1)
-                with open(mpath, "w") as f:
-                    f.write(markdown(results))
+        todo = []
+        for i, (name, scale, _) in enumerate(combos):
+            old = results.get(f"{task}/{name}/x{scale:g}")
+            if old and old["result"]["seeds"] == args.seeds and old["result"]["steps"] == args.steps:
+                print(f"[push_calibration] {task}/{name}/x{scale:g}: done earlier, skipped", flush=True)
+            else:
+                todo.append(i)
+        if not todo:
+            continue
+        env = make_env(task, tactile=False, cameras=False, episode_steps=args.steps)
+        try:
+            for _, _, push in combos:
+                env.check_profile(push)
+        except ConfigError as e:
+            raise SystemExit(f"push_calibration: {task}: {e}") from None
+        fn = make_calibration(env, make_expert(task, env), args.batch, args.steps, tuple(p for _, _, p in combos))
+        for i in todo:
+            name, scale, push = combos[i]
+            key = f"{task}/{name}/x{scale:g}"
+            print(f"[push_calibration] {key}: {args.seeds} seeds x {args.steps} steps", flush=True)
+            res = calibrate(fn, task, i, args.seeds, args.batch, args.steps, args.seed)
+            results[key] = {
+                "task": task,
+                "profile": name,
+                "scale": scale,
+                "profile_params": perturb_lib.describe(push),
+                "device": jax.devices()[0].device_kind,
+                "seed": args.seed,
+                "result": res,
+            }
+            with open(jpath, "w") as f:
+                json.dump(results, f, indent=1)
+            with open(mpath, "w") as f:
+                f.write(markdown(results))
     print(markdown(results))
     print(f"[push_calibration] {jpath}, {mpath}")
     return 0

@@ -113,3 +113,25 @@ def test_a_run_saved_with_the_string_form_of_the_per_task_options_resumes_with_t
     other = config_lib.apply_overrides(cfg, ["--data.task_params.insert_usb.socket_yaw_range=0.1"])
     with pytest.raises(PipelineError, match=r"different config \(data.task_params.insert_usb.socket_yaw_range\)"):
         Run(other, resume=True)
+
+
+def test_held_out_conditions_are_free_on_resume_and_evaluated_beside_the_runs_own(tmp_path):
+    """A finished run re-evaluated under other conditions (held-out profiles, a user profile) writes them into
+    eval_c<key>/ beside eval/; the same conditions again are that evaluation; an edited user profile is another."""
+    from unitac_jax.pipeline.evaluate import conditions_key, eval_marker
+    from unitac_jax.pipeline.run import write_json
+
+    cfg = config_lib.apply_overrides(get_preset("quickstart"), [f"--run_dir={tmp_path / 'run'}"])
+    _saved(cfg.run_dir, cfg)
+    held_out = config_lib.apply_overrides(
+        cfg, ["--eval.conditions=clean,heldout_up,up+physics", "--eval.profiles=up:base=default;direction=0,0,1"]
+    )
+    Run(held_out, resume=True)  # no "different config"
+    run = cfg.run_dir
+    write_json(os.path.join(run, "stages", "eval.json"), {"results": "x"})  # an older marker: the default conditions
+    key = conditions_key(held_out.data, held_out.eval)
+    assert eval_marker(cfg, run) == "eval" and eval_marker(held_out, run) == f"eval_c{key}"
+    write_json(os.path.join(run, "stages", "eval.json"), {"results": "x", "conditions_key": key})
+    assert eval_marker(held_out, run) == "eval"  # eval/ now holds these conditions
+    edited = config_lib.apply_overrides(held_out, ["--eval.profiles=up:base=default;direction=0,1,0"])
+    assert conditions_key(edited.data, edited.eval) != key and eval_marker(edited, run).startswith("eval_c")

@@ -20,8 +20,11 @@ def eval_marker(cfg, run_dir: str) -> str:
     flow step count of a finished run neither skips nor overwrites the earlier results:
     - "eval" for the final checkpoint, "eval_<stage>" for an explicit eval.stage;
     - with "_flow<n>" appended when that folder already holds an evaluation made with another
-      eval.num_flow_steps (each marker records its count; markers from before that count as the default 10).
-    So a run's own evaluation is always eval/, whatever its step count."""
+      eval.num_flow_steps (each marker records its count; markers from before that count as the default 10);
+    - then with "_c<key>" appended when that folder holds an evaluation of other conditions (`conditions_key`
+      of eval.conditions and the profiles they name; markers from before that count as the default
+      conditions), so a finished run can be evaluated under held-out conditions beside its own results.
+    So a run's own evaluation is always eval/, whatever its step count and conditions."""
     from unitac_jax.training.config import EvalConfig
 
     name = "eval" if cfg.eval.stage == "final" else f"eval_{cfg.eval.stage}"
@@ -32,7 +35,29 @@ def eval_marker(cfg, run_dir: str) -> str:
             recorded = json.load(f).get("num_flow_steps", EvalConfig.num_flow_steps)
         if recorded != n:
             name += f"_flow{n}"
+    marker = os.path.join(run_dir, "stages", f"{name}.json")
+    if os.path.exists(marker):
+        with open(marker) as f:
+            recorded = json.load(f).get("conditions_key") or conditions_key(cfg.data, EvalConfig())
+        key = conditions_key(cfg.data, cfg.eval)
+        if recorded != key:
+            name += f"_c{key}"
     return name
+
+
+def conditions_key(data, eval_cfg) -> str:
+    """8 hex digits naming an evaluation's conditions: their names and the full parameters of the profiles
+    they refer to (a user profile edited in its file is another condition)."""
+    import hashlib
+
+    from unitac_jax.sim import perturb
+
+    user = user_profiles(data, eval_cfg.profiles)
+    spec = []
+    for c in eval_cfg.conditions:
+        name, kinds = perturb.split_condition(c)
+        spec.append([c, perturb.describe(perturb.get_profile(name, user)), list(kinds)])
+    return hashlib.sha1(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:8]
 
 
 def eval_params(ctx: StageContext, mcfg):
@@ -95,4 +120,6 @@ def run_eval(ctx: StageContext) -> dict:
         "plot": plot if rows else None,
         "rows": rows,
         "num_flow_steps": ctx.cfg.eval.num_flow_steps,
+        "conditions": list(ctx.cfg.eval.conditions),
+        "conditions_key": conditions_key(ctx.cfg.data, ctx.cfg.eval),
     }

@@ -58,7 +58,15 @@ def write_json(path: str, obj: Any) -> None:
 
 # run_dir is where the run lives, not what it is: the config.json found in the directory being resumed is that
 # run's, however the directory is spelled (a trailing slash, a relative path) or wherever it was moved or copied.
-_FREE_ON_RESUME = ("run_dir", "stages", "progress", "eval.stage", "eval.num_flow_steps")
+_FREE_ON_RESUME = (
+    "run_dir",
+    "stages",
+    "progress",
+    "eval.stage",
+    "eval.num_flow_steps",
+    "eval.conditions",  # another set of conditions is evaluated into its own folder (evaluate.eval_marker)
+    "eval.profiles",
+)
 
 
 class Run:
