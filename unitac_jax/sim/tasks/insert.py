@@ -256,9 +256,14 @@ class _Insert(base.Task):
     phases: ClassVar[tuple[str, ...]] = ("reset", "contact", "align")
 
     def phase_events(self, ids, m, d, info):
+        """ "contact" also counts the pins entering the socket mouth: at 0.3 mm clearance a well-aligned plug
+        goes in without touching a wall, and from there on the socket guides it, as a touch would."""
         p = self.pins_in_slots(ids, d)
-        near = jnp.all((jnp.linalg.norm(p[:, :2], axis=-1) <= self.ALIGN_LATERAL) & (p[:, 2] <= self.ALIGN_HEIGHT))
-        return {**super().phase_events(ids, m, d, info), "align": near}
+        lateral = jnp.linalg.norm(p[:, :2], axis=-1)
+        near = jnp.all((lateral <= self.ALIGN_LATERAL) & (p[:, 2] <= self.ALIGN_HEIGHT))
+        entered = jnp.any((p[:, 2] <= 0.0) & (lateral <= self.ALIGN_LATERAL))
+        events = super().phase_events(ids, m, d, info)
+        return {**events, "contact": events["contact"] | entered, "align": near}
 
 
 @dataclasses.dataclass(frozen=True)
