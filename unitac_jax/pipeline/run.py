@@ -73,6 +73,8 @@ _FREE_ON_RESUME = (
     "model.execute_steps",
     "model.realtime_chunking",
     "model.rtc_frozen_steps",
+    "eval.conditions",  # another set of conditions is evaluated into its own folder (evaluate.eval_marker)
+    "eval.profiles",
 )
 
 

@@ -16,6 +16,7 @@ plugs are 180°-symmetric, so either pin→slot assignment counts (`pins_in_slot
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -247,6 +248,22 @@ class _Insert(base.Task):
             "contact_force": jnp.sum(base.contact_normal_forces(m, d) * involved),  # N, pins vs socket / table
             "latched": self.latched(ids, d),
         }
+
+    # Fine alignment: every pin end within ALIGN_LATERAL of its slot axis and at most ALIGN_HEIGHT above the
+    # mouth, the last few millimetres where a push can only be corrected by what the pads and the camera see.
+    ALIGN_LATERAL: ClassVar[float] = 0.002
+    ALIGN_HEIGHT: ClassVar[float] = 0.005
+    phases: ClassVar[tuple[str, ...]] = ("reset", "contact", "align")
+
+    def phase_events(self, ids, m, d, info):
+        """ "contact" also counts the pins entering the socket mouth: at 0.3 mm clearance a well-aligned plug
+        goes in without touching a wall, and from there on the socket guides it, as a touch would."""
+        p = self.pins_in_slots(ids, d)
+        lateral = jnp.linalg.norm(p[:, :2], axis=-1)
+        near = jnp.all((lateral <= self.ALIGN_LATERAL) & (p[:, 2] <= self.ALIGN_HEIGHT))
+        entered = jnp.any((p[:, 2] <= 0.0) & (lateral <= self.ALIGN_LATERAL))
+        events = super().phase_events(ids, m, d, info)
+        return {**events, "contact": events["contact"] | entered, "align": near}
 
 
 @dataclasses.dataclass(frozen=True)
