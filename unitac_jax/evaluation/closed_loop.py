@@ -50,6 +50,71 @@ def eval_reset_keys(key, per_condition: int, n_cond: int):
     return keys, profile_index, k_plan
 
 
+@dataclasses.dataclass(frozen=True)
+class Student:
+    """A trained policy's 2 Hz plan and 30 Hz action on a batch of env states: the one program of the student
+    that the closed-loop evaluation and the DAgger rollout (pipeline/dagger.py) both run, so the data DAgger
+    aggregates come from the policy that evaluation measures. Build it with `make_student`."""
+
+    policy: PolicyBundle
+    stats: dict
+    instruction: dict  # {"ids", "mask"} [B, L]
+    hist_len: int
+
+    def initial_history(self, states):
+        return initial_tactile_history(states.obs["tactile"], self.stats["tactile_scale"], self.hist_len)
+
+    def plan(self, params, states, history, key) -> dict:
+        """The chunk {"actions" [B, H, 8] absolute-normalised, "future_latents"} planned from `states`."""
+        return plan_chunk(
+            params,
+            self.policy.cfg,
+            self.stats,
+            states.obs,
+            self.instruction,
+            key,
+            self.policy.num_flow_steps,
+            history if self.hist_len else None,
+        )
+
+    def act(self, params, states, chunk, i) -> tuple[jax.Array, jax.Array]:
+        """(normalised action [B, 8], raw joint targets [B, 8]) at step `i` of `chunk`: the controller's
+        correction from the current tactile frame where the variant has one, else the chunk's row."""
+        cfg = self.policy.cfg
+        obs = normalize_obs(states.obs, self.stats)
+        if cfg.use_controller:
+            a = inference.controller_step(params, cfg, chunk["actions"], chunk["future_latents"], obs["tactile"], i)
+        else:
+            a = jnp.take(chunk["actions"], jnp.minimum(i, chunk["actions"].shape[1] - 1), axis=1)
+        return a, actions_from_unit(a, self.stats)
+
+    def observe(self, history, states):
+        """The tactile history after a step (unchanged for variants without one)."""
+        return self.observe_frame(history, states.obs["tactile"])
+
+    def observe_frame(self, history, raw_tactile):
+        """The tactile history after a step whose raw gel fields [B, ...] are `raw_tactile`."""
+        if not self.hist_len:
+            return history
+        return jnp.concatenate([history[:, 1:], raw_tactile[:, None] / self.stats["tactile_scale"]], axis=1)
+
+
+def make_student(policy: PolicyBundle, instr_ids: np.ndarray, instr_mask: np.ndarray, batch: int) -> Student:
+    """The `Student` of `policy` for a batch of `batch` episodes of one instruction; checks the norm stats and
+    the chunk length before anything compiles."""
+    cfg = policy.cfg
+    if cfg.backbone.action_horizon < schema.STEPS_PER_CHUNK:
+        raise ValueError(
+            f"action_horizon {cfg.backbone.action_horizon} < {schema.STEPS_PER_CHUNK} control steps per 2 Hz chunk: "
+            "the chunk would run out before the next plan"
+        )
+    ids = jnp.broadcast_to(jnp.asarray(instr_ids, jnp.int32), (batch,) + np.shape(instr_ids))
+    mask = jnp.broadcast_to(jnp.asarray(instr_mask, bool), (batch,) + np.shape(instr_mask))
+    stats = policy_stats(policy.norm, cfg.action_space, cfg.backbone.action_horizon)
+    hist_len = cfg.history_len if cfg.tactile_history == "ssm" else 0
+    return Student(policy=policy, stats=stats, instruction={"ids": ids, "mask": mask}, hist_len=hist_len)
+
+
 def make_rollout(
     env,
     policy: PolicyBundle,
@@ -76,42 +141,23 @@ def make_rollout(
     n_cond = len(conditions)
     per_condition = num_episodes
     num_episodes = n_cond * per_condition
-    cfg = policy.cfg
-    norm = policy.norm
     steps_per_chunk = schema.STEPS_PER_CHUNK
-    if cfg.backbone.action_horizon < steps_per_chunk:
-        raise ValueError(
-            f"action_horizon {cfg.backbone.action_horizon} < {steps_per_chunk} control steps per 2 Hz chunk: the "
-            "chunk would run out before the next plan"
-        )
+    student = make_student(policy, instr_ids, instr_mask, num_episodes)  # checked before any compile
     n_chunks = math.ceil(env.cfg.episode_steps / steps_per_chunk)
-    hist_len = cfg.history_len if cfg.tactile_history == "ssm" else 0
-    ids = jnp.broadcast_to(jnp.asarray(instr_ids, jnp.int32), (num_episodes,) + np.shape(instr_ids))
-    mask = jnp.broadcast_to(jnp.asarray(instr_mask, bool), (num_episodes,) + np.shape(instr_mask))
-    instruction = {"ids": ids, "mask": mask}
     step_env = jax.vmap(env.step)
-
-    stats = policy_stats(norm, cfg.action_space, cfg.backbone.action_horizon)  # checked before any compile
-    scale = stats["tactile_scale"]
 
     def rollout(params, key):
         keys, profile_index, k_plan = eval_reset_keys(key, per_condition, n_cond)
         states = jax.vmap(lambda k, p: reset_episode(env, profiles, k, None, p))(keys, profile_index)
         grasp0 = in_hand_offset(jax.vmap(env.privileged)(states))
-        history = initial_tactile_history(states.obs["tactile"], scale, hist_len)
+        history = student.initial_history(states)
 
         def control_step(carry, i):
             states, history, chunk = carry
-            obs = normalize_obs(states.obs, stats)
             before = _object_pos(env, states)
-            if cfg.use_controller:
-                a = inference.controller_step(params, cfg, chunk["actions"], chunk["future_latents"], obs["tactile"], i)
-            else:
-                a = jnp.take(chunk["actions"], jnp.minimum(i, chunk["actions"].shape[1] - 1), axis=1)
-            action = actions_from_unit(a, stats)
+            a, action = student.act(params, states, chunk, i)
             states = step_env(states, action.astype(jnp.float32))
-            if hist_len:
-                history = jnp.concatenate([history[:, 1:], states.obs["tactile"][:, None] / scale], axis=1)
+            history = student.observe(history, states)
             metrics = {
                 "residual": jnp.mean(jnp.abs(a - jnp.take(chunk["actions"], i, axis=1)), axis=-1),  # [E]
                 "perturbed": jnp.any(states.perturb.active, axis=-1),  # [E]: a push on object or hand
@@ -136,9 +182,7 @@ def make_rollout(
 
         def plan_step(carry, k):
             states, history = carry
-            chunk = plan_chunk(
-                params, cfg, stats, states.obs, instruction, k, policy.num_flow_steps, history if hist_len else None
-            )
+            chunk = student.plan(params, states, history, k)
             (states, history, _), metrics = jax.lax.scan(
                 control_step, (states, history, chunk), jnp.arange(steps_per_chunk)
             )

@@ -167,3 +167,51 @@ def plot_traces(arrays: dict, conditions: Sequence[str], png_path: str, title: s
     fig.savefig(png_path, dpi=100)
     plt.close(fig)
     return png_path
+
+
+def plot_rounds(rounds: Sequence[dict], losses: Sequence[Sequence[tuple[int, float]]], png_path: str) -> str:
+    """DAgger's per-round curves (pipeline/dagger.py): left, each round's fine-tune loss over its steps, one
+    line per round; right, per task the closed-loop success of that round's rollouts (all of them, and those
+    the expert never took over, when there are any) against the round. `rounds`: the rounds' summaries
+    {"round", "beta", "rollouts": {task: {"success", "student_only_success"}}}; `losses`: (step, loss) per round."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_loss, ax_succ) = plt.subplots(1, 2, figsize=(10, 3.8))
+    for summary, curve in zip(rounds, losses):
+        if curve:
+            steps, values = zip(*curve)
+            ax_loss.plot(steps, values, marker=".", label=f"round {summary['round']} (β {summary['beta']:.2f})")
+    ax_loss.set_xlabel("fine-tune step")
+    ax_loss.set_ylabel("stage-1 loss")
+    ax_loss.set_title("fine-tune loss per round")
+    if any(losses):
+        ax_loss.legend(fontsize=8)
+    r = [s["round"] for s in rounds]
+    tasks = _ordered([t for s in rounds for t in s["rollouts"]])
+    for task in tasks:
+        succ = [100 * s["rollouts"].get(task, {}).get("success", math.nan) for s in rounds]
+        line = ax_succ.plot(r, succ, marker="o", label=f"{task} (all rollouts)")[0]
+        own = [s["rollouts"].get(task, {}).get("student_only_success") for s in rounds]
+        if any(v is not None for v in own):
+            ax_succ.plot(
+                r,
+                [math.nan if v is None else 100 * v for v in own],
+                marker="x",
+                linestyle="--",
+                color=line.get_color(),
+                label=f"{task} (student alone)",
+            )
+    ax_succ.set_xlabel("round")
+    ax_succ.set_ylabel("success (%)")
+    ax_succ.set_ylim(-5, 105)
+    ax_succ.set_xticks(r)
+    ax_succ.set_title("closed-loop success of the round's rollouts")
+    ax_succ.legend(fontsize=8)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(png_path)), exist_ok=True)
+    fig.savefig(png_path, dpi=110)
+    plt.close(fig)
+    return png_path

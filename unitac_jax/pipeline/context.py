@@ -34,7 +34,7 @@ class StageContext:
     norm: NormStats | None = None
     tokenizer: Any = None
     device_data: Any = None
-    params: dict = dataclasses.field(default_factory=dict)  # "vmae", "stage1", "stage2"
+    params: dict = dataclasses.field(default_factory=dict)  # "vmae", "stage1", "dagger_r<r>", "stage2"
     _model_cfg: Any = None
 
     # ---- data ------------------------------------------------------------------------------------------
@@ -48,8 +48,19 @@ class StageContext:
         return [REGISTRY[t].instruction for t in self.tasks]
 
     def load_data(self):
+        """(EpisodeBatch, task index, clean, metas) of the run's dataset: the synthesised (or --data.mcap_dir)
+        episodes, then those of every DAgger round recorded so far (dagger/, pipeline/dagger.py)."""
         if self.data is not None:
             return self.data
+        self._load_base_data()
+        batches, task_index, metas = records.dagger_rounds(self.run, self.tasks)
+        if batches:
+            batch, base_index, _, base_metas = self.data
+            self.data = records.assemble([batch] + batches, [base_index] + task_index, list(base_metas) + metas)
+            print(f"[data] + {len(metas)} on-policy (DAgger) episodes of {len(batches)} round(s)")
+        return self.data
+
+    def _load_base_data(self):
         from unitac_jax.data.mcap import Dataset
 
         d = self.cfg.data
@@ -180,6 +191,14 @@ class StageContext:
         self.params[stage] = Checkpointer(directory).restore_params(target)
         return self.params[stage]
 
+    def backbone_stage(self) -> str:
+        """The stage whose params are the trained backbone: the last DAgger round's fine-tune where the dagger
+        stage finished, else stage 1."""
+        last = f"dagger_r{self.cfg.dagger.rounds - 1}"
+        if last in self.params or self.run.done("dagger") is not None:
+            return last
+        return "stage1"
+
     def mesh(self):
         """A (data, fsdp) mesh when several devices are present; None on one device (no sharding overhead)."""
         if jax.device_count() == 1:
@@ -221,10 +240,11 @@ def model_param_target(mcfg):
 
 
 def final_params(ctx: StageContext, mcfg):
-    """(stage, params) of the run's final checkpoint: stage 2's where the variant has one and it ran."""
+    """(stage, params) of the run's final checkpoint: stage 2's where the variant has one and it ran, else the
+    backbone's (`StageContext.backbone_stage`)."""
     stage = (
         "stage2"
         if mcfg.has_stage2 and ("stage2" in ctx.params or os.path.isdir(ctx.run.path("checkpoints", "stage2")))
-        else "stage1"
+        else ctx.backbone_stage()
     )
     return stage, ctx.stage_params(stage, model_param_target(mcfg))

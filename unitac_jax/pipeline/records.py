@@ -70,3 +70,25 @@ def load_recorded_task(run, task: str, record: dict):
             "the task again"
         )
     return episode_lib.stack_episodes(eps), metas
+
+
+def dagger_rounds(run, tasks) -> tuple[list, list, list]:
+    """The episodes of `tasks` of every DAgger round recorded in the run (`dagger/round_<r>.json` beside the
+    MCAP dataset `dagger/round_<r>/`, pipeline/dagger.py): (EpisodeBatch per round, task index per round, metas)."""
+    from unitac_jax.data.mcap import Dataset
+
+    batches, task_index, metas = [], [], []
+    r = 0
+    while os.path.exists(run.path("dagger", f"round_{r}.json")):
+        ds = Dataset(run.path("dagger", f"round_{r}"))
+        eps, ms = [], []
+        for ep, meta in ds.iter_episodes():
+            if meta.task in tasks:
+                eps.append(ep)
+                ms.append(meta)
+        if eps:
+            batches.append(episode_lib.stack_episodes(eps))
+            task_index.append(np.array([tasks.index(m.task) for m in ms], np.int32))
+            metas.extend(ms)
+        r += 1
+    return batches, task_index, metas

@@ -1,4 +1,5 @@
-"""The run of the two-stage UniTacVLA pipeline: data → VMAE pretraining → stage 1 → stage 2 → closed-loop eval → export.
+"""The run of the two-stage UniTacVLA pipeline: data → VMAE pretraining → stage 1 → (DAgger) → stage 2 → closed-loop
+eval → export.
 
 Every stage is selectable (`--stages`) and resumable: a finished stage leaves `stages/<name>.json` with its
 summary and is skipped on `--resume`; an interrupted training stage continues from its newest checkpoint.
@@ -19,7 +20,7 @@ from unitac_jax import config as config_lib
 from unitac_jax.training.config import TrainConfig
 from unitac_jax.training.distributed import is_main_process
 
-STAGE_ORDER = ("synth", "vmae", "stage1", "stage2", "eval", "export")
+STAGE_ORDER = ("synth", "vmae", "stage1", "dagger", "stage2", "eval", "export")
 
 
 class PipelineError(RuntimeError):
@@ -108,6 +109,7 @@ class Run:
 
 def _stage_functions() -> dict:
     """Each stage's `run_<stage>(ctx) -> summary`, in STAGE_ORDER."""
+    from unitac_jax.pipeline.dagger import run_dagger
     from unitac_jax.pipeline.evaluate import run_eval
     from unitac_jax.pipeline.export import run_export
     from unitac_jax.pipeline.synthesis import run_synth
@@ -117,6 +119,7 @@ def _stage_functions() -> dict:
         "synth": run_synth,
         "vmae": run_vmae,
         "stage1": run_stage1,
+        "dagger": run_dagger,
         "stage2": run_stage2,
         "eval": run_eval,
         "export": run_export,

@@ -104,7 +104,7 @@ def run_stage2(ctx: StageContext) -> dict:
     if not bool(jnp.any(~ds.clean)):
         print("[stage2] warning: no disturbance-recovery episodes in the dataset; training on clean data only")
 
-    params0 = ctx.stage_params("stage1", model_param_target(mcfg))
+    params0 = ctx.stage_params(ctx.backbone_stage(), model_param_target(mcfg))  # stage 1, or DAgger's fine-tune
     tx = steps_lib.make_optimizer(sc.optim, sc.steps, trainable_mask=steps_lib.stage2_trainable_mask(params0))
 
     def init():

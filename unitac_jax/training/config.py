@@ -30,7 +30,7 @@ TaskName = Literal[schema.TASKS]
 ProfileName = Literal[schema.PERTURB_PROFILES]
 VariantName = Literal[schema.MODEL_VARIANTS]
 SizeName = Literal[schema.MODEL_SIZES]
-StageName = Literal["synth", "vmae", "stage1", "stage2", "eval", "export"]
+StageName = Literal["synth", "vmae", "stage1", "dagger", "stage2", "eval", "export"]
 # {task: {field: number or tuple of numbers}}, set one entry at a time: --data.task_params.insert_usb.socket_yaw_range=0
 TaskFields = Annotated[FieldsByName, TaskName]
 ExecutorKeep = Literal["demonstrated", "all"]
@@ -39,6 +39,7 @@ EvalStage = Literal["final", "stage1", "stage2"]
 Schedule = Literal["cosine", "constant"]
 ComputeDtype = Literal["float32", "bfloat16"]
 ActionSpace = Literal["delta", "delta_step", "absolute"]
+BetaUnit = Literal["chunk", "episode"]
 
 EARLY_EPISODES = typing.get_args(EarlyEpisodes)
 EVAL_STAGES = typing.get_args(EvalStage)
@@ -199,6 +200,30 @@ class EvalConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class DaggerConfig:
+    """On-policy data (the `dagger` stage, pipeline/dagger.py): per round, the current student drives the scene,
+    the expert relabels the states it reached, the new episodes join the dataset and the backbone is fine-tuned
+    on all of it with the stage-1 objective."""
+
+    rounds: PositiveInt = 2
+    episodes: PositiveInt = 16  # student rollouts per task per round, in the synth stage's clean / pushed mix
+    # beta: the probability that the expert rather than the student controls, beta0 * beta_decay**round, drawn
+    # per chunk (each 2 Hz chunk executed by one of the two) or per episode (one of them for the whole episode)
+    beta0: Fraction = 0.5
+    beta_decay: Fraction = 0.5
+    beta_unit: BetaUnit = "chunk"
+    # control steps of expert rollout recorded from every relabelled (plan-boundary) state; 0 = the model's
+    # action horizon, so every state the student planned from gets a whole chunk of expert actions
+    label_steps: NonNegativeInt = 0
+    steps: PositiveInt = 100  # fine-tune steps per round (stage-1 objective, stage-1 batch size and optimiser)
+    log_every: PositiveInt = 10
+    checkpoint_every: PositiveInt = 100
+
+    def __post_init__(self):
+        check_fields(self)
+
+
+@dataclasses.dataclass(frozen=True)
 class MeshConfig:
     fsdp: PositiveInt = 1  # >1 shards large parameters over that many devices
 
@@ -211,6 +236,7 @@ class TrainConfig:
     name: str = "quickstart"
     run_dir: str = "runs/quickstart"
     seed: int = 0
+    # the default run leaves out "dagger" (on-policy rounds after stage 1): --stages=synth,vmae,stage1,dagger,...
     stages: tuple[StageName, ...] = ("synth", "vmae", "stage1", "stage2", "eval", "export")
     data: DataConfig = DataConfig()
     model: ModelSelect = ModelSelect()
@@ -218,6 +244,7 @@ class TrainConfig:
     stage1: StageConfig = StageConfig(steps=200, batch_size=32, optim=OptimConfig(lr=3e-4, warmup_steps=20))
     stage2: StageConfig = StageConfig(steps=100, batch_size=32, optim=OptimConfig(lr=3e-4, warmup_steps=10))
     loss: LossWeights = LossWeights()
+    dagger: DaggerConfig = DaggerConfig()
     clean_fraction: Fraction = 0.8  # stage 2 mix: 80% clean / 20% disturbance-recovery (paper)
     eval: EvalConfig = EvalConfig()
     mesh: MeshConfig = MeshConfig()
