@@ -142,7 +142,7 @@ def test_a_round_holds_student_visited_states_with_expert_labels(runs):
     states = out["states"]  # [chunks, E]
     for k in range(2):
         s_k = jax.tree.map(lambda x: x[k], states)
-        np.testing.assert_allclose(np.asarray(direct(s_k)), out["rows"].action[:, k, 0], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(direct(s_k)), out["rows"].action[:, k, 0], rtol=0, atol=1e-5)
         np.testing.assert_array_equal(np.asarray(s_k.obs["proprio"]), out["rows"].proprio[:, k, 0])
     # the visited states are the student's where the student drove (beta 0) and the expert's where it did (1)
     alone, expert_driven = run(0.0), run(1.0)

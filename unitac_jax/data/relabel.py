@@ -21,9 +21,18 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from unitac_jax.data import episode as episode_lib
-from unitac_jax.data.exploration import ExplorationNoise
-from unitac_jax.data.synth import _episode_step
+from unitac_jax.data.synth import expert_row
+
+
+def restart(expert, labeler, states):
+    """(expert states, labeler carries) of the expert restarted on each of a batch of env states [N]."""
+    return jax.vmap(expert.init)(states), jax.vmap(labeler.init)(states)
+
+
+def label_step(expert, labeler, states, es, lcarry, record: bool = True):
+    """One step of the expert's continuation on a batch [N], without the env step (a caller may batch it with
+    other env steps): (expert states, labeler carries, rows [N], actions [N, 8]) — `synth.expert_row`."""
+    return jax.vmap(functools.partial(expert_row, expert, labeler, record))(states, es, lcarry)
 
 
 def expert_continuation(env, expert, labeler, states, steps: int, split: int, record: bool = True):
@@ -34,25 +43,22 @@ def expert_continuation(env, expert, labeler, states, steps: int, split: int, re
     The push schedule in each state carries on (a push under way goes on acting on the continuation)."""
     if not 1 <= split <= steps:
         raise ValueError(f"split must be in 1..{steps}, got {split}")
-    es = jax.vmap(expert.init)(states)
-    lcarry = jax.vmap(labeler.init)(states)
-    step = jax.vmap(functools.partial(_episode_step, env, expert, labeler, record, ExplorationNoise(), None))
+    step_env = jax.vmap(env.step)
 
-    def body(carry, _):
-        (state, es, lcarry, _, _), (row, _) = step(carry, None)
-        return (state, es, lcarry, None, None), row
+    def body(carry, i):
+        state, es, lcarry, mid = carry
+        es, lcarry, row, action = label_step(expert, labeler, state, es, lcarry, record)
+        state = step_env(state, action)
+        mid = jax.tree.map(lambda a, b: jnp.where(i == split - 1, a, b), state, mid)
+        return (state, es, lcarry, mid), row
 
-    carry = (states, es, lcarry, None, None)
-    carry, head = jax.lax.scan(body, carry, None, length=split)
-    mid = carry[0]
-    carry, tail = jax.lax.scan(body, carry, None, length=steps - split)
-    rows = jax.tree.map(lambda a, b: jnp.swapaxes(jnp.concatenate([a, b], axis=0), 0, 1), head, tail)
-    n = states.step.shape[0]
-    rows = dataclasses.replace(rows, time_ns=jnp.broadcast_to(jnp.arange(steps, dtype=jnp.int32), (n, steps)))
-    return rows, mid, carry[0]
+    es, lcarry = restart(expert, labeler, states)
+    (final, _, _, mid), rows = jax.lax.scan(body, (states, es, lcarry, states), jnp.arange(steps))
+    return time_rows(rows), mid, final
 
 
-def batch_of(rows: episode_lib.Episode, length: int) -> episode_lib.EpisodeBatch:
-    """Relabelled segments as an EpisodeBatch of `length` rows each."""
-    n = rows.proprio.shape[0]
-    return episode_lib.EpisodeBatch(episodes=rows, length=jnp.full((n,), length, jnp.int32))
+def time_rows(rows):
+    """Time-major rows [steps, N] of a scan → [N, steps], `time_ns` the step index from the visited state."""
+    rows = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), rows)
+    n, steps = rows.proprio.shape[:2]
+    return dataclasses.replace(rows, time_ns=jnp.broadcast_to(jnp.arange(steps, dtype=jnp.int32), (n, steps)))

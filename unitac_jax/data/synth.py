@@ -83,20 +83,12 @@ def profile_assignment(episode_index, episodes: int, perturbed: int | None) -> n
     return (((i + 1) * perturbed) // episodes > (i * perturbed) // episodes).astype(np.int32)
 
 
-def _episode_step(env, expert, labeler, record: bool, exploration: ExplorationNoise, executor, carry, model):
-    """One control step of one episode: labels, the expert's action, the env step; its row and trace.
-    With an executor the env executes the executor's action, with exploration noise that (or the
-    expert's) action perturbed; the row always keeps the expert's."""
-    state, es, lcarry, noise_state, xs = carry
+def expert_row(expert, labeler, record: bool, state, es, lcarry, model=None):
+    """The expert's action from one env state and the episode row that records it (obs, labels, pad wrenches,
+    push, recovery flag; images and tactile only with `record`): (expert state, labeler carry, row, action).
+    The caller steps the env."""
     lcarry, labels = labeler(lcarry, state, model)
-    task_force = env.privileged(state, model).get("contact_force", jnp.zeros(()))
     es, action = expert.act(es, state, model)
-    executed = action
-    if executor is not None:
-        xs, executed = executor.act(xs, state, model)
-    if exploration.enabled:
-        noise_state, offset = exploration_lib.advance(exploration, noise_state, state.step)
-        executed = executed + offset
     row = episode_lib.Episode(
         images=state.obs["images"] if record else None,
         tactile=state.obs["tactile"] if record else None,
@@ -109,6 +101,22 @@ def _episode_step(env, expert, labeler, record: bool, exploration: ExplorationNo
         recovery=es.recovering,
         time_ns=state.step,
     )
+    return es, lcarry, row, action
+
+
+def _episode_step(env, expert, labeler, record: bool, exploration: ExplorationNoise, executor, carry, model):
+    """One control step of one episode: labels, the expert's action, the env step; its row and trace.
+    With an executor the env executes the executor's action, with exploration noise that (or the
+    expert's) action perturbed; the row always keeps the expert's."""
+    state, es, lcarry, noise_state, xs = carry
+    task_force = env.privileged(state, model).get("contact_force", jnp.zeros(()))
+    es, lcarry, row, action = expert_row(expert, labeler, record, state, es, lcarry, model)
+    executed = action
+    if executor is not None:
+        xs, executed = executor.act(xs, state, model)
+    if exploration.enabled:
+        noise_state, offset = exploration_lib.advance(exploration, noise_state, state.step)
+        executed = executed + offset
     state = env.step(state, executed, model)
     trace = {"phase": es.phase, "task_force": task_force.astype(jnp.float32), "sim_error": state.sim_error}
     if exploration.enabled:

@@ -82,8 +82,8 @@ def make_dagger_rollout(
     [E, chunks] (the expert executed that chunk), "start_step" [E, chunks], "success" / "ever_success" [E]
     (the task predicate of the executed episode) and, with `keep_states`, "states" (the plan-boundary env
     states, [chunks, E]: for tests that call the expert on them)."""
+    from unitac_jax.data import relabel
     from unitac_jax.data.labels import make_labeler
-    from unitac_jax.data.relabel import expert_continuation
     from unitac_jax.data.synth import reset_episode
     from unitac_jax.evaluation.closed_loop import make_student
     from unitac_jax.sim import perturb as perturb_lib
@@ -96,6 +96,9 @@ def make_dagger_rollout(
     profs = tuple(perturb_lib.get_profile(p) for p in profiles)
     n_chunks = math.ceil(env.cfg.episode_steps / spc)
     step_env = jax.vmap(env.step)
+
+    def cat(a, b):
+        return jax.tree.map(lambda x, y: jnp.concatenate([x, y]), a, b)
 
     def select(mask, a, b):  # per episode: a where mask else b, over a batched pytree
         return jax.tree.map(lambda x, y: jnp.where(mask.reshape(mask.shape + (1,) * (x.ndim - 1)), x, y), a, b)
@@ -113,16 +116,29 @@ def make_dagger_rollout(
         def plan_step(carry, xs):
             states, history = carry
             k, expert_controls = xs
-            rows, mid, _ = expert_continuation(env, expert, labeler, states, steps, spc)
             chunk = student.plan(params, states, history, k)
+            es, lcarry = relabel.restart(expert, labeler, states)
 
-            def control_step(carry, i):
-                s, h = carry
-                _, action = student.act(params, s, chunk, i)
-                s = step_env(s, action.astype(jnp.float32))
-                return (s, student.observe(h, s)), None
+            # One scan and one batched env step [2E] for both branches: the student executing its chunk
+            # (the first 15 steps) and the expert's continuation from the same states (`steps` steps), so
+            # the program holds one MJX step, not two.
+            def step(c, i):
+                s_student, h, s_expert, es, lcarry, mid = c
+                es, lcarry, row, a_expert = relabel.label_step(expert, labeler, s_expert, es, lcarry)
+                _, a_student = student.act(params, s_student, chunk, jnp.minimum(i, spc - 1))
+                both = step_env(cat(s_student, s_expert), jnp.concatenate([a_student, a_expert]).astype(jnp.float32))
+                new_student = jax.tree.map(lambda x: x[:num_episodes], both)
+                new_expert = jax.tree.map(lambda x: x[num_episodes:], both)
+                running = i < spc
+                s_student = jax.tree.map(lambda a, b: jnp.where(running, a, b), new_student, s_student)
+                h = jnp.where(running, student.observe(h, new_student), h)
+                mid = jax.tree.map(lambda a, b: jnp.where(i == spc - 1, a, b), new_expert, mid)
+                return (s_student, h, new_expert, es, lcarry, mid), row
 
-            (s_student, h_student), _ = jax.lax.scan(control_step, (states, history), jnp.arange(spc))
+            (s_student, h_student, _, _, _, mid), rows = jax.lax.scan(
+                step, (states, history, states, es, lcarry, states), jnp.arange(steps)
+            )
+            rows = relabel.time_rows(rows)
             h_expert = history
             for t in range(1, spc + 1):  # the student's tactile history sees the frames of the expert's chunk
                 frame = rows.tactile[:, t] if t < spc else mid.obs["tactile"]
