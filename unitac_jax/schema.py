@@ -61,6 +61,7 @@ MODEL_VARIANTS = (
     "tacmamba",
     "unitac_dagger",
     "abl_tactile_only",
+    "abl_queries",
     "abl_tcot",
     "abl_coarse",
     "abl_fine",

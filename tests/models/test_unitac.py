@@ -215,6 +215,7 @@ def test_every_variant_traces_both_stages_with_the_right_components():
         "vla_touch": {"backbone", "bridge"},
         "tacmamba": {"backbone", "tactile_encoder", "history_encoder"},
         "abl_tactile_only": {"backbone", "tactile_encoder"},
+        "abl_queries": {"backbone", "tactile_encoder"},
         "abl_tcot": {"backbone", "tactile_encoder", "tcot", "tcot_in_proj"},
         "abl_coarse": {"backbone", "tactile_encoder", "tcot", "tcot_in_proj", "coarse"},
         "abl_fine": {"backbone", "tactile_encoder", "tcot", "tcot_in_proj", "coarse", "fine_dit", "tcot_context_proj"},
@@ -243,10 +244,13 @@ def test_every_variant_traces_both_stages_with_the_right_components():
             with pytest.raises(ConfigError, match="no stage-2 component"):
                 stage(UniTacVLA.stage2_loss)
     ladder_switches = [
-        (c.use_tcot, c.use_coarse, c.use_fine, c.use_controller)
+        (c.backbone.use_queries, c.use_tcot, c.use_coarse, c.use_fine, c.use_controller)
         for c in map(lambda n: make_variant(n, "tiny"), ABLATION_LADDER)
     ]
-    assert ladder_switches == [(0, 0, 0, 0), (1, 0, 0, 0), (1, 1, 0, 0), (1, 1, 1, 0), (1, 1, 1, 1)]
+    assert ladder_switches == [(0, 0, 0, 0, 0), (1, 0, 0, 0, 0), (1, 1, 0, 0, 0), (1, 1, 1, 0, 0)] + [
+        (1, 1, 1, 1, 0),
+        (1, 1, 1, 1, 1),
+    ]
 
 
 def test_vision_only_trains_without_tactile_and_vla_touch_bridge_refines():

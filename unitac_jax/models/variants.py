@@ -16,8 +16,13 @@ Variants (`make_variant(name, size)`):
 - `vla_touch`: the vision-only VLA left untouched + the interpolant (stochastic-bridge) chunk refiner,
   conditioned on a tactile force estimate (`bridge_kind="mlp"|"lstm"` for the alternatives).
 - `tacmamba`: a selective-SSM tactile-history encoder whose output is a soft prompt in the prefix.
-- `unitac_dagger` (UniTacVLA†): the full model, tactile input removed at inference.
-- ablation ladder: `abl_tactile_only` → `abl_tcot` → `abl_coarse` → `abl_fine` → `abl_full` (+controller).
+- `unitac_dagger` (UniTacVLA†): the full model, tactile input removed at inference. Its training is the full
+  model's, so a study evaluates a trained `unitac` checkpoint with `--eval.drop_tactile=true` rather than
+  training this copy.
+- ablation ladder (`ABLATION_LADDER`), each rung the one below plus one component (`LADDER_COMPONENTS`):
+  `abl_tactile_only` (tactile tokens in the prefix) → `abl_queries` (+ the 16·K unified tactile queries)
+  → `abl_tcot` (+ T-CoT head) → `abl_coarse` (+ coarse predictor) → `abl_fine` (+ fine DiT) → `abl_full`
+  (+ mixed controller).
 """
 
 from __future__ import annotations
@@ -180,19 +185,18 @@ def _variant(cfg: UniTacVLAConfig, name: str, bridge_kind: str) -> UniTacVLAConf
         return _switches(cfg, False, use_tactile_input=False, bridge=bridge, **_NO_HEADS)
     if name == "tacmamba":
         return _switches(cfg, False, use_tactile_input=False, tactile_history="ssm", **_NO_HEADS)
-    ladder = {
-        "abl_tactile_only": dict(queries=False, **_NO_HEADS),
-        "abl_tcot": dict(queries=True, use_tcot=True, use_coarse=False, use_fine=False, use_controller=False),
-        "abl_coarse": dict(queries=True, use_tcot=True, use_coarse=True, use_fine=False, use_controller=False),
-        "abl_fine": dict(queries=True, use_tcot=True, use_coarse=True, use_fine=True, use_controller=False),
-    }
-    kw = dict(ladder[name])
-    return _switches(cfg, kw.pop("queries"), use_tactile_input=True, **kw)
+    # A rung switches on the components of every rung up to it, so each adds exactly its own one.
+    on = set(LADDER_COMPONENTS[: ABLATION_LADDER.index(name) + 1])
+    kw = {k: k in on for k in LADDER_COMPONENTS if k != "use_queries"}
+    return _switches(cfg, "use_queries" in on, **kw)
 
 
 VARIANTS = schema.MODEL_VARIANTS  # the names are the config's (unitac_jax.schema); _variant builds each
 BASELINES = ("vision_only", "tacvla", "vla_touch", "tacmamba", "unitac_dagger")
-ABLATION_LADDER = ("abl_tactile_only", "abl_tcot", "abl_coarse", "abl_fine", "abl_full")
+ABLATION_LADDER = ("abl_tactile_only", "abl_queries", "abl_tcot", "abl_coarse", "abl_fine", "abl_full")
+# The component each rung of ABLATION_LADDER adds to the rung below (the first: to the vision-only VLA).
+# use_queries is the backbone's switch, the rest UniTacVLAConfig's.
+LADDER_COMPONENTS = ("use_tactile_input", "use_queries", "use_tcot", "use_coarse", "use_fine", "use_controller")
 
 
 def make_variant(name: str, size: str = "small", bridge_kind: str = "interpolant") -> UniTacVLAConfig:
@@ -226,6 +230,7 @@ __all__ = [
     "VARIANTS",
     "BASELINES",
     "ABLATION_LADDER",
+    "LADDER_COMPONENTS",
     "make_variant",
     "with_tactile_horizon",
     "with_dtype",

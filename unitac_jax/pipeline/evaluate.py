@@ -3,6 +3,7 @@ task under every `--eval.conditions` profile, written to its own results folder 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 
@@ -17,12 +18,15 @@ def eval_marker(cfg, run_dir: str) -> str:
     """The stages/ marker and results folder of an evaluation, so that evaluating another checkpoint or another
     flow step count of a finished run neither skips nor overwrites the earlier results:
     - "eval" for the final checkpoint, "eval_<stage>" for an explicit eval.stage;
+    - with "_notouch" appended for eval.drop_tactile (the same checkpoint with no touch at inference);
     - with "_flow<n>" appended when that folder already holds an evaluation made with another
       eval.num_flow_steps (each marker records its count; markers from before that count as the default 10).
     So a run's own evaluation is always eval/, whatever its step count."""
     from unitac_jax.training.config import EvalConfig
 
     name = "eval" if cfg.eval.stage == "final" else f"eval_{cfg.eval.stage}"
+    if cfg.eval.drop_tactile:
+        name += "_notouch"
     n = cfg.eval.num_flow_steps
     marker = os.path.join(run_dir, "stages", f"{name}.json")
     if os.path.exists(marker):
@@ -57,6 +61,10 @@ def run_eval(ctx: StageContext) -> dict:
 
     mcfg = ctx.model_config()
     stage, params = eval_params(ctx, mcfg)
+    label = ctx.cfg.model.variant
+    if ctx.cfg.eval.drop_tactile:  # the same params: the switch only cuts the tactile inputs at inference
+        mcfg = dataclasses.replace(mcfg, drop_tactile_at_inference=True)
+        label += "_notouch"
     out_dir = eval_marker(ctx.cfg, ctx.run.dir)
     tok = ctx.load_tokenizer()
     ids, mask = encode_texts(tok, ctx.instructions(), mcfg.instruction_len, "instruction")
@@ -70,7 +78,7 @@ def run_eval(ctx: StageContext) -> dict:
         instructions,
         ctx.cfg.eval.episodes_per_task,
         ctx.cfg.eval.seed,
-        label=f"{ctx.cfg.model.variant}/{stage}",
+        label=f"{label}/{stage}",
         trace_episodes=ctx.cfg.eval.trace_episodes,
         trace_dir=ctx.run.path(out_dir) if is_main_process() else None,
     )

@@ -57,6 +57,8 @@ def model_config_for(train_cfg, tokenizer, instructions) -> UniTacVLAConfig:
 
     m = train_cfg.model
     cfg = variants.make_variant(m.variant, m.size)
+    if m.tactile_horizon:
+        cfg = variants.with_tactile_horizon(cfg, m.tactile_horizon)
     cfg = variants.with_dtype(cfg, m.dtype)
     cfg = dataclasses.replace(cfg, action_space=m.action_space)  # validated by UniTacVLAConfig
     n_instr = max(len(tokenizer.encode(t, add_bos=True, add_eos=True)) for t in instructions)

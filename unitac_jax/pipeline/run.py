@@ -58,7 +58,7 @@ def write_json(path: str, obj: Any) -> None:
 
 # run_dir is where the run lives, not what it is: the config.json found in the directory being resumed is that
 # run's, however the directory is spelled (a trailing slash, a relative path) or wherever it was moved or copied.
-_FREE_ON_RESUME = ("run_dir", "stages", "progress", "eval.stage", "eval.num_flow_steps")
+_FREE_ON_RESUME = ("run_dir", "stages", "progress", "eval.stage", "eval.num_flow_steps", "eval.drop_tactile")
 
 
 class Run:
@@ -74,8 +74,9 @@ class Run:
             with open(cfg_path) as f:
                 old = json.load(f)
             fo, fn = _flat(_with_defaults(old)), _flat(json.loads(json.dumps(new, default=str)))
-            # eval.stage and eval.num_flow_steps only pick which checkpoint an evaluation reads and how many
-            # Euler steps it samples with; each combination has its own results folder (evaluate.eval_marker)
+            # eval.stage, eval.num_flow_steps and eval.drop_tactile only pick which checkpoint an evaluation reads,
+            # how many Euler steps it samples with and whether it reads touch; each combination has its own
+            # results folder (evaluate.eval_marker)
             diff = sorted(k for k in set(fo) | set(fn) if fo.get(k) != fn.get(k) and k not in _FREE_ON_RESUME)
             if diff and not allow_config_change:
                 raise PipelineError(

@@ -172,6 +172,9 @@ class ModelSelect:
     # delta_step: the same, normalised per chunk position; absolute: the targets themselves (what older runs
     # trained). See policy/transforms.py.
     action_space: ActionSpace = "delta"
+    # K, the future tactile steps the queries, the predictors and the controller cover (the paper's horizon
+    # sweep); 0 keeps the size's own K (models.variants.MODEL_PRESETS).
+    tactile_horizon: NonNegativeInt = 0
 
     def __post_init__(self):
         check_fields(self)
@@ -193,6 +196,10 @@ class EvalConfig:
     # the full model's stage-1 checkpoint, whose untrained controller adds exactly 0: the backbone alone).
     # On a finished run: --stages=eval --eval.stage=stage1 --resume.
     stage: EvalStage = "final"
+    # UniTacVLA† (the paper's "no touch at inference"): evaluate the trained checkpoint with every tactile input
+    # cut (models.unitac: tactile tokens masked out of the prefix, the controller's real-time latents, the
+    # bridge's force and the SSM history zeroed). Results in eval[_<stage>]_notouch/, beside the run's eval/.
+    drop_tactile: bool = False
 
     def __post_init__(self):
         check_fields(self)
