@@ -8,6 +8,8 @@ def test_wilson_interval_known_values_and_coverage():
     lo, hi = wilson_interval(5, 10)
     assert abs(lo - 0.2366) < 1e-3 and abs(hi - 0.7634) < 1e-3
     assert wilson_interval(0, 20)[0] == 0.0 and wilson_interval(20, 20)[1] == 1.0
+    for n in range(1, 40):  # the bounds hold the rate exactly at 0 and 1 (a plot's error bars are never negative)
+        assert wilson_interval(0, n)[0] == 0.0 and wilson_interval(n, n)[1] == 1.0, n
     rng = np.random.default_rng(0)
     p, n = 0.3, 50
     hits = sum(lo <= p <= hi for lo, hi in (wilson_interval(int(rng.binomial(n, p)), n) for _ in range(2000)))
