@@ -29,7 +29,8 @@ RANKS = {
     "export": 6,
     "pipeline": 7,
     "train": 8,
-    "synth": 8,  # the CLIs
+    "synth": 8,
+    "study": 8,  # the CLIs
 }
 APART = {"runtime"}  # imports nothing of the other rooms (and no room but the CLIs imports it)
 FOUNDATION = {"_xla", "config", "schema", "cli"}  # cli: every entry point's one-line errors, standard library only
@@ -175,7 +176,7 @@ def test_the_named_rooms_keep_out_of_each_other(room, forbidden):
 
 def test_only_the_clis_import_the_pipeline():
     importers = {room for room, targets in room_graph().items() if "pipeline" in targets}
-    assert importers <= {"train", "synth"}
+    assert importers <= {"train", "synth", "study"}
 
 
 def test_no_private_names_cross_rooms():

@@ -58,6 +58,7 @@ def make_rollout(
     num_episodes: int,
     conditions: Sequence[str] = ("clean",),
     trace: bool = False,
+    media_episodes: int = 0,
 ):
     """A jitted function (params, key) -> per-episode results [C * E] of `num_episodes` closed-loop episodes
     of `env` under each of `conditions` (perturbation profile names), condition-major, same seeds per condition.
@@ -66,7 +67,11 @@ def make_rollout(
     (`progress_measures`: distance, lateral, height for point targets, coverage, in-hand error), the grasp (the
     commanded gripper opening, the weaker pad's normal force and, outside the adjust tasks, how far the held
     object has moved in the hand since reset), "trace/perturbed", and for point targets "trace/offset_mm"
-    [C * E, steps, 3], the target-to-working-point vector."""
+    [C * E, steps, 3], the target-to-working-point vector.
+
+    With `media_episodes` = n > 0, the first n episodes of every condition also keep what the policy saw at
+    every step, "media/images" uint8 [C * n, steps, 2, H, W, 3] and "media/tactile" [C * n, steps, 2, Ht, Wt, 3]
+    (raw fields, mm), for rollout videos; the other episodes keep none (the frames are large)."""
     from unitac_jax.data.synth import reset_episode
     from unitac_jax.sim import perturb as perturb_lib
 
@@ -90,6 +95,8 @@ def make_rollout(
     mask = jnp.broadcast_to(jnp.asarray(instr_mask, bool), (num_episodes,) + np.shape(instr_mask))
     instruction = {"ids": ids, "mask": mask}
     step_env = jax.vmap(env.step)
+    n_media = min(media_episodes, per_condition)
+    media_rows = jnp.asarray([c * per_condition + j for c in range(n_cond) for j in range(n_media)], jnp.int32)
 
     stats = policy_stats(norm, cfg.action_space, cfg.backbone.action_horizon)  # checked before any compile
     scale = stats["tactile_scale"]
@@ -103,6 +110,7 @@ def make_rollout(
         def control_step(carry, i):
             states, history, chunk = carry
             obs = normalize_obs(states.obs, stats)
+            seen = states.obs  # the raw observation this step's action is chosen from
             before = _object_pos(env, states)
             if cfg.use_controller:
                 a = inference.controller_step(params, cfg, chunk["actions"], chunk["future_latents"], obs["tactile"], i)
@@ -123,6 +131,9 @@ def make_rollout(
             offset = target_offset(env, priv)
             if offset is not None:  # closest approach: a policy that got there and lost it is not one that never came
                 metrics["target_distance"] = jnp.linalg.norm(offset, axis=-1)
+            if n_media:  # what the policy saw before this step's action, for the traced episodes only
+                metrics["media/images"] = seen["images"][media_rows]
+                metrics["media/tactile"] = seen["tactile"][media_rows]
             if trace:
                 metrics.update({f"trace/{k}": v for k, v in progress_measures(env, states, priv).items()})
                 # The grasp, to tell where a held part slips: while carried, or when pressed on the target.
@@ -174,6 +185,11 @@ def make_rollout(
                 }
             ),
             **({"trace/perturbed": perturbed.reshape(-1, num_episodes).T} if trace else {}),
+            **{
+                k: jnp.swapaxes(v.reshape((-1, n_media * n_cond) + v.shape[3:]), 0, 1)
+                for k, v in metrics.items()
+                if k.startswith("media/")
+            },
         }
 
     return jax.jit(rollout)
@@ -242,26 +258,35 @@ def evaluate(
     label: str = "",
     trace_episodes: int = 0,
     trace_dir: str | None = None,
+    video_episodes: int = 0,
 ) -> list[dict]:
     """Success per (task, condition) with 95% Wilson intervals. Same seeds for every condition of a task.
 
     With `trace_episodes` > 0 and a `trace_dir`, the first that many episodes of every condition are traced
     step by step: `trace_<task>.npz` (arrays [conditions, episodes, steps], plus success [conditions,
-    episodes]) and `trace_<task>.png`, the progress measures over time."""
+    episodes]) and `trace_<task>.png`, the progress measures over time. With `video_episodes` > 0 and a
+    `trace_dir`, the first that many episodes of every condition are also written as rollout videos,
+    `videos/<task>_<condition>_ep<i>_<success|failure>.gif` (evaluation.video)."""
     rows = []
     conditions = tuple(conditions)
     e = episodes_per_task
     n_trace = min(trace_episodes, e) if trace_dir else 0
+    n_video = min(video_episodes, e) if trace_dir else 0
     for ti, task in enumerate(tasks):
         env = make_env_fn(task)
         ids, mask = instructions[task]
-        fn = make_rollout(env, policy, ids, mask, e, conditions, trace=n_trace > 0)
+        fn = make_rollout(
+            env, policy, ids, mask, e, conditions, trace=n_trace > 0 or n_video > 0, media_episodes=n_video
+        )
         t0 = time.perf_counter()
         out_all = jax.device_get(fn(policy.params, jax.random.PRNGKey(seed + ti)))
         wall = time.perf_counter() - t0
         traces = {k: out_all.pop(k) for k in [k for k in out_all if k.startswith("trace/")]}
+        media = {k: out_all.pop(k) for k in [k for k in out_all if k.startswith("media/")]}
         if n_trace:
             _write_trace(trace_dir, task, conditions, label, traces, out_all["success"], e, n_trace)
+        if n_video:
+            _write_videos(trace_dir, task, conditions, label, media, traces["trace/perturbed"], out_all["success"], e)
         for ci, condition in enumerate(conditions):
             out = {k: v[ci * e : (ci + 1) * e] for k, v in out_all.items()}
             succ = int(np.sum(out["success"]))
@@ -284,6 +309,8 @@ def evaluate(
                     "episodes_with_sim_errors": int(np.sum(out["sim_errors"] > 0)),
                     "episodes_object_launched": int(np.sum(launched)),
                     "median_max_object_jump_mm": float(np.median(out["max_object_jump_mm"])),
+                    # per scene, in seed order: what a paired comparison on the same scenes reads (stats.compare)
+                    "episode_success": [int(x) for x in np.asarray(out["success"])],
                 }
             )
             if "in_hand_shift_mm" in out:
@@ -335,6 +362,23 @@ def _write_trace(
         title=f"{label} {task}: first {n} episodes per condition",
         dt=1.0 / schema.CONTROL_HZ,
     )
+
+
+def _write_videos(out_dir, task, conditions, label, media, perturbed, success, per_condition: int) -> None:
+    from unitac_jax.evaluation.video import write_gif
+
+    n = media["media/images"].shape[0] // len(conditions)
+    for ci, condition in enumerate(conditions):
+        for j in range(n):
+            row, ep = ci * n + j, ci * per_condition + j
+            outcome = "success" if success[ep] else "failure"
+            write_gif(
+                os.path.join(out_dir, "videos", f"{task}_{condition}_ep{j}_{outcome}.gif"),
+                media["media/images"][row],
+                media["media/tactile"][row],
+                perturbed[ep],
+                title=f"{label} {task} {condition} ep {j}: {outcome}",
+            )
 
 
 def _progress_cell(r: dict) -> str:

@@ -80,6 +80,7 @@ def run_eval(ctx: StageContext) -> dict:
         ctx.cfg.eval.seed,
         label=f"{label}/{stage}",
         trace_episodes=ctx.cfg.eval.trace_episodes,
+        video_episodes=ctx.cfg.eval.video_episodes,
         trace_dir=ctx.run.path(out_dir) if is_main_process() else None,
     )
     jpath, mpath = ctx.run.path(out_dir, "eval.json"), ctx.run.path(out_dir, "eval.md")

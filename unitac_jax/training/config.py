@@ -191,6 +191,8 @@ class EvalConfig:
     num_flow_steps: PositiveInt = 10
     # per condition: step-by-step progress traces (eval/trace_<task>.{npz,png}); 0 = off
     trace_episodes: NonNegativeInt = 4
+    # per condition: rollout videos (eval/videos/*.gif: both cameras beside both pads' fields, the push drawn)
+    video_episodes: NonNegativeInt = 0
     # Which checkpoint to evaluate: "final" (stage 2's where the variant has a controller and stage 2 ran,
     # else stage 1's; results in eval/), or "stage1" / "stage2" explicitly (results in eval_<stage>/, e.g.
     # the full model's stage-1 checkpoint, whose untrained controller adds exactly 0: the backbone alone).
