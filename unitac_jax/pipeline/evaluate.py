@@ -5,6 +5,7 @@ randomisation; each results row records the profile's full parameters), written 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 
@@ -19,6 +20,7 @@ def eval_marker(cfg, run_dir: str) -> str:
     """The stages/ marker and results folder of an evaluation, so that evaluating another checkpoint or another
     flow step count of a finished run neither skips nor overwrites the earlier results:
     - "eval" for the final checkpoint, "eval_<stage>" for an explicit eval.stage;
+    - with "_notouch" appended for eval.drop_tactile (the same checkpoint with no touch at inference);
     - with "_flow<n>" appended when that folder already holds an evaluation made with another
       eval.num_flow_steps (each marker records its count; markers from before that count as the default 10);
     - with "_exec<n>" appended likewise for another model.execute_steps (replanning cadence; default 15), and
@@ -30,6 +32,8 @@ def eval_marker(cfg, run_dir: str) -> str:
     from unitac_jax.training.config import EvalConfig, ModelSelect
 
     name = "eval" if cfg.eval.stage == "final" else f"eval_{cfg.eval.stage}"
+    if cfg.eval.drop_tactile:
+        name += "_notouch"
     n, e = cfg.eval.num_flow_steps, cfg.model.execute_steps
     rtc = cfg.model.rtc_frozen_steps if cfg.model.realtime_chunking else None
     marker = os.path.join(run_dir, "stages", f"{name}.json")
@@ -99,6 +103,10 @@ def run_eval(ctx: StageContext) -> dict:
 
     mcfg = ctx.model_config()
     stage, params = eval_params(ctx, mcfg)
+    label = ctx.cfg.model.variant
+    if ctx.cfg.eval.drop_tactile:  # the same params: the switch only cuts the tactile inputs at inference
+        mcfg = dataclasses.replace(mcfg, drop_tactile_at_inference=True)
+        label += "_notouch"
     out_dir = eval_marker(ctx.cfg, ctx.run.dir)
     tok = ctx.load_tokenizer()
     ids, mask = encode_texts(tok, ctx.instructions(), mcfg.instruction_len, "instruction")
@@ -121,8 +129,9 @@ def run_eval(ctx: StageContext) -> dict:
         instructions,
         ctx.cfg.eval.episodes_per_task,
         ctx.cfg.eval.seed,
-        label=f"{ctx.cfg.model.variant}/{stage}",
+        label=f"{label}/{stage}",
         trace_episodes=ctx.cfg.eval.trace_episodes,
+        video_episodes=ctx.cfg.eval.video_episodes,
         trace_dir=ctx.run.path(out_dir) if is_main_process() else None,
     )
     jpath, mpath = ctx.run.path(out_dir, "eval.json"), ctx.run.path(out_dir, "eval.md")

@@ -76,6 +76,7 @@ _FREE_ON_RESUME = (
     "model.rtc_frozen_steps",
     "eval.conditions",  # another set of conditions is evaluated into its own folder (evaluate.eval_marker)
     "eval.profiles",
+    "eval.drop_tactile",
 )
 
 
@@ -92,9 +93,9 @@ class Run:
             with open(cfg_path) as f:
                 old = json.load(f)
             fo, fn = _flat(_with_defaults(old)), _flat(json.loads(json.dumps(new, default=str)))
-            # eval.stage, eval.num_flow_steps and model.execute_steps / realtime_chunking only pick which
-            # checkpoint an evaluation reads, how many Euler steps it samples with and how it replans; each
-            # combination has its own results folder (evaluate.eval_marker)
+            # eval.stage, eval.num_flow_steps, eval.drop_tactile and model.execute_steps / realtime_chunking only
+            # pick which checkpoint an evaluation reads, how many Euler steps it samples with, whether it reads touch
+            # and how it replans; each combination has its own results folder (evaluate.eval_marker)
             diff = sorted(k for k in set(fo) | set(fn) if fo.get(k) != fn.get(k) and k not in _FREE_ON_RESUME)
             if diff and not allow_config_change:
                 raise PipelineError(

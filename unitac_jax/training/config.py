@@ -195,6 +195,9 @@ class ModelSelect:
     # it computes) are the previous chunk's. Off: every chunk is planned from noise alone, as trained.
     realtime_chunking: bool = False
     rtc_frozen_steps: NonNegativeInt = schema.CHUNK_SLACK_STEPS
+    # K, the future tactile steps the queries, the predictors and the controller cover (the paper's horizon
+    # sweep); 0 keeps the size's own K (models.variants.MODEL_PRESETS).
+    tactile_horizon: NonNegativeInt = 0
 
     def __post_init__(self):
         check_fields(self)
@@ -215,11 +218,17 @@ class EvalConfig:
     num_flow_steps: PositiveInt = 10
     # per condition: step-by-step progress traces (eval/trace_<task>.{npz,png}); 0 = off
     trace_episodes: NonNegativeInt = 4
+    # per condition: rollout videos (eval/videos/*.gif: both cameras beside both pads' fields, the push drawn)
+    video_episodes: NonNegativeInt = 0
     # Which checkpoint to evaluate: "final" (stage 2's where the variant has a controller and stage 2 ran,
     # else stage 1's; results in eval/), or "stage1" / "stage2" explicitly (results in eval_<stage>/, e.g.
     # the full model's stage-1 checkpoint, whose untrained controller adds exactly 0: the backbone alone).
     # On a finished run: --stages=eval --eval.stage=stage1 --resume.
     stage: EvalStage = "final"
+    # UniTacVLA† (the paper's "no touch at inference"): evaluate the trained checkpoint with every tactile input
+    # cut (models.unitac: tactile tokens masked out of the prefix, the controller's real-time latents, the
+    # bridge's force and the SSM history zeroed). Results in eval[_<stage>]_notouch/, beside the run's eval/.
+    drop_tactile: bool = False
 
     def __post_init__(self):
         check_fields(self)
