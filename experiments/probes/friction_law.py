@@ -61,7 +61,10 @@ LEVERS = {
     },
     "elliptic_300_ls20": {"physics.cone": "elliptic", "physics.impratio": 300.0, "physics.ls_iterations": 20},
     "elliptic_1000_ls20": {"physics.cone": "elliptic", "physics.impratio": 1000.0, "physics.ls_iterations": 20},
+    # The stick–slip element (MJX only: MuJoCo C runs the scene without it) on the default contacts.
+    "stiction": {"physics.stiction": True},
 }
+MJX_ONLY = ("stiction",)
 GRIPS = (3.0, 8.0, 20.0)  # N per pad, commanded through the gripper servo
 LOADS = (("tangential", 0.8), ("tangential", 1.2), ("torsion", 0.8), ("torsion", 1.2))
 SETTLE_S = 0.3
@@ -175,19 +178,19 @@ def c_loads(env, m, grip: float, cases) -> tuple[dict, list[np.ndarray]]:
     return limits, [load_wrench(env, k, f, limits, d.xipos[b].copy(), p_tcp, axis, mass, g) for k, f in cases]
 
 
-@functools.partial(jax.jit, static_argnames=("body", "tcp", "pads", "settle", "steps"))
-def _rollout(m, d0, ctrls, wrenches, *, body: int, tcp: int, pads: tuple, settle: int, steps: int):
+@functools.partial(jax.jit, static_argnames=("substep", "body", "tcp", "pads", "settle", "steps"))
+def _rollout(m, d0, ctrls, wrenches, *, substep, body: int, tcp: int, pads: tuple, settle: int, steps: int):
     # The model is an argument, not a constant: levers that change only its values (impratio) share a compile.
     def pose(d):
         r = d.site_xmat[tcp]
         return r.T @ (d.xpos[body] - d.site_xpos[tcp]), r.T @ d.xmat[body]
 
     def physics(n, d):
-        return jax.lax.fori_loop(0, n, lambda _, x: mjx.step(m, x), d)
+        return jax.lax.fori_loop(0, n, lambda _, x: substep(m, x), d)
 
     def one(ctrl, w):
         d = physics(settle, d0.replace(ctrl=ctrl))
-        fn = tactile_lib.pad_wrenches(m, d, pads)[:, 2]
+        fn = tactile_lib.pad_wrenches(m, d, pads)[:, 2]  # the contacts' own normal force
         d = d.replace(xfrc_applied=d.xfrc_applied.at[body].set(w))
         p0, r0 = pose(d)
 
@@ -221,7 +224,7 @@ def mjx_rollout(env, grips, wrenches, steps: int):
     # Under x64 mjx.step returns some index fields as int64: start from its own output types.
     d0 = jax.tree.map(lambda a, b: jnp.asarray(a, b.dtype), d0, jax.eval_shape(mjx.step, m, d0))
     out = _rollout(
-        m, d0, ctrls, jnp.asarray(np.stack(wrenches), dtype),
+        m, d0, ctrls, jnp.asarray(np.stack(wrenches), dtype), substep=env.substep,
         body=int(env.task.held_body(env.ids)), tcp=int(env.tcp_site), pads=tuple(env.pad_geom_ids),
         settle=round(SETTLE_S * 30) * n_sub, steps=(steps, n_sub),
     )  # fmt: skip
@@ -306,6 +309,8 @@ def main(argv=None) -> None:
     for task in args.tasks.split(","):
         for lever in args.levers.split(","):
             for engine in args.engines.split(","):
+                if lever in MJX_ONLY and engine != "mjx":
+                    continue
                 if (task, lever, engine) in have:
                     print_rows([r for r in done if (r["task"], r["lever"], r["engine"]) == (task, lever, engine)])
                     continue

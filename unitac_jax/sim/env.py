@@ -43,6 +43,7 @@ from unitac_jax.sim import camera as camera_lib
 from unitac_jax.sim import perturb as perturb_lib
 from unitac_jax.sim import robot as robot_lib
 from unitac_jax.sim import scene as scene_lib
+from unitac_jax.sim import stiction as stiction_lib
 from unitac_jax.sim import tactile as tactile_lib
 from unitac_jax.sim.ik import solve_ik_c
 from unitac_jax.sim.tasks import REGISTRY, base
@@ -106,6 +107,12 @@ class Env:
         self.mj_model: mujoco.MjModel = spec.compile()
         m = self.mj_model
         self.ids = task.resolve(m)
+        if cfg.physics.stiction:
+            part = m.body(task.held_body(self.ids)).name
+            p = cfg.physics
+            stiction_lib.add_weld(spec, part, robot_lib.HAND_BODY, p.stick_solref, p.stick_solimp)
+            self.mj_model = m = spec.compile()
+            self.ids = task.resolve(m)
         self.arm_qadr = np.array([m.jnt_qposadr[m.joint(j).id] for j in robot_lib.ARM_JOINTS])
         self.arm_dadr = np.array([m.jnt_dofadr[m.joint(j).id] for j in robot_lib.ARM_JOINTS])
         self.finger_qadr = np.array([m.jnt_qposadr[m.joint(j).id] for j in robot_lib.FINGER_JOINTS])
@@ -124,6 +131,11 @@ class Env:
         _require_mjx_for_mujoco()
         self.mjx_model = mjx.put_model(m)
         self._data0 = mjx.make_data(self.mjx_model)
+        self.stiction_ids = (
+            stiction_lib.resolve(m, task.held_body(self.ids), self.hand_body, self.pad_geom_ids, self.tcp_site)
+            if cfg.physics.stiction
+            else None
+        )
         self.contact_capacity = int(self._data0._impl.contact.dist.shape[0])  # pylint: disable=protected-access
 
     # ------------------------------------------------------------------ build-time helpers
@@ -190,7 +202,7 @@ class Env:
         )
         if self.cfg.settle_steps > 0:
             d = jax.lax.fori_loop(
-                0, self.cfg.settle_steps * self.cfg.physics.substeps, lambda _, dd: mjx.step(m, dd), d
+                0, self.cfg.settle_steps * self.cfg.physics.substeps, lambda _, dd: self.substep(m, dd), d
             )
             state = state.replace(data=d)
         key, sub = jax.random.split(state.key)
@@ -213,7 +225,7 @@ class Env:
         p = perturb_lib.at_time(state.perturb, time)
         xfrc = perturb_lib.apply(jnp.zeros_like(state.data.xfrc_applied), self.perturb_bodies, p)
         d = state.data.replace(ctrl=target, xfrc_applied=xfrc)
-        d = jax.lax.fori_loop(0, self.cfg.physics.substeps, lambda _, dd: mjx.step(m, dd), d)
+        d = jax.lax.fori_loop(0, self.cfg.physics.substeps, lambda _, dd: self.substep(m, dd), d)
         # A diverged solve (non-finite qpos/qvel, seen with MJX's box-box collider in rare face-parallel
         # configurations) must not leak into the state: keep the previous step's state at rest and flag it,
         # as MuJoCo C resets on a bad qacc.
@@ -245,6 +257,12 @@ class Env:
             info=info,
             perturb=p,
         )
+
+    def substep(self, m: mjx.Model, d: mjx.Data) -> mjx.Data:
+        """One physics step: `mjx.step`, with the stick–slip element deciding after it when it is on."""
+        if self.stiction_ids is None:
+            return mjx.step(m, d)
+        return stiction_lib.substep(self.stiction_ids, self.cfg.physics, m, d)
 
     def privileged(self, state: State, model: mjx.Model | None = None) -> dict[str, jax.Array]:
         """Ground truth for scripted experts and labels: the task's accessors + TCP pose + pad wrenches."""
@@ -293,7 +311,10 @@ class Env:
 
     def _sense_info(self, m, d, info):
         info = dict(info)
-        info["pad_wrench"] = tactile_lib.pad_wrenches(m, d, self.pad_geom_ids).astype(jnp.float32)
+        wrench = tactile_lib.pad_wrenches(m, d, self.pad_geom_ids)
+        if self.stiction_ids is not None:  # the weld's force is the pads' static friction
+            wrench = wrench + stiction_lib.pad_shares(self.stiction_ids, d, wrench[:, 2])
+        info["pad_wrench"] = wrench.astype(jnp.float32)
         return info
 
 
