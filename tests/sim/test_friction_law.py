@@ -11,6 +11,10 @@ figures). Over `HOLD_S`:
 the scene's default physics (pyramidal cone, impratio 1) slides out of the grasp at 0.8 of the limit within
 this horizon. MJX in float32 does not obey it at `COULOMB` yet (docs/SIM.md "Friction"): that test is a
 strict xfail, so it fails the day MJX does, and the scene default should change then.
+
+With the stick–slip element on (`STICTION`, unitac_jax/sim/stiction.py) MJX in float32 meets the law on the
+default contacts, with the same verdicts as the C-with-noslip reference at `COULOMB`, and the element leaves
+the pads' normal force what the contacts give (MuJoCo C runs the scene without the element).
 """
 
 import mujoco
@@ -23,6 +27,7 @@ from unitac_jax.sim import make_env
 
 PARTS = ("insert_usb", "adjust_pencil", "adjust_tube", "assemble_gear_small")
 COULOMB = fl.LEVERS["elliptic_1000_ls20"]
+STICTION = fl.LEVERS["stiction"]
 GRIP_N = 8.0
 HOLD_S = 0.5
 HOLD_MAX_M = 1e-4  # the issue's 0.5 mm over 10 s, with room for the settling transient
@@ -87,3 +92,27 @@ def test_mjx_obeys_the_law_like_c():
     np.testing.assert_allclose(fn.mean(axis=1), np.mean(limits["grip_n"]), rtol=0.1)
     bad = [v for i, (k, f) in enumerate(CASES) for v in _violations(k, f, float(slip[i, -1]), float(rot[i, -1]))]
     assert bad == []
+
+
+def _mjx_stiction_violations(task) -> list[str]:
+    env = make_env(task, tactile=False, cameras=False, **STICTION)
+    limits, wrenches = fl.c_loads(env, env.mj_model, GRIP_N, CASES)
+    fn, slip, rot = fl.mjx_rollout(env, [GRIP_N] * len(CASES), wrenches, round(HOLD_S * 30))
+    # The weld's normal row follows the part, so the squeeze is the contacts' own: MJX with the element
+    # grips as hard as MuJoCo C without it, and the loads are the same fraction of the limit in both.
+    np.testing.assert_allclose(fn.mean(axis=1), np.mean(limits["grip_n"]), rtol=0.05)
+    return [v for i, (k, f) in enumerate(CASES) for v in _violations(k, f, float(slip[i, -1]), float(rot[i, -1]))]
+
+
+def _reference_violations(task) -> list[str]:
+    return _c_violations(make_env(task, tactile=False, cameras=False, **COULOMB), fl.NOSLIP_ITERATIONS)
+
+
+def test_mjx_with_stiction_obeys_the_law_like_c_noslip():
+    assert _mjx_stiction_violations("insert_usb") == _reference_violations("insert_usb") == []
+
+
+@pytest.mark.slow  # one MJX compile per part
+@pytest.mark.parametrize("task", PARTS[1:])
+def test_mjx_with_stiction_obeys_the_law_like_c_noslip_other_parts(task):
+    assert _mjx_stiction_violations(task) == _reference_violations(task) == []

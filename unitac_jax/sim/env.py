@@ -300,7 +300,11 @@ class Env:
     def _observe(self, m: mjx.Model, d: mjx.Data, key: jax.Array) -> dict:
         shapes = self.obs_spec.shapes()
         if self.cfg.tactile:
-            tactile = tactile_lib.tactile_fields(self.cfg.gel, m, d, self.pad_geom_ids, key).astype(jnp.float32)
+            extra = None
+            if self.stiction_ids is not None:  # the weld's force is the pads' static friction
+                fn = tactile_lib.pad_wrenches(m, d, self.pad_geom_ids)[:, 2]
+                extra = stiction_lib.pad_shares(self.stiction_ids, d, fn)[:, :2]
+            tactile = tactile_lib.tactile_fields(self.cfg.gel, m, d, self.pad_geom_ids, key, extra).astype(jnp.float32)
         else:
             tactile = jnp.zeros(shapes["tactile"][0], jnp.float32)
         if self.cfg.cameras:

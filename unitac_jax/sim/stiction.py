@@ -35,7 +35,7 @@ WELD_NAME = "stiction_weld"
 # userdata layout: stuck flag, reference position (hand frame) and relpose quaternion of the weld, the
 # previous relative position / quaternion / velocity / spin (finite differences), and the weld's last load on
 # the part (world force, world torque about the TCP) for sensing.
-_STUCK, _REF_P, _REF_Q, _PREV_P, _PREV_Q, _PREV_V, _PREV_W, _WELD_F, _WELD_T = (
+_STUCK, _REF_P, _REF_Q, _PREV_P, _PREV_Q, _PREV_V, _PREV_W, _WELD_F, _WELD_T, _LOAD = (
     slice(0, 1),
     slice(1, 4),
     slice(4, 8),
@@ -45,8 +45,9 @@ _STUCK, _REF_P, _REF_Q, _PREV_P, _PREV_Q, _PREV_V, _PREV_W, _WELD_F, _WELD_T = (
     slice(18, 21),
     slice(21, 24),
     slice(24, 27),
+    slice(27, 29),
 )
-USERDATA = 27
+USERDATA = 29
 
 
 def add_weld(spec: mujoco.MjSpec, part: str, hand: str, solref, solimp) -> None:
@@ -216,6 +217,7 @@ def substep(ids, physics, m: mjx.Model, d: mjx.Data) -> mjx.Data:
             jnp.where(started, w, 0.0),
             f_w,
             t_w,
+            jnp.stack([jnp.linalg.norm(load_f) / jnp.maximum(lim_f, 1e-9), jnp.abs(load_t) / jnp.maximum(lim_t, 1e-12)]),
         ]
     ).astype(u.dtype)
     return d.replace(userdata=u)
@@ -224,6 +226,11 @@ def substep(ids, physics, m: mjx.Model, d: mjx.Data) -> mjx.Data:
 def weld_wrench(d: mjx.Data) -> tuple[jax.Array, jax.Array]:
     """The weld's last force on the part (world [3]) and torque about the TCP (world [3]); zero when slipping."""
     return d.userdata[_WELD_F], d.userdata[_WELD_T]
+
+
+def load_fraction(d: mjx.Data) -> jax.Array:
+    """[2] the grasp's last tangential and torsional load as fractions of their Coulomb limits."""
+    return d.userdata[_LOAD]
 
 
 def stuck(d: mjx.Data) -> jax.Array:

@@ -344,7 +344,9 @@ def _twist_traction(
     return jnp.stack([s_cv - s * v[:, None], s * u[None, :] - s_cu], -1)
 
 
-def _pad_field(cfg: GelConfig, m: mjx.Model, d: mjx.Data, forces: jax.Array, pad: int) -> jax.Array:
+def _pad_field(
+    cfg: GelConfig, m: mjx.Model, d: mjx.Data, forces: jax.Array, pad: int, extra: jax.Array | None = None
+) -> jax.Array:
     h_gel = cfg.thickness
     half = m.geom_size[pad]
     sh, sw = _solve_grid(cfg)
@@ -358,6 +360,8 @@ def _pad_field(cfg: GelConfig, m: mjx.Model, d: mjx.Data, forces: jax.Array, pad
     onehot = ((other[:, None] == jnp.asarray(cand)[None, :]) & active[:, None]).astype(f_pad.dtype)
     load = onehot.T @ f_pad  # [G, 3] force from each candidate geom, pad frame
     normal_load = jnp.maximum(-load[:, 2], 0.0)
+    if extra is not None:  # a tangential force on the pad beyond the contacts' (pad frame), shared like pressure
+        load = load.at[:, :2].add(normal_load[:, None] / jnp.maximum(normal_load.sum(), 1e-12) * extra[None, :2])
 
     # Parallel rays along the pad's +z from one gel thickness below the surface, one per taxel centre.
     rot, pos = d.geom_xmat[pad], d.geom_xpos[pad]
@@ -388,9 +392,17 @@ def _pad_field(cfg: GelConfig, m: mjx.Model, d: mjx.Data, forces: jax.Array, pad
 
 
 def tactile_fields(
-    cfg: GelConfig, m: mjx.Model, d: mjx.Data, pad_geom_ids: tuple[int, int], key: jax.Array
+    cfg: GelConfig,
+    m: mjx.Model,
+    d: mjx.Data,
+    pad_geom_ids: tuple[int, int],
+    key: jax.Array,
+    extra_shear: jax.Array | None = None,
 ) -> jax.Array:
     """[2, H, W, 3] float32 fields (normal, shear_x, shear_y in mm) for the (left, right) pads.
+
+    `extra_shear` [2, 2]: a tangential force per pad (pad frame, N) that the contacts do not carry (the
+    stick–slip element's static friction); it shows in the shear as the contacts' own load does.
 
     `pad_geom_ids` are static Python ints. `d` must have been through `mjx.forward`/`mjx.step` (contacts,
     constraint forces and geom poses current). jittable; vmappable over (d, key) and over a batched m.
@@ -400,7 +412,8 @@ def tactile_fields(
     ncon = _jax_impl(d).contact.dim.shape[0]
     if ncon:
         forces = contact_forces(m, d)
-        fields = jnp.stack([_pad_field(cfg, m, d, forces, p) for p in pads])
+        extra = (None, None) if extra_shear is None else tuple(extra_shear)
+        fields = jnp.stack([_pad_field(cfg, m, d, forces, p, e) for p, e in zip(pads, extra)])
     else:
         fields = jnp.zeros((2, cfg.height, cfg.width, 3))
     noise = cfg.noise_std * jax.random.normal(key, fields.shape)
