@@ -52,12 +52,12 @@ class PhysicsConfig:
     # the hand while the grasp's load is inside the pads' Coulomb limit, because soft friction alone creeps.
     # Off by default: it changes every task, and the experts must be re-checked with it on.
     stiction: bool = False
-    stick_speed: float = 0.002  # m/s: the part re-sticks below this speed relative to the hand
-    stick_spin: float = 0.05  # rad/s: ... and below this spin
+    stick_speed: float = 0.01  # m/s: the part re-sticks below this speed relative to the hand
+    stick_spin: float = 0.5  # rad/s: ... and below this spin
     stick_min_normal: float = 0.05  # N per pad: both pads must press at least this hard to hold the part
     # The weld's impedance: d near 1, because a soft weld's offset under a load grows as (1 − d) / d.
-    stick_solref: tuple[float, float] = (0.01, 1.0)
-    stick_solimp: tuple[float, float, float] = (0.9999, 0.9999, 0.001)
+    stick_solref: tuple[float, float] = (0.0067, 1.0)  # the stiffest the 2-timestep rule allows at 10 substeps
+    stick_solimp: tuple[float, float, float] = (0.9998, 0.9998, 0.001)
 
     @property
     def timestep(self) -> float:

@@ -12,8 +12,10 @@ every physics substep, so it reacts within one 1/(30·substeps) s step.
 - The grasp's load is what the hand must exert on the part to carry it along: the contacts' force on the
   part plus the weld's, minus m·a_rel (a_rel: the part's acceleration relative to the hand, by finite
   difference), in the pad plane; likewise the torque about the pad normal with the part's inertia about it.
-- The weld must not carry the grip's normal load, so its reference follows the part along the pad normal
-  every substep: that row has no position error and only damps the normal velocity.
+- The weld does not carry the grip's normal load: the two pads squeeze the part with the one tendon
+  actuator's force, so the weld's row along the pad normal carries only their difference (measured: the
+  pads' normal forces with the element stuck match MuJoCo C's without it to 0.01%). A reference that
+  followed the part along the normal instead left that sideways mode free and the part jittered along it.
 - The force the weld carries is friction the pads exert. `pad_shares` splits it over the two pads in
   proportion to their normal force (what `Env` adds to `info["pad_wrench"]`).
 
@@ -167,10 +169,10 @@ def substep(ids, physics, m: mjx.Model, d: mjx.Data) -> mjx.Data:
     u = d.userdata
     stuck = u[_STUCK][0] > 0.5
     h, b = ids["hand"], ids["part"]
-    # Reference along the pad normal follows the part: the weld holds only the pad-plane and rotation rows.
-    p_now, _ = _rel_pose(ids, d)
-    n_h = d.xmat[h].T @ d.geom_xmat[ids["pads"][0]][:, 2]
-    ref_p = u[_REF_P] + n_h * (n_h @ (p_now - u[_REF_P]))
+    # The weld holds all six rows, the pad normal included: the fingers share one tendon actuator, so the
+    # grasp's sideways mode along the opening is unactuated and the part would jitter along it; holding it
+    # leaves the pads' normal forces what the contacts give (the squeeze is internal to fingers and part).
+    ref_p = u[_REF_P]
     # Weld orientation error is (q_hand⁻¹ · q_part · relpose): zero at relpose = (q_hand⁻¹ · q_part)⁻¹ at sticking.
     relpose = _quat_inv(u[_REF_Q])
     eq = ids["eq"]
@@ -217,7 +219,9 @@ def substep(ids, physics, m: mjx.Model, d: mjx.Data) -> mjx.Data:
             jnp.where(started, w, 0.0),
             f_w,
             t_w,
-            jnp.stack([jnp.linalg.norm(load_f) / jnp.maximum(lim_f, 1e-9), jnp.abs(load_t) / jnp.maximum(lim_t, 1e-12)]),
+            jnp.stack(
+                [jnp.linalg.norm(load_f) / jnp.maximum(lim_f, 1e-9), jnp.abs(load_t) / jnp.maximum(lim_t, 1e-12)]
+            ),
         ]
     ).astype(u.dtype)
     return d.replace(userdata=u)
