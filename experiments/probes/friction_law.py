@@ -63,8 +63,9 @@ LEVERS = {
     "elliptic_1000_ls20": {"physics.cone": "elliptic", "physics.impratio": 1000.0, "physics.ls_iterations": 20},
     # The stick–slip element (MJX only: MuJoCo C runs the scene without it) on the default contacts.
     "stiction": {"physics.stiction": True},
+    "stiction_d9999": {"physics.stiction": True, "physics.stick_solimp": (0.9999, 0.9999, 0.001)},
 }
-MJX_ONLY = ("stiction",)
+MJX_ONLY = ("stiction", "stiction_d9999")
 GRIPS = (3.0, 8.0, 20.0)  # N per pad, commanded through the gripper servo
 LOADS = (("tangential", 0.8), ("tangential", 1.2), ("torsion", 0.8), ("torsion", 1.2))
 SETTLE_S = 0.3

@@ -32,16 +32,19 @@ GRIP_N = 8.0
 HOLD_S = 0.5
 HOLD_MAX_M = 1e-4  # the issue's 0.5 mm over 10 s, with room for the settling transient
 HOLD_MAX_RAD = 0.01  # 0.1 mm of arc at the pad's half length
+# With the stick–slip element: the issue's 0.5 mm of arc at the pad's half length. The weld's elastic twist
+# under the torque appears within a few control steps and then stays, so no room for growth is needed.
+STICK_HOLD_MAX_RAD = 0.05
 SLIDE_MIN_M = 0.005
 SLIDE_MIN_RAD = 0.02  # a light part turning from rest under 1.2 × its torsional limit
 CASES = (("tangential", 0.8), ("tangential", 1.2), ("torsion", 0.8), ("torsion", 1.2))
 
 
-def _violations(kind, frac, slip_m, rot_rad) -> list[str]:
+def _violations(kind, frac, slip_m, rot_rad, hold_max_rad=HOLD_MAX_RAD) -> list[str]:
     if kind == "tangential":
         bad = slip_m > HOLD_MAX_M if frac < 1 else not slip_m >= SLIDE_MIN_M
         return [f"tangential ×{frac}: {1e3 * slip_m:.3f} mm"] if bad else []
-    bad = rot_rad > HOLD_MAX_RAD if frac < 1 else not rot_rad >= SLIDE_MIN_RAD
+    bad = rot_rad > hold_max_rad if frac < 1 else not rot_rad >= SLIDE_MIN_RAD
     return [f"torsion ×{frac}: {1e3 * rot_rad:.1f} mrad"] if bad else []
 
 
@@ -101,7 +104,12 @@ def _mjx_stiction_violations(task) -> list[str]:
     # The weld's normal row follows the part, so the squeeze is the contacts' own: MJX with the element
     # grips as hard as MuJoCo C without it, and the loads are the same fraction of the limit in both.
     np.testing.assert_allclose(fn.mean(axis=1), np.mean(limits["grip_n"]), rtol=0.05)
-    return [v for i, (k, f) in enumerate(CASES) for v in _violations(k, f, float(slip[i, -1]), float(rot[i, -1]))]
+    # Below the limit the last pose counts (a non-finite one fails); above it, how far the part got before it
+    # left the grasp (a free plug thrown out of the hand may go non-finite afterwards).
+    moved = [(s[-1], r[-1]) if f < 1 else (np.nanmax(s), np.nanmax(r)) for s, r, (_, f) in zip(slip, rot, CASES)]
+    return [
+        v for (k, f), (s, r) in zip(CASES, moved) for v in _violations(k, f, float(s), float(r), STICK_HOLD_MAX_RAD)
+    ]
 
 
 def _reference_violations(task) -> list[str]:
