@@ -124,3 +124,25 @@ def test_mjx_with_stiction_obeys_the_law_like_c_noslip():
 @pytest.mark.parametrize("task", PARTS[1:])
 def test_mjx_with_stiction_obeys_the_law_like_c_noslip_other_parts(task):
     assert _mjx_stiction_violations(task) == _reference_violations(task) == []
+
+
+def test_stiction_in_env_step_reports_the_held_weight_as_pad_friction():
+    # The weld's force is the pads' static friction: with the plug stuck, the pads' tangential forces in
+    # info["pad_wrench"] carry its weight, as the contacts alone do without the element.
+    import jax
+    import jax.numpy as jnp
+
+    from unitac_jax.sim import stiction
+
+    env = make_env("insert_usb", tactile=False, cameras=False, episode_steps=20, **STICTION)
+    state = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    step = jax.jit(env.step)
+    for _ in range(15):
+        state = step(state, jnp.asarray(env.home_ctrl))
+    assert bool(stiction.stuck(state.data))
+    assert float(np.linalg.norm(np.asarray(stiction.weld_wrench(state.data)[0]))) > 0.0
+    xmat = np.asarray(state.data.geom_xmat)
+    wrench = np.asarray(state.info["pad_wrench"])
+    on_pads = sum(xmat[p] @ np.array([wrench[i, 0], wrench[i, 1], 0.0]) for i, p in enumerate(env.pad_geom_ids))
+    weight = float(env.mj_model.body_subtreemass[env.task.held_body(env.ids)]) * 9.81
+    np.testing.assert_allclose(on_pads[2], -weight, rtol=0.1)
