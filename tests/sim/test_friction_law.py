@@ -146,3 +146,14 @@ def test_stiction_in_env_step_reports_the_held_weight_as_pad_friction():
     on_pads = sum(xmat[p] @ np.array([wrench[i, 0], wrench[i, 1], 0.0]) for i, p in enumerate(env.pad_geom_ids))
     weight = float(env.mj_model.body_subtreemass[env.task.held_body(env.ids)]) * 9.81
     np.testing.assert_allclose(on_pads[2], -weight, rtol=0.1)
+    # ... and the gel field shows the weld's share as shear, along the pad's own tangential force.
+    from unitac_jax.sim import tactile
+
+    shares = stiction.pad_shares(env.stiction_ids, state.data, jnp.asarray(wrench[:, 2]))[:, :2]
+    fields = jax.jit(
+        lambda extra: tactile.tactile_fields(env.cfg.gel, env.mjx_model, state.data, env.pad_geom_ids, state.key, extra)
+    )
+    extra_shear = np.asarray(fields(shares) - fields(jnp.zeros_like(shares)))[..., 1:].sum(axis=(1, 2))  # [2, 2]
+    for pad in range(2):
+        s, f = extra_shear[pad], np.asarray(shares[pad])
+        assert np.linalg.norm(s) > 0 and s @ f / (np.linalg.norm(s) * np.linalg.norm(f)) > 0.99
