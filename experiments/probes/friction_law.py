@@ -13,6 +13,7 @@ half length). The issue's law: frac 0.8 slips ≤ 0.5 mm over 10 s, frac 1.2 sli
 
     python -m experiments.probes.friction_law                       # all parts, levers, engines
     python -m experiments.probes.friction_law --tasks insert_usb --levers old,elliptic_300 --engines c
+    python -m experiments.probes.friction_law --levers stiction --engines mjx   # the stick–slip element (MJX only)
 
 Results: a table on stdout and JSON in experiments/results/friction_law/ (one file per run; the run resumes:
 finished (task, lever, engine) rows already in the file are kept).
