@@ -11,6 +11,10 @@ figures). Over `HOLD_S`:
 the scene's default physics (pyramidal cone, impratio 1) slides out of the grasp at 0.8 of the limit within
 this horizon. MJX in float32 does not obey it at `COULOMB` yet (docs/SIM.md "Friction"): that test is a
 strict xfail, so it fails the day MJX does, and the scene default should change then.
+
+With the stick–slip element on (`STICTION`, unitac_jax/sim/stiction.py) MJX in float32 meets the law on the
+default contacts, with the same verdicts as the C-with-noslip reference at `COULOMB`, and the element leaves
+the pads' normal force what the contacts give (MuJoCo C runs the scene without the element).
 """
 
 import mujoco
@@ -23,20 +27,24 @@ from unitac_jax.sim import make_env
 
 PARTS = ("insert_usb", "adjust_pencil", "adjust_tube", "assemble_gear_small")
 COULOMB = fl.LEVERS["elliptic_1000_ls20"]
+STICTION = fl.LEVERS["stiction"]
 GRIP_N = 8.0
 HOLD_S = 0.5
 HOLD_MAX_M = 1e-4  # the issue's 0.5 mm over 10 s, with room for the settling transient
 HOLD_MAX_RAD = 0.01  # 0.1 mm of arc at the pad's half length
+# With the stick–slip element: the issue's 0.5 mm of arc at the pad's half length. The weld's elastic twist
+# under the torque appears within a few control steps and then stays, so no room for growth is needed.
+STICK_HOLD_MAX_RAD = 0.05
 SLIDE_MIN_M = 0.005
 SLIDE_MIN_RAD = 0.02  # a light part turning from rest under 1.2 × its torsional limit
 CASES = (("tangential", 0.8), ("tangential", 1.2), ("torsion", 0.8), ("torsion", 1.2))
 
 
-def _violations(kind, frac, slip_m, rot_rad) -> list[str]:
+def _violations(kind, frac, slip_m, rot_rad, hold_max_rad=HOLD_MAX_RAD) -> list[str]:
     if kind == "tangential":
         bad = slip_m > HOLD_MAX_M if frac < 1 else not slip_m >= SLIDE_MIN_M
         return [f"tangential ×{frac}: {1e3 * slip_m:.3f} mm"] if bad else []
-    bad = rot_rad > HOLD_MAX_RAD if frac < 1 else not rot_rad >= SLIDE_MIN_RAD
+    bad = rot_rad > hold_max_rad if frac < 1 else not rot_rad >= SLIDE_MIN_RAD
     return [f"torsion ×{frac}: {1e3 * rot_rad:.1f} mrad"] if bad else []
 
 
@@ -87,3 +95,65 @@ def test_mjx_obeys_the_law_like_c():
     np.testing.assert_allclose(fn.mean(axis=1), np.mean(limits["grip_n"]), rtol=0.1)
     bad = [v for i, (k, f) in enumerate(CASES) for v in _violations(k, f, float(slip[i, -1]), float(rot[i, -1]))]
     assert bad == []
+
+
+def _mjx_stiction_violations(task) -> list[str]:
+    env = make_env(task, tactile=False, cameras=False, **STICTION)
+    limits, wrenches = fl.c_loads(env, env.mj_model, GRIP_N, CASES)
+    fn, slip, rot = fl.mjx_rollout(env, [GRIP_N] * len(CASES), wrenches, round(HOLD_S * 30))
+    # The weld's normal row follows the part, so the squeeze is the contacts' own: MJX with the element
+    # grips as hard as MuJoCo C without it, and the loads are the same fraction of the limit in both.
+    np.testing.assert_allclose(fn.mean(axis=1), np.mean(limits["grip_n"]), rtol=0.05)
+    # Below the limit the last pose counts (a non-finite one fails); above it, how far the part got before it
+    # left the grasp (a free plug thrown out of the hand may go non-finite afterwards).
+    moved = [(s[-1], r[-1]) if f < 1 else (np.nanmax(s), np.nanmax(r)) for s, r, (_, f) in zip(slip, rot, CASES)]
+    return [
+        v for (k, f), (s, r) in zip(CASES, moved) for v in _violations(k, f, float(s), float(r), STICK_HOLD_MAX_RAD)
+    ]
+
+
+def _reference_violations(task) -> list[str]:
+    return _c_violations(make_env(task, tactile=False, cameras=False, **COULOMB), fl.NOSLIP_ITERATIONS)
+
+
+def test_mjx_with_stiction_obeys_the_law_like_c_noslip():
+    assert _mjx_stiction_violations("insert_usb") == _reference_violations("insert_usb") == []
+
+
+@pytest.mark.slow  # one MJX compile per part
+@pytest.mark.parametrize("task", PARTS[1:])
+def test_mjx_with_stiction_obeys_the_law_like_c_noslip_other_parts(task):
+    assert _mjx_stiction_violations(task) == _reference_violations(task) == []
+
+
+def test_stiction_in_env_step_reports_the_held_weight_as_pad_friction():
+    # The weld's force is the pads' static friction: with the plug stuck, the pads' tangential forces in
+    # info["pad_wrench"] carry its weight, as the contacts alone do without the element.
+    import jax
+    import jax.numpy as jnp
+
+    from unitac_jax.sim import stiction
+
+    env = make_env("insert_usb", tactile=False, cameras=False, episode_steps=20, **STICTION)
+    state = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    step = jax.jit(env.step)
+    for _ in range(15):
+        state = step(state, jnp.asarray(env.home_ctrl))
+    assert bool(stiction.stuck(state.data))
+    assert float(np.linalg.norm(np.asarray(stiction.weld_wrench(state.data)[0]))) > 0.0
+    xmat = np.asarray(state.data.geom_xmat)
+    wrench = np.asarray(state.info["pad_wrench"])
+    on_pads = sum(xmat[p] @ np.array([wrench[i, 0], wrench[i, 1], 0.0]) for i, p in enumerate(env.pad_geom_ids))
+    weight = float(env.mj_model.body_subtreemass[env.task.held_body(env.ids)]) * 9.81
+    np.testing.assert_allclose(on_pads[2], -weight, rtol=0.1)
+    # ... and the gel field shows the weld's share as shear, along the pad's own tangential force.
+    from unitac_jax.sim import tactile
+
+    shares = stiction.pad_shares(env.stiction_ids, state.data, jnp.asarray(wrench[:, 2]))[:, :2]
+    fields = jax.jit(
+        lambda extra: tactile.tactile_fields(env.cfg.gel, env.mjx_model, state.data, env.pad_geom_ids, state.key, extra)
+    )
+    extra_shear = np.asarray(fields(shares) - fields(jnp.zeros_like(shares)))[..., 1:].sum(axis=(1, 2))  # [2, 2]
+    for pad in range(2):
+        s, f = extra_shear[pad], np.asarray(shares[pad])
+        assert np.linalg.norm(s) > 0 and s @ f / (np.linalg.norm(s) * np.linalg.norm(f)) > 0.99
