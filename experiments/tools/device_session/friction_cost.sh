@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One device call: the simulator's step time at batch 4096 with both sensors on, under the old physics, the
-# Coulomb setting (elliptic cone, impratio 1000, 20 line-search steps) in float32, and the same in float64; then
+# stick-slip element (physics.stiction), the Coulomb setting (elliptic cone, impratio 1000, 20 line-search steps) in float32, and the same in float64; then
 # the friction-law probe in MJX (float32, float64) on every held part. Results under $OUT (or ./out).
 set -u
 OUT=${OUT:-out}; mkdir -p "$OUT"
@@ -9,6 +9,7 @@ COULOMB="--physics.cone=elliptic --physics.impratio=1000 --physics.ls_iterations
 B="python -m experiments.bench.bench_sim --tasks ${TASKS:-insert_usb} --variants all --batch-sizes ${BATCH:-4096} --steps 30 --repeats 2"
 step() { echo "[$(date +%T)] START $1"; shift; "$@"; echo "[$(date +%T)] END rc=$?"; }
 step old timeout 200 $B --out $OUT/bench_sim_old_$CARD.json
+step stiction timeout 200 $B --physics.stiction=True --out $OUT/bench_sim_stiction_$CARD.json
 step coulomb_f32 timeout 200 $B $COULOMB --out $OUT/bench_sim_coulomb_f32_$CARD.json
 JAX_ENABLE_X64=1 step coulomb_f64 timeout 200 $B $COULOMB --out $OUT/bench_sim_coulomb_f64_$CARD.json
 if [ -n "${PROBE:-}" ]; then
