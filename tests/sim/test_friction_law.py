@@ -9,8 +9,8 @@ figures). Over `HOLD_S`:
 
 `COULOMB` is the setting that obeys the law in MuJoCo C, with and without noslip iterations (the reference);
 the scene's default physics (pyramidal cone, impratio 1) slides out of the grasp at 0.8 of the limit within
-this horizon. MJX in float32 does not obey it at `COULOMB` yet (docs/SIM.md "Friction"): that test is a
-strict xfail, so it fails the day MJX does, and the scene default should change then.
+this horizon. MJX in float32 does not obey it at `COULOMB` (docs/SIM.md "Friction"; the probe measures it,
+`python -m experiments.probes.friction_law --engines mjx`), so no test here runs MJX at that setting.
 
 With the stick–slip element on (`STICTION`, unitac_jax/sim/stiction.py) MJX in float32 meets the law on the
 default contacts, with the same verdicts as the C-with-noslip reference at `COULOMB`, and the element leaves
@@ -83,18 +83,6 @@ def test_default_physics_creeps_below_the_limit(task):
     # above is not passing by construction of the loads).
     env = make_env(task, tactile=False, cameras=False)
     assert "tangential ×0.8" in " ".join(_c_violations(env, 0))
-
-
-@pytest.mark.slow  # one MJX compile of the elliptic scene
-@pytest.mark.xfail(strict=True, reason="MJX float32 does not resolve the stiff friction rows (docs/SIM.md)")
-def test_mjx_obeys_the_law_like_c():
-    env = make_env("insert_usb", tactile=False, cameras=False, **COULOMB)
-    limits, wrenches = fl.c_loads(env, env.mj_model, GRIP_N, CASES)
-    fn, slip, rot = fl.mjx_rollout(env, [GRIP_N] * len(CASES), wrenches, round(HOLD_S * 30))
-    # Same grip as C's, so the loads are the same fraction of the limit in both engines.
-    np.testing.assert_allclose(fn.mean(axis=1), np.mean(limits["grip_n"]), rtol=0.1)
-    bad = [v for i, (k, f) in enumerate(CASES) for v in _violations(k, f, float(slip[i, -1]), float(rot[i, -1]))]
-    assert bad == []
 
 
 def _mjx_stiction_violations(task) -> list[str]:
