@@ -140,18 +140,9 @@ def load_wrench(env, kind: str, frac: float, limits: dict, com, p_tcp, axis, mas
 def run_c(env, m0, grip: float, kind: str, frac: float, noslip: int) -> dict:
     m = copy.deepcopy(m0)
     m.opt.noslip_iterations = noslip
-    d = mujoco.MjData(m)
-    d.qpos[:], d.mocap_pos[:], d.mocap_quat[:] = initial_state(env)
-    d.ctrl[:] = grip_ctrl(env, grip)
-    for _ in range(round(SETTLE_S / m.opt.timestep)):
-        mujoco.mj_step(m, d)
-    limits = grasp_limits(env, m, d)
+    d, limits, load = _settle_c(env, m, grip)
     b = env.task.held_body(env.ids)
-    axis = d.geom_xmat[env.pad_geom_ids[0]].reshape(3, 3)[:, 2]
-    wrench = load_wrench(
-        env, kind, frac, limits, d.xipos[b].copy(), d.site_xpos[env.tcp_site].copy(), axis,
-        float(m.body_subtreemass[b]), float(-m.opt.gravity[2]),
-    )  # fmt: skip
+    wrench = load(kind, frac)
     p0, r0 = in_tcp(env, d.xpos, d.xmat, d.site_xpos, d.site_xmat)
     seconds = HOLD_S if frac < 1 else SLIDE_S
     slip, rot = 0.0, 0.0
@@ -165,8 +156,8 @@ def run_c(env, m0, grip: float, kind: str, frac: float, noslip: int) -> dict:
     return {**limits, "seconds": seconds, "slip_mm": 1e3 * slip, "rot_mrad": 1e3 * rot}
 
 
-def c_loads(env, m, grip: float, cases) -> tuple[dict, list[np.ndarray]]:
-    """Settle the grip in MuJoCo C; its grasp limits and the xfrc_applied row of each (kind, frac) case."""
+def _settle_c(env, m, grip: float):
+    """Settle the grip in MuJoCo C: (data, grasp limits, (kind, frac) -> the xfrc_applied row of that load)."""
     d = mujoco.MjData(m)
     d.qpos[:], d.mocap_pos[:], d.mocap_quat[:] = initial_state(env)
     d.ctrl[:] = grip_ctrl(env, grip)
@@ -176,8 +167,14 @@ def c_loads(env, m, grip: float, cases) -> tuple[dict, list[np.ndarray]]:
     b = env.task.held_body(env.ids)
     axis = d.geom_xmat[env.pad_geom_ids[0]].reshape(3, 3)[:, 2]
     mass, g = float(m.body_subtreemass[b]), float(-m.opt.gravity[2])
-    p_tcp = d.site_xpos[env.tcp_site].copy()
-    return limits, [load_wrench(env, k, f, limits, d.xipos[b].copy(), p_tcp, axis, mass, g) for k, f in cases]
+    p_obj, p_tcp = d.xipos[b].copy(), d.site_xpos[env.tcp_site].copy()
+    return d, limits, lambda kind, frac: load_wrench(env, kind, frac, limits, p_obj, p_tcp, axis, mass, g)
+
+
+def c_loads(env, m, grip: float, cases) -> tuple[dict, list[np.ndarray]]:
+    """Settle the grip in MuJoCo C; its grasp limits and the xfrc_applied row of each (kind, frac) case."""
+    _, limits, load = _settle_c(env, m, grip)
+    return limits, [load(k, f) for k, f in cases]
 
 
 @functools.partial(jax.jit, static_argnames=("substep", "body", "tcp", "pads", "settle", "steps"))

@@ -9,7 +9,7 @@ import json
 
 import pytest
 
-from tests.pipeline.test_synth_resume import TASKS, _FakeEnv, _FakeProgram, _same_data
+from tests.pipeline.test_synth_resume import TASKS, _same_data, fake_synth  # noqa: F401 (a fixture)
 from unitac_jax import config as config_lib
 from unitac_jax.pipeline import data_cache, synthesis
 from unitac_jax.pipeline.context import StageContext
@@ -18,20 +18,9 @@ from unitac_jax.training.config import get_preset
 
 
 @pytest.fixture
-def programs(monkeypatch):
+def programs(fake_synth):  # noqa: F811 (the imported fixture, by name)
     """The seeds of every synthesis program call (one per task synthesised)."""
-    calls = []
-    monkeypatch.setattr(
-        synthesis, "synth_program", lambda env, expert, n, profiles, exploration, executor=None: _FakeProgram(n, calls)
-    )
-    import unitac_jax.data.experts as experts
-    import unitac_jax.data.synth as synth
-    import unitac_jax.sim as sim
-
-    monkeypatch.setattr(sim, "make_env", lambda task, **kw: _FakeEnv(task))
-    monkeypatch.setattr(experts, "make_expert", lambda task, env: None)
-    monkeypatch.setattr(synth, "to_host", lambda out: out)
-    return calls
+    return fake_synth
 
 
 def _ctx(run_dir, cache_dir, *overrides, write_mcap=False):
