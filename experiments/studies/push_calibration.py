@@ -151,7 +151,14 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=300, help="control steps per episode")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=OUT)
-    args = p.parse_args(argv)
+    args, rest = p.parse_known_args(argv)
+    # EnvConfig fields as --section.field=value (e.g. --physics.stiction=true), as the training CLI spells them.
+    overrides = {}
+    for arg in rest:
+        key, eq, value = arg.removeprefix("--").partition("=")
+        if not arg.startswith("--") or not eq or "." not in key:
+            p.error(f"unrecognized argument {arg!r}; EnvConfig overrides look like --physics.stiction=true")
+        overrides[key] = value
     tasks = [t for t in args.tasks.split(",") if t]
     names = [n for n in args.profiles.split(",") if n]
     try:
@@ -173,13 +180,17 @@ def main(argv=None) -> int:
         todo = []
         for i, (name, scale, _) in enumerate(combos):
             old = results.get(f"{task}/{name}/x{scale:g}")
-            if old and old["result"]["seeds"] == args.seeds and old["result"]["steps"] == args.steps:
+            same = old and old.get("env_overrides", {}) == overrides
+            if same and old["result"]["seeds"] == args.seeds and old["result"]["steps"] == args.steps:
                 print(f"[push_calibration] {task}/{name}/x{scale:g}: done earlier, skipped", flush=True)
             else:
                 todo.append(i)
         if not todo:
             continue
-        env = make_env(task, tactile=False, cameras=False, episode_steps=args.steps)
+        try:
+            env = make_env(task, tactile=False, cameras=False, episode_steps=args.steps, **overrides)
+        except ConfigError as e:
+            raise SystemExit(f"push_calibration: {e}") from None
         try:
             for _, _, push in combos:
                 env.check_profile(push)
@@ -197,6 +208,7 @@ def main(argv=None) -> int:
                 "scale": scale,
                 "profile_params": perturb_lib.describe(push),
                 "device": jax.devices()[0].device_kind,
+                "env_overrides": overrides,
                 "seed": args.seed,
                 "result": res,
             }
