@@ -26,6 +26,7 @@ import numpy as np
 
 from unitac_jax import schema
 from unitac_jax.data.normstats import NormStats
+from unitac_jax.evaluation import tcot_score
 from unitac_jax.evaluation.stats import markdown_table, wilson_interval
 from unitac_jax.models import inference
 from unitac_jax.models.unitac import UniTacVLAConfig
@@ -150,6 +151,7 @@ def make_rollout(
     conditions: Sequence[str] = ("clean",),
     trace: bool = False,
     media_episodes: int = 0,
+    tcot: bool = False,
 ):
     """A jitted function (params, key) -> per-episode results [C * E] of `num_episodes` closed-loop episodes
     of `env` under each of `conditions` ("<profile>[+<physics>...]": a perturbation profile name, optionally with
@@ -163,7 +165,11 @@ def make_rollout(
 
     With `media_episodes` = n > 0, the first n episodes of every condition also keep what the policy saw at
     every step, "media/images" uint8 [C * n, steps, 2, H, W, 3] and "media/tactile" [C * n, steps, 2, Ht, Wt, 3]
-    (raw fields, mm), for rollout videos; the other episodes keep none (the frames are large)."""
+    (raw fields, mm), for rollout videos; the other episodes keep none (the frames are large).
+
+    With `tcot` (variants with a T-CoT head), every plan's generated T-CoT "tcot/ids", "tcot/mask" [C * E,
+    chunks, L] and the sim's contact labels at the planned-from step, "tcot/label/<field>" [C * E, chunks, ...],
+    for `evaluation.tcot_score`."""
     from unitac_jax.data.synth import reset_episode
 
     if not conditions:
@@ -180,6 +186,11 @@ def make_rollout(
     n_chunks = math.ceil(env.cfg.episode_steps / steps_per_chunk)
     n_media = min(media_episodes, per_condition)
     media_rows = jnp.asarray([c * per_condition + j for c in range(n_cond) for j in range(n_media)], jnp.int32)
+    labeler = None
+    if tcot and cfg.use_tcot and cfg.use_coarse:  # the text is generated only where the tactile predictor runs
+        from unitac_jax.data.labels import make_labeler
+
+        labeler = make_labeler(env)
 
     def rollout(params, key):
         keys, profile_index, k_plan = eval_reset_keys(key, per_condition, n_cond)
@@ -190,9 +201,13 @@ def make_rollout(
         step_env = lambda s, a: jax.vmap(env.step, in_axes=(0, 0, in_axes))(s, a, models)
         grasp0 = in_hand_offset(jax.vmap(env.privileged)(states))
         history = student.initial_history(states)
+        # the labeler's carry: the object's place in the hand a control step ago (its slip speed)
+        in_hand = jax.vmap(labeler.init)(states) if labeler is not None else jnp.zeros((num_episodes,))
 
         def control_step(carry, i):
-            states, history, chunk = carry
+            states, history, chunk, in_hand = carry
+            if labeler is not None:
+                in_hand = jax.vmap(labeler.init)(states)
             seen = states.obs  # the raw observation this step's action is chosen from
             before = _object_pos(env, states)
             a, action = student.act(params, states, chunk, i)
@@ -221,15 +236,23 @@ def make_rollout(
                     metrics["trace/in_hand_shift_mm"] = 1e3 * jnp.linalg.norm(in_hand_offset(priv) - grasp0, axis=-1)
                 if offset is not None:  # the vector too: which way the policy moves, not only how far off it is
                     metrics["trace/offset_mm"] = 1e3 * offset
-            return (states, history, chunk), metrics
+            return (states, history, chunk, in_hand), metrics
 
         def plan_step(carry, k):
-            states, history, previous = carry
+            states, history, previous, in_hand = carry
             chunk = student.plan(params, states, history, k, previous)
-            (states, history, _), metrics = jax.lax.scan(
-                control_step, (states, history, chunk), jnp.arange(steps_per_chunk)
+            plan_metrics = {}
+            if labeler is not None:  # what the sim says at the step the T-CoT was generated from
+                _, labels = jax.vmap(labeler, in_axes=(0, 0, in_axes))(in_hand, states, models)
+                plan_metrics = {"tcot/ids": chunk["tcot_ids"], "tcot/mask": chunk["tcot_mask"]}
+                plan_metrics.update(
+                    {f"tcot/label/{f.name}": getattr(labels, f.name) for f in dataclasses.fields(labels)}
+                )
+            (states, history, _, in_hand), metrics = jax.lax.scan(
+                control_step, (states, history, chunk, in_hand), jnp.arange(steps_per_chunk)
             )
-            return (states, history, {"actions": chunk["actions"], "valid": jnp.ones_like(previous["valid"])}), metrics
+            previous = {"actions": chunk["actions"], "valid": jnp.ones_like(previous["valid"])}
+            return (states, history, previous, in_hand), {**metrics, **plan_metrics}
 
         # the chunk planned before the current one, for real-time chunking (none before the first plan)
         h = cfg.backbone.action_horizon
@@ -237,8 +260,8 @@ def make_rollout(
             "actions": jnp.zeros((num_episodes, h, cfg.backbone.action_dim)),
             "valid": jnp.zeros(num_episodes, bool),
         }
-        (states, _, _), metrics = jax.lax.scan(
-            plan_step, (states, history, previous), jax.random.split(k_plan, n_chunks)
+        (states, _, _, _), metrics = jax.lax.scan(
+            plan_step, (states, history, previous, in_hand), jax.random.split(k_plan, n_chunks)
         )
         perturbed = metrics["perturbed"]  # [chunks, steps, E]
         shift = {}
@@ -274,6 +297,9 @@ def make_rollout(
                 for k, v in metrics.items()
                 if k.startswith("media/")
             },
+            **{
+                k: jnp.swapaxes(v, 0, 1) for k, v in metrics.items() if k.startswith("tcot/")
+            },  # [chunks, E] -> [E, chunks]
         }
 
     return jax.jit(rollout)
@@ -394,6 +420,7 @@ def evaluate(
     trace_episodes: int = 0,
     trace_dir: str | None = None,
     video_episodes: int = 0,
+    decode_text=None,
 ) -> list[dict]:
     """Success per (task, condition) with 95% Wilson intervals. Same seeds for every condition of a task.
 
@@ -401,7 +428,10 @@ def evaluate(
     step by step: `trace_<task>.npz` (arrays [conditions, episodes, steps], plus success [conditions,
     episodes]) and `trace_<task>.png`, the progress measures over time. With `video_episodes` > 0 and a
     `trace_dir`, the first that many episodes of every condition are also written as rollout videos,
-    `videos/<task>_<condition>_ep<i>_<success|failure>.gif` (evaluation.video)."""
+    `videos/<task>_<condition>_ep<i>_<success|failure>.gif` (evaluation.video). With `decode_text` (token ids
+    -> text, the run's tokenizer) and a variant with a T-CoT head, every plan's generated T-CoT is scored against
+    the sim's contact labels at the step it was generated from (`evaluation.tcot_score`): each row's
+    "tcot_score"."""
     rows = []
     conditions = tuple(conditions)
     e = episodes_per_task
@@ -411,13 +441,22 @@ def evaluate(
         env = make_env_fn(task)
         ids, mask = instructions[task]
         fn = make_rollout(
-            env, policy, ids, mask, e, conditions, trace=n_trace > 0 or n_video > 0, media_episodes=n_video
+            env,
+            policy,
+            ids,
+            mask,
+            e,
+            conditions,
+            trace=n_trace > 0 or n_video > 0,
+            media_episodes=n_video,
+            tcot=decode_text is not None,
         )
         t0 = time.perf_counter()
         out_all = jax.device_get(fn(policy.params, jax.random.PRNGKey(seed + ti)))
         wall = time.perf_counter() - t0
         traces = {k: out_all.pop(k) for k in [k for k in out_all if k.startswith("trace/")]}
         media = {k: out_all.pop(k) for k in [k for k in out_all if k.startswith("media/")]}
+        tcot = {k[5:]: out_all.pop(k) for k in [k for k in out_all if k.startswith("tcot/")]}
         if n_trace:
             _write_trace(trace_dir, task, conditions, label, traces, out_all["success"], e, n_trace)
         if n_video:
@@ -449,6 +488,10 @@ def evaluate(
                     "episode_success": [int(x) for x in np.asarray(out["success"])],
                 }
             )
+            if tcot:
+                rows[-1]["tcot_score"] = score_generated_tcot(
+                    {k: v[ci * e : (ci + 1) * e] for k, v in tcot.items()}, decode_text
+                )
             if "in_hand_shift_mm" in out:
                 rows[-1]["episodes_grasp_slipped"] = int(np.sum(out["in_hand_shift_mm"] > 1e3 * SLIP_SHIFT_M))
                 rows[-1]["median_in_hand_shift_mm"] = float(np.median(out["in_hand_shift_mm"]))
@@ -476,6 +519,19 @@ def evaluate(
                 f"({100 * succ / episodes_per_task:.0f}%, 95% CI {100 * lo:.0f}-{100 * hi:.0f}%)  {wall:.1f}s"
             )
     return rows
+
+
+def score_generated_tcot(tcot: dict, decode_text) -> dict:
+    """`tcot_score.flat_scores` of every plan's generated T-CoT ("ids", "mask" [E, chunks, L]) against the labels
+    at its step ("label/<field>" [E, chunks, ...]), texts decoded with `decode_text`."""
+    ids, mask = np.asarray(tcot["ids"]), np.asarray(tcot["mask"])
+    n_ep, n_plan = ids.shape[:2]
+    texts, labels = [], []
+    for ep in range(n_ep):
+        for c in range(n_plan):
+            texts.append(decode_text(ids[ep, c][mask[ep, c]]))
+            labels.append({k[6:]: np.asarray(v[ep, c]) for k, v in tcot.items() if k.startswith("label/")})
+    return tcot_score.flat_scores(tcot_score.score_texts(texts, labels))
 
 
 def _write_trace(
@@ -542,7 +598,23 @@ def success_table(rows: list[dict]) -> str:
         )
         for r in rows
     ]
-    return markdown_table(shown, ["policy", "task", "condition", "success", "ci95", "median_progress"])
+    table = markdown_table(shown, ["policy", "task", "condition", "success", "ci95", "median_progress"])
+    scored = [r for r in rows if r.get("tcot_score")]
+    if scored:  # the generated T-CoT against the sim's labels, per field (n: texts scored, one per plan)
+        fields = ("stage", "intensity_level", "slip_risk", "dominant", "all_correct")
+        cells = [
+            {
+                "policy": r["policy"],
+                "task": r["task"],
+                "condition": r["condition"],
+                "texts": r["tcot_score"]["n"],
+                **{f: f"{100 * r['tcot_score'][f]:.0f}%" for f in fields if f in r["tcot_score"]},
+            }
+            for r in scored
+        ]
+        table += "\n\nT-CoT accuracy against the sim's labels (one text per plan):\n\n"
+        table += markdown_table(cells, ["policy", "task", "condition", "texts", *fields])
+    return table
 
 
 def write_results(rows: list[dict], out_dir: str, name: str = "eval") -> tuple[str, str]:

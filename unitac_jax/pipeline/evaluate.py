@@ -132,6 +132,7 @@ def run_eval(ctx: StageContext) -> dict:
         label=f"{label}/{stage}",
         trace_episodes=ctx.cfg.eval.trace_episodes,
         video_episodes=ctx.cfg.eval.video_episodes,
+        decode_text=tok.decode if ctx.cfg.eval.score_tcot else None,
         trace_dir=ctx.run.path(out_dir) if is_main_process() else None,
     )
     jpath, mpath = ctx.run.path(out_dir, "eval.json"), ctx.run.path(out_dir, "eval.md")

@@ -77,6 +77,7 @@ _FREE_ON_RESUME = (
     "eval.conditions",  # another set of conditions is evaluated into its own folder (evaluate.eval_marker)
     "eval.profiles",
     "eval.drop_tactile",
+    "eval.score_tcot",  # adds the T-CoT score to a results folder; success is unchanged
 )
 
 

@@ -179,7 +179,10 @@ def plan_normalized_chunk(
     if previous is not None and frozen:
         in_flight = (jnp.arange(actions.shape[1]) < frozen)[None, :, None] & previous["valid"][:, None, None]
         actions = jnp.where(in_flight, tail, actions)
-    return {"actions": actions, "future_latents": chunk["future_latents"]}
+    out = {"actions": actions, "future_latents": chunk["future_latents"]}
+    if "tcot_ids" in chunk:  # the T-CoT text the plan was conditioned on, for scoring against the sim's labels
+        out["tcot_ids"], out["tcot_mask"] = chunk["tcot_ids"], chunk["tcot_mask"]
+    return out
 
 
 def plan_chunk(

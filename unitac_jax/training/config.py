@@ -229,6 +229,9 @@ class EvalConfig:
     # cut (models.unitac: tactile tokens masked out of the prefix, the controller's real-time latents, the
     # bridge's force and the SSM history zeroed). Results in eval[_<stage>]_notouch/, beside the run's eval/.
     drop_tactile: bool = False
+    # Score every plan's generated T-CoT against the sim's contact labels at its step (variants with a T-CoT head;
+    # each row's "tcot_score", a table in eval.md): what the text head reads from the pads, in closed loop.
+    score_tcot: bool = True
 
     def __post_init__(self):
         check_fields(self)

@@ -8,10 +8,16 @@ CARD=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | grep -o "H[
 COULOMB="--physics.cone=elliptic --physics.impratio=1000 --physics.ls_iterations=20"
 B="python -m experiments.bench.bench_sim --tasks ${TASKS:-insert_usb} --variants all --batch-sizes ${BATCH:-4096} --steps 30 --repeats 2"
 step() { echo "[$(date +%T)] START $1"; shift; "$@"; echo "[$(date +%T)] END rc=$?"; }
-step old timeout 200 $B --out $OUT/bench_sim_old_$CARD.json
-step stiction timeout 200 $B --physics.stiction=True --out $OUT/bench_sim_stiction_$CARD.json
-step coulomb_f32 timeout 200 $B $COULOMB --out $OUT/bench_sim_coulomb_f32_$CARD.json
-JAX_ENABLE_X64=1 step coulomb_f64 timeout 200 $B $COULOMB --out $OUT/bench_sim_coulomb_f64_$CARD.json
+# FRICTION_STEPS picks which settings run, in order (default: all four)
+for s in ${FRICTION_STEPS:-old stiction coulomb_f32 coulomb_f64}; do
+  case $s in
+    old) step old timeout 200 $B --out $OUT/bench_sim_old_$CARD.json ;;
+    stiction) step stiction timeout 200 $B --physics.stiction=True --out $OUT/bench_sim_stiction_$CARD.json ;;
+    coulomb_f32) step coulomb_f32 timeout 200 $B $COULOMB --out $OUT/bench_sim_coulomb_f32_$CARD.json ;;
+    coulomb_f64) JAX_ENABLE_X64=1 step coulomb_f64 timeout 200 $B $COULOMB --out $OUT/bench_sim_coulomb_f64_$CARD.json ;;
+    *) echo "unknown friction step $s" ;;
+  esac
+done
 if [ -n "${PROBE:-}" ]; then
   step probe_f32 timeout ${PROBE_T:-200} python -m experiments.probes.friction_law --engines mjx --levers old,elliptic_1000_ls20 --out $OUT/friction_law_mjx_$CARD.json
   JAX_ENABLE_X64=1 step probe_f64 timeout ${PROBE_T:-200} python -m experiments.probes.friction_law --engines mjx --levers elliptic_1000_ls20 --out $OUT/friction_law_mjx_x64_$CARD.json
