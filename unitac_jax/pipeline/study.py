@@ -154,7 +154,10 @@ def _train_config(spec: StudySpec, seed: int, run_dir: str, extra: Sequence[str]
 
     tasks = [f"--data.tasks={','.join(spec.tasks)}"] if spec.tasks else []
     forced = [f"--seed={seed}", f"--run_dir={run_dir}", *extra]
-    return config_lib.apply_overrides(get_preset(spec.config), [*spec.overrides, *tasks, *forced])
+    # a study scores the T-CoT of every variant that writes one, unless the user's overrides say otherwise
+    return config_lib.apply_overrides(
+        get_preset(spec.config), ["--eval.score_tcot=true", *spec.overrides, *tasks, *forced]
+    )
 
 
 def study_config(spec: StudySpec):

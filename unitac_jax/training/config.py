@@ -230,8 +230,9 @@ class EvalConfig:
     # bridge's force and the SSM history zeroed). Results in eval[_<stage>]_notouch/, beside the run's eval/.
     drop_tactile: bool = False
     # Score every plan's generated T-CoT against the sim's contact labels at its step (variants with a T-CoT head;
-    # each row's "tcot_score", a table in eval.md): what the text head reads from the pads, in closed loop.
-    score_tcot: bool = True
+    # each row's "tcot_score", a table in eval.md). Off by default: the plan then runs the greedy decoder, which
+    # the actions alone do not need (XLA drops it). `python -m unitac_jax.study` turns it on.
+    score_tcot: bool = False
 
     def __post_init__(self):
         check_fields(self)
