@@ -4,8 +4,9 @@ Importing the package sets the CPU XLA flags (`unitac_jax._xla`): XLA reads them
 backend, not when jax is imported, so any `import unitac_jax...` before the first computation is enough.
 """
 
-from unitac_jax import _xla
+from unitac_jax import _quiet_imports, _xla
 
 _xla.configure_cpu_flags()
+_quiet_imports.install()
 
 __version__ = "0.1.0"
