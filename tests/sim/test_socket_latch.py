@@ -66,3 +66,39 @@ def test_latch_holds_a_seated_plug_against_a_pull(usb, latched):
         assert depth >= usb.task.success_depth, depth
     else:
         assert depth < 0.0, f"an unlatched plug is pulled out (depth {depth * 1e3:.1f} mm)"
+
+
+def _pulled_mjx(env, force: float, control_steps: int = 30):
+    """A latched, seated plug pulled straight up at `force` N for `control_steps` control steps in MJX, with the
+    task's `constrain` after each step as the env runs it: (depth [steps] m, latched [steps])."""
+    d = plug_at_depth(env, 0.0095)
+    for e in env.ids["latch_eqs"][0]:
+        d.eq_active[e] = True
+    d.xfrc_applied[env.ids["object_body"], 2] = force
+    m = env.mjx_model
+    task, ids = env.task, env.ids
+
+    def control(md, _):
+        md = jax.lax.fori_loop(0, env.cfg.physics.substeps, lambda _, x: mjx.step(m, x), md)
+        md = task.constrain(ids, m, md)
+        depth = md.site_xpos[ids["slot_sites"][0]][2] - md.site_xpos[ids["pin_end_sites"][0]][2]
+        return md, (depth, task.latched(ids, md))
+
+    _, (depth, latched) = jax.jit(lambda md: jax.lax.scan(control, md, None, length=control_steps))(
+        mjx.put_data(env.mj_model, d)
+    )
+    return np.asarray(depth), np.asarray(latched)
+
+
+def test_latch_holds_below_its_extraction_force_and_lets_go_above():
+    env = make_env("insert_usb", tactile=False, cameras=False)
+    release = env.task.latch_release_force
+    assert 5.0 <= release <= 20.0
+    # 0.8 of the extraction force for 1 s: still latched and seated past the success depth.
+    depth, latched = _pulled_mjx(env, 0.8 * release)
+    assert latched.all(), latched
+    assert depth.min() >= env.task.success_depth, depth.min()
+    # 1.2 of it: the latch lets go and the plug leaves the socket.
+    depth, latched = _pulled_mjx(env, 1.2 * release)
+    assert not latched[-1]
+    assert depth[-1] < 0.0, depth[-1]

@@ -21,6 +21,7 @@ from typing import ClassVar
 import jax
 import jax.numpy as jnp
 import mujoco
+import numpy as np
 
 from unitac_jax.sim import scene as scene_lib
 from unitac_jax.sim.tasks import base
@@ -73,6 +74,14 @@ class _Insert(base.Task):
     latch_depth: float | None = 0.009
     latch_seat: float = 0.0005  # where the insertion expert holds the pin ends (its floor_gap)
     latch_solref: tuple[float, float] = (0.01, 1.0)
+    # Stiff enough that a pull up to the release force leaves a seated plug past the success depth (a real
+    # socket's contacts hold the plug where it sits until they let go); MuJoCo's default (0.9, 0.95) let the
+    # USB plug sag to 8.4 mm under 10 N.
+    latch_solimp: tuple[float, float, float] = (0.99, 0.995, 0.001)
+    # N: the latch lets go when it pulls the plug into the socket harder than this (the extraction force).
+    # 10 N is the USB specification's minimum extraction force for a USB-A receptacle; a pull above it frees
+    # the plug, and a plug pushed back to `latch_depth` latches again. None: the latch never lets go.
+    latch_release_force: float | None = 10.0
 
     def _n(self, s: str) -> str:
         return f"{self.prefix}_{s}"
@@ -137,6 +146,7 @@ class _Insert(base.Task):
                 eq.name1, eq.name2 = self._n(f"pin{i}_end"), self._n(f"slot{slots[i]}_seat")
                 eq.active = False
                 eq.solref = list(self.latch_solref)
+                eq.solimp = [*self.latch_solimp, 0.5, 2.0]  # width, then MuJoCo's default midpoint and power
 
     def _assignments(self) -> tuple[tuple[int, ...], ...]:
         """Pin→slot maps `pins_in_slots` chooses between: direct, and (several pins) reversed."""
@@ -146,6 +156,17 @@ class _Insert(base.Task):
 
     def resolve(self, m):
         n = len(self.pin_x)
+        latch_eqs = (
+            tuple(
+                tuple(int(m.equality(self._n(f"latch{a}_pin{i}")).id) for i in range(n))
+                for a in range(len(self._assignments()))
+            )
+            if self.latch_depth is not None
+            else ()
+        )
+        # MJX lays out the constraint rows of connect equalities first, three per connect in equality-id
+        # order, active or not: a latch's world-frame force is efc_force at these static rows.
+        connects = [int(i) for i in np.nonzero(np.asarray(m.eq_type) == mujoco.mjtEq.mjEQ_CONNECT)[0]]
         return base.TaskIds(
             object_body=int(m.body(self._n("plug")).id),
             object_qadr=base.free_joint_qpos_adr(m, self._n("plug")),
@@ -156,12 +177,9 @@ class _Insert(base.Task):
             mouth_site=int(m.site(self._n("mouth")).id),
             pin_geoms=tuple(base.geom_id(m, self._n(f"pin{i}")) for i in range(n)),
             # [assignment][pin] equality ids (empty without a latch)
-            latch_eqs=tuple(
-                tuple(int(m.equality(self._n(f"latch{a}_pin{i}")).id) for i in range(n))
-                for a in range(len(self._assignments()))
-            )
-            if self.latch_depth is not None
-            else (),
+            latch_eqs=latch_eqs,
+            # [assignment][pin] first constraint row of each latch connect
+            latch_rows=tuple(tuple(3 * connects.index(e) for e in eqs) for eqs in latch_eqs),
         )
 
     def latched(self, ids, d) -> jax.Array:
@@ -170,18 +188,35 @@ class _Insert(base.Task):
             return jnp.zeros((), bool)
         return jnp.any(d.eq_active[jnp.asarray(ids["latch_eqs"])])
 
+    def latch_pull(self, ids, d) -> jax.Array:
+        """[assignments] N: how hard each assignment's latch pulls the plug into the socket (along the
+        socket's −z, summed over its pins) in the last physics step; 0 where it is off."""
+        eqs = jnp.asarray(ids["latch_eqs"])  # [assignments, pins]
+        rows = jnp.asarray(ids["latch_rows"])
+        f = d._impl.efc_force  # pylint: disable=protected-access
+        up = d.xmat[ids["socket_body"]][:, 2]
+        # A connect's rows are world x, y, z of (pin end − seat); their force acts on the pin end.
+        f_pin = jnp.stack([f[rows + k] for k in range(3)], axis=-1)  # [assignments, pins, 3]
+        return -jnp.sum(jnp.where(d.eq_active[eqs], f_pin @ up, 0.0), axis=-1)
+
     def constrain(self, ids, m, d):
         if self.latch_depth is None:
             return d
         eqs = jnp.asarray(ids["latch_eqs"])  # [assignments, pins]
-        already = self.latched(ids, d)
+        broken = jnp.zeros((eqs.shape[0],), bool)
+        if self.latch_release_force is not None:
+            # A pull beyond the extraction force frees the plug, as the spring contacts of a real socket do.
+            broken = self.latch_pull(ids, d) > self.latch_release_force
+            d = d.replace(eq_active=d.eq_active.at[eqs].set(d.eq_active[eqs] & ~broken[:, None]))
+        already = self.latched(ids, d) | jnp.any(broken)
         seated = jnp.stack(
             [
                 jnp.all((-p[:, 2] >= self.latch_depth) & (jnp.linalg.norm(p[:, :2], axis=-1) <= self.success_lateral))
                 for p in self._assignment_offsets(ids, d)
             ]
         )
-        # Latch the first seated assignment, once; a latched plug stays latched until the next reset.
+        # Latch the first seated assignment; it stays latched until a pull breaks it (not in the step it breaks:
+        # the plug leaves before the next check) or the next reset.
         first = seated & (jnp.cumsum(seated) == 1)
         engage = (~already) & first
         active = d.eq_active.at[eqs].set(d.eq_active[eqs] | engage[:, None])
