@@ -1,7 +1,8 @@
-"""The adjust tasks' "still held" test: a part pressed by both pads counts as held wherever its axis
-crosses the pad faces (a pencil that has crept a few mm down the fingers is still in the grasp); a part
-below the pads or out of an opened gripper does not. Physics through MuJoCo C on the env's own model; the
-predicate through the task's jitted `held` on MJX data."""
+"""The adjust tasks' "still held" test: geometric by default (the part's centre within `held_radius` of the
+grasp frame), since with static friction a gripped part no longer creeps and a part that far from the grasp
+frame has slipped; the contact test (`held_test="grasp"`, both pads press and the axis crosses the pad faces)
+still counts such a part as held. A part below the pads or out of an opened gripper is held by neither.
+Physics through MuJoCo C on the env's own model; the predicate through the task's jitted `held` on MJX data."""
 
 import functools
 
@@ -11,12 +12,13 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
+from unitac_jax.config import ConfigError
 from unitac_jax.sim import make_env
 from unitac_jax.sim.tasks import base
 
 
 @functools.lru_cache(maxsize=None)
-def _env(task, held_test="grasp"):
+def _env(task, held_test="radius"):
     return make_env(task, tactile=False, cameras=False, **{"task.held_test": held_test})
 
 
@@ -59,19 +61,21 @@ def _pad_forces(env, d):
 
 
 @pytest.mark.parametrize("task", ["adjust_pencil", "adjust_tube"])
-def test_a_part_crept_down_the_pads_is_still_held_but_the_old_radius_said_dropped(task):
+def test_a_part_slipped_down_the_pads_is_not_held_though_the_pads_still_press(task):
     env = _env(task)
+    assert env.task.held_test == "radius", "the geometric test is the default"
     d = _settled(env, down=0.006)
     assert _pad_forces(env, d).min() > 1.0, "both pads press on the part"
-    assert _held(env, d)
-    assert not _held(_env(task, "radius"), d), "the pre-2026-12-17 radius test read this grasp as lost"
+    assert not _held(env, d), "6 mm down the fingers is out of the grasp frame"
+    assert _held(_env(task, "grasp"), d), "the contact test counts it as held"
     centred = _settled(env, down=0.0)
-    assert _held(env, centred) and _held(_env(task, "radius"), centred)
+    assert _held(env, centred) and _held(_env(task, "grasp"), centred)
 
 
 @pytest.mark.parametrize("task", ["adjust_pencil", "adjust_tube"])
-def test_a_part_below_the_pads_or_in_an_opened_gripper_is_not_held(task):
-    env = _env(task)
+@pytest.mark.parametrize("held_test", ["radius", "grasp"])
+def test_a_part_below_the_pads_or_in_an_opened_gripper_is_not_held(task, held_test):
+    env = _env(task, held_test)
     half_along_finger = float(env.mj_model.geom_size[env.ids["pad_geoms"][0]][1])
     below = _settled(env, down=half_along_finger + env.task.radius + 0.003, seconds=0.02)
     assert not _held(env, below)
@@ -80,7 +84,6 @@ def test_a_part_below_the_pads_or_in_an_opened_gripper_is_not_held(task):
     assert not _held(env, dropped)
 
 
-def test_an_unknown_held_test_is_refused():
-    env = _env("adjust_pencil", "nearby")
-    with pytest.raises(ValueError, match="held_test must be 'grasp' or 'radius'"):
-        env.task.held(env.ids, env.mjx_model, env._data0)
+def test_an_unknown_held_test_is_refused_when_the_env_is_built():
+    with pytest.raises(ConfigError, match=r"'nearby' is not one of \['radius', 'grasp'\]"):
+        make_env("adjust_pencil", tactile=False, cameras=False, **{"task.held_test": "nearby"})

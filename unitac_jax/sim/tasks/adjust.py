@@ -15,16 +15,17 @@ which the tactile fields report and the cameras barely see.
   the table pivots it in the grasp. Success: |angle − target| ≤ 4° and still held (`held`).
   Targets stop at 29°: the arm cannot tilt the hand much past 0.55 rad here (see `target_range`).
 
-"Held" means both pads press on the part (≥ 0.5 N each) and its axis crosses the pad faces. A radius test
-(the part's centre within 3 mm, pencil, or 5 mm, tube, of the TCP) would count a part that has crept down
-the pad while still gripped as dropped: MuJoCo's soft friction lets a held part creep (docs/SIM.md).
-`held_test="radius"` keeps that test for comparison.
+"Held" is geometric: the part's centre stays within a few mm of the grasp frame (`held_radius` of the TCP:
+off the pencil's axis for the pencil, whose slide along it is the task's measure; all of it for the tube).
+With the stick–slip element (`physics.stiction`, on by default) a gripped part does not creep, so a part that
+has moved that far in the hand has slipped out of the grasp. `held_test="grasp"` keeps the contact test the
+tasks used while MuJoCo's soft friction let a held part creep (both pads press, the axis crosses the faces).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import ClassVar
+from typing import ClassVar, Literal
 
 import jax
 import jax.numpy as jnp
@@ -53,10 +54,10 @@ class _Adjust(base.Task):
     target_range: tuple[float, float] = (-0.025, -0.015)
     start_range: float = 0.003
     tolerance: float = 0.002
-    # "Still held" (see `held`): "grasp" (both pads press on the object, its axis crossing the pad faces)
-    # or "radius" (the object's centre within `held_radius` of the TCP).
-    held_test: str = "grasp"
-    held_min_force: float = 0.5  # N per pad: an object the pads only graze is not held
+    # "Still held" (see `held`): "radius" (the object's centre within `held_radius` of the TCP) or "grasp"
+    # (both pads press on the object, its axis crossing the pad faces).
+    held_test: Literal["radius", "grasp"] = "radius"
+    held_min_force: float = 0.5  # N per pad ("grasp"): an object the pads only graze is not held
     held_radius: float = 0.003
     # How evaluation reports |measure − target| (closed_loop.progress_measures): scale from the measure's SI unit.
     measure_unit: str = "mm"
@@ -118,13 +119,13 @@ class _Adjust(base.Task):
         return centre, axis
 
     def held(self, ids, m, d) -> jax.Array:
-        """Is the object still in the grasp? `held_test` "grasp": each pad presses on it with at least
-        `held_min_force`, and its axis passes through the pad faces (the axis point nearest the TCP lies
-        within the face's half-extents along TCP x and z). "radius": its centre within `held_radius` of
-        the TCP (the y/z offset for the pencil, whose x offset is the task's measure; all of it for the tube).
+        """Is the object still in the grasp? `held_test` "radius": its centre within `held_radius` of the TCP
+        (the y/z offset for the pencil, whose x offset is the task's measure; all of it for the tube). "grasp":
+        each pad presses on it with at least `held_min_force`, and its axis passes through the pad faces (the
+        axis point nearest the TCP lies within the face's half-extents along TCP x and z).
 
-        Why "grasp" replaced "radius": the radius read a part that had crept a few mm along a 25 mm pad,
-        still pressed at 22 N by both pads, as dropped (docs/EXPERTS.md, open problems 3 and 4)."""
+        Why "radius" again: "grasp" stood in while soft friction let a gripped part creep a few mm along the
+        pads; with static friction a part that far from the grasp frame has slipped (docs/EXPERTS.md)."""
         centre, axis = self.in_hand(ids, d)
         if self.held_test == "radius":
             return jnp.linalg.norm(self._off_axis(centre)) <= self.held_radius
