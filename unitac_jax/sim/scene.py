@@ -49,9 +49,10 @@ class PhysicsConfig:
     cone: Literal["pyramidal", "elliptic"] = "pyramidal"
     impratio: float = 1.0
     # Static friction for the held part: a stick–slip element (unitac_jax/sim/stiction.py) welds the part to
-    # the hand while the grasp's load is inside the pads' Coulomb limit, because soft friction alone creeps.
-    # Off by default: it changes every task, and the experts must be re-checked with it on.
-    stiction: bool = False
+    # the hand while the grasp's load is inside the pads' Coulomb limit, because soft friction alone creeps
+    # (a held part slid through the pads under any load, whatever the grip). On by default; False gives the
+    # creeping grasp every dataset and success figure made before it was turned on (docs/SIM.md "Friction").
+    stiction: bool = True
     stick_speed: float = 0.01  # m/s: the part re-sticks below this speed relative to the hand
     stick_spin: float = 0.5  # rad/s: ... and below this spin
     stick_min_normal: float = 0.05  # N per pad: both pads must press at least this hard to hold the part

@@ -19,14 +19,17 @@ adjust_tube — pivot the grasped tube in the grasp by pressing one end on the t
 adjust_pencil — slide the grasped pencil along its axis (from 15–25 mm off-centre back to near the
 middle of the grasp) by pushing its far tip on the stop block:
   0 APPROACH move the hand toward the stop (full grip) until the tip is `contact_gap` from the block face.
-  1 PUSH     loosen the grip to `push_squeeze` (the pencil can slide, the pads still hold it on the axis)
-             and keep moving toward the stop: the tip rests on the block and the hand slides along the
-             pencil, so the in-hand offset (privileged `measure`) grows by the hand's travel. The step
-             shrinks with the remaining offset; stop `stop_early` before the target. While an external
-             push acts (privileged `perturb_active`) it grips firmly and holds still.
-  2 HOLD     re-grip firmly in place for `regrip_steps`, then back away `retreat` from the block (pushes
-             on a firmly held pencil far from the block do not reach the offset). Back to APPROACH if the
-             offset fell short by more than the tolerance (a push slid the pencil back).
+  1 PUSH     keep moving toward the stop, the tip on the block; the block's reaction L is the load that can
+             slide the pencil. The grip opens, quickly to `push_squeeze`, then by `loosen_rate` per step
+             while the tip presses on the block (L ≥ `contact_min`) and the pencil slides slower than
+             `slide_speed`: the commanded grip F = kp·squeeze per pad falls until L exceeds the pads'
+             Coulomb limit 2μF and the pencil slides through the pads (the in-hand offset, privileged
+             `measure`, grows by the hand's travel); the grip holds once it slides at that rate, closes
+             a little if it slides faster than twice it, and never opens below `min_squeeze`. PUSH ends
+             `stop_early` before the target. While an external push acts (privileged
+             `perturb_active`) it grips firmly and holds still.
+  2 HOLD     re-grip firmly in place for `regrip_steps`, then back away `retreat` from the block. Back to
+             APPROACH if the offset fell short by more than the tolerance (a push slid the pencil back).
   The offset only grows this way (the block is in front of the far tip); an overshoot past the
   tolerance cannot be undone, so the push slows to `fine_speed` over the last millimetres.
 """
@@ -48,16 +51,30 @@ class PencilParams:
     contact_gap: float = 0.001  # m from the block face that ends APPROACH
     approach_speed: float = 0.004  # m per control step
     push_speed: float = 0.0015  # m per control step while sliding
-    fine_speed: float = 0.0003  # m per control step over the last `fine_zone`
+    # m per control step over the last `fine_zone`: the arm's push on the block grows with this lead (≈ 2.5 N
+    # at 1.5 mm), so a much smaller step pushes less than the loosest grip (`min_squeeze`) holds.
+    fine_speed: float = 0.001
     fine_zone: float = 0.003
-    # m short of the target: the pencil settles on a little while re-gripping, and pushes after the slide
-    # creep it on further (an overshoot cannot be undone); 1.3 mm keeps most of the 2 mm tolerance for that.
-    stop_early: float = 0.0013
+    # m per step the slide should reach: the grip opens while the pencil slides slower than this and closes
+    # a little while it slides faster than twice this. Just past the Coulomb limit the pencil stick-slips
+    # slowly (≈ 0.2 mm per step at 1.2 N per pad); opening on until it slides at this rate keeps the slide
+    # within the episode.
+    slide_speed: float = 0.0004
+    # m short of the target: re-gripping takes a step, in which the pencil slides on by up to `fine_speed`.
+    stop_early: float = 0.0008
     grip_squeeze: float = 0.012  # m (firm: 24 N per pad)
-    # m of squeeze while sliding: still slides against the block, and holds a 1–3 N object push (at the
-    # earlier 1 mm, ≈ 1.7 N per pad, such a push flung the pencil out: 6 of 64 pushed episodes diverged).
+    # m of squeeze PUSH opens to at once: a grip the arm's push on the block cannot overcome (2μF ≈ 12 N at
+    # 6 N per pad against a push of a few N), so the pencil is still stuck when the slow loosening starts.
     push_squeeze: float = 0.003
-    squeeze_rate: float = 0.0008  # m per step of loosening: a sudden release drops the pencil
+    # m of squeeze per step while the pencil is stuck with its tip on the block (0.2 N of grip per step at
+    # kp 2000 N/m): the grip crosses the Coulomb limit of the push load within a step's resolution.
+    loosen_rate: float = 0.00015
+    # m (0.8 N per pad): the loosest grip. Below it the sliding pencil drops through the fingers under its
+    # weight (at 0.2 N per pad it fell out within 20 steps); the block's ≈ 2.5 N push still exceeds 2μF here
+    # at the top of the friction randomisation (μ 1.2: 1.9 N).
+    min_squeeze: float = 0.0004
+    contact_min: float = 0.3  # N of block reaction before loosening: the tip presses on the block
+    squeeze_rate: float = 0.0008  # m per step of loosening down to `push_squeeze`
     tighten_rate: float = 0.004  # m per step of tightening
     regrip_steps: int = 4
     retreat: float = 0.02  # m back from where it stopped pushing
@@ -109,13 +126,23 @@ def _pencil_plan(task, params: PencilParams, env, es, state, priv, m):
     )
     tcp_target = common.step_toward(tcp, goal, speed)
     loose = (phase == 1) & ~pushed
-    squeeze_goal = jnp.where(loose, params.push_squeeze, params.grip_squeeze)
-    squeeze = es.memory["squeeze"] + jnp.clip(
-        squeeze_goal - es.memory["squeeze"], -params.squeeze_rate, params.tighten_rate
+    # Open while the pencil, its tip pressing on the block, slides slower than `slide_speed`; close a little
+    # while it slides faster than twice that; else hold the grip.
+    rate = offset - es.memory["prev_offset"]
+    pressing = priv["contact_force"] >= params.contact_min
+    current = es.memory["squeeze"]
+    trim = jnp.where(
+        pressing & (rate < params.slide_speed),
+        -params.loosen_rate,
+        jnp.where(rate > 2.0 * params.slide_speed, params.loosen_rate, 0.0),
     )
+    push_goal = jnp.where(current > params.push_squeeze, params.push_squeeze, current + trim)
+    squeeze_goal = jnp.where(loose, jnp.maximum(push_goal, params.min_squeeze), params.grip_squeeze)
+    squeeze = current + jnp.clip(squeeze_goal - current, -params.squeeze_rate, params.tighten_rate)
     opening = task.grasp_width - squeeze
     on_track = (phase >= es.max_phase) & jnp.where(phase == 2, jnp.abs(remaining) < task.tolerance, True)
-    return phase, {**es.memory, "hold_along": hold_x, "squeeze": squeeze}, tcp_target, r_goal, opening, on_track
+    memory = {**es.memory, "hold_along": hold_x, "squeeze": squeeze, "prev_offset": offset}
+    return phase, memory, tcp_target, r_goal, opening, on_track
 
 
 @dataclasses.dataclass(frozen=True)
@@ -205,6 +232,7 @@ def make_adjust_expert(env, params=None) -> common.Expert:
             init_memory=lambda env, priv, key: {
                 "hold_along": jnp.zeros((), jnp.float32),
                 "squeeze": jnp.float32(pp.grip_squeeze),
+                "prev_offset": priv["measure"],
             },
             policy=pencil_policy,
         )
