@@ -67,6 +67,8 @@ LEVERS = {
     "stiction_d9999": {"physics.stiction": True, "physics.stick_solimp": (0.9999, 0.9999, 0.001)},
 }
 MJX_ONLY = ("stiction", "stiction_d9999")
+# The contact levers are measured on the contacts alone: the stick element is on by default, so turn it off.
+LEVERS = {k: v if k in MJX_ONLY else {"physics.stiction": False, **v} for k, v in LEVERS.items()}
 GRIPS = (3.0, 8.0, 20.0)  # N per pad, commanded through the gripper servo
 LOADS = (("tangential", 0.8), ("tangential", 1.2), ("torsion", 0.8), ("torsion", 1.2))
 SETTLE_S = 0.3

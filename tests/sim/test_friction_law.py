@@ -79,8 +79,8 @@ def test_friction_levers_are_env_overrides():
 
 @pytest.mark.parametrize("task", ["insert_usb"])
 def test_default_physics_creeps_below_the_limit(task):
-    # What the Coulomb setting fixes: at 0.8 of the limit today's default slides the part (so the test
-    # above is not passing by construction of the loads).
+    # What the Coulomb setting fixes: at 0.8 of the limit the default contacts slide the part in C, which runs
+    # the scene without MJX's stick element (so the test above is not passing by construction of the loads).
     env = make_env(task, tactile=False, cameras=False)
     assert "tangential ×0.8" in " ".join(_c_violations(env, 0))
 
