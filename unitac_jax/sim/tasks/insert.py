@@ -1,7 +1,9 @@
 """Insertion tasks: a grasped plug into a socket with sub-millimetre clearance.
 
 The object starts grasped between the pads, above the socket; the socket (a mocap fixture: a floor and,
-per pin, four walls forming a box frame) is shifted and turned per episode. With 0.3 mm clearance per
+per pin, four walls forming a box frame whose top is a flat port face `face_margin` wide around the
+mouth) is shifted and turned per episode, by more than the cameras place it at the training presets'
+resolution (experiments/probes/camera_localisation.py), so a plug aimed by a camera lands on the face. With 0.3 mm clearance per
 side a misalignment of more than that jams the pin on a wall top: vision sees the approach, the pads'
 shear sees the jam.
 
@@ -67,6 +69,12 @@ class _Insert(base.Task):
     pin_mass: float = 0.004
     pin_rgba_material: str = "pin_mat"
     wall_half_thickness: float = WALL_HALF_T
+    # A flat port face of this width (m) around every mouth, at the mouth's height: the slot walls are
+    # thickened to it, so a pin that comes down off the mouth (aimed by a camera-grade estimate, whose
+    # error exceeds the clearance) stands on a face it can slide across until it drops in, as on a real
+    # receptacle's panel. 0: the thin box-frame walls (`wall_half_thickness`) beside which it falls to
+    # the socket floor.
+    face_margin: float = 0.004
     # Socket retention: soft site-to-site `connect` equalities (one per pin) that switch on once every
     # pin is `latch_depth` deep and centred, then pull each pin end to `latch_seat` above the socket floor
     # and hold it there (a detent). None: no latch.
@@ -76,6 +84,12 @@ class _Insert(base.Task):
 
     def _n(self, s: str) -> str:
         return f"{self.prefix}_{s}"
+
+    def wall_half_t(self) -> float:
+        """Half-thickness of the slot walls: the port face's half width, at least `wall_half_thickness`."""
+        if not self.face_margin >= 0:
+            raise ValueError(f"{self.name}: face_margin must be a width >= 0 (m), got {self.face_margin}")
+        return max(self.wall_half_thickness, self.face_margin / 2)
 
     def build(self, spec: mujoco.MjSpec) -> None:
         spec.add_material(name="pin_mat", rgba=[0.75, 0.75, 0.8, 1.0], specular=0.6)
@@ -111,7 +125,7 @@ class _Insert(base.Task):
                 self.socket_depth,
                 self.floor_top,
                 "socket_mat",
-                self.wall_half_thickness,
+                self.wall_half_t(),
             )
             for w in walls + [floor]:
                 scene_lib.add_pair(spec, pin, w, friction=0.3)
