@@ -128,9 +128,13 @@ def quadratic(x: np.ndarray) -> np.ndarray:
     return np.concatenate([x, (x[:, :, None] * x[:, None, :])[:, iu[0], iu[1]]], axis=1)
 
 
-def ridge_rmse(x: np.ndarray, y: np.ndarray, n_train: int, alphas=(1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1)) -> dict:
-    """Held-out RMSE of ridge x → y (y [N] one target), alpha chosen on the last fifth of the training part."""
-    x = quadratic(x.reshape(len(x), -1).astype(np.float64))
+def ridge_rmse(
+    x: np.ndarray, y: np.ndarray, n_train: int, order: int = 2, alphas=(1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1)
+) -> dict:
+    """Held-out RMSE of ridge x → y (y [N] one target) on the features (`order` 1) or with their pairwise
+    products (2), alpha chosen on the last fifth of the training part."""
+    x = x.reshape(len(x), -1).astype(np.float64)
+    x = quadratic(x) if order == 2 else x
     mu, sd = x[:n_train].mean(0), x[:n_train].std(0) + 1e-9
     x = np.concatenate([(x - mu) / sd, np.ones((len(x), 1))], axis=1)
     n_fit = int(0.8 * n_train)
@@ -166,16 +170,20 @@ def probe(task: str, hw: int, scenes: int, seed: int, chunk: int, test_fraction:
         "socket_visible_fraction": {c: float(np.mean(feats[:, i, 0, 7] == 0)) for i, c in enumerate(CAMERAS)},
     }
     for view, x in views.items():
-        ex, ey = (ridge_rmse(x, targets[:, j], n_train) for j in (0, 1))
-        yaw = ridge_rmse(x, targets[:, 2], n_train)
-        row[view] = {
-            # Both axes pooled: the RMS of the two axes' held-out RMSEs.
-            "offset_rmse_mm": float(np.sqrt((ex["rmse"] ** 2 + ey["rmse"] ** 2) / 2)),
-            "offset_p90_abs_mm": max(ex["p90_abs"], ey["p90_abs"]),
-            "yaw_rmse_mrad": yaw["rmse"],
-            "yaw_p90_abs_mrad": yaw["p90_abs"],
-        }
+        row[view] = {f"order{k}": _scores(x, targets, n_train, k) for k in (1, 2)}
     return row
+
+
+def _scores(x, targets, n_train, order) -> dict:
+    ex, ey = (ridge_rmse(x, targets[:, j], n_train, order) for j in (0, 1))
+    yaw = ridge_rmse(x, targets[:, 2], n_train, order)
+    return {
+        # Both axes pooled: the RMS of the two axes' held-out RMSEs.
+        "offset_rmse_mm": float(np.sqrt((ex["rmse"] ** 2 + ey["rmse"] ** 2) / 2)),
+        "offset_p90_abs_mm": max(ex["p90_abs"], ey["p90_abs"]),
+        "yaw_rmse_mrad": yaw["rmse"],
+        "yaw_p90_abs_mrad": yaw["p90_abs"],
+    }
 
 
 def main(argv=None) -> int:
@@ -208,7 +216,10 @@ def main(argv=None) -> int:
         "rows": [],
     }
     for hw, names in sorted(by_size.items()):
-        row = {"presets": names, **probe(args.task, hw, args.scenes, args.seed, args.chunk, args.test_fraction)}
+        row = {
+            "presets": names,
+            **probe(args.task, hw, args.scenes, args.seed, args.chunk, args.test_fraction),
+        }
         result["rows"].append(row)
         print(json.dumps(row), flush=True)
         if args.out:  # rewritten after every resolution, so a long run leaves its finished rows
