@@ -2,10 +2,14 @@
 
     python -m experiments.experts.expert_success --task insert_usb --seeds 256 --batch 64 --steps 180 \
         --out experiments/results/expert_success/expert_success_cpu.json
+    # the observable expert and its vision-only version on the same seeds (the gel fields on):
+    python -m experiments.experts.expert_success --task insert_usb --kind touch --steps 300 --out FILE.json
+    python -m experiments.experts.expert_success --task insert_usb --kind vision --steps 300 --out FILE.json
 
 The same seeds (episode indices) run under both conditions, so clean and perturbed differ only in the
 pushes. Sensors are off (cameras and tactile do not change the physics or the expert); domain
-randomisation is on. Results for several tasks accumulate in one JSON file (one entry per task).
+randomisation is on. Results for several tasks accumulate in one JSON file (one entry per task, `task:kind` for an observable
+expert, whose gel fields are on because it acts on them).
 Success is the task predicate after the last step; `ever` also counts episodes that succeeded at some
 step and were knocked out again; `nan` counts episodes whose physics went non-finite; `sim_error_episodes`
 counts episodes in which the env rejected at least one diverged physics step (MJX's box–box collider can
@@ -36,6 +40,7 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--steps", type=int, default=180)
     p.add_argument("--profile", default="default")
+    p.add_argument("--kind", default="privileged", choices=("privileged", "touch", "vision"), help="which expert")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None)
     p.add_argument(
@@ -57,8 +62,8 @@ def main(argv=None) -> int:
     expert_params = {
         k: (int(v) if v.lstrip("-").isdigit() else float(v)) for k, v in (kv.split("=", 1) for kv in args.expert)
     }
-    env = make_env(args.task, episode_steps=args.steps, tactile=False, cameras=False, **overrides)
-    expert = make_expert(args.task, env, **expert_params)
+    env = make_env(args.task, episode_steps=args.steps, tactile=args.kind == "touch", cameras=False, **overrides)
+    expert = make_expert(args.task, env, kind=args.kind, **expert_params)
     prog = synth_lib.make_program(env, expert, args.batch, args.steps, ("clean", args.profile), record=False)
     key = jax.random.PRNGKey(args.seed)
     res = {
@@ -107,7 +112,8 @@ def main(argv=None) -> int:
         "seeds": args.seeds,
         "steps": args.steps,
         "profile": args.profile,
-        "sensors": False,
+        "kind": args.kind,
+        "sensors": "tactile" if args.kind == "touch" else False,
         "domain_randomized": True,
         "device": jax.devices()[0].device_kind,
         "env_overrides": overrides,
@@ -123,7 +129,7 @@ def main(argv=None) -> int:
         if os.path.exists(args.out):
             with open(args.out) as f:
                 data = json.load(f)
-        data[args.task] = entry
+        data[args.task if args.kind == "privileged" else f"{args.task}:{args.kind}"] = entry
         with open(args.out, "w") as f:
             json.dump(data, f, indent=1)
     return 0

@@ -10,7 +10,9 @@ and its measured success.
 
 from __future__ import annotations
 
-from unitac_jax.config import ConfigError, did_you_mean
+import dataclasses
+
+from unitac_jax.config import ConfigError, check_choice, did_you_mean
 from unitac_jax.data.experts.common import Expert, ExpertState
 from unitac_jax.schema import TASKS
 
@@ -41,11 +43,40 @@ def _builders():
     return out
 
 
-def make_expert(task_name: str, env, **params) -> Expert:
+# Observable experts (docs/EXPERTS.md): act on a camera-grade estimate, the gel fields and the joint state
+# only; "vision" is the same expert with its touch channels replaced by the camera estimate.
+EXPERT_KINDS = ("privileged", "touch", "vision")
+
+
+def _observable_builders(kind: str):
+    """({task: builder(env, params)}, the parameter dataclass) of the observable experts of `kind`."""
+    from unitac_jax.data.experts import insert_touch
+
+    def touch_insert(env, params=insert_touch.TouchInsertParams()):
+        return insert_touch.make_touch_insert_expert(env, dataclasses.replace(params, touch=kind == "touch"))
+
+    return {"insert_usb": touch_insert, "insert_plug": touch_insert}, insert_touch.TouchInsertParams
+
+
+def make_expert(task_name: str, env, kind: str = "privileged", **params) -> Expert:
     """The scripted expert for `task_name`, bound to `env` (built with `unitac_jax.sim.make_env(task_name)`).
 
+    `kind`: "privileged" (reads simulator truth; the labeller), "touch" (the observable expert: camera-grade
+    estimate, gel fields, joint state) or "vision" (the observable expert without touch), where one exists.
     `params` override the expert's parameter dataclass fields (e.g. `wipe_speed=0.002`).
     """
+    check_choice(kind, EXPERT_KINDS, "make_expert kind")
+    if kind != "privileged":
+        builders, param_cls = _observable_builders(kind)
+        if task_name not in builders:
+            raise ConfigError(f"no {kind!r} expert for {task_name!r}; observable experts exist for {sorted(builders)}")
+        _check_env(task_name, env)
+        cls = param_cls
+        names = {f.name for f in dataclasses.fields(cls)} - {"touch"}
+        bad = sorted(set(params) - names)
+        if bad:
+            raise ConfigError(f"{cls.__name__} has no field(s) {bad}; known: {sorted(names)}")
+        return builders[task_name](env, cls(**params))
     builders = _builders()
     if task_name not in builders:
         if task_name in TASKS:
@@ -54,12 +85,9 @@ def make_expert(task_name: str, env, **params) -> Expert:
                 "in unitac_jax.sim (experts exist for " + ", ".join(sorted(builders)) + ")"
             )
         raise ConfigError(f"unknown task {task_name!r}; known: {list(TASKS)}.{did_you_mean(task_name, TASKS)}")
-    if getattr(env, "task", None) is None or env.task.name != task_name:
-        got = getattr(getattr(env, "task", None), "name", type(env).__name__)
-        raise ValueError(f"make_expert({task_name!r}, env): env is for {got!r}; build it with make_env({task_name!r})")
+    _check_env(task_name, env)
     builder = builders[task_name]
     if params:
-        import dataclasses
         import inspect
 
         param_cls = inspect.signature(builder).parameters["params"].default.__class__
@@ -79,4 +107,10 @@ def make_expert(task_name: str, env, **params) -> Expert:
     return builder(env)
 
 
-__all__ = ["Expert", "ExpertState", "make_expert"]
+def _check_env(task_name: str, env) -> None:
+    if getattr(env, "task", None) is None or env.task.name != task_name:
+        got = getattr(getattr(env, "task", None), "name", type(env).__name__)
+        raise ValueError(f"make_expert({task_name!r}, env): env is for {got!r}; build it with make_env({task_name!r})")
+
+
+__all__ = ["EXPERT_KINDS", "Expert", "ExpertState", "make_expert"]
