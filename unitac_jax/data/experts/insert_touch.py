@@ -71,8 +71,10 @@ def observe(env, state) -> InsertObservation:
 @dataclasses.dataclass(frozen=True)
 class TouchInsertParams:
     # Camera-grade estimate errors (1 σ): the tip-to-mouth offset error of the wrist camera's socket and
-    # plug masks at the 32 px training presets, camera_localisation's held-out figure; yaw at the same size
-    # is not resolved by the masks, so its default is the figure at the paper preset's 224 px.
+    # plug masks at the 32 px training presets, camera_localisation's held-out figure. The cameras do not
+    # resolve the socket's yaw at any preset (the plug hides the socket's centre), and this expert does not
+    # search yaw by touch yet, so `camera_yaw_std` is a yaw known by other means (a fixture squared to the
+    # table); docs/EXPERTS.md.
     camera_xy_std: float = 0.0013  # m, per horizontal axis
     camera_z_std: float = 0.001  # m
     camera_yaw_std: float = 0.01  # rad
