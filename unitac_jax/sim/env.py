@@ -202,6 +202,7 @@ class Env:
         m = self.mjx_model if model is None else model
         k_task, k_perturb, k_noise = jax.random.split(key, 3)
         qpos, mocap_pos, mocap_quat, info = self.task.reset(self.ids, self.ctx, k_task)
+        info = self.task.reset_info(self.ids, m, info)
         if fixture_shift is not None:
             mocap_pos = mocap_pos.at[:, :2].add(fixture_shift[:2])
             mocap_quat = jax.vmap(lambda q: base.quat_mul(base.yaw_quat(fixture_shift[2]), q))(mocap_quat)

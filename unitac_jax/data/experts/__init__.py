@@ -79,4 +79,34 @@ def make_expert(task_name: str, env, **params) -> Expert:
     return builder(env)
 
 
-__all__ = ["Expert", "ExpertState", "make_expert"]
+def _observable_builders():
+    from unitac_jax.data.experts import wipe_touch
+
+    return {"wipe_board": wipe_touch.make_touch_wipe_expert, "wipe_vase": wipe_touch.make_touch_wipe_expert}
+
+
+def make_observable_expert(task_name: str, env, vision_only: bool = False, **params) -> Expert:
+    """The observable expert for `task_name` (camera-grade estimate, gel fields and joint state only, no
+    privileged state), bound to `env`; `vision_only` replaces its touch channels by the camera estimate.
+    `params` override its parameter dataclass fields. docs/EXPERTS.md says which expert labels what."""
+    import dataclasses
+    import inspect
+
+    builders = _observable_builders()
+    if task_name not in builders:
+        raise ConfigError(
+            f"no observable expert for {task_name!r}; they exist for {sorted(builders)} "
+            "(make_expert gives the privileged one)"
+        )
+    if getattr(env, "task", None) is None or env.task.name != task_name:
+        raise ValueError(f"make_observable_expert({task_name!r}, env): build env with make_env({task_name!r})")
+    builder = builders[task_name]
+    param_cls = inspect.signature(builder).parameters["params"].default.__class__
+    names = {f.name for f in dataclasses.fields(param_cls)}
+    bad = sorted(set(params) - names)
+    if bad:
+        raise ConfigError(f"{param_cls.__name__} has no field(s) {bad}; known: {sorted(names)}")
+    return builder(env, param_cls(**{**params, "touch": not vision_only}))
+
+
+__all__ = ["Expert", "ExpertState", "make_expert", "make_observable_expert"]

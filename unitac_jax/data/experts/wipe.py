@@ -49,7 +49,7 @@ class WipeParams:
     tilt_range: tuple[float, float] = (-0.5, 0.15)
 
 
-def _surface(task, priv, s):
+def surface_at(task, priv, s):
     """Surface point and outward normal at path parameter s (float waypoint index)."""
     wp = priv["waypoints"]
     n = wp.shape[0]
@@ -60,13 +60,13 @@ def _surface(task, priv, s):
         centre = priv["target_pos"]
         radial = p - centre
         normal = radial / jnp.maximum(jnp.linalg.norm(radial), 1e-9)
-        p = centre + normal * task.radius
+        p = centre + normal * priv["surface_radius"]  # the model's radius (domain-randomised)
     else:
         normal = jnp.array([0.0, 0.0, 1.0])  # the board fixture stays level (mocap, translated only)
     return p, normal
 
 
-def _tilt(normal, params):
+def hand_tilt(normal, params):
     """Tilt (rad, about world y) pointing the hand's z along -normal (a path in the x–z plane), limited
     to what the arm can reach."""
     return jnp.clip(jnp.arctan2(normal[0], normal[2]), *params.tilt_range)
@@ -86,9 +86,9 @@ def _plan(task, params: WipeParams, env, es, state, priv, m):
     covered = priv["covered"]
     all_covered = jnp.all(covered)
 
-    point, normal = _surface(task, priv, s)
+    point, normal = surface_at(task, priv, s)
     yaw0 = jnp.float32(task.home_yaw)
-    r_goal = common.rot_y(_tilt(normal, params)) @ common.hand_down(yaw0)
+    r_goal = common.rot_y(hand_tilt(normal, params)) @ common.hand_down(yaw0)
     height = jnp.dot(tool - point, normal)  # sponge face above the surface along the normal
     off_path = jnp.linalg.norm((tool - point) - normal * height)
     phase = es.phase
@@ -113,8 +113,8 @@ def _plan(task, params: WipeParams, env, es, state, priv, m):
     press_new = jnp.where(phase == 1, jnp.maximum(press_new, press + params.descend_speed * (force < lo)), press_new)
     press_new = jnp.clip(press_new, -0.004, params.press_max)
 
-    point, normal = _surface(task, priv, s_new)
-    r_goal = common.rot_y(_tilt(normal, params)) @ common.hand_down(yaw0)
+    point, normal = surface_at(task, priv, s_new)
+    r_goal = common.rot_y(hand_tilt(normal, params)) @ common.hand_down(yaw0)
     standoff = jnp.where(phase == 0, params.hover, jnp.where(phase == 3, params.lift, -press_new))
     tool_goal = point + normal * standoff
     tcp_goal = tool_goal - r_goal @ tool_in_tcp

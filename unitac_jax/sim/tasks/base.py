@@ -158,6 +158,11 @@ class Task:
     def update(self, ids: TaskIds, m: mjx.Model, d: mjx.Data, info: Info) -> Info:
         return info
 
+    def reset_info(self, ids: TaskIds, m: mjx.Model, info: Info) -> Info:
+        """At reset, with the episode's model: add to `info` what the episode's (domain-randomised) model fixes,
+        so experts that get no model at `init` can read it."""
+        return info
+
     def constrain(self, ids: TaskIds, m: mjx.Model, d: mjx.Data) -> mjx.Data:
         """After each control step's physics: switch task constraints (e.g. a socket latch) on or off."""
         return d

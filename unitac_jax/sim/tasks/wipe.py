@@ -9,6 +9,14 @@ count either, so the task needs the force signal (tactile shear/normal), not jus
 - wipe_board: a flat board (box) on the table; a straight 14 cm path along x.
 - wipe_vase: a curved vase (a sphere, r = 7 cm); the path is a 100° arc over its top in the x–z plane,
   so the wrist must follow the surface normal to keep the force in band.
+
+What only touch resolves: the surface's height (`surface_height_range`, both tasks, drawn at reset) and the
+vase's curvature (`radius_range`, a model field drawn by `randomize`, so it varies where models are
+domain-randomised: synthesis, not the nominal-model evaluation). The force band is a fraction of a millimetre
+of press on the rigid sponge, and the cameras at the presets' resolutions place the surface to about a
+millimetre (experiments/probes/surface_localisation.py, docs/SIM.md "Wiping: what the cameras and the pads
+resolve"), so the band is held by feeling the force, not by the seen height. Zero ranges give the fixed
+surface of earlier datasets.
 """
 
 from __future__ import annotations
@@ -38,6 +46,9 @@ class _Wipe(base.Task):
     success_fraction: float = 0.8
     fixture_xy_range: tuple[float, float] = (0.015, 0.015)
     surface_friction: float = 0.3
+    # Half-range (m) of the surface's height offset drawn per episode: beyond the cameras' error on it, so
+    # the press depth that puts the force in band is found by touch (0: the fixed height of earlier data).
+    surface_height_range: float = 0.004
 
     def _build_sponge(self, spec):
         spec.add_material(name="sponge_mat", rgba=[0.95, 0.85, 0.2, 1.0])
@@ -63,7 +74,7 @@ class _Wipe(base.Task):
         )
 
     def reset(self, ids, ctx, key):
-        k_xy, k_g = jax.random.split(key)
+        k_xy, k_g, k_h = jax.random.split(key, 3)
         qpos = jnp.asarray(ctx.qpos0, jnp.float32)
         offset = jnp.array([base.uniform(k_g, 0.003), 0.0, self.sponge_offset_z])
         pos, quat = base.place_in_grasp(ctx, offset, jnp.array([0.0, 1.0, 0.0, 0.0]))
@@ -72,24 +83,40 @@ class _Wipe(base.Task):
         mocap_pos = jnp.asarray(ctx.mocap_pos0, jnp.float32)
         mocap_quat = jnp.asarray(ctx.mocap_quat0, jnp.float32)
         mocap_pos = mocap_pos.at[ids["fixture_mocap"], :2].add(base.uniform(k_xy, self.fixture_xy_range))
-        info = {"covered": jnp.zeros((self.n_waypoints,), bool), "surface_force": jnp.zeros(())}
+        height = base.uniform(k_h, self.surface_height_range)
+        mocap_pos = mocap_pos.at[ids["fixture_mocap"], 2].add(height)
+        info = {
+            "covered": jnp.zeros((self.n_waypoints,), bool),
+            "surface_force": jnp.zeros(()),
+            "surface_height": height,
+        }
         return qpos, mocap_pos, mocap_quat, info
 
-    def waypoints(self, ids, d) -> jax.Array:
-        """World positions of the path waypoints (n, 3)."""
+    def surface_radius(self, ids, m) -> jax.Array:
+        """The vase's radius in model `m` (domain-randomised); the board has none (0)."""
+        return jnp.zeros(())
+
+    def reset_info(self, ids, m, info):
+        return {**info, "surface_radius": self.surface_radius(ids, m)}
+
+    def waypoints(self, ids, m, d) -> jax.Array:
+        """World positions of the path waypoints (n, 3) on the surface of model `m`."""
         b = ids["fixture_body"]
         local = jnp.asarray(self._waypoints_local(), jnp.float32)
-        return d.xpos[b] + local @ d.xmat[b].T
+        return d.xpos[b] + self._scale_path(ids, m, local) @ d.xmat[b].T
+
+    def _scale_path(self, ids, m, local):
+        return local
 
     def update(self, ids, m, d, info):
         force, where = base.force_between(m, d, ids["sponge_geom"], (ids["surface_geom"],))
-        wp = self.waypoints(ids, d)
+        wp = self.waypoints(ids, m, d)
         dist = jnp.linalg.norm(wp - where[None], axis=-1)
         nearest = jnp.argmin(dist)
         in_band = (force >= self.force_lo) & (force <= self.force_hi)
         hit = in_band & (dist[nearest] <= self.cover_radius)
         covered = info["covered"].at[nearest].set(info["covered"][nearest] | hit)
-        return {"covered": covered, "surface_force": force}
+        return {**info, "covered": covered, "surface_force": force}
 
     def success(self, ids, m, d, info):
         return jnp.mean(info["covered"].astype(jnp.float32)) >= self.success_fraction
@@ -101,7 +128,9 @@ class _Wipe(base.Task):
             "object_pos": d.xpos[b],
             "object_quat": d.xquat[b],
             "target_pos": d.xpos[ids["fixture_body"]],
-            "waypoints": self.waypoints(ids, d),
+            "waypoints": self.waypoints(ids, m, d),
+            "surface_height": info["surface_height"],
+            "surface_radius": info["surface_radius"],  # the episode's model, recorded at reset
             "covered": info["covered"],
             "contact_force": force,
             "contact_pos": where,
@@ -144,6 +173,24 @@ class WipeVase(_Wipe):
     radius: float = 0.07
     center: tuple[float, float, float] = (0.35, 0.0, 0.06)  # partly sunk in the table: a squat vase
     arc_half_angle: float = 0.87  # rad, ≈ 50° each side of the top
+    # Half-range (m) of the radius drawn per model by `randomize` (the curvature the cameras do not resolve);
+    # the path scales with it. 0: the fixed 7 cm sphere.
+    radius_range: float = 0.005
+
+    def randomize(self, ids, m, key):
+        k_base, k_r = jax.random.split(key)
+        fields = super().randomize(ids, m, k_base)
+        g = ids["surface_geom"]
+        r = self.radius + base.uniform(k_r, self.radius_range)
+        fields["geom_size"] = m.geom_size.at[g, 0].set(r)
+        fields["geom_rbound"] = m.geom_rbound.at[g].set(r)
+        return fields
+
+    def surface_radius(self, ids, m):
+        return m.geom_size[ids["surface_geom"], 0]
+
+    def _scale_path(self, ids, m, local):
+        return local * (self.surface_radius(ids, m) / self.radius)
 
     def build(self, spec):
         self._build_sponge(spec)
