@@ -67,21 +67,31 @@ def observe(env, state) -> WipeObservation:
     )
 
 
+# Per task, how far the cameras place the surface at the small preset (m): the surface_localisation probe's
+# held-out RMSE from both cameras' images at 32 px (docs/SIM.md, "Wiping: what the cameras and the pads
+# resolve"); the worse of the two horizontal axes.
+CAMERA_ERROR = {
+    "wipe_board": {"height": 0.00055, "xy": 0.0018, "radius": 0.0},
+    "wipe_vase": {"height": 0.00088, "xy": 0.0003, "radius": 0.0003},
+}
+
+
 @dataclasses.dataclass(frozen=True)
 class TouchWipeParams(wipe_priv.WipeParams):
     # Camera-grade estimate errors (standard deviations, m), drawn once per episode: the surface height, the
-    # fixture's horizontal position and the vase radius as the cameras place them at the small preset (the
-    # surface_localisation probe's held-out RMSE from both cameras' images, docs/SIM.md).
-    camera_height_std: float = 0.0023
-    camera_xy_std: float = 0.002
-    camera_radius_std: float = 0.0008
+    # fixture's horizontal position and the vase radius; None takes the task's entry of CAMERA_ERROR.
+    camera_height_std: float | None = None
+    camera_xy_std: float | None = None
+    camera_radius_std: float | None = None
     touch: bool = True  # False: the vision-only version (force from the camera estimate, see the module doc)
     # PI press loop on the felt force, toward the band's middle: press = integral + kp * error.
-    force_kp: float = 0.00005  # m of press per N of force error
-    force_ki: float = 0.00004  # m of press per N of force error, accumulated each step
-    # Contact stiffness (N per m of the tool's depth below the surface) of the vision-only force model:
-    # the force over the depth of the privileged expert's in-band steps.
-    vision_stiffness: float = 4000.0
+    force_kp: float = 0.00002  # m of press per N of force error
+    force_ki: float = 0.00002  # m of press per N of force error, accumulated each step
+    record_radius: float = 0.6  # fraction of the task's cover radius within which it records a waypoint wiped
+    # Contact stiffness (N per m of the tool's depth below the surface) of the vision-only force model: the
+    # median force over nominal tool depth of the observable expert's in-band steps on wipe_board with the
+    # stick-slip element on (without it the sponge creeps up the grasp and no depth holds a force).
+    vision_stiffness: float = 1400.0
     force_filter: float = 0.5  # weight of the newest reading in the low-passed force
     # How far (m) the press may go either side of the estimated surface: the estimate is off by the cameras'
     # error, and the sponge creeps up through the pads under load (docs/SIM.md, "Friction"), so the depth that
@@ -151,25 +161,27 @@ def _plan(task, params: TouchWipeParams, weights, es, obs: WipeObservation):
         felt = surface_force_from_fields(obs.tactile, weights) - mem["tare"]
     else:
         felt = params.vision_stiffness * jnp.maximum(-height, 0.0)
-    # Low-passed: the rigid sponge chatters on the surface within a control step, and the loop should hold
-    # the mean force, not chase each bounce.
+    # The press loop holds the low-passed force (the rigid sponge chatters on the surface from step to step,
+    # and the loop should hold the mean, not chase each bounce); the band test that advances the sweep and
+    # keeps the coverage record uses the force of this step, the one the task judges.
     force = mem["force"] + params.force_filter * (felt - mem["force"])
     lo, hi = task.force_lo, task.force_hi
     goal = 0.5 * (lo + hi)
-    in_band = (force >= lo) & (force <= hi)
+    in_band = (felt >= lo) & (felt <= hi)
     all_wiped = jnp.all(wiped)
 
     phase = es.phase
     phase = common.set_phase(
         phase,
         ((phase == 0) & (off_path < 0.003) & (jnp.abs(height - params.hover) < 0.004), 1),
-        ((phase == 1) & (force >= lo + 0.5), 2),
+        ((phase == 1) & (felt >= lo + 0.5), 2),
         ((phase == 2) & all_wiped, 3),
     )
     # Its own coverage record: the estimated waypoint nearest the tool, wiped while the felt force is in band.
     dist = jnp.linalg.norm(est["waypoints"] - tool[None], axis=-1)
     nearest = jnp.argmin(dist)
-    hit = (phase == 2) & in_band & (dist[nearest] <= task.cover_radius)
+    # A smaller radius than the task's: its waypoints and tool position are estimates (camera, nominal grasp).
+    hit = (phase == 2) & in_band & (dist[nearest] <= params.record_radius * task.cover_radius)
     wiped = wiped.at[nearest].set(wiped[nearest] | hit)
 
     spacing = jnp.linalg.norm(est["waypoints"][1] - est["waypoints"][0])
@@ -184,7 +196,7 @@ def _plan(task, params: TouchWipeParams, weights, es, obs: WipeObservation):
     error = goal - force
     integral_new = jnp.where(touching, integral + params.force_ki * error, 0.0)
     integral_new = jnp.where(
-        phase == 1, jnp.maximum(integral_new, integral + params.descend_speed * (force < lo)), integral_new
+        phase == 1, jnp.maximum(integral_new, integral + params.descend_speed * (felt < lo)), integral_new
     )
     integral_new = jnp.clip(integral_new, -params.press_travel, params.press_travel)
     press = jnp.clip(
@@ -199,7 +211,15 @@ def _plan(task, params: TouchWipeParams, weights, es, obs: WipeObservation):
     tcp_target = common.step_toward(tcp, tcp_goal, speed)
     opening = task.grasp_width - params.grip_squeeze
     on_track = (phase >= es.max_phase) & jnp.where(phase == 2, in_band & (off_path < params.track_tol), True)
-    memory = {**mem, "s": s_new, "integral": integral_new, "direction": direction, "wiped": wiped, "force": force}
+    memory = {
+        **mem,
+        "s": s_new,
+        "integral": integral_new,
+        "direction": direction,
+        "wiped": wiped,
+        "force": force,
+        "felt": felt,
+    }
     return phase, memory, tcp_target, r_goal, opening, on_track
 
 
@@ -220,6 +240,7 @@ class ObservableExpert(common.Expert):
             "direction": jnp.ones(()),
             "wiped": jnp.zeros((n_wp,), bool),
             "force": jnp.zeros(()),
+            "felt": jnp.zeros(()),
             "tare": surface_force_from_fields(observe(self.env, state).tactile, jnp.asarray(self.weights)),
             "est_waypoints": est["waypoints"],
             "est_centre": est["target_pos"],
@@ -259,6 +280,13 @@ def make_touch_wipe_expert(env, params: TouchWipeParams = TouchWipeParams()) -> 
     def unused(*_):
         raise RuntimeError("ObservableExpert plans in act; it has no privileged policy")
 
+    err = CAMERA_ERROR[task.name]
+    params = dataclasses.replace(
+        params,
+        camera_height_std=err["height"] if params.camera_height_std is None else params.camera_height_std,
+        camera_xy_std=err["xy"] if params.camera_xy_std is None else params.camera_xy_std,
+        camera_radius_std=err["radius"] if params.camera_radius_std is None else params.camera_radius_std,
+    )
     name = task.name + ("_touch" if params.touch else "_vision")
     return ObservableExpert(
         name=name,
