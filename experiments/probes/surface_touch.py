@@ -35,6 +35,7 @@ from unitac_jax.data.experts import common
 from unitac_jax.sim import ik as ik_lib
 from unitac_jax.sim import make_env
 from unitac_jax.sim.camera import CameraConfig
+from unitac_jax.sim.tactile import GelConfig
 
 TASKS = ("wipe_board", "wipe_vase")
 
@@ -59,7 +60,7 @@ def press_scenes(task: str, episodes: int, seed: int, chunk: int, hw: int, steps
             point = centre + jnp.array([0.0, 0.0, t.radius])
             offset = priv["surface_height"] + priv["surface_radius"] - t.radius
         else:
-            point = centre + jnp.array([t._waypoints_local()[0][0], 0.0, t.board_half[2]])
+            point = priv["waypoints"][0] - jnp.array([0.0, 0.0, 1.0]) * priv["surface_height"]
             offset = priv["surface_height"]
 
         def body(s, i):
@@ -98,21 +99,28 @@ def main(argv=None) -> int:
     p.add_argument("--margin", type=float, default=0.0015, help="m pressed below the deepest surface")
     p.add_argument("--test-fraction", type=float, default=0.25)
     p.add_argument("--chunk", type=int, default=16)
+    p.add_argument("--gel-hw", default="", help="taxel rows,cols (solved on that grid); default: the small preset")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="")
     args = p.parse_args(argv)
     if args.episodes < 32:
         p.error("--episodes: at least 32, or the held-out split is too small to mean anything")
     n_train = int(round(args.episodes * (1 - args.test_fraction)))
+    overrides = {}
+    if args.gel_hw:
+        rows, cols = (int(v) for v in args.gel_hw.split(","))
+        overrides["gel"] = GelConfig(height=rows, width=cols, solve_scale=1.0)
     t0 = time.perf_counter()
     tactile, rgb, y = press_scenes(
-        args.task, args.episodes, args.seed, args.chunk, args.resolution, args.steps, args.margin
+        args.task, args.episodes, args.seed, args.chunk, args.resolution, args.steps, args.margin, overrides
     )
     row = {
         "task": args.task,
         "episodes": args.episodes,
         "test_episodes": args.episodes - n_train,
         "resolution": args.resolution,
+        "gel_hw": args.gel_hw or "small preset",
+        "steps": args.steps,
         "offset_rmse_of_mean_guess_mm": float(np.sqrt(np.mean((y[n_train:] - y[:n_train].mean()) ** 2))),
         # ridge_rmse divides by 255 (pixels); the fields (mm) are scaled so that leaves them in mm.
         "tactile": fit(tactile, y, n_train, 255.0),

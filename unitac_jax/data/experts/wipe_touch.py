@@ -15,7 +15,7 @@ How it holds the band
   the force shows in the pads' shear channel along the hand's axis, not in their normal channel (that one
   carries the grip). `surface_force_from_fields` turns the two pads' summed shear into newtons with the gel's
   own constants (sum(shear) * A_taxel = F_t * h / G per pad), minus the tare read at the start (the sponge's
-  weight). A PI loop on that force, toward the band's middle, sets the press depth; the sweep advances only
+  weight). A PI loop on that force (integral by default), toward the band's middle, sets the press depth; the sweep advances only
   while the felt force is in band, and the expert keeps its own record of the waypoints it has wiped in band
   (it cannot read the task's coverage).
 
@@ -85,14 +85,17 @@ class TouchWipeParams(wipe_priv.WipeParams):
     camera_radius_std: float | None = None
     touch: bool = True  # False: the vision-only version (force from the camera estimate, see the module doc)
     # PI press loop on the felt force, toward the band's middle: press = integral + kp * error.
-    force_kp: float = 0.00002  # m of press per N of force error
-    force_ki: float = 0.00002  # m of press per N of force error, accumulated each step
+    # The integral gain is the privileged expert's force_gain: without the stick-slip element the sponge
+    # creeps through the pads at a rate set by the load, so the press must go in fast enough that the force
+    # the creep lets through stays in band.
+    force_kp: float = 0.0  # m of press per N of force error
+    force_ki: float = 0.00008  # m of press per N of force error, accumulated each step
     record_radius: float = 0.6  # fraction of the task's cover radius within which it records a waypoint wiped
     # Contact stiffness (N per m of the tool's depth below the surface) of the vision-only force model: the
     # median force over nominal tool depth of the observable expert's in-band steps on wipe_board with the
     # stick-slip element on (without it the sponge creeps up the grasp and no depth holds a force).
     vision_stiffness: float = 1400.0
-    force_filter: float = 0.5  # weight of the newest reading in the low-passed force
+    force_filter: float = 1.0  # weight of the newest reading in the low-passed force (1: this step's)
     # How far (m) the press may go either side of the estimated surface: the estimate is off by the cameras'
     # error, and the sponge creeps up through the pads under load (docs/SIM.md, "Friction"), so the depth that
     # holds the band drifts over an episode; the force, not a depth, bounds it.
