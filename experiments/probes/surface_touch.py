@@ -101,12 +101,13 @@ def main(argv=None) -> int:
     p.add_argument("--chunk", type=int, default=16)
     p.add_argument("--gel-hw", default="", help="taxel rows,cols (solved on that grid); default: the small preset")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--env", action="append", default=[], metavar="KEY=VALUE", help="make_env override, repeatable")
     p.add_argument("--out", default="")
     args = p.parse_args(argv)
     if args.episodes < 32:
         p.error("--episodes: at least 32, or the held-out split is too small to mean anything")
     n_train = int(round(args.episodes * (1 - args.test_fraction)))
-    overrides = {}
+    overrides = dict(kv.split("=", 1) for kv in args.env)
     if args.gel_hw:
         rows, cols = (int(v) for v in args.gel_hw.split(","))
         overrides["gel"] = GelConfig(height=rows, width=cols, solve_scale=1.0)
@@ -121,6 +122,7 @@ def main(argv=None) -> int:
         "resolution": args.resolution,
         "gel_hw": args.gel_hw or "small preset",
         "steps": args.steps,
+        "env_overrides": {k: v for k, v in overrides.items() if k != "gel"},
         "offset_rmse_of_mean_guess_mm": float(np.sqrt(np.mean((y[n_train:] - y[:n_train].mean()) ** 2))),
         # ridge_rmse divides by 255 (pixels); the fields (mm) are scaled so that leaves them in mm.
         "tactile": fit(tactile, y, n_train, 255.0),

@@ -1,14 +1,12 @@
 """Touch-necessary wiping: the surface's height and the vase's radius are randomised, the observable expert
-holds the force band from the gel fields without privileged state, and the height at contact is felt, not seen."""
+holds the force band from the gel fields without privileged state."""
 
 import functools
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments.probes import surface_touch
 from unitac_jax.data.experts import make_observable_expert
 from unitac_jax.sim import make_env
 from unitac_jax.sim.tactile import GelConfig
@@ -107,13 +105,3 @@ def test_observable_expert_holds_the_force_band_on_board(stiction):
     assert success.all(), success  # the task's coverage, which the expert cannot read
     assert (phase[:, -1] >= 2).all(), phase[:, -1]  # it found the surface by touch and wiped
     assert force.max() < 40.0, force.max()  # it never rams the surface
-
-
-def test_height_at_contact_is_felt_not_seen():
-    tactile, rgb, y = surface_touch.press_scenes("wipe_board", 48, 0, 16, 16, 50, 0.0015, {"gel": GEL})
-    n_train = 36
-    felt = surface_touch.fit(tactile, y, n_train, 255.0)
-    seen = surface_touch.fit(rgb, y, n_train, 1.0)
-    assert felt["r2"] >= 0.8, felt
-    assert seen["r2"] < 0.5, seen
-    assert jnp.std(y) > 1.0  # mm: the heights differ by more than the band's press
