@@ -49,13 +49,15 @@ EXPERT_KINDS = ("privileged", "touch", "vision")
 
 
 def _observable_builders(kind: str):
-    """({task: builder(env, params)}, the parameter dataclass) of the observable experts of `kind`."""
-    from unitac_jax.data.experts import insert_touch
+    """{task: (builder(env, params), the parameter dataclass)} of the observable experts of `kind`."""
+    from unitac_jax.data.experts import insert_touch, wipe_touch
 
-    def touch_insert(env, params=insert_touch.TouchInsertParams()):
-        return insert_touch.make_touch_insert_expert(env, dataclasses.replace(params, touch=kind == "touch"))
+    def bind(make, param_cls):
+        return (lambda env, params: make(env, dataclasses.replace(params, touch=kind == "touch"))), param_cls
 
-    return {"insert_usb": touch_insert, "insert_plug": touch_insert}, insert_touch.TouchInsertParams
+    insert = bind(insert_touch.make_touch_insert_expert, insert_touch.TouchInsertParams)
+    wipe = bind(wipe_touch.make_touch_wipe_expert, wipe_touch.TouchWipeParams)
+    return {"insert_usb": insert, "insert_plug": insert, "wipe_board": wipe, "wipe_vase": wipe}
 
 
 def make_expert(task_name: str, env, kind: str = "privileged", **params) -> Expert:
@@ -67,16 +69,16 @@ def make_expert(task_name: str, env, kind: str = "privileged", **params) -> Expe
     """
     check_choice(kind, EXPERT_KINDS, "make_expert kind")
     if kind != "privileged":
-        builders, param_cls = _observable_builders(kind)
+        builders = _observable_builders(kind)
         if task_name not in builders:
             raise ConfigError(f"no {kind!r} expert for {task_name!r}; observable experts exist for {sorted(builders)}")
         _check_env(task_name, env)
-        cls = param_cls
+        build, cls = builders[task_name]
         names = {f.name for f in dataclasses.fields(cls)} - {"touch"}
         bad = sorted(set(params) - names)
         if bad:
             raise ConfigError(f"{cls.__name__} has no field(s) {bad}; known: {sorted(names)}")
-        return builders[task_name](env, cls(**params))
+        return build(env, cls(**params))
     builders = _builders()
     if task_name not in builders:
         if task_name in TASKS:
@@ -107,10 +109,15 @@ def make_expert(task_name: str, env, kind: str = "privileged", **params) -> Expe
     return builder(env)
 
 
+def make_observable_expert(task_name: str, env, vision_only: bool = False, **params) -> Expert:
+    """`make_expert(task_name, env, kind="touch")`, or kind "vision" with `vision_only`: the observable expert."""
+    return make_expert(task_name, env, kind="vision" if vision_only else "touch", **params)
+
+
 def _check_env(task_name: str, env) -> None:
     if getattr(env, "task", None) is None or env.task.name != task_name:
         got = getattr(getattr(env, "task", None), "name", type(env).__name__)
         raise ValueError(f"make_expert({task_name!r}, env): env is for {got!r}; build it with make_env({task_name!r})")
 
 
-__all__ = ["EXPERT_KINDS", "Expert", "ExpertState", "make_expert"]
+__all__ = ["EXPERT_KINDS", "Expert", "ExpertState", "make_expert", "make_observable_expert"]
