@@ -66,24 +66,34 @@ def pytest_unconfigure(config):
 # ---- Scheduling on CI's two xdist workers (`--dist loadgroup --no-loadscope-reorder`, .ci/run) ----------------
 # The suite is two long single-threaded compile streams, so the wall time is the busier worker's. Test
 # files run heaviest first (longest-processing-time order: the long poles start at once, on different
-# workers, and the small files even out the end) from these per-file seconds of a clean-clone
-# `--durations` run on the 2-core VM (2026-12-17). They only order the files: a wrong figure costs
-# balance, never a test. Files not listed keep their collection order, after these.
+# workers, and the small files even out the end) from these per-file seconds of `--durations` runs on the
+# 2-core VMs. They only order the files: a wrong figure costs balance, never a test. Files not listed keep
+# their collection order, after these, so a file that takes more than a minute belongs here.
 _FILE_SECONDS = {
-    "tests/pipeline/test_pipeline_e2e.py": 330,
+    "tests/pipeline/test_pipeline_e2e.py": 560,
+    "tests/data/test_synth.py": 300,
     "tests/data/test_experts.py": 280,
+    "tests/pipeline/test_study.py": 280,
+    "tests/sim/test_friction_law.py": 250,
     "tests/training/test_distributed.py": 240,
+    "tests/pipeline/test_dagger.py": 230,
     "tests/sim/test_parity.py": 210,
     "tests/data/test_adjust_experts.py": 165,
-    "tests/data/test_synth.py": 155,
     "tests/models/test_unitac.py": 135,
     "tests/sim/test_env.py": 120,
     "tests/data/test_labels.py": 105,
+    "tests/sim/test_perturb.py": 70,
     "tests/models/test_inference_fast.py": 70,
+    "tests/sim/test_tactile_torsion.py": 70,
+    "tests/training/test_stage2_rows.py": 70,
     "tests/training/test_stages.py": 65,
+    "tests/policy/test_plan_chunk.py": 60,
     "tests/models/test_vmae.py": 55,
     "tests/sim/test_camera.py": 50,
     "tests/models/test_backbone.py": 50,
+    "tests/sim/test_perturb_phase.py": 45,
+    "tests/pipeline/test_eval_conditions.py": 45,
+    "tests/models/test_variants.py": 40,
     "tests/sim/test_tactile.py": 35,
     "tests/models/test_dit.py": 35,
     "tests/export/test_export_model.py": 35,
