@@ -87,7 +87,9 @@ def runs(tmp_path_factory):
         "results": results,
         "resumed": resumed,
         "round0_mtime": round0,
-        "fn": built[0],
+        # the newest build of the rollout program (every build here is one program: one config, states kept),
+        # compiled after the last in-memory cache clear (tests/pipeline/conftest.py), so calling it compiles nothing
+        "fn": built[-1],
     }
 
 
