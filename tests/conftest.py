@@ -106,8 +106,13 @@ _FILE_SECONDS = {
 }
 # Files that build the same compiled program through a per-process cache share one xdist group, so one
 # worker traces and compiles it once (on two workers each paid ~70 s for it): synth_fixtures.insert_program
-# serves these three, and the sim conftest's session env `usb_sensing` test_env and test_perturb.
+# serves these three, and the sim conftest's session env `usb_sensing` test_env and test_perturb. The study
+# and dagger tests synthesise with one data config, and their program builds start from empty in-memory
+# caches (tests/pipeline/conftest.py), so on one worker, one after the other, the second reads the first's
+# synthesis program from the XLA cache (on two workers at once both would compile it).
 _SHARED_GROUPS = {
+    "tests/pipeline/test_study.py": "micro_synth",
+    "tests/pipeline/test_dagger.py": "micro_synth",
     "tests/data/test_experts.py": "insert_program",
     "tests/data/test_labels.py": "insert_program",
     "tests/data/test_synth.py": "insert_program",

@@ -15,7 +15,7 @@ MICRO = (
     "--data.tasks=insert_usb",
     "--data.episodes_per_task=2",
     "--data.recovery_episodes_per_task=1",
-    "--data.episode_steps=45",
+    "--data.episode_steps=30",  # test_dagger's data config: one synthesis program for both files
     "--data.keep_failed_episodes=true",
     "--data.image_hw=16,16",
     "--data.tactile_hw=8,8",
@@ -144,7 +144,7 @@ def test_a_tiny_study_runs_end_to_end_and_resumes_without_recomputing(tmp_path, 
     assert [g.split("_ep0_")[0] for g in gifs] == ["insert_usb_clean", "insert_usb_default"]
     for g in gifs:
         with Image.open(os.path.join(videos, g)) as gif:
-            assert gif.n_frames == 15  # 45 control steps
+            assert gif.n_frames == 10  # 30 control steps
     with open(os.path.join(spec.out, "report.md")) as f:
         md = f.read()
     assert "| insert_usb | clean | tacvla | 2 × 3 |" in md and "(n = 2 × 3)" in md
