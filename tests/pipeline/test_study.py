@@ -16,6 +16,9 @@ MICRO = (
     "--data.episodes_per_task=2",
     "--data.recovery_episodes_per_task=1",
     "--data.episode_steps=30",  # test_dagger's data config: one synthesis program for both files
+    # Both training seeds on seed 0's demonstrations: the evaluation program holds the data's norm stats, so on
+    # one dataset a cell's second seed reads its evaluation program from the XLA cache.
+    "--data.seed=0",
     "--data.keep_failed_episodes=true",
     "--data.image_hw=16,16",
     "--data.tactile_hw=8,8",
