@@ -339,7 +339,30 @@ def check_profiles(cfg: TrainConfig) -> None:
         resolve(option, name, user)
 
 
+# The smoke run of every stage at the smallest size (insert_usb, which this size does not learn); tests start
+# from it.
 QUICKSTART = TrainConfig()
+
+# The README's first command: every stage on a 2-core CPU, on a task the tiny model learns there (wipe_board:
+# the board's offset shows in 32 px images and the force band is wide, where an insertion needs sub-millimetre
+# placement). Episodes are 180 steps: the expert finishes well inside them, and on CPU every step past that costs
+# synthesis and evaluation time. Replanning every 5 steps corrects the press and the sweep three times as often
+# as at 15. docs/TRAINING.md ("The first policy") lists these fields; tests/training/test_first_policy_preset.py
+# holds the two together.
+FIRST_POLICY = dataclasses.replace(
+    TrainConfig(),
+    name="first-policy",
+    run_dir="runs/first-policy",
+    data=DataConfig(
+        tasks=("wipe_board",),
+        episodes_per_task=64,
+        recovery_episodes_per_task=16,
+        episode_steps=180,
+    ),
+    model=ModelSelect(execute_steps=5),
+    stage1=StageConfig(steps=1500, batch_size=32, optim=OptimConfig(lr=1e-3, warmup_steps=20)),
+    eval=EvalConfig(episodes_per_task=32),
+)
 
 # One GPU, minutes: two tasks where touch should matter (a sub-millimetre insertion, a force-banded wipe),
 # a few hundred demonstrations each, the `small` model. Sized so that a full run and the vision-only
@@ -392,7 +415,7 @@ PAPER = dataclasses.replace(
     mesh=MeshConfig(fsdp=1),
 )
 
-TRAIN_PRESETS = {"quickstart": QUICKSTART, "sim-small": SIM_SMALL, "paper": PAPER}
+TRAIN_PRESETS = {"quickstart": QUICKSTART, "first-policy": FIRST_POLICY, "sim-small": SIM_SMALL, "paper": PAPER}
 
 
 def get_preset(name: str) -> TrainConfig:
