@@ -1,10 +1,11 @@
 """python -m unitac_jax.train --config NAME [--field=value ...] [--resume]
 
 Runs the UniTacVLA pipeline (synthesis or MCAP loading → VMAE pretraining → stage 1 → stage 2 →
-closed-loop evaluation → export) with a named preset (`quickstart`, `sim-small`, `paper`); any config
+closed-loop evaluation → export) with a named preset (`first-policy`, `quickstart`, `sim-small`, `paper`); any config
 field can be overridden with --dotted.key=value (unknown keys are refused with a suggestion).
 Examples:
-    python -m unitac_jax.train --config quickstart
+    python -m unitac_jax.train --config first-policy                # a CPU run that learns wipe_board
+    python -m unitac_jax.train --config quickstart                  # the smoke run of every stage
     python -m unitac_jax.train --config sim-small --model.variant=vision_only --run_dir=runs/vision_only
     python -m unitac_jax.train --config sim-small --resume            # continue a killed run
     python -m unitac_jax.train --config quickstart --stages=eval --resume
@@ -33,7 +34,7 @@ def _main(argv: list[str]) -> int:
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--config", default="quickstart", help="preset: quickstart | sim-small | paper")
+    parser.add_argument("--config", default="quickstart", help="preset: first-policy | quickstart | sim-small | paper")
     parser.add_argument("--resume", action="store_true", help="continue the run in --run_dir (skips finished stages)")
     parser.add_argument("--allow_config_change", action="store_true", help="resume even if the config differs")
     parser.add_argument("--print_config", action="store_true", help="print the resolved config and exit")
