@@ -343,12 +343,13 @@ def check_profiles(cfg: TrainConfig) -> None:
 # from it.
 QUICKSTART = TrainConfig()
 
-# The README's first command: every stage on a 2-core CPU, on a task the tiny model learns there (wipe_board:
-# the board's offset shows in 32 px images and the force band is wide, where an insertion needs sub-millimetre
-# placement). Episodes are 180 steps: the expert finishes well inside them, and on CPU every step past that costs
-# synthesis and evaluation time. Replanning every 5 steps corrects the press and the sweep three times as often
-# as at 15. docs/TRAINING.md ("The first policy") lists these fields; tests/training/test_first_policy_preset.py
-# holds the two together.
+# The README's first command: every stage on a 2-core CPU, on the task learned policies came closest on
+# (wipe_board: a board placed within ±15 mm and a wide force band, where an insertion needs sub-millimetre
+# placement that 32 px cameras do not give). Episodes are 180 steps: the expert finishes well inside them, and on
+# CPU every step past that costs synthesis and evaluation time. Replanning every 5 steps lets the backbone correct
+# the press and the sweep three times as often as at 15, at little evaluation cost for the tiny model.
+# docs/TRAINING.md ("The first policy") lists these fields; tests/training/test_first_policy_preset.py holds the
+# two together.
 FIRST_POLICY = dataclasses.replace(
     TrainConfig(),
     name="first-policy",
