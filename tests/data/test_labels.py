@@ -87,7 +87,9 @@ PUSH_N = 7.5  # N: more than a 2 mm squeeze holds (measured: the plug slides at 
 @functools.cache
 def _push_trace():
     """insert_usb held still in a light grasp (2 mm squeeze) while the plug is pushed down with PUSH_N."""
-    env = make_env("insert_usb", episode_steps=60, tactile=False, cameras=False)
+    # The creeping grasp (no stick-slip element): this tests the labels on a plug that slides in a light grasp,
+    # and without the element the 2 mm squeeze lets the push slide it at a steady rate the label must report.
+    env = make_env("insert_usb", episode_steps=60, tactile=False, cameras=False, **{"physics.stiction": False})
     labeler = make_labeler(env)
     steps = 40
     width = env.task.grasp_width
