@@ -20,7 +20,8 @@ from unitac_jax.sim import make_env
 INSERT_STEPS = 150
 INSERT_PROFILES = ("clean", "default")
 INSERT_INDEX = np.array([0, 0, 0, 1, 1, 1], np.int32)
-WIPE_STEPS = 130
+# long enough for the expert to finish the path with the stick-slip grasp and the randomised surface height
+WIPE_STEPS = 180
 
 
 @functools.cache
