@@ -125,9 +125,11 @@ def test_closed_loop_eval_reports_both_conditions_on_the_same_seeds(finished_run
     assert trace["grip_command_mm"].shape == trace["grip_force_n"].shape == (2, 2, steps)
     assert np.all(np.abs(trace["grip_command_mm"]) < 200.0)
     grip = trace["grip_force_n"]
-    # a pad's normal force is a compression; an episode whose physics diverged (counted in the row's
-    # episodes_with_sim_errors) may carry non-finite values, which say nothing about the sign
-    assert np.all(grip[np.isfinite(grip)] >= -1e-3), grip.min()
+    # A pad's normal force is a compression: the contact forces' sum along the pad normal, where the friction of
+    # a contact whose normal is tilted from the pad's can pull a few hundredths of a newton the other way (far
+    # below the 0.3 N the labels call touch). An episode whose physics diverged (the row's
+    # episodes_with_sim_errors) may carry non-finite values, which say nothing about the sign.
+    assert np.all(grip[np.isfinite(grip)] >= -0.05), grip.min()
     with open(os.path.join(run_dir, "eval", "trace_insert_usb.png"), "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"
 
