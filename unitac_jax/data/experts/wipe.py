@@ -72,10 +72,21 @@ def hand_tilt(normal, params):
     return jnp.clip(jnp.arctan2(normal[0], normal[2]), *params.tilt_range)
 
 
+def sweep(params, waypoints, s, direction, phase, in_band, off_path):
+    """(s, direction) after one step of the sweep along `waypoints` [N, 3]: s advances only while WIPE presses in
+    band on the path, and the direction bounces at the path's ends."""
+    n_wp = waypoints.shape[0]
+    spacing = jnp.linalg.norm(waypoints[1] - waypoints[0])
+    advance = (phase == 2) & in_band & (off_path < params.track_tol)
+    s_new = s + jnp.where(advance, direction * params.wipe_speed / spacing, 0.0)
+    at_end = (s_new >= n_wp - 1) | (s_new <= 0)
+    direction = jnp.where(at_end & (phase == 2), -direction, direction)
+    return jnp.clip(s_new, 0.0, n_wp - 1.0), direction
+
+
 def _plan(task, params: WipeParams, env, es, state, priv, m):
     mem = es.memory
     s, press, direction = mem["s"], mem["press"], mem["direction"]
-    n_wp = priv["waypoints"].shape[0]
     tcp, r_tcp = priv["tcp_pos"], priv["tcp_mat"].reshape(3, 3)
     r_obj = common.quat_to_mat(priv["object_quat"])
     tool = priv["object_pos"] - r_obj[:, 2] * task.sponge_half[2]  # sponge face centre
@@ -99,13 +110,7 @@ def _plan(task, params: WipeParams, env, es, state, priv, m):
         ((phase == 2) & all_covered, 3),
     )
 
-    # Sweep: advance s only while pressing in band and on the path; bounce at the ends.
-    spacing = jnp.linalg.norm(priv["waypoints"][1] - priv["waypoints"][0])
-    advance = (phase == 2) & in_band & (off_path < params.track_tol)
-    s_new = s + jnp.where(advance, direction * params.wipe_speed / spacing, 0.0)
-    at_end = (s_new >= n_wp - 1) | (s_new <= 0)
-    direction = jnp.where(at_end & (phase == 2), -direction, direction)
-    s_new = jnp.clip(s_new, 0.0, n_wp - 1.0)
+    s_new, direction = sweep(params, priv["waypoints"], s, direction, phase, in_band, off_path)
 
     # Press depth: a force integrator while touching (DESCEND/WIPE), reset elsewhere.
     touching = phase >= 1

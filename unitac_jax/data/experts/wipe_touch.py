@@ -152,7 +152,6 @@ def _plan(task, params: TouchWipeParams, weights, es, obs: WipeObservation):
     mem = es.memory
     s, integral, direction, wiped = mem["s"], mem["integral"], mem["direction"], mem["wiped"]
     est = {"waypoints": mem["est_waypoints"], "target_pos": mem["est_centre"], "surface_radius": mem["est_radius"]}
-    n_wp = est["waypoints"].shape[0]
     tcp, r_tcp = obs.tcp_pos, obs.tcp_mat
     # The sponge face in the hand where the grasp put it nominally (its grasp offset is not observed).
     tool_in_tcp = jnp.array([0.0, 0.0, task.sponge_offset_z + task.sponge_half[2]])
@@ -187,12 +186,7 @@ def _plan(task, params: TouchWipeParams, weights, es, obs: WipeObservation):
     hit = (phase == 2) & in_band & (dist[nearest] <= params.record_radius * task.cover_radius)
     wiped = wiped.at[nearest].set(wiped[nearest] | hit)
 
-    spacing = jnp.linalg.norm(est["waypoints"][1] - est["waypoints"][0])
-    advance = (phase == 2) & in_band & (off_path < params.track_tol)
-    s_new = s + jnp.where(advance, direction * params.wipe_speed / spacing, 0.0)
-    at_end = (s_new >= n_wp - 1) | (s_new <= 0)
-    direction = jnp.where(at_end & (phase == 2), -direction, direction)
-    s_new = jnp.clip(s_new, 0.0, n_wp - 1.0)
+    s_new, direction = wipe_priv.sweep(params, est["waypoints"], s, direction, phase, in_band, off_path)
 
     # PI press on the force error while touching; DESCEND also creeps in until the band is reached.
     touching = phase >= 1
