@@ -51,8 +51,14 @@ TASKS = (
 # The names a config may give, here so that config (below sim and models) can type its fields with them
 # (unitac_jax.config: Literal fields are checked at parse time); the registries (sim.perturb.PROFILES,
 # models.variants.MODEL_PRESETS and VARIANTS) are keyed by exactly these, which tests/test_config.py checks.
-PERTURB_PROFILES = ("clean", "default", "strong", "object_only", "hand_only", "contact")
-HELD_OUT_PROFILES = ("heldout_up", "heldout_1p5x", "heldout_align", "heldout_along_pads")  # sim.perturb.HELD_OUT
+PERTURB_PROFILES = ("clean", "default", "strong", "object_only", "hand_only", "contact", "bump")
+HELD_OUT_PROFILES = (  # sim.perturb.HELD_OUT
+    "heldout_up",
+    "heldout_1p5x",
+    "heldout_align",
+    "heldout_along_pads",
+    "heldout_bump_align",
+)
 MODEL_SIZES = ("tiny", "small", "pi05", "paper")
 MODEL_VARIANTS = (
     "unitac",

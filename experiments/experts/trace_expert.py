@@ -48,7 +48,7 @@ def expert_traces(task: str, episodes: int, conditions: tuple[str, ...], seed: i
             states = jax.vmap(env.step)(states, action)
             priv = jax.vmap(env.privileged)(states)
             out = {k.removeprefix("final_"): v for k, v in progress_measures(env, states, priv).items()}
-            out["perturbed"] = jnp.any(states.perturb.active, axis=-1)
+            out["perturbed"] = perturb_lib.pushed(states.perturb)
             offset = target_offset(env, priv)
             if offset is not None:
                 out["offset_mm"] = 1e3 * offset

@@ -68,7 +68,7 @@ def make_calibration(env, expert, batch: int, steps: int, pushes: tuple):
 
         def body(s, a):
             s = step(s, a, models2)
-            return s, jnp.any(s.perturb.active, axis=-1)
+            return s, perturb_lib.pushed(s.perturb)
 
         opened, pushed = jax.lax.scan(body, states, jnp.swapaxes(actions, 0, 1))
         pushed = pushed.T  # [2B, T]

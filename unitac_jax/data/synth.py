@@ -98,7 +98,7 @@ def expert_row(expert, labeler, record: bool, state, es, lcarry, model=None):
         labels=labels,
         pad_wrench=state.info["pad_wrench"].astype(jnp.float32),
         perturbation=state.perturb.wrench.astype(jnp.float32),
-        perturbed=jnp.any(state.perturb.active),
+        perturbed=perturb_lib.pushed(state.perturb),
         recovery=es.recovering,
         time_ns=state.step,
     )

@@ -39,6 +39,7 @@ from unitac_jax.policy.plan import (
     plan_chunk,
     policy_stats,
 )
+from unitac_jax.sim import perturb as perturb_lib
 
 
 @dataclasses.dataclass(frozen=True)
@@ -215,7 +216,7 @@ def make_rollout(
             history = student.observe(history, states)
             metrics = {
                 "residual": jnp.mean(jnp.abs(a - jnp.take(chunk["actions"], i, axis=1)), axis=-1),  # [E]
-                "perturbed": jnp.any(states.perturb.active, axis=-1),  # [E]: a push on object or hand
+                "perturbed": perturb_lib.pushed(states.perturb),  # [E]: a push on object or hand, or a fixture bump
                 # Physics sanity: how far the manipulated object moved in one 33 ms control step (a held part
                 # moves millimetres; tens of centimetres means the solver launched it).
                 "object_jump": jnp.linalg.norm(_object_pos(env, states) - before, axis=-1),
@@ -311,7 +312,6 @@ PHYSICS_KEY = 0x9A75  # folded into an episode's reset key for its evaluation-ti
 def condition_setups(env, conditions: Sequence[str]) -> tuple[tuple[Any, tuple[str, ...]], ...]:
     """Per condition "<profile>[+<physics>...]": (its PerturbProfile, resolved by `env` with the env's user
     profiles and checked against the task's phases; its physics randomisation kinds)."""
-    from unitac_jax.sim import perturb as perturb_lib
 
     out = []
     for c in conditions:
@@ -343,7 +343,6 @@ def condition_record(env, condition: str) -> dict:
     """What a results row records of its condition: the profile's full parameters and the physics
     randomisation with its ranges."""
     from unitac_jax.sim import env as env_lib
-    from unitac_jax.sim import perturb as perturb_lib
 
     ((prof, kinds),) = condition_setups(env, (condition,))
     record = {"profile": perturb_lib.describe(prof), "physics": list(kinds)}

@@ -43,7 +43,7 @@ class SimRobot:
                 "labels": lab,
                 "pad_wrench": state.info["pad_wrench"],
                 "perturbation": state.perturb.wrench,
-                "perturbed": jnp.any(state.perturb.active),
+                "perturbed": jnp.any(state.perturb.active) | state.perturb.fixture_active,
                 "recovery": jnp.zeros((), bool),
             }
 

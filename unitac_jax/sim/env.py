@@ -65,6 +65,14 @@ EVAL_FIXTURE_YAW_RAD = (0.05, 0.1)
 MAX_SPEED = 1000.0  # m/s or rad/s in any dof after a control step: above it the step counts as diverged
 
 
+def move_fixtures(mocap_pos: jax.Array, mocap_quat: jax.Array, delta: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Every mocap body (the task's fixtures) slid by `delta` [3] = (dx m, dy m, dyaw rad) in the table
+    plane and turned about its own origin."""
+    mocap_pos = mocap_pos.at[:, :2].add(delta[:2])
+    mocap_quat = jax.vmap(lambda q: base.quat_mul(base.yaw_quat(delta[2]), q))(mocap_quat)
+    return mocap_pos, mocap_quat
+
+
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
     physics: scene_lib.PhysicsConfig = scene_lib.PhysicsConfig()
@@ -204,8 +212,7 @@ class Env:
         qpos, mocap_pos, mocap_quat, info = self.task.reset(self.ids, self.ctx, k_task)
         info = self.task.reset_info(self.ids, m, info)
         if fixture_shift is not None:
-            mocap_pos = mocap_pos.at[:, :2].add(fixture_shift[:2])
-            mocap_quat = jax.vmap(lambda q: base.quat_mul(base.yaw_quat(fixture_shift[2]), q))(mocap_quat)
+            mocap_pos, mocap_quat = move_fixtures(mocap_pos, mocap_quat, fixture_shift)
         ctrl = jnp.asarray(self.home_ctrl)
         d = self._data0.replace(
             qpos=qpos, qvel=jnp.zeros_like(self._data0.qvel), ctrl=ctrl, mocap_pos=mocap_pos, mocap_quat=mocap_quat
@@ -259,6 +266,10 @@ class Env:
         p = perturb_lib.at_time(p, time, self.dt)
         xfrc = perturb_lib.apply(jnp.zeros_like(state.data.xfrc_applied), self.perturb_bodies, p)
         d = state.data.replace(ctrl=target, xfrc_applied=xfrc)
+        # A fixture bump's progress over this control step moves the fixtures (zero, and exact, without one;
+        # unconditional because the schedule may come from any of several profiles chosen per episode).
+        mocap_pos, mocap_quat = move_fixtures(d.mocap_pos, d.mocap_quat, p.fixture_now - state.perturb.fixture_now)
+        d = d.replace(mocap_pos=mocap_pos, mocap_quat=mocap_quat)
         d = jax.lax.fori_loop(0, self.cfg.physics.substeps, lambda _, dd: self.substep(m, dd), d)
         # A diverged solve (non-finite qpos/qvel, seen with MJX's box-box collider in rare face-parallel
         # configurations) must not leak into the state: keep the previous step's state at rest and flag it,

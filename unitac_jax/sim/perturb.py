@@ -10,6 +10,14 @@ torque (N·m, direction uniform, magnitude uniform in range), applied at the bod
 A target a profile does not push keeps zero wrenches. `PerturbState` records the schedule, the wrench
 applied in the current control step per target and whether it is active.
 
+A profile may also **bump the fixtures** (`fixture_shift_range`, `fixture_yaw_range`): every fixture (the
+task's mocap bodies: socket, gear shaft, board, stop block) slides by a distance uniform in the range, in a
+direction uniform in the table plane, and turns by a yaw of random sign, linearly over the first push's
+window, and stays there. An unclamped fixture knocked by a person or by the part itself moves like that, and
+a stiff position servo does not undo it: only a controller that re-reads the fixture's pose survives it,
+where a push on the part or the hand is over when it ends (the arm's servo and the grasp's static friction
+return everything to where it was). `pushed(p)` is true while a push or a bump is under way.
+
 Onsets count from a phase event of the task (`onset_phase`): "reset" (time since reset), "contact" (first
 contact of the held part with the fixture or surface), "align" (the fine-alignment phase: the part near its
 target) or "mesh" (the gear's teeth reach the fixed gear's plane). Each task reports its events from the sim
@@ -60,22 +68,38 @@ class PerturbProfile:
     # pads" (world ±y at home) mean the same in every scene.
     direction: tuple[float, float, float] | None = None
     onset_phase: OnsetPhase = "reset"  # the task event the onsets count from (module docstring)
+    fixture_shift_range: tuple[float, float] = (0.0, 0.0)  # m the fixtures slide in the table plane (a bump)
+    fixture_yaw_range: tuple[float, float] = (0.0, 0.0)  # rad they turn, random sign
+
+    @property
+    def bumps(self) -> bool:
+        return self.fixture_shift_range[1] > 0 or self.fixture_yaw_range[1] > 0
 
     def __post_init__(self):
         check_profile(self)
 
     def scaled(self, factor: float) -> "PerturbProfile":
-        """The same profile with every force and torque magnitude × `factor`."""
+        """The same profile with every force, torque and fixture-bump magnitude × `factor`."""
         mul = lambda r: None if r is None else tuple(factor * x for x in r)
         return dataclasses.replace(
             self,
             force_range=mul(self.force_range),
             torque_range=mul(self.torque_range),
             hand_torque_range=mul(self.hand_torque_range),
+            fixture_shift_range=mul(self.fixture_shift_range),
+            fixture_yaw_range=mul(self.fixture_yaw_range),
         )
 
 
-_RANGES = ("force_range", "torque_range", "onset_range", "duration_range", "hand_torque_range")
+_RANGES = (
+    "force_range",
+    "torque_range",
+    "onset_range",
+    "duration_range",
+    "hand_torque_range",
+    "fixture_shift_range",
+    "fixture_yaw_range",
+)
 
 
 def check_profile(p: PerturbProfile, where: str = "perturbation profile") -> None:
@@ -128,6 +152,16 @@ PROFILES = {
         onset_range=(0.0, 0.3),
         duration_range=(0.2, 0.5),
     ),
+    # The fixture is knocked 2-4 mm (and up to 3 degrees) as the part first touches it: beyond every task's
+    # clearance, so a replay of the clean actions misses, while a controller that watches the fixture re-aims.
+    "bump": PerturbProfile(
+        targets=(),
+        fixture_shift_range=(0.002, 0.004),
+        fixture_yaw_range=(0.0, 0.05),
+        onset_phase="contact",
+        onset_range=(0.0, 0.3),
+        duration_range=(0.1, 0.3),
+    ),
 }
 
 # Evaluation-only profiles: each differs from a training profile in one respect a policy never saw pushed.
@@ -140,6 +174,8 @@ HELD_OUT = {
     "heldout_align": dataclasses.replace(PROFILES["contact"], onset_phase="align"),
     # Another direction again: along the pads (world y at home), the grasp's weakest axis against slip.
     "heldout_along_pads": dataclasses.replace(PROFILES["contact"], direction=(0.0, 1.0, 0.0)),
+    # The bump in another phase: during fine alignment instead of at first contact.
+    "heldout_bump_align": dataclasses.replace(PROFILES["bump"], onset_phase="align"),
 }
 
 
@@ -348,6 +384,9 @@ class PerturbState:
     active: jax.Array  # [T] bool
     phase: jax.Array  # int32 []: index in PHASES of the event the onsets count from
     phase_step: jax.Array  # int32 []: control step at which that event was first seen; NOT_YET before
+    fixture_shift: jax.Array  # [3] the bump's full (dx m, dy m, dyaw rad); zero for a profile without one
+    fixture_now: jax.Array  # [3] the part of it applied by the current control step
+    fixture_active: jax.Array  # bool []: the fixtures are moving in the current control step
 
 
 def _random_vectors(key, n_shape, lo, hi):
@@ -361,6 +400,13 @@ def sample(profile: PerturbProfile, key: jax.Array) -> PerturbState:
     """Draw an episode's push schedule from `key` (a pure function of profile and key)."""
     t, e = len(TARGETS), max(profile.events, 1)
     k_on, k_dur, k_f, k_t, k_p = jax.random.split(key, 5)
+    # The bump's draws come from a key of their own, so a profile without one keeps its earlier schedules.
+    k_b1, k_b2, k_b3, k_b4 = jax.random.split(jax.random.fold_in(key, 0xB0), 4)
+    angle = jax.random.uniform(k_b1, (), minval=0.0, maxval=2 * math.pi)
+    dist = jax.random.uniform(k_b2, (), minval=profile.fixture_shift_range[0], maxval=profile.fixture_shift_range[1])
+    yaw = jax.random.uniform(k_b3, (), minval=profile.fixture_yaw_range[0], maxval=profile.fixture_yaw_range[1])
+    yaw = jnp.where(jax.random.bernoulli(k_b4), yaw, -yaw)
+    bump = jnp.stack([dist * jnp.cos(angle), dist * jnp.sin(angle), yaw])
     onset = jax.random.uniform(k_on, (t, e), minval=profile.onset_range[0], maxval=profile.onset_range[1])
     duration = jax.random.uniform(k_dur, (t, e), minval=profile.duration_range[0], maxval=profile.duration_range[1])
     force = _random_vectors(k_f, (t, e), *profile.force_range)
@@ -390,6 +436,9 @@ def sample(profile: PerturbProfile, key: jax.Array) -> PerturbState:
         phase=jnp.int32(phase),
         # "reset" is the event at step 0: known at reset, so a reset-timed schedule needs no observation.
         phase_step=jnp.int32(0 if profile.onset_phase == "reset" else NOT_YET),
+        fixture_shift=bump if profile.bumps else jnp.zeros((3,)),
+        fixture_now=jnp.zeros((3,)),
+        fixture_active=jnp.zeros((), bool),
     )
 
 
@@ -412,7 +461,23 @@ def at_time(p: PerturbState, time: jax.Array, dt: float = 1.0 / schema.CONTROL_H
     live = (p.phase_step != NOT_YET) & (since >= p.onset) & (since < p.onset + p.duration)  # [T, E]
     wrench = jnp.sum(p.schedule_wrench * live[..., None], axis=1)
     active = jnp.any(live & jnp.any(p.schedule_wrench != 0, axis=-1), axis=1)
-    return p.replace(wrench=wrench, active=active)
+    # The bump follows the first target's first window, counted in whole control steps (no float drift at its
+    # end): by the end of the window's n-th step the fixtures have moved n / (window's steps) of the way.
+    steps_in = jnp.round(time / dt).astype(jnp.int32) - p.phase_step - jnp.round(p.onset[0, 0] / dt).astype(jnp.int32)
+    window = jnp.maximum(jnp.round(p.duration[0, 0] / dt), 1.0)
+    frac = jnp.clip((steps_in + 1).astype(jnp.float32) / window, 0.0, 1.0)
+    fixture_now = jnp.where(p.phase_step != NOT_YET, frac, 0.0) * p.fixture_shift
+    return p.replace(
+        wrench=wrench,
+        active=active,
+        fixture_now=fixture_now,
+        fixture_active=jnp.any(fixture_now != p.fixture_now),
+    )
+
+
+def pushed(p: PerturbState) -> jax.Array:
+    """bool [...]: a push (on any target) or a fixture bump is under way in the current control step."""
+    return jnp.any(p.active, axis=-1) | p.fixture_active
 
 
 def apply(xfrc_applied: jax.Array, body_ids: jax.Array, p: PerturbState) -> jax.Array:

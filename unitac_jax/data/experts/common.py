@@ -22,6 +22,7 @@ import numpy as np
 from flax import struct
 
 from unitac_jax.sim import ik as ik_lib
+from unitac_jax.sim import perturb as perturb_lib
 
 # Hand pointing down with the fingers opening along world ±y rotated by yaw (env's home convention).
 _DOWN = np.diag([-1.0, 1.0, -1.0]).astype(np.float32)
@@ -103,7 +104,7 @@ def track_recovery(es: ExpertState, state, phase, memory, on_track) -> ExpertSta
     recovering(t) = (a push was active at t-1 and is not at t) or (recovering(t-1) and not on_track(t)),
     and never while a push is active (those steps are `perturbed`).
     """
-    pushed_now = jnp.any(state.perturb.active)
+    pushed_now = perturb_lib.pushed(state.perturb)
     push_ended = es_pushed(es) & ~pushed_now
     recovering = (push_ended | es.recovering) & ~on_track & ~pushed_now
     same = phase == es.phase
