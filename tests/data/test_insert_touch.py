@@ -108,12 +108,13 @@ def test_touch_expert_reads_no_privileged_field():
         es_b, b = poisoned.act(es, _poison_task_bodies(env, state))
         return es_a, a, b, es_b.phase
 
+    step = jax.jit(env.step)  # one compile; an eager step re-lowers its substep loop on every call
     for _ in range(12):  # through APPROACH into DESCEND
         es_next, a, b, phase_b = compare(es, state)
         assert np.all(np.isfinite(np.asarray(b)))
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
         assert int(phase_b) == int(es_next.phase)
-        state, es = env.step(state, a), es_next
+        state, es = step(state, a), es_next
 
 
 def test_make_expert_kinds():

@@ -99,9 +99,9 @@ def _rollout(task: str, stiction: bool, vision_only: bool = False):
     return jax.device_get(jax.jit(jax.vmap(episode))(keys))
 
 
-@pytest.mark.parametrize("stiction", [False, True], ids=["coulomb_soft", "stiction"])
-def test_observable_expert_holds_the_force_band_on_board(stiction):
-    success, force, phase = _rollout("wipe_board", stiction)
+def test_observable_expert_holds_the_force_band_on_board():
+    """In the default world (static friction in the grasp); the creeping one is not re-run here."""
+    success, force, phase = _rollout("wipe_board", True)
     assert success.all(), success  # the task's coverage, which the expert cannot read
     assert (phase[:, -1] >= 2).all(), phase[:, -1]  # it found the surface by touch and wiped
     assert force.max() < 40.0, force.max()  # it never rams the surface
