@@ -57,7 +57,7 @@ HELD_OUT_PROFILES = (  # sim.perturb.HELD_OUT
     "heldout_1p5x",
     "heldout_align",
     "heldout_along_pads",
-    "heldout_bump_align",
+    "heldout_bump_approach",
 )
 MODEL_SIZES = ("tiny", "small", "pi05", "paper")
 MODEL_VARIANTS = (

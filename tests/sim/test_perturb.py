@@ -143,7 +143,8 @@ def test_held_out_profiles_differ_from_their_training_profile_in_one_respect():
     contact, default = perturb.PROFILES["contact"], perturb.PROFILES["default"]
     assert up == dataclasses.replace(contact, direction=(0.0, 0.0, 1.0))
     assert align == dataclasses.replace(contact, onset_phase="align")
-    assert perturb.HELD_OUT["heldout_bump_align"] == dataclasses.replace(perturb.PROFILES["bump"], onset_phase="align")
+    bump_approach = dataclasses.replace(perturb.PROFILES["bump"], onset_phase="reset", onset_range=(0.3, 0.8))
+    assert perturb.HELD_OUT["heldout_bump_approach"] == bump_approach
     np.testing.assert_allclose(big.force_range, 1.5 * np.asarray(default.force_range))
     np.testing.assert_allclose(big.hand_torque_range, 1.5 * np.asarray(default.hand_torque_range))
     assert not set(perturb.HELD_OUT) & set(perturb.PROFILES)

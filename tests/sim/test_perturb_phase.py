@@ -30,6 +30,7 @@ BUMP = dataclasses.replace(
     perturb.PROFILES["bump"],
     fixture_shift_range=(0.003, 0.003),
     fixture_yaw_range=(0.05, 0.05),
+    onset_phase="contact",
     onset_range=(0.0, 0.0),
     duration_range=(0.1, 0.1),
 )

@@ -152,13 +152,15 @@ PROFILES = {
         onset_range=(0.0, 0.3),
         duration_range=(0.2, 0.5),
     ),
-    # The fixture is knocked 2-4 mm (and up to 3 degrees) as the part first touches it: beyond every task's
+    # The fixture is knocked 2-4 mm (and up to 3 degrees) in the fine-alignment phase: beyond every task's
     # clearance, so a replay of the clean actions misses, while a controller that watches the fixture re-aims.
+    # Not at first contact: an insertion's contact event includes the pins entering the mouth, and a socket
+    # moved then carries the plug with it.
     "bump": PerturbProfile(
         targets=(),
         fixture_shift_range=(0.002, 0.004),
         fixture_yaw_range=(0.0, 0.05),
-        onset_phase="contact",
+        onset_phase="align",
         onset_range=(0.0, 0.3),
         duration_range=(0.1, 0.3),
     ),
@@ -174,8 +176,8 @@ HELD_OUT = {
     "heldout_align": dataclasses.replace(PROFILES["contact"], onset_phase="align"),
     # Another direction again: along the pads (world y at home), the grasp's weakest axis against slip.
     "heldout_along_pads": dataclasses.replace(PROFILES["contact"], direction=(0.0, 1.0, 0.0)),
-    # The bump in another phase: during fine alignment instead of at first contact.
-    "heldout_bump_align": dataclasses.replace(PROFILES["bump"], onset_phase="align"),
+    # The bump in another phase: during the approach (0.3-0.8 s after reset) instead of fine alignment.
+    "heldout_bump_approach": dataclasses.replace(PROFILES["bump"], onset_phase="reset", onset_range=(0.3, 0.8)),
 }
 
 
