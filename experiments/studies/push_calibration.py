@@ -14,6 +14,9 @@ still succeeds in >= 80% ("meets" in the table). Sensors are off: cameras and th
 physics or the expert. Each (task, profile, scale) is written as soon as it is done and skipped when the
 results already hold it with the same seeds and steps, so an interrupted sweep continues where it stopped.
 Results: <out>/push_calibration.json and .md.
+
+A scale multiplies the profile's own magnitudes (`perturb.PROFILES`), not its per-task size: the factor a task
+needs is what goes into `perturb.TASK_SCALE`, which the env applies to a named profile at build time.
 """
 
 from __future__ import annotations

@@ -148,3 +148,16 @@ def test_held_out_profiles_differ_from_their_training_profile_in_one_respect():
     np.testing.assert_allclose(big.force_range, 1.5 * np.asarray(default.force_range))
     np.testing.assert_allclose(big.hand_torque_range, 1.5 * np.asarray(default.hand_torque_range))
     assert not set(perturb.HELD_OUT) & set(perturb.PROFILES)
+
+
+def test_a_named_profile_takes_its_per_task_size_and_a_profile_object_is_taken_as_it_is():
+    from unitac_jax.sim import make_env
+
+    bump = perturb.PROFILES["bump"]
+    gear = make_env("assemble_gear_small", tactile=False, cameras=False, perturbation="bump")
+    factor = perturb.TASK_SCALE["bump"]["assemble_gear_small"]
+    assert factor != 1.0 and gear.profile == bump.scaled(factor)
+    np.testing.assert_allclose(gear.profile.fixture_shift_range, factor * np.asarray(bump.fixture_shift_range))
+    assert gear.check_profile(bump) == bump  # an explicit profile object: no per-task size
+    usb = make_env("insert_usb", tactile=False, cameras=False, perturbation="bump")
+    assert usb.profile == bump  # a task the table does not list keeps the profile's own size

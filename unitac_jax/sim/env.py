@@ -161,8 +161,12 @@ class Env:
         self.contact_capacity = int(self._data0._impl.contact.dist.shape[0])  # pylint: disable=protected-access
 
     def check_profile(self, profile: str | perturb_lib.PerturbProfile) -> perturb_lib.PerturbProfile:
-        """The profile `profile` names, refused when its onset phase is not one this task reports."""
+        """The profile `profile` names at its size on this task (`perturb.TASK_SCALE`: named built-in profiles
+        only; a PerturbProfile object or a user profile is taken as it is), refused when its onset phase is not
+        one this task reports."""
         prof = perturb_lib.get_profile(profile, dict(self.cfg.profiles))
+        if isinstance(profile, str) and profile in perturb_lib.builtin_profiles():
+            prof = perturb_lib.for_task(profile, prof, self.task.name)
         if prof.onset_phase not in self.task.phases:
             raise ConfigError(
                 f"perturbation profile {profile if isinstance(profile, str) else prof!r}: task {self.task.name!r} "

@@ -181,6 +181,21 @@ HELD_OUT = {
 }
 
 
+# Per-task size of a named profile: on the listed tasks its forces, torques and bump distances are × the factor
+# (`for_task`), because a task's tolerance decides how large a perturbation must be before only feedback
+# survives it (the per-task calibration in docs/SIM.md, "Perturbations"). 1 on every task not listed.
+TASK_SCALE: dict[str, dict[str, float]] = {
+    "bump": {"assemble_gear_small": 2.0},
+    "heldout_bump_approach": {"assemble_gear_small": 2.0},
+}
+
+
+def for_task(name: str, profile: PerturbProfile, task: str) -> PerturbProfile:
+    """`profile` (what the name `name` resolved to) at its size on `task` (TASK_SCALE)."""
+    factor = TASK_SCALE.get(name, {}).get(task, 1.0)
+    return profile if factor == 1.0 else profile.scaled(factor)
+
+
 def builtin_profiles() -> dict[str, PerturbProfile]:
     return {**PROFILES, **HELD_OUT}
 
