@@ -9,10 +9,13 @@ Measured per size (the full UniTacVLA variant unless --variant says otherwise):
 - `train_step`: jit(value_and_grad(stage1_loss)) at --batch; median wall time over --iters runs after a
   warm-up (compile time reported separately).
 - FLOPs, two ways: `flops_formula` is counted here from the architecture (2·m·n·k per matmul, attention
-  scores and weighted sums, forward ×3 for forward + backward; norms, softmax and elementwise ops not
-  counted), and `flops_xla` is XLA's `compiled.cost_analysis()["flops"]`. XLA costs a while loop's body
-  once, not once per trip, so it undercounts every scanned stack (the Gemma experts, SigLIP, Qwen3); MFU is
-  therefore computed from the formula count. Peak FLOP/s comes from the device kind (bf16 or TF32 dense
+  scores and weighted sums; norms, softmax and elementwise ops not counted; `stage1_step_flops`: forward ×3
+  for forward + backward, but ×1 for the stop-gradient VMAE on the future frames), and `flops_xla` is XLA's
+  `compiled.cost_analysis()["flops"]`. XLA costs a while loop's body once, not once per trip, so it
+  undercounts every scanned stack (the Gemma experts, SigLIP, Qwen3) and the query blocks of long attention
+  (`lax.map`); MFU is therefore computed from the formula count. `xla_step_flops` is XLA's count of the
+  same step with every scan and map unrolled (compile only), what tests/training/test_flop_formula.py
+  checks the formula against. Peak FLOP/s comes from the device kind (bf16 or TF32 dense
   tensor-core peaks) or --peak_tflops; on CPU there is no peak and MFU is null.
 - `sample_actions` (prefix + queries cached once, 10 Euler steps of the action expert), the uncached
   reference, `controller_step` (VMAE on the real-time fields + controller), `infer_chunk` (actions +
@@ -30,6 +33,7 @@ Measured per size (the full UniTacVLA variant unless --variant says otherwise):
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import os
@@ -63,8 +67,11 @@ def _vit_block(tokens: int, width: int, mlp: int, heads: int) -> float:
     return 2.0 * tokens * (4 * width * width + 2 * width * mlp) + _attn(tokens, tokens, heads, width // heads)
 
 
-def stage1_forward_flops(cfg: UniTacVLAConfig, batch: Mapping) -> float:
-    """Matmul + attention FLOPs of one stage-1 forward pass per batch (see module docstring)."""
+def stage1_flops_terms(cfg: UniTacVLAConfig, batch: Mapping) -> dict[str, float]:
+    """Matmul + attention FLOPs of one stage-1 forward pass per batch, by component (see module docstring).
+
+    `vmae_future` is the VMAE on the K future frames: its latents are stop-gradient targets, so the step runs
+    it forward only (see `stage1_step_flops`)."""
     bc = cfg.backbone
     b = batch["actions"].shape[0]
     h, w = cfg.image_hw
@@ -101,21 +108,14 @@ def stage1_forward_flops(cfg: UniTacVLAConfig, batch: Mapping) -> float:
     backbone += 2.0 * n_tactile * cfg.vmae.latent_dim * g.width
 
     vm = cfg.vmae
-    frames = (
-        (1 if cfg.use_tactile_input else 0)
-        + (bc.tactile_horizon if cfg.use_coarse else 0)
-        + (cfg.history_len if n_soft else 0)
+    per_frame = len(PADS) * (
+        2.0 * p * vm.patch_size**2 * vm.channels * vm.width
+        + vm.depth * _vit_block(p + 1, vm.width, int(vm.mlp_ratio * vm.width), vm.num_heads)
+        + 2.0 * (p + 1) * vm.width * 2 * vm.latent_dim
     )
-    vmae = (
-        frames
-        * len(PADS)
-        * (
-            2.0 * p * vm.patch_size**2 * vm.channels * vm.width
-            + vm.depth * _vit_block(p + 1, vm.width, int(vm.mlp_ratio * vm.width), vm.num_heads)
-            + 2.0 * (p + 1) * vm.width * 2 * vm.latent_dim
-        )
-    )
-    heads = 0.0
+    vmae = per_frame * ((1 if cfg.use_tactile_input else 0) + (cfg.history_len if n_soft else 0))
+    vmae_future = per_frame * (bc.tactile_horizon if cfg.use_coarse else 0)
+    tcot = coarse = fine = 0.0
     if cfg.use_tcot:
         q = cfg.tcot
         lt = batch["tcot"]["ids"].shape[1]
@@ -124,12 +124,12 @@ def stage1_forward_flops(cfg: UniTacVLAConfig, batch: Mapping) -> float:
             q.hidden_size * q.head_dim * (2 * q.num_attention_heads + 2 * q.num_key_value_heads)
             + 3 * q.hidden_size * q.intermediate_size
         )
-        heads += 2.0 * n * per_layer * q.num_hidden_layers + q.num_hidden_layers * _attn(
+        tcot += 2.0 * n * per_layer * q.num_hidden_layers + q.num_hidden_layers * _attn(
             n, n, q.num_attention_heads, q.head_dim
         )
-        heads += 2.0 * lt * q.hidden_size * q.vocab_size + 2.0 * bc.num_queries * g.width * q.hidden_size
+        tcot += 2.0 * lt * q.hidden_size * q.vocab_size + 2.0 * bc.num_queries * g.width * q.hidden_size
     if cfg.use_coarse:
-        heads += 2.0 * bc.tactile_horizon * (g.width * cfg.coarse_hidden + cfg.coarse_hidden * vm.latent_dim)
+        coarse = 2.0 * bc.tactile_horizon * (g.width * cfg.coarse_hidden + cfg.coarse_hidden * vm.latent_dim)
     if cfg.use_fine:
         d = cfg.dit
         n = bc.tactile_horizon * d.num_patches
@@ -137,8 +137,102 @@ def stage1_forward_flops(cfg: UniTacVLAConfig, batch: Mapping) -> float:
         block = 2.0 * n * (4 * d.width**2 + 2 * d.width * d.width + 2 * d.width * int(d.mlp_ratio * d.width))
         block += 2.0 * n_c * 2 * d.width * d.width  # cross-attention keys/values
         block += _attn(n, n, d.num_heads, d.width // d.num_heads) + _attn(n, n_c, d.num_heads, d.width // d.num_heads)
-        heads += d.depth * block + 2.0 * n * 2 * d.latent_dim * d.width + 2.0 * n_c * g.width * d.width
-    return b * (vision + backbone + vmae + heads)
+        fine = d.depth * block + 2.0 * n * 2 * d.latent_dim * d.width + 2.0 * n_c * g.width * d.width
+    terms = dict(
+        vision=vision, backbone=backbone, vmae=vmae, vmae_future=vmae_future, tcot=tcot, coarse=coarse, fine=fine
+    )
+    return {k: b * x for k, x in terms.items()}
+
+
+# Stage-1 terms computed under stop_gradient: nothing flows back through them, so the step runs them forward only.
+FORWARD_ONLY_TERMS = ("vmae_future",)
+
+
+def stage1_forward_flops(cfg: UniTacVLAConfig, batch: Mapping) -> float:
+    """Matmul + attention FLOPs of one stage-1 forward pass per batch (see module docstring)."""
+    return sum(stage1_flops_terms(cfg, batch).values())
+
+
+def stage1_step_flops(cfg: UniTacVLAConfig, batch: Mapping) -> float:
+    """Matmul + attention FLOPs of one stage-1 train step (forward + backward): 3x the forward of every
+    differentiated term (the backward computes two products per forward matmul: the gradient with respect to
+    the input and to the weight) and 1x the stop-gradient ones (FORWARD_ONLY_TERMS). Rematerialisation's
+    recomputed forwards are not counted: MFU counts the model's FLOPs, not the program's."""
+    terms = stage1_flops_terms(cfg, batch)
+    return sum(x if k in FORWARD_ONLY_TERMS else 3.0 * x for k, x in terms.items())
+
+
+@contextlib.contextmanager
+def unrolled_loops():
+    """While active, `jax.lax.scan` and `jax.lax.map` unroll fully: XLA's cost_analysis() costs a while loop's
+    body once, so only the unrolled program's count is the whole program's. For counting (lower and compile,
+    do not run it: the unrolled program is the same computation, only slower to compile)."""
+    scan, map_ = jax.lax.scan, jax.lax.map
+
+    def unrolled_scan(*args, **kwargs):
+        return scan(*args, **dict(kwargs, unroll=True))
+
+    def unrolled_map(f, xs, **_):
+        return unrolled_scan(lambda _, x: (None, f(x)), None, xs)[1]
+
+    jax.lax.scan, jax.lax.map = unrolled_scan, unrolled_map
+    try:
+        yield
+    finally:
+        jax.lax.scan, jax.lax.map = scan, map_
+
+
+def loops_with_matmuls(jaxpr) -> int:
+    """How many loops of a (closed) jaxpr contain a matmul or convolution: 0 where XLA's count of the program
+    is complete. A scan unrolled to its length (or of length 1) lowers to one trip of the whole body, so it is
+    no loop here; loops of scalar work (e.g. a sampler's rejection loop) cost nothing and do not count."""
+
+    def subjaxprs(eqn):
+        for v in eqn.params.values():
+            for x in v if isinstance(v, (tuple, list)) else (v,):
+                if isinstance(x, jax.extend.core.ClosedJaxpr):
+                    yield x.jaxpr
+                elif isinstance(x, jax.extend.core.Jaxpr):
+                    yield x
+
+    def has_matmul(jx) -> bool:
+        return any(
+            e.primitive.name in ("dot_general", "conv_general_dilated") or any(has_matmul(s) for s in subjaxprs(e))
+            for e in jx.eqns
+        )
+
+    def count(jx) -> int:
+        n = 0
+        for e in jx.eqns:
+            looped = e.primitive.name == "while" or (
+                e.primitive.name == "scan" and int(e.params["unroll"]) < int(e.params["length"])
+            )
+            if looped and any(has_matmul(s) for s in subjaxprs(e)):
+                n += 1
+            else:
+                n += sum(count(s) for s in subjaxprs(e))
+        return n
+
+    return count(getattr(jaxpr, "jaxpr", jaxpr))
+
+
+def xla_step_flops(cfg: UniTacVLAConfig, params, batch: Mapping) -> dict:
+    """XLA's FLOP count of jit(grad(stage1_loss)) and of its forward, every scan and map unrolled
+    (`unrolled_loops`), with `loops_left`, the loops with matmuls that remain (0: the counts are complete)."""
+    model = UniTacVLA(cfg)
+    key = jax.random.key(0)
+
+    def loss(p, b, r):
+        return model.apply(p, b, r, method=UniTacVLA.stage1_loss)[0]
+
+    out = {}
+    with unrolled_loops():
+        for name, fn in (("forward", loss), ("step", jax.grad(loss))):
+            out[f"loops_left_{name}"] = loops_with_matmuls(jax.make_jaxpr(fn)(params, batch, key))
+            cost = jax.jit(fn).lower(params, batch, key).compile().cost_analysis()
+            cost = cost[0] if isinstance(cost, (list, tuple)) else cost  # older jax: one dict per computation
+            out[name] = float(cost["flops"])
+    return out
 
 
 # ---- timing ------------------------------------------------------------------------------------------------------
@@ -381,7 +475,7 @@ def bench_size(size: str, args) -> dict:
     compiled, compile_s = _compile(grad_fn, params, batch, key)
     result["train_step"] = {"compile_s": compile_s}
     step_s = _median_time(lambda: compiled(params, batch, key), args.iters)
-    flops = 3.0 * stage1_forward_flops(cfg, batch)
+    flops = stage1_step_flops(cfg, batch)
     peak = peak_flops(cfg.dtype, args.peak_tflops)
     result["train_step"].update(
         step_s=step_s,
