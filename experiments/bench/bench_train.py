@@ -4,9 +4,14 @@ drawing from a DeviceDataset, loss, gradients, AdamW update) at a model size, wi
     python -m experiments.bench.bench_train --sizes small,paper --batch 32 --out experiments/results/bench_train/bench_train_h100.json
 
 The dataset is random episodes in the episode layout (no sim: this times training, not synthesis) at the
-preset's camera / tactile resolution. MFU uses bench_models' formula FLOP count of the stage-1 forward
-(×3 for forward + backward); stage 2's count adds the 10-step sampling of the frozen backbone's action
-expert, which bench_models does not model, so stage 2 reports step time and samples/s only.
+preset's camera / tactile resolution. MFU uses bench_models' formula FLOP count of the stage-1 step
+(`stage1_step_flops`: the forward's matmuls and attention ×3 for forward + backward, the stop-gradient VMAE
+on the future frames ×1; `flops_terms_forward` gives the forward by component); stage 2's count adds the
+10-step sampling of the frozen backbone's action expert, which bench_models does not model, so stage 2
+reports step time and samples/s only. `flops_xla` (with --breakdown) is XLA's count of the compiled step,
+which costs every scanned layer stack and blocked attention once (a lower bound); `--check_flops` adds
+XLA's count of the step with every scan and map unrolled, at batch 2 on this device, next to the formula's
+(`flops_check_b2`). `--profile DIR` writes XLA's device trace of three stage-1 steps (TensorBoard/Perfetto).
 
 `--breakdown` adds where the stage-1 step goes: each component's forward + backward timed in isolation
 (jitted, block_until_ready, median of --iters): the VMAE on the current frames (the backbone's tactile
@@ -17,6 +22,10 @@ own FLOP count (`cost_analysis()`; it costs a scanned layer stack's body once, s
 experts, SigLIP and Qwen3) next to the whole step's, and the sum of the parts against the step.
 A component's backward is taken with respect to its own parameters and its differentiable inputs (the
 queries for the heads, the tactile tokens for the backbone), as in the whole step.
+`optimizer_parts` splits the optimiser component: the update with and without the global-norm clip, the clip
+alone, AdamW on one flat vector of the same size (the memory-bandwidth floor), the update through
+optax.flatten, and a program that only takes the update's arguments (host dispatch); each with its fusion
+count, about the kernels it launches, since a per-leaf update launches kernels per parameter leaf.
 """
 
 from __future__ import annotations
@@ -24,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import statistics
 import time
 
@@ -32,7 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from experiments.bench.bench_models import peak_flops, stage1_forward_flops
+from experiments.bench.bench_models import peak_flops, stage1_flops_terms, stage1_step_flops, xla_step_flops
 from unitac_jax.data import episode as episode_lib
 from unitac_jax.data.normstats import compute_norm_stats
 from unitac_jax.models.unitac import dummy_batch, init_params
@@ -73,8 +83,13 @@ def _xla_flops(compiled) -> float | None:
     return None if not cost else float(cost.get("flops", 0.0))
 
 
+def _fusions(compiled) -> int:
+    """Fusion instructions of the optimised program: about the number of kernels one call launches."""
+    return len(re.findall(r"= \S+ fusion\(", compiled.as_text()))
+
+
 def _timed(fn, args, iters: int) -> dict:
-    """compile, then the median of `iters` blocking calls, and XLA's FLOP count of the program."""
+    """compile, then the median of `iters` blocking calls, XLA's FLOP count of the program and its fusions."""
     t0 = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
     compile_s = time.perf_counter() - t0
@@ -84,7 +99,12 @@ def _timed(fn, args, iters: int) -> dict:
         t0 = time.perf_counter()
         jax.block_until_ready(compiled(*args))
         times.append(time.perf_counter() - t0)
-    return {"s": statistics.median(times), "compile_s": compile_s, "flops_xla": _xla_flops(compiled)}
+    return {
+        "s": statistics.median(times),
+        "compile_s": compile_s,
+        "flops_xla": _xla_flops(compiled),
+        "fusions": _fusions(compiled),
+    }
 
 
 def _fsum(tree) -> jax.Array:
@@ -224,15 +244,62 @@ def stage1_breakdown(cfg, params, ds, batch_size: int, tx, iters: int, step_s: f
         out[name] = _timed(fn, args, iters)
         print(f"[bench_train] breakdown {name}: {out[name]['s'] * 1e3:.2f} ms", flush=True)
     total = sum(v["s"] for v in out.values())
+    opt = {}
+    for name, (fn, args) in optimizer_parts(params, tx, grads).items():
+        opt[name] = _timed(fn, args, iters)
+        print(
+            f"[bench_train] optimizer {name}: {opt[name]['s'] * 1e3:.2f} ms, {opt[name]['fusions']} fusions", flush=True
+        )
     return {
         "components": out,
         "sum_of_components_s": total,
         "step_s": step_s,
         "share_of_step": {k: v["s"] / step_s for k, v in out.items()},
+        "optimizer_parts": opt,
     }
 
 
-def bench(size: str, batch: int, iters: int, episodes: int, steps: int, breakdown: bool = False) -> dict:
+def optimizer_parts(params, tx, grads) -> dict:
+    """Where the optimiser component's time goes, each alone (module docstring): the update with and without
+    the global-norm clip, the clip alone, the same AdamW on one flat vector of as many parameters (the memory
+    bandwidth floor), the same update through optax.flatten (one vector inside, the tree outside), and a program
+    that only takes the update's arguments (the host's per-argument dispatch cost)."""
+    cfg = OptimConfig()
+    update_with = lambda t: update_with_tree(t, params, grads)
+    adamw = optax.adamw(cfg.lr, b1=cfg.b1, b2=cfg.b2, weight_decay=cfg.weight_decay)
+    n = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params))
+    flat = jnp.zeros((n,), jnp.float32)
+    return {
+        "clip + adamw (as in the step)": update_with(tx),
+        "adamw only": update_with(adamw),
+        "clip only": update_with(optax.clip_by_global_norm(cfg.grad_clip)),
+        "one flat leaf, same size": update_with_tree(tx, flat, jnp.ones_like(flat)),
+        "optax.flatten(clip + adamw)": update_with(optax.flatten(tx)),
+        "dispatch only": (lambda p, s, g: jax.tree.leaves(s)[0], update_with(tx)[1]),
+    }
+
+
+def update_with_tree(tx, params, grads):
+    """(update fn, its arguments) of `tx` on `params`."""
+    state = tx.init(params)
+
+    def update(params, state, grads):
+        updates, state = tx.update(grads, state, params)
+        return optax.apply_updates(params, updates), state
+
+    return update, (params, state, grads)
+
+
+def bench(
+    size: str,
+    batch: int,
+    iters: int,
+    episodes: int,
+    steps: int,
+    breakdown: bool = False,
+    check_flops: bool = False,
+    profile_dir: str | None = None,
+) -> dict:
     base = make_variant("unitac", size)
     spec = ObsSpec(image_hw=tuple(base.image_hw), tactile_hw=tuple(base.vmae.image_hw))
     rng = np.random.default_rng(0)
@@ -263,12 +330,18 @@ def bench(size: str, batch: int, iters: int, episodes: int, steps: int, breakdow
     # Donated as in the trainer (pipeline/train_stages.py): old and new state are never alive together.
     step1 = steps_lib.make_stage1_step(cfg, tx1, batch, donate=True)
     s1, state, m1 = _time(step1, state, ds, iters)
-    flops = 3.0 * stage1_forward_flops(cfg, dummy_batch(cfg, batch))
+    flops = stage1_step_flops(cfg, dummy_batch(cfg, batch))
     peak = peak_flops(cfg.dtype, None)
+    if profile_dir:  # XLA's device trace of a few steps (TensorBoard / Perfetto)
+        with jax.profiler.trace(os.path.join(profile_dir, f"{size}_b{batch}")):
+            for i in range(3):
+                state, m = step1(state, ds, np.int32(iters + 1 + i))
+            jax.block_until_ready(m)
     out["stage1"] = {
         "step_s": s1,
         "samples_per_s": batch / s1,
         "flops_per_step": flops,
+        "flops_terms_forward": stage1_flops_terms(cfg, dummy_batch(cfg, batch)),
         # XLA's own count of the whole step (scanned layer stacks costed once: a lower bound)
         "flops_xla": _xla_flops(step1.lower(state, ds, np.int32(0)).compile()) if breakdown else None,
         "mfu": None if peak is None else flops / s1 / peak,
@@ -277,6 +350,11 @@ def bench(size: str, batch: int, iters: int, episodes: int, steps: int, breakdow
         "peak_bytes_in_use": _peak_bytes(),
     }
     params1 = state.params
+    if check_flops:  # the formula against XLA's count of the step with every scan unrolled, at batch 2
+        small = dummy_batch(cfg, 2)
+        xla = xla_step_flops(cfg, params1, small)
+        out["stage1"]["flops_check_b2"] = dict(xla, formula_step=stage1_step_flops(cfg, small))
+        print(f"[bench_train] flops check (batch 2): {out['stage1']['flops_check_b2']}", flush=True)
     if breakdown:
         out["stage1"]["breakdown"] = stage1_breakdown(cfg, params1, ds, batch, tx1, iters, s1)
     del state  # stage 1's optimiser moments (2x the parameters) need not stay alive through stage 2
@@ -305,6 +383,8 @@ def main():
     ap.add_argument("--steps", type=int, default=60)
     ap.add_argument("--out", default=None)
     ap.add_argument("--breakdown", action="store_true", help="also time each stage-1 component (module docstring)")
+    ap.add_argument("--check_flops", action="store_true", help="XLA's unrolled count of the step vs the formula")
+    ap.add_argument("--profile", default=None, help="write an XLA device trace of 3 stage-1 steps under this dir")
     args = ap.parse_args()
     dev = jax.devices()[0]
     res = {
@@ -315,7 +395,18 @@ def main():
     }
     for size in args.sizes.split(","):
         try:
-            res["results"].append(bench(size, args.batch, args.iters, args.episodes, args.steps, args.breakdown))
+            res["results"].append(
+                bench(
+                    size,
+                    args.batch,
+                    args.iters,
+                    args.episodes,
+                    args.steps,
+                    args.breakdown,
+                    args.check_flops,
+                    args.profile,
+                )
+            )
         except Exception as e:  # record the failure (e.g. out of memory) and go on with the next size
             res["results"].append({"size": size, "error": f"{type(e).__name__}: {str(e)[:500]}"})
             print(res["results"][-1], flush=True)
