@@ -299,6 +299,7 @@ def bench(
     breakdown: bool = False,
     check_flops: bool = False,
     profile_dir: str | None = None,
+    flat_update: bool = False,
 ) -> dict:
     base = make_variant("unitac", size)
     spec = ObsSpec(image_hw=tuple(base.image_hw), tactile_hw=tuple(base.vmae.image_hw))
@@ -323,8 +324,16 @@ def bench(
     t0 = time.perf_counter()
     params = init_params(cfg, jax.random.PRNGKey(0))
     n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params))
-    out = {"size": size, "batch": batch, "params": n_params, "dtype": cfg.dtype, "init_s": time.perf_counter() - t0}
-    tx1 = steps_lib.make_optimizer(OptimConfig(), 1000)
+    out = {
+        "size": size,
+        "batch": batch,
+        "params": n_params,
+        "dtype": cfg.dtype,
+        "flat_update": flat_update,
+        "init_s": time.perf_counter() - t0,
+    }
+    optim = OptimConfig(flat_update=flat_update)
+    tx1 = steps_lib.make_optimizer(optim, 1000)
     state = steps_lib.init_state(params, tx1, 0, ema=False)
     t0 = time.perf_counter()
     # Donated as in the trainer (pipeline/train_stages.py): old and new state are never alive together.
@@ -359,7 +368,7 @@ def bench(
         out["stage1"]["breakdown"] = stage1_breakdown(cfg, params1, ds, batch, tx1, iters, s1)
     del state  # stage 1's optimiser moments (2x the parameters) need not stay alive through stage 2
     mask = steps_lib.stage2_trainable_mask(params1)
-    tx2 = steps_lib.make_optimizer(OptimConfig(), 1000, trainable_mask=mask)
+    tx2 = steps_lib.make_optimizer(optim, 1000, trainable_mask=mask)
     state2 = steps_lib.init_state(params1, tx2, 0, ema=False)
     t0 = time.perf_counter()
     s2, _, m2 = _time(steps_lib.make_stage2_step(cfg, tx2, batch, 0.8), state2, ds, iters)
@@ -384,6 +393,7 @@ def main():
     ap.add_argument("--out", default=None)
     ap.add_argument("--breakdown", action="store_true", help="also time each stage-1 component (module docstring)")
     ap.add_argument("--check_flops", action="store_true", help="XLA's unrolled count of the step vs the formula")
+    ap.add_argument("--flat_update", action="store_true", help="both stages with OptimConfig.flat_update=True")
     ap.add_argument("--profile", default=None, help="write an XLA device trace of 3 stage-1 steps under this dir")
     args = ap.parse_args()
     dev = jax.devices()[0]
@@ -405,6 +415,7 @@ def main():
                     args.breakdown,
                     args.check_flops,
                     args.profile,
+                    args.flat_update,
                 )
             )
         except Exception as e:  # record the failure (e.g. out of memory) and go on with the next size

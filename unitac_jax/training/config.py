@@ -138,6 +138,10 @@ class OptimConfig:
     b1: Decay = 0.9
     b2: Decay = 0.95
     ema_decay: Decay = 0.0  # 0 disables EMA; else the inference params are the EMA
+    # The update runs on one vector of every trained parameter (optax.flatten): a handful of kernels instead of
+    # several per parameter leaf, which is what a tree of a few hundred small leaves spends its update on.
+    # Same arithmetic; the optimiser state is then flat, so a checkpoint restores only with the same setting.
+    flat_update: bool = False
 
     def __post_init__(self):
         check_fields(self)

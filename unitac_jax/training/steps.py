@@ -51,6 +51,8 @@ def make_optimizer(cfg: OptimConfig, total_steps: int, trainable_mask: Any = Non
         optax.clip_by_global_norm(cfg.grad_clip),
         optax.adamw(lr, b1=cfg.b1, b2=cfg.b2, weight_decay=cfg.weight_decay),
     )
+    if cfg.flat_update:  # see OptimConfig.flat_update; under a mask it flattens the trained leaves only
+        tx = optax.flatten(tx)
     if trainable_mask is not None:
         tx = optax.multi_transform(
             {"train": tx, "freeze": optax.set_to_zero()},
