@@ -22,7 +22,9 @@ own FLOP count (`cost_analysis()`; it costs a scanned layer stack's body once, s
 experts, SigLIP and Qwen3) next to the whole step's, and the sum of the parts against the step.
 A component's backward is taken with respect to its own parameters and its differentiable inputs (the
 queries for the heads, the tactile tokens for the backbone), as in the whole step.
-`optimizer_parts` splits the optimiser component: the update with and without the global-norm clip, the clip
+`step_without_update` is the step's batch draw, loss and gradients alone, so `update_in_step_s` (the step
+minus it) is what the update costs inside the step, where XLA may fuse it with the gradients' last kernels;
+`optimizer_parts` splits the isolated optimiser component: the update with and without the global-norm clip, the clip
 alone, AdamW on one flat vector of the same size (the memory-bandwidth floor), the update through
 optax.flatten, and a program that only takes the update's arguments (host dispatch); each with its fusion
 count, about the kernels it launches, since a per-leaf update launches kernels per parameter leaf.
@@ -244,6 +246,14 @@ def stage1_breakdown(cfg, params, ds, batch_size: int, tx, iters: int, step_s: f
         out[name] = _timed(fn, args, iters)
         print(f"[bench_train] breakdown {name}: {out[name]['s'] * 1e3:.2f} ms", flush=True)
     total = sum(v["s"] for v in out.values())
+
+    def no_update(params, ds, key):  # the step's batch draw, loss and gradients, without the optimiser update
+        b = draw(ds, key)
+        grads = jax.grad(lambda p: model.apply(p, b, key, method=UniTacVLA.stage1_loss)[0])(params)
+        return jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree.leaves(grads)))
+
+    without = _timed(no_update, (params, ds, key), iters)
+    print(f"[bench_train] step without the update: {without['s'] * 1e3:.2f} ms", flush=True)
     opt = {}
     for name, (fn, args) in optimizer_parts(params, tx, grads).items():
         opt[name] = _timed(fn, args, iters)
@@ -256,6 +266,8 @@ def stage1_breakdown(cfg, params, ds, batch_size: int, tx, iters: int, step_s: f
         "step_s": step_s,
         "share_of_step": {k: v["s"] / step_s for k, v in out.items()},
         "optimizer_parts": opt,
+        "step_without_update": without,
+        "update_in_step_s": step_s - without["s"],
     }
 
 
