@@ -4,9 +4,14 @@ drawing from a DeviceDataset, loss, gradients, AdamW update) at a model size, wi
     python -m experiments.bench.bench_train --sizes small,paper --batch 32 --out experiments/results/bench_train/bench_train_h100.json
 
 The dataset is random episodes in the episode layout (no sim: this times training, not synthesis) at the
-preset's camera / tactile resolution. MFU uses bench_models' formula FLOP count of the stage-1 forward
-(×3 for forward + backward); stage 2's count adds the 10-step sampling of the frozen backbone's action
-expert, which bench_models does not model, so stage 2 reports step time and samples/s only.
+preset's camera / tactile resolution. MFU uses bench_models' formula FLOP count of the stage-1 step
+(`stage1_step_flops`: the forward's matmuls and attention ×3 for forward + backward, the stop-gradient VMAE
+on the future frames ×1; `flops_terms_forward` gives the forward by component); stage 2's count adds the
+10-step sampling of the frozen backbone's action expert, which bench_models does not model, so stage 2
+reports step time and samples/s only. `flops_xla` (with --breakdown) is XLA's count of the compiled step,
+which costs every scanned layer stack and blocked attention once (a lower bound); `--check_flops` adds
+XLA's count of the step with every scan and map unrolled, at batch 2 on this device, next to the formula's
+(`flops_check_b2`). `--profile DIR` writes XLA's device trace of three stage-1 steps (TensorBoard/Perfetto).
 
 `--breakdown` adds where the stage-1 step goes: each component's forward + backward timed in isolation
 (jitted, block_until_ready, median of --iters): the VMAE on the current frames (the backbone's tactile
@@ -17,6 +22,12 @@ own FLOP count (`cost_analysis()`; it costs a scanned layer stack's body once, s
 experts, SigLIP and Qwen3) next to the whole step's, and the sum of the parts against the step.
 A component's backward is taken with respect to its own parameters and its differentiable inputs (the
 queries for the heads, the tactile tokens for the backbone), as in the whole step.
+`step_without_update` is the step's batch draw, loss and gradients alone, so `update_in_step_s` (the step
+minus it) is what the update costs inside the step, where XLA may fuse it with the gradients' last kernels;
+`optimizer_parts` splits the isolated optimiser component: the update with and without the global-norm clip, the clip
+alone, AdamW on one flat vector of the same size (the memory-bandwidth floor), the update through
+optax.flatten, and a program that only takes the update's arguments (host dispatch); each with its fusion
+count, about the kernels it launches, since a per-leaf update launches kernels per parameter leaf.
 """
 
 from __future__ import annotations
@@ -24,6 +35,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import statistics
 import time
 
@@ -32,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from experiments.bench.bench_models import peak_flops, stage1_forward_flops
+from experiments.bench.bench_models import peak_flops, stage1_flops_terms, stage1_step_flops, xla_step_flops
 from unitac_jax.data import episode as episode_lib
 from unitac_jax.data.normstats import compute_norm_stats
 from unitac_jax.models.unitac import dummy_batch, init_params
@@ -73,8 +85,13 @@ def _xla_flops(compiled) -> float | None:
     return None if not cost else float(cost.get("flops", 0.0))
 
 
+def _fusions(compiled) -> int:
+    """Fusion instructions of the optimised program: about the number of kernels one call launches."""
+    return len(re.findall(r"= \S+ fusion\(", compiled.as_text()))
+
+
 def _timed(fn, args, iters: int) -> dict:
-    """compile, then the median of `iters` blocking calls, and XLA's FLOP count of the program."""
+    """compile, then the median of `iters` blocking calls, XLA's FLOP count of the program and its fusions."""
     t0 = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
     compile_s = time.perf_counter() - t0
@@ -84,7 +101,12 @@ def _timed(fn, args, iters: int) -> dict:
         t0 = time.perf_counter()
         jax.block_until_ready(compiled(*args))
         times.append(time.perf_counter() - t0)
-    return {"s": statistics.median(times), "compile_s": compile_s, "flops_xla": _xla_flops(compiled)}
+    return {
+        "s": statistics.median(times),
+        "compile_s": compile_s,
+        "flops_xla": _xla_flops(compiled),
+        "fusions": _fusions(compiled),
+    }
 
 
 def _fsum(tree) -> jax.Array:
@@ -224,15 +246,73 @@ def stage1_breakdown(cfg, params, ds, batch_size: int, tx, iters: int, step_s: f
         out[name] = _timed(fn, args, iters)
         print(f"[bench_train] breakdown {name}: {out[name]['s'] * 1e3:.2f} ms", flush=True)
     total = sum(v["s"] for v in out.values())
+
+    def no_update(params, ds, key):  # the step's batch draw, loss and gradients, without the optimiser update
+        b = draw(ds, key)
+        grads = jax.grad(lambda p: model.apply(p, b, key, method=UniTacVLA.stage1_loss)[0])(params)
+        return jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree.leaves(grads)))
+
+    without = _timed(no_update, (params, ds, key), iters)
+    print(f"[bench_train] step without the update: {without['s'] * 1e3:.2f} ms", flush=True)
+    opt = {}
+    for name, (fn, args) in optimizer_parts(params, tx, grads).items():
+        opt[name] = _timed(fn, args, iters)
+        print(
+            f"[bench_train] optimizer {name}: {opt[name]['s'] * 1e3:.2f} ms, {opt[name]['fusions']} fusions", flush=True
+        )
     return {
         "components": out,
         "sum_of_components_s": total,
         "step_s": step_s,
         "share_of_step": {k: v["s"] / step_s for k, v in out.items()},
+        "optimizer_parts": opt,
+        "step_without_update": without,
+        "update_in_step_s": step_s - without["s"],
     }
 
 
-def bench(size: str, batch: int, iters: int, episodes: int, steps: int, breakdown: bool = False) -> dict:
+def optimizer_parts(params, tx, grads) -> dict:
+    """Where the optimiser component's time goes, each alone (module docstring): the update with and without
+    the global-norm clip, the clip alone, the same AdamW on one flat vector of as many parameters (the memory
+    bandwidth floor), the same update through optax.flatten (one vector inside, the tree outside), and a program
+    that only takes the update's arguments (the host's per-argument dispatch cost)."""
+    cfg = OptimConfig()
+    update_with = lambda t: update_with_tree(t, params, grads)
+    adamw = optax.adamw(cfg.lr, b1=cfg.b1, b2=cfg.b2, weight_decay=cfg.weight_decay)
+    n = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params))
+    flat = jnp.zeros((n,), jnp.float32)
+    return {
+        "clip + adamw (as in the step)": update_with(tx),
+        "adamw only": update_with(adamw),
+        "clip only": update_with(optax.clip_by_global_norm(cfg.grad_clip)),
+        "one flat leaf, same size": update_with_tree(tx, flat, jnp.ones_like(flat)),
+        "optax.flatten(clip + adamw)": update_with(optax.flatten(tx)),
+        "dispatch only": (lambda p, s, g: jax.tree.leaves(s)[0], update_with(tx)[1]),
+    }
+
+
+def update_with_tree(tx, params, grads):
+    """(update fn, its arguments) of `tx` on `params`."""
+    state = tx.init(params)
+
+    def update(params, state, grads):
+        updates, state = tx.update(grads, state, params)
+        return optax.apply_updates(params, updates), state
+
+    return update, (params, state, grads)
+
+
+def bench(
+    size: str,
+    batch: int,
+    iters: int,
+    episodes: int,
+    steps: int,
+    breakdown: bool = False,
+    check_flops: bool = False,
+    profile_dir: str | None = None,
+    flat_update: bool = False,
+) -> dict:
     base = make_variant("unitac", size)
     spec = ObsSpec(image_hw=tuple(base.image_hw), tactile_hw=tuple(base.vmae.image_hw))
     rng = np.random.default_rng(0)
@@ -256,19 +336,33 @@ def bench(size: str, batch: int, iters: int, episodes: int, steps: int, breakdow
     t0 = time.perf_counter()
     params = init_params(cfg, jax.random.PRNGKey(0))
     n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params))
-    out = {"size": size, "batch": batch, "params": n_params, "dtype": cfg.dtype, "init_s": time.perf_counter() - t0}
-    tx1 = steps_lib.make_optimizer(OptimConfig(), 1000)
+    out = {
+        "size": size,
+        "batch": batch,
+        "params": n_params,
+        "dtype": cfg.dtype,
+        "flat_update": flat_update,
+        "init_s": time.perf_counter() - t0,
+    }
+    optim = OptimConfig(flat_update=flat_update)
+    tx1 = steps_lib.make_optimizer(optim, 1000)
     state = steps_lib.init_state(params, tx1, 0, ema=False)
     t0 = time.perf_counter()
     # Donated as in the trainer (pipeline/train_stages.py): old and new state are never alive together.
     step1 = steps_lib.make_stage1_step(cfg, tx1, batch, donate=True)
     s1, state, m1 = _time(step1, state, ds, iters)
-    flops = 3.0 * stage1_forward_flops(cfg, dummy_batch(cfg, batch))
+    flops = stage1_step_flops(cfg, dummy_batch(cfg, batch))
     peak = peak_flops(cfg.dtype, None)
+    if profile_dir:  # XLA's device trace of a few steps (TensorBoard / Perfetto)
+        with jax.profiler.trace(os.path.join(profile_dir, f"{size}_b{batch}")):
+            for i in range(3):
+                state, m = step1(state, ds, np.int32(iters + 1 + i))
+            jax.block_until_ready(m)
     out["stage1"] = {
         "step_s": s1,
         "samples_per_s": batch / s1,
         "flops_per_step": flops,
+        "flops_terms_forward": stage1_flops_terms(cfg, dummy_batch(cfg, batch)),
         # XLA's own count of the whole step (scanned layer stacks costed once: a lower bound)
         "flops_xla": _xla_flops(step1.lower(state, ds, np.int32(0)).compile()) if breakdown else None,
         "mfu": None if peak is None else flops / s1 / peak,
@@ -277,11 +371,16 @@ def bench(size: str, batch: int, iters: int, episodes: int, steps: int, breakdow
         "peak_bytes_in_use": _peak_bytes(),
     }
     params1 = state.params
+    if check_flops:  # the formula against XLA's count of the step with every scan unrolled, at batch 2
+        small = dummy_batch(cfg, 2)
+        xla = xla_step_flops(cfg, params1, small)
+        out["stage1"]["flops_check_b2"] = dict(xla, formula_step=stage1_step_flops(cfg, small))
+        print(f"[bench_train] flops check (batch 2): {out['stage1']['flops_check_b2']}", flush=True)
     if breakdown:
         out["stage1"]["breakdown"] = stage1_breakdown(cfg, params1, ds, batch, tx1, iters, s1)
     del state  # stage 1's optimiser moments (2x the parameters) need not stay alive through stage 2
     mask = steps_lib.stage2_trainable_mask(params1)
-    tx2 = steps_lib.make_optimizer(OptimConfig(), 1000, trainable_mask=mask)
+    tx2 = steps_lib.make_optimizer(optim, 1000, trainable_mask=mask)
     state2 = steps_lib.init_state(params1, tx2, 0, ema=False)
     t0 = time.perf_counter()
     s2, _, m2 = _time(steps_lib.make_stage2_step(cfg, tx2, batch, 0.8), state2, ds, iters)
@@ -305,6 +404,9 @@ def main():
     ap.add_argument("--steps", type=int, default=60)
     ap.add_argument("--out", default=None)
     ap.add_argument("--breakdown", action="store_true", help="also time each stage-1 component (module docstring)")
+    ap.add_argument("--check_flops", action="store_true", help="XLA's unrolled count of the step vs the formula")
+    ap.add_argument("--flat_update", action="store_true", help="both stages with OptimConfig.flat_update=True")
+    ap.add_argument("--profile", default=None, help="write an XLA device trace of 3 stage-1 steps under this dir")
     args = ap.parse_args()
     dev = jax.devices()[0]
     res = {
@@ -315,7 +417,19 @@ def main():
     }
     for size in args.sizes.split(","):
         try:
-            res["results"].append(bench(size, args.batch, args.iters, args.episodes, args.steps, args.breakdown))
+            res["results"].append(
+                bench(
+                    size,
+                    args.batch,
+                    args.iters,
+                    args.episodes,
+                    args.steps,
+                    args.breakdown,
+                    args.check_flops,
+                    args.profile,
+                    args.flat_update,
+                )
+            )
         except Exception as e:  # record the failure (e.g. out of memory) and go on with the next size
             res["results"].append({"size": size, "error": f"{type(e).__name__}: {str(e)[:500]}"})
             print(res["results"][-1], flush=True)
