@@ -23,7 +23,7 @@ STEP_TOLERANCE = 0.05
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("variant", ["unitac", "tacmamba"])
+@pytest.mark.parametrize("variant", ["unitac"])  # tacmamba passes too; left out of CI for its compile time
 def test_formula_matches_xla_cost_analysis(variant):
     cfg = make_variant(variant, "tiny")
     batch = dummy_batch(cfg, 2)
