@@ -49,7 +49,8 @@ job() {
       for v in "${SETS[@]}"; do t=${v%%|*}; f=${v#*|}
         XLA_FLAGS="$f" step bench_runtime_pi05_flow${n}_flags_$t python -m experiments.bench.bench_runtime --artifact $A --iters 2000 --chunk-iters 30 --loop-seconds 5 --out $R/bench_runtime_pi05_flow${n}_flags_${t}_$CARD.json; done ;;
     friction) OUT=$R step friction_cost bash experiments/tools/device_session/friction_cost.sh ;;  # issue 39: step time old vs stick-slip vs Coulomb setting, batch 4096, both sensors
-    breakdown) step bench_train_breakdown python -m experiments.bench.bench_train --sizes small --batch 64 --iters 10 --breakdown --out $R/bench_train_breakdown_small_b64_$CARD.json ;;
+    breakdown) step bench_train_breakdown python -m experiments.bench.bench_train --sizes small --batch 64 --iters 10 --breakdown --check_flops --profile /tmp/gpu/profile_small_b64 --out $R/bench_train_breakdown_small_b64_$CARD.json ;;
+    breakdown_flat) step bench_train_breakdown_flat python -m experiments.bench.bench_train --sizes small --batch 64 --iters 10 --breakdown --flat_update --out $R/bench_train_breakdown_small_b64_flat_$CARD.json ;;  # the same step with the flattened optimiser update
     evalbench) step bench_eval python -m experiments.bench.bench_eval --config sim-small --scenes 128 --tasks insert_usb,wipe_board --conditions clean,default --cache-dir /tmp/gpu/xla_cache --out $R/bench_eval_sim_small_$CARD.json ;;
     calib) OUT=$R step push_calibration bash experiments/tools/device_session/calibration.sh ;;
     *) echo "unknown job $1" ;;
