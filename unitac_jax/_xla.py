@@ -9,9 +9,13 @@ unknown XLA flag, so it is set only where the installed jaxlib knows it.
 than four cores jaxlib 0.10's batched LAPACK kernels can deadlock it (see there).
 
 `configure_compile_cache()` turns on JAX's persistent compilation cache (the pipeline calls it before its first
-compile, from `--compile_cache_dir`).
+compile, from `--compile_cache_dir`). `exported_program()` keeps a traced program on disk next to it
+(`program_cache_dir()`), so that a later process skips the tracing as well as the compile.
 """
 
+import functools
+import hashlib
+import json
 import os
 from importlib import metadata
 
@@ -99,3 +103,107 @@ def configure_compile_cache(setting: str = "auto") -> str | None:
     os.makedirs(path, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", path)
     return path
+
+
+# Exported programs: tracing and lowering a big program (the MJX closed loop) costs as much Python time as the
+# cache read of its compiled form saves, and the persistent cache cannot skip it (its key is the lowered
+# module). `exported_program` keeps the lowered module itself (jax.export's serialisation) under a content key,
+# so a later process with the same program reads it back instead of tracing, and the module it runs is
+# byte-identical to the first process's, which the compilation cache then serves.
+PROGRAM_CACHE_SUFFIX = "_programs"
+_LOADED_MAX = 8  # programs kept in memory per process: each holds its compiled executables
+_LOADED: dict[str, object] = {}
+
+
+def program_cache_dir() -> str | None:
+    """Where `exported_program` keeps programs: beside the persistent compilation cache's directory (a folder
+    of its own: jax's cache owns the files in its directory), so it is on exactly where that cache is."""
+    import jax
+
+    path = jax.config.jax_compilation_cache_dir
+    return os.path.abspath(path).rstrip(os.sep) + PROGRAM_CACHE_SUFFIX if path else None
+
+
+@functools.lru_cache(maxsize=1)
+def code_version() -> str:
+    """A hash of every source file of the package and of the versions of the libraries that trace its programs:
+    an exported program is valid only for the code that traced it."""
+    root = os.path.dirname(os.path.abspath(__file__))
+    h = hashlib.sha256()
+    for dirpath, dirnames, filenames in os.walk(root):
+        dirnames.sort()
+        for name in sorted(f for f in filenames if f.endswith(".py")):
+            path = os.path.join(dirpath, name)
+            h.update(os.path.relpath(path, root).encode() + b"\0")
+            with open(path, "rb") as f:
+                h.update(f.read() + b"\0")
+    for lib in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "flax"):
+        try:
+            h.update(f"{lib}={metadata.version(lib)}\0".encode())
+        except metadata.PackageNotFoundError:
+            h.update(f"{lib}=none\0".encode())
+    return h.hexdigest()
+
+
+def program_key(parts: dict, args) -> str:
+    """The content key of a program: `parts` (what the builder closes over: configs and the like, rendered
+    with repr where not JSON), the tree, shapes and dtypes of its arguments `args`, the code version, the
+    backend and the jax settings that change what tracing emits."""
+    import jax
+    import numpy as np
+
+    leaves, treedef = jax.tree.flatten(args)
+    dev = jax.devices()[0]
+    record = {
+        "parts": parts,
+        "args": str(treedef),
+        "avals": [[list(np.shape(x)), str(jax.numpy.result_type(x))] for x in leaves],
+        "code": code_version(),
+        "backend": [dev.platform, getattr(dev, "device_kind", "")],
+        "jax": {k: str(getattr(jax.config, k)) for k in _TRACE_SETTINGS},
+    }
+    return hashlib.sha256(json.dumps(record, sort_keys=True, default=repr).encode()).hexdigest()[:32]
+
+
+_TRACE_SETTINGS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_threefry_partitionable")
+
+
+def exported_program(name: str, jitted, args, key: str, cache_dir: str):
+    """A jitted function of `args`' structure that runs `jitted`'s program: read from `cache_dir` when a file of
+    `key` is there (no tracing), else traced once (jax.export) and written there for the next process. In one
+    process a key's program is built once and reused, compiled executables included."""
+    import jax
+    from jax import export
+
+    path = os.path.join(cache_dir, f"{name}-{key}.jaxexport")
+    if path in _LOADED:
+        return _LOADED[path]
+    exp = None
+    if os.path.exists(path):
+        with open(path, "rb") as f:
+            data = f.read()
+        try:
+            exp = export.deserialize(bytearray(data))
+        except Exception as e:  # a truncated or foreign file: traced anew and overwritten
+            print(f"[xla] {path} unreadable ({type(e).__name__}: {e}); tracing the program again")
+    if exp is None:
+        specs = jax.tree.map(lambda x: jax.ShapeDtypeStruct(jax.numpy.shape(x), jax.numpy.result_type(x)), args)
+        # The file is read back only by this code on this backend (the key says so), so jax.export's check that
+        # every custom call has a compatibility guarantee (for programs shipped elsewhere) does not apply.
+        try:
+            exp = export.export(jitted, disabled_checks=[export.DisabledSafetyCheck.custom_call("ALL")])(*specs)
+        except ValueError as e:  # a jax whose export refuses the program: run it traced, as without a cache
+            if "custom call" not in str(e):
+                raise
+            print(f"[xla] {name}: not exportable here ({str(e).splitlines()[0]}); traced, not cached")
+            return jitted
+        os.makedirs(cache_dir, exist_ok=True)
+        tmp = f"{path}.{os.getpid()}.tmp"
+        with open(tmp, "wb") as f:
+            f.write(exp.serialize())
+        os.replace(tmp, path)  # atomic: a concurrent reader sees the whole file or none
+    program = jax.jit(exp.call)
+    while len(_LOADED) >= _LOADED_MAX:
+        _LOADED.pop(next(iter(_LOADED)))
+    _LOADED[path] = program
+    return program

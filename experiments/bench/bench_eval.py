@@ -1,7 +1,9 @@
 """Closed-loop evaluation benchmark: the pipeline's eval program (`evaluation.closed_loop.make_rollout`: one
 compiled program per task running every condition) for N scenes × conditions × tasks at a model size, with
-its compile and its run timed apart, first with an empty persistent compilation cache (cold) and then, in a
-fresh process, with the cache the cold phase filled (warm: what a second evaluation of the same model pays).
+its compile and its run timed apart, first with an empty persistent compilation cache and program cache
+(cold) and then, in a fresh process, with the caches the cold phase filled (warm: what a second evaluation of the
+same model pays). The program cache (`_xla.exported_program`, beside the compilation cache; `--program-cache off`
+leaves it out) keeps the traced program, so a warm process reads it instead of tracing.
 
     python -m experiments.bench.bench_eval --config sim-small --scenes 128 \
         --out experiments/results/bench_eval/bench_eval_sim_small_128_h100.json
@@ -10,13 +12,16 @@ The model is the run's (`--config` preset, `--variant`, the pipeline's model_con
 parameters and norm stats of random episodes: this times the program, not a policy. Each phase runs in its
 own process (the in-process jit cache would hide a warm compile's real cost) and is written to --out when it
 ends; `--resume` skips the phases already there. Per task: lower_s (tracing), compile_s (XLA, or the cache
-read when warm), run_s (the first call), rerun_s (a second call: the steady state), the cache hits; per phase
-the wall time from process start to the last result (imports, env and model builds included).
+read when warm), run_s (the first call), rerun_s (a second call: the steady state), the cache hits, and
+other_cell_s: a second evaluation of the task in the same process by a policy with other norm stats (a study's
+next cell: build, compile and run; with the program cache on it reuses the program); per phase the wall time
+from process start to the last result (imports, env and model builds included).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import shutil
@@ -27,6 +32,8 @@ import time
 
 T_START = time.perf_counter()
 
+from unitac_jax._xla import PROGRAM_CACHE_SUFFIX  # noqa: E402  (after the clock: imports count in process_wall_s)
+
 
 def _phase(args) -> dict:
     """One process's measurement, the compilation cache at args.cache_dir."""
@@ -35,7 +42,7 @@ def _phase(args) -> dict:
     from jax import monitoring
 
     from unitac_jax import config as config_lib
-    from unitac_jax._xla import configure_compile_cache
+    from unitac_jax._xla import configure_compile_cache, program_cache_dir
     from unitac_jax.data import episode as episode_lib
     from unitac_jax.data.normstats import compute_norm_stats
     from unitac_jax.evaluation.closed_loop import PolicyBundle, make_rollout
@@ -49,6 +56,7 @@ def _phase(args) -> dict:
     from unitac_jax.training.config import get_preset
 
     cache = configure_compile_cache(args.cache_dir)
+    programs = program_cache_dir() if args.program_cache == "on" else None
     hits = []
     monitoring.register_event_listener(lambda name, **kw: hits.append(name) if name.endswith("cache_hits") else None)
     tasks = tuple(args.tasks.split(","))
@@ -62,29 +70,43 @@ def _phase(args) -> dict:
     mcfg = model_config_for(cfg, tok, instructions)
     spec = ObsSpec(image_hw=tuple(cfg.data.image_hw), tactile_hw=tuple(cfg.data.tactile_hw))
     rng = np.random.default_rng(0)
-    norm = compute_norm_stats(
-        [episode_lib.stack_episodes([episode_lib.random_episode(rng, 60, spec) for _ in range(8)])],
-        action_horizon=mcfg.backbone.action_horizon,
-    )
+    norms = [
+        compute_norm_stats(
+            [episode_lib.stack_episodes([episode_lib.random_episode(rng, 60, spec) for _ in range(8)])],
+            action_horizon=mcfg.backbone.action_horizon,
+        )
+        for _ in range(2)
+    ]
     params = init_params(mcfg, jax.random.PRNGKey(0))
-    policy = PolicyBundle(mcfg, params, norm, cfg.eval.num_flow_steps)
+    policy = PolicyBundle(mcfg, params, norms[0], cfg.eval.num_flow_steps)
     ids, mask = encode_texts(tok, instructions, mcfg.instruction_len, "instruction")
-    out = {"cache_dir": cache, "tasks": {}}
+    out = {"cache_dir": cache, "program_cache": programs, "tasks": {}}
     for ti, task in enumerate(tasks):
         t0 = time.perf_counter()
         env = task_env(make_env, cfg.data, task)
-        fn = make_rollout(env, policy, ids[ti], mask[ti], args.scenes, conditions)
+        fn = make_rollout(env, policy, ids[ti], mask[ti], args.scenes, conditions, program_cache=programs)
         key = jax.random.PRNGKey(cfg.eval.seed + ti)
         t1 = time.perf_counter()
-        lowered = fn.lower(params, key)
+        lowered = fn.lower(params, key)  # with the program cache: traced and exported, or read back
         t2 = time.perf_counter()
         n_hits = len(hits)
         compiled = lowered.compile()
         t3 = time.perf_counter()
-        res = jax.block_until_ready(compiled(params, key))
+        res = jax.block_until_ready(compiled(params, fn.cell, key))
         t4 = time.perf_counter()
-        jax.block_until_ready(compiled(params, jax.random.PRNGKey(cfg.eval.seed + ti + 1)))
+        jax.block_until_ready(compiled(params, fn.cell, jax.random.PRNGKey(cfg.eval.seed + ti + 1)))
         t5 = time.perf_counter()
+        other = make_rollout(
+            env,
+            dataclasses.replace(policy, norm=norms[1]),
+            ids[ti],
+            mask[ti],
+            args.scenes,
+            conditions,
+            program_cache=programs,
+        )
+        jax.block_until_ready(other(params, key))  # as the pipeline calls it: build, compile (or reuse), run
+        t6 = time.perf_counter()
         out["tasks"][task] = {
             "env_build_s": t1 - t0,
             "lower_s": t2 - t1,
@@ -95,6 +117,7 @@ def _phase(args) -> dict:
             "episodes": int(np.size(res["success"])),
             "episode_steps": int(env.cfg.episode_steps),
             "control_steps_per_s": float(np.size(res["success"]) * env.cfg.episode_steps / (t5 - t4)),
+            "other_cell_s": t6 - t5,
         }
         print(f"[bench_eval] {args.phase} {task}: {json.dumps(out['tasks'][task])}", flush=True)
     per = out["tasks"].values()
@@ -120,6 +143,12 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="experiments/results/bench_eval/bench_eval.json")
     ap.add_argument("--resume", action="store_true", help="skip the phases --out holds already")
     ap.add_argument("--cache-dir", default="", help="the compilation cache (default: a fresh temporary directory)")
+    ap.add_argument(
+        "--program-cache",
+        choices=("on", "off"),
+        default="on",
+        help="keep the traced program beside the compilation cache (_xla.exported_program); off: trace every time",
+    )
     ap.add_argument("--phase", choices=("cold", "warm"), help=argparse.SUPPRESS)  # a child process's phase
     args = ap.parse_args(argv)
     if args.phase:
@@ -138,8 +167,10 @@ def main(argv=None) -> int:
         tasks=args.tasks.split(","),
         conditions=args.conditions.split(","),
         cache_dir=cache,
+        program_cache=args.program_cache,
     )
     report.setdefault("phases", {})
+    programs = os.path.abspath(cache).rstrip(os.sep) + PROGRAM_CACHE_SUFFIX  # _xla.program_cache_dir's
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     try:
         for phase in ("cold", "warm"):
@@ -150,6 +181,8 @@ def main(argv=None) -> int:
             if phase == "cold" and os.listdir(cache):
                 shutil.rmtree(cache)
                 os.makedirs(cache)
+            if phase == "cold":  # a cold process traces too
+                shutil.rmtree(programs, ignore_errors=True)
             if phase == "warm" and not os.listdir(cache):
                 print(f"[bench_eval] warning: {cache} is empty (cleared since the cold phase?): warm is cold")
             cmd = [sys.executable, "-m", "experiments.bench.bench_eval", *(argv or sys.argv[1:]), "--phase", phase]
@@ -177,6 +210,7 @@ def main(argv=None) -> int:
     finally:
         if own_cache and "warm" in report["phases"]:
             shutil.rmtree(cache, ignore_errors=True)
+            shutil.rmtree(programs, ignore_errors=True)
     print(f"[bench_eval] wrote {args.out}")
     return 0
 

@@ -145,8 +145,10 @@ def test_the_closed_loop_plans_through_plan_chunk_with_the_runs_statistics(setup
     assert set(call["obs"]) >= {"images", "tactile", "proprio"}
     want = plan_lib.policy_stats(setup["norm"], "delta", H)
     assert jax.tree.structure(call["stats"]) == jax.tree.structure(want)
-    for a, b in zip(jax.tree.leaves(call["stats"]), jax.tree.leaves(want)):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # the statistics are the program's argument (not constants baked into it): the rollout passes its cell's
+    for a, b, c in zip(jax.tree.leaves(call["stats"]), jax.tree.leaves(fn.cell["stats"]), jax.tree.leaves(want)):
+        assert (a.shape, a.dtype) == (c.shape, c.dtype)
+        np.testing.assert_array_equal(np.asarray(b), np.asarray(c))
 
 
 def _scans(jaxpr, depth=0):

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from unitac_jax import schema
+from unitac_jax._xla import exported_program, program_key
 from unitac_jax.data.normstats import NormStats
 from unitac_jax.evaluation import tcot_score
 from unitac_jax.evaluation.stats import markdown_table, wilson_interval
@@ -152,8 +153,9 @@ def make_rollout(
     trace: bool = False,
     media_episodes: int = 0,
     tcot: bool = False,
-):
-    """A jitted function (params, key) -> per-episode results [C * E] of `num_episodes` closed-loop episodes
+    program_cache: str | None = None,
+) -> Rollout:
+    """A function (params, key) -> per-episode results [C * E] of `num_episodes` closed-loop episodes
     of `env` under each of `conditions` ("<profile>[+<physics>...]": a perturbation profile name, optionally with
     evaluation-time physics randomisation, `condition_setups`), condition-major, same seeds per condition.
 
@@ -169,7 +171,12 @@ def make_rollout(
 
     With `tcot` (variants with a T-CoT head), every plan's generated T-CoT "tcot/ids", "tcot/mask" [C * E,
     chunks, L] and the sim's contact labels at the planned-from step, "tcot/label/<field>" [C * E, chunks, ...],
-    for `evaluation.tcot_score`."""
+    for `evaluation.tcot_score`.
+
+    The norm statistics and the instruction reach the program as arguments (`Rollout.cell`), not as constants,
+    so policies of one shape (a study's cells and seeds) share one program and its compiled form. With
+    `program_cache` (a directory, e.g. `_xla.program_cache_dir()`), the traced program is kept there
+    (`_xla.exported_program`) and a later build of the same program, in this process or another, skips tracing."""
     from unitac_jax.data.synth import reset_episode
 
     if not conditions:
@@ -180,9 +187,9 @@ def make_rollout(
     per_condition = num_episodes
     num_episodes = n_cond * per_condition
     cfg = policy.cfg
-    student = make_student(policy, instr_ids, instr_mask, num_episodes)  # checked before any compile
+    student0 = make_student(policy, instr_ids, instr_mask, num_episodes)  # checked before any compile
     # Replanning cadence: each plan's first `execute_steps` rows are executed, the controller indexed by the row.
-    steps_per_chunk = student.execute_steps
+    steps_per_chunk = student0.execute_steps
     n_chunks = math.ceil(env.cfg.episode_steps / steps_per_chunk)
     n_media = min(media_episodes, per_condition)
     media_rows = jnp.asarray([c * per_condition + j for c in range(n_cond) for j in range(n_media)], jnp.int32)
@@ -192,7 +199,8 @@ def make_rollout(
 
         labeler = make_labeler(env)
 
-    def rollout(params, key):
+    def rollout(params, cell, key):
+        student = dataclasses.replace(student0, stats=cell["stats"], instruction=cell["instruction"])
         keys, profile_index, k_plan = eval_reset_keys(key, per_condition, n_cond)
         models, in_axes, shifts = condition_physics(env, setups, keys, per_condition)
         states = jax.vmap(lambda k, m, p, s: reset_episode(env, profiles, k, m, p, s), in_axes=(0, in_axes, 0, 0))(
@@ -302,7 +310,62 @@ def make_rollout(
             },  # [chunks, E] -> [E, chunks]
         }
 
-    return jax.jit(rollout)
+    key_parts = None
+    if program_cache:  # what the program closes over besides its arguments; the code version is added to it
+        key_parts = {
+            "env": _env_fingerprint(env),
+            "conditions": [repr(s) for s in setups],
+            "model": repr(cfg),
+            "student": repr((policy.num_flow_steps, student0.execute_steps, student0.rtc, student0.hist_len)),
+            "episodes": per_condition,
+            "trace": trace,
+            "media": n_media,
+            "tcot": labeler is not None,
+        }
+    return Rollout(
+        jax.jit(rollout), {"stats": student0.stats, "instruction": student0.instruction}, program_cache, key_parts
+    )
+
+
+@dataclasses.dataclass(eq=False)  # hashed by identity, as a function is (jax caches traces by function)
+class Rollout:
+    """`make_rollout`'s program: called as (params, key), it runs `program` (params, cell, key) on the policy's
+    per-cell inputs `cell` ({"stats": `policy_stats`, "instruction": {"ids", "mask"} [C * E, L]})."""
+
+    program: Any  # jitted (params, cell, key) -> results
+    cell: dict
+    cache_dir: str | None = None
+    key_parts: dict | None = None
+
+    def resolved(self, params, key):
+        """The program to run on (params, self.cell, key): the exported one from the cache where there is one."""
+        if not self.cache_dir:
+            return self.program
+        args = (params, self.cell, key)
+        return exported_program("closed_loop", self.program, args, program_key(self.key_parts, args), self.cache_dir)
+
+    def __call__(self, params, key):
+        return self.resolved(params, key)(params, self.cell, key)
+
+    def lower(self, params, key):
+        return self.resolved(params, key).lower(params, self.cell, key)
+
+
+def _env_fingerprint(env) -> dict:
+    """What an env's programs depend on beyond the code: its config, task and model (a hash of the MuJoCo model's
+    binary form, which the MJX model's static fields come from, and of the MJX model's arrays)."""
+    import hashlib
+
+    import mujoco
+
+    h = hashlib.sha256()
+    buf = np.zeros(mujoco.mj_sizeModel(env.mj_model), np.uint8)
+    mujoco.mj_saveModel(env.mj_model, None, buf)
+    h.update(buf.tobytes())
+    for x in jax.tree.leaves(env.mjx_model):  # the treedef's text holds object addresses: not hashed
+        a = np.asarray(x)
+        h.update(f"{a.shape}{a.dtype}".encode() + a.tobytes())
+    return {"task": env.task.name, "cfg": repr(env.cfg), "model": h.hexdigest()}
 
 
 PHYSICS_KEY = 0x9A75  # folded into an episode's reset key for its evaluation-time physics
@@ -421,6 +484,7 @@ def evaluate(
     trace_dir: str | None = None,
     video_episodes: int = 0,
     decode_text=None,
+    program_cache: str | None = None,
 ) -> list[dict]:
     """Success per (task, condition) with 95% Wilson intervals. Same seeds for every condition of a task.
 
@@ -431,7 +495,7 @@ def evaluate(
     `videos/<task>_<condition>_ep<i>_<success|failure>.gif` (evaluation.video). With `decode_text` (token ids
     -> text, the run's tokenizer) and a variant with a T-CoT head, every plan's generated T-CoT is scored against
     the sim's contact labels at the step it was generated from (`evaluation.tcot_score`): each row's
-    "tcot_score"."""
+    "tcot_score". `program_cache`: `make_rollout`'s."""
     rows = []
     conditions = tuple(conditions)
     e = episodes_per_task
@@ -450,6 +514,7 @@ def evaluate(
             trace=n_trace > 0 or n_video > 0,
             media_episodes=n_video,
             tcot=decode_text is not None,
+            program_cache=program_cache,
         )
         t0 = time.perf_counter()
         out_all = jax.device_get(fn(policy.params, jax.random.PRNGKey(seed + ti)))
