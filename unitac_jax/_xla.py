@@ -168,18 +168,20 @@ def program_key(parts: dict, args) -> str:
 _TRACE_SETTINGS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_threefry_partitionable")
 
 
-def exported_program(name: str, jitted, args, key: str, cache_dir: str):
-    """A jitted function of `args`' structure that runs `jitted`'s program: read from `cache_dir` when a file of
-    `key` is there (no tracing), else traced once (jax.export) and written there for the next process. In one
-    process a key's program is built once and reused, compiled executables included."""
+def exported_program(name: str, jitted, args, key: str, cache_dir: str | None):
+    """A jitted function of `args`' structure that runs `jitted`'s program as jax.export exports it: read from
+    `cache_dir` when a file of `key` is there (no tracing), else traced once and written there for the next process
+    (`cache_dir` None: traced, kept nowhere). In one process a key's program is built once and reused, compiled
+    executables included. With or without the cache the module that runs is the exported one, so the cache changes
+    no result."""
     import jax
     from jax import export
 
-    path = os.path.join(cache_dir, f"{name}-{key}.jaxexport")
+    path = os.path.join(cache_dir or "", f"{name}-{key}.jaxexport")
     if path in _LOADED:
         return _LOADED[path]
     exp = None
-    if os.path.exists(path):
+    if cache_dir and os.path.exists(path):
         with open(path, "rb") as f:
             data = f.read()
         try:
@@ -192,16 +194,18 @@ def exported_program(name: str, jitted, args, key: str, cache_dir: str):
         # every custom call has a compatibility guarantee (for programs shipped elsewhere) does not apply.
         try:
             exp = export.export(jitted, disabled_checks=[export.DisabledSafetyCheck.custom_call("ALL")])(*specs)
-        except ValueError as e:  # a jax whose export refuses the program: run it traced, as without a cache
-            if "custom call" not in str(e):
-                raise
-            print(f"[xla] {name}: not exportable here ({str(e).splitlines()[0]}); traced, not cached")
+            data = exp.serialize()
+        except Exception as e:  # a program or jax version export refuses: run it traced, as without the cache
+            print(
+                f"[xla] {name}: not exportable here ({type(e).__name__}: {str(e).splitlines()[0]}); traced, not cached"
+            )
             return jitted
-        os.makedirs(cache_dir, exist_ok=True)
-        tmp = f"{path}.{os.getpid()}.tmp"
-        with open(tmp, "wb") as f:
-            f.write(exp.serialize())
-        os.replace(tmp, path)  # atomic: a concurrent reader sees the whole file or none
+        if cache_dir:
+            os.makedirs(cache_dir, exist_ok=True)
+            tmp = f"{path}.{os.getpid()}.tmp"
+            with open(tmp, "wb") as f:
+                f.write(data)
+            os.replace(tmp, path)  # atomic: a concurrent reader sees the whole file or none
     program = jax.jit(exp.call)
     while len(_LOADED) >= _LOADED_MAX:
         _LOADED.pop(next(iter(_LOADED)))

@@ -1,7 +1,7 @@
-"""The closed-loop evaluation's program, built once and shared: the exported program kept in a program cache
-(`_xla.exported_program`) gives the traced program's results bit for bit and is read back without tracing, and
-two evaluations that differ only in their norm statistics (a study's cells, its seeds) run one program: the
-statistics are arguments, not constants, and the second evaluation compiles nothing."""
+"""The closed-loop evaluation's program, built once and shared: the program kept in a program cache
+(`_xla.exported_program`) gives the results of the program traced without one bit for bit and is read back without
+tracing, and two evaluations that differ only in their norm statistics (a study's cells, its seeds) run one
+program: the statistics are arguments, not constants, and the second evaluation traces and compiles nothing."""
 
 import os
 
@@ -81,15 +81,17 @@ def _counting_plans(monkeypatch):
     return plans
 
 
-def test_the_cached_program_gives_the_traced_programs_results_and_is_read_back_without_tracing(
+def test_the_cached_program_is_read_back_without_tracing_and_gives_the_traced_programs_results(
     setup, tmp_path, monkeypatch
 ):
+    # With or without a cache the program that runs is the exported one (`_xla.exported_program`); what the cache
+    # adds is the file's round trip, checked here: a fresh build reads the file, traces nothing, and its results
+    # are those of the program as traced, bit for bit.
     key = jax.random.PRNGKey(3)
     norm = _norm(0)
-    traced = jax.device_get(_rollout(setup, norm)(setup["params"], key))
     cache = str(tmp_path / "programs")
-    exported = jax.device_get(_rollout(setup, norm, cache)(setup["params"], key))
-    _assert_identical(exported, traced)
+    monkeypatch.setattr(_xla, "_LOADED", {})  # nothing built by an earlier test
+    traced = jax.device_get(_rollout(setup, norm, cache)(setup["params"], key))
     (name,) = os.listdir(cache)
     assert name.startswith("closed_loop-") and name.endswith(".jaxexport")
 

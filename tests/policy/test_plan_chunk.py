@@ -136,7 +136,7 @@ def test_the_closed_loop_plans_through_plan_chunk_with_the_runs_statistics(setup
     policy = closed_loop.PolicyBundle(cfg, setup["params"], setup["norm"], FLOW_STEPS)
     ids, mask = np.asarray(setup["instruction"]["ids"][0]), np.asarray(setup["instruction"]["mask"][0])
     fn = closed_loop.make_rollout(env, policy, ids, mask, 1)
-    jax.make_jaxpr(fn)(setup["params"], jax.random.PRNGKey(0))  # traced, not compiled
+    jax.make_jaxpr(fn.program)(setup["params"], fn.cell, jax.random.PRNGKey(0))  # traced, not compiled
     assert len(calls) == 1, "one 2 Hz plan in the scanned chunk body"
     call = calls[0]
     assert call["num_flow_steps"] == FLOW_STEPS and not call["raw_actions"]
@@ -181,7 +181,7 @@ def _plan_cadence(setup, monkeypatch, execute_steps, episode_steps):
     policy = closed_loop.PolicyBundle(setup["cfg"], setup["params"], setup["norm"], FLOW_STEPS, execute_steps)
     ids, mask = np.asarray(setup["instruction"]["ids"][0]), np.asarray(setup["instruction"]["mask"][0])
     fn = closed_loop.make_rollout(env, policy, ids, mask, 1)
-    scans = _scans(jax.make_jaxpr(fn)(setup["params"], jax.random.PRNGKey(0)).jaxpr)
+    scans = _scans(jax.make_jaxpr(fn.program)(setup["params"], fn.cell, jax.random.PRNGKey(0)).jaxpr)
     # The control-step scan is the largest program (the MJX step inside), a direct child of the plan scan, whose
     # other children are the plan's own loops (flow steps, layers).
     nested = [(len(body.eqns), n, outer_n) for d, outer_n, b in scans if d == 0 for dd, n, body in _scans(b) if dd == 0]
@@ -264,14 +264,14 @@ def test_the_closed_loop_carries_the_previous_chunk_into_each_plan_with_realtime
     ids, mask = np.asarray(setup["instruction"]["ids"][0]), np.asarray(setup["instruction"]["mask"][0])
     policy = closed_loop.PolicyBundle(setup["cfg"], setup["params"], setup["norm"], FLOW_STEPS, 5, True, 2)
     fn = closed_loop.make_rollout(env, policy, ids, mask, 1)
-    jax.make_jaxpr(fn)(setup["params"], jax.random.PRNGKey(0))
+    jax.make_jaxpr(fn.program)(setup["params"], fn.cell, jax.random.PRNGKey(0))
     (kw,) = calls
     assert kw["executed"] == 5 and kw["frozen"] == 2
     assert kw["previous"]["actions"].shape == (1, H, 8) and kw["previous"]["valid"].dtype == bool
     # off by default: plan_chunk gets no previous chunk
     calls.clear()
     fn = closed_loop.make_rollout(env, dataclasses.replace(policy, realtime_chunking=False), ids, mask, 1)
-    jax.make_jaxpr(fn)(setup["params"], jax.random.PRNGKey(0))
+    jax.make_jaxpr(fn.program)(setup["params"], fn.cell, jax.random.PRNGKey(0))
     assert calls == [{}]
     with pytest.raises(config_lib.ConfigError, match="rtc_frozen_steps=11.*0 .. 10"):
         closed_loop.make_rollout(env, dataclasses.replace(policy, rtc_frozen_steps=11), ids, mask, 1)

@@ -174,9 +174,10 @@ def make_rollout(
     for `evaluation.tcot_score`.
 
     The norm statistics and the instruction reach the program as arguments (`Rollout.cell`), not as constants,
-    so policies of one shape (a study's cells and seeds) share one program and its compiled form. With
-    `program_cache` (a directory, e.g. `_xla.program_cache_dir()`), the traced program is kept there
-    (`_xla.exported_program`) and a later build of the same program, in this process or another, skips tracing."""
+    so policies of one shape (a study's cells and seeds) share one program and its compiled form. The program
+    runs as jax.export exports it; with `program_cache` (a directory, e.g. `_xla.program_cache_dir()`) it is kept
+    there (`_xla.exported_program`) and a later build of the same program, in this process or another, skips
+    tracing."""
     from unitac_jax.data.synth import reset_episode
 
     if not conditions:
@@ -310,37 +311,35 @@ def make_rollout(
             },  # [chunks, E] -> [E, chunks]
         }
 
-    key_parts = None
-    if program_cache:  # what the program closes over besides its arguments; the code version is added to it
-        key_parts = {
-            "env": _env_fingerprint(env),
-            "conditions": [repr(s) for s in setups],
-            "model": repr(cfg),
-            "student": repr((policy.num_flow_steps, student0.execute_steps, student0.rtc, student0.hist_len)),
-            "episodes": per_condition,
-            "trace": trace,
-            "media": n_media,
-            "tcot": labeler is not None,
-        }
-    return Rollout(
-        jax.jit(rollout), {"stats": student0.stats, "instruction": student0.instruction}, program_cache, key_parts
-    )
+    # What the program closes over besides its arguments (the code version is added to it): its cache key.
+    key_parts = {
+        "env": _env_fingerprint(env),
+        "conditions": [repr(s) for s in setups],
+        "model": repr(cfg),
+        "student": repr((policy.num_flow_steps, student0.execute_steps, student0.rtc, student0.hist_len)),
+        "episodes": per_condition,
+        "trace": trace,
+        "media": n_media,
+        "tcot": labeler is not None,
+    }
+    cell = {"stats": student0.stats, "instruction": student0.instruction}
+    return Rollout(jax.jit(rollout), cell, key_parts, program_cache)
 
 
 @dataclasses.dataclass(eq=False)  # hashed by identity, as a function is (jax caches traces by function)
 class Rollout:
     """`make_rollout`'s program: called as (params, key), it runs `program` (params, cell, key) on the policy's
-    per-cell inputs `cell` ({"stats": `policy_stats`, "instruction": {"ids", "mask"} [C * E, L]})."""
+    per-cell inputs `cell` ({"stats": `policy_stats`, "instruction": {"ids", "mask"} [C * E, L]}), as jax.export
+    exports it (`_xla.exported_program`), kept in `cache_dir` where one is given: one module, with the cache or
+    without. `program` itself is the traced function, for inspecting its jaxpr."""
 
     program: Any  # jitted (params, cell, key) -> results
     cell: dict
+    key_parts: dict
     cache_dir: str | None = None
-    key_parts: dict | None = None
 
     def resolved(self, params, key):
-        """The program to run on (params, self.cell, key): the exported one from the cache where there is one."""
-        if not self.cache_dir:
-            return self.program
+        """The exported program to run on (params, self.cell, key), read from the cache where it is there."""
         args = (params, self.cell, key)
         return exported_program("closed_loop", self.program, args, program_key(self.key_parts, args), self.cache_dir)
 
