@@ -110,18 +110,18 @@ def configure_compile_cache(setting: str = "auto") -> str | None:
 # module). `exported_program` keeps the lowered module itself (jax.export's serialisation) under a content key,
 # so a later process with the same program reads it back instead of tracing, and the module it runs is
 # byte-identical to the first process's, which the compilation cache then serves.
-PROGRAM_CACHE_SUFFIX = "_programs"
+PROGRAM_CACHE_SUBDIR = "programs"  # jax's cache reads only its own "*-cache" files of the directory
 _LOADED_MAX = 8  # programs kept in memory per process: each holds its compiled executables
 _LOADED: dict[str, object] = {}
 
 
 def program_cache_dir() -> str | None:
-    """Where `exported_program` keeps programs: beside the persistent compilation cache's directory (a folder
-    of its own: jax's cache owns the files in its directory), so it is on exactly where that cache is."""
+    """Where `exported_program` keeps programs: a folder in the persistent compilation cache's directory, so it is
+    on exactly where that cache is and goes with it."""
     import jax
 
     path = jax.config.jax_compilation_cache_dir
-    return os.path.abspath(path).rstrip(os.sep) + PROGRAM_CACHE_SUFFIX if path else None
+    return os.path.join(os.path.abspath(path), PROGRAM_CACHE_SUBDIR) if path else None
 
 
 @functools.lru_cache(maxsize=1)

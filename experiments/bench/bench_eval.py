@@ -2,7 +2,7 @@
 compiled program per task running every condition) for N scenes × conditions × tasks at a model size, with
 its compile and its run timed apart, first with an empty persistent compilation cache and program cache
 (cold) and then, in a fresh process, with the caches the cold phase filled (warm: what a second evaluation of the
-same model pays). The program cache (`_xla.exported_program`, beside the compilation cache; `--program-cache off`
+same model pays). The program cache (`_xla.exported_program`, in the compilation cache's directory; `--program-cache off`
 leaves it out) keeps the traced program, so a warm process reads it instead of tracing.
 
     python -m experiments.bench.bench_eval --config sim-small --scenes 128 \
@@ -31,8 +31,6 @@ import tempfile
 import time
 
 T_START = time.perf_counter()
-
-from unitac_jax._xla import PROGRAM_CACHE_SUFFIX  # noqa: E402  (after the clock: imports count in process_wall_s)
 
 
 def _phase(args) -> dict:
@@ -147,7 +145,7 @@ def main(argv=None) -> int:
         "--program-cache",
         choices=("on", "off"),
         default="on",
-        help="keep the traced program beside the compilation cache (_xla.exported_program); off: trace every time",
+        help="keep the traced program in the compilation cache (_xla.exported_program); off: trace every time",
     )
     ap.add_argument("--phase", choices=("cold", "warm"), help=argparse.SUPPRESS)  # a child process's phase
     args = ap.parse_args(argv)
@@ -170,7 +168,6 @@ def main(argv=None) -> int:
         program_cache=args.program_cache,
     )
     report.setdefault("phases", {})
-    programs = os.path.abspath(cache).rstrip(os.sep) + PROGRAM_CACHE_SUFFIX  # _xla.program_cache_dir's
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     try:
         for phase in ("cold", "warm"):
@@ -178,11 +175,9 @@ def main(argv=None) -> int:
                 print(f"[bench_eval] {phase}: in {args.out} already, skipped")
                 continue
             os.makedirs(cache, exist_ok=True)
-            if phase == "cold" and os.listdir(cache):
+            if phase == "cold" and os.listdir(cache):  # the program cache inside it too: a cold process traces
                 shutil.rmtree(cache)
                 os.makedirs(cache)
-            if phase == "cold":  # a cold process traces too
-                shutil.rmtree(programs, ignore_errors=True)
             if phase == "warm" and not os.listdir(cache):
                 print(f"[bench_eval] warning: {cache} is empty (cleared since the cold phase?): warm is cold")
             cmd = [sys.executable, "-m", "experiments.bench.bench_eval", *(argv or sys.argv[1:]), "--phase", phase]
@@ -210,7 +205,6 @@ def main(argv=None) -> int:
     finally:
         if own_cache and "warm" in report["phases"]:
             shutil.rmtree(cache, ignore_errors=True)
-            shutil.rmtree(programs, ignore_errors=True)
     print(f"[bench_eval] wrote {args.out}")
     return 0
 

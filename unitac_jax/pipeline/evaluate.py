@@ -135,7 +135,7 @@ def run_eval(ctx: StageContext) -> dict:
         video_episodes=ctx.cfg.eval.video_episodes,
         decode_text=tok.decode if ctx.cfg.eval.score_tcot else None,
         trace_dir=ctx.run.path(out_dir) if is_main_process() else None,
-        program_cache=program_cache_dir(),  # beside the compile cache: a later evaluation skips the tracing too
+        program_cache=program_cache_dir(),  # in the compile cache: a later evaluation skips the tracing too
     )
     jpath, mpath = ctx.run.path(out_dir, "eval.json"), ctx.run.path(out_dir, "eval.md")
     if is_main_process():
