@@ -1,9 +1,9 @@
 """Closed-loop evaluation benchmark: the pipeline's eval program (`evaluation.closed_loop.make_rollout`: one
 compiled program per task running every condition) for N scenes × conditions × tasks at a model size, with
 its compile and its run timed apart, first with an empty persistent compilation cache and program cache
-(cold) and then, in a fresh process, with the caches the cold phase filled (warm: what a second evaluation of the
-same model pays). The program cache (`_xla.exported_program`, in the compilation cache's directory; `--program-cache off`
-leaves it out) keeps the traced program, so a warm process reads it instead of tracing.
+(cold) and then, in a fresh process, with the caches the cold phase filled (warm: what a second evaluation of
+the same model pays). The program cache (`_xla.exported_program`, in the compilation cache's directory;
+`--program-cache off` leaves it out) keeps the traced program, so a warm process reads it instead of tracing.
 
     python -m experiments.bench.bench_eval --config sim-small --scenes 128 \
         --out experiments/results/bench_eval/bench_eval_sim_small_128_h100.json
