@@ -99,8 +99,8 @@ def test_touch_expert_reads_no_privileged_field():
     env = touch_env()
     expert = make_expert("insert_usb", env, kind="touch")
     poisoned = dataclasses.replace(expert, env=_PoisonedEnv(env))
-    state = env.reset(jax.random.PRNGKey(1))
-    es = expert.init(state)  # the camera estimate: the one reading of the truth, at reset
+    state = jax.jit(env.reset)(jax.random.PRNGKey(1))  # jitted: eager MJX dispatches op by op
+    es = jax.jit(expert.init)(state)  # the camera estimate: the one reading of the truth, at reset
 
     @jax.jit
     def compare(es, state):

@@ -24,15 +24,15 @@ def _env(task="wipe_board", **kw):
 def test_surface_height_is_drawn_per_episode_and_zero_range_fixes_it():
     keys = jax.random.split(jax.random.PRNGKey(0), 16)
     env = make_env("wipe_board", tactile=False, cameras=False)
-    states = jax.vmap(env.reset)(keys)
-    priv = jax.vmap(env.privileged)(states)
+    # jitted: an eager vmapped reset dispatches MJX's forward op by op (several times the one compile)
+    priv = jax.jit(lambda k: jax.vmap(env.privileged)(jax.vmap(env.reset)(k)))(keys)
     h = np.asarray(priv["surface_height"])
     half = env.task.surface_height_range
     assert half > 0 and np.all(np.abs(h) <= half) and np.ptp(h) > half  # spread over the range
     top = np.asarray(priv["waypoints"][:, 0, 2])
     np.testing.assert_allclose(top - h, top[0] - h[0], atol=1e-6)  # the path rides on the surface
     fixed = make_env("wipe_board", tactile=False, cameras=False, **{"task.surface_height_range": 0.0})
-    priv0 = jax.vmap(fixed.privileged)(jax.vmap(fixed.reset)(keys))
+    priv0 = jax.jit(lambda k: jax.vmap(fixed.privileged)(jax.vmap(fixed.reset)(k)))(keys)
     assert np.all(np.asarray(priv0["surface_height"]) == 0.0)
 
 
@@ -40,8 +40,9 @@ def test_vase_radius_is_a_randomised_model_field_the_path_follows():
     env = make_env("wipe_vase", tactile=False, cameras=False)
     models, in_axes = env.randomized_models(jax.random.PRNGKey(1), 8)
     keys = jax.random.split(jax.random.PRNGKey(2), 8)
-    states = jax.vmap(env.reset, in_axes=(0, in_axes))(keys, models)
-    priv = jax.vmap(env.privileged, in_axes=(0, in_axes))(states, models)
+    priv = jax.jit(
+        lambda k, m: jax.vmap(env.privileged, in_axes=(0, in_axes))(jax.vmap(env.reset, in_axes=(0, in_axes))(k, m), m)
+    )(keys, models)
     r = np.asarray(priv["surface_radius"])
     g = env.ids["surface_geom"]
     np.testing.assert_allclose(r, np.asarray(models.geom_size[:, g, 0]), atol=1e-7)
@@ -53,8 +54,8 @@ def test_vase_radius_is_a_randomised_model_field_the_path_follows():
 def test_observable_expert_reads_no_privileged_state():
     env = _env()
     expert = make_observable_expert("wipe_board", env)
-    state = env.reset(jax.random.PRNGKey(0))
-    es = expert.init(state)  # the camera-grade estimate is drawn here, once
+    state = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    es = jax.jit(expert.init)(state)  # the camera-grade estimate is drawn here, once
 
     def refuse(*_, **__):
         raise AssertionError("the observable expert read privileged state in act")

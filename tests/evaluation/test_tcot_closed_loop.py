@@ -54,11 +54,16 @@ def test_closed_loop_tcot_is_scored_against_the_labels_of_its_planning_step():
     setups = closed_loop.condition_setups(env, ("clean",))
     models, in_axes, shifts = closed_loop.condition_physics(env, setups, keys, episodes)
     profiles = tuple(p for p, _ in setups)
-    states = jax.vmap(lambda k, m, p, s: reset_episode(env, profiles, k, m, p, s), in_axes=(0, in_axes, 0, 0))(
-        keys, models, profile_index, shifts
-    )
     labeler = make_labeler(env)
-    _, direct = jax.vmap(labeler)(jax.vmap(labeler.init)(states), states)
+
+    @jax.jit  # one compile: an eager vmapped reset dispatches MJX (and the sensors) op by op
+    def reset_labels(keys, models, profile_index, shifts):
+        states = jax.vmap(lambda k, m, p, s: reset_episode(env, profiles, k, m, p, s), in_axes=(0, in_axes, 0, 0))(
+            keys, models, profile_index, shifts
+        )
+        return jax.vmap(labeler)(jax.vmap(labeler.init)(states), states)[1]
+
+    direct = reset_labels(keys, models, profile_index, shifts)
     for field in ("stage", "intensity_level", "slip_risk", "dominant", "visible"):
         np.testing.assert_array_equal(out[f"tcot/label/{field}"][:, 0], np.asarray(getattr(direct, field)), field)
 
