@@ -199,14 +199,15 @@ def exported_program(name: str, jitted, args, key: str, cache_dir: str | None):
             print(
                 f"[xla] {name}: not exportable here ({type(e).__name__}: {str(e).splitlines()[0]}); traced, not cached"
             )
-            return jitted
-        if cache_dir:
+            exp = None
+        if exp is not None and cache_dir:
             os.makedirs(cache_dir, exist_ok=True)
             tmp = f"{path}.{os.getpid()}.tmp"
             with open(tmp, "wb") as f:
                 f.write(data)
             os.replace(tmp, path)  # atomic: a concurrent reader sees the whole file or none
-    program = jax.jit(exp.call)
+    # Kept in memory either way, so a refused export is not attempted (and traced) again on the next call.
+    program = jitted if exp is None else jax.jit(exp.call)
     while len(_LOADED) >= _LOADED_MAX:
         _LOADED.pop(next(iter(_LOADED)))
     _LOADED[path] = program

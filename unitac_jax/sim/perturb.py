@@ -71,10 +71,6 @@ class PerturbProfile:
     fixture_shift_range: tuple[float, float] = (0.0, 0.0)  # m the fixtures slide in the table plane (a bump)
     fixture_yaw_range: tuple[float, float] = (0.0, 0.0)  # rad they turn, random sign
 
-    @property
-    def bumps(self) -> bool:
-        return self.fixture_shift_range[1] > 0 or self.fixture_yaw_range[1] > 0
-
     def __post_init__(self):
         check_profile(self)
 
@@ -453,7 +449,7 @@ def sample(profile: PerturbProfile, key: jax.Array) -> PerturbState:
         phase=jnp.int32(phase),
         # "reset" is the event at step 0: known at reset, so a reset-timed schedule needs no observation.
         phase_step=jnp.int32(0 if profile.onset_phase == "reset" else NOT_YET),
-        fixture_shift=bump if profile.bumps else jnp.zeros((3,)),
+        fixture_shift=bump,  # zero for a profile without a bump (its ranges are zero)
         fixture_now=jnp.zeros((3,)),
         fixture_active=jnp.zeros((), bool),
     )
