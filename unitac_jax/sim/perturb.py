@@ -180,9 +180,10 @@ HELD_OUT = {
 # Per-task size of a named profile: on the listed tasks its forces, torques and bump distances are × the factor
 # (`for_task`), because a task's tolerance decides how large a perturbation must be before only feedback
 # survives it (the per-task calibration in docs/SIM.md, "Perturbations"). 1 on every task not listed.
+_BUMP_X2 = {"assemble_gear_small": 2.0, "assemble_gear_large": 2.0, "adjust_pencil": 2.0}
 TASK_SCALE: dict[str, dict[str, float]] = {
-    "bump": {"assemble_gear_small": 2.0},
-    "heldout_bump_approach": {"assemble_gear_small": 2.0},
+    "bump": _BUMP_X2,
+    "heldout_bump_approach": _BUMP_X2,
 }
 
 

@@ -37,7 +37,10 @@ class WipeParams:
     descend_speed: float = 0.001
     wipe_speed: float = 0.003  # m per control step along the path (9 cm/s)
     force_goal: float = 5.0  # N, inside the task's band (2–10 N)
-    force_gain: float = 0.00008  # m of press per N of force error per step
+    # m of press per N of force error per step. The loop's gain is this times the contact stiffness the
+    # press meets: with static friction the sponge is held rigidly (no creep to give), so the gain is low
+    # enough that the press does not overshoot the band on the vase's curve.
+    force_gain: float = 0.00003
     press_max: float = 0.008  # m
     track_tol: float = 0.006  # m: the sponge must be this close to the path target for the sweep to advance
     lift: float = 0.03  # m lift-off after DONE
@@ -89,8 +92,12 @@ def _plan(task, params: WipeParams, env, es, state, priv, m):
     s, press, direction = mem["s"], mem["press"], mem["direction"]
     tcp, r_tcp = priv["tcp_pos"], priv["tcp_mat"].reshape(3, 3)
     r_obj = common.quat_to_mat(priv["object_quat"])
-    tool = priv["object_pos"] - r_obj[:, 2] * task.sponge_half[2]  # sponge face centre
-    tool_in_tcp = r_tcp.T @ (tool - tcp)
+    # The sponge's face: its centre and four corners, in the TCP frame (the grasp holds them fixed).
+    hx, hy, hz = task.sponge_half
+    face = jnp.array([[0.0, 0.0, -hz], [hx, hy, -hz], [hx, -hy, -hz], [-hx, hy, -hz], [-hx, -hy, -hz]])
+    face_in_tcp = r_tcp.T @ (priv["object_pos"][:, None] + r_obj @ face.T - tcp[:, None])  # [3, 5]
+    tool_in_tcp = face_in_tcp[:, 0]
+    tool = tcp + r_tcp @ tool_in_tcp  # sponge face centre
     force = priv["contact_force"]
     lo, hi = task.force_lo, task.force_hi
     in_band = (force >= lo) & (force <= hi)
@@ -100,8 +107,10 @@ def _plan(task, params: WipeParams, env, es, state, priv, m):
     point, normal = surface_at(task, priv, s)
     yaw0 = jnp.float32(task.home_yaw)
     r_goal = common.rot_y(hand_tilt(normal, params)) @ common.hand_down(yaw0)
-    height = jnp.dot(tool - point, normal)  # sponge face above the surface along the normal
-    off_path = jnp.linalg.norm((tool - point) - normal * height)
+    # The face's lowest point along the normal sets the press: where the arm cannot tilt the face parallel
+    # to the surface (the vase's far side), an edge touches first and takes the load.
+    height = jnp.min(normal @ (tcp[:, None] + r_tcp @ face_in_tcp - point[:, None]))
+    off_path = jnp.linalg.norm((tool - point) - normal * jnp.dot(tool - point, normal))
     phase = es.phase
     phase = common.set_phase(
         phase,
@@ -121,7 +130,10 @@ def _plan(task, params: WipeParams, env, es, state, priv, m):
     point, normal = surface_at(task, priv, s_new)
     r_goal = common.rot_y(hand_tilt(normal, params)) @ common.hand_down(yaw0)
     standoff = jnp.where(phase == 0, params.hover, jnp.where(phase == 3, params.lift, -press_new))
-    tool_goal = point + normal * standoff
+    # The TCP goal puts the face's lowest point under the goal rotation at `standoff` along the normal, and
+    # its centre over the path point.
+    drop = jnp.min(normal @ (r_goal @ (face_in_tcp - tool_in_tcp[:, None])))
+    tool_goal = point + normal * (standoff - drop)
     tcp_goal = tool_goal - r_goal @ tool_in_tcp
     speed = jnp.where(phase == 0, params.approach_speed, jnp.where(phase == 3, 0.003, 0.004))
     tcp_target = common.step_toward(tcp, tcp_goal, speed)
