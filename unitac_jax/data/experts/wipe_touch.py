@@ -85,9 +85,9 @@ class TouchWipeParams(wipe_priv.WipeParams):
     camera_radius_std: float | None = None
     touch: bool = True  # False: the vision-only version (force from the camera estimate, see the module doc)
     # PI press loop on the felt force, toward the band's middle: press = integral + kp * error.
-    # The integral gain is the privileged expert's force_gain: without the stick-slip element the sponge
-    # creeps through the pads at a rate set by the load, so the press must go in fast enough that the force
-    # the creep lets through stays in band.
+    # The integral gain is the one the privileged expert used before static friction: without the stick-slip
+    # element the sponge creeps through the pads at a rate set by the load, so the press must go in fast
+    # enough that the force the creep lets through stays in band.
     force_kp: float = 0.0  # m of press per N of force error
     force_ki: float = 0.00008  # m of press per N of force error, accumulated each step
     record_radius: float = 0.6  # fraction of the task's cover radius within which it records a waypoint wiped
