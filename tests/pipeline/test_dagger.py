@@ -1,8 +1,8 @@
 """The dagger stage on a micro config: a round's aggregated data are student-visited states with expert labels,
 and a run killed between rounds resumes to the data and params of an uninterrupted one.
 
-One module-scoped run: synth and stage 1 once, copied, then the dagger stage on the copy uninterrupted and on
-another copy killed after its first round and resumed. The rollout program is built with its plan-boundary
+One module-scoped run: synth, stage 1 and the dagger stage uninterrupted (run a), its directory copied as a
+process killed at the start of round 1 would leave it (run b), and b resumed. The rollout program is built with its plan-boundary
 states kept (`keep_states`), so the test calls the expert on exactly the states the round visited.
 """
 
@@ -39,10 +39,6 @@ MICRO = [
 ]
 
 
-class Killed(RuntimeError):
-    pass
-
-
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     from unitac_jax.pipeline import dagger
@@ -60,23 +56,20 @@ def runs(tmp_path_factory):
     mp.setattr(dagger, "make_dagger_rollout", keeping_states)
     base = tmp_path_factory.mktemp("dagger")
     cfg_of = lambda d: config_lib.apply_overrides(get_preset("quickstart"), MICRO + [f"--run_dir={d}"])
-    run_pipeline(config_lib.apply_overrides(cfg_of(base / "a"), ["--stages=synth,stage1"]))
-    shutil.copytree(base / "a", base / "b")
-    full = config_lib.apply_overrides(cfg_of(base / "a"), ["--stages=synth,stage1,dagger"])
-    results = run_pipeline(full, resume=True)
-
     rollout_round = dagger.rollout_round
 
-    def killed_in_round_1(ctx, r, params):
-        if r == 1:
-            raise Killed("killed before round 1")
-        return rollout_round(ctx, r, params)
+    def snapshot_at_round_1(ctx, r, params, programs=None):
+        # Run b is run a as a process killed here would leave it: round 0 finished, round 1 not begun.
+        if r == 1 and not (base / "b").exists():
+            shutil.copytree(base / "a", base / "b")
+        return rollout_round(ctx, r, params, programs)
 
-    cfg_b = config_lib.apply_overrides(cfg_of(base / "b"), ["--stages=synth,stage1,dagger"])
-    mp.setattr(dagger, "rollout_round", killed_in_round_1)
-    with pytest.raises(Killed):
-        run_pipeline(cfg_b, resume=True)
+    mp.setattr(dagger, "rollout_round", snapshot_at_round_1)
+    full = config_lib.apply_overrides(cfg_of(base / "a"), ["--stages=synth,stage1,dagger"])
+    results = run_pipeline(full)
     mp.setattr(dagger, "rollout_round", rollout_round)
+    assert not os.path.exists(base / "b" / "stages" / "dagger.json")
+    cfg_b = config_lib.apply_overrides(cfg_of(base / "b"), ["--stages=synth,stage1,dagger"])
     round0 = os.path.getmtime(base / "b" / "dagger" / "round_0.done.json")
     resumed = run_pipeline(cfg_b, resume=True)
     mp.undo()
