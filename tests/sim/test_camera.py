@@ -168,7 +168,7 @@ def test_jit_vmap_batch_matches_unbatched(scene):
 
 
 def test_model_without_materials_and_with_a_cylinder_renders():
-    # mjx.ray indexes the material table and has no cylinder (SPEC §7); our caster needs neither.
+    # mjx.ray indexes the material table and has no cylinder; our caster needs neither.
     spec = mujoco.MjSpec()
     body = spec.worldbody.add_body()
     body.add_freejoint()  # MJX's kinematics needs at least one degree of freedom

@@ -117,7 +117,7 @@ def test_normal_field_grows_with_grip_force_and_carries_the_load(box):
         for i in (light, firm):
             volume = box["fields"][i, p, ..., 0].sum() * 1e-3 * area
             assert volume == pytest.approx(fn[i, p] * CFG.thickness / CFG.stiffness, rel=0.03)
-        # ...and it is not the solver's penetration, which barely changes with force (SPEC §7).
+        # ...and it is not the solver's penetration, which barely changes with force (docs/SIM.md).
         assert n_firm.sum() / n_light.sum() == pytest.approx(fn[firm, p] / fn[light, p], rel=0.05)
 
 
@@ -188,7 +188,7 @@ def _c_pad_wrenches(m, d_mjx, pads):
 
 
 def test_pad_forces_match_mujoco_c_and_the_actuators(box):
-    # SPEC §7: MJX's own touch sensor read 25-35% low against C; our decoding must not.
+    # MJX's own touch sensor reads 25-35% low against C; our decoding must not.
     for name in ("light", "firm", "pull_y", "pull_down"):
         i = NAMES.index(name)
         d = _state(box["ds"], i)
