@@ -175,7 +175,8 @@ def _round_paths(ctx: StageContext, r: int) -> tuple[str, str, str]:
 def rollout_round(ctx: StageContext, r: int, params, programs=None) -> tuple[episode_lib.EpisodeBatch, list, dict]:
     """Round r's on-policy episodes of every task: (EpisodeBatch on the host, their metas, per-task summary).
     `programs` (a dict the caller keeps across rounds) holds each task's rollout program: the params are its
-    argument, so later rounds run the program the first one traced."""
+    argument and the run's norm stats (its constants) are fixed once synthesised, so later rounds run the
+    program the first one traced."""
     from unitac_jax.data.experts import make_expert
     from unitac_jax.evaluation.closed_loop import PolicyBundle
     from unitac_jax.policy.text import encode_texts
@@ -187,19 +188,17 @@ def rollout_round(ctx: StageContext, r: int, params, programs=None) -> tuple[epi
     length = label_steps(cfg, mcfg)
     profiles, profile_index = profile_mix(cfg, n)
     ids, mask = encode_texts(ctx.load_tokenizer(), ctx.instructions(), mcfg.instruction_len, "instruction")
-    norm = ctx.load_norm()
-    policy = PolicyBundle(mcfg, params, norm, cfg.eval.num_flow_steps, execute_steps=cfg.model.execute_steps)
+    policy = PolicyBundle(mcfg, params, ctx.load_norm(), cfg.eval.num_flow_steps, execute_steps=cfg.model.execute_steps)
     b = beta(cfg, r)
     programs = {} if programs is None else programs
-    norm_key = tuple(np.asarray(x).tobytes() for x in jax.tree.leaves(norm))
     episodes, metas, summary = [], [], {}
     for ti, task in enumerate(ctx.tasks):
-        if programs.get(task, (None,))[0] != norm_key:  # the norm stats are constants of the program
+        if task not in programs:
             env = task_env(make_env, cfg.data, task)
             expert, _, _, _ = task_experts(cfg.data, task, env, make_expert)
             fn = make_dagger_rollout(env, expert, policy, ids[ti], mask[ti], n, profiles, length, cfg.dagger.beta_unit)
-            programs[task] = (norm_key, fn, env)
-        _, fn, env = programs[task]
+            programs[task] = (fn, env)
+        fn, env = programs[task]
         out = jax.device_get(fn(params, round_key(cfg.seed, r, ti), jnp.asarray(profile_index), jnp.float32(b)))
         rows = out["rows"]
         n_chunks = out["by_expert"].shape[1]

@@ -92,12 +92,13 @@ def _plan(task, params: WipeParams, env, es, state, priv, m):
     s, press, direction = mem["s"], mem["press"], mem["direction"]
     tcp, r_tcp = priv["tcp_pos"], priv["tcp_mat"].reshape(3, 3)
     r_obj = common.quat_to_mat(priv["object_quat"])
-    # The sponge's face: its centre and four corners, in the TCP frame (the grasp holds them fixed).
+    # The sponge's face: its centre and four corners, in the world [3, 5] and in the TCP frame (the grasp
+    # holds them fixed there).
     hx, hy, hz = task.sponge_half
     face = jnp.array([[0.0, 0.0, -hz], [hx, hy, -hz], [hx, -hy, -hz], [-hx, hy, -hz], [-hx, -hy, -hz]])
-    face_in_tcp = r_tcp.T @ (priv["object_pos"][:, None] + r_obj @ face.T - tcp[:, None])  # [3, 5]
-    tool_in_tcp = face_in_tcp[:, 0]
-    tool = tcp + r_tcp @ tool_in_tcp  # sponge face centre
+    face_world = priv["object_pos"][:, None] + r_obj @ face.T
+    face_in_tcp = r_tcp.T @ (face_world - tcp[:, None])
+    tool, tool_in_tcp = face_world[:, 0], face_in_tcp[:, 0]  # sponge face centre
     force = priv["contact_force"]
     lo, hi = task.force_lo, task.force_hi
     in_band = (force >= lo) & (force <= hi)
@@ -109,7 +110,7 @@ def _plan(task, params: WipeParams, env, es, state, priv, m):
     r_goal = common.rot_y(hand_tilt(normal, params)) @ common.hand_down(yaw0)
     # The face's lowest point along the normal sets the press: where the arm cannot tilt the face parallel
     # to the surface (the vase's far side), an edge touches first and takes the load.
-    height = jnp.min(normal @ (tcp[:, None] + r_tcp @ face_in_tcp - point[:, None]))
+    height = jnp.min(normal @ (face_world - point[:, None]))
     off_path = jnp.linalg.norm((tool - point) - normal * jnp.dot(tool - point, normal))
     phase = es.phase
     phase = common.set_phase(
