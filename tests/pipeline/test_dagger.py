@@ -40,7 +40,7 @@ MICRO = [
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
+def runs(tmp_path_factory, micro_data_cache):
     from unitac_jax.pipeline import dagger
     from unitac_jax.pipeline.run import run_pipeline
 
@@ -55,7 +55,9 @@ def runs(tmp_path_factory):
     mp = pytest.MonkeyPatch()
     mp.setattr(dagger, "make_dagger_rollout", keeping_states)
     base = tmp_path_factory.mktemp("dagger")
-    cfg_of = lambda d: config_lib.apply_overrides(get_preset("quickstart"), MICRO + [f"--run_dir={d}"])
+    cfg_of = lambda d: config_lib.apply_overrides(
+        get_preset("quickstart"), MICRO + [micro_data_cache, f"--run_dir={d}"]
+    )
     rollout_round = dagger.rollout_round
 
     def snapshot_at_round_1(ctx, r, params, programs=None):

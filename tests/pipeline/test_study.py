@@ -81,10 +81,11 @@ def test_the_no_touch_switch_gets_its_own_results_folder_and_is_free_on_resume()
     assert "eval.drop_tactile" in _FREE_ON_RESUME
 
 
-def test_a_tiny_study_runs_end_to_end_and_resumes_without_recomputing(tmp_path, monkeypatch):
+def test_a_tiny_study_runs_end_to_end_and_resumes_without_recomputing(tmp_path, monkeypatch, micro_data_cache):
     from unitac_jax.pipeline import evaluate
 
-    spec = _spec(tmp_path / "study")
+    overrides = MICRO + (micro_data_cache,)
+    spec = _spec(tmp_path / "study", overrides=overrides)
     logs = []
     # 1. stopped after its first cell, as a session that ran out of time
     study.run_study(spec, max_cells=1, log=logs.append)
@@ -122,6 +123,9 @@ def test_a_tiny_study_runs_end_to_end_and_resumes_without_recomputing(tmp_path, 
                 data = json.load(f)["data"]
             assert data["source"] == "mcap" and data["mcap_dir"] == os.path.join(spec.out, "data", f"seed{s}", "data")
     assert sorted(os.listdir(os.path.join(spec.out, "data"))) == ["seed0", "seed1"]
+    # both seeds pin one data seed, so seed 1's synthesis read seed 0's episodes from the dataset cache
+    with open(os.path.join(spec.out, "data", "seed1", "stages", "synth.json")) as f:
+        assert json.load(f)["cache"]["hits"] == 1
 
     assert report["finished_cells"] == report["expected_cells"] == 4
     rows = {(e["policy"], e["condition"]): e for e in report["table"]}
@@ -158,7 +162,7 @@ def test_a_tiny_study_runs_end_to_end_and_resumes_without_recomputing(tmp_path, 
     study.run_study(spec, log=logs.append)
     assert sum("finished earlier" in line for line in logs) == 4
     with pytest.raises(ConfigError, match="other overrides"):
-        study.run_study(_spec(spec.out, overrides=MICRO + ("--stage1.steps=3",)))
+        study.run_study(_spec(spec.out, overrides=overrides + ("--stage1.steps=3",)))
 
 
 def _scenes(spec, cell, seed, condition):

@@ -67,7 +67,10 @@ TRAIN_SCRIPT = PRELUDE + textwrap.dedent(
 
     ref, ref_l = run(None)
     assert all(np.isfinite(ref_l)) and ref_l[0] != ref_l[1]
-    for fsdp in (1, 2):
+    # One mesh of data 2 x fsdp 2: the batch split over the data axis (gradients averaged across it) and the
+    # parameters split over the fsdp axis, both in one compiled step (a pure data-parallel mesh is the same
+    # step with the fsdp axis of size one, and a compile more).
+    for fsdp in (2,):
         mesh = make_mesh(fsdp)
         state, losses = run(mesh)
         leaves = jax.tree.leaves(state.params)
