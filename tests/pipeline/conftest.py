@@ -46,7 +46,7 @@ def deterministic_program_builds():
 # Session scope: test_study and test_dagger synthesise the same micro data config (one xdist group, so one
 # worker), and a study's seeds pin one data seed. Through one content-addressed dataset cache every synthesis
 # after the first is a cache read, as in a study (docs/TRAINING.md); tracing the synthesis program again costs
-# ~25 s on CI's cores even when its compile is a persistent-cache hit.
+# ~25 s on a 2-core VM even when its compile is a persistent-cache hit.
 @pytest.fixture(scope="session")
 def micro_data_cache(tmp_path_factory):
     return f"--data.cache_dir={tmp_path_factory.mktemp('micro_data_cache')}"

@@ -70,31 +70,30 @@ TRAIN_SCRIPT = PRELUDE + textwrap.dedent(
     # One mesh of data 2 x fsdp 2: the batch split over the data axis (gradients averaged across it) and the
     # parameters split over the fsdp axis, both in one compiled step (a pure data-parallel mesh is the same
     # step with the fsdp axis of size one, and a compile more).
-    for fsdp in (2,):
-        mesh = make_mesh(fsdp)
-        state, losses = run(mesh)
-        leaves = jax.tree.leaves(state.params)
-        if fsdp == 2:  # some parameter really lives split over the fsdp axis
-            assert any(FSDP_AXIS in str(x.sharding.spec) for x in leaves), "no parameter was FSDP-sharded"
-        assert all(len(x.sharding.device_set) == 4 for x in leaves)
-        np.testing.assert_allclose(losses, ref_l, rtol=2e-5, atol=1e-6)
-        # Adam divides each gradient by its own running RMS, so an element whose gradient is at rounding
-        # level (sharded reductions sum in another order) can move by anything up to the learning rate per
-        # step: rounding decides its update's size and even its sign (seen: 1 element of 14,176 off by 4.7e-5
-        # on one 2-core VM). So: all but 0.1% of the elements within 2e-5 (1% of the 2e-3 a well-conditioned
-        # element moves in 2 steps of lr 1e-3), and none further than two steps of a flipped sign (4e-3). A
-        # sharding bug (a gradient not averaged, or averaged twice) moves most elements, not a few.
-        for name, tree in (("params", "params"), ("ema", "ema_params")):
-            pairs = [(np.asarray(a), np.asarray(b)) for a, b in
-                     zip(jax.tree.leaves(getattr(ref, tree)), jax.tree.leaves(getattr(state, tree)))]
-            off = sum(int(np.sum(np.abs(b - a) > 2e-5 + 1e-4 * np.abs(a))) for a, b in pairs)
-            total = sum(a.size for a, _ in pairs)
-            worst = max(float(np.max(np.abs(b - a))) for a, b in pairs)
-            assert off <= 1e-3 * total and worst <= 4e-3, f"{name} fsdp={fsdp}: {off} of {total} elements off, worst {worst:.2e}"
-        # The step moved the params (an identity step would also "agree").
-        moved = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
-                    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(state.params)))
-        assert moved > 1e-4, moved
+    mesh = make_mesh(2)
+    state, losses = run(mesh)
+    leaves = jax.tree.leaves(state.params)
+    # some parameter really lives split over the fsdp axis
+    assert any(FSDP_AXIS in str(x.sharding.spec) for x in leaves), "no parameter was FSDP-sharded"
+    assert all(len(x.sharding.device_set) == 4 for x in leaves)
+    np.testing.assert_allclose(losses, ref_l, rtol=2e-5, atol=1e-6)
+    # Adam divides each gradient by its own running RMS, so an element whose gradient is at rounding
+    # level (sharded reductions sum in another order) can move by anything up to the learning rate per
+    # step: rounding decides its update's size and even its sign (seen: 1 element of 14,176 off by 4.7e-5
+    # on one 2-core VM). So: all but 0.1% of the elements within 2e-5 (1% of the 2e-3 a well-conditioned
+    # element moves in 2 steps of lr 1e-3), and none further than two steps of a flipped sign (4e-3). A
+    # sharding bug (a gradient not averaged, or averaged twice) moves most elements, not a few.
+    for name, tree in (("params", "params"), ("ema", "ema_params")):
+        pairs = [(np.asarray(a), np.asarray(b)) for a, b in
+                 zip(jax.tree.leaves(getattr(ref, tree)), jax.tree.leaves(getattr(state, tree)))]
+        off = sum(int(np.sum(np.abs(b - a) > 2e-5 + 1e-4 * np.abs(a))) for a, b in pairs)
+        total = sum(a.size for a, _ in pairs)
+        worst = max(float(np.max(np.abs(b - a))) for a, b in pairs)
+        assert off <= 1e-3 * total and worst <= 4e-3, f"{name}: {off} of {total} elements off, worst {worst:.2e}"
+    # The step moved the params (an identity step would also "agree").
+    moved = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+                for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(state.params)))
+    assert moved > 1e-4, moved
     print("TRAIN_OK")
     """
 )
