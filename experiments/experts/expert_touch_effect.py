@@ -1,11 +1,12 @@
-"""The touch effect of the wiping experts: the observable expert against its vision-only version (and the
-privileged expert for reference), clean and under each training push profile, on the same seeds.
+"""The touch effect of the observable experts: each against its vision-only version (and the privileged
+expert for reference), clean and under each training push profile, on the same seeds.
 
-The observable expert (`unitac_jax.data.experts.wipe_touch`) acts on a camera-grade estimate of the surface,
-the gel fields and the joint state; its vision-only version replaces the felt force by the force the camera
-estimate predicts. The surface height (and the vase's radius, a domain-randomised model field) is drawn per
-episode beyond what the cameras resolve, so the gap between the two is what touch adds, the most a learned
-policy can recover from the pads. Tactile is on (the observable expert needs it), cameras off (the estimate
+The observable experts (`unitac_jax.data.experts.wipe_touch`, `insert_touch`) act on a camera-grade estimate,
+the gel fields and the joint state; their vision-only versions replace what the pads feel by the camera
+estimate (the wiper's predicted force; the inserter descends at the estimate with no search). The quantity
+touch resolves (surface height and the vase's radius; the socket's position) is drawn per episode beyond
+what the cameras resolve, so the gap between the two is what touch adds, the most a learned policy can
+recover from the pads. Tactile is on (the observable expert needs it), cameras off (the estimate
 stands in for them). Every (task, expert, condition) cell is written to `--out` when it finishes, and a rerun
 skips the cells already there (resumable).
 
@@ -29,7 +30,8 @@ from unitac_jax.evaluation.stats import wilson_interval
 from unitac_jax.sim import make_env
 from unitac_jax.sim.perturb import PROFILES
 
-TASK_STEPS = {"wipe_board": 180, "wipe_vase": 220}  # the privileged experts' episode lengths (docs/EXPERTS.md)
+# Episode lengths: the wiping experts' own; the insert search needs 450 (docs/EXPERTS.md, "Insert, observable").
+TASK_STEPS = {"wipe_board": 180, "wipe_vase": 220, "insert_usb": 450, "insert_plug": 450}
 KINDS = ("touch", "vision", "privileged")
 
 
@@ -45,11 +47,13 @@ def run_cell(task: str, kind: str, profile: str, args, overrides: dict) -> dict:
     prog = synth_lib.make_program(env, build(task, kind, env), args.batch, steps, profile, record=False)
     key = jax.random.PRNGKey(args.seed)
     success = ever = sim_err = episodes = 0
+    per_seed = []
     t0 = time.perf_counter()
     for start in range(0, args.seeds, args.batch):
         out = jax.tree.map(np.asarray, prog(key, start))
         n = min(args.batch, args.seeds - start)
         success += int(out.success[:n].sum())
+        per_seed += [int(x) for x in np.asarray(out.success[:n])]
         ever += int(out.ever_success[:n].sum())
         sim_err += int(out.trace["sim_error"][:n].any(axis=1).sum())
         episodes += n
@@ -63,6 +67,8 @@ def run_cell(task: str, kind: str, profile: str, args, overrides: dict) -> dict:
         "sim_error_episodes": sim_err,
         "steps": steps,
         "seconds": round(time.perf_counter() - t0, 1),
+        # per seed, so cells on the same seeds can be compared scene by scene (McNemar)
+        "success_per_seed": "".join(map(str, per_seed)),
     }
 
 

@@ -52,7 +52,7 @@ job() {
     breakdown) step bench_train_breakdown python -m experiments.bench.bench_train --sizes small --batch 64 --iters 10 --breakdown --check_flops --profile /tmp/gpu/profile_small_b64 --out $R/bench_train_breakdown_small_b64_$CARD.json ;;
     breakdown_flat) step bench_train_breakdown_flat python -m experiments.bench.bench_train --sizes small --batch 64 --iters 10 --breakdown --flat_update --out $R/bench_train_breakdown_small_b64_flat_$CARD.json ;;  # the same step with the flattened optimiser update
     evalbench) step bench_eval python -m experiments.bench.bench_eval --config sim-small --scenes 128 --tasks insert_usb,wipe_board --conditions clean,default --cache-dir /tmp/gpu/xla_cache --out $R/bench_eval_sim_small_$CARD.json ;;
-    touch_effect) step expert_touch_effect timeout ${TE_T:-540} python -m experiments.experts.expert_touch_effect --tasks ${TE_TASKS:-wipe_board,wipe_vase} --kinds ${TE_KINDS:-touch,vision} --profiles ${TE_PROFILES:-clean,default} --seeds 256 --batch 256 --out $R/expert_touch_effect_$CARD.json ;;  # issue 42: observable vs vision-only wiping experts, resumable per cell
+    touch_effect) step expert_touch_effect timeout ${TE_T:-540} python -m experiments.experts.expert_touch_effect --tasks ${TE_TASKS:-wipe_board,wipe_vase} --kinds ${TE_KINDS:-touch,vision} --profiles ${TE_PROFILES:-clean,default} --seeds 256 --batch 256 ${TE_ARGS:-} --out $R/${TE_OUT:-expert_touch_effect}_$CARD.json ;;  # issue 42: observable vs vision-only wiping experts, resumable per cell
     calib) OUT=$R step push_calibration bash experiments/tools/device_session/calibration.sh ;;
     *) echo "unknown job $1" ;;
   esac
