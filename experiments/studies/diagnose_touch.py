@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from unitac_jax import config as config_lib
+from unitac_jax.data import episode as episode_lib
 from unitac_jax.data.normstats import ARM_DIMS
 from unitac_jax.pipeline import context as context_lib
 from unitac_jax.policy import plan as plan_lib
@@ -143,6 +144,8 @@ def main(argv=None) -> int:
     runs = [r.strip() for r in args.runs.split(",") if r.strip()]  # DIR or DIR@stage1 (default: its final stage)
     held = open_run(args.heldout)
     episodes, task_index, clean, metas = held.load_data()
+    if isinstance(episodes, episode_lib.EpisodeBuckets):  # DAgger rounds: step_groups indexes [episode, step]
+        episodes = episode_lib.stack_episodes([e for b in episodes.batches for e in episode_lib.unstack_episodes(b)])
     length = np.asarray(episodes.length)
     pairs = [(e, s) for e in range(len(length)) for s in range(0, int(length[e]), args.stride)]
     ep = np.array([p[0] for p in pairs], np.int32)

@@ -58,12 +58,14 @@ def setup():
     signs = _shear_signs(rng)
     # Nothing but the shear sign tells one step from another: blank images and proprio, a gel field that is
     # the sign (normalised), the expert acting `CORRECTION * sign` of the step it acts on.
-    field = signs[:, :, None, None, None, None] * np.ones((1, 1, 2, *SPEC.tactile_hw, 3), np.float32)
+    # The dataset's step axis is episode-major with no padding: every episode here has LENGTH steps.
+    flat = signs.reshape(EPISODES * LENGTH)
+    field = flat[:, None, None, None, None] * np.ones((1, 2, *SPEC.tactile_hw, 3), np.float32)
     ds = ds.replace(
         images=jnp.zeros_like(ds.images),
         proprio=jnp.zeros_like(ds.proprio),
         tactile=jnp.asarray(field) * ds.tactile_scale,
-        action=jnp.asarray(CORRECTION * signs[:, :, None] * np.ones((1, 1, ds.action.shape[-1]), np.float32)),
+        action=jnp.asarray(CORRECTION * flat[:, None] * np.ones((1, ds.action.shape[-1]), np.float32)),
         recovery=jnp.zeros_like(ds.recovery),
     )
     return dict(cfg=cfg, ds=ds, signs=signs)

@@ -68,15 +68,20 @@ def test_sample_batch_gathers_the_right_steps(setup):
     ds = setup["ds"]
     b = jax.jit(lambda k: batches_lib.sample_batch(ds, k, 8, 15, 2))(jax.random.PRNGKey(3))
     # Recover (episode, t) for each sample by matching proprio rows, then check chunk and futures.
-    prop = np.asarray(ds.proprio)
-    length = np.asarray(ds.length)
+    prop = np.asarray(ds.proprio)  # [S, 16]: every valid step, episode-major
+    length, start = np.asarray(ds.length), np.asarray(ds.start)
+    np.testing.assert_array_equal(start, np.concatenate([[0], np.cumsum(length)[:-1]]))
+    assert prop.shape[0] == length.sum()  # no padding rows
     for i in range(8):
-        hits = np.argwhere(np.all(prop == np.asarray(b["obs"]["proprio"][i]), axis=-1))
+        hits = np.argwhere(np.all(prop == np.asarray(b["obs"]["proprio"][i]), axis=-1))[:, 0]
         assert len(hits) == 1
-        e, t = hits[0]
-        assert t < length[e]
+        e = int(np.asarray(ds.step_episode)[hits[0]])
+        t = int(hits[0] - start[e])
+        assert 0 <= t < length[e]
+        raw = np.asarray(setup["batch"].episodes.proprio[e, t], np.float32)
+        np.testing.assert_allclose(prop[hits[0]], setup["norm"].normalize("proprio", raw, "quantile"), atol=1e-6)
         for h in range(15):
-            np.testing.assert_array_equal(b["actions"][i, h], ds.action[e, min(t + h, length[e] - 1)])
+            np.testing.assert_array_equal(b["actions"][i, h], ds.action[start[e] + min(t + h, length[e] - 1)])
         for k in range(2):
             assert bool(b["future_mask"][i, k]) == (t + 1 + k <= length[e] - 1)
         # The T-CoT ids decode to text that parses back to the step's labels.
@@ -96,9 +101,44 @@ def test_stage2_mix_draws_recovery_steps(setup):
     ep, t = jax.jit(lambda k: batches_lib._draw_steps(ds, k, 4000, 0.8))(k)
     ep, t = np.asarray(ep), np.asarray(t)
     clean = np.asarray(ds.clean)[ep]
-    rec = np.asarray(ds.recovery)[ep, t]
+    rec = np.asarray(ds.recovery)[np.asarray(ds.start)[ep] + t]
     assert 0.75 < clean.mean() < 0.85  # 80/20 mix
     assert rec[~clean].all()  # the 20% are disturbance/recovery steps
+
+
+def test_buckets_hold_short_segments_without_padding_and_draw_the_padded_layouts_batches(setup):
+    # DAgger's layout: the demonstrations in one padded batch, short relabelled segments in another. The
+    # device dataset holds only valid steps either way, and the same key draws the same batches from it as
+    # from every episode padded to the longest.
+    rng = np.random.default_rng(1)
+    segments = [episode_lib.random_episode(rng, 4, SPEC) for _ in range(6)]
+    long_eps = episode_lib.unstack_episodes(setup["batch"])
+    buckets = episode_lib.EpisodeBuckets((setup["batch"], episode_lib.stack_episodes(segments)))
+    padded = episode_lib.stack_episodes(long_eps + segments)
+    np.testing.assert_array_equal(buckets.length, padded.length)
+    task = np.array([0, 1, 0, 1] + [0] * 6)
+    clean = np.array([True, True, False, False] + [False] * 6)
+    build = lambda eps: batches_lib.build_device_dataset(
+        eps, task, clean, INSTRUCTIONS, setup["norm"], setup["tok"], 12, 72, tcot_variants=2
+    )
+    ds_b, ds_p = build(buckets), build(padded)
+    assert ds_b.images.shape[0] == ds_p.images.shape[0] == 20 + 30 + 25 + 18 + 6 * 4  # valid steps only
+    assert ds_b.max_length == 30
+    for a, b in zip(jax.tree.leaves(ds_b), jax.tree.leaves(ds_p)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    key = jax.random.PRNGKey(5)
+    draw = jax.jit(lambda ds, k: batches_lib.sample_batch(ds, k, 16, 15, 2, clean_fraction=0.5))
+    for a, b in zip(jax.tree.leaves(draw(ds_b, key)), jax.tree.leaves(draw(ds_p, key))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # a segment's chunk holds its own last action past its end, never the next episode's rows
+    last_row = 93 + 3  # the first segment: rows 93..96
+    b = batches_lib.batch_at(ds_b, jnp.array([4]), jnp.array([2]), key, 15, 2)
+    np.testing.assert_array_equal(b["actions"][0, 1:], np.repeat(np.asarray(ds_b.action)[last_row][None], 14, 0))
+    assert not bool(b["future_mask"][0, 1])
+    # the norm statistics of the buckets are those of the padded batch's valid steps
+    stats_b = compute_norm_stats([buckets]).fields["proprio"]
+    stats_p = compute_norm_stats([padded]).fields["proprio"]
+    np.testing.assert_allclose(stats_b.mean, stats_p.mean, rtol=1e-6)
 
 
 def test_early_step_weighting_draws_the_first_steps_that_many_times_as_often(setup):

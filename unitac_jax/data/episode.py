@@ -104,6 +104,35 @@ class EpisodeBatch:
     length: Any  # [N] int: valid steps of each episode; steps >= length are padding
 
 
+@dataclasses.dataclass(frozen=True)
+class EpisodeBuckets:
+    """Episodes of several padded batches, in order, each batch padded only to its own longest episode.
+
+    A dataset that mixes long demonstrations with short relabelled segments (DAgger's) is held this way:
+    padding every segment to the longest demonstration would multiply its memory by their length ratio.
+    """
+
+    batches: tuple[EpisodeBatch, ...]
+
+    @property
+    def length(self) -> np.ndarray:  # [N] int, the episodes of every batch in order
+        return np.concatenate([np.asarray(b.length) for b in self.batches]).astype(np.int32)
+
+
+def as_batches(data: "EpisodeBatch | EpisodeBuckets") -> tuple[EpisodeBatch, ...]:
+    """The padded batches that hold `data`'s episodes, in order."""
+    return data.batches if isinstance(data, EpisodeBuckets) else (data,)
+
+
+def valid_steps(batch: EpisodeBatch) -> Episode:
+    """Every valid step of `batch`, episode-major, as numpy leaves [sum(length), ...] (padding dropped)."""
+    host = to_numpy(batch.episodes)
+    lengths = np.asarray(batch.length)
+    t = jax.tree.leaves(host)[0].shape[1]
+    keep = np.arange(t)[None] < lengths[:, None]
+    return jax.tree.map(lambda a: a[keep], host)
+
+
 LABEL_FIELDS = tuple(f.name for f in dataclasses.fields(Labels))
 EPISODE_FIELDS = tuple(f.name for f in dataclasses.fields(Episode))
 

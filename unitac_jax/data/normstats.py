@@ -32,7 +32,7 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 
 from unitac_jax.data import episode as ep_lib
-from unitac_jax.data.episode import Episode, EpisodeBatch
+from unitac_jax.data.episode import Episode, EpisodeBatch, EpisodeBuckets
 from unitac_jax.data.mcap import TACTILE_TOPICS, Dataset
 from unitac_jax.schema import ACTION_DIM, PROPRIO_DIM, TACTILE_CHANNELS
 
@@ -403,7 +403,8 @@ def fields_running_stats(episode: Episode, names: Iterable[str], bins: int = 204
 
 
 def compute_norm_stats(episodes: Iterable[Any], bins: int = 2048, action_horizon: int | None = None) -> NormStats:
-    """Stats over episodes: an iterable of Episode, (Episode, meta) pairs or EpisodeBatch, or a Dataset.
+    """Stats over episodes: an iterable of Episode, (Episode, meta) pairs, EpisodeBatch or EpisodeBuckets, or a
+    Dataset.
 
     `action_horizon` H adds the `action_delta` field (chunks of H targets relative to the chunk-start joint
     state). For a Dataset only the topics the statistics need are read.
@@ -414,7 +415,10 @@ def compute_norm_stats(episodes: Iterable[Any], bins: int = 2048, action_horizon
     for item in episodes:
         if isinstance(item, tuple):
             item = item[0]
-        if isinstance(item, EpisodeBatch):
+        if isinstance(item, EpisodeBuckets):
+            for batch in item.batches:
+                acc.add_batch(batch)
+        elif isinstance(item, EpisodeBatch):
             acc.add_batch(item)
         else:
             acc.add_episode(item)

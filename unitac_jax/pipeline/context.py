@@ -30,7 +30,7 @@ class StageContext:
     run: Any
     cfg: TrainConfig
     resume: bool
-    data: Any = None  # (EpisodeBatch host, task index [N], clean [N], metas)
+    data: Any = None  # (EpisodeBatch, or EpisodeBuckets with DAgger rounds, host; task index [N], clean [N], metas)
     norm: NormStats | None = None
     tokenizer: Any = None
     device_data: Any = None
@@ -48,15 +48,18 @@ class StageContext:
         return [REGISTRY[t].instruction for t in self.tasks]
 
     def load_data(self):
-        """(EpisodeBatch, task index, clean, metas) of the run's dataset: the synthesised (or --data.mcap_dir)
-        episodes, then those of every DAgger round recorded so far (dagger/, pipeline/dagger.py)."""
+        """(episodes, task index, clean, metas) of the run's dataset: the synthesised (or --data.mcap_dir)
+        episodes as one EpisodeBatch, then those of every DAgger round recorded so far (dagger/,
+        pipeline/dagger.py), each round its own padded batch of an EpisodeBuckets."""
         if self.data is not None:
             return self.data
         self._load_base_data()
         batches, task_index, metas = records.dagger_rounds(self.run, self.tasks)
         if batches:
             batch, base_index, _, base_metas = self.data
-            self.data = records.assemble([batch] + batches, [base_index] + task_index, list(base_metas) + metas)
+            self.data = records.assemble(
+                [batch] + batches, [base_index] + task_index, list(base_metas) + metas, pad=False
+            )
             print(f"[data] + {len(metas)} on-policy (DAgger) episodes of {len(batches)} round(s)")
         return self.data
 

@@ -47,9 +47,14 @@ def retried_episodes(metas) -> np.ndarray:
     return np.array([int(m.extra.get("demonstrated_from_step", "0")) > 0 for m in metas], bool)
 
 
-def assemble(batches, task_index, metas):
-    """StageContext.data from per-task (EpisodeBatch, task index [n], metas): one padded batch of every episode."""
-    batch = episode_lib.stack_episodes([e for b in batches for e in episode_lib.unstack_episodes(b)])
+def assemble(batches, task_index, metas, pad: bool = True):
+    """StageContext.data from per-source (EpisodeBatch, task index [n], metas): one padded batch of every
+    episode, or with `pad=False` the batches as they are (`EpisodeBuckets`: DAgger's short segments beside
+    the demonstrations, each padded only to its own length)."""
+    if pad:
+        batch = episode_lib.stack_episodes([e for b in batches for e in episode_lib.unstack_episodes(b)])
+    else:
+        batch = episode_lib.EpisodeBuckets(tuple(b for src in batches for b in episode_lib.as_batches(src)))
     clean = np.array([m.perturbation_profile == CLEAN for m in metas], bool)
     return batch, np.concatenate(task_index), clean, metas
 

@@ -32,7 +32,7 @@ def run_vmae(ctx: StageContext) -> dict:
     model = TactileVMAE(vcfg)
 
     def init():
-        fields = ds.tactile[:1, 0]
+        fields = ds.tactile[:1]
         params = jax.jit(model.init)(jax.random.PRNGKey(ctx.cfg.seed), fields, jax.random.PRNGKey(1))
         return ctx.place(steps_lib.init_state(params, tx, ctx.cfg.seed + 1, ema=sc.optim.ema_decay > 0))
 

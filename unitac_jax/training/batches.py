@@ -1,7 +1,8 @@
 """Training batches drawn on device from episode arrays, with no host round trip per step.
 
-`build_device_dataset` turns an `EpisodeBatch` (synthesised on device or read from MCAP) into a
-`DeviceDataset`: normalised proprio/actions, a per-step label code and a small table of tokenised T-CoT
+`build_device_dataset` turns an `EpisodeBatch` or `EpisodeBuckets` (synthesised on device or read from MCAP)
+into a `DeviceDataset`: every valid step of every episode in one flat step axis (episode i's steps are rows
+start[i] .. start[i] + length[i] - 1, so short segments cost no padding), normalised proprio/actions, a per-step label code and a small table of tokenised T-CoT
 texts (every label combination × a few wording variants, rendered once on the host), the tokenised
 instruction of each task.  `sample_batch` then draws (episode, step) pairs with a key and gathers the
 model batch of `docs/MODELS.md` (observation at t, action chunk t..t+H-1, future tactile t+1..t+K, the
@@ -20,8 +21,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from unitac_jax.data import episode as episode_lib
 from unitac_jax.data import tcot as tcot_lib
-from unitac_jax.data.episode import EpisodeBatch
+from unitac_jax.data.episode import EpisodeBatch, EpisodeBuckets
 from unitac_jax.data.normstats import ARM_DIMS, NormStats
 from unitac_jax.models.tokenizer import SimTokenizer
 from unitac_jax.policy.text import encode_texts
@@ -75,14 +77,20 @@ def tcot_table(tokenizer: SimTokenizer, num_variants: int, max_len: int, seed: i
 
 @struct.dataclass
 class DeviceDataset:
-    images: jax.Array  # uint8 [N, T, 2, Hi, Wi, 3]
-    tactile: jax.Array  # f32 [N, T, 2, Ht, Wt, 3]
-    proprio: jax.Array  # f32 [N, T, 16], normalised
-    action: jax.Array  # f32 [N, T, 8], normalised
-    label_code: jax.Array  # i32 [N, T]
-    pad_force: jax.Array  # f32 [N, T, 2, 3] (fx, fy, fn) per pad
-    recovery: jax.Array  # bool [N, T]: perturbed or recovering
+    # Per step: S = the number of valid steps of all episodes, episode-major (no padding).
+    images: jax.Array  # uint8 [S, 2, Hi, Wi, 3]
+    tactile: jax.Array  # f32 [S, 2, Ht, Wt, 3]
+    proprio: jax.Array  # f32 [S, 16], normalised
+    action: jax.Array  # f32 [S, 8], normalised
+    label_code: jax.Array  # i32 [S]
+    pad_force: jax.Array  # f32 [S, 2, 3] (fx, fy, fn) per pad
+    recovery: jax.Array  # bool [S]: perturbed or recovering
+    joint_pos: jax.Array  # f32 [S, 7] raw arm joint state (the delta chunks' anchor)
+    action_raw: jax.Array  # f32 [S, 8] raw targets
+    step_episode: jax.Array  # i32 [S]: the episode a step belongs to
+    # Per episode (N):
     length: jax.Array  # i32 [N]
+    start: jax.Array  # i32 [N]: the row of its first step
     task: jax.Array  # i32 [N]
     clean: jax.Array  # bool [N]: a clean demonstration (no perturbation profile)
     retried: jax.Array  # bool [N]: kept from after an executor's deviation (its first rows are the retry)
@@ -91,12 +99,22 @@ class DeviceDataset:
     tcot_ids: jax.Array  # i32 [codes * variants, Lt]
     tcot_mask: jax.Array
     tactile_scale: jax.Array  # f32 [3]: fields are stored raw (mm) and divided by this when batched
-    joint_pos: jax.Array  # f32 [N, T, 7] raw arm joint state (the delta chunks' anchor)
-    action_raw: jax.Array  # f32 [N, T, 8] raw targets
     action_stats: dict  # {"q01", "q99"} f32 [8]: absolute quantiles
     delta_stats: dict  # action_delta's ([8]) or action_delta_step's ([H, 8]); = action_stats for absolute datasets
     num_variants: int = struct.field(pytree_node=False, default=1)
     action_space: str = struct.field(pytree_node=False, default="absolute")
+    max_length: int = struct.field(pytree_node=False, default=1)  # the longest episode's length
+
+    def row(self, ep: jax.Array, t: jax.Array) -> jax.Array:
+        """The step row of (episode, step) pairs (any matching shapes)."""
+        return self.start[ep] + t
+
+
+def _flat_steps(episodes: EpisodeBatch | EpisodeBuckets):
+    """(valid steps of every episode, episode-major, as one numpy Episode [S, ...]; lengths [N])."""
+    parts = [episode_lib.valid_steps(b) for b in episode_lib.as_batches(episodes)]
+    flat = parts[0] if len(parts) == 1 else jax.tree.map(lambda *a: np.concatenate(a), *parts)
+    return flat, np.asarray(episodes.length, np.int32)
 
 
 def build_device_dataset(
@@ -118,7 +136,8 @@ def build_device_dataset(
     `retried` bool [N]: episodes cut to the part after an executor's deviation (default: none)."""
     horizon = action_horizon if action_horizon is not None else norm.action_horizon
     check_action_space(action_space, norm, horizon)
-    ep = episodes.episodes
+    ep, length = _flat_steps(episodes)
+    start = np.concatenate([[0], np.cumsum(length)[:-1]]).astype(np.int32)
     lab = ep.labels
     code = label_code(
         jnp.asarray(lab.stage, jnp.int32),
@@ -138,11 +157,15 @@ def build_device_dataset(
         label_code=code.astype(jnp.int32),
         pad_force=jnp.asarray(ep.pad_wrench, jnp.float32),
         recovery=jnp.asarray(ep.perturbed) | jnp.asarray(ep.recovery),
-        length=jnp.asarray(episodes.length, jnp.int32),
+        joint_pos=jnp.asarray(ep.proprio, jnp.float32)[..., :ARM_DIMS],
+        action_raw=jnp.asarray(ep.action, jnp.float32),
+        step_episode=jnp.asarray(np.repeat(np.arange(len(length), dtype=np.int32), length)),
+        length=jnp.asarray(length),
+        start=jnp.asarray(start),
         retried=(
-            jnp.zeros(np.shape(episodes.length), bool)
+            jnp.zeros(length.shape, bool)
             if retried is None
-            else jnp.asarray(np.asarray(retried, bool).reshape(np.shape(episodes.length)))
+            else jnp.asarray(np.asarray(retried, bool).reshape(length.shape))
         ),
         task=jnp.asarray(task_index, jnp.int32),
         clean=jnp.asarray(clean, bool),
@@ -151,8 +174,6 @@ def build_device_dataset(
         tcot_ids=jnp.asarray(t_ids),
         tcot_mask=jnp.asarray(t_mask),
         tactile_scale=jnp.asarray(tactile_scale(norm)),
-        joint_pos=jnp.asarray(ep.proprio, jnp.float32)[..., :ARM_DIMS],
-        action_raw=jnp.asarray(ep.action, jnp.float32),
         action_stats=quantile_arrays(norm, "action"),
         delta_stats=(
             delta_stats_arrays(norm, action_space, horizon)
@@ -161,6 +182,7 @@ def build_device_dataset(
         ),
         num_variants=tcot_variants,
         action_space=action_space,
+        max_length=int(length.max()),
     )
 
 
@@ -208,11 +230,15 @@ def _draw_steps(ds: DeviceDataset, key, batch_size: int, clean_fraction: float |
     clean_w = jnp.where(ds.clean, weights, 0.0)
     ep_c = jax.random.categorical(k_ep, jnp.log(clean_w + 1e-9), shape=(batch_size,))
     t_c = _draw_t(k_t, ds.length[ep_c], early, ds.retried[ep_c])
-    steps = jnp.arange(ds.recovery.shape[1])
-    rec_mask = ds.recovery & ~ds.clean[:, None] & (steps[None] < ds.length[:, None])
-    rec_w = rec_mask.sum(axis=1).astype(jnp.float32)
+    rec_step = ds.recovery & ~ds.clean[ds.step_episode]
+    n_episodes = ds.length.shape[0]
+    rec_w = jax.ops.segment_sum(rec_step.astype(jnp.float32), ds.step_episode, n_episodes)
     ep_r = jax.random.categorical(k_rec_ep, jnp.log(rec_w + 1e-9), shape=(batch_size,))
-    t_r = jax.random.categorical(k_rec_t, jnp.where(rec_mask[ep_r], 0.0, -1e9), axis=-1).astype(jnp.int32)
+    # The drawn episodes' recovery steps over the longest episode's length (the same draw as on a padded layout).
+    steps = jnp.arange(ds.max_length)[None]
+    in_ep = steps < ds.length[ep_r][:, None]
+    rec_mask = in_ep & rec_step[jnp.where(in_ep, ds.row(ep_r[:, None], steps), 0)]
+    t_r = jax.random.categorical(k_rec_t, jnp.where(rec_mask, 0.0, -1e9), axis=-1).astype(jnp.int32)
     has_rec = rec_w.sum() > 0
     use_clean = (jax.random.uniform(k_mix, (batch_size,)) < clean_fraction) | ~has_rec
     return jnp.where(use_clean, ep_c, ep_r), jnp.where(use_clean, t_c, t_r)
@@ -261,23 +287,25 @@ def batch_at(
     future_mask = fut_raw <= last[:, None]
     fut_t = jnp.minimum(fut_raw, last[:, None])
     variant = jax.random.randint(k_var, (batch_size,), 0, ds.num_variants)
-    row = ds.label_code[ep, t] * ds.num_variants + variant
+    at = ds.row(ep, t)  # [B]
+    chunk_rows = ds.row(ep[:, None], chunk_t)  # [B, H]
+    row = ds.label_code[at] * ds.num_variants + variant
     task = ds.task[ep]
-    actions = ds.action[ep[:, None], chunk_t]  # absolute-normalised: the stage-2 refiners' target
-    anchor = ds.joint_pos[ep, t]
+    actions = ds.action[chunk_rows]  # absolute-normalised: the stage-2 refiners' target
+    anchor = ds.joint_pos[at]
     if ds.action_space in DELTA_SPACES:
-        targets = ds.action_raw[ep[:, None], chunk_t] - action_anchor(anchor)[:, None]
+        targets = ds.action_raw[chunk_rows] - action_anchor(anchor)[:, None]
         backbone_actions = to_unit(targets, ds.delta_stats["q01"], ds.delta_stats["q99"])
     else:
         backbone_actions = actions
-    raw_tactile = ds.tactile[ep, t]
+    raw_tactile = ds.tactile[at]
     scale = ds.tactile_scale
     batch = {
-        "obs": {"images": ds.images[ep, t], "tactile": raw_tactile / scale, "proprio": ds.proprio[ep, t]},
+        "obs": {"images": ds.images[at], "tactile": raw_tactile / scale, "proprio": ds.proprio[at]},
         "instruction": {"ids": ds.instr_ids[task], "mask": ds.instr_mask[task]},
         "actions": backbone_actions,
         "joint_pos": anchor,  # raw [B, 7] joint state at t: turns delta chunks back into targets
-        "future_tactile": ds.tactile[ep[:, None], fut_t] / scale,
+        "future_tactile": ds.tactile[ds.row(ep[:, None], fut_t)] / scale,
         "future_mask": future_mask,
         "tcot": {"ids": ds.tcot_ids[row], "mask": ds.tcot_mask[row]},
         "contact": contact_from_tactile(raw_tactile),
@@ -287,7 +315,7 @@ def batch_at(
     if history_len:
         # TacMamba's tactile history: the last `history_len` frames up to t (clamped at the episode start).
         hist_t = jnp.maximum(t[:, None] - jnp.arange(history_len)[::-1][None], 0)
-        batch["tactile_history"] = ds.tactile[ep[:, None], hist_t] / scale
+        batch["tactile_history"] = ds.tactile[ds.row(ep[:, None], hist_t)] / scale
     if row_frames:
-        batch["row_tactile"] = ds.tactile[ep[:, None], chunk_t] / scale
+        batch["row_tactile"] = ds.tactile[chunk_rows] / scale
     return batch

@@ -100,7 +100,7 @@ def make_vmae_step(cfg: VMAEConfig, tx, batch_size: int, ema_decay: float = 0.0,
         k_ep, k_t = jax.random.split(k_batch)
         ep = jax.random.categorical(k_ep, jnp.log(ds.length.astype(jnp.float32)), shape=(batch_size,))
         t = jnp.floor(jax.random.uniform(k_t, (batch_size,)) * ds.length[ep]).astype(jnp.int32)
-        fields = _constrain(ds.tactile[ep, t] / ds.tactile_scale, mesh)
+        fields = _constrain(ds.tactile[ds.row(ep, t)] / ds.tactile_scale, mesh)
 
         def loss_fn(p):
             return model.apply(p, fields, k_loss, method=TactileVMAE.pretrain_loss)
