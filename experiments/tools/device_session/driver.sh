@@ -13,6 +13,12 @@ export PYTHONPATH=/tmp/site:/tmp/gpu/repo PYTHONUNBUFFERED=1
 R=/tmp/gpu/results
 CARD=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | grep -o "H[0-9]00" | tr A-Z a-z); CARD=${CARD:-gpu}
 step() { echo "[$(date +%T)] START $1"; shift; "$@"; echo "[$(date +%T)] END rc=$?"; }
+fp_study() {
+  local tag=$1; shift; local D=/tmp/gpu/studies/$tag
+  step study_$tag timeout ${FP_T:-540} python -m unitac_jax.study custom --config ${FP_CONFIG:-first-policy} \
+    --seeds ${FP_SEEDS:-0,1,2} --variants ${FP_VARIANTS:-unitac} --out $D --data.cache_dir=/tmp/gpu/data_cache "$@"
+  mkdir -p $R/study_${tag}_$CARD; cp $D/report.* $D/study.json $D/cells/*.json $R/study_${tag}_$CARD/ 2>/dev/null
+}
 job() {
   case $1 in
     study) step study python -m experiments.studies.study_touch --config sim-small --runs /tmp/gpu/runs --out $R/study_touch_sim_small_$CARD --timeout ${STUDY_TIMEOUT:-800} ${STUDY_ARGS:-} ;;
@@ -54,6 +60,10 @@ job() {
     evalbench) step bench_eval python -m experiments.bench.bench_eval --config sim-small --scenes 128 --tasks insert_usb,wipe_board --conditions clean,default --cache-dir /tmp/gpu/xla_cache --out $R/bench_eval_sim_small_$CARD.json ;;
     touch_effect) step expert_touch_effect timeout ${TE_T:-540} python -m experiments.experts.expert_touch_effect --tasks ${TE_TASKS:-wipe_board,wipe_vase} --kinds ${TE_KINDS:-touch,vision} --profiles ${TE_PROFILES:-clean,default} --seeds 256 --batch 256 ${TE_ARGS:-} --out $R/${TE_OUT:-expert_touch_effect}_$CARD.json ;;  # issue 42: observable vs vision-only wiping experts, resumable per cell
     calib) OUT=$R step push_calibration bash experiments/tools/device_session/calibration.sh ;;
+    # a study of a preset over training seeds (FP_CONFIG, default first-policy; FP_VARIANTS, default unitac),
+    # resumable on the warm machine; its report and cells come back. fprigid: the same with the rigid sponge.
+    fpstudy) fp_study "${FP_TAG:-fp}" ${FP_ARGS:-} ;;
+    fprigid) fp_study "${FP_TAG:-fp}_rigid" --data.task_params.wipe_board.sponge_stiffness=0 ${FP_ARGS:-} ;;
     *) echo "unknown job $1" ;;
   esac
 }
