@@ -219,25 +219,11 @@ class Labeler:
         return jnp.stack(out)
 
 
-def _geom_part(mj, part: int) -> np.ndarray:
-    """Each geom's body id, with the held part's descendant bodies (a sponge's compliant face layer) mapped to
-    the part: every geom that moves with the part is the part's for contact and visibility."""
-    parent = np.asarray(mj.body_parentid)
-    root = np.arange(mj.nbody)
-    for b in range(mj.nbody):
-        a = b
-        while a > 0 and a != part:
-            a = parent[a]
-        if a == part:
-            root[b] = part
-    return root[np.asarray(mj.geom_bodyid)].astype(np.int32)
-
-
 def make_labeler(env, cfg: LabelConfig = LabelConfig()) -> Labeler:
     """Static contact-label extractor for `env` (an `unitac_jax.sim.env.Env`)."""
     mj = env.mj_model
     obj = int(env.task.held_body(env.ids))
-    geom_body = _geom_part(mj, obj)
+    geom_body = np.asarray(mj.geom_bodyid, np.int32)
     pads = tuple(int(p) for p in env.pad_geom_ids)
     pairs = []
     for pad in pads:

@@ -13,16 +13,10 @@ count either, so the task needs the force signal (tactile shear/normal), not jus
 What only touch resolves: the surface's height (`surface_height_range`, both tasks, drawn at reset) and the
 vase's curvature (`radius_range`, a model field drawn by `randomize`, so it varies where models are
 domain-randomised: synthesis, not the nominal-model evaluation). The force band is a fraction of a millimetre
-of press on a rigid sponge, and the cameras at the presets' resolutions place the surface to about a
+of press on the rigid sponge, and the cameras at the presets' resolutions place the surface to about a
 millimetre (experiments/probes/surface_localisation.py, docs/SIM.md "Wiping: what the cameras and the pads
 resolve"), so the band is held by feeling the force, not by the seen height. Zero ranges give the fixed
 surface of earlier datasets.
-
-The sponge is compliant, as a real one is: its bottom layer (`sponge_face_geom`, the geom that touches the
-surface) is a body on a slide joint along the sponge's axis with a spring of `sponge_stiffness` N/m, so a
-press of a few millimetres past the surface raises the force by a few newtons instead of the rigid contact's
-tens (a rigid sponge in a static-friction grasp turns a millimetre of position error into a load past the
-pads' Coulomb limit, and the sponge slips in the hand).
 """
 
 from __future__ import annotations
@@ -56,56 +50,15 @@ class _Wipe(base.Task):
     # the press depth that puts the force in band is found by touch (0: the fixed height of earlier data).
     surface_height_range: float = 0.004
 
-    # The sponge's compliant bottom layer: thickness (m), spring (N/m) and travel (m) of its slide joint. A
-    # polyurethane sponge (compressive modulus ≈ 20 kPa) with this 30 × 50 mm face and 20 mm of foam is about
-    # 1.5 N/mm, so the 2–10 N band spans 1.3–6.7 mm of compression; past the travel it bottoms out (rigid).
-    # sponge_stiffness 0: the rigid sponge of earlier datasets (one box, no face joint).
-    sponge_face_thickness: float = 0.010
-    sponge_stiffness: float = 1500.0
-    sponge_travel: float = 0.015
-    # Damping (N·s/m) near critical for the face's inertia (mass plus the joint's armature, kg), which keeps
-    # the spring's period well above the 3.3 ms physics step (the stiffness is integrated explicitly).
-    sponge_damping: float = 8.0
-    sponge_face_mass: float = 0.004
-    sponge_face_armature: float = 0.02
-
     def _build_sponge(self, spec):
         spec.add_material(name="sponge_mat", rgba=[0.95, 0.85, 0.2, 1.0])
         sponge = base.add_free_body(spec, "sponge", pos=(0.35, 0, 0.2))
-        hx, hy, hz = self.sponge_half
-        if self.sponge_stiffness <= 0:
-            base.box(sponge, "sponge_geom", self.sponge_half, material="sponge_mat", mass=0.02)
-            self._sponge_pairs(spec, ("sponge_geom",))
-            return
-        t = self.sponge_face_thickness
-        # The grasped block above the face layer; together they fill the sponge's box at rest.
-        base.box(sponge, "sponge_geom", (hx, hy, hz - t / 2), pos=(0, 0, t / 2), material="sponge_mat", mass=0.016)
-        face = sponge.add_body(name="sponge_face", pos=[0, 0, -hz + t / 2])
-        face.add_joint(
-            name="sponge_face_slide",
-            type=mujoco.mjtJoint.mjJNT_SLIDE,
-            axis=[0, 0, 1],
-            stiffness=self.sponge_stiffness,
-            damping=self.sponge_damping,
-            armature=self.sponge_face_armature,
-            limited=mujoco.mjtLimited.mjLIMITED_TRUE,
-            range=[-0.001, self.sponge_travel],
-        )
-        base.box(face, "sponge_face_geom", (hx, hy, t / 2), material="sponge_mat", mass=self.sponge_face_mass)
-        self._sponge_pairs(spec, ("sponge_geom", "sponge_face_geom"))
-
-    @property
-    def face_geom(self) -> str:
-        """The sponge geom that touches the surface."""
-        return "sponge_face_geom" if self.sponge_stiffness > 0 else "sponge_geom"
-
-    def _sponge_pairs(self, spec, table_geoms):
+        base.box(sponge, "sponge_geom", self.sponge_half, material="sponge_mat", mass=0.02)
         for pad in base.PADS:
             # condim 3: the sponge is large against the pads (its patch resists spin), and condim 6 here
             # cost wipe_board 3–6 of 32 episodes (measured); the small parts keep condim 6.
             scene_lib.add_pair(spec, pad, "sponge_geom", friction=1.2, condim=3)
-        for geom in table_geoms:
-            scene_lib.add_pair(spec, geom, scene_lib.TABLE_GEOM, friction=0.5)
+        scene_lib.add_pair(spec, "sponge_geom", scene_lib.TABLE_GEOM, friction=0.5)
 
     def _waypoints_local(self) -> np.ndarray:
         raise NotImplementedError
@@ -116,7 +69,7 @@ class _Wipe(base.Task):
             object_qadr=base.free_joint_qpos_adr(m, "sponge"),
             fixture_mocap=base.mocap_id(m, "wipe_surface"),
             fixture_body=int(m.body("wipe_surface").id),
-            face_geom=base.geom_id(m, self.face_geom),
+            sponge_geom=base.geom_id(m, "sponge_geom"),
             surface_geom=base.geom_id(m, "wipe_surface_geom"),
         )
 
@@ -156,7 +109,7 @@ class _Wipe(base.Task):
         return local
 
     def update(self, ids, m, d, info):
-        force, where = base.force_between(m, d, ids["face_geom"], (ids["surface_geom"],))
+        force, where = base.force_between(m, d, ids["sponge_geom"], (ids["surface_geom"],))
         wp = self.waypoints(ids, m, d)
         dist = jnp.linalg.norm(wp - where[None], axis=-1)
         nearest = jnp.argmin(dist)
@@ -170,7 +123,7 @@ class _Wipe(base.Task):
 
     def privileged(self, ids, m, d, info):
         b = ids["object_body"]
-        force, where = base.force_between(m, d, ids["face_geom"], (ids["surface_geom"],))
+        force, where = base.force_between(m, d, ids["sponge_geom"], (ids["surface_geom"],))
         return {
             "object_pos": d.xpos[b],
             "object_quat": d.xquat[b],
@@ -205,7 +158,7 @@ class WipeBoard(_Wipe):
         spec.add_material(name="board_mat", rgba=[0.95, 0.95, 0.95, 1.0])
         board = base.add_mocap_body(spec, "wipe_surface", pos=self.board_center)
         base.box(board, "wipe_surface_geom", self.board_half, material="board_mat")
-        scene_lib.add_pair(spec, self.face_geom, "wipe_surface_geom", friction=self.surface_friction)
+        scene_lib.add_pair(spec, "sponge_geom", "wipe_surface_geom", friction=self.surface_friction)
 
     def _waypoints_local(self):
         x = np.linspace(-0.07, 0.07, self.n_waypoints)
@@ -251,7 +204,7 @@ class WipeVase(_Wipe):
             conaffinity=0,
             material="vase_mat",
         )
-        scene_lib.add_pair(spec, self.face_geom, "wipe_surface_geom", friction=self.surface_friction)
+        scene_lib.add_pair(spec, "sponge_geom", "wipe_surface_geom", friction=self.surface_friction)
 
     def _waypoints_local(self):
         phi = np.linspace(-self.arc_half_angle, self.arc_half_angle, self.n_waypoints)
