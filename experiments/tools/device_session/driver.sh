@@ -61,9 +61,8 @@ job() {
     touch_effect) step expert_touch_effect timeout ${TE_T:-540} python -m experiments.experts.expert_touch_effect --tasks ${TE_TASKS:-wipe_board,wipe_vase} --kinds ${TE_KINDS:-touch,vision} --profiles ${TE_PROFILES:-clean,default} --seeds 256 --batch 256 ${TE_ARGS:-} --out $R/${TE_OUT:-expert_touch_effect}_$CARD.json ;;  # issue 42: observable vs vision-only wiping experts, resumable per cell
     calib) OUT=$R step push_calibration bash experiments/tools/device_session/calibration.sh ;;
     # a study of a preset over training seeds (FP_CONFIG, default first-policy; FP_VARIANTS, default unitac),
-    # resumable on the warm machine; its report and cells come back. fprigid: the same with the rigid sponge.
+    # resumable on the warm machine; its report and cells come back.
     fpstudy) fp_study "${FP_TAG:-fp}" ${FP_ARGS:-} ;;
-    fprigid) fp_study "${FP_TAG:-fp}_rigid" --data.task_params.wipe_board.sponge_stiffness=0 ${FP_ARGS:-} ;;
     *) echo "unknown job $1" ;;
   esac
 }
