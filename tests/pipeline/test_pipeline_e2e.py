@@ -130,6 +130,13 @@ def test_closed_loop_eval_reports_both_conditions_on_the_same_seeds(finished_run
     # below the 0.3 N the labels call touch). An episode whose physics diverged (the row's
     # episodes_with_sim_errors) may carry non-finite values, which say nothing about the sign.
     assert np.all(grip[np.isfinite(grip)] >= -0.05), grip.min()
+    # what loads the grasp: the plug's force on the socket, its turn in the hand, and the stick-slip element's
+    # load as fractions of the pads' Coulomb limits (non-negative; a turn is an angle in [0, 180])
+    for key in ("task_force_n", "in_hand_turn_deg", "grasp_load_force", "grasp_load_torque"):
+        x = trace[key]
+        assert x.shape == (2, 2, steps), key
+        assert np.all(x[np.isfinite(x)] >= 0.0), key
+    assert np.all(trace["in_hand_turn_deg"][np.isfinite(trace["in_hand_turn_deg"])] <= 180.0)
     with open(os.path.join(run_dir, "eval", "trace_insert_usb.png"), "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"
 

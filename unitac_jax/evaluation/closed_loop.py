@@ -41,6 +41,7 @@ from unitac_jax.policy.plan import (
     policy_stats,
 )
 from unitac_jax.sim import perturb as perturb_lib
+from unitac_jax.sim import stiction as stiction_lib
 
 
 @dataclasses.dataclass(frozen=True)
@@ -210,6 +211,7 @@ def make_rollout(
         )
         step_env = lambda s, a: jax.vmap(env.step, in_axes=(0, 0, in_axes))(s, a, models)
         grasp0 = in_hand_offset(jax.vmap(env.privileged)(states))
+        turn0 = in_hand_rotation(env, states) if trace else None
         history = student.initial_history(states)
         # the labeler's carry: the object's place in the hand a control step ago (its slip speed)
         in_hand = jax.vmap(labeler.init)(states) if labeler is not None else jnp.zeros((num_episodes,))
@@ -244,6 +246,14 @@ def make_rollout(
                 metrics["trace/grip_force_n"] = jnp.min(priv["pad_wrench"][:, :, 2], axis=-1)
                 if env.task.category != "adjust":
                     metrics["trace/in_hand_shift_mm"] = 1e3 * jnp.linalg.norm(in_hand_offset(priv) - grasp0, axis=-1)
+                    metrics["trace/in_hand_turn_deg"] = rotation_angle_deg(turn0, in_hand_rotation(env, states))
+                # what loads the grasp: the part's own contact with the fixture or surface, and with the stick-slip
+                # element on, the grasp's load as fractions of its tangential and torsional Coulomb limits
+                metrics["trace/task_force_n"] = priv["contact_force"]
+                if env.stiction_ids is not None:
+                    load = jax.vmap(stiction_lib.load_fraction)(states.data)
+                    metrics["trace/grasp_load_force"] = load[:, 0]
+                    metrics["trace/grasp_load_torque"] = load[:, 1]
                 if offset is not None:  # the vector too: which way the policy moves, not only how far off it is
                     metrics["trace/offset_mm"] = 1e3 * offset
             return (states, history, chunk, in_hand), metrics
@@ -429,6 +439,22 @@ def in_hand_offset(priv) -> jax.Array:
     grasp holds, whatever the arm does."""
     r = priv["tcp_mat"].reshape(priv["object_pos"].shape[:-1] + (3, 3))
     return jnp.einsum("eji,ej->ei", r, priv["object_pos"] - priv["tcp_pos"])
+
+
+def in_hand_rotation(env, states) -> jax.Array:
+    """[E, 3, 3] the held object's orientation in the TCP frame: constant while the grasp holds."""
+    body, tcp = env.task.held_body(env.ids), env.tcp_site
+
+    def one(d):
+        return d.site_xmat[tcp].reshape(3, 3).T @ d.xmat[body].reshape(3, 3)
+
+    return jax.vmap(one)(states.data)
+
+
+def rotation_angle_deg(r0: jax.Array, r1: jax.Array) -> jax.Array:
+    """[E] the angle (degrees) of the rotation from r0 to r1 ([E, 3, 3] each)."""
+    cos = (jnp.einsum("eij,eij->e", r0, r1) - 1.0) / 2.0
+    return jnp.degrees(jnp.arccos(jnp.clip(cos, -1.0, 1.0)))
 
 
 def _object_pos(env, states) -> jax.Array:

@@ -110,6 +110,10 @@ _TRACE_LABELS = {
     "grip_command_mm": "commanded gripper opening (mm)",
     "grip_force_n": "weaker pad's normal force (N)",
     "in_hand_shift_mm": "object moved in the hand (mm)",
+    "in_hand_turn_deg": "object turned in the hand (°)",
+    "task_force_n": "part's force on fixture / surface (N)",
+    "grasp_load_force": "grasp load / tangential limit",
+    "grasp_load_torque": "grasp torque / torsional limit",
 }
 
 
