@@ -70,9 +70,9 @@ def pytest_unconfigure(config):
 # 2-core VMs. They only order the files: a wrong figure costs balance, never a test. Files not listed keep
 # their collection order, after these, so a file that takes more than a minute belongs here.
 _FILE_SECONDS = {
+    "tests/sim/test_friction_law.py": 280,
     "tests/pipeline/test_dagger.py": 240,
     "tests/pipeline/test_pipeline_e2e.py": 230,
-    "tests/sim/test_friction_law.py": 220,
     "tests/pipeline/test_study.py": 210,
     "tests/data/test_adjust_experts.py": 150,
     "tests/data/test_experts.py": 130,

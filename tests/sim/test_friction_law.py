@@ -35,14 +35,18 @@ HOLD_MAX_RAD = 0.01  # 0.1 mm of arc at the pad's half length
 # With the stick–slip element: the 0.5 mm of arc at the pad's half length. The weld's elastic twist
 # under the torque appears within a few control steps and then stays, so no room for growth is needed.
 STICK_HOLD_MAX_RAD = 0.05
+# ... and of slip: the weld's elastic offset under the load, flat over the hold but jittering with float32
+# rounding (the light pencil at 8 N: 0.02-0.10 mm from step to step, and 0.09 mm after 10 s in the probe), not
+# creep, which takes the same contacts 20 mm in these 0.5 s without the element.
+STICK_HOLD_MAX_M = 2.5e-4
 SLIDE_MIN_M = 0.005
 SLIDE_MIN_RAD = 0.02  # a light part turning from rest under 1.2 × its torsional limit
 CASES = (("tangential", 0.8), ("tangential", 1.2), ("torsion", 0.8), ("torsion", 1.2))
 
 
-def _violations(kind, frac, slip_m, rot_rad, hold_max_rad=HOLD_MAX_RAD) -> list[str]:
+def _violations(kind, frac, slip_m, rot_rad, hold_max_rad=HOLD_MAX_RAD, hold_max_m=HOLD_MAX_M) -> list[str]:
     if kind == "tangential":
-        bad = slip_m > HOLD_MAX_M if frac < 1 else not slip_m >= SLIDE_MIN_M
+        bad = slip_m > hold_max_m if frac < 1 else not slip_m >= SLIDE_MIN_M
         return [f"tangential ×{frac}: {1e3 * slip_m:.3f} mm"] if bad else []
     bad = rot_rad > hold_max_rad if frac < 1 else not rot_rad >= SLIDE_MIN_RAD
     return [f"torsion ×{frac}: {1e3 * rot_rad:.1f} mrad"] if bad else []
@@ -96,7 +100,9 @@ def _mjx_stiction_violations(task) -> list[str]:
     # left the grasp (a free plug thrown out of the hand may go non-finite afterwards).
     moved = [(s[-1], r[-1]) if f < 1 else (np.nanmax(s), np.nanmax(r)) for s, r, (_, f) in zip(slip, rot, CASES)]
     return [
-        v for (k, f), (s, r) in zip(CASES, moved) for v in _violations(k, f, float(s), float(r), STICK_HOLD_MAX_RAD)
+        v
+        for (k, f), (s, r) in zip(CASES, moved)
+        for v in _violations(k, f, float(s), float(r), STICK_HOLD_MAX_RAD, STICK_HOLD_MAX_M)
     ]
 
 
@@ -145,3 +151,48 @@ def test_stiction_in_env_step_reports_the_held_weight_as_pad_friction():
     for pad in range(2):
         s, f = extra_shear[pad], np.asarray(shares[pad])
         assert np.linalg.norm(s) > 0 and s @ f / (np.linalg.norm(s) * np.linalg.norm(f)) > 0.99
+
+
+def test_a_slide_started_by_a_spike_stops_once_the_load_is_back_inside_the_limit():
+    # A load spike past the limit (the sponge striking the board) releases the grasp for a substep; back at 0.7
+    # of the limit, kinetic friction stops the slide within a substep. The slip state's soft friction alone
+    # cannot: it lets the part creep at a load-proportional speed (the sponge at 17 N per pad: faster than
+    # `stick_speed`, so the speed test alone never sticks it again and it slides out of the hand), so the
+    # element also sticks again on the load, at any speed (`physics.stick_load_fraction`).
+    import jax
+    import jax.numpy as jnp
+    from mujoco import mjx
+
+    env = make_env("wipe_board", tactile=False, cameras=False, **STICTION)
+    grip = 17.0  # N per pad: the wipe expert's squeeze
+    _, (spike, hold) = fl.c_loads(env, env.mj_model, grip, [("tangential", 1.2), ("tangential", 0.7)])
+    m, body, tcp = env.mjx_model, int(env.task.held_body(env.ids)), int(env.tcp_site)
+    qpos, mocap_pos, mocap_quat = fl.initial_state(env)
+    d0 = mjx.make_data(m).replace(
+        qpos=jnp.asarray(qpos, jnp.float32),
+        mocap_pos=jnp.asarray(mocap_pos, jnp.float32),
+        mocap_quat=jnp.asarray(mocap_quat, jnp.float32),
+        ctrl=jnp.asarray(fl.grip_ctrl(env, grip), jnp.float32),
+    )
+    n_sub = env.cfg.physics.substeps
+
+    def steps(d, n, wrench):
+        d = d.replace(xfrc_applied=d.xfrc_applied.at[body].set(jnp.asarray(wrench, jnp.float32)))
+        return jax.lax.fori_loop(0, n, lambda _, x: env.substep(m, x), d)
+
+    def in_hand(d):
+        return d.site_xmat[tcp].T @ (d.xpos[body] - d.site_xpos[tcp])
+
+    @jax.jit
+    def run(d):
+        d = steps(d, round(fl.SETTLE_S * 30) * n_sub, np.zeros(6))
+        p0 = in_hand(d)
+        d = steps(d, 1, spike)  # one substep past the limit
+        p1 = in_hand(d)
+        d = steps(d, 15 * n_sub, hold)  # 0.5 s at 0.7 of the limit
+        return p0, p1, in_hand(d)
+
+    p0, p1, p2 = (np.asarray(p) for p in run(d0))
+    assert np.linalg.norm(p1 - p0) > 1e-6, "the spike released the grasp"
+    # (with the speed test alone: 79 mm, out of the hand)
+    assert np.linalg.norm(p2 - p1) < STICK_HOLD_MAX_M, f"slid {1e3 * np.linalg.norm(p2 - p1):.2f} mm after the spike"

@@ -55,6 +55,11 @@ class PhysicsConfig:
     stiction: bool = True
     stick_speed: float = 0.01  # m/s: the part re-sticks below this speed relative to the hand
     stick_spin: float = 0.5  # rad/s: ... and below this spin
+    # ... or, at any speed, once the load is back under this fraction of the Coulomb limit: kinetic friction
+    # (μ_k ≈ 0.9 μ_s) then stops a slide within a substep (t = m·v / (μ_k·F − L): microseconds for these parts),
+    # which the soft friction rows of the slip state cannot do (they let the part creep at a load-proportional
+    # speed, so a slide started by a spike kept going under any load). 0: the speed test alone.
+    stick_load_fraction: float = 0.9
     stick_min_normal: float = 0.05  # N per pad: both pads must press at least this hard to hold the part
     # The weld's impedance: d near 1, because a soft weld's offset under a load grows as (1 − d) / d.
     stick_solref: tuple[float, float] = (0.0067, 1.0)  # the stiffest the 2-timestep rule allows at 10 substeps

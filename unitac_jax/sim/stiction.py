@@ -3,9 +3,10 @@
 MuJoCo's friction rows only damp velocity, so a part held inside the friction cone creeps (docs/SIM.md
 "Friction"). This element adds what they lack: while the part is *stuck*, a weld equality holds its pose in
 the hand frame at the pose it had when it stuck; it *slips* (the weld is switched off) when the load the
-grasp carries exceeds the Coulomb limit of the pad contacts, and it sticks again once the part moves slowly
-relative to the hand with the load back inside the limit and both pads pressing. The decision is taken after
-every physics substep, so it reacts within one 1/(30·substeps) s step.
+grasp carries exceeds the Coulomb limit of the pad contacts, and it sticks again, with both pads pressing,
+once the part moves slowly relative to the hand with the load inside the limit, or at any speed once the load
+is back under `stick_load_fraction` of the limit (kinetic friction stops a slide within a substep then). The
+decision is taken after every physics substep, so it reacts within one 1/(30·substeps) s step.
 
 - Tangential limit: Σ μ·fn over the pad–part contacts (2μF for two pads at F). Torsional limit about the pad
   normal through the TCP: Σ fn·√((μ r)² + μ_t²) (the elliptic cone's bound, as the friction-law probe takes it).
@@ -202,9 +203,11 @@ def substep(ids, physics, m: mjx.Model, d: mjx.Data) -> mjx.Data:
     pressing = jnp.all(fn_pad > physics.stick_min_normal)
     inside = (jnp.linalg.norm(load_f) <= lim_f) & (jnp.abs(load_t) <= lim_t)
     slow = (jnp.linalg.norm(v) < physics.stick_speed) & (jnp.linalg.norm(w) < physics.stick_spin)
+    frac = physics.stick_load_fraction
+    under = (jnp.linalg.norm(load_f) <= frac * lim_f) & (jnp.abs(load_t) <= frac * lim_t)
     # A first substep after reset has no previous pose: its finite differences are meaningless.
     started = jnp.any(u[_PREV_Q] != 0)
-    new_stuck = pressing & inside & jnp.where(stuck, True, slow & started)
+    new_stuck = pressing & inside & jnp.where(stuck, True, (slow | under) & started)
     stick_now = new_stuck & ~stuck
     ref_p_new = jnp.where(stick_now, p, u[_REF_P])
     ref_q_new = jnp.where(stick_now, q, u[_REF_Q])

@@ -40,7 +40,7 @@ class WipeParams:
     # m of press per N of force error per step. The loop's gain is this times the contact stiffness the
     # press meets: with static friction the sponge is held rigidly (no creep to give), so the gain is low
     # enough that the press does not overshoot the band on the vase's curve.
-    force_gain: float = 0.00003
+    force_gain: float = 0.000015
     press_max: float = 0.008  # m
     track_tol: float = 0.006  # m: the sponge must be this close to the path target for the sweep to advance
     lift: float = 0.03  # m lift-off after DONE
